@@ -1,0 +1,198 @@
+"""Device contracts: the only way the exam reaches the robot arm, depth camera, stethoscope and operator.
+
+One small abstract interface per device family, with one error family. Implementations are chosen by
+a ``type`` name (``sim``, ``zenoh``, ``replay``, and test fakes). Constructing an implementation does
+no I/O; ``connect()`` fails early with :class:`DeviceNotConnected`. Every request and reply is a
+message of :mod:`logs.messages`, so the same definitions serve the log and the wire.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from logs.messages import (
+    AbortRequest,
+    ArmState,
+    Audio,
+    ConfirmPress,
+    HomeRequest,
+    MoveLinearRequest,
+    MoveResult,
+    PauseRequest,
+    PointCloud,
+    PressRequest,
+    PressResult,
+    RecordRequest,
+    RetractRequest,
+    ReviewDecision,
+    ScanRequest,
+    StopRequest,
+    Stopped,
+)
+
+
+# ------------------------------------------------------------------------------------------ errors
+class DeviceError(Exception):
+    """Base of every device error. ``device`` names the device family, ``kind`` the fault."""
+
+    kind = "fault"
+
+    def __init__(self, device: str, detail: str, kind: str | None = None) -> None:
+        super().__init__(f"{device}: {detail}")
+        self.device = device
+        self.detail = detail
+        if kind is not None:
+            self.kind = kind
+
+
+class DeviceNotConnected(DeviceError):
+    kind = "not_connected"
+
+
+class DeviceTimeout(DeviceError):
+    """No reply within the request's timeout."""
+
+    kind = "timeout"
+
+
+class DeviceLost(DeviceError):
+    """The device's liveliness token disappeared."""
+
+    kind = "lost"
+
+
+class DeviceFault(DeviceError):
+    """The device refused or failed the request (unreachable pose, force limit, empty scan...)."""
+
+    kind = "fault"
+
+
+class PayloadError(DeviceError):
+    """A request or reply payload was malformed; the peer keeps serving."""
+
+    kind = "malformed"
+
+
+# ----------------------------------------------------------------------------------------- clock
+class Clock(abc.ABC):
+    """The exam's only source of time. Simulated clocks advance with simulated work."""
+
+    @abc.abstractmethod
+    def now_ns(self) -> int: ...
+
+    def advance(self, seconds: float) -> None:  # noqa: B027 - real clocks advance by themselves
+        """Simulated clocks move forward by ``seconds`` of device work; real clocks ignore it."""
+
+
+class SimClock(Clock):
+    """A virtual clock: time moves only when simulated work says so."""
+
+    def __init__(self, start_ns: int = 0) -> None:
+        self._t = int(start_ns)
+
+    def now_ns(self) -> int:
+        return self._t
+
+    def advance(self, seconds: float) -> None:
+        if seconds < 0:
+            raise ValueError("time cannot go backwards")
+        self._t += int(round(seconds * 1e9))
+
+
+# --------------------------------------------------------------------------------------- contracts
+class Device(abc.ABC):
+    family: str = "device"
+
+    def connect(self) -> None:  # noqa: B027 - in-process devices need nothing
+        """Open the connection; raise :class:`DeviceNotConnected` if the device cannot be reached."""
+
+    def disconnect(self) -> None:  # noqa: B027
+        """Close the connection. Idempotent."""
+
+    @property
+    def device_id(self) -> str:
+        return f"{self.family}-{type(self).__name__}"
+
+
+class Arm(Device):
+    family = "arm"
+
+    @abc.abstractmethod
+    def home(self, req: HomeRequest) -> MoveResult: ...
+
+    @abc.abstractmethod
+    def move_linear(self, req: MoveLinearRequest) -> MoveResult: ...
+
+    @abc.abstractmethod
+    def press(self, req: PressRequest) -> PressResult: ...
+
+    @abc.abstractmethod
+    def retract(self, req: RetractRequest) -> MoveResult: ...
+
+    @abc.abstractmethod
+    def stop(self, req: StopRequest) -> Stopped: ...
+
+    @abc.abstractmethod
+    def state(self) -> ArmState:
+        """The latest sample of the joint-state/wrench stream."""
+
+    def subscribe(self, callback: Callable[[ArmState], None]) -> None:  # noqa: B027
+        """Receive the state stream (at the control rate where the implementation has one)."""
+
+
+class DepthCamera(Device):
+    family = "camera"
+
+    @abc.abstractmethod
+    def scan(self, req: ScanRequest) -> PointCloud: ...
+
+
+class Stethoscope(Device):
+    family = "stethoscope"
+
+    @abc.abstractmethod
+    def record(self, req: RecordRequest) -> Audio: ...
+
+
+OperatorInput = AbortRequest | PauseRequest | ReviewDecision | ConfirmPress
+
+
+class Operator(Device):
+    """The supervising operator: abort/pause at any time, registration review, press confirmation.
+
+    ``poll()`` never blocks: it returns what the operator said since the last call. The exam owns the
+    waiting (it polls while in ``Review`` and sleeps on its clock)."""
+
+    family = "operator"
+
+    @abc.abstractmethod
+    def poll(self) -> list[OperatorInput]: ...
+
+    def show(self, status: dict[str, object]) -> None:  # noqa: B027
+        """Receive the exam's status for display (state, region, attempt, quality, force...)."""
+
+
+@dataclass
+class Devices:
+    """The four devices an exam needs."""
+
+    arm: Arm
+    camera: DepthCamera
+    stethoscope: Stethoscope
+    operator: Operator
+
+    def all(self) -> list[Device]:
+        return [self.arm, self.camera, self.stethoscope, self.operator]
+
+    def connect(self) -> None:
+        for d in self.all():
+            d.connect()
+
+    def disconnect(self) -> None:
+        for d in self.all():
+            try:
+                d.disconnect()
+            except DeviceError:
+                pass

@@ -1,0 +1,143 @@
+"""Audio input validation, reading, resampling and the paper's pre-processing.
+
+Pre-processing follows Zhu et al. 2022 (section "Feature Extraction"): noise reduction by spectral
+gating (Sainburg et al. 2020, the ``noisereduce`` package), then a zero-phase band-pass, 50-250 Hz for
+heart and 200-1000 Hz for lung. Every recording is first resampled to one working rate
+(:data:`WORKING_RATE` = 4000 Hz) with ``scipy.signal.resample_poly`` so that 2 kHz, 4 kHz and
+44.1 kHz recordings all go through the same filters and features.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import soundfile as sf
+from scipy import signal
+
+__all__ = [
+    "AudioError",
+    "WORKING_RATE",
+    "BANDS",
+    "MIN_RATE",
+    "MAX_RATE",
+    "validate_audio",
+    "read_wav",
+    "to_working_rate",
+    "bandpass",
+    "denoise",
+    "preprocess",
+]
+
+Structure = Literal["heart", "lung"]
+
+WORKING_RATE = 4000
+"""Hz. Every recording is resampled to this rate before filtering and features."""
+BANDS: dict[str, tuple[float, float]] = {"heart": (50.0, 250.0), "lung": (200.0, 1000.0)}
+"""Band-pass edges (Hz) per structure, as in the paper."""
+MIN_RATE = 1000
+MAX_RATE = 192_000
+NR_N_FFT = 256
+"""noisereduce FFT size at 4 kHz (the default 1024 trips its 64 ms mask-smoothing check; PITFALLS.md)."""
+
+
+class AudioError(ValueError):
+    """The audio cannot be scored as given (stereo, NaN, empty, unsupported rate or format)."""
+
+
+def validate_audio(audio: np.ndarray, sample_rate: int) -> np.ndarray:
+    """Check ``audio`` and return it as a float64 mono 1-D array (integer PCM is scaled to [-1, 1]).
+
+    Accepts shape ``(n,)`` or ``(n, 1)``. Raises :class:`AudioError` for stereo, empty, non-numeric,
+    NaN/inf samples or a sample rate outside [1000, 192000] Hz.
+    """
+    if isinstance(sample_rate, bool) or not isinstance(sample_rate, int | np.integer):
+        raise AudioError(f"sample_rate must be an integer number of Hz, got {sample_rate!r}")
+    if not (MIN_RATE <= int(sample_rate) <= MAX_RATE):
+        raise AudioError(f"sample_rate {sample_rate} Hz is unsupported; use {MIN_RATE}-{MAX_RATE} Hz")
+    x = np.asarray(audio)
+    if x.ndim == 2 and x.shape[1] == 1:
+        x = x[:, 0]
+    if x.ndim != 1:
+        raise AudioError(f"audio must be mono (shape (n,) or (n, 1)), got shape {x.shape}; mix it down first")
+    if x.size == 0:
+        raise AudioError("audio is empty; record at least a few seconds")
+    if np.issubdtype(x.dtype, np.integer):
+        info = np.iinfo(x.dtype)
+        x = x.astype(np.float64) / float(max(abs(info.min), info.max))
+    elif np.issubdtype(x.dtype, np.floating):
+        x = x.astype(np.float64)
+    else:
+        raise AudioError(f"audio dtype {x.dtype} is not numeric; pass float or integer PCM samples")
+    if not np.all(np.isfinite(x)):
+        raise AudioError("audio contains NaN or infinite samples; check the recorder")
+    return x
+
+
+def read_wav(path: Path) -> tuple[np.ndarray, int]:
+    """Read a WAV (or any libsndfile format) as float64 mono; raise :class:`AudioError` on failure.
+
+    Multi-channel files are rejected (the estimators score one chest piece at a time).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise AudioError(f"audio file {path} does not exist")
+    try:
+        data, rate = sf.read(str(path), dtype="float64", always_2d=True)
+    except (RuntimeError, sf.LibsndfileError) as exc:
+        raise AudioError(f"cannot read {path} as audio ({exc}); use a WAV/FLAC file") from exc
+    if data.shape[1] != 1:
+        raise AudioError(f"{path} has {data.shape[1]} channels; the estimators need mono audio")
+    return data[:, 0], int(rate)
+
+
+def to_working_rate(x: np.ndarray, sample_rate: int, target: int = WORKING_RATE) -> np.ndarray:
+    """Polyphase resampling (``scipy.signal.resample_poly``, Kaiser-windowed FIR) to ``target`` Hz."""
+    if sample_rate == target:
+        return x
+    frac = Fraction(target, int(sample_rate)).limit_denominator(2000)
+    return np.asarray(signal.resample_poly(x, frac.numerator, frac.denominator))
+
+
+_SOS_CACHE: dict[tuple[str, int], np.ndarray] = {}
+
+
+def bandpass(x: np.ndarray, structure: Structure, fs: int = WORKING_RATE) -> np.ndarray:
+    """Zero-phase (forward-backward, ``sosfiltfilt``) 4th-order Butterworth band-pass for the structure."""
+    key = (structure, fs)
+    sos = _SOS_CACHE.get(key)
+    if sos is None:
+        lo, hi = BANDS[structure]
+        hi = min(hi, 0.45 * fs)
+        sos = signal.butter(4, [lo, hi], btype="bandpass", fs=fs, output="sos")
+        _SOS_CACHE[key] = sos
+    padlen = min(3 * (2 * len(sos) + 1), x.size - 1)
+    return np.asarray(signal.sosfiltfilt(sos, x, padlen=max(padlen, 0)))
+
+
+def denoise(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:
+    """Spectral-gating noise reduction (Sainburg et al. 2020) with ``noisereduce.reduce_noise``.
+
+    Stationary gating: the noise threshold per frequency is mean + 1.5 std of the recording's own
+    short-time spectrum (in dB); bins under it are attenuated. ``n_fft = 256`` at 4 kHz (64 ms).
+    """
+    import noisereduce as nr  # local: keeps module import light
+
+    if x.size < 4 * NR_N_FFT:
+        return x
+    return np.asarray(nr.reduce_noise(y=x, sr=fs, stationary=True, n_fft=NR_N_FFT, n_jobs=1), dtype=np.float64)
+
+
+def preprocess(x: np.ndarray, sample_rate: int, structure: Structure) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(raw, clean)`` at :data:`WORKING_RATE`: ``raw`` resampled with DC removed and scaled to
+    unit RMS; ``clean = bandpass(denoise(raw))``, the paper's pre-processing.
+    """
+    raw = to_working_rate(x, sample_rate)
+    raw = raw - float(np.mean(raw))
+    rms = float(np.sqrt(np.mean(raw * raw)))
+    if rms > 0:
+        raw = raw / rms
+    clean = bandpass(denoise(raw), structure)
+    return raw, clean

@@ -1,0 +1,280 @@
+"""Sound-quality features (signal quality indices, SQIs) for heart and lung recordings.
+
+Our own implementation of the feature families that Grooby et al. 2021 ("Real-time multi-level neonatal
+heart and lung sound quality assessment for telehealth applications", arXiv 2020; their MATLAB code
+``get_all_SQIs.m`` in GitHub ``egrooby-monash/Heart-and-Lung-Signal-Quality-Estimation``) compute, plus
+established heart-sound quality indices. Each feature below names its formula and source.
+
+Notation: ``x`` is the recording at the working rate ``fs`` (4 kHz), DC removed, unit RMS (the
+*raw* signal); ``y`` is the paper's pre-processed signal (spectral-gating denoise + band-pass);
+``e`` is the homomorphic envelope of ``y`` (Schmidt et al. 2010, Springer et al. 2016):
+``e = exp(LP_8Hz(log|H(y)|))`` with ``H`` the analytic signal, sampled at ``FE = 50`` Hz and
+z-normalised; ``r(k)`` is the normalised autocorrelation of ``e`` (``r(0) = 1``).
+
+The hot path is numpy/scipy only (no librosa, no numba JIT) so that one 10 s recording scores in a
+few tens of milliseconds.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from scipy import signal, stats
+
+__all__ = ["FEATURE_NAMES", "FE", "extract_features", "sample_entropy", "clip_fraction"]
+
+Structure = Literal["heart", "lung"]
+
+FE = 50
+"""Hz, sampling rate of the envelope used for periodicity features."""
+
+FEATURE_NAMES: tuple[str, ...] = (
+    "kurtosis",
+    "skewness",
+    "zcr",
+    "hjorth_mobility",
+    "hjorth_complexity",
+    "env_sampen",
+    "acf_max_heart",
+    "acf_prom_heart",
+    "periodicity_heart",
+    "svd_heart",
+    "acf_max_lung",
+    "periodicity_lung",
+    "acf_sampen",
+    "sdr_heart",
+    "sdr_lung",
+    "inband_frac",
+    "low_frac",
+    "high_frac",
+    "heart_contamination",
+    "spectral_flatness",
+    "spectral_centroid",
+    "denoise_retained",
+    "energy_peak_ratio",
+    "env_cv",
+    "clip_frac",
+    "dropout_frac",
+)
+"""Feature order of the model's input vector."""
+
+# heart rate range (bpm) and respiratory rate range (breaths/min) searched in the autocorrelation
+HR_RANGE = (40.0, 200.0)
+RR_RANGE = (8.0, 40.0)
+
+
+def clip_fraction(x: np.ndarray) -> float:
+    """Fraction of samples sitting at the recording's peak magnitude (within 0.2 %), in runs >= 2.
+
+    After Grooby's ``detect_clipping.m`` (clipping shows as consecutive samples at the rail); a clean
+    recording scores about ``1/N``.
+    """
+    a = np.abs(x)
+    peak = float(a.max()) if a.size else 0.0
+    if peak <= 0:
+        return 0.0
+    at = a >= 0.998 * peak
+    runs = at[1:] & at[:-1]
+    return float(np.count_nonzero(runs)) / max(1, a.size)
+
+
+def sample_entropy(u: np.ndarray, m: int = 2, r: float = 0.2) -> float:
+    """Sample entropy ``SampEn(m, r) = -ln(A / B)`` (Richman and Moorman 2000).
+
+    ``B`` counts template pairs of length ``m`` within Chebyshev distance ``r * std(u)`` (self-matches
+    excluded) and ``A`` the same for length ``m + 1``. Vectorised O(N^2) for N <= 600 samples; returns
+    ``ln(N)`` (an upper bound) when no matches of length ``m + 1`` exist.
+    """
+    u = np.asarray(u, dtype=float)
+    n = u.size
+    if n <= m + 2:
+        return 0.0
+    tol = r * float(np.std(u))
+    if tol <= 0:
+        return 0.0
+    emb_m = np.lib.stride_tricks.sliding_window_view(u, m)[: n - m]
+    emb_m1 = np.lib.stride_tricks.sliding_window_view(u, m + 1)
+    d_m = np.max(np.abs(emb_m[:, None, :] - emb_m[None, :, :]), axis=2)
+    d_m1 = np.max(np.abs(emb_m1[:, None, :] - emb_m1[None, :, :]), axis=2)
+    b = (np.count_nonzero(d_m <= tol) - emb_m.shape[0]) / 2
+    a = (np.count_nonzero(d_m1 <= tol) - emb_m1.shape[0]) / 2
+    if a <= 0 or b <= 0:
+        return float(np.log(n))
+    return float(-np.log(a / b))
+
+
+_LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
+
+
+def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
+    """Homomorphic envelope at :data:`FE` Hz, z-normalised (Schmidt et al. 2010)."""
+    h = np.abs(signal.hilbert(y, N=signal.next_fast_len(y.size))[: y.size])
+    lp = _LP_ENV if fs == 4000 else signal.butter(2, 8.0, btype="lowpass", fs=fs, output="sos")
+    env = np.exp(signal.sosfiltfilt(lp, np.log(h + 1e-10 * (1.0 + float(h.max())))))
+    step = fs // FE
+    env = env[: (env.size // step) * step].reshape(-1, step).mean(axis=1)
+    sd = float(np.std(env))
+    return (env - env.mean()) / sd if sd > 0 else env - env.mean()
+
+
+def _autocorr(e: np.ndarray) -> np.ndarray:
+    """Normalised (biased) autocorrelation ``r(k) = sum_t e_t e_{t+k} / sum_t e_t^2`` via FFT."""
+    n = e.size
+    f = np.fft.rfft(e, 2 * signal.next_fast_len(n))
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    return ac / ac[0] if ac[0] > 0 else np.zeros(n)
+
+
+def _acf_peak(ac: np.ndarray, rate_range: tuple[float, float]) -> tuple[float, float, float, int]:
+    """Max autocorrelation peak in the lag window of a rate range (Springer et al. 2016 mSQI).
+
+    Returns ``(max r(k) over k in [60/max_rate, 60/min_rate] s, its prominence, degree of
+    periodicity, lag)``. The degree of periodicity is the peak-to-valley height
+    ``r(k*) - min_{0<k<k*} r(k)`` (after Li et al. 2011 "best subsequence selection ... degree of sound
+    periodicity", Grooby's ``getDegree_cycle``).
+    """
+    lo = int(round(60.0 / rate_range[1] * FE))
+    hi = min(int(round(60.0 / rate_range[0] * FE)), ac.size - 1)
+    if hi <= lo + 1:
+        return 0.0, 0.0, 0.0, 0
+    seg = ac[lo : hi + 1]
+    k = int(np.argmax(seg)) + lo
+    peak = float(ac[k])
+    valley = float(np.min(ac[1 : k + 1])) if k > 1 else peak
+    prom = 0.0
+    peaks, props = signal.find_peaks(ac[: hi + 2], prominence=0.0)
+    hit = np.nonzero(peaks == k)[0]
+    if hit.size:
+        prom = float(props["prominences"][hit[0]])
+    return peak, prom, peak - valley, k
+
+
+def _svd_score(e: np.ndarray, lag: int) -> float:
+    """SVD periodicity score (Kumar et al. 2011, Springer et al. 2016): stack consecutive envelope
+    segments of one cycle length ``lag`` as rows; return ``s1 / sum(s)`` of the singular values.
+    A periodic envelope gives rank-1 rows (score near 1); noise spreads energy (score near 1/rows).
+    """
+    if lag < 2:
+        return 0.0
+    rows = e.size // lag
+    if rows < 2:
+        return 0.0
+    mtx = e[: rows * lag].reshape(rows, lag)
+    s = np.linalg.svd(mtx, compute_uv=False)
+    tot = float(s.sum())
+    return float(s[0] / tot) if tot > 0 else 0.0
+
+
+def _band_power(f: np.ndarray, p: np.ndarray, lo: float, hi: float) -> float:
+    sel = (f >= lo) & (f < hi)
+    return float(p[sel].sum())
+
+
+def extract_features(raw: np.ndarray, clean: np.ndarray, structure: Structure, fs: int = 4000) -> np.ndarray:
+    """Feature vector (order :data:`FEATURE_NAMES`) from ``raw`` and pre-processed ``clean`` signals.
+
+    Formulas and sources:
+
+    * ``kurtosis``, ``skewness``: Fisher kurtosis and skewness of ``y`` (Springer et al. 2016: heart
+      sounds are impulsive, so clean PCGs have high kurtosis; Grooby ``get_kurtosis_score``).
+    * ``zcr``: zero-crossing rate of ``y`` per sample (Grooby ``get_zrc``).
+    * ``hjorth_mobility`` ``sqrt(var(y')/var(y))`` and ``hjorth_complexity``
+      ``mobility(y')/mobility(y)`` (Hjorth 1970; Springer 2016 uses Hjorth activity).
+    * ``env_sampen``: SampEn(2, 0.2) of ``e`` decimated to 25 Hz (Grooby ``audio_se`` computes SampEn
+      of the recording resampled to 30 Hz; Shi et al. 2021 use m=2, r=0.2).
+    * ``acf_max_heart``, ``acf_prom_heart``, ``periodicity_heart``: max peak of ``r(k)`` for heart
+      rates 40-200 bpm, its prominence, degree of periodicity (Springer 2016; Grooby
+      ``get_max_peak_in_autocorrelation``, ``getDegree_cycle``).
+    * ``svd_heart``: SVD periodicity score at that cycle length (Kumar 2011; Grooby ``get_SVD_score``).
+    * ``acf_max_lung``, ``periodicity_lung``: the same over respiratory rates 8-40 /min.
+    * ``acf_sampen``: SampEn(2, 0.2) of ``r(k)`` truncated to 2 s (Grooby ``trunc_autocorr_se6``).
+    * ``sdr_heart``: ``log10(P[20,150) / P[150,600))`` of the raw Welch PSD (Springer 2016
+      "signal-to-noise" PSD ratio; Grooby ``power_sdr1_heart``); ``sdr_lung``:
+      ``log10(P[100,700) / P[700,1000))`` (Grooby ``power_sdr1_lung``).
+    * ``inband_frac``: share of raw power inside the structure's band (50-250 or 200-1000 Hz);
+      ``low_frac`` below 50 Hz (rub, motion); ``high_frac`` above 1000 Hz (hiss, friction).
+    * ``heart_contamination``: ``log10(P[50,200) / P[200,1000))`` of the raw PSD (Grooby
+      ``get_heart_contamination``: heart sounds masking lung sounds).
+    * ``spectral_flatness``: geometric over arithmetic mean of the raw PSD in the band (Wiener entropy;
+      white noise gives 1, tonal or structured sound gives values near 0).
+    * ``spectral_centroid``: ``sum f P(f) / sum P(f)`` in kHz over 0-2 kHz.
+    * ``denoise_retained``: ``rms(y) / rms(BP(x))``, the share of in-band energy the spectral gate kept
+      (stationary noise is gated away, so a noisy recording keeps little).
+    * ``energy_peak_ratio``: ``log10`` of the 95th over the 50th percentile of 20 ms frame energies of
+      ``y`` (energy-based SQI: clear heart sounds are bursts over quiet diastole).
+    * ``env_cv``: coefficient of variation of the (non-normalised) envelope of ``y``.
+    * ``clip_frac``: :func:`clip_fraction` of ``raw`` (clipping, Grooby ``detect_clipping``).
+    * ``dropout_frac``: share of 20 ms frames of ``raw`` with RMS under 1 % of the median frame RMS
+      (dropouts, lost contact).
+    """
+    x = raw
+    y = clean
+    n = y.size
+    out = np.zeros(len(FEATURE_NAMES))
+    sd_y = float(np.std(y))
+    if n < 16 or sd_y <= 0:
+        return out
+    feats: dict[str, float] = {}
+    yz = y / sd_y
+    feats["kurtosis"] = float(np.log1p(max(stats.kurtosis(yz, fisher=True, bias=True) + 3.0, 0.0)))
+    feats["skewness"] = float(stats.skew(yz, bias=True))
+    feats["zcr"] = float(np.count_nonzero(np.diff(np.signbit(y)))) / n
+    dy = np.diff(y)
+    ddy = np.diff(dy)
+    mob = float(np.std(dy) / sd_y)
+    mob_d = float(np.std(ddy) / np.std(dy)) if np.std(dy) > 0 else 0.0
+    feats["hjorth_mobility"] = mob
+    feats["hjorth_complexity"] = mob_d / mob if mob > 0 else 0.0
+
+    e = _envelope(y, fs)
+    feats["env_sampen"] = sample_entropy(e[::2][:400], 2, 0.2)
+    ac = _autocorr(e)
+    pk, prom, per, lag = _acf_peak(ac, HR_RANGE)
+    feats["acf_max_heart"], feats["acf_prom_heart"], feats["periodicity_heart"] = pk, prom, per
+    feats["svd_heart"] = _svd_score(e, lag)
+    pk_l, _, per_l, _ = _acf_peak(ac, RR_RANGE)
+    feats["acf_max_lung"], feats["periodicity_lung"] = pk_l, per_l
+    feats["acf_sampen"] = sample_entropy(ac[: 2 * FE], 2, 0.2)
+
+    f, p = signal.welch(x, fs=fs, nperseg=512)
+    tot = float(p.sum()) + 1e-20
+    eps = 1e-12 * tot
+    feats["sdr_heart"] = float(np.log10((_band_power(f, p, 20, 150) + eps) / (_band_power(f, p, 150, 600) + eps)))
+    feats["sdr_lung"] = float(
+        np.log10((_band_power(f, p, 100, 700) + eps) / (_band_power(f, p, 700, 1000) + eps))
+    )
+    lo, hi = (50.0, 250.0) if structure == "heart" else (200.0, 1000.0)
+    feats["inband_frac"] = _band_power(f, p, lo, hi) / tot
+    feats["low_frac"] = _band_power(f, p, 0, 50) / tot
+    feats["high_frac"] = _band_power(f, p, 1000, fs / 2 + 1) / tot
+    feats["heart_contamination"] = float(
+        np.log10((_band_power(f, p, 50, 200) + eps) / (_band_power(f, p, 200, 1000) + eps))
+    )
+    band = p[(f >= lo) & (f < hi)] + eps
+    feats["spectral_flatness"] = float(np.exp(np.mean(np.log(band))) / np.mean(band))
+    sel = f <= 2000
+    feats["spectral_centroid"] = float((f[sel] * p[sel]).sum() / (p[sel].sum() + 1e-20)) / 1000.0
+
+    from .audio import bandpass  # local import to avoid a cycle at module import
+
+    bx = bandpass(x, structure, fs)
+    rb = float(np.std(bx))
+    feats["denoise_retained"] = sd_y / rb if rb > 0 else 0.0
+    step = fs // 50
+    nfr = n // step
+    fr = (y[: nfr * step].reshape(nfr, step) ** 2).mean(axis=1) if nfr else np.zeros(1)
+    p50 = float(np.percentile(fr, 50))
+    feats["energy_peak_ratio"] = float(np.log10((np.percentile(fr, 95) + 1e-20) / (p50 + 1e-20)))
+    env_raw = np.sqrt(fr)
+    feats["env_cv"] = float(np.std(env_raw) / (np.mean(env_raw) + 1e-20))
+    feats["clip_frac"] = clip_fraction(x)
+    nfx = x.size // step
+    frx = np.sqrt((x[: nfx * step].reshape(nfx, step) ** 2).mean(axis=1)) if nfx else np.zeros(1)
+    med = float(np.median(frx))
+    feats["dropout_frac"] = float(np.mean(frx < 0.01 * med)) if med > 0 else 1.0
+
+    for i, name in enumerate(FEATURE_NAMES):
+        v = feats.get(name, 0.0)
+        out[i] = v if np.isfinite(v) else 0.0
+    return out

@@ -1,0 +1,557 @@
+"""Parametric, labelled upper-body surface models (reference models and simulated patients).
+
+Body frame (see :mod:`planning.types`): metres, +x the subject's left, +y up, +z out of the chest.
+The origin is on the body's mid-line at the pelvis (bottom of the torso), with z = 0 the coronal plane
+that separates the front and back halves of the torso.
+
+Surface model
+-------------
+The torso is a stack of super-elliptic cross-sections. At height ``y`` (0 at the pelvis, ``L`` at the
+base of the neck) the front and back surfaces are the height fields
+
+    z_front(x, y) =  (d_f(y) + B(x, y)) * g(x / a(y)),    z_back(x, y) = -d_b(y) * g(x / a(y)),
+    g(t) = (1 - |t|^n)^(1/n),
+
+where ``a(y)`` is the half width, ``d_f``/``d_b`` the front/back half depths, ``n`` the super-ellipse
+exponent (2 = ellipse, larger = boxier) and ``B`` the sum of Gaussian soft-tissue bumps (pectorals,
+female breasts). The profiles ``a``, ``d_f``, ``d_b`` are monotone cubic (PCHIP) interpolants through
+control values at fixed fractions of the torso length; the control values follow BMI, height and sex
+(anthropometric trends: girth grows with BMI, the abdomen grows fastest; shoulders are skeletal and
+scale with height; female torsos have narrower shoulders, wider hips and breasts). Because the surface is
+an explicit height field per side, the registration can fit its parameters to a scan by least squares
+(:mod:`planning.registration`).
+
+Landmarks are placed by the clinical rules (Bickley, *Bates' Guide to Physical Examination*): with ``s``
+the sternal notch height and rib spacing scaled by torso length, aortic = 2nd intercostal space (ICS)
+right sternal border, pulmonic = 2nd ICS left sternal border, tricuspid = 4th/5th ICS left lower sternal
+border, mitral = 5th ICS left mid-clavicular line (apex), anterior lung fields at the 2nd ICS
+mid-clavicular line and the 6th ICS anterior axillary line, posterior lung fields between the scapulae
+(T3-T4) and at the lower lobes (T8-T9) beside the spine, nipples at the 4th ICS (male) or lower and more
+lateral with breast size (female). The sternal-notch and nipple heights are calibrated on the MakeHuman
+HM08 average male (clavicle joints at 0.86 L above the pelvis, nipples 0.145 m below them).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from functools import cached_property, lru_cache
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.interpolate import PchipInterpolator
+
+from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
+
+ALL_LANDMARKS: tuple[str, ...] = FRONT_LANDMARKS + BACK_LANDMARKS
+
+#: Control heights, as fractions of the torso length L (0 pelvis, 1 base of the neck).
+_U = np.array([0.0, 0.18, 0.34, 0.52, 0.66, 0.76, 0.83, 0.90, 0.95, 1.0])
+
+
+class BodyModelError(ValueError):
+    """A body model or its landmark file is unusable (bad shape value, missing landmark, not a mesh)."""
+
+
+@dataclass(frozen=True)
+class BodyShape:
+    """Shape parameters of the parametric upper body.
+
+    ``bmi`` (kg/m^2), ``height_m`` (standing height) and ``sex`` set the anthropometric trends; the
+    remaining factors (all 1.0 = population average for those three) scale one feature each and are what
+    registration fits: ``shoulder_scale`` the shoulder half width, ``girth_scale`` all half widths below
+    the armpit, ``chest_scale`` the front depth of the chest, ``belly_scale`` the front depth of the
+    abdomen, ``back_scale`` the back depth, ``breast_scale`` the breast / pectoral bump amplitude,
+    ``torso_scale`` the torso length, ``landmark_dy`` a vertical offset (m) of the rib cage (landmarks)
+    relative to the shoulders.
+    """
+
+    bmi: float = 24.0
+    height_m: float = 1.75
+    sex: Literal["male", "female"] = "male"
+    shoulder_scale: float = 1.0
+    girth_scale: float = 1.0
+    chest_scale: float = 1.0
+    belly_scale: float = 1.0
+    back_scale: float = 1.0
+    breast_scale: float = 1.0
+    torso_scale: float = 1.0
+    landmark_dy: float = 0.0
+
+    def validate(self) -> None:
+        """Raise :class:`BodyModelError` if a value is outside the range the model covers."""
+        if not (12.0 <= self.bmi <= 50.0):
+            raise BodyModelError(f"bmi={self.bmi} is outside 12..50 kg/m^2; give a plausible adult BMI")
+        if not (1.2 <= self.height_m <= 2.3):
+            raise BodyModelError(f"height_m={self.height_m} is outside 1.2..2.3 m; give the height in metres")
+        if self.sex not in ("male", "female"):
+            raise BodyModelError(f"sex={self.sex!r} must be 'male' or 'female'")
+        for name in (
+            "shoulder_scale",
+            "girth_scale",
+            "chest_scale",
+            "belly_scale",
+            "back_scale",
+            "torso_scale",
+        ):
+            v = float(getattr(self, name))
+            if not (0.5 <= v <= 1.6):
+                raise BodyModelError(f"{name}={v} is outside 0.5..1.6; these are relative scale factors")
+        if not (0.0 <= self.breast_scale <= 3.0):
+            raise BodyModelError(f"breast_scale={self.breast_scale} is outside 0..3")
+        if abs(self.landmark_dy) > 0.08:
+            raise BodyModelError(f"landmark_dy={self.landmark_dy} m is beyond +-0.08 m")
+
+
+@dataclass(frozen=True)
+class TorsoProfile:
+    """The explicit surface of one :class:`BodyShape` (see the module docstring for the formulas)."""
+
+    length: float  # L, pelvis to neck base (m)
+    exponent: float  # super-ellipse n
+    a_ctrl: np.ndarray  # half width at _U * L
+    df_ctrl: np.ndarray  # front half depth
+    db_ctrl: np.ndarray  # back half depth
+    bumps: tuple[tuple[float, float, float, float, float], ...]  # (x, y, amplitude, sigma_x, sigma_y)
+    notch_y: float  # sternal notch height
+    rib_scale: float  # vertical scale of the rib cage relative to the 1.75 m reference
+
+    @cached_property
+    def _a(self) -> PchipInterpolator:
+        return PchipInterpolator(_U * self.length, self.a_ctrl)
+
+    @cached_property
+    def _df(self) -> PchipInterpolator:
+        return PchipInterpolator(_U * self.length, self.df_ctrl)
+
+    @cached_property
+    def _db(self) -> PchipInterpolator:
+        return PchipInterpolator(_U * self.length, self.db_ctrl)
+
+    def half_width(self, y: np.ndarray) -> np.ndarray:
+        """a(y), clamped to the torso's height range."""
+        return np.asarray(self._a(np.clip(y, 0.0, self.length)), dtype=np.float64)
+
+    def depth(self, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
+        """d_f(y) or d_b(y), clamped to the torso's height range."""
+        f = self._df if side == "front" else self._db
+        return np.asarray(f(np.clip(y, 0.0, self.length)), dtype=np.float64)
+
+    def bump(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """B(x, y): sum of anisotropic Gaussians amplitude * exp(-dx^2/2sx^2 - dy^2/2sy^2)."""
+        x = np.asarray(x, dtype=np.float64)
+        out = np.zeros(np.broadcast(x, y).shape)
+        for bx, by, amp, sx, sy in self.bumps:
+            out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
+        return out
+
+    def shape_fn(self, t: np.ndarray) -> np.ndarray:
+        """g(t) = (1 - |t|^n)^(1/n), 0 outside |t| < 1."""
+        tt = np.clip(np.abs(t), 0.0, 1.0)
+        return np.power(np.clip(1.0 - tt**self.exponent, 0.0, 1.0), 1.0 / self.exponent)
+
+    def surface_z(self, x: np.ndarray, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
+        """z of the front (positive) or back (negative) surface above (x, y); 0 outside the silhouette."""
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        g = self.shape_fn(x / self.half_width(y))
+        if side == "front":
+            return (self.depth(y, "front") + self.bump(x, y)) * g
+        return -self.depth(y, "back") * g
+
+    def surface_point(self, x: float, y: float, side: Literal["front", "back"]) -> np.ndarray:
+        """The surface point above (x, y) on one side, as a (3,) array."""
+        z = float(self.surface_z(np.array([x]), np.array([y]), side)[0])
+        return np.array([x, y, z], dtype=np.float64)
+
+
+def _profile(shape: BodyShape) -> TorsoProfile:
+    """Anthropometric control values for one shape (see the module docstring)."""
+    f = (shape.bmi - 22.0) / 10.0  # 0 at BMI 22, 1 at BMI 32
+    hs = shape.height_m / 1.75
+    female = shape.sex == "female"
+    length = 0.32 * shape.height_m * shape.torso_scale
+    wsk = hs**0.9  # skeletal width scale
+    wsoft = hs**0.5  # soft-tissue girth scale at constant BMI
+    if female:
+        hip, waist, under, chest, armpit = 0.175, 0.125, 0.135, 0.145, 0.150
+        shoulder = 0.185
+    else:
+        hip, waist, under, chest, armpit = 0.165, 0.140, 0.150, 0.160, 0.165
+        shoulder = 0.205
+    g = shape.girth_scale * wsoft
+    a = np.array(
+        [
+            (hip + 0.050 * f) * g,
+            (0.5 * (hip + waist) + 0.058 * f) * g,
+            (waist + 0.065 * f) * g,
+            (under + 0.050 * f) * g,
+            (chest + 0.040 * f) * g,
+            (armpit + 0.030 * f) * g,
+            (shoulder + 0.012 * f) * wsk * shape.shoulder_scale,
+            (0.82 * shoulder + 0.010 * f) * wsk * shape.shoulder_scale,
+            (0.50 * shoulder + 0.008 * f) * wsk * shape.shoulder_scale,
+            (0.055 + 0.006 * f) * wsk,
+        ]
+    )
+    belly = shape.belly_scale * wsoft
+    chest_d = shape.chest_scale * wsoft
+    df = np.array(
+        [
+            (0.085 + 0.040 * f) * belly,
+            (0.088 + 0.060 * f) * belly,
+            (0.090 + 0.065 * f) * belly,
+            (0.098 + 0.045 * f) * chest_d,
+            (0.104 + 0.032 * f) * chest_d,
+            (0.100 + 0.025 * f) * chest_d,
+            (0.085 + 0.015 * f) * chest_d,
+            (0.065 + 0.010 * f) * chest_d,
+            (0.052 + 0.006 * f) * wsk,
+            (0.045 + 0.005 * f) * wsk,
+        ]
+    )
+    back = shape.back_scale * wsoft
+    db = np.array(
+        [
+            (0.110 + 0.035 * f) * back,
+            (0.090 + 0.030 * f) * back,
+            (0.080 + 0.030 * f) * back,
+            (0.088 + 0.025 * f) * back,
+            (0.095 + 0.022 * f) * back,
+            (0.098 + 0.020 * f) * back,
+            (0.090 + 0.015 * f) * back,
+            (0.070 + 0.010 * f) * back,
+            (0.055 + 0.006 * f) * wsk,
+            (0.045 + 0.005 * f) * wsk,
+        ]
+    )
+    a = np.maximum(a, 0.03)
+    df = np.maximum(df, 0.03)
+    db = np.maximum(db, 0.03)
+    rib = length / 0.56
+    notch_y = 0.86 * length + shape.landmark_dy
+    prof = TorsoProfile(length, 2.6 if not female else 2.4, a, df, db, (), notch_y, rib)
+    # Soft-tissue bumps centred below/at the nipples.
+    nx, ny = _nipple_xy(prof, shape)
+    bumps: list[tuple[float, float, float, float, float]] = []
+    if female:
+        amp = max(0.0, (0.030 + 0.018 * max(f, -0.6)) * shape.breast_scale)
+        sx = 0.050 + 0.008 * max(f, -0.5)
+        for sgn in (1.0, -1.0):
+            bumps.append((sgn * nx, ny + 0.01, amp, sx, sx * 1.05))
+    else:
+        amp = max(0.0, (0.010 + 0.012 * max(f, 0.0)) * shape.breast_scale)
+        for sgn in (1.0, -1.0):
+            bumps.append((sgn * nx * 0.9, ny + 0.02, amp, 0.055, 0.05))
+    return replace(prof, bumps=tuple(bumps))
+
+
+def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
+    """|x| and y of the nipples: 4th ICS at 0.6 a(y) (male); lower and more lateral with breasts."""
+    f = (shape.bmi - 22.0) / 10.0
+    if shape.sex == "female":
+        y = prof.notch_y - prof.rib_scale * (0.165 + 0.02 * max(f, 0.0) * shape.breast_scale)
+        x = 0.62 * float(prof.half_width(np.array(y)))
+    else:
+        y = prof.notch_y - prof.rib_scale * 0.145
+        x = 0.60 * float(prof.half_width(np.array(y)))
+    return x, y
+
+
+def landmark_xy(prof: TorsoProfile, shape: BodyShape) -> dict[str, tuple[float, float, Literal["front", "back"]]]:
+    """Coronal (x, y) and side of every landmark by the clinical rules in the module docstring."""
+    s = prof.notch_y
+    r = prof.rib_scale
+
+    def aw(y: float) -> float:
+        return float(prof.half_width(np.array(y)))
+
+    sternal = 0.028 * r  # half width of the sternum at the 2nd ICS
+    out: dict[str, tuple[float, float, Literal["front", "back"]]] = {}
+    y2 = s - 0.055 * r
+    out["heart-aortic"] = (-sternal, y2, "front")
+    out["heart-pulmonic"] = (sternal, y2, "front")
+    yt = s - 0.165 * r
+    out["heart-tricuspid"] = (0.022 * r, yt, "front")
+    ym = s - 0.190 * r
+    out["heart-mitral"] = (0.52 * aw(ym), ym, "front")
+    yu = s - 0.050 * r
+    yl = s - 0.225 * r
+    for sgn, suf in ((-1.0, "r"), (1.0, "l")):
+        out[f"lung-front-upper-{suf}"] = (sgn * 0.46 * aw(yu), yu, "front")
+        out[f"lung-front-lower-{suf}"] = (sgn * 0.72 * aw(yl), yl, "front")
+    nx, ny = _nipple_xy(prof, shape)
+    out["nipple-l"] = (nx, ny, "front")
+    out["nipple-r"] = (-nx, ny, "front")
+    ybu = s - 0.085 * r
+    ybl = s - 0.245 * r
+    for sgn, suf in ((-1.0, "r"), (1.0, "l")):
+        out[f"lung-back-upper-{suf}"] = (sgn * 0.36 * aw(ybu), ybu, "back")
+        out[f"lung-back-lower-{suf}"] = (sgn * 0.48 * aw(ybl), ybl, "back")
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class BodyModel:
+    """A closed, labelled upper-body mesh in the body frame.
+
+    ``vertices`` (V, 3) float64 metres; ``faces`` (F, 3) int64, counter-clockwise seen from outside;
+    ``landmarks`` maps every name in ``FRONT_LANDMARKS + BACK_LANDMARKS`` to a (3,) point on the surface.
+    ``profile`` is the explicit parametric surface when the model is parametric (None for meshes loaded
+    from files).
+    """
+
+    name: str
+    shape: BodyShape
+    vertices: np.ndarray
+    faces: np.ndarray
+    landmarks: dict[str, np.ndarray]
+    profile: TorsoProfile | None = field(default=None, repr=False)
+
+    @cached_property
+    def mesh(self):  # -> trimesh.Trimesh (trimesh has no type stubs)
+        """The surface as a ``trimesh.Trimesh`` (built once, on first use)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    @cached_property
+    def vertex_normals(self) -> np.ndarray:
+        """Area-weighted outward vertex normals, (V, 3)."""
+        return np.asarray(self.mesh.vertex_normals, dtype=np.float64)
+
+    def landmark_normal(self, name: str) -> np.ndarray:
+        """Outward unit normal of the surface at landmark ``name`` (barycentric blend of vertex normals)."""
+        if name not in self.landmarks:
+            raise BodyModelError(f"unknown landmark {name!r}; known: {', '.join(sorted(self.landmarks))}")
+        p = self.landmarks[name][None, :]
+        closest, _dist, tri = self.mesh.nearest.on_surface(p)
+        import trimesh
+
+        face = self.faces[int(tri[0])]
+        bary = trimesh.triangles.points_to_barycentric(self.vertices[face][None], closest)[0]
+        n = (self.vertex_normals[face] * bary[:, None]).sum(axis=0)
+        nn = float(np.linalg.norm(n))
+        if nn < 1e-12:
+            n = np.asarray(self.mesh.face_normals[int(tri[0])], dtype=np.float64)
+            nn = float(np.linalg.norm(n))
+        return n / nn
+
+    def side_vertices(self, side: Literal["front", "back"]) -> np.ndarray:
+        """Indices of the vertices whose outward normal faces the side's camera (z>0 front, z<0 back)."""
+        nz = self.vertex_normals[:, 2]
+        return np.flatnonzero(nz > 0.05 if side == "front" else nz < -0.05)
+
+
+def _mesh_from_profile(prof: TorsoProfile, n_rings: int, n_around: int) -> tuple[np.ndarray, np.ndarray]:
+    """Closed triangulation of the super-elliptic stack: rings at y_k, a fan cap at each end.
+
+    Ring vertex for angle phi (phi = pi/2 faces +z): x = a sgn(cos) |cos|^(2/n), and the depth factor
+    |sin|^(2/n) equals g(x/a), so the vertex lies exactly on the height field z_front / z_back.
+    """
+    n = prof.exponent
+    ys = np.linspace(0.0, prof.length, n_rings)
+    phi = np.linspace(0.0, 2.0 * np.pi, n_around, endpoint=False)
+    c, s = np.cos(phi), np.sin(phi)
+    cx = np.sign(c) * np.abs(c) ** (2.0 / n)
+    sz = np.abs(s) ** (2.0 / n)
+    front = s >= 0
+    verts = np.empty((n_rings, n_around, 3))
+    for k, y in enumerate(ys):
+        a = float(prof.half_width(np.array(y)))
+        x = a * cx
+        yy = np.full_like(x, y)
+        zf = (float(prof.depth(np.array(y), "front")) + prof.bump(x, yy)) * sz
+        zb = -float(prof.depth(np.array(y), "back")) * sz
+        verts[k, :, 0] = x
+        verts[k, :, 1] = y
+        verts[k, :, 2] = np.where(front, zf, zb)
+    v = verts.reshape(-1, 3)
+    bottom = np.array([[0.0, 0.0, 0.5 * (prof.df_ctrl[0] - prof.db_ctrl[0])]])
+    top = np.array([[0.0, prof.length, 0.5 * (prof.df_ctrl[-1] - prof.db_ctrl[-1])]])
+    v = np.vstack([v, bottom, top])
+    ib, it = n_rings * n_around, n_rings * n_around + 1
+    faces = []
+    j = np.arange(n_around)
+    j1 = (j + 1) % n_around
+    for k in range(n_rings - 1):
+        a0 = k * n_around + j
+        a1 = k * n_around + j1
+        b0 = (k + 1) * n_around + j
+        b1 = (k + 1) * n_around + j1
+        # phi increases from +x towards +z: outward orientation is (a0, b0, a1) then (a1, b0, b1).
+        faces.append(np.stack([a0, b0, a1], axis=1))
+        faces.append(np.stack([a1, b0, b1], axis=1))
+    faces.append(np.stack([np.full(n_around, ib), j, j1], axis=1))
+    top_ring = (n_rings - 1) * n_around
+    faces.append(np.stack([np.full(n_around, it), top_ring + j1, top_ring + j], axis=1))
+    f = np.vstack(faces).astype(np.int64)
+    return v.astype(np.float64), f
+
+
+def _check_orientation(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Flip every face if the signed volume is negative (so that normals point outwards)."""
+    tri = vertices[faces]
+    vol = float(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0)
+    return faces if vol > 0 else faces[:, ::-1].copy()
+
+
+def make_body(
+    shape: BodyShape,
+    rng: np.random.Generator | None = None,
+    *,
+    name: str | None = None,
+    landmark_offset_m: tuple[float, float] = (0.005, 0.02),
+    shape_noise: float = 0.04,
+    n_rings: int = 64,
+    n_around: int = 96,
+) -> BodyModel:
+    """Parametric upper body (pelvis to neck base, no arms), closed and outward-oriented.
+
+    Girth, chest/abdomen profile, breasts (female), shoulder width follow ``shape`` (module docstring).
+    With ``rng``: every free scale factor of ``shape`` is multiplied by ``1 + N(0, shape_noise)`` (a
+    patient-specific shape), and every auscultation landmark (not the nipples, which are visible shape
+    features) moves in the coronal plane by a uniform random direction and a distance uniform in
+    ``landmark_offset_m`` (the anatomical variation a visual registration cannot see), then is put back on
+    the surface. Without ``rng`` the result is deterministic.
+    """
+    shape.validate()
+    if rng is not None and shape_noise > 0:
+        eps = rng.normal(0.0, shape_noise, size=7)
+        shape = replace(
+            shape,
+            shoulder_scale=float(np.clip(shape.shoulder_scale * (1 + eps[0]), 0.5, 1.6)),
+            girth_scale=float(np.clip(shape.girth_scale * (1 + eps[1]), 0.5, 1.6)),
+            chest_scale=float(np.clip(shape.chest_scale * (1 + eps[2]), 0.5, 1.6)),
+            belly_scale=float(np.clip(shape.belly_scale * (1 + eps[3]), 0.5, 1.6)),
+            back_scale=float(np.clip(shape.back_scale * (1 + eps[4]), 0.5, 1.6)),
+            breast_scale=float(np.clip(shape.breast_scale * (1 + 2 * eps[5]), 0.0, 3.0)),
+            torso_scale=float(np.clip(shape.torso_scale * (1 + 0.5 * eps[6]), 0.5, 1.6)),
+        )
+    prof = _profile(shape)
+    v, f = _mesh_from_profile(prof, n_rings, n_around)
+    f = _check_orientation(v, f)
+    lm: dict[str, np.ndarray] = {}
+    for lname, (x, y, side) in landmark_xy(prof, shape).items():
+        if rng is not None and not lname.startswith("nipple") and landmark_offset_m[1] > 0:
+            ang = rng.uniform(0.0, 2.0 * np.pi)
+            r = rng.uniform(*landmark_offset_m)
+            x, y = x + r * np.cos(ang), y + r * np.sin(ang)
+        lm[lname] = prof.surface_point(x, y, side)
+    body = BodyModel(
+        name=name or f"param-{shape.sex}-bmi{shape.bmi:.1f}-h{shape.height_m:.2f}",
+        shape=shape,
+        vertices=v,
+        faces=f,
+        landmarks=lm,
+        profile=prof,
+    )
+    # Put the analytic landmarks exactly onto the triangulated surface.
+    closest, _d, _t = body.mesh.nearest.on_surface(np.array([lm[k] for k in ALL_LANDMARKS]))
+    for k, p in zip(ALL_LANDMARKS, closest, strict=True):
+        lm[k] = np.asarray(p, dtype=np.float64)
+    return body
+
+
+#: Body types of the built-in reference set: (sex, BMI, height).
+REFERENCE_SHAPES: tuple[tuple[Literal["male", "female"], float, float], ...] = (
+    ("male", 19.0, 1.78),
+    ("male", 24.0, 1.75),
+    ("male", 30.0, 1.75),
+    ("male", 35.0, 1.74),
+    ("female", 19.0, 1.64),
+    ("female", 24.0, 1.63),
+    ("female", 30.0, 1.62),
+    ("female", 35.0, 1.62),
+)
+
+
+@lru_cache(maxsize=1)
+def _reference_models_cached() -> tuple[BodyModel, ...]:
+    out = []
+    for sex, bmi, h in REFERENCE_SHAPES:
+        out.append(make_body(BodyShape(bmi=bmi, height_m=h, sex=sex), name=f"ref-{sex}-bmi{bmi:.0f}"))
+    return tuple(out)
+
+
+def reference_models() -> list[BodyModel]:
+    """The built-in reference set: male and female at BMI 19, 24, 30 and 35 (cached after first call)."""
+    return list(_reference_models_cached())
+
+
+def load_reference(mesh_path: Path, landmarks_json: Path) -> BodyModel:
+    """Load a user-given labelled reference model.
+
+    ``mesh_path``: any closed triangle mesh trimesh reads (.obj, .ply, .stl, .off, .glb), metres, in the
+    body frame (+x subject's left, +y up, +z out of the chest). ``landmarks_json``: a JSON object
+
+        {"landmarks": {"heart-aortic": [x, y, z], ..., "lung-back-lower-l": [x, y, z]},
+         "name": "optional model name", "bmi": 24.0, "height_m": 1.75, "sex": "male"}
+
+    where ``landmarks`` must name every landmark of ``FRONT_LANDMARKS + BACK_LANDMARKS``; a value may be
+    ``{"vertex": i}`` instead of coordinates. Points are snapped onto the surface. Errors are
+    :class:`BodyModelError` with a one-line message.
+    """
+    import trimesh
+
+    mesh_path, landmarks_json = Path(mesh_path), Path(landmarks_json)
+    if not mesh_path.is_file():
+        raise BodyModelError(f"mesh file {mesh_path} does not exist")
+    if not landmarks_json.is_file():
+        raise BodyModelError(f"landmark file {landmarks_json} does not exist")
+    try:
+        mesh = trimesh.load(mesh_path, force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise BodyModelError(f"{mesh_path} is not a readable triangle mesh ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise BodyModelError(f"{mesh_path} holds no triangles; give a triangle mesh")
+    try:
+        doc = json.loads(landmarks_json.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BodyModelError(f"{landmarks_json} is not valid JSON ({exc})") from exc
+    if not isinstance(doc, dict) or not isinstance(doc.get("landmarks"), dict):
+        raise BodyModelError(f'{landmarks_json} must be an object with a "landmarks" object')
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    raw = doc["landmarks"]
+    missing = [k for k in ALL_LANDMARKS if k not in raw]
+    if missing:
+        raise BodyModelError(f"{landmarks_json} lacks landmarks: {', '.join(missing)}")
+    pts = []
+    for k in ALL_LANDMARKS:
+        val = raw[k]
+        if isinstance(val, dict) and "vertex" in val:
+            i = int(val["vertex"])
+            if not 0 <= i < len(v):
+                raise BodyModelError(f"landmark {k}: vertex {i} is outside 0..{len(v) - 1}")
+            pts.append(v[i])
+        else:
+            arr = np.asarray(val, dtype=np.float64)
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+                raise BodyModelError(f"landmark {k} must be [x, y, z] (finite) or {{\"vertex\": i}}")
+            pts.append(arr)
+    faces = _check_orientation(v, np.asarray(mesh.faces, dtype=np.int64))
+    sex = doc.get("sex", "male")
+    shape = BodyShape(
+        bmi=float(doc.get("bmi", 24.0)),
+        height_m=float(doc.get("height_m", 1.75)),
+        sex="female" if sex == "female" else "male",
+    )
+    body = BodyModel(str(doc.get("name", mesh_path.stem)), shape, v, faces, {})
+    closest, _d, _t = body.mesh.nearest.on_surface(np.asarray(pts))
+    body.landmarks.update({k: np.asarray(p, dtype=np.float64) for k, p in zip(ALL_LANDMARKS, closest, strict=True)})
+    return body
+
+
+def body_from_arrays(
+    name: str, vertices: np.ndarray, faces: np.ndarray, landmarks: dict[str, np.ndarray], shape: BodyShape | None = None
+) -> BodyModel:
+    """Wrap arrays (e.g. a MakeHuman mesh) as a :class:`BodyModel`; landmarks are snapped to the surface."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = _check_orientation(v, np.asarray(faces, dtype=np.int64))
+    body = BodyModel(name, shape or BodyShape(), v, f, {})
+    names: Sequence[str] = list(landmarks)
+    closest, _d, _t = body.mesh.nearest.on_surface(np.array([landmarks[k] for k in names]))
+    body.landmarks.update({k: np.asarray(p, dtype=np.float64) for k, p in zip(names, closest, strict=True)})
+    return body

@@ -1,0 +1,203 @@
+"""SPAR-GP: a semi-parametric residual Gaussian process (Zhu, Smith, Hauser, RA-L 2022, Sec. "SPAR-GP").
+
+The quality field is modelled as ``e(x) ~ mu_theta(x) + f(x)`` with ``mu_theta`` the prior map
+(``planning.prior.PriorMap``) and ``f ~ GP(0, k)`` with the squared-exponential kernel
+
+    k(x, x') = s2 * exp(-||x - x'||^2 / (2 l^2)),     l = length_scale (0.02 m in the paper).
+
+After every reading the latent ``theta = [tx, ty, c]`` is re-estimated by MAP (paper eq. 1):
+
+    theta* = argmin_theta  sum_i (e_i - mu_theta(x_i))^2 / (2 alpha) + (theta - theta_o)^T Sigma^-1 (theta - theta_o) / 2
+
+(Gaussian likelihood with variance ``alpha``, Gaussian prior ``N(theta_o, Sigma)``), solved with
+``scipy.optimize.minimize(method="L-BFGS-B")`` and the analytic gradient, warm-started at the previous
+MAP, inside a box of ``theta_o +- 5 sqrt(diag Sigma)`` (c kept >= 0.01). The GP is then refit on the
+residuals ``y_i = e_i - mu_theta*(x_i)``:
+
+    mean_f(x*) = k*^T (K + alpha I)^-1 y,     var_f(x*) = s2 - k*^T (K + alpha I)^-1 k*
+
+with a Cholesky factor (``scipy.linalg.cho_factor``).
+
+Noise convention: ``alpha`` is a *variance*, added to the kernel diagonal exactly like scikit-learn's
+``GaussianProcessRegressor(alpha=...)``; the paper's ``K + sigma^2 I`` and its value 0.0417 (the sample
+variance, ddof=1, of four ratings such as {0, .25, .25, .5}: 0.125/3) both read as a variance. The MAP
+likelihood uses the same variance. ``Sigma``'s diagonal ``sigma_theta`` holds variances too (the paper's
+1.33e-4 = 0.04^2/12 is the variance of U(-0.02, 0.02), 0.03 = 0.6^2/12 that of U(0.7, 1.3)).
+The kernel variance ``s2`` (``signal_var``) is 1.0, scikit-learn's default ``RBF`` with no
+``ConstantKernel``; the paper does not state it.
+
+Modes: ``"spar"`` (MAP of theta), ``"fixed"`` (residual GP on ``mu_theta_o``, theta never moves),
+``"zero"`` (plain zero-mean GP on the readings; no prior map).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.optimize import minimize
+
+from planning.prior import PriorMap
+
+__all__ = ["PriorMode", "SparGP", "SparGPError", "se_kernel"]
+
+PriorMode = Literal["spar", "fixed", "zero"]
+
+
+class SparGPError(ValueError):
+    """Bad configuration or observation for a SparGP."""
+
+
+def se_kernel(a: np.ndarray, b: np.ndarray, length_scale: float, signal_var: float = 1.0) -> np.ndarray:
+    """Squared-exponential kernel matrix ``s2 * exp(-||a_i - b_j||^2 / (2 l^2))``, shape (len(a), len(b))."""
+    d2 = (a[:, None, 0] - b[None, :, 0]) ** 2 + (a[:, None, 1] - b[None, :, 1]) ** 2
+    return signal_var * np.exp(d2 * (-0.5 / (length_scale * length_scale)))
+
+
+class SparGP:
+    """Prior map + zero-mean SE-kernel GP on the residuals, with theta re-estimated by MAP ("spar")."""
+
+    def __init__(
+        self,
+        prior: PriorMap | None,
+        mode: PriorMode,
+        theta0: Sequence[float] = (0.0, 0.0, 1.0),
+        sigma_theta: Sequence[float] = (1.33e-4, 1.33e-4, 0.03),
+        alpha: float = 0.0417,
+        length_scale: float = 0.02,
+        signal_var: float = 1.0,
+    ) -> None:
+        if mode not in ("spar", "fixed", "zero"):
+            raise SparGPError(f"mode must be 'spar', 'fixed' or 'zero', got {mode!r}")
+        if prior is None and mode != "zero":
+            raise SparGPError(f"mode {mode!r} needs a PriorMap; pass one or use mode='zero'")
+        th0 = np.asarray(theta0, dtype=np.float64).reshape(-1)
+        sig = np.asarray(sigma_theta, dtype=np.float64).reshape(-1)
+        if th0.shape != (3,) or not np.all(np.isfinite(th0)):
+            raise SparGPError(f"theta0 must be 3 finite numbers [tx, ty, c], got {list(theta0)}")
+        if sig.shape != (3,) or not np.all(sig > 0):
+            raise SparGPError(f"sigma_theta must be 3 positive variances (diag of Sigma), got {list(sigma_theta)}")
+        if not (np.isfinite(alpha) and alpha > 0):
+            raise SparGPError(f"alpha (observation noise variance) must be > 0, got {alpha}")
+        if not (np.isfinite(length_scale) and length_scale > 0):
+            raise SparGPError(f"length_scale must be a positive length in metres, got {length_scale}")
+        if not (np.isfinite(signal_var) and signal_var > 0):
+            raise SparGPError(f"signal_var must be > 0, got {signal_var}")
+        self.prior = prior
+        self.mode: PriorMode = mode
+        self.theta0 = th0
+        self.sigma_theta = sig
+        self.alpha = float(alpha)
+        self.length_scale = float(length_scale)
+        self.signal_var = float(signal_var)
+        sd = np.sqrt(sig)
+        self._bounds = [
+            (th0[0] - 5 * sd[0], th0[0] + 5 * sd[0]),
+            (th0[1] - 5 * sd[1], th0[1] + 5 * sd[1]),
+            (max(0.01, th0[2] - 5 * sd[2]), th0[2] + 5 * sd[2]),
+        ]
+        self._theta = th0.copy()
+        self._x = np.empty((0, 2))
+        self._e = np.empty(0)
+        self._chol: tuple[np.ndarray, bool] | None = None
+        self._w = np.empty(0)  # (K + alpha I)^-1 y
+        self.map_evals = 0  # objective evaluations of the last MAP (diagnostics)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def theta(self) -> np.ndarray:
+        """Current ``theta = [tx, ty, c]`` (a copy)."""
+        return self._theta.copy()
+
+    @property
+    def n_obs(self) -> int:
+        return int(self._e.shape[0])
+
+    @property
+    def x_obs(self) -> np.ndarray:
+        return self._x.copy()
+
+    @property
+    def e_obs(self) -> np.ndarray:
+        return self._e.copy()
+
+    def prior_mean(self, xy: np.ndarray, theta: np.ndarray | None = None) -> np.ndarray:
+        """``mu_theta(xy)`` for the current (or given) theta; zeros in mode "zero"."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self.mode == "zero" or self.prior is None:
+            return np.zeros(pts.shape[0])
+        return self.prior(pts, self._theta if theta is None else theta)
+
+    # ------------------------------------------------------------------ MAP
+    def neg_log_posterior(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """``-log L(theta) h(theta)`` up to a constant, and its gradient (3,)."""
+        assert self.prior is not None
+        mu, g = self.prior.value_and_grad(self._x, theta)
+        r = self._e - mu
+        dth = theta - self.theta0
+        val = 0.5 * float(r @ r) / self.alpha + 0.5 * float((dth * dth / self.sigma_theta).sum())
+        grad = -(g.T @ r) / self.alpha + dth / self.sigma_theta
+        return val, grad
+
+    def _fit_theta(self) -> None:
+        def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
+            return self.neg_log_posterior(th)
+
+        res = minimize(fun, self._theta, jac=True, method="L-BFGS-B", bounds=self._bounds)
+        self.map_evals = int(res.nfev)
+        cand = np.asarray(res.x, dtype=np.float64)
+        # keep the better of the optimum and the start (L-BFGS-B may stop at a kink of the max-of-bumps)
+        if fun(cand)[0] <= fun(self._theta)[0]:
+            self._theta = cand
+
+    # ------------------------------------------------------------------ GP
+    def _refit_gp(self) -> None:
+        n = self.n_obs
+        if n == 0:
+            self._chol = None
+            self._w = np.empty(0)
+            return
+        y = self._e - self.prior_mean(self._x)
+        kmat = se_kernel(self._x, self._x, self.length_scale, self.signal_var)
+        kmat[np.diag_indices(n)] += self.alpha
+        self._chol = cho_factor(kmat, lower=True, check_finite=False)
+        self._w = cho_solve(self._chol, y, check_finite=False)
+
+    def observe(self, xy: np.ndarray, e: float) -> None:
+        """Add a reading ``e`` at ``xy`` (2,): MAP of theta (mode "spar"), then refit the residual GP."""
+        pt = np.asarray(xy, dtype=np.float64).reshape(-1)
+        if pt.shape != (2,) or not np.all(np.isfinite(pt)):
+            raise SparGPError(f"xy must be one finite coronal point (2,), got {np.asarray(xy).tolist()}")
+        if not np.isfinite(e):
+            raise SparGPError(f"quality must be a finite number, got {e}")
+        self._x = np.vstack([self._x, pt[None, :]])
+        self._e = np.append(self._e, float(e))
+        if self.mode == "spar":
+            self._fit_theta()
+        self._refit_gp()
+
+    def set_theta(self, theta: Sequence[float]) -> None:
+        """Force theta (e.g. from a replayed log) and refit the GP on the new residuals."""
+        th = np.asarray(theta, dtype=np.float64).reshape(-1)
+        if th.shape != (3,) or not np.all(np.isfinite(th)):
+            raise SparGPError(f"theta must be 3 finite numbers, got {list(theta)}")
+        self._theta = th
+        self._refit_gp()
+
+    def predict_gp(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residual GP mean and std at ``xy`` (N, 2)."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if self._chol is None:
+            return np.zeros(pts.shape[0]), np.full(pts.shape[0], np.sqrt(self.signal_var))
+        ks = se_kernel(pts, self._x, self.length_scale, self.signal_var)  # (N, n)
+        mean = ks @ self._w
+        v = solve_triangular(self._chol[0], ks.T, lower=True, check_finite=False)
+        var = np.maximum(self.signal_var - (v * v).sum(axis=0), 0.0)
+        return mean, np.sqrt(var)
+
+    def predict(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Total mean ``mu_theta(x) + mean_f(x)`` and the GP std ``sd_f(x)`` at ``xy`` (N, 2)."""
+        mean_f, sd_f = self.predict_gp(xy)
+        return self.prior_mean(xy) + mean_f, sd_f
