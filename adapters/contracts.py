@@ -85,6 +85,13 @@ class Clock(abc.ABC):
     def advance(self, seconds: float) -> None:  # noqa: B027 - real clocks advance by themselves
         """Simulated clocks move forward by ``seconds`` of device work; real clocks ignore it."""
 
+    def sleep(self, seconds: float) -> None:
+        """Wait ``seconds`` (a simulated clock just advances)."""
+        self.advance(seconds)
+
+    def set_ns(self, t_ns: int) -> None:  # noqa: B027
+        """Replay only: jump to the logged time of the reply being replayed."""
+
 
 class SimClock(Clock):
     """A virtual clock: time moves only when simulated work says so."""
@@ -99,6 +106,25 @@ class SimClock(Clock):
         if seconds < 0:
             raise ValueError("time cannot go backwards")
         self._t += int(round(seconds * 1e9))
+
+    def set_ns(self, t_ns: int) -> None:
+        if t_ns < self._t:
+            raise ValueError("time cannot go backwards")
+        self._t = int(t_ns)
+
+
+class WallClock(Clock):
+    """The clock of a real cell: monotonic nanoseconds; ``sleep`` really waits."""
+
+    def now_ns(self) -> int:
+        import time
+
+        return time.monotonic_ns()
+
+    def sleep(self, seconds: float) -> None:
+        import time
+
+        time.sleep(seconds)
 
 
 # --------------------------------------------------------------------------------------- contracts

@@ -20,6 +20,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
+from scipy import fft as sp_fft
 from scipy import signal, stats
 
 __all__ = ["FEATURE_NAMES", "FE", "extract_features", "sample_entropy", "clip_fraction"]
@@ -109,7 +110,7 @@ _LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
 
 def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
     """Homomorphic envelope at :data:`FE` Hz, z-normalised (Schmidt et al. 2010)."""
-    h = np.abs(signal.hilbert(y, N=signal.next_fast_len(y.size))[: y.size])
+    h = np.abs(signal.hilbert(y, N=sp_fft.next_fast_len(y.size))[: y.size])
     lp = _LP_ENV if fs == 4000 else signal.butter(2, 8.0, btype="lowpass", fs=fs, output="sos")
     env = np.exp(signal.sosfiltfilt(lp, np.log(h + 1e-10 * (1.0 + float(h.max())))))
     step = fs // FE
@@ -121,7 +122,7 @@ def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
 def _autocorr(e: np.ndarray) -> np.ndarray:
     """Normalised (biased) autocorrelation ``r(k) = sum_t e_t e_{t+k} / sum_t e_t^2`` via FFT."""
     n = e.size
-    f = np.fft.rfft(e, 2 * signal.next_fast_len(n))
+    f = np.fft.rfft(e, 2 * sp_fft.next_fast_len(n))
     ac = np.fft.irfft(f * np.conj(f))[:n]
     return ac / ac[0] if ac[0] > 0 else np.zeros(n)
 
@@ -171,8 +172,17 @@ def _band_power(f: np.ndarray, p: np.ndarray, lo: float, hi: float) -> float:
     return float(p[sel].sum())
 
 
-def extract_features(raw: np.ndarray, clean: np.ndarray, structure: Structure, fs: int = 4000) -> np.ndarray:
+def extract_features(
+    raw: np.ndarray,
+    clean: np.ndarray,
+    structure: Structure,
+    fs: int = 4000,
+    original: np.ndarray | None = None,
+) -> np.ndarray:
     """Feature vector (order :data:`FEATURE_NAMES`) from ``raw`` and pre-processed ``clean`` signals.
+
+    ``original`` (the recording at its own sample rate) is used for ``clip_frac``, since resampling
+    smears clipped plateaus; without it ``raw`` is used.
 
     Formulas and sources:
 
@@ -204,7 +214,7 @@ def extract_features(raw: np.ndarray, clean: np.ndarray, structure: Structure, f
     * ``energy_peak_ratio``: ``log10`` of the 95th over the 50th percentile of 20 ms frame energies of
       ``y`` (energy-based SQI: clear heart sounds are bursts over quiet diastole).
     * ``env_cv``: coefficient of variation of the (non-normalised) envelope of ``y``.
-    * ``clip_frac``: :func:`clip_fraction` of ``raw`` (clipping, Grooby ``detect_clipping``).
+    * ``clip_frac``: :func:`clip_fraction` of ``original`` (clipping, Grooby ``detect_clipping``).
     * ``dropout_frac``: share of 20 ms frames of ``raw`` with RMS under 1 % of the median frame RMS
       (dropouts, lost contact).
     """
@@ -268,7 +278,7 @@ def extract_features(raw: np.ndarray, clean: np.ndarray, structure: Structure, f
     feats["energy_peak_ratio"] = float(np.log10((np.percentile(fr, 95) + 1e-20) / (p50 + 1e-20)))
     env_raw = np.sqrt(fr)
     feats["env_cv"] = float(np.std(env_raw) / (np.mean(env_raw) + 1e-20))
-    feats["clip_frac"] = clip_fraction(x)
+    feats["clip_frac"] = clip_fraction(x if original is None else original)
     nfx = x.size // step
     frx = np.sqrt((x[: nfx * step].reshape(nfx, step) ** 2).mean(axis=1)) if nfx else np.zeros(1)
     med = float(np.median(frx))

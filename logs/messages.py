@@ -120,6 +120,7 @@ class ArmState(Message):
     pose: Pose7
     wrench: tuple[float, float, float, float, float, float]
     in_contact: bool = False
+    t_ns: int = 0  # sample time on the device's clock (the watchdog checks its age)
 
 
 @message("camera.point_cloud", 1, "input")
@@ -339,3 +340,4 @@ class Note(Message):
 
 
 REQUEST_TYPES = (HomeRequest, MoveLinearRequest, PressRequest, RetractRequest, StopRequest, ScanRequest, RecordRequest)
+RETRACTING_REQUESTS = (RetractRequest, HomeRequest)

@@ -41,7 +41,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy.interpolate import PchipInterpolator
 
 from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
@@ -105,6 +104,46 @@ class BodyShape:
             raise BodyModelError(f"landmark_dy={self.landmark_dy} m is beyond +-0.08 m")
 
 
+def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Knot derivatives of the monotone piecewise-cubic Hermite interpolant (Fritsch and Carlson 1980,
+    the weighted-harmonic-mean rule of scipy's ``PchipInterpolator``, one-sided three-point ends)."""
+    h = np.diff(x)
+    delta = np.diff(y) / h
+    d = np.zeros_like(y)
+    w1 = 2 * h[1:] + h[:-1]
+    w2 = h[1:] + 2 * h[:-1]
+    same = (np.sign(delta[1:]) * np.sign(delta[:-1])) > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hm = (w1 + w2) / (w1 / delta[:-1] + w2 / delta[1:])
+    d[1:-1] = np.where(same, hm, 0.0)
+
+    def end(h0: float, h1: float, m0: float, m1: float) -> float:
+        dd = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+        if np.sign(dd) != np.sign(m0):
+            return 0.0
+        if np.sign(m0) != np.sign(m1) and abs(dd) > abs(3 * m0):
+            return 3 * m0
+        return float(dd)
+
+    d[0] = end(h[0], h[1], delta[0], delta[1])
+    d[-1] = end(h[-1], h[-2], delta[-1], delta[-2])
+    return d
+
+
+def _pchip_eval(x: np.ndarray, y: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Evaluate the cubic Hermite interpolant with knot values ``y`` and slopes ``d`` at ``t``."""
+    t = np.asarray(t, dtype=np.float64)
+    i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, len(x) - 2)
+    h = x[i + 1] - x[i]
+    s = (t - x[i]) / h
+    s2, s3 = s * s, s * s * s
+    h00 = 2 * s3 - 3 * s2 + 1
+    h10 = s3 - 2 * s2 + s
+    h01 = -2 * s3 + 3 * s2
+    h11 = s3 - s2
+    return h00 * y[i] + h10 * h * d[i] + h01 * y[i + 1] + h11 * h * d[i + 1]
+
+
 @dataclass(frozen=True)
 class TorsoProfile:
     """The explicit surface of one :class:`BodyShape` (see the module docstring for the formulas)."""
@@ -119,25 +158,30 @@ class TorsoProfile:
     rib_scale: float  # vertical scale of the rib cage relative to the 1.75 m reference
 
     @cached_property
-    def _a(self) -> PchipInterpolator:
-        return PchipInterpolator(_U * self.length, self.a_ctrl)
+    def _knots(self) -> np.ndarray:
+        return _U * self.length
 
     @cached_property
-    def _df(self) -> PchipInterpolator:
-        return PchipInterpolator(_U * self.length, self.df_ctrl)
+    def _a_d(self) -> np.ndarray:
+        return _pchip_slopes(self._knots, self.a_ctrl)
 
     @cached_property
-    def _db(self) -> PchipInterpolator:
-        return PchipInterpolator(_U * self.length, self.db_ctrl)
+    def _df_d(self) -> np.ndarray:
+        return _pchip_slopes(self._knots, self.df_ctrl)
+
+    @cached_property
+    def _db_d(self) -> np.ndarray:
+        return _pchip_slopes(self._knots, self.db_ctrl)
 
     def half_width(self, y: np.ndarray) -> np.ndarray:
         """a(y), clamped to the torso's height range."""
-        return np.asarray(self._a(np.clip(y, 0.0, self.length)), dtype=np.float64)
+        return _pchip_eval(self._knots, self.a_ctrl, self._a_d, np.clip(y, 0.0, self.length))
 
     def depth(self, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
         """d_f(y) or d_b(y), clamped to the torso's height range."""
-        f = self._df if side == "front" else self._db
-        return np.asarray(f(np.clip(y, 0.0, self.length)), dtype=np.float64)
+        if side == "front":
+            return _pchip_eval(self._knots, self.df_ctrl, self._df_d, np.clip(y, 0.0, self.length))
+        return _pchip_eval(self._knots, self.db_ctrl, self._db_d, np.clip(y, 0.0, self.length))
 
     def bump(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """B(x, y): sum of anisotropic Gaussians amplitude * exp(-dx^2/2sx^2 - dy^2/2sy^2)."""

@@ -1,0 +1,487 @@
+"""Safety limits enforced at the adapter boundary, and the wrench/liveliness watchdog.
+
+:class:`SafeArm` wraps any :class:`~adapters.contracts.Arm`. Every request passes through it on its way to
+the arm, and it changes or refuses requests so that the arm is never asked for more than the
+:class:`SafetyLimits` allow:
+
+* Cartesian speed ``v_max`` (m/s) and angular speed ``w_max`` (rad/s) of ``home`` / ``move_linear`` /
+  ``retract`` are clamped to the limits (paper, Sec. III-E: ``v_max = 0.065`` m/s, ``w_max = 1.0`` rad/s);
+* the press speed is clamped to ``press_speed_max`` (paper: ``s = 0.03`` m/s), the press force limit to
+  ``force_limit_n`` (15 N by default, far under the 140 N quasi-static limit for the chest in ISO/TS 15066,
+  Table A.2) and the force target to ``min(force_limit, force_limit_n - force_margin_n)`` (the margin, 3 N
+  by default, leaves room for the impedance controller's overshoot, so that a press to the target does not
+  trip the limit);
+* the press travel is clamped so that the stethoscope cannot go more than ``max_travel_past_surface_m``
+  past the *expected* skin surface: ``max_travel <= d_surface + max_travel_past_surface_m`` where
+  ``d_surface = max(0, (p_contact - p_now) . u)`` is the distance to the planned contact point along the
+  press direction ``u`` (given with :meth:`SafeArm.expect_contact`), or ``approach_distance_m`` (the
+  paper's ``d_o = 0.08`` m) when no contact point was given;
+* a pose outside the workspace box (robot base frame), or any non-finite number, is refused with
+  :class:`~adapters.contracts.DeviceFault` (``kind="workspace"`` / ``"invalid_request"``) and nothing is sent;
+  a retract that would leave the box is shortened to end on its boundary;
+* a press reply whose force trace exceeds the force limit, or whose indentation exceeds the travel limit,
+  makes SafeArm stop the arm first and then raise :class:`ForceLimitExceeded` /
+  :class:`TravelLimitExceeded` (both ``DeviceFault``; the reply is kept on the exception for the log).
+
+Every change is reported with ``on_action(SafetyAction(...))`` and every request that is actually sent is
+reported with ``on_command(request)`` *before* it is sent, so the exam logs the clamped command, not the
+requested one (the habit of lerobot's ``ensure_safe_goal_position``). ``stop`` is never changed, refused
+or serialised behind a running motion: it can be called from another thread while ``press`` blocks.
+
+:class:`Watchdog` is pure logic on injected timestamps: it says when to abort because no wrench sample
+arrived for longer than ``wrench_timeout_s`` while in contact, or because a device's liveliness was lost.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from adapters.contracts import Arm, ArmState, DeviceFault
+from logs.codec import Message
+from logs.messages import (
+    HomeRequest,
+    MoveLinearRequest,
+    MoveResult,
+    Pose7,
+    PressRequest,
+    PressResult,
+    RetractRequest,
+    SafetyAction,
+    Stopped,
+    StopRequest,
+    Vec3,
+)
+
+__all__ = [
+    "ForceLimitExceeded",
+    "SafeArm",
+    "SafetyConfigError",
+    "SafetyLimits",
+    "TravelLimitExceeded",
+    "Watchdog",
+]
+
+#: ISO/TS 15066:2016, Annex A, Table A.2: permissible quasi-static contact force on the chest.
+ISO_TS_15066_CHEST_QUASI_STATIC_N = 140.0
+
+
+class SafetyConfigError(ValueError):
+    """A safety limit was set to a value that cannot be enforced (negative, NaN, empty box...)."""
+
+
+class ForceLimitExceeded(DeviceFault):
+    """The press trace went past the force limit; the arm was stopped before this was raised."""
+
+    kind = "force_limit"
+
+    def __init__(self, detail: str, result: PressResult) -> None:
+        super().__init__("arm", detail, kind="force_limit")
+        self.result = result
+
+
+class TravelLimitExceeded(DeviceFault):
+    """The indentation went past the travel limit; the arm was stopped before this was raised."""
+
+    kind = "travel_limit"
+
+    def __init__(self, detail: str, result: PressResult) -> None:
+        super().__init__("arm", detail, kind="travel_limit")
+        self.result = result
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, (int, float)) and math.isfinite(x) for x in xs)
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits enforced by :class:`SafeArm` and :class:`Watchdog`.
+
+    Defaults: the paper's motion parameters (Sec. III-E), a 15 N force limit (about a tenth of ISO/TS 15066's
+    140 N quasi-static chest limit, twice the paper's 7 N auscultation force; targets up to 12 N), 3 cm past the expected
+    surface (the stethoscope's foam and soft tissue; the paper's press stops at 7 N within a few mm), and a
+    workspace box of the reach of a UR5e-class arm (0.85 m) above its mounting plane. A real cell sets the
+    box to the volume around the patient chair.
+    """
+
+    force_limit_n: float = 15.0
+    max_travel_past_surface_m: float = 0.03
+    v_max: float = 0.065
+    w_max: float = 1.0
+    press_speed_max: float = 0.03
+    workspace_min: tuple[float, float, float] = (-0.85, -0.85, -0.05)
+    workspace_max: tuple[float, float, float] = (0.85, 0.85, 1.0)
+    wrench_timeout_s: float = 0.2
+    approach_distance_m: float = 0.08
+    force_margin_n: float = 3.0
+
+    def __post_init__(self) -> None:
+        positive = {
+            "force_limit_n": self.force_limit_n,
+            "max_travel_past_surface_m": self.max_travel_past_surface_m,
+            "v_max": self.v_max,
+            "w_max": self.w_max,
+            "press_speed_max": self.press_speed_max,
+            "wrench_timeout_s": self.wrench_timeout_s,
+        }
+        for name, v in positive.items():
+            if not _finite(v) or v <= 0:
+                raise SafetyConfigError(f"safety limit {name}={v!r} must be a positive finite number")
+        if not _finite(self.approach_distance_m) or self.approach_distance_m < 0:
+            raise SafetyConfigError(
+                f"safety limit approach_distance_m={self.approach_distance_m!r} must be a finite number >= 0"
+            )
+        if not _finite(self.force_margin_n) or not 0 <= self.force_margin_n < self.force_limit_n:
+            raise SafetyConfigError(
+                f"force_margin_n={self.force_margin_n!r} must be >= 0 and below force_limit_n={self.force_limit_n}"
+            )
+        if self.force_limit_n > ISO_TS_15066_CHEST_QUASI_STATIC_N:
+            raise SafetyConfigError(
+                f"force_limit_n={self.force_limit_n} N is above ISO/TS 15066's {ISO_TS_15066_CHEST_QUASI_STATIC_N} N "
+                "quasi-static chest limit; choose a value well under it (default 15 N)"
+            )
+        for name, box in (("workspace_min", self.workspace_min), ("workspace_max", self.workspace_max)):
+            if len(box) != 3 or not _finite(*box):
+                raise SafetyConfigError(f"{name}={box!r} must be three finite numbers (x, y, z in metres)")
+        if not all(lo < hi for lo, hi in zip(self.workspace_min, self.workspace_max, strict=True)):
+            raise SafetyConfigError(
+                f"workspace box is empty: workspace_min={self.workspace_min} must be below "
+                f"workspace_max={self.workspace_max} on every axis"
+            )
+
+    def in_workspace(self, p: Sequence[float] | np.ndarray) -> bool:
+        """Whether position ``p`` (x, y, z) lies inside the closed workspace box."""
+        return all(
+            lo <= x <= hi for x, lo, hi in zip(p[:3], self.workspace_min, self.workspace_max, strict=True)
+        )
+
+
+def _unit(v: Sequence[float]) -> np.ndarray | None:
+    a = np.asarray(v, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        return None
+    n = float(np.linalg.norm(a))
+    if n < 1e-9:
+        return None
+    return a / n
+
+
+def _ray_box_exit(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+    """Largest ``t >= 0`` with ``p + t u`` inside the box ``[lo, hi]`` (``p`` inside): slab method."""
+    t = math.inf
+    for i in range(3):
+        if u[i] > 1e-12:
+            t = min(t, (hi[i] - p[i]) / u[i])
+        elif u[i] < -1e-12:
+            t = min(t, (lo[i] - p[i]) / u[i])
+    return max(t, 0.0)
+
+
+class SafeArm(Arm):
+    """An :class:`Arm` that enforces :class:`SafetyLimits` on every request to ``inner`` (see module doc).
+
+    ``on_action`` receives a :class:`SafetyAction` for each clamp or refusal; ``on_command`` receives each
+    request exactly as it is sent to ``inner`` (after clamping), before it is sent.
+    """
+
+    def __init__(
+        self,
+        inner: Arm,
+        limits: SafetyLimits,
+        on_action: Callable[[SafetyAction], None],
+        on_command: Callable[[Message], None],
+    ) -> None:
+        self.inner = inner
+        self.limits = limits
+        self._on_action = on_action
+        self._on_command = on_command
+        self._contact: np.ndarray | None = None
+
+    # ------------------------------------------------------------------------------- lifecycle
+    def connect(self) -> None:
+        self.inner.connect()
+
+    def disconnect(self) -> None:
+        self.inner.disconnect()
+
+    @property
+    def device_id(self) -> str:
+        return self.inner.device_id
+
+    def expect_contact(self, contact_pose: Pose7 | Vec3 | None) -> None:
+        """Set (or clear with ``None``) the planned contact point used by the travel limit of the next presses."""
+        if contact_pose is None:
+            self._contact = None
+            return
+        p = np.asarray(contact_pose[:3], dtype=float)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise SafetyConfigError(
+                f"expected contact point {contact_pose!r} must have three finite coordinates"
+            )
+        self._contact = p
+
+    # ------------------------------------------------------------------------------- helpers
+    def _clamped(self, req: Message, changes: list[str]) -> None:
+        if changes:
+            self._on_action(SafetyAction(action="clamped", detail="; ".join(changes), request=req.TYPE))
+
+    def _refuse(self, req: Message, kind: str, detail: str) -> DeviceFault:
+        self._on_action(SafetyAction(action="refused", detail=detail, request=req.TYPE))
+        return DeviceFault("arm", f"safety layer refused {req.TYPE}: {detail}", kind=kind)
+
+    def _speeds(self, req: HomeRequest | MoveLinearRequest, changes: list[str]) -> tuple[float, float]:
+        if not _finite(req.v_max, req.w_max) or req.v_max <= 0 or req.w_max <= 0:
+            raise self._refuse(
+                req,
+                "invalid_request",
+                f"speed limits v_max={req.v_max}, w_max={req.w_max} must be positive and finite",
+            )
+        v, w = req.v_max, req.w_max
+        if v > self.limits.v_max:
+            changes.append(f"v_max {v:g} -> {self.limits.v_max:g} m/s")
+            v = self.limits.v_max
+        if w > self.limits.w_max:
+            changes.append(f"w_max {w:g} -> {self.limits.w_max:g} rad/s")
+            w = self.limits.w_max
+        return v, w
+
+    def _current_position(self) -> np.ndarray | None:
+        try:
+            p = np.asarray(self.inner.state().pose[:3], dtype=float)
+        except Exception:  # noqa: BLE001 - a missing state sample only disables the geometric refinements
+            return None
+        return p if p.shape == (3,) and np.all(np.isfinite(p)) else None
+
+    # ------------------------------------------------------------------------------- commands
+    def home(self, req: HomeRequest) -> MoveResult:
+        changes: list[str] = []
+        v, w = self._speeds(req, changes)
+        sent = req.replace(v_max=v, w_max=w) if changes else req
+        self._clamped(req, changes)
+        self._on_command(sent)
+        return self.inner.home(sent)
+
+    def move_linear(self, req: MoveLinearRequest) -> MoveResult:
+        pose = req.pose
+        if len(pose) != 7 or not _finite(*pose):
+            raise self._refuse(req, "invalid_request", f"pose {pose!r} must be seven finite numbers")
+        q = np.asarray(pose[3:], dtype=float)
+        if abs(float(np.linalg.norm(q)) - 1.0) > 1e-3:
+            raise self._refuse(
+                req, "invalid_request", f"orientation quaternion {tuple(q)} is not unit length"
+            )
+        if not self.limits.in_workspace(pose):
+            raise self._refuse(
+                req,
+                "workspace",
+                f"target position ({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f}) m is outside the workspace box "
+                f"{self.limits.workspace_min}..{self.limits.workspace_max}",
+            )
+        changes: list[str] = []
+        v, w = self._speeds(req, changes)
+        sent = req.replace(v_max=v, w_max=w) if changes else req
+        self._clamped(req, changes)
+        self._on_command(sent)
+        return self.inner.move_linear(sent)
+
+    def press(self, req: PressRequest) -> PressResult:
+        lim = self.limits
+        u = _unit(req.direction)
+        if u is None:
+            raise self._refuse(
+                req, "invalid_request", f"press direction {req.direction!r} is not a finite non-zero vector"
+            )
+        nums = (req.speed, req.force_target, req.force_limit, req.max_travel, req.hold_s)
+        if (
+            not _finite(*nums)
+            or req.speed <= 0
+            or req.force_target <= 0
+            or req.force_limit <= 0
+            or req.max_travel <= 0
+        ):
+            raise self._refuse(
+                req,
+                "invalid_request",
+                f"speed={req.speed}, force_target={req.force_target}, force_limit={req.force_limit}, "
+                f"max_travel={req.max_travel} must be positive and finite",
+            )
+        if req.hold_s < 0:
+            raise self._refuse(req, "invalid_request", f"hold_s={req.hold_s} must be >= 0")
+        changes: list[str] = []
+        direction = tuple(float(x) for x in u)
+        if not np.allclose(u, np.asarray(req.direction, dtype=float)):
+            changes.append("direction normalised to unit length")
+        speed, f_lim, f_tgt, travel = req.speed, req.force_limit, req.force_target, req.max_travel
+        if speed > lim.press_speed_max:
+            changes.append(f"speed {speed:g} -> {lim.press_speed_max:g} m/s")
+            speed = lim.press_speed_max
+        if f_lim > lim.force_limit_n:
+            changes.append(f"force_limit {f_lim:g} -> {lim.force_limit_n:g} N")
+            f_lim = lim.force_limit_n
+        f_tgt_max = min(f_lim, lim.force_limit_n - lim.force_margin_n)
+        if f_tgt > f_tgt_max:
+            changes.append(
+                f"force_target {f_tgt:g} -> {f_tgt_max:g} N (force limit less a {lim.force_margin_n:g} N margin "
+                "for controller overshoot)"
+            )
+            f_tgt = f_tgt_max
+        d_surface = lim.approach_distance_m
+        p_now = self._current_position() if self._contact is not None else None
+        if self._contact is not None and p_now is not None:
+            d_surface = max(0.0, float(np.dot(self._contact - p_now, u)))
+        travel_max = d_surface + lim.max_travel_past_surface_m
+        if travel > travel_max:
+            changes.append(
+                f"max_travel {travel:g} -> {travel_max:g} m ({d_surface:.3f} m to the expected surface "
+                f"+ {lim.max_travel_past_surface_m:g} m)"
+            )
+            travel = travel_max
+        sent = PressRequest(
+            direction=direction,  # type: ignore[arg-type]
+            speed=speed,
+            force_target=f_tgt,
+            force_limit=f_lim,
+            max_travel=travel,
+            hold_s=req.hold_s,
+        )
+        self._clamped(req, changes)
+        self._on_command(sent)
+        result = self.inner.press(sent)
+        self._check_press(result, f_lim)
+        return result
+
+    def _check_press(self, result: PressResult, f_lim: float) -> None:
+        force = np.asarray(result.trace_force, dtype=float)
+        depth = np.asarray(result.trace_depth, dtype=float)
+        finite = bool(np.all(np.isfinite(force))) and _finite(result.force_n)
+        peak = max(float(np.max(force)) if force.size and finite else -math.inf, float(result.force_n))
+        if not finite or peak > f_lim or result.reason == "force_limit":
+            if not finite:
+                detail = f"press force reading is not finite (force_n={result.force_n}); arm stopped"
+            else:
+                detail = f"press force peaked at {peak:.2f} N (limit {f_lim:g} N, arm reason {result.reason!r}); arm stopped"
+            self._emergency_stop(f"force limit: {detail}")
+            self._on_action(SafetyAction(action="refused", detail=detail, request=result.TYPE))
+            raise ForceLimitExceeded(detail, result)
+        max_depth = float(np.max(depth)) if depth.size else 0.0
+        if depth.size and not np.all(np.isfinite(depth)):
+            max_depth = math.inf
+        if max_depth > self.limits.max_travel_past_surface_m:
+            detail = (
+                f"indentation reached {max_depth:.4f} m past the surface, over the "
+                f"{self.limits.max_travel_past_surface_m:g} m limit; arm stopped"
+            )
+            self._emergency_stop(f"travel limit: {detail}")
+            self._on_action(SafetyAction(action="refused", detail=detail, request=result.TYPE))
+            raise TravelLimitExceeded(detail, result)
+
+    def _emergency_stop(self, reason: str) -> None:
+        req = StopRequest(reason=reason)
+        self._on_command(req)
+        self.inner.stop(req)
+
+    def retract(self, req: RetractRequest) -> MoveResult:
+        u = _unit(req.direction)
+        if u is None or not _finite(req.distance, req.speed) or req.distance < 0 or req.speed <= 0:
+            raise self._refuse(
+                req,
+                "invalid_request",
+                f"retract direction={req.direction!r}, distance={req.distance}, speed={req.speed} must be finite, "
+                "with a non-zero direction, distance >= 0 and speed > 0",
+            )
+        changes: list[str] = []
+        if not np.allclose(u, np.asarray(req.direction, dtype=float)):
+            changes.append("direction normalised to unit length")
+        speed, distance = req.speed, req.distance
+        if speed > self.limits.v_max:
+            changes.append(f"speed {speed:g} -> {self.limits.v_max:g} m/s")
+            speed = self.limits.v_max
+        p = self._current_position()
+        if p is not None and self.limits.in_workspace(p):
+            t_exit = _ray_box_exit(
+                p, u, np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
+            )
+            if distance > t_exit:
+                changes.append(f"distance {distance:g} -> {t_exit:g} m (workspace boundary)")
+                distance = t_exit
+        sent = RetractRequest(direction=tuple(float(x) for x in u), distance=distance, speed=speed)  # type: ignore[arg-type]
+        self._clamped(req, changes)
+        self._on_command(sent)
+        return self.inner.retract(sent)
+
+    def stop(self, req: StopRequest) -> Stopped:
+        """Pass ``stop`` through unchanged, at once (no lock: callable while another call blocks)."""
+        self._on_command(req)
+        return self.inner.stop(req)
+
+    def state(self) -> ArmState:
+        return self.inner.state()
+
+    def subscribe(self, callback: Callable[[ArmState], None]) -> None:
+        self.inner.subscribe(callback)
+
+
+@dataclass
+class Watchdog:
+    """Wrench-sample and liveliness watchdog on injected timestamps (no wall clock).
+
+    ``check(now, in_contact)`` returns a reason to abort when
+
+    * a device's liveliness was reported lost (:meth:`lost`) and not restored, or
+    * ``in_contact`` and ``now - t_ref > timeout``, where ``t_ref`` is the time of the latest
+      :meth:`feed` (a wrench sample), or, when none arrived yet, the first ``check`` that saw contact.
+
+    Timestamps are nanoseconds of the exam's clock; a sample older than the latest one is ignored.
+    """
+
+    timeout_s: float = 0.2
+    _last_ns: int | None = None
+    _contact_since_ns: int | None = None
+    _lost: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not _finite(self.timeout_s) or self.timeout_s <= 0:
+            raise SafetyConfigError(f"watchdog timeout {self.timeout_s!r} s must be a positive finite number")
+
+    @classmethod
+    def from_limits(cls, limits: SafetyLimits) -> Watchdog:
+        return cls(timeout_s=limits.wrench_timeout_s)
+
+    def feed(self, t_ns: int) -> None:
+        """A wrench sample stamped ``t_ns`` arrived."""
+        if self._last_ns is None or t_ns > self._last_ns:
+            self._last_ns = int(t_ns)
+
+    def lost(self, device: str, detail: str = "") -> None:
+        """A device's liveliness token disappeared."""
+        self._lost[device] = detail
+
+    def restored(self, device: str) -> None:
+        """A device's liveliness token is back."""
+        self._lost.pop(device, None)
+
+    @property
+    def last_sample_ns(self) -> int | None:
+        return self._last_ns
+
+    def check(self, now_ns: int, in_contact: bool) -> str | None:
+        """Return the reason to abort now, or ``None`` when all is well."""
+        if self._lost:
+            dev, detail = next(iter(self._lost.items()))
+            return f"liveliness of {dev} lost" + (f" ({detail})" if detail else "")
+        if not in_contact:
+            self._contact_since_ns = None
+            return None
+        if self._contact_since_ns is None:
+            self._contact_since_ns = int(now_ns)
+        ref = self._last_ns if self._last_ns is not None else self._contact_since_ns
+        gap_s = (now_ns - ref) / 1e9
+        if gap_s > self.timeout_s:
+            if self._last_ns is None:
+                return f"no wrench sample for {gap_s:.3f} s while in contact (limit {self.timeout_s:g} s; none received)"
+            return f"no wrench sample for {gap_s:.3f} s while in contact (limit {self.timeout_s:g} s)"
+        return None

@@ -1,0 +1,398 @@
+"""The simulated UR5e-like arm with an impedance-controlled stethoscope press.
+
+Moves
+-----
+``move_linear`` is a Cartesian straight line (lerp + slerp) under the request's ``v_max`` / ``w_max``;
+it takes ``T = max(d / v_max, angle / w_max)`` (:func:`planning.motion.linear_move_duration`). Before
+moving, IK (:class:`planning.kinematics.UR5eKinematics`, ikpy) is solved at waypoints every 2 cm /
+0.1 rad along the line, warm-started from the previous waypoint; a waypoint without a solution, or a
+joint jump above 0.8 rad between waypoints (a configuration flip), is ``DeviceFault(kind="unreachable")``
+and the arm does not move. A line that enters the patient's body is ``DeviceFault(kind="collision")``.
+``home`` is a joint-space move to :data:`planning.kinematics.HOME_JOINTS` whose duration is the larger of
+the Cartesian-limited time and ``max |dq| / w_max``.
+
+Press (impedance control against tissue)
+----------------------------------------
+One axis ``x`` along the press direction ``d`` (0 at the start pose), control period ``dt = 1/500 s``.
+The stethoscope is a mass-spring-damper pulled along a reference ``x_d``:
+
+    M x'' = K (x_d - x) + D (v_d - x') - F_t,          M = 1 kg, K = 2000 N/m, D = 2 * 0.9 sqrt(K M)
+    F_t = max(0, k_t delta + c_t delta'),  delta = x - s    (Kelvin-Voigt tissue, s = skin distance)
+
+``s`` is where the press line meets the body surface (Open3D ray cast), ``k_t``/``c_t`` the patient's
+tissue stiffness and damping. The force sensor reads ``F_m = F_t + N(0, 0.08 N)``; the controller uses
+a first-order low-pass of ``F_m`` (25 Hz). Approach: ``v_d = speed``. Once the filtered force reaches
+``force_target``, the reference follows an integral force law ``v_d = k_f (F_target - F_f)``
+(``k_f = 0.012 m/(N s)``, clipped to +-speed) until the force has stayed within 0.15 N of the target
+for 0.25 s and ``hold_s`` has passed. The filtered force above ``force_limit`` ends the press with
+reason ``"force_limit"``; travel beyond ``max_travel`` ends it with ``"max_travel"`` (touching) or
+``"no_contact"`` (never touched). Integration is semi-implicit Euler. The returned trace is block-averaged
+to at most 2000 samples. The state stream is emitted at 50 Hz of simulated time during a press.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from adapters.contracts import Arm, DeviceFault
+from adapters.sim.world import SimWorld
+from logs.messages import (
+    ArmState,
+    HomeRequest,
+    MoveLinearRequest,
+    MoveResult,
+    PressRequest,
+    PressResult,
+    RetractRequest,
+    Stopped,
+    StopRequest,
+)
+from planning.kinematics import HOME_JOINTS
+from planning.motion import (
+    MotionError,
+    interpolate_pose,
+    linear_move_duration,
+    matrix_from_pose,
+    pose_distance,
+    pose_from_matrix,
+)
+
+__all__ = ["ImpedanceParams", "SimArm"]
+
+MAX_TRACE = 2000
+STREAM_HZ = 50.0
+WAYPOINT_M = 0.02
+WAYPOINT_RAD = 0.1
+MAX_JOINT_JUMP = 0.8
+
+
+class ImpedanceParams:
+    """Press controller and sensor parameters (see the module docstring)."""
+
+    def __init__(
+        self,
+        control_hz: float = 500.0,
+        mass_kg: float = 1.0,
+        stiffness_n_per_m: float = 2000.0,
+        damping_ratio: float = 0.9,
+        force_gain: float = 0.012,
+        force_noise_n: float = 0.08,
+        filter_hz: float = 25.0,
+        settle_band_n: float = 0.15,
+        settle_s: float = 0.25,
+        max_regulate_s: float = 5.0,
+    ) -> None:
+        if control_hz < 250.0:
+            raise ValueError(f"control_hz={control_hz} must be >= 250 Hz")
+        self.control_hz = control_hz
+        self.mass_kg = mass_kg
+        self.k = stiffness_n_per_m
+        self.d = 2.0 * damping_ratio * math.sqrt(stiffness_n_per_m * mass_kg)
+        self.force_gain = force_gain
+        self.force_noise_n = force_noise_n
+        self.filter_hz = filter_hz
+        self.settle_band_n = settle_band_n
+        self.settle_s = settle_s
+        self.max_regulate_s = max_regulate_s
+
+
+def _fault(detail: str, kind: str) -> DeviceFault:
+    return DeviceFault("arm", detail, kind=kind)
+
+
+def _finite_pos(name: str, v: float, hi: float) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (0.0 < v <= hi):
+        raise _fault(f"{name}={v!r} must be in (0, {hi}]", "invalid_request")
+    return float(v)
+
+
+def _unit(name: str, v: Sequence[float]) -> np.ndarray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise _fault(f"{name} must be 3 finite numbers", "invalid_request")
+    n = float(np.linalg.norm(a))
+    if abs(n - 1.0) > 0.05:
+        raise _fault(f"{name} has norm {n:.3f}; give a unit vector", "invalid_request")
+    return a / n
+
+
+class SimArm(Arm):
+    """A UR5e-like arm in a :class:`SimWorld` (see the module docstring)."""
+
+    def __init__(self, world: SimWorld, params: ImpedanceParams | None = None, device_id: str = "sim-ur5e") -> None:
+        self.world = world
+        self.params = params or ImpedanceParams()
+        self._device_id = device_id
+        self._rng = world.rngs["arm"]
+        self._callbacks: list[Callable[[ArmState], None]] = []
+
+    @property
+    def device_id(self) -> str:
+        return self._device_id
+
+    # ------------------------------------------------------------------------------- streaming
+    def subscribe(self, callback: Callable[[ArmState], None]) -> None:
+        self._callbacks.append(callback)
+
+    def _emit(self, st: ArmState) -> None:
+        for cb in list(self._callbacks):
+            cb(st)
+
+    def _state(self, joints: np.ndarray, pose: tuple[float, ...], force: float, contact: bool) -> ArmState:
+        f = -force * self.world.press_direction if contact else np.zeros(3)
+        return ArmState(
+            joints=tuple(float(q) for q in joints),
+            pose=pose,  # type: ignore[arg-type]
+            wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
+            in_contact=bool(contact),
+        )
+
+    def state(self) -> ArmState:
+        w = self.world
+        return self._state(w.joints, w.tool_pose, w.force_n, w.in_contact)
+
+    # ----------------------------------------------------------------------------------- moves
+    def _check_limits(self, v_max: float, w_max: float) -> tuple[float, float]:
+        return _finite_pos("v_max", v_max, 0.5), _finite_pos("w_max", w_max, 3.2)
+
+    def _plan_line(self, target: Sequence[float]) -> list[np.ndarray]:
+        """Joint waypoints along the straight line to ``target``, or a DeviceFault."""
+        w = self.world
+        start = w.tool_pose
+        try:
+            dist, ang = pose_distance(start, target)
+        except MotionError as e:
+            raise _fault(str(e), "invalid_request") from None
+        n = max(2, math.ceil(max(dist / WAYPOINT_M, ang / WAYPOINT_RAD)))
+        poses = interpolate_pose(start, target, np.arange(1, n + 1) / n)
+        q = w.joints.copy()
+        out = []
+        for i, p in enumerate(poses):
+            r = w.kin.ik(matrix_from_pose(p), q)
+            if not r.ok:
+                raise _fault(
+                    f"pose ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) at waypoint {i + 1}/{n} has no IK solution "
+                    f"(residual {r.pos_err_m * 1000:.1f} mm, {math.degrees(r.rot_err_rad):.1f} deg)",
+                    "unreachable",
+                )
+            if float(np.max(np.abs(r.joints - q))) > MAX_JOINT_JUMP:
+                raise _fault(
+                    f"the line to ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) needs a configuration flip at waypoint {i + 1}/{n}",
+                    "unreachable",
+                )
+            q = r.joints
+            out.append(q)
+        if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
+            raise _fault("the straight line to the target passes through the patient", "collision")
+        return out
+
+    def move_linear(self, req: MoveLinearRequest) -> MoveResult:
+        v_max, w_max = self._check_limits(req.v_max, req.w_max)
+        try:
+            target_t = matrix_from_pose(req.pose)
+        except MotionError as e:
+            raise _fault(str(e), "invalid_request") from None
+        target = pose_from_matrix(target_t)
+        duration = linear_move_duration(self.world.tool_pose, target, v_max, w_max)
+        qs = self._plan_line(target)
+        return self._finish_move(qs[-1], duration)
+
+    def _finish_move(self, q: np.ndarray, duration: float) -> MoveResult:
+        w = self.world
+        w.set_tool(w.kin.fk(q), q)
+        w.release_contact()
+        w.advance(duration)
+        st = self.state()
+        self._emit(st)
+        return MoveResult(ok=True, pose=st.pose, duration_s=float(duration), joints=st.joints)
+
+    def home(self, req: HomeRequest) -> MoveResult:
+        v_max, w_max = self._check_limits(req.v_max, req.w_max)
+        w = self.world
+        q_home = np.array(HOME_JOINTS)
+        home_pose = pose_from_matrix(w.kin.fk(q_home))
+        duration = max(
+            linear_move_duration(w.tool_pose, home_pose, v_max, w_max),
+            float(np.max(np.abs(q_home - w.joints))) / w_max,
+        )
+        return self._finish_move(q_home, duration)
+
+    def retract(self, req: RetractRequest) -> MoveResult:
+        w = self.world
+        d = _unit("direction", req.direction)
+        dist = _finite_pos("distance", req.distance, 0.5)
+        speed = _finite_pos("speed", req.speed, 0.5)
+        if w.in_contact and float(d @ w.press_direction) > 0.0:
+            raise _fault("retract direction points into the patient; retract along the outward normal", "invalid_request")
+        t = w.tool.copy()
+        t[:3, 3] = t[:3, 3] + dist * d
+        target = pose_from_matrix(t)
+        indent = w.indentation_m
+        was_contact = w.in_contact
+        press_dir = w.press_direction.copy()
+        qs = self._plan_line(target)
+        w.set_tool(w.kin.fk(qs[-1]), qs[-1])
+        w.release_contact()
+        left = indent - dist * float(-d @ press_dir) if was_contact else 0.0
+        if was_contact and left > 1e-5:
+            w.in_contact = True
+            w.indentation_m = left
+            w.press_direction = press_dir
+            w.force_n = w.patient.stiffness_n_per_m * left
+        duration = dist / speed
+        w.advance(duration)
+        st = self.state()
+        self._emit(st)
+        return MoveResult(ok=True, pose=st.pose, duration_s=float(duration), joints=st.joints)
+
+    def stop(self, req: StopRequest) -> Stopped:
+        """Simulated motions complete within their call, so a stop finds the arm at rest."""
+        return Stopped(pose=self.world.tool_pose, detail=f"stopped ({req.reason})")
+
+    # ----------------------------------------------------------------------------------- press
+    def press(self, req: PressRequest) -> PressResult:
+        w = self.world
+        pr = self.params
+        d = _unit("direction", req.direction)
+        speed = _finite_pos("speed", req.speed, 0.25)
+        f_target = _finite_pos("force_target", req.force_target, 100.0)
+        f_limit = _finite_pos("force_limit", req.force_limit, 200.0)
+        max_travel = _finite_pos("max_travel", req.max_travel, 0.5)
+        hold_s = float(req.hold_s)
+        if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
+            raise _fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
+        p0 = w.tool[:3, 3].copy()
+        back = 0.10
+        hit = w.raycast(p0 - back * d, d, back + max_travel + 0.02)
+        s = hit.t - back if (hit is not None and hit.entering) else math.inf
+        k_t = w.patient.stiffness_n_per_m
+        c_t = w.patient.damping_n_s_per_m
+        dt = 1.0 / pr.control_hz
+        alpha = dt / (dt + 1.0 / (2.0 * math.pi * pr.filter_hz))
+        n_max = int(math.ceil((max_travel / speed + hold_s + pr.max_regulate_s + 1.0) * pr.control_hz))
+        noise = self._rng.normal(0.0, pr.force_noise_n, size=n_max)
+        x = v = xd = 0.0
+        ff = 0.0
+        f_true = 0.0
+        regulate = False
+        t_reach = 0.0
+        settled = 0.0
+        touched = False
+        reason = "max_travel"
+        ts: list[float] = []
+        fs: list[float] = []
+        ds: list[float] = []
+        stream_every = max(1, int(round(pr.control_hz / STREAM_HZ)))
+        stream: list[tuple[float, float]] = []
+        t = 0.0
+        i = 0
+        for i in range(n_max):
+            t = (i + 1) * dt
+            if regulate:
+                vd = max(-speed, min(speed, pr.force_gain * (f_target - ff)))
+            else:
+                vd = speed
+            xd += vd * dt
+            delta = x - s
+            if delta > 0.0:
+                touched = True
+                f_true = max(0.0, k_t * delta + c_t * v)
+            else:
+                f_true = 0.0
+            a = (pr.k * (xd - x) + pr.d * (vd - v) - f_true) / pr.mass_kg
+            v += a * dt
+            x += v * dt
+            fm = f_true + float(noise[i])
+            ff += alpha * (fm - ff)
+            ts.append(t)
+            fs.append(fm)
+            ds.append(max(0.0, x - s))
+            if i % stream_every == stream_every - 1:
+                stream.append((x, f_true))
+            if ff > f_limit:
+                reason = "force_limit"
+                break
+            if not regulate:
+                if ff >= f_target:
+                    regulate = True
+                    t_reach = t
+                elif x >= max_travel:
+                    reason = "max_travel" if touched else "no_contact"
+                    break
+            else:
+                settled = settled + dt if abs(ff - f_target) <= pr.settle_band_n else 0.0
+                if (settled >= pr.settle_s and t - t_reach >= hold_s) or t - t_reach > hold_s + pr.max_regulate_s:
+                    reason = "reached"
+                    break
+        else:
+            reason = "max_travel" if touched else "no_contact"
+        duration = t
+        delta = x - s
+        contact = delta > 0.0
+        # final pose along the press line; joints by IK warm-started at the start configuration
+        q0 = w.joints.copy()
+        tool = w.tool.copy()
+        tool[:3, 3] = p0 + x * d
+        r = w.kin.ik(tool, q0)
+        q1 = r.joints if r.ok else q0
+        w.set_tool(tool, q1)
+        w.release_contact()
+        if contact:
+            w.in_contact = True
+            w.indentation_m = float(delta)
+            w.force_n = float(max(0.0, k_t * delta))
+            w.press_direction = d.copy()
+            w.contact_point = p0 + s * d
+            w.contact_normal = hit.normal.copy() if hit is not None else -d
+        w.advance(duration)
+        if self._callbacks:
+            x_end = x if abs(x) > 1e-9 else 1.0
+            for xs, fsd in stream:
+                q = q0 + (xs / x_end) * (q1 - q0)
+                pt = w.tool.copy()
+                pt[:3, 3] = p0 + xs * d
+                f = -fsd * d
+                self._emit(
+                    ArmState(
+                        joints=tuple(float(a) for a in q),
+                        pose=pose_from_matrix(pt),
+                        wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
+                        in_contact=fsd > 0.0,
+                    )
+                )
+            self._emit(self.state())
+        tt, tf, td = _decimate(np.asarray(ts), np.asarray(fs), np.asarray(ds))
+        final_force = float(ff) if contact else 0.0
+        return PressResult(
+            contact=bool(contact),
+            force_n=final_force,
+            travel_m=float(x),
+            duration_s=float(duration),
+            pose=w.tool_pose,
+            trace_t=tt,
+            trace_force=tf,
+            trace_depth=td,
+            reason=reason,  # type: ignore[arg-type]
+        )
+
+
+def _decimate(t: np.ndarray, f: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Block means of ``ceil(T / 2000)`` samples (keeps <= 2000 samples; averaging is the anti-alias)."""
+    n = len(t)
+    if n == 0:
+        z = np.zeros(0, dtype=np.float32)
+        return z, z.copy(), z.copy()
+    k = max(1, math.ceil(n / MAX_TRACE))
+    m = (n // k) * k
+    parts = []
+    for a in (t, f, d):
+        head = a[:m].reshape(-1, k).mean(axis=1) if m else np.zeros(0)
+        tail = a[m:].mean(keepdims=True) if m < n else np.zeros(0)
+        parts.append(np.concatenate([head, tail]).astype(np.float32))
+    if k > 1:  # time stamps: the last sample of each block (the block's end)
+        tt = np.concatenate([t[k - 1 : m : k], t[-1:] if m < n else np.zeros(0)]).astype(np.float32)
+        parts[0] = tt
+    return parts[0], parts[1], parts[2]

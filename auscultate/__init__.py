@@ -1,0 +1,1 @@
+"""auscultate: the command line and package metadata."""

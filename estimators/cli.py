@@ -1,0 +1,162 @@
+"""``auscultate estimators ...``: train, evaluate and score the sound-quality estimators.
+
+Bad input prints one line ``error: ...`` to stderr and exits with code 2 (no traceback).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+app = typer.Typer(
+    help="Heart and lung sound-quality estimators: train (TPOT), evaluate on held-out patients, score WAVs.",
+    no_args_is_help=True,
+    add_completion=False,
+)
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+class StructureOpt(str, Enum):
+    heart = "heart"
+    lung = "lung"
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code=2)
+
+
+@app.command()
+def train(
+    structure: Annotated[StructureOpt, typer.Option(help="heart or lung")],
+    data: Annotated[Path, typer.Option(help="data root in the shared/data layout")] = DEFAULT_DATA,
+    out: Annotated[Path, typer.Option(help="output folder for <structure>.joblib and its model card")] = Path(
+        "estimators/models"
+    ),
+    generations: int = 5,
+    population: int = 20,
+    cv: int = 4,
+    max_time_mins: float = 6.0,
+    n_jobs: int = 1,
+    seed: int = 0,
+    n_degrade: int = 6,
+    n_sim: int = 150,
+    labeled: Annotated[Path | None, typer.Option(help="folder of WAVs with labels.csv (file,quality)")] = None,
+    paper_budget: Annotated[bool, typer.Option(help="generations 100, population 100 as in the paper")] = False,
+) -> None:
+    """Train a quality estimator with TPOT and write the model, its report and model card."""
+    from .train import main as train_main
+
+    argv = [
+        "--structure", structure.value, "--data", str(data), "--out", str(out),
+        "--generations", str(generations), "--population", str(population), "--cv", str(cv),
+        "--max-time-mins", str(max_time_mins), "--n-jobs", str(n_jobs), "--seed", str(seed),
+        "--n-degrade", str(n_degrade), "--n-sim", str(n_sim),
+    ]  # fmt: skip
+    if labeled is not None:
+        argv += ["--labeled", str(labeled)]
+    if paper_budget:
+        argv.append("--paper-budget")
+    rc = train_main(argv)
+    if rc:
+        raise typer.Exit(code=rc)
+
+
+@app.command()
+def evaluate(
+    structure: Annotated[StructureOpt, typer.Option(help="heart or lung")],
+    data: Annotated[Path, typer.Option(help="data root in the shared/data layout")] = DEFAULT_DATA,
+    model: Annotated[Path | None, typer.Option(help="model file (default: the committed one)")] = None,
+    seed: Annotated[int, typer.Option(help="corpus/split seed (the model's training seed)")] = 0,
+    all_patients: Annotated[bool, typer.Option(help="score every patient, not only the held-out split")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
+) -> None:
+    """Evaluate a model on the held-out patients (AUC, 4 s crops, degradation MAE, reliability, sim)."""
+    import numpy as np
+
+    from .core import load_default, load_model
+    from .corpus import build_corpus, split_groups
+    from .evaluate import evaluate_predictions, sim_sweep_spearman
+
+    try:
+        est = load_model(model) if model is not None else load_default(structure.value)  # type: ignore[arg-type]
+        if not data.is_dir():
+            _fail(f"data folder {data} does not exist; pass --data <shared/data>")
+        sim_mod: Any = None
+        try:
+            import importlib
+
+            sim_mod = importlib.import_module("adapters.sim.sound")
+        except ImportError:
+            sim_mod = None
+        samples = build_corpus(structure.value, data, seed=seed, sim_module=sim_mod)  # type: ignore[arg-type]
+        test = split_groups([s.group for s in samples], 0.25, seed)
+        chosen = samples if all_patients else [s for s in samples if s.group in test]
+        pred = np.array([est.score(s.audio, s.rate).quality for s in chosen])
+        res = evaluate_predictions(chosen, pred)
+        if sim_mod is not None:
+            res.update(sim_sweep_spearman(lambda a, r: est.score(a, r).quality, structure.value, sim_mod))
+    except ValueError as exc:
+        _fail(str(exc))
+        return
+    if json_out:
+        typer.echo(json.dumps(res, default=str))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"{structure.value} estimator, {'all' if all_patients else 'held-out'} patients")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for k, v in res.items():
+        if isinstance(v, list | dict):
+            continue
+        t.add_row(k, "n/a" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v)))
+    Console().print(t)
+    if res.get("reliability"):
+        r = Table(title="reliability on real labels")
+        for c in ("score bin", "n", "mean score", "share good"):
+            r.add_column(c, justify="right")
+        for row in res["reliability"]:
+            r.add_row(
+                f"{row['lo']:.1f}-{row['hi']:.1f}", str(row["n"]), f"{row['mean_score']:.3f}", f"{row['frac_good']:.3f}"
+            )
+        Console().print(r)
+
+
+@app.command()
+def score(
+    files: Annotated[list[Path], typer.Argument(help="WAV files to score")],
+    structure: Annotated[StructureOpt, typer.Option(help="heart or lung")],
+    model: Annotated[Path | None, typer.Option(help="model file (default: the committed one)")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="one JSON object per line")] = False,
+) -> None:
+    """Score recordings: quality in [0, 1] and flags (silent, clipped, too_short)."""
+    from .audio import read_wav
+    from .core import load_default, load_model
+
+    try:
+        est = load_model(model) if model is not None else load_default(structure.value)  # type: ignore[arg-type]
+        results = []
+        for f in files:
+            x, rate = read_wav(f)
+            results.append((f, est.score(x, rate)))
+    except ValueError as exc:
+        _fail(str(exc))
+        return
+    for f, s in results:
+        if json_out:
+            sys.stdout.write(json.dumps({"file": str(f), "quality": round(s.quality, 4), "flags": list(s.flags)}) + "\n")
+        else:
+            flag = f"  [{', '.join(s.flags)}]" if s.flags else ""
+            typer.echo(f"{s.quality:.3f}  {f}{flag}")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,220 @@
+"""Training/evaluation corpora: real labelled recordings, graded degradations, simulator recordings.
+
+Every sample carries its patient group so that splits never put one patient on both sides. Labels:
+
+* real (``kind="real"``): PASCAL good -> :data:`GOOD_Q`, poor -> :data:`POOR_Q` (binary human labels,
+  mapped to the paper's 0-1 scale: "clear" about 0.8, "noise obscures the signal" about 0.25);
+  a labelled folder's own graded ``quality``.
+* degraded (``kind="degraded"``): ``q = q0 * (1 - level)`` of a clean real source (``q0`` = GOOD_Q);
+  heart sources are PASCAL-good and CirCor recordings of patients with a decided murmur label and
+  segmented fraction >= 0.6; lung sources are ICBHI recordings.
+* simulator (``kind="sim"``): the simulator's ``synthesize`` output (module passed in), ``q = quality *
+  force_factor(force)`` with contact and 0 without.
+
+Recordings are cropped (10 s, and some 4 s crops) so that recording length cannot act as a shortcut.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from .audio import read_wav
+from .datasets import Recording, load_circor, load_icbhi, load_labeled_folder, load_pascal
+from .degrade import KINDS, degrade
+
+__all__ = ["Sample", "GOOD_Q", "POOR_Q", "build_corpus", "split_groups", "SimFn"]
+
+GOOD_Q = 0.8
+POOR_Q = 0.25
+
+Structure = Literal["heart", "lung"]
+SimFn = Callable[..., np.ndarray]
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training/evaluation example (audio at its own rate) with its label and provenance."""
+
+    audio: np.ndarray
+    rate: int
+    quality: float
+    group: str
+    kind: str  # "real" (full length) | "real_crop4" (centre 4 s) | "degraded" | "sim" | "weak" (eval only)
+    dataset: str
+    good: bool | None = None
+    detail: str = ""
+    weak: float | None = None
+
+
+def split_groups(groups: list[str], test_fraction: float, seed: int) -> set[str]:
+    """Choose test groups: per dataset prefix (text before the first ``_``), a seeded ``test_fraction``."""
+    rng = np.random.default_rng(seed)
+    by_prefix: dict[str, list[str]] = {}
+    for g in sorted(set(groups)):
+        by_prefix.setdefault(g.split("_", 1)[0], []).append(g)
+    test: set[str] = set()
+    for _, gs in sorted(by_prefix.items()):
+        k = max(1, int(round(test_fraction * len(gs)))) if len(gs) > 1 else 0
+        test.update(rng.permutation(gs)[:k].tolist())
+    return test
+
+
+def _crop(x: np.ndarray, rate: int, seconds: float, rng: np.random.Generator) -> np.ndarray:
+    n = int(seconds * rate)
+    if x.size <= n:
+        return x
+    s = int(rng.integers(0, x.size - n + 1))
+    return x[s : s + n]
+
+
+class _Cache:
+    def __init__(self) -> None:
+        self._d: dict[Path, tuple[np.ndarray, int]] = {}
+
+    def get(self, p: Path) -> tuple[np.ndarray, int]:
+        if p not in self._d:
+            self._d[p] = read_wav(p)
+        return self._d[p]
+
+
+def _sim_samples(structure: Structure, n: int, rng: np.random.Generator, sim_module: Any) -> Iterator[Sample]:
+    sim: SimFn = sim_module.synthesize
+    force_factor: Callable[[float], float] = sim_module.force_factor
+    for i in range(n):
+        q = float(rng.uniform(0.0, 1.0))
+        force = float(rng.uniform(2.0, 14.0)) if rng.random() < 0.5 else 7.0
+        contact = bool(rng.random() > 0.08)
+        rate = int(rng.choice([2000, 4000, 4000, 8000]))
+        x = sim(
+            structure,
+            q,
+            10.0,
+            rate,
+            rng,
+            force_n=force,
+            contact=contact,
+            heart_rate_bpm=float(rng.uniform(55, 120)),
+            resp_rate_bpm=float(rng.uniform(10, 25)),
+            murmur=bool(rng.random() < 0.3),
+        )
+        label = q * force_factor(force) if contact else 0.0
+        yield Sample(x, rate, label, f"sim_{i}", "sim", "sim", detail=f"q={q:.2f} F={force:.1f} c={contact}")
+
+
+def build_corpus(
+    structure: Structure,
+    data_root: Path,
+    seed: int = 0,
+    n_degrade: int = 6,
+    n_sim: int = 150,
+    labeled: Path | None = None,
+    max_sources: int | None = None,
+    progress: Callable[[str], None] | None = None,
+    sim_module: Any | None = None,
+) -> list[Sample]:
+    """Build the corpus for ``structure`` from ``data_root`` (the ``shared/data`` layout).
+
+    ``n_degrade`` degraded versions (random kind, level uniform in [0, 1]) per clean source crop;
+    ``n_sim`` simulator recordings; ``labeled`` adds a clinic's rated folder; ``max_sources`` caps the
+    number of clean sources (for quick tests). ``sim_module`` is the simulator's sound module (an object
+    with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in by the caller so
+    that this package imports no other project package; without it no simulator samples are made.
+    """
+    rng = np.random.default_rng(seed)
+    cache = _Cache()
+    out: list[Sample] = []
+    heart_root = Path(data_root) / "heart"
+    lung_root = Path(data_root) / "lung" / "icbhi2017"
+    pascal = load_pascal(heart_root / "pascal_chsc2011")
+    icbhi = load_icbhi(lung_root)
+    sources: list[Recording] = []
+    noises: list[Recording] = []
+    if structure == "heart":
+        for r in pascal:
+            if r.good is None:
+                continue
+            x, fs = cache.get(r.path)
+            q = GOOD_Q if r.good else POOR_Q
+            out.append(Sample(x, fs, q, r.patient, "real", r.dataset, r.good, r.info))
+            if x.size >= 4 * fs:
+                c = (x.size - 4 * fs) // 2
+                out.append(
+                    Sample(x[c : c + 4 * fs], fs, q, r.patient, "real_crop4", r.dataset, r.good, r.info)
+                )
+        sources = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
+        circor = load_circor(heart_root / "circor_2022")
+        for r in circor:  # weak labels: evaluation only (quality NaN keeps them out of training)
+            x, fs = cache.get(r.path)
+            out.append(
+                Sample(
+                    x,
+                    fs,
+                    float("nan"),
+                    r.patient,
+                    "weak",
+                    r.dataset,
+                    r.weak.get("murmur_unknown") == 0.0,
+                    r.info,
+                    r.weak.get("segmented_fraction"),
+                )
+            )
+        sources += [
+            r
+            for r in circor
+            if r.weak.get("murmur_unknown") == 0.0 and r.weak.get("segmented_fraction", 0.0) >= 0.6
+        ]
+        noises = list(icbhi) + [r for r in pascal if r.good is False and r.path.parent.name == "set_a"]
+        band_hi = 250.0
+    else:
+        sources = list(icbhi)
+        noises = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
+        band_hi = 1000.0
+    if max_sources is not None:
+        sources = sources[:max_sources]
+    for i, src in enumerate(sources):
+        if progress:
+            progress(f"degrading {i + 1}/{len(sources)} {src.path.name}")
+        x, fs = cache.get(src.path)
+        n_crops = 1 if structure == "heart" else max(1, int(x.size / fs // 7))
+        for _c in range(n_crops):
+            for j in range(n_degrade):
+                secs = 4.0 if rng.random() < 0.2 else 10.0
+                xc = _crop(x, fs, secs, rng)
+                if j == 0:
+                    kind, level = "none", 0.0
+                    y = xc
+                else:
+                    kind = str(rng.choice(KINDS))
+                    level = float(rng.uniform(0.0, 1.0))
+                    noise = None
+                    if kind == "noise":
+                        nr_ = noises[int(rng.integers(0, len(noises)))]
+                        nx, nfs = cache.get(nr_.path)
+                        from .audio import to_working_rate
+
+                        noise = to_working_rate(nx, nfs, fs) if nfs != fs else nx
+                    y = degrade(xc, fs, kind, level, rng, noise=noise, band_hi=band_hi)
+                out.append(
+                    Sample(
+                        y.astype(np.float32),
+                        fs,
+                        GOOD_Q * (1.0 - level),
+                        src.patient,
+                        "degraded",
+                        src.dataset,
+                        None,
+                        f"{kind}@{level:.2f}",
+                    )
+                )
+    if labeled is not None:
+        for r in load_labeled_folder(labeled):
+            x, fs = cache.get(r.path)
+            out.append(Sample(x, fs, float(r.quality or 0.0), r.patient, "real", "labeled", r.good))
+    if sim_module is not None and n_sim > 0:
+        out.extend(_sim_samples(structure, n_sim, rng, sim_module))
+    return out

@@ -1,0 +1,370 @@
+"""Train a heart or lung quality estimator with TPOT, evaluate it on held-out patients, save it.
+
+One command makes a committed default model and its card::
+
+    python -m estimators.train --structure heart --data ../shared/data --out estimators/models/
+
+Steps: build the corpus (:mod:`estimators.corpus`), featurise every sample with the run-time code path
+(:func:`estimators.core.featurize`), split by patient (25 % of patients per dataset held out, the
+paper's 25 % test split), run ``TPOTRegressor`` (scikit-learn scalers + regressors only, so the saved
+``fitted_pipeline_`` loads without TPOT) with patient-grouped inner CV folds, then evaluate on the
+held-out patients beside two baselines fitted on the same rows (a constant predictor and
+``StandardScaler + RidgeCV``), with permutation feature importance. The paper's budget is
+``--generations 100 --population 100``; the default budget here is small enough for ~10 min on 2 cores.
+
+TPOT is imported only inside :func:`fit_tpot` (its import makes a network update check) and it runs
+on a loopback dask client (see PITFALLS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import importlib.metadata as md
+import json
+import platform
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from .core import MODELS_DIR, QualityEstimator, featurize, save_model
+from .corpus import Sample, build_corpus, split_groups
+from .evaluate import evaluate_predictions, sim_sweep_spearman
+from .features import FEATURE_NAMES
+
+__all__ = ["TrainError", "featurize_samples", "fit_tpot", "train", "main", "REGRESSORS", "SCALERS"]
+
+Structure = Literal["heart", "lung"]
+
+REGRESSORS = (
+    "ExtraTreesRegressor",
+    "RandomForestRegressor",
+    "HistGradientBoostingRegressor",
+    "GradientBoostingRegressor",
+    "KNeighborsRegressor",
+    "LinearSVR",
+    "ElasticNetCV",
+    "RidgeCV",
+    "DecisionTreeRegressor",
+    "AdaBoostRegressor",
+    "MLPRegressor",
+)
+"""TPOT search space regressors: scikit-learn only (no xgboost/lightgbm/TPOT built-ins in the file)."""
+SCALERS = ("StandardScaler", "RobustScaler", "MinMaxScaler", "MaxAbsScaler")
+
+
+class TrainError(ValueError):
+    """Training cannot run as asked (no data, bad budget, ...)."""
+
+
+def featurize_samples(
+    samples: Sequence[Sample], structure: Structure, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(X, flagged)``: features of every sample and whether the run-time code flags it unusable."""
+    from rich.progress import Progress
+
+    X = np.zeros((len(samples), len(FEATURE_NAMES)))
+    flagged = np.zeros(len(samples), dtype=bool)
+    with Progress(transient=True, disable=not progress) as bar:
+        task = bar.add_task(f"features ({structure})", total=len(samples))
+        for i, s in enumerate(samples):
+            f, flags = featurize(s.audio, s.rate, structure)
+            X[i] = f
+            flagged[i] = bool(flags)
+            bar.advance(task)
+    return X, flagged
+
+
+def _group_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
+    """Fold index per row with whole groups per fold (seeded), for ``PredefinedSplit``."""
+    rng = np.random.default_rng(seed)
+    uniq = rng.permutation(sorted(set(groups)))
+    fold_of = {g: i % k for i, g in enumerate(uniq)}
+    return np.array([fold_of[g] for g in groups])
+
+
+def fit_tpot(
+    X: np.ndarray,
+    y: np.ndarray,
+    groups: Sequence[str],
+    generations: int,
+    population: int,
+    cv: int,
+    max_time_mins: float,
+    n_jobs: int,
+    seed: int,
+) -> Any:
+    """Run ``TPOTRegressor`` (MAE objective) and return its fitted scikit-learn ``Pipeline``."""
+    if generations < 1 or population < 2 or cv < 2:
+        raise TrainError("need generations >= 1, population >= 2 and cv >= 2")
+    from dask.distributed import Client, LocalCluster
+    from sklearn.model_selection import PredefinedSplit
+    from tpot import TPOTRegressor
+    from tpot.config import get_search_space
+    from tpot.search_spaces.pipelines import SequentialPipeline
+
+    space = SequentialPipeline(
+        search_spaces=[
+            get_search_space(list(SCALERS), random_state=seed),
+            get_search_space(list(REGRESSORS), random_state=seed, n_samples=len(y), n_features=X.shape[1]),
+        ]
+    )
+    folds = PredefinedSplit(_group_folds(groups, cv, seed))
+    cluster = LocalCluster(
+        n_workers=n_jobs,
+        threads_per_worker=1,
+        processes=False,
+        dashboard_address="127.0.0.1:0",
+        worker_dashboard_address="127.0.0.1:0",
+    )
+    client = Client(cluster)
+    try:
+        est = TPOTRegressor(
+            search_space=space,
+            scorers=["neg_mean_absolute_error"],
+            scorers_weights=[1],
+            cv=folds,
+            generations=generations,
+            population_size=population,
+            max_time_mins=max_time_mins,
+            max_eval_time_mins=max(1.0, max_time_mins / 4),
+            n_jobs=n_jobs,
+            random_state=seed,
+            client=client,
+            verbose=0,
+        )
+        est.fit(X, y)
+        pipe = est.fitted_pipeline_
+    finally:
+        client.close()
+        cluster.close()
+    for _, step in getattr(pipe, "steps", [("model", pipe)]):
+        if type(step).__module__.split(".")[0] == "tpot":
+            raise TrainError(f"TPOT returned a TPOT-specific step {type(step).__name__}; it would need TPOT to load")
+    return pipe
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _data_hashes(data_root: Path, structure: Structure) -> dict[str, str]:
+    """sha256 of the bundle's SHA256SUMS (covers every file) and of each dataset's label tables."""
+    root = Path(data_root)
+    files = [root / "SHA256SUMS", root / "MANIFEST.md"]
+    files += [
+        root / "heart/pascal_chsc2011/INCLUDED_files_with_labels.csv",
+        root / "heart/circor_2022/DERIVED_quality_proxy.csv",
+        root / "heart/circor_2022/training_data.csv",
+    ]
+    out = {}
+    for f in files:
+        if f.is_file():
+            out[str(f.relative_to(root))] = _sha256(f)
+    return out
+
+
+def _versions() -> dict[str, str]:
+    pk = ["numpy", "scipy", "scikit-learn", "noisereduce", "soundfile", "joblib", "tpot", "dask"]
+    out = {"python": platform.python_version()}
+    for p in pk:
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            out[p] = "absent"
+    return out
+
+
+def _predict(pipe: Any, X: np.ndarray, flagged: np.ndarray) -> np.ndarray:
+    p = np.clip(np.asarray(pipe.predict(X), dtype=float), 0.0, 1.0)
+    p[flagged] = 0.0
+    return p
+
+
+def train(
+    structure: Structure,
+    data_root: Path,
+    out_dir: Path = MODELS_DIR,
+    generations: int = 5,
+    population: int = 20,
+    cv: int = 4,
+    max_time_mins: float = 6.0,
+    n_jobs: int = 1,
+    seed: int = 0,
+    n_degrade: int = 6,
+    n_sim: int = 150,
+    max_sources: int | None = None,
+    labeled: Path | None = None,
+    test_fraction: float = 0.25,
+    sim_module: str | None = "adapters.sim.sound",
+    command: str = "",
+    progress: bool = True,
+    write_card: bool = True,
+) -> dict[str, Any]:
+    """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report."""
+    if structure not in ("heart", "lung"):
+        raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
+    data_root = Path(data_root)
+    if not data_root.is_dir():
+        raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
+    if not 0.0 < test_fraction < 0.9:
+        raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
+    sim_mod = importlib.import_module(sim_module) if sim_module else None
+    log = (lambda m: print(m, file=sys.stderr)) if progress else None
+    samples = build_corpus(
+        structure,
+        data_root,
+        seed=seed,
+        n_degrade=n_degrade,
+        n_sim=n_sim,
+        labeled=labeled,
+        max_sources=max_sources,
+        sim_module=sim_mod,
+        progress=None,
+    )
+    if log:
+        log(f"{structure}: {len(samples)} samples; featurising")
+    X, flagged = featurize_samples(samples, structure, progress)
+    groups = [s.group for s in samples]
+    test_groups = split_groups(groups, test_fraction, seed)
+    is_test = np.array([g in test_groups for g in groups])
+    y = np.array([s.quality for s in samples])
+    trainable = ~is_test & ~flagged & np.isfinite(y)
+    if trainable.sum() < 10:
+        raise TrainError(f"only {int(trainable.sum())} usable training samples; add data")
+    Xtr, ytr = X[trainable], y[trainable]
+    gtr = [g for g, t in zip(groups, trainable, strict=True) if t]
+    if log:
+        log(f"TPOT: {int(trainable.sum())} rows, {generations} generations x {population}, cv {cv}")
+    pipe = fit_tpot(Xtr, ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed)
+
+    from sklearn.inspection import permutation_importance
+    from sklearn.linear_model import RidgeCV
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13))).fit(Xtr, ytr)
+    const = float(np.mean(ytr))
+    test_idx = np.nonzero(is_test)[0]
+    test_samples = [samples[i] for i in test_idx]
+    res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], flagged[test_idx]))
+    res_linear = evaluate_predictions(test_samples, _predict(linear, X[test_idx], flagged[test_idx]))
+    cpred = np.full(test_idx.size, const)
+    cpred[flagged[test_idx]] = 0.0
+    res_const = evaluate_predictions(test_samples, cpred)
+    est = QualityEstimator(structure, pipe)
+    if sim_mod is not None:
+        res_model.update(sim_sweep_spearman(lambda a, r: est.score(a, r).quality, structure, sim_mod))
+        res_linear.update(
+            sim_sweep_spearman(
+                lambda a, r: QualityEstimator(structure, linear).score(a, r).quality, structure, sim_mod
+            )
+        )
+    imp_rows = is_test & ~flagged & np.isfinite(y)
+    imp = permutation_importance(
+        pipe, X[imp_rows], y[imp_rows], scoring="neg_mean_absolute_error", n_repeats=5, random_state=seed
+    )
+    importance = sorted(
+        ((FEATURE_NAMES[i], float(imp.importances_mean[i]), float(imp.importances_std[i])) for i in range(len(FEATURE_NAMES))),
+        key=lambda t: -t[1],
+    )
+    report: dict[str, Any] = {
+        "structure": structure,
+        "pipeline": repr(pipe),
+        "n_samples": len(samples),
+        "n_train_rows": int(trainable.sum()),
+        "n_test_rows": int(is_test.sum()),
+        "train_counts": _counts([samples[i] for i in np.nonzero(trainable)[0]]),
+        "test_counts": _counts(test_samples),
+        "test_groups": sorted(test_groups),
+        "model": res_model,
+        "baseline_linear": res_linear,
+        "baseline_constant": res_const | {"value": const},
+        "importance": importance,
+        "budget": {"generations": generations, "population": population, "cv": cv, "max_time_mins": max_time_mins},
+        "seed": seed,
+        "versions": _versions(),
+        "data_hashes": _data_hashes(data_root, structure),
+        "command": command,
+    }
+    est.meta = {k: report[k] for k in ("structure", "pipeline", "seed", "versions", "command", "budget")}
+    est.meta["metrics"] = {k: v for k, v in res_model.items() if not isinstance(v, list | dict)}
+    out_dir = Path(out_dir)
+    save_model(out_dir / f"{structure}.joblib", est)
+    (out_dir / f"report_{structure}.json").write_text(json.dumps(report, indent=1, default=str))
+    if write_card:
+        from .card import write_model_card
+
+        write_model_card(out_dir / f"MODEL_CARD_{structure}.md", report)
+    return report
+
+
+def _counts(samples: Sequence[Sample]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for s in samples:
+        key = f"{s.dataset}/{s.kind}"
+        out[key] = out.get(key, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m estimators.train", description=__doc__.split("\n")[0])
+    p.add_argument("--structure", choices=["heart", "lung"], required=True)
+    p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    p.add_argument("--out", type=Path, default=MODELS_DIR)
+    p.add_argument("--generations", type=int, default=5)
+    p.add_argument("--population", type=int, default=20)
+    p.add_argument("--cv", type=int, default=4)
+    p.add_argument("--max-time-mins", type=float, default=6.0)
+    p.add_argument("--n-jobs", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-degrade", type=int, default=6)
+    p.add_argument("--n-sim", type=int, default=150)
+    p.add_argument("--max-sources", type=int, default=None)
+    p.add_argument("--labeled", type=Path, default=None, help="folder with WAVs + labels.csv (file,quality)")
+    p.add_argument("--sim-module", default="adapters.sim.sound", help="module with synthesize/force_factor; '' for none")
+    p.add_argument("--paper-budget", action="store_true", help="generations 100, population 100 (the paper's)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.paper_budget:
+        args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
+    cmd = "python -m estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        rep = train(
+            args.structure,
+            args.data,
+            args.out,
+            generations=args.generations,
+            population=args.population,
+            cv=args.cv,
+            max_time_mins=args.max_time_mins,
+            n_jobs=args.n_jobs,
+            seed=args.seed,
+            n_degrade=args.n_degrade,
+            n_sim=args.n_sim,
+            max_sources=args.max_sources,
+            labeled=args.labeled,
+            sim_module=args.sim_module or None,
+            command=cmd,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    m = rep["model"]
+    print(json.dumps({k: v for k, v in m.items() if not isinstance(v, list | dict)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,214 @@
+"""The session log: one MCAP file per exam, written as the exam runs, readable by standard tools.
+
+* One channel per message type (``/<kind>/<type>``, e.g. ``/decision/exam.location_selected``), JSON
+  encoded, with its JSON Schema registered; every message carries explicit ``log_time`` and
+  ``publish_time`` (the event's ``t_ns`` from the exam's clock) and ``sequence`` (the event's ``seq``).
+* Chunked (64 KiB) and zstd-compressed. The writer closes the chunk in progress whenever
+  ``flush_every_s`` of wall time has passed since the last flush (the flush timer is infrastructure,
+  injected as ``monotonic``, and never reaches the exam's decisions) and at every state transition,
+  so a killed process loses at most the last chunk (at most about one second of events).
+* ``finish()`` writes the summary; it runs on every exit path (context manager).
+* :func:`read_log` yields the typed events in ``seq`` order; a file cut short (no summary, or a torn
+  last chunk) is recovered record by record with a note saying how much was recovered.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Metadata
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+import logs.messages  # noqa: F401  (registers every message type)
+from logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+PROFILE = "auscultate"
+LIBRARY = "auscultate-logs"
+
+
+class LogError(ValueError):
+    """A log file could not be read (not MCAP, unreadable, unknown or newer schema)."""
+
+
+def topic_of(msg: type[Message] | Message) -> str:
+    return f"/{msg.KIND}/{msg.TYPE}"
+
+
+class SessionLog:
+    """Write events of one session to ``path`` (an MCAP file)."""
+
+    def __init__(
+        self,
+        path: Path,
+        metadata: dict[str, dict[str, str]] | None = None,
+        *,
+        chunk_size: int = 64 * 1024,
+        flush_every_s: float = 0.5,
+        monotonic: Callable[[], float] = time.monotonic,
+        extra_views: Callable[[Event], list[tuple[str, str, bytes, bytes]]] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile=PROFILE, library=LIBRARY)
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._flush_every = flush_every_s
+        self._mono = monotonic
+        self._last_flush = monotonic()
+        self._extra = extra_views
+        self._closed = False
+        self._last_seq = 0
+        self.bytes_written = 0
+        self.events_written = 0
+        for name, data in (metadata or {}).items():
+            self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
+        self.flush()
+
+    def _channel(self, topic: str, schema_name: str, schema: bytes, encoding: str = "jsonschema") -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._w.register_schema(name=schema_name, encoding=encoding, data=schema)
+                self._schemas[schema_name] = sid
+            cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
+        return cid
+
+    def write(self, ev: Event) -> None:
+        if self._closed:
+            raise LogError(f"log {self.path} is already finished")
+        msg = ev.payload
+        cid = self._channel(topic_of(msg), f"auscultate.{msg.TYPE}/{msg.VERSION}", event_schema(type(msg)))
+        data = encode_event(ev)
+        self._w.add_message(channel_id=cid, log_time=ev.t_ns, publish_time=ev.t_ns, sequence=ev.seq, data=data)
+        self.bytes_written += len(data)
+        self.events_written += 1
+        self._last_seq = ev.seq
+        if self._extra is not None:
+            for topic, schema_name, schema, payload in self._extra(ev):
+                xid = self._channel(topic, schema_name, schema)
+                self._w.add_message(channel_id=xid, log_time=ev.t_ns, publish_time=ev.t_ns, sequence=ev.seq, data=payload)
+        if self._mono() - self._last_flush >= self._flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk in progress and push it to the OS (survives a SIGKILL of this process)."""
+        if not self._closed:
+            self._w.flush()
+            self._last_flush = self._mono()
+
+    def finish(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._w.finish()
+        finally:
+            self._f.close()
+
+    def __enter__(self) -> SessionLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+
+# -------------------------------------------------------------------------------------------- read
+@dataclass
+class ReadReport:
+    path: Path
+    events: int = 0
+    recovered: bool = False  # the file had no summary (cut short) and was read record by record
+    note: str = ""
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    skipped: int = 0  # messages of foreign channels (e.g. Foxglove views) not decoded
+
+
+def _check_magic(path: Path) -> None:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+    except FileNotFoundError:
+        raise LogError(f"log file {path} does not exist") from None
+    except OSError as e:
+        raise LogError(f"log file {path} cannot be read ({e.strerror})") from None
+    if head != MCAP_MAGIC:
+        raise LogError(f"{path} is not an MCAP file (bad magic); give the session.mcap of an exam")
+
+
+def _decode(data: bytes, topic: str) -> Event:
+    try:
+        return decode_event(data)
+    except CodecError as e:
+        raise LogError(f"cannot decode an event on {topic}: {e}") from None
+
+
+def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
+    """All events of a session log in ``seq`` order (recovering a file cut short)."""
+    path = Path(path)
+    _check_magic(path)
+    rep = report if report is not None else ReadReport(path)
+    raw: list[tuple[str, bytes]] = []
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise McapError("no summary")
+            rep.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            for _schema, channel, msg in reader.iter_messages(log_time_order=False):
+                raw.append((channel.topic, msg.data))
+        except Exception:  # noqa: BLE001 - any failure of the indexed path falls back to recovery
+            raw.clear()
+            rep.recovered = True
+            f.seek(0)
+            buf = io.BytesIO(f.read())
+            channels: dict[int, str] = {}
+            try:
+                for rec in StreamReader(buf, validate_crcs=False).records:
+                    if isinstance(rec, Channel):
+                        channels[rec.id] = rec.topic
+                    elif isinstance(rec, McapMessage):
+                        raw.append((channels.get(rec.channel_id, "?"), rec.data))
+                    elif isinstance(rec, Metadata):
+                        rep.metadata[rec.name] = dict(rec.metadata)
+            except Exception:  # noqa: BLE001 - a torn record ends the recoverable part
+                pass
+    events: list[Event] = []
+    for topic, data in raw:
+        if not (topic.startswith("/input/") or topic.startswith("/decision/") or topic.startswith("/request/")):
+            rep.skipped += 1
+            continue
+        events.append(_decode(data, topic))
+    events.sort(key=lambda e: e.seq)
+    rep.events = len(events)
+    if rep.recovered:
+        last = events[-1].seq if events else 0
+        rep.note = f"log was cut short (no summary): recovered {len(events)} events, up to seq {last}"
+    return events
+
+
+def read_metadata(path: Path) -> dict[str, dict[str, str]]:
+    rep = ReadReport(Path(path))
+    read_log(path, rep)
+    return rep.metadata
+
+
+def metadata_json(meta: dict[str, dict[str, str]], name: str, key: str) -> Any:
+    try:
+        return json.loads(meta[name][key])
+    except (KeyError, json.JSONDecodeError):
+        raise LogError(f"log metadata lacks {name}.{key}; was this log written by auscultate?") from None

@@ -1,0 +1,1 @@
+"""Reference-model data: the clinical landmark vertex indices of the MakeHuman HM08 topology."""

@@ -1,0 +1,698 @@
+"""Visual registration of labelled reference body models onto a single-view depth scan.
+
+Pipeline of :func:`register` (times on a 2-core machine in ``benchmarks/bench_registration.py``):
+
+1. **Pre-processing** (Open3D): voxel down-sampling at 0.01 m (the paper's value), normals from 30
+   nearest neighbours. The camera direction ``d`` (outward for the scanned side) is the mean of the given
+   normals, or, without normals, the PCA thickness axis signed so that the cloud bulges towards it (a fit
+   ``h = alpha + beta r^2`` of height over the in-plane radius has ``beta < 0``).
+2. **Rigid registration** (Open3D point-to-plane ICP, coarse to fine, 0.08 / 0.03 / 0.015 m). Instead of
+   the paper's FPFH + RANSAC we enumerate 12 rotations about ``d`` (the body's out-of-chest axis is
+   ``+d`` for the front and ``-d`` for the back, so only the roll about it is unknown) and keep the
+   hypothesis with the lowest truncated residual. Reason: deterministic, about 10x faster than RANSAC on
+   these clouds (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH
+   matches ambiguous. (The paper pipeline, RANSAC included, is :func:`register_paper_pipeline`.)
+3. **Non-rigid registration by shape fitting** (scipy ``least_squares``, soft-L1 loss). Nearest-point
+   non-rigid ICP (Amberg et al. 2007; trimesh ``nricp_amberg``) lets the template slide vertically along
+   the featureless torso (the issue's prototype: nipple MAE 0.023 m). We instead fit the parameters of
+   the parametric body (:mod:`planning.body_model`: BMI, shoulder width, girth, chest, belly and breast
+   depth, torso length) together with a rigid correction, minimising the radial distance of every scan
+   point to the explicit surface,
+
+       r_i = |(x_i, z_i)| - rho(psi_i; y_i),   rho = (|cos psi|^n / a^n + |sin psi|^n / d^n)^(-1/n),
+
+   with a Gaussian prior on the parameters. The shape couples the shoulders, neck and chest, so the
+   shoulder line anchors the vertical position. This runs from the best few reference models (the
+   paper's proposed fix for its BMI 35.8 failure); the lowest robust cost wins. Landmarks are then
+   placed by the anatomical rules of the fitted shape, moved along their normal onto the scan (median of
+   nearby scan points) and mapped to the scan frame.
+4. **Verdict**: ``fitness`` (share of scan points within 0.01 m of the fitted surface), ``residual_m``
+   (RMS distance of the points within 0.03 m), coverage of the model's visible torso by the scan, the
+   fitted shape, and a *side test*: the opposite side's model is fitted too and must be clearly worse.
+   Any failed check makes the verdict "doubtful" with a reason for the Review state.
+
+A user-given, non-parametric reference (:func:`planning.body_model.load_reference`) is registered by the
+paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from planning.body_model import (
+    BodyModel,
+    BodyShape,
+    TorsoProfile,
+    _profile,
+    landmark_xy,
+    reference_models,
+)
+from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
+
+VOXEL_M = 0.01
+FIT_TOL_M = 0.01
+MIN_POINTS = 300
+
+#: Verdict thresholds (chosen from the benchmark's good / wrong-shape distributions; see the bench).
+MIN_FITNESS = 0.55
+MAX_RESIDUAL_M = 0.009
+MIN_COVERAGE = 0.80
+SIDE_MARGIN = 1.15  # the opposite side's robust cost must be at least this many times ours
+
+
+class RegistrationInputError(ValueError):
+    """The scan cannot be registered as given (empty, NaNs, too few points, wrong units, not a cloud)."""
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """Registered landmarks (scan frame) and the figures the Review state shows."""
+
+    landmarks: dict[str, np.ndarray]
+    body_frame: np.ndarray
+    fitness: float
+    residual_m: float
+    verdict: Literal["good", "doubtful"]
+    reasons: tuple[str, ...]
+    reference: str
+    shape: BodyShape | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------- input
+
+
+def read_point_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a .ply / .pcd / .xyz / .xyzn / .pts point cloud with Open3D: (points (N,3), normals or None)."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise RegistrationInputError(f"{path} does not exist; give a .ply/.pcd/.xyz point cloud file")
+    if path.suffix.lower() not in (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"):
+        raise RegistrationInputError(f"{path.name}: unsupported extension; use .ply, .pcd or .xyz")
+    with open(path, "rb") as fh:
+        head = fh.read(512)
+    if path.suffix.lower() == ".ply" and not head.startswith(b"ply"):
+        raise RegistrationInputError(f"{path.name} is not a PLY file (no 'ply' header)")
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+    pcd = o3d.io.read_point_cloud(str(path))
+    pts = np.asarray(pcd.points, dtype=np.float64)
+    if len(pts) == 0:
+        raise RegistrationInputError(f"{path.name} holds no points (empty or not a point cloud)")
+    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
+    return pts, normals
+
+
+def _validate(points: np.ndarray, normals: np.ndarray | None, side: str) -> tuple[np.ndarray, np.ndarray | None]:
+    if side not in ("front", "back"):
+        raise RegistrationInputError(f"side={side!r} must be 'front' or 'back'")
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise RegistrationInputError(f"points must be an (N, 3) array, got shape {pts.shape}")
+    if len(pts) == 0:
+        raise RegistrationInputError("the point cloud is empty; scan the patient again")
+    if not np.all(np.isfinite(pts)):
+        bad = int((~np.isfinite(pts).all(axis=1)).sum())
+        raise RegistrationInputError(f"{bad} points are NaN/inf; drop invalid depth pixels before registering")
+    if len(pts) < MIN_POINTS:
+        raise RegistrationInputError(f"only {len(pts)} points; registration needs at least {MIN_POINTS}")
+    ext = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    if ext > 6.0:
+        raise RegistrationInputError(f"the cloud spans {ext:.1f} units; give metres (millimetres?) of the upper body")
+    if ext < 0.15:
+        raise RegistrationInputError(f"the cloud spans only {ext:.3f} m; it cannot be an upper body in metres")
+    nrm = None
+    if normals is not None:
+        nrm = np.asarray(normals, dtype=np.float64)
+        if nrm.shape != pts.shape or not np.all(np.isfinite(nrm)):
+            raise RegistrationInputError("normals must be finite and have the same (N, 3) shape as points")
+        ln = np.linalg.norm(nrm, axis=1)
+        if np.any(ln < 1e-9):
+            nrm = None
+        else:
+            nrm = nrm / ln[:, None]
+    return pts, nrm
+
+
+@dataclass(frozen=True)
+class _Cloud:
+    points: np.ndarray  # (M, 3) down-sampled
+    normals: np.ndarray  # (M, 3) oriented outwards (towards the camera)
+    view: np.ndarray  # (3,) unit, outward
+    tree: cKDTree
+
+
+def _prepare(points: np.ndarray, normals: np.ndarray | None) -> _Cloud:
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if normals is not None:
+        pcd.normals = o3d.utility.Vector3dVector(normals)
+    down = pcd.voxel_down_sample(VOXEL_M)
+    p = np.asarray(down.points, dtype=np.float64)
+    if len(p) < 100:
+        raise RegistrationInputError(f"only {len(p)} points remain at {VOXEL_M} m voxels; the scan is too sparse")
+    c = p.mean(axis=0)
+    if normals is not None:
+        view = np.asarray(down.normals).mean(axis=0)
+        view = view / max(float(np.linalg.norm(view)), 1e-12)
+    else:
+        _, _, vt = np.linalg.svd(p - c, full_matrices=False)
+        view = vt[2]
+        h = (p - c) @ view
+        r2 = np.sum((p - c) ** 2, axis=1) - h**2
+        beta = np.polyfit(r2, h, 1)[0]
+        if beta > 0:
+            view = -view
+    down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+    n = np.asarray(down.normals, dtype=np.float64).copy()
+    n[(n @ view) < 0] *= -1.0
+    return _Cloud(p, n, view, cKDTree(p))
+
+
+# ------------------------------------------------------------------------------------ surface residual
+
+
+def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
+    """Signed radial distance of body-frame points to the parametric surface (module docstring, step 3).
+
+    Points above the neck or below the pelvis add their vertical overshoot in quadrature.
+    """
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    yc = np.clip(y, 0.0, prof.length)
+    a = prof.half_width(yc)
+    front = z >= 0
+    d = np.where(front, prof.depth(yc, "front") + prof.bump(x, yc), prof.depth(yc, "back"))
+    r = np.hypot(x, z)
+    n = prof.exponent
+    cs = np.abs(x) / np.maximum(r, 1e-9)
+    sn = np.abs(z) / np.maximum(r, 1e-9)
+    rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
+    res = r - rho
+    over = np.maximum(y - prof.length, 0.0) + np.maximum(-y, 0.0)
+    return np.sign(res) * np.hypot(res, over)
+
+
+def _transform(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ t[:3, :3].T + t[:3, 3]
+
+
+def _inv(t: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = t[:3, :3].T
+    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
+    return out
+
+
+_SHAPE_KEYS = ("shoulder_scale", "girth_scale", "chest_scale", "belly_scale", "breast_scale", "torso_scale")
+_SHAPE_SIGMA = {
+    "shoulder_scale": 0.12,
+    "girth_scale": 0.12,
+    "chest_scale": 0.15,
+    "belly_scale": 0.2,
+    "breast_scale": 0.6,
+    "torso_scale": 0.08,
+}
+_SHAPE_BOUNDS = {
+    "shoulder_scale": (0.7, 1.4),
+    "girth_scale": (0.7, 1.4),
+    "chest_scale": (0.6, 1.5),
+    "belly_scale": (0.6, 1.6),
+    "breast_scale": (0.0, 3.0),
+    "torso_scale": (0.8, 1.25),
+}
+
+
+def _soft_l1(r: np.ndarray, f: float) -> np.ndarray:
+    """Soft-L1 loss 2 f^2 (sqrt(1 + (r/f)^2) - 1) per residual."""
+    return 2.0 * f * f * (np.sqrt(1.0 + (r / f) ** 2) - 1.0)
+
+
+def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: float, max_iter: int) -> np.ndarray:
+    """Levenberg-Marquardt on a soft-L1 robust cost by iteratively re-weighted least squares.
+
+    Each iteration: forward-difference Jacobian J, weights w_i = rho'(r_i^2) = 1 / sqrt(1 + (r_i/f)^2),
+    step dx = -(J^T W J + lambda diag(J^T W J))^-1 J^T W r, clipped to the box [lo, hi]; lambda falls
+    on success and grows on failure (Marquardt 1963). Written here rather than ``scipy.optimize.
+    least_squares`` because its per-iteration SVD of the (N, 13) Jacobian dominated the run time
+    (about 70 ms per SVD on the 2-core machine, 3 s per registration); the 13x13 normal equations cost
+    microseconds.
+    """
+    x = x0.astype(np.float64).copy()
+    r = fun(x)
+    cost = float(_soft_l1(r, f_scale).sum())
+    lam = 1e-3
+    eps = 1e-6 * np.maximum(1.0, np.abs(x))
+    for _ in range(max_iter):
+        jac = np.empty((len(r), len(x)))
+        for j in range(len(x)):
+            xj = x.copy()
+            step = eps[j] if x[j] + eps[j] <= hi[j] else -eps[j]
+            xj[j] += step
+            jac[:, j] = (fun(xj) - r) / step
+        w = 1.0 / np.sqrt(1.0 + (r / f_scale) ** 2)
+        a = jac.T @ (w[:, None] * jac)
+        g = jac.T @ (w * r)
+        improved = False
+        for _try in range(8):
+            dx = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), -g)
+            xn = np.clip(x + dx, lo, hi)
+            rn = fun(xn)
+            cn = float(_soft_l1(rn, f_scale).sum())
+            if cn < cost:
+                improved = True
+                rel = (cost - cn) / max(cost, 1e-12)
+                x, r, cost = xn, rn, cn
+                lam = max(lam / 3.0, 1e-9)
+                break
+            lam *= 4.0
+        if not improved or rel < 1e-5:
+            break
+    return x
+
+
+@dataclass(frozen=True)
+class _Fit:
+    cost: float  # robust mean cost per point
+    body_from_scan: np.ndarray
+    shape: BodyShape
+    prof: TorsoProfile
+    residuals: np.ndarray  # per down-sampled scan point (m)
+    at_bound: tuple[str, ...]
+
+
+def _shape_of(base: BodyShape, x: np.ndarray) -> BodyShape:
+    kw = {k: float(v) for k, v in zip(_SHAPE_KEYS, x[7:], strict=True)}
+    return replace(base, bmi=float(x[6]), **kw)
+
+
+def _robust_cost(res: np.ndarray, scale: float = FIT_TOL_M) -> float:
+    """Mean soft-L1 cost 2 (sqrt(1 + (r/s)^2) - 1), the loss ``least_squares`` minimises."""
+    return float(np.mean(2.0 * (np.sqrt(1.0 + (res / scale) ** 2) - 1.0)))
+
+
+def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_iter: int = 15) -> _Fit:
+    """Least-squares fit of shape parameters and a rigid correction (module docstring, step 3)."""
+    p0 = _transform(body_from_scan0, cloud.points)
+    c0 = np.median(p0, axis=0)
+    npts = len(p0)
+    x0 = np.concatenate([np.zeros(6), [base.bmi], [getattr(base, k) for k in _SHAPE_KEYS]])
+    lo = np.concatenate([[-0.35] * 3, [-0.15] * 3, [15.0], [_SHAPE_BOUNDS[k][0] for k in _SHAPE_KEYS]])
+    hi = np.concatenate([[0.35] * 3, [0.15] * 3, [45.0], [_SHAPE_BOUNDS[k][1] for k in _SHAPE_KEYS]])
+    sig = np.array([6.0] + [_SHAPE_SIGMA[k] for k in _SHAPE_KEYS])
+    prior0 = x0[6:].copy()
+    w_prior = math.sqrt(npts / 400.0)
+    scale = 0.004
+
+    def pose_apply(x: np.ndarray) -> np.ndarray:
+        rot = Rotation.from_rotvec(x[:3]).as_matrix()
+        return (p0 - c0) @ rot.T + c0 + x[3:6]
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        prof = _profile(_shape_of(base, x))
+        res = _radial_residual(prof, pose_apply(x)) / scale
+        prior = w_prior * (x[6:] - prior0) / sig
+        return np.concatenate([res, prior])
+
+    x = _irls_lm(fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter)
+    shape = _shape_of(base, x)
+    prof = _profile(shape)
+    corr = np.eye(4)
+    rot = Rotation.from_rotvec(x[:3]).as_matrix()
+    corr[:3, :3] = rot
+    corr[:3, 3] = c0 + x[3:6] - rot @ c0
+    b_s = corr @ body_from_scan0
+    res = _radial_residual(prof, _transform(b_s, cloud.points))
+    names = ("bmi",) + _SHAPE_KEYS
+    span = hi[6:] - lo[6:]
+    at_bound = tuple(
+        n for n, v, lo_, hi_, s in zip(names, x[6:], lo[6:], hi[6:], span, strict=True) if min(v - lo_, hi_ - v) < 0.01 * s
+    )
+    return _Fit(_robust_cost(res), b_s, shape, prof, res, at_bound)
+
+
+# ------------------------------------------------------------------------------------------ rigid step
+
+
+def _model_cloud(body: BodyModel):  # -> o3d.geometry.PointCloud
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(body.vertices))
+    pc.normals = o3d.utility.Vector3dVector(np.array(body.vertex_normals, dtype=np.float64))
+    return pc
+
+
+def _frame_hypotheses(cloud: _Cloud, side: str, n_roll: int = 12) -> list[np.ndarray]:
+    """scan_from_body guesses: z_body = +-view, 12 rolls about it, origin so that the centroids agree."""
+    z = cloud.view if side == "front" else -cloud.view
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(z, helper)
+    u /= np.linalg.norm(u)
+    w = np.cross(z, u)
+    out = []
+    for k in range(n_roll):
+        ang = 2.0 * np.pi * k / n_roll
+        yb = math.cos(ang) * u + math.sin(ang) * w
+        xb = np.cross(yb, z)
+        t = np.eye(4)
+        t[:3, 0], t[:3, 1], t[:3, 2] = xb, yb, z
+        out.append(t)
+    return out
+
+
+def _icp(cloud: _Cloud, target, init_model_from_scan: np.ndarray, dists: Sequence[float]) -> np.ndarray:
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+    src.normals = o3d.utility.Vector3dVector(cloud.normals)
+    t = init_model_from_scan
+    for d in dists:
+        r = reg.registration_icp(
+            src,
+            target,
+            d,
+            t,
+            reg.TransformationEstimationPointToPlane(),
+            reg.ICPConvergenceCriteria(max_iteration=25),
+        )
+        t = np.asarray(r.transformation)
+    return t
+
+
+def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) -> float:
+    d, _ = body_tree.query(pts, k=1)
+    return float(np.mean(np.minimum(d, trunc) ** 2))
+
+
+def _rigid_candidates(cloud: _Cloud, body: BodyModel, side: str, keep: int = 2) -> list[tuple[float, np.ndarray]]:
+    """(truncated cost, body_from_scan) of the best ``keep`` roll hypotheses after coarse ICP."""
+    target = _model_cloud(body)
+    tree = cKDTree(body.vertices)
+    vis = body.vertices[body.side_vertices(side)]
+    cm = vis.mean(axis=0)
+    cs = cloud.points.mean(axis=0)
+    sub = cloud.points[:: max(1, len(cloud.points) // 800)]
+    out = []
+    for s_b in _frame_hypotheses(cloud, side):
+        s_b = s_b.copy()
+        s_b[:3, 3] = cs - s_b[:3, :3] @ cm
+        b_s = _inv(s_b)
+        b_s = _icp(cloud, target, b_s, (0.10, 0.05))
+        out.append((_truncated_cost(tree, _transform(b_s, sub)), b_s))
+    out.sort(key=lambda t: t[0])
+    return out[:keep]
+
+
+# ------------------------------------------------------------------------------------------- landmarks
+
+
+def _landmarks_body(prof: TorsoProfile, shape: BodyShape, side: str) -> dict[str, np.ndarray]:
+    names = FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS
+    lxy = landmark_xy(prof, shape)
+    return {k: prof.surface_point(lxy[k][0], lxy[k][1], lxy[k][2]) for k in names}
+
+
+def _snap_to_scan(cloud: _Cloud, p: np.ndarray, n: np.ndarray, radius: float = 0.015) -> np.ndarray:
+    """Move ``p`` along ``n`` by the median normal offset of scan points within ``radius`` (tangentially)."""
+    idx = cloud.tree.query_ball_point(p, 2.5 * radius)
+    if len(idx) < 3:
+        return p
+    q = cloud.points[idx] - p
+    along = q @ n
+    tang = np.linalg.norm(q - along[:, None] * n, axis=1)
+    m = tang < radius
+    if m.sum() < 3:
+        return p
+    return p + float(np.median(along[m])) * n
+
+
+def _coverage(cloud_body: np.ndarray, prof: TorsoProfile, side: str, rng: np.random.Generator) -> float:
+    """Share of the fitted model's visible central torso (|x| < 0.6 a, 0.15 L < y < 0.85 L) near a scan point."""
+    m = 400
+    y = rng.uniform(0.15 * prof.length, 0.85 * prof.length, m)
+    x = rng.uniform(-0.6, 0.6, m) * prof.half_width(y)
+    z = prof.surface_z(x, y, "front" if side == "front" else "back")
+    tree = cKDTree(cloud_body)
+    d, _ = tree.query(np.stack([x, y, z], axis=1), k=1)
+    return float(np.mean(d < 0.02))
+
+
+# ------------------------------------------------------------------------------------------ public API
+
+
+def register(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    side: Literal["front", "back"],
+    references: Sequence[BodyModel] | None = None,
+    seed: int = 0,
+    *,
+    n_shortlist: int = 3,
+) -> RegistrationResult:
+    """Register the best of ``references`` (default: :func:`reference_models`) onto a one-side scan.
+
+    ``points`` (N, 3) metres in any rigid frame; ``normals`` optional (pointing to the camera). Returns
+    the side's landmarks in the scan frame and the verdict figures (module docstring). Deterministic for
+    a given ``seed``. Raises :class:`RegistrationInputError` for unusable input.
+    """
+    import open3d as o3d
+
+    pts, nrm = _validate(points, normals, side)
+    o3d.utility.random.seed(int(seed))
+    rng = np.random.default_rng(seed)
+    refs = list(references) if references is not None else reference_models()
+    if not refs:
+        raise RegistrationInputError("no reference models given")
+    cloud = _prepare(pts, nrm)
+    param_refs = [r for r in refs if r.profile is not None]
+    if not param_refs:
+        return register_paper_pipeline(pts, nrm, side, refs[0], seed=seed, _cloud=cloud)
+    # Rigid step on a middle reference, then rank every reference by its ICP cost from those poses.
+    mid = param_refs[len(param_refs) // 2] if len(param_refs) > 2 else param_refs[0]
+    for r in param_refs:
+        if r.shape.sex == "male" and abs(r.shape.bmi - 24.0) < 1.0:
+            mid = r
+    poses = _rigid_candidates(cloud, mid, side)
+    ranked: list[tuple[float, BodyModel, np.ndarray]] = []
+    sub = cloud.points[:: max(1, len(cloud.points) // 800)]
+    for r in param_refs:
+        target = _model_cloud(r)
+        tree = cKDTree(r.vertices)
+        for _c, b_s in poses:
+            t = _icp(cloud, target, b_s, (0.03, 0.015))
+            ranked.append((_truncated_cost(tree, _transform(t, sub)), r, t))
+    ranked.sort(key=lambda t: t[0])
+    seen: set[str] = set()
+    fits: list[tuple[_Fit, BodyModel]] = []
+    for _c, r, t in ranked:
+        if r.name in seen:
+            continue
+        seen.add(r.name)
+        fits.append((_fit_shape(cloud, t, r.shape), r))
+        if len(fits) >= n_shortlist:
+            break
+    fits.sort(key=lambda f: f[0].cost)
+    best, ref = fits[0]
+    # Side test: the other side's model, fitted from the mirrored pose, must be clearly worse.
+    other = "back" if side == "front" else "front"
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # 180 deg about y: front of the model onto the scanned surface
+    alt = _fit_shape(cloud, flip @ best.body_from_scan, ref.shape)
+    side_ratio = alt.cost / max(best.cost, 1e-12)
+    return _finish(cloud, best, ref.name, side, rng, side_ratio=side_ratio, other=other)
+
+
+def _finish(
+    cloud: _Cloud,
+    fit: _Fit,
+    ref_name: str,
+    side: str,
+    rng: np.random.Generator,
+    *,
+    side_ratio: float,
+    other: str,
+) -> RegistrationResult:
+    s_b = _inv(fit.body_from_scan)
+    res = np.abs(fit.residuals)
+    fitness = float(np.mean(res < FIT_TOL_M))
+    inl = res[res < 0.03]
+    residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
+    cov = _coverage(_transform(fit.body_from_scan, cloud.points), fit.prof, side, rng)
+    lm_body = _landmarks_body(fit.prof, fit.shape, side)
+    lms: dict[str, np.ndarray] = {}
+    for k, p in lm_body.items():
+        n_body = _surface_normal(fit.prof, p, side)
+        ps = _transform(s_b, p[None])[0]
+        ns = s_b[:3, :3] @ n_body
+        lms[k] = _snap_to_scan(cloud, ps, ns)
+    reasons: list[str] = []
+    if fitness < MIN_FITNESS:
+        reasons.append(f"fitness {fitness:.2f} < {MIN_FITNESS}: the body model does not match much of the scan")
+    if residual > MAX_RESIDUAL_M:
+        reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
+    if cov < MIN_COVERAGE:
+        reasons.append(f"the scan covers only {cov:.0%} of the model's {side} torso")
+    if side_ratio < SIDE_MARGIN:
+        reasons.append(f"the {other} of a body fits about as well (cost ratio {side_ratio:.2f}); wrong side?")
+    if fit.at_bound:
+        reasons.append("shape parameters at their limits: " + ", ".join(fit.at_bound))
+    verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
+    metrics = {
+        "coverage": cov,
+        "side_ratio": side_ratio,
+        "cost": fit.cost,
+        "n_points": float(len(cloud.points)),
+        "fitted_bmi": fit.shape.bmi,
+    }
+    return RegistrationResult(lms, s_b, fitness, residual, verdict, tuple(reasons), ref_name, fit.shape, metrics)
+
+
+def _surface_normal(prof: TorsoProfile, p: np.ndarray, side: str, h: float = 0.004) -> np.ndarray:
+    """Outward normal of the height field z(x, y) at p: (-dz/dx, -dz/dy, 1) (front) by central differences."""
+    sd: Literal["front", "back"] = "front" if side == "front" else "back"
+    x, y = float(p[0]), float(p[1])
+    zx = (prof.surface_z(np.array([x + h]), np.array([y]), sd) - prof.surface_z(np.array([x - h]), np.array([y]), sd))[0]
+    zy = (prof.surface_z(np.array([x]), np.array([y + h]), sd) - prof.surface_z(np.array([x]), np.array([y - h]), sd))[0]
+    n = np.array([-zx / (2 * h), -zy / (2 * h), 1.0])
+    if sd == "back":
+        n = -n
+    return n / np.linalg.norm(n)
+
+
+# ------------------------------------------------------------------------- paper pipeline (baseline)
+
+
+def register_paper_pipeline(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    side: Literal["front", "back"],
+    reference: BodyModel,
+    seed: int = 0,
+    *,
+    n_template: int = 600,
+    _cloud: _Cloud | None = None,
+) -> RegistrationResult:
+    """The paper's pipeline: FPFH + RANSAC, point-to-plane ICP, then trimesh ``nricp_amberg``.
+
+    The reference's visible side is decimated to about ``n_template`` vertices (Open3D quadric
+    decimation) so that non-rigid ICP runs in about a second (PITFALLS: 2.5k vertices take 2.1 s). Each
+    landmark follows its nearest template vertex. Fitness / residual use scan-to-template distances; the
+    verdict uses the same thresholds as :func:`register` except the side test.
+    """
+    import open3d as o3d
+    import trimesh
+    from trimesh.registration import nricp_amberg
+
+    pts, nrm = _validate(points, normals, side)
+    o3d.utility.random.seed(int(seed))
+    cloud = _cloud if _cloud is not None else _prepare(pts, nrm)
+    reg = o3d.pipelines.registration
+    # Template: the side of the reference that the camera sees.
+    keep = reference.side_vertices(side)
+    mask = np.zeros(len(reference.vertices), bool)
+    mask[keep] = True
+    fmask = mask[reference.faces].all(axis=1)
+    sub = trimesh.Trimesh(reference.vertices, reference.faces[fmask], process=False)
+    sub.remove_unreferenced_vertices()
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sub.vertices), o3d.utility.Vector3iVector(sub.faces))
+    om = om.simplify_quadric_decimation(target_number_of_triangles=2 * n_template)
+    om.remove_unreferenced_vertices()
+    tv = np.asarray(om.vertices, dtype=np.float64)
+    tf = np.asarray(om.triangles, dtype=np.int64)
+    tmpl = trimesh.Trimesh(tv, tf, process=False)
+    # Rigid: RANSAC on FPFH features (model -> scan), then point-to-plane ICP.
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference.vertices[keep]))
+    src = src.voxel_down_sample(VOXEL_M)
+    src.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+    src.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0 if side == "front" else -1.0]))
+    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+    dst.normals = o3d.utility.Vector3dVector(cloud.normals)
+    feat = reg.compute_fpfh_feature
+    kp = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL_M, max_nn=100)
+    fs, fd = feat(src, kp), feat(dst, kp)
+    ran = reg.registration_ransac_based_on_feature_matching(
+        src,
+        dst,
+        fs,
+        fd,
+        True,
+        1.5 * VOXEL_M,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * VOXEL_M)],
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+    icp = reg.registration_icp(
+        src, dst, 2 * VOXEL_M, ran.transformation, reg.TransformationEstimationPointToPlane()
+    )
+    s_b = np.asarray(icp.transformation)
+    tmpl.apply_transform(s_b)
+    deformed = nricp_amberg(tmpl, cloud.points, distance_threshold=0.05)
+    deformed = np.asarray(deformed, dtype=np.float64)
+    names = FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS
+    tree_t = cKDTree(tv)
+    lms = {}
+    for k in names:
+        _d, i = tree_t.query(reference.landmarks[k])
+        offset = s_b[:3, :3] @ (reference.landmarks[k] - tv[i])
+        lms[k] = deformed[i] + offset
+    dist, _ = cKDTree(deformed).query(cloud.points)
+    fitness = float(np.mean(dist < FIT_TOL_M))
+    inl = dist[dist < 0.03]
+    residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
+    reasons = []
+    if fitness < MIN_FITNESS:
+        reasons.append(f"fitness {fitness:.2f} < {MIN_FITNESS}")
+    if residual > MAX_RESIDUAL_M:
+        reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
+    verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
+    return RegistrationResult(lms, s_b, fitness, residual, verdict, tuple(reasons), reference.name, None, {})
+
+
+# ----------------------------------------------------------------------------------- manual landmarks
+
+
+def manual_registration(
+    landmarks: Mapping[str, np.ndarray | Sequence[float]],
+    points: np.ndarray,
+    side: Literal["front", "back"],
+    reference: BodyModel | None = None,
+) -> RegistrationResult:
+    """The operator's path when the verdict is doubtful: landmarks clicked in the scan frame.
+
+    Every landmark of the side must be given (``FRONT_LANDMARKS`` or ``BACK_LANDMARKS``; nipples are
+    optional). Points are snapped to the nearest scan point; the body frame is the least-squares rigid
+    transform (Kabsch, ``scipy.spatial.transform.Rotation.align_vectors``) from the reference's landmarks
+    to the clicked ones. The verdict is "good" with reason "manual".
+    """
+    pts, _ = _validate(points, None, side)
+    need = [k for k in (FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS) if not k.startswith("nipple")]
+    missing = [k for k in need if k not in landmarks]
+    if missing:
+        raise RegistrationInputError("manual registration lacks landmarks: " + ", ".join(missing))
+    ref = reference if reference is not None else reference_models()[1]
+    tree = cKDTree(pts)
+    out: dict[str, np.ndarray] = {}
+    for k, v in landmarks.items():
+        arr = np.asarray(v, dtype=np.float64)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise RegistrationInputError(f"landmark {k} must be a finite [x, y, z]")
+        out[k] = pts[tree.query(arr)[1]]
+    keys = [k for k in out if k in ref.landmarks]
+    a = np.array([ref.landmarks[k] for k in keys])
+    b = np.array([out[k] for k in keys])
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    rot, _ = Rotation.align_vectors(b - cb, a - ca)
+    s_b = np.eye(4)
+    s_b[:3, :3] = rot.as_matrix()
+    s_b[:3, 3] = cb - s_b[:3, :3] @ ca
+    return RegistrationResult(out, s_b, float("nan"), float("nan"), "good", ("manual",), "manual")

@@ -1,0 +1,660 @@
+"""The exam loop: one thread owns the machine, drives the devices through their contracts, and emits
+every request, reply and decision as an event.
+
+Each state has one handler (``_do_<State>``). A handler asks a device for something (through the
+contracts in :mod:`adapters.contracts`), emits the request and the reply as events, computes what
+follows (registration, plans, BO choices, quality estimates: decisions), and fires the next trigger.
+Between handlers the loop polls the operator (abort, pause, review, confirmations) without blocking.
+
+Faults: a :class:`~adapters.contracts.DeviceError` is logged as a ``device.fault`` input and handled
+by :data:`FAULT_POLICY` — recover (re-record, skip the point) or abort safely. ``Abort`` always stops
+the arm, retracts along the contact normal, goes home and records the reason, whatever state it came
+from. Nothing here reads the wall clock, the environment or a global RNG: clock, seed, config and
+devices are injected.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from adapters.contracts import Clock, DeviceError, Devices
+from logs import messages as m
+from logs.codec import Event, Message
+from statemachine.config import ExamConfig
+from statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
+from statemachine.state import ExamState, apply
+
+EXIT_DONE = 0
+EXIT_USAGE = 2
+EXIT_ABORTED = 3
+
+
+class ExamAbort(Exception):
+    """Raised inside a handler to abort the exam safely with ``reason``."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+@dataclass
+class Components:
+    """The computational parts of the exam (pure functions of their inputs), injectable for tests."""
+
+    register: Callable[..., Any]
+    candidate_set: Callable[..., Any]
+    build_regions: Callable[..., Any]
+    project_xy: Callable[..., np.ndarray]
+    prior_from_landmarks: Callable[..., Any]
+    make_policy: Callable[..., Any]
+    approach_pose: Callable[..., Any]
+    estimators: dict[str, Any]
+
+
+def default_components() -> Components:
+    """The real registration, prior, SPAR-GP BO, motion planning and quality estimators."""
+    from estimators import load_default
+    from planning.coronal import build_regions, candidate_set, project_xy
+    from planning.motion import approach_pose
+    from planning.policy import make_policy
+    from planning.prior import prior_from_landmarks
+    from planning.registration import register
+
+    return Components(
+        register=register,
+        candidate_set=candidate_set,
+        build_regions=build_regions,
+        project_xy=project_xy,
+        prior_from_landmarks=prior_from_landmarks,
+        make_policy=make_policy,
+        approach_pose=approach_pose,
+        estimators={"heart": load_default("heart"), "lung": load_default("lung")},
+    )
+
+
+@dataclass
+class ExamResult:
+    state: ExamState
+    exit_code: int
+    reason: str
+    sim_time_s: float
+    best_audio: dict[str, m.Audio] = field(default_factory=dict)  # region key -> best recording
+
+
+@dataclass
+class _Phase:
+    side: str
+    structure: str
+    policy: Any = None
+    cands: Any = None
+    plan: m.RegionPlan | None = None
+
+
+class Exam(ExamModel):
+    """One supervised exam. ``run()`` drives it to ``Done`` or ``Abort`` and returns the result."""
+
+    def __init__(
+        self,
+        cfg: ExamConfig,
+        devices: Devices,
+        clock: Clock,
+        *,
+        seed: int,
+        session_id: str,
+        patient: str = "unknown",
+        sinks: Sequence[Callable[[Event], None]] = (),
+        components: Components | None = None,
+        on_event: Callable[[Event], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.devices = devices
+        self.clock = clock
+        self.seed = int(seed)
+        self.session_id = session_id
+        self.patient = patient
+        self.sinks = list(sinks)
+        self.comp = components or default_components()
+        self.on_event = on_event
+        self.xs = ExamState()
+        self._seq = 0
+        self.machine = ExamMachine(self, self._on_transition)
+        self._phases = [_Phase(*p.split(":")) for p in cfg.phases]
+        self._phase_i = 0
+        self._scans: dict[str, m.PointCloud] = {}
+        self._regs: dict[str, m.Registration] = {}
+        self._reg_attempts: dict[str, int] = {}
+        self._cands: dict[str, Any] = {}
+        self._sel: Any = None
+        self._sel_point: np.ndarray | None = None
+        self._sel_normal: np.ndarray | None = None
+        self._attempts: dict[str, int] = {}
+        self._audio: m.Audio | None = None
+        self._press: m.PressResult | None = None
+        self._rerecords = 0
+        self._quality: m.QualityEstimated | None = None
+        self._best_audio: dict[str, tuple[float, m.Audio]] = {}
+        self._pending_review: list[m.ReviewDecision] = []
+        self._pending_confirm: list[m.ConfirmPress] = []
+        self._paused = False
+        self._abort_reason = ""
+
+    # ------------------------------------------------------------------------------------ events
+    @property
+    def phase(self) -> _Phase:
+        return self._phases[min(self._phase_i, len(self._phases) - 1)]
+
+    @property
+    def phase_name(self) -> str:
+        return f"{self.phase.side}:{self.phase.structure}"
+
+    def emit(self, payload: Message) -> Event:
+        self._seq += 1
+        ev = Event(self.session_id, self._seq, self.clock.now_ns(), payload)
+        apply(self.xs, ev)
+        if self.on_event is not None:
+            self.on_event(ev)
+        for sink in list(self.sinks):
+            try:
+                sink(ev)
+            except Exception as e:  # noqa: BLE001 - a view must never stop the exam
+                self.sinks.remove(sink)
+                self.emit(m.Note(level="error", text=f"a sink failed and was turned off: {e.__class__.__name__}: {e}"))
+        return ev
+
+    def note(self, text: str, level: str = "info") -> None:
+        self.emit(m.Note(level=level, text=text))  # type: ignore[arg-type]
+
+    def _on_transition(self, trigger: str, source: str, dest: str) -> None:
+        self.emit(m.Transition(trigger=trigger, source=source, dest=dest, phase=self.phase_name))
+
+    def fire(self, trigger: str) -> None:
+        try:
+            self.machine.fire(trigger)
+        except InvalidTrigger as e:
+            self.emit(m.TriggerRejected(trigger=trigger, state=e.state, error=str(e)))
+            raise
+
+    def _call(self, device: str, fn: Callable[[Any], Message], req: Message) -> Any:
+        """Send ``req`` to a device: log the request, the reply, or the fault."""
+        self.emit(req)
+        try:
+            reply = fn(req)
+        except DeviceError as e:
+            self.emit(m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE))
+            raise
+        self.emit(reply)
+        return reply
+
+    # --------------------------------------------------------------------------------- operator
+    def _poll(self) -> None:
+        for msg in self.devices.operator.poll():
+            self.emit(msg)
+            if isinstance(msg, m.AbortRequest):
+                raise ExamAbort(f"operator abort: {msg.reason}")
+            if isinstance(msg, m.PauseRequest):
+                self._paused = msg.paused
+            elif isinstance(msg, m.ReviewDecision):
+                self._pending_review.append(msg)
+            elif isinstance(msg, m.ConfirmPress):
+                self._pending_confirm.append(msg)
+
+    def _status(self) -> dict[str, object]:
+        return {
+            "state": self.machine.state,
+            "phase": self.phase_name,
+            "region": self.xs.current_region,
+            "attempt": self.xs.attempt,
+            "quality": self.xs.last_quality,
+            "force_n": self.xs.last_force_n,
+            "sim_time_s": self.clock.now_ns() / 1e9,
+            "auscultations": self.xs.auscultations,
+            "paused": self._paused,
+        }
+
+    def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
+        waited = 0.0
+        while not ready():
+            if waited >= timeout_s:
+                raise ExamAbort(f"no operator {what} within {timeout_s:.0f} s")
+            self.clock.sleep(0.05)
+            waited += 0.05
+            self._poll()
+
+    # --------------------------------------------------------------------------------------- run
+    def run(self) -> ExamResult:
+        cfg = self.cfg
+        self.emit(
+            m.ExamStarted(
+                seed=self.seed,
+                config_sha256=cfg.sha256(),
+                patient=self.patient,
+                autonomy=cfg.autonomy,
+                plan=tuple(cfg.phases),
+                policy=cfg.bo.policy,
+            )
+        )
+        for d in self.devices.all():
+            self.emit(m.DeviceIdentity(device=d.family, implementation=type(d).__name__, device_id=d.device_id))
+        try:
+            self._poll()
+            self.fire("start")
+            while self.machine.state not in TERMINAL:
+                self._poll()
+                if self._paused:
+                    self._wait_for("resume", lambda: not self._paused, cfg.safety.review_timeout_s)
+                with contextlib.suppress(AttributeError):
+                    self.devices.operator.show(self._status())
+                getattr(self, f"_do_{self.machine.state}")()
+        except ExamAbort as e:
+            self._abort(e.reason)
+        except DeviceError as e:
+            self._abort(f"device fault: {e.device}.{e.kind}: {e.detail}")
+        except InvalidTrigger as e:
+            self._abort(f"internal error: {e}")
+        except Exception as e:  # an internal error still leaves the patient safe and the log complete
+            self._abort(f"internal error: {e.__class__.__name__}: {e}")
+            raise
+        return self._result()
+
+    def _result(self) -> ExamResult:
+        done = self.machine.state == "Done"
+        return ExamResult(
+            state=self.xs,
+            exit_code=EXIT_DONE if done else EXIT_ABORTED,
+            reason="done" if done else self._abort_reason,
+            sim_time_s=self.clock.now_ns() / 1e9,
+            best_audio={k: a for k, (_, a) in self._best_audio.items()},
+        )
+
+    # ------------------------------------------------------------------------------------ abort
+    def _abort(self, reason: str) -> None:
+        if self.machine.state in TERMINAL:
+            return
+        from_state = self.machine.state
+        self._abort_reason = reason
+        self.note(f"aborting from {from_state}: {reason}", "warning")
+        self.fire("abort")
+        mc = self.cfg.motion
+        arm = self.devices.arm
+        with contextlib.suppress(DeviceError):
+            self._call("arm", arm.stop, m.StopRequest(reason=reason))
+        off = not self.xs.in_contact
+        near = from_state in ("Approach", "Press", "Record", "Estimate", "Retract") or self.xs.in_contact
+        if near and self._sel_normal is not None:
+            dist = mc.approach_distance_m + (self._press.travel_m if self._press is not None else 0.0)
+            try:
+                r = self._call(
+                    "arm",
+                    arm.retract,
+                    m.RetractRequest(direction=_vec(self._sel_normal), distance=dist, speed=mc.v_max),
+                )
+                off = bool(r.ok)
+            except DeviceError:
+                off = False
+        homed = False
+        try:
+            r = self._call("arm", arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+            homed = bool(r.ok)
+            off = off or homed
+        except DeviceError:
+            pass
+        self.emit(m.ExamAborted(reason=reason, state=from_state, stethoscope_off=off, homed=homed))
+
+    # ---------------------------------------------------------------------------------- handlers
+    def _do_Scan(self) -> None:
+        side = self.phase.side
+        mc = self.cfg.motion
+        if not self.xs.homed:
+            self._call("arm", self.devices.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+        try:
+            pc: m.PointCloud = self._call("camera", self.devices.camera.scan, m.ScanRequest(side=side))  # type: ignore[arg-type]
+        except DeviceError as e:
+            if e.kind in ("timeout", "malformed") and self._reg_attempts.get(side, 0) < 1:
+                self._reg_attempts[side] = self._reg_attempts.get(side, 0) + 1
+                self.note(f"scan failed ({e.kind}); scanning again")
+                return
+            raise
+        pts = np.asarray(pc.points, dtype=np.float64)
+        finite = np.isfinite(pts).all(axis=1) if pts.ndim == 2 and len(pts) else np.zeros(0, bool)
+        if len(pts) == 0 or finite.sum() < 500:
+            raise ExamAbort(f"scan of the {side} has {int(finite.sum())} valid points (need at least 500)")
+        if not finite.all():
+            self.note(f"dropped {int((~finite).sum())} non-finite scan points", "warning")
+            normals = pc.normals[finite] if len(pc.normals) == len(pts) else pc.normals
+            pc = pc.replace(points=pc.points[finite], normals=normals)
+        self._scans[side] = pc
+        self.fire("scanned")
+
+    def _do_Register(self) -> None:
+        side = self.phase.side
+        pc = self._scans[side]
+        normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
+        res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed)
+        reg = m.Registration(
+            side=side,  # type: ignore[arg-type]
+            landmarks={k: _vec(v) for k, v in sorted(res.landmarks.items())},
+            body_frame=np.asarray(res.body_frame, np.float64),
+            fitness=float(res.fitness),
+            residual_m=float(res.residual_m),
+            verdict=res.verdict,
+            reasons=tuple(res.reasons),
+            reference=res.reference,
+        )
+        self.emit(reg)
+        self._regs[side] = reg
+        self.fire("registered")
+
+    def _do_Review(self) -> None:
+        side = self.phase.side
+        reg = self._regs[side]
+        if self.cfg.autonomy == "auto":
+            if reg.verdict == "good":
+                self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))  # type: ignore[arg-type]
+                self._accept(side)
+                return
+            n = self._reg_attempts.get(side, 0)
+            if n < 1:
+                self._reg_attempts[side] = n + 1
+                self.emit(m.ReviewDecision(side=side, decision="reject", operator="auto"))  # type: ignore[arg-type]
+                self.note(f"registration of the {side} is doubtful ({'; '.join(reg.reasons)}); scanning again")
+                self.fire("reject")
+                return
+            raise ExamAbort(
+                f"registration of the {side} stayed doubtful ({'; '.join(reg.reasons)}) and no operator is supervising"
+            )
+        # supervised / step: the operator decides
+        self._wait_for("registration review", lambda: bool(self._pending_review), self.cfg.safety.review_timeout_s)
+        dec = self._pending_review.pop(0)
+        if dec.decision == "accept":
+            self._accept(side)
+        elif dec.decision == "reject":
+            self.fire("reject")
+        else:
+            if not dec.landmarks:
+                raise ExamAbort("manual registration without landmarks")
+            manual = reg.replace(
+                landmarks={**reg.landmarks, **{k: tuple(map(float, v)) for k, v in dec.landmarks.items()}},
+                source="manual",
+                verdict="good",
+                reasons=(),
+            )
+            self.emit(manual)
+            self._regs[side] = manual
+            self._accept(side)
+
+    def _accept(self, side: str) -> None:
+        reg = self._regs[side]
+        pc = self._scans[side]
+        normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
+        self._cands[side] = self.comp.candidate_set(
+            np.asarray(pc.points, np.float64), normals, reg.body_frame, side, voxel_m=self.cfg.registration.voxel_m
+        )
+        self.fire("accept")
+
+    def _do_Plan(self) -> None:
+        from planning.types import landmarks_for
+
+        ph = self.phase
+        reg = self._regs[ph.side]
+        cands = self._cands[ph.side]
+        names = landmarks_for(ph.structure, ph.side)  # type: ignore[arg-type]
+        lm = {k: np.asarray(reg.landmarks[k], np.float64) for k in names}
+        lm_xy_arr = self.comp.project_xy(np.stack([lm[k] for k in names]), reg.body_frame)
+        lm_xy = {k: lm_xy_arr[i] for i, k in enumerate(names)}
+        rc = self.cfg.registration
+        regions = self.comp.build_regions(
+            cands, lm, reg.body_frame, names, rc.region_radius_m, ph.structure, ph.side
+        )
+        prior = self.comp.prior_from_landmarks(lm_xy, names, decay_m=rc.prior_decay_m)
+        bo = self.cfg.bo
+        ph.policy = self.comp.make_policy(
+            bo.policy,
+            cands,
+            regions,
+            prior,
+            acquisition=bo.acquisition,
+            n_max=bo.n_max,
+            threshold=bo.threshold,
+            early_stop=bo.early_stop,
+            alpha=self.cfg.alpha(ph.structure),
+            sigma_theta=self.cfg.sigma_theta(),
+            length_scale=bo.length_scale_m,
+            prior_mode=bo.prior_mode,
+            beta=bo.beta,
+        )
+        ph.cands = cands
+        ph.plan = m.RegionPlan(
+            side=ph.side,  # type: ignore[arg-type]
+            structure=ph.structure,  # type: ignore[arg-type]
+            points=np.asarray(cands.points, np.float64),
+            normals=np.asarray(cands.normals, np.float64),
+            xy=np.asarray(cands.xy, np.float64),
+            prior=np.asarray(prior(cands.xy), np.float64),
+            region_names=tuple(r.name for r in regions),
+            region_indices=tuple(tuple(int(i) for i in r.indices) for r in regions),
+            landmarks_xy=tuple((float(lm_xy[k][0]), float(lm_xy[k][1])) for k in names),
+        )
+        self.emit(ph.plan)
+        self.fire("planned")
+
+    def _do_SelectLocation(self) -> None:
+        ph = self.phase
+        sel = ph.policy.next()
+        if sel is None:
+            self._phase_i += 1
+            if self._phase_i >= len(self._phases):
+                mc = self.cfg.motion
+                self._call("arm", self.devices.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+                self.emit(
+                    m.ExamDone(
+                        regions=sum(1 for r in self.xs.regions.values() if r.done),
+                        auscultations=self.xs.auscultations,
+                        sim_time_s=self.clock.now_ns() / 1e9,
+                    )
+                )
+                self.fire("finish")
+            elif self._phases[self._phase_i].side == ph.side:
+                self.fire("next_structure")
+            else:
+                self.fire("next_side")
+            return
+        key = f"{ph.side}:{ph.structure}:{sel.region}"
+        self._attempts[key] = self._attempts.get(key, 0) + 1
+        pt = np.asarray(ph.cands.points[sel.index], np.float64)
+        nr = np.asarray(ph.cands.normals[sel.index], np.float64)
+        self._sel, self._sel_point, self._sel_normal = sel, pt, nr
+        self._rerecords = 0
+        self.emit(
+            m.LocationSelected(
+                structure=ph.structure,  # type: ignore[arg-type]
+                side=ph.side,  # type: ignore[arg-type]
+                region=sel.region,
+                attempt=self._attempts[key],
+                index=int(sel.index),
+                point=_vec(pt),
+                normal=_vec(nr),
+                acquisition=sel.acquisition,
+                value=float(sel.value),
+                theta=_vec(sel.theta),
+            )
+        )
+        self.fire("select")
+
+    def _do_Approach(self) -> None:
+        mc = self.cfg.motion
+        assert self._sel_point is not None and self._sel_normal is not None
+        pose = tuple(float(v) for v in self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m))
+        contact = tuple(float(v) for v in self.comp.approach_pose(self._sel_point, self._sel_normal, 0.0))
+        self.emit(
+            m.ApproachPlanned(
+                region=self._sel.region,
+                attempt=self.xs.attempt,
+                approach_pose=pose,  # type: ignore[arg-type]
+                contact_pose=contact,  # type: ignore[arg-type]
+                reachable=True,
+            )
+        )
+        if self.cfg.autonomy == "step":
+            self._wait_for("press confirmation", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s)
+            if not self._pending_confirm.pop(0).accept:
+                self._skip("operator skipped the press")
+                return
+        try:
+            r = self._call(
+                "arm",
+                self.devices.arm.move_linear,
+                m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),  # type: ignore[arg-type]
+            )
+        except DeviceError as e:
+            if e.kind in ("unreachable", "workspace"):
+                self._skip(f"approach {e.kind}: {e.detail}")
+                return
+            raise
+        if not r.ok:
+            self._skip(f"approach failed: {r.detail}")
+            return
+        self.fire("approached")
+
+    def _skip(self, reason: str) -> None:
+        ph = self.phase
+        self.emit(m.AttemptSkipped(region=self._sel.region, attempt=self.xs.attempt, index=int(self._sel.index), reason=reason))
+        for end in ph.policy.skip(self._sel, reason):
+            self._region_done(end)
+        self.fire("skip")
+
+    def _do_Press(self) -> None:
+        mc, sc = self.cfg.motion, self.cfg.safety
+        assert self._sel_normal is not None
+        req = m.PressRequest(
+            direction=_vec(-self._sel_normal),
+            speed=mc.press_speed,
+            force_target=mc.force_target_n,
+            force_limit=sc.force_limit_n,
+            max_travel=mc.approach_distance_m + sc.travel_past_surface_m,
+            hold_s=mc.hold_s,
+        )
+        r: m.PressResult = self._call("arm", self.devices.arm.press, req)
+        self._press = r
+        if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
+            raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
+        if not r.contact:
+            self.note(f"no contact within {req.max_travel:.3f} m ({r.reason}); skipping this point", "warning")
+            self._audio = None
+            self.fire("no_contact")
+            return
+        self.fire("pressed")
+
+    def _do_Record(self) -> None:
+        rc = self.cfg.recording
+        try:
+            self._audio = self._call(
+                "stethoscope",
+                self.devices.stethoscope.record,
+                m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),  # type: ignore[arg-type]
+            )
+        except DeviceError as e:
+            if e.kind in ("malformed", "timeout") and self._rerecords < rc.rerecord_silent:
+                self._rerecords += 1
+                self.note(f"recording failed ({e.kind}); recording again", "warning")
+                return
+            raise
+        self.fire("recorded")
+
+    def _do_Estimate(self) -> None:
+        ph = self.phase
+        a = self._audio
+        assert a is not None
+        try:
+            score = self.comp.estimators[ph.structure].score(np.asarray(a.samples), int(a.sample_rate))
+            q, flags, feats = float(score.quality), tuple(score.flags), dict(score.features)
+        except ValueError as e:
+            q, flags, feats = 0.0, ("invalid_audio",), {}
+            self.note(f"recording rejected by the estimator: {e}", "warning")
+        if ("silent" in flags or "invalid_audio" in flags) and self._rerecords < self.cfg.recording.rerecord_silent:
+            self._rerecords += 1
+            self.note(f"recording flagged {', '.join(flags)}; recording again", "warning")
+            self.fire("rerecord")
+            return
+        self._quality = m.QualityEstimated(
+            structure=ph.structure,  # type: ignore[arg-type]
+            region=self._sel.region,
+            attempt=self.xs.attempt,
+            index=int(self._sel.index),
+            quality=q,
+            flags=flags,
+            features={k: float(v) for k, v in feats.items()},
+        )
+        self.emit(self._quality)
+        key = f"{ph.side}:{ph.structure}:{self._sel.region}"
+        if key not in self._best_audio or q > self._best_audio[key][0]:
+            self._best_audio[key] = (q, a)
+        self.fire("estimated")
+
+    def _do_Retract(self) -> None:
+        mc = self.cfg.motion
+        assert self._sel_normal is not None
+        travel = self._press.travel_m if self._press is not None else 0.0
+        self._call(
+            "arm",
+            self.devices.arm.retract,
+            m.RetractRequest(direction=_vec(self._sel_normal), distance=max(travel, 0.0), speed=mc.v_max),
+        )
+        self.fire("retracted")
+
+    def _do_Update(self) -> None:
+        ph = self.phase
+        if self._audio is None or self._quality is None or self._quality.index != int(self._sel.index):
+            ends = ph.policy.skip(self._sel, "no recording")
+        else:
+            ends = ph.policy.observe(self._sel, float(self._quality.quality))
+        for end in ends:
+            self._region_done(end)
+        mean, std = ph.policy.posterior()
+        observed = tuple(int(k) for k in getattr(ph.policy, "observed_indices", lambda: ())())
+        self.emit(
+            m.Posterior(
+                structure=ph.structure,  # type: ignore[arg-type]
+                side=ph.side,  # type: ignore[arg-type]
+                theta=_vec(ph.policy.theta),
+                mean=np.asarray(mean, np.float64),
+                std=np.asarray(std, np.float64),
+                observed=observed,
+            )
+        )
+        self._audio, self._quality, self._press = None, None, None
+        self.fire("updated")
+
+    def _region_done(self, end: Any) -> None:
+        ph = self.phase
+        bp = None
+        if end.best_index is not None:
+            bp = _vec(ph.cands.points[end.best_index])
+        self.emit(
+            m.RegionDone(
+                structure=ph.structure,  # type: ignore[arg-type]
+                side=ph.side,  # type: ignore[arg-type]
+                region=end.region,
+                reason=end.reason,
+                attempts=int(end.attempts),
+                best_index=None if end.best_index is None else int(end.best_index),
+                best_quality=None if end.best_quality is None else float(end.best_quality),
+                best_point=bp,
+            )
+        )
+
+    # Idle/Done/Abort have no work: the loop never calls them.
+
+
+def _vec(v: Any) -> tuple[float, float, float]:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def asdict_summary(state: ExamState) -> list[dict[str, Any]]:
+    return [dataclasses.asdict(r) for r in state.regions.values()]

@@ -1,0 +1,243 @@
+"""Run one exam end to end: output folder, session log, sinks, devices, summary.
+
+This is what ``auscultate exam`` calls. It owns the side effects the exam itself must not have: the
+output folder, the MCAP file, the Rerun recording, the WAV files of the best recordings and the
+``summary.json``. Seeds, clock and config are passed in and recorded in the log's metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adapters.contracts import Devices, SimClock
+from logs.codec import Event
+from logs.mcap_log import SessionLog
+from statemachine import machine
+from statemachine.config import ExamConfig
+from statemachine.exam import Components, Exam, ExamResult
+
+PACKAGES = (
+    "transitions", "rerun-sdk", "mcap", "numpy", "scipy", "open3d-cpu", "open3d", "scikit-learn",
+    "librosa", "eclipse-zenoh", "noisereduce", "trimesh", "ikpy", "auscultate",
+)
+
+
+class UsageError(ValueError):
+    """A mistake of the user's (bad folder, bad option); the CLI prints it on one line and exits 2."""
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for p in PACKAGES:
+        try:
+            out[p] = importlib_metadata.version(p)
+        except importlib_metadata.PackageNotFoundError:
+            continue
+    return out
+
+
+def session_id_for(seed: int, cfg: ExamConfig) -> str:
+    """Deterministic: the same seed and config give the same session id (and so the same bytes)."""
+    return f"exam-s{seed}-{cfg.sha256()[:8]}"
+
+
+def prepare_out(out: Path | None, default_name: str, force: bool) -> Path:
+    """The output folder. An explicit ``--out`` that exists and is not empty needs ``--force``;
+    without ``--out`` a fresh ``runs/<session>[-N]`` folder is chosen."""
+    if out is None:
+        base = Path("runs") / default_name
+        cand, n = base, 1
+        while cand.exists() and any(cand.iterdir()):
+            n += 1
+            cand = base.with_name(f"{base.name}-{n}")
+        out = cand
+    elif out.exists():
+        if not out.is_dir():
+            raise UsageError(f"--out {out} exists and is not a folder; give a folder path")
+        if any(out.iterdir()) and not force:
+            raise UsageError(f"--out {out} exists and is not empty; use --force to overwrite it or pick another folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create the output folder {out}: {e.strerror}") from None
+    return out
+
+
+@dataclass
+class RunOptions:
+    seed: int = 0
+    out: Path | None = None
+    force: bool = False
+    connect: str | None = None
+    rerun: str = "save"
+    faults: Sequence[str] = ()
+    bmi: float | None = None
+    clean_sources: Path | None = None
+    progress: Callable[[Event], None] | None = None
+    operator: Any = None
+    components: Components | None = None
+    extra_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+
+
+@dataclass
+class RunOutcome:
+    result: ExamResult
+    out: Path
+    session_id: str
+    summary: dict[str, Any]
+    log_path: Path
+    rrd_path: Path | None
+    sink_error: str | None
+
+
+def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
+    """Run a complete exam with simulated devices (in process, or served over Zenoh with ``connect``)."""
+    from adapters.factory import make_devices
+
+    sid = session_id_for(opts.seed, cfg)
+    out = prepare_out(opts.out, sid, opts.force)
+    clock = SimClock()
+    devices, world = make_devices(
+        "zenoh" if opts.connect else "sim",
+        seed=opts.seed,
+        clock=clock,
+        connect=opts.connect,
+        sample_rate=cfg.recording.sample_rate,
+        bmi=opts.bmi,
+        clean_sources=opts.clean_sources,
+        operator=opts.operator,
+    )
+    patient = getattr(getattr(world, "patient", None), "pseudonym", "remote-patient")
+    return run_with_devices(cfg, opts, devices, clock, out, sid, patient, world=world)
+
+
+def run_with_devices(
+    cfg: ExamConfig,
+    opts: RunOptions,
+    devices: Devices,
+    clock: SimClock,
+    out: Path,
+    sid: str,
+    patient: str,
+    world: Any = None,
+) -> RunOutcome:
+    exam_holder: list[Exam] = []
+
+    def state() -> str:
+        return exam_holder[0].machine.state if exam_holder else "Idle"
+
+    if opts.faults:
+        from adapters.faults import inject_faults, parse_fault
+
+        devices = inject_faults(devices, [parse_fault(f) for f in opts.faults], state)
+    if hasattr(devices.operator, "state") and callable(getattr(devices.operator, "bind_state", None)):
+        devices.operator.bind_state(state)
+
+    meta = {
+        "exam": {
+            "session_id": sid,
+            "seed": str(opts.seed),
+            "patient": patient,
+            "devices": "zenoh" if opts.connect else "sim",
+            "connect": opts.connect or "",
+            "faults": json.dumps(list(opts.faults)),
+            "bmi": "" if opts.bmi is None else str(opts.bmi),
+        },
+        "protocol": {"config": cfg.to_json(), "sha256": cfg.sha256()},
+        "machine": {"definition": json.dumps(machine.definition()), "mermaid": machine.mermaid()},
+        "versions": package_versions(),
+        "devices": {d.family: f"{type(d).__name__}:{d.device_id}" for d in devices.all()},
+        **opts.extra_metadata,
+    }
+    if world is not None and hasattr(world, "describe"):
+        meta["sim"] = {k: str(v) for k, v in world.describe().items()}
+    log_path = out / "session.mcap"
+    extra = None
+    try:
+        from logs.foxglove import foxglove_views
+
+        extra = foxglove_views
+    except ImportError:
+        pass
+    sinks: list[Callable[[Event], None]] = []
+    sink_errors: list[str] = []
+    rerun_sink = None
+    rrd_path: Path | None = None
+    if opts.rerun != "none":
+        from logs.rerun_sink import RerunSink
+
+        rrd_path = out / "session.rrd" if opts.rerun == "save" else None
+        rerun_sink = RerunSink(opts.rerun, session_id=sid, path=rrd_path, on_error=sink_errors.append)  # type: ignore[arg-type]
+        sinks.append(rerun_sink.log)
+    if opts.progress is not None:
+        sinks.append(opts.progress)
+    log = SessionLog(log_path, meta, extra_views=extra)
+    try:
+        devices.connect()
+        exam = Exam(cfg, devices, clock, seed=opts.seed, session_id=sid, patient=patient, sinks=sinks,
+                    components=opts.components, on_event=log.write)
+        exam_holder.append(exam)
+        result = exam.run()
+    finally:
+        log.finish()
+        if rerun_sink is not None:
+            rerun_sink.close()
+        devices.disconnect()
+    summary = write_outputs(out, result, exam, sid, opts.seed)
+    return RunOutcome(result, out, sid, summary, log_path, rrd_path, sink_errors[0] if sink_errors else None)
+
+
+def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int) -> dict[str, Any]:
+    """``summary.json`` and the best recording of each region as a WAV file."""
+    import soundfile as sf
+
+    regions = []
+    landmark_of: dict[str, str] = {}
+    for key, r in result.state.regions.items():
+        wav = None
+        a = result.best_audio.get(key)
+        if a is not None:
+            wav = f"best_{r.side}_{r.region}.wav"
+            sf.write(out / wav, np.asarray(a.samples, np.float32), int(a.sample_rate), subtype="PCM_16")
+        landmark_of[key] = r.region
+        regions.append(
+            {
+                "side": r.side,
+                "structure": r.structure,
+                "region": r.region,
+                "landmark": r.region,
+                "attempts": r.attempts,
+                "best_quality": r.best_quality,
+                "best_location": list(r.best_point) if r.best_point is not None else None,
+                "end_reason": r.reason,
+                "wav": wav,
+            }
+        )
+    q = [r["best_quality"] for r in regions if r["best_quality"] is not None]
+    summary = {
+        "session_id": sid,
+        "seed": seed,
+        "patient": result.state.patient,
+        "outcome": "done" if result.exit_code == 0 else "aborted",
+        "reason": result.reason,
+        "auscultations": result.state.auscultations,
+        "sim_time_s": round(result.sim_time_s, 3),
+        "avg_max_quality": float(np.mean(q)) if q else None,
+        "min_max_quality": float(np.min(q)) if q else None,
+        "regions": regions,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def python_info() -> str:
+    return f"{sys.executable} {platform.python_version()}"

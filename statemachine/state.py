@@ -1,0 +1,150 @@
+"""The exam state as a fold of events: ``fold(events) -> ExamState``.
+
+Nothing else holds the exam's state: the live exam applies each event it emits with :func:`apply`,
+and anyone holding the log can rebuild the same state. Folding checks the envelope: ``seq`` must
+start at 1 and increase by exactly one, within one session.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from logs import messages as m
+from logs.codec import Event
+
+
+class FoldError(ValueError):
+    """The event sequence is not a valid history (gap, repeat, mixed sessions)."""
+
+
+@dataclass
+class RegionSummary:
+    structure: str
+    side: str
+    region: str
+    attempts: int = 0
+    best_quality: float | None = None
+    best_index: int | None = None
+    best_point: tuple[float, float, float] | None = None
+    reason: str = ""
+    done: bool = False
+
+
+@dataclass
+class ExamState:
+    session_id: str = ""
+    last_seq: int = 0
+    t_ns: int = 0
+    state: str = "Idle"
+    phase: str = ""
+    seed: int | None = None
+    patient: str = ""
+    started: bool = False
+    registrations: dict[str, m.Registration] = field(default_factory=dict)
+    reviews: dict[str, str] = field(default_factory=dict)
+    regions: dict[str, RegionSummary] = field(default_factory=dict)
+    current_region: str = ""
+    attempt: int = 0
+    last_quality: float | None = None
+    auscultations: int = 0
+    in_contact: bool = False
+    stethoscope_off: bool = True
+    homed: bool = True
+    last_force_n: float = 0.0
+    faults: list[str] = field(default_factory=list)
+    rejected_triggers: int = 0
+    last_request: str = ""
+    paused: bool = False
+    done: bool = False
+    aborted: bool = False
+    abort_reason: str = ""
+    events: int = 0
+
+    @property
+    def finished(self) -> bool:
+        return self.done or self.aborted
+
+    def region_key(self, structure: str, side: str, region: str) -> str:
+        return f"{side}:{structure}:{region}"
+
+
+def apply(s: ExamState, ev: Event) -> ExamState:
+    """Apply one event to ``s`` in place (and return it)."""
+    if s.last_seq == 0:
+        if ev.seq != 1:
+            raise FoldError(f"the log starts at seq {ev.seq}, expected 1 (events are missing at the start)")
+        s.session_id = ev.session_id
+    else:
+        if ev.session_id != s.session_id:
+            raise FoldError(f"event seq {ev.seq} belongs to session {ev.session_id!r}, not {s.session_id!r}")
+        if ev.seq == s.last_seq:
+            raise FoldError(f"seq {ev.seq} appears twice ({ev.type})")
+        if ev.seq != s.last_seq + 1:
+            kind = "gap" if ev.seq > s.last_seq else "out of order"
+            raise FoldError(f"seq {kind}: after {s.last_seq} comes {ev.seq} ({ev.type})")
+    s.last_seq = ev.seq
+    s.t_ns = ev.t_ns
+    s.events += 1
+    p = ev.payload
+    if isinstance(p, m.ExamStarted):
+        s.started, s.seed, s.patient = True, p.seed, p.patient
+    elif isinstance(p, m.Transition):
+        s.state = p.dest
+        if p.phase:
+            s.phase = p.phase
+    elif isinstance(p, m.Registration):
+        s.registrations[p.side] = p
+    elif isinstance(p, m.ReviewDecision):
+        s.reviews[p.side] = p.decision
+    elif isinstance(p, m.RegionPlan):
+        for name in p.region_names:
+            s.regions.setdefault(s.region_key(p.structure, p.side, name), RegionSummary(p.structure, p.side, name))
+    elif isinstance(p, m.LocationSelected):
+        s.current_region, s.attempt = p.region, p.attempt
+    elif isinstance(p, m.RETRACTING_REQUESTS):
+        s.last_request = p.TYPE
+    elif isinstance(p, (m.MoveLinearRequest, m.PressRequest)):
+        s.last_request = p.TYPE
+    elif isinstance(p, m.MoveResult):
+        if p.ok and s.last_request in ("arm.retract", "arm.home"):
+            s.in_contact, s.stethoscope_off = False, True
+        s.homed = p.ok and s.last_request == "arm.home"
+    elif isinstance(p, m.PressResult):
+        s.last_force_n = p.force_n
+        s.in_contact = p.contact
+        s.stethoscope_off = not p.contact
+    elif isinstance(p, m.QualityEstimated):
+        s.last_quality = p.quality
+        s.auscultations += 1
+        side = s.phase.split(":")[0] if s.phase else "front"
+        r = s.regions.get(s.region_key(p.structure, side, p.region))
+        if r is not None:
+            r.attempts += 1
+            if r.best_quality is None or p.quality > r.best_quality:
+                r.best_quality, r.best_index = p.quality, p.index
+    elif isinstance(p, m.RegionDone):
+        r = s.regions.setdefault(s.region_key(p.structure, p.side, p.region), RegionSummary(p.structure, p.side, p.region))
+        r.done, r.reason, r.best_point = True, p.reason, p.best_point
+        if p.best_quality is not None:
+            r.best_quality, r.best_index = p.best_quality, p.best_index
+    elif isinstance(p, (m.DeviceFault,)):
+        s.faults.append(f"{p.device}.{p.kind}: {p.detail}")
+    elif isinstance(p, m.TriggerRejected):
+        s.rejected_triggers += 1
+    elif isinstance(p, m.PauseRequest):
+        s.paused = p.paused
+    elif isinstance(p, m.ExamDone):
+        s.done = True
+    elif isinstance(p, m.ExamAborted):
+        s.aborted, s.abort_reason = True, p.reason
+        s.stethoscope_off, s.homed = p.stethoscope_off, p.homed
+    return s
+
+
+def fold(events: Iterable[Event]) -> ExamState:
+    """The exam state that the events describe; raises :class:`FoldError` on a gap or a repeat in seq."""
+    s = ExamState()
+    for ev in events:
+        apply(s, ev)
+    return s

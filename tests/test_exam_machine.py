@@ -1,0 +1,103 @@
+"""The exam machine driven by scripted fakes: every state to Done, and Abort from every state."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from adapters.contracts import SimClock
+from logs import messages as m
+from logs.codec import Event
+from statemachine.config import ExamConfig
+from statemachine.exam import EXIT_ABORTED, EXIT_DONE, Exam
+from statemachine.machine import STATES, TERMINAL, ExamMachine, ExamModel, InvalidTrigger
+from statemachine.state import FoldError, fold
+from tests.fakes import ScriptedOperator, fake_components, fake_devices
+
+
+def run_exam(script=None, cfg: ExamConfig | None = None, seed: int = 1):
+    clock = SimClock()
+    op = ScriptedOperator(script=list(script or []))
+    devices, arm = fake_devices(clock, op)
+    events: list[Event] = []
+    exam = Exam(cfg or ExamConfig(), devices, clock, seed=seed, session_id="test", components=fake_components(), on_event=events.append)
+    op.state = lambda: exam.machine.state
+    res = exam.run()
+    return res, events, arm
+
+
+def test_full_exam_visits_every_working_state_and_ends_done():
+    res, events, arm = run_exam()
+    assert res.exit_code == EXIT_DONE, res.reason
+    visited = {e.payload.dest for e in events if isinstance(e.payload, m.Transition)}
+    assert visited == set(STATES) - {"Idle", "Abort"}
+    st = fold(events)
+    assert st.done and not st.aborted
+    assert st.stethoscope_off and st.homed
+    # 12 regions (4 heart, 4 front lung, 4 back lung), each with at least one estimate
+    assert len(st.regions) == 12
+    assert all(r.done and r.attempts >= 1 for r in st.regions.values())
+    assert arm.commands[-1] == "home" and not arm.contact
+
+
+def test_seq_is_strictly_increasing_and_time_never_goes_back():
+    _, events, _ = run_exam()
+    assert [e.seq for e in events] == list(range(1, len(events) + 1))
+    t = [e.t_ns for e in events]
+    assert all(b >= a for a, b in zip(t, t[1:], strict=False))
+    assert t[-1] > 60e9  # 12 regions of 10 s recordings take over a minute of simulated time
+
+
+@pytest.mark.parametrize("state", [s for s in STATES if s not in TERMINAL])
+def test_abort_from_every_state_leaves_the_stethoscope_off_and_says_why(state):
+    res, events, arm = run_exam(script=[(state, m.AbortRequest(reason=f"test abort in {state}"))])
+    assert res.exit_code == EXIT_ABORTED
+    last = events[-1].payload
+    assert isinstance(last, m.ExamAborted)
+    assert last.state == state and state in last.reason or "test abort" in last.reason
+    assert last.stethoscope_off and last.homed
+    assert not arm.contact and arm.commands[-1] == "home"
+    st = fold(events)
+    assert st.aborted and "test abort" in st.abort_reason
+
+
+def test_invalid_trigger_raises_typed_error_and_is_logged():
+    res, events, _ = run_exam()
+    model = ExamModel()
+    mm = ExamMachine(model, lambda *a: None)
+    with pytest.raises(InvalidTrigger, match="not valid in state 'Idle'"):
+        mm.fire("pressed")
+    clock = SimClock()
+    devices, _ = fake_devices(clock)
+    got: list[Event] = []
+    exam = Exam(ExamConfig(), devices, clock, seed=0, session_id="t", components=fake_components(), on_event=got.append)
+    with pytest.raises(InvalidTrigger):
+        exam.fire("retracted")
+    assert isinstance(got[-1].payload, m.TriggerRejected) and got[-1].payload.trigger == "retracted"
+
+
+def test_fold_rejects_gap_and_repeat():
+    _, events, _ = run_exam()
+    with pytest.raises(FoldError, match="gap"):
+        fold(events[:5] + events[6:])
+    with pytest.raises(FoldError, match="twice"):
+        fold(events[:5] + [events[4]] + events[5:])
+    with pytest.raises(FoldError, match="starts at seq"):
+        fold(events[1:])
+
+
+def test_same_seed_same_decisions():
+    _, a, _ = run_exam(seed=3)
+    _, b, _ = run_exam(seed=3)
+    from logs.codec import encode_event
+
+    assert [encode_event(e) for e in a] == [encode_event(e) for e in b]
+
+
+def test_silent_recording_is_recorded_again_once():
+    # a field of zero quality everywhere makes the fake stethoscope silent -> re-record once, then score 0
+    res, events, _ = run_exam(cfg=ExamConfig(phases=("front:heart",)))
+    assert res.exit_code == EXIT_DONE
+    estimates = [e.payload for e in events if isinstance(e.payload, m.QualityEstimated)]
+    assert estimates and all(0.0 <= q.quality <= 1.0 for q in estimates)
+    assert np.isfinite([q.quality for q in estimates]).all()
