@@ -293,6 +293,7 @@ class BOPolicy(_PolicyBase):
         self.name = name
         self._cursor = 0  # revisit: the region visited now
         self._selector = BestOfPicksSelector(gp) if best_of_picks else None
+        self.ebp_all = False
 
     def _current(self) -> int | None:
         if not self.revisit:
@@ -321,7 +322,7 @@ class BOPolicy(_PolicyBase):
         s = self._regions[ri]
         valid = self._available(s)
         last_pick = s.attempts == self.n_max - 1
-        if self._selector is not None and last_pick and self._gp.mode == "spar":
+        if self._selector is not None and (last_pick or self.ebp_all) and self._gp.mode == "spar":
             vals = self._selector.expected_best(s.xy, self._incumbent(s))
             acq_name = "EBP"
         else:

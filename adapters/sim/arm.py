@@ -148,6 +148,7 @@ class SimArm(Arm):
             pose=pose,  # type: ignore[arg-type]
             wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
             in_contact=bool(contact),
+            t_ns=self.world.clock.now_ns(),
         )
 
     def state(self) -> ArmState:
@@ -347,10 +348,11 @@ class SimArm(Arm):
             w.press_direction = d.copy()
             w.contact_point = p0 + s * d
             w.contact_normal = hit.normal.copy() if hit is not None else -d
+        t_start_ns = w.clock.now_ns()
         w.advance(duration)
         if self._callbacks:
             x_end = x if abs(x) > 1e-9 else 1.0
-            for xs, fsd in stream:
+            for j, (xs, fsd) in enumerate(stream):
                 q = q0 + (xs / x_end) * (q1 - q0)
                 pt = w.tool.copy()
                 pt[:3, 3] = p0 + xs * d
@@ -361,6 +363,7 @@ class SimArm(Arm):
                         pose=pose_from_matrix(pt),
                         wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
                         in_contact=fsd > 0.0,
+                        t_ns=t_start_ns + int(round((j + 1) * stream_every * dt * 1e9)),
                     )
                 )
             self._emit(self.state())

@@ -1,0 +1,1 @@
+"""Deterministic replay of logged sessions: regression tests and audit."""

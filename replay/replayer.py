@@ -1,0 +1,366 @@
+"""Deterministic replay of a logged session, for audit and as a regression test.
+
+The same exam code runs again; a replay implementation of every device contract answers each request
+with the reply the log recorded for it (or raises the fault the log recorded), the clock follows the
+logged times, and the operator says what it said, at the same point of the exam. Every decision (and
+every command sent to a device) of the re-run is compared with the logged one, byte for byte.
+
+With another protocol (``--config`` / ``--set``) the same logged inputs are replayed under the new
+settings; the report says where the decisions part.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+from collections import defaultdict, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from adapters.contracts import (
+    Arm,
+    DepthCamera,
+    DeviceError,
+    DeviceFault,
+    DeviceLost,
+    Devices,
+    DeviceTimeout,
+    Operator,
+    PayloadError,
+    SimClock,
+    Stethoscope,
+)
+from logs import messages as m
+from logs.codec import Event, Message, encode_event, encode_payload
+from logs.mcap_log import LogError, ReadReport, read_log
+from statemachine.config import ExamConfig, config_from_json, load_config
+from statemachine.exam import Components, Exam
+
+COMPARED_KINDS = ("decision", "request")
+
+
+class ReplayError(ValueError):
+    """The log cannot be replayed (not an exam log, missing metadata)."""
+
+
+class ReplayStop(BaseException):  # noqa: N818 - control flow out of the exam loop, not an error of the exam
+    """The re-run asked for something the log cannot answer; stops the exam at once."""
+
+    def __init__(self, why: str, seq: int, kind: str) -> None:
+        super().__init__(why)
+        self.why, self.seq, self.kind = why, seq, kind
+
+
+class ReplayClock(SimClock):
+    def set_ns(self, t_ns: int) -> None:
+        self._t = int(t_ns)
+
+
+_FAULTS: dict[str, type[DeviceError]] = {"timeout": DeviceTimeout, "lost": DeviceLost, "malformed": PayloadError}
+
+
+class ReplayLog:
+    """The logged request → reply pairs, per device family, and the operator's inputs by seq."""
+
+    def __init__(self, events: Sequence[Event], clock: ReplayClock, next_seq: Callable[[], int]) -> None:
+        self.clock = clock
+        self.next_seq = next_seq
+        self.pairs: dict[str, deque[tuple[Event, Event]]] = defaultdict(deque)
+        self.operator: dict[int, Event] = {}
+        pending: Event | None = None
+        for ev in events:
+            p = ev.payload
+            if p.KIND == "request":
+                pending = ev
+            elif pending is not None and p.KIND == "input" and isinstance(p, m.DeviceFault | m.MoveResult | m.PressResult | m.Stopped | m.PointCloud | m.Audio):
+                fam = pending.payload.TYPE.split(".")[0]
+                self.pairs[fam].append((pending, ev))
+                pending = None
+            if isinstance(p, m.AbortRequest | m.PauseRequest | m.ConfirmPress) or (
+                isinstance(p, m.ReviewDecision) and p.operator != "auto"
+            ):
+                self.operator[ev.seq] = ev
+
+    def answer(self, family: str, req: Message) -> Any:
+        seq = self.next_seq()
+        q = self.pairs.get(family)
+        if not q:
+            raise ReplayStop(f"the exam sent {req.TYPE} but the log has no more {family} replies", seq, "exhausted")
+        logged_req, reply = q.popleft()
+        if logged_req.payload.TYPE != req.TYPE or encode_payload(logged_req.payload) != encode_payload(req):
+            raise ReplayStop(
+                f"the exam sent {req.TYPE} {_short(req)} where the log has {logged_req.payload.TYPE} {_short(logged_req.payload)}",
+                seq,
+                "request",
+            )
+        self.clock.set_ns(reply.t_ns)
+        p = reply.payload
+        if isinstance(p, m.DeviceFault):
+            cls = _FAULTS.get(p.kind)
+            if cls is not None:
+                raise cls(p.device, p.detail)
+            raise DeviceFault(p.device, p.detail, kind=p.kind)
+        return p
+
+
+def _short(msg: Message, n: int = 160) -> str:
+    s = encode_payload(msg).decode()
+    return s if len(s) <= n else s[:n] + "…"
+
+
+class _ReplayArm(Arm):
+    def __init__(self, log: ReplayLog, device_id: str) -> None:
+        self.log, self._id = log, device_id
+        self._last: m.ArmState | None = None
+
+    @property
+    def device_id(self) -> str:
+        return self._id
+
+    def home(self, req: m.HomeRequest) -> m.MoveResult:
+        return self.log.answer("arm", req)  # type: ignore[no-any-return]
+
+    def move_linear(self, req: m.MoveLinearRequest) -> m.MoveResult:
+        return self.log.answer("arm", req)  # type: ignore[no-any-return]
+
+    def press(self, req: m.PressRequest) -> m.PressResult:
+        return self.log.answer("arm", req)  # type: ignore[no-any-return]
+
+    def retract(self, req: m.RetractRequest) -> m.MoveResult:
+        return self.log.answer("arm", req)  # type: ignore[no-any-return]
+
+    def stop(self, req: m.StopRequest) -> m.Stopped:
+        return self.log.answer("arm", req)  # type: ignore[no-any-return]
+
+    def state(self) -> m.ArmState:
+        return m.ArmState(joints=(), pose=(0, 0, 0, 0, 0, 0, 1), wrench=(0, 0, 0, 0, 0, 0), t_ns=self.log.clock.now_ns())
+
+
+class _ReplayCamera(DepthCamera):
+    def __init__(self, log: ReplayLog, device_id: str) -> None:
+        self.log, self._id = log, device_id
+
+    @property
+    def device_id(self) -> str:
+        return self._id
+
+    def scan(self, req: m.ScanRequest) -> m.PointCloud:
+        return self.log.answer("camera", req)  # type: ignore[no-any-return]
+
+
+class _ReplayStethoscope(Stethoscope):
+    def __init__(self, log: ReplayLog, device_id: str) -> None:
+        self.log, self._id = log, device_id
+
+    @property
+    def device_id(self) -> str:
+        return self._id
+
+    def record(self, req: m.RecordRequest) -> m.Audio:
+        return self.log.answer("stethoscope", req)  # type: ignore[no-any-return]
+
+
+class _ReplayOperator(Operator):
+    def __init__(self, log: ReplayLog, device_id: str) -> None:
+        self.log, self._id = log, device_id
+
+    @property
+    def device_id(self) -> str:
+        return self._id
+
+    def poll(self) -> list[Any]:
+        out = []
+        seq = self.log.next_seq()
+        while seq in self.log.operator:
+            out.append(self.log.operator.pop(seq).payload)
+            seq += 1
+        return out
+
+
+# ------------------------------------------------------------------------------------------ report
+@dataclass
+class Divergence:
+    seq: int
+    type: str
+    logged: str
+    new: str
+    diff: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"seq": self.seq, "type": self.type, "logged": self.logged, "new": self.new, "diff": self.diff}
+
+
+@dataclass
+class ReplayReport:
+    path: Path
+    compared: int = 0
+    identical: bool = True
+    divergences: list[Divergence] = field(default_factory=list)
+    logged_decisions: int = 0
+    stopped: str = ""
+    log_note: str = ""
+    sim_time_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "log": str(self.path),
+            "identical": self.identical,
+            "compared": self.compared,
+            "logged_decisions": self.logged_decisions,
+            "divergences": [d.to_dict() for d in self.divergences],
+            "stopped": self.stopped,
+            "log_note": self.log_note,
+            "sim_time_s": self.sim_time_s,
+        }
+
+
+def _pretty(ev: Event | None) -> str:
+    if ev is None:
+        return "(nothing)"
+    return json.dumps(json.loads(encode_event(ev)), sort_keys=True, indent=1)
+
+
+def _diff(a: Event | None, b: Event | None) -> str:
+    la, lb = _pretty(a).splitlines(), _pretty(b).splitlines()
+    lines = [ln for ln in difflib.unified_diff(la, lb, "logged", "replayed", lineterm="", n=0) if not ln.startswith("@@")]
+    return "\n".join(x if len(x) < 200 else x[:200] + "…" for x in lines[:24])
+
+
+def _neutral_config(ev: Event) -> Event:
+    if isinstance(ev.payload, m.ExamStarted):
+        return Event(ev.session_id, ev.seq, ev.t_ns, ev.payload.replace(config_sha256=""))
+    return ev
+
+
+def compare(logged: Sequence[Event], new: Sequence[Event], stop_at_first: bool, rep: ReplayReport,
+            changed_config: bool = False) -> None:
+    """Compare decisions and commands in order. Under a deliberately changed protocol, the config hash
+    in ``exam.started`` is expected to differ and is not reported."""
+    a = [e for e in logged if e.kind in COMPARED_KINDS]
+    b = [e for e in new if e.kind in COMPARED_KINDS]
+    if changed_config:
+        a, b = [_neutral_config(e) for e in a], [_neutral_config(e) for e in b]
+    rep.logged_decisions = len(a)
+    n = min(len(a), len(b))
+    for i in range(n):
+        ea, eb = a[i], b[i]
+        if encode_event(ea) != encode_event(eb):
+            rep.divergences.append(Divergence(ea.seq, ea.type, _short(ea.payload), _short(eb.payload), _diff(ea, eb)))
+            if stop_at_first:
+                break
+        else:
+            rep.compared += 1
+    if not rep.divergences and len(a) != len(b):
+        i = n
+        ea = a[i] if i < len(a) else None
+        eb = b[i] if i < len(b) else None
+        seq = (ea or eb).seq  # type: ignore[union-attr]
+        typ = (ea or eb).type  # type: ignore[union-attr]
+        rep.divergences.append(
+            Divergence(seq, typ, _short(ea.payload) if ea else "(log ends)", _short(eb.payload) if eb else "(re-run ends)", _diff(ea, eb))
+        )
+    rep.identical = not rep.divergences
+
+
+def replay_events(
+    events: Sequence[Event],
+    metadata: dict[str, dict[str, str]],
+    *,
+    cfg: ExamConfig | None = None,
+    components: Components | None = None,
+    stop_at_first: bool = True,
+    path: Path = Path("<events>"),
+) -> tuple[ReplayReport, list[Event]]:
+    """Re-run the exam on the logged inputs; returns the report and the re-run's events."""
+    try:
+        exam_meta = metadata["exam"]
+        seed = int(exam_meta["seed"])
+        sid = exam_meta["session_id"]
+        patient = exam_meta.get("patient", "unknown")
+        logged_cfg = config_from_json(metadata["protocol"]["config"])
+    except (KeyError, ValueError) as e:
+        raise ReplayError(f"{path}: the log lacks the exam metadata needed to replay it ({e}); was it written by `auscultate exam`?") from None
+    started = [e.payload for e in events if isinstance(e.payload, m.ExamStarted)]
+    if started:
+        patient = started[0].patient
+    changed = cfg is not None and cfg.sha256() != logged_cfg.sha256()
+    cfg = cfg or logged_cfg
+    rep = ReplayReport(path)
+    clock = ReplayClock()
+    new: list[Event] = []
+    holder: list[Exam] = []
+    log = ReplayLog(events, clock, lambda: holder[0]._seq + 1 if holder else 1)
+    ids = {p.device: p.device_id for p in (e.payload for e in events) if isinstance(p, m.DeviceIdentity)}
+    devices = Devices(
+        arm=_ReplayArm(log, ids.get("arm", "arm")),
+        camera=_ReplayCamera(log, ids.get("camera", "camera")),
+        stethoscope=_ReplayStethoscope(log, ids.get("stethoscope", "stethoscope")),
+        operator=_ReplayOperator(log, ids.get("operator", "operator")),
+    )
+    exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components, on_event=new.append)
+    holder.append(exam)
+    try:
+        exam.run()
+    except ReplayStop as e:
+        rep.stopped = f"stopped at seq {e.seq}: {e.why}"
+    rep.sim_time_s = clock.now_ns() / 1e9
+    compare(events, new, stop_at_first, rep, changed_config=changed)
+    if rep.stopped and rep.identical:
+        # everything compared was identical, but the re-run needed more than the log holds
+        rep.identical = False
+        rep.divergences.append(Divergence(new[-1].seq + 1 if new else 1, "replay.stopped", "", rep.stopped, ""))
+    return rep, new
+
+
+def replay_log(
+    path: Path,
+    *,
+    config: Path | None = None,
+    overrides: Sequence[str] = (),
+    stop_at_first: bool = True,
+    components: Components | None = None,
+) -> ReplayReport:
+    path = Path(path)
+    rr = ReadReport(path)
+    try:
+        events = read_log(path, rr)
+    except LogError:
+        raise
+    if not events:
+        raise ReplayError(f"{path}: the log holds no events; nothing to replay")
+    cfg = None
+    if config is not None or overrides:
+        base = config_from_json(rr.metadata.get("protocol", {}).get("config", "{}")).to_dict() if config is None else None
+        cfg = load_config(config, list(overrides), base=_as_toml_dict(base) if base else None)
+    rep, _ = replay_events(events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path)
+    if rr.recovered:
+        rep.log_note = rr.note
+    return rep
+
+
+def _as_toml_dict(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else (_as_toml_dict(v) if isinstance(v, dict) else v)) for k, v in d.items()}
+
+
+def format_report(rep: ReplayReport, all_: bool = False) -> str:
+    lines = []
+    if rep.log_note:
+        lines.append(f"note: {rep.log_note}")
+    if rep.identical:
+        lines.append(f"identical: {rep.compared} decisions")
+        return "\n".join(lines)
+    lines.append(f"diverged after {rep.compared} identical decisions (of {rep.logged_decisions} logged)")
+    if rep.stopped:
+        lines.append(rep.stopped)
+    for d in rep.divergences if all_ else rep.divergences[:1]:
+        lines.append(f"first divergence at seq {d.seq} ({d.type})" if d is rep.divergences[0] else f"divergence at seq {d.seq} ({d.type})")
+        lines.append(f"  logged: {d.logged}")
+        lines.append(f"  new:    {d.new}")
+        if d.diff:
+            lines.append("  diff:")
+            lines.extend("    " + ln for ln in d.diff.splitlines())
+    if not all_ and len(rep.divergences) > 1:
+        lines.append(f"({len(rep.divergences) - 1} more; use --all)")
+    return "\n".join(lines)
