@@ -10,9 +10,9 @@ sets their strength (chosen so that one level means about the same loss of audib
 * ``rub``: contact-rub bursts (band-limited 30-1500 Hz, 20-60 ms each, rate ``2 + 10 * level`` /s) at
   ``SNR = 20 - 40 * level`` dB.
 * ``hum``: motor hum (50-120 Hz fundamental and harmonics), ``SNR = 20 - 40 * level`` dB.
-* ``clip``: hard clipping at ``(1 - 0.97 * level)`` times the peak.
-* ``muffle``: low-pass at ``band_hi * (1 - 0.85 * level)`` Hz, then white noise at ``SNR = 30 - 30 * level``
-  dB (a pressed-too-hard, muffled sound still carries the electronic noise floor).
+* ``clip``: hard clipping at the ``1 - 0.6 * level`` quantile of ``|x|`` (``60 % * level`` of samples clipped).
+* ``muffle``: low-pass at ``band_hi * (1 - 0.7 * level)`` Hz, then white noise at ``SNR = 20 - 40 * level``
+  dB (a pressed-too-hard, muffled sound over the electronic noise floor).
 * ``dropout``: ``level * 90 %`` of the recording replaced by near-silence in 0.2-1 s blocks.
 """
 
@@ -96,15 +96,16 @@ def degrade(
         )
         return _add(x, np.asarray(h), snr)
     if kind == "clip":
-        peak = float(np.max(np.abs(x))) if n else 0.0
-        thr = peak * (1.0 - 0.97 * level)
+        if level <= 0.0 or n == 0:
+            return x
+        thr = float(np.quantile(np.abs(x), 1.0 - 0.6 * level))
         return np.clip(x, -thr, thr) if thr > 0 else x
     if kind == "muffle":
-        cut = max(20.0, band_hi * (1.0 - 0.85 * level))
+        cut = max(20.0, band_hi * (1.0 - 0.7 * level))
         sos = signal.butter(4, min(cut, 0.45 * fs), btype="lowpass", fs=fs, output="sos")
         y = np.asarray(signal.sosfiltfilt(sos, x))
         y *= _rms(x) / max(_rms(y), 1e-12)
-        return _add(y, rng.standard_normal(n), 30.0 - 30.0 * level)
+        return _add(y, rng.standard_normal(n), snr)
     # dropout
     y = x.copy()
     target = int(level * 0.9 * n)

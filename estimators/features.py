@@ -57,6 +57,22 @@ FEATURE_NAMES: tuple[str, ...] = (
     "env_cv",
     "clip_frac",
     "dropout_frac",
+    "band_0_25",
+    "band_25_50",
+    "band_50_100",
+    "band_100_200",
+    "band_200_400",
+    "band_400_800",
+    "band_800_1600",
+    "cep_1",
+    "cep_2",
+    "cep_3",
+    "cep_4",
+    "cep_5",
+    "cep_6",
+    "hf_burst",
+    "hf_nonstationarity",
+    "raw_periodicity_heart",
 )
 """Feature order of the model's input vector."""
 
@@ -165,6 +181,15 @@ def _svd_score(e: np.ndarray, lag: int) -> float:
     s = np.linalg.svd(mtx, compute_uv=False)
     tot = float(s.sum())
     return float(s[0] / tot) if tot > 0 else 0.0
+
+
+_LP_400 = signal.butter(2, 400.0, btype="lowpass", fs=4000, output="sos")
+
+
+def _smooth(x: np.ndarray, fs: int) -> np.ndarray:
+    """Zero-phase 400 Hz low-pass (so ``x - _smooth(x)`` keeps what lies above about 400 Hz)."""
+    sos = _LP_400 if fs == 4000 else signal.butter(2, 400.0, btype="lowpass", fs=fs, output="sos")
+    return np.asarray(signal.sosfiltfilt(sos, x))
 
 
 def _band_power(f: np.ndarray, p: np.ndarray, lo: float, hi: float) -> float:
@@ -283,6 +308,25 @@ def extract_features(
     frx = np.sqrt((x[: nfx * step].reshape(nfx, step) ** 2).mean(axis=1)) if nfx else np.zeros(1)
     med = float(np.median(frx))
     feats["dropout_frac"] = float(np.mean(frx < 0.01 * med)) if med > 0 else 1.0
+
+    # coarse spectral shape of the raw recording: log10 share of power per octave-ish band
+    for a, b in ((0, 25), (25, 50), (50, 100), (100, 200), (200, 400), (400, 800), (800, 1600)):
+        feats[f"band_{a}_{b}"] = float(np.log10((_band_power(f, p, a, b) + eps) / tot))
+    # cepstrum of the Welch PSD over 0-2 kHz (DCT-II of log power), after the MFCC/LPC families
+    logp = np.log(p[f <= 2000] + eps)
+    cep = sp_fft.dct(logp - logp.mean(), type=2, norm="ortho")
+    for k in range(1, 7):
+        feats[f"cep_{k}"] = float(cep[k]) / np.sqrt(logp.size)
+    # transients outside the target band: 100 ms frame energies of raw above 400 Hz
+    hp = x - _smooth(x, fs)
+    step10 = fs // 10
+    nf = hp.size // step10
+    if nf >= 3:
+        le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
+        feats["hf_burst"] = float(np.max(le) - np.median(le))
+        feats["hf_nonstationarity"] = float(np.std(le))
+    er = _envelope(bx, fs)
+    feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
 
     for i, name in enumerate(FEATURE_NAMES):
         v = feats.get(name, 0.0)

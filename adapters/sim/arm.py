@@ -4,8 +4,8 @@ Moves
 -----
 ``move_linear`` is a Cartesian straight line (lerp + slerp) under the request's ``v_max`` / ``w_max``;
 it takes ``T = max(d / v_max, angle / w_max)`` (:func:`planning.motion.linear_move_duration`). Before
-moving, IK (:class:`planning.kinematics.UR5eKinematics`, ikpy) is solved at waypoints every 2 cm /
-0.1 rad along the line, warm-started from the previous waypoint; a waypoint without a solution, or a
+moving, IK (:class:`planning.kinematics.UR5eKinematics`, ikpy) is solved at waypoints every 4 cm /
+0.25 rad along the line, warm-started from the previous waypoint; a waypoint without a solution, or a
 joint jump above 0.8 rad between waypoints (a configuration flip), is ``DeviceFault(kind="unreachable")``
 and the arm does not move. A line that enters the patient's body is ``DeviceFault(kind="collision")``.
 ``home`` is a joint-space move to :data:`planning.kinematics.HOME_JOINTS` whose duration is the larger of
@@ -64,8 +64,8 @@ __all__ = ["ImpedanceParams", "SimArm"]
 
 MAX_TRACE = 2000
 STREAM_HZ = 50.0
-WAYPOINT_M = 0.02
-WAYPOINT_RAD = 0.1
+WAYPOINT_M = 0.04
+WAYPOINT_RAD = 0.25
 MAX_JOINT_JUMP = 0.8
 
 

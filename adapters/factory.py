@@ -1,0 +1,66 @@
+"""Pick the device implementations by a ``type`` name: ``sim`` (in-process) or ``zenoh`` (remote).
+
+``replay`` devices are built by the replay package from a log, not here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from adapters.contracts import Devices, Operator, SimClock
+
+if TYPE_CHECKING:
+    from adapters.sim.world import SimWorld
+
+__all__ = ["DeviceConfigError", "make_devices"]
+
+
+class DeviceConfigError(ValueError):
+    """An unknown device type or a missing option (e.g. ``zenoh`` without ``connect``)."""
+
+
+def make_devices(
+    kind: Literal["sim", "zenoh"],
+    *,
+    seed: int,
+    clock: SimClock,
+    connect: str | None = None,
+    cell: str = "sim",
+    sample_rate: int = 4000,
+    bmi: float | None = None,
+    clean_sources: Path | None = None,
+    operator: Operator | None = None,
+) -> tuple[Devices, SimWorld | None]:
+    """Devices of ``kind``; the SimWorld is returned for ``sim`` (None for ``zenoh``: it lives remotely).
+
+    ``zenoh``: clients of the devices served at ``connect`` under ``auscultation/<cell>/``; the operator
+    is ``operator`` if given, else a :class:`~adapters.zenoh.client.ZenohOperator` inbox (for
+    ``auscultate abort``). ``seed``, ``bmi``, ``sample_rate``, ``clean_sources`` only apply to ``sim``
+    (the remote process was started with its own). Nothing connects until ``Devices.connect()``.
+    """
+    if kind == "sim":
+        from adapters.sim import make_sim_devices
+
+        devices, world = make_sim_devices(
+            seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources, operator=operator
+        )
+        return devices, world
+    if kind == "zenoh":
+        if not connect:
+            raise DeviceConfigError("zenoh devices need an endpoint: pass connect='tcp/127.0.0.1:7447' (--connect)")
+        from adapters.zenoh.client import ZenohArm, ZenohCamera, ZenohLink, ZenohOperator, ZenohStethoscope
+        from adapters.zenoh.config import ZenohConfigError
+
+        try:
+            link = ZenohLink(connect)
+            devs = Devices(
+                arm=ZenohArm(link, cell, clock),
+                camera=ZenohCamera(link, cell, clock),
+                stethoscope=ZenohStethoscope(link, cell, clock),
+                operator=operator if operator is not None else ZenohOperator(link, cell),
+            )
+        except ZenohConfigError as e:
+            raise DeviceConfigError(str(e)) from None
+        return devs, None
+    raise DeviceConfigError(f"unknown device type {kind!r}; use 'sim' or 'zenoh'")

@@ -1,0 +1,131 @@
+"""Command-line entry points of the Zenoh device services.
+
+* :func:`devices_command` serves the simulated patient, arm, camera and stethoscope from one process
+  (``auscultate devices --sim --listen tcp/127.0.0.1:7447``; also ``python -m adapters.zenoh.cli``).
+  It prints one line ``READY <endpoint> cell=<cell> patient=<pseudonym>`` on stdout once every service is
+  declared, then serves until SIGINT/SIGTERM (or ``--serve-seconds``).
+* :func:`abort_command` / :func:`send_operator` send an operator input to a running exam
+  (``auscultate abort --connect tcp/127.0.0.1:7447``).
+
+Both functions take plain typed keyword arguments, so ``typer`` can mount them directly.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from adapters.contracts import DeviceError, SimClock
+from adapters.zenoh.client import send_operator
+from adapters.zenoh.config import DEFAULT_ENDPOINT, ZenohConfigError, ZenohSettings, check_cell, open_session
+from logs.messages import AbortRequest
+
+__all__ = ["abort_command", "devices_command", "send_operator"]
+
+
+class DevicesCommandError(ValueError):
+    """A bad option of ``auscultate devices`` (the message says which and what to give)."""
+
+
+def devices_command(
+    sim: bool = True,
+    listen: str = DEFAULT_ENDPOINT,
+    seed: int = 0,
+    cell: str = "sim",
+    bmi: float | None = None,
+    sample_rate: int = 4000,
+    clean_sources: Path | None = None,
+    mode: str = "router",
+    allow_remote: bool = False,
+    serve_seconds: float | None = None,
+) -> int:
+    """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
+
+    ``mode`` is the Zenoh mode of this process (``router`` by default, so that the exam and
+    ``auscultate abort`` reach each other through it). Only simulated devices exist today: ``sim`` must
+    be true (a hardware driver would be served by the same :class:`DeviceServer`).
+    """
+    from adapters.sim import make_sim_devices
+    from adapters.zenoh.server import DeviceServer
+
+    if not sim:
+        raise DevicesCommandError("only simulated devices can be served (--sim); hardware drivers are not part of this build")
+    try:
+        check_cell(cell)
+        settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote)  # type: ignore[arg-type]
+        settings.validate()
+    except ZenohConfigError as e:
+        raise DevicesCommandError(str(e)) from None
+    clock = SimClock()
+    devices, world = make_sim_devices(seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources)
+    session = open_session(settings)
+    stop = threading.Event()
+
+    def _stop(*_: object) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    server = DeviceServer(session, cell, arm=devices.arm, camera=devices.camera, stethoscope=devices.stethoscope)
+    try:
+        server.start()
+        print(f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}", flush=True)
+        stop.wait(timeout=serve_seconds)
+    finally:
+        server.close()
+        session.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0
+
+
+def abort_command(
+    connect: str = DEFAULT_ENDPOINT, reason: str = "operator abort", cell: str = "sim", allow_remote: bool = False
+) -> int:
+    """Send an ``AbortRequest`` to the exam on ``cell``; 0 when the exam acknowledged it, 1 otherwise."""
+    try:
+        send_operator(connect, AbortRequest(reason=reason), cell=cell, allow_non_loopback=allow_remote)
+    except (DeviceError, ZenohConfigError) as e:
+        print(f"abort not delivered: {e}", file=sys.stderr)
+        return 1
+    print(f"abort delivered to cell {cell} via {connect}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m adapters.zenoh.cli --sim --listen tcp/127.0.0.1:7447 --seed 3``."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m adapters.zenoh.cli", description=devices_command.__doc__)
+    p.add_argument("--sim", action="store_true", default=True)
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cell", default="sim")
+    p.add_argument("--bmi", type=float, default=None)
+    p.add_argument("--sample-rate", type=int, default=4000)
+    p.add_argument("--clean-sources", type=Path, default=None)
+    p.add_argument("--mode", default="router", choices=["router", "peer"])
+    p.add_argument("--allow-remote", action="store_true")
+    p.add_argument("--serve-seconds", type=float, default=None)
+    a = p.parse_args(argv)
+    try:
+        return devices_command(
+            sim=a.sim,
+            listen=a.listen,
+            seed=a.seed,
+            cell=a.cell,
+            bmi=a.bmi,
+            sample_rate=a.sample_rate,
+            clean_sources=a.clean_sources,
+            mode=a.mode,
+            allow_remote=a.allow_remote,
+            serve_seconds=a.serve_seconds,
+        )
+    except (DevicesCommandError, ConnectionError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

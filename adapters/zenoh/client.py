@@ -1,0 +1,513 @@
+"""Zenoh clients of the device services: ZenohArm, ZenohCamera, ZenohStethoscope, ZenohOperator.
+
+Each implements its contract of :mod:`adapters.contracts` over the key expressions of ``docs/zenoh.md``.
+A request is one ``get`` on ``auscultation/<cell>/<device>/<op>`` with ``encode_wire(request)`` as payload:
+
+* no reply within the request's timeout (:class:`Timeouts`) -> :class:`DeviceTimeout`;
+* the device's liveliness token ``<device>/alive`` disappears (before or during a request) ->
+  :class:`DeviceLost`;
+* an error reply (a ``device.fault`` message) -> :class:`DeviceFault` with the device's fault kind, or
+  :class:`PayloadError` when the device says our request was malformed;
+* a reply that does not decode as the expected message -> :class:`PayloadError`;
+* ``connect()`` without a session to the endpoint or without the device's token -> :class:`DeviceNotConnected`.
+
+Simulated time: the exam's clock is advanced by the durations the replies carry (move, press, retract,
+home: ``duration_s``; record: ``seconds``; scan: :data:`adapters.sim.camera.SCAN_DURATION_S`), exactly as
+the in-process simulated devices advance it, so an exam sees the same times either way (a real clock
+ignores ``advance``). The arm's state stream (``arm/joint_state``) is buffered by the subscriber callback
+and delivered to ``subscribe()`` callbacks on the caller's thread when a request completes, with
+``t_ns`` re-based onto the exam's clock.
+
+Waiting uses ``queue.Queue.get`` with a short poll so a lost token interrupts a long request; the wait
+is bounded by Zenoh's own query timeout (this module never reads the wall clock).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import zenoh
+
+from adapters.contracts import (
+    Arm,
+    Clock,
+    DepthCamera,
+    DeviceFault,
+    DeviceLost,
+    DeviceNotConnected,
+    DeviceTimeout,
+    Operator,
+    OperatorInput,
+    PayloadError,
+    Stethoscope,
+)
+from adapters.zenoh.config import DEFAULT_ENDPOINT, ZenohSettings, check_cell, device_key, open_session
+from logs.codec import CodecError, Message, decode_wire, encode_wire
+from logs.messages import (
+    AbortRequest,
+    ArmState,
+    Audio,
+    ConfirmPress,
+    DeviceIdentity,
+    HomeRequest,
+    MoveLinearRequest,
+    MoveResult,
+    PauseRequest,
+    PointCloud,
+    PressRequest,
+    PressResult,
+    RecordRequest,
+    RetractRequest,
+    ReviewDecision,
+    ScanRequest,
+    Stopped,
+    StopRequest,
+)
+from logs.messages import DeviceFault as FaultMsg
+
+__all__ = [
+    "Timeouts",
+    "ZenohArm",
+    "ZenohCamera",
+    "ZenohLink",
+    "ZenohOperator",
+    "ZenohStethoscope",
+    "send_operator",
+]
+
+T = TypeVar("T", bound=Message)
+_POLL_S = 0.02
+
+
+@dataclass(frozen=True)
+class Timeouts:
+    """Reply timeouts in seconds (``docs/zenoh.md``): fixed ones, and margins for duration-based ones.
+
+    move / home / retract: ``2 * expected + margin``; press: ``2 * (max_travel / speed + hold_s + 6) +
+    margin``; record: ``seconds + record_margin``; scan: ``scan``; stop / state / identity: ``short``.
+    """
+
+    scan: float = 10.0
+    record_margin: float = 5.0
+    margin: float = 2.0
+    short: float = 2.0
+    connect: float = 5.0
+    scale: float = 1.0  # multiply every timeout (tests use < 1)
+
+    def __post_init__(self) -> None:
+        for k in ("scan", "record_margin", "margin", "short", "connect", "scale"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"Timeouts.{k}={v!r} must be a positive number of seconds")
+
+
+class ZenohLink:
+    """One Zenoh session shared by the device clients of a process (opened on first ``connect``).
+
+    ``connect`` is the endpoint of the devices process (``tcp/127.0.0.1:7447``); the session is a
+    ``client`` by default (everything is routed by the devices process), loopback only unless
+    ``allow_non_loopback``.
+    """
+
+    def __init__(
+        self,
+        connect: str | Sequence[str] = DEFAULT_ENDPOINT,
+        *,
+        mode: str = "client",
+        allow_non_loopback: bool = False,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.settings = ZenohSettings.of(mode, connect=connect, allow_non_loopback=allow_non_loopback)  # type: ignore[arg-type]
+        self.settings.validate()
+        self._session = session
+        self._owned = session is None
+        self._users = 0
+        self._lock = threading.Lock()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise DeviceNotConnected("zenoh", "the link is not open; call connect() first")
+        return self._session
+
+    def acquire(self, device: str) -> zenoh.Session:
+        with self._lock:
+            if self._session is None:
+                try:
+                    self._session = open_session(self.settings)
+                except ConnectionError as e:
+                    raise DeviceNotConnected(device, str(e)) from None
+            self._users += 1
+            return self._session
+
+    def release(self) -> None:
+        with self._lock:
+            self._users = max(0, self._users - 1)
+            if self._users == 0 and self._owned and self._session is not None:
+                try:
+                    self._session.close()
+                except zenoh.ZError:
+                    pass
+                self._session = None
+
+
+def _get(
+    session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float, lost: threading.Event | None, device: str
+) -> zenoh.Reply:
+    """One query; returns the first reply or raises DeviceTimeout / DeviceLost."""
+    q: queue.Queue[zenoh.Reply | None] = queue.Queue()
+    handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
+    session.get(key, handler, payload=payload, timeout=timeout_s)
+    while True:
+        if lost is not None and lost.is_set():
+            raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
+        try:
+            r = q.get(timeout=_POLL_S)
+        except queue.Empty:
+            continue
+        if r is None:
+            if lost is not None and lost.is_set():
+                raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
+            raise DeviceTimeout(device, f"no reply from {key} within {timeout_s:.1f} s")
+        return r
+
+
+def _decode_reply(device: str, key: str, r: zenoh.Reply, expect: type[T]) -> T:
+    if r.ok is None:
+        err = r.err
+        data = err.payload.to_bytes() if err is not None else b""
+        try:
+            f = decode_wire(data, expect=FaultMsg)
+        except CodecError as e:
+            raise PayloadError(device, f"undecodable error reply from {key}: {e}") from None
+        if f.kind == "malformed":
+            raise PayloadError(f.device or device, f.detail, kind="malformed")
+        raise DeviceFault(f.device or device, f.detail, kind=f.kind)
+    try:
+        return decode_wire(r.ok.payload.to_bytes(), expect=expect)  # type: ignore[no-any-return]
+    except CodecError as e:
+        raise PayloadError(device, f"undecodable reply from {key}: {e}") from None
+
+
+class _ZenohDevice:
+    """Shared machinery of the device clients: session, liveliness, requests."""
+
+    family = "device"
+
+    def __init__(self, link: ZenohLink, cell: str, clock: Clock, timeouts: Timeouts | None = None) -> None:
+        self.link = link
+        self.cell = check_cell(cell)
+        self.clock = clock
+        self.timeouts = timeouts or Timeouts()
+        self._session: zenoh.Session | None = None
+        self._lost = threading.Event()
+        self._alive = threading.Event()
+        self._liveliness_sub: Any = None
+        self._remote_id = ""
+
+    @property
+    def device_id(self) -> str:
+        return self._remote_id or f"{self.family}-zenoh-{self.cell}"
+
+    def _key(self, op: str) -> str:
+        return device_key(self.cell, self.family, op)
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._lost.set()
+            self._alive.clear()
+        else:
+            self._alive.set()
+            self._lost.clear()
+
+    def connect(self) -> None:
+        if self._session is not None:
+            return
+        session = self.link.acquire(self.family)
+        try:
+            self._liveliness_sub = session.liveliness().declare_subscriber(
+                self._key("alive"), self._on_liveliness, history=True
+            )
+            replies = session.liveliness().get(self._key("alive"), timeout=self.timeouts.connect * self.timeouts.scale)
+            found = False
+            for r in replies:
+                if r.ok is not None:
+                    found = True
+            if not found:
+                raise DeviceNotConnected(
+                    self.family, f"no {self.family} is serving under {self._key('')} (no liveliness token)"
+                )
+            self._alive.set()
+            self._session = session
+            ident = self._request("identity", None, DeviceIdentity, self.timeouts.short)
+            self._remote_id = ident.device_id
+        except BaseException:
+            self._session = None
+            if self._liveliness_sub is not None:
+                self._liveliness_sub.undeclare()
+                self._liveliness_sub = None
+            self.link.release()
+            raise
+
+    def disconnect(self) -> None:
+        if self._session is None:
+            return
+        if self._liveliness_sub is not None:
+            try:
+                self._liveliness_sub.undeclare()
+            except zenoh.ZError:
+                pass
+            self._liveliness_sub = None
+        self._session = None
+        self.link.release()
+
+    def _request(self, op: str, req: Message | None, expect: type[T], timeout_s: float) -> T:
+        if self._session is None:
+            raise DeviceNotConnected(self.family, "not connected; call connect() first")
+        if self._lost.is_set():
+            raise DeviceLost(self.family, f"the {self.family} left (its liveliness token {self._key('alive')} is gone)")
+        key = self._key(op)
+        payload = encode_wire(req) if req is not None else None
+        r = _get(self._session, key, payload, timeout_s * self.timeouts.scale, self._lost, self.family)
+        return _decode_reply(self.family, key, r, expect)
+
+    def request_raw(self, op: str, payload: bytes, timeout_s: float = 2.0) -> zenoh.Reply:
+        """Send raw bytes to ``op`` (diagnostics and tests of malformed payloads)."""
+        if self._session is None:
+            raise DeviceNotConnected(self.family, "not connected; call connect() first")
+        return _get(self._session, self._key(op), payload, timeout_s, self._lost, self.family)
+
+
+class ZenohArm(_ZenohDevice, Arm):
+    """Arm client (see the module docstring)."""
+
+    family = "arm"
+
+    def __init__(self, link: ZenohLink, cell: str, clock: Clock, timeouts: Timeouts | None = None) -> None:
+        super().__init__(link, cell, clock, timeouts)
+        self._callbacks: list[Callable[[ArmState], None]] = []
+        self._buffer: queue.Queue[ArmState] = queue.Queue()
+        self._stream_sub: Any = None
+        self._pose: tuple[float, ...] | None = None
+
+    def connect(self) -> None:
+        super().connect()
+        if self._stream_sub is None and self._session is not None:
+            self._stream_sub = self._session.declare_subscriber(self._key("joint_state"), self._on_state)
+
+    def disconnect(self) -> None:
+        if self._stream_sub is not None:
+            try:
+                self._stream_sub.undeclare()
+            except zenoh.ZError:
+                pass
+            self._stream_sub = None
+        super().disconnect()
+
+    def _on_state(self, sample: zenoh.Sample) -> None:  # Zenoh thread: decode and buffer only
+        try:
+            st = decode_wire(sample.payload.to_bytes(), expect=ArmState)
+        except CodecError:
+            return
+        self._buffer.put(st)
+
+    def subscribe(self, callback: Callable[[ArmState], None]) -> None:
+        self._callbacks.append(callback)
+
+    def _deliver(self) -> None:
+        batch: list[ArmState] = []
+        while True:
+            try:
+                batch.append(self._buffer.get_nowait())
+            except queue.Empty:
+                break
+        if not batch:
+            return
+        self._pose = batch[-1].pose
+        offset = self.clock.now_ns() - max(s.t_ns for s in batch)
+        for s in batch:
+            st = s.replace(t_ns=s.t_ns + offset)
+            for cb in list(self._callbacks):
+                cb(st)
+
+    def _move(self, op: str, req: Message, expected_s: float) -> MoveResult:
+        r = self._request(op, req, MoveResult, 2.0 * expected_s + self.timeouts.margin)
+        self.clock.advance(r.duration_s)
+        self._pose = r.pose
+        self._deliver()
+        return r
+
+    def _expected_move(self, pose: Sequence[float], v_max: float, w_max: float) -> float:
+        from planning.motion import MotionError, linear_move_duration
+
+        cur = self._pose
+        try:
+            if cur is None:
+                cur = self.state().pose
+            return linear_move_duration(cur, pose, v_max, w_max)
+        except (MotionError, DeviceFault, PayloadError, DeviceTimeout):
+            return 1.5 / max(v_max, 1e-3)
+
+    def home(self, req: HomeRequest) -> MoveResult:
+        expected = 2.0 * math.pi / max(req.w_max, 1e-3) if math.isfinite(req.w_max) else 60.0
+        if math.isfinite(req.v_max) and req.v_max > 0:
+            expected = max(expected, 1.5 / req.v_max)
+        return self._move("home", req, min(expected, 300.0))
+
+    def move_linear(self, req: MoveLinearRequest) -> MoveResult:
+        return self._move("move_linear", req, min(self._expected_move(req.pose, req.v_max, req.w_max), 300.0))
+
+    def retract(self, req: RetractRequest) -> MoveResult:
+        expected = req.distance / req.speed if (req.speed > 0 and math.isfinite(req.distance / req.speed)) else 1.0
+        return self._move("retract", req, min(abs(expected), 300.0))
+
+    def press(self, req: PressRequest) -> PressResult:
+        expected = 60.0
+        if req.speed > 0 and math.isfinite(req.max_travel / req.speed) and math.isfinite(req.hold_s):
+            expected = req.max_travel / req.speed + max(0.0, req.hold_s) + 6.0
+        r = self._request("press", req, PressResult, 2.0 * min(expected, 300.0) + self.timeouts.margin)
+        self.clock.advance(r.duration_s)
+        self._pose = r.pose
+        self._deliver()
+        return r
+
+    def stop(self, req: StopRequest) -> Stopped:
+        r = self._request("stop", req, Stopped, self.timeouts.short)
+        self._deliver()
+        return r
+
+    def state(self) -> ArmState:
+        st = self._request("state", None, ArmState, self.timeouts.short)
+        self._deliver()
+        self._pose = st.pose
+        return st.replace(t_ns=self.clock.now_ns())
+
+
+class ZenohCamera(_ZenohDevice, DepthCamera):
+    """Depth camera client."""
+
+    family = "camera"
+
+    def scan(self, req: ScanRequest) -> PointCloud:
+        from adapters.sim.camera import SCAN_DURATION_S
+
+        r = self._request("scan", req, PointCloud, self.timeouts.scan)
+        self.clock.advance(SCAN_DURATION_S)
+        return r
+
+
+class ZenohStethoscope(_ZenohDevice, Stethoscope):
+    """Stethoscope client."""
+
+    family = "stethoscope"
+
+    def record(self, req: RecordRequest) -> Audio:
+        sec = req.seconds if math.isfinite(req.seconds) else 0.0
+        r = self._request("record", req, Audio, max(0.0, min(sec, 600.0)) + self.timeouts.record_margin)
+        self.clock.advance(req.seconds)
+        return r
+
+
+# ------------------------------------------------------------------------------------------ operator
+OPERATOR_INPUTS = (AbortRequest, PauseRequest, ReviewDecision, ConfirmPress)
+
+
+class ZenohOperator(Operator):
+    """The exam's operator inbox on Zenoh: a queryable ``auscultation/<cell>/operator/input``.
+
+    ``auscultate abort --connect ENDPOINT`` (:func:`send_operator`) sends an ``AbortRequest`` (or any
+    operator input) there; ``poll()`` returns what arrived since the last call (never blocks).
+    ``show(status)`` publishes the exam's status as JSON on ``operator/status``; the token
+    ``operator/alive`` tells tools an exam is listening. A malformed input gets an error reply.
+    """
+
+    family = "operator"
+
+    def __init__(self, link: ZenohLink, cell: str = "sim", inner: Operator | None = None) -> None:
+        self.link = link
+        self.cell = check_cell(cell)
+        self.inner = inner
+        self._inbox: queue.Queue[OperatorInput] = queue.Queue()
+        self._entities: list[Any] = []
+        self._publisher: Any = None
+        self._session: zenoh.Session | None = None
+
+    @property
+    def device_id(self) -> str:
+        return f"operator-zenoh-{self.cell}"
+
+    def connect(self) -> None:
+        if self._session is not None:
+            return
+        s = self.link.acquire("operator")
+        self._session = s
+        self._entities.append(s.declare_queryable(device_key(self.cell, "operator", "input"), self._on_input))
+        self._publisher = s.declare_publisher(device_key(self.cell, "operator", "status"))
+        self._entities.append(self._publisher)
+        self._entities.append(s.liveliness().declare_token(device_key(self.cell, "operator", "alive")))
+        if self.inner is not None:
+            self.inner.connect()
+
+    def disconnect(self) -> None:
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except zenoh.ZError:
+                pass
+        self._entities.clear()
+        self._publisher = None
+        if self._session is not None:
+            self._session = None
+            self.link.release()
+
+    def _on_input(self, query: zenoh.Query) -> None:  # Zenoh thread: decode, queue, answer; no blocking
+        data = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            msg = decode_wire(data, expect=OPERATOR_INPUTS)
+        except CodecError as e:
+            query.reply_err(encode_wire(FaultMsg(device="operator", kind="malformed", detail=str(e), request="operator.input")))
+            return
+        self._inbox.put(msg)
+        query.reply(query.key_expr, encode_wire(msg))
+
+    def poll(self) -> list[OperatorInput]:
+        out: list[OperatorInput] = list(self.inner.poll()) if self.inner is not None else []
+        while True:
+            try:
+                out.append(self._inbox.get_nowait())
+            except queue.Empty:
+                return out
+
+    def show(self, status: dict[str, object]) -> None:
+        if self.inner is not None:
+            self.inner.show(status)
+        if self._publisher is not None:
+            import json
+
+            self._publisher.put(json.dumps(status, sort_keys=True, default=str).encode())
+
+
+def send_operator(
+    connect: str, msg: OperatorInput, *, cell: str = "sim", timeout_s: float = 5.0, allow_non_loopback: bool = False
+) -> OperatorInput:
+    """Send an operator input (e.g. ``AbortRequest``) to the exam listening on ``cell`` via ``connect``.
+
+    Returns the exam's acknowledgement (the message echoed). Raises :class:`DeviceNotConnected` when
+    nothing listens at ``connect``, :class:`DeviceTimeout` when no exam answers, :class:`PayloadError`
+    when the exam rejected the message.
+    """
+    if not isinstance(msg, OPERATOR_INPUTS):
+        raise TypeError(f"send_operator takes an operator input ({', '.join(c.__name__ for c in OPERATOR_INPUTS)})")
+    link = ZenohLink(connect, allow_non_loopback=allow_non_loopback)
+    session = link.acquire("operator")
+    try:
+        key = device_key(cell, "operator", "input")
+        r = _get(session, key, encode_wire(msg), timeout_s, None, "operator")
+        return _decode_reply("operator", key, r, type(msg))
+    finally:
+        link.release()

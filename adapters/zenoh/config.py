@@ -1,0 +1,135 @@
+"""Zenoh session configuration: explicit endpoints, no multicast scouting, no gossip, loopback only.
+
+Every Zenoh-facing command builds its session here (see ``docs/zenoh.md``). Defaults are the safe ones
+for a single machine: the mode is given, listen/connect endpoints are explicit (a peer's default would
+listen on every interface), multicast scouting and gossip are off, and an endpoint whose host is not a
+loopback address (``127.0.0.0/8``, ``::1``, ``localhost``) is refused unless ``allow_non_loopback`` is
+set. eclipse-zenoh 1.10's ``Config.insert_json5`` takes JSON5 *strings*; we build them with ``json``.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import zenoh
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "KEY_ROOT",
+    "ZenohConfigError",
+    "ZenohSettings",
+    "check_endpoint",
+    "device_key",
+    "make_config",
+    "open_session",
+]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+KEY_ROOT = "auscultation"
+Mode = Literal["peer", "client", "router"]
+_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws)/(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})$")
+_CELL = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+class ZenohConfigError(ValueError):
+    """A bad endpoint, mode or cell name (the message says what to give instead)."""
+
+
+def check_endpoint(endpoint: str, allow_non_loopback: bool = False) -> str:
+    """Validate ``proto/host:port``; refuse non-loopback hosts unless ``allow_non_loopback``."""
+    m = _ENDPOINT.match(endpoint.strip()) if isinstance(endpoint, str) else None
+    if m is None:
+        raise ZenohConfigError(f"endpoint {endpoint!r} is not of the form tcp/127.0.0.1:7447 (proto/host:port)")
+    host, port = m.group(2).strip("[]"), int(m.group(3))
+    if not 0 <= port <= 65535:
+        raise ZenohConfigError(f"endpoint {endpoint!r}: port {port} is outside 0..65535")
+    if not allow_non_loopback:
+        loop = host == "localhost"
+        if not loop:
+            try:
+                loop = ipaddress.ip_address(host).is_loopback
+            except ValueError:
+                loop = False
+        if not loop:
+            raise ZenohConfigError(
+                f"endpoint {endpoint!r} is not a loopback address; use 127.0.0.1, or pass allow_non_loopback "
+                "(--allow-remote) to reach another machine"
+            )
+    return endpoint.strip()
+
+
+def check_cell(cell: str) -> str:
+    if not isinstance(cell, str) or not _CELL.match(cell):
+        raise ZenohConfigError(f"cell name {cell!r} must be letters, digits, '_' or '-' (it is a key segment)")
+    return cell
+
+
+def device_key(cell: str, device: str, op: str) -> str:
+    """``auscultation/<cell>/<device>/<op>``."""
+    return f"{KEY_ROOT}/{check_cell(cell)}/{device}/{op}"
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """What a session needs: mode, endpoints, scouting; see the module docstring for the defaults."""
+
+    mode: Mode = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast_scouting: bool = False
+    gossip: bool = False
+    allow_non_loopback: bool = False
+
+    @staticmethod
+    def of(
+        mode: Mode = "peer",
+        listen: str | Sequence[str] | None = None,
+        connect: str | Sequence[str] | None = None,
+        allow_non_loopback: bool = False,
+    ) -> ZenohSettings:
+        def tup(v: str | Sequence[str] | None) -> tuple[str, ...]:
+            if v is None:
+                return ()
+            return (v,) if isinstance(v, str) else tuple(v)
+
+        return ZenohSettings(mode=mode, listen=tup(listen), connect=tup(connect), allow_non_loopback=allow_non_loopback)
+
+    def validate(self) -> None:
+        if self.mode not in ("peer", "client", "router"):
+            raise ZenohConfigError(f"mode={self.mode!r} must be 'peer', 'client' or 'router'")
+        for ep in self.listen + self.connect:
+            check_endpoint(ep, self.allow_non_loopback)
+        if self.mode == "client" and self.listen:
+            raise ZenohConfigError("a client session does not listen; give connect endpoints only")
+        if self.mode == "client" and not self.connect:
+            raise ZenohConfigError("a client session needs a connect endpoint, e.g. tcp/127.0.0.1:7447")
+        if self.mode in ("peer", "router") and not self.listen and not self.connect:
+            raise ZenohConfigError(f"a {self.mode} session needs a listen or connect endpoint")
+
+
+def make_config(settings: ZenohSettings) -> zenoh.Config:
+    """A ``zenoh.Config`` for ``settings`` (validated first)."""
+    settings.validate()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(settings.mode))
+    if settings.mode != "client":
+        conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.multicast_scouting)))
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(bool(settings.gossip)))
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a session; a failure to connect or listen is a :class:`ConnectionError` with the endpoints."""
+    conf = make_config(settings)
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as e:
+        eps = ", ".join(settings.listen + settings.connect)
+        raise ConnectionError(f"cannot open a zenoh {settings.mode} session on {eps}: {e}") from None
