@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -22,7 +22,7 @@ app = typer.Typer(
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-class StructureOpt(str, Enum):
+class StructureOpt(StrEnum):
     heart = "heart"
     lung = "lung"
 

@@ -72,6 +72,14 @@ def _crop(x: np.ndarray, rate: int, seconds: float, rng: np.random.Generator) ->
     return x[s : s + n]
 
 
+def _thin(recs: list[Recording], k: int | None, seed: int) -> list[Recording]:
+    """A seeded subset of ``k`` recordings (all when ``k`` is None), in the original order."""
+    if k is None or len(recs) <= k:
+        return recs
+    keep = set(np.random.default_rng(seed).permutation(len(recs))[:k].tolist())
+    return [r for i, r in enumerate(recs) if i in keep]
+
+
 class _Cache:
     def __init__(self) -> None:
         self._d: dict[Path, tuple[np.ndarray, int]] = {}
@@ -108,7 +116,7 @@ def _sim_samples(structure: Structure, n: int, rng: np.random.Generator, sim_mod
 
 def build_corpus(
     structure: Structure,
-    data_root: Path,
+    data_root: Path | None,
     seed: int = 0,
     n_degrade: int = 6,
     n_sim: int = 150,
@@ -116,25 +124,33 @@ def build_corpus(
     max_sources: int | None = None,
     progress: Callable[[str], None] | None = None,
     sim_module: Any | None = None,
+    max_real: int | None = None,
 ) -> list[Sample]:
     """Build the corpus for ``structure`` from ``data_root`` (the ``shared/data`` layout).
 
     ``n_degrade`` degraded versions (random kind, level uniform in [0, 1]) per clean source crop;
     ``n_sim`` simulator recordings; ``labeled`` adds a clinic's rated folder; ``max_sources`` caps the
-    number of clean sources (for quick tests). ``sim_module`` is the simulator's sound module (an object
+    number of clean sources and ``max_real`` the recordings kept per real dataset (both for quick
+    tests); ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound module (an object
     with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in by the caller so
     that this package imports no other project package; without it no simulator samples are made.
     """
     rng = np.random.default_rng(seed)
     cache = _Cache()
     out: list[Sample] = []
-    heart_root = Path(data_root) / "heart"
-    lung_root = Path(data_root) / "lung" / "icbhi2017"
-    pascal = load_pascal(heart_root / "pascal_chsc2011")
-    icbhi = load_icbhi(lung_root)
     sources: list[Recording] = []
     noises: list[Recording] = []
-    if structure == "heart":
+    band_hi = 250.0 if structure == "heart" else 1000.0
+    if data_root is None:
+        pascal: list[Recording] = []
+        icbhi: list[Recording] = []
+    else:
+        heart_root = Path(data_root) / "heart"
+        pascal = _thin(load_pascal(heart_root / "pascal_chsc2011"), max_real, seed)
+        icbhi = load_icbhi(Path(data_root) / "lung" / "icbhi2017")
+    if data_root is None:
+        pass
+    elif structure == "heart":
         for r in pascal:
             if r.good is None:
                 continue
@@ -147,7 +163,7 @@ def build_corpus(
                     Sample(x[c : c + 4 * fs], fs, q, r.patient, "real_crop4", r.dataset, r.good, r.info)
                 )
         sources = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
-        circor = load_circor(heart_root / "circor_2022")
+        circor = _thin(load_circor(heart_root / "circor_2022"), max_real, seed)
         for r in circor:  # weak labels: evaluation only (quality NaN keeps them out of training)
             x, fs = cache.get(r.path)
             out.append(
@@ -169,11 +185,9 @@ def build_corpus(
             if r.weak.get("murmur_unknown") == 0.0 and r.weak.get("segmented_fraction", 0.0) >= 0.6
         ]
         noises = list(icbhi) + [r for r in pascal if r.good is False and r.path.parent.name == "set_a"]
-        band_hi = 250.0
     else:
         sources = list(icbhi)
         noises = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
-        band_hi = 1000.0
     if max_sources is not None:
         sources = sources[:max_sources]
     for i, src in enumerate(sources):

@@ -82,18 +82,17 @@ RR_RANGE = (8.0, 40.0)
 
 
 def clip_fraction(x: np.ndarray) -> float:
-    """Fraction of samples sitting at the recording's peak magnitude (within 0.2 %), in runs >= 2.
+    """Fraction of samples sitting at the recording's peak magnitude (within 0.2 %); 0 if under 3 do.
 
-    After Grooby's ``detect_clipping.m`` (clipping shows as consecutive samples at the rail); a clean
-    recording scores about ``1/N``.
+    After Grooby's ``detect_clipping.m`` (clipping shows as many samples at the rail); a clean
+    recording has one or two samples at its peak and scores 0.
     """
     a = np.abs(x)
     peak = float(a.max()) if a.size else 0.0
     if peak <= 0:
         return 0.0
-    at = a >= 0.998 * peak
-    runs = at[1:] & at[:-1]
-    return float(np.count_nonzero(runs)) / max(1, a.size)
+    n_at = int(np.count_nonzero(a >= 0.998 * peak))
+    return float(n_at) / max(1, a.size) if n_at >= 3 else 0.0
 
 
 def sample_entropy(u: np.ndarray, m: int = 2, r: float = 0.2) -> float:

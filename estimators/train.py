@@ -191,7 +191,7 @@ def _predict(pipe: Any, X: np.ndarray, flagged: np.ndarray) -> np.ndarray:
 
 def train(
     structure: Structure,
-    data_root: Path,
+    data_root: Path | None,
     out_dir: Path = MODELS_DIR,
     generations: int = 5,
     population: int = 20,
@@ -202,6 +202,7 @@ def train(
     n_degrade: int = 6,
     n_sim: int = 150,
     max_sources: int | None = None,
+    max_real: int | None = None,
     labeled: Path | None = None,
     test_fraction: float = 0.25,
     sim_module: str | None = "adapters.sim.sound",
@@ -212,8 +213,7 @@ def train(
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report."""
     if structure not in ("heart", "lung"):
         raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
-    data_root = Path(data_root)
-    if not data_root.is_dir():
+    if data_root is not None and not Path(data_root).is_dir():
         raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
     if not 0.0 < test_fraction < 0.9:
         raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
@@ -229,6 +229,7 @@ def train(
         max_sources=max_sources,
         sim_module=sim_mod,
         progress=None,
+        max_real=max_real,
     )
     if log:
         log(f"{structure}: {len(samples)} samples; featurising")
@@ -292,7 +293,7 @@ def train(
         "budget": {"generations": generations, "population": population, "cv": cv, "max_time_mins": max_time_mins},
         "seed": seed,
         "versions": _versions(),
-        "data_hashes": _data_hashes(data_root, structure),
+        "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},
         "command": command,
     }
     est.meta = {k: report[k] for k in ("structure", "pipeline", "seed", "versions", "command", "budget")}
@@ -329,6 +330,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-degrade", type=int, default=6)
     p.add_argument("--n-sim", type=int, default=150)
     p.add_argument("--max-sources", type=int, default=None)
+    p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
+    p.add_argument("--no-data", action="store_true", help="use only --labeled and the simulator")
     p.add_argument("--labeled", type=Path, default=None, help="folder with WAVs + labels.csv (file,quality)")
     p.add_argument("--sim-module", default="adapters.sim.sound", help="module with synthesize/force_factor; '' for none")
     p.add_argument("--paper-budget", action="store_true", help="generations 100, population 100 (the paper's)")
@@ -343,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rep = train(
             args.structure,
-            args.data,
+            None if args.no_data else args.data,
             args.out,
             generations=args.generations,
             population=args.population,
@@ -354,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
             n_degrade=args.n_degrade,
             n_sim=args.n_sim,
             max_sources=args.max_sources,
+            max_real=args.max_real,
             labeled=args.labeled,
             sim_module=args.sim_module or None,
             command=cmd,

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import io
 import json
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -57,6 +59,7 @@ class SessionLog:
         flush_every_s: float = 0.5,
         monotonic: Callable[[], float] = time.monotonic,
         extra_views: Callable[[Event], list[tuple[str, str, bytes, bytes]]] | None = None,
+        background: bool = True,
     ) -> None:
         self.path = Path(path)
         self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
@@ -69,12 +72,39 @@ class SessionLog:
         self._last_flush = monotonic()
         self._extra = extra_views
         self._closed = False
+        self._dirty = False
         self._last_seq = 0
         self.bytes_written = 0
         self.events_written = 0
         for name, data in (metadata or {}).items():
             self._w.add_metadata(name, {k: str(v) for k, v in data.items()})
-        self.flush()
+        self._flush_now()
+        # A writer thread owns the MCAP writer, so the exam loop only hands events over (its per-event
+        # cost is a queue put); it flushes on the same schedule, and finish() drains the queue first.
+        self._q: queue.SimpleQueue[Event | None] | None = None
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        if background:
+            self._q = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._drain, name="session-log", daemon=True)
+            self._thread.start()
+
+    def _drain(self) -> None:
+        assert self._q is not None
+        while True:
+            try:
+                ev = self._q.get(timeout=self._flush_every)
+            except queue.Empty:
+                if self._dirty:
+                    self._flush_now()
+                continue
+            if ev is None:
+                return
+            try:
+                self._write(ev)
+            except BaseException as e:  # noqa: BLE001 - reported to the writer's owner at the next call
+                self._error = e
+                return
 
     def _channel(self, topic: str, schema_name: str, schema: bytes, encoding: str = "jsonschema") -> int:
         cid = self._channels.get(topic)
@@ -88,36 +118,53 @@ class SessionLog:
         return cid
 
     def write(self, ev: Event) -> None:
+        """Append one event (from the exam's thread)."""
         if self._closed:
             raise LogError(f"log {self.path} is already finished")
+        if self._error is not None:
+            raise LogError(f"writing {self.path} failed: {self._error}") from self._error
+        if ev.seq <= self._last_seq:
+            raise LogError(f"event seq {ev.seq} after {self._last_seq}: the log takes events in seq order")
+        self._last_seq = ev.seq
+        if self._q is not None:
+            self._q.put(ev)
+        else:
+            self._write(ev)
+
+    def _write(self, ev: Event) -> None:
         msg = ev.payload
         cid = self._channel(topic_of(msg), f"auscultate.{msg.TYPE}/{msg.VERSION}", event_schema(type(msg)))
         data = encode_event(ev)
         self._w.add_message(channel_id=cid, log_time=ev.t_ns, publish_time=ev.t_ns, sequence=ev.seq, data=data)
         self.bytes_written += len(data)
         self.events_written += 1
-        self._last_seq = ev.seq
+        self._dirty = True
         if self._extra is not None:
             for topic, schema_name, schema, payload in self._extra(ev):
                 xid = self._channel(topic, schema_name, schema)
                 self._w.add_message(channel_id=xid, log_time=ev.t_ns, publish_time=ev.t_ns, sequence=ev.seq, data=payload)
         if self._mono() - self._last_flush >= self._flush_every:
-            self.flush()
+            self._flush_now()
 
-    def flush(self) -> None:
-        """Close the chunk in progress and push it to the OS (survives a SIGKILL of this process)."""
-        if not self._closed:
-            self._w.flush()
-            self._last_flush = self._mono()
+    def _flush_now(self) -> None:
+        self._w.flush()
+        self._last_flush = self._mono()
+        self._dirty = False
 
     def finish(self) -> None:
+        """Drain pending events, write the summary and close the file. Safe to call twice."""
         if self._closed:
             return
         self._closed = True
         try:
+            if self._thread is not None and self._q is not None:
+                self._q.put(None)
+                self._thread.join()
             self._w.finish()
         finally:
             self._f.close()
+        if self._error is not None:
+            raise LogError(f"writing {self.path} failed: {self._error}") from self._error
 
     def __enter__(self) -> SessionLog:
         return self

@@ -162,21 +162,21 @@ _VIRIDIS = np.array(
 _VIRIDIS_X = np.linspace(0.0, 1.0, len(_VIRIDIS))
 
 
-def colormap(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Viridis RGB (uint8, shape ``values.shape + (3,)``) of ``clip((v - lo) / (hi - lo), 0, 1)``.
+_LUT = np.stack([np.interp(np.linspace(0.0, 1.0, 256), _VIRIDIS_X, _VIRIDIS[:, c]) for c in range(3)], axis=1)
+_LUT = np.vstack([_LUT.round().astype(np.uint8), np.full((1, 3), 128, dtype=np.uint8)])  # row 256: grey
 
-    Non-finite values map to grey.
+
+def colormap(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Viridis RGB (uint8, shape ``values.shape + (3,)``) of ``t = clip((v - lo) / (hi - lo), 0, 1)``.
+
+    Like matplotlib's colormaps, a 256-entry table: ``LUT[round(255 t)]``. Non-finite values map to grey.
     """
     v = np.asarray(values, dtype=np.float64)
     span = hi - lo if hi > lo else 1.0
-    t = np.clip((v - lo) / span, 0.0, 1.0)
-    finite = np.isfinite(t)
-    t = np.where(finite, t, 0.0)
-    out = np.empty(t.shape + (3,), dtype=np.uint8)
-    for c in range(3):
-        out[..., c] = np.interp(t, _VIRIDIS_X, _VIRIDIS[:, c]).round().astype(np.uint8)
-    out[~finite] = 128
-    return out
+    with np.errstate(invalid="ignore"):
+        t = np.clip((v - lo) / span, 0.0, 1.0)
+    idx = np.where(np.isfinite(v), np.rint(np.nan_to_num(t) * 255.0), 256).astype(np.intp)
+    return _LUT[idx]
 
 
 _SEG = re.compile(r"[^A-Za-z0-9_\-]")

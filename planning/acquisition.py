@@ -81,7 +81,9 @@ def parse_acquisition(name: str, beta: float = 1.0) -> AcquisitionSpec:
         return AcquisitionSpec("EI")
     m = re.fullmatch(r"UCB(?:[-_ ]?([0-9]*\.?[0-9]+))?", text)
     if m is None:
-        raise AcquisitionError(f"unknown acquisition {name!r}; use 'EI', 'UCB' or 'UCB-<beta>' such as 'UCB-0.5'")
+        raise AcquisitionError(
+            f"unknown acquisition {name!r}; use 'EI', 'UCB' or 'UCB-<beta>' such as 'UCB-0.5'"
+        )
     b = float(m.group(1)) if m.group(1) is not None else float(beta)
     if not (np.isfinite(b) and b >= 0):
         raise AcquisitionError(f"UCB beta must be >= 0, got {b}")

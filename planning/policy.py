@@ -35,7 +35,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from planning.acquisition import AcquisitionSpec, argmax_masked, expected_improvement, parse_acquisition
+from planning.acquisition import AcquisitionSpec, argmax_masked, parse_acquisition
 from planning.prior import PriorMap
 from planning.spargp import PriorMode, SparGP
 from planning.types import CandidateSet, Region
@@ -151,7 +151,9 @@ class _PolicyBase:
             if idx.size == 0:
                 raise PolicyError(f"region {r.name!r} has no candidate points; widen R or re-register")
             if idx.min() < 0 or idx.max() >= xy.shape[0]:
-                raise PolicyError(f"region {r.name!r} has indices outside the CandidateSet (0..{xy.shape[0] - 1})")
+                raise PolicyError(
+                    f"region {r.name!r} has indices outside the CandidateSet (0..{xy.shape[0] - 1})"
+                )
             idx = np.unique(idx)  # sorted: ties in the argmax go to the lowest candidate index
             self._regions.append(_RegionState(r, idx, xy[idx]))
         self._by_name = {s.region.name: i for i, s in enumerate(self._regions)}
@@ -293,7 +295,6 @@ class BOPolicy(_PolicyBase):
         self.name = name
         self._cursor = 0  # revisit: the region visited now
         self._selector = BestOfPicksSelector(gp) if best_of_picks else None
-        self.ebp_all = False
 
     def _current(self) -> int | None:
         if not self.revisit:
@@ -322,8 +323,8 @@ class BOPolicy(_PolicyBase):
         s = self._regions[ri]
         valid = self._available(s)
         last_pick = s.attempts == self.n_max - 1
-        if self._selector is not None and (last_pick or self.ebp_all) and self._gp.mode == "spar":
-            vals = self._selector.expected_best(s.xy, self._incumbent(s))
+        if self._selector is not None and last_pick and self._gp.mode == "spar":
+            vals = self._selector.expected_best(ri, s.xy, self._incumbent(s))
             acq_name = "EBP"
         else:
             mean, std = self._gp.predict(s.xy)
@@ -360,12 +361,15 @@ class BestOfPicksSelector:
         self.grid = np.column_stack([tx.ravel(), ty.ravel()])  # (G, 2)
         t = self.grid - gp.theta0[:2]
         self._log_prior_t = -0.5 * ((t * t) / gp.sigma_theta[:2]).sum(axis=1)
+        self._cache: dict[int, np.ndarray] = {}  # region key -> unit maps at its candidates (G, M)
 
     def _unit_maps(self, xy: np.ndarray) -> np.ndarray:
         """``mu_o(x - t)`` for every grid ``t`` (rows) and point ``x`` (columns), shape (G, M)."""
         prior = self.gp.prior
         assert prior is not None
-        z = xy[None, :, None, :] - self.grid[:, None, None, :] - prior.centers[None, None, :, :]  # (G, M, K, 2)
+        z = (
+            xy[None, :, None, :] - self.grid[:, None, None, :] - prior.centers[None, None, :, :]
+        )  # (G, M, K, 2)
         d = np.sqrt((z * z).sum(axis=3))
         return (prior.amplitudes * np.exp(-d / prior.decay_m)).max(axis=2)
 
@@ -385,10 +389,14 @@ class BestOfPicksSelector:
         w = np.exp(logw - logw.max())
         return w / w.sum(), c
 
-    def expected_best(self, xy: np.ndarray, incumbent: float) -> np.ndarray:
+    def expected_best(self, key: int, xy: np.ndarray, incumbent: float) -> np.ndarray:
+        """``EBP`` at the points ``xy`` (M, 2) of region ``key`` (its unit maps are cached)."""
         w, c = self.posterior()
-        pred = c[:, None] * self._unit_maps(xy)  # (G, M)
-        return w @ np.maximum(pred, incumbent)
+        unit = self._cache.get(key)
+        if unit is None or unit.shape[1] != xy.shape[0]:
+            unit = self._unit_maps(np.asarray(xy, dtype=np.float64))
+            self._cache[key] = unit
+        return w @ np.maximum(c[:, None] * unit, incumbent)
 
 
 class ROPolicy(_PolicyBase):
@@ -396,7 +404,9 @@ class ROPolicy(_PolicyBase):
 
     name = "ro"
 
-    def __init__(self, cands: CandidateSet, regions: Sequence[Region], gp: SparGP, *, threshold: float) -> None:
+    def __init__(
+        self, cands: CandidateSet, regions: Sequence[Region], gp: SparGP, *, threshold: float
+    ) -> None:
         super().__init__(cands, regions, gp, n_max=1, threshold=threshold, early_stop=False)
 
     def _choose(self, ri: int) -> tuple[int, float, str]:
@@ -434,7 +444,13 @@ def make_policy(
     if prior_mode not in ("spar", "fixed", "zero"):
         raise PolicyError(f"prior_mode must be 'spar', 'fixed' or 'zero', got {prior_mode!r}")
     mode: PriorMode = prior_mode  # type: ignore[assignment]
-    gp = SparGP(prior if mode != "zero" else None, mode, sigma_theta=sigma_theta, alpha=alpha, length_scale=length_scale)
+    gp = SparGP(
+        prior if mode != "zero" else None,
+        mode,
+        sigma_theta=sigma_theta,
+        alpha=alpha,
+        length_scale=length_scale,
+    )
     if kind == "ro":
         return ROPolicy(cands, regions, gp, threshold=threshold)
     spec = parse_acquisition(acquisition, beta)

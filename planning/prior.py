@@ -86,7 +86,9 @@ class PriorMap:
         if centers.ndim != 2 or centers.shape[1] != 2 or centers.shape[0] == 0:
             raise PriorError(f"centers must have shape (K, 2) with K >= 1, got {centers.shape}")
         if amps.shape[0] != centers.shape[0]:
-            raise PriorError(f"amplitudes has {amps.shape[0]} entries but there are {centers.shape[0]} centers")
+            raise PriorError(
+                f"amplitudes has {amps.shape[0]} entries but there are {centers.shape[0]} centers"
+            )
         if not (np.all(np.isfinite(centers)) and np.all(np.isfinite(amps))):
             raise PriorError("centers and amplitudes must be finite")
         if np.any(amps < 0):
@@ -106,7 +108,9 @@ class PriorMap:
         vals = self.amplitudes[None, :] * np.exp(-d / self.decay_m)
         return th[2] * vals.max(axis=1)
 
-    def value_and_grad(self, xy: np.ndarray, theta: np.ndarray | Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def value_and_grad(
+        self, xy: np.ndarray, theta: np.ndarray | Sequence[float]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``mu_theta(x)`` (N,) and its gradient with respect to ``theta`` (N, 3).
 
         With ``z = x - t``, ``k*`` the winning bump and ``r = ||z - l_k*||``, ``b = a_k* exp(-r/w)``:
@@ -150,10 +154,14 @@ def prior_from_landmarks(
     ``amplitude`` is one peak quality for all landmarks or one per name.
     """
     if len(names) == 0:
-        raise PriorError("names is empty: pass the landmarks of one structure, e.g. planning.types.HEART_LANDMARKS")
+        raise PriorError(
+            "names is empty: pass the landmarks of one structure, e.g. planning.types.HEART_LANDMARKS"
+        )
     missing = [n for n in names if n not in landmarks_xy]
     if missing:
-        raise PriorError(f"landmarks missing from the registration: {missing}; register them or enter them by hand")
+        raise PriorError(
+            f"landmarks missing from the registration: {missing}; register them or enter them by hand"
+        )
     centers = np.stack([np.asarray(landmarks_xy[n], dtype=np.float64).reshape(-1)[:2] for n in names])
     amps = np.broadcast_to(np.asarray(amplitude, dtype=np.float64), (len(names),)).copy()
     return PriorMap(centers, amps, decay_m)

@@ -12,7 +12,7 @@ Pipeline of :func:`register` (times on a 2-core machine in ``benchmarks/bench_re
    hypothesis with the lowest truncated residual. Reason: deterministic, about 10x faster than RANSAC on
    these clouds (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH
    matches ambiguous. (The paper pipeline, RANSAC included, is :func:`register_paper_pipeline`.)
-3. **Non-rigid registration by shape fitting** (scipy ``least_squares``, soft-L1 loss). Nearest-point
+3. **Non-rigid registration by shape fitting** (Levenberg-Marquardt, Cauchy loss). Nearest-point
    non-rigid ICP (Amberg et al. 2007; trimesh ``nricp_amberg``) lets the template slide vertically along
    the featureless torso (the issue's prototype: nipple MAE 0.023 m). We instead fit the parameters of
    the parametric body (:mod:`planning.body_model`: BMI, shoulder width, girth, chest, belly and breast
@@ -232,15 +232,16 @@ _SHAPE_BOUNDS = {
 }
 
 
-def _soft_l1(r: np.ndarray, f: float) -> np.ndarray:
-    """Soft-L1 loss 2 f^2 (sqrt(1 + (r/f)^2) - 1) per residual."""
-    return 2.0 * f * f * (np.sqrt(1.0 + (r / f) ** 2) - 1.0)
+def _cauchy(r: np.ndarray, f: float) -> np.ndarray:
+    """Cauchy (Lorentzian) loss f^2 log(1 + (r/f)^2) per residual: far outliers (arms, head, clutter)
+    get weight ~ (f/r)^2, so they cannot pull the torso outwards as a soft-L1 loss would."""
+    return f * f * np.log1p((r / f) ** 2)
 
 
 def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: float, max_iter: int) -> np.ndarray:
-    """Levenberg-Marquardt on a soft-L1 robust cost by iteratively re-weighted least squares.
+    """Levenberg-Marquardt on a Cauchy robust cost by iteratively re-weighted least squares.
 
-    Each iteration: forward-difference Jacobian J, weights w_i = rho'(r_i^2) = 1 / sqrt(1 + (r_i/f)^2),
+    Each iteration: forward-difference Jacobian J, Cauchy weights w_i = 1 / (1 + (r_i/f)^2),
     step dx = -(J^T W J + lambda diag(J^T W J))^-1 J^T W r, clipped to the box [lo, hi]; lambda falls
     on success and grows on failure (Marquardt 1963). Written here rather than ``scipy.optimize.
     least_squares`` because its per-iteration SVD of the (N, 13) Jacobian dominated the run time
@@ -249,7 +250,7 @@ def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: fl
     """
     x = x0.astype(np.float64).copy()
     r = fun(x)
-    cost = float(_soft_l1(r, f_scale).sum())
+    cost = float(_cauchy(r, f_scale).sum())
     lam = 1e-3
     eps = 1e-6 * np.maximum(1.0, np.abs(x))
     for _ in range(max_iter):
@@ -259,7 +260,7 @@ def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: fl
             step = eps[j] if x[j] + eps[j] <= hi[j] else -eps[j]
             xj[j] += step
             jac[:, j] = (fun(xj) - r) / step
-        w = 1.0 / np.sqrt(1.0 + (r / f_scale) ** 2)
+        w = 1.0 / (1.0 + (r / f_scale) ** 2)
         a = jac.T @ (w[:, None] * jac)
         g = jac.T @ (w * r)
         improved = False
@@ -267,7 +268,7 @@ def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: fl
             dx = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), -g)
             xn = np.clip(x + dx, lo, hi)
             rn = fun(xn)
-            cn = float(_soft_l1(rn, f_scale).sum())
+            cn = float(_cauchy(rn, f_scale).sum())
             if cn < cost:
                 improved = True
                 rel = (cost - cn) / max(cost, 1e-12)
@@ -296,13 +297,14 @@ def _shape_of(base: BodyShape, x: np.ndarray) -> BodyShape:
 
 
 def _robust_cost(res: np.ndarray, scale: float = FIT_TOL_M) -> float:
-    """Mean soft-L1 cost 2 (sqrt(1 + (r/s)^2) - 1), the loss ``least_squares`` minimises."""
-    return float(np.mean(2.0 * (np.sqrt(1.0 + (res / scale) ** 2) - 1.0)))
+    """Mean Cauchy cost log(1 + (r/s)^2), the loss the shape fit minimises (unit-free)."""
+    return float(np.mean(np.log1p((res / scale) ** 2)))
 
 
 def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_iter: int = 15) -> _Fit:
     """Least-squares fit of shape parameters and a rigid correction (module docstring, step 3)."""
     p0 = _transform(body_from_scan0, cloud.points)
+    p0 = p0[:: max(1, len(p0) // 1500)]
     c0 = np.median(p0, axis=0)
     npts = len(p0)
     x0 = np.concatenate([np.zeros(6), [base.bmi], [getattr(base, k) for k in _SHAPE_KEYS]])

@@ -78,7 +78,9 @@ class SparGP:
         if th0.shape != (3,) or not np.all(np.isfinite(th0)):
             raise SparGPError(f"theta0 must be 3 finite numbers [tx, ty, c], got {list(theta0)}")
         if sig.shape != (3,) or not np.all(sig > 0):
-            raise SparGPError(f"sigma_theta must be 3 positive variances (diag of Sigma), got {list(sigma_theta)}")
+            raise SparGPError(
+                f"sigma_theta must be 3 positive variances (diag of Sigma), got {list(sigma_theta)}"
+            )
         if not (np.isfinite(alpha) and alpha > 0):
             raise SparGPError(f"alpha (observation noise variance) must be > 0, got {alpha}")
         if not (np.isfinite(length_scale) and length_scale > 0):

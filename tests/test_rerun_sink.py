@@ -102,12 +102,22 @@ def _expected_rows(events: list[Event]) -> dict[str, int]:
         elif isinstance(m, RegionPlan):
             ph = phase_name(m.side, m.structure)
             side_of[m.structure] = m.side
-            for p in (f"world/plan/{ph}/map", f"coronal/{ph}/prior/map", f"world/plan/{ph}/regions",
-                      f"coronal/{ph}/regions", f"coronal/{ph}/landmarks"):
+            for p in (
+                f"world/plan/{ph}/map",
+                f"coronal/{ph}/prior/map",
+                f"world/plan/{ph}/regions",
+                f"coronal/{ph}/regions",
+                f"coronal/{ph}/landmarks",
+            ):
                 exp[p] += 1
         elif isinstance(m, Posterior):
             ph = phase_name(m.side, m.structure)
-            for p in (f"world/plan/{ph}/map", f"coronal/{ph}/mean/map", f"coronal/{ph}/std/map", f"bo/{ph}/theta"):
+            for p in (
+                f"world/plan/{ph}/map",
+                f"coronal/{ph}/mean/map",
+                f"coronal/{ph}/std/map",
+                f"bo/{ph}/theta",
+            ):
                 exp[p] += 1
             exp[f"coronal/{ph}/observed"] += 1 if m.observed else 0
         elif isinstance(m, LocationSelected):
@@ -191,10 +201,14 @@ def test_quality_and_force_values_survive_the_round_trip(events: list[Event], tm
     assert len(scalars("press/force")) == sum(len(p.trace_force) for p in presses)
 
 
-def test_live_save_sink_writes_the_same_rows_as_the_offline_build(events: list[Event], tmp_path: Path) -> None:
+def test_live_save_sink_writes_the_same_rows_as_the_offline_build(
+    events: list[Event], tmp_path: Path
+) -> None:
     errors: list[str] = []
     path = tmp_path / "live" / "session.rrd"
-    with RerunSink("save", session_id=events[0].session_id, path=path, strict=True, on_error=errors.append) as sink:
+    with RerunSink(
+        "save", session_id=events[0].session_id, path=path, strict=True, on_error=errors.append
+    ) as sink:
         assert sink.enabled
         for ev in events:
             sink.log(ev)
@@ -243,7 +257,9 @@ def test_a_failing_backend_is_reported_once_and_never_raises(
             sink3.log(ev)
 
 
-def test_a_backend_that_cannot_start_is_reported_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_backend_that_cannot_start_is_reported_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     def no_disk(self: rr.RecordingStream, *a: Any, **k: Any) -> None:
         raise OSError("disk full")
 

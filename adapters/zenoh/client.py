@@ -233,16 +233,14 @@ class _ZenohDevice:
             self._liveliness_sub = session.liveliness().declare_subscriber(
                 self._key("alive"), self._on_liveliness, history=True
             )
-            replies = session.liveliness().get(self._key("alive"), timeout=self.timeouts.connect * self.timeouts.scale)
-            found = False
-            for r in replies:
-                if r.ok is not None:
-                    found = True
-            if not found:
+            # The token arrives through the history of the subscriber once the session's routes are up
+            # (a liveliness get right after opening a client session can miss it).
+            if not self._alive.wait(self.timeouts.connect * self.timeouts.scale):
                 raise DeviceNotConnected(
-                    self.family, f"no {self.family} is serving under {self._key('')} (no liveliness token)"
+                    self.family,
+                    f"no {self.family} is serving under {self._key('')} (no liveliness token within "
+                    f"{self.timeouts.connect * self.timeouts.scale:.1f} s)",
                 )
-            self._alive.set()
             self._session = session
             ident = self._request("identity", None, DeviceIdentity, self.timeouts.short)
             self._remote_id = ident.device_id

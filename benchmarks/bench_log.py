@@ -1,0 +1,150 @@
+"""Benchmark: event-log write throughput and the exam loop's per-event logging overhead.
+
+``auscultate bench log [--json] [--events N]``
+
+1. Throughput (MB/s of event bytes) writing 10 s audio payloads (4 kHz and 44.1 kHz float32) and
+   20k-point clouds through the session log (encode + MCAP chunking + zstd + periodic flush), against
+   a baseline measured in the same run: the same encoded bytes written raw to a file (no MCAP, no
+   compression), and encoding alone.
+2. Per-event overhead inside the exam loop: the time ``Exam.emit`` spends per event (encode, fold,
+   MCAP write) over a complete scripted exam, median and p99 (target p99 < 2 ms), against the same exam
+   with the log turned off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from logs import messages as m
+from logs.codec import Event, encode_event
+from logs.mcap_log import SessionLog
+
+
+def _payloads(rng: np.random.Generator) -> dict[str, m.Message]:
+    return {
+        "audio 10 s @ 4 kHz": m.Audio(samples=rng.standard_normal(40_000).astype(np.float32), sample_rate=4000, device_id="b"),
+        "audio 10 s @ 44.1 kHz": m.Audio(samples=rng.standard_normal(441_000).astype(np.float32), sample_rate=44100, device_id="b"),
+        "point cloud 20k": m.PointCloud(side="front", points=rng.standard_normal((20_000, 3)).astype(np.float32),
+                                        normals=rng.standard_normal((20_000, 3)).astype(np.float32),
+                                        camera_pose=(0, 0, 1, 0, 0, 0, 1), device_id="b"),
+    }
+
+
+def throughput(n: int, tmp: Path) -> list[dict[str, Any]]:
+    rng = np.random.default_rng(0)
+    rows = []
+    for name, p in _payloads(rng).items():
+        evs = [Event("bench", i + 1, i, p) for i in range(n)]
+        t0 = time.perf_counter()
+        blobs = [encode_event(e) for e in evs]
+        t_enc = time.perf_counter() - t0
+        size = sum(len(b) for b in blobs)
+        t0 = time.perf_counter()
+        with open(tmp / "raw.bin", "wb") as f:
+            for b in blobs:
+                f.write(b)
+            f.flush()
+        t_raw = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with SessionLog(tmp / "log.mcap") as log:
+            for e in evs:
+                log.write(e)
+        t_log = time.perf_counter() - t0
+        file_mb = (tmp / "log.mcap").stat().st_size / 1e6
+        rows.append({
+            "payload": name, "events": n, "event_mb": size / 1e6, "file_mb": file_mb,
+            "encode_mb_s": size / 1e6 / t_enc, "raw_write_mb_s": size / 1e6 / t_raw,
+            "session_log_mb_s": size / 1e6 / t_log,
+            "log_vs_encode_plus_raw": (t_enc + t_raw) / t_log,
+        })
+    return rows
+
+
+def loop_overhead() -> dict[str, Any]:
+    from adapters.contracts import SimClock
+    from statemachine.config import ExamConfig
+    from statemachine.exam import Exam
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the scripted fakes live in tests/
+    from tests.fakes import fake_components, fake_devices
+
+    def run(with_log: bool, tmp: Path) -> tuple[list[float], float, int]:
+        clock = SimClock()
+        devices, _ = fake_devices(clock)
+        cfg = ExamConfig()
+        log = SessionLog(tmp / "loop.mcap") if with_log else None
+        exam = Exam(cfg, devices, clock, seed=0, session_id="bench", components=fake_components(),
+                    on_event=log.write if log else None)
+        times: list[float] = []
+        orig = exam.emit
+
+        def timed(payload: m.Message) -> Event:
+            t0 = time.perf_counter()
+            ev = orig(payload)
+            times.append(time.perf_counter() - t0)
+            return ev
+
+        exam.emit = timed  # type: ignore[method-assign]
+        t0 = time.perf_counter()
+        exam.run()
+        wall = time.perf_counter() - t0
+        if log:
+            log.finish()
+        return times, wall, len(times)
+
+    with tempfile.TemporaryDirectory() as d:
+        base, wall0, n0 = run(False, Path(d))
+        logged, wall1, n1 = run(True, Path(d))
+    b, lg = np.array(base) * 1e3, np.array(logged) * 1e3
+    return {
+        "events": n1,
+        "emit_ms_median_nolog": float(np.median(b)), "emit_ms_p99_nolog": float(np.percentile(b, 99)),
+        "emit_ms_median": float(np.median(lg)), "emit_ms_p99": float(np.percentile(lg, 99)),
+        "emit_ms_max": float(lg.max()),
+        "exam_wall_s_nolog": wall0, "exam_wall_s": wall1,
+        "p99_target_ms": 2.0, "p99_ok": bool(np.percentile(lg, 99) < 2.0),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="auscultate bench log", description=__doc__.splitlines()[0])
+    ap.add_argument("--events", type=int, default=30, help="events per payload kind (default 30)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as d:
+        rows = throughput(a.events, Path(d))
+    loop = loop_overhead()
+    if a.json:
+        print(json.dumps({"throughput": rows, "loop": loop}, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    t = Table(title="Session log write throughput (MB/s of event bytes)")
+    for col in ("payload", "events", "MB", "file MB", "encode only", "raw file write", "session log", "log / (encode+raw)"):
+        t.add_column(col, justify="right")
+    for r in rows:
+        t.add_row(r["payload"], str(r["events"]), f"{r['event_mb']:.1f}", f"{r['file_mb']:.1f}", f"{r['encode_mb_s']:.0f}",
+                  f"{r['raw_write_mb_s']:.0f}", f"{r['session_log_mb_s']:.0f}", f"{r['log_vs_encode_plus_raw']:.2f}x")
+    c.print(t)
+    t2 = Table(title=f"Exam loop: time per emitted event over a scripted exam ({loop['events']} events)")
+    for col in ("", "median ms", "p99 ms", "exam wall s"):
+        t2.add_column(col, justify="right")
+    t2.add_row("no log (baseline)", f"{loop['emit_ms_median_nolog']:.3f}", f"{loop['emit_ms_p99_nolog']:.3f}", f"{loop['exam_wall_s_nolog']:.2f}")
+    t2.add_row("MCAP session log", f"{loop['emit_ms_median']:.3f}", f"{loop['emit_ms_p99']:.3f}", f"{loop['exam_wall_s']:.2f}")
+    c.print(t2)
+    c.print(f"p99 target < 2 ms: {'met' if loop['p99_ok'] else 'NOT met'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Set up everything this project needs on a fresh Debian/Ubuntu machine:
+#   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself.
+# Usage: bash scripts/setup.sh            # runtime only
+#        bash scripts/setup.sh --test     # runtime + test/lint/train extras
+set -euo pipefail
+cd "$(dirname "$0")/.."
+EXTRAS=""
+[[ "${1:-}" == "--test" ]] && EXTRAS="[test]"
+
+if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
+  echo "setup: installing libusb-1.0-0 (open3d needs it)" >&2
+  SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
+  $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
+fi
+PY="${PYTHON:-python3}"
+if [[ ! -x .venv/bin/python ]]; then
+  echo "setup: creating .venv with $($PY --version)" >&2
+  "$PY" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
+echo "setup: installing auscultate${EXTRAS} into .venv (first time: a few minutes)" >&2
+.venv/bin/python -m pip install -q -e ".${EXTRAS}" 2>&1 | grep -vE "^(WARNING: Location|  )" | grep -v "^$" >&2 || true
+.venv/bin/python -c "import open3d, zenoh, rerun, mcap, transitions" || { echo "setup: import check failed" >&2; exit 1; }
+# Rerun's CLI writes analytics settings on first run; keep it offline and quiet.
+.venv/bin/rerun analytics disable >/dev/null 2>&1 || true
