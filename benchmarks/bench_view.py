@@ -8,6 +8,8 @@ with the project's session log (Foxglove views included). Timed in the same run:
 * ``view``     -- read and decode the log, then :func:`logs.rerun_sink.build_recording` with ``save``;
 * ``map only`` -- ``build_recording`` on already-decoded events, saved (the Rerun part alone);
 * ``foxglove`` -- :func:`logs.foxglove.foxglove_views` over every event (the MCAP writer's extra cost);
+* ``cold``     -- both of the above in a fresh interpreter (imports included), as the CLI runs them;
+  the 10 s target is checked on the cold ``view --save``;
 * live sink per event (mean and worst, per event type): how much a live ``RerunSink("save")`` adds to
   each ``emit`` of the exam.
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import subprocess
 import tempfile
 import time
 from collections import defaultdict
@@ -28,6 +31,7 @@ from typing import Literal, cast
 
 import numpy as np
 
+_REPO = Path(__file__).resolve().parents[1]
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -491,6 +495,29 @@ def _read(path: Path) -> list[Event]:
         return [decode_event(m.data) for _s, _c, m in make_reader(f).iter_messages(log_time_order=False)]
 
 
+_COLD_DECODE = """
+import sys
+sys.path.insert(0, {repo!r})
+from logs.mcap_log import read_log
+read_log({log!r})
+"""
+_COLD_VIEW = """
+import sys
+from pathlib import Path
+sys.path.insert(0, {repo!r})
+from logs.mcap_log import read_log
+from logs.rerun_sink import build_recording
+build_recording(read_log({log!r}), save=Path({rrd!r}))
+"""
+
+
+def _cold(code: str) -> float:
+    """Wall time of a fresh interpreter running ``code`` (what a CLI invocation costs)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True)
+    return time.perf_counter() - t0
+
+
 def _best(times: list[float]) -> float:
     return min(times)
 
@@ -544,6 +571,16 @@ def main(argv: list[str] | None = None) -> int:
             n_views = sum(len(foxglove_views(ev)) for ev in decoded)
             t_fox.append(time.perf_counter() - t0)
 
+        # end to end, as `auscultate view --save` runs: a fresh interpreter (imports included)
+        t_cold_dec, t_cold_view = [], []
+        for r in range(args.repeat):
+            t_cold_dec.append(_cold(_COLD_DECODE.format(repo=str(_REPO), log=str(log_path))))
+            t_cold_view.append(
+                _cold(
+                    _COLD_VIEW.format(repo=str(_REPO), log=str(log_path), rrd=str(Path(tmp) / f"cold{r}.rrd"))
+                )
+            )
+
         # live sink: per-event cost of emit -> RerunSink.log (save mode)
         per_type: dict[str, list[float]] = defaultdict(list)
         errors: list[str] = []
@@ -583,8 +620,10 @@ def main(argv: list[str] | None = None) -> int:
             for k, v in sorted(per_type.items())
         },
         "rerun_rows": summary.total_rows,
+        "cold_decode_process_s": _best(t_cold_dec),
+        "cold_view_save_process_s": _best(t_cold_view),
         "target_view_save_s": 10.0,
-        "meets_target": view <= 10.0,
+        "meets_target": _best(t_cold_view) <= 10.0,
     }
     if args.json:
         print(json.dumps(figures, indent=2))
@@ -607,6 +646,8 @@ def main(argv: list[str] | None = None) -> int:
         ("Rerun mapping + save only", mp),
         ("foxglove_views over all events", fox),
         ("live sink, sum over events", live_total),
+        ("cold process: decode only (baseline)", _best(t_cold_dec)),
+        ("cold process: view --save", _best(t_cold_view)),
     ):
         t.add_row(name, f"{v:.3f}", f"{v / dec:.2f}" if dec > 0 else "-")
     con.print(t)

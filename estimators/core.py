@@ -32,8 +32,8 @@ __all__ = [
 
 MODEL_FORMAT = "auscultate-quality/1"
 MODELS_DIR = Path(__file__).resolve().parent / "models"
-MIN_SECONDS = 2.0
-"""Shorter recordings get quality 0 with flag ``too_short`` (under two heart cycles)."""
+MIN_SECONDS = 1.0
+"""Shorter recordings get quality 0 with flag ``too_short`` (about one heart cycle or less)."""
 SILENT_RMS = 1e-4
 """Recordings with RMS under this (full scale = 1) get quality 0 with flag ``silent``."""
 CLIPPED_FRACTION = 0.2
@@ -63,7 +63,7 @@ def _check_structure(structure: str) -> None:
 def featurize(audio: np.ndarray, sample_rate: int, structure: Structure) -> tuple[np.ndarray, tuple[str, ...]]:
     """Validate ``audio`` and return ``(feature vector, flags)``; flags non-empty means unusable.
 
-    Flags: ``too_short`` (< 2 s), ``silent`` (RMS < 1e-4 of full scale), ``clipped`` (>= 20 % of samples
+    Flags: ``too_short`` (< 1 s), ``silent`` (RMS < 1e-4 of full scale), ``clipped`` (>= 20 % of samples
     at the rail). Raises :class:`AudioError` for invalid input.
     """
     _check_structure(structure)

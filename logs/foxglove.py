@@ -159,8 +159,9 @@ def _point_cloud_schema() -> dict[str, Any]:
             },
             "fields": {
                 "type": "array",
-                "description": "Fields in data. At least 2 coordinate fields from x, y, and z are required for "
-                "each point's position; red, green, blue, and alpha are optional for customizing each point's color.",
+                "description": "Fields in data. At least 2 coordinate fields from x, y, and z are required "
+                "for each point's position; red, green, blue, and alpha are optional for customizing each "
+                "point's color.",
                 "items": {
                     "title": "foxglove.PackedElementField",
                     "description": "A field present within each element in a byte array of packed elements.",

@@ -237,15 +237,18 @@ def audio_envelope(
 def spectrogram_image(samples: np.ndarray, sample_rate: int, nperseg: int = SPEC_NPERSEG) -> np.ndarray:
     """Log-magnitude spectrogram as an RGB image (uint8, ``(freq_bins, frames, 3)``, low f at bottom).
 
-    ``scipy.signal.spectrogram`` (Hann window, ``nperseg`` samples, 50 % overlap, PSD scaling),
+    ``scipy.signal.spectrogram`` on float32 (Hann window, ``nperseg`` samples, 50 % overlap, PSD
+    scaling, no detrending: a view, and 2-3x faster),
     ``S_dB = 10 log10(S + 1e-20)``, shown over ``[max(S_dB) - 80 dB, max(S_dB)]`` with viridis.
     """
-    x = np.asarray(samples, dtype=np.float64).ravel()
+    x = np.asarray(samples, dtype=np.float32).ravel()
     nps = int(min(nperseg, max(len(x), 1)))
     if len(x) < 2:
         return np.zeros((1, 1, 3), dtype=np.uint8)
-    _, _, s = spectrogram(x, fs=float(sample_rate), window="hann", nperseg=nps, noverlap=nps // 2)
-    db = 10.0 * np.log10(s + 1e-20)
+    _, _, s = spectrogram(
+        x, fs=float(sample_rate), window="hann", nperseg=nps, noverlap=nps // 2, detrend=False
+    )
+    db = 10.0 * np.log10(s.astype(np.float64) + 1e-20)
     top = float(db.max())
     return colormap(db[::-1], top - SPEC_DYNAMIC_RANGE_DB, top)
 
@@ -443,7 +446,8 @@ class _Mapper:
             ), L.CRITICAL
         if isinstance(m, ExamStarted):
             return (
-                f"exam started: patient {m.patient}, seed {m.seed}, autonomy {m.autonomy}, policy {m.policy}, "
+                f"exam started: patient {m.patient}, seed {m.seed}, autonomy {m.autonomy}, "
+                f"policy {m.policy}, "
                 f"plan {', '.join(m.plan)}, config {m.config_sha256[:12]}"
             ), L.INFO
         if isinstance(m, ExamDone):
@@ -454,7 +458,8 @@ class _Mapper:
         if isinstance(m, RegionDone):
             best = "none" if m.best_quality is None else f"{m.best_quality:.3f} at #{m.best_index}"
             return (
-                f"region {m.side}:{m.structure}:{m.region} done ({m.reason}) after {m.attempts} attempts, best {best}",
+                f"region {m.side}:{m.structure}:{m.region} done ({m.reason}) after {m.attempts} attempts, "
+                f"best {best}",
                 L.INFO,
             )
         if isinstance(m, TriggerRejected):
@@ -471,7 +476,8 @@ class _Mapper:
             return f"device {m.device}: {m.implementation} {m.device_id} {m.detail}".rstrip(), L.DEBUG
         if m.TYPE == "exam.attempt_skipped":
             return (
-                f"attempt skipped: {getattr(m, 'region', '')} #{getattr(m, 'attempt', '')}: {getattr(m, 'reason', '')}",
+                f"attempt skipped: {getattr(m, 'region', '')} #{getattr(m, 'attempt', '')}: "
+                f"{getattr(m, 'reason', '')}",
                 L.WARN,
             )
         return None
@@ -693,7 +699,8 @@ class _Mapper:
         )
         st = self.phases.get(ph)
         if st is not None and 0 <= m.index < len(st.plan.points):
-            st.observed_xyz.append(tuple(float(v) for v in np.asarray(st.plan.points)[m.index]))  # type: ignore[arg-type]
+            x, y, z = (float(v) for v in np.asarray(st.plan.points)[m.index])
+            st.observed_xyz.append((x, y, z))
             st.observed_q.append(float(m.quality))
             self._log(
                 f"world/observed/{ph}",

@@ -46,8 +46,10 @@ from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
 ALL_LANDMARKS: tuple[str, ...] = FRONT_LANDMARKS + BACK_LANDMARKS
 
-#: Control heights, as fractions of the torso length L (0 pelvis, 1 base of the neck).
-_U = np.array([0.0, 0.18, 0.34, 0.52, 0.66, 0.76, 0.83, 0.90, 0.95, 1.0])
+#: Control heights, as fractions of the torso length L (0 pelvis, 1 base of the neck, then a neck stump
+#: up to NECK_TOP * L, because a camera framing the chest sees the neck).
+NECK_TOP = 1.16
+_U = np.array([0.0, 0.18, 0.34, 0.52, 0.66, 0.76, 0.83, 0.90, 0.95, 1.0, 1.08, NECK_TOP])
 
 
 class BodyModelError(ValueError):
@@ -148,7 +150,7 @@ def _pchip_eval(x: np.ndarray, y: np.ndarray, d: np.ndarray, t: np.ndarray) -> n
 class TorsoProfile:
     """The explicit surface of one :class:`BodyShape` (see the module docstring for the formulas)."""
 
-    length: float  # L, pelvis to neck base (m)
+    length: float  # L, pelvis to neck base (m); the surface goes on up to ``top`` (the neck)
     exponent: float  # super-ellipse n
     a_ctrl: np.ndarray  # half width at _U * L
     df_ctrl: np.ndarray  # front half depth
@@ -156,6 +158,11 @@ class TorsoProfile:
     bumps: tuple[tuple[float, float, float, float, float], ...]  # (x, y, amplitude, sigma_x, sigma_y)
     notch_y: float  # sternal notch height
     rib_scale: float  # vertical scale of the rib cage relative to the 1.75 m reference
+
+    @property
+    def top(self) -> float:
+        """Height of the top of the neck stump, NECK_TOP * L."""
+        return NECK_TOP * self.length
 
     @cached_property
     def _knots(self) -> np.ndarray:
@@ -175,13 +182,13 @@ class TorsoProfile:
 
     def half_width(self, y: np.ndarray) -> np.ndarray:
         """a(y), clamped to the torso's height range."""
-        return _pchip_eval(self._knots, self.a_ctrl, self._a_d, np.clip(y, 0.0, self.length))
+        return _pchip_eval(self._knots, self.a_ctrl, self._a_d, np.clip(y, 0.0, self.top))
 
     def depth(self, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
         """d_f(y) or d_b(y), clamped to the torso's height range."""
         if side == "front":
-            return _pchip_eval(self._knots, self.df_ctrl, self._df_d, np.clip(y, 0.0, self.length))
-        return _pchip_eval(self._knots, self.db_ctrl, self._db_d, np.clip(y, 0.0, self.length))
+            return _pchip_eval(self._knots, self.df_ctrl, self._df_d, np.clip(y, 0.0, self.top))
+        return _pchip_eval(self._knots, self.db_ctrl, self._db_d, np.clip(y, 0.0, self.top))
 
     def bump(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """B(x, y): sum of anisotropic Gaussians amplitude * exp(-dx^2/2sx^2 - dy^2/2sy^2)."""
@@ -238,6 +245,8 @@ def _profile(shape: BodyShape) -> TorsoProfile:
             (0.82 * shoulder + 0.010 * f) * wsk * shape.shoulder_scale,
             (0.50 * shoulder + 0.008 * f) * wsk * shape.shoulder_scale,
             (0.055 + 0.006 * f) * wsk,
+            (0.052 + 0.005 * f) * wsk,
+            (0.050 + 0.005 * f) * wsk,
         ]
     )
     belly = shape.belly_scale * wsoft
@@ -254,6 +263,8 @@ def _profile(shape: BodyShape) -> TorsoProfile:
             (0.065 + 0.010 * f) * chest_d,
             (0.052 + 0.006 * f) * wsk,
             (0.045 + 0.005 * f) * wsk,
+            (0.046 + 0.004 * f) * wsk,
+            (0.046 + 0.004 * f) * wsk,
         ]
     )
     back = shape.back_scale * wsoft
@@ -269,6 +280,8 @@ def _profile(shape: BodyShape) -> TorsoProfile:
             (0.070 + 0.010 * f) * back,
             (0.055 + 0.006 * f) * wsk,
             (0.045 + 0.005 * f) * wsk,
+            (0.050 + 0.004 * f) * wsk,
+            (0.050 + 0.004 * f) * wsk,
         ]
     )
     a = np.maximum(a, 0.03)
@@ -396,7 +409,7 @@ def _mesh_from_profile(prof: TorsoProfile, n_rings: int, n_around: int) -> tuple
     |sin|^(2/n) equals g(x/a), so the vertex lies exactly on the height field z_front / z_back.
     """
     n = prof.exponent
-    ys = np.linspace(0.0, prof.length, n_rings)
+    ys = np.linspace(0.0, prof.top, n_rings)
     phi = np.linspace(0.0, 2.0 * np.pi, n_around, endpoint=False)
     c, s = np.cos(phi), np.sin(phi)
     cx = np.sign(c) * np.abs(c) ** (2.0 / n)
@@ -414,7 +427,7 @@ def _mesh_from_profile(prof: TorsoProfile, n_rings: int, n_around: int) -> tuple
         verts[k, :, 2] = np.where(front, zf, zb)
     v = verts.reshape(-1, 3)
     bottom = np.array([[0.0, 0.0, 0.5 * (prof.df_ctrl[0] - prof.db_ctrl[0])]])
-    top = np.array([[0.0, prof.length, 0.5 * (prof.df_ctrl[-1] - prof.db_ctrl[-1])]])
+    top = np.array([[0.0, prof.top, 0.5 * (prof.df_ctrl[-1] - prof.db_ctrl[-1])]])
     v = np.vstack([v, bottom, top])
     ib, it = n_rings * n_around, n_rings * n_around + 1
     faces = []
@@ -449,10 +462,10 @@ def make_body(
     name: str | None = None,
     landmark_offset_m: tuple[float, float] = (0.005, 0.02),
     shape_noise: float = 0.04,
-    n_rings: int = 64,
+    n_rings: int = 72,
     n_around: int = 96,
 ) -> BodyModel:
-    """Parametric upper body (pelvis to neck base, no arms), closed and outward-oriented.
+    """Parametric upper body (pelvis to a neck stump, no arms), closed and outward-oriented.
 
     Girth, chest/abdomen profile, breasts (female), shoulder width follow ``shape`` (module docstring).
     With ``rng``: every free scale factor of ``shape`` is multiplied by ``1 + N(0, shape_noise)`` (a

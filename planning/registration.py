@@ -188,7 +188,7 @@ def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     Points above the neck or below the pelvis add their vertical overshoot in quadrature.
     """
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    yc = np.clip(y, 0.0, prof.length)
+    yc = np.clip(y, 0.0, prof.top)
     a = prof.half_width(yc)
     front = z >= 0
     d = np.where(front, prof.depth(yc, "front") + prof.bump(x, yc), prof.depth(yc, "back"))
@@ -198,7 +198,7 @@ def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     sn = np.abs(z) / np.maximum(r, 1e-9)
     rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
     res = r - rho
-    over = np.maximum(y - prof.length, 0.0) + np.maximum(-y, 0.0)
+    over = np.maximum(y - prof.top, 0.0) + np.maximum(-y, 0.0)
     return np.sign(res) * np.hypot(res, over)
 
 

@@ -69,9 +69,13 @@ class ReplayLog:
         self.next_seq = next_seq
         self.pairs: dict[str, deque[tuple[Event, Event]]] = defaultdict(deque)
         self.operator: dict[int, Event] = {}
+        self.states: deque[Event] = deque()
         pending: Event | None = None
         for ev in events:
             p = ev.payload
+            if isinstance(p, m.ArmState):
+                self.states.append(ev)
+                continue
             if p.KIND == "request":
                 pending = ev
             elif pending is not None and p.KIND == "input" and isinstance(p, m.DeviceFault | m.MoveResult | m.PressResult | m.Stopped | m.PointCloud | m.Audio):
@@ -135,7 +139,9 @@ class _ReplayArm(Arm):
         return self.log.answer("arm", req)  # type: ignore[no-any-return]
 
     def state(self) -> m.ArmState:
-        return m.ArmState(joints=(), pose=(0, 0, 0, 0, 0, 0, 1), wrench=(0, 0, 0, 0, 0, 0), t_ns=self.log.clock.now_ns())
+        if not self.log.states:
+            raise ReplayStop("the exam read the arm state but the log has no more samples", self.log.next_seq(), "exhausted")
+        return self.log.states.popleft().payload  # type: ignore[return-value]
 
 
 class _ReplayCamera(DepthCamera):

@@ -71,7 +71,13 @@ class MotionConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
+    """Limits enforced at the arm adapter boundary (``adapters.safety.SafeArm``); the clamped command is
+    what gets logged. 15 N is far under ISO/TS 15066's 140 N quasi-static chest limit."""
+
     force_limit_n: float = field(default=15.0, metadata=_rng(1.0, 60.0))
+    v_max: float = field(default=0.065, metadata=_rng(0.0, 0.25, True))
+    w_max: float = field(default=1.0, metadata=_rng(0.0, 3.0, True))
+    press_speed_max: float = field(default=0.03, metadata=_rng(0.0, 0.05, True))
     travel_past_surface_m: float = field(default=0.03, metadata=_rng(0.0, 0.1))
     wrench_timeout_s: float = field(default=0.2, metadata=_rng(0.001, 5.0))
     review_timeout_s: float = field(default=600.0, metadata=_rng(1.0, 86400.0))

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from adapters.contracts import Clock, DeviceError, Devices
+from adapters.contracts import Arm, Clock, DeviceError, Devices
 from logs import messages as m
 from logs.codec import Event, Message
 from statemachine.config import ExamConfig
@@ -123,6 +123,20 @@ class Exam(ExamModel):
         self.on_event = on_event
         self.xs = ExamState()
         self._seq = 0
+        from adapters.safety import SafetyLimits, SafeArm
+
+        sc = cfg.safety
+        limits = SafetyLimits(
+            force_limit_n=sc.force_limit_n,
+            max_travel_past_surface_m=sc.travel_past_surface_m,
+            v_max=sc.v_max,
+            w_max=sc.w_max,
+            press_speed_max=sc.press_speed_max,
+            wrench_timeout_s=sc.wrench_timeout_s,
+            approach_distance_m=cfg.motion.approach_distance_m,
+        )
+        #: every arm command goes through the safety layer, which logs what it actually sends
+        self.arm = SafeArm(_PoseTracker(devices.arm), limits, on_action=self.emit, on_command=self.emit)
         self.machine = ExamMachine(self, self._on_transition)
         self._phases = [_Phase(*p.split(":")) for p in cfg.phases]
         self._phase_i = 0
@@ -181,8 +195,10 @@ class Exam(ExamModel):
             raise
 
     def _call(self, device: str, fn: Callable[[Any], Message], req: Message) -> Any:
-        """Send ``req`` to a device: log the request, the reply, or the fault."""
-        self.emit(req)
+        """Send ``req`` to a device: log the request (the arm's safety layer logs the command it actually
+        sends), the reply, or the fault."""
+        if device != "arm":
+            self.emit(req)
         try:
             reply = fn(req)
         except DeviceError as e:
@@ -281,7 +297,7 @@ class Exam(ExamModel):
         self.note(f"aborting from {from_state}: {reason}", "warning")
         self.fire("abort")
         mc = self.cfg.motion
-        arm = self.devices.arm
+        arm = self.arm
         with contextlib.suppress(DeviceError):
             self._call("arm", arm.stop, m.StopRequest(reason=reason))
         off = not self.xs.in_contact
@@ -311,7 +327,7 @@ class Exam(ExamModel):
         side = self.phase.side
         mc = self.cfg.motion
         if not self.xs.homed:
-            self._call("arm", self.devices.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+            self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
         try:
             pc: m.PointCloud = self._call("camera", self.devices.camera.scan, m.ScanRequest(side=side))  # type: ignore[arg-type]
         except DeviceError as e:
@@ -450,7 +466,7 @@ class Exam(ExamModel):
             self._phase_i += 1
             if self._phase_i >= len(self._phases):
                 mc = self.cfg.motion
-                self._call("arm", self.devices.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+                self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
                 self.emit(
                     m.ExamDone(
                         regions=sum(1 for r in self.xs.regions.values() if r.done),
@@ -508,7 +524,7 @@ class Exam(ExamModel):
         try:
             r = self._call(
                 "arm",
-                self.devices.arm.move_linear,
+                self.arm.move_linear,
                 m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),  # type: ignore[arg-type]
             )
         except DeviceError as e:
@@ -519,6 +535,7 @@ class Exam(ExamModel):
         if not r.ok:
             self._skip(f"approach failed: {r.detail}")
             return
+        self.arm.expect_contact(contact)  # type: ignore[arg-type]
         self.fire("approached")
 
     def _skip(self, reason: str) -> None:
@@ -539,7 +556,7 @@ class Exam(ExamModel):
             max_travel=mc.approach_distance_m + sc.travel_past_surface_m,
             hold_s=mc.hold_s,
         )
-        r: m.PressResult = self._call("arm", self.devices.arm.press, req)
+        r: m.PressResult = self._call("arm", self.arm.press, req)
         self._press = r
         if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
             raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
@@ -549,6 +566,16 @@ class Exam(ExamModel):
             self.fire("no_contact")
             return
         self.fire("pressed")
+
+    def _check_contact_stream(self) -> None:
+        """Watchdog: abort if the wrench stream went quiet for longer than its timeout while in contact."""
+        st = self.devices.arm.state()
+        self.emit(st)
+        if self.xs.in_contact and st.t_ns > 0:
+            age = (self.clock.now_ns() - st.t_ns) / 1e9
+            if age > self.cfg.safety.wrench_timeout_s:
+                raise ExamAbort(f"watchdog: no wrench sample for {age:.2f} s while in contact "
+                                f"(limit {self.cfg.safety.wrench_timeout_s:.2f} s)")
 
     def _do_Record(self) -> None:
         rc = self.cfg.recording
@@ -564,6 +591,7 @@ class Exam(ExamModel):
                 self.note(f"recording failed ({e.kind}); recording again", "warning")
                 return
             raise
+        self._check_contact_stream()
         self.fire("recorded")
 
     def _do_Estimate(self) -> None:
@@ -602,7 +630,7 @@ class Exam(ExamModel):
         travel = self._press.travel_m if self._press is not None else 0.0
         self._call(
             "arm",
-            self.devices.arm.retract,
+            self.arm.retract,
             m.RetractRequest(direction=_vec(self._sel_normal), distance=max(travel, 0.0), speed=mc.v_max),
         )
         self.fire("retracted")
@@ -649,6 +677,54 @@ class Exam(ExamModel):
         )
 
     # Idle/Done/Abort have no work: the loop never calls them.
+
+
+class _PoseTracker(Arm):
+    """Forwards every command to the real arm and remembers the pose its replies reported.
+
+    The safety layer asks ``state()`` for the current pose; answering from the logged replies (instead
+    of an unlogged read of the state stream) keeps its decisions a function of the log, so replay
+    reproduces them."""
+
+    def __init__(self, inner: Arm) -> None:
+        self.inner = inner
+        self.pose: m.Pose7 | None = None
+
+    @property
+    def device_id(self) -> str:
+        return self.inner.device_id
+
+    def connect(self) -> None:
+        self.inner.connect()
+
+    def disconnect(self) -> None:
+        self.inner.disconnect()
+
+    def _track(self, r: Any) -> Any:
+        p = getattr(r, "pose", None)
+        if p is not None and len(p) == 7:
+            self.pose = p
+        return r
+
+    def home(self, req: m.HomeRequest) -> m.MoveResult:
+        return self._track(self.inner.home(req))  # type: ignore[no-any-return]
+
+    def move_linear(self, req: m.MoveLinearRequest) -> m.MoveResult:
+        return self._track(self.inner.move_linear(req))  # type: ignore[no-any-return]
+
+    def press(self, req: m.PressRequest) -> m.PressResult:
+        return self._track(self.inner.press(req))  # type: ignore[no-any-return]
+
+    def retract(self, req: m.RetractRequest) -> m.MoveResult:
+        return self._track(self.inner.retract(req))  # type: ignore[no-any-return]
+
+    def stop(self, req: m.StopRequest) -> m.Stopped:
+        return self._track(self.inner.stop(req))  # type: ignore[no-any-return]
+
+    def state(self) -> m.ArmState:
+        if self.pose is None:
+            raise DeviceError("arm", "no pose reported yet")
+        return m.ArmState(joints=(), pose=self.pose, wrench=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
 
 
 def _vec(v: Any) -> tuple[float, float, float]:

@@ -62,7 +62,7 @@ def test_errors_are_value_errors_with_one_line() -> None:
 
 def test_flags_give_zero_quality() -> None:
     rng = np.random.default_rng(0)
-    short = EST.score(_heart_like(1.0, 4000, rng), 4000)
+    short = EST.score(_heart_like(0.8, 4000, rng), 4000)
     assert short.quality == 0.0 and "too_short" in short.flags
     silent = EST.score(np.zeros(40000), 4000)
     assert silent.quality == 0.0 and silent.flags == ("silent",)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import base64
 import importlib.util
 import json
+import os
+import subprocess
 import sys
 from collections import Counter
 from pathlib import Path
@@ -321,3 +323,43 @@ def test_session_log_writer_adds_the_views_and_its_reader_skips_them(
     assert rep.skipped == sum(len(foxglove_views(e)) for e in events)
     presses = [e for e in events if isinstance(e.payload, PressResult)]
     assert presses and all(len(foxglove_views(e)) == 1 for e in presses)
+
+
+def test_rerun_cli_checks_and_converts_the_log(events: list[Event], tmp_path: Path) -> None:
+    exe = Path(sys.executable).parent / "rerun"
+    if not exe.exists():
+        pytest.skip(f"the rerun CLI is not installed beside {sys.executable}")
+    path = tmp_path / "session.mcap"
+    counts = _write_mcap(path, events)
+    home = tmp_path / "home"
+    home.mkdir()
+    # The CLI writes analytics settings on first run: keep them in a throwaway home, switched off.
+    env = {
+        **os.environ,
+        "HOME": str(home),
+        "XDG_CONFIG_HOME": str(home / ".config"),
+        "XDG_DATA_HOME": str(home / ".local" / "share"),
+    }
+    subprocess.run([str(exe), "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
+    chk = subprocess.run(
+        [str(exe), "mcap", "check", str(path)], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert chk.returncode == 0, chk.stdout + chk.stderr
+    lines = {ln.split()[-2]: ln.split()[0] for ln in chk.stdout.splitlines() if ln.strip().endswith("—")}
+    for topic in counts:
+        assert lines.get(topic) == "ok", (topic, chk.stdout)
+    rrd = tmp_path / "converted.rrd"
+    conv = subprocess.run(
+        [str(exe), "mcap", "convert", str(path), "-o", str(rrd)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert conv.returncode == 0, conv.stderr
+    rows: Counter[str] = Counter()
+    for c in rr.chunk.RrdReader(rrd).stream().to_chunks():
+        if not c.is_static:
+            rows[str(c.entity_path)] += c.num_rows
+    assert rows["/foxglove/audio"] == counts["/foxglove/audio"]
+    assert rows["/foxglove/scan/front"] == counts["/foxglove/scan/front"] == 1

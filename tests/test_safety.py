@@ -29,8 +29,8 @@ from logs.messages import (
     PressResult,
     RetractRequest,
     SafetyAction,
-    StopRequest,
     Stopped,
+    StopRequest,
 )
 
 DOWN = (1.0, 0.0, 0.0, 0.0)  # quaternion (qx, qy, qz, qw): tool z axis pointing down
@@ -135,7 +135,9 @@ class Recorder:
         self.commands: list[Message] = []
 
 
-def make(inner: FakeArm | None = None, limits: SafetyLimits | None = None) -> tuple[SafeArm, FakeArm, Recorder]:
+def make(
+    inner: FakeArm | None = None, limits: SafetyLimits | None = None
+) -> tuple[SafeArm, FakeArm, Recorder]:
     inner = inner or FakeArm()
     rec = Recorder()
     arm = SafeArm(inner, limits or SafetyLimits(), rec.actions.append, rec.commands.append)
@@ -145,7 +147,9 @@ def make(inner: FakeArm | None = None, limits: SafetyLimits | None = None) -> tu
 # ------------------------------------------------------------------------------------------ limits
 def test_defaults_follow_the_paper_and_iso() -> None:
     lim = SafetyLimits()
-    assert lim.force_limit_n == 15.0 and lim.v_max == 0.065 and lim.w_max == 1.0 and lim.press_speed_max == 0.03
+    assert (
+        lim.force_limit_n == 15.0 and lim.v_max == 0.065 and lim.w_max == 1.0 and lim.press_speed_max == 0.03
+    )
     assert lim.wrench_timeout_s == 0.2 and lim.max_travel_past_surface_m == 0.03
     assert lim.in_workspace((0.4, 0.0, 0.5)) and not lim.in_workspace((2.0, 0.0, 0.5))
 
