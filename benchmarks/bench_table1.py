@@ -237,11 +237,11 @@ def simulate(
         with Progress(console=Console(stderr=True), transient=True) as bar:
             task = bar.add_task("table1", total=len(confs) * runs)
             for pol, acq, p, b in confs:
-                scores = []
+                vals: list[float] = []
                 for sc in scenarios:
-                    scores.append(run_once(pol, acq, p, b, sc, cands, tq))
+                    vals.append(run_once(pol, acq, p, b, sc, cands, tq))
                     bar.advance(task)
-                cells.append(Cell(pol, acq, p, b, np.array(scores), oracle))
+                cells.append(Cell(pol, acq, p, b, np.array(vals), oracle))
     else:
         for pol, acq, p, b in confs:
             scores = np.array([run_once(pol, acq, p, b, sc, cands, tq) for sc in scenarios])
@@ -258,7 +258,7 @@ def print_table(cells: list[Cell], runs: int, seconds: float) -> None:
     acqs = [a for a in ACQUISITIONS if any(c.acquisition == a for c in cells)]
     oracle = cells[0].oracle if cells else float("nan")
     extra = [p for p in EXTRA_POLICIES if any(c.policy == p for c in cells)]
-    console = Console()
+    console = Console(width=max(Console().width, 150))
     for b in budgets:
         t = Table(
             title=f"Table I, N_max = {b}: mean max quality per region, ours (paper); oracle {oracle:.3f}"

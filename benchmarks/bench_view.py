@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import subprocess
+import sys
 import tempfile
 import time
 from collections import defaultdict
@@ -639,17 +639,19 @@ def main(argv: list[str] | None = None) -> int:
     t = Table(title="auscultate view --save (target <= 10 s)")
     t.add_column("step")
     t.add_column("seconds", justify="right")
-    t.add_column("x decode", justify="right")
-    for name, v in (
-        ("decode (baseline, no Rerun)", dec),
-        ("view --save (decode + Rerun)", view),
-        ("Rerun mapping + save only", mp),
-        ("foxglove_views over all events", fox),
-        ("live sink, sum over events", live_total),
-        ("cold process: decode only (baseline)", _best(t_cold_dec)),
-        ("cold process: view --save", _best(t_cold_view)),
+    t.add_column("x baseline", justify="right")
+    cdec, cview = _best(t_cold_dec), _best(t_cold_view)
+    for name, v, base in (
+        ("decode (baseline, no Rerun)", dec, dec),
+        ("view --save (decode + Rerun)", view, dec),
+        ("Rerun mapping + save only", mp, dec),
+        ("foxglove_views over all events", fox, dec),
+        ("live sink: exam thread, sum over events", live_total, dec),
+        ("live sink: close (drain + flush)", t_close, dec),
+        ("cold process: decode only (baseline)", cdec, cdec),
+        ("cold process: view --save", cview, cdec),
     ):
-        t.add_row(name, f"{v:.3f}", f"{v / dec:.2f}" if dec > 0 else "-")
+        t.add_row(name, f"{v:.3f}", f"{v / base:.2f}" if base > 0 else "-")
     con.print(t)
     t2 = Table(title="live sink cost per event (ms)")
     for c in ("event type", "n", "mean", "max"):

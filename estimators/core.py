@@ -36,7 +36,7 @@ MIN_SECONDS = 1.0
 """Shorter recordings get quality 0 with flag ``too_short`` (about one heart cycle or less)."""
 SILENT_RMS = 1e-4
 """Recordings with RMS under this (full scale = 1) get quality 0 with flag ``silent``."""
-CLIPPED_FRACTION = 0.2
+CLIPPED_FRACTION = 0.25
 """Recordings with at least this share of samples on the rail get quality 0 with flag ``clipped``."""
 
 Structure = Literal["heart", "lung"]
@@ -63,7 +63,7 @@ def _check_structure(structure: str) -> None:
 def featurize(audio: np.ndarray, sample_rate: int, structure: Structure) -> tuple[np.ndarray, tuple[str, ...]]:
     """Validate ``audio`` and return ``(feature vector, flags)``; flags non-empty means unusable.
 
-    Flags: ``too_short`` (< 1 s), ``silent`` (RMS < 1e-4 of full scale), ``clipped`` (>= 20 % of samples
+    Flags: ``too_short`` (< 1 s), ``silent`` (RMS < 1e-4 of full scale), ``clipped`` (>= 25 % of samples
     at the rail). Raises :class:`AudioError` for invalid input.
     """
     _check_structure(structure)

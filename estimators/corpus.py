@@ -7,7 +7,9 @@ Every sample carries its patient group so that splits never put one patient on b
   a labelled folder's own graded ``quality``.
 * degraded (``kind="degraded"``): ``q = q0 * (1 - level)`` of a clean real source (``q0`` = GOOD_Q);
   heart sources are PASCAL-good and CirCor recordings of patients with a decided murmur label and
-  segmented fraction >= 0.6; lung sources are ICBHI recordings.
+  segmented fraction >= 0.6; lung sources are ICBHI recordings. PASCAL *noisy* recordings are degraded
+  too (``kind="degraded_poor"``, ``q0`` = POOR_Q): this augments the real poor labels so that they
+  weigh as much as the clean ones in training; the graded-degradation MAE is measured on clean sources.
 * simulator (``kind="sim"``): the simulator's ``synthesize`` output (module passed in), ``q = quality *
   force_factor(force)`` with contact and 0 without.
 
@@ -44,7 +46,7 @@ class Sample:
     rate: int
     quality: float
     group: str
-    kind: str  # "real" (full length) | "real_crop4" (centre 4 s) | "degraded" | "sim" | "weak" (eval only)
+    kind: str  # "real" | "real_crop4" (centre 4 s) | "degraded" | "degraded_poor" | "sim" | "weak" (eval only)
     dataset: str
     good: bool | None = None
     detail: str = ""
@@ -162,7 +164,7 @@ def build_corpus(
                 out.append(
                     Sample(x[c : c + 4 * fs], fs, q, r.patient, "real_crop4", r.dataset, r.good, r.info)
                 )
-        sources = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
+        sources = [r for r in pascal if r.good is not None and r.path.parent.name == "set_b"]
         circor = _thin(load_circor(heart_root / "circor_2022"), max_real, seed)
         for r in circor:  # weak labels: evaluation only (quality NaN keeps them out of training)
             x, fs = cache.get(r.path)
@@ -194,6 +196,8 @@ def build_corpus(
         if progress:
             progress(f"degrading {i + 1}/{len(sources)} {src.path.name}")
         x, fs = cache.get(src.path)
+        q0 = POOR_Q if src.good is False else GOOD_Q
+        kind_name = "degraded_poor" if src.good is False else "degraded"
         n_crops = 1 if structure == "heart" else max(1, int(x.size / fs // 7))
         for _c in range(n_crops):
             for j in range(n_degrade):
@@ -217,9 +221,9 @@ def build_corpus(
                     Sample(
                         y.astype(np.float32),
                         fs,
-                        GOOD_Q * (1.0 - level),
+                        q0 * (1.0 - level),
                         src.patient,
-                        "degraded",
+                        kind_name,
                         src.dataset,
                         None,
                         f"{kind}@{level:.2f}",

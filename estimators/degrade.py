@@ -10,7 +10,8 @@ sets their strength (chosen so that one level means about the same loss of audib
 * ``rub``: contact-rub bursts (band-limited 30-1500 Hz, 20-60 ms each, rate ``2 + 10 * level`` /s) at
   ``SNR = 20 - 40 * level`` dB.
 * ``hum``: motor hum (50-120 Hz fundamental and harmonics), ``SNR = 20 - 40 * level`` dB.
-* ``clip``: hard clipping at the ``1 - 0.6 * level`` quantile of ``|x|`` (``60 % * level`` of samples clipped).
+* ``clip``: hard clipping at the ``1 - 0.25 * level`` quantile of ``|x|`` (``25 % * level`` of samples
+  clipped; from 25 % on the estimator flags the recording ``clipped``).
 * ``muffle``: low-pass at ``band_hi * (1 - 0.7 * level)`` Hz, then white noise at ``SNR = 20 - 40 * level``
   dB (a pressed-too-hard, muffled sound over the electronic noise floor).
 * ``dropout``: ``level * 90 %`` of the recording replaced by near-silence in 0.2-1 s blocks.
@@ -98,7 +99,7 @@ def degrade(
     if kind == "clip":
         if level <= 0.0 or n == 0:
             return x
-        thr = float(np.quantile(np.abs(x), 1.0 - 0.6 * level))
+        thr = float(np.quantile(np.abs(x), 1.0 - 0.25 * level))
         return np.clip(x, -thr, thr) if thr > 0 else x
     if kind == "muffle":
         cut = max(20.0, band_hi * (1.0 - 0.7 * level))

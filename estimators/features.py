@@ -73,6 +73,12 @@ FEATURE_NAMES: tuple[str, ...] = (
     "hf_burst",
     "hf_nonstationarity",
     "raw_periodicity_heart",
+    "floor_250_400",
+    "floor_400_600",
+    "floor_600_1000",
+    "floor_1000_2000",
+    "frame_energy_std",
+    "frame_energy_burst",
 )
 """Feature order of the model's input vector."""
 
@@ -324,6 +330,18 @@ def extract_features(
         le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
         feats["hf_burst"] = float(np.max(le) - np.median(le))
         feats["hf_nonstationarity"] = float(np.std(le))
+    # per-frame (100 ms, hop 50 ms) spectral shares: the noise floor (10th percentile over frames of the
+    # log10 share of a band) and the spread of frame energy
+    fr_f, _, z = signal.stft(x, fs=fs, nperseg=fs // 10, noverlap=fs // 20, boundary=None, padded=False)
+    pw = np.abs(z) ** 2
+    tot_fr = pw.sum(axis=0) + 1e-20
+    for a, b in ((250, 400), (400, 600), (600, 1000), (1000, 2000)):
+        share = np.log10(pw[(fr_f >= a) & (fr_f < b)].sum(axis=0) / tot_fr + 1e-9)
+        feats[f"floor_{a}_{b}"] = float(np.percentile(share, 10)) if share.size else 0.0
+    lt = np.log10(tot_fr)
+    if lt.size >= 3:
+        feats["frame_energy_std"] = float(np.std(lt))
+        feats["frame_energy_burst"] = float(np.percentile(lt, 95) - np.percentile(lt, 50))
     er = _envelope(bx, fs)
     feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
 

@@ -31,7 +31,8 @@ sanitised to ``[A-Za-z0-9_-]``):
                                             that the head is up)
 ``coronal/{phase}/regions``                 region outlines (enclosing circle) and labels
 ``coronal/{phase}/landmarks``               landmark projections
-``coronal/{phase}/observed``                observed candidates (green, as in the paper's Fig. 9)
+``coronal/{phase}/observed``                QualityEstimated: observed candidates so far (green, as
+                                            in the paper's Fig. 9)
 ``bo/{phase}/theta``                        Posterior: MAP latent theta = (t_x, t_y, c), 3 series
 ``bo/{phase}/acquisition``                  LocationSelected: acquisition value of the choice
 ``press/force``, ``press/depth``            PressResult: trace in ``sim_time`` (starts at
@@ -58,7 +59,10 @@ from __future__ import annotations
 
 import io
 import logging
+import queue
 import re
+import sys
+import threading
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -68,14 +72,13 @@ from typing import Any, Literal
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-import soundfile as sf
-from scipy.signal import spectrogram
 
 from logs.codec import Event, Message
 from logs.messages import (
     AbortRequest,
     ApproachPlanned,
     ArmState,
+    AttemptSkipped,
     Audio,
     ConfirmPress,
     DeviceFault,
@@ -128,6 +131,9 @@ SPEC_NPERSEG = 256
 
 SPEC_DYNAMIC_RANGE_DB = 80.0
 """The spectrogram image shows ``[max - 80 dB, max]``."""
+
+GRPC_CLOSE_S = 3.0
+"""How long :meth:`RerunSink.close` waits for a ``spawn``/``connect`` sink (a viewer may be gone)."""
 
 Mode = Literal["spawn", "connect", "save", "none"]
 
@@ -241,6 +247,8 @@ def spectrogram_image(samples: np.ndarray, sample_rate: int, nperseg: int = SPEC
     scaling, no detrending: a view, and 2-3x faster),
     ``S_dB = 10 log10(S + 1e-20)``, shown over ``[max(S_dB) - 80 dB, max(S_dB)]`` with viridis.
     """
+    from scipy.signal import spectrogram  # lazy: 0.5-1 s of import that `--rerun none` never needs
+
     x = np.asarray(samples, dtype=np.float32).ravel()
     nps = int(min(nperseg, max(len(x), 1)))
     if len(x) < 2:
@@ -255,6 +263,8 @@ def spectrogram_image(samples: np.ndarray, sample_rate: int, nperseg: int = SPEC
 
 def wav_bytes(samples: np.ndarray, sample_rate: int) -> bytes:
     """16-bit PCM WAV of ``clip(samples, -1, 1)`` (libsndfile through ``soundfile``)."""
+    import soundfile as sf  # lazy, like scipy above
+
     buf = io.BytesIO()
     x = np.clip(np.asarray(samples, dtype=np.float32).ravel(), -1.0, 1.0)
     sf.write(buf, x, int(sample_rate), format="WAV", subtype="PCM_16")
@@ -345,6 +355,7 @@ class _Phase:
     std_scale: float | None = None
     observed_xyz: list[tuple[float, float, float]] = field(default_factory=list)
     observed_q: list[float] = field(default_factory=list)
+    observed_idx: list[int] = field(default_factory=list)
 
 
 class _Mapper:
@@ -474,12 +485,8 @@ class _Mapper:
             return f"press {'confirmed' if m.accept else 'skipped'} by {m.operator}", L.INFO
         if isinstance(m, DeviceIdentity):
             return f"device {m.device}: {m.implementation} {m.device_id} {m.detail}".rstrip(), L.DEBUG
-        if m.TYPE == "exam.attempt_skipped":
-            return (
-                f"attempt skipped: {getattr(m, 'region', '')} #{getattr(m, 'attempt', '')}: "
-                f"{getattr(m, 'reason', '')}",
-                L.WARN,
-            )
+        if isinstance(m, AttemptSkipped):
+            return f"attempt skipped: {m.region} #{m.attempt} (candidate {m.index}): {m.reason}", L.WARN
         return None
 
     # ---------------------------------------------------------------------------------- handlers
@@ -583,9 +590,6 @@ class _Mapper:
         self._log(
             f"coronal/{ph}/std/map", rr.Points2D(xy, radii=0.004, colors=colormap(std, 0.0, st.std_scale))
         )
-        obs = np.asarray([i for i in m.observed if 0 <= i < len(xy)], dtype=np.int64)
-        if len(obs):
-            self._log(f"coronal/{ph}/observed", rr.Points2D(xy[obs], radii=0.006, colors=_GREEN))
 
     def _selected(self, ev: Event, m: LocationSelected) -> None:
         ph = phase_name(m.side, m.structure)
@@ -702,12 +706,17 @@ class _Mapper:
             x, y, z = (float(v) for v in np.asarray(st.plan.points)[m.index])
             st.observed_xyz.append((x, y, z))
             st.observed_q.append(float(m.quality))
+            st.observed_idx.append(int(m.index))
             self._log(
                 f"world/observed/{ph}",
                 rr.Points3D(
                     np.array(st.observed_xyz), radii=0.008, colors=colormap(np.array(st.observed_q), 0.0, 1.0)
                 ),
             )
+            xy = np.asarray(st.plan.xy, dtype=np.float64).reshape(-1, 2)[st.observed_idx] * np.array(
+                [1.0, -1.0]
+            )
+            self._log(f"coronal/{ph}/observed", rr.Points2D(xy, radii=0.006, colors=_GREEN))
 
     def _transition(self, ev: Event, m: Transition) -> None:
         if m.dest not in self.states:
@@ -737,6 +746,23 @@ class _Mapper:
         )
 
 
+def _viewer_path() -> str | None:
+    """The ``rerun`` viewer installed beside this interpreter (a venv's ``bin/``), else ``None`` (PATH)."""
+    exe = Path(sys.executable).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
+    return str(exe) if exe.exists() else None
+
+
+def _spawn(rec: rr.RecordingStream, bp: rrb.Blueprint | None, connect: bool = True) -> None:
+    """Start a viewer and stream ``rec`` to it; a typed, one-line error when there is none to start."""
+    try:
+        rr.spawn(executable_path=_viewer_path(), connect=connect, default_blueprint=bp, recording=rec)
+    except Exception as e:  # noqa: BLE001 - Rerun raises RuntimeError with install instructions
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise RerunSinkError(
+            f"could not start the Rerun viewer ({first}); write the recording to a file instead (--save FILE.rrd)"
+        ) from None
+
+
 def _new_stream(session_id: str) -> rr.RecordingStream:
     """Explicit stream, no wall-clock timelines (``log_time``/``log_tick``) and no default recording."""
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session_id)
@@ -747,16 +773,24 @@ def _new_stream(session_id: str) -> rr.RecordingStream:
 
 # ---------------------------------------------------------------------------------------------- sink
 class RerunSink:
-    """The live Rerun view of a running exam; it can never stop the exam.
+    """The live Rerun view of a running exam; it can never stop or slow the exam.
 
     ``mode``: ``"save"`` streams to ``path`` (``.rrd``), ``"spawn"`` starts a viewer and streams to it,
     ``"connect"`` streams to a running viewer at ``url`` (gRPC; ``None`` means Rerun's default), and
-    ``"none"`` turns the sink off (nothing is created or written).
+    ``"none"`` turns the sink off (nothing is created or written, no thread is started).
 
-    :meth:`log` never raises unless ``strict``: the first failure (opening the backend included) is
-    reported once through ``on_error`` (default: this module's logger, level warning) and the sink
-    disables itself; later events are dropped without work. With ``strict`` the failure raises
-    :class:`RerunSinkError` (for tests).
+    Threading: the exam's thread only puts the event on a bounded queue (``queue_size``); one worker
+    thread maps the events in order and writes them. ``save`` opens its file in the constructor (fast,
+    fails early); ``spawn`` and ``connect`` open on the worker, because opening a gRPC connection
+    blocks for seconds when no viewer listens (Rerun 0.41 waits 5 s). The mapping of one
+    recording (WAV, envelope, spectrogram) takes milliseconds; neither reaches the exam. A ``strict``
+    sink (tests) does everything on the caller's thread instead, so that failures raise there.
+
+    Failures: :meth:`log` never raises unless ``strict``. The first failure (opening the backend, a
+    mapping or backend error, or a full queue because the backend stalls) is reported once through
+    ``on_error`` (default: this module's logger, level warning) and the sink disables itself; later
+    events are dropped without work. ``on_error`` may be called from the worker thread and must not
+    block. With ``strict`` the failure raises :class:`RerunSinkError`.
     """
 
     def __init__(
@@ -768,6 +802,8 @@ class RerunSink:
         url: str | None = None,
         strict: bool = False,
         on_error: Callable[[str], None] | None = None,
+        queue_size: int = 4096,
+        close_timeout_s: float = 15.0,
     ) -> None:
         if mode not in ("spawn", "connect", "save", "none"):
             raise RerunSinkConfigError(f"unknown Rerun mode {mode!r}: use one of spawn, connect, save, none")
@@ -775,66 +811,72 @@ class RerunSink:
             raise RerunSinkConfigError("Rerun mode 'save' needs a path: pass path=DIR/session.rrd")
         if not session_id:
             raise RerunSinkConfigError("the Rerun sink needs the session id: pass session_id=...")
+        if queue_size < 1:
+            raise RerunSinkConfigError(f"queue_size must be at least 1, got {queue_size}")
         self.mode: Mode = mode
         self.session_id = session_id
         self.path = Path(path) if path is not None else None
         self.url = url
         self.strict = strict
+        self.close_timeout_s = float(close_timeout_s)
         self._on_error = on_error
         self._failed: str | None = None
+        self._reported = False
+        self._lock = threading.Lock()
+        self._closed = mode == "none"
         self._rec: rr.RecordingStream | None = None
         self._mapper: _Mapper | None = None
+        self._summary: RecordingSummary | None = None
+        self._q: queue.Queue[Event | None] | None = None
+        self._thread: threading.Thread | None = None
         if mode == "none":
             return
-        try:
-            rec = _new_stream(session_id)
-            bp = blueprint()
-            if mode == "save":
-                assert self.path is not None
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                rec.save(self.path, default_blueprint=bp)
-            elif mode == "spawn":
-                rec.spawn(default_blueprint=bp)
-            else:
-                rec.connect_grpc(url, default_blueprint=bp)
-            self._rec = rec
-            self._mapper = _Mapper(rec)
-        except Exception as e:  # noqa: BLE001 - the sink must never take the exam down
-            self._fail(f"Rerun sink ({mode}) could not start: {type(e).__name__}: {e}", e)
+        if strict or mode == "save":
+            self._open()  # a local file opens in microseconds: fail early, on the caller's thread
+        if not strict:
+            self._q = queue.Queue(maxsize=queue_size)
+            self._thread = threading.Thread(target=self._run, name=f"rerun-sink-{session_id}", daemon=True)
+            self._thread.start()
 
+    # ------------------------------------------------------------------------------------ state
     @property
     def enabled(self) -> bool:
-        """True while the sink is drawing (not ``none``, not closed, no failure yet)."""
-        return self._mapper is not None and self._failed is None
+        """True while the sink accepts events (not ``none``, not closed, no failure so far)."""
+        return not self._closed and self._failed is None
 
     @property
     def error(self) -> str | None:
         """The one failure that disabled the sink, if any."""
         return self._failed
 
-    def _fail(self, text: str, exc: BaseException) -> None:
-        self._failed = text
-        self._mapper = None
-        rec, self._rec = self._rec, None
-        if rec is not None:
-            try:
-                rec.disconnect()
-            except Exception:  # noqa: BLE001, S110 - already failing; nothing more to report
-                pass
-        if self.strict:
-            raise RerunSinkError(text) from exc
-        try:
-            if self._on_error is not None:
-                self._on_error(text)
-            else:
-                _log.warning("%s; the exam goes on without the Rerun view", text)
-        except Exception:  # noqa: BLE001, S110 - a broken error callback must not stop the exam either
-            pass
+    def summary(self) -> RecordingSummary | None:
+        """Rows logged (final after :meth:`close`); ``None`` for mode ``none`` or before anything ran."""
+        if self._summary is not None:
+            return self._summary
+        m = self._mapper
+        return m.summary(self.session_id, self.path) if m is not None else None
 
-    def log(self, event: Event) -> None:
-        """Draw one event (see the module docstring for the mapping)."""
+    # ---------------------------------------------------------------------------------- backend
+    def _open(self) -> None:
+        try:
+            rec = _new_stream(self.session_id)
+            bp = blueprint()
+            if self.mode == "save":
+                assert self.path is not None
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                rec.save(self.path, default_blueprint=bp)
+            elif self.mode == "spawn":
+                _spawn(rec, bp)
+            else:
+                rec.connect_grpc(self.url, default_blueprint=bp)
+            self._rec = rec
+            self._mapper = _Mapper(rec)
+        except Exception as e:  # noqa: BLE001 - the sink must never take the exam down
+            self._fail(f"Rerun sink ({self.mode}) could not start: {type(e).__name__}: {e}", e)
+
+    def _apply(self, event: Event) -> None:
         mapper = self._mapper
-        if mapper is None:
+        if mapper is None or self._failed is not None:
             return
         try:
             mapper.apply(event)
@@ -843,22 +885,95 @@ class RerunSink:
                 f"Rerun sink failed on event seq {event.seq} ({event.type}): {type(e).__name__}: {e}", e
             )
 
-    def summary(self) -> RecordingSummary | None:
-        """Rows logged so far (``None`` for mode ``none`` or after a failure)."""
-        m = self._mapper
-        return m.summary(self.session_id, self.path) if m is not None else None
-
-    def close(self) -> None:
-        """Flush and disconnect (idempotent; never raises unless strict)."""
+    def _finish(self) -> None:
+        """Flush (bounded: a viewer that went away must not hold the exam's shutdown) and disconnect."""
+        if self._mapper is not None:
+            self._summary = self._mapper.summary(self.session_id, self.path)
         rec, self._rec = self._rec, None
-        self._mapper = None
         if rec is None:
             return
         try:
-            rec.flush()
-            rec.disconnect()
+            rec.flush(
+                timeout_sec=self.close_timeout_s if self.mode == "save" else min(2.0, self.close_timeout_s)
+            )
         except Exception as e:  # noqa: BLE001
-            self._fail(f"Rerun sink ({self.mode}) failed to close: {type(e).__name__}: {e}", e)
+            self._fail(f"Rerun sink ({self.mode}) could not flush: {type(e).__name__}: {e}", e)
+        finally:
+            try:
+                rec.disconnect()
+            except Exception:  # noqa: BLE001, S110 - nothing more to report
+                pass
+
+    def _run(self) -> None:
+        assert self._q is not None
+        if self.mode != "save":
+            self._open()  # gRPC (spawn / connect) may block for seconds: never on the exam's thread
+        while True:
+            ev = self._q.get()
+            if ev is None:
+                break
+            self._apply(ev)
+        self._finish()
+
+    def _fail(self, text: str, exc: BaseException | None) -> None:
+        with self._lock:  # the worker and the exam's thread (queue full) may both get here
+            if self._failed is None:
+                self._failed = text
+            first = not self._reported
+            self._reported = True
+        if self.strict:
+            raise RerunSinkError(text) from exc
+        if not first:
+            return
+        try:
+            if self._on_error is not None:
+                self._on_error(text)
+            else:
+                _log.warning("%s; the exam goes on without the Rerun view", text)
+        except Exception:  # noqa: BLE001, S110 - a broken error callback must not stop the exam either
+            pass
+
+    # ---------------------------------------------------------------------------------- the API
+    def log(self, event: Event) -> None:
+        """Draw one event (see the module docstring for the mapping). Never blocks, never raises."""
+        if self._closed or self._failed is not None:
+            return
+        if self._q is None:  # strict: on the caller's thread
+            self._apply(event)
+            return
+        try:
+            self._q.put_nowait(event)
+        except queue.Full:
+            self._fail(
+                f"Rerun sink fell {self._q.maxsize} events behind at seq {event.seq} (backend stalled); "
+                "the view stops here",
+                None,
+            )
+
+    def close(self) -> None:
+        """Finish the recording: drain the queue, flush, disconnect (idempotent; never raises unless
+        strict). Waits at most ``close_timeout_s + 3`` s for ``save`` and :data:`GRPC_CLOSE_S` for
+        ``spawn``/``connect``; then it reports the view as incomplete and returns."""
+        if self._closed:
+            return
+        self._closed = True
+        t = self._thread
+        if t is None:
+            self._finish()
+            return
+        assert self._q is not None
+        try:
+            self._q.put(None, timeout=self.close_timeout_s)
+        except queue.Full:
+            self._fail(
+                "Rerun sink could not finish: its backend is stalled; the view may be incomplete", None
+            )
+            return
+        # A file gets time to be complete; a viewer that does not answer gets a few seconds.
+        wait = self.close_timeout_s + 3.0 if self.mode == "save" else min(self.close_timeout_s, GRPC_CLOSE_S)
+        t.join(timeout=wait)
+        if t.is_alive():
+            self._fail(f"Rerun sink did not finish within {wait:.0f} s; the view may be incomplete", None)
 
     def __enter__(self) -> RerunSink:
         return self
@@ -873,7 +988,8 @@ def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool =
 
     ``save`` writes an ``.rrd`` there; ``spawn`` opens a viewer; with neither, the recording is built
     in memory (useful to count). The recording id is the session id of the first event. Returns rows
-    per entity path. Raises :class:`RerunSinkConfigError` for an empty log.
+    per entity path. Raises :class:`RerunSinkConfigError` for an empty log and
+    :class:`RerunSinkError` when ``spawn`` finds no viewer to start.
     """
     it: Iterator[Event] = iter(events)
     first = next(it, None)
@@ -888,12 +1004,12 @@ def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool =
         save = Path(save)
         save.parent.mkdir(parents=True, exist_ok=True)
     if save is not None and spawn:
-        rec.spawn(connect=False)
+        _spawn(rec, None, connect=False)
         rec.set_sinks(rr.FileSink(str(save)), rr.GrpcSink(), default_blueprint=bp)
     elif save is not None:
         rec.save(save, default_blueprint=bp)
     elif spawn:
-        rec.spawn(default_blueprint=bp)
+        _spawn(rec, bp)
     else:
         rec.memory_recording()
     mapper = _Mapper(rec, blueprint_phases=phases)

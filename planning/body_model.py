@@ -132,18 +132,25 @@ def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return d
 
 
-def _pchip_eval(x: np.ndarray, y: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Evaluate the cubic Hermite interpolant with knot values ``y`` and slopes ``d`` at ``t``."""
+def _hermite_basis(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Interval index and cubic Hermite basis (h00, h10 h, h01, h11 h) of the knots ``x`` at ``t``."""
     t = np.asarray(t, dtype=np.float64)
     i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, len(x) - 2)
     h = x[i + 1] - x[i]
     s = (t - x[i]) / h
-    s2, s3 = s * s, s * s * s
-    h00 = 2 * s3 - 3 * s2 + 1
-    h10 = s3 - 2 * s2 + s
-    h01 = -2 * s3 + 3 * s2
-    h11 = s3 - s2
-    return h00 * y[i] + h10 * h * d[i] + h01 * y[i + 1] + h11 * h * d[i + 1]
+    s2 = s * s
+    s3 = s2 * s
+    return i, 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h, -2 * s3 + 3 * s2, (s3 - s2) * h
+
+
+def _hermite_apply(basis: tuple[np.ndarray, ...], y: np.ndarray, d: np.ndarray) -> np.ndarray:
+    i, h00, h10, h01, h11 = basis
+    return h00 * y[i] + h10 * d[i] + h01 * y[i + 1] + h11 * d[i + 1]
+
+
+def _pchip_eval(x: np.ndarray, y: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Evaluate the cubic Hermite interpolant with knot values ``y`` and slopes ``d`` at ``t``."""
+    return _hermite_apply(_hermite_basis(x, t), y, d)
 
 
 @dataclass(frozen=True)
@@ -151,7 +158,7 @@ class TorsoProfile:
     """The explicit surface of one :class:`BodyShape` (see the module docstring for the formulas)."""
 
     length: float  # L, pelvis to neck base (m); the surface goes on up to ``top`` (the neck)
-    exponent: float  # super-ellipse n
+    exponent: np.ndarray  # super-ellipse n at _U * L (boxy chest, elliptic-to-lens shoulders)
     a_ctrl: np.ndarray  # half width at _U * L
     df_ctrl: np.ndarray  # front half depth
     db_ctrl: np.ndarray  # back half depth
@@ -198,16 +205,35 @@ class TorsoProfile:
             out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
         return out
 
-    def shape_fn(self, t: np.ndarray) -> np.ndarray:
-        """g(t) = (1 - |t|^n)^(1/n), 0 outside |t| < 1."""
+    @cached_property
+    def _n_d(self) -> np.ndarray:
+        return _pchip_slopes(self._knots, self.exponent)
+
+    def sections(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(a, d_f without bumps, d_b, n) at heights y, sharing one interval search (fast path)."""
+        b = _hermite_basis(self._knots, np.clip(y, 0.0, self.top))
+        return (
+            _hermite_apply(b, self.a_ctrl, self._a_d),
+            _hermite_apply(b, self.df_ctrl, self._df_d),
+            _hermite_apply(b, self.db_ctrl, self._db_d),
+            _hermite_apply(b, self.exponent, self._n_d),
+        )
+
+    def exponent_at(self, y: np.ndarray) -> np.ndarray:
+        """n(y), the super-ellipse exponent of the cross-section at height y."""
+        return _pchip_eval(self._knots, self.exponent, self._n_d, np.clip(y, 0.0, self.top))
+
+    def shape_fn(self, t: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """g(t) = (1 - |t|^n)^(1/n) with n = n(y); 0 outside |t| < 1."""
+        n = self.exponent_at(y)
         tt = np.clip(np.abs(t), 0.0, 1.0)
-        return np.power(np.clip(1.0 - tt**self.exponent, 0.0, 1.0), 1.0 / self.exponent)
+        return np.power(np.clip(1.0 - tt**n, 0.0, 1.0), 1.0 / n)
 
     def surface_z(self, x: np.ndarray, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
         """z of the front (positive) or back (negative) surface above (x, y); 0 outside the silhouette."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
-        g = self.shape_fn(x / self.half_width(y))
+        g = self.shape_fn(x / self.half_width(y), y)
         if side == "front":
             return (self.depth(y, "front") + self.bump(x, y)) * g
         return -self.depth(y, "back") * g
@@ -218,99 +244,90 @@ class TorsoProfile:
         return np.array([x, y, z], dtype=np.float64)
 
 
+#: Control values at _U for BMI 22 and 1.75 m (male) / 1.63 m (female): half width a, front depth d_f,
+#: back depth d_b (m). Calibrated on cross-sections of the MakeHuman HM08 "young average" male and female
+#: (CC0; the coronal plane put 2 cm in front of MakeHuman's, about mid-depth); the neck stump above 1.0.
+_MALE = {
+    "a": (0.158, 0.143, 0.133, 0.150, 0.163, 0.178, 0.222, 0.196, 0.134, 0.068, 0.062, 0.060),
+    "df": (0.105, 0.110, 0.108, 0.114, 0.106, 0.092, 0.074, 0.057, 0.060, 0.066, 0.062, 0.058),
+    "db": (0.108, 0.082, 0.076, 0.086, 0.090, 0.082, 0.074, 0.064, 0.057, 0.050, 0.050, 0.050),
+}
+_FEMALE = {
+    "a": (0.166, 0.146, 0.120, 0.122, 0.136, 0.158, 0.200, 0.186, 0.140, 0.064, 0.056, 0.054),
+    "df": (0.110, 0.108, 0.090, 0.094, 0.098, 0.090, 0.070, 0.054, 0.050, 0.052, 0.052, 0.050),
+    "db": (0.092, 0.080, 0.068, 0.070, 0.076, 0.076, 0.070, 0.062, 0.052, 0.045, 0.045, 0.045),
+}
+#: Super-ellipse exponent per control height: boxy abdomen and chest, elliptic shoulders, lens-like
+#: shoulder tops (trapezius), round neck (MakeHuman cross-sections, 2.9-3.3 at the chest, about 1.8 above).
+_EXPONENT = (3.0, 3.0, 3.0, 3.0, 3.0, 2.8, 2.4, 2.0, 1.8, 2.0, 2.0, 2.0)
+#: Growth per 10 BMI units above 22 (m): soft tissue, largest at the abdomen, none at the neck stump.
+_BMI_GAIN = {
+    "a": (0.050, 0.058, 0.065, 0.050, 0.040, 0.030, 0.012, 0.010, 0.008, 0.006, 0.005, 0.005),
+    "df": (0.040, 0.060, 0.065, 0.045, 0.032, 0.025, 0.015, 0.010, 0.006, 0.005, 0.004, 0.004),
+    "db": (0.035, 0.030, 0.030, 0.025, 0.022, 0.020, 0.015, 0.010, 0.006, 0.005, 0.004, 0.004),
+}
+#: Which control values each fitted factor scales (index ranges of _U).
+_SHOULDER_IDX = slice(6, 9)
+_GIRTH_IDX = slice(0, 6)
+_BELLY_IDX = slice(0, 3)
+_CHEST_IDX = slice(3, 8)
+
+
 def _profile(shape: BodyShape) -> TorsoProfile:
-    """Anthropometric control values for one shape (see the module docstring)."""
+    """Anthropometric control values for one shape (see the module docstring and _MALE/_FEMALE).
+
+    With ``f = (BMI - 22) / 10``: value = (base + gain * f) * size scale * fitted factor, where the size
+    scale is ``(h / h_ref)^0.9`` for skeletal widths (shoulders, neck) and ``(h / h_ref)^0.5`` for soft
+    tissue (at constant BMI the cross-section area grows like weight / height, i.e. like h).
+    """
     f = (shape.bmi - 22.0) / 10.0  # 0 at BMI 22, 1 at BMI 32
-    hs = shape.height_m / 1.75
     female = shape.sex == "female"
-    length = 0.32 * shape.height_m * shape.torso_scale
+    base = _FEMALE if female else _MALE
+    hs = shape.height_m / (1.63 if female else 1.75)
+    ref_len = 0.52 if female else 0.56
+    length = ref_len * hs * shape.torso_scale
     wsk = hs**0.9  # skeletal width scale
     wsoft = hs**0.5  # soft-tissue girth scale at constant BMI
-    if female:
-        hip, waist, under, chest, armpit = 0.175, 0.125, 0.135, 0.145, 0.150
-        shoulder = 0.185
-    else:
-        hip, waist, under, chest, armpit = 0.165, 0.140, 0.150, 0.160, 0.165
-        shoulder = 0.205
-    g = shape.girth_scale * wsoft
-    a = np.array(
-        [
-            (hip + 0.050 * f) * g,
-            (0.5 * (hip + waist) + 0.058 * f) * g,
-            (waist + 0.065 * f) * g,
-            (under + 0.050 * f) * g,
-            (chest + 0.040 * f) * g,
-            (armpit + 0.030 * f) * g,
-            (shoulder + 0.012 * f) * wsk * shape.shoulder_scale,
-            (0.82 * shoulder + 0.010 * f) * wsk * shape.shoulder_scale,
-            (0.50 * shoulder + 0.008 * f) * wsk * shape.shoulder_scale,
-            (0.055 + 0.006 * f) * wsk,
-            (0.052 + 0.005 * f) * wsk,
-            (0.050 + 0.005 * f) * wsk,
-        ]
-    )
-    belly = shape.belly_scale * wsoft
-    chest_d = shape.chest_scale * wsoft
-    df = np.array(
-        [
-            (0.085 + 0.040 * f) * belly,
-            (0.088 + 0.060 * f) * belly,
-            (0.090 + 0.065 * f) * belly,
-            (0.098 + 0.045 * f) * chest_d,
-            (0.104 + 0.032 * f) * chest_d,
-            (0.100 + 0.025 * f) * chest_d,
-            (0.085 + 0.015 * f) * chest_d,
-            (0.065 + 0.010 * f) * chest_d,
-            (0.052 + 0.006 * f) * wsk,
-            (0.045 + 0.005 * f) * wsk,
-            (0.046 + 0.004 * f) * wsk,
-            (0.046 + 0.004 * f) * wsk,
-        ]
-    )
-    back = shape.back_scale * wsoft
-    db = np.array(
-        [
-            (0.110 + 0.035 * f) * back,
-            (0.090 + 0.030 * f) * back,
-            (0.080 + 0.030 * f) * back,
-            (0.088 + 0.025 * f) * back,
-            (0.095 + 0.022 * f) * back,
-            (0.098 + 0.020 * f) * back,
-            (0.090 + 0.015 * f) * back,
-            (0.070 + 0.010 * f) * back,
-            (0.055 + 0.006 * f) * wsk,
-            (0.045 + 0.005 * f) * wsk,
-            (0.050 + 0.004 * f) * wsk,
-            (0.050 + 0.004 * f) * wsk,
-        ]
-    )
+    size = np.full(len(_U), wsoft)
+    size[6:] = wsk
+    a = (np.array(base["a"]) + np.array(_BMI_GAIN["a"]) * f) * size
+    df = (np.array(base["df"]) + np.array(_BMI_GAIN["df"]) * f) * size
+    db = (np.array(base["db"]) + np.array(_BMI_GAIN["db"]) * f) * size
+    a[_GIRTH_IDX] *= shape.girth_scale
+    a[_SHOULDER_IDX] *= shape.shoulder_scale
+    df[_BELLY_IDX] *= shape.belly_scale
+    df[_CHEST_IDX] *= shape.chest_scale
+    db[:9] *= shape.back_scale
     a = np.maximum(a, 0.03)
     df = np.maximum(df, 0.03)
     db = np.maximum(db, 0.03)
     rib = length / 0.56
-    notch_y = 0.86 * length + shape.landmark_dy
-    prof = TorsoProfile(length, 2.6 if not female else 2.4, a, df, db, (), notch_y, rib)
-    # Soft-tissue bumps centred below/at the nipples.
+    notch_y = 0.867 * length + shape.landmark_dy
+    prof = TorsoProfile(length, np.array(_EXPONENT), a, df, db, (), notch_y, rib)
+    # Soft-tissue bumps centred at the nipples (breasts) or just above them (pectorals).
     nx, ny = _nipple_xy(prof, shape)
     bumps: list[tuple[float, float, float, float, float]] = []
     if female:
-        amp = max(0.0, (0.030 + 0.018 * max(f, -0.6)) * shape.breast_scale)
+        amp = max(0.0, (0.032 + 0.018 * max(f, -0.6)) * shape.breast_scale)
         sx = 0.050 + 0.008 * max(f, -0.5)
         for sgn in (1.0, -1.0):
             bumps.append((sgn * nx, ny + 0.01, amp, sx, sx * 1.05))
     else:
-        amp = max(0.0, (0.010 + 0.012 * max(f, 0.0)) * shape.breast_scale)
+        amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
         for sgn in (1.0, -1.0):
             bumps.append((sgn * nx * 0.9, ny + 0.02, amp, 0.055, 0.05))
     return replace(prof, bumps=tuple(bumps))
 
 
 def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
-    """|x| and y of the nipples: 4th ICS at 0.6 a(y) (male); lower and more lateral with breasts."""
+    """|x| and y of the nipples: 4th ICS at 0.6 a(y) (male); at 0.7 a(y), lower with breast size (female).
+
+    Calibrated on MakeHuman: male 0.147 r below the notch, female young 0.128 r, female old heavy 0.188 r.
+    """
     f = (shape.bmi - 22.0) / 10.0
     if shape.sex == "female":
-        y = prof.notch_y - prof.rib_scale * (0.165 + 0.02 * max(f, 0.0) * shape.breast_scale)
-        x = 0.62 * float(prof.half_width(np.array(y)))
+        y = prof.notch_y - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
+        x = 0.70 * float(prof.half_width(np.array(y)))
     else:
         y = prof.notch_y - prof.rib_scale * 0.145
         x = 0.60 * float(prof.half_width(np.array(y)))
@@ -408,15 +425,15 @@ def _mesh_from_profile(prof: TorsoProfile, n_rings: int, n_around: int) -> tuple
     Ring vertex for angle phi (phi = pi/2 faces +z): x = a sgn(cos) |cos|^(2/n), and the depth factor
     |sin|^(2/n) equals g(x/a), so the vertex lies exactly on the height field z_front / z_back.
     """
-    n = prof.exponent
     ys = np.linspace(0.0, prof.top, n_rings)
     phi = np.linspace(0.0, 2.0 * np.pi, n_around, endpoint=False)
     c, s = np.cos(phi), np.sin(phi)
-    cx = np.sign(c) * np.abs(c) ** (2.0 / n)
-    sz = np.abs(s) ** (2.0 / n)
     front = s >= 0
     verts = np.empty((n_rings, n_around, 3))
     for k, y in enumerate(ys):
+        n = float(prof.exponent_at(np.array(y)))
+        cx = np.sign(c) * np.abs(c) ** (2.0 / n)
+        sz = np.abs(s) ** (2.0 / n)
         a = float(prof.half_width(np.array(y)))
         x = a * cx
         yy = np.full_like(x, y)
@@ -514,14 +531,14 @@ def make_body(
 
 #: Body types of the built-in reference set: (sex, BMI, height).
 REFERENCE_SHAPES: tuple[tuple[Literal["male", "female"], float, float], ...] = (
-    ("male", 19.0, 1.78),
+    ("male", 19.0, 1.75),
     ("male", 24.0, 1.75),
     ("male", 30.0, 1.75),
-    ("male", 35.0, 1.74),
-    ("female", 19.0, 1.64),
+    ("male", 35.0, 1.75),
+    ("female", 19.0, 1.63),
     ("female", 24.0, 1.63),
-    ("female", 30.0, 1.62),
-    ("female", 35.0, 1.62),
+    ("female", 30.0, 1.63),
+    ("female", 35.0, 1.63),
 )
 
 

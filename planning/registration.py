@@ -12,7 +12,7 @@ Pipeline of :func:`register` (times on a 2-core machine in ``benchmarks/bench_re
    hypothesis with the lowest truncated residual. Reason: deterministic, about 10x faster than RANSAC on
    these clouds (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH
    matches ambiguous. (The paper pipeline, RANSAC included, is :func:`register_paper_pipeline`.)
-3. **Non-rigid registration by shape fitting** (Levenberg-Marquardt, Cauchy loss). Nearest-point
+3. **Non-rigid registration by shape fitting** (Levenberg-Marquardt, Geman-McClure loss). Nearest-point
    non-rigid ICP (Amberg et al. 2007; trimesh ``nricp_amberg``) lets the template slide vertically along
    the featureless torso (the issue's prototype: nipple MAE 0.023 m). We instead fit the parameters of
    the parametric body (:mod:`planning.body_model`: BMI, shoulder width, girth, chest, belly and breast
@@ -185,20 +185,20 @@ def _prepare(points: np.ndarray, normals: np.ndarray | None) -> _Cloud:
 def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     """Signed radial distance of body-frame points to the parametric surface (module docstring, step 3).
 
-    Points above the neck or below the pelvis add their vertical overshoot in quadrature.
+    Points above the neck stump add their vertical overshoot in quadrature; below the pelvis the hip
+    section continues (where a scan is cropped at the bottom is arbitrary and must not anchor the fit).
     """
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     yc = np.clip(y, 0.0, prof.top)
-    a = prof.half_width(yc)
+    a, dfr, dbk, n = prof.sections(yc)
     front = z >= 0
-    d = np.where(front, prof.depth(yc, "front") + prof.bump(x, yc), prof.depth(yc, "back"))
+    d = np.where(front, dfr + prof.bump(x, yc), dbk)
     r = np.hypot(x, z)
-    n = prof.exponent
     cs = np.abs(x) / np.maximum(r, 1e-9)
     sn = np.abs(z) / np.maximum(r, 1e-9)
     rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
     res = r - rho
-    over = np.maximum(y - prof.top, 0.0) + np.maximum(-y, 0.0)
+    over = np.maximum(y - prof.top, 0.0)
     return np.sign(res) * np.hypot(res, over)
 
 
@@ -213,6 +213,10 @@ def _inv(t: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Extra weight (1 + ANCHOR_GAIN) on scan points above 0.78 L (shoulders, neck base): they fix the
+#: vertical position, which the featureless abdomen and chest leave weak (measured on MakeHuman scans).
+ANCHOR_GAIN = 3.0
+ROT_SIGMA = 0.03  # rad: prior on the rotation correction after ICP (front-only scans leave pitch weak)
 _SHAPE_KEYS = ("shoulder_scale", "girth_scale", "chest_scale", "belly_scale", "breast_scale", "torso_scale")
 _SHAPE_SIGMA = {
     "shoulder_scale": 0.12,
@@ -232,25 +236,33 @@ _SHAPE_BOUNDS = {
 }
 
 
-def _cauchy(r: np.ndarray, f: float) -> np.ndarray:
-    """Cauchy (Lorentzian) loss f^2 log(1 + (r/f)^2) per residual: far outliers (arms, head, clutter)
-    get weight ~ (f/r)^2, so they cannot pull the torso outwards as a soft-L1 loss would."""
-    return f * f * np.log1p((r / f) ** 2)
+def _gm(r: np.ndarray, f: float) -> np.ndarray:
+    """Geman-McClure loss f^2 r^2 / (f^2 + r^2) per residual. It saturates at f^2, so far outliers (arms,
+    head, clutter) cannot pull the torso outwards as a soft-L1 or even a Cauchy loss does (measured on
+    MakeHuman scans with arms: both inflated the girth to reach the arms)."""
+    r2 = r * r
+    return f * f * r2 / (f * f + r2)
 
 
-def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: float, max_iter: int) -> np.ndarray:
-    """Levenberg-Marquardt on a Cauchy robust cost by iteratively re-weighted least squares.
+def _irls_lm(
+    fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: float, max_iter: int, n_robust: int
+) -> np.ndarray:
+    """Levenberg-Marquardt on a Geman-McClure robust cost by iteratively re-weighted least squares.
 
-    Each iteration: forward-difference Jacobian J, Cauchy weights w_i = 1 / (1 + (r_i/f)^2),
-    step dx = -(J^T W J + lambda diag(J^T W J))^-1 J^T W r, clipped to the box [lo, hi]; lambda falls
+    Each iteration: forward-difference Jacobian J, Geman-McClure weights w_i = 1 / (1 + (r_i/f)^2)^2,
+    step dx = -(J^T W J + lambda diag(J^T W J))^-1 J^T W r (the last ``len(r) - n_robust`` residuals, the
+    Gaussian prior, are plain quadratic with w = 1), clipped to the box [lo, hi]; lambda falls
     on success and grows on failure (Marquardt 1963). Written here rather than ``scipy.optimize.
     least_squares`` because its per-iteration SVD of the (N, 13) Jacobian dominated the run time
     (about 70 ms per SVD on the 2-core machine, 3 s per registration); the 13x13 normal equations cost
     microseconds.
     """
     x = x0.astype(np.float64).copy()
+    def total(res: np.ndarray) -> float:
+        return float(_gm(res[:n_robust], f_scale).sum() + 0.5 * np.sum(res[n_robust:] ** 2))
+
     r = fun(x)
-    cost = float(_cauchy(r, f_scale).sum())
+    cost = total(r)
     lam = 1e-3
     eps = 1e-6 * np.maximum(1.0, np.abs(x))
     for _ in range(max_iter):
@@ -260,7 +272,8 @@ def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: fl
             step = eps[j] if x[j] + eps[j] <= hi[j] else -eps[j]
             xj[j] += step
             jac[:, j] = (fun(xj) - r) / step
-        w = 1.0 / (1.0 + (r / f_scale) ** 2)
+        w = np.ones(len(r))
+        w[:n_robust] = 1.0 / (1.0 + (r[:n_robust] / f_scale) ** 2) ** 2
         a = jac.T @ (w[:, None] * jac)
         g = jac.T @ (w * r)
         improved = False
@@ -268,7 +281,7 @@ def _irls_lm(fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: fl
             dx = np.linalg.solve(a + lam * np.diag(np.diag(a) + 1e-12), -g)
             xn = np.clip(x + dx, lo, hi)
             rn = fun(xn)
-            cn = float(_cauchy(rn, f_scale).sum())
+            cn = total(rn)
             if cn < cost:
                 improved = True
                 rel = (cost - cn) / max(cost, 1e-12)
@@ -297,8 +310,9 @@ def _shape_of(base: BodyShape, x: np.ndarray) -> BodyShape:
 
 
 def _robust_cost(res: np.ndarray, scale: float = FIT_TOL_M) -> float:
-    """Mean Cauchy cost log(1 + (r/s)^2), the loss the shape fit minimises (unit-free)."""
-    return float(np.mean(np.log1p((res / scale) ** 2)))
+    """Mean Geman-McClure cost (r/s)^2 / (1 + (r/s)^2) in [0, 1), the loss the shape fit minimises."""
+    q = (res / scale) ** 2
+    return float(np.mean(q / (1.0 + q)))
 
 
 def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_iter: int = 15) -> _Fit:
@@ -310,8 +324,8 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
     x0 = np.concatenate([np.zeros(6), [base.bmi], [getattr(base, k) for k in _SHAPE_KEYS]])
     lo = np.concatenate([[-0.35] * 3, [-0.15] * 3, [15.0], [_SHAPE_BOUNDS[k][0] for k in _SHAPE_KEYS]])
     hi = np.concatenate([[0.35] * 3, [0.15] * 3, [45.0], [_SHAPE_BOUNDS[k][1] for k in _SHAPE_KEYS]])
-    sig = np.array([6.0] + [_SHAPE_SIGMA[k] for k in _SHAPE_KEYS])
-    prior0 = x0[6:].copy()
+    sig = np.array([ROT_SIGMA] * 3 + [6.0] + [_SHAPE_SIGMA[k] for k in _SHAPE_KEYS])
+    prior0 = np.concatenate([np.zeros(3), x0[6:]])
     w_prior = math.sqrt(npts / 400.0)
     scale = 0.004
 
@@ -321,11 +335,15 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
 
     def fun(x: np.ndarray) -> np.ndarray:
         prof = _profile(_shape_of(base, x))
-        res = _radial_residual(prof, pose_apply(x)) / scale
-        prior = w_prior * (x[6:] - prior0) / sig
+        pb = pose_apply(x)
+        res = _radial_residual(prof, pb) / scale
+        if ANCHOR_GAIN > 0:
+            u = pb[:, 1] / prof.length
+            res = res * np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
+        prior = w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig
         return np.concatenate([res, prior])
 
-    x = _irls_lm(fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter)
+    x = _irls_lm(fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter, n_robust=npts)
     shape = _shape_of(base, x)
     prof = _profile(shape)
     corr = np.eye(4)
@@ -371,6 +389,12 @@ def _frame_hypotheses(cloud: _Cloud, side: str, n_roll: int = 12) -> list[np.nda
     return out
 
 
+def _subcloud(cloud: _Cloud, n: int) -> _Cloud:
+    """Every k-th point (deterministic) so that about ``n`` remain."""
+    k = max(1, len(cloud.points) // n)
+    return _Cloud(cloud.points[::k], cloud.normals[::k], cloud.view, cloud.tree)
+
+
 def _icp(cloud: _Cloud, target, init_model_from_scan: np.ndarray, dists: Sequence[float]) -> np.ndarray:
     import open3d as o3d
 
@@ -404,12 +428,13 @@ def _rigid_candidates(cloud: _Cloud, body: BodyModel, side: str, keep: int = 2) 
     cm = vis.mean(axis=0)
     cs = cloud.points.mean(axis=0)
     sub = cloud.points[:: max(1, len(cloud.points) // 800)]
+    small = _subcloud(cloud, 1000)
     out = []
     for s_b in _frame_hypotheses(cloud, side):
         s_b = s_b.copy()
         s_b[:3, 3] = cs - s_b[:3, :3] @ cm
         b_s = _inv(s_b)
-        b_s = _icp(cloud, target, b_s, (0.10, 0.05))
+        b_s = _icp(small, target, b_s, (0.10, 0.05))
         out.append((_truncated_cost(tree, _transform(b_s, sub)), b_s))
     out.sort(key=lambda t: t[0])
     return out[:keep]
@@ -487,11 +512,12 @@ def register(
     poses = _rigid_candidates(cloud, mid, side)
     ranked: list[tuple[float, BodyModel, np.ndarray]] = []
     sub = cloud.points[:: max(1, len(cloud.points) // 800)]
+    small = _subcloud(cloud, 1500)
     for r in param_refs:
         target = _model_cloud(r)
         tree = cKDTree(r.vertices)
         for _c, b_s in poses:
-            t = _icp(cloud, target, b_s, (0.03, 0.015))
+            t = _icp(small, target, b_s, (0.03, 0.015))
             ranked.append((_truncated_cost(tree, _transform(t, sub)), r, t))
     ranked.sort(key=lambda t: t[0])
     seen: set[str] = set()

@@ -10,8 +10,8 @@ After every reading the latent ``theta = [tx, ty, c]`` is re-estimated by MAP (p
     theta* = argmin_theta  sum_i (e_i - mu_theta(x_i))^2 / (2 alpha) + (theta - theta_o)^T Sigma^-1 (theta - theta_o) / 2
 
 (Gaussian likelihood with variance ``alpha``, Gaussian prior ``N(theta_o, Sigma)``), solved with
-``scipy.optimize.minimize(method="L-BFGS-B")`` and the analytic gradient, warm-started at the previous
-MAP, inside a box of ``theta_o +- 5 sqrt(diag Sigma)`` (c kept >= 0.01). The GP is then refit on the
+``scipy.optimize.minimize(method="L-BFGS-B")`` and the analytic gradient, started at ``theta_o`` every
+time (so theta is a function of the readings alone, not of the order they came in), inside a box of ``theta_o +- 5 sqrt(diag Sigma)`` (c kept >= 0.01). The GP is then refit on the
 residuals ``y_i = e_i - mu_theta*(x_i)``:
 
     mean_f(x*) = k*^T (K + alpha I)^-1 y,     var_f(x*) = s2 - k*^T (K + alpha I)^-1 k*
@@ -147,12 +147,11 @@ class SparGP:
         def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
             return self.neg_log_posterior(th)
 
-        res = minimize(fun, self._theta, jac=True, method="L-BFGS-B", bounds=self._bounds)
+        res = minimize(fun, self.theta0, jac=True, method="L-BFGS-B", bounds=self._bounds)
         self.map_evals = int(res.nfev)
         cand = np.asarray(res.x, dtype=np.float64)
         # keep the better of the optimum and the start (L-BFGS-B may stop at a kink of the max-of-bumps)
-        if fun(cand)[0] <= fun(self._theta)[0]:
-            self._theta = cand
+        self._theta = cand if fun(cand)[0] <= fun(self.theta0)[0] else self.theta0.copy()
 
     # ------------------------------------------------------------------ GP
     def _refit_gp(self) -> None:

@@ -363,3 +363,23 @@ def test_rerun_cli_checks_and_converts_the_log(events: list[Event], tmp_path: Pa
             rows[str(c.entity_path)] += c.num_rows
     assert rows["/foxglove/audio"] == counts["/foxglove/audio"]
     assert rows["/foxglove/scan/front"] == counts["/foxglove/scan/front"] == 1
+
+
+def test_every_view_of_a_real_exam_matches_its_schema() -> None:
+    jsonschema = pytest.importorskip("jsonschema")
+    try:
+        from tests.test_rerun_sink import _fake_exam_events
+    except ImportError as e:
+        pytest.skip(f"exam fakes not importable ({e})")
+    events = _fake_exam_events()
+    validators = {n: jsonschema.Draft202012Validator(json.loads(schema(n))) for n in SCHEMA_NAMES}
+    topics: Counter[str] = Counter()
+    for ev in events:
+        for topic, name, sch, body in foxglove_views(ev):
+            assert sch is schema(name)
+            validators[name].validate(json.loads(body))
+            topics[topic] += 1
+    n = Counter(e.type for e in events)
+    assert topics["/foxglove/audio"] == n["stethoscope.audio"] > 0
+    assert topics["/foxglove/log"] >= n["exam.transition"]
+    assert topics["/foxglove/approach_pose"] == topics["/foxglove/contact_pose"] == n["exam.approach_planned"]

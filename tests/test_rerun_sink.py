@@ -21,6 +21,7 @@ from logs.messages import (
     Audio,
     LocationSelected,
     MoveResult,
+    Note,
     PointCloud,
     Posterior,
     PressResult,
@@ -119,7 +120,6 @@ def _expected_rows(events: list[Event]) -> dict[str, int]:
                 f"bo/{ph}/theta",
             ):
                 exp[p] += 1
-            exp[f"coronal/{ph}/observed"] += 1 if m.observed else 0
         elif isinstance(m, LocationSelected):
             side_of[m.structure] = m.side
             exp["world/chosen"] += 1
@@ -144,6 +144,7 @@ def _expected_rows(events: list[Event]) -> dict[str, int]:
             exp[f"quality/{ph}/{m.region}"] += 1
             exp["log/quality"] += 1
             exp[f"world/observed/{ph}"] += 1
+            exp[f"coronal/{ph}/observed"] += 1
         elif isinstance(m, Transition):
             exp["state/machine"] += 1
             exp["log/state"] += 1
@@ -220,6 +221,53 @@ def test_live_save_sink_writes_the_same_rows_as_the_offline_build(
     assert dict(rows) == live.rows == offline.rows
 
 
+def test_live_threaded_sink_matches_the_offline_build(events: list[Event], tmp_path: Path) -> None:
+    errors: list[str] = []
+    path = tmp_path / "threaded.rrd"
+    sink = RerunSink("save", session_id=events[0].session_id, path=path, on_error=errors.append)
+    for ev in events:
+        sink.log(ev)
+    sink.close()
+    assert errors == []
+    rows, _, _ = _read_rrd(path)
+    live = sink.summary()
+    assert live is not None and dict(rows) == live.rows == build_recording(events, save=None).rows
+
+
+def test_a_stalled_backend_never_blocks_the_exam(
+    events: list[Event], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import threading
+    import time
+
+    gate = threading.Event()
+    real_log = rr.RecordingStream.log
+
+    def stuck(self: rr.RecordingStream, *a: Any, **k: Any) -> None:
+        gate.wait(timeout=5.0)  # a viewer that stopped reading
+        real_log(self, *a, **k)
+
+    errors: list[str] = []
+    sink = RerunSink(
+        "save",
+        session_id="s-stall",
+        path=tmp_path / "s.rrd",
+        on_error=errors.append,
+        queue_size=8,
+        close_timeout_s=0.5,
+    )
+    monkeypatch.setattr(rr.RecordingStream, "log", stuck)
+    t0 = time.perf_counter()
+    for ev in events:
+        sink.log(ev)
+    spent = time.perf_counter() - t0
+    assert spent < 1.0, f"the exam's thread waited {spent:.2f} s on the sink"
+    assert len(errors) == 1 and "behind" in errors[0]
+    gate.set()
+    sink.close()
+    assert len(errors) == 1
+
+
 def test_a_failing_backend_is_reported_once_and_never_raises(
     events: list[Event], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -249,7 +297,8 @@ def test_a_failing_backend_is_reported_once_and_never_raises(
     # a broken error callback does not take the exam down either
     for ev in events[:20]:
         sink2.log(ev)
-    assert not sink2.enabled
+    sink2.close()
+    assert not sink2.enabled and sink2.error is not None
 
     # strict sinks (tests) raise a typed error instead
     with pytest.raises(RerunSinkError, match="viewer went away"):
@@ -266,6 +315,8 @@ def test_a_backend_that_cannot_start_is_reported_once(
     monkeypatch.setattr(rr.RecordingStream, "save", no_disk)
     errors: list[str] = []
     sink = RerunSink("save", session_id="s", path=tmp_path / "x.rrd", on_error=errors.append)
+    sink.log(Event("s", 1, 0, Note(level="info", text="hello")))  # does not raise
+    sink.close()
     assert not sink.enabled and len(errors) == 1 and "disk full" in errors[0]
     with pytest.raises(RerunSinkError):
         RerunSink("save", session_id="s", path=tmp_path / "x.rrd", strict=True)
@@ -328,3 +379,83 @@ def test_offline_build_is_repeatable(events: list[Event]) -> None:
     a = build_recording(events, save=None)
     b = build_recording(events, save=None)
     assert a == b
+
+
+def test_connect_to_no_viewer_costs_the_exam_nothing(events: list[Event]) -> None:
+    import socket
+    import time
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    errors: list[str] = []
+    t0 = time.perf_counter()
+    sink = RerunSink(
+        "connect",
+        session_id="s-dead",
+        url=f"rerun+http://127.0.0.1:{port}/proxy",
+        on_error=errors.append,
+        close_timeout_s=1.0,
+    )
+    for ev in events:
+        sink.log(ev)
+    spent = time.perf_counter() - t0
+    assert spent < 1.0, f"opening and logging took {spent:.2f} s on the exam's thread"
+    t0 = time.perf_counter()
+    sink.close()
+    assert time.perf_counter() - t0 < 2.5
+    assert len(errors) == 1 and not sink.enabled
+
+
+def _fake_exam_events() -> list[Event]:
+    """A whole exam run by the project's exam code on the scripted fakes (skip if they are missing)."""
+    try:
+        from adapters.contracts import SimClock
+        from statemachine.config import ExamConfig
+        from statemachine.exam import Exam
+        from tests.fakes import ScriptedOperator, fake_components, fake_devices
+    except ImportError as e:
+        pytest.skip(f"the exam core or its scripted fakes are not importable ({e})")
+    clock = SimClock()
+    op = ScriptedOperator(script=[])
+    devices, _arm = fake_devices(clock, op)
+    events: list[Event] = []
+    exam = Exam(
+        ExamConfig(),
+        devices,
+        clock,
+        seed=3,
+        session_id="fake-exam",
+        components=fake_components(),
+        on_event=events.append,
+    )
+    op.state = lambda: exam.machine.state  # type: ignore[attr-defined]
+    exam.run()
+    return events
+
+
+def test_a_real_exam_maps_every_input_and_decision(tmp_path: Path) -> None:
+    from logs.codec import all_message_types
+
+    events = _fake_exam_events()
+    summary = build_recording(events, save=tmp_path / "exam.rrd")
+    requests = {c.TYPE for c in all_message_types(["request"])}
+    assert set(summary.skipped) <= requests, f"not drawn: {set(summary.skipped) - requests}"
+    rows, _, _ = _read_rrd(tmp_path / "exam.rrd")
+    assert dict(rows) == summary.rows
+    n = Counter(e.type for e in events)
+    assert rows["state/machine"] == n["exam.transition"]
+    assert rows["audio/spectrogram"] == n["stethoscope.audio"] > 0
+    quality_rows = sum(v for k, v in rows.items() if k.startswith("quality/"))
+    assert quality_rows == n["exam.quality_estimated"]
+    assert not any(k.startswith("quality/unknown") for k in rows)
+    for e in events:
+        if isinstance(e.payload, RegionPlan):
+            ph = phase_name(e.payload.side, e.payload.structure)
+            posteriors = sum(
+                1
+                for p in events
+                if isinstance(p.payload, Posterior) and phase_name(p.payload.side, p.payload.structure) == ph
+            )
+            assert rows[f"world/plan/{ph}/map"] == 1 + posteriors  # every posterior matched its plan
+            assert rows[f"coronal/{ph}/mean/map"] == posteriors

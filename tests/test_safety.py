@@ -77,9 +77,12 @@ class FakeArm(Arm):
             assert self.stopped.wait(5.0), "stop never reached the arm"
             t = np.zeros(1)
             return PressResult(False, 0.0, 0.0, 0.0, self.pose, t, t, t, reason="stopped")
-        dt, s, ts, fs, ds = 0.005, 0.0, [], [], []
+        dt, s = 0.005, 0.0
+        ts: list[float] = []
+        fs: list[float] = []
+        ds: list[float] = []
         reason = "reached"
-        while True:
+        for _ in range(20_000):  # at most 100 s of pressing, then give up like a controller timeout
             s += req.speed * dt
             depth = max(0.0, s - self.gap)
             f = self.stiffness * depth
@@ -96,6 +99,8 @@ class FakeArm(Arm):
                 break
             if s > 1.0:
                 raise AssertionError("runaway press in the fake")
+        else:
+            reason = "max_travel"
         force = np.asarray(fs)
         if self.spike is not None:
             force[len(force) // 2] += self.spike
@@ -224,7 +229,7 @@ def test_negative_speed_is_refused_not_clamped() -> None:
 
 
 # ------------------------------------------------------------------------------------------ press
-def _press(**kw: float) -> PressRequest:
+def _press(**kw: object) -> PressRequest:
     base = dict(direction=(0.0, 0.0, -1.0), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.1)
     base.update(kw)
     return PressRequest(**base)  # type: ignore[arg-type]

@@ -173,7 +173,7 @@ def _get(
         if r is None:
             if lost is not None and lost.is_set():
                 raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
-            raise DeviceTimeout(device, f"no reply from {key} within {timeout_s:.1f} s")
+            raise DeviceTimeout(device, f"no reply from {key} within {timeout_s:.1f} s (or no device answers there)")
         return r
 
 
@@ -181,6 +181,8 @@ def _decode_reply(device: str, key: str, r: zenoh.Reply, expect: type[T]) -> T:
     if r.ok is None:
         err = r.err
         data = err.payload.to_bytes() if err is not None else b""
+        if data == b"Timeout":  # a Zenoh router in between answers an expired query with this error
+            raise DeviceTimeout(device, f"no reply from {key} within its timeout (expired at the router)")
         try:
             f = decode_wire(data, expect=FaultMsg)
         except CodecError as e:

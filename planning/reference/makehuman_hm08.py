@@ -100,7 +100,7 @@ def load_makehuman(obj_path: Path, landmarks_path: Path, *, crop: bool = True) -
 
     Landmarks: the clinical points from :data:`CLINICAL_VERTICES` (vertex positions of this body), the
     nipples from the data set's displacement-weighted centres. With ``crop``, only the triangles between
-    the pelvis joint and 0.05 m above the neck joint are kept (the upper body a chest camera frames,
+    the pelvis joint and the neck joint are kept (the upper body a chest camera frames,
     arms included), so the mesh is open at both ends.
     """
     obj_path, landmarks_path = Path(obj_path), Path(landmarks_path)
@@ -114,7 +114,7 @@ def load_makehuman(obj_path: Path, landmarks_path: Path, *, crop: bool = True) -
     lm["nipple-r"] = np.asarray(joints["nipple-r"], dtype=np.float64)
     if crop:
         lo = float(joints["joint-pelvis"][1])
-        hi = float(joints["joint-neck"][1]) + 0.05
+        hi = float(joints["joint-neck"][1])
         keep = ((v[f][:, :, 1] >= lo) & (v[f][:, :, 1] <= hi)).all(axis=1)
         f = f[keep]
         used = np.unique(f)

@@ -1,0 +1,174 @@
+"""One BO step: MAP of theta + residual GP fit + acquisition over the candidates, timed.
+
+``auscultate bench bo_step [--candidates 2000] [--obs 40] [--repeats 200] [--json]``
+
+The step is what ``planning.policy.BOPolicy`` does between two presses: ``SparGP.observe`` (L-BFGS-B MAP of
+``theta`` with the analytic gradient, then a Cholesky refit of the residual GP) followed by the posterior
+over ``--candidates`` points and closed-form EI with an argmax. The baseline does the *same* step with
+scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
+fit and the prediction (same MAP, same EI), measured in the same run. The medians are compared; the
+target is a median of at most 3 ms for ours at 2,000 candidates and 40 observations.
+Timing uses ``time.perf_counter``; BLAS is limited to one thread for both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+
+import numpy as np
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF
+
+from planning.acquisition import expected_improvement
+from planning.prior import PriorMap
+from planning.spargp import SparGP
+
+CENTERS = np.array([[-0.03, 0.05], [0.03, 0.05], [0.015, -0.03], [0.08, -0.05]])
+ALPHA = 0.0417
+
+
+def _state(n_cands: int, n_obs: int, seed: int) -> tuple[SparGP, np.ndarray, np.ndarray, float]:
+    """A SparGP holding ``n_obs - 1`` readings, the candidates, and the reading to add in the step."""
+    rng = np.random.default_rng(seed)
+    prior = PriorMap(CENTERS, np.full(4, 0.75), 0.02)
+    truth = prior.transformed([0.011, -0.009, 1.2])
+    cands = rng.uniform([-0.10, -0.12], [0.16, 0.12], size=(n_cands, 2))
+    pick = rng.choice(n_cands, size=n_obs, replace=False)
+    gp = SparGP(prior, "spar", alpha=ALPHA)
+    for i in pick[:-1]:
+        gp.observe(cands[i], float(truth(cands[i])[0]))
+    last = cands[pick[-1]]
+    return gp, cands, last, float(truth(last)[0])
+
+
+def step_ours(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
+    gp.observe(x, e)
+    mean, std = gp.predict(cands)
+    best = float(gp.e_obs.max())
+    return int(np.argmax(expected_improvement(mean, std, best)))
+
+
+def step_sklearn(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
+    gp._x = np.vstack([gp._x, x[None, :]])  # same MAP as ours, then sklearn does the GP
+    gp._e = np.append(gp._e, e)
+    gp._fit_theta()
+    resid = gp.e_obs - gp.prior_mean(gp.x_obs)
+    gpr = GaussianProcessRegressor(kernel=RBF(gp.length_scale), alpha=gp.alpha, optimizer=None)
+    gpr.fit(gp.x_obs, resid)
+    m, s = gpr.predict(cands, return_std=True)
+    mean = gp.prior_mean(cands) + m
+    best = float(gp.e_obs.max())
+    return int(np.argmax(expected_improvement(mean, s, best)))
+
+
+def time_steps(fn, base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats: int) -> np.ndarray:  # type: ignore[no-untyped-def]
+    out = np.empty(repeats)
+    for r in range(repeats):
+        gp = copy.deepcopy(base)
+        t0 = time.perf_counter()
+        fn(gp, cands, x, e)
+        out[r] = time.perf_counter() - t0
+    return out
+
+
+def time_parts(base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats: int) -> dict[str, float]:
+    """Median ms of the step's parts (ours): MAP, GP refit, predict + EI."""
+    t_map, t_fit, t_acq = [], [], []
+    for _ in range(repeats):
+        gp = copy.deepcopy(base)
+        gp._x = np.vstack([gp._x, x[None, :]])
+        gp._e = np.append(gp._e, e)
+        t0 = time.perf_counter()
+        gp._fit_theta()
+        t1 = time.perf_counter()
+        gp._refit_gp()
+        t2 = time.perf_counter()
+        mean, std = gp.predict(cands)
+        np.argmax(expected_improvement(mean, std, float(gp.e_obs.max())))
+        t3 = time.perf_counter()
+        t_map.append(t1 - t0)
+        t_fit.append(t2 - t1)
+        t_acq.append(t3 - t2)
+    return {
+        "map_ms": 1e3 * float(np.median(t_map)),
+        "gp_fit_ms": 1e3 * float(np.median(t_fit)),
+        "predict_acq_ms": 1e3 * float(np.median(t_acq)),
+    }
+
+
+def run(n_cands: int, n_obs: int, repeats: int, seed: int) -> dict[str, float | int]:
+    base, cands, x, e = _state(n_cands, n_obs, seed)
+    same = step_ours(copy.deepcopy(base), cands, x, e) == step_sklearn(copy.deepcopy(base), cands, x, e)
+    ours = time_steps(step_ours, base, cands, x, e, repeats)
+    skl = time_steps(step_sklearn, base, cands, x, e, repeats)
+    row: dict[str, float | int] = {
+        "candidates": n_cands,
+        "observations": n_obs,
+        "ours_median_ms": 1e3 * float(np.median(ours)),
+        "ours_p90_ms": 1e3 * float(np.quantile(ours, 0.9)),
+        "sklearn_median_ms": 1e3 * float(np.median(skl)),
+        "speedup": float(np.median(skl) / np.median(ours)),
+        "same_choice": int(same),
+    }
+    row.update(time_parts(base, cands, x, e, repeats))
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="auscultate bench bo_step", description=__doc__.split("\n")[0])
+    ap.add_argument("--candidates", type=int, default=2000)
+    ap.add_argument("--obs", type=int, default=40, help="observations after the step (>= 2)")
+    ap.add_argument("--repeats", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    if args.candidates < 1 or args.obs < 2 or args.obs > args.candidates or args.repeats < 1:
+        print("error: need --candidates >= --obs >= 2 and --repeats >= 1", file=sys.stderr)
+        return 2
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):
+        rows = [run(args.candidates, n, args.repeats, args.seed) for n in sorted({10, args.obs})]
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="One BO step (MAP + GP fit + EI argmax), median over repeats")
+    for col in (
+        "candidates",
+        "obs",
+        "ours ms",
+        "ours p90",
+        "sklearn ms",
+        "sklearn/ours",
+        "MAP",
+        "fit",
+        "pred+EI",
+    ):
+        t.add_column(col, justify="right")
+    for r in rows:
+        t.add_row(
+            str(r["candidates"]),
+            str(r["observations"]),
+            f"{r['ours_median_ms']:.2f}",
+            f"{r['ours_p90_ms']:.2f}",
+            f"{r['sklearn_median_ms']:.2f}",
+            f"{r['speedup']:.2f}x",
+            f"{r['map_ms']:.2f}",
+            f"{r['gp_fit_ms']:.3f}",
+            f"{r['predict_acq_ms']:.2f}",
+        )
+    Console().print(t)
+    ok = all(r["same_choice"] for r in rows)
+    print(f"same argmax as the sklearn step: {'yes' if ok else 'NO'}; target: ours median <= 3 ms")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

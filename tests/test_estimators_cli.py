@@ -1,0 +1,62 @@
+"""`estimators.cli`: score (text and --json), one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import soundfile as sf
+from typer.testing import CliRunner
+
+import adapters.sim.sound as sim
+from estimators.cli import app
+
+runner = CliRunner()
+
+
+def _wav(path: Path, q: float = 0.8, seconds: float = 10.0) -> Path:
+    sf.write(path, sim.synthesize("heart", q, seconds, 4000, np.random.default_rng(1)), 4000)
+    return path
+
+
+def test_score_json_lines(tmp_path: Path) -> None:
+    a, b = _wav(tmp_path / "a.wav", 0.9), _wav(tmp_path / "b.wav", 0.1)
+    res = runner.invoke(app, ["score", "--structure", "heart", str(a), str(b), "--json"])
+    assert res.exit_code == 0, res.output
+    rows = [json.loads(line) for line in res.stdout.strip().splitlines()]
+    assert [r["file"] for r in rows] == [str(a), str(b)]
+    assert all(0.0 <= r["quality"] <= 1.0 for r in rows)
+    assert rows[0]["quality"] > rows[1]["quality"]
+
+
+def test_score_text_and_flags(tmp_path: Path) -> None:
+    short = tmp_path / "short.wav"
+    sf.write(short, np.zeros(100), 4000)
+    res = runner.invoke(app, ["score", "--structure", "lung", str(short)])
+    assert res.exit_code == 0
+    assert "0.000" in res.stdout and "too_short" in res.stdout
+
+
+def test_bad_inputs_exit_2_one_line(tmp_path: Path) -> None:
+    stereo = tmp_path / "st.wav"
+    sf.write(stereo, np.zeros((8000, 2)), 4000)
+    bad = tmp_path / "bad.wav"
+    bad.write_bytes(b"RIFF nonsense")
+    for args in (
+        ["score", "--structure", "heart", str(stereo)],
+        ["score", "--structure", "heart", str(bad)],
+        ["score", "--structure", "heart", str(tmp_path / "missing.wav")],
+        ["score", "--structure", "heart", "--model", str(tmp_path / "no.joblib"), str(stereo)],
+    ):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        err = res.stderr.strip()
+        assert err.startswith("error: ") and "\n" not in err and "Traceback" not in res.output
+
+
+def test_help_lists_commands() -> None:
+    res = runner.invoke(app, ["--help"])
+    assert res.exit_code == 0
+    for cmd in ("train", "evaluate", "score"):
+        assert cmd in res.stdout

@@ -1,0 +1,126 @@
+"""Training with a tiny TPOT budget, dataset loaders, model files (no TPOT at load time)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+import adapters.sim.sound as sim
+from estimators import ModelError, load_model
+from estimators.datasets import (
+    DatasetError,
+    load_circor,
+    load_icbhi,
+    load_labeled_folder,
+    load_pascal,
+    load_physionet2016,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"real data bundle not found at {DATA}")
+
+
+def _labeled_folder(root: Path, n: int = 12) -> Path:
+    rng = np.random.default_rng(0)
+    rows = ["file,quality,patient"]
+    for i in range(n):
+        q = i / (n - 1)
+        x = sim.synthesize("heart", q, 4.0, 4000, rng)
+        sf.write(root / f"r{i}.wav", x, 4000)
+        rows.append(f"r{i}.wav,{q:.3f},p{i}")
+    (root / "labels.csv").write_text("\n".join(rows) + "\n")
+    return root
+
+
+def test_labeled_folder_loader(tmp_path: Path) -> None:
+    recs = load_labeled_folder(_labeled_folder(tmp_path, 4))
+    assert len(recs) == 4 and recs[-1].quality == pytest.approx(1.0)
+    (tmp_path / "labels.csv").write_text("file,quality\nr0.wav,1.7\n")
+    with pytest.raises(DatasetError, match="outside"):
+        load_labeled_folder(tmp_path)
+    (tmp_path / "labels.csv").write_text("file,quality\nmissing.wav,0.5\n")
+    with pytest.raises(DatasetError, match="not found"):
+        load_labeled_folder(tmp_path)
+    (tmp_path / "labels.csv").write_text("name,score\nr0.wav,0.5\n")
+    with pytest.raises(DatasetError, match="columns"):
+        load_labeled_folder(tmp_path)
+    with pytest.raises(DatasetError, match="labels.csv"):
+        load_labeled_folder(tmp_path / "..")
+
+
+@pytest.mark.parametrize("loader", [load_pascal, load_circor, load_physionet2016, load_icbhi, load_labeled_folder])
+def test_loaders_reject_missing_folder(tmp_path: Path, loader: object) -> None:
+    with pytest.raises(DatasetError, match="does not exist"):
+        loader(tmp_path / "nope")  # type: ignore[operator]
+
+
+@needs_data
+def test_real_loaders() -> None:
+    pascal = load_pascal(DATA / "heart" / "pascal_chsc2011")
+    assert len(pascal) == 168
+    assert sum(r.good is False for r in pascal) == 86 and sum(r.good is True for r in pascal) == 82
+    assert len({r.patient for r in pascal}) < len(pascal)  # several recordings per set_b patient
+    circor = load_circor(DATA / "heart" / "circor_2022")
+    assert len(circor) == 90 and sum(r.weak["murmur_unknown"] for r in circor) == 34
+    assert all(0.0 <= r.weak["segmented_fraction"] <= 1.0 for r in circor)
+    pn = load_physionet2016(DATA / "heart" / "physionet2016")
+    assert len(pn) == 48
+    icbhi = load_icbhi(DATA / "lung" / "icbhi2017")
+    assert len(icbhi) == 10 and len({r.patient for r in icbhi}) == 5
+
+
+def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
+    """Train on a labelled folder + simulator with a tiny TPOT budget; the model loads without TPOT."""
+    from estimators.train import train
+
+    (tmp_path / "lab").mkdir()
+    folder = _labeled_folder(tmp_path / "lab")
+    out = tmp_path / "models"
+    rep = train(
+        "heart",
+        None,
+        out,
+        generations=2,
+        population=4,
+        cv=2,
+        max_time_mins=0.5,
+        seed=0,
+        n_sim=16,
+        labeled=folder,
+        sim_module="adapters.sim.sound",
+        progress=False,
+        write_card=True,
+    )
+    assert (out / "heart.joblib").is_file() and (out / "MODEL_CARD_heart.md").is_file()
+    assert rep["n_train_rows"] > 10
+    est = load_model(out / "heart.joblib")
+    x = sim.synthesize("heart", 0.9, 4.0, 4000, np.random.default_rng(5))
+    s1, s2 = est.score(x, 4000), est.score(x, 4000)
+    assert s1 == s2 and 0.0 <= s1.quality <= 1.0
+    code = (
+        "import sys; from estimators import load_model; import numpy as np;"
+        f"m = load_model({str(out / 'heart.joblib')!r});"
+        "m.score(np.random.default_rng(0).standard_normal(8000), 4000);"
+        "assert 'tpot' not in sys.modules, 'tpot imported'"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
+
+
+def test_load_model_errors(tmp_path: Path) -> None:
+    with pytest.raises(ModelError, match="does not exist"):
+        load_model(tmp_path / "none.joblib")
+    bad = tmp_path / "bad.joblib"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(ModelError):
+        load_model(bad)
+    import joblib
+
+    joblib.dump({"format": "something-else"}, tmp_path / "other.joblib")
+    with pytest.raises(ModelError, match="not an auscultate"):
+        load_model(tmp_path / "other.joblib")
