@@ -76,13 +76,13 @@ def _progress_printer(quiet: bool) -> Any:
 
 
 def summary_table(summary: dict[str, Any]) -> Table:
-    t = Table(title=f"Exam {summary['session_id']} — {summary['outcome']}", show_lines=False)
-    for c in ("side", "structure", "landmark (region)", "attempts", "best quality", "best location (m)", "ended"):
-        t.add_column(c, justify="right" if c in ("attempts", "best quality") else "left")
+    t = Table(title=f"Exam {summary['session_id']}: {summary['outcome']}", show_lines=False, box=None, pad_edge=False)
+    for c in ("side", "landmark (region)", "tries", "best q", "best location x y z (m)", "ended"):
+        t.add_column(c, justify="right" if c in ("tries", "best q") else "left", no_wrap=True)
     for r in summary["regions"]:
-        loc = "-" if r["best_location"] is None else "(" + ", ".join(f"{v:.3f}" for v in r["best_location"]) + ")"
+        loc = "-" if r["best_location"] is None else " ".join(f"{v:6.3f}" for v in r["best_location"])
         bq = "-" if r["best_quality"] is None else f"{r['best_quality']:.2f}"
-        t.add_row(r["side"], r["structure"], r["landmark"], str(r["attempts"]), bq, loc, r["end_reason"])
+        t.add_row(r["side"], r["landmark"], str(r["attempts"]), bq, loc, r["end_reason"])
     return t
 
 

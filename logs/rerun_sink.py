@@ -35,7 +35,7 @@ sanitised to ``[A-Za-z0-9_-]``):
                                             in the paper's Fig. 9)
 ``bo/{phase}/theta``                        Posterior: MAP latent theta = (t_x, t_y, c), 3 series
 ``bo/{phase}/acquisition``                  LocationSelected: acquisition value of the choice
-``press/force``, ``press/depth``            PressResult: trace in ``sim_time`` (starts at
+``press/force``, ``press/depth``            PressResult: trace (N, mm) in ``sim_time`` (starts at
                                             ``t_ns - duration_s``), one row per trace sample
 ``press/peak_force``                        PressResult: final force, one row per press
 ``audio/clip``                              Audio: the recording as a WAV asset (AudioView plays it)
@@ -278,8 +278,9 @@ def blueprint(phases: Sequence[str] | None = None) -> rrb.Blueprint:
     Left: the 3D scene (scan, registered body frames, landmarks, candidates coloured by prior then
     posterior mean, chosen and observed points, approach poses, tool). Middle: one tab per phase
     (``"side:structure"``, default :data:`DEFAULT_PHASES`) with the coronal prior / posterior mean /
-    posterior std maps side by side, above the audio (player, spectrogram). Right: the state timeline,
-    force trace, quality per attempt, the BO latent theta, and the text log. The time panel starts on
+    posterior std maps side by side, above the audio (player, waveform, spectrogram). Right: the state
+    timeline, force trace (and wrench), quality per attempt, the BO latent theta and acquisition
+    values, and the text log. The time panel starts on
     ``sim_time``.
     """
     ph = tuple(phases) if phases else DEFAULT_PHASES
@@ -304,12 +305,15 @@ def blueprint(phases: Sequence[str] | None = None) -> rrb.Blueprint:
             rrb.Vertical(
                 rrb.Tabs(*tabs),
                 rrb.AudioView(origin="/audio/clip", name="audio"),
-                rrb.Spatial2DView(origin="/audio/spectrogram", name="spectrogram"),
-                row_shares=[3, 1, 2],
+                rrb.TimeSeriesView(origin="/audio/waveform", name="waveform (min/max envelope)"),
+                rrb.Spatial2DView(origin="/audio/spectrogram", name="spectrogram (log magnitude)"),
+                row_shares=[3, 1, 1, 2],
             ),
             rrb.Vertical(
                 rrb.StateTimelineView(origin="/state", name="machine state"),
-                rrb.TimeSeriesView(origin="/press", name="press force (N) / depth (m)"),
+                rrb.TimeSeriesView(
+                    origin="/", contents=["+ /press/**", "+ /arm/**"], name="press: force (N), depth (mm)"
+                ),
                 rrb.TimeSeriesView(origin="/quality", name="quality per attempt"),
                 rrb.TimeSeriesView(origin="/bo", name="BO: theta, acquisition"),
                 rrb.TextLogView(origin="/log", name="log"),
@@ -637,7 +641,7 @@ class _Mapper:
         tt = np.asarray(m.trace_t, dtype=np.float64).ravel()
         n = min(len(tt), len(m.trace_force), len(m.trace_depth))
         self._static("press/force", rr.SeriesLines(names=["force (N)"], colors=[(230, 80, 40)]))
-        self._static("press/depth", rr.SeriesLines(names=["depth (m)"], colors=[(60, 140, 230)]))
+        self._static("press/depth", rr.SeriesLines(names=["depth (mm)"], colors=[(60, 140, 230)]))
         self._columns(
             "press/force",
             t0,
@@ -650,7 +654,7 @@ class _Mapper:
             t0,
             tt[:n],
             ev.seq,
-            rr.Scalars.columns(scalars=np.asarray(m.trace_depth, dtype=np.float64)[:n]),
+            rr.Scalars.columns(scalars=1e3 * np.asarray(m.trace_depth, dtype=np.float64)[:n]),
         )
         self._static("press/peak_force", rr.SeriesPoints(names=["final force (N)"], markers=["diamond"]))
         self._log("press/peak_force", rr.Scalars([float(m.force_n)]))
@@ -989,7 +993,8 @@ def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool =
     ``save`` writes an ``.rrd`` there; ``spawn`` opens a viewer; with neither, the recording is built
     in memory (useful to count). The recording id is the session id of the first event. Returns rows
     per entity path. Raises :class:`RerunSinkConfigError` for an empty log and
-    :class:`RerunSinkError` when ``spawn`` finds no viewer to start.
+    :class:`RerunSinkError` when ``spawn`` finds no viewer to start or the recording cannot be
+    delivered (a viewer that cannot open a window, headless, never takes it).
     """
     it: Iterator[Event] = iter(events)
     first = next(it, None)
@@ -1013,11 +1018,23 @@ def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool =
     else:
         rec.memory_recording()
     mapper = _Mapper(rec, blueprint_phases=phases)
+    flush_error: str | None = None
     try:
         mapper.apply(first)
         for ev in it:
             mapper.apply(ev)
     finally:
-        rec.flush()
+        try:
+            rec.flush(timeout_sec=60.0)
+        except Exception as e:  # noqa: BLE001 - reported below as a typed error
+            flush_error = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         rec.disconnect()
+    if flush_error is not None:
+        where = (
+            f"the viewer{' and ' + str(save) if save is not None else ''}" if spawn else str(save or "memory")
+        )
+        raise RerunSinkError(
+            f"the recording did not reach {where} ({flush_error})"
+            + ("; write it to a file instead (--save FILE.rrd)" if spawn and save is None else "")
+        )
     return mapper.summary(first.session_id, save)

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.distance import cdist
 
 __all__ = [
     "DEFAULT_AMPLITUDE",
@@ -103,10 +104,11 @@ class PriorMap:
         """``mu_theta(x) = c * mu_o(x - [tx, ty])`` at each row of ``xy`` (N, 2); ``theta`` None = [0, 0, 1]."""
         pts = _as_xy(xy)
         th = _as_theta(theta)
-        z = pts - th[:2]
-        d = np.sqrt(((z[:, None, :] - self.centers[None, :, :]) ** 2).sum(axis=2))  # (N, K)
-        vals = self.amplitudes[None, :] * np.exp(-d / self.decay_m)
-        return th[2] * vals.max(axis=1)
+        d = cdist(pts - th[:2], self.centers)  # (N, K)
+        d *= -1.0 / self.decay_m
+        np.exp(d, out=d)
+        d *= self.amplitudes[None, :]
+        return th[2] * d.max(axis=1)
 
     def value_and_grad(
         self, xy: np.ndarray, theta: np.ndarray | Sequence[float]

@@ -4,8 +4,9 @@ Pipeline of :func:`register` (times on a 2-core machine in ``benchmarks/bench_re
 
 1. **Pre-processing** (Open3D): voxel down-sampling at 0.01 m (the paper's value), normals from 30
    nearest neighbours. The camera direction ``d`` (outward for the scanned side) is the mean of the given
-   normals, or, without normals, the PCA thickness axis signed so that the cloud bulges towards it (a fit
-   ``h = alpha + beta r^2`` of height over the in-plane radius has ``beta < 0``).
+   normals, or, without normals, the PCA thickness axis signed so that the middle half of the cloud
+   (the torso, not the arms) bulges towards it (a fit ``h = alpha + beta r^2`` of height over the in-plane
+   radius has ``beta < 0``).
 2. **Rigid registration** (Open3D point-to-plane ICP, coarse to fine, 0.08 / 0.03 / 0.015 m). Instead of
    the paper's FPFH + RANSAC we enumerate 12 rotations about ``d`` (the body's out-of-chest axis is
    ``+d`` for the front and ``-d`` for the back, so only the roll about it is unknown) and keep the
@@ -40,6 +41,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
@@ -65,7 +67,8 @@ MIN_POINTS = 300
 MIN_FITNESS = 0.55
 MAX_RESIDUAL_M = 0.009
 MIN_COVERAGE = 0.80
-SIDE_MARGIN = 1.15  # the opposite side's robust cost must be at least this many times ours
+SIDE_MARGIN = 1.10  # front: the back model's robust cost must be at least this many times ours
+MIN_TORSO_SHARE = 0.35
 
 
 class RegistrationInputError(ValueError):
@@ -170,7 +173,8 @@ def _prepare(points: np.ndarray, normals: np.ndarray | None) -> _Cloud:
         view = vt[2]
         h = (p - c) @ view
         r2 = np.sum((p - c) ** 2, axis=1) - h**2
-        beta = np.polyfit(r2, h, 1)[0]
+        central = r2 <= np.quantile(r2, 0.5)  # the torso's middle; arms and edges lie outside it
+        beta = np.polyfit(r2[central], h[central], 1)[0]
         if beta > 0:
             view = -view
     down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
@@ -363,7 +367,9 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
 # ------------------------------------------------------------------------------------------ rigid step
 
 
+@lru_cache(maxsize=64)
 def _model_cloud(body: BodyModel):  # -> o3d.geometry.PointCloud
+    """The reference's vertices with normals as an Open3D cloud (cached per model object)."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(body.vertices))
@@ -434,10 +440,15 @@ def _rigid_candidates(cloud: _Cloud, body: BodyModel, side: str, keep: int = 2) 
         s_b = s_b.copy()
         s_b[:3, 3] = cs - s_b[:3, :3] @ cm
         b_s = _inv(s_b)
-        b_s = _icp(small, target, b_s, (0.10, 0.05))
+        b_s = _icp(small, target, b_s, (0.08,))
         out.append((_truncated_cost(tree, _transform(b_s, sub)), b_s))
     out.sort(key=lambda t: t[0])
-    return out[:keep]
+    refined = []
+    for _c, b_s in out[:keep]:
+        b_s = _icp(small, target, b_s, (0.04,))
+        refined.append((_truncated_cost(tree, _transform(b_s, sub)), b_s))
+    refined.sort(key=lambda t: t[0])
+    return refined
 
 
 # ------------------------------------------------------------------------------------------- landmarks
@@ -510,6 +521,12 @@ def register(
         if r.shape.sex == "male" and abs(r.shape.bmi - 24.0) < 1.0:
             mid = r
     poses = _rigid_candidates(cloud, mid, side)
+    if nrm is None:
+        # The camera direction was guessed from the cloud's curvature: also try the opposite sign.
+        flipped = _Cloud(cloud.points, -cloud.normals, -cloud.view, cloud.tree)
+        poses_f = _rigid_candidates(flipped, mid, side)
+        if poses_f[0][0] < poses[0][0]:
+            cloud, poses = flipped, poses_f
     ranked: list[tuple[float, BodyModel, np.ndarray]] = []
     sub = cloud.points[:: max(1, len(cloud.points) // 800)]
     small = _subcloud(cloud, 1500)
@@ -517,7 +534,7 @@ def register(
         target = _model_cloud(r)
         tree = cKDTree(r.vertices)
         for _c, b_s in poses:
-            t = _icp(small, target, b_s, (0.03, 0.015))
+            t = _icp(small, target, b_s, (0.025,))
             ranked.append((_truncated_cost(tree, _transform(t, sub)), r, t))
     ranked.sort(key=lambda t: t[0])
     seen: set[str] = set()
@@ -531,12 +548,12 @@ def register(
             break
     fits.sort(key=lambda f: f[0].cost)
     best, ref = fits[0]
-    # Side test: the other side's model, fitted from the mirrored pose, must be clearly worse.
-    other = "back" if side == "front" else "front"
-    flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # 180 deg about y: front of the model onto the scanned surface
+    # Side test: the other side's model, fitted from the mirrored pose (180 degrees about the body's y
+    # axis, which puts the model's other side onto the scanned surface).
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])
     alt = _fit_shape(cloud, flip @ best.body_from_scan, ref.shape)
     side_ratio = alt.cost / max(best.cost, 1e-12)
-    return _finish(cloud, best, ref.name, side, rng, side_ratio=side_ratio, other=other)
+    return _finish(cloud, best, ref.name, side, rng, side_ratio=side_ratio)
 
 
 def _finish(
@@ -547,12 +564,17 @@ def _finish(
     rng: np.random.Generator,
     *,
     side_ratio: float,
-    other: str,
 ) -> RegistrationResult:
     s_b = _inv(fit.body_from_scan)
     res = np.abs(fit.residuals)
-    fitness = float(np.mean(res < FIT_TOL_M))
-    inl = res[res < 0.03]
+    # Points the torso model claims to explain: inside its silhouette band (arms, hands and clutter
+    # beside the torso are not the model's business; their share is reported as ``torso_share``).
+    pb = _transform(fit.body_from_scan, cloud.points)
+    band = (np.abs(pb[:, 0]) <= fit.prof.half_width(pb[:, 1]) + 0.02) & (pb[:, 1] <= fit.prof.top + 0.02)
+    torso_share = float(np.mean(band))
+    res_t = res[band] if band.any() else res
+    fitness = float(np.mean(res_t < FIT_TOL_M))
+    inl = res_t[res_t < 0.03]
     residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
     cov = _coverage(_transform(fit.body_from_scan, cloud.points), fit.prof, side, rng)
     lm_body = _landmarks_body(fit.prof, fit.shape, side)
@@ -569,13 +591,18 @@ def _finish(
         reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
     if cov < MIN_COVERAGE:
         reasons.append(f"the scan covers only {cov:.0%} of the model's {side} torso")
-    if side_ratio < SIDE_MARGIN:
-        reasons.append(f"the {other} of a body fits about as well (cost ratio {side_ratio:.2f}); wrong side?")
+    if side == "front" and side_ratio < SIDE_MARGIN:
+        reasons.append(f"the back of a body fits about as well (cost ratio {side_ratio:.2f}); is this the back?")
+    if side == "back" and side_ratio < 1.0 / SIDE_MARGIN:
+        reasons.append(f"the front of a body fits better (cost ratio {side_ratio:.2f}); is this the front?")
+    if torso_share < MIN_TORSO_SHARE:
+        reasons.append(f"only {torso_share:.0%} of the scan lies on the fitted torso")
     if fit.at_bound:
         reasons.append("shape parameters at their limits: " + ", ".join(fit.at_bound))
     verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
     metrics = {
         "coverage": cov,
+        "torso_share": torso_share,
         "side_ratio": side_ratio,
         "cost": fit.cost,
         "n_points": float(len(cloud.points)),

@@ -38,6 +38,7 @@ from typing import Literal
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from scipy.optimize import minimize
+from scipy.spatial.distance import cdist
 
 from planning.prior import PriorMap
 
@@ -52,8 +53,12 @@ class SparGPError(ValueError):
 
 def se_kernel(a: np.ndarray, b: np.ndarray, length_scale: float, signal_var: float = 1.0) -> np.ndarray:
     """Squared-exponential kernel matrix ``s2 * exp(-||a_i - b_j||^2 / (2 l^2))``, shape (len(a), len(b))."""
-    d2 = (a[:, None, 0] - b[None, :, 0]) ** 2 + (a[:, None, 1] - b[None, :, 1]) ** 2
-    return signal_var * np.exp(d2 * (-0.5 / (length_scale * length_scale)))
+    k = cdist(a, b, "sqeuclidean")
+    k *= -0.5 / (length_scale * length_scale)
+    np.exp(k, out=k)
+    if signal_var != 1.0:
+        k *= signal_var
+    return k
 
 
 class SparGP:
@@ -105,6 +110,7 @@ class SparGP:
         self._e = np.empty(0)
         self._chol: tuple[np.ndarray, bool] | None = None
         self._w = np.empty(0)  # (K + alpha I)^-1 y
+        self._linv = np.empty((0, 0))  # L^-1 with L L^T = K + alpha I
         self.map_evals = 0  # objective evaluations of the last MAP (diagnostics)
 
     # ------------------------------------------------------------------ state
@@ -165,6 +171,8 @@ class SparGP:
         kmat[np.diag_indices(n)] += self.alpha
         self._chol = cho_factor(kmat, lower=True, check_finite=False)
         self._w = cho_solve(self._chol, y, check_finite=False)
+        # L^-1 (n x n) once per fit: the predictive variance is then one GEMM, s2 - ||L^-1 k*||^2
+        self._linv = solve_triangular(np.tril(self._chol[0]), np.eye(n), lower=True, check_finite=False)
 
     def observe(self, xy: np.ndarray, e: float) -> None:
         """Add a reading ``e`` at ``xy`` (2,): MAP of theta (mode "spar"), then refit the residual GP."""
@@ -194,9 +202,10 @@ class SparGP:
             return np.zeros(pts.shape[0]), np.full(pts.shape[0], np.sqrt(self.signal_var))
         ks = se_kernel(pts, self._x, self.length_scale, self.signal_var)  # (N, n)
         mean = ks @ self._w
-        v = solve_triangular(self._chol[0], ks.T, lower=True, check_finite=False)
-        var = np.maximum(self.signal_var - (v * v).sum(axis=0), 0.0)
-        return mean, np.sqrt(var)
+        v = ks @ self._linv.T  # rows: (L^-1 k*)^T
+        var = self.signal_var - np.einsum("ij,ij->i", v, v)
+        np.maximum(var, 0.0, out=var)
+        return mean, np.sqrt(var, out=var)
 
     def predict(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Total mean ``mu_theta(x) + mean_f(x)`` and the GP std ``sd_f(x)`` at ``xy`` (N, 2)."""

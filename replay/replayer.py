@@ -73,7 +73,7 @@ class ReplayLog:
         pending: Event | None = None
         for ev in events:
             p = ev.payload
-            if isinstance(p, m.ArmState):
+            if isinstance(p, m.ArmState) or (isinstance(p, m.DeviceFault) and p.request == "arm.state"):
                 self.states.append(ev)
                 continue
             if p.KIND == "request":
@@ -141,7 +141,10 @@ class _ReplayArm(Arm):
     def state(self) -> m.ArmState:
         if not self.log.states:
             raise ReplayStop("the exam read the arm state but the log has no more samples", self.log.next_seq(), "exhausted")
-        return self.log.states.popleft().payload  # type: ignore[return-value]
+        p = self.log.states.popleft().payload
+        if isinstance(p, m.DeviceFault):
+            raise _FAULTS.get(p.kind, DeviceFault)(p.device, p.detail)
+        return p  # type: ignore[return-value]
 
 
 class _ReplayCamera(DepthCamera):

@@ -339,6 +339,10 @@ class Exam(ExamModel):
         pts = np.asarray(pc.points, dtype=np.float64)
         finite = np.isfinite(pts).all(axis=1) if pts.ndim == 2 and len(pts) else np.zeros(0, bool)
         if len(pts) == 0 or finite.sum() < 500:
+            if self._reg_attempts.get(side, 0) < 1:
+                self._reg_attempts[side] = self._reg_attempts.get(side, 0) + 1
+                self.note(f"scan of the {side} has {int(finite.sum())} valid points; scanning again", "warning")
+                return
             raise ExamAbort(f"scan of the {side} has {int(finite.sum())} valid points (need at least 500)")
         if not finite.all():
             self.note(f"dropped {int((~finite).sum())} non-finite scan points", "warning")
@@ -569,7 +573,11 @@ class Exam(ExamModel):
 
     def _check_contact_stream(self) -> None:
         """Watchdog: abort if the wrench stream went quiet for longer than its timeout while in contact."""
-        st = self.devices.arm.state()
+        try:
+            st = self.devices.arm.state()
+        except DeviceError as e:
+            self.emit(m.DeviceFault(device="arm", kind=e.kind, detail=e.detail, request="arm.state"))
+            raise ExamAbort(f"watchdog: no wrench sample while in contact ({e.kind}: {e.detail})") from None
         self.emit(st)
         if self.xs.in_contact and st.t_ns > 0:
             age = (self.clock.now_ns() - st.t_ns) / 1e9

@@ -52,7 +52,9 @@ class Tty:
         self.master, self.slave = pty.openpty()
         self.out = io.StringIO()
         self.op = ConsoleOperator(
-            input_fd=self.slave, console=Console(file=self.out, force_terminal=True, width=100), operator="alice"
+            input_fd=self.slave,
+            console=Console(file=self.out, force_terminal=True, width=100),
+            operator="alice",
         )
 
     def type(self, text: str) -> None:
@@ -105,7 +107,7 @@ def test_manual_landmarks_typed_line_by_line(term: Tty) -> None:
     term.type("m")
     term.type("aortic 0.10 0.20 0.30\r")
     term.type("oops 1 2\r")  # bad line: message, nothing queued
-    term.type("pulmonix\x7f\x7fc -0.1, 0.2, 0.31\r")  # backspace corrects the name; commas accepted
+    term.type("pulmonx\x7fic -0.1, 0.2, 0.31\r")  # backspace corrects the name; commas accepted
     term.type("\r")
     got = _wait_poll(term.op)
     assert len(got) == 1 and isinstance(got[0], ReviewDecision)
@@ -151,7 +153,17 @@ def test_display_shows_the_exam_status(term: Tty) -> None:
     )
     time.sleep(0.4)  # at least one refresh at 4 Hz
     out = term.out.getvalue()
-    for word in ("Record", "front:heart", "aortic", "0.73", "7.0 N", "2:05", "8:20", "supervised", "[a] abort"):
+    for word in (
+        "Record",
+        "front:heart",
+        "aortic",
+        "0.73",
+        "7.0 N",
+        "2:05",
+        "8:20",
+        "supervised",
+        "[a] abort",
+    ):
         assert word in out, word
 
 
@@ -175,7 +187,9 @@ def test_non_tty_input_reads_nothing_and_touches_nothing() -> None:
 def test_remaining_time_estimates() -> None:
     assert remaining_seconds({"remaining_s": 30.0}) == 30.0
     assert remaining_seconds({"elapsed_s": 100.0, "progress": 0.25}) == pytest.approx(300.0)
-    assert remaining_seconds({"elapsed_s": 60.0, "regions_done": 2, "regions_total": 3}) == pytest.approx(30.0)
+    assert remaining_seconds({"elapsed_s": 60.0, "regions_done": 2, "regions_total": 3}) == pytest.approx(
+        30.0
+    )
     assert remaining_seconds({"elapsed_s": 60.0}) is None
     assert remaining_seconds({"elapsed_s": 60.0, "progress": 0.0}) is None
 
@@ -219,7 +233,10 @@ def test_keys_under_tmux(tmp_path: Path) -> None:
     )
     sock = f"ausc-test-{os.getpid()}"
     run: Callable[..., subprocess.CompletedProcess[bytes]] = subprocess.run
-    run(["tmux", "-L", sock, "new-session", "-d", "-x", "120", "-y", "40", sys.executable, str(script)], check=True)
+    run(
+        ["tmux", "-L", sock, "new-session", "-d", "-x", "120", "-y", "40", sys.executable, str(script)],
+        check=True,
+    )
     try:
         time.sleep(1.0)  # the interpreter starts and the console enters cbreak mode
         run(["tmux", "-L", sock, "send-keys", "p"], check=True)

@@ -400,3 +400,52 @@ def test_watchdog_liveliness_loss_aborts_in_any_state() -> None:
 def test_watchdog_rejects_bad_timeouts() -> None:
     with pytest.raises(SafetyConfigError):
         Watchdog(timeout_s=-1.0)
+
+
+# ------------------------------------------------------------------------------------------ against the sim
+def test_safe_arm_over_the_simulated_arm() -> None:
+    sim = pytest.importorskip("adapters.sim")
+    helpers = pytest.importorskip("tests.test_sim_world")
+    from adapters.contracts import SimClock
+    from adapters.faults import inject_faults, parse_fault
+    from planning.motion import approach_pose
+
+    clock = SimClock()
+    devs, world = sim.make_sim_devices(3, clock, bmi=26.0)
+    state = ["Approach"]
+    devs = inject_faults(devs, [parse_fault("arm.force_spike@Press:1")], lambda: state[0])
+    rec = Recorder()
+    arm = SafeArm(devs.arm, SafetyLimits(), rec.actions.append, rec.commands.append)
+    arm.home(HomeRequest(v_max=0.2, w_max=1.0))
+    lm = world.patient.body.landmarks["heart-mitral"]
+    p, n = helpers.surface_at(world, float(lm[0]), float(lm[1]))
+    arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=0.065, w_max=1.0))
+    assert [a.action for a in rec.actions] == ["clamped"]  # only the home speed; the approach pose is in the box
+    arm.expect_contact(tuple(p))
+    req = PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.5)
+    state[0] = "Press"
+    with pytest.raises(ForceLimitExceeded):
+        arm.press(req)  # the injected spike: SafeArm stops the sim arm
+    assert isinstance(rec.commands[-1], StopRequest)
+    arm.retract(RetractRequest(direction=tuple(n), distance=0.08, speed=0.03))
+    arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=0.065, w_max=1.0))
+    res = arm.press(req)  # the fault is spent: a real press within the limits
+    sent = [c for c in rec.commands if isinstance(c, PressRequest)][-1]
+    assert sent.max_travel == pytest.approx(0.08 + 0.03, abs=0.01)
+    assert res.contact and res.reason == "reached" and res.trace_force.max() <= 15.0
+    assert res.trace_depth.max() <= 0.03
+
+
+def test_bench_abort_runs_and_the_watcher_is_faster() -> None:
+    import json
+    from contextlib import redirect_stdout
+    from io import StringIO
+
+    from benchmarks.bench_abort import main
+
+    buf = StringIO()
+    with redirect_stdout(buf):
+        assert main(["--trials", "3", "--time-scale", "0.002", "--json"]) == 0
+    out = json.loads(buf.getvalue())
+    assert out["modes"]["watcher"]["max_ms"] < 50.0
+    assert out["ratio_baseline_over_watcher"]["p50"] > 1.0

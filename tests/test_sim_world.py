@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
+import trimesh
 from scipy import stats
 
 from adapters.contracts import DeviceFault, SimClock
@@ -49,8 +50,10 @@ def surface_at(world: SimWorld, x: float, y: float) -> tuple[np.ndarray, np.ndar
     side = world.facing
     p = body.profile.surface_point(x, y, side)
     closest, _d, tri = body.mesh.nearest.on_surface(p[None])
-    n = body.mesh.face_normals[int(tri[0])]
-    return world_point(world, closest[0], n)
+    face = body.faces[int(tri[0])]
+    bary = trimesh.triangles.points_to_barycentric(body.vertices[face][None], closest)[0]
+    n = (body.vertex_normals[face] * bary[:, None]).sum(axis=0)  # smooth (interpolated) normal
+    return world_point(world, closest[0], n / np.linalg.norm(n))
 
 
 def press_at(devs, world: SimWorld, x: float, y: float, force: float = 7.0, limit: float = 15.0):  # type: ignore[no-untyped-def]
@@ -100,12 +103,12 @@ def test_quality_field_shape() -> None:
         structure = "heart" if name.startswith("heart") else "lung"
         best_xy, best_q = p.best_point_xy(structure, "front", name)  # type: ignore[arg-type]
         at_lm = float(p.quality_xy(structure, "front", p.body.landmarks[name][None, :2])[0])  # type: ignore[arg-type]
-        assert best_q >= at_lm and best_q > 0.4
+        assert best_q >= at_lm - 1e-9 and best_q > 0.4
         if np.linalg.norm(best_xy - p.body.landmarks[name][:2]) > 0.003:
             moved += 1
         # far from every landmark the field is weak
-        far = p.body.landmarks[name][:2] + np.array([0.0, -0.2])
-        assert float(p.quality_xy(structure, "front", far[None])[0]) < 0.1 * best_q + 0.05  # type: ignore[arg-type]
+        far = np.array([[0.0, 0.05]])  # low on the abdomen, > 15 cm from every landmark
+        assert float(p.quality_xy(structure, "front", far)[0]) < 0.01  # type: ignore[arg-type]
     assert moved >= 4, "ribs should move the best point off the landmark in many regions"
 
 
@@ -176,7 +179,7 @@ def test_move_through_the_patient_is_a_collision() -> None:
     devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
     t0 = clock.now_ns()
     with pytest.raises(DeviceFault) as ei:
-        devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, -0.04), v_max=V, w_max=W))
+        devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p - 0.04 * n, n, 0.0), v_max=V, w_max=W))
     assert ei.value.kind in ("collision", "unreachable")
     assert clock.now_ns() == t0
 

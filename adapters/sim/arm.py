@@ -6,7 +6,8 @@ Moves
 it takes ``T = max(d / v_max, angle / w_max)`` (:func:`planning.motion.linear_move_duration`). Before
 moving, IK (:class:`planning.kinematics.UR5eKinematics`, ikpy) is solved at waypoints every 4 cm /
 0.25 rad along the line, warm-started from the previous waypoint; a waypoint without a solution, or a
-joint jump above 0.8 rad between waypoints (a configuration flip), is ``DeviceFault(kind="unreachable")``
+joint jump above 0.5 rad that does not shrink when the step is bisected
+(a configuration flip), is ``DeviceFault(kind="unreachable")``
 and the arm does not move. A line that enters the patient's body is ``DeviceFault(kind="collision")``.
 ``home`` is a joint-space move to :data:`planning.kinematics.HOME_JOINTS` whose duration is the larger of
 the Cartesian-limited time and ``max |dq| / w_max``.
@@ -51,6 +52,7 @@ from logs.messages import (
     StopRequest,
 )
 from planning.kinematics import HOME_JOINTS
+from planning.motion import Pose7
 from planning.motion import (
     MotionError,
     interpolate_pose,
@@ -66,7 +68,8 @@ MAX_TRACE = 2000
 STREAM_HZ = 50.0
 WAYPOINT_M = 0.04
 WAYPOINT_RAD = 0.25
-MAX_JOINT_JUMP = 0.8
+MAX_JOINT_JUMP = 0.5
+SUBDIVISIONS = 4
 
 
 class ImpedanceParams:
@@ -168,27 +171,38 @@ class SimArm(Arm):
         except MotionError as e:
             raise _fault(str(e), "invalid_request") from None
         n = max(2, math.ceil(max(dist / WAYPOINT_M, ang / WAYPOINT_RAD)))
-        poses = interpolate_pose(start, target, np.arange(1, n + 1) / n)
+        fractions = np.arange(0, n + 1) / n
+        poses = interpolate_pose(start, target, fractions)
         q = w.joints.copy()
-        out = []
-        for i, p in enumerate(poses):
-            r = w.kin.ik(matrix_from_pose(p), q)
-            if not r.ok:
-                raise _fault(
-                    f"pose ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) at waypoint {i + 1}/{n} has no IK solution "
-                    f"(residual {r.pos_err_m * 1000:.1f} mm, {math.degrees(r.rot_err_rad):.1f} deg)",
-                    "unreachable",
-                )
-            if float(np.max(np.abs(r.joints - q))) > MAX_JOINT_JUMP:
-                raise _fault(
-                    f"the line to ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) needs a configuration flip at waypoint {i + 1}/{n}",
-                    "unreachable",
-                )
-            q = r.joints
-            out.append(q)
+        out: list[np.ndarray] = []
+        for i in range(n):
+            out.extend(self._solve_step(poses[i], poses[i + 1], q, SUBDIVISIONS, f"{i + 1}/{n}"))
+            q = out[-1]
         if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
             raise _fault("the straight line to the target passes through the patient", "collision")
         return out
+
+    def _solve_step(self, pa: Pose7, pb: Pose7, qa: np.ndarray, depth: int, where: str) -> list[np.ndarray]:
+        """IK at ``pb`` warm-started at ``qa``; a big joint jump is bisected (a smooth path shrinks with
+        the step, a configuration flip does not) up to ``depth`` times before it is a fault."""
+        w = self.world
+        r = w.kin.ik(matrix_from_pose(pb), qa)
+        if not r.ok:
+            raise _fault(
+                f"pose ({pb[0]:.3f}, {pb[1]:.3f}, {pb[2]:.3f}) at waypoint {where} has no IK solution "
+                f"(residual {r.pos_err_m * 1000:.1f} mm, {math.degrees(r.rot_err_rad):.1f} deg)",
+                "unreachable",
+            )
+        if float(np.max(np.abs(r.joints - qa))) <= MAX_JOINT_JUMP:
+            return [r.joints]
+        if depth == 0:
+            raise _fault(
+                f"the line to ({pb[0]:.3f}, {pb[1]:.3f}, {pb[2]:.3f}) needs a configuration flip near waypoint {where}",
+                "unreachable",
+            )
+        mid = interpolate_pose(pa, pb, 0.5)[0]
+        first = self._solve_step(pa, mid, qa, depth - 1, where)
+        return first + self._solve_step(mid, pb, first[-1], depth - 1, where)
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
         v_max, w_max = self._check_limits(req.v_max, req.w_max)

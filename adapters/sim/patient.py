@@ -11,11 +11,14 @@ True quality field
 For structure ``s`` on side ``side`` with true landmarks ``l_k`` (body-frame coronal x, y), at coronal
 point ``x = (x, y)``::
 
-    q(x) = clip( max_k A_k exp(-||x - l_k|| / w) * r(x), 0, 1 )
+    q(x) = clip( max_k A_k exp(-(sqrt(d_k^2 + c^2) - c) / w) * r(x), 0, 1 ),   d_k = ||x - l_k||
     r(x) = 1 - rho * (1 + cos(2 pi (y + |x| tan(beta) - y_ics) / P)) / 2
 
 * ``max_k A_k exp(-d / w)`` is the paper's negative exponential at each landmark (the same family as the
-  prior map of :mod:`planning.prior`, ``w`` = 2.2-2.8 cm).
+  prior map of :mod:`planning.prior`, ``w`` = 2.2-2.8 cm), with a soft core ``c = 1.5 cm``: beyond a
+  few cm it is the plain exponential, but it is smooth (quadratic) at the landmark instead of a cusp.
+  A cusp's slope (1/w) would beat any smooth attenuation and pin every optimum to the landmark; with the
+  soft core the rib pattern below moves the best point by up to about a centimetre.
 * ``A_k = A_0 * h(BMI) * u_k``: ``A_0 = 0.95``, ``h = 1 - 0.35 clip((BMI - 22) / 14, 0, 1)`` (subcutaneous
   fat attenuates chest sounds, so heavy patients sound worse everywhere), ``u_k ~ U(0.8, 1.0)`` per
   region (individual anatomy).
@@ -53,6 +56,7 @@ LANDMARK_Z_M = 0.22
 RIB_PERIOD_M = 0.045
 RIB_SLOPE_RAD = math.radians(12.0)
 RIB_DEPTH = {"front": 0.30, "back": 0.35}
+SOFT_CORE_M = 0.015
 A0 = 0.95
 
 
@@ -131,8 +135,8 @@ class Patient:
             return np.zeros(len(pts))
         bumps = np.stack(
             [
-                self.amplitudes[n] * np.exp(-np.linalg.norm(pts - self.body.landmarks[n][:2], axis=1) / self.decay_m)
-                for n in names
+                self.amplitudes[n] * np.exp(-(np.hypot(d, SOFT_CORE_M) - SOFT_CORE_M) / self.decay_m)
+                for n, d in ((n, np.linalg.norm(pts - self.body.landmarks[n][:2], axis=1)) for n in names)
             ]
         )
         return np.clip(bumps.max(axis=0) * self.rib_factor(pts, side), 0.0, 1.0)

@@ -1,0 +1,169 @@
+"""Benchmark: whole simulated exams, BO against RO (registration only), in the paper's Table II terms.
+
+``auscultate bench exam [--patients 20] [--json] [--wall-runs 0]``
+
+Each method runs on the same simulated patients (BMI spread evenly over 17-36, seeds 0..N-1). Per
+method: registration time (wall seconds of computation, front + back), total exam time (simulated
+seconds of motion under the paper's limits, presses and 10 s recordings, plus the registration
+computation), the number of auscultations, and per patient the average and the minimum over regions
+of the best quality found. Quality is reported twice: the TRUE quality of the simulated field at the
+best point of each region (the analogue of the paper's human ratings), and the exam's own estimate.
+The paper's four subjects are printed beside ours.
+
+``--wall-runs K`` also times the default full exam (``auscultate exam`` with the Rerun recording
+saved) K times on this machine and reports the median wall time (target at most 60 s), against the
+same exam with ``--rerun none`` as the baseline in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Zhu et al. 2022, Table II (human-rated qualities).
+PAPER = {
+    "BO": [(171, 538, 22, 0.727, 0.438), (183, 496, 18, 0.716, 0.531), (177, 1155, 37, 0.552, 0.375), (148, 694, 21, 0.635, 0.469)],
+    "RO": [(171, 370, 12, 0.648, 0.312), (183, 434, 12, 0.651, 0.312), (177, 442, 12, 0.484, 0.0), (148, 495, 12, 0.599, 0.375)],
+}
+
+
+def run_one(seed: int, bmi: float, policy: str, tmp: Path) -> dict[str, Any]:
+    from adapters.factory import make_devices
+    from adapters.contracts import SimClock
+    from statemachine.config import load_config
+    from statemachine.exam import default_components
+    from statemachine.runner import RunOptions, run_with_devices, session_id_for
+
+    cfg = load_config(None, [f"bo.policy={policy}"])
+    comp = default_components()
+    reg_wall: list[float] = []
+    inner = comp.register
+
+    def timed_register(*a: Any, **k: Any) -> Any:
+        t0 = time.perf_counter()
+        r = inner(*a, **k)
+        reg_wall.append(time.perf_counter() - t0)
+        return r
+
+    comp.register = timed_register
+    clock = SimClock()
+    devices, world = make_devices("sim", seed=seed, clock=clock, sample_rate=cfg.recording.sample_rate, bmi=bmi)
+    assert world is not None
+    out = tmp / f"{policy}-{seed}"
+    out.mkdir()
+    sid = session_id_for(seed, cfg)
+    oc = run_with_devices(cfg, RunOptions(seed=seed, rerun="none", components=comp), devices, clock, out, sid,
+                          world.patient.pseudonym, world=world)
+    true_q, est_q = [], []
+    for r in oc.summary["regions"]:
+        est_q.append(r["best_quality"] if r["best_quality"] is not None else 0.0)
+        if r["best_location"] is None:
+            true_q.append(0.0)
+        else:
+            true_q.append(float(world.patient.true_quality(r["structure"], r["side"], np.asarray(r["best_location"]))))
+    reg = float(sum(reg_wall))
+    return {
+        "seed": seed, "bmi": bmi, "policy": policy, "outcome": oc.summary["outcome"],
+        "registration_time_s": reg, "sim_time_s": oc.summary["sim_time_s"], "total_time_s": oc.summary["sim_time_s"] + reg,
+        "auscultations": oc.summary["auscultations"],
+        "avg_max_true": float(np.mean(true_q)), "min_max_true": float(np.min(true_q)),
+        "avg_max_est": float(np.mean(est_q)), "min_max_est": float(np.min(est_q)),
+    }
+
+
+def summarize(rows: list[dict[str, Any]], method: str) -> dict[str, Any]:
+    r = [x for x in rows if x["policy"] == method.lower()]
+    return {
+        "method": method,
+        "patients": len(r),
+        "registration_time_s": float(np.mean([x["registration_time_s"] for x in r])),
+        "total_time_s": float(np.mean([x["total_time_s"] for x in r])),
+        "total_time_s_max": float(np.max([x["total_time_s"] for x in r])),
+        "auscultations": float(np.mean([x["auscultations"] for x in r])),
+        "avg_max_quality": float(np.mean([x["avg_max_true"] for x in r])),
+        "min_max_quality": float(np.mean([x["min_max_true"] for x in r])),
+        "worst_min_max_quality": float(np.min([x["min_max_true"] for x in r])),
+        "avg_max_quality_estimated": float(np.mean([x["avg_max_est"] for x in r])),
+        "min_max_quality_estimated": float(np.mean([x["min_max_est"] for x in r])),
+        "aborted": sum(1 for x in r if x["outcome"] != "done"),
+    }
+
+
+def wall_runs(k: int) -> dict[str, Any]:
+    exe = [sys.executable, "-m", "auscultate.cli", "exam", "--quiet", "--seed", "0"]
+    res: dict[str, list[float]] = {"save": [], "none": []}
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(k):
+            for mode in ("none", "save"):
+                t0 = time.perf_counter()
+                p = subprocess.run([*exe, "--rerun", mode, "--out", f"{d}/{mode}{i}"], capture_output=True, text=True)
+                res[mode].append(time.perf_counter() - t0)
+                if p.returncode != 0:
+                    raise RuntimeError(f"exam failed ({p.returncode}): {p.stderr[-500:]}")
+    return {
+        "runs": k, "median_s": statistics.median(res["save"]), "max_s": max(res["save"]),
+        "baseline_rerun_none_median_s": statistics.median(res["none"]),
+        "all_s": res["save"], "target_s": 60.0,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="auscultate bench exam", description=__doc__.splitlines()[0])
+    ap.add_argument("--patients", type=int, default=20)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--wall-runs", type=int, default=0, help="also time the default exam K times (median wall time)")
+    a = ap.parse_args(argv)
+    if a.patients < 1:
+        print("error: --patients must be at least 1", file=sys.stderr)
+        return 2
+    from rich.console import Console
+    from rich.progress import Progress
+
+    bmis = np.linspace(17.0, 36.0, a.patients) if a.patients > 1 else np.array([26.0])
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as d, Progress(console=Console(stderr=True), transient=True) as prog:
+        task = prog.add_task("exams", total=2 * a.patients)
+        for i, bmi in enumerate(bmis):
+            for policy in ("bo", "ro"):
+                rows.append(run_one(i, round(float(bmi), 1), policy, Path(d)))
+                prog.advance(task)
+    methods = [summarize(rows, "BO"), summarize(rows, "RO")]
+    wall = wall_runs(a.wall_runs) if a.wall_runs > 0 else None
+    if a.json:
+        print(json.dumps({"methods": methods, "per_patient": rows, "wall": wall}, indent=2))
+        return 0
+    from rich.table import Table
+
+    c = Console()
+    t = Table(title=f"Simulated exams on {a.patients} patients (BMI 17-36): ours vs the paper's Table II")
+    for col in ("method", "Reg. (s)", "Total (s)", "No.", "Avg. Max", "Min Max", "est. Avg/Min", "aborted"):
+        t.add_column(col, justify="right")
+    for mth in methods:
+        t.add_row(f"ours {mth['method']}", f"{mth['registration_time_s']:.1f}", f"{mth['total_time_s']:.0f} (max {mth['total_time_s_max']:.0f})",
+                  f"{mth['auscultations']:.1f}", f"{mth['avg_max_quality']:.3f}", f"{mth['min_max_quality']:.3f}",
+                  f"{mth['avg_max_quality_estimated']:.2f}/{mth['min_max_quality_estimated']:.2f}", str(mth["aborted"]))
+    for mth, subj in PAPER.items():
+        for i, (reg, tot, n, avg, mn) in enumerate(subj, 1):
+            t.add_row(f"paper {mth} s{i}", str(reg), str(tot), str(n), f"{avg:.3f}", f"{mn:.3f}", "", "")
+    c.print(t)
+    bo, ro = methods
+    c.print(f"BO/RO avg best quality: {bo['avg_max_quality'] / max(ro['avg_max_quality'], 1e-9):.2f}x; "
+            f"BO min best {bo['min_max_quality']:.3f} vs RO {ro['min_max_quality']:.3f}; "
+            f"BO mean total time {bo['total_time_s']:.0f} s vs the paper's best BO session 496 s")
+    if wall:
+        c.print(f"default exam wall time over {wall['runs']} runs: median {wall['median_s']:.1f} s (max {wall['max_s']:.1f} s, "
+                f"target 60 s); baseline without Rerun {wall['baseline_rerun_none_median_s']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
