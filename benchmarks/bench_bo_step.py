@@ -8,7 +8,7 @@ over ``--candidates`` points and closed-form EI with an argmax. The baseline doe
 scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
 fit and the prediction (same MAP, same EI), measured in the same run. The medians are compared; the
 target is a median of at most 3 ms for ours at 2,000 candidates and 40 observations.
-Timing uses ``time.perf_counter``; BLAS is limited to one thread for both.
+Timing uses ``time.perf_counter`` after a warm-up; BLAS is limited to one thread for both.
 """
 
 from __future__ import annotations
@@ -66,6 +66,8 @@ def step_sklearn(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
 
 
 def time_steps(fn, base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats: int) -> np.ndarray:  # type: ignore[no-untyped-def]
+    for _ in range(max(20, repeats // 4)):  # warm-up: first touches of fresh memory are not the step
+        fn(copy.deepcopy(base), cands, x, e)
     out = np.empty(repeats)
     for r in range(repeats):
         gp = copy.deepcopy(base)
@@ -164,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['gp_fit_ms']:.3f}",
             f"{r['predict_acq_ms']:.2f}",
         )
-    Console().print(t)
+    Console(width=max(Console().width, 110)).print(t)
     ok = all(r["same_choice"] for r in rows)
     print(f"same argmax as the sklearn step: {'yes' if ok else 'NO'}; target: ours median <= 3 ms")
     return 0

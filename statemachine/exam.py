@@ -30,6 +30,9 @@ from statemachine.config import ExamConfig
 from statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
 from statemachine.state import ExamState, apply
 
+#: estimator flags on which the exam records once more before it accepts the (zero) score
+RERECORD_FLAGS = frozenset({"silent", "clipped", "invalid_audio"})
+
 EXIT_DONE = 0
 EXIT_USAGE = 2
 EXIT_ABORTED = 3
@@ -569,6 +572,7 @@ class Exam(ExamModel):
             self._audio = None
             self.fire("no_contact")
             return
+        self._check_contact_stream()
         self.fire("pressed")
 
     def _check_contact_stream(self) -> None:
@@ -612,7 +616,7 @@ class Exam(ExamModel):
         except ValueError as e:
             q, flags, feats = 0.0, ("invalid_audio",), {}
             self.note(f"recording rejected by the estimator: {e}", "warning")
-        if ("silent" in flags or "invalid_audio" in flags) and self._rerecords < self.cfg.recording.rerecord_silent:
+        if RERECORD_FLAGS.intersection(flags) and self._rerecords < self.cfg.recording.rerecord_silent:
             self._rerecords += 1
             self.note(f"recording flagged {', '.join(flags)}; recording again", "warning")
             self.fire("rerecord")

@@ -286,6 +286,8 @@ class RmsEstimator:
         rms = float(np.sqrt(np.mean(a * a))) if a.size else 0.0
         if rms < 1e-6:
             return Score(0.0, ("silent",), {"rms": rms})
+        if np.mean(np.abs(a) >= 0.999) > 0.01:
+            return Score(0.0, ("clipped",), {"rms": rms})
         return Score(min(1.0, rms / 0.3536), (), {"rms": rms})
 
 

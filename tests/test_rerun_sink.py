@@ -459,3 +459,28 @@ def test_a_real_exam_maps_every_input_and_decision(tmp_path: Path) -> None:
             )
             assert rows[f"world/plan/{ph}/map"] == 1 + posteriors  # every posterior matched its plan
             assert rows[f"coronal/{ph}/mean/map"] == posteriors
+
+
+def test_rerun_cli_verifies_the_saved_recording(events: list[Event], tmp_path: Path) -> None:
+    import os
+    import subprocess
+
+    exe = Path(sys.executable).parent / "rerun"
+    if not exe.exists():
+        pytest.skip(f"the rerun CLI is not installed beside {sys.executable}")
+    rrd = tmp_path / "v.rrd"
+    build_recording(events, save=rrd)
+    home = tmp_path / "home"
+    home.mkdir()
+    # The CLI writes analytics settings on first run: keep them in a throwaway home, switched off.
+    env = {
+        **os.environ,
+        "HOME": str(home),
+        "XDG_CONFIG_HOME": str(home / ".config"),
+        "XDG_DATA_HOME": str(home / ".local" / "share"),
+    }
+    subprocess.run([str(exe), "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
+    out = subprocess.run(
+        [str(exe), "rrd", "verify", str(rrd)], env=env, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0 and "without error" in out.stdout + out.stderr, out.stdout + out.stderr
