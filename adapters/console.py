@@ -24,13 +24,14 @@ key    message queued                                                  when
 =====  ==============================================================  ==========================
 
 "Reviewing" means ``status["state"] == "Review"`` or ``status["awaiting"] == "review"``; "a press awaits
-confirmation" means ``status["awaiting"] == "confirm_press"`` (step autonomy). A key pressed at another
+confirmation" means ``status["awaiting"] == "confirm_press"`` (step autonomy), or, when the exam sends no
+``awaiting`` key, ``status["state"] == "Approach"`` (where the exam asks for it). A key pressed at another
 time queues nothing and says so, so that a stray ``c`` cannot pre-confirm a later press.
 
 Status keys shown (all optional; others are listed below them): ``state``, ``phase`` (e.g.
 ``front:heart``), ``region``, ``attempt``, ``quality`` (last estimate, 0..1), ``force_n`` (contact force),
-``elapsed_s`` (sim time), ``remaining_s``, ``autonomy``, ``side``, ``awaiting``, ``landmarks`` (names
-expected by manual entry), ``message``. Without ``remaining_s`` the remaining time is estimated from
+``elapsed_s`` (sim time; ``sim_time_s`` is accepted too), ``remaining_s``, ``autonomy``, ``paused``,
+``side``, ``awaiting``, ``landmarks`` (names expected by manual entry), ``message``. Without ``remaining_s`` the remaining time is estimated from
 ``progress`` (fraction done, ``p``) as ``elapsed * (1 - p) / p``, or from ``regions_done``/``regions_total``
 the same way.
 """
@@ -81,7 +82,17 @@ _KNOWN = (
     ("remaining_s", "remaining (est.)"),
     ("autonomy", "autonomy"),
 )
-_HIDDEN = {"message", "awaiting", "side", "landmarks", "progress", "regions_done", "regions_total"}
+_HIDDEN = {
+    "message",
+    "awaiting",
+    "side",
+    "landmarks",
+    "progress",
+    "regions_done",
+    "regions_total",
+    "paused",
+    "sim_time_s",
+}
 
 
 class LandmarkLineError(ValueError):
@@ -116,7 +127,7 @@ def remaining_seconds(status: Mapping[str, object]) -> float | None:
     r = _num(status.get("remaining_s"))
     if r is not None:
         return max(r, 0.0)
-    elapsed = _num(status.get("elapsed_s"))
+    elapsed = _elapsed(status)
     p = _num(status.get("progress"))
     done, total = _num(status.get("regions_done")), _num(status.get("regions_total"))
     if p is None and done is not None and total:
@@ -124,6 +135,11 @@ def remaining_seconds(status: Mapping[str, object]) -> float | None:
     if elapsed is None or p is None or p <= 0:
         return None
     return elapsed * (1.0 - min(p, 1.0)) / p
+
+
+def _elapsed(status: Mapping[str, object]) -> float | None:
+    e = _num(status.get("elapsed_s"))
+    return e if e is not None else _num(status.get("sim_time_s"))
 
 
 def _fmt_s(s: float) -> str:
@@ -156,6 +172,10 @@ def render_status(
     t.add_column(style="bold cyan", justify="right")
     t.add_column()
     shown = dict(status)
+    el = _elapsed(status)
+    if el is not None:
+        shown["elapsed_s"] = el
+    paused = paused or status.get("paused") is True
     rem = remaining_seconds(status)
     if rem is not None:
         shown["remaining_s"] = rem
@@ -307,6 +327,11 @@ class ConsoleOperator(Operator):
     def _reviewing(self) -> bool:
         return self._status.get("state") == "Review" or self._status.get("awaiting") == "review"
 
+    def _confirming(self) -> bool:
+        if "awaiting" in self._status:
+            return self._status.get("awaiting") == "confirm_press"
+        return self._status.get("state") == "Approach"
+
     def _side(self) -> str:
         side = self._status.get("side")
         return side if side in ("front", "back") else "front"
@@ -339,7 +364,7 @@ class ConsoleOperator(Operator):
                     )
                     self._message = "registration accepted" if k == "y" else "registration rejected"
             elif k in ("c", "s"):
-                if self._status.get("awaiting") != "confirm_press":
+                if not self._confirming():
                     self._message = f"'{k}': no press is waiting for confirmation"
                 else:
                     msg = ConfirmPress(accept=k == "c", operator=self.operator)

@@ -48,7 +48,9 @@ def make_devices(
         return devices, world
     if kind == "zenoh":
         if not connect:
-            raise DeviceConfigError("zenoh devices need an endpoint: pass connect='tcp/127.0.0.1:7447' (--connect)")
+            raise DeviceConfigError(
+                "zenoh devices need an endpoint: pass connect='tcp/127.0.0.1:7447' (--connect)"
+            )
         from adapters.zenoh.client import ZenohArm, ZenohCamera, ZenohLink, ZenohOperator, ZenohStethoscope
         from adapters.zenoh.config import ZenohConfigError
 

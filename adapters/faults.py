@@ -20,8 +20,9 @@ How each fault misbehaves (see ``docs/faults.md`` for the expected outcome of ea
   sample, the trace ends there and the reply says ``reason="force_limit"`` (a patient cough or movement);
   ``arm.unreachable`` — ``move_linear`` raises ``DeviceFault(kind="unreachable")`` without moving;
   ``arm.no_contact`` — the press reply reports no contact (the patient leaned away);
-  ``arm.wrench_dropout`` — state samples stop arriving while in the state (subscribers get none and
-  ``state()`` raises ``DeviceTimeout``), for the watchdog.
+  ``arm.wrench_dropout`` — state samples stop arriving while in the state: subscribers get none and
+  ``state()`` keeps returning the last sample from before the dropout (its ``t_ns`` ages, which is what the
+  watchdog checks), or raises ``DeviceTimeout`` if there was none.
 * ``camera.empty`` — a cloud with no points; ``camera.nan`` — 30 % of the points (indices ``i % 10 < 3``) set to
   NaN, the invalid-depth pixels of a real RGB-D camera.
 * ``stethoscope.silent`` — all-zero samples (a disconnected chest piece); ``stethoscope.clipped`` — the
@@ -101,7 +102,7 @@ FAULT_KINDS: dict[str, str] = {
     "arm.unreachable": "move_linear is refused: the pose is out of reach (DeviceFault kind=unreachable)",
     "arm.force_spike": "the press force spikes to 1.5x the force limit (reply reason=force_limit)",
     "arm.no_contact": "the press ends without touching the patient (reply reason=no_contact)",
-    "arm.wrench_dropout": "no arm state/wrench samples arrive while in the state (watchdog)",
+    "arm.wrench_dropout": "no new arm state/wrench samples while in the state: the stream goes stale (watchdog)",
     "camera.timeout": "the scan's reply never comes (DeviceTimeout)",
     "camera.empty": "the scan returns a point cloud with no points",
     "camera.nan": "30% of the scan's points are NaN (invalid depth pixels)",
@@ -266,6 +267,7 @@ class FaultyArm(Arm):
     def __init__(self, inner: Arm, inj: FaultInjector) -> None:
         self.inner = inner
         self.inj = inj
+        self._last_state: ArmState | None = None
 
     def connect(self) -> None:
         self.inner.connect()
@@ -323,12 +325,17 @@ class FaultyArm(Arm):
 
     def state(self) -> ArmState:
         if self.inj.dropout("arm.state"):
-            raise DeviceTimeout("arm", "no arm state sample (injected wrench dropout)")
-        return self.inner.state()
+            if self._last_state is None:
+                raise DeviceTimeout("arm", "no arm state sample yet (injected wrench dropout)")
+            return self._last_state  # the stream is stale: the latest sample is the one before the dropout
+        st = self.inner.state()
+        self._last_state = st
+        return st
 
     def subscribe(self, callback: Callable[[ArmState], None]) -> None:
         def filtered(s: ArmState) -> None:
             if not self.inj.dropout("arm.state"):
+                self._last_state = s
                 callback(s)
 
         self.inner.subscribe(filtered)

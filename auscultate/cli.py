@@ -184,7 +184,12 @@ def view(
     events = read_log(log, rep)
     if rep.recovered:
         err.print(f"[yellow]note:[/] {rep.note}")
-    summary = build_recording(events, save=save, spawn=save is None)
+    from logs.rerun_sink import RerunSinkError
+
+    try:
+        summary = build_recording(events, save=save, spawn=save is None)
+    except RerunSinkError as e:
+        fail(f"{e} (on a machine without a display, use --save FILE.rrd)")
     if save is not None:
         err.print(f"wrote {save} ({len(events)} events)")
     _ = summary
@@ -226,13 +231,21 @@ def bench(
     name: Annotated[str, typer.Argument(help="registration, table1, exam, estimators, devices, log, bo_step, view, replay, abort")],
 ) -> None:
     """Run a benchmark (prints a table with ratios against a baseline measured in the same run)."""
-    mod_name = f"benchmarks.bench_{name.replace('-', '_')}"
-    try:
-        mod = importlib.import_module(mod_name)
-    except ModuleNotFoundError as e:
-        if e.name == mod_name:
-            fail(f"no benchmark named {name!r}")
-        raise
+    import importlib.util
+
+    # loaded by path: another installed distribution (dash) ships a top-level ``benchmarks`` package
+    root = Path(__file__).resolve().parents[1]
+    path = root / "benchmarks" / f"bench_{name.replace('-', '_')}.py"
+    if not path.exists():
+        known = sorted(p.stem.removeprefix("bench_") for p in (root / "benchmarks").glob("bench_*.py"))
+        fail(f"no benchmark named {name!r}; known: {', '.join(known)}")
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+    spec = importlib.util.spec_from_file_location(f"_bench_{path.stem}", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
     raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
 
 

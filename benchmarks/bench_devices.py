@@ -23,7 +23,6 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -56,7 +55,18 @@ def _free_port() -> int:
 def _start_server(seed: int, bmi: float) -> tuple[subprocess.Popen[str], str]:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    cmd = [sys.executable, "-m", "adapters.zenoh.cli", "--sim", "--listen", ep, "--seed", str(seed), "--bmi", str(bmi)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "adapters.zenoh.cli",
+        "--sim",
+        "--listen",
+        ep,
+        "--seed",
+        str(seed),
+        "--bmi",
+        str(bmi),
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     deadline = time.monotonic() + 120.0
@@ -70,7 +80,9 @@ def _start_server(seed: int, bmi: float) -> tuple[subprocess.Popen[str], str]:
     raise RuntimeError("device server did not start")
 
 
-def _targets(patient: Patient, side: str, names: tuple[str, ...], attempts: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+def _targets(
+    patient: Patient, side: str, names: tuple[str, ...], attempts: int, rng: np.random.Generator
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Surface points (base frame) within 3 cm of each true landmark, with smooth outward normals."""
     import trimesh
 
@@ -101,7 +113,9 @@ def exam_plan(seed: int, bmi: float, attempts: int) -> list[tuple[str, list[tupl
     ]
 
 
-def run_exam(devices: Devices, clock: SimClock, plan: list[tuple[str, list[tuple[np.ndarray, np.ndarray]]]]) -> dict[str, float]:
+def run_exam(
+    devices: Devices, clock: SimClock, plan: list[tuple[str, list[tuple[np.ndarray, np.ndarray]]]]
+) -> dict[str, float]:
     """Replay the exam's device requests; returns simulated and wall seconds and counts."""
     t_sim0 = clock.now_ns()
     t0 = time.perf_counter()
@@ -112,7 +126,9 @@ def run_exam(devices: Devices, clock: SimClock, plan: list[tuple[str, list[tuple
             try:
                 devices.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
                 pr = devices.arm.press(
-                    PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15)  # type: ignore[arg-type]
+                    PressRequest(
+                        direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15
+                    )  # type: ignore[arg-type]
                 )
                 devices.stethoscope.record(RecordRequest(seconds=10.0, structure="lung"))
                 devices.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=V))  # type: ignore[arg-type]
@@ -125,22 +141,18 @@ def run_exam(devices: Devices, clock: SimClock, plan: list[tuple[str, list[tuple
     return {"sim_s": sim, "wall_s": wall, "ratio": sim / wall, "presses": presses, "faults": faults}
 
 
-def _times(fn: Callable[[], object], n: int) -> np.ndarray:
-    fn()  # warm-up (imports, first synthesis)
-    out = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return np.asarray(out)
-
-
 def _stat(ts: np.ndarray) -> dict[str, float]:
-    return {"median_ms": float(np.median(ts) * 1e3), "p99_ms": float(np.percentile(ts, 99) * 1e3), "n": int(ts.size)}
+    return {
+        "median_ms": float(np.median(ts) * 1e3),
+        "p99_ms": float(np.percentile(ts, 99) * 1e3),
+        "n": int(ts.size),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="bench_devices", description=__doc__.split("\n")[0] if __doc__ else None)
+    ap = argparse.ArgumentParser(
+        prog="bench_devices", description=__doc__.split("\n")[0] if __doc__ else None
+    )
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--bmi", type=float, default=27.0)
@@ -155,22 +167,52 @@ def main(argv: list[str] | None = None) -> int:
     clock = SimClock()
     local, _world = make_devices("sim", seed=a.seed, clock=clock, bmi=a.bmi)
     local.connect()
-    res["record_inproc"] = _stat(_times(lambda: local.stethoscope.record(RecordRequest(seconds=10.0, structure="heart")), a.n_record))
-    res["scan_inproc"] = _stat(_times(lambda: local.camera.scan(ScanRequest(side="front")), a.n_scan))
-    res["exam_inproc"] = run_exam(local, clock, plan)
+    sides: list[tuple[str, Devices, SimClock]] = [("inproc", local, clock)]
+    proc = None
     if not a.no_zenoh:
         proc, ep = _start_server(a.seed, a.bmi)
-        try:
-            zclock = SimClock()
-            remote, _ = make_devices("zenoh", seed=a.seed, clock=zclock, connect=ep)
-            remote.connect()
-            res["record_zenoh"] = _stat(
-                _times(lambda: remote.stethoscope.record(RecordRequest(seconds=10.0, structure="heart")), a.n_record)
-            )
-            res["scan_zenoh"] = _stat(_times(lambda: remote.camera.scan(ScanRequest(side="front")), a.n_scan))
-            res["exam_zenoh"] = run_exam(remote, zclock, plan)
-            remote.disconnect()
-        finally:
+        zclock = SimClock()
+        remote, _ = make_devices("zenoh", seed=a.seed, clock=zclock, connect=ep)
+        remote.connect()
+        sides.append(("zenoh", remote, zclock))
+    try:
+        # the stethoscope on the chest (full synthesis), then interleaved timings so that the load of the
+        # machine affects the baseline and the Zenoh calls alike
+        p, n = plan[0][1][0]
+        for _name, dev, _clk in sides:
+            dev.camera.scan(ScanRequest(side="front"))
+            dev.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
+            dev.arm.press(
+                PressRequest(
+                    direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15
+                )
+            )  # type: ignore[arg-type]
+        for op, count, call in (
+            (
+                "record",
+                a.n_record,
+                lambda d: d.stethoscope.record(RecordRequest(seconds=10.0, structure="heart")),
+            ),
+            ("scan", a.n_scan, lambda d: d.camera.scan(ScanRequest(side="front"))),
+        ):
+            times: dict[str, list[float]] = {name: [] for name, _d, _c in sides}
+            for _name, dev, _clk in sides:
+                call(dev)  # warm-up
+            for _ in range(count):
+                for name, dev, _clk in sides:
+                    t = time.perf_counter()
+                    call(dev)
+                    times[name].append(time.perf_counter() - t)
+            for name in times:
+                res[f"{op}_{name}"] = _stat(np.asarray(times[name]))
+        for name, dev, clk in sides:
+            dev.arm.home(HomeRequest(v_max=V, w_max=W))
+            res[f"exam_{name}"] = run_exam(dev, clk, plan)
+    finally:
+        for name, dev, _clk in sides:
+            if name == "zenoh":
+                dev.disconnect()
+        if proc is not None:
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=20)
     if a.json:

@@ -30,7 +30,7 @@ Fixed 0.621, deviation 0.011; the runner-up A = 0.70, W = 0.03 deviated 0.012). 
 that. Note the oracle of this map is 0.75 (a grid point lies on each true landmark).
 
 Our policies beside the paper's (``--policies``): ``bo`` is Algorithm 1 (the Table I cells);
-``bo-revisit`` and ``bo-plus`` (see ``planning.policy``) run with the SPAR prior only.
+``bo-revisit``, ``bo-ebp`` and ``bo-plus`` (see ``planning.policy``) run with the SPAR prior only.
 
 JSON (``--json``): a list of rows ``{"policy", "acquisition", "prior", "budget", "mean", "ci95": [lo, hi],
 "oracle", "fraction_of_oracle", "paper"}``, one per (policy, acquisition, prior, budget); the Table I
@@ -71,7 +71,7 @@ SCALE_RANGE = (0.7, 1.3)
 ACQUISITIONS: tuple[str, ...] = ("EI", "UCB-0.5", "UCB-1.0", "UCB-1.5")
 PRIORS: tuple[str, ...] = ("zero", "fixed", "spar")
 BUDGETS: tuple[int, ...] = (3, 10)
-EXTRA_POLICIES: tuple[str, ...] = ("bo-revisit", "bo-plus")
+EXTRA_POLICIES: tuple[str, ...] = ("bo-revisit", "bo-ebp", "bo-plus")
 
 #: The paper's Table I: (acquisition, prior, budget) -> mean max quality.
 PAPER_TABLE: dict[tuple[str, str, int], float] = {}
@@ -301,7 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the scenario draws")
     ap.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")
     ap.add_argument(
-        "--policies", default=",".join(("bo", *EXTRA_POLICIES)), help="comma list of bo,bo-revisit,bo-plus"
+        "--policies",
+        default=",".join(("bo", *EXTRA_POLICIES)),
+        help="comma list of bo,bo-revisit,bo-ebp,bo-plus",
     )
     ap.add_argument("--acquisitions", default=",".join(ACQUISITIONS), help="comma list, e.g. EI,UCB-0.5")
     ap.add_argument("--budgets", default="3,10", help="comma list of N_max")
@@ -310,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
         policies = [p.strip() for p in args.policies.split(",") if p.strip()]
         bad = [p for p in policies if p not in ("bo", *EXTRA_POLICIES)]
         if bad:
-            raise BenchError(f"unknown policies {bad}; use bo, bo-revisit, bo-plus")
+            raise BenchError(f"unknown policies {bad}; use bo, {', '.join(EXTRA_POLICIES)}")
         acqs = [a.strip() for a in args.acquisitions.split(",") if a.strip()]
         bad = [a for a in acqs if a not in ACQUISITIONS]
         if bad:

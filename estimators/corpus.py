@@ -7,9 +7,8 @@ Every sample carries its patient group so that splits never put one patient on b
   a labelled folder's own graded ``quality``.
 * degraded (``kind="degraded"``): ``q = q0 * (1 - level)`` of a clean real source (``q0`` = GOOD_Q);
   heart sources are PASCAL-good and CirCor recordings of patients with a decided murmur label and
-  segmented fraction >= 0.6; lung sources are ICBHI recordings. PASCAL *noisy* recordings are degraded
-  too (``kind="degraded_poor"``, ``q0`` = POOR_Q): this augments the real poor labels so that they
-  weigh as much as the clean ones in training; the graded-degradation MAE is measured on clean sources.
+  segmented fraction >= 0.6; lung sources are ICBHI recordings. Levels are uniform in [0, 1] for every
+  degraded copy (no forced undegraded copy: those duplicate the real rows).
 * simulator (``kind="sim"``): the simulator's ``synthesize`` output (module passed in), ``q = quality *
   force_factor(force)`` with contact and 0 without.
 
@@ -25,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .audio import read_wav
+from .audio import read_wav, to_working_rate
 from .datasets import Recording, load_circor, load_icbhi, load_labeled_folder, load_pascal
 from .degrade import KINDS, degrade
 
@@ -46,7 +45,7 @@ class Sample:
     rate: int
     quality: float
     group: str
-    kind: str  # "real" | "real_crop4" (centre 4 s) | "degraded" | "degraded_poor" | "sim" | "weak" (eval only)
+    kind: str  # "real" | "real_crop4" (centre 4 s) | "degraded" | "sim" | "weak" (evaluation only)
     dataset: str
     good: bool | None = None
     detail: str = ""
@@ -164,7 +163,7 @@ def build_corpus(
                 out.append(
                     Sample(x[c : c + 4 * fs], fs, q, r.patient, "real_crop4", r.dataset, r.good, r.info)
                 )
-        sources = [r for r in pascal if r.good is not None and r.path.parent.name == "set_b"]
+        sources = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
         circor = _thin(load_circor(heart_root / "circor_2022"), max_real, seed)
         for r in circor:  # weak labels: evaluation only (quality NaN keeps them out of training)
             x, fs = cache.get(r.path)
@@ -196,34 +195,26 @@ def build_corpus(
         if progress:
             progress(f"degrading {i + 1}/{len(sources)} {src.path.name}")
         x, fs = cache.get(src.path)
-        q0 = POOR_Q if src.good is False else GOOD_Q
-        kind_name = "degraded_poor" if src.good is False else "degraded"
         n_crops = 1 if structure == "heart" else max(1, int(x.size / fs // 7))
         for _c in range(n_crops):
-            for j in range(n_degrade):
+            for _j in range(n_degrade):
                 secs = 4.0 if rng.random() < 0.2 else 10.0
                 xc = _crop(x, fs, secs, rng)
-                if j == 0:
-                    kind, level = "none", 0.0
-                    y = xc
-                else:
-                    kind = str(rng.choice(KINDS))
-                    level = float(rng.uniform(0.0, 1.0))
-                    noise = None
-                    if kind == "noise":
-                        nr_ = noises[int(rng.integers(0, len(noises)))]
-                        nx, nfs = cache.get(nr_.path)
-                        from .audio import to_working_rate
-
-                        noise = to_working_rate(nx, nfs, fs) if nfs != fs else nx
-                    y = degrade(xc, fs, kind, level, rng, noise=noise, band_hi=band_hi)
+                kind = str(rng.choice(KINDS))
+                level = float(rng.uniform(0.0, 1.0))
+                noise = None
+                if kind == "noise":
+                    nrec = noises[int(rng.integers(0, len(noises)))]
+                    nx, nfs = cache.get(nrec.path)
+                    noise = to_working_rate(nx, nfs, fs) if nfs != fs else nx
+                y = degrade(xc, fs, kind, level, rng, noise=noise, band_hi=band_hi)
                 out.append(
                     Sample(
                         y.astype(np.float32),
                         fs,
-                        q0 * (1.0 - level),
+                        GOOD_Q * (1.0 - level),
                         src.patient,
-                        kind_name,
+                        "degraded",
                         src.dataset,
                         None,
                         f"{kind}@{level:.2f}",

@@ -626,6 +626,8 @@ def body_from_arrays(
     f = _check_orientation(v, np.asarray(faces, dtype=np.int64))
     body = BodyModel(name, shape or BodyShape(), v, f, {})
     names: Sequence[str] = list(landmarks)
+    if not names:
+        return body
     closest, _d, _t = body.mesh.nearest.on_surface(np.array([landmarks[k] for k in names]))
     body.landmarks.update({k: np.asarray(p, dtype=np.float64) for k, p in zip(names, closest, strict=True)})
     return body

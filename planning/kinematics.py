@@ -142,7 +142,9 @@ class UR5eKinematics:
         q0 = self._q6(seed)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            full = self._chain.inverse_kinematics_frame(t, initial_position=self._full(q0), orientation_mode="all")
+            full = self._chain.inverse_kinematics_frame(
+                t, initial_position=self._full(q0), orientation_mode="all"
+            )
         q = np.asarray(full[1:7], dtype=np.float64)
         return self._check(q, t)
 

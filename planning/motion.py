@@ -117,7 +117,9 @@ def matrix_from_pose(pose: Sequence[float]) -> np.ndarray:
     return t
 
 
-def approach_pose(point: Sequence[float] | np.ndarray, normal: Sequence[float] | np.ndarray, d_o: float = D_O_M) -> Pose7:
+def approach_pose(
+    point: Sequence[float] | np.ndarray, normal: Sequence[float] | np.ndarray, d_o: float = D_O_M
+) -> Pose7:
     """Stethoscope pose ``d_o`` out along the outward normal: position ``p + d_o n``, tool z on ``-n``."""
     if not (math.isfinite(d_o) and d_o >= 0.0):
         raise MotionError(f"d_o={d_o!r} must be a finite distance >= 0 m")
@@ -134,7 +136,7 @@ def contact_pose(point: Sequence[float] | np.ndarray, normal: Sequence[float] | 
     return approach_pose(point, normal, 0.0)
 
 
-def quat_angle(q1: Sequence[float], q2: Sequence[float]) -> float:
+def quat_angle(q1: Sequence[float] | np.ndarray, q2: Sequence[float] | np.ndarray) -> float:
     """Rotation angle (rad, in [0, pi]) between two unit quaternions: ``2 acos(|<q1, q2>|)``."""
     a = np.asarray(q1, dtype=np.float64)
     b = np.asarray(q2, dtype=np.float64)
@@ -161,7 +163,9 @@ def linear_move_duration(a: Sequence[float], b: Sequence[float], v_max: float, w
     return max(dist / v_max, ang / w_max)
 
 
-def interpolate_pose(a: Sequence[float], b: Sequence[float], s: float | np.ndarray) -> list[Pose7]:
+def interpolate_pose(
+    a: Sequence[float], b: Sequence[float], s: float | Sequence[float] | np.ndarray
+) -> list[Pose7]:
     """Poses at fractions ``s`` in [0, 1] of the straight line from ``a`` to ``b`` (lerp + slerp)."""
     pa, pb = _check_pose(a), _check_pose(b)
     ss = np.clip(np.atleast_1d(np.asarray(s, dtype=np.float64)), 0.0, 1.0)
@@ -172,5 +176,7 @@ def interpolate_pose(a: Sequence[float], b: Sequence[float], s: float | np.ndarr
         p = pa[:3] + si * (pb[:3] - pa[:3])
         if q[3] < 0:
             q = -q
-        out.append((float(p[0]), float(p[1]), float(p[2]), float(q[0]), float(q[1]), float(q[2]), float(q[3])))
+        out.append(
+            (float(p[0]), float(p[1]), float(p[2]), float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+        )
     return out

@@ -19,9 +19,14 @@ Policies (``make_policy(kind=...)``):
   round-robin, while its own budget ``n_max`` remains. Every region ends with the same per-region
   budget as ``"bo"``; what changes is that theta is learned from all regions before any region
   spends its last readings.
-* ``"bo-plus"``: ``"bo-revisit"``'s order plus a better last pick (see ``BestOfPicksSelector``):
-  the final reading of each region maximises the expected quality of the region's best reading,
-  averaging the SPAR-GP prediction over a discrete posterior of ``theta``'s translation.
+* ``"bo-ebp"``: Algorithm 1's order with a better last pick (see ``BestOfPicksSelector``): the final
+  reading of each region maximises the expected quality of the region's best reading (EBP) under a
+  discrete posterior of theta, instead of the EI/UCB value (which keeps exploring on the last reading).
+* ``"bo-plus"``: both, ``"bo-revisit"``'s order and ``"bo-ebp"``'s last pick.
+
+Measured on the Table I protocol (``benchmarks/bench_table1.py``, 50 runs, seed 0, budget 3, SPAR,
+oracle 0.75): EI  bo 0.557, bo-revisit 0.604, bo-ebp 0.605, bo-plus 0.686 (91.5 % of the oracle);
+UCB-0.5  bo 0.610, bo-revisit 0.665, bo-ebp 0.618, bo-plus 0.695.
 
 Every decision carries what the event log needs: the chosen index, acquisition name and value,
 theta, and (``posterior()``) the mean and std over all candidates for the maps.
@@ -53,7 +58,7 @@ __all__ = [
 ]
 
 EndReason = Literal["adequate", "budget", "exhausted", "left_for_later", "revisit_budget"]
-PolicyKind = Literal["bo", "ro", "bo-revisit", "bo-plus"]
+PolicyKind = Literal["bo", "ro", "bo-revisit", "bo-ebp", "bo-plus"]
 
 
 class PolicyError(ValueError):
@@ -175,12 +180,13 @@ class _PolicyBase:
         """Posterior mean ``mu_theta + mean_f`` and GP std over ALL candidates (for the maps)."""
         return self._gp.predict(self._xy)
 
-    def region_summary(self) -> list[RegionEnd | None]:
-        """Per region, its final RegionEnd (None while still open)."""
-        out: list[RegionEnd | None] = []
-        for s in self._regions:
-            out.append(self._end(s, "budget") if s.final else None)
-        return out
+    def observed_indices(self) -> tuple[int, ...]:
+        """Candidate indices that have a reading, in the order they were read (for the maps)."""
+        return tuple(sel.index for sel, q in self.history if q is not None)
+
+    def invalid_indices(self) -> tuple[int, ...]:
+        """Candidate indices that were skipped (unreachable, failed) and will not be proposed again."""
+        return tuple(sel.index for sel, q in self.history if q is None)
 
     def best_per_region(self) -> list[float | None]:
         return [s.best_quality for s in self._regions]
@@ -435,12 +441,14 @@ def make_policy(
     """Build a search policy for one structure/side (one shared SparGP across ``regions``).
 
     ``kind``: "bo" (Algorithm 1), "ro" (registration only; its ``value`` is the distance to the landmark,
-    m), "bo-revisit", "bo-plus" (see the module docstring). ``acquisition``: "EI", "UCB" (with ``beta``)
+    m), "bo-revisit", "bo-ebp", "bo-plus" (see the module docstring). ``acquisition``: "EI", "UCB" (with ``beta``)
     or "UCB-<beta>". ``alpha``: observation noise *variance*. ``sigma_theta``: diag of Sigma (variances).
     ``prior_mode``: "spar", "fixed" or "zero".
     """
-    if kind not in ("bo", "ro", "bo-revisit", "bo-plus"):
-        raise PolicyError(f"unknown policy kind {kind!r}; use 'bo', 'ro', 'bo-revisit' or 'bo-plus'")
+    if kind not in ("bo", "ro", "bo-revisit", "bo-ebp", "bo-plus"):
+        raise PolicyError(
+            f"unknown policy kind {kind!r}; use 'bo', 'ro', 'bo-revisit', 'bo-ebp' or 'bo-plus'"
+        )
     if prior_mode not in ("spar", "fixed", "zero"):
         raise PolicyError(f"prior_mode must be 'spar', 'fixed' or 'zero', got {prior_mode!r}")
     mode: PriorMode = prior_mode  # type: ignore[assignment]
@@ -463,6 +471,6 @@ def make_policy(
         threshold=threshold,
         early_stop=early_stop,
         revisit=kind in ("bo-revisit", "bo-plus"),
-        best_of_picks=kind == "bo-plus",
+        best_of_picks=kind in ("bo-ebp", "bo-plus"),
         name=kind,
     )

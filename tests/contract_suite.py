@@ -131,7 +131,9 @@ class ArmContract:
         before = arm.state().pose
         t0 = cell.clock.now_ns()
         with pytest.raises(DeviceFault) as ei:
-            arm.move_linear(MoveLinearRequest(pose=(0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 1.0), v_max=V_MAX, w_max=W_MAX))
+            arm.move_linear(
+                MoveLinearRequest(pose=(0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 1.0), v_max=V_MAX, w_max=W_MAX)
+            )
         assert ei.value.kind == "unreachable"
         assert cell.clock.now_ns() == t0
         d, _ = pose_distance(arm.state().pose, before)
@@ -142,7 +144,11 @@ class ArmContract:
         with pytest.raises(DeviceError):
             arm.move_linear(MoveLinearRequest(pose=arm.state().pose, v_max=-1.0, w_max=W_MAX))
         with pytest.raises(DeviceError):
-            arm.press(PressRequest(direction=(0.0, 0.0, 0.0), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.1))
+            arm.press(
+                PressRequest(
+                    direction=(0.0, 0.0, 0.0), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.1
+                )
+            )
 
     def test_press_record_retract_cycle(self, cell: Cell) -> None:
         dev = cell.devices
@@ -151,7 +157,9 @@ class ArmContract:
         dev.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V_MAX, w_max=W_MAX))
         t0 = cell.clock.now_ns()
         pr = dev.arm.press(
-            PressRequest(direction=tuple(-n), speed=0.03, force_target=F_TARGET, force_limit=F_LIMIT, max_travel=0.15)  # type: ignore[arg-type]
+            PressRequest(
+                direction=tuple(-n), speed=0.03, force_target=F_TARGET, force_limit=F_LIMIT, max_travel=0.15
+            )  # type: ignore[arg-type]
         )
         assert isinstance(pr, PressResult)
         assert pr.contact and pr.reason == "reached"
@@ -174,7 +182,11 @@ class ArmContract:
         arm = cell.devices.arm
         arm.home(HomeRequest(v_max=V_MAX, w_max=W_MAX))
         # pressing backwards, away from the patient: nothing to touch within max_travel
-        pr = arm.press(PressRequest(direction=(-1.0, 0.0, 0.0), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.03))
+        pr = arm.press(
+            PressRequest(
+                direction=(-1.0, 0.0, 0.0), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.03
+            )
+        )
         assert not pr.contact and pr.reason == "no_contact"
         assert abs(pr.travel_m - 0.03) < 0.003
         arm.home(HomeRequest(v_max=V_MAX, w_max=W_MAX))
@@ -200,7 +212,9 @@ class ArmContract:
         cell.devices.arm.subscribe(got.append)
         cell.devices.arm.home(HomeRequest(v_max=V_MAX, w_max=W_MAX))
         cell.devices.arm.move_linear(
-            MoveLinearRequest(pose=approach_pose((0.6, 0.0, 0.25), (-1.0, 0.0, 0.0), 0.1), v_max=V_MAX, w_max=W_MAX)
+            MoveLinearRequest(
+                pose=approach_pose((0.6, 0.0, 0.25), (-1.0, 0.0, 0.0), 0.1), v_max=V_MAX, w_max=W_MAX
+            )
         )
         assert got and isinstance(got[-1], ArmState)
         assert got[-1].t_ns <= cell.clock.now_ns()

@@ -136,6 +136,23 @@ def test_confirm_press_only_when_awaited(term: Tty) -> None:
     assert got == [ConfirmPress(accept=True, operator="alice"), ConfirmPress(accept=False, operator="alice")]
 
 
+def test_confirm_in_approach_when_the_exam_sends_no_awaiting_key(term: Tty) -> None:
+    term.op.show({"state": "Record"})
+    term.type("c")
+    time.sleep(0.2)
+    assert term.op.poll() == []
+    term.op.show({"state": "Approach"})
+    term.type("c")
+    assert _wait_poll(term.op) == [ConfirmPress(accept=True, operator="alice")]
+
+
+def test_lead_status_shape_renders() -> None:
+    text = _render_text(
+        render_status({"state": "Approach", "sim_time_s": 65.0, "paused": True, "force_n": None})
+    )
+    assert "1:05" in text and "PAUSED" in text and "sim_time_s" not in text
+
+
 def test_display_shows_the_exam_status(term: Tty) -> None:
     term.op.show(
         {

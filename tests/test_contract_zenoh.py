@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -34,7 +35,7 @@ from adapters.sim.camera import SCAN_DURATION_S
 from adapters.zenoh.client import Timeouts, ZenohCamera, ZenohLink, ZenohOperator, send_operator
 from adapters.zenoh.config import ZenohSettings, device_key, open_session
 from logs.codec import decode_wire, encode_wire
-from logs.messages import AbortRequest, DeviceFault, RecordRequest, ScanRequest
+from logs.messages import AbortRequest, DeviceFault, DeviceIdentity, RecordRequest, ScanRequest
 from tests.contract_suite import Cell, DeviceContract
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,7 +56,18 @@ class ServerProcess:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         env = dict(os.environ, PYTHONPATH=str(REPO))
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "adapters.zenoh.cli", "--sim", "--listen", self.endpoint, "--seed", str(seed), "--bmi", str(bmi)],
+            [
+                sys.executable,
+                "-m",
+                "adapters.zenoh.cli",
+                "--sim",
+                "--listen",
+                self.endpoint,
+                "--seed",
+                str(seed),
+                "--bmi",
+                str(bmi),
+            ],
             cwd=REPO,
             env=env,
             stdout=subprocess.PIPE,
@@ -116,7 +128,11 @@ def test_malformed_request_gets_a_clear_error_and_the_server_keeps_serving(serve
     try:
         cam = devices.camera
         assert isinstance(cam, ZenohCamera)
-        for bad in (b"not json at all", b'{"type": "camera.scan"}', encode_wire(RecordRequest(seconds=1.0, structure="heart"))):
+        for bad in (
+            b"not json at all",
+            b'{"type": "camera.scan"}',
+            encode_wire(RecordRequest(seconds=1.0, structure="heart")),
+        ):
             r = cam.request_raw("scan", bad)
             assert r.ok is None and r.err is not None
             fault = decode_wire(r.err.payload.to_bytes(), expect=DeviceFault)
@@ -144,8 +160,10 @@ def test_undecodable_reply_is_a_payload_error(server: ServerProcess, side_sessio
     def garbage(q: zenoh.Query) -> None:
         q.reply(q.key_expr, b"\x00\xffnot a message")
 
-    entities = [
-        side_session.declare_queryable(device_key("bad", "camera", "identity"), lambda q: q.reply(q.key_expr, b"{}")),
+    entities: list[Any] = [
+        side_session.declare_queryable(
+            device_key("bad", "camera", "identity"), lambda q: q.reply(q.key_expr, b"{}")
+        ),
         side_session.declare_queryable(device_key("bad", "camera", "scan"), garbage),
         side_session.liveliness().declare_token(device_key("bad", "camera", "alive")),
     ]
@@ -158,12 +176,15 @@ def test_undecodable_reply_is_a_payload_error(server: ServerProcess, side_sessio
             e.undeclare()
 
 
-def test_no_reply_within_timeout_is_a_device_timeout(server: ServerProcess, side_session: zenoh.Session) -> None:
+def test_no_reply_within_timeout_is_a_device_timeout(
+    server: ServerProcess, side_session: zenoh.Session
+) -> None:
     held: queue.Queue[zenoh.Query] = queue.Queue()
-    ident = encode_wire(__import__("logs.messages", fromlist=["DeviceIdentity"]).DeviceIdentity(
-        device="camera", implementation="Silent", device_id="silent-cam"))
-    entities = [
-        side_session.declare_queryable(device_key("slow", "camera", "identity"), lambda q: q.reply(q.key_expr, ident)),
+    ident = encode_wire(DeviceIdentity(device="camera", implementation="Silent", device_id="silent-cam"))
+    entities: list[Any] = [
+        side_session.declare_queryable(
+            device_key("slow", "camera", "identity"), lambda q: q.reply(q.key_expr, ident)
+        ),
         side_session.declare_queryable(device_key("slow", "camera", "scan"), held.put),  # never answered
         side_session.liveliness().declare_token(device_key("slow", "camera", "alive")),
     ]
@@ -230,7 +251,9 @@ def test_abort_reaches_the_exam_operator_inbox(server: ServerProcess) -> None:
     try:
         assert op.poll() == []
         ack: list[object] = []
-        t = threading.Thread(target=lambda: ack.append(send_operator(server.endpoint, AbortRequest(reason="test abort"))))
+        t = threading.Thread(
+            target=lambda: ack.append(send_operator(server.endpoint, AbortRequest(reason="test abort")))
+        )
         t.start()
         t.join(timeout=20)
         assert ack and isinstance(ack[0], AbortRequest)

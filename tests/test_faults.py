@@ -58,6 +58,7 @@ class FakeArm(Arm):
     def __init__(self) -> None:
         self.calls: list[str] = []
         self.subscribers: list = []
+        self.t = 0
 
     def home(self, req: HomeRequest) -> MoveResult:
         self.calls.append("home")
@@ -83,7 +84,9 @@ class FakeArm(Arm):
         return Stopped(pose=POSE)
 
     def state(self) -> ArmState:
-        return ArmState(joints=(0.0,) * 6, pose=POSE, wrench=(0.0, 0.0, 7.0, 0.0, 0.0, 0.0), in_contact=True)
+        return ArmState(
+            joints=(0.0,) * 6, pose=POSE, wrench=(0.0, 0.0, 7.0, 0.0, 0.0, 0.0), in_contact=True, t_ns=self.t
+        )
 
     def subscribe(self, callback) -> None:  # type: ignore[no-untyped-def]
         self.subscribers.append(callback)
@@ -230,18 +233,23 @@ ALL_CASES = [(k, s) for k, states in FAULT_STATES.items() for s in states]
 def test_every_fault_at_every_state_misbehaves_as_documented(kind: str, state: str) -> None:
     ex = Exam([FaultSpec(kind, state)])
     if kind == "arm.wrench_dropout":
-        ex.state = state
         seen: list[ArmState] = []
         ex.dev.arm.subscribe(seen.append)
-        ex.raw.arm.publish()  # type: ignore[attr-defined]
+        ex.state = state
         with pytest.raises(DeviceTimeout):
-            ex.dev.arm.state()
+            ex.dev.arm.state()  # no sample before the dropout: nothing to report
+        ex.state = "Update"
+        first = ex.dev.arm.state()
+        ex.state = state
+        ex.raw.arm.t = 5  # type: ignore[attr-defined]
+        ex.raw.arm.publish()  # type: ignore[attr-defined]
+        assert seen == [] and ex.dev.arm.state() == first  # stale: the sample before the dropout
         ex.state = "Update"
         ex.raw.arm.publish()  # type: ignore[attr-defined]
-        assert len(seen) == 1 and ex.dev.arm.state().in_contact
+        assert len(seen) == 1 and ex.dev.arm.state().t_ns == 5
         ex.state = state  # spent: the second visit streams normally
         ex.raw.arm.publish()  # type: ignore[attr-defined]
-        assert len(seen) == 2
+        assert len(seen) == 2 and ex.dev.arm.state().t_ns == 5
         return
     expect_raise: dict[str, type[DeviceError]] = {
         "arm.timeout": DeviceTimeout,

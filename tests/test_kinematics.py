@@ -35,7 +35,12 @@ def _dh_fk(q: np.ndarray, tool: float) -> np.ndarray:
         ct, st = math.cos(q[i]), math.sin(q[i])
         ca, sa = math.cos(DH_ALPHA[i]), math.sin(DH_ALPHA[i])
         a = np.array(
-            [[ct, -st * ca, st * sa, DH_A[i] * ct], [st, ct * ca, -ct * sa, DH_A[i] * st], [0, sa, ca, DH_D[i]], [0, 0, 0, 1]]
+            [
+                [ct, -st * ca, st * sa, DH_A[i] * ct],
+                [st, ct * ca, -ct * sa, DH_A[i] * st],
+                [0, sa, ca, DH_D[i]],
+                [0, 0, 0, 1],
+            ]
         )
         t = t @ a
     tt = np.eye(4)
@@ -117,7 +122,9 @@ def test_pose_round_trip_and_angles() -> None:
     q0 = (0.0, 0.0, 0.0, 1.0)
     q1 = tuple(Rotation.from_euler("z", 0.7).as_quat())
     assert math.isclose(quat_angle(q0, q1), 0.7, abs_tol=1e-12)
-    assert math.isclose(quat_angle(q1, tuple(-np.asarray(q1))), 0.0, abs_tol=1e-7)  # q and -q are one rotation
+    assert math.isclose(
+        quat_angle(q1, tuple(-np.asarray(q1))), 0.0, abs_tol=1e-7
+    )  # q and -q are one rotation
 
 
 def test_linear_move_duration_follows_the_slower_limit() -> None:

@@ -58,6 +58,7 @@ def test_algorithm1_budget_order_and_no_repeats() -> None:
         assert e.best_index in picked
     mean, std = pol.posterior()
     assert mean.shape == std.shape == (cands.xy.shape[0],)
+    assert pol.observed_indices() == tuple(s.index for s in sels)
     assert pol.theta != (0.0, 0.0, 1.0)
 
 
@@ -115,6 +116,7 @@ def test_skip_marks_invalid_and_exhausts() -> None:
     assert [e.reason for e in ends] == ["exhausted"]
     assert ends[0].attempts == 0 and ends[0].best_quality is None
     assert pol.gp.n_obs == 0
+    assert sorted(pol.invalid_indices()) == [0, 1, 2] and pol.observed_indices() == ()
 
 
 def test_ro_presses_nearest_landmark_once() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -29,6 +30,7 @@ from logs.messages import (
     PressResult,
     RetractRequest,
     SafetyAction,
+    ScanRequest,
     Stopped,
     StopRequest,
 )
@@ -420,7 +422,9 @@ def test_safe_arm_over_the_simulated_arm() -> None:
     lm = world.patient.body.landmarks["heart-mitral"]
     p, n = helpers.surface_at(world, float(lm[0]), float(lm[1]))
     arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=0.065, w_max=1.0))
-    assert [a.action for a in rec.actions] == ["clamped"]  # only the home speed; the approach pose is in the box
+    assert [a.action for a in rec.actions] == [
+        "clamped"
+    ]  # only the home speed; the approach pose is in the box
     arm.expect_contact(tuple(p))
     req = PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.5)
     state[0] = "Press"
@@ -449,3 +453,67 @@ def test_bench_abort_runs_and_the_watcher_is_faster() -> None:
     out = json.loads(buf.getvalue())
     assert out["modes"]["watcher"]["max_ms"] < 50.0
     assert out["ratio_baseline_over_watcher"]["p50"] > 1.0
+
+
+# ------------------------------------------------------------------------------------------ contract suite
+try:
+    from tests.contract_suite import Cell, DeviceContract
+except ImportError:  # the suite is the lead's; without it these tests are simply absent
+    DeviceContract = object  # type: ignore[assignment,misc]
+
+
+@pytest.mark.skipif(DeviceContract is object, reason="tests/contract_suite.py is not present")
+class TestSafeFaultyDevices(DeviceContract):  # type: ignore[misc,valid-type]
+    """The device contracts through both wrappers: fault injection (armed, but never in the current state)
+    under SafeArm. Two contract cases differ on purpose and are overridden: SafeArm refuses a pose outside
+    the workspace box before the arm's IK sees it, and turns a press stopped at the force limit into
+    ``ForceLimitExceeded`` after stopping the arm."""
+
+    @pytest.fixture
+    def cell(self) -> Iterator[Cell]:
+        from adapters.contracts import Devices, SimClock
+        from adapters.faults import inject_faults, parse_fault
+        from adapters.sim import make_sim_devices
+        from adapters.sim.camera import SCAN_DURATION_S
+
+        clock = SimClock()
+        raw, _world = make_sim_devices(11, clock, bmi=27.0)
+        specs = [
+            parse_fault(s) for s in ("arm.timeout@Press", "camera.empty@Scan", "stethoscope.silent@Record")
+        ]
+        dev = inject_faults(raw, specs, lambda: "Update")
+        safe = SafeArm(dev.arm, SafetyLimits(), lambda a: None, lambda c: None)
+        devices = Devices(arm=safe, camera=dev.camera, stethoscope=dev.stethoscope, operator=dev.operator)
+        devices.connect()
+        yield Cell(devices=devices, clock=clock, scan_duration_s=SCAN_DURATION_S)
+        devices.disconnect()
+
+    def test_unreachable_pose_is_a_fault_and_the_arm_stays(self, cell: Cell) -> None:
+        arm = cell.devices.arm
+        arm.home(HomeRequest(v_max=0.065, w_max=1.0))
+        before = arm.state().pose
+        t0 = cell.clock.now_ns()
+        with pytest.raises(DeviceFault) as ei:
+            arm.move_linear(
+                MoveLinearRequest(pose=(0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 1.0), v_max=0.065, w_max=1.0)
+            )
+        assert ei.value.kind == "workspace" and cell.clock.now_ns() == t0
+        assert arm.state().pose == before
+
+    def test_force_limit_stops_the_press(self, cell: Cell) -> None:
+        from planning.motion import approach_pose
+        from tests.contract_suite import surface_target
+
+        dev = cell.devices
+        dev.arm.home(HomeRequest(v_max=0.065, w_max=1.0))
+        p, n = surface_target(dev.camera.scan(ScanRequest(side="front")))
+        dev.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.05), v_max=0.065, w_max=1.0))
+        with pytest.raises(ForceLimitExceeded) as ei:
+            dev.arm.press(
+                PressRequest(
+                    direction=tuple(-n), speed=0.03, force_target=20.0, force_limit=5.0, max_travel=0.15
+                )  # type: ignore[arg-type]
+            )
+        pr = ei.value.result
+        assert pr.reason == "force_limit" and pr.force_n < 7.0
+        dev.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=0.065))  # type: ignore[arg-type]

@@ -38,7 +38,9 @@ from planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LAND
 V, W = 0.065, 1.0
 
 
-def world_point(world: SimWorld, body_xyz: np.ndarray, body_normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def world_point(
+    world: SimWorld, body_xyz: np.ndarray, body_normal: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     t = world.world_from_body
     return t[:3, :3] @ body_xyz + t[:3, 3], t[:3, :3] @ body_normal
 
@@ -59,7 +61,9 @@ def surface_at(world: SimWorld, x: float, y: float) -> tuple[np.ndarray, np.ndar
 def press_at(devs, world: SimWorld, x: float, y: float, force: float = 7.0, limit: float = 15.0):  # type: ignore[no-untyped-def]
     p, n = surface_at(world, x, y)
     devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
-    pr = devs.arm.press(PressRequest(direction=tuple(-n), speed=0.03, force_target=force, force_limit=limit, max_travel=0.15))
+    pr = devs.arm.press(
+        PressRequest(direction=tuple(-n), speed=0.03, force_target=force, force_limit=limit, max_travel=0.15)
+    )
     return pr, n
 
 
@@ -87,7 +91,10 @@ def test_true_landmarks_differ_from_the_clinical_rules() -> None:
     p = Patient.generate(7)
     assert p.body.profile is not None
     rules = landmark_xy(p.body.profile, p.body.shape)
-    d = [np.linalg.norm(p.body.landmarks[k][:2] - np.array(rules[k][:2])) for k in HEART_LANDMARKS + LUNG_BACK_LANDMARKS]
+    d = [
+        np.linalg.norm(p.body.landmarks[k][:2] - np.array(rules[k][:2]))
+        for k in HEART_LANDMARKS + LUNG_BACK_LANDMARKS
+    ]
     assert all(0.003 <= x <= 0.025 for x in d), d
 
 
@@ -280,7 +287,12 @@ def test_scripted_operator_reviews_confirms_and_aborts() -> None:
     op.show({"state": "Review", "phase": "front:heart"})
     op.show({"state": "Review", "phase": "front:heart"})  # still the same review: one answer only
     got = op.poll()
-    assert len(got) == 1 and isinstance(got[0], ReviewDecision) and got[0].decision == "reject" and got[0].side == "front"
+    assert (
+        len(got) == 1
+        and isinstance(got[0], ReviewDecision)
+        and got[0].decision == "reject"
+        and got[0].side == "front"
+    )
     op.show({"state": "Scan", "phase": "front:heart"})
     op.show({"state": "Review", "phase": "front:heart"})
     op.show({"state": "Approach", "phase": "front:heart"})

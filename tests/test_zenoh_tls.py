@@ -56,10 +56,11 @@ def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 class Cell:
-    def __init__(self, pki: dict[str, Path]) -> None:
+    def __init__(self, pki: dict[str, Path], exam_names: list[str] | None = None) -> None:
         self.dir = pki["dir"]
         self.endpoint = f"tls/127.0.0.1:{_free_port()}"
-        self.router = zenoh.open(secure_config("device", self.dir, cell=CELL, listen=[self.endpoint]))
+        conf = secure_config("device", self.dir, cell=CELL, listen=[self.endpoint], exam_names=exam_names)
+        self.router = zenoh.open(conf)
         self.queries: list[str] = []
         self.puts: list[bytes] = []
 
@@ -125,6 +126,16 @@ def test_operator_certificate_cannot_command_the_arm(cell: Cell) -> None:
     op.put(f"auscultation/{CELL}/arm/press", b"evil")
     time.sleep(0.3)
     assert len(cell.queries) == n and b"evil" not in cell.puts
+
+
+def test_control_the_same_operator_certificate_named_in_the_acl_gets_through(pki: dict[str, Path]) -> None:
+    """The denial above comes from the ACL: list the operator's CN as an exam host and its get is answered."""
+    c = Cell(pki, exam_names=[f"exam.{CELL}", f"operator.{CELL}"])
+    try:
+        op = c.client("operator")
+        assert _wait(lambda: _get(op, ARM) == [b"pressed"])
+    finally:
+        c.close()
 
 
 def test_operator_watches_state_and_reaches_the_exam(cell: Cell) -> None:

@@ -44,4 +44,3 @@ def make_sim_devices(
         operator=operator if operator is not None else ScriptedOperator(clock=clock),
     )
     return devices, world
-

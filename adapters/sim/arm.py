@@ -52,9 +52,9 @@ from logs.messages import (
     StopRequest,
 )
 from planning.kinematics import HOME_JOINTS
-from planning.motion import Pose7
 from planning.motion import (
     MotionError,
+    Pose7,
     interpolate_pose,
     linear_move_duration,
     matrix_from_pose,
@@ -125,7 +125,9 @@ def _unit(name: str, v: Sequence[float]) -> np.ndarray:
 class SimArm(Arm):
     """A UR5e-like arm in a :class:`SimWorld` (see the module docstring)."""
 
-    def __init__(self, world: SimWorld, params: ImpedanceParams | None = None, device_id: str = "sim-ur5e") -> None:
+    def __init__(
+        self, world: SimWorld, params: ImpedanceParams | None = None, device_id: str = "sim-ur5e"
+    ) -> None:
         self.world = world
         self.params = params or ImpedanceParams()
         self._device_id = device_id
@@ -241,7 +243,10 @@ class SimArm(Arm):
         dist = _finite_pos("distance", req.distance, 0.5)
         speed = _finite_pos("speed", req.speed, 0.5)
         if w.in_contact and float(d @ w.press_direction) > 0.0:
-            raise _fault("retract direction points into the patient; retract along the outward normal", "invalid_request")
+            raise _fault(
+                "retract direction points into the patient; retract along the outward normal",
+                "invalid_request",
+            )
         t = w.tool.copy()
         t[:3, 3] = t[:3, 3] + dist * d
         target = pose_from_matrix(t)
@@ -339,7 +344,9 @@ class SimArm(Arm):
                     break
             else:
                 settled = settled + dt if abs(ff - f_target) <= pr.settle_band_n else 0.0
-                if (settled >= pr.settle_s and t - t_reach >= hold_s) or t - t_reach > hold_s + pr.max_regulate_s:
+                if (
+                    settled >= pr.settle_s and t - t_reach >= hold_s
+                ) or t - t_reach > hold_s + pr.max_regulate_s:
                     reason = "reached"
                     break
         else:

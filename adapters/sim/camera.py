@@ -50,7 +50,9 @@ class SimCamera(DepthCamera):
         from planning.scan_sim import ScanSimError, simulate_scan
 
         if req.side not in ("front", "back"):
-            raise DeviceFault("camera", f"side={req.side!r} must be 'front' or 'back'", kind="invalid_request")
+            raise DeviceFault(
+                "camera", f"side={req.side!r} must be 'front' or 'back'", kind="invalid_request"
+            )
         w = self.world
         w.present(req.side)
         try:

@@ -67,7 +67,7 @@ class ScriptedOperator(Operator):
             return
         if state == "Review":
             phase = str(status.get("phase", "front:"))
-            side = "back" if phase.startswith("back") else "front"
+            side: Literal["front", "back"] = "back" if phase.startswith("back") else "front"
             if isinstance(self.review, str):
                 dec: Decision = self.review
             else:
@@ -88,11 +88,22 @@ class ScriptedOperator(Operator):
 
     def poll(self) -> list[OperatorInput]:
         now = self._now_s()
-        if self.abort_at_time_s is not None and not self._aborted and now is not None and now >= self.abort_at_time_s:
+        if (
+            self.abort_at_time_s is not None
+            and not self._aborted
+            and now is not None
+            and now >= self.abort_at_time_s
+        ):
             self._aborted = True
-            self._queue.append(AbortRequest(reason=f"{self.abort_reason} at t={now:.1f} s", operator=self.name))
+            self._queue.append(
+                AbortRequest(reason=f"{self.abort_reason} at t={now:.1f} s", operator=self.name)
+            )
         if self._paused_at_ns is not None:
-            elapsed = (self.clock.now_ns() - self._paused_at_ns) * 1e-9 if self.clock is not None else self.pause_for_s
+            elapsed = (
+                (self.clock.now_ns() - self._paused_at_ns) * 1e-9
+                if self.clock is not None
+                else self.pause_for_s
+            )
             if elapsed >= self.pause_for_s:
                 self._paused_at_ns = None
                 self._queue.append(PauseRequest(paused=False, operator=self.name))

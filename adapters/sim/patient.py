@@ -64,7 +64,9 @@ class PatientError(ValueError):
     """Bad patient parameters (BMI out of range, unknown side or structure, malformed point)."""
 
 
-def world_from_body_for(body: BodyModel, side: Side, dx: float = 0.0, dy: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+def world_from_body_for(
+    body: BodyModel, side: Side, dx: float = 0.0, dy: float = 0.0, yaw: float = 0.0
+) -> np.ndarray:
     """Pose (4x4, robot base from body) of a patient showing ``side`` to the robot.
 
     Base frame: x forward (towards the patient), z up. Front: the body's +z (out of the chest) points to
@@ -156,7 +158,9 @@ class Patient:
         b = self.body_point(side, point_world)
         return float(self.quality_xy(structure, side, b[None, :2])[0])
 
-    def best_point_xy(self, structure: Structure, side: Side, name: str, radius_m: float = 0.04) -> tuple[np.ndarray, float]:
+    def best_point_xy(
+        self, structure: Structure, side: Side, name: str, radius_m: float = 0.04
+    ) -> tuple[np.ndarray, float]:
         """Coronal position and value of the field maximum within ``radius_m`` of landmark ``name``.
 
         Grid search at 2 mm; used by tests and benchmarks to score an exam's choices."""

@@ -35,7 +35,11 @@ class SimStethoscope(Stethoscope):
         clean_sources: Path | None = None,
         device_id: str = "sim-stethoscope",
     ) -> None:
-        if isinstance(sample_rate, bool) or not isinstance(sample_rate, int) or not 1000 <= sample_rate <= 48000:
+        if (
+            isinstance(sample_rate, bool)
+            or not isinstance(sample_rate, int)
+            or not 1000 <= sample_rate <= 48000
+        ):
             raise ValueError(f"sample_rate={sample_rate!r} must be an integer in 1000..48000 Hz")
         self.world = world
         self.sample_rate = sample_rate
@@ -71,10 +75,23 @@ class SimStethoscope(Stethoscope):
         from adapters.sim.sound import SoundSynthesisError, synthesize
 
         sec = req.seconds
-        if isinstance(sec, bool) or not isinstance(sec, (int, float)) or not math.isfinite(sec) or not 0.05 <= sec <= MAX_RECORD_S:
-            raise DeviceFault("stethoscope", f"seconds={sec!r} must be in [0.05, {MAX_RECORD_S:.0f}]", kind="invalid_request")
+        if (
+            isinstance(sec, bool)
+            or not isinstance(sec, (int, float))
+            or not math.isfinite(sec)
+            or not 0.05 <= sec <= MAX_RECORD_S
+        ):
+            raise DeviceFault(
+                "stethoscope",
+                f"seconds={sec!r} must be in [0.05, {MAX_RECORD_S:.0f}]",
+                kind="invalid_request",
+            )
         if req.structure not in ("heart", "lung"):
-            raise DeviceFault("stethoscope", f"structure={req.structure!r} must be 'heart' or 'lung'", kind="invalid_request")
+            raise DeviceFault(
+                "stethoscope",
+                f"structure={req.structure!r} must be 'heart' or 'lung'",
+                kind="invalid_request",
+            )
         w = self.world
         p = w.patient
         source = rate = None
@@ -104,4 +121,6 @@ class SimStethoscope(Stethoscope):
         except SoundSynthesisError as e:
             raise DeviceFault("stethoscope", str(e), kind="synthesis") from None
         w.advance(float(sec))
-        return Audio(samples=x, sample_rate=self.sample_rate, device_id=self._device_id, structure=req.structure)
+        return Audio(
+            samples=x, sample_rate=self.sample_rate, device_id=self._device_id, structure=req.structure
+        )

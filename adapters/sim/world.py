@@ -43,7 +43,9 @@ class RayHit:
 class SimWorld:
     """Shared state of the simulated devices (see the module docstring)."""
 
-    def __init__(self, patient: Patient, clock: SimClock, seed: int, kinematics: UR5eKinematics | None = None) -> None:
+    def __init__(
+        self, patient: Patient, clock: SimClock, seed: int, kinematics: UR5eKinematics | None = None
+    ) -> None:
         self.patient = patient
         self.clock = clock
         self.seed = int(seed)
@@ -100,8 +102,10 @@ class SimWorld:
             t = self.world_from_body
             v = self.patient.body.vertices @ t[:3, :3].T + t[:3, 3]
             mesh = o3d.t.geometry.TriangleMesh()
-            mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
-            mesh.triangle.indices = o3d.core.Tensor(self.patient.body.faces.astype(np.int32))
+            mesh.vertex.positions = o3d.core.Tensor.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
+            mesh.triangle.indices = o3d.core.Tensor.from_numpy(
+                np.ascontiguousarray(self.patient.body.faces, dtype=np.int32)
+            )
             sc = o3d.t.geometry.RaycastingScene()
             sc.add_triangles(mesh)
             self._scenes[self.facing] = sc
@@ -114,7 +118,9 @@ class SimWorld:
         d = np.asarray(direction, dtype=np.float64)
         d = d / np.linalg.norm(d)
         o = np.asarray(origin, dtype=np.float64)
-        ray = o3d.core.Tensor(np.concatenate([o, d])[None, :].astype(np.float32))
+        ray = o3d.core.Tensor.from_numpy(
+            np.ascontiguousarray(np.concatenate([o, d])[None, :], dtype=np.float32)
+        )
         ans = self._scene().cast_rays(ray)  # type: ignore[attr-defined]
         t = float(ans["t_hit"].numpy()[0])
         if not np.isfinite(t) or t > max_dist:

@@ -51,7 +51,9 @@ def devices_command(
     from adapters.zenoh.server import DeviceServer
 
     if not sim:
-        raise DevicesCommandError("only simulated devices can be served (--sim); hardware drivers are not part of this build")
+        raise DevicesCommandError(
+            "only simulated devices can be served (--sim); hardware drivers are not part of this build"
+        )
     try:
         check_cell(cell)
         settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote)  # type: ignore[arg-type]
@@ -59,7 +61,9 @@ def devices_command(
     except ZenohConfigError as e:
         raise DevicesCommandError(str(e)) from None
     clock = SimClock()
-    devices, world = make_sim_devices(seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources)
+    devices, world = make_sim_devices(
+        seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
+    )
     session = open_session(settings)
     stop = threading.Event()
 
@@ -67,10 +71,15 @@ def devices_command(
         stop.set()
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    server = DeviceServer(session, cell, arm=devices.arm, camera=devices.camera, stethoscope=devices.stethoscope)
+    server = DeviceServer(
+        session, cell, arm=devices.arm, camera=devices.camera, stethoscope=devices.stethoscope
+    )
     try:
         server.start()
-        print(f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}", flush=True)
+        print(
+            f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}",
+            flush=True,
+        )
         stop.wait(timeout=serve_seconds)
     finally:
         server.close()
@@ -81,7 +90,10 @@ def devices_command(
 
 
 def abort_command(
-    connect: str = DEFAULT_ENDPOINT, reason: str = "operator abort", cell: str = "sim", allow_remote: bool = False
+    connect: str = DEFAULT_ENDPOINT,
+    reason: str = "operator abort",
+    cell: str = "sim",
+    allow_remote: bool = False,
 ) -> int:
     """Send an ``AbortRequest`` to the exam on ``cell``; 0 when the exam acknowledged it, 1 otherwise."""
     try:

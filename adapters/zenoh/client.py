@@ -157,7 +157,12 @@ class ZenohLink:
 
 
 def _get(
-    session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float, lost: threading.Event | None, device: str
+    session: zenoh.Session,
+    key: str,
+    payload: bytes | None,
+    timeout_s: float,
+    lost: threading.Event | None,
+    device: str,
 ) -> zenoh.Reply:
     """One query; returns the first reply or raises DeviceTimeout / DeviceLost."""
     q: queue.Queue[zenoh.Reply | None] = queue.Queue()
@@ -173,7 +178,9 @@ def _get(
         if r is None:
             if lost is not None and lost.is_set():
                 raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
-            raise DeviceTimeout(device, f"no reply from {key} within {timeout_s:.1f} s (or no device answers there)")
+            raise DeviceTimeout(
+                device, f"no reply from {key} within {timeout_s:.1f} s (or no device answers there)"
+            )
         return r
 
 
@@ -270,7 +277,9 @@ class _ZenohDevice:
         if self._session is None:
             raise DeviceNotConnected(self.family, "not connected; call connect() first")
         if self._lost.is_set():
-            raise DeviceLost(self.family, f"the {self.family} left (its liveliness token {self._key('alive')} is gone)")
+            raise DeviceLost(
+                self.family, f"the {self.family} left (its liveliness token {self._key('alive')} is gone)"
+            )
         key = self._key(op)
         payload = encode_wire(req) if req is not None else None
         r = _get(self._session, key, payload, timeout_s * self.timeouts.scale, self._lost, self.family)
@@ -363,7 +372,9 @@ class ZenohArm(_ZenohDevice, Arm):
         return self._move("move_linear", req, min(self._expected_move(req.pose, req.v_max, req.w_max), 300.0))
 
     def retract(self, req: RetractRequest) -> MoveResult:
-        expected = req.distance / req.speed if (req.speed > 0 and math.isfinite(req.distance / req.speed)) else 1.0
+        expected = (
+            req.distance / req.speed if (req.speed > 0 and math.isfinite(req.distance / req.speed)) else 1.0
+        )
         return self._move("retract", req, min(abs(expected), 300.0))
 
     def press(self, req: PressRequest) -> PressResult:
@@ -470,7 +481,11 @@ class ZenohOperator(Operator):
         try:
             msg = decode_wire(data, expect=OPERATOR_INPUTS)
         except CodecError as e:
-            query.reply_err(encode_wire(FaultMsg(device="operator", kind="malformed", detail=str(e), request="operator.input")))
+            query.reply_err(
+                encode_wire(
+                    FaultMsg(device="operator", kind="malformed", detail=str(e), request="operator.input")
+                )
+            )
             return
         self._inbox.put(msg)
         query.reply(query.key_expr, encode_wire(msg))
@@ -493,7 +508,12 @@ class ZenohOperator(Operator):
 
 
 def send_operator(
-    connect: str, msg: OperatorInput, *, cell: str = "sim", timeout_s: float = 5.0, allow_non_loopback: bool = False
+    connect: str,
+    msg: OperatorInput,
+    *,
+    cell: str = "sim",
+    timeout_s: float = 5.0,
+    allow_non_loopback: bool = False,
 ) -> OperatorInput:
     """Send an operator input (e.g. ``AbortRequest``) to the exam listening on ``cell`` via ``connect``.
 
@@ -502,7 +522,9 @@ def send_operator(
     when the exam rejected the message.
     """
     if not isinstance(msg, OPERATOR_INPUTS):
-        raise TypeError(f"send_operator takes an operator input ({', '.join(c.__name__ for c in OPERATOR_INPUTS)})")
+        raise TypeError(
+            f"send_operator takes an operator input ({', '.join(c.__name__ for c in OPERATOR_INPUTS)})"
+        )
     link = ZenohLink(connect, allow_non_loopback=allow_non_loopback)
     session = link.acquire("operator")
     try:

@@ -44,7 +44,9 @@ def check_endpoint(endpoint: str, allow_non_loopback: bool = False) -> str:
     """Validate ``proto/host:port``; refuse non-loopback hosts unless ``allow_non_loopback``."""
     m = _ENDPOINT.match(endpoint.strip()) if isinstance(endpoint, str) else None
     if m is None:
-        raise ZenohConfigError(f"endpoint {endpoint!r} is not of the form tcp/127.0.0.1:7447 (proto/host:port)")
+        raise ZenohConfigError(
+            f"endpoint {endpoint!r} is not of the form tcp/127.0.0.1:7447 (proto/host:port)"
+        )
     host, port = m.group(2).strip("[]"), int(m.group(3))
     if not 0 <= port <= 65535:
         raise ZenohConfigError(f"endpoint {endpoint!r}: port {port} is outside 0..65535")
@@ -65,7 +67,9 @@ def check_endpoint(endpoint: str, allow_non_loopback: bool = False) -> str:
 
 def check_cell(cell: str) -> str:
     if not isinstance(cell, str) or not _CELL.match(cell):
-        raise ZenohConfigError(f"cell name {cell!r} must be letters, digits, '_' or '-' (it is a key segment)")
+        raise ZenohConfigError(
+            f"cell name {cell!r} must be letters, digits, '_' or '-' (it is a key segment)"
+        )
     return cell
 
 
@@ -97,7 +101,9 @@ class ZenohSettings:
                 return ()
             return (v,) if isinstance(v, str) else tuple(v)
 
-        return ZenohSettings(mode=mode, listen=tup(listen), connect=tup(connect), allow_non_loopback=allow_non_loopback)
+        return ZenohSettings(
+            mode=mode, listen=tup(listen), connect=tup(connect), allow_non_loopback=allow_non_loopback
+        )
 
     def validate(self) -> None:
         if self.mode not in ("peer", "client", "router"):

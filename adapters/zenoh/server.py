@@ -106,14 +106,18 @@ class DeviceServer:
             if getattr(self, dev) is None:
                 continue
             for op in ops:
-                self._entities.append(self.session.declare_queryable(device_key(self.cell, dev, op), self._enqueue(dev, op)))
+                self._entities.append(
+                    self.session.declare_queryable(device_key(self.cell, dev, op), self._enqueue(dev, op))
+                )
         if self.arm is not None:
             self._publisher = self.session.declare_publisher(device_key(self.cell, "arm", "joint_state"))
             self._entities.append(self._publisher)
             self.arm.subscribe(self._publish_state)
         for dev in ("arm", "camera", "stethoscope"):
             if getattr(self, dev) is not None:
-                self._entities.append(self.session.liveliness().declare_token(device_key(self.cell, dev, "alive")))
+                self._entities.append(
+                    self.session.liveliness().declare_token(device_key(self.cell, dev, "alive"))
+                )
         return self
 
     def close(self) -> None:
@@ -187,7 +191,10 @@ class DeviceServer:
         try:
             if op == "identity":
                 reply: Message = DeviceIdentity(
-                    device=dev, implementation=type(device).__name__, device_id=device.device_id, detail=f"cell {self.cell}"
+                    device=dev,
+                    implementation=type(device).__name__,
+                    device_id=device.device_id,
+                    detail=f"cell {self.cell}",
                 )
             elif op == "state":
                 reply = device.state()

@@ -1,0 +1,93 @@
+"""Benchmark: time to score one 10 s recording with the committed default estimators.
+
+Prints a table of median / p90 latency per structure and sample rate, with the ratio against a
+baseline measured in the same run: the paper's pre-processing alone (spectral-gating denoise +
+band-pass at 4 kHz), i.e. how much the features and the model add on top. Target: median <= 50 ms
+for a 10 s recording. ``--json`` prints the rows as JSON instead.
+
+    python -m benchmarks.bench_estimators [--repeats 30] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+TARGET_MS = 50.0
+
+
+def _time(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
+    fn()  # warm-up (imports, filter design caches)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append((time.perf_counter() - t0) * 1000.0)
+    return float(np.median(ts)), float(np.percentile(ts, 90))
+
+
+def run(repeats: int = 30, seconds: float = 10.0) -> list[dict[str, Any]]:
+    import adapters.sim.sound as sim
+    from estimators import load_default
+    from estimators.audio import bandpass, denoise, to_working_rate
+
+    rng = np.random.default_rng(0)
+    rows: list[dict[str, Any]] = []
+    x4 = sim.synthesize("heart", 0.7, seconds, 4000, rng)
+    base_med, base_p90 = _time(lambda: bandpass(denoise(to_working_rate(x4.astype(float), 4000)), "heart"), repeats)
+    rows.append(
+        {"case": "baseline: denoise+band-pass (heart, 4 kHz)", "median_ms": base_med, "p90_ms": base_p90, "ratio": 1.0}
+    )
+    for structure in ("heart", "lung"):
+        est = load_default(structure)  # type: ignore[arg-type]
+        for rate in (2000, 4000, 44100):
+            x = sim.synthesize(structure, 0.7, seconds, rate, rng)  # type: ignore[arg-type]
+            med, p90 = _time(lambda est=est, x=x, rate=rate: est.score(x, rate), repeats)
+            rows.append(
+                {
+                    "case": f"score {structure} {rate} Hz",
+                    "median_ms": med,
+                    "p90_ms": p90,
+                    "ratio": med / base_med if base_med > 0 else float("nan"),
+                    "meets_50ms": med <= TARGET_MS,
+                }
+            )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="bench_estimators", description="Latency of scoring one recording")
+    p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    rows = run(args.repeats, args.seconds)
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"scoring one {args.seconds:g} s recording ({args.repeats} repeats, target median <= 50 ms)")
+    for c in ("case", "median ms", "p90 ms", "x baseline", "<= 50 ms"):
+        t.add_column(c, justify="right" if c != "case" else "left")
+    for r in rows:
+        ok = r.get("meets_50ms")
+        t.add_row(
+            r["case"],
+            f"{r['median_ms']:.1f}",
+            f"{r['p90_ms']:.1f}",
+            f"{r['ratio']:.2f}",
+            "" if ok is None else ("yes" if ok else "NO"),
+        )
+    Console().print(t)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

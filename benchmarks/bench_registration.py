@@ -1,0 +1,310 @@
+"""Visual registration benchmark: landmark error, time, and the verdict's catch rate.
+
+``auscultate bench registration [--subjects 30] [--trials 10] [--quick] [--no-baseline] [--json]``
+
+* **Simulated bodies**: ``--subjects`` body types with BMI evenly spread over 17-36, alternating male and
+  female, height uniform in 1.55-1.92 m (male) / 1.50-1.78 m (female), each with patient-specific shape
+  noise (:func:`planning.body_model.make_body` with an rng, landmark offsets off: the error measured is
+  the registration's, not the anatomy's). Front and back scans by :func:`planning.scan_sim.simulate_scan`
+  (random "robot base" pose, camera aimed at a random point near the chest, 2 mm depth noise, 2 %
+  dropouts). The simulated bodies come from the same parametric family as the references, so this part
+  checks the pipeline, not the model's realism.
+* **MakeHuman bodies** (``../shared/data/body_meshes/makehuman_hm08``, skipped with a note if absent): six
+  real-shaped CC0 bodies (arms, neck, a child) cropped from the pelvis to the neck, clinical points from
+  :data:`planning.reference.makehuman_hm08.CLINICAL_VERTICES`, nipples as given. The body model was
+  calibrated on ``mh_male_young_average`` only; the other five are unseen shapes.
+* **Baseline, same run**: the paper's pipeline (:func:`planning.registration.register_paper_pipeline`,
+  FPFH + RANSAC, ICP, trimesh ``nricp_amberg`` on a 600-vertex template of the BMI-24 male reference) on
+  the MakeHuman front scans and on the first simulated subjects.
+* **Verdict**: ``--trials`` scans each of a box, a plain cylinder and a back given as the front; the share
+  judged doubtful, and the share of good registrations (max landmark error <= 0.035 m) judged doubtful.
+  A registration is *wrong* when its max landmark error exceeds 0.035 m; none may be judged good.
+
+Errors are Euclidean distances (m) in the scan frame between registered and true landmarks; MAE is over
+all landmarks of all scans. The paper's figures (30 scanned males, BMI 17.8-34.9, nipples only) are printed
+beside ours: MAE 0.0173 m, max 0.0389 m, 148-183 s per registration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+PAPER = {"mae_m": 0.0173, "max_m": 0.0389, "time_min_s": 148.0, "time_max_s": 183.0}
+WRONG_M = 0.035
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_meshes" / "makehuman_hm08"
+
+
+@dataclass
+class Trial:
+    subject: str
+    group: str  # "sim" | "makehuman"
+    side: str
+    bmi: float | None
+    errors: dict[str, float]
+    verdict: str
+    seconds: float
+    reasons: list[str] = field(default_factory=list)
+
+    @property
+    def max_err(self) -> float:
+        return max(self.errors.values())
+
+
+def _errors(res_lm: dict[str, np.ndarray], truth: dict[str, np.ndarray], world: np.ndarray) -> dict[str, float]:
+    out = {}
+    for k, v in res_lm.items():
+        if k in truth:
+            t = world[:3, :3] @ truth[k] + world[:3, 3]
+            out[k] = float(np.linalg.norm(np.asarray(v) - t))
+    return out
+
+
+def _sim_bodies(n: int, seed: int):
+    from planning.body_model import BodyShape, make_body
+
+    rng = np.random.default_rng(seed)
+    bmis = np.linspace(17.0, 36.0, n)
+    out = []
+    for i, bmi in enumerate(bmis):
+        sex = "male" if i % 2 == 0 else "female"
+        h = float(rng.uniform(1.55, 1.92) if sex == "male" else rng.uniform(1.50, 1.78))
+        body = make_body(
+            BodyShape(bmi=float(bmi), height_m=h, sex=sex),
+            rng,
+            name=f"sim-{i:02d}-{sex}-bmi{bmi:.1f}",
+            landmark_offset_m=(0.0, 0.0),
+        )
+        out.append(body)
+    return out
+
+
+def _mh_bodies():
+    from planning.reference.makehuman_hm08 import load_makehuman
+
+    if not DATA.is_dir():
+        return []
+    out = []
+    for obj in sorted(DATA.glob("*.obj")):
+        lm = obj.with_name(obj.stem + "_landmarks.json")
+        if lm.is_file():
+            out.append(load_makehuman(obj, lm))
+    return out
+
+
+def _shape_mesh(kind: str, rng: np.random.Generator):
+    """A box or a plain cylinder of torso size, as a BodyModel without landmarks."""
+    import trimesh
+
+    from planning.body_model import body_from_arrays
+
+    if kind == "box":
+        m = trimesh.creation.box(extents=[rng.uniform(0.3, 0.42), rng.uniform(0.45, 0.6), rng.uniform(0.18, 0.3)])
+    else:
+        m = trimesh.creation.cylinder(radius=rng.uniform(0.13, 0.2), height=rng.uniform(0.45, 0.6), sections=64)
+        m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    m.apply_translation([0, 0.28, 0])
+    return body_from_arrays(kind, np.asarray(m.vertices), np.asarray(m.faces), {})
+
+
+def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: bool) -> dict:
+    from rich.progress import Progress
+
+    from planning.body_model import reference_models
+    from planning.registration import register, register_paper_pipeline
+    from planning.scan_sim import random_rigid, simulate_scan
+
+    refs = reference_models()
+    rng = np.random.default_rng(seed)
+    sims = _sim_bodies(n_subjects, seed)
+    mhs = _mh_bodies()
+    trials: list[Trial] = []
+    base_trials: list[Trial] = []
+    verdict_rows: dict[str, list[str]] = {"box": [], "cylinder": [], "back-as-front": []}
+    n_base_sim = min(4, len(sims)) if baseline else 0
+    total = 2 * len(sims) + 2 * len(mhs) + 3 * n_trials + (len(mhs) + n_base_sim if baseline else 0)
+    with Progress(disable=not progress, transient=True, console=None) as prog:
+        task = prog.add_task("registration bench", total=total)
+
+        def one(body, group: str, side: str, bmi: float | None, base: bool = False) -> None:
+            world = random_rigid(rng)
+            pts, nrm, _cam = simulate_scan(body, side, rng, world_from_body=world)
+            t0 = time.perf_counter()
+            if base:
+                res = register_paper_pipeline(pts, None, side, refs[1], seed=seed)
+            else:
+                res = register(pts, None, side, seed=seed)
+            dt = time.perf_counter() - t0
+            tr = Trial(body.name, group, side, bmi, _errors(res.landmarks, body.landmarks, world), res.verdict, dt)
+            tr.reasons = list(res.reasons)
+            (base_trials if base else trials).append(tr)
+            prog.advance(task)
+
+        for b in sims:
+            for side in ("front", "back"):
+                one(b, "sim", side, b.shape.bmi)
+        for b in mhs:
+            for side in ("front", "back"):
+                one(b, "makehuman", side, None)
+        if baseline:
+            for b in mhs:
+                one(b, "makehuman", "front", None, base=True)
+            for b in sims[:n_base_sim]:
+                one(b, "sim", "front", b.shape.bmi, base=True)
+        for k in range(n_trials):
+            for kind in ("box", "cylinder"):
+                shape = _shape_mesh(kind, rng)
+                pts, _n, _c = simulate_scan(shape, "front", rng, world_from_body=random_rigid(rng))
+                verdict_rows[kind].append(register(pts, None, "front", seed=seed).verdict)
+                prog.advance(task)
+            body = sims[(k * 7) % len(sims)] if k % 2 == 0 or not mhs else mhs[k % len(mhs)]
+            pts, _n, _c = simulate_scan(body, "back", rng, world_from_body=random_rigid(rng))
+            verdict_rows["back-as-front"].append(register(pts, None, "front", seed=seed).verdict)
+            prog.advance(task)
+    return _summarise(trials, base_trials, verdict_rows, have_mh=bool(mhs))
+
+
+def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
+    errs = [e for t in trials for k, e in t.errors.items() if names is None or k in names]
+    secs = [t.seconds for t in trials]
+    if not errs:
+        return {"n": 0}
+    return {
+        "n": len(trials),
+        "mae_m": float(np.mean(errs)),
+        "max_m": float(np.max(errs)),
+        "time_median_s": float(np.median(secs)),
+        "time_max_s": float(np.max(secs)),
+    }
+
+
+def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[str]], have_mh: bool) -> dict:
+    nip = ("nipple-l", "nipple-r")
+    groups = {
+        "all": _stats(trials),
+        "sim": _stats([t for t in trials if t.group == "sim"]),
+        "makehuman": _stats([t for t in trials if t.group == "makehuman"]),
+        "makehuman_nipples": _stats([t for t in trials if t.group == "makehuman" and t.side == "front"], nip),
+        "baseline_makehuman_nipples": _stats([t for t in base if t.group == "makehuman"], nip),
+        "baseline_makehuman_front": _stats([t for t in base if t.group == "makehuman"]),
+        "baseline_sim_front": _stats([t for t in base if t.group == "sim"]),
+        "ours_sim_front_same_subjects": _stats(
+            [t for t in trials if t.group == "sim" and t.side == "front" and t.subject in {b.subject for b in base}]
+        ),
+    }
+    good = [t for t in trials if t.max_err <= WRONG_M]
+    wrong = [t for t in trials if t.max_err > WRONG_M]
+    caught = {k: (float(np.mean([v == "doubtful" for v in vs])) if vs else float("nan")) for k, vs in verdicts.items()}
+    caught["good_judged_doubtful"] = float(np.mean([t.verdict == "doubtful" for t in good])) if good else float("nan")
+    overall = groups["all"]
+    return {
+        "subjects": len({t.subject for t in trials}),
+        "scans": len(trials),
+        "mae_m": overall.get("mae_m"),
+        "max_m": overall.get("max_m"),
+        "time_median_s": overall.get("time_median_s"),
+        "time_max_s": overall.get("time_max_s"),
+        "wrong_judged_good": sum(1 for t in wrong if t.verdict == "good"),
+        "wrong": len(wrong),
+        "groups": groups,
+        "verdict_doubtful_rate": caught,
+        "makehuman_present": have_mh,
+        "paper": PAPER,
+        "per_subject": [
+            {
+                "subject": t.subject,
+                "group": t.group,
+                "side": t.side,
+                "bmi": t.bmi,
+                "errors_m": t.errors,
+                "max_m": t.max_err,
+                "verdict": t.verdict,
+                "reasons": t.reasons,
+                "seconds": t.seconds,
+            }
+            for t in trials
+        ],
+    }
+
+
+def _print(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    g = summary["groups"]
+    tab = Table(title="Registration: landmark error (m) and time (s) per registration")
+    for col in ("set", "scans", "MAE", "max", "median s", "max s"):
+        tab.add_column(col)
+
+    def row(name: str, s: dict) -> None:
+        if s.get("n", 0) == 0:
+            tab.add_row(name, "0", "-", "-", "-", "-")
+            return
+        tab.add_row(
+            name, str(s["n"]), f"{s['mae_m']:.4f}", f"{s['max_m']:.4f}", f"{s['time_median_s']:.2f}", f"{s['time_max_s']:.2f}"
+        )
+
+    row("ours, all scans", g["all"])
+    row("ours, simulated (front+back)", g["sim"])
+    row("ours, MakeHuman (front+back)", g["makehuman"])
+    row("ours, MakeHuman nipples (front)", g["makehuman_nipples"])
+    row("baseline (paper pipeline), MakeHuman nipples", g["baseline_makehuman_nipples"])
+    row("baseline, MakeHuman front, all landmarks", g["baseline_makehuman_front"])
+    row("baseline, simulated front", g["baseline_sim_front"])
+    row("ours, same simulated fronts", g["ours_sim_front_same_subjects"])
+    tab.add_row("paper (30 males, nipples)", "30", f"{PAPER['mae_m']:.4f}", f"{PAPER['max_m']:.4f}", "148-183", "183")
+    con.print(tab)
+    b, o = g["baseline_makehuman_nipples"], g["makehuman_nipples"]
+    if b.get("n") and o.get("n"):
+        con.print(
+            f"MakeHuman nipples, ours / baseline: MAE x{o['mae_m'] / b['mae_m']:.2f}, "
+            f"median time x{o['time_median_s'] / b['time_median_s']:.2f}"
+        )
+    if not summary["makehuman_present"]:
+        con.print(f"[yellow]MakeHuman meshes not found at {DATA}; that part was skipped[/yellow]")
+    v = summary["verdict_doubtful_rate"]
+    vt = Table(title="Verdict: share judged doubtful")
+    vt.add_column("case")
+    vt.add_column("doubtful")
+    vt.add_column("target")
+    vt.add_row("box given as front", f"{v['box']:.0%}", ">= 90%")
+    vt.add_row("cylinder given as front", f"{v['cylinder']:.0%}", ">= 90%")
+    vt.add_row("back given as front", f"{v['back-as-front']:.0%}", ">= 90%")
+    vt.add_row("good registrations (max err <= 0.035 m)", f"{v['good_judged_doubtful']:.0%}", "<= 10%")
+    con.print(vt)
+    con.print(
+        f"wrong registrations (max err > {WRONG_M} m): {summary['wrong']}, of which judged good: "
+        f"{summary['wrong_judged_good']} (target 0)"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="auscultate bench registration", description=__doc__.split("\n")[0])
+    ap.add_argument("--subjects", type=int, default=30, help="simulated body types (BMI 17-36)")
+    ap.add_argument("--trials", type=int, default=10, help="box / cylinder / back-as-front scans each")
+    ap.add_argument("--quick", action="store_true", help="6 subjects, 4 trials (a smoke run)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the paper-pipeline baseline")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    a = ap.parse_args(argv)
+    n_sub, n_tri = (6, 4) if a.quick else (a.subjects, a.trials)
+    if n_sub < 1 or n_tri < 0:
+        print("error: --subjects must be >= 1 and --trials >= 0", file=sys.stderr)
+        return 2
+    summary = run(n_sub, n_tri, not a.no_baseline, a.seed, progress=sys.stderr.isatty())
+    if a.json:
+        print(json.dumps(summary))
+    else:
+        _print(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
