@@ -13,9 +13,10 @@ the arm, and it changes or refuses requests so that the arm is never asked for m
   trip the limit);
 * the press travel is clamped so that the stethoscope cannot go more than ``max_travel_past_surface_m``
   past the *expected* skin surface: ``max_travel <= d_surface + max_travel_past_surface_m`` where
-  ``d_surface = max(0, (p_contact - p_now) . u)`` is the distance to the planned contact point along the
-  press direction ``u`` (given with :meth:`SafeArm.expect_contact`), or ``approach_distance_m`` (the
-  paper's ``d_o = 0.08`` m) when no contact point was given;
+  ``d_surface = min(max(0, (p_contact - p_now) . u), d_o)`` is the distance to the planned contact point
+  along the press direction ``u`` (given with :meth:`SafeArm.expect_contact`), at most the approach
+  distance ``d_o = approach_distance_m`` (the paper's 0.08 m; a press that starts farther away ends without
+  contact rather than travelling on), and ``d_o`` itself when no contact point was given;
 * a pose outside the workspace box (robot base frame), or any non-finite number, is refused with
   :class:`~adapters.contracts.DeviceFault` (``kind="workspace"`` / ``"invalid_request"``) and nothing is sent;
   a retract that would leave the box is shortened to end on its boundary;
@@ -30,19 +31,24 @@ or serialised behind a running motion: it can be called from another thread whil
 
 :class:`Watchdog` is pure logic on injected timestamps: it says when to abort because no wrench sample
 arrived for longer than ``wrench_timeout_s`` while in contact, or because a device's liveliness was lost.
+
+:class:`AbortWatcher` (for real devices) stops the arm the moment the operator aborts, while the exam's
+thread is still blocked in a device call; ``benchmarks/bench_abort.py`` measures what it gains.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from adapters.contracts import Arm, ArmState, DeviceFault
+from adapters.contracts import Arm, ArmState, DeviceError, DeviceFault, Operator, OperatorInput
 from logs.codec import Message
 from logs.messages import (
+    AbortRequest,
     HomeRequest,
     MoveLinearRequest,
     MoveResult,
@@ -57,6 +63,7 @@ from logs.messages import (
 )
 
 __all__ = [
+    "AbortWatcher",
     "ForceLimitExceeded",
     "SafeArm",
     "SafetyConfigError",
@@ -332,7 +339,7 @@ class SafeArm(Arm):
         d_surface = lim.approach_distance_m
         p_now = self._current_position() if self._contact is not None else None
         if self._contact is not None and p_now is not None:
-            d_surface = max(0.0, float(np.dot(self._contact - p_now, u)))
+            d_surface = min(max(0.0, float(np.dot(self._contact - p_now, u))), lim.approach_distance_m)
         travel_max = d_surface + lim.max_travel_past_surface_m
         if travel > travel_max:
             changes.append(
@@ -364,7 +371,7 @@ class SafeArm(Arm):
                 detail = f"press force reading is not finite (force_n={result.force_n}); arm stopped"
             else:
                 detail = f"press force peaked at {peak:.2f} N (limit {f_lim:g} N, arm reason {result.reason!r}); arm stopped"
-            self._emergency_stop(f"force limit: {detail}")
+            detail += self._emergency_stop(f"force limit: {detail}")
             self._on_action(SafetyAction(action="refused", detail=detail, request=result.TYPE))
             raise ForceLimitExceeded(detail, result)
         max_depth = float(np.max(depth)) if depth.size else 0.0
@@ -375,14 +382,20 @@ class SafeArm(Arm):
                 f"indentation reached {max_depth:.4f} m past the surface, over the "
                 f"{self.limits.max_travel_past_surface_m:g} m limit; arm stopped"
             )
-            self._emergency_stop(f"travel limit: {detail}")
+            detail += self._emergency_stop(f"travel limit: {detail}")
             self._on_action(SafetyAction(action="refused", detail=detail, request=result.TYPE))
             raise TravelLimitExceeded(detail, result)
 
-    def _emergency_stop(self, reason: str) -> None:
+    def _emergency_stop(self, reason: str) -> str:
+        """Stop the arm; return ``""`` or, when the stop itself failed, a note for the fault's detail (the
+        limit fault is raised either way, with the trace, and the exam's abort path stops again)."""
         req = StopRequest(reason=reason)
         self._on_command(req)
-        self.inner.stop(req)
+        try:
+            self.inner.stop(req)
+        except DeviceError as e:
+            return f" (the stop failed: {e})"
+        return ""
 
     def retract(self, req: RetractRequest) -> MoveResult:
         u = _unit(req.direction)
@@ -485,3 +498,85 @@ class Watchdog:
                 return f"no wrench sample for {gap_s:.3f} s while in contact (limit {self.timeout_s:g} s; none received)"
             return f"no wrench sample for {gap_s:.3f} s while in contact (limit {self.timeout_s:g} s)"
         return None
+
+
+class AbortWatcher(Operator):
+    """An :class:`Operator` wrapper that stops the arm as soon as the operator asks for an abort.
+
+    A background thread polls ``inner`` every ``poll_s`` seconds; on an :class:`AbortRequest` it calls
+    ``arm.stop`` at once (pass the :class:`SafeArm`, so the stop is logged through ``on_command``), then
+    keeps the message for the exam: ``poll()`` returns every message of ``inner`` in order, the abort
+    included, so the exam runs its normal abort path (retract along the normal, home, close the log).
+
+    For real devices only: with simulated devices the exam's thread owns the simulated clock, and a stop
+    issued from another thread would land at a nondeterministic point of the simulation (replay would
+    diverge); there, poll between steps. ``inner.poll`` must be thread-safe (the console's and a queue's
+    are). Only the first abort stops the arm; a failing stop is kept in :attr:`stop_error` and the exam's
+    abort path tries again.
+    """
+
+    def __init__(self, inner: Operator, arm: Arm, poll_s: float = 0.001) -> None:
+        if not _finite(poll_s) or poll_s <= 0:
+            raise SafetyConfigError(
+                f"abort watcher poll period {poll_s!r} s must be a positive finite number"
+            )
+        self.inner = inner
+        self.arm = arm
+        self.poll_s = poll_s
+        self._lock = threading.Lock()
+        self._queue: list[OperatorInput] = []
+        self._halt = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.aborted: AbortRequest | None = None
+        self.stop_error: DeviceError | None = None
+
+    @property
+    def device_id(self) -> str:
+        return self.inner.device_id
+
+    def connect(self) -> None:
+        self.inner.connect()
+        if self._thread is None:
+            self._halt.clear()
+            self._thread = threading.Thread(target=self._run, name="abort-watcher", daemon=True)
+            self._thread.start()
+
+    def disconnect(self) -> None:
+        self._halt.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        self.inner.disconnect()
+
+    def _take(self) -> None:
+        msgs = self.inner.poll()
+        if not msgs:
+            return
+        first_abort = None
+        with self._lock:
+            self._queue.extend(msgs)
+            if self.aborted is None:
+                first_abort = next((m for m in msgs if isinstance(m, AbortRequest)), None)
+                self.aborted = first_abort
+        if first_abort is not None:
+            try:
+                self.arm.stop(StopRequest(reason=f"operator abort: {first_abort.reason}"))
+            except DeviceError as e:
+                self.stop_error = e
+
+    def _run(self) -> None:
+        while not self._halt.wait(self.poll_s):
+            try:
+                self._take()
+            except DeviceError:
+                continue  # a lost operator link must not kill the watcher; the exam sees it on poll()
+
+    def poll(self) -> list[OperatorInput]:
+        if self._thread is None:  # not started: behave as the plain operator (and still stop on abort)
+            self._take()
+        with self._lock:
+            out, self._queue = self._queue, []
+        return out
+
+    def show(self, status: dict[str, object]) -> None:
+        self.inner.show(status)

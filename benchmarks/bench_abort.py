@@ -10,9 +10,10 @@ Two ways for the exam to react, measured in the same run:
 
 * ``between-calls`` (baseline): the loop polls the operator before each device call, so an abort waits for
   the current blocking call (a press, a 10 s recording) to finish;
-* ``watcher``: a watcher thread polls the operator every ``--poll-ms`` and calls ``arm.stop`` at once, while
-  the loop's device call is still blocked (the stop is not serialised behind it: SafeArm holds no lock);
-  other operator messages are handed on to the loop.
+* ``watcher``: the same loop with the operator wrapped in :class:`adapters.safety.AbortWatcher`, whose
+  thread polls the operator every ``--poll-ms`` and calls ``arm.stop`` at once, while the loop's device
+  call is still blocked (the stop is not serialised behind it: SafeArm holds no lock); the loop still
+  gets every message, the abort included.
 
 Latency = ``t(stop command reaches the arm) - t(AbortRequest queued)``, ``time.perf_counter``. Prints p50,
 p95 and max per mode and the baseline/watcher ratio; ``--json`` prints the same as JSON.
@@ -32,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from adapters.contracts import Arm, Operator, OperatorInput, Stethoscope
-from adapters.safety import SafeArm, SafetyLimits
+from adapters.safety import AbortWatcher, SafeArm, SafetyLimits
 from logs.messages import (
     AbortRequest,
     ArmState,
@@ -148,54 +149,39 @@ def _steps(arm: Arm, steth: Stethoscope) -> list[tuple[str, Callable[[], object]
 
 
 def run_trial(mode: str, delay_s: float, scale: float, poll_s: float) -> Trial:
+    """One exam-like run until the abort; the only difference between modes is the operator wrapper."""
     raw = TimedArm(scale)
     arm = SafeArm(raw, SafetyLimits(), lambda a: None, lambda c: None)
     steth = TimedStethoscope(scale, raw)
-    op = QueueOperator()
+    queue_op = QueueOperator()
+    operator: Operator = AbortWatcher(queue_op, arm, poll_s=poll_s) if mode == "watcher" else queue_op
     queued_at: list[float] = []
-    state = ["Idle"]
+    state = "Idle"
 
     def operator_thread() -> None:
         time.sleep(delay_s)
         queued_at.append(time.perf_counter())
-        op.put(AbortRequest(reason="bench abort", operator="bench"))
-
-    aborted = threading.Event()
-    abort_state: list[str] = []
-
-    def watcher() -> None:
-        while not aborted.is_set():
-            for m in op.poll():
-                if isinstance(m, AbortRequest):
-                    abort_state.append(state[0])
-                    arm.stop(StopRequest(reason=m.reason))
-                    aborted.set()
-                    return
-            time.sleep(poll_s)
+        queue_op.put(AbortRequest(reason="bench abort", operator="bench"))
 
     t_op = threading.Thread(target=operator_thread)
+    operator.connect()
     t_op.start()
-    t_w = threading.Thread(target=watcher) if mode == "watcher" else None
-    if t_w is not None:
-        t_w.start()
-    steps = _steps(arm, steth)
-    for _ in range(1000):
-        for name, call in steps:
-            if mode == "between-calls":
-                if any(isinstance(m, AbortRequest) for m in op.poll()):
-                    abort_state.append(state[0])
-                    arm.stop(StopRequest(reason="bench abort"))
-                    aborted.set()
-            if aborted.is_set():
+    abort_state = ""
+    try:
+        for _ in range(1000):
+            for name, call in _steps(arm, steth):
+                if any(isinstance(m, AbortRequest) for m in operator.poll()):
+                    abort_state = state
+                    arm.stop(StopRequest(reason="bench abort"))  # the exam's own abort path
+                    break
+                state = name
+                call()
+            if abort_state:
                 break
-            state[0] = name
-            call()
-        if aborted.is_set():
-            break
-    t_op.join()
-    if t_w is not None:
-        t_w.join()
-    return Trial(raw.stop_times[0] - queued_at[0], abort_state[0])
+    finally:
+        t_op.join()
+        operator.disconnect()
+    return Trial(raw.stop_times[0] - queued_at[0], abort_state)
 
 
 def _stats(xs: list[float]) -> dict[str, float]:
@@ -230,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         st = _stats(lat)
         results[mode] = {
             **st,
-            "p50_sim_s": st["p50_ms"] / 1e3 / args.time_scale,
+            # what a real-time exam would see: only the baseline's latency scales with the calls' durations
+            "p50_sim_s": st["p50_ms"] / 1e3 / args.time_scale if mode == "between-calls" else None,
             "trials": len(trials),
             "states": sorted({t.state for t in trials}),
         }

@@ -39,15 +39,26 @@ def run(repeats: int = 30, seconds: float = 10.0) -> list[dict[str, Any]]:
     rng = np.random.default_rng(0)
     rows: list[dict[str, Any]] = []
     x4 = sim.synthesize("heart", 0.7, seconds, 4000, rng)
-    base_med, base_p90 = _time(lambda: bandpass(denoise(to_working_rate(x4.astype(float), 4000)), "heart"), repeats)
+    base_med, base_p90 = _time(
+        lambda: bandpass(denoise(to_working_rate(x4.astype(float), 4000)), "heart"), repeats
+    )
     rows.append(
-        {"case": "baseline: denoise+band-pass (heart, 4 kHz)", "median_ms": base_med, "p90_ms": base_p90, "ratio": 1.0}
+        {
+            "case": "baseline: denoise+band-pass (heart, 4 kHz)",
+            "median_ms": base_med,
+            "p90_ms": base_p90,
+            "ratio": 1.0,
+        }
     )
     for structure in ("heart", "lung"):
         est = load_default(structure)  # type: ignore[arg-type]
         for rate in (2000, 4000, 44100):
             x = sim.synthesize(structure, 0.7, seconds, rate, rng)  # type: ignore[arg-type]
-            med, p90 = _time(lambda est=est, x=x, rate=rate: est.score(x, rate), repeats)
+
+            def call(est: Any = est, x: np.ndarray = x, rate: int = rate) -> Any:
+                return est.score(x, rate)
+
+            med, p90 = _time(call, repeats)
             rows.append(
                 {
                     "case": f"score {structure} {rate} Hz",
@@ -73,7 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"scoring one {args.seconds:g} s recording ({args.repeats} repeats, target median <= 50 ms)")
+    t = Table(
+        title=f"scoring one {args.seconds:g} s recording ({args.repeats} repeats, target median <= 50 ms)"
+    )
     for c in ("case", "median ms", "p90 ms", "x baseline", "<= 50 ms"):
         t.add_column(c, justify="right" if c != "case" else "left")
     for r in rows:

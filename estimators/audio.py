@@ -121,13 +121,18 @@ def denoise(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:
     """Spectral-gating noise reduction (Sainburg et al. 2020) with ``noisereduce.reduce_noise``.
 
     Stationary gating: the noise threshold per frequency is mean + 1.5 std of the recording's own
-    short-time spectrum (in dB); bins under it are attenuated. ``n_fft = 256`` at 4 kHz (64 ms).
+    short-time spectrum (in dB); bins under it are attenuated. ``n_fft = 256`` at 4 kHz (64 ms), and edge
+    padding of 1024 samples instead of noisereduce's default 30000 (which triples the work on 10 s of
+    audio; the output differs only within the first and last few frames).
     """
     import noisereduce as nr  # local: keeps module import light
 
     if x.size < 4 * NR_N_FFT:
         return x
-    return np.asarray(nr.reduce_noise(y=x, sr=fs, stationary=True, n_fft=NR_N_FFT, n_jobs=1), dtype=np.float64)
+    return np.asarray(
+        nr.reduce_noise(y=x, sr=fs, stationary=True, n_fft=NR_N_FFT, n_jobs=1, padding=4 * NR_N_FFT),
+        dtype=np.float64,
+    )
 
 
 def preprocess(x: np.ndarray, sample_rate: int, structure: Structure) -> tuple[np.ndarray, np.ndarray]:

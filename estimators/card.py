@@ -69,7 +69,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         "Pre-processing: resample to 4 kHz, spectral-gating noise reduction (noisereduce, stationary,",
         f"n_fft 256), zero-phase Butterworth band-pass ({'50-250' if s == 'heart' else '200-1000'} Hz).",
         "",
-        "Features (formulas and sources in `estimators/features.py`): " + ", ".join(f"`{n}`" for n in FEATURE_NAMES),
+        "Features (formulas and sources in `estimators/features.py`): "
+        + ", ".join(f"`{n}`" for n in FEATURE_NAMES),
         "",
         "## Training data and labels",
         "",
@@ -114,8 +115,11 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         if k in m or k in lin:
             lines.append(f"| {k} | {_fmt(m.get(k))} | {_fmt(lin.get(k))} | {_fmt(con.get(k))} |")
     if m.get("mae_degraded_by_kind"):
-        lines += ["", "MAE on degradations by kind (model): " + ", ".join(
-            f"{k} {v:.3f}" for k, v in m["mae_degraded_by_kind"].items())]
+        lines += [
+            "",
+            "MAE on degradations by kind (model): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in m["mae_degraded_by_kind"].items()),
+        ]
     if m.get("reliability"):
         lines += [
             "",
@@ -125,7 +129,9 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "| --- | --- | --- | --- |",
         ]
         for r in m["reliability"]:
-            lines.append(f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |")
+            lines.append(
+                f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
+            )
     lines += [
         "",
         "### Permutation importance (held-out rows, increase in MAE when a feature is shuffled)",

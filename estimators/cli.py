@@ -47,8 +47,12 @@ def train(
     seed: int = 0,
     n_degrade: int = 6,
     n_sim: int = 150,
-    labeled: Annotated[Path | None, typer.Option(help="folder of WAVs with labels.csv (file,quality)")] = None,
-    paper_budget: Annotated[bool, typer.Option(help="generations 100, population 100 as in the paper")] = False,
+    labeled: Annotated[
+        Path | None, typer.Option(help="folder of WAVs with labels.csv (file,quality)")
+    ] = None,
+    paper_budget: Annotated[
+        bool, typer.Option(help="generations 100, population 100 as in the paper")
+    ] = False,
 ) -> None:
     """Train a quality estimator with TPOT and write the model, its report and model card."""
     from .train import main as train_main
@@ -74,7 +78,9 @@ def evaluate(
     data: Annotated[Path, typer.Option(help="data root in the shared/data layout")] = DEFAULT_DATA,
     model: Annotated[Path | None, typer.Option(help="model file (default: the committed one)")] = None,
     seed: Annotated[int, typer.Option(help="corpus/split seed (the model's training seed)")] = 0,
-    all_patients: Annotated[bool, typer.Option(help="score every patient, not only the held-out split")] = False,
+    all_patients: Annotated[
+        bool, typer.Option(help="score every patient, not only the held-out split")
+    ] = False,
     json_out: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
 ) -> None:
     """Evaluate a model on the held-out patients (AUC, 4 s crops, degradation MAE, reliability, sim)."""
@@ -125,7 +131,10 @@ def evaluate(
             r.add_column(c, justify="right")
         for row in res["reliability"]:
             r.add_row(
-                f"{row['lo']:.1f}-{row['hi']:.1f}", str(row["n"]), f"{row['mean_score']:.3f}", f"{row['frac_good']:.3f}"
+                f"{row['lo']:.1f}-{row['hi']:.1f}",
+                str(row["n"]),
+                f"{row['mean_score']:.3f}",
+                f"{row['frac_good']:.3f}",
             )
         Console().print(r)
 
@@ -152,7 +161,9 @@ def score(
         return
     for f, s in results:
         if json_out:
-            sys.stdout.write(json.dumps({"file": str(f), "quality": round(s.quality, 4), "flags": list(s.flags)}) + "\n")
+            sys.stdout.write(
+                json.dumps({"file": str(f), "quality": round(s.quality, 4), "flags": list(s.flags)}) + "\n"
+            )
         else:
             flag = f"  [{', '.join(s.flags)}]" if s.flags else ""
             typer.echo(f"{s.quality:.3f}  {f}{flag}")

@@ -60,7 +60,9 @@ def _check_structure(structure: str) -> None:
         raise ValueError(f"structure must be 'heart' or 'lung', got {structure!r}")
 
 
-def featurize(audio: np.ndarray, sample_rate: int, structure: Structure) -> tuple[np.ndarray, tuple[str, ...]]:
+def featurize(
+    audio: np.ndarray, sample_rate: int, structure: Structure
+) -> tuple[np.ndarray, tuple[str, ...]]:
     """Validate ``audio`` and return ``(feature vector, flags)``; flags non-empty means unusable.
 
     Flags: ``too_short`` (< 1 s), ``silent`` (RMS < 1e-4 of full scale), ``clipped`` (>= 25 % of samples

@@ -88,7 +88,9 @@ def load_pascal(root: Path) -> list[Recording]:
             try:
                 rows.append((r["file_in_bundle"], r["label"], r.get("sublabel", "") or ""))
             except KeyError as exc:
-                raise DatasetError(f"{table} lacks column {exc}; expected file_in_bundle,label,sublabel") from exc
+                raise DatasetError(
+                    f"{table} lacks column {exc}; expected file_in_bundle,label,sublabel"
+                ) from exc
     else:
         for sub in ("set_a", "set_b"):
             for p in sorted((root / sub).glob("*.wav")):
@@ -217,7 +219,9 @@ def load_icbhi(root: Path) -> list[Recording]:
     for wav in sorted(folder.glob("*.wav")):
         parts = wav.stem.split("_")
         if len(parts) != 5:
-            raise DatasetError(f"{wav.name} does not follow ICBHI naming <pid>_<rec>_<loc>_<mode>_<device>.wav")
+            raise DatasetError(
+                f"{wav.name} does not follow ICBHI naming <pid>_<rec>_<loc>_<mode>_<device>.wav"
+            )
         out.append(Recording(wav, "icbhi", f"icbhi_{parts[0]}", info=f"{parts[2]}/{parts[4]}"))
     if not out:
         raise DatasetError(f"no ICBHI WAVs found under {folder}")

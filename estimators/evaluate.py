@@ -77,9 +77,9 @@ def evaluate_predictions(samples: Sequence[Sample], pred: np.ndarray) -> dict[st
     out["spearman_weak_segfrac"] = (
         float(stats.spearmanr(pred[seg], [samples[i].weak for i in seg]).statistic) if len(seg) > 2 else None
     )
-    deg = np.nonzero(kinds == "degraded")[0]
-    out["n_degraded"] = int(deg.size)
-    if deg.size:
+    deg = [int(i) for i in np.nonzero(kinds == "degraded")[0]]
+    out["n_degraded"] = len(deg)
+    if deg:
         y = np.array([samples[i].quality for i in deg])
         out["mae_degraded"] = float(np.mean(np.abs(pred[deg] - y)))
         per_kind: dict[str, list[float]] = {}
@@ -87,8 +87,8 @@ def evaluate_predictions(samples: Sequence[Sample], pred: np.ndarray) -> dict[st
             k = samples[i].detail.split("@")[0]
             per_kind.setdefault(k, []).append(abs(pred[i] - samples[i].quality))
         out["mae_degraded_by_kind"] = {k: float(np.mean(v)) for k, v in sorted(per_kind.items())}
-    sim = np.nonzero(kinds == "sim")[0]
-    if sim.size > 2:
+    sim = [int(i) for i in np.nonzero(kinds == "sim")[0]]
+    if len(sim) > 2:
         y = np.array([samples[i].quality for i in sim])
         out["mae_sim"] = float(np.mean(np.abs(pred[sim] - y)))
         out["spearman_sim_mixed"] = float(stats.spearmanr(pred[sim], y).statistic)
@@ -106,7 +106,9 @@ def sim_sweep_spearman(
     """Spearman of ``score`` with the true quality over ``synthesize(quality=linspace(0, 1, n))`` at 7 N."""
     rng = np.random.default_rng(seed)
     qs = np.linspace(0.0, 1.0, n)
-    scores = np.array([score(sim_module.synthesize(structure, float(q), 10.0, sample_rate, rng), sample_rate) for q in qs])
+    scores = np.array(
+        [score(sim_module.synthesize(structure, float(q), 10.0, sample_rate, rng), sample_rate) for q in qs]
+    )
     return {
         "spearman_sim_sweep": float(stats.spearmanr(qs, scores).statistic),
         "mae_sim_sweep": float(np.mean(np.abs(scores - qs))),

@@ -79,6 +79,9 @@ FEATURE_NAMES: tuple[str, ...] = (
     "floor_1000_2000",
     "frame_energy_std",
     "frame_energy_burst",
+    "inband_depth",
+    "inband_snr_est",
+    "inband_mod_breath",
 )
 """Feature order of the model's input vector."""
 
@@ -115,12 +118,13 @@ def sample_entropy(u: np.ndarray, m: int = 2, r: float = 0.2) -> float:
     tol = r * float(np.std(u))
     if tol <= 0:
         return 0.0
-    emb_m = np.lib.stride_tricks.sliding_window_view(u, m)[: n - m]
-    emb_m1 = np.lib.stride_tricks.sliding_window_view(u, m + 1)
-    d_m = np.max(np.abs(emb_m[:, None, :] - emb_m[None, :, :]), axis=2)
-    d_m1 = np.max(np.abs(emb_m1[:, None, :] - emb_m1[None, :, :]), axis=2)
-    b = (np.count_nonzero(d_m <= tol) - emb_m.shape[0]) / 2
-    a = (np.count_nonzero(d_m1 <= tol) - emb_m1.shape[0]) / 2
+    k = n - m  # templates of length m whose (m+1)-extension exists
+    d_m = np.abs(u[:k, None] - u[None, :k])
+    for j in range(1, m):
+        np.maximum(d_m, np.abs(u[j : j + k, None] - u[None, j : j + k]), out=d_m)
+    d_m1 = np.maximum(d_m, np.abs(u[m : m + k, None] - u[None, m : m + k]))
+    b = (np.count_nonzero(d_m <= tol) - k) / 2
+    a = (np.count_nonzero(d_m1 <= tol) - k) / 2
     if a <= 0 or b <= 0:
         return float(np.log(n))
     return float(-np.log(a / b))
@@ -197,6 +201,20 @@ def _smooth(x: np.ndarray, fs: int) -> np.ndarray:
     return np.asarray(signal.sosfiltfilt(sos, x))
 
 
+def _welch(x: np.ndarray, fs: int, nperseg: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Welch PSD (Hann window, 50 % overlap, per-segment mean removed), as ``scipy.signal.welch`` with
+    its defaults but vectorised with numpy (scipy's per-segment detrend loop costs ~10 ms here)."""
+    if x.size < nperseg:
+        nperseg = max(8, x.size)
+    win = signal.get_window("hann", nperseg)
+    frames = np.lib.stride_tricks.sliding_window_view(x, nperseg)[:: nperseg // 2]
+    frames = (frames - frames.mean(axis=1, keepdims=True)) * win
+    spec = np.abs(np.fft.rfft(frames, axis=1)) ** 2
+    p = spec.mean(axis=0) / (fs * float((win * win).sum()))
+    p[1:-1] *= 2.0
+    return np.fft.rfftfreq(nperseg, 1.0 / fs), p
+
+
 def _band_power(f: np.ndarray, p: np.ndarray, lo: float, hi: float) -> float:
     sel = (f >= lo) & (f < hi)
     return float(p[sel].sum())
@@ -221,7 +239,7 @@ def extract_features(
     * ``zcr``: zero-crossing rate of ``y`` per sample (Grooby ``get_zrc``).
     * ``hjorth_mobility`` ``sqrt(var(y')/var(y))`` and ``hjorth_complexity``
       ``mobility(y')/mobility(y)`` (Hjorth 1970; Springer 2016 uses Hjorth activity).
-    * ``env_sampen``: SampEn(2, 0.2) of ``e`` decimated to 25 Hz (Grooby ``audio_se`` computes SampEn
+    * ``env_sampen``: SampEn(2, 0.2) of ``e`` decimated to 25 Hz (first 12 s) (Grooby ``audio_se`` computes SampEn
       of the recording resampled to 30 Hz; Shi et al. 2021 use m=2, r=0.2).
     * ``acf_max_heart``, ``acf_prom_heart``, ``periodicity_heart``: max peak of ``r(k)`` for heart
       rates 40-200 bpm, its prominence, degree of periodicity (Springer 2016; Grooby
@@ -229,7 +247,7 @@ def extract_features(
     * ``svd_heart``: SVD periodicity score at that cycle length (Kumar 2011; Grooby ``get_SVD_score``).
     * ``acf_max_lung``, ``periodicity_lung``: the same over respiratory rates 8-40 /min.
     * ``acf_sampen``: SampEn(2, 0.2) of ``r(k)`` truncated to 2 s (Grooby ``trunc_autocorr_se6``).
-    * ``sdr_heart``: ``log10(P[20,150) / P[150,600))`` of the raw Welch PSD (Springer 2016
+    * ``sdr_heart``: ``log10(P[20,150) / P[150,600))`` of the raw Welch PSD (512-sample Hann segments) (Springer 2016
       "signal-to-noise" PSD ratio; Grooby ``power_sdr1_heart``); ``sdr_lung``:
       ``log10(P[100,700) / P[700,1000))`` (Grooby ``power_sdr1_lung``).
     * ``inband_frac``: share of raw power inside the structure's band (50-250 or 200-1000 Hz);
@@ -268,7 +286,7 @@ def extract_features(
     feats["hjorth_complexity"] = mob_d / mob if mob > 0 else 0.0
 
     e = _envelope(y, fs)
-    feats["env_sampen"] = sample_entropy(e[::2][:400], 2, 0.2)
+    feats["env_sampen"] = sample_entropy(e[::2][:300], 2, 0.2)
     ac = _autocorr(e)
     pk, prom, per, lag = _acf_peak(ac, HR_RANGE)
     feats["acf_max_heart"], feats["acf_prom_heart"], feats["periodicity_heart"] = pk, prom, per
@@ -277,10 +295,12 @@ def extract_features(
     feats["acf_max_lung"], feats["periodicity_lung"] = pk_l, per_l
     feats["acf_sampen"] = sample_entropy(ac[: 2 * FE], 2, 0.2)
 
-    f, p = signal.welch(x, fs=fs, nperseg=512)
+    f, p = _welch(x, fs)
     tot = float(p.sum()) + 1e-20
     eps = 1e-12 * tot
-    feats["sdr_heart"] = float(np.log10((_band_power(f, p, 20, 150) + eps) / (_band_power(f, p, 150, 600) + eps)))
+    feats["sdr_heart"] = float(
+        np.log10((_band_power(f, p, 20, 150) + eps) / (_band_power(f, p, 150, 600) + eps))
+    )
     feats["sdr_lung"] = float(
         np.log10((_band_power(f, p, 100, 700) + eps) / (_band_power(f, p, 700, 1000) + eps))
     )
@@ -332,12 +352,28 @@ def extract_features(
         feats["hf_nonstationarity"] = float(np.std(le))
     # per-frame (100 ms, hop 50 ms) spectral shares: the noise floor (10th percentile over frames of the
     # log10 share of a band) and the spread of frame energy
-    fr_f, _, z = signal.stft(x, fs=fs, nperseg=fs // 10, noverlap=fs // 20, boundary=None, padded=False)
-    pw = np.abs(z) ** 2
+    nper, hop = fs // 10, fs // 20
+    if x.size >= nper:
+        frames = np.lib.stride_tricks.sliding_window_view(x, nper)[::hop] * np.hanning(nper)
+        pw = np.abs(np.fft.rfft(frames, axis=1).T) ** 2
+    else:
+        pw = np.zeros((nper // 2 + 1, 1))
+    fr_f = np.fft.rfftfreq(nper, 1.0 / fs)
     tot_fr = pw.sum(axis=0) + 1e-20
     for a, b in ((250, 400), (400, 600), (600, 1000), (1000, 2000)):
         share = np.log10(pw[(fr_f >= a) & (fr_f < b)].sum(axis=0) / tot_fr + 1e-9)
         feats[f"floor_{a}_{b}"] = float(np.percentile(share, 10)) if share.size else 0.0
+    inb = np.log10(pw[(fr_f >= lo) & (fr_f < hi)].sum(axis=0) + 1e-20)
+    if inb.size >= 3:
+        p10, p90 = np.percentile(inb, [10, 90])
+        feats["inband_depth"] = float(p90 - p10)
+        feats["inband_snr_est"] = float(np.log10(np.mean(10.0**inb) + 1e-20) - p10)
+        lin = 10.0 ** (inb - inb.max())
+        spec_m = np.abs(np.fft.rfft(lin - lin.mean())) ** 2
+        fm = np.fft.rfftfreq(lin.size, hop / fs)
+        feats["inband_mod_breath"] = float(
+            spec_m[(fm >= 0.1) & (fm < 1.0)].sum() / (spec_m[fm > 0].sum() + 1e-20)
+        )
     lt = np.log10(tot_fr)
     if lt.size >= 3:
         feats["frame_energy_std"] = float(np.std(lt))

@@ -144,7 +144,9 @@ def fit_tpot(
         cluster.close()
     for _, step in getattr(pipe, "steps", [("model", pipe)]):
         if type(step).__module__.split(".")[0] == "tpot":
-            raise TrainError(f"TPOT returned a TPOT-specific step {type(step).__name__}; it would need TPOT to load")
+            raise TrainError(
+                f"TPOT returned a TPOT-specific step {type(step).__name__}; it would need TPOT to load"
+            )
     return pipe
 
 
@@ -274,7 +276,10 @@ def train(
         pipe, X[imp_rows], y[imp_rows], scoring="neg_mean_absolute_error", n_repeats=5, random_state=seed
     )
     importance = sorted(
-        ((FEATURE_NAMES[i], float(imp.importances_mean[i]), float(imp.importances_std[i])) for i in range(len(FEATURE_NAMES))),
+        (
+            (FEATURE_NAMES[i], float(imp.importances_mean[i]), float(imp.importances_std[i]))
+            for i in range(len(FEATURE_NAMES))
+        ),
         key=lambda t: -t[1],
     )
     report: dict[str, Any] = {
@@ -290,7 +295,12 @@ def train(
         "baseline_linear": res_linear,
         "baseline_constant": res_const | {"value": const},
         "importance": importance,
-        "budget": {"generations": generations, "population": population, "cv": cv, "max_time_mins": max_time_mins},
+        "budget": {
+            "generations": generations,
+            "population": population,
+            "cv": cv,
+            "max_time_mins": max_time_mins,
+        },
         "seed": seed,
         "versions": _versions(),
         "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},
@@ -333,8 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
     p.add_argument("--no-data", action="store_true", help="use only --labeled and the simulator")
     p.add_argument("--labeled", type=Path, default=None, help="folder with WAVs + labels.csv (file,quality)")
-    p.add_argument("--sim-module", default="adapters.sim.sound", help="module with synthesize/force_factor; '' for none")
-    p.add_argument("--paper-budget", action="store_true", help="generations 100, population 100 (the paper's)")
+    p.add_argument(
+        "--sim-module", default="adapters.sim.sound", help="module with synthesize/force_factor; '' for none"
+    )
+    p.add_argument(
+        "--paper-budget", action="store_true", help="generations 100, population 100 (the paper's)"
+    )
     return p
 
 

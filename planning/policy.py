@@ -114,7 +114,6 @@ class _RegionState:
     best_quality: float | None = None
     best_index: int | None = None
     final: bool = False
-    visits_left_in_pass: int = 0
     skipped: list[tuple[int, str]] = field(default_factory=list)
 
 

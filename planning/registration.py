@@ -106,8 +106,8 @@ def read_point_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         head = fh.read(512)
     if path.suffix.lower() == ".ply" and not head.startswith(b"ply"):
         raise RegistrationInputError(f"{path.name} is not a PLY file (no 'ply' header)")
-    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-    pcd = o3d.io.read_point_cloud(str(path))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pcd = o3d.io.read_point_cloud(str(path))
     pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise RegistrationInputError(f"{path.name} holds no points (empty or not a point cloud)")
@@ -501,8 +501,24 @@ def register(
 
     ``points`` (N, 3) metres in any rigid frame; ``normals`` optional (pointing to the camera). Returns
     the side's landmarks in the scan frame and the verdict figures (module docstring). Deterministic for
-    a given ``seed``. Raises :class:`RegistrationInputError` for unusable input.
+    a given ``seed``. Raises :class:`RegistrationInputError` for unusable input. Open3D's console
+    warnings are silenced for the call (they go to stdout and would corrupt ``--json`` output).
     """
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return _register(points, normals, side, references, seed, n_shortlist=n_shortlist)
+
+
+def _register(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    side: Literal["front", "back"],
+    references: Sequence[BodyModel] | None = None,
+    seed: int = 0,
+    *,
+    n_shortlist: int = 3,
+) -> RegistrationResult:
     import open3d as o3d
 
     pts, nrm = _validate(points, normals, side)
@@ -514,7 +530,7 @@ def register(
     cloud = _prepare(pts, nrm)
     param_refs = [r for r in refs if r.profile is not None]
     if not param_refs:
-        return register_paper_pipeline(pts, nrm, side, refs[0], seed=seed, _cloud=cloud)
+        return _paper_pipeline(pts, nrm, side, refs[0], seed=seed, _cloud=cloud)
     # Rigid step on a middle reference, then rank every reference by its ICP cost from those poses.
     mid = param_refs[len(param_refs) // 2] if len(param_refs) > 2 else param_refs[0]
     for r in param_refs:
@@ -644,6 +660,22 @@ def register_paper_pipeline(
     verdict uses the same thresholds as :func:`register` except the side test.
     """
     import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return _paper_pipeline(points, normals, side, reference, seed, n_template=n_template, _cloud=_cloud)
+
+
+def _paper_pipeline(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    side: Literal["front", "back"],
+    reference: BodyModel,
+    seed: int = 0,
+    *,
+    n_template: int = 600,
+    _cloud: _Cloud | None = None,
+) -> RegistrationResult:
+    import open3d as o3d
     import trimesh
     from trimesh.registration import nricp_amberg
 
@@ -691,7 +723,7 @@ def register_paper_pipeline(
     )
     s_b = np.asarray(icp.transformation)
     tmpl.apply_transform(s_b)
-    deformed = nricp_amberg(tmpl, cloud.points, distance_threshold=0.05)
+    deformed = nricp_amberg(tmpl, cloud.points, distance_threshold=0.05, use_faces=False)
     deformed = np.asarray(deformed, dtype=np.float64)
     names = FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS
     tree_t = cKDTree(tv)

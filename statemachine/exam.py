@@ -159,6 +159,7 @@ class Exam(ExamModel):
         self._pending_review: list[m.ReviewDecision] = []
         self._pending_confirm: list[m.ConfirmPress] = []
         self._paused = False
+        self._awaiting = ""
         self._abort_reason = ""
 
     # ------------------------------------------------------------------------------------ events
@@ -205,6 +206,9 @@ class Exam(ExamModel):
         try:
             reply = fn(req)
         except DeviceError as e:
+            result = getattr(e, "result", None)
+            if isinstance(result, Message):  # e.g. the press trace that tripped the force limit
+                self.emit(result)
             self.emit(m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE))
             raise
         self.emit(reply)
@@ -234,16 +238,31 @@ class Exam(ExamModel):
             "sim_time_s": self.clock.now_ns() / 1e9,
             "auscultations": self.xs.auscultations,
             "paused": self._paused,
+            "autonomy": self.cfg.autonomy,
+            "side": self.phase.side,
+            "awaiting": self._awaiting,
+            "regions_done": sum(1 for r in self.xs.regions.values() if r.done),
+            "regions_total": self._regions_total(),
+            "landmarks": list(self._regs[self.phase.side].landmarks) if self.phase.side in self._regs else [],
         }
+
+    def _regions_total(self) -> int:
+        from planning.types import landmarks_for
+
+        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)  # type: ignore[arg-type]
 
     def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         waited = 0.0
+        self._awaiting = what
+        with contextlib.suppress(AttributeError):
+            self.devices.operator.show(self._status())
         while not ready():
             if waited >= timeout_s:
                 raise ExamAbort(f"no operator {what} within {timeout_s:.0f} s")
             self.clock.sleep(0.05)
             waited += 0.05
             self._poll()
+        self._awaiting = ""
 
     # --------------------------------------------------------------------------------------- run
     def run(self) -> ExamResult:
@@ -392,7 +411,7 @@ class Exam(ExamModel):
                 f"registration of the {side} stayed doubtful ({'; '.join(reg.reasons)}) and no operator is supervising"
             )
         # supervised / step: the operator decides
-        self._wait_for("registration review", lambda: bool(self._pending_review), self.cfg.safety.review_timeout_s)
+        self._wait_for("review", lambda: bool(self._pending_review), self.cfg.safety.review_timeout_s)
         dec = self._pending_review.pop(0)
         if dec.decision == "accept":
             self._accept(side)
@@ -524,7 +543,8 @@ class Exam(ExamModel):
             )
         )
         if self.cfg.autonomy == "step":
-            self._wait_for("press confirmation", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s)
+            self._pending_confirm.clear()  # only a confirmation given for this press counts
+            self._wait_for("confirm_press", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s)
             if not self._pending_confirm.pop(0).accept:
                 self._skip("operator skipped the press")
                 return

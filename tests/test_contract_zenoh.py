@@ -267,3 +267,75 @@ def test_abort_reaches_the_exam_operator_inbox(server: ServerProcess) -> None:
 def test_abort_without_exam_times_out(server: ServerProcess) -> None:
     with pytest.raises(DeviceTimeout):
         send_operator(server.endpoint, AbortRequest(reason="nobody"), cell="nobody", timeout_s=0.5)
+
+
+def test_operator_command_delivers_review_and_pause(server: ServerProcess) -> None:
+    from adapters.zenoh.cli import operator_command
+    from logs.messages import PauseRequest, ReviewDecision
+
+    op = ZenohOperator(ZenohLink(server.endpoint), "sim")
+    op.connect()
+    try:
+        assert operator_command("accept", connect=server.endpoint, side="back") == 0
+        assert operator_command("pause", connect=server.endpoint) == 0
+        got = op.poll()
+        assert isinstance(got[0], ReviewDecision) and got[0].side == "back" and got[0].decision == "accept"
+        assert isinstance(got[1], PauseRequest) and got[1].paused
+    finally:
+        op.disconnect()
+    assert operator_command("abort", connect=server.endpoint, cell="nobody-here") == 1
+
+
+def test_devices_command_refuses_bad_options() -> None:
+    from adapters.zenoh.cli import DevicesCommandError, devices_command
+
+    with pytest.raises(DevicesCommandError, match="loopback"):
+        devices_command(listen="tcp/10.1.2.3:7447")
+    with pytest.raises(DevicesCommandError, match="proto/host:port"):
+        devices_command(listen="127.0.0.1")
+    with pytest.raises(DevicesCommandError, match="cell"):
+        devices_command(cell="a/b")
+    with pytest.raises(DevicesCommandError, match="--sim"):
+        devices_command(sim=False)
+
+
+def test_remote_and_in_process_simulation_give_identical_replies_and_times() -> None:
+    """Same seed, same requests: the served world answers byte for byte like the in-process one."""
+    from adapters.contracts import Devices
+    from logs.messages import MoveLinearRequest, PressRequest, RetractRequest
+    from planning.motion import approach_pose
+    from tests.contract_suite import surface_target
+
+    def script(devs: Devices) -> list[object]:
+        pc = devs.camera.scan(ScanRequest(side="front"))
+        p, n = surface_target(pc)
+        out: list[object] = [pc]
+        out.append(
+            devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=0.065, w_max=1.0))
+        )
+        out.append(
+            devs.arm.press(
+                PressRequest(
+                    direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15
+                )  # type: ignore[arg-type]
+            )
+        )
+        out.append(devs.stethoscope.record(RecordRequest(seconds=2.0, structure="heart")))
+        out.append(devs.arm.retract(RetractRequest(direction=tuple(n), distance=0.1, speed=0.065)))  # type: ignore[arg-type]
+        return out
+
+    srv = ServerProcess(seed=13, bmi=31.0)
+    try:
+        rclock = SimClock()
+        remote, _ = make_devices("zenoh", seed=0, clock=rclock, connect=srv.endpoint)
+        remote.connect()
+        got_remote = script(remote)
+        remote.disconnect()
+    finally:
+        srv.stop()
+    lclock = SimClock()
+    local, _ = make_devices("sim", seed=13, clock=lclock, bmi=31.0)
+    got_local = script(local)
+    for a, b in zip(got_remote, got_local, strict=True):
+        assert a == b
+    assert rclock.now_ns() == lclock.now_ns()

@@ -54,7 +54,9 @@ def test_labeled_folder_loader(tmp_path: Path) -> None:
         load_labeled_folder(tmp_path / "..")
 
 
-@pytest.mark.parametrize("loader", [load_pascal, load_circor, load_physionet2016, load_icbhi, load_labeled_folder])
+@pytest.mark.parametrize(
+    "loader", [load_pascal, load_circor, load_physionet2016, load_icbhi, load_labeled_folder]
+)
 def test_loaders_reject_missing_folder(tmp_path: Path, loader: object) -> None:
     with pytest.raises(DatasetError, match="does not exist"):
         loader(tmp_path / "nope")  # type: ignore[operator]

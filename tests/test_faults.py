@@ -235,9 +235,6 @@ def test_every_fault_at_every_state_misbehaves_as_documented(kind: str, state: s
     if kind == "arm.wrench_dropout":
         seen: list[ArmState] = []
         ex.dev.arm.subscribe(seen.append)
-        ex.state = state
-        with pytest.raises(DeviceTimeout):
-            ex.dev.arm.state()  # no sample before the dropout: nothing to report
         ex.state = "Update"
         first = ex.dev.arm.state()
         ex.state = state
@@ -296,6 +293,13 @@ def test_every_fault_at_every_state_misbehaves_as_documented(kind: str, state: s
     ex.notes.clear()
     ex.call(state, operator=kind.startswith("operator."))  # spent after one shot
     assert ex.notes == []
+
+
+def test_wrench_dropout_without_any_earlier_sample_is_a_timeout() -> None:
+    ex = Exam([parse_fault("arm.wrench_dropout@Press")])
+    ex.state = "Press"
+    with pytest.raises(DeviceTimeout, match="dropout"):
+        ex.dev.arm.state()
 
 
 def test_operator_faults_keep_real_operator_input() -> None:

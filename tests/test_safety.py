@@ -11,8 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adapters.contracts import Arm, DeviceFault
+from adapters.contracts import Arm, DeviceFault, DeviceTimeout, Operator, OperatorInput
 from adapters.safety import (
+    AbortWatcher,
     ForceLimitExceeded,
     SafeArm,
     SafetyConfigError,
@@ -22,10 +23,12 @@ from adapters.safety import (
 )
 from logs.codec import Message
 from logs.messages import (
+    AbortRequest,
     ArmState,
     HomeRequest,
     MoveLinearRequest,
     MoveResult,
+    PauseRequest,
     PressRequest,
     PressResult,
     RetractRequest,
@@ -259,6 +262,10 @@ def test_travel_limit_uses_the_expected_contact_point() -> None:
     arm.press(_press(max_travel=0.5))
     sent = inner.calls[-1]
     assert isinstance(sent, PressRequest) and sent.max_travel == pytest.approx(0.05 + 0.03)
+    arm.expect_contact((0.4, 0.0, 0.1))  # 40 cm below the tool: capped at the approach distance
+    arm.press(_press(max_travel=0.5))
+    sent = inner.calls[-1]
+    assert isinstance(sent, PressRequest) and sent.max_travel == pytest.approx(0.08 + 0.03)
     arm.expect_contact(None)
 
 
@@ -279,6 +286,17 @@ def test_force_spike_stops_the_arm_then_raises_with_the_trace() -> None:
     assert [type(c).__name__ for c in inner.calls] == ["PressRequest", "StopRequest"]
     assert rec.commands == inner.calls
     assert rec.actions[-1].action == "refused" and "peaked" in rec.actions[-1].detail
+
+
+def test_a_failing_stop_still_raises_the_limit_fault_with_the_trace() -> None:
+    class SpikeBadStop(FakeArm):
+        def stop(self, req: StopRequest) -> Stopped:
+            raise DeviceTimeout("arm", "no reply to arm.stop")
+
+    arm, _, rec = make(SpikeBadStop(spike=25.0))
+    with pytest.raises(ForceLimitExceeded, match="the stop failed") as ei:
+        arm.press(_press())
+    assert ei.value.result.trace_force.max() > 15.0 and isinstance(rec.commands[-1], StopRequest)
 
 
 def test_nan_force_reading_counts_as_over_the_limit() -> None:
@@ -517,3 +535,65 @@ class TestSafeFaultyDevices(DeviceContract):  # type: ignore[misc,valid-type]
         pr = ei.value.result
         assert pr.reason == "force_limit" and pr.force_n < 7.0
         dev.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=0.065))  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------------------------ abort watcher
+class ListOperator(Operator):
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: list[OperatorInput] = []
+
+    def put(self, m: OperatorInput) -> None:
+        with self.lock:
+            self.items.append(m)
+
+    def poll(self) -> list[OperatorInput]:
+        with self.lock:
+            out, self.items = self.items, []
+        return out
+
+
+def test_abort_watcher_stops_a_blocked_press_and_hands_the_abort_on() -> None:
+    arm, inner, rec = make(FakeArm(block_press=True))
+    op = ListOperator()
+    w = AbortWatcher(op, arm, poll_s=0.001)
+    w.connect()
+    out: list[PressResult] = []
+    t = threading.Thread(target=lambda: out.append(arm.press(_press())))
+    t.start()
+    assert inner.pressing.wait(5.0)
+    op.put(PauseRequest(paused=True))
+    op.put(AbortRequest(reason="patient coughed"))
+    t.join(5.0)
+    assert (
+        not t.is_alive() and out[0].reason == "stopped"
+    )  # the exam thread was blocked; the watcher stopped it
+    got: list[OperatorInput] = []
+    for _ in range(100):
+        got += w.poll()
+        if len(got) >= 2:
+            break
+        threading.Event().wait(0.01)
+    assert [type(m) for m in got] == [PauseRequest, AbortRequest]
+    stops = [c for c in rec.commands if isinstance(c, StopRequest)]
+    assert len(stops) == 1 and "patient coughed" in stops[0].reason
+    assert w.aborted is not None
+    op.put(AbortRequest(reason="again"))
+    threading.Event().wait(0.05)
+    w.disconnect()
+    assert len([c for c in rec.commands if isinstance(c, StopRequest)]) == 1  # only the first abort stops
+
+
+def test_abort_watcher_without_a_thread_still_stops_on_poll() -> None:
+    class BadStop(FakeArm):
+        def stop(self, req: StopRequest) -> Stopped:
+            raise DeviceTimeout("arm", "no reply to arm.stop")
+
+    arm, _, _ = make(BadStop())
+    op = ListOperator()
+    w = AbortWatcher(op, arm)
+    op.put(AbortRequest(reason="x"))
+    assert [type(m) for m in w.poll()] == [AbortRequest]
+    assert isinstance(w.stop_error, DeviceTimeout)
+    with pytest.raises(SafetyConfigError):
+        AbortWatcher(op, arm, poll_s=0.0)

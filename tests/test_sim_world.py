@@ -235,6 +235,35 @@ def test_snr_follows_the_true_quality_field(clean_folder: tuple[Path, np.ndarray
     assert rho >= 0.8, (rho, qs, snrs)
 
 
+def _envelope_snr_db(x: np.ndarray, fs: int) -> float:
+    """Blind SNR of a heart recording: 95th over 50th percentile of the 30-150 Hz envelope (dB).
+
+    S1/S2 make the envelope peaky; noise (rub, hum, breath, ambient) fills the floor between beats."""
+    from scipy import signal
+
+    sos = signal.butter(4, [30.0, 150.0], btype="bandpass", fs=fs, output="sos")
+    env = np.abs(signal.hilbert(signal.sosfiltfilt(sos, x.astype(np.float64))))
+    k = int(0.02 * fs)
+    env = np.convolve(env, np.ones(k) / k, mode="same")
+    return float(20.0 * np.log10(np.percentile(env, 95) / np.percentile(env, 50)))
+
+
+def test_blind_snr_of_the_synthesizer_follows_the_true_quality_field() -> None:
+    clock = SimClock()
+    devs, world = make_sim_devices(9, clock, bmi=23.0)
+    lm = world.patient.body.landmarks["heart-mitral"]
+    rng = np.random.default_rng(1)
+    qs, snrs = [], []
+    for dx, dy in [(0.0, 0.0)] + [tuple(rng.uniform(-0.05, 0.05, size=2)) for _ in range(11)]:
+        pr, n = press_at(devs, world, float(lm[0] + dx), float(lm[1] + dy))
+        qs.append(world.quality_at_contact("heart"))
+        a = devs.stethoscope.record(RecordRequest(seconds=4.0, structure="heart"))
+        snrs.append(_envelope_snr_db(a.samples, a.sample_rate))
+        devs.arm.retract(RetractRequest(direction=tuple(n), distance=0.1, speed=V))
+    rho = stats.spearmanr(qs, snrs).statistic
+    assert rho >= 0.8, (rho, qs, snrs)
+
+
 def test_light_press_and_no_contact_sound_worse(clean_folder: tuple[Path, np.ndarray]) -> None:
     folder, src = clean_folder
     clock = SimClock()
@@ -251,6 +280,14 @@ def test_light_press_and_no_contact_sound_worse(clean_folder: tuple[Path, np.nda
     off = devs.stethoscope.record(RecordRequest(seconds=4.0, structure="heart"))
     assert float(np.sqrt(np.mean(off.samples.astype(np.float64) ** 2))) < 0.03
     assert _snr_db(off.samples.astype(np.float64), src / np.std(src)) < out[2.5]
+
+
+def test_missing_clean_sources_fail_at_connect(tmp_path: Path) -> None:
+    from adapters.contracts import DeviceNotConnected
+
+    devs, _world = make_sim_devices(1, SimClock(), clean_sources=tmp_path / "nope")
+    with pytest.raises(DeviceNotConnected, match="does not exist"):
+        devs.connect()
 
 
 def test_simulated_time_does_not_sleep() -> None:

@@ -49,7 +49,9 @@ def test_clarity_rises_with_quality() -> None:
     src = _clean_source(4.0)
     qs = np.linspace(0.0, 1.0, 9)
     cl = [
-        _clarity(synthesize("heart", float(q), 4.0, FS, np.random.default_rng(1), source=src, source_rate=FS), src)
+        _clarity(
+            synthesize("heart", float(q), 4.0, FS, np.random.default_rng(1), source=src, source_rate=FS), src
+        )
         for q in qs
     ]
     assert stats.spearmanr(qs, cl).statistic > 0.95

@@ -75,6 +75,7 @@ class Cell:
             ),
         ]
         self.pub = self.router.declare_publisher(f"auscultation/{CELL}/arm/joint_state")
+        self.entities.append(self.router.liveliness().declare_token(f"auscultation/{CELL}/arm/alive"))
         self.sessions: list[zenoh.Session] = []
 
     def client(self, role: str, certs_dir: Path | None = None, stem: str | None = None) -> zenoh.Session:
@@ -115,6 +116,22 @@ def test_exam_host_commands_the_arm(cell: Cell) -> None:
     assert _wait(lambda: _get(exam, ARM) == [b"pressed"])
     exam.put(f"auscultation/{CELL}/arm/stop", b"stop")
     assert _wait(lambda: b"stop" in cell.puts)
+
+
+def _alive(s: zenoh.Session) -> list[str]:
+    return [
+        str(r.ok.key_expr) for r in s.liveliness().get(f"auscultation/{CELL}/*/alive", timeout=1.0) if r.ok
+    ]
+
+
+def test_liveliness_passes_the_acl_for_exam_and_operator(cell: Cell) -> None:
+    """The exam detects a lost device by its liveliness token: the ACL must let tokens through."""
+    exam = cell.client("exam")
+    op = cell.client("operator")
+    assert _wait(lambda: _alive(exam) == [f"auscultation/{CELL}/arm/alive"])
+    assert _wait(lambda: _alive(op) == [f"auscultation/{CELL}/arm/alive"])
+    intruder = cell.client("exam", stem="intruder")
+    assert _alive(intruder) == []
 
 
 def test_operator_certificate_cannot_command_the_arm(cell: Cell) -> None:
@@ -218,3 +235,28 @@ def test_config_dict_names_the_subjects(pki: dict[str, Path]) -> None:
     assert d["transport"]["link"]["tls"]["enable_mtls"] is True
     exam = secure_config_dict("exam", pki["dir"], cell=CELL, connect=["tls/127.0.0.1:7447"])
     assert "access_control" not in exam and exam["mode"] == "client"
+
+
+def test_deployment_doc_configs_are_valid_zenoh_and_match_the_code() -> None:
+    """zenoh rejects unknown keys and values, so loading the documented JSON5 checks every key in the doc."""
+    import json
+    import re
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "deployment.md").read_text()
+    blocks = re.findall(r"```json5\n(.*?)```", doc, flags=re.S)
+    assert len(blocks) == 2
+    confs = [zenoh.Config.from_json5(b) for b in blocks]
+    acl = json.loads(confs[1].get_json("access_control"))
+    code = access_control(CELL)
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    for got, want in zip(acl["rules"], code["rules"], strict=True):
+        for k in ("id", "permission", "flows", "messages", "key_exprs"):
+            assert got[k] == want[k], (want["id"], k)
+    assert [(s["id"], s["cert_common_names"]) for s in acl["subjects"]] == [
+        (s["id"], s["cert_common_names"]) for s in code["subjects"]
+    ]
+    assert [(p["rules"], p["subjects"]) for p in acl["policies"]] == [
+        (p["rules"], p["subjects"]) for p in code["policies"]
+    ]
+    tls = json.loads(confs[0].get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True

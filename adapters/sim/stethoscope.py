@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adapters.contracts import DeviceFault, Stethoscope
+from adapters.contracts import DeviceFault, DeviceNotConnected, Stethoscope
 from adapters.sim.world import SimWorld
 from logs.messages import Audio, RecordRequest
 
@@ -53,7 +53,7 @@ class SimStethoscope(Stethoscope):
         return self._device_id
 
     def connect(self) -> None:
-        """Load the clean sources now (a missing folder fails early, as DeviceNotConnected would)."""
+        """Load the clean sources now: a missing or empty folder fails early with DeviceNotConnected."""
         if self.clean_sources is not None:
             from adapters.sim.sound import SoundSynthesisError
 
@@ -61,7 +61,7 @@ class SimStethoscope(Stethoscope):
                 try:
                     self._load(s)
                 except SoundSynthesisError as e:
-                    raise DeviceFault("stethoscope", str(e), kind="no_sources") from None
+                    raise DeviceNotConnected("stethoscope", str(e)) from None
 
     def _load(self, structure: str) -> list[tuple[np.ndarray, int]]:
         from adapters.sim.sound import load_clean_sources

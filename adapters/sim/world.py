@@ -71,6 +71,22 @@ class SimWorld:
         """The world of ``seed``: :meth:`Patient.generate` and device streams from the same seed."""
         return cls(Patient.generate(seed, bmi=bmi), clock, seed)
 
+    def describe(self) -> dict[str, object]:
+        """The simulated patient and cell, for the log's metadata (no real identity exists)."""
+        p = self.patient
+        return {
+            "seed": self.seed,
+            "patient": p.pseudonym,
+            "bmi": round(p.bmi, 2),
+            "sex": p.body.shape.sex,
+            "height_m": round(p.body.shape.height_m, 3),
+            "stiffness_n_per_m": round(p.stiffness_n_per_m, 1),
+            "heart_rate_bpm": round(p.heart_rate_bpm, 1),
+            "resp_rate_bpm": round(p.resp_rate_bpm, 1),
+            "murmur": p.murmur,
+            "arm": f"UR5e-like (ikpy), stethoscope tool {self.kin.tool_length_m:.2f} m",
+        }
+
     # ------------------------------------------------------------------------------------ time
     def advance(self, seconds: float) -> None:
         """Advance the simulated clock by device work ``seconds`` (and count it)."""

@@ -4,8 +4,8 @@
   (``auscultate devices --sim --listen tcp/127.0.0.1:7447``; also ``python -m adapters.zenoh.cli``).
   It prints one line ``READY <endpoint> cell=<cell> patient=<pseudonym>`` on stdout once every service is
   declared, then serves until SIGINT/SIGTERM (or ``--serve-seconds``).
-* :func:`abort_command` / :func:`send_operator` send an operator input to a running exam
-  (``auscultate abort --connect tcp/127.0.0.1:7447``).
+* :func:`abort_command` / :func:`operator_command` / :func:`send_operator` send an operator input to a
+  running exam (``auscultate abort --connect tcp/127.0.0.1:7447``, ``auscultate operator accept``).
 
 Both functions take plain typed keyword arguments, so ``typer`` can mount them directly.
 """
@@ -22,7 +22,7 @@ from adapters.zenoh.client import send_operator
 from adapters.zenoh.config import DEFAULT_ENDPOINT, ZenohConfigError, ZenohSettings, check_cell, open_session
 from logs.messages import AbortRequest
 
-__all__ = ["abort_command", "devices_command", "send_operator"]
+__all__ = ["abort_command", "devices_command", "operator_command", "send_operator"]
 
 
 class DevicesCommandError(ValueError):
@@ -105,6 +105,44 @@ def abort_command(
     return 0
 
 
+OPERATOR_ACTIONS = ("abort", "accept", "reject", "pause", "resume", "confirm", "skip")
+
+
+def operator_command(
+    action: str = "abort",
+    connect: str = DEFAULT_ENDPOINT,
+    side: str = "front",
+    reason: str = "operator abort",
+    cell: str = "sim",
+    allow_remote: bool = False,
+) -> int:
+    """Send one operator input to a running exam: abort, accept/reject (the registration of ``side``),
+    pause/resume, confirm/skip (the next press). 0 when the exam acknowledged it, 1 otherwise."""
+    from adapters.contracts import OperatorInput
+    from logs.messages import ConfirmPress, PauseRequest, ReviewDecision
+
+    if action not in OPERATOR_ACTIONS:
+        raise DevicesCommandError(f"action {action!r} must be one of {', '.join(OPERATOR_ACTIONS)}")
+    if side not in ("front", "back"):
+        raise DevicesCommandError(f"side {side!r} must be 'front' or 'back'")
+    msg: OperatorInput
+    if action == "abort":
+        msg = AbortRequest(reason=reason, operator="remote")
+    elif action in ("accept", "reject"):
+        msg = ReviewDecision(side=side, decision=action, operator="remote")  # type: ignore[arg-type]
+    elif action in ("pause", "resume"):
+        msg = PauseRequest(paused=action == "pause", operator="remote")
+    else:
+        msg = ConfirmPress(accept=action == "confirm", operator="remote")
+    try:
+        send_operator(connect, msg, cell=cell, allow_non_loopback=allow_remote)
+    except (DeviceError, ZenohConfigError) as e:
+        print(f"{action} not delivered: {e}", file=sys.stderr)
+        return 1
+    print(f"{action} delivered to cell {cell} via {connect}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m adapters.zenoh.cli --sim --listen tcp/127.0.0.1:7447 --seed 3``."""
     import argparse
@@ -134,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             allow_remote=a.allow_remote,
             serve_seconds=a.serve_seconds,
         )
-    except (DevicesCommandError, ConnectionError, ValueError) as e:
+    except (DevicesCommandError, ConnectionError, ValueError, DeviceError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
