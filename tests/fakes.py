@@ -83,7 +83,8 @@ class FakeArm(Arm):
         return m.Stopped(pose=self.pose)
 
     def state(self) -> m.ArmState:
-        return m.ArmState(joints=(0.0,) * 6, pose=self.pose, wrench=(0, 0, self.force, 0, 0, 0), in_contact=self.contact)
+        return m.ArmState(joints=(0.0,) * 6, pose=self.pose, wrench=(0, 0, self.force, 0, 0, 0), in_contact=self.contact,
+                          t_ns=self.clock.now_ns())
 
 
 def quality_field(xy: np.ndarray) -> np.ndarray:
