@@ -37,8 +37,8 @@ PAPER = {
 
 
 def run_one(seed: int, bmi: float, policy: str, tmp: Path) -> dict[str, Any]:
-    from adapters.factory import make_devices
     from adapters.contracts import SimClock
+    from adapters.factory import make_devices
     from statemachine.config import load_config
     from statemachine.exam import default_components
     from statemachine.runner import RunOptions, run_with_devices, session_id_for

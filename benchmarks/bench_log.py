@@ -68,10 +68,11 @@ def throughput(n: int, tmp: Path) -> list[dict[str, Any]]:
 
 
 def loop_overhead() -> dict[str, Any]:
+    import sys
+
     from adapters.contracts import SimClock
     from statemachine.config import ExamConfig
     from statemachine.exam import Exam
-    import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the scripted fakes live in tests/
     from tests.fakes import fake_components, fake_devices

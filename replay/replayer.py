@@ -263,12 +263,13 @@ def compare(logged: Sequence[Event], new: Sequence[Event], stop_at_first: bool, 
             rep.compared += 1
     if not rep.divergences and len(a) != len(b):
         i = n
-        ea = a[i] if i < len(a) else None
-        eb = b[i] if i < len(b) else None
-        seq = (ea or eb).seq  # type: ignore[union-attr]
-        typ = (ea or eb).type  # type: ignore[union-attr]
+        la: Event | None = a[i] if i < len(a) else None
+        lb: Event | None = b[i] if i < len(b) else None
+        first = la if la is not None else lb
+        assert first is not None
         rep.divergences.append(
-            Divergence(seq, typ, _short(ea.payload) if ea else "(log ends)", _short(eb.payload) if eb else "(re-run ends)", _diff(ea, eb))
+            Divergence(first.seq, first.type, _short(la.payload) if la else "(log ends)",
+                       _short(lb.payload) if lb else "(re-run ends)", _diff(la, lb))
         )
     rep.identical = not rep.divergences
 

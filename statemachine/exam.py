@@ -126,7 +126,7 @@ class Exam(ExamModel):
         self.on_event = on_event
         self.xs = ExamState()
         self._seq = 0
-        from adapters.safety import SafetyLimits, SafeArm
+        from adapters.safety import SafeArm, SafetyLimits
 
         sc = cfg.safety
         limits = SafetyLimits(
@@ -139,9 +139,9 @@ class Exam(ExamModel):
             approach_distance_m=cfg.motion.approach_distance_m,
         )
         #: every arm command goes through the safety layer, which logs what it actually sends
-        self.arm = SafeArm(_PoseTracker(devices.arm), limits, on_action=self.emit, on_command=self.emit)
+        self.arm = SafeArm(_PoseTracker(devices.arm), limits, on_action=self._emit_none, on_command=self._emit_none)
         self.machine = ExamMachine(self, self._on_transition)
-        self._phases = [_Phase(*p.split(":")) for p in cfg.phases]
+        self._phases = [_Phase(p.split(":")[0], p.split(":")[1]) for p in cfg.phases]
         self._phase_i = 0
         self._scans: dict[str, m.PointCloud] = {}
         self._regs: dict[str, m.Registration] = {}
@@ -184,6 +184,9 @@ class Exam(ExamModel):
                 self.sinks.remove(sink)
                 self.emit(m.Note(level="error", text=f"a sink failed and was turned off: {e.__class__.__name__}: {e}"))
         return ev
+
+    def _emit_none(self, payload: Message) -> None:
+        self.emit(payload)
 
     def note(self, text: str, level: str = "info") -> None:
         self.emit(m.Note(level=level, text=text))  # type: ignore[arg-type]
@@ -249,7 +252,7 @@ class Exam(ExamModel):
     def _regions_total(self) -> int:
         from planning.types import landmarks_for
 
-        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)  # type: ignore[arg-type]
+        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)  # type: ignore[arg-type,misc]
 
     def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         waited = 0.0

@@ -11,10 +11,9 @@ transition completes, on the same thread. The trigger methods are declared on :c
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from typing import Any
-
-import logging
 
 from transitions import EventData, Machine, MachineError
 
@@ -122,7 +121,7 @@ class ExamMachine:
 
     def _after(self, event: EventData) -> None:
         assert event.transition is not None
-        self._on_transition(event.event.name, event.transition.source, event.transition.dest)
+        self._on_transition(event.event.name, event.transition.source, event.transition.dest or event.transition.source)
 
     @property
     def state(self) -> str:

@@ -139,8 +139,9 @@ def run_with_devices(
         from adapters.faults import inject_faults, parse_fault
 
         devices = inject_faults(devices, [parse_fault(f) for f in opts.faults], state)
-    if hasattr(devices.operator, "state") and callable(getattr(devices.operator, "bind_state", None)):
-        devices.operator.bind_state(state)
+    bind = getattr(devices.operator, "bind_state", None)
+    if callable(bind):
+        bind(state)
 
     meta = {
         "exam": {
@@ -200,7 +201,7 @@ def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int
     """``summary.json`` and the best recording of each region as a WAV file."""
     import soundfile as sf
 
-    regions = []
+    regions: list[dict[str, Any]] = []
     landmark_of: dict[str, str] = {}
     for key, r in result.state.regions.items():
         wav = None
@@ -222,7 +223,7 @@ def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int
                 "wav": wav,
             }
         )
-    q = [r["best_quality"] for r in regions if r["best_quality"] is not None]
+    q: list[float] = [float(r["best_quality"]) for r in regions if r["best_quality"] is not None]  # type: ignore[arg-type]
     summary = {
         "session_id": sid,
         "seed": seed,

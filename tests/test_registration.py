@@ -1,0 +1,180 @@
+"""Visual registration: rigid recovery, deformed bodies, the verdict, bad input, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planning.body_model import BodyShape, body_from_arrays, make_body
+from planning.registration import (
+    RegistrationInputError,
+    manual_registration,
+    read_point_cloud,
+    register,
+    register_paper_pipeline,
+)
+from planning.scan_sim import random_rigid, simulate_scan
+from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
+
+
+def _err(res_lm: dict, body_lm: dict, world: np.ndarray) -> dict[str, float]:
+    return {k: float(np.linalg.norm(v - (world[:3, :3] @ body_lm[k] + world[:3, 3]))) for k, v in res_lm.items()}
+
+
+@pytest.fixture(scope="module")
+def rigid_case():
+    rng = np.random.default_rng(11)
+    body = make_body(BodyShape(bmi=24.0, height_m=1.75, sex="male"))  # exactly a reference shape
+    world = random_rigid(rng)
+    pts, nrm, _cam = simulate_scan(body, "front", rng, world_from_body=world)
+    return body, world, pts, nrm, register(pts, None, "front", seed=3)
+
+
+def test_known_rigid_transform_is_recovered(rigid_case) -> None:
+    body, world, _pts, _nrm, res = rigid_case
+    rot_err = np.degrees(np.arccos(np.clip((np.trace(res.body_frame[:3, :3].T @ world[:3, :3]) - 1) / 2, -1, 1)))
+    assert rot_err < 2.0
+    assert np.linalg.norm(res.body_frame[:3, 3] - world[:3, 3]) < 0.015
+    e = _err(res.landmarks, body.landmarks, world)
+    assert set(e) == set(FRONT_LANDMARKS)
+    assert max(e.values()) < 0.008
+    assert res.verdict == "good", res.reasons
+    assert res.fitness > 0.9 and res.residual_m < 0.004
+
+
+def test_same_seed_same_result(rigid_case) -> None:
+    _body, _world, pts, _nrm, res = rigid_case
+    again = register(pts, None, "front", seed=3)
+    for k in res.landmarks:
+        assert np.allclose(again.landmarks[k], res.landmarks[k])
+    assert again.fitness == res.fitness
+
+
+@pytest.mark.parametrize(
+    ("shape", "side", "seed"),
+    [
+        (BodyShape(bmi=33.0, height_m=1.66, sex="female"), "front", 5),
+        (BodyShape(bmi=18.5, height_m=1.85, sex="male"), "back", 6),
+    ],
+)
+def test_deformed_body_within_tolerance(shape: BodyShape, side: str, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    body = make_body(shape, rng, landmark_offset_m=(0.0, 0.0), shape_noise=0.06)
+    world = random_rigid(rng)
+    pts, nrm, _cam = simulate_scan(body, side, rng, world_from_body=world)  # type: ignore[arg-type]
+    res = register(pts, nrm, side, seed=0)  # type: ignore[arg-type]
+    e = _err(res.landmarks, body.landmarks, world)
+    assert set(e) == set(FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS)
+    assert max(e.values()) < 0.015, e
+    assert res.verdict == "good", res.reasons
+
+
+@pytest.mark.parametrize("kind", ["box", "cylinder"])
+def test_wrong_shape_is_doubtful(kind: str) -> None:
+    import trimesh
+
+    rng = np.random.default_rng(21)
+    if kind == "box":
+        m = trimesh.creation.box(extents=[0.36, 0.55, 0.24])
+    else:
+        m = trimesh.creation.cylinder(radius=0.16, height=0.55, sections=64)
+        m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    shape = body_from_arrays(kind, np.asarray(m.vertices), np.asarray(m.faces), {})
+    pts, _n, _c = simulate_scan(shape, "front", rng, world_from_body=random_rigid(rng))
+    res = register(pts, None, "front")
+    assert res.verdict == "doubtful" and res.reasons
+
+
+def test_back_given_as_front_is_doubtful() -> None:
+    rng = np.random.default_rng(8)
+    body = make_body(BodyShape(bmi=26.0), rng)
+    pts, _n, _c = simulate_scan(body, "back", rng, world_from_body=random_rigid(rng))
+    res = register(pts, None, "front")
+    assert res.verdict == "doubtful"
+
+
+def test_bad_input_is_a_one_line_typed_error() -> None:
+    good = np.random.default_rng(0).normal(size=(1000, 3)) * 0.2
+    cases = [
+        (np.zeros((0, 3)), "empty"),
+        (np.full((1000, 3), np.nan), "NaN"),
+        (good[:50], "at least"),
+        (good * 1000.0, "millimetres"),
+        (np.zeros((10, 2)), r"\(N, 3\)"),
+    ]
+    for pts, msg in cases:
+        with pytest.raises(RegistrationInputError, match=msg) as exc:
+            register(pts, None, "front")
+        assert "\n" not in str(exc.value)
+    with pytest.raises(RegistrationInputError, match="side"):
+        register(good, None, "top")  # type: ignore[arg-type]
+
+
+def test_read_point_cloud(tmp_path: Path, rigid_case) -> None:
+    import open3d as o3d
+
+    _b, _w, pts, nrm, _r = rigid_case
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.normals = o3d.utility.Vector3dVector(nrm)
+    o3d.io.write_point_cloud(str(tmp_path / "scan.ply"), pc)
+    p, n = read_point_cloud(tmp_path / "scan.ply")
+    assert p.shape == pts.shape and n is not None and np.allclose(p, pts, atol=1e-6)
+    (tmp_path / "notes.ply").write_text("this is not a point cloud\n")
+    with pytest.raises(RegistrationInputError, match="not a PLY"):
+        read_point_cloud(tmp_path / "notes.ply")
+    (tmp_path / "empty.xyz").write_text("")
+    with pytest.raises(RegistrationInputError, match="no points"):
+        read_point_cloud(tmp_path / "empty.xyz")
+    with pytest.raises(RegistrationInputError, match="does not exist"):
+        read_point_cloud(tmp_path / "missing.ply")
+    (tmp_path / "scan.txt").write_text("1 2 3\n")
+    with pytest.raises(RegistrationInputError, match="extension"):
+        read_point_cloud(tmp_path / "scan.txt")
+
+
+def test_manual_registration(rigid_case) -> None:
+    body, world, pts, _n, _r = rigid_case
+    clicked = {k: world[:3, :3] @ body.landmarks[k] + world[:3, 3] for k in FRONT_LANDMARKS}
+    res = manual_registration(clicked, pts, "front")
+    assert res.verdict == "good" and res.reasons == ("manual",)
+    assert max(_err(res.landmarks, body.landmarks, world).values()) < 0.01
+    with pytest.raises(RegistrationInputError, match="lacks landmarks"):
+        manual_registration({"heart-aortic": clicked["heart-aortic"]}, pts, "front")
+
+
+def test_paper_pipeline_runs(rigid_case) -> None:
+    from planning.body_model import reference_models
+
+    _b, _w, pts, _n, _r = rigid_case
+    res = register_paper_pipeline(pts, None, "front", reference_models()[1], seed=0)
+    assert set(res.landmarks) == set(FRONT_LANDMARKS)
+    assert 0.0 <= res.fitness <= 1.0
+
+
+def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
+    import open3d as o3d
+    import typer
+    from typer.testing import CliRunner
+
+    from planning.reg_cli import register_command
+
+    _b, _w, pts, _n, res = rigid_case
+    o3d.io.write_point_cloud(str(tmp_path / "scan.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    app = typer.Typer()
+    app.command()(register_command)
+    runner = CliRunner()
+    out = runner.invoke(app, [str(tmp_path / "scan.ply"), "--json"])
+    assert out.exit_code == 0, out.output
+    doc = json.loads(out.stdout)
+    assert set(doc) >= {"landmarks", "fitness", "verdict", "seconds"}
+    assert set(doc["landmarks"]) == set(FRONT_LANDMARKS) and doc["verdict"] == res.verdict
+    table = runner.invoke(app, [str(tmp_path / "scan.ply")])
+    assert table.exit_code == 0 and "heart-mitral" in table.stdout and "verdict" in table.stdout
+    (tmp_path / "bad.ply").write_text("nope")
+    bad = runner.invoke(app, [str(tmp_path / "bad.ply")])
+    assert bad.exit_code == 2 and "error:" in bad.output and "Traceback" not in bad.output
+    side = runner.invoke(app, [str(tmp_path / "scan.ply"), "--side", "top"])
+    assert side.exit_code == 2
