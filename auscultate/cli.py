@@ -36,7 +36,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from statemachine.runner import UsageError
 
     errs: list[type[BaseException]] = [ConfigError, UsageError, LogError, CodecError, FileNotFoundError]
-    for mod, name in (("replay.replayer", "ReplayError"), ("adapters.faults", "FaultSpecError")):
+    for mod, name in (
+        ("replay.replayer", "ReplayError"),
+        ("adapters.faults", "FaultSpecError"),
+        ("adapters.zenoh.cli", "DevicesCommandError"),
+        ("adapters.factory", "DeviceConfigError"),
+        ("adapters.safety", "SafetyConfigError"),
+        ("planning.registration", "RegistrationInputError"),
+        ("estimators.core", "AudioError"),
+        ("estimators.core", "ModelError"),
+    ):
         try:
             errs.append(getattr(importlib.import_module(mod), name))
         except (ImportError, AttributeError):
@@ -250,17 +259,49 @@ def bench(
 
 
 @app.command()
+def devices(
+    sim: Annotated[bool, typer.Option("--sim", help="Serve the simulated patient, arm, camera and stethoscope.")] = False,
+    listen: Annotated[str, typer.Option(help="Zenoh endpoint to listen on (loopback unless --allow-remote).")] = "tcp/127.0.0.1:7447",
+    seed: Annotated[int, typer.Option(help="Seed of the simulated patient.")] = 0,
+    cell: Annotated[str, typer.Option(help="Cell name in the key expressions auscultation/<cell>/...")] = "sim",
+    bmi: Annotated[float | None, typer.Option(help="BMI of the simulated patient.")] = None,
+    sample_rate: Annotated[int, typer.Option(help="Stethoscope sample rate (Hz).")] = 4000,
+    clean_sources: Annotated[Path | None, typer.Option(help="Folder of real clean recordings to play instead of the synthesizer.")] = None,
+    allow_remote: Annotated[bool, typer.Option(help="Allow a non-loopback listen endpoint (use the TLS setup of docs/deployment.md).")] = False,
+) -> None:
+    """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
+    from adapters.zenoh.cli import devices_command
+
+    if not sim:
+        fail("only simulated devices can be served here: pass --sim")
+    raise typer.Exit(devices_command(sim=True, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
+                                     clean_sources=clean_sources, allow_remote=allow_remote))
+
+
+@app.command()
+def operator(
+    action: Annotated[str, typer.Argument(help="abort, accept, reject, pause, resume, confirm or skip")] = "abort",
+    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the cell (the `auscultate devices` router).")] = "tcp/127.0.0.1:7447",
+    side: Annotated[str, typer.Option(help="Side whose registration is accepted/rejected.")] = "front",
+    reason: Annotated[str, typer.Option(help="Why (recorded in the log) for abort.")] = "operator abort",
+    cell: Annotated[str, typer.Option(help="Cell name in the key expressions.")] = "sim",
+) -> None:
+    """Send one operator input to a running exam over Zenoh (supervise from another machine)."""
+    from adapters.zenoh.cli import operator_command
+
+    raise typer.Exit(operator_command(action=action, connect=connect, side=side, reason=reason, cell=cell))
+
+
+@app.command()
 def abort(
-    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the exam host, e.g. tcp/127.0.0.1:7447.")],
+    connect: Annotated[str, typer.Option(help="Zenoh endpoint of the cell, e.g. tcp/127.0.0.1:7447.")] = "tcp/127.0.0.1:7447",
     reason: Annotated[str, typer.Option(help="Why (recorded in the log).")] = "operator abort",
     cell: Annotated[str, typer.Option(help="Cell name in the key expressions.")] = "sim",
 ) -> None:
-    """Send an abort request to a running exam over Zenoh."""
-    from adapters.zenoh.cli import send_operator
-    from logs.messages import AbortRequest
+    """Abort a running exam over Zenoh (it stops, retracts, goes home and logs the reason)."""
+    from adapters.zenoh.cli import abort_command
 
-    send_operator(connect, AbortRequest(reason=reason, operator="remote"), cell=cell)
-    err.print("abort sent")
+    raise typer.Exit(abort_command(connect=connect, reason=reason, cell=cell))
 
 
 def _mount() -> None:
@@ -269,11 +310,7 @@ def _mount() -> None:
             app.add_typer(getattr(importlib.import_module(mod), attr), name=name)
         except (ImportError, AttributeError):
             pass
-    for mod, attr, name in (
-        ("planning.reg_cli", "register_command", "register"),
-        ("adapters.zenoh.cli", "devices_command", "devices"),
-        ("adapters.zenoh.cli", "operator_command", "operator"),
-    ):
+    for mod, attr, name in (("planning.reg_cli", "register_command", "register"),):
         try:
             app.command(name)(getattr(importlib.import_module(mod), attr))
         except (ImportError, AttributeError):

@@ -57,7 +57,9 @@ class Trial:
         return max(self.errors.values())
 
 
-def _errors(res_lm: dict[str, np.ndarray], truth: dict[str, np.ndarray], world: np.ndarray) -> dict[str, float]:
+def _errors(
+    res_lm: dict[str, np.ndarray], truth: dict[str, np.ndarray], world: np.ndarray
+) -> dict[str, float]:
     out = {}
     for k, v in res_lm.items():
         if k in truth:
@@ -105,9 +107,13 @@ def _shape_mesh(kind: str, rng: np.random.Generator):
     from planning.body_model import body_from_arrays
 
     if kind == "box":
-        m = trimesh.creation.box(extents=[rng.uniform(0.3, 0.42), rng.uniform(0.45, 0.6), rng.uniform(0.18, 0.3)])
+        m = trimesh.creation.box(
+            extents=[rng.uniform(0.3, 0.42), rng.uniform(0.45, 0.6), rng.uniform(0.18, 0.3)]
+        )
     else:
-        m = trimesh.creation.cylinder(radius=rng.uniform(0.13, 0.2), height=rng.uniform(0.45, 0.6), sections=64)
+        m = trimesh.creation.cylinder(
+            radius=rng.uniform(0.13, 0.2), height=rng.uniform(0.45, 0.6), sections=64
+        )
         m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
     m.apply_translation([0, 0.28, 0])
     return body_from_arrays(kind, np.asarray(m.vertices), np.asarray(m.faces), {})
@@ -141,7 +147,9 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
             else:
                 res = register(pts, None, side, seed=seed)
             dt = time.perf_counter() - t0
-            tr = Trial(body.name, group, side, bmi, _errors(res.landmarks, body.landmarks, world), res.verdict, dt)
+            tr = Trial(
+                body.name, group, side, bmi, _errors(res.landmarks, body.landmarks, world), res.verdict, dt
+            )
             tr.reasons = list(res.reasons)
             (base_trials if base else trials).append(tr)
             prog.advance(task)
@@ -195,13 +203,22 @@ def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[
         "baseline_makehuman_front": _stats([t for t in base if t.group == "makehuman"]),
         "baseline_sim_front": _stats([t for t in base if t.group == "sim"]),
         "ours_sim_front_same_subjects": _stats(
-            [t for t in trials if t.group == "sim" and t.side == "front" and t.subject in {b.subject for b in base}]
+            [
+                t
+                for t in trials
+                if t.group == "sim" and t.side == "front" and t.subject in {b.subject for b in base}
+            ]
         ),
     }
     good = [t for t in trials if t.max_err <= WRONG_M]
     wrong = [t for t in trials if t.max_err > WRONG_M]
-    caught = {k: (float(np.mean([v == "doubtful" for v in vs])) if vs else float("nan")) for k, vs in verdicts.items()}
-    caught["good_judged_doubtful"] = float(np.mean([t.verdict == "doubtful" for t in good])) if good else float("nan")
+    caught = {
+        k: (float(np.mean([v == "doubtful" for v in vs])) if vs else float("nan"))
+        for k, vs in verdicts.items()
+    }
+    caught["good_judged_doubtful"] = (
+        float(np.mean([t.verdict == "doubtful" for t in good])) if good else float("nan")
+    )
     overall = groups["all"]
     return {
         "subjects": len({t.subject for t in trials}),
@@ -248,7 +265,12 @@ def _print(summary: dict) -> None:
             tab.add_row(name, "0", "-", "-", "-", "-")
             return
         tab.add_row(
-            name, str(s["n"]), f"{s['mae_m']:.4f}", f"{s['max_m']:.4f}", f"{s['time_median_s']:.2f}", f"{s['time_max_s']:.2f}"
+            name,
+            str(s["n"]),
+            f"{s['mae_m']:.4f}",
+            f"{s['max_m']:.4f}",
+            f"{s['time_median_s']:.2f}",
+            f"{s['time_max_s']:.2f}",
         )
 
     row("ours, all scans", g["all"])
@@ -259,7 +281,9 @@ def _print(summary: dict) -> None:
     row("baseline, MakeHuman front, all landmarks", g["baseline_makehuman_front"])
     row("baseline, simulated front", g["baseline_sim_front"])
     row("ours, same simulated fronts", g["ours_sim_front_same_subjects"])
-    tab.add_row("paper (30 males, nipples)", "30", f"{PAPER['mae_m']:.4f}", f"{PAPER['max_m']:.4f}", "148-183", "183")
+    tab.add_row(
+        "paper (30 males, nipples)", "30", f"{PAPER['mae_m']:.4f}", f"{PAPER['max_m']:.4f}", "148-183", "183"
+    )
     con.print(tab)
     b, o = g["baseline_makehuman_nipples"], g["makehuman_nipples"]
     if b.get("n") and o.get("n"):

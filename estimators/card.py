@@ -114,6 +114,27 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     for k in keys:
         if k in m or k in lin:
             lines.append(f"| {k} | {_fmt(m.get(k))} | {_fmt(lin.get(k))} | {_fmt(con.get(k))} |")
+    cvr = rep.get("group_cv") or {}
+    if cvr.get("folds"):
+        lines += [
+            "",
+            f"### Patient-grouped {cvr['k']}-fold cross-validation of the same pipeline (refit per fold)",
+            "",
+            "| metric | mean | std | per fold |",
+            "| --- | --- | --- | --- |",
+        ]
+        for key in (
+            "auc_real",
+            "auc_crop4",
+            "mae_degraded",
+            "auc_weak_circor",
+            "spearman_sim_mixed",
+            "mae_sim",
+        ):
+            if cvr.get(f"{key}_mean") is None:
+                continue
+            per = ", ".join(_fmt(f.get(key)) for f in cvr["folds"])
+            lines.append(f"| {key} | {_fmt(cvr[f'{key}_mean'])} | {_fmt(cvr[f'{key}_std'])} | {per} |")
     if m.get("mae_degraded_by_kind"):
         lines += [
             "",

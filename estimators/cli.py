@@ -45,7 +45,9 @@ def train(
     max_time_mins: float = 6.0,
     n_jobs: int = 1,
     seed: int = 0,
-    n_degrade: int = 6,
+    n_degrade: Annotated[
+        int | None, typer.Option(help="degraded copies per source (6 heart, 12 lung)")
+    ] = None,
     n_sim: int = 150,
     labeled: Annotated[
         Path | None, typer.Option(help="folder of WAVs with labels.csv (file,quality)")
@@ -61,8 +63,10 @@ def train(
         "--structure", structure.value, "--data", str(data), "--out", str(out),
         "--generations", str(generations), "--population", str(population), "--cv", str(cv),
         "--max-time-mins", str(max_time_mins), "--n-jobs", str(n_jobs), "--seed", str(seed),
-        "--n-degrade", str(n_degrade), "--n-sim", str(n_sim),
+        "--n-sim", str(n_sim),
     ]  # fmt: skip
+    if n_degrade is not None:
+        argv += ["--n-degrade", str(n_degrade)]
     if labeled is not None:
         argv += ["--labeled", str(labeled)]
     if paper_budget:

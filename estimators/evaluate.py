@@ -29,6 +29,15 @@ __all__ = ["evaluate_predictions", "reliability_table", "sim_sweep_spearman"]
 BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
 
 
+def _spearman(a: np.ndarray, b: Sequence[float] | np.ndarray) -> float | None:
+    """Spearman rank correlation, or None when either side is constant (undefined)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
+        return None
+    return float(stats.spearmanr(a, b).statistic)
+
+
 def _auc(y: Sequence[bool], s: np.ndarray) -> float | None:
     ya = np.asarray(y, dtype=bool)
     if ya.size < 2 or ya.all() or (~ya).all():
@@ -75,7 +84,7 @@ def evaluate_predictions(samples: Sequence[Sample], pred: np.ndarray) -> dict[st
     out["auc_weak_circor"] = _auc([bool(good[i]) for i in weak], pred[weak]) if weak else None
     seg = [i for i in weak if samples[i].weak is not None]
     out["spearman_weak_segfrac"] = (
-        float(stats.spearmanr(pred[seg], [samples[i].weak for i in seg]).statistic) if len(seg) > 2 else None
+        _spearman(pred[seg], [float(samples[i].weak or 0.0) for i in seg]) if len(seg) > 2 else None
     )
     deg = [int(i) for i in np.nonzero(kinds == "degraded")[0]]
     out["n_degraded"] = len(deg)
@@ -91,7 +100,7 @@ def evaluate_predictions(samples: Sequence[Sample], pred: np.ndarray) -> dict[st
     if len(sim) > 2:
         y = np.array([samples[i].quality for i in sim])
         out["mae_sim"] = float(np.mean(np.abs(pred[sim] - y)))
-        out["spearman_sim_mixed"] = float(stats.spearmanr(pred[sim], y).statistic)
+        out["spearman_sim_mixed"] = _spearman(pred[sim], y)
     return out
 
 
@@ -102,7 +111,7 @@ def sim_sweep_spearman(
     n: int = 21,
     seed: int = 123,
     sample_rate: int = 4000,
-) -> dict[str, float]:
+) -> dict[str, float | None]:
     """Spearman of ``score`` with the true quality over ``synthesize(quality=linspace(0, 1, n))`` at 7 N."""
     rng = np.random.default_rng(seed)
     qs = np.linspace(0.0, 1.0, n)
@@ -110,6 +119,6 @@ def sim_sweep_spearman(
         [score(sim_module.synthesize(structure, float(q), 10.0, sample_rate, rng), sample_rate) for q in qs]
     )
     return {
-        "spearman_sim_sweep": float(stats.spearmanr(qs, scores).statistic),
+        "spearman_sim_sweep": _spearman(qs, scores),
         "mae_sim_sweep": float(np.mean(np.abs(scores - qs))),
     }

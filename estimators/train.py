@@ -211,6 +211,7 @@ def train(
     command: str = "",
     progress: bool = True,
     write_card: bool = True,
+    cv_folds: int = 5,
 ) -> dict[str, Any]:
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report."""
     if structure not in ("heart", "lung"):
@@ -282,6 +283,7 @@ def train(
         ),
         key=lambda t: -t[1],
     )
+    cv_rep = _group_cv(pipe, X, y, flagged, samples, cv_folds, seed)
     report: dict[str, Any] = {
         "structure": structure,
         "pipeline": repr(pipe),
@@ -295,6 +297,7 @@ def train(
         "baseline_linear": res_linear,
         "baseline_constant": res_const | {"value": const},
         "importance": importance,
+        "group_cv": cv_rep,
         "budget": {
             "generations": generations,
             "population": population,
@@ -318,6 +321,53 @@ def train(
     return report
 
 
+_CV_KEYS = ("auc_real", "auc_crop4", "mae_degraded", "auc_weak_circor", "spearman_sim_mixed", "mae_sim")
+
+
+def _group_cv(
+    pipe: Any,
+    X: np.ndarray,
+    y: np.ndarray,
+    flagged: np.ndarray,
+    samples: Sequence[Sample],
+    k: int,
+    seed: int,
+) -> dict[str, Any]:
+    """Patient-grouped k-fold CV of the found pipeline (refit per fold with ``sklearn.clone``).
+
+    Per dataset, patients are dealt round-robin into ``k`` folds (so with 5 ICBHI patients and k=5 this is
+    leave-one-patient-out). Returns the per-fold metrics and their mean and std.
+    """
+    from sklearn.base import clone
+
+    groups = [s.group for s in samples]
+    rng = np.random.default_rng(seed + 1)
+    fold_of: dict[str, int] = {}
+    by_prefix: dict[str, list[str]] = {}
+    for g in sorted(set(groups)):
+        by_prefix.setdefault(g.split("_", 1)[0], []).append(g)
+    for _, gs in sorted(by_prefix.items()):
+        for i, g in enumerate(rng.permutation(gs)):
+            fold_of[str(g)] = i % k
+    folds = np.array([fold_of[g] for g in groups])
+    per_fold: list[dict[str, Any]] = []
+    for f in range(k):
+        te = folds == f
+        tr = ~te & ~flagged & np.isfinite(y)
+        if tr.sum() < 10 or te.sum() == 0:
+            continue
+        m = clone(pipe).fit(X[tr], y[tr])
+        idx = np.nonzero(te)[0]
+        res = evaluate_predictions([samples[int(i)] for i in idx], _predict(m, X[idx], flagged[idx]))
+        per_fold.append({key: res.get(key) for key in _CV_KEYS})
+    summary: dict[str, Any] = {"k": k, "folds": per_fold}
+    for key in _CV_KEYS:
+        vals = [r[key] for r in per_fold if r.get(key) is not None]
+        summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None
+        summary[f"{key}_std"] = float(np.std(vals)) if vals else None
+    return summary
+
+
 def _counts(samples: Sequence[Sample]) -> dict[str, int]:
     out: dict[str, int] = {}
     for s in samples:
@@ -337,7 +387,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-time-mins", type=float, default=6.0)
     p.add_argument("--n-jobs", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--n-degrade", type=int, default=6)
+    p.add_argument(
+        "--n-degrade", type=int, default=None, help="degraded copies per source (6 heart, 12 lung)"
+    )
+    p.add_argument("--cv-folds", type=int, default=5, help="patient-grouped CV folds for the report")
     p.add_argument("--n-sim", type=int, default=150)
     p.add_argument("--max-sources", type=int, default=None)
     p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
@@ -368,7 +421,10 @@ def main(argv: list[str] | None = None) -> int:
             max_time_mins=args.max_time_mins,
             n_jobs=args.n_jobs,
             seed=args.seed,
-            n_degrade=args.n_degrade,
+            n_degrade=args.n_degrade
+            if args.n_degrade is not None
+            else (6 if args.structure == "heart" else 12),
+            cv_folds=args.cv_folds,
             n_sim=args.n_sim,
             max_sources=args.max_sources,
             max_real=args.max_real,

@@ -334,7 +334,9 @@ def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
     return x, y
 
 
-def landmark_xy(prof: TorsoProfile, shape: BodyShape) -> dict[str, tuple[float, float, Literal["front", "back"]]]:
+def landmark_xy(
+    prof: TorsoProfile, shape: BodyShape
+) -> dict[str, tuple[float, float, Literal["front", "back"]]]:
     """Coronal (x, y) and side of every landmark by the clinical rules in the module docstring."""
     s = prof.notch_y
     r = prof.rib_scale
@@ -539,6 +541,8 @@ REFERENCE_SHAPES: tuple[tuple[Literal["male", "female"], float, float], ...] = (
     ("female", 24.0, 1.63),
     ("female", 30.0, 1.63),
     ("female", 35.0, 1.63),
+    ("male", 17.0, 1.40),
+    ("female", 17.0, 1.40),
 )
 
 
@@ -546,12 +550,14 @@ REFERENCE_SHAPES: tuple[tuple[Literal["male", "female"], float, float], ...] = (
 def _reference_models_cached() -> tuple[BodyModel, ...]:
     out = []
     for sex, bmi, h in REFERENCE_SHAPES:
-        out.append(make_body(BodyShape(bmi=bmi, height_m=h, sex=sex), name=f"ref-{sex}-bmi{bmi:.0f}"))
+        tag = "-small" if h < 1.5 else ""
+        out.append(make_body(BodyShape(bmi=bmi, height_m=h, sex=sex), name=f"ref-{sex}{tag}-bmi{bmi:.0f}"))
     return tuple(out)
 
 
 def reference_models() -> list[BodyModel]:
-    """The built-in reference set: male and female at BMI 19, 24, 30 and 35 (cached after first call)."""
+    """The built-in reference set (cached after the first call): male 1.75 m and female 1.63 m at BMI 19, 24,
+    30 and 35, and a small-stature (1.40 m, BMI 17) male and female for adolescents and short adults."""
     return list(_reference_models_cached())
 
 
@@ -578,7 +584,9 @@ def load_reference(mesh_path: Path, landmarks_json: Path) -> BodyModel:
     try:
         mesh = trimesh.load(mesh_path, force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types for unreadable files
-        raise BodyModelError(f"{mesh_path} is not a readable triangle mesh ({type(exc).__name__}: {exc})") from exc
+        raise BodyModelError(
+            f"{mesh_path} is not a readable triangle mesh ({type(exc).__name__}: {exc})"
+        ) from exc
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise BodyModelError(f"{mesh_path} holds no triangles; give a triangle mesh")
     try:
@@ -603,7 +611,7 @@ def load_reference(mesh_path: Path, landmarks_json: Path) -> BodyModel:
         else:
             arr = np.asarray(val, dtype=np.float64)
             if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-                raise BodyModelError(f"landmark {k} must be [x, y, z] (finite) or {{\"vertex\": i}}")
+                raise BodyModelError(f'landmark {k} must be [x, y, z] (finite) or {{"vertex": i}}')
             pts.append(arr)
     faces = _check_orientation(v, np.asarray(mesh.faces, dtype=np.int64))
     sex = doc.get("sex", "male")
@@ -614,12 +622,18 @@ def load_reference(mesh_path: Path, landmarks_json: Path) -> BodyModel:
     )
     body = BodyModel(str(doc.get("name", mesh_path.stem)), shape, v, faces, {})
     closest, _d, _t = body.mesh.nearest.on_surface(np.asarray(pts))
-    body.landmarks.update({k: np.asarray(p, dtype=np.float64) for k, p in zip(ALL_LANDMARKS, closest, strict=True)})
+    body.landmarks.update(
+        {k: np.asarray(p, dtype=np.float64) for k, p in zip(ALL_LANDMARKS, closest, strict=True)}
+    )
     return body
 
 
 def body_from_arrays(
-    name: str, vertices: np.ndarray, faces: np.ndarray, landmarks: dict[str, np.ndarray], shape: BodyShape | None = None
+    name: str,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    landmarks: dict[str, np.ndarray],
+    shape: BodyShape | None = None,
 ) -> BodyModel:
     """Wrap arrays (e.g. a MakeHuman mesh) as a :class:`BodyModel`; landmarks are snapped to the surface."""
     v = np.asarray(vertices, dtype=np.float64)

@@ -32,7 +32,9 @@ def _check_frame(body_frame: np.ndarray) -> np.ndarray:
         raise CoronalError("body_frame must be a finite 4x4 matrix (scan_from_body)")
     r = t[:3, :3]
     if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
-        raise CoronalError("body_frame's rotation is not a proper rotation; pass RegistrationResult.body_frame")
+        raise CoronalError(
+            "body_frame's rotation is not a proper rotation; pass RegistrationResult.body_frame"
+        )
     return t
 
 

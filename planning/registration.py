@@ -115,7 +115,9 @@ def read_point_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return pts, normals
 
 
-def _validate(points: np.ndarray, normals: np.ndarray | None, side: str) -> tuple[np.ndarray, np.ndarray | None]:
+def _validate(
+    points: np.ndarray, normals: np.ndarray | None, side: str
+) -> tuple[np.ndarray, np.ndarray | None]:
     if side not in ("front", "back"):
         raise RegistrationInputError(f"side={side!r} must be 'front' or 'back'")
     pts = np.asarray(points, dtype=np.float64)
@@ -125,14 +127,20 @@ def _validate(points: np.ndarray, normals: np.ndarray | None, side: str) -> tupl
         raise RegistrationInputError("the point cloud is empty; scan the patient again")
     if not np.all(np.isfinite(pts)):
         bad = int((~np.isfinite(pts).all(axis=1)).sum())
-        raise RegistrationInputError(f"{bad} points are NaN/inf; drop invalid depth pixels before registering")
+        raise RegistrationInputError(
+            f"{bad} points are NaN/inf; drop invalid depth pixels before registering"
+        )
     if len(pts) < MIN_POINTS:
         raise RegistrationInputError(f"only {len(pts)} points; registration needs at least {MIN_POINTS}")
     ext = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
     if ext > 6.0:
-        raise RegistrationInputError(f"the cloud spans {ext:.1f} units; give metres (millimetres?) of the upper body")
+        raise RegistrationInputError(
+            f"the cloud spans {ext:.1f} units; give metres (millimetres?) of the upper body"
+        )
     if ext < 0.15:
-        raise RegistrationInputError(f"the cloud spans only {ext:.3f} m; it cannot be an upper body in metres")
+        raise RegistrationInputError(
+            f"the cloud spans only {ext:.3f} m; it cannot be an upper body in metres"
+        )
     nrm = None
     if normals is not None:
         nrm = np.asarray(normals, dtype=np.float64)
@@ -163,7 +171,9 @@ def _prepare(points: np.ndarray, normals: np.ndarray | None) -> _Cloud:
     down = pcd.voxel_down_sample(VOXEL_M)
     p = np.asarray(down.points, dtype=np.float64)
     if len(p) < 100:
-        raise RegistrationInputError(f"only {len(p)} points remain at {VOXEL_M} m voxels; the scan is too sparse")
+        raise RegistrationInputError(
+            f"only {len(p)} points remain at {VOXEL_M} m voxels; the scan is too sparse"
+        )
     c = p.mean(axis=0)
     if normals is not None:
         view = np.asarray(down.normals).mean(axis=0)
@@ -262,6 +272,7 @@ def _irls_lm(
     microseconds.
     """
     x = x0.astype(np.float64).copy()
+
     def total(res: np.ndarray) -> float:
         return float(_gm(res[:n_robust], f_scale).sum() + 0.5 * np.sum(res[n_robust:] ** 2))
 
@@ -347,7 +358,9 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
         prior = w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig
         return np.concatenate([res, prior])
 
-    x = _irls_lm(fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter, n_robust=npts)
+    x = _irls_lm(
+        fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter, n_robust=npts
+    )
     shape = _shape_of(base, x)
     prof = _profile(shape)
     corr = np.eye(4)
@@ -359,7 +372,9 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
     names = ("bmi",) + _SHAPE_KEYS
     span = hi[6:] - lo[6:]
     at_bound = tuple(
-        n for n, v, lo_, hi_, s in zip(names, x[6:], lo[6:], hi[6:], span, strict=True) if min(v - lo_, hi_ - v) < 0.01 * s
+        n
+        for n, v, lo_, hi_, s in zip(names, x[6:], lo[6:], hi[6:], span, strict=True)
+        if min(v - lo_, hi_ - v) < 0.01 * s
     )
     return _Fit(_robust_cost(res), b_s, shape, prof, res, at_bound)
 
@@ -426,7 +441,9 @@ def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) ->
     return float(np.mean(np.minimum(d, trunc) ** 2))
 
 
-def _rigid_candidates(cloud: _Cloud, body: BodyModel, side: str, keep: int = 2) -> list[tuple[float, np.ndarray]]:
+def _rigid_candidates(
+    cloud: _Cloud, body: BodyModel, side: str, keep: int = 2
+) -> list[tuple[float, np.ndarray]]:
     """(truncated cost, body_from_scan) of the best ``keep`` roll hypotheses after coarse ICP."""
     target = _model_cloud(body)
     tree = cKDTree(body.vertices)
@@ -531,16 +548,26 @@ def _register(
     param_refs = [r for r in refs if r.profile is not None]
     if not param_refs:
         return _paper_pipeline(pts, nrm, side, refs[0], seed=seed, _cloud=cloud)
-    # Rigid step on a middle reference, then rank every reference by its ICP cost from those poses.
+    # Rigid step on a middle-sized and the smallest reference (roll hypotheses), then rank every reference
+    # by its ICP cost from the best poses.
     mid = param_refs[len(param_refs) // 2] if len(param_refs) > 2 else param_refs[0]
     for r in param_refs:
         if r.shape.sex == "male" and abs(r.shape.bmi - 24.0) < 1.0:
             mid = r
-    poses = _rigid_candidates(cloud, mid, side)
+    smallest = min(param_refs, key=lambda r: float(r.mesh.volume))
+    seeds = [mid] if smallest is mid else [mid, smallest]
+
+    def rigid(c: _Cloud) -> list[tuple[float, np.ndarray]]:
+        out: list[tuple[float, np.ndarray]] = []
+        for m in seeds:
+            out += _rigid_candidates(c, m, side)
+        return sorted(out, key=lambda t: t[0])
+
+    poses = rigid(cloud)
     if nrm is None:
         # The camera direction was guessed from the cloud's curvature: also try the opposite sign.
         flipped = _Cloud(cloud.points, -cloud.normals, -cloud.view, cloud.tree)
-        poses_f = _rigid_candidates(flipped, mid, side)
+        poses_f = rigid(flipped)
         if poses_f[0][0] < poses[0][0]:
             cloud, poses = flipped, poses_f
     ranked: list[tuple[float, BodyModel, np.ndarray]] = []
@@ -602,13 +629,17 @@ def _finish(
         lms[k] = _snap_to_scan(cloud, ps, ns)
     reasons: list[str] = []
     if fitness < MIN_FITNESS:
-        reasons.append(f"fitness {fitness:.2f} < {MIN_FITNESS}: the body model does not match much of the scan")
+        reasons.append(
+            f"fitness {fitness:.2f} < {MIN_FITNESS}: the body model does not match much of the scan"
+        )
     if residual > MAX_RESIDUAL_M:
         reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
     if cov < MIN_COVERAGE:
         reasons.append(f"the scan covers only {cov:.0%} of the model's {side} torso")
     if side == "front" and side_ratio < SIDE_MARGIN:
-        reasons.append(f"the back of a body fits about as well (cost ratio {side_ratio:.2f}); is this the back?")
+        reasons.append(
+            f"the back of a body fits about as well (cost ratio {side_ratio:.2f}); is this the back?"
+        )
     if side == "back" and side_ratio < 1.0 / SIDE_MARGIN:
         reasons.append(f"the front of a body fits better (cost ratio {side_ratio:.2f}); is this the front?")
     if torso_share < MIN_TORSO_SHARE:
@@ -624,15 +655,23 @@ def _finish(
         "n_points": float(len(cloud.points)),
         "fitted_bmi": fit.shape.bmi,
     }
-    return RegistrationResult(lms, s_b, fitness, residual, verdict, tuple(reasons), ref_name, fit.shape, metrics)
+    return RegistrationResult(
+        lms, s_b, fitness, residual, verdict, tuple(reasons), ref_name, fit.shape, metrics
+    )
 
 
 def _surface_normal(prof: TorsoProfile, p: np.ndarray, side: str, h: float = 0.004) -> np.ndarray:
     """Outward normal of the height field z(x, y) at p: (-dz/dx, -dz/dy, 1) (front) by central differences."""
     sd: Literal["front", "back"] = "front" if side == "front" else "back"
     x, y = float(p[0]), float(p[1])
-    zx = (prof.surface_z(np.array([x + h]), np.array([y]), sd) - prof.surface_z(np.array([x - h]), np.array([y]), sd))[0]
-    zy = (prof.surface_z(np.array([x]), np.array([y + h]), sd) - prof.surface_z(np.array([x]), np.array([y - h]), sd))[0]
+    zx = (
+        prof.surface_z(np.array([x + h]), np.array([y]), sd)
+        - prof.surface_z(np.array([x - h]), np.array([y]), sd)
+    )[0]
+    zy = (
+        prof.surface_z(np.array([x]), np.array([y + h]), sd)
+        - prof.surface_z(np.array([x]), np.array([y - h]), sd)
+    )[0]
     n = np.array([-zx / (2 * h), -zy / (2 * h), 1.0])
     if sd == "back":
         n = -n
@@ -690,7 +729,9 @@ def _paper_pipeline(
     fmask = mask[reference.faces].all(axis=1)
     sub = trimesh.Trimesh(reference.vertices, reference.faces[fmask], process=False)
     sub.remove_unreferenced_vertices()
-    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(sub.vertices), o3d.utility.Vector3iVector(sub.faces))
+    om = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(sub.vertices), o3d.utility.Vector3iVector(sub.faces)
+    )
     om = om.simplify_quadric_decimation(target_number_of_triangles=2 * n_template)
     om.remove_unreferenced_vertices()
     tv = np.asarray(om.vertices, dtype=np.float64)
@@ -715,7 +756,10 @@ def _paper_pipeline(
         1.5 * VOXEL_M,
         reg.TransformationEstimationPointToPoint(False),
         3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * VOXEL_M)],
+        [
+            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+            reg.CorrespondenceCheckerBasedOnDistance(1.5 * VOXEL_M),
+        ],
         reg.RANSACConvergenceCriteria(100000, 0.999),
     )
     icp = reg.registration_icp(

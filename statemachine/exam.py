@@ -558,7 +558,7 @@ class Exam(ExamModel):
                 m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),  # type: ignore[arg-type]
             )
         except DeviceError as e:
-            if e.kind in ("unreachable", "workspace"):
+            if e.kind in ("unreachable", "workspace", "collision"):
                 self._skip(f"approach {e.kind}: {e.detail}")
                 return
             raise

@@ -52,7 +52,9 @@ def test_shape_follows_bmi_and_sex() -> None:
     m = make_body(BodyShape(bmi=24, sex="male", height_m=1.75))
     assert f.profile is not None and m.profile is not None
     assert f.profile.bumps[0][2] > m.profile.bumps[0][2]  # breasts
-    assert m.profile.half_width(np.array(0.83 * m.profile.length)) > f.profile.half_width(np.array(0.83 * f.profile.length))
+    assert m.profile.half_width(np.array(0.83 * m.profile.length)) > f.profile.half_width(
+        np.array(0.83 * f.profile.length)
+    )
 
 
 def test_rng_perturbs_deterministically() -> None:
@@ -106,7 +108,12 @@ def test_load_reference_round_trip_and_errors(tmp_path: Path) -> None:
 def test_makehuman_clinical_vertices_rederive() -> None:
     if not DATA.is_dir():
         pytest.skip(f"MakeHuman meshes not found at {DATA}")
-    from planning.reference.makehuman_hm08 import CLINICAL_VERTICES, _read_obj, derive_clinical_vertices, load_makehuman
+    from planning.reference.makehuman_hm08 import (
+        CLINICAL_VERTICES,
+        _read_obj,
+        derive_clinical_vertices,
+        load_makehuman,
+    )
 
     obj = DATA / "mh_male_young_average.obj"
     joints = json.loads((DATA / "mh_male_young_average_landmarks.json").read_text())

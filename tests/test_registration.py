@@ -21,7 +21,9 @@ from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
 
 def _err(res_lm: dict, body_lm: dict, world: np.ndarray) -> dict[str, float]:
-    return {k: float(np.linalg.norm(v - (world[:3, :3] @ body_lm[k] + world[:3, 3]))) for k, v in res_lm.items()}
+    return {
+        k: float(np.linalg.norm(v - (world[:3, :3] @ body_lm[k] + world[:3, 3]))) for k, v in res_lm.items()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +37,9 @@ def rigid_case():
 
 def test_known_rigid_transform_is_recovered(rigid_case) -> None:
     body, world, _pts, _nrm, res = rigid_case
-    rot_err = np.degrees(np.arccos(np.clip((np.trace(res.body_frame[:3, :3].T @ world[:3, :3]) - 1) / 2, -1, 1)))
+    rot_err = np.degrees(
+        np.arccos(np.clip((np.trace(res.body_frame[:3, :3].T @ world[:3, :3]) - 1) / 2, -1, 1))
+    )
     assert rot_err < 2.0
     assert np.linalg.norm(res.body_frame[:3, 3] - world[:3, 3]) < 0.015
     e = _err(res.landmarks, body.landmarks, world)
@@ -162,7 +166,9 @@ def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
     from planning.reg_cli import register_command
 
     _b, _w, pts, _n, res = rigid_case
-    o3d.io.write_point_cloud(str(tmp_path / "scan.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+    o3d.io.write_point_cloud(
+        str(tmp_path / "scan.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    )
     app = typer.Typer()
     app.command()(register_command)
     runner = CliRunner()
