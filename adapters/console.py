@@ -289,6 +289,12 @@ class ConsoleOperator(Operator):
         return f"operator-console-{self.operator}"
 
     # ------------------------------------------------------------------------------- contract
+    def wait(self, seconds: float) -> None:
+        """A person answers in real time: the exam waits for real while it awaits a decision."""
+        from adapters.contracts import real_time_wait
+
+        real_time_wait(seconds)
+
     def poll(self) -> list[OperatorInput]:
         with self._lock:
             out, self._queue = self._queue, []

@@ -222,3 +222,10 @@ class Devices:
                 d.disconnect()
             except DeviceError:
                 pass
+
+
+def real_time_wait(seconds: float) -> None:
+    """How an operator that is a person waits for an answer (console, remote console over Zenoh)."""
+    import time
+
+    time.sleep(seconds)

@@ -130,7 +130,7 @@ def exam(
         overrides.append("autonomy=step")
     cfg = load_config(config, overrides)
     operator = None
-    if cfg.autonomy != "auto":
+    if cfg.autonomy != "auto" and connect is None:  # with --connect, `auscultate operator` supervises remotely
         from adapters.console import ConsoleOperator
 
         operator = ConsoleOperator()

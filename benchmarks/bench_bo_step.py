@@ -7,7 +7,8 @@ The step is what ``planning.policy.BOPolicy`` does between two presses: ``SparGP
 over ``--candidates`` points and closed-form EI with an argmax. The baseline does the *same* step with
 scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
 fit and the prediction (same MAP, same EI), measured in the same run. The medians are compared; the
-target is a median of at most 3 ms for ours at 2,000 candidates and 40 observations.
+target is a median of at most 3 ms for ours at 2,000 candidates and 40 observations. The ``EBP`` column
+times ``bo-plus``'s extra last-pick score (``planning.policy.BestOfPicksSelector``) over one 3 cm region.
 Timing uses ``time.perf_counter`` after a warm-up; BLAS is limited to one thread for both.
 """
 
@@ -117,7 +118,28 @@ def run(n_cands: int, n_obs: int, repeats: int, seed: int) -> dict[str, float | 
         "same_choice": int(same),
     }
     row.update(time_parts(base, cands, x, e, repeats))
+    row["ebp_ms"] = time_ebp(base, x, e, repeats)
     return row
+
+
+def time_ebp(base: SparGP, x: np.ndarray, e: float, repeats: int) -> float:
+    """Median ms of bo-plus's last-pick score (theta-grid posterior + EBP) over a 3 cm region (0.5 cm grid)."""
+    from planning.policy import BestOfPicksSelector
+
+    gp = copy.deepcopy(base)
+    gp.observe(x, e)
+    g = np.arange(-0.03, 0.03 + 1e-9, 0.005)
+    gx, gy = np.meshgrid(g, g)
+    region = np.column_stack([gx.ravel(), gy.ravel()])
+    region = region[np.linalg.norm(region, axis=1) <= 0.03] + CENTERS[3]
+    sel = BestOfPicksSelector(gp)
+    sel.expected_best(0, region, 0.3)  # fills the per-region cache, as in a policy
+    ts = []
+    for _ in range(max(10, repeats // 4)):
+        t0 = time.perf_counter()
+        sel.expected_best(0, region, 0.3)
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         "MAP",
         "fit",
         "pred+EI",
+        "EBP ms",
     ):
         t.add_column(col, justify="right")
     for r in rows:
@@ -165,6 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['map_ms']:.2f}",
             f"{r['gp_fit_ms']:.3f}",
             f"{r['predict_acq_ms']:.2f}",
+            f"{r['ebp_ms']:.2f}",
         )
     Console(width=max(Console().width, 110)).print(t)
     ok = all(r["same_choice"] for r in rows)

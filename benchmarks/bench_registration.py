@@ -33,11 +33,13 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 PAPER = {"mae_m": 0.0173, "max_m": 0.0389, "time_min_s": 148.0, "time_max_s": 183.0}
 WRONG_M = 0.035
+SIDES: tuple[Literal["front", "back"], ...] = ("front", "back")
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_meshes" / "makehuman_hm08"
 
 
@@ -45,7 +47,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_me
 class Trial:
     subject: str
     group: str  # "sim" | "makehuman"
-    side: str
+    side: Literal["front", "back"]
     bmi: float | None
     errors: dict[str, float]
     verdict: str
@@ -75,7 +77,7 @@ def _sim_bodies(n: int, seed: int):
     bmis = np.linspace(17.0, 36.0, n)
     out = []
     for i, bmi in enumerate(bmis):
-        sex = "male" if i % 2 == 0 else "female"
+        sex: Literal["male", "female"] = "male" if i % 2 == 0 else "female"
         h = float(rng.uniform(1.55, 1.92) if sex == "male" else rng.uniform(1.50, 1.78))
         body = make_body(
             BodyShape(bmi=float(bmi), height_m=h, sex=sex),
@@ -138,7 +140,7 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
     with Progress(disable=not progress, transient=True, console=None) as prog:
         task = prog.add_task("registration bench", total=total)
 
-        def one(body, group: str, side: str, bmi: float | None, base: bool = False) -> None:
+        def one(body, group: str, side: Literal["front", "back"], bmi: float | None, base: bool = False) -> None:
             world = random_rigid(rng)
             pts, nrm, _cam = simulate_scan(body, side, rng, world_from_body=world)
             t0 = time.perf_counter()
@@ -155,10 +157,10 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
             prog.advance(task)
 
         for b in sims:
-            for side in ("front", "back"):
+            for side in SIDES:
                 one(b, "sim", side, b.shape.bmi)
         for b in mhs:
-            for side in ("front", "back"):
+            for side in SIDES:
                 one(b, "makehuman", side, None)
         if baseline:
             for b in mhs:

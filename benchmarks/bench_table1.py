@@ -29,6 +29,15 @@ We scanned ``A in {0.65, 0.70, 0.75, 0.80, 0.85}`` x ``W in {0.010, 0.015, 0.020
 Fixed 0.621, deviation 0.011; the runner-up A = 0.70, W = 0.03 deviated 0.012). Nothing was tuned after
 that. Note the oracle of this map is 0.75 (a grid point lies on each true landmark).
 
+Measured (``python -m benchmarks.bench_table1 --runs 50``, seed 0; oracle 0.750): SPAR beats Zero and
+Fixed at budget 3 for every acquisition; SPAR-EI at budget 3 is 0.557 (paper 0.549), 1.40x Fixed (paper
+1.26x), 74 % of the oracle; ``bo-plus`` EI at budget 3 is 0.686, 91.5 % of the oracle. Other seeds
+(budget 3): SPAR-EI 0.560 (seed 1), 0.538 (seed 2, below the paper's 0.549: the 95 % CI is about
++-0.03); bo-plus EI 95.2 % and 92.2 % of the oracle. Where we differ from the paper: with noise-free
+readings an exploitative UCB-0.5 hill-climbs the cusp-shaped map, so our Zero/Fixed at budget 10 reach
+0.75/0.74 with UCB-0.5 (paper 0.63/0.62) and 0.57/0.58 with UCB-1.5; the paper's budget-10 cells are all
+0.62-0.66, ours spread 0.57-0.75 (SPAR 0.72-0.75, near the oracle).
+
 Our policies beside the paper's (``--policies``): ``bo`` is Algorithm 1 (the Table I cells);
 ``bo-revisit``, ``bo-ebp`` and ``bo-plus`` (see ``planning.policy``) run with the SPAR prior only.
 
@@ -212,6 +221,21 @@ def configurations(
     return confs
 
 
+def _cell_scores(conf: tuple[str, str, str, int], runs: int, seed: int) -> np.ndarray:
+    """Scores of one configuration over the ``runs`` scenarios of ``seed`` (rebuilt here: cheap, and a
+    worker process then needs nothing but the arguments)."""
+    from threadpoolctl import threadpool_limits
+
+    cands = chest_grid()
+    truth = ground_truth()
+    tq = truth(cands.xy)
+    pol, acq, p, b = conf
+    with threadpool_limits(1):
+        return np.array(
+            [run_once(pol, acq, p, b, sc, cands, tq) for sc in make_scenarios(runs, seed, cands, truth)]
+        )
+
+
 def simulate(
     runs: int = 50,
     seed: int = 0,
@@ -219,16 +243,27 @@ def simulate(
     acquisitions: Sequence[str] = ACQUISITIONS,
     budgets: Sequence[int] = BUDGETS,
     progress: bool = False,
+    jobs: int = 1,
 ) -> list[Cell]:
-    """Run every configuration on the same ``runs`` scenarios; deterministic given ``seed``."""
+    """Run every configuration on the same ``runs`` scenarios; deterministic given ``seed``.
+
+    ``jobs > 1`` spreads the configurations over processes (joblib); the numbers do not change.
+    """
     if runs < 1:
         raise BenchError(f"--runs must be >= 1, got {runs}")
+    if jobs < 1:
+        raise BenchError(f"--jobs must be >= 1, got {jobs}")
     cands = chest_grid()
     truth = ground_truth()
     tq = truth(cands.xy)
     scenarios = make_scenarios(runs, seed, cands, truth)
     oracle = float(np.mean([s.oracle for s in scenarios]))
     confs = configurations(policies, acquisitions, budgets)
+    if jobs > 1:
+        from joblib import Parallel, delayed
+
+        out = Parallel(n_jobs=jobs)(delayed(_cell_scores)(c, runs, seed) for c in confs)
+        return [Cell(*c, np.asarray(sc), oracle) for c, sc in zip(confs, out, strict=True)]
     cells: list[Cell] = []
     if progress:
         from rich.console import Console
@@ -307,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--acquisitions", default=",".join(ACQUISITIONS), help="comma list, e.g. EI,UCB-0.5")
     ap.add_argument("--budgets", default="3,10", help="comma list of N_max")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes (same numbers; default 1)")
     args = ap.parse_args(argv)
     try:
         policies = [p.strip() for p in args.policies.split(",") if p.strip()]
@@ -327,7 +363,9 @@ def main(argv: list[str] | None = None) -> int:
         from threadpoolctl import threadpool_limits
 
         with threadpool_limits(1):  # tiny matrices: BLAS threads only add contention
-            cells = simulate(args.runs, args.seed, policies, acqs, budgets, progress=not args.json)
+            cells = simulate(
+                args.runs, args.seed, policies, acqs, budgets, progress=not args.json, jobs=args.jobs
+            )
         seconds = time.perf_counter() - t0
     except BenchError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -26,7 +26,7 @@ import numpy as np
 
 from .audio import read_wav, to_working_rate
 from .datasets import Recording, load_circor, load_icbhi, load_labeled_folder, load_pascal
-from .degrade import KINDS, degrade
+from .degrade import KINDS, degrade, recolor
 
 __all__ = ["Sample", "GOOD_Q", "POOR_Q", "build_corpus", "split_groups", "SimFn"]
 
@@ -126,13 +126,15 @@ def build_corpus(
     progress: Callable[[str], None] | None = None,
     sim_module: Any | None = None,
     max_real: int | None = None,
+    recolor_sources: bool = True,
 ) -> list[Sample]:
     """Build the corpus for ``structure`` from ``data_root`` (the ``shared/data`` layout).
 
     ``n_degrade`` degraded versions (random kind, level uniform in [0, 1]) per clean source crop;
     ``n_sim`` simulator recordings; ``labeled`` adds a clinic's rated folder; ``max_sources`` caps the
     number of clean sources and ``max_real`` the recordings kept per real dataset (both for quick
-    tests); ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound module (an object
+    tests); ``recolor_sources`` applies :func:`estimators.degrade.recolor` (device augmentation) to every
+    degraded copy before degrading it; ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound module (an object
     with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in by the caller so
     that this package imports no other project package; without it no simulator samples are made.
     """
@@ -199,7 +201,7 @@ def build_corpus(
         for _c in range(n_crops):
             for _j in range(n_degrade):
                 secs = 4.0 if rng.random() < 0.2 else 10.0
-                xc = _crop(x, fs, secs, rng)
+                xc = recolor(_crop(x, fs, secs, rng), fs, rng) if recolor_sources else _crop(x, fs, secs, rng)
                 kind = str(rng.choice(KINDS))
                 level = float(rng.uniform(0.0, 1.0))
                 noise = None

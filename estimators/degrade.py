@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from scipy import signal
 
-__all__ = ["KINDS", "degrade", "DegradeError"]
+__all__ = ["KINDS", "degrade", "recolor", "DegradeError"]
 
 Kind = Literal["noise", "ambient", "rub", "hum", "clip", "muffle", "dropout"]
 KINDS: tuple[str, ...] = ("noise", "ambient", "rub", "hum", "clip", "muffle", "dropout")
@@ -50,6 +50,20 @@ def _fit_len(n: np.ndarray, size: int, rng: np.random.Generator) -> np.ndarray:
         start = int(rng.integers(0, n.size - size + 1))
         return n[start : start + size]
     return np.tile(n, int(np.ceil(size / n.size)))[:size]
+
+
+def recolor(x: np.ndarray, fs: int, rng: np.random.Generator, max_tilt: float = 0.5) -> np.ndarray:
+    """Device augmentation: a random spectral tilt ``|H(f)| = (max(f, 20) / 300) ** a`` with
+    ``a ~ U(-max_tilt, max_tilt)`` (+-3 dB/octave at 0.5), RMS kept. Different chest pieces and
+    microphones colour the spectrum differently; training on recoloured copies keeps the model from
+    reading the device instead of the quality. The label is not changed.
+    """
+    a = float(rng.uniform(-max_tilt, max_tilt))
+    spec = np.fft.rfft(x)
+    f = np.fft.rfftfreq(x.size, 1.0 / fs)
+    y = np.fft.irfft(spec * (np.maximum(f, 20.0) / 300.0) ** a, x.size)
+    ry = _rms(y)
+    return y * (_rms(x) / ry) if ry > 0 else y
 
 
 def degrade(

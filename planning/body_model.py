@@ -21,14 +21,17 @@ scale with height; female torsos have narrower shoulders, wider hips and breasts
 an explicit height field per side, the registration can fit its parameters to a scan by least squares
 (:mod:`planning.registration`).
 
-Landmarks are placed by the clinical rules (Bickley, *Bates' Guide to Physical Examination*): with ``s``
-the sternal notch height and rib spacing scaled by torso length, aortic = 2nd intercostal space (ICS)
-right sternal border, pulmonic = 2nd ICS left sternal border, tricuspid = 4th/5th ICS left lower sternal
-border, mitral = 5th ICS left mid-clavicular line (apex), anterior lung fields at the 2nd ICS
-mid-clavicular line and the 6th ICS anterior axillary line, posterior lung fields between the scapulae
-(T3-T4) and at the lower lobes (T8-T9) beside the spine, nipples at the 4th ICS (male) or lower and more
-lateral with breast size (female). The sternal-notch and nipple heights are calibrated on the MakeHuman
-HM08 average male (clavicle joints at 0.86 L above the pelvis, nipples 0.145 m below them).
+Landmarks are placed by the clinical rules (Bickley, *Bates' Guide to Physical Examination*): aortic =
+2nd intercostal space (ICS) right sternal border, pulmonic = 2nd ICS left sternal border, tricuspid =
+4th/5th ICS left lower sternal border, mitral = 5th ICS left mid-clavicular line (apex), anterior lung
+fields at the 2nd ICS mid-clavicular line and the 6th ICS anterior axillary line, posterior lung fields
+between the scapulae (T3-T4) and over the lower lobes (T8-T9), nipples at the 4th ICS (male) or lower and
+more lateral with breast size (female). Each is an (x, y) offset from the sternal notch (height
+0.867 L, MakeHuman's clavicle joints) in units of the rib scale r = L / 0.56 (vertical, sternal borders)
+or of the chest half width (lateral lines); the numbers (:data:`_LANDMARK_RULES`) are those rules as
+labelled once on the MakeHuman HM08 average male and measured on the average female. The surface shape
+(:data:`_MALE`, :data:`_FEMALE`) was fitted to depth scans of the same two meshes
+(``planning/reference/calibrate_makehuman.py``); BMI and height trends are anthropometric, not fitted.
 """
 
 from __future__ import annotations
@@ -245,21 +248,22 @@ class TorsoProfile:
 
 
 #: Control values at _U for BMI 22 and 1.75 m (male) / 1.63 m (female): half width a, front depth d_f,
-#: back depth d_b (m). Calibrated on cross-sections of the MakeHuman HM08 "young average" male and female
-#: (CC0; the coronal plane put 2 cm in front of MakeHuman's, about mid-depth); the neck stump above 1.0.
+#: back depth d_b (m) and the super-ellipse exponent n (2 = ellipse, larger = boxier). Fitted by
+#: ``planning/reference/calibrate_makehuman.py`` to depth scans of the MakeHuman HM08 "young average"
+#: male and female (CC0; coronal plane 2 cm in front of MakeHuman's); the neck stump above 1.0. The
+#: widths at the armpit and shoulder include the deltoids of MakeHuman's A-pose.
 _MALE = {
-    "a": (0.158, 0.143, 0.133, 0.150, 0.163, 0.178, 0.222, 0.196, 0.134, 0.068, 0.062, 0.060),
-    "df": (0.105, 0.110, 0.108, 0.114, 0.106, 0.092, 0.074, 0.057, 0.060, 0.066, 0.062, 0.058),
-    "db": (0.108, 0.082, 0.076, 0.086, 0.090, 0.082, 0.074, 0.064, 0.057, 0.050, 0.050, 0.050),
+    "a": (0.157, 0.137, 0.130, 0.141, 0.167, 0.225, 0.246, 0.193, 0.130, 0.064, 0.064, 0.060),
+    "df": (0.103, 0.114, 0.114, 0.117, 0.111, 0.089, 0.069, 0.049, 0.056, 0.061, 0.063, 0.058),
+    "db": (0.137, 0.083, 0.075, 0.095, 0.101, 0.102, 0.081, 0.074, 0.062, 0.052, 0.051, 0.050),
+    "n": (2.970, 2.373, 3.009, 3.945, 4.092, 2.748, 2.755, 2.477, 2.808, 2.263, 1.971, 2.000),
 }
 _FEMALE = {
-    "a": (0.166, 0.146, 0.120, 0.122, 0.136, 0.158, 0.200, 0.186, 0.140, 0.064, 0.056, 0.054),
-    "df": (0.110, 0.108, 0.090, 0.094, 0.098, 0.090, 0.070, 0.054, 0.050, 0.052, 0.052, 0.050),
-    "db": (0.092, 0.080, 0.068, 0.070, 0.076, 0.076, 0.070, 0.062, 0.052, 0.045, 0.045, 0.045),
+    "a": (0.159, 0.142, 0.118, 0.114, 0.132, 0.173, 0.243, 0.194, 0.146, 0.083, 0.054, 0.054),
+    "df": (0.094, 0.120, 0.122, 0.118, 0.106, 0.094, 0.080, 0.051, 0.042, 0.040, 0.052, 0.050),
+    "db": (0.125, 0.067, 0.039, 0.045, 0.068, 0.081, 0.091, 0.078, 0.065, 0.050, 0.043, 0.045),
+    "n": (2.905, 2.301, 2.608, 2.880, 3.946, 2.370, 1.610, 2.241, 2.668, 2.320, 1.968, 2.000),
 }
-#: Super-ellipse exponent per control height: boxy abdomen and chest, elliptic shoulders, lens-like
-#: shoulder tops (trapezius), round neck (MakeHuman cross-sections, 2.9-3.3 at the chest, about 1.8 above).
-_EXPONENT = (3.0, 3.0, 3.0, 3.0, 3.0, 2.8, 2.4, 2.0, 1.8, 2.0, 2.0, 2.0)
 #: Growth per 10 BMI units above 22 (m): soft tissue, largest at the abdomen, none at the neck stump.
 _BMI_GAIN = {
     "a": (0.050, 0.058, 0.065, 0.050, 0.040, 0.030, 0.012, 0.010, 0.008, 0.006, 0.005, 0.005),
@@ -303,7 +307,7 @@ def _profile(shape: BodyShape) -> TorsoProfile:
     db = np.maximum(db, 0.03)
     rib = length / 0.56
     notch_y = 0.867 * length + shape.landmark_dy
-    prof = TorsoProfile(length, np.array(_EXPONENT), a, df, db, (), notch_y, rib)
+    prof = TorsoProfile(length, np.array(base["n"]), a, df, db, (), notch_y, rib)
     # Soft-tissue bumps centred at the nipples (breasts) or just above them (pectorals).
     nx, ny = _nipple_xy(prof, shape)
     bumps: list[tuple[float, float, float, float, float]] = []
@@ -334,38 +338,57 @@ def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
     return x, y
 
 
+#: Landmark rules per sex: name -> (x factor, unit of x, depth below the sternal notch in units of r,
+#: side). Unit "r" is the rib-cage scale r = L / 0.56 (sternal borders); unit "a" is the chest half width
+#: a_ref = |x_nipple| / 0.60 (mid-clavicular and axillary lines, scapular lines). Male: the clinical
+#: positions of the module docstring as labelled on the MakeHuman average male
+#: (planning.reference.makehuman_hm08). Female: the same labelled vertices measured on the MakeHuman
+#: average female, whose notch (clavicle joints) sits lower relative to the ribs.
+_LANDMARK_RULES: dict[str, dict[str, tuple[float, str, float, Literal["front", "back"]]]] = {
+    "male": {
+        "heart-aortic": (-0.029, "r", 0.054, "front"),
+        "heart-pulmonic": (0.029, "r", 0.054, "front"),
+        "heart-tricuspid": (0.017, "r", 0.176, "front"),
+        "heart-mitral": (0.520, "a", 0.184, "front"),
+        "lung-front-upper-r": (-0.461, "a", 0.060, "front"),
+        "lung-front-upper-l": (0.461, "a", 0.060, "front"),
+        "lung-front-lower-r": (-0.742, "a", 0.218, "front"),
+        "lung-front-lower-l": (0.742, "a", 0.218, "front"),
+        "lung-back-upper-r": (-0.390, "a", 0.090, "back"),
+        "lung-back-upper-l": (0.390, "a", 0.090, "back"),
+        "lung-back-lower-r": (-0.504, "a", 0.248, "back"),
+        "lung-back-lower-l": (0.504, "a", 0.248, "back"),
+    },
+    "female": {
+        "heart-aortic": (-0.032, "r", 0.009, "front"),
+        "heart-pulmonic": (0.032, "r", 0.009, "front"),
+        "heart-tricuspid": (0.013, "r", 0.165, "front"),
+        "heart-mitral": (0.443, "a", 0.177, "front"),
+        "lung-front-upper-r": (-0.407, "a", 0.011, "front"),
+        "lung-front-upper-l": (0.407, "a", 0.011, "front"),
+        "lung-front-lower-r": (-0.608, "a", 0.190, "front"),
+        "lung-front-lower-l": (0.608, "a", 0.190, "front"),
+        "lung-back-upper-r": (-0.299, "a", 0.075, "back"),
+        "lung-back-upper-l": (0.299, "a", 0.075, "back"),
+        "lung-back-lower-r": (-0.273, "a", 0.231, "back"),
+        "lung-back-lower-l": (0.273, "a", 0.231, "back"),
+    },
+}
+
+
 def landmark_xy(
     prof: TorsoProfile, shape: BodyShape
 ) -> dict[str, tuple[float, float, Literal["front", "back"]]]:
-    """Coronal (x, y) and side of every landmark by the clinical rules in the module docstring."""
+    """Coronal (x, y) and side of every landmark by the rules of :data:`_LANDMARK_RULES`."""
     s = prof.notch_y
     r = prof.rib_scale
-
-    def aw(y: float) -> float:
-        return float(prof.half_width(np.array(y)))
-
-    sternal = 0.028 * r  # half width of the sternum at the 2nd ICS
-    out: dict[str, tuple[float, float, Literal["front", "back"]]] = {}
-    y2 = s - 0.055 * r
-    out["heart-aortic"] = (-sternal, y2, "front")
-    out["heart-pulmonic"] = (sternal, y2, "front")
-    yt = s - 0.165 * r
-    out["heart-tricuspid"] = (0.022 * r, yt, "front")
-    ym = s - 0.190 * r
-    out["heart-mitral"] = (0.52 * aw(ym), ym, "front")
-    yu = s - 0.050 * r
-    yl = s - 0.225 * r
-    for sgn, suf in ((-1.0, "r"), (1.0, "l")):
-        out[f"lung-front-upper-{suf}"] = (sgn * 0.46 * aw(yu), yu, "front")
-        out[f"lung-front-lower-{suf}"] = (sgn * 0.72 * aw(yl), yl, "front")
     nx, ny = _nipple_xy(prof, shape)
+    a_ref = nx / 0.60
+    out: dict[str, tuple[float, float, Literal["front", "back"]]] = {}
+    for name, (xf, unit, dy, side) in _LANDMARK_RULES[shape.sex].items():
+        out[name] = (xf * (r if unit == "r" else a_ref), s - dy * r, side)
     out["nipple-l"] = (nx, ny, "front")
     out["nipple-r"] = (-nx, ny, "front")
-    ybu = s - 0.085 * r
-    ybl = s - 0.245 * r
-    for sgn, suf in ((-1.0, "r"), (1.0, "l")):
-        out[f"lung-back-upper-{suf}"] = (sgn * 0.36 * aw(ybu), ybu, "back")
-        out[f"lung-back-lower-{suf}"] = (sgn * 0.48 * aw(ybl), ybl, "back")
     return out
 
 

@@ -354,8 +354,10 @@ class BestOfPicksSelector:
         EBP(x) = sum_t w(t) max(e*, c*(t) mu_o(x - t))
 
     i.e. the parametric part of SPAR-GP averaged over where the registration error may really be. The
-    residual GP's variance (kernel variance 1, far wider than the 0-1 quality scale) is left out on
-    purpose: that term makes EI/UCB explore, which is what a region's last reading must not do.
+    residual GP is left out on purpose: its variance (kernel variance 1, far wider than the 0-1 quality
+    scale) is what makes EI/UCB explore, which a region's last reading must not do; its mean depends on
+    theta and would need a refit per grid point. The readings still act through the weights ``w(t)``.
+    Only used in mode "spar" (other modes fall back to the configured acquisition).
     """
 
     def __init__(self, gp: SparGP, n_grid: int = 25, n_sd: float = 3.0) -> None:
@@ -367,6 +369,8 @@ class BestOfPicksSelector:
         t = self.grid - gp.theta0[:2]
         self._log_prior_t = -0.5 * ((t * t) / gp.sigma_theta[:2]).sum(axis=1)
         self._cache: dict[int, np.ndarray] = {}  # region key -> unit maps at its candidates (G, M)
+        self._obs_maps = np.empty((self.grid.shape[0], 0))  # unit maps at the readings so far (G, n)
+        self._obs_x = np.empty((0, 2))
 
     def _unit_maps(self, xy: np.ndarray) -> np.ndarray:
         """``mu_o(x - t)`` for every grid ``t`` (rows) and point ``x`` (columns), shape (G, M)."""
@@ -386,7 +390,14 @@ class BestOfPicksSelector:
         if x.shape[0] == 0:
             w = np.exp(self._log_prior_t - self._log_prior_t.max())
             return w / w.sum(), np.full(self.grid.shape[0], c0)
-        m = self._unit_maps(x)  # (G, n)
+        n_have = self._obs_maps.shape[1]
+        if n_have > x.shape[0] or (n_have and not np.array_equal(self._obs_x, x[:n_have])):
+            n_have = 0  # the GP's readings are append-only; anything else: recompute
+            self._obs_maps = np.empty((self.grid.shape[0], 0))
+        if n_have < x.shape[0]:
+            self._obs_maps = np.hstack([self._obs_maps, self._unit_maps(x[n_have:])])
+            self._obs_x = x.copy()
+        m = self._obs_maps  # (G, n)
         prec = (m * m).sum(axis=1) / gp.alpha + 1.0 / vc
         c = ((m @ e) / gp.alpha + c0 / vc) / prec
         r = e[None, :] - c[:, None] * m

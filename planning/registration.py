@@ -1,18 +1,20 @@
 """Visual registration of labelled reference body models onto a single-view depth scan.
 
-Pipeline of :func:`register` (times on a 2-core machine in ``benchmarks/bench_registration.py``):
+Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
 
 1. **Pre-processing** (Open3D): voxel down-sampling at 0.01 m (the paper's value), normals from 30
    nearest neighbours. The camera direction ``d`` (outward for the scanned side) is the mean of the given
    normals, or, without normals, the PCA thickness axis signed so that the middle half of the cloud
    (the torso, not the arms) bulges towards it (a fit ``h = alpha + beta r^2`` of height over the in-plane
-   radius has ``beta < 0``).
-2. **Rigid registration** (Open3D point-to-plane ICP, coarse to fine, 0.08 / 0.03 / 0.015 m). Instead of
-   the paper's FPFH + RANSAC we enumerate 12 rotations about ``d`` (the body's out-of-chest axis is
-   ``+d`` for the front and ``-d`` for the back, so only the roll about it is unknown) and keep the
-   hypothesis with the lowest truncated residual. Reason: deterministic, about 10x faster than RANSAC on
-   these clouds (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH
-   matches ambiguous. (The paper pipeline, RANSAC included, is :func:`register_paper_pipeline`.)
+   radius has ``beta < 0``); without normals the opposite sign is tried too and the better rigid fit wins.
+2. **Rigid registration** (Open3D point-to-plane ICP, 0.08 then 0.04 m, on at most 1,000 scan points).
+   Instead of the paper's FPFH + RANSAC we enumerate 12 rolls about ``d`` (the body's out-of-chest axis
+   is ``+d`` for the front and ``-d`` for the back, so only the roll is unknown), from a middle-sized and
+   the smallest reference, and keep the two poses with the lowest truncated residual
+   ``mean(min(dist, 0.03)^2)``. Reason: deterministic, several times faster than RANSAC on these clouds
+   (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH matches ambiguous
+   (measured: the paper pipeline's RANSAC lands on wrong poses on MakeHuman scans, see the benchmark).
+   Every reference is then ICP-refined (0.025 m) from those poses and ranked by the same residual.
 3. **Non-rigid registration by shape fitting** (Levenberg-Marquardt, Geman-McClure loss). Nearest-point
    non-rigid ICP (Amberg et al. 2007; trimesh ``nricp_amberg``) lets the template slide vertically along
    the featureless torso (the issue's prototype: nipple MAE 0.023 m). We instead fit the parameters of
@@ -22,18 +24,25 @@ Pipeline of :func:`register` (times on a 2-core machine in ``benchmarks/bench_re
 
        r_i = |(x_i, z_i)| - rho(psi_i; y_i),   rho = (|cos psi|^n / a^n + |sin psi|^n / d^n)^(-1/n),
 
-   with a Gaussian prior on the parameters. The shape couples the shoulders, neck and chest, so the
-   shoulder line anchors the vertical position. This runs from the best few reference models (the
-   paper's proposed fix for its BMI 35.8 failure); the lowest robust cost wins. Landmarks are then
-   placed by the anatomical rules of the fitted shape, moved along their normal onto the scan (median of
-   nearby scan points) and mapped to the scan frame.
-4. **Verdict**: ``fitness`` (share of scan points within 0.01 m of the fitted surface), ``residual_m``
-   (RMS distance of the points within 0.03 m), coverage of the model's visible torso by the scan, the
-   fitted shape, and a *side test*: the opposite side's model is fitted too and must be clearly worse.
-   Any failed check makes the verdict "doubtful" with a reason for the Review state.
+   with the Geman-McClure loss ``f^2 r^2 / (f^2 + r^2)`` (f = 0.01 m: arms and clutter get no pull), a
+   Gaussian prior on the parameters (and 0.03 rad on the rotation correction: a front-only scan leaves
+   pitch, depth and z-offset nearly degenerate) and 4x weight on points above 0.78 L (shoulders and neck
+   base anchor the vertical position, the issue's "slide"). This runs from the best three references (the
+   paper's proposed fix for its BMI 35.8 failure); the lowest robust cost wins. Landmarks are then placed
+   by the anatomical rules of the fitted shape, moved along their normal onto the scan (median of nearby
+   scan points) and mapped to the scan frame.
+4. **Verdict** (for the Review state; each failed check adds a one-line reason and makes it
+   "doubtful"): ``fitness`` = share of the scan points inside the fitted torso's silhouette band
+   (``|x| <= a(y) + 0.02``; arms beside it are not the model's business) within 0.01 m of the surface,
+   >= ``MIN_FITNESS``; ``residual_m`` = RMS distance of those points within 0.03 m, <= ``MAX_RESIDUAL_M``;
+   coverage = share of the model's visible central torso with a scan point within 0.02 m,
+   >= ``MIN_COVERAGE``; torso share >= ``MIN_TORSO_SHARE``; no fitted shape parameter pinned at a bound;
+   and a *side test*: the other side of the model, fitted from the mirrored pose, must be at least
+   ``SIDE_MARGIN`` times worse for a front scan (a back given as the front fails it).
 
 A user-given, non-parametric reference (:func:`planning.body_model.load_reference`) is registered by the
-paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead.
+paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead. :func:`manual_registration` is the operator's
+path when the verdict is doubtful.
 """
 
 from __future__ import annotations
@@ -107,7 +116,7 @@ def read_point_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     if path.suffix.lower() == ".ply" and not head.startswith(b"ply"):
         raise RegistrationInputError(f"{path.name} is not a PLY file (no 'ply' header)")
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pcd = o3d.io.read_point_cloud(str(path))
+        pcd = o3d.io.read_point_cloud(path)
     pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise RegistrationInputError(f"{path.name} holds no points (empty or not a point cloud)")
@@ -321,7 +330,7 @@ class _Fit:
 
 def _shape_of(base: BodyShape, x: np.ndarray) -> BodyShape:
     kw = {k: float(v) for k, v in zip(_SHAPE_KEYS, x[7:], strict=True)}
-    return replace(base, bmi=float(x[6]), **kw)
+    return replace(base, bmi=float(x[6]), **kw)  # type: ignore[arg-type]
 
 
 def _robust_cost(res: np.ndarray, scale: float = FIT_TOL_M) -> float:
@@ -374,7 +383,8 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
     at_bound = tuple(
         n
         for n, v, lo_, hi_, s in zip(names, x[6:], lo[6:], hi[6:], span, strict=True)
-        if min(v - lo_, hi_ - v) < 0.01 * s
+        # no breast tissue (breast_scale = 0) is a normal body, not a fit pinned at a limit
+        if (v - lo_ < 0.01 * s and n != "breast_scale") or hi_ - v < 0.01 * s
     )
     return _Fit(_robust_cost(res), b_s, shape, prof, res, at_bound)
 
@@ -384,11 +394,12 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
 
 @lru_cache(maxsize=64)
 def _model_cloud(body: BodyModel):  # -> o3d.geometry.PointCloud
-    """The reference's vertices with normals as an Open3D cloud (cached per model object)."""
+    """The reference's vertices (every 2nd, about 1.5 cm apart) with normals as an Open3D cloud, cached
+    per model object; ICP only needs the target this dense for a 1 cm-voxel scan."""
     import open3d as o3d
 
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(body.vertices))
-    pc.normals = o3d.utility.Vector3dVector(np.array(body.vertex_normals, dtype=np.float64))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(body.vertices[::2]))
+    pc.normals = o3d.utility.Vector3dVector(np.array(body.vertex_normals[::2], dtype=np.float64))
     return pc
 
 
@@ -447,7 +458,7 @@ def _rigid_candidates(
     """(truncated cost, body_from_scan) of the best ``keep`` roll hypotheses after coarse ICP."""
     target = _model_cloud(body)
     tree = cKDTree(body.vertices)
-    vis = body.vertices[body.side_vertices(side)]
+    vis = body.vertices[body.side_vertices("front" if side == "front" else "back")]
     cm = vis.mean(axis=0)
     cs = cloud.points.mean(axis=0)
     sub = cloud.points[:: max(1, len(cloud.points) // 800)]
@@ -555,21 +566,15 @@ def _register(
         if r.shape.sex == "male" and abs(r.shape.bmi - 24.0) < 1.0:
             mid = r
     smallest = min(param_refs, key=lambda r: float(r.mesh.volume))
-    seeds = [mid] if smallest is mid else [mid, smallest]
-
-    def rigid(c: _Cloud) -> list[tuple[float, np.ndarray]]:
-        out: list[tuple[float, np.ndarray]] = []
-        for m in seeds:
-            out += _rigid_candidates(c, m, side)
-        return sorted(out, key=lambda t: t[0])
-
-    poses = rigid(cloud)
+    poses = _rigid_candidates(cloud, mid, side)
     if nrm is None:
         # The camera direction was guessed from the cloud's curvature: also try the opposite sign.
         flipped = _Cloud(cloud.points, -cloud.normals, -cloud.view, cloud.tree)
-        poses_f = rigid(flipped)
+        poses_f = _rigid_candidates(flipped, mid, side)
         if poses_f[0][0] < poses[0][0]:
             cloud, poses = flipped, poses_f
+    if smallest is not mid:
+        poses = sorted(poses + _rigid_candidates(cloud, smallest, side), key=lambda t: t[0])[:2]
     ranked: list[tuple[float, BodyModel, np.ndarray]] = []
     sub = cloud.points[:: max(1, len(cloud.points) // 800)]
     small = _subcloud(cloud, 1500)
@@ -744,9 +749,9 @@ def _paper_pipeline(
     src.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0 if side == "front" else -1.0]))
     dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
     dst.normals = o3d.utility.Vector3dVector(cloud.normals)
-    feat = reg.compute_fpfh_feature
     kp = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL_M, max_nn=100)
-    fs, fd = feat(src, kp), feat(dst, kp)
+    fs = reg.compute_fpfh_feature(src, kp)  # type: ignore[call-arg]
+    fd = reg.compute_fpfh_feature(dst, kp)  # type: ignore[call-arg]
     ran = reg.registration_ransac_based_on_feature_matching(
         src,
         dst,

@@ -11,7 +11,7 @@ in that frame (identity when None).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -54,6 +54,7 @@ def simulate_scan(
     """
     import open3d as o3d
 
+    tensor: Any = o3d.core.Tensor  # the stubs' overloads do not list numpy arrays
     if side not in ("front", "back"):
         raise ScanSimError(f"side={side!r} must be 'front' or 'back'")
     if not (0.2 <= camera_distance_m <= 5.0):
@@ -82,14 +83,14 @@ def simulate_scan(
     up = np.array([0.0, 1.0, 0.0])
     scene = o3d.t.geometry.RaycastingScene()
     mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(body.faces.astype(np.int32))
+    mesh.vertex.positions = tensor(v.astype(np.float32))
+    mesh.triangle.indices = tensor(body.faces.astype(np.int32))
     scene.add_triangles(mesh)
     rays = scene.create_rays_pinhole(
         fov_deg=fov_deg,
-        center=o3d.core.Tensor(target.astype(np.float32)),
-        eye=o3d.core.Tensor(eye.astype(np.float32)),
-        up=o3d.core.Tensor(up.astype(np.float32)),
+        center=tensor(target.astype(np.float32)),
+        eye=tensor(eye.astype(np.float32)),
+        up=tensor(up.astype(np.float32)),
         width_px=width_px,
         height_px=height_px,
     )

@@ -187,6 +187,23 @@ class SparGP:
             self._fit_theta()
         self._refit_gp()
 
+    def observe_many(self, xy: np.ndarray, e: np.ndarray) -> None:
+        """Add readings ``e`` (n,) at ``xy`` (n, 2) at once: one MAP and one GP refit (same result as
+        ``observe`` one by one, since the MAP starts at ``theta_o`` and depends on the readings only)."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        ev = np.asarray(e, dtype=np.float64).reshape(-1)
+        if pts.shape[0] != ev.shape[0]:
+            raise SparGPError(f"got {pts.shape[0]} points but {ev.shape[0]} readings")
+        if not (np.all(np.isfinite(pts)) and np.all(np.isfinite(ev))):
+            raise SparGPError("points and readings must be finite")
+        if ev.shape[0] == 0:
+            return
+        self._x = np.vstack([self._x, pts])
+        self._e = np.concatenate([self._e, ev])
+        if self.mode == "spar":
+            self._fit_theta()
+        self._refit_gp()
+
     def set_theta(self, theta: Sequence[float]) -> None:
         """Force theta (e.g. from a replayed log) and refit the GP on the new residuals."""
         th = np.asarray(theta, dtype=np.float64).reshape(-1)

@@ -262,6 +262,11 @@ class Exam(ExamModel):
         while not ready():
             if waited >= timeout_s:
                 raise ExamAbort(f"no operator {what} within {timeout_s:.0f} s")
+            # a human answers in real time: an operator that is a person waits for real (it does not
+            # read the clock); scripted and replayed operators answer at once
+            human_wait = getattr(self.devices.operator, "wait", None)
+            if callable(human_wait):
+                human_wait(0.05)
             self.clock.sleep(0.05)
             waited += 0.05
             self._poll()

@@ -52,9 +52,11 @@ def test_shape_follows_bmi_and_sex() -> None:
     m = make_body(BodyShape(bmi=24, sex="male", height_m=1.75))
     assert f.profile is not None and m.profile is not None
     assert f.profile.bumps[0][2] > m.profile.bumps[0][2]  # breasts
-    assert m.profile.half_width(np.array(0.83 * m.profile.length)) > f.profile.half_width(
-        np.array(0.83 * f.profile.length)
-    )
+    # female torsos: larger hip-to-waist ratio
+    def hip_waist(p) -> float:
+        return float(p.half_width(np.array(0.0)) / p.half_width(np.array(0.34 * p.length)))
+
+    assert hip_waist(f.profile) > hip_waist(m.profile) + 0.05
 
 
 def test_rng_perturbs_deterministically() -> None:

@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from benchmarks import bench_table1 as bt
 from planning.acquisition import AcquisitionError, expected_improvement, parse_acquisition
@@ -203,3 +205,65 @@ def test_table1_json_rows(capsys: pytest.CaptureFixture[str]) -> None:
         ("bo-revisit", "spar"),
     }
     assert bt.main(["--acquisitions", "PI"]) == 2
+
+
+def test_table1_parallel_gives_the_same_numbers() -> None:
+    kw = dict(runs=2, seed=5, policies=("bo",), acquisitions=("UCB-1.0",), budgets=(2,))
+    one = bt.simulate(**kw)  # type: ignore[arg-type]
+    two = bt.simulate(**kw, jobs=2)  # type: ignore[arg-type]
+    assert [c.row() for c in one] == [c.row() for c in two]
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    kind=st.sampled_from(["bo", "bo-revisit", "bo-ebp", "bo-plus", "ro"]),
+    mode=st.sampled_from(["zero", "fixed", "spar"]),
+    n_max=st.integers(1, 4),
+    early=st.booleans(),
+    seed=st.integers(0, 1000),
+)
+def test_policy_invariants_under_random_readings(
+    kind: str, mode: str, n_max: int, early: bool, seed: int
+) -> None:
+    cands, prior, regions = setup(spacing=0.01)
+    rng = np.random.default_rng(seed)
+    quality = rng.uniform(0, 1, cands.xy.shape[0])
+    pol = make_policy(kind, cands, regions, prior, n_max=n_max, early_stop=early, prior_mode=mode)  # type: ignore[arg-type]
+    sels: list[Selection] = []
+    finals: dict[str, RegionEnd] = {}
+    while (sel := pol.next()) is not None:
+        sels.append(sel)
+        if rng.uniform() < 0.15:
+            ends = pol.skip(sel, "unreachable")
+        else:
+            ends = pol.observe(sel, float(quality[sel.index]))
+        for e in ends:
+            if e.reason != "left_for_later":
+                assert e.region not in finals
+                finals[e.region] = e
+        assert len(sels) < 500
+    assert len({s.index for s in sels}) == len(sels)  # each point proposed once
+    assert set(finals) == set(HEART_LANDMARKS)
+    cap = 1 if kind == "ro" else n_max
+    for e in finals.values():
+        assert e.attempts <= cap
+        if e.reason == "adequate":
+            assert early and e.best_quality is not None and e.best_quality >= 0.5
+        if e.reason == "budget":
+            assert e.attempts == cap
+
+
+def test_ebp_posterior_concentrates_on_the_true_shift() -> None:
+    from planning.policy import BestOfPicksSelector
+    from planning.spargp import SparGP
+
+    cands, prior, regions = setup(shift=(0.012, -0.01), scale=1.0)
+    gp = SparGP(prior, "spar")
+    idx = np.concatenate([r.indices[::9] for r in regions])
+    gp.observe_many(cands.xy[idx], TRUTH(cands.xy[idx]))
+    sel = BestOfPicksSelector(gp)
+    w, c = sel.posterior()
+    assert w.sum() == pytest.approx(1.0)
+    t_mean = w @ sel.grid
+    # the prior is the truth moved by +shift, so theta's translation should come out near -shift
+    np.testing.assert_allclose(t_mean, [-0.012, 0.01], atol=3e-3)

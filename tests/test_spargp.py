@@ -64,8 +64,7 @@ def test_map_recovers_a_shift_and_scale_from_clean_readings() -> None:
     gx, gy = np.meshgrid(np.linspace(-0.06, 0.12, 10), np.linspace(-0.09, 0.09, 10))
     x = np.column_stack([gx.ravel(), gy.ravel()])
     gp = SparGP(PRIOR, "spar", alpha=ALPHA)
-    for xi in x:
-        gp.observe(xi, float(truth(xi)[0]))
+    gp.observe_many(x, truth(x))
     np.testing.assert_allclose(gp.theta[:2], true_theta[:2], atol=2e-3)
     assert abs(gp.theta[2] - true_theta[2]) < 0.05
     # the MAP beats theta_o and the truth on its own objective (it is a posterior mode)
@@ -99,16 +98,19 @@ def test_neg_log_posterior_gradient() -> None:
     np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-4)
 
 
-def test_map_is_order_independent() -> None:
+def test_map_is_order_independent_and_batch_equals_one_by_one() -> None:
     rng = np.random.default_rng(4)
     x = rng.uniform(-0.05, 0.1, (6, 2))
     e = rng.uniform(0, 1, 6)
-    a, b = SparGP(PRIOR, "spar"), SparGP(PRIOR, "spar")
+    a, b, c = SparGP(PRIOR, "spar"), SparGP(PRIOR, "spar"), SparGP(PRIOR, "spar")
     for i in range(6):
         a.observe(x[i], float(e[i]))
     for i in reversed(range(6)):
         b.observe(x[i], float(e[i]))
+    c.observe_many(x, e)
     np.testing.assert_allclose(a.theta, b.theta, atol=1e-6)
+    np.testing.assert_array_equal(a.theta, c.theta)
+    np.testing.assert_allclose(a.predict(x)[0], c.predict(x)[0], atol=1e-12)
 
 
 def test_errors() -> None:

@@ -452,6 +452,12 @@ class ZenohOperator(Operator):
     def device_id(self) -> str:
         return f"operator-zenoh-{self.cell}"
 
+    def wait(self, seconds: float) -> None:
+        """A remote person answers in real time: the exam waits for real while it awaits a decision."""
+        from adapters.contracts import real_time_wait
+
+        real_time_wait(seconds)
+
     def connect(self) -> None:
         if self._session is not None:
             return

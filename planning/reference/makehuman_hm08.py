@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -64,7 +65,7 @@ def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
     if not path.is_file():
         raise BodyModelError(f"{path} does not exist")
-    m = trimesh.load(path, process=False, force="mesh")
+    m: Any = trimesh.load(path, process=False, force="mesh")
     return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
 
 
