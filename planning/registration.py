@@ -37,6 +37,7 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    >= ``MIN_FITNESS``; ``residual_m`` = RMS distance of those points within 0.03 m, <= ``MAX_RESIDUAL_M``;
    coverage = share of the model's visible central torso with a scan point within 0.02 m,
    >= ``MIN_COVERAGE``; torso share >= ``MIN_TORSO_SHARE``; no fitted shape parameter pinned at a bound;
+   a fitted torso at least ``MIN_TORSO_M`` long (the rules are adult anatomy; children go to manual);
    and a *side test*: the other side of the model, fitted from the mirrored pose, must be at least
    ``SIDE_MARGIN`` times worse for a front scan (a back given as the front fails it).
 
@@ -78,6 +79,7 @@ MAX_RESIDUAL_M = 0.009
 MIN_COVERAGE = 0.80
 SIDE_MARGIN = 1.10  # front: the back model's robust cost must be at least this many times ours
 MIN_TORSO_SHARE = 0.35
+MIN_TORSO_M = 0.45  # pelvis-to-neck length of a 1.45 m adult woman; shorter bodies are children
 
 
 class RegistrationInputError(ValueError):
@@ -649,6 +651,11 @@ def _finish(
         reasons.append(f"the front of a body fits better (cost ratio {side_ratio:.2f}); is this the front?")
     if torso_share < MIN_TORSO_SHARE:
         reasons.append(f"only {torso_share:.0%} of the scan lies on the fitted torso")
+    if fit.prof.length < MIN_TORSO_M:
+        reasons.append(
+            f"torso length {fit.prof.length:.2f} m is below the adult range the landmark rules hold for "
+            f"(>= {MIN_TORSO_M} m); place the landmarks by hand"
+        )
     if fit.at_bound:
         reasons.append("shape parameters at their limits: " + ", ".join(fit.at_bound))
     verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"

@@ -60,3 +60,13 @@ def test_help_lists_commands() -> None:
     assert res.exit_code == 0
     for cmd in ("train", "evaluate", "score"):
         assert cmd in res.stdout
+
+
+def test_evaluate_and_train_reject_missing_data(tmp_path: Path) -> None:
+    for args in (
+        ["evaluate", "--structure", "heart", "--data", str(tmp_path / "none")],
+        ["train", "--structure", "lung", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m")],
+    ):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert res.stderr.strip().startswith("error: ") and "\n" not in res.stderr.strip()
