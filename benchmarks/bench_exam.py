@@ -36,6 +36,10 @@ PAPER = {
 }
 
 
+#: BO is the paper's method, RO its registration-only baseline, BO-PLUS our improved search
+POLICIES = ("bo", "ro", "bo-plus")
+
+
 def run_one(seed: int, bmi: float, policy: str, tmp: Path) -> dict[str, Any]:
     from adapters.contracts import SimClock
     from adapters.factory import make_devices
@@ -131,12 +135,12 @@ def main(argv: list[str] | None = None) -> int:
     bmis = np.linspace(17.0, 36.0, a.patients) if a.patients > 1 else np.array([26.0])
     rows: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as d, Progress(console=Console(stderr=True), transient=True) as prog:
-        task = prog.add_task("exams", total=2 * a.patients)
+        task = prog.add_task("exams", total=len(POLICIES) * a.patients)
         for i, bmi in enumerate(bmis):
-            for policy in ("bo", "ro"):
+            for policy in POLICIES:
                 rows.append(run_one(i, round(float(bmi), 1), policy, Path(d)))
                 prog.advance(task)
-    methods = [summarize(rows, "BO"), summarize(rows, "RO")]
+    methods = [summarize(rows, p.upper()) for p in POLICIES]
     wall = wall_runs(a.wall_runs) if a.wall_runs > 0 else None
     if a.json:
         print(json.dumps({"methods": methods, "per_patient": rows, "wall": wall}, indent=2))
@@ -155,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         for i, (reg, tot, n, avg, mn) in enumerate(subj, 1):
             t.add_row(f"paper {mth} s{i}", str(reg), str(tot), str(n), f"{avg:.3f}", f"{mn:.3f}", "", "")
     c.print(t)
-    bo, ro = methods
+    bo, ro = methods[0], methods[1]
     c.print(f"BO/RO avg best quality: {bo['avg_max_quality'] / max(ro['avg_max_quality'], 1e-9):.2f}x; "
             f"BO min best {bo['min_max_quality']:.3f} vs RO {ro['min_max_quality']:.3f}; "
             f"BO mean total time {bo['total_time_s']:.0f} s vs the paper's best BO session 496 s")

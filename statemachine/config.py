@@ -34,7 +34,11 @@ def _rng(lo: float | None, hi: float | None, lo_open: bool = False) -> dict[str,
 
 @dataclass(frozen=True)
 class BOConfig:
-    policy: Literal["bo", "ro", "bo-revisit"] = field(default="bo", metadata={"choices": ("bo", "ro", "bo-revisit")})
+    #: bo: the paper's SPAR-GP BO (Algorithm 1); ro: registration only; bo-revisit: may leave a poor region
+    #: and come back; bo-ebp: last reading of a region by expected best of picks; bo-plus: both
+    policy: Literal["bo", "ro", "bo-revisit", "bo-ebp", "bo-plus"] = field(
+        default="bo", metadata={"choices": ("bo", "ro", "bo-revisit", "bo-ebp", "bo-plus")}
+    )
     acquisition: str = field(default="EI", metadata={"choices": ("EI", "UCB")})
     beta: float = field(default=1.0, metadata=_rng(0.0, 10.0))
     prior_mode: Literal["spar", "fixed", "zero"] = field(
@@ -55,7 +59,9 @@ class BOConfig:
 class RegistrationConfig:
     voxel_m: float = field(default=0.01, metadata=_rng(0.001, 0.1, True))
     region_radius_m: float = field(default=0.0389, metadata=_rng(0.005, 0.2, True))
-    prior_decay_m: float = field(default=0.03, metadata=_rng(0.001, 0.5, True))
+    #: width of the negative exponential at each landmark (the paper gives none; calibrated once with the
+    #: Table I protocol, see benchmarks/bench_table1.py)
+    prior_decay_m: float = field(default=0.02, metadata=_rng(0.001, 0.5, True))
 
 
 @dataclass(frozen=True)
