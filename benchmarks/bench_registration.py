@@ -11,8 +11,9 @@
   checks the pipeline, not the model's realism.
 * **MakeHuman bodies** (``../shared/data/body_meshes/makehuman_hm08``, skipped with a note if absent): six
   real-shaped CC0 bodies (arms, neck, a child) cropped from the pelvis to the neck, clinical points from
-  :data:`planning.reference.makehuman_hm08.CLINICAL_VERTICES`, nipples as given. The body model was
-  calibrated on ``mh_male_young_average`` only; the other five are unseen shapes.
+  :data:`planning.reference.makehuman_hm08.CLINICAL_VERTICES`, nipples as given. The body model's mean
+  shapes and landmark rules were calibrated on ``mh_male_young_average`` and ``mh_female_young_average``;
+  the other four (thin tall male, heavy male, old heavy female, child) are unseen shapes.
 * **Baseline, same run**: the paper's pipeline (:func:`planning.registration.register_paper_pipeline`,
   FPFH + RANSAC, ICP, trimesh ``nricp_amberg`` on a 600-vertex template of the BMI-24 male reference) on
   the MakeHuman front scans and on the first simulated subjects.
@@ -20,6 +21,8 @@
   judged doubtful, and the share of good registrations (max landmark error <= 0.035 m) judged doubtful.
   A registration is *wrong* when its max landmark error exceeds 0.035 m; none may be judged good.
 
+Times are wall-clock (``time.perf_counter``) and CPU (``time.process_time``, all threads) seconds per
+``register`` call, references already built; on a shared machine the wall time varies with the load.
 Errors are Euclidean distances (m) in the scan frame between registered and true landmarks; MAE is over
 all landmarks of all scans. The paper's figures (30 scanned males, BMI 17.8-34.9, nipples only) are printed
 beside ours: MAE 0.0173 m, max 0.0389 m, 148-183 s per registration.
@@ -39,6 +42,8 @@ import numpy as np
 
 PAPER = {"mae_m": 0.0173, "max_m": 0.0389, "time_min_s": 148.0, "time_max_s": 183.0}
 WRONG_M = 0.035
+#: MakeHuman bodies the parametric model was calibrated on (its mean shapes and landmark rules).
+CALIBRATION = frozenset({"mh_male_young_average", "mh_female_young_average"})
 SIDES: tuple[Literal["front", "back"], ...] = ("front", "back")
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_meshes" / "makehuman_hm08"
 
@@ -52,6 +57,7 @@ class Trial:
     errors: dict[str, float]
     verdict: str
     seconds: float
+    cpu_seconds: float = 0.0
     reasons: list[str] = field(default_factory=list)
 
     @property
@@ -140,19 +146,22 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
     with Progress(disable=not progress, transient=True, console=None) as prog:
         task = prog.add_task("registration bench", total=total)
 
-        def one(body, group: str, side: Literal["front", "back"], bmi: float | None, base: bool = False) -> None:
+        def one(
+            body, group: str, side: Literal["front", "back"], bmi: float | None, base: bool = False
+        ) -> None:
             world = random_rigid(rng)
             pts, nrm, _cam = simulate_scan(body, side, rng, world_from_body=world)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             if base:
                 res = register_paper_pipeline(pts, None, side, refs[1], seed=seed)
             else:
                 res = register(pts, None, side, seed=seed)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             tr = Trial(
                 body.name, group, side, bmi, _errors(res.landmarks, body.landmarks, world), res.verdict, dt
             )
             tr.reasons = list(res.reasons)
+            tr.cpu_seconds = dc
             (base_trials if base else trials).append(tr)
             prog.advance(task)
 
@@ -183,6 +192,7 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
 def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
     errs = [e for t in trials for k, e in t.errors.items() if names is None or k in names]
     secs = [t.seconds for t in trials]
+    cpu = [t.cpu_seconds for t in trials]
     if not errs:
         return {"n": 0}
     return {
@@ -191,6 +201,8 @@ def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
         "max_m": float(np.max(errs)),
         "time_median_s": float(np.median(secs)),
         "time_max_s": float(np.max(secs)),
+        "cpu_median_s": float(np.median(cpu)),
+        "cpu_max_s": float(np.max(cpu)),
     }
 
 
@@ -200,6 +212,16 @@ def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[
         "all": _stats(trials),
         "sim": _stats([t for t in trials if t.group == "sim"]),
         "makehuman": _stats([t for t in trials if t.group == "makehuman"]),
+        "makehuman_unseen": _stats(
+            [t for t in trials if t.group == "makehuman" and t.subject not in CALIBRATION]
+        ),
+        "makehuman_unseen_judged_good": _stats(
+            [
+                t
+                for t in trials
+                if t.group == "makehuman" and t.subject not in CALIBRATION and t.verdict == "good"
+            ]
+        ),
         "makehuman_nipples": _stats([t for t in trials if t.group == "makehuman" and t.side == "front"], nip),
         "baseline_makehuman_nipples": _stats([t for t in base if t.group == "makehuman"], nip),
         "baseline_makehuman_front": _stats([t for t in base if t.group == "makehuman"]),
@@ -246,6 +268,7 @@ def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[
                 "verdict": t.verdict,
                 "reasons": t.reasons,
                 "seconds": t.seconds,
+                "cpu_seconds": t.cpu_seconds,
             }
             for t in trials
         ],
@@ -259,12 +282,12 @@ def _print(summary: dict) -> None:
     con = Console()
     g = summary["groups"]
     tab = Table(title="Registration: landmark error (m) and time (s) per registration")
-    for col in ("set", "scans", "MAE", "max", "median s", "max s"):
+    for col in ("set", "scans", "MAE", "max", "median s", "max s", "median CPU s"):
         tab.add_column(col)
 
     def row(name: str, s: dict) -> None:
         if s.get("n", 0) == 0:
-            tab.add_row(name, "0", "-", "-", "-", "-")
+            tab.add_row(name, "0", "-", "-", "-", "-", "-")
             return
         tab.add_row(
             name,
@@ -273,18 +296,27 @@ def _print(summary: dict) -> None:
             f"{s['max_m']:.4f}",
             f"{s['time_median_s']:.2f}",
             f"{s['time_max_s']:.2f}",
+            f"{s['cpu_median_s']:.2f}",
         )
 
     row("ours, all scans", g["all"])
     row("ours, simulated (front+back)", g["sim"])
     row("ours, MakeHuman (front+back)", g["makehuman"])
+    row("ours, MakeHuman unseen 4 bodies", g["makehuman_unseen"])
+    row("ours, MakeHuman unseen, judged good", g["makehuman_unseen_judged_good"])
     row("ours, MakeHuman nipples (front)", g["makehuman_nipples"])
     row("baseline (paper pipeline), MakeHuman nipples", g["baseline_makehuman_nipples"])
     row("baseline, MakeHuman front, all landmarks", g["baseline_makehuman_front"])
     row("baseline, simulated front", g["baseline_sim_front"])
     row("ours, same simulated fronts", g["ours_sim_front_same_subjects"])
     tab.add_row(
-        "paper (30 males, nipples)", "30", f"{PAPER['mae_m']:.4f}", f"{PAPER['max_m']:.4f}", "148-183", "183"
+        "paper (30 males, nipples)",
+        "30",
+        f"{PAPER['mae_m']:.4f}",
+        f"{PAPER['max_m']:.4f}",
+        "148-183",
+        "183",
+        "-",
     )
     con.print(tab)
     b, o = g["baseline_makehuman_nipples"], g["makehuman_nipples"]

@@ -82,12 +82,19 @@ def evaluate(
     data: Annotated[Path, typer.Option(help="data root in the shared/data layout")] = DEFAULT_DATA,
     model: Annotated[Path | None, typer.Option(help="model file (default: the committed one)")] = None,
     seed: Annotated[int, typer.Option(help="corpus/split seed (the model's training seed)")] = 0,
+    n_degrade: Annotated[
+        int | None, typer.Option(help="degraded copies per source (training default: 6 heart, 12 lung)")
+    ] = None,
     all_patients: Annotated[
         bool, typer.Option(help="score every patient, not only the held-out split")
     ] = False,
     json_out: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
 ) -> None:
-    """Evaluate a model on the held-out patients (AUC, 4 s crops, degradation MAE, reliability, sim)."""
+    """Evaluate a model on the held-out patients (AUC, 4 s crops, degradation MAE, reliability, sim).
+
+    With the training seed and defaults this rebuilds the training run's corpus, so the held-out rows
+    are the ones in the model card.
+    """
     import numpy as np
 
     from .core import load_default, load_model
@@ -105,7 +112,8 @@ def evaluate(
             sim_mod = importlib.import_module("adapters.sim.sound")
         except ImportError:
             sim_mod = None
-        samples = build_corpus(structure.value, data, seed=seed, sim_module=sim_mod)  # type: ignore[arg-type]
+        nd = n_degrade if n_degrade is not None else (6 if structure.value == "heart" else 12)
+        samples = build_corpus(structure.value, data, seed=seed, n_degrade=nd, sim_module=sim_mod)  # type: ignore[arg-type]
         test = split_groups([s.group for s in samples], 0.25, seed)
         chosen = samples if all_patients else [s for s in samples if s.group in test]
         pred = np.array([est.score(s.audio, s.rate).quality for s in chosen])

@@ -96,9 +96,46 @@ class QualityEstimator:
         self.meta: dict[str, Any] = dict(meta or {})
 
     def predict_features(self, feats: np.ndarray) -> np.ndarray:
-        """Quality for rows of features, clipped to [0, 1]."""
+        """Quality for rows of features, clipped to [0, 1].
+
+        For a pipeline ending in a scikit-learn forest, the trees are evaluated in a plain loop
+        (sum in tree order, then divide: what ``ForestRegressor.predict`` computes) to skip joblib's
+        per-call overhead (~4 ms for 100 trees on one row); anything else calls ``predict``.
+        """
         x = np.atleast_2d(np.asarray(feats, dtype=float))
-        return np.clip(np.asarray(self.pipeline.predict(x), dtype=float), 0.0, 1.0)
+        fast = self._fast_forest()
+        if fast is None:
+            y = np.asarray(self.pipeline.predict(x), dtype=float)
+        else:
+            pre, trees = fast
+            xt = np.asarray(pre.transform(x) if pre is not None else x, dtype=np.float32)
+            acc = np.zeros(xt.shape[0], dtype=np.float64)
+            for t in trees:
+                acc += t.predict(xt, check_input=False)
+            y = acc / len(trees)
+        return np.clip(y, 0.0, 1.0)
+
+    def _fast_forest(self) -> tuple[Any, list[Any]] | None:
+        if not hasattr(self, "_fast"):
+            self._fast: tuple[Any, list[Any]] | None = None
+            try:
+                from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
+                from sklearn.pipeline import Pipeline
+
+                last = self.pipeline.steps[-1][1] if isinstance(self.pipeline, Pipeline) else self.pipeline
+                if (
+                    type(last) in (ExtraTreesRegressor, RandomForestRegressor)
+                    and getattr(last, "n_outputs_", 1) == 1
+                ):
+                    pre = (
+                        self.pipeline[:-1]
+                        if isinstance(self.pipeline, Pipeline) and len(self.pipeline) > 1
+                        else None
+                    )
+                    self._fast = (pre, list(last.estimators_))
+            except (AttributeError, ImportError):
+                self._fast = None
+        return self._fast
 
     def score(self, audio: np.ndarray, sample_rate: int) -> QualityScore:
         """Score one mono recording (deterministic). Invalid input raises :class:`AudioError`."""

@@ -52,6 +52,7 @@ def test_shape_follows_bmi_and_sex() -> None:
     m = make_body(BodyShape(bmi=24, sex="male", height_m=1.75))
     assert f.profile is not None and m.profile is not None
     assert f.profile.bumps[0][2] > m.profile.bumps[0][2]  # breasts
+
     # female torsos: larger hip-to-waist ratio
     def hip_waist(p) -> float:
         return float(p.half_width(np.array(0.0)) / p.half_width(np.array(0.34 * p.length)))
@@ -86,14 +87,15 @@ def test_reference_models_cached_and_varied() -> None:
 def test_load_reference_round_trip_and_errors(tmp_path: Path) -> None:
     body = make_body(BodyShape(bmi=30))
     body.mesh.export(tmp_path / "ref.ply")
-    doc = {"name": "mine", "bmi": 30, "landmarks": {k: body.landmarks[k].tolist() for k in ALL_LANDMARKS}}
-    doc["landmarks"]["heart-mitral"] = {"vertex": 10}
+    lms: dict[str, object] = {k: body.landmarks[k].tolist() for k in ALL_LANDMARKS}
+    lms["heart-mitral"] = {"vertex": 10}
+    doc = {"name": "mine", "bmi": 30, "landmarks": lms}
     (tmp_path / "lm.json").write_text(json.dumps(doc))
     ref = load_reference(tmp_path / "ref.ply", tmp_path / "lm.json")
     assert ref.name == "mine" and ref.profile is None
     assert np.allclose(ref.landmarks["heart-aortic"], body.landmarks["heart-aortic"], atol=1e-6)
     assert np.allclose(ref.landmarks["heart-mitral"], body.vertices[10], atol=1e-6)
-    del doc["landmarks"]["nipple-l"]
+    del lms["nipple-l"]
     (tmp_path / "bad.json").write_text(json.dumps(doc))
     with pytest.raises(BodyModelError, match="lacks landmarks: nipple-l"):
         load_reference(tmp_path / "ref.ply", tmp_path / "bad.json")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ from scipy import stats
 import adapters.sim.sound as sim
 from estimators import QualityEstimator, load_default
 from estimators.audio import read_wav
+from estimators.core import featurize
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -77,3 +79,17 @@ def test_lung_scores_real_files(lung: QualityEstimator) -> None:
     rng = np.random.default_rng(0)
     noisy = x + 3.0 * np.std(x) * rng.standard_normal(x.size)
     assert lung.score(noisy, fs).quality < lung.score(x, fs).quality
+
+
+@pytest.mark.parametrize("structure", ["heart", "lung"])
+def test_fast_forest_path_matches_pipeline(structure: Literal["heart", "lung"]) -> None:
+    est = load_default(structure)
+    rng = np.random.default_rng(3)
+    feats = np.stack(
+        [
+            featurize(sim.synthesize(structure, float(q), 5.0, 4000, rng), 4000, structure)[0]
+            for q in (0.1, 0.5, 0.9)
+        ]
+    )
+    ref = np.clip(est.pipeline.predict(feats), 0.0, 1.0)
+    assert np.array_equal(est.predict_features(feats), ref)

@@ -123,7 +123,7 @@ def test_read_point_cloud(tmp_path: Path, rigid_case) -> None:
     _b, _w, pts, nrm, _r = rigid_case
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pc.normals = o3d.utility.Vector3dVector(nrm)
-    o3d.io.write_point_cloud(str(tmp_path / "scan.ply"), pc)
+    o3d.io.write_point_cloud(tmp_path / "scan.ply", pc)
     p, n = read_point_cloud(tmp_path / "scan.ply")
     assert p.shape == pts.shape and n is not None and np.allclose(p, pts, atol=1e-6)
     (tmp_path / "notes.ply").write_text("this is not a point cloud\n")
@@ -166,9 +166,7 @@ def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
     from planning.reg_cli import register_command
 
     _b, _w, pts, _n, res = rigid_case
-    o3d.io.write_point_cloud(
-        str(tmp_path / "scan.ply"), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    )
+    o3d.io.write_point_cloud(tmp_path / "scan.ply", o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
     app = typer.Typer()
     app.command()(register_command)
     runner = CliRunner()
@@ -184,3 +182,34 @@ def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
     assert bad.exit_code == 2 and "error:" in bad.output and "Traceback" not in bad.output
     side = runner.invoke(app, [str(tmp_path / "scan.ply"), "--side", "top"])
     assert side.exit_code == 2
+
+
+def test_simulate_scan_frames_and_errors() -> None:
+    from planning.scan_sim import ScanSimError
+
+    rng = np.random.default_rng(2)
+    body = make_body(BodyShape())
+    world = random_rigid(rng)
+    pts, nrm, cam = simulate_scan(body, "back", rng, world_from_body=world, dropout=0.1)
+    local = (pts - world[:3, 3]) @ world[:3, :3]
+    assert np.mean(local[:, 2] < 0.01) > 0.97  # (almost) only the back is seen
+    assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0)
+    assert np.mean(np.einsum("ij,ij->i", nrm, cam[:3, 3] - pts) > 0) > 0.99  # normals face the camera
+    aims = [simulate_scan(body, "front", np.random.default_rng(s))[2][:3, 3][1] for s in range(4)]
+    assert np.ptp(aims) > 0.01  # the camera height is random, not tied to a landmark
+    with pytest.raises(ScanSimError):
+        simulate_scan(body, "left", rng)  # type: ignore[arg-type]
+    with pytest.raises(ScanSimError):
+        simulate_scan(body, "front", rng, world_from_body=np.diag([2.0, 1, 1, 1]))
+
+
+def test_user_reference_uses_paper_pipeline(tmp_path: Path, rigid_case) -> None:
+    from planning.body_model import ALL_LANDMARKS, load_reference
+
+    body, _w, pts, _n, _r = rigid_case
+    body.mesh.export(tmp_path / "ref.obj")
+    lm = {"landmarks": {k: body.landmarks[k].tolist() for k in ALL_LANDMARKS}, "name": "user-ref"}
+    (tmp_path / "ref.json").write_text(json.dumps(lm))
+    ref = load_reference(tmp_path / "ref.obj", tmp_path / "ref.json")
+    res = register(pts, None, "front", references=[ref])
+    assert res.reference == "user-ref" and set(res.landmarks) == set(FRONT_LANDMARKS)

@@ -47,7 +47,9 @@ def calibrate(data: Path, stem: str, sex: str, height: float, seed: int = 0) -> 
     scale = 0.004
 
     def prof_of(x: np.ndarray) -> bm.TorsoProfile:
-        return replace(prof0, a_ctrl=x[:k], df_ctrl=x[k : 2 * k], db_ctrl=x[2 * k : 3 * k], exponent=x[3 * k :])
+        return replace(
+            prof0, a_ctrl=x[:k], df_ctrl=x[k : 2 * k], db_ctrl=x[2 * k : 3 * k], exponent=x[3 * k :]
+        )
 
     def fun(x: np.ndarray) -> np.ndarray:
         res = _radial_residual(prof_of(x), p) / scale
@@ -62,7 +64,9 @@ def calibrate(data: Path, stem: str, sex: str, height: float, seed: int = 0) -> 
     }
     res = np.abs(_radial_residual(prof_of(x), p))
     res0 = np.abs(_radial_residual(prof0, p))
-    print(f"{stem}: share within 1 cm {np.mean(res0 < 0.01):.3f} -> {np.mean(res < 0.01):.3f}", file=sys.stderr)
+    print(
+        f"{stem}: share within 1 cm {np.mean(res0 < 0.01):.3f} -> {np.mean(res < 0.01):.3f}", file=sys.stderr
+    )
     return out
 
 
@@ -72,7 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         print("usage: python -m planning.reference.calibrate_makehuman DATA_DIR", file=sys.stderr)
         return 2
     data = Path(args[0])
-    for stem, sex, h in (("mh_male_young_average", "male", 1.75), ("mh_female_young_average", "female", 1.63)):
+    for stem, sex, h in (
+        ("mh_male_young_average", "male", 1.75),
+        ("mh_female_young_average", "female", 1.63),
+    ):
         out = calibrate(data, stem, sex, h)
         for key, vals in out.items():
             print(f"{sex} {key}: ({', '.join(f'{v:.3f}' for v in vals)})")

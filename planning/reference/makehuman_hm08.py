@@ -12,7 +12,11 @@ set (``nipple-l/r_nearest_vertex``); the heart and lung points are derived here 
   (e.g. aortic ``(-0.028 r, s - 0.055 r)``, mitral ``(0.52 a, s - 0.19 r)``), cast onto the front
   surface along -z (back points along +z), then snapped to the nearest vertex.
 
-No mesh data is stored in the repository: only these indices and this derivation.
+These rules are also the male landmark rules of the parametric model; its female rules were measured on
+``mh_female_young_average`` at the same vertices (``planning.body_model._LANDMARK_RULES``), and its mean
+shapes were fitted to the same two meshes (``calibrate_makehuman.py``). The other four bodies (thin tall
+male, heavy male, old heavy female, 11-year-old) are unseen by the model. No mesh data is stored in the
+repository: only these indices and this derivation.
 """
 
 from __future__ import annotations
