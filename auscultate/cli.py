@@ -323,7 +323,7 @@ _mount()
 def main() -> None:
     errors = _user_errors()
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)  # click returns the code of a typer.Exit here
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except (typer.Abort, KeyboardInterrupt):
@@ -339,6 +339,7 @@ def main() -> None:
             e.show()
             sys.exit(EXIT_USAGE)
         raise
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from typing import Any
 
 from .features import FEATURE_NAMES
 
-__all__ = ["write_model_card"]
+__all__ = ["write_model_card", "main"]
 
 LICENSES = """\
 * **PASCAL CHSC 2011** (heart, real good/poor labels): license **UNCLEAR** - no data license was found
@@ -22,6 +22,25 @@ LICENSES = """\
   evaluation of respiratory sound classification algorithms*, Physiol Meas 40(3):035001, 2019.
 * PhysioNet/CinC 2016 is not used for training (its REFERENCE-SQI.csv quality labels are absent).
 """
+
+
+LIMITS = {
+    "heart": (
+        "**Limitations.** The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
+        " a convention; the held-out split has only 44 real recordings (28 PASCAL patient groups), so its AUC moves"
+        " by about +-0.06 between splits (see the grouped CV). The real-label AUC is below the 0.90 target: a"
+        " logistic model trained on the real labels alone reaches about 0.90 in grouped CV on these"
+        " features, and mixing in the degradations costs ~0.03-0.05 AUC while making the score continuous."
+        " PhysioNet 2016 is not used (no quality labels in the bundle)."
+    ),
+    "lung": (
+        "**Limitations.** No real lung quality labels exist here: the score is learnt from degradations of"
+        " 10 ICBHI recordings of 5 patients (4 devices) and from the simulator, and is checked only on"
+        " them. With 5 patients the held-out split is a single patient (MAE 0.08-0.20 depending on"
+        " which, see the leave-one-patient-out CV); the 0.0733 target is not met in CV."
+        " Crackles and wheezes are treated as part of the lung sound, not as noise."
+    ),
+}
 
 
 def _fmt(v: Any) -> str:
@@ -162,7 +181,42 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     ]
     for name, mean, std in rep["importance"]:
         lines.append(f"| {name} | {mean:.4f} | {std:.4f} |")
+    lines += ["", "## Targets (issue 4) and where this model stands", ""]
+    cv_ = rep.get("group_cv") or {}
+    targets = (
+        [
+            ("AUC good/poor, full recordings", ">= 0.90", m.get("auc_real"), cv_.get("auc_real_mean")),
+            ("AUC good/poor, 4 s crops", ">= 0.82", m.get("auc_crop4"), cv_.get("auc_crop4_mean")),
+            ("MAE graded degradations", "<= 0.0945", m.get("mae_degraded"), cv_.get("mae_degraded_mean")),
+            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None),
+        ]
+        if s == "heart"
+        else [
+            ("MAE graded degradations", "<= 0.0733", m.get("mae_degraded"), cv_.get("mae_degraded_mean")),
+            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None),
+        ]
+    )
+    lines += ["| target | required | held-out split | grouped CV mean |", "| --- | --- | --- | --- |"]
+    lines += [f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} |" for a, b, c, d in targets]
+    lines += ["", LIMITS[s]]
     lines += ["", "## Package versions", ""]
     lines += [f"* {k} {v}" for k, v in rep["versions"].items()]
     lines += ["", "## Data licenses and attribution", "", LICENSES]
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Re-render ``MODEL_CARD_<structure>.md`` from ``report_<structure>.json`` (no retraining)."""
+    import json
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2:
+        print("usage: python -m estimators.card REPORT.json CARD.md", file=sys.stderr)
+        return 2
+    write_model_card(Path(args[1]), json.loads(Path(args[0]).read_text()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

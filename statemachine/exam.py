@@ -386,12 +386,16 @@ class Exam(ExamModel):
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
         res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed)
+        # Registration's floating point differs between processes in the last bits (measured: 1e-13 m;
+        # Open3D/NumPy reductions depend on memory alignment), so its results are quantized where they
+        # become a decision: 0.1 µm for positions, far below the mm accuracy of a registration. Everything
+        # downstream uses the quantized values, so replay is byte for byte.
         reg = m.Registration(
             side=side,  # type: ignore[arg-type]
-            landmarks={k: _vec(v) for k, v in sorted(res.landmarks.items())},
-            body_frame=np.asarray(res.body_frame, np.float64),
-            fitness=float(res.fitness),
-            residual_m=float(res.residual_m),
+            landmarks={k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())},
+            body_frame=np.round(np.asarray(res.body_frame, np.float64), 9),
+            fitness=round(float(res.fitness), 6),
+            residual_m=round(float(res.residual_m), 9),
             verdict=res.verdict,
             reasons=tuple(res.reasons),
             reference=res.reference,
