@@ -27,6 +27,17 @@ class StructureOpt(StrEnum):
     lung = "lung"
 
 
+def _finite(v: Any) -> Any:
+    """NaN/inf -> None, recursively, so that ``--json`` output is strict JSON."""
+    if isinstance(v, float):
+        return v if v == v and v not in (float("inf"), float("-inf")) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite(x) for x in v]
+    return v
+
+
 def _fail(msg: str) -> None:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(code=2)
@@ -124,7 +135,7 @@ def evaluate(
         _fail(str(exc))
         return
     if json_out:
-        typer.echo(json.dumps(res, default=str))
+        typer.echo(json.dumps(_finite(res), default=str))
         return
     from rich.console import Console
     from rich.table import Table
