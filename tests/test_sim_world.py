@@ -224,12 +224,18 @@ def test_snr_follows_the_true_quality_field(clean_folder: tuple[Path, np.ndarray
     qs, snrs = [], []
     offsets = [(0.0, 0.0)] + [tuple(rng.uniform(-0.05, 0.05, size=2)) for _ in range(13)]
     for dx, dy in offsets:
-        pr, n = press_at(devs, world, float(lm[0] + dx), float(lm[1] + dy))
+        try:
+            pr, n = press_at(devs, world, float(lm[0] + dx), float(lm[1] + dy))
+        except DeviceFault as e:  # a straight-line approach can need a wrist flip: the exam skips such points
+            assert e.kind in ("unreachable", "collision"), e
+            devs.arm.home(HomeRequest(v_max=V, w_max=1.0))
+            continue
         assert pr.contact
         qs.append(world.quality_at_contact("heart"))
         a = devs.stethoscope.record(RecordRequest(seconds=4.0, structure="heart"))
         snrs.append(_snr_db(a.samples.astype(np.float64), src / np.std(src)))
         devs.arm.retract(RetractRequest(direction=tuple(n), distance=0.1, speed=V))
+    assert len(qs) >= 10, "too many unreachable points in the sweep"
     assert max(qs) - min(qs) > 0.3, "the sweep should span the field"
     rho = stats.spearmanr(qs, snrs).statistic
     assert rho >= 0.8, (rho, qs, snrs)
