@@ -28,8 +28,8 @@ from logs.messages import (
     RetractRequest,
     ReviewDecision,
     ScanRequest,
-    StopRequest,
     Stopped,
+    StopRequest,
 )
 
 
@@ -128,7 +128,7 @@ class WallClock(Clock):
 
 
 # --------------------------------------------------------------------------------------- contracts
-class Device(abc.ABC):
+class Device(abc.ABC):  # noqa: B024 - the families below declare the abstract methods
     family: str = "device"
 
     def connect(self) -> None:  # noqa: B027 - in-process devices need nothing

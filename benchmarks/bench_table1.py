@@ -337,14 +337,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")
     ap.add_argument(
         "--policies",
-        default=",".join(("bo", *EXTRA_POLICIES)),
-        help="comma list of bo,bo-revisit,bo-ebp,bo-plus",
+        default=None,
+        help="comma list of bo,bo-revisit,bo-ebp,bo-plus (default: all for the table; with --json only bo, "
+        "so that the JSON has exactly one row per (acquisition, prior, budget))",
     )
     ap.add_argument("--acquisitions", default=",".join(ACQUISITIONS), help="comma list, e.g. EI,UCB-0.5")
     ap.add_argument("--budgets", default="3,10", help="comma list of N_max")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (same numbers; default 1)")
     args = ap.parse_args(argv)
     try:
+        if args.policies is None:
+            args.policies = "bo" if args.json else ",".join(("bo", *EXTRA_POLICIES))
         policies = [p.strip() for p in args.policies.split(",") if p.strip()]
         bad = [p for p in policies if p not in ("bo", *EXTRA_POLICIES)]
         if bad:

@@ -19,7 +19,7 @@ from tests.fakes import FakeStethoscope, fake_components, fake_devices
 
 class SlowStethoscope(FakeStethoscope):
     def record(self, req):  # type: ignore[no-untyped-def]
-        time.sleep(0.1)
+        time.sleep(0.3)
         return super().record(req)
 
 
