@@ -75,6 +75,9 @@ __all__ = [
 #: ISO/TS 15066:2016, Annex A, Table A.2: permissible quasi-static contact force on the chest.
 ISO_TS_15066_CHEST_QUASI_STATIC_N = 140.0
 
+#: a press travel within this of the limit is not clamped (the reached pose is off by IK tolerance)
+TRAVEL_TOLERANCE_M = 1e-4
+
 
 class SafetyConfigError(ValueError):
     """A safety limit was set to a value that cannot be enforced (negative, NaN, empty box...)."""
@@ -341,7 +344,7 @@ class SafeArm(Arm):
         if self._contact is not None and p_now is not None:
             d_surface = min(max(0.0, float(np.dot(self._contact - p_now, u))), lim.approach_distance_m)
         travel_max = d_surface + lim.max_travel_past_surface_m
-        if travel > travel_max:
+        if travel > travel_max + TRAVEL_TOLERANCE_M:  # sub-0.1 mm differences are the reached pose's IK error
             changes.append(
                 f"max_travel {travel:g} -> {travel_max:g} m ({d_surface:.3f} m to the expected surface "
                 f"+ {lim.max_travel_past_surface_m:g} m)"
