@@ -31,6 +31,8 @@ from typing import Literal, cast
 
 import numpy as np
 
+from statemachine.machine import STATES as _MACHINE_STATES
+
 _REPO = Path(__file__).resolve().parents[1]
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -87,21 +89,7 @@ REGIONS: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
         "lower_left": (-0.08, -0.2),
     },
 }
-STATES = (
-    "Idle",
-    "Scan",
-    "Register",
-    "Review",
-    "Plan",
-    "SelectLocation",
-    "Approach",
-    "Press",
-    "Record",
-    "Estimate",
-    "Retract",
-    "Update",
-    "Done",
-)
+STATES = tuple(s for s in _MACHINE_STATES if s != "Abort")
 
 
 class _Log:
