@@ -131,3 +131,14 @@ def test_load_clean_sources(tmp_path: Path) -> None:
         load_clean_sources(tmp_path / "empty", "lung")
     with pytest.raises(SoundSynthesisError, match="does not exist"):
         load_clean_sources(tmp_path / "missing", "heart")
+
+
+def test_a_heartbeat_starting_on_the_last_sample_does_not_break_the_synthesizer():
+    """Regression: a beat whose window covered only the final sample crashed (seen in `bench exam`)."""
+    import numpy as np
+
+    from adapters.sim.sound import _tone_burst
+
+    t = np.array([9.99975])
+    out = _tone_burst(t, 10.0, 0.1, 45.0, 65.0, np.random.default_rng(0))
+    assert out.shape == (1,) and np.isfinite(out).all()

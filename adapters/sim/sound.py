@@ -117,7 +117,8 @@ def _tone_burst(
     tt = t - center
     win = np.exp(-0.5 * (tt / sigma) ** 2)
     freq = f0 + (f1 - f0) * np.clip((tt + dur / 2) / dur, 0.0, 1.0)
-    phase = 2.0 * np.pi * np.cumsum(freq) * (t[1] - t[0]) + rng.uniform(0, 2 * np.pi)
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0  # a one-sample segment at the very end of a recording
+    phase = 2.0 * np.pi * np.cumsum(freq) * dt + rng.uniform(0, 2 * np.pi)
     return np.asarray(win * np.sin(phase))
 
 
