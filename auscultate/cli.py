@@ -130,6 +130,9 @@ def exam(
         overrides.append("autonomy=step")
     cfg = load_config(config, overrides)
     operator = None
+    if cfg.autonomy != "auto" and connect is None and not sys.stdin.isatty():
+        fail(f"autonomy {cfg.autonomy} needs an operator at a terminal (the console reads keys); "
+             "run it in a terminal, or use --connect and supervise with `auscultate operator`")
     if cfg.autonomy != "auto" and connect is None:  # with --connect, `auscultate operator` supervises remotely
         from adapters.console import ConsoleOperator
 

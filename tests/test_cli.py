@@ -20,7 +20,7 @@ SHORT = ["--set", "phases=front:heart", "--set", "recording.seconds=2", "--set",
 def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run([sys.executable, "-m", "auscultate.cli", *args], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, stdin=subprocess.DEVNULL)
 
 
 def one_line_error(r: subprocess.CompletedProcess[str]) -> str:
@@ -101,6 +101,7 @@ def test_a_fault_that_aborts_exits_3_with_the_reason(tmp_path):
         (["info", "README.md"], "not an MCAP file"),
         (["view", "pyproject.toml", "--save", "/tmp/x.rrd"], "not an MCAP file"),
         (["bench", "nosuchbench"], "no benchmark named"),
+        (["exam", "--supervised"], "needs an operator at a terminal"),
     ],
 )
 def test_user_mistakes_get_one_line_errors(args, needle):
