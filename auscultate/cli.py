@@ -123,6 +123,11 @@ def exam(
         fail("choose one of --auto, --supervised, --step")
     if bmi is not None and not 15.0 <= bmi <= 40.0:
         fail(f"--bmi {bmi}: out of range; allowed [15, 40]")
+    if fault:
+        from adapters.faults import parse_fault
+
+        for f in fault:  # checked before anything is written
+            parse_fault(f)
     overrides = list(set_ or [])
     if supervised:
         overrides.append("autonomy=supervised")
