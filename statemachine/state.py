@@ -50,7 +50,7 @@ class ExamState:
     auscultations: int = 0
     in_contact: bool = False
     stethoscope_off: bool = True
-    homed: bool = True
+    homed: bool = False  # unknown until the arm reports home: the first Scan homes it
     last_force_n: float = 0.0
     faults: list[str] = field(default_factory=list)
     rejected_triggers: int = 0

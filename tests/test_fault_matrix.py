@@ -31,8 +31,9 @@ OUTCOME: dict[str, str] = {
     "payload.malformed": "abort",
     "operator.abort": "abort",
 }
-#: payload.malformed on the camera or the stethoscope is retried once
-OUTCOME_AT = {("payload.malformed", "Scan"): "recover", ("payload.malformed", "Record"): "recover"}
+#: payload.malformed on the stethoscope is retried once (in Scan the first call is the arm going home,
+#: so the malformed reply is the arm's, and the exam aborts)
+OUTCOME_AT = {("payload.malformed", "Record"): "recover"}
 
 CASES = [(k, s) for k, states in FAULT_STATES.items() for s in states if s not in ("Done", "Abort")]
 
