@@ -16,7 +16,6 @@ devices are injected.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -774,7 +773,3 @@ class _PoseTracker(Arm):
 def _vec(v: Any) -> tuple[float, float, float]:
     a = np.asarray(v, dtype=np.float64).reshape(-1)
     return (float(a[0]), float(a[1]), float(a[2]))
-
-
-def asdict_summary(state: ExamState) -> list[dict[str, Any]]:
-    return [dataclasses.asdict(r) for r in state.regions.values()]

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import platform
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
@@ -238,7 +237,3 @@ def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def python_info() -> str:
-    return f"{sys.executable} {platform.python_version()}"
