@@ -261,13 +261,12 @@ def _common(inj: FaultInjector, dev: Device, what: str, act: Callable[[], object
     return out
 
 
-class FaultyArm(Arm):
-    """An :class:`Arm` with injected faults (see module doc)."""
+class _Faulty:
+    """What every fault-injecting wrapper shares: it forwards the lifecycle to the wrapped device."""
 
-    def __init__(self, inner: Arm, inj: FaultInjector) -> None:
+    def __init__(self, inner: Device, inj: FaultInjector) -> None:
         self.inner = inner
         self.inj = inj
-        self._last_state: ArmState | None = None
 
     def connect(self) -> None:
         self.inner.connect()
@@ -278,6 +277,16 @@ class FaultyArm(Arm):
     @property
     def device_id(self) -> str:
         return f"{self.inner.device_id}+faults"
+
+
+class FaultyArm(_Faulty, Arm):
+    """An :class:`Arm` with injected faults (see module doc)."""
+
+    inner: Arm
+
+    def __init__(self, inner: Arm, inj: FaultInjector) -> None:
+        super().__init__(inner, inj)
+        self._last_state: ArmState | None = None
 
     def _motion(self, what: str, act: Callable[[], MoveResult]) -> MoveResult:
         def run() -> MoveResult:
@@ -359,20 +368,8 @@ def _spike(out: PressResult, peak: float) -> PressResult:
     )
 
 
-class FaultyCamera(DepthCamera):
-    def __init__(self, inner: DepthCamera, inj: FaultInjector) -> None:
-        self.inner = inner
-        self.inj = inj
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
-
-    @property
-    def device_id(self) -> str:
-        return f"{self.inner.device_id}+faults"
+class FaultyCamera(_Faulty, DepthCamera):
+    inner: DepthCamera
 
     def scan(self, req: ScanRequest) -> PointCloud:
         def run() -> PointCloud:
@@ -397,20 +394,8 @@ class FaultyCamera(DepthCamera):
         return _common(self.inj, self, req.TYPE, run)  # type: ignore[return-value]
 
 
-class FaultyStethoscope(Stethoscope):
-    def __init__(self, inner: Stethoscope, inj: FaultInjector) -> None:
-        self.inner = inner
-        self.inj = inj
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
-
-    @property
-    def device_id(self) -> str:
-        return f"{self.inner.device_id}+faults"
+class FaultyStethoscope(_Faulty, Stethoscope):
+    inner: Stethoscope
 
     def record(self, req: RecordRequest) -> Audio:
         def run() -> Audio:
@@ -438,20 +423,8 @@ def _clip(x: np.ndarray) -> np.ndarray:
     return np.clip(x / med, -1.0, 1.0).astype(np.float32)
 
 
-class FaultyOperator(Operator):
-    def __init__(self, inner: Operator, inj: FaultInjector) -> None:
-        self.inner = inner
-        self.inj = inj
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
-
-    @property
-    def device_id(self) -> str:
-        return f"{self.inner.device_id}+faults"
+class FaultyOperator(_Faulty, Operator):
+    inner: Operator
 
     def poll(self) -> list[OperatorInput]:
         out = list(self.inner.poll())
