@@ -248,21 +248,12 @@ def bench(
     name: Annotated[str, typer.Argument(help="registration, table1, exam, estimators, devices, log, bo_step, view, replay, abort")],
 ) -> None:
     """Run a benchmark (prints a table with ratios against a baseline measured in the same run)."""
-    import importlib.util
+    from auscultate import benchmarks
 
-    # loaded by path: another installed distribution (dash) ships a top-level ``benchmarks`` package
-    root = Path(__file__).resolve().parents[1]
-    path = root / "benchmarks" / f"bench_{name.replace('-', '_')}.py"
-    if not path.exists():
-        known = sorted(p.stem.removeprefix("bench_") for p in (root / "benchmarks").glob("bench_*.py"))
-        fail(f"no benchmark named {name!r}; known: {', '.join(known)}")
-    if str(root) not in sys.path:
-        sys.path.insert(0, str(root))
-    spec = importlib.util.spec_from_file_location(f"_bench_{path.stem}", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
+    try:
+        mod = benchmarks.load(name)
+    except KeyError:
+        fail(f"no benchmark named {name!r}; known: {', '.join(benchmarks.known())}")
     raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import base64
-import importlib.util
 import json
 import os
 import subprocess
@@ -18,6 +17,7 @@ import pytest
 import rerun as rr
 from mcap.writer import CompressionType, Writer
 
+from auscultate.benchmarks import load as load_benchmark
 from logs.codec import Event, encode_event, event_schema
 from logs.foxglove import FRAME_ID, LOG_LEVELS, NUMERIC_TYPES, SCHEMA_NAMES, foxglove_views, pcm_s16, schema
 from logs.messages import (
@@ -37,16 +37,8 @@ SID = "fox-session"
 
 
 def _bench() -> ModuleType:
-    name = "_bench_view_for_tests"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / "bench_view.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
+    """The synthetic-exam generator lives in the view benchmark."""
+    return load_benchmark("view")
 
 @pytest.fixture(scope="module")
 def events() -> list[Event]:

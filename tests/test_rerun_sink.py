@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from collections import Counter
 from pathlib import Path
@@ -14,6 +13,7 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 
+from auscultate.benchmarks import load as load_benchmark
 from logs.codec import Event
 from logs.messages import (
     ApproachPlanned,
@@ -49,18 +49,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _bench() -> ModuleType:
-    """The synthetic-exam generator lives in the benchmark (imported by path: ``benchmarks`` is also the
-    name of a package some dependencies install)."""
-    name = "_bench_view_for_tests"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / "bench_view.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
+    """The synthetic-exam generator lives in the view benchmark."""
+    return load_benchmark("view")
 
 @pytest.fixture(scope="module")
 def events() -> list[Event]:
