@@ -566,6 +566,8 @@ REFERENCE_SHAPES: tuple[tuple[Literal["male", "female"], float, float], ...] = (
     ("female", 35.0, 1.63),
     ("male", 17.0, 1.40),
     ("female", 17.0, 1.40),
+    ("male", 17.0, 1.30),
+    ("female", 17.0, 1.30),
 )
 
 
@@ -573,14 +575,15 @@ REFERENCE_SHAPES: tuple[tuple[Literal["male", "female"], float, float], ...] = (
 def _reference_models_cached() -> tuple[BodyModel, ...]:
     out = []
     for sex, bmi, h in REFERENCE_SHAPES:
-        tag = "-small" if h < 1.5 else ""
+        tag = "-child" if h < 1.35 else "-small" if h < 1.5 else ""
         out.append(make_body(BodyShape(bmi=bmi, height_m=h, sex=sex), name=f"ref-{sex}{tag}-bmi{bmi:.0f}"))
     return tuple(out)
 
 
 def reference_models() -> list[BodyModel]:
     """The built-in reference set (cached after the first call): male 1.75 m and female 1.63 m at BMI 19, 24,
-    30 and 35, and a small-stature (1.40 m, BMI 17) male and female for adolescents and short adults."""
+    30 and 35, a small-stature (1.40 m, BMI 17) male and female for adolescents and short adults, and a
+    1.30 m male and female (an 11-year-old's stature) so that a child's scan has a model of its size."""
     return list(_reference_models_cached())
 
 

@@ -10,8 +10,9 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
 2. **Rigid registration** (Open3D point-to-plane ICP, 0.08 then 0.04 m, on at most 1,000 scan points).
    Instead of the paper's FPFH + RANSAC we enumerate 12 rolls about ``d`` (the body's out-of-chest axis
    is ``+d`` for the front and ``-d`` for the back, so only the roll is unknown), from a middle-sized and
-   the smallest reference, and keep the two poses with the lowest truncated residual
-   ``mean(min(dist, 0.03)^2)``. Reason: deterministic, several times faster than RANSAC on these clouds
+   the smallest reference, and keep the two poses with the lowest symmetric truncated residual
+   ``mean(min(dist, 0.03)^2)`` (scan points to the model plus the model's central visible torso to the
+   scan: with the scan-to-model half alone a child's scan lies happily on part of an adult model). Reason: deterministic, several times faster than RANSAC on these clouds
    (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH matches ambiguous
    (measured: the paper pipeline's RANSAC lands on wrong poses on MakeHuman scans, see the benchmark).
    Every reference is then ICP-refined (0.025 m) from those poses and ranked by the same residual.
@@ -28,7 +29,8 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    Gaussian prior on the parameters (and 0.03 rad on the rotation correction: a front-only scan leaves
    pitch, depth and z-offset nearly degenerate) and 4x weight on points above 0.78 L (shoulders and neck
    base anchor the vertical position, the issue's "slide"). This runs from the best three references (the
-   paper's proposed fix for its BMI 35.8 failure); the lowest robust cost wins. Landmarks are then placed
+   paper's proposed fix for its BMI 35.8 failure), plus the best-ranked reference of every stature (child
+   1.30 m, small 1.40 m, adult) of the leading sex not among them; the lowest robust cost wins. Landmarks are then placed
    by the anatomical rules of the fitted shape, moved along their normal onto the scan (median of nearby
    scan points) and mapped to the scan frame.
 4. **Verdict** (for the Review state; each failed check adds a one-line reason and makes it
@@ -38,8 +40,14 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    coverage = share of the model's visible central torso with a scan point within 0.02 m,
    >= ``MIN_COVERAGE``; torso share >= ``MIN_TORSO_SHARE``; no fitted shape parameter pinned at a bound;
    a fitted torso at least ``MIN_TORSO_M`` long (the rules are adult anatomy; children go to manual);
-   and a *side test*: the other side of the model, fitted from the mirrored pose, must be at least
-   ``SIDE_MARGIN`` times worse for a front scan (a back given as the front fails it).
+   a *side test*: the other side of the model, fitted from the mirrored pose, must be at least
+   ``SIDE_MARGIN`` times worse for a front scan (a back given as the front fails it); and an *ambiguity
+   test*: no other fitted body type of the same sex within ``AMBIGUITY_MARGIN`` of the best cost may
+   move a landmark by more than ``AMBIGUITY_M``; and a *child test*: when an adult model wins, no child
+   model (1.30 m) may come within ``CHILD_MARGIN`` of its cost. The surface alone barely tells an
+   11-year-old from a small adult stretched to fit (the torso length is weakly observed from one side:
+   the MakeHuman child's front is fitted by a 1.63 m female model 3 % better than by a child model, with
+   the heart points 5-6 cm off), so the adult landmark rules are then left to the operator.
 
 A user-given, non-parametric reference (:func:`planning.body_model.load_reference`) is registered by the
 paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead. :func:`manual_registration` is the operator's
@@ -79,6 +87,10 @@ MAX_RESIDUAL_M = 0.009
 MIN_COVERAGE = 0.80
 SIDE_MARGIN = 1.10  # front: the back model's robust cost must be at least this many times ours
 MIN_TORSO_SHARE = 0.35
+AMBIGUITY_MARGIN = 0.10  # another fit within 10 % of the best robust cost ...
+AMBIGUITY_M = 0.035  # ... that moves a landmark by more than this makes the verdict doubtful
+CHILD_M = 1.35  # references below this stature are child models
+CHILD_MARGIN = 0.08  # a child model within 8 % of an adult best fit: the adult landmark rules are in doubt
 MIN_TORSO_M = 0.45  # pelvis-to-neck length of a 1.45 m adult woman; shorter bodies are children
 
 
@@ -449,9 +461,37 @@ def _icp(cloud: _Cloud, target, init_model_from_scan: np.ndarray, dists: Sequenc
     return t
 
 
+@lru_cache(maxsize=64)
+def _central_vertices_cached(body: BodyModel, side: str) -> np.ndarray:
+    v = body.vertices[body.side_vertices("front" if side == "front" else "back")]
+    prof = body.profile
+    assert prof is not None
+    keep = (v[:, 1] > 0.25 * prof.length) & (v[:, 1] < 0.85 * prof.length)
+    keep &= np.abs(v[:, 0]) < 0.6 * prof.half_width(v[:, 1])
+    c = v[keep]
+    return c[:: max(1, len(c) // 300)]
+
+
+def _central_vertices(body: BodyModel, side: str) -> np.ndarray:
+    """About 300 vertices of a parametric reference's visible central torso (0.25-0.85 L, |x| < 0.6 a)."""
+    return _central_vertices_cached(body, side)
+
+
 def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) -> float:
     d, _ = body_tree.query(pts, k=1)
     return float(np.mean(np.minimum(d, trunc) ** 2))
+
+
+def _pose_cost(
+    cloud: _Cloud, body_tree: cKDTree, central: np.ndarray, sub: np.ndarray, b_s: np.ndarray
+) -> float:
+    """Symmetric truncated cost of a pose: scan points to the model plus the model's central visible torso
+    to the scan. One direction alone is not enough: a child's scan lies on part of an adult model's surface
+    at a low scan-to-model cost, and only the adult's torso finding no scan points near it tells them
+    apart (measured on the MakeHuman child: the one-sided cost chose an adult model, 0.26 m error)."""
+    return _truncated_cost(body_tree, _transform(b_s, sub)) + _truncated_cost(
+        cloud.tree, _transform(_inv(b_s), central)
+    )
 
 
 def _rigid_candidates(
@@ -465,18 +505,19 @@ def _rigid_candidates(
     cs = cloud.points.mean(axis=0)
     sub = cloud.points[:: max(1, len(cloud.points) // 800)]
     small = _subcloud(cloud, 1000)
+    central = _central_vertices(body, side)
     out = []
     for s_b in _frame_hypotheses(cloud, side):
         s_b = s_b.copy()
         s_b[:3, 3] = cs - s_b[:3, :3] @ cm
         b_s = _inv(s_b)
         b_s = _icp(small, target, b_s, (0.08,))
-        out.append((_truncated_cost(tree, _transform(b_s, sub)), b_s))
+        out.append((_pose_cost(cloud, tree, central, sub, b_s), b_s))
     out.sort(key=lambda t: t[0])
     refined = []
     for _c, b_s in out[:keep]:
         b_s = _icp(small, target, b_s, (0.04,))
-        refined.append((_truncated_cost(tree, _transform(b_s, sub)), b_s))
+        refined.append((_pose_cost(cloud, tree, central, sub, b_s), b_s))
     refined.sort(key=lambda t: t[0])
     return refined
 
@@ -502,6 +543,19 @@ def _snap_to_scan(cloud: _Cloud, p: np.ndarray, n: np.ndarray, radius: float = 0
     if m.sum() < 3:
         return p
     return p + float(np.median(along[m])) * n
+
+
+def _model_to_scan_cost(cloud: _Cloud, fit: _Fit, side: str) -> float:
+    """Mean Geman-McClure cost of the fitted model's central visible torso (a fixed 15 x 20 grid over
+    |x| < 0.6 a, 0.25 L < y < 0.85 L) to the nearest scan point: high when the model extends where the
+    scan shows no body."""
+    prof = fit.prof
+    y = np.repeat(np.linspace(0.25, 0.85, 20) * prof.length, 15)
+    x = np.tile(np.linspace(-0.6, 0.6, 15), 20) * prof.half_width(y)
+    z = prof.surface_z(x, y, "front" if side == "front" else "back")
+    pts = _transform(_inv(fit.body_from_scan), np.stack([x, y, z], axis=1))
+    d, _ = cloud.tree.query(pts, k=1)
+    return _robust_cost(d)
 
 
 def _coverage(cloud_body: np.ndarray, prof: TorsoProfile, side: str, rng: np.random.Generator) -> float:
@@ -583,9 +637,10 @@ def _register(
     for r in param_refs:
         target = _model_cloud(r)
         tree = cKDTree(r.vertices)
+        central = _central_vertices(r, side)
         for _c, b_s in poses:
             t = _icp(small, target, b_s, (0.025,))
-            ranked.append((_truncated_cost(tree, _transform(t, sub)), r, t))
+            ranked.append((_pose_cost(cloud, tree, central, sub, t), r, t))
     ranked.sort(key=lambda t: t[0])
     seen: set[str] = set()
     fits: list[tuple[_Fit, BodyModel]] = []
@@ -597,13 +652,34 @@ def _register(
         if len(fits) >= n_shortlist:
             break
     fits.sort(key=lambda f: f[0].cost)
+    # For the ambiguity test, the best fit's sex must have been tried at every stature of the reference
+    # set (child, small, adult): the ranking above can leave the right stature out of the shortlist.
+    statures = {r.shape.height_m for r in param_refs if r.shape.sex == fits[0][1].shape.sex}
+    tried = {r.shape.height_m for _f, r in fits if r.shape.sex == fits[0][1].shape.sex}
+    for _c, r, t in ranked:
+        if r.shape.sex == fits[0][1].shape.sex and r.shape.height_m in statures - tried:
+            tried.add(r.shape.height_m)
+            fits.append((_fit_shape(cloud, t, r.shape), r))
+    fits.sort(key=lambda f: f[0].cost)
     best, ref = fits[0]
+    ambiguity = _ambiguity(fits, side)
+    child = [f.cost for f, r in fits if r.shape.height_m < CHILD_M]
+    child_ratio = min(child) / max(best.cost, 1e-12) if child and ref.shape.height_m >= CHILD_M else math.inf
     # Side test: the other side's model, fitted from the mirrored pose (180 degrees about the body's y
     # axis, which puts the model's other side onto the scanned surface).
     flip = np.diag([-1.0, 1.0, -1.0, 1.0])
     alt = _fit_shape(cloud, flip @ best.body_from_scan, ref.shape)
     side_ratio = alt.cost / max(best.cost, 1e-12)
-    return _finish(cloud, best, ref.name, side, rng, side_ratio=side_ratio)
+    return _finish(
+        cloud,
+        best,
+        ref.name,
+        side,
+        rng,
+        side_ratio=side_ratio,
+        ambiguity_m=ambiguity,
+        child_ratio=child_ratio,
+    )
 
 
 def _finish(
@@ -614,6 +690,8 @@ def _finish(
     rng: np.random.Generator,
     *,
     side_ratio: float,
+    ambiguity_m: float = 0.0,
+    child_ratio: float = math.inf,
 ) -> RegistrationResult:
     s_b = _inv(fit.body_from_scan)
     res = np.abs(fit.residuals)
@@ -658,6 +736,16 @@ def _finish(
         )
     if fit.at_bound:
         reasons.append("shape parameters at their limits: " + ", ".join(fit.at_bound))
+    if child_ratio < 1.0 + CHILD_MARGIN:
+        reasons.append(
+            f"a child-size body fits about as well (cost ratio {child_ratio:.2f}); the adult landmark rules may "
+            "not hold, confirm the landmarks"
+        )
+    if ambiguity_m > AMBIGUITY_M:
+        reasons.append(
+            f"another body type fits almost as well but puts the landmarks {ambiguity_m * 100:.0f} cm away; "
+            "check them"
+        )
     verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
     metrics = {
         "coverage": cov,
@@ -666,10 +754,33 @@ def _finish(
         "cost": fit.cost,
         "n_points": float(len(cloud.points)),
         "fitted_bmi": fit.shape.bmi,
+        "ambiguity_m": ambiguity_m,
+        "child_ratio": child_ratio if math.isfinite(child_ratio) else -1.0,
     }
     return RegistrationResult(
         lms, s_b, fitness, residual, verdict, tuple(reasons), ref_name, fit.shape, metrics
     )
+
+
+def _ambiguity(fits: Sequence[tuple[_Fit, BodyModel]], side: str) -> float:
+    """Largest landmark displacement (m, scan frame) between the best fit and any other shortlisted fit whose
+    robust cost is within ``AMBIGUITY_MARGIN`` of it and of the same sex: two body types that explain the scan about equally
+    well but place the landmarks far apart leave the answer to the operator (measured: a child's scan is
+    fitted about as well by a stretched adult model, which puts the heart points 6 cm off)."""
+    best = fits[0][0]
+
+    def scan_landmarks(f: _Fit) -> np.ndarray:
+        lm = _landmarks_body(f.prof, f.shape, side)
+        return _transform(_inv(f.body_from_scan), np.array([lm[k] for k in sorted(lm)]))
+
+    ref = scan_landmarks(best)
+    worst = 0.0
+    for f, _r in fits[1:]:
+        # Same sex only: the sexes' landmark rules differ (female back points lie nearer the spine), and a
+        # back scan cannot tell the sexes apart; that is the operator's knowledge, not an ambiguity.
+        if f.shape.sex == best.shape.sex and f.cost <= best.cost * (1.0 + AMBIGUITY_MARGIN):
+            worst = max(worst, float(np.max(np.linalg.norm(scan_landmarks(f) - ref, axis=1))))
+    return worst
 
 
 def _surface_normal(prof: TorsoProfile, p: np.ndarray, side: str, h: float = 0.004) -> np.ndarray:
