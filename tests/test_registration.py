@@ -213,3 +213,29 @@ def test_user_reference_uses_paper_pipeline(tmp_path: Path, rigid_case) -> None:
     ref = load_reference(tmp_path / "ref.obj", tmp_path / "ref.json")
     res = register(pts, None, "front", references=[ref])
     assert res.reference == "user-ref" and set(res.landmarks) == set(FRONT_LANDMARKS)
+
+
+MH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_meshes" / "makehuman_hm08"
+
+
+@pytest.mark.skipif(not MH.is_dir(), reason="../shared/data/body_meshes/makehuman_hm08 absent")
+def test_child_front_is_not_judged_good_and_adult_is() -> None:
+    """The MakeHuman 11-year-old's front is fitted about as well by a stretched adult model (heart points
+    5 cm off): the child test must make it doubtful, while the average adult male stays good and accurate."""
+    from planning.reference.makehuman_hm08 import load_makehuman
+
+    out = {}
+    for name in ("mh_child_11y", "mh_male_young_average"):
+        body = load_makehuman(MH / f"{name}.obj", MH / f"{name}_landmarks.json")
+        rng = np.random.default_rng(5)
+        world = random_rigid(rng)
+        pts, _n, _c = simulate_scan(body, "front", rng, world_from_body=world)
+        res = register(pts, None, "front", seed=0)
+        out[name] = (res, max(_err(res.landmarks, body.landmarks, world).values()))
+    child, _child_err = out["mh_child_11y"]
+    assert child.verdict == "doubtful"
+    assert any("child" in r or "below the adult range" in r for r in child.reasons), child.reasons
+    adult, adult_err = out["mh_male_young_average"]
+    assert adult.verdict == "good", adult.reasons
+    assert adult_err < 0.02
+    assert adult.metrics["child_ratio"] > 1.08
