@@ -69,7 +69,9 @@ class BodyShape:
     the armpit, ``chest_scale`` the front depth of the chest, ``belly_scale`` the front depth of the
     abdomen, ``back_scale`` the back depth, ``breast_scale`` the breast / pectoral bump amplitude,
     ``torso_scale`` the torso length, ``landmark_dy`` a vertical offset (m) of the rib cage (landmarks)
-    relative to the shoulders.
+    relative to the shoulders, ``breast_drop`` how far (m) the breasts and nipples hang below where BMI and
+    breast size put them (ptosis, common with age). The surface is a height field, so it cannot show the
+    fold under a hanging breast; registration places the points under one on the chest wall.
     """
 
     bmi: float = 24.0
@@ -83,6 +85,7 @@ class BodyShape:
     breast_scale: float = 1.0
     torso_scale: float = 1.0
     landmark_dy: float = 0.0
+    breast_drop: float = 0.0
 
     def validate(self) -> None:
         """Raise :class:`BodyModelError` if a value is outside the range the model covers."""
@@ -107,6 +110,8 @@ class BodyShape:
             raise BodyModelError(f"breast_scale={self.breast_scale} is outside 0..3")
         if abs(self.landmark_dy) > 0.08:
             raise BodyModelError(f"landmark_dy={self.landmark_dy} m is beyond +-0.08 m")
+        if not (-0.03 <= self.breast_drop <= 0.12):
+            raise BodyModelError(f"breast_drop={self.breast_drop} m is outside -0.03..0.12 m")
 
 
 def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -330,10 +335,14 @@ def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
     """
     f = (shape.bmi - 22.0) / 10.0
     if shape.sex == "female":
-        y = prof.notch_y - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
+        y = (
+            prof.notch_y
+            - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
+            - shape.breast_drop
+        )
         x = 0.70 * float(prof.half_width(np.array(y)))
     else:
-        y = prof.notch_y - prof.rib_scale * 0.145
+        y = prof.notch_y - prof.rib_scale * 0.145 - shape.breast_drop
         x = 0.60 * float(prof.half_width(np.array(y)))
     return x, y
 

@@ -30,9 +30,12 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    pitch, depth and z-offset nearly degenerate) and 4x weight on points above 0.78 L (shoulders and neck
    base anchor the vertical position, the issue's "slide"). This runs from the best three references (the
    paper's proposed fix for its BMI 35.8 failure), plus the best-ranked reference of every stature (child
-   1.30 m, small 1.40 m, adult) of the leading sex not among them; the lowest robust cost wins. Landmarks are then placed
-   by the anatomical rules of the fitted shape, moved along their normal onto the scan (median of nearby
-   scan points) and mapped to the scan frame.
+   1.30 m, small 1.40 m, adult) of the leading sex not among them; the lowest robust cost wins. Female
+   front scans also fit ``breast_drop`` (ptosis): with the breasts' height tied to the rib cage, the fit
+   stretched the whole torso to lower them (MakeHuman old heavy female: L 0.60 m for a 0.48 m torso).
+   Landmarks are then placed by the anatomical rules of the fitted shape, moved along their normal onto
+   the scan (median of nearby scan points) and mapped to the scan frame; under a hanging breast (fitted drop > ``PTOSIS_M``) they
+   stay on the model's chest wall, which the camera cannot see.
 4. **Verdict** (for the Review state; each failed check adds a one-line reason and makes it
    "doubtful"): ``fitness`` = share of the scan points inside the fitted torso's silhouette band
    (``|x| <= a(y) + 0.02``; arms beside it are not the model's business) within 0.01 m of the surface,
@@ -89,6 +92,8 @@ SIDE_MARGIN = 1.10  # front: the back model's robust cost must be at least this 
 MIN_TORSO_SHARE = 0.35
 AMBIGUITY_MARGIN = 0.10  # another fit within 10 % of the best robust cost ...
 AMBIGUITY_M = 0.035  # ... that moves a landmark by more than this makes the verdict doubtful
+BREAST_NO_SNAP_M = 0.005
+PTOSIS_M = 0.02  # fitted breast_drop beyond which the breasts are taken to overhang the chest wall
 CHILD_M = 1.35  # references below this stature are child models
 CHILD_MARGIN = 0.08  # a child model within 8 % of an adult best fit: the adult landmark rules are in doubt
 MIN_TORSO_M = 0.45  # pelvis-to-neck length of a 1.45 m adult woman; shorter bodies are children
@@ -255,6 +260,10 @@ def _inv(t: np.ndarray) -> np.ndarray:
 ANCHOR_GAIN = 3.0
 ROT_SIGMA = 0.03  # rad: prior on the rotation correction after ICP (front-only scans leave pitch weak)
 _SHAPE_KEYS = ("shoulder_scale", "girth_scale", "chest_scale", "belly_scale", "breast_scale", "torso_scale")
+#: Fitted for female front scans only: breasts hang lower with age and size (ptosis), which a fixed breast
+#: height made the fit absorb by stretching the whole torso (MakeHuman old heavy female: L 0.60 m for a
+#: 0.48 m torso, the lower heart and lung points 4-5 cm low). Male pectorals do not hang; backs show none.
+_FEMALE_FRONT_KEYS = (*_SHAPE_KEYS, "breast_drop")
 _SHAPE_SIGMA = {
     "shoulder_scale": 0.12,
     "girth_scale": 0.12,
@@ -262,6 +271,7 @@ _SHAPE_SIGMA = {
     "belly_scale": 0.2,
     "breast_scale": 0.6,
     "torso_scale": 0.08,
+    "breast_drop": 0.02,
 }
 _SHAPE_BOUNDS = {
     "shoulder_scale": (0.7, 1.4),
@@ -270,6 +280,7 @@ _SHAPE_BOUNDS = {
     "belly_scale": (0.6, 1.6),
     "breast_scale": (0.0, 3.0),
     "torso_scale": (0.8, 1.25),
+    "breast_drop": (-0.02, 0.10),
 }
 
 
@@ -342,8 +353,8 @@ class _Fit:
     at_bound: tuple[str, ...]
 
 
-def _shape_of(base: BodyShape, x: np.ndarray) -> BodyShape:
-    kw = {k: float(v) for k, v in zip(_SHAPE_KEYS, x[7:], strict=True)}
+def _shape_of(base: BodyShape, x: np.ndarray, keys: tuple[str, ...] = _SHAPE_KEYS) -> BodyShape:
+    kw = {k: float(v) for k, v in zip(keys, x[7:], strict=True)}
     return replace(base, bmi=float(x[6]), **kw)  # type: ignore[arg-type]
 
 
@@ -353,16 +364,19 @@ def _robust_cost(res: np.ndarray, scale: float = FIT_TOL_M) -> float:
     return float(np.mean(q / (1.0 + q)))
 
 
-def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_iter: int = 15) -> _Fit:
+def _fit_shape(
+    cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, side: str, max_iter: int = 15
+) -> _Fit:
     """Least-squares fit of shape parameters and a rigid correction (module docstring, step 3)."""
+    keys = _FEMALE_FRONT_KEYS if base.sex == "female" and side == "front" else _SHAPE_KEYS
     p0 = _transform(body_from_scan0, cloud.points)
     p0 = p0[:: max(1, len(p0) // 1500)]
     c0 = np.median(p0, axis=0)
     npts = len(p0)
-    x0 = np.concatenate([np.zeros(6), [base.bmi], [getattr(base, k) for k in _SHAPE_KEYS]])
-    lo = np.concatenate([[-0.35] * 3, [-0.15] * 3, [15.0], [_SHAPE_BOUNDS[k][0] for k in _SHAPE_KEYS]])
-    hi = np.concatenate([[0.35] * 3, [0.15] * 3, [45.0], [_SHAPE_BOUNDS[k][1] for k in _SHAPE_KEYS]])
-    sig = np.array([ROT_SIGMA] * 3 + [6.0] + [_SHAPE_SIGMA[k] for k in _SHAPE_KEYS])
+    x0 = np.concatenate([np.zeros(6), [base.bmi], [getattr(base, k) for k in keys]])
+    lo = np.concatenate([[-0.35] * 3, [-0.15] * 3, [15.0], [_SHAPE_BOUNDS[k][0] for k in keys]])
+    hi = np.concatenate([[0.35] * 3, [0.15] * 3, [45.0], [_SHAPE_BOUNDS[k][1] for k in keys]])
+    sig = np.array([ROT_SIGMA] * 3 + [6.0] + [_SHAPE_SIGMA[k] for k in keys])
     prior0 = np.concatenate([np.zeros(3), x0[6:]])
     w_prior = math.sqrt(npts / 400.0)
     scale = 0.004
@@ -372,7 +386,7 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
         return (p0 - c0) @ rot.T + c0 + x[3:6]
 
     def fun(x: np.ndarray) -> np.ndarray:
-        prof = _profile(_shape_of(base, x))
+        prof = _profile(_shape_of(base, x, keys))
         pb = pose_apply(x)
         res = _radial_residual(prof, pb) / scale
         if ANCHOR_GAIN > 0:
@@ -384,7 +398,7 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
     x = _irls_lm(
         fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter, n_robust=npts
     )
-    shape = _shape_of(base, x)
+    shape = _shape_of(base, x, keys)
     prof = _profile(shape)
     corr = np.eye(4)
     rot = Rotation.from_rotvec(x[:3]).as_matrix()
@@ -392,13 +406,13 @@ def _fit_shape(cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, max_
     corr[:3, 3] = c0 + x[3:6] - rot @ c0
     b_s = corr @ body_from_scan0
     res = _radial_residual(prof, _transform(b_s, cloud.points))
-    names = ("bmi",) + _SHAPE_KEYS
+    names = ("bmi", *keys)
     span = hi[6:] - lo[6:]
     at_bound = tuple(
         n
         for n, v, lo_, hi_, s in zip(names, x[6:], lo[6:], hi[6:], span, strict=True)
         # no breast tissue (breast_scale = 0) is a normal body, not a fit pinned at a limit
-        if (v - lo_ < 0.01 * s and n != "breast_scale") or hi_ - v < 0.01 * s
+        if (v - lo_ < 0.01 * s and n not in ("breast_scale", "breast_drop")) or hi_ - v < 0.01 * s
     )
     return _Fit(_robust_cost(res), b_s, shape, prof, res, at_bound)
 
@@ -545,19 +559,6 @@ def _snap_to_scan(cloud: _Cloud, p: np.ndarray, n: np.ndarray, radius: float = 0
     return p + float(np.median(along[m])) * n
 
 
-def _model_to_scan_cost(cloud: _Cloud, fit: _Fit, side: str) -> float:
-    """Mean Geman-McClure cost of the fitted model's central visible torso (a fixed 15 x 20 grid over
-    |x| < 0.6 a, 0.25 L < y < 0.85 L) to the nearest scan point: high when the model extends where the
-    scan shows no body."""
-    prof = fit.prof
-    y = np.repeat(np.linspace(0.25, 0.85, 20) * prof.length, 15)
-    x = np.tile(np.linspace(-0.6, 0.6, 15), 20) * prof.half_width(y)
-    z = prof.surface_z(x, y, "front" if side == "front" else "back")
-    pts = _transform(_inv(fit.body_from_scan), np.stack([x, y, z], axis=1))
-    d, _ = cloud.tree.query(pts, k=1)
-    return _robust_cost(d)
-
-
 def _coverage(cloud_body: np.ndarray, prof: TorsoProfile, side: str, rng: np.random.Generator) -> float:
     """Share of the fitted model's visible central torso (|x| < 0.6 a, 0.15 L < y < 0.85 L) near a scan point."""
     m = 400
@@ -648,7 +649,7 @@ def _register(
         if r.name in seen:
             continue
         seen.add(r.name)
-        fits.append((_fit_shape(cloud, t, r.shape), r))
+        fits.append((_fit_shape(cloud, t, r.shape, side), r))
         if len(fits) >= n_shortlist:
             break
     fits.sort(key=lambda f: f[0].cost)
@@ -659,16 +660,19 @@ def _register(
     for _c, r, t in ranked:
         if r.shape.sex == fits[0][1].shape.sex and r.shape.height_m in statures - tried:
             tried.add(r.shape.height_m)
-            fits.append((_fit_shape(cloud, t, r.shape), r))
+            fits.append((_fit_shape(cloud, t, r.shape, side), r))
     fits.sort(key=lambda f: f[0].cost)
     best, ref = fits[0]
     ambiguity = _ambiguity(fits, side)
     child = [f.cost for f, r in fits if r.shape.height_m < CHILD_M]
-    child_ratio = min(child) / max(best.cost, 1e-12) if child and ref.shape.height_m >= CHILD_M else math.inf
+    # Front scans only: from the back, child models reach adult costs on adult backs too (measured: the
+    # MakeHuman young woman's back, ratio 1.02), and back points barely depend on the body's scale.
+    adult_front = side == "front" and ref.shape.height_m >= CHILD_M
+    child_ratio = min(child) / max(best.cost, 1e-12) if child and adult_front else math.inf
     # Side test: the other side's model, fitted from the mirrored pose (180 degrees about the body's y
     # axis, which puts the model's other side onto the scanned surface).
     flip = np.diag([-1.0, 1.0, -1.0, 1.0])
-    alt = _fit_shape(cloud, flip @ best.body_from_scan, ref.shape)
+    alt = _fit_shape(cloud, flip @ best.body_from_scan, ref.shape, side)
     side_ratio = alt.cost / max(best.cost, 1e-12)
     return _finish(
         cloud,
@@ -708,6 +712,19 @@ def _finish(
     lm_body = _landmarks_body(fit.prof, fit.shape, side)
     lms: dict[str, np.ndarray] = {}
     for k, p in lm_body.items():
+        if side == "front" and not k.startswith("nipple") and fit.shape.breast_drop > PTOSIS_M:
+            # Under a hanging breast (bump > 5 mm there) the clinical point is on the chest wall, which a
+            # front camera does not see: place it on the model's bump-free surface instead of snapping it
+            # onto the breast (MakeHuman old heavy female: mitral and lower lung points 4-6 cm in front of
+            # the skin). Without ptosis the breast's surface is the skin the stethoscope touches.
+            bump = float(fit.prof.bump(np.array([p[0]]), np.array([p[1]]))[0])
+            if bump > BREAST_NO_SNAP_M:
+                g = fit.prof.shape_fn(
+                    np.array([p[0]]) / fit.prof.half_width(np.array([p[1]])), np.array([p[1]])
+                )
+                q = np.array([p[0], p[1], float(fit.prof.depth(np.array([p[1]]), "front")[0] * g[0])])
+                lms[k] = _transform(s_b, q[None])[0]
+                continue
         n_body = _surface_normal(fit.prof, p, side)
         ps = _transform(s_b, p[None])[0]
         ns = s_b[:3, :3] @ n_body

@@ -82,6 +82,23 @@ def test_reference_models_cached_and_varied() -> None:
     assert len(refs) >= 6 and refs[0] is reference_models()[0]
     assert {r.shape.sex for r in refs} == {"male", "female"}
     assert min(r.shape.bmi for r in refs) <= 20 and max(r.shape.bmi for r in refs) >= 34
+    # a child-size model per sex, shorter than the small adults
+    assert {r.shape.sex for r in refs if r.shape.height_m < 1.35} == {"male", "female"}
+    assert min(r.profile.length for r in refs if r.profile is not None) < 0.43
+
+
+def test_breast_drop_lowers_nipples_and_breasts_only() -> None:
+    from planning.body_model import _profile, landmark_xy
+
+    base = BodyShape(bmi=30, height_m=1.6, sex="female")
+    hung = BodyShape(bmi=30, height_m=1.6, sex="female", breast_drop=0.04)
+    a, b = landmark_xy(_profile(base), base), landmark_xy(_profile(hung), hung)
+    assert b["nipple-l"][1] == pytest.approx(a["nipple-l"][1] - 0.04)
+    assert b["heart-aortic"] == a["heart-aortic"]  # the rib cage does not move
+    bumps_a, bumps_b = _profile(base).bumps, _profile(hung).bumps
+    assert bumps_b[0][1] == pytest.approx(bumps_a[0][1] - 0.04)
+    with pytest.raises(BodyModelError, match="breast_drop"):
+        BodyShape(breast_drop=0.5).validate()
 
 
 def test_load_reference_round_trip_and_errors(tmp_path: Path) -> None:
