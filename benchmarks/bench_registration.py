@@ -17,6 +17,9 @@
 * **Baseline, same run**: the paper's pipeline (:func:`planning.registration.register_paper_pipeline`,
   FPFH + RANSAC, ICP, trimesh ``nricp_amberg`` on a 600-vertex template of the BMI-24 male reference) on
   the MakeHuman front scans and on the first simulated subjects.
+* **Patient record given**: the same MakeHuman bodies again with ``register(..., patient_sex=,
+  patient_height_m=)`` from the data set's metadata (sex left unknown for the 11-year-old, whose phenotype
+  is half way), i.e. the references of :func:`planning.body_model.patient_references`; reported apart.
 * **Verdict**: ``--trials`` scans each of a box, a plain cylinder and a back given as the front; the share
   judged doubtful, and the share of good registrations (max landmark error <= 0.035 m) judged doubtful.
   A registration is *wrong* when its max landmark error exceeds 0.035 m; none may be judged good.
@@ -108,6 +111,14 @@ def _mh_bodies():
     return out
 
 
+def _mh_patient(name: str) -> dict:
+    """The record a clinic would have: standing height, and sex unless the phenotype is in between."""
+    meta = json.loads((DATA / "meshes_meta.json").read_text())["bodies"][name]
+    g = float(meta["phenotype"]["gender"])
+    sex = "male" if g > 0.75 else "female" if g < 0.25 else None
+    return {"patient_sex": sex, "patient_height_m": float(meta["height_m"])}
+
+
 def _shape_mesh(kind: str, rng: np.random.Generator):
     """A box or a plain cylinder of torso size, as a BodyModel without landmarks."""
     import trimesh
@@ -140,14 +151,20 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
     mhs = _mh_bodies()
     trials: list[Trial] = []
     base_trials: list[Trial] = []
+    patient_trials: list[Trial] = []
     verdict_rows: dict[str, list[str]] = {"box": [], "cylinder": [], "back-as-front": []}
     n_base_sim = min(4, len(sims)) if baseline else 0
-    total = 2 * len(sims) + 2 * len(mhs) + 3 * n_trials + (len(mhs) + n_base_sim if baseline else 0)
+    total = 2 * len(sims) + 4 * len(mhs) + 3 * n_trials + (len(mhs) + n_base_sim if baseline else 0)
     with Progress(disable=not progress, transient=True, console=None) as prog:
         task = prog.add_task("registration bench", total=total)
 
         def one(
-            body, group: str, side: Literal["front", "back"], bmi: float | None, base: bool = False
+            body,
+            group: str,
+            side: Literal["front", "back"],
+            bmi: float | None,
+            base: bool = False,
+            patient: dict | None = None,
         ) -> None:
             world = random_rigid(rng)
             pts, nrm, _cam = simulate_scan(body, side, rng, world_from_body=world)
@@ -155,14 +172,14 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
             if base:
                 res = register_paper_pipeline(pts, None, side, refs[1], seed=seed)
             else:
-                res = register(pts, None, side, seed=seed)
+                res = register(pts, None, side, seed=seed, **(patient or {}))
             dt, dc = time.perf_counter() - t0, time.process_time() - c0
             tr = Trial(
                 body.name, group, side, bmi, _errors(res.landmarks, body.landmarks, world), res.verdict, dt
             )
             tr.reasons = list(res.reasons)
             tr.cpu_seconds = dc
-            (base_trials if base else trials).append(tr)
+            (base_trials if base else patient_trials if patient is not None else trials).append(tr)
             prog.advance(task)
 
         for b in sims:
@@ -171,6 +188,9 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
         for b in mhs:
             for side in SIDES:
                 one(b, "makehuman", side, None)
+        for b in mhs:  # the same bodies with the patient's sex and height given, as a clinic's record would
+            for side in SIDES:
+                one(b, "makehuman", side, None, patient=_mh_patient(b.name))
         if baseline:
             for b in mhs:
                 one(b, "makehuman", "front", None, base=True)
@@ -186,7 +206,15 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
             pts, _n, _c = simulate_scan(body, "back", rng, world_from_body=random_rigid(rng))
             verdict_rows["back-as-front"].append(register(pts, None, "front", seed=seed).verdict)
             prog.advance(task)
-    return _summarise(trials, base_trials, verdict_rows, have_mh=bool(mhs))
+    out = _summarise(trials, base_trials, verdict_rows, have_mh=bool(mhs))
+    out["groups"]["makehuman_patient_given"] = _stats(patient_trials)
+    out["groups"]["makehuman_patient_given_judged_good"] = _stats(
+        [t for t in patient_trials if t.verdict == "good"]
+    )
+    out["patient_given_wrong_judged_good"] = sum(
+        1 for t in patient_trials if t.max_err > WRONG_M and t.verdict == "good"
+    )
+    return out
 
 
 def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
@@ -305,6 +333,8 @@ def _print(summary: dict) -> None:
     row("ours, MakeHuman unseen 4 bodies", g["makehuman_unseen"])
     row("ours, MakeHuman unseen, judged good", g["makehuman_unseen_judged_good"])
     row("ours, MakeHuman nipples (front)", g["makehuman_nipples"])
+    if "makehuman_patient_given" in g:
+        row("ours, MakeHuman, patient's sex + height given", g["makehuman_patient_given"])
     row("baseline (paper pipeline), MakeHuman nipples", g["baseline_makehuman_nipples"])
     row("baseline, MakeHuman front, all landmarks", g["baseline_makehuman_front"])
     row("baseline, simulated front", g["baseline_sim_front"])
@@ -341,6 +371,11 @@ def _print(summary: dict) -> None:
         f"wrong registrations (max err > {WRONG_M} m): {summary['wrong']}, of which judged good: "
         f"{summary['wrong_judged_good']} (target 0)"
     )
+    if "patient_given_wrong_judged_good" in summary:
+        con.print(
+            "with the patient's sex and height given, wrong registrations judged good: "
+            f"{summary['patient_given_wrong_judged_good']}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,7 @@
-"""`auscultate register SCAN.ply [--side front|back] [--json]`: register a point-cloud file.
+"""`auscultate register SCAN.ply [--side front|back] [--sex male|female] [--height M] [--json]`.
+
+Registers a point-cloud file; ``--sex`` and ``--height`` (when the record gives them) select references of
+the patient's sex and stature (:func:`planning.body_model.patient_references`).
 
 Prints the landmarks (name, x, y, z in the scan's frame), the fitness and the verdict; with ``--json`` one
 object ``{"landmarks": {name: [x, y, z]}, "fitness", "residual_m", "verdict", "reasons", "reference",
@@ -21,15 +24,28 @@ def register_command(
     scan: Path = typer.Argument(..., help="point cloud file (.ply, .pcd, .xyz), metres, any rigid frame"),
     side: str = typer.Option("front", "--side", help="which side of the body the camera saw: front or back"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON object instead of a table"),
+    sex: str | None = typer.Option(None, "--sex", help="the patient's sex if known: male or female"),
+    height: float | None = typer.Option(
+        None, "--height", help="the patient's standing height in metres if known (1.2-2.3)"
+    ),
 ) -> None:
     """Register the reference body models onto SCAN and print the auscultation landmarks."""
     if side not in ("front", "back"):
         print(f"error: --side must be 'front' or 'back', got {side!r}", file=sys.stderr)
         raise typer.Exit(2)
+    if sex not in (None, "male", "female"):
+        print(f"error: --sex must be 'male' or 'female', got {sex!r}", file=sys.stderr)
+        raise typer.Exit(2)
     t0 = time.perf_counter()
     try:
         points, normals = read_point_cloud(Path(scan))
-        res = register(points, normals, side)  # type: ignore[arg-type]
+        res = register(
+            points,
+            normals,
+            side,  # type: ignore[arg-type]
+            patient_sex=sex,  # type: ignore[arg-type]
+            patient_height_m=height,
+        )
     except RegistrationInputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise typer.Exit(2) from None

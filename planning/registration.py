@@ -72,10 +72,12 @@ from scipy.spatial.transform import Rotation
 
 from planning.body_model import (
     BodyModel,
+    BodyModelError,
     BodyShape,
     TorsoProfile,
     _profile,
     landmark_xy,
+    patient_references,
     reference_models,
 )
 from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
@@ -581,16 +583,29 @@ def register(
     seed: int = 0,
     *,
     n_shortlist: int = 3,
+    patient_sex: Literal["male", "female"] | None = None,
+    patient_height_m: float | None = None,
 ) -> RegistrationResult:
     """Register the best of ``references`` (default: :func:`reference_models`) onto a one-side scan.
 
     ``points`` (N, 3) metres in any rigid frame; ``normals`` optional (pointing to the camera). Returns
     the side's landmarks in the scan frame and the verdict figures (module docstring). Deterministic for
-    a given ``seed``. Raises :class:`RegistrationInputError` for unusable input. Open3D's console
-    warnings are silenced for the call (they go to stdout and would corrupt ``--json`` output).
+    a given ``seed``. ``patient_sex`` / ``patient_height_m``, when known and no ``references`` are given,
+    select :func:`planning.body_model.patient_references` instead of the built-in set. Raises
+    :class:`RegistrationInputError` for unusable input. Open3D's console warnings are silenced for the
+    call (they go to stdout and would corrupt ``--json`` output).
     """
     import open3d as o3d
 
+    if references is None and (patient_sex is not None or patient_height_m is not None):
+        if patient_sex not in (None, "male", "female"):
+            raise RegistrationInputError(
+                f"patient sex {patient_sex!r} must be 'male' or 'female' (or unknown)"
+            )
+        try:
+            references = patient_references(patient_sex, patient_height_m)
+        except BodyModelError as exc:
+            raise RegistrationInputError(str(exc)) from None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         return _register(points, normals, side, references, seed, n_shortlist=n_shortlist)
 

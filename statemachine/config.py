@@ -62,6 +62,19 @@ class RegistrationConfig:
     #: width of the negative exponential at each landmark (the paper gives none; calibrated once with the
     #: Table I protocol, see benchmarks/bench_table1.py)
     prior_decay_m: float = field(default=0.02, metadata=_rng(0.001, 0.5, True))
+    #: the patient's sex and standing height (m) from the record, when known: registration then uses
+    #: references of that sex and stature (planning.body_model.patient_references); 0 = unknown
+    patient_sex: Literal["unknown", "male", "female"] = field(
+        default="unknown", metadata={"choices": ("unknown", "male", "female")}
+    )
+    patient_height_m: float = field(default=0.0, metadata=_rng(0.0, 2.3))
+
+    def __post_init__(self) -> None:
+        if 0.0 < self.patient_height_m < 1.2:
+            raise ConfigError(
+                f"registration.patient_height_m: {self.patient_height_m} m is below 1.2 m; give the standing "
+                "height in metres, or 0 if unknown"
+            )
 
 
 @dataclass(frozen=True)
@@ -146,7 +159,9 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
         if allowed:
             bad = [v for v in value if v not in allowed]
             if bad or not value or len(set(value)) != len(value):
-                raise ConfigError(f"{key}: {value!r} is not allowed; use distinct items of {', '.join(allowed)}")
+                raise ConfigError(
+                    f"{key}: {value!r} is not allowed; use distinct items of {', '.join(allowed)}"
+                )
         return tuple(value)
     if hint is bool:
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
@@ -168,7 +183,9 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
         rng = meta.get("range")
         if rng:
             lo, hi, lo_open = rng
-            if (lo is not None and (value < lo or (lo_open and value == lo))) or (hi is not None and value > hi):
+            if (lo is not None and (value < lo or (lo_open and value == lo))) or (
+                hi is not None and value > hi
+            ):
                 left = "(" if lo_open else "["
                 raise ConfigError(f"{key}: {value} is out of range; allowed {left}{lo}, {hi}]")
         return value
@@ -186,7 +203,9 @@ def _build(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(f"unknown setting {prefix}{unknown[0]}; known: {', '.join(prefix + k for k in fields)}")
+        raise ConfigError(
+            f"unknown setting {prefix}{unknown[0]}; known: {', '.join(prefix + k for k in fields)}"
+        )
     kwargs = {k: _coerce(prefix + k, hints[k], v, fields[k].metadata) for k, v in data.items()}
     return cls(**kwargs)
 
@@ -214,7 +233,9 @@ def parse_overrides(items: list[str]) -> list[tuple[str, str]]:
     return out
 
 
-def load_config(path: Path | None = None, overrides: list[str] | None = None, base: dict[str, Any] | None = None) -> ExamConfig:
+def load_config(
+    path: Path | None = None, overrides: list[str] | None = None, base: dict[str, Any] | None = None
+) -> ExamConfig:
     """Defaults, then the TOML file, then ``key=value`` overrides; validated as a whole."""
     data: dict[str, Any] = dict(base or {})
     if path is not None:

@@ -138,7 +138,9 @@ class Exam(ExamModel):
             approach_distance_m=cfg.motion.approach_distance_m,
         )
         #: every arm command goes through the safety layer, which logs what it actually sends
-        self.arm = SafeArm(_PoseTracker(devices.arm), limits, on_action=self._emit_none, on_command=self._emit_none)
+        self.arm = SafeArm(
+            _PoseTracker(devices.arm), limits, on_action=self._emit_none, on_command=self._emit_none
+        )
         self.machine = ExamMachine(self, self._on_transition)
         self._phases = [_Phase(p.split(":")[0], p.split(":")[1]) for p in cfg.phases]
         self._phase_i = 0
@@ -181,7 +183,11 @@ class Exam(ExamModel):
                 sink(ev)
             except Exception as e:  # noqa: BLE001 - a view must never stop the exam
                 self.sinks.remove(sink)
-                self.emit(m.Note(level="error", text=f"a sink failed and was turned off: {e.__class__.__name__}: {e}"))
+                self.emit(
+                    m.Note(
+                        level="error", text=f"a sink failed and was turned off: {e.__class__.__name__}: {e}"
+                    )
+                )
         return ev
 
     def _emit_none(self, payload: Message) -> None:
@@ -211,7 +217,9 @@ class Exam(ExamModel):
             result = getattr(e, "result", None)
             if isinstance(result, Message):  # e.g. the press trace that tripped the force limit
                 self.emit(result)
-            self.emit(m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE))
+            self.emit(
+                m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE)
+            )
             raise
         self.emit(reply)
         return reply
@@ -285,7 +293,9 @@ class Exam(ExamModel):
             )
         )
         for d in self.devices.all():
-            self.emit(m.DeviceIdentity(device=d.family, implementation=type(d).__name__, device_id=d.device_id))
+            self.emit(
+                m.DeviceIdentity(device=d.family, implementation=type(d).__name__, device_id=d.device_id)
+            )
         try:
             self._poll()
             self.fire("start")
@@ -370,7 +380,9 @@ class Exam(ExamModel):
         if len(pts) == 0 or finite.sum() < 500:
             if self._reg_attempts.get(side, 0) < 1:
                 self._reg_attempts[side] = self._reg_attempts.get(side, 0) + 1
-                self.note(f"scan of the {side} has {int(finite.sum())} valid points; scanning again", "warning")
+                self.note(
+                    f"scan of the {side} has {int(finite.sum())} valid points; scanning again", "warning"
+                )
                 return
             raise ExamAbort(f"scan of the {side} has {int(finite.sum())} valid points (need at least 500)")
         if not finite.all():
@@ -384,14 +396,22 @@ class Exam(ExamModel):
         side = self.phase.side
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
-        res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed)
+        rc = self.cfg.registration
+        patient: dict[str, object] = {}
+        if rc.patient_sex != "unknown":
+            patient["patient_sex"] = rc.patient_sex
+        if rc.patient_height_m > 0:
+            patient["patient_height_m"] = rc.patient_height_m
+        res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed, **patient)
         # Registration's floating point differs between processes in the last bits (measured: 1e-13 m;
         # Open3D/NumPy reductions depend on memory alignment), so its results are quantized where they
         # become a decision: 0.1 µm for positions, far below the mm accuracy of a registration. Everything
         # downstream uses the quantized values, so replay is byte for byte.
         reg = m.Registration(
             side=side,  # type: ignore[arg-type]
-            landmarks={k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())},
+            landmarks={
+                k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())
+            },
             body_frame=np.round(np.asarray(res.body_frame, np.float64), 9),
             fitness=round(float(res.fitness), 6),
             residual_m=round(float(res.residual_m), 9),
@@ -415,7 +435,9 @@ class Exam(ExamModel):
             if n < 1:
                 self._reg_attempts[side] = n + 1
                 self.emit(m.ReviewDecision(side=side, decision="reject", operator="auto"))  # type: ignore[arg-type]
-                self.note(f"registration of the {side} is doubtful ({'; '.join(reg.reasons)}); scanning again")
+                self.note(
+                    f"registration of the {side} is doubtful ({'; '.join(reg.reasons)}); scanning again"
+                )
                 self.fire("reject")
                 return
             raise ExamAbort(
@@ -446,7 +468,11 @@ class Exam(ExamModel):
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
         self._cands[side] = self.comp.candidate_set(
-            np.asarray(pc.points, np.float64), normals, reg.body_frame, side, voxel_m=self.cfg.registration.voxel_m
+            np.asarray(pc.points, np.float64),
+            normals,
+            reg.body_frame,
+            side,
+            voxel_m=self.cfg.registration.voxel_m,
         )
         self.fire("accept")
 
@@ -542,7 +568,10 @@ class Exam(ExamModel):
     def _do_Approach(self) -> None:
         mc = self.cfg.motion
         assert self._sel_point is not None and self._sel_normal is not None
-        pose = tuple(float(v) for v in self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m))
+        pose = tuple(
+            float(v)
+            for v in self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m)
+        )
         contact = tuple(float(v) for v in self.comp.approach_pose(self._sel_point, self._sel_normal, 0.0))
         self.emit(
             m.ApproachPlanned(
@@ -555,7 +584,9 @@ class Exam(ExamModel):
         )
         if self.cfg.autonomy == "step":
             self._pending_confirm.clear()  # only a confirmation given for this press counts
-            self._wait_for("confirm_press", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s)
+            self._wait_for(
+                "confirm_press", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s
+            )
             if not self._pending_confirm.pop(0).accept:
                 self._skip("operator skipped the press")
                 return
@@ -578,7 +609,11 @@ class Exam(ExamModel):
 
     def _skip(self, reason: str) -> None:
         ph = self.phase
-        self.emit(m.AttemptSkipped(region=self._sel.region, attempt=self.xs.attempt, index=int(self._sel.index), reason=reason))
+        self.emit(
+            m.AttemptSkipped(
+                region=self._sel.region, attempt=self.xs.attempt, index=int(self._sel.index), reason=reason
+            )
+        )
         for end in ph.policy.skip(self._sel, reason):
             self._region_done(end)
         self.fire("skip")
@@ -599,7 +634,9 @@ class Exam(ExamModel):
         if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
             raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
         if not r.contact:
-            self.note(f"no contact within {req.max_travel:.3f} m ({r.reason}); skipping this point", "warning")
+            self.note(
+                f"no contact within {req.max_travel:.3f} m ({r.reason}); skipping this point", "warning"
+            )
             self._audio = None
             self.fire("no_contact")
             return
@@ -617,8 +654,10 @@ class Exam(ExamModel):
         if self.xs.in_contact and st.t_ns > 0:
             age = (self.clock.now_ns() - st.t_ns) / 1e9
             if age > self.cfg.safety.wrench_timeout_s:
-                raise ExamAbort(f"watchdog: no wrench sample for {age:.2f} s while in contact "
-                                f"(limit {self.cfg.safety.wrench_timeout_s:.2f} s)")
+                raise ExamAbort(
+                    f"watchdog: no wrench sample for {age:.2f} s while in contact "
+                    f"(limit {self.cfg.safety.wrench_timeout_s:.2f} s)"
+                )
 
     def _do_Record(self) -> None:
         rc = self.cfg.recording

@@ -45,6 +45,9 @@ def test_toml_file_and_overrides(tmp_path):
         ("phases=front:heart,side:liver", r"phases: .* is not allowed"),
         ("noequals", r"expected key=value"),
         ("autonomy=yolo", r"autonomy: 'yolo' is not allowed"),
+        ("registration.patient_height_m=175", r"registration.patient_height_m: 175.0 is out of range"),
+        ("registration.patient_height_m=0.9", r"patient_height_m: 0.9 m is below 1.2 m"),
+        ("registration.patient_sex=x", r"registration.patient_sex: 'x' is not allowed"),
     ],
 )
 def test_bad_values_name_the_key_and_the_allowed_range(override, match):

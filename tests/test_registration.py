@@ -182,6 +182,42 @@ def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
     assert bad.exit_code == 2 and "error:" in bad.output and "Traceback" not in bad.output
     side = runner.invoke(app, [str(tmp_path / "scan.ply"), "--side", "top"])
     assert side.exit_code == 2
+    known = runner.invoke(app, [str(tmp_path / "scan.ply"), "--json", "--sex", "male", "--height", "1.75"])
+    assert known.exit_code == 0, known.output
+    assert json.loads(known.stdout)["reference"].startswith("patient-male-h1.75")
+    for bad_args in (["--sex", "m"], ["--height", "175"]):
+        r = runner.invoke(app, [str(tmp_path / "scan.ply"), *bad_args])
+        assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output, r.output
+
+
+def test_patient_references_follow_the_record() -> None:
+    from planning.body_model import BodyModelError, patient_references
+
+    child = patient_references(None, 1.31)
+    assert {r.shape.sex for r in child} == {"male", "female"}
+    assert all(r.shape.height_m == 1.31 and r.shape.bmi < 30 for r in child)
+    adult = patient_references("female", 1.6)
+    assert {r.shape.sex for r in adult} == {"female"} and max(r.shape.bmi for r in adult) >= 35
+    assert patient_references("female", 1.6)[0] is adult[0]  # cached
+    assert {r.shape.sex for r in patient_references("male", None)} == {"male"}
+    with pytest.raises(BodyModelError, match="1.2..2.3"):
+        patient_references("male", 0.8)
+
+
+def test_known_height_registers_a_short_adult() -> None:
+    """A 1.45 m woman (shorter than every built-in adult reference): with her height given the fit is as
+    accurate as the blind one, and the reference used is hers."""
+    rng = np.random.default_rng(4)
+    body = make_body(BodyShape(bmi=27.0, height_m=1.45, sex="female"), rng)
+    world = random_rigid(rng)
+    pts, _n, _c = simulate_scan(body, "front", rng, world_from_body=world)
+    res = register(pts, None, "front", seed=0, patient_sex="female", patient_height_m=1.45)
+    assert res.reference.startswith("patient-female-h1.45")
+    errs = _err(res.landmarks, body.landmarks, world)
+    # landmark offsets of up to 2 cm are drawn on purpose (anatomy a scan cannot see)
+    assert max(errs.values()) < 0.03
+    with pytest.raises(RegistrationInputError, match="outside 1.2..2.3"):
+        register(pts, None, "front", patient_height_m=3.0)
 
 
 def test_simulate_scan_frames_and_errors() -> None:
