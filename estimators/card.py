@@ -24,22 +24,79 @@ LICENSES = """\
 """
 
 
-LIMITS = {
-    "heart": (
-        "**Limitations.** The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
-        " a convention; the held-out split has only 44 real recordings (28 PASCAL patient groups), so its AUC moves"
-        " by about +-0.06 between splits (see the grouped CV). The real-label AUC is below the 0.90 target: a"
-        " logistic model trained on the real labels alone reaches about 0.90 in grouped CV on these"
-        " features, and mixing in the degradations costs ~0.03-0.05 AUC while making the score continuous."
-        " PhysioNet 2016 is not used (no quality labels in the bundle)."
-    ),
-    "lung": (
+def _limits(s: str, rep: dict[str, Any]) -> str:
+    """The limitations paragraph, with this report's numbers."""
+    m = rep["model"]
+    cv_ = rep.get("group_cv") or {}
+    pool = cv_.get("pooled") or {}
+    f = _fmt
+    if s == "heart":
+        return (
+            "**Limitations.** The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
+            f" a convention. The held-out split has only {m.get('n_real')} real recordings, and its AUC"
+            f" ({f(m.get('auc_real'))}) sits well below the patient-grouped CV ({f(cv_.get('auc_real_mean'))}"
+            f" mean of folds, {f(pool.get('auc_real'))} pooled out-of-fold over all {pool.get('n_real')}"
+            " recordings; fold AUCs range over about +-0.06): this split is a hard one. The pooled"
+            " out-of-fold figure (every recording scored by a model that never saw its patient) is the most"
+            " stable estimate. **The 0.90 AUC target is not met** on any of the three; the 4 s crop AUC"
+            f" is {f(cv_.get('auc_crop4_mean'))} / {f(pool.get('auc_crop4'))} in CV (mean / pooled) and"
+            f" {f(m.get('auc_crop4'))} on the split, against its 0.82 target. A logistic model"
+            " trained on the real labels alone reaches about 0.89 on the same folds, which bounds what these"
+            " features carry; see *What was tried*. PhysioNet 2016 is not used (no quality labels in the"
+            " bundle)."
+        )
+    return (
         "**Limitations.** No real lung quality labels exist here: the score is learnt from degradations of"
         " 10 ICBHI recordings of 5 patients (4 devices) and from the simulator, and is checked only on"
-        " them. With 5 patients the held-out split is a single patient (MAE 0.08-0.20 depending on"
-        " which, see the leave-one-patient-out CV); the 0.0733 target is not met in CV."
+        f" them. With 5 patients the held-out split is a single patient (MAE {f(m.get('mae_degraded'))});"
+        " the grouped CV is leave-one-patient-out (per-fold MAE "
+        + ", ".join(f(x.get("mae_degraded")) for x in cv_.get("folds", []))
+        + f"; mean {f(cv_.get('mae_degraded_mean'))}, pooled out-of-fold {f(pool.get('mae_degraded'))},"
+        " pooled weighs patient 104's 6 recordings most). **The 0.0733 target is not met**: the"
+        " sources differ (patient 105's Meditron recording is mostly hiss above 1 kHz, 102's has 95 % of"
+        " its power below 50 Hz), and a model trained on four patients misjudges the fifth's clean sound."
         " Crackles and wheezes are treated as part of the lung sound, not as noise."
-    ),
+    )
+
+
+TRIED = {
+    "heart": [
+        "Measured with a fixed ExtraTrees (or logistic) model on cached features, 25 % patient split and"
+        " patient-grouped 5-fold CV (pooled out-of-fold AUC / MAE on degradations), against 0.870 / 0.084"
+        " for the same fixed model on the previous features:",
+        "* weighting the real labelled rows x2, x4, x8: AUC 0.867-0.869, MAE 0.090-0.107 (worse);",
+        "* 4 extra random 3-6 s crops per PASCAL recording as training rows: AUC 0.848 (worse; a crop of a"
+        " 'noisy' recording is often clean, so the crops add label noise); not kept;",
+        "* blending with a logistic model fitted on the real labels only, `(1-w) reg + w (0.25 + 0.55 p)`:"
+        " w 0.2-0.5 gives AUC 0.878-0.885 but MAE 0.104-0.150; a gated blend likewise; not kept;",
+        "* stacking the (cross-fitted) logistic probability as an extra regressor input: AUC 0.868-0.875,"
+        " MAE 0.077-0.093; not kept (no AUC gain worth a custom estimator);",
+        "* new features: windowed periodicity, beat regularity, envelope peak-interval CV, high-frequency"
+        " burst share, tonal lines, in-band tilt: AUC about unchanged (0.865-0.872); frame-wise percentiles"
+        " of the >250/600/1000 Hz power shares: no gain (not kept); `lost_frac` (clipping/dropout share):"
+        " MAE 0.084 -> 0.079, AUC 0.865 -> 0.872 (kept);",
+        "* SNR of the degradations measured inside the heart band instead of over the whole signal: AUC"
+        " 0.858, MAE 0.088 (no gain; not kept).",
+    ],
+    "lung": [
+        "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
+        " out-of-fold MAE; the same fixed model on the previous features and corpus: 0.163 pooled, 0.138"
+        " mean of folds):",
+        "* `dropout_frac` fixed (its median reference made a mostly-dropped recording score near 0) and"
+        " new level detectors (`tonal_prom`/`tonal_share` for hum, `hf_burst_share` for rub,"
+        " `hi_band_loss` for muffling): 0.163 -> 0.145 (with 24 copies per crop);",
+        "* 48 degraded copies per 7 s of source instead of 12: 0.145 -> 0.120; 96: no further gain;",
+        "* only the level detectors as inputs (`--features detectors`, dropping absolute spectral shape"
+        " that reads the chest piece): 0.120 -> 0.096;",
+        "* degrading at the 4 kHz working rate (white noise of `muffle` made at 44.1 kHz lost ~10 dB when"
+        " resampled): muffle MAE 0.16 -> 0.085;",
+        "* `lost_frac`: 0.096 -> 0.087 (clip 0.079 -> 0.058, dropout 0.092 -> 0.074);",
+        "* SNR measured inside the 200-1000 Hz band (all additive kinds, or real noise only): worse (0.131"
+        " and 0.110 with detectors), not kept; stronger device recolouring (tilt +-1.0, +-1.5): split"
+        " better, CV unchanged, not kept; HistGradientBoosting, additive HGB, KNN, SVR, RF: no better than"
+        " ExtraTrees; balancing patients' weights: no change.",
+        "* per-kind MAE that remains high: real noise (heart over lung) 0.13-0.14 and ambient 0.10.",
+    ],
 }
 
 
@@ -88,8 +145,17 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         "Pre-processing: resample to 4 kHz, spectral-gating noise reduction (noisereduce, stationary,",
         f"n_fft 256), zero-phase Butterworth band-pass ({'50-250' if s == 'heart' else '200-1000'} Hz).",
         "",
-        "Features (formulas and sources in `estimators/features.py`): "
+        "Features computed (formulas and sources in `estimators/features.py`): "
         + ", ".join(f"`{n}`" for n in FEATURE_NAMES),
+        "",
+        "Features this model uses: "
+        + (
+            "all of them."
+            if list(rep.get("features_used", FEATURE_NAMES)) == list(FEATURE_NAMES)
+            else ", ".join(f"`{n}`" for n in rep["features_used"])
+            + " (`--features detectors`: the degradation level detectors only; the absolute spectral"
+            " shape features read the ICBHI chest piece more than the quality, see `LUNG_DETECTORS`)."
+        ),
         "",
         "## Training data and labels",
         "",
@@ -109,7 +175,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "* **No real lung quality labels** are at hand. ICBHI 2017 recordings are taken as clean sources",
             "  (quality 0.8) and **graded degradations** of them give continuous labels `0.8 * (1 - level)`: real",
             "  noise (PASCAL clean heart recordings = heart over lung), pink ambient noise, rub, motor hum,",
-            "  clipping, muffling, dropout.",
+            "  clipping, muffling, dropout. Degraded copies are made at the 4 kHz working rate (44.1 kHz",
+            "  sources are resampled first).",
         ]
     lines += [
         "* **Simulator** recordings (`adapters.sim.sound.synthesize`): label `quality * force_factor(force)`,",
@@ -181,24 +248,53 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     ]
     for name, mean, std in rep["importance"]:
         lines.append(f"| {name} | {mean:.4f} | {std:.4f} |")
-    lines += ["", "## Targets (issue 4) and where this model stands", ""]
     cv_ = rep.get("group_cv") or {}
+    pool = cv_.get("pooled") or {}
+    if cv_.get("pooled_reliability"):
+        lines += [
+            "",
+            "### Reliability on real labels (pooled out-of-fold, grouped CV: every recording scored by a"
+            " model that did not train on its patient)",
+            "",
+            "| score bin | n | mean score | share labelled good |",
+            "| --- | --- | --- | --- |",
+        ]
+        for r in cv_["pooled_reliability"]:
+            lines.append(
+                f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
+            )
+    if pool.get("mae_degraded_by_kind"):
+        lines += [
+            "",
+            "MAE on degradations by kind (pooled out-of-fold, grouped CV): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in pool["mae_degraded_by_kind"].items()),
+        ]
+    lines += ["", "## Targets (issue 4) and where this model stands", ""]
+
+    def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any]:
+        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key)
+
     targets = (
         [
-            ("AUC good/poor, full recordings", ">= 0.90", m.get("auc_real"), cv_.get("auc_real_mean")),
-            ("AUC good/poor, 4 s crops", ">= 0.82", m.get("auc_crop4"), cv_.get("auc_crop4_mean")),
-            ("MAE graded degradations", "<= 0.0945", m.get("mae_degraded"), cv_.get("mae_degraded_mean")),
-            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None),
+            _t("AUC good/poor, full recordings", ">= 0.90", "auc_real"),
+            _t("AUC good/poor, 4 s crops", ">= 0.82", "auc_crop4"),
+            _t("MAE graded degradations", "<= 0.0945", "mae_degraded"),
+            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None, None),
         ]
         if s == "heart"
         else [
-            ("MAE graded degradations", "<= 0.0733", m.get("mae_degraded"), cv_.get("mae_degraded_mean")),
-            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None),
+            _t("MAE graded degradations", "<= 0.0733", "mae_degraded"),
+            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None, None),
         ]
     )
-    lines += ["| target | required | held-out split | grouped CV mean |", "| --- | --- | --- | --- |"]
-    lines += [f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} |" for a, b, c, d in targets]
-    lines += ["", LIMITS[s]]
+    lines += [
+        "| target | required | held-out split (25 % of patients) | grouped CV, mean of folds |"
+        " grouped CV, pooled out-of-fold |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    lines += [f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} |" for a, b, c, d, e in targets]
+    lines += ["", _limits(s, rep), "", "### What was tried for issue 4's targets", ""]
+    lines += TRIED[s]
     lines += ["", "## Package versions", ""]
     lines += [f"* {k} {v}" for k, v in rep["versions"].items()]
     lines += ["", "## Data licenses and attribution", "", LICENSES]

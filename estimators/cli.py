@@ -57,7 +57,7 @@ def train(
     n_jobs: int = 1,
     seed: int = 0,
     n_degrade: Annotated[
-        int | None, typer.Option(help="degraded copies per source (6 heart, 12 lung)")
+        int | None, typer.Option(help="degraded copies per source crop (6 heart, 48 lung)")
     ] = None,
     n_sim: int = 150,
     labeled: Annotated[
@@ -94,7 +94,7 @@ def evaluate(
     model: Annotated[Path | None, typer.Option(help="model file (default: the committed one)")] = None,
     seed: Annotated[int, typer.Option(help="corpus/split seed (the model's training seed)")] = 0,
     n_degrade: Annotated[
-        int | None, typer.Option(help="degraded copies per source (training default: 6 heart, 12 lung)")
+        int | None, typer.Option(help="degraded copies per source crop (training default: 6 heart, 48 lung)")
     ] = None,
     all_patients: Annotated[
         bool, typer.Option(help="score every patient, not only the held-out split")
@@ -123,7 +123,7 @@ def evaluate(
             sim_mod = importlib.import_module("adapters.sim.sound")
         except ImportError:
             sim_mod = None
-        nd = n_degrade if n_degrade is not None else (6 if structure.value == "heart" else 12)
+        nd = n_degrade if n_degrade is not None else (6 if structure.value == "heart" else 48)
         samples = build_corpus(structure.value, data, seed=seed, n_degrade=nd, sim_module=sim_mod)  # type: ignore[arg-type]
         test = split_groups([s.group for s in samples], 0.25, seed)
         chosen = samples if all_patients else [s for s in samples if s.group in test]

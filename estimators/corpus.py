@@ -13,6 +13,11 @@ Every sample carries its patient group so that splits never put one patient on b
   force_factor(force)`` with contact and 0 without.
 
 Recordings are cropped (10 s, and some 4 s crops) so that recording length cannot act as a shortcut.
+
+Degraded copies are made at the working rate (4 kHz): a source at another rate (ICBHI's 44.1 kHz
+recordings) is resampled first. Degrading at 44.1 kHz spread white noise (``muffle``) over 0-22 kHz, of
+which the estimator, working at 4 kHz, keeps only 0-2 kHz: the same level then meant about 10 dB less
+audible noise for a 44.1 kHz source than for a 4 kHz one, an inconsistent label (issue 4).
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .audio import read_wav, to_working_rate
+from .audio import WORKING_RATE, read_wav, to_working_rate
 from .datasets import Recording, load_circor, load_icbhi, load_labeled_folder, load_pascal
 from .degrade import KINDS, degrade, recolor
 
@@ -197,6 +202,8 @@ def build_corpus(
         if progress:
             progress(f"degrading {i + 1}/{len(sources)} {src.path.name}")
         x, fs = cache.get(src.path)
+        if fs != WORKING_RATE:  # degrade at the rate the estimator works at (see the module docstring)
+            x, fs = to_working_rate(x, fs), WORKING_RATE
         n_crops = 1 if structure == "heart" else max(1, int(x.size / fs // 7))
         for _c in range(n_crops):
             for _j in range(n_degrade):

@@ -23,7 +23,14 @@ import numpy as np
 from scipy import fft as sp_fft
 from scipy import signal, stats
 
-__all__ = ["FEATURE_NAMES", "FE", "extract_features", "sample_entropy", "clip_fraction"]
+__all__ = [
+    "FEATURE_NAMES",
+    "FE",
+    "LUNG_DETECTORS",
+    "extract_features",
+    "sample_entropy",
+    "clip_fraction",
+]
 
 Structure = Literal["heart", "lung"]
 
@@ -82,8 +89,46 @@ FEATURE_NAMES: tuple[str, ...] = (
     "inband_depth",
     "inband_snr_est",
     "inband_mod_breath",
+    "tonal_prom",
+    "tonal_share",
+    "seg_periodicity_min",
+    "seg_periodicity_med",
+    "seg_periodic_share",
+    "beat_regularity",
+    "env_peak_interval_cv",
+    "hf_burst_share",
+    "hi_band_loss",
+    "lost_frac",
 )
 """Feature order of the model's input vector."""
+
+LUNG_DETECTORS: tuple[str, ...] = (
+    "clip_frac",
+    "dropout_frac",
+    "tonal_prom",
+    "tonal_share",
+    "hf_burst",
+    "hf_burst_share",
+    "frame_energy_burst",
+    "floor_250_400",
+    "floor_400_600",
+    "floor_600_1000",
+    "spectral_flatness",
+    "inband_snr_est",
+    "inband_depth",
+    "denoise_retained",
+    "kurtosis",
+    "hi_band_loss",
+    "energy_peak_ratio",
+    "lost_frac",
+)
+"""The lung model's inputs (``--features detectors``): the level detectors of the degradations (clipping,
+dropout, hum lines, rub/handling bursts, noise floor, in-band SNR and depth, muffling tilt), without the
+absolute spectral-shape features (band shares, cepstrum, centroid, out-of-band fractions). Those differ
+more between the 5 ICBHI patients' chest pieces than between quality levels and made the lung model
+read the device; with this subset leave-one-patient-out MAE fell from 0.12 to about 0.08-0.10 in
+fixed-model experiments (model card).
+"""
 
 # heart rate range (bpm) and respiratory rate range (breaths/min) searched in the autocorrelation
 HR_RANGE = (40.0, 200.0)
@@ -263,8 +308,15 @@ def extract_features(
       ``y`` (energy-based SQI: clear heart sounds are bursts over quiet diastole).
     * ``env_cv``: coefficient of variation of the (non-normalised) envelope of ``y``.
     * ``clip_frac``: :func:`clip_fraction` of ``original`` (clipping, Grooby ``detect_clipping``).
-    * ``dropout_frac``: share of 20 ms frames of ``raw`` with RMS under 1 % of the median frame RMS
-      (dropouts, lost contact).
+    * ``dropout_frac``: share of 20 ms frames of ``raw`` with RMS under 1 % of the 95th percentile
+      frame RMS (dropouts, lost contact). The reference is the 95th percentile, not the median, so that a
+      recording that is mostly dropout still scores high (with a median reference it scored near 0).
+    * ``lost_frac``: ``min(1, max(clip_frac / 0.25, dropout_frac))``, the share of the recording lost
+      to clipping or dropout, clipping scaled by the 25 % at which :mod:`estimators.core` flags a
+      recording ``clipped`` (a combined usable-signal detector; with it the fixed-model experiments'
+      grouped-CV MAE fell by 0.005 for heart and lung, and by 0.02 on lung clip/dropout copies).
+    * Later features (``tonal_*``, ``seg_*``, ``beat_regularity``, ``env_peak_interval_cv``,
+      ``hf_burst_share``, ``hi_band_loss``): see :func:`_extra_features`.
     """
     x = raw
     y = clean
@@ -331,8 +383,9 @@ def extract_features(
     feats["clip_frac"] = clip_fraction(x if original is None else original)
     nfx = x.size // step
     frx = np.sqrt((x[: nfx * step].reshape(nfx, step) ** 2).mean(axis=1)) if nfx else np.zeros(1)
-    med = float(np.median(frx))
-    feats["dropout_frac"] = float(np.mean(frx < 0.01 * med)) if med > 0 else 1.0
+    ref = float(np.percentile(frx, 95))
+    feats["dropout_frac"] = float(np.mean(frx < 0.01 * ref)) if ref > 0 else 1.0
+    feats["lost_frac"] = min(1.0, max(feats["clip_frac"] / 0.25, feats["dropout_frac"]))
 
     # coarse spectral shape of the raw recording: log10 share of power per octave-ish band
     for a, b in ((0, 25), (25, 50), (50, 100), (100, 200), (200, 400), (400, 800), (800, 1600)):
@@ -380,8 +433,109 @@ def extract_features(
         feats["frame_energy_burst"] = float(np.percentile(lt, 95) - np.percentile(lt, 50))
     er = _envelope(bx, fs)
     feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
+    feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p)))
 
     for i, name in enumerate(FEATURE_NAMES):
         v = feats.get(name, 0.0)
         out[i] = v if np.isfinite(v) else 0.0
+    return out
+
+
+def _tonal_lines(x: np.ndarray, fs: int, lo: float = 40.0, hi: float = 1000.0) -> tuple[float, float]:
+    """``(tonal_prom, tonal_share)`` of ``x`` from a fine Welch PSD (2048-sample Hann, ~2 Hz bins).
+
+    Baseline ``B(f)``: running median of the PSD over +-25 Hz. ``tonal_prom = max_f log10(P(f) / B(f))``
+    over ``lo <= f < hi`` (a spectral peak-to-local-median ratio, the usual way to find narrow tonal
+    lines in a PSD; our own design for this project, not one of Grooby's SQIs);
+    ``tonal_share = log10(sum_{f: P(f) > 4 B(f), lo <= f < 2 kHz} (P(f) - B(f)) / sum_f P(f) + 1e-9)``: the
+    log share of power in narrow lines (motor or mains hum; about ``-SNR/10`` for a hum at ``SNR`` dB).
+    """
+    nper = 2048 if x.size >= 2048 else max(64, 1 << int(np.log2(max(x.size, 64))))
+    f, p = _welch(x, fs, nperseg=nper)
+    df = f[1] - f[0]
+    half = max(2, int(round(25.0 / df)))
+    pad = np.pad(p, half, mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
+    base = np.median(win, axis=1)[: p.size] + 1e-30
+    sel = (f >= lo) & (f < hi)
+    if not sel.any():
+        return 0.0, -9.0
+    ratio = p[sel] / base[sel]
+    prom = float(np.log10(ratio.max()))
+    excess = np.where(p > 4.0 * base, p - base, 0.0)
+    share = float(np.log10(excess[(f >= lo) & (f < 2000)].sum() / (p.sum() + 1e-30) + 1e-9))
+    return prom, share
+
+
+def _extra_features(
+    x: np.ndarray,
+    e: np.ndarray,
+    lag: int,
+    fs: int,
+    structure: Structure,
+    hp: np.ndarray,
+    psd: tuple[np.ndarray, np.ndarray],
+) -> dict[str, float]:
+    """Level detectors and heart-cycle regularity features (added for issue 4's targets).
+
+    * ``tonal_prom``, ``tonal_share``: :func:`_tonal_lines` of ``x`` (hum level).
+    * ``seg_periodicity_min``, ``seg_periodicity_med``, ``seg_periodic_share``: the envelope ``e`` is cut
+      into 3 s windows (hop 1.5 s); per window, the degree of periodicity (peak-to-valley of the
+      window's autocorrelation, heart rates 40-200 bpm, as ``periodicity_heart``); the minimum, the
+      median, and the share of windows above 0.3 (the share of the recording with a periodic
+      envelope; after the sub-sequence periodicity of Li et al. 2011, here summarised over all windows
+      instead of picking the best one).
+    * ``beat_regularity``: envelope peaks ``t_i`` (``scipy.signal.find_peaks`` on ``e`` with height 0.5,
+      distance 0.2 s); the share of peaks with another peak within ``+-10 %`` of one cycle length
+      ``T`` (the heart-rate autocorrelation lag) later: ``mean_i [min_j |t_j - t_i - T| <= 0.1 T + 1 sample]`` (S1/S2
+      regularity; a noise burst or speech gives unmatched peaks; our own design).
+    * ``env_peak_interval_cv``: coefficient of variation of the intervals between every other envelope
+      peak ``t_{i+2} - t_i`` (about one S1-S2-S1 cycle), capped at 2; 2 when under 3 peaks (cycle
+      regularity; our own design).
+    * ``hf_burst_share``: share of 100 ms frames whose energy of ``x`` above 400 Hz exceeds 4x the
+      median frame (10^0.6) (friction/handling bursts, rub; the time-share counterpart of ``hf_burst``;
+      our own design).
+    * ``hi_band_loss``: ``log10(P[0.6 B, B) / P[0.2 B, 0.6 B))`` of ``x`` (Welch PSD), ``B`` = the top band
+      edge (250 Hz heart, 1000 Hz lung): the spectral tilt across the band (muffling removes the top;
+      our own design, in the family of Grooby's PSD band ratios ``power_sdr``).
+    """
+    out: dict[str, float] = {}
+    out["tonal_prom"], out["tonal_share"] = _tonal_lines(x, fs)
+    win, hop = 3 * FE, int(1.5 * FE)
+    pers = []
+    for s0 in range(0, max(1, e.size - win + 1), hop):
+        seg = e[s0 : s0 + win]
+        if seg.size < 2 * FE:
+            break
+        sd = float(np.std(seg))
+        if sd <= 0:
+            pers.append(0.0)
+            continue
+        pers.append(_acf_peak(_autocorr((seg - seg.mean()) / sd), HR_RANGE)[2])
+    if pers:
+        pa = np.asarray(pers)
+        out["seg_periodicity_min"] = float(pa.min())
+        out["seg_periodicity_med"] = float(np.median(pa))
+        out["seg_periodic_share"] = float(np.mean(pa > 0.3))
+    pk, _ = signal.find_peaks(e, height=0.5, distance=max(1, int(0.2 * FE)))
+    if pk.size >= 3 and lag >= 2:
+        t = pk.astype(float)
+        d = np.abs(t[None, :] - t[:, None] - lag)
+        out["beat_regularity"] = float(np.mean(d.min(axis=1) <= 0.1 * lag + 1.0))
+        iv = t[2:] - t[:-2]
+        out["env_peak_interval_cv"] = float(min(2.0, np.std(iv) / (np.mean(iv) + 1e-9)))
+    else:
+        out["env_peak_interval_cv"] = 2.0
+    step10 = fs // 10
+    nf = hp.size // step10
+    if nf >= 3:
+        le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
+        out["hf_burst_share"] = float(np.mean(le > np.median(le) + 0.6))
+    f, p = psd
+    top = 250.0 if structure == "heart" else 1000.0
+    out["hi_band_loss"] = float(
+        np.log10(
+            (_band_power(f, p, 0.6 * top, top) + 1e-20) / (_band_power(f, p, 0.2 * top, 0.6 * top) + 1e-20)
+        )
+    )
     return out

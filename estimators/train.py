@@ -34,7 +34,7 @@ import numpy as np
 from .core import MODELS_DIR, QualityEstimator, featurize, save_model
 from .corpus import Sample, build_corpus, split_groups
 from .evaluate import evaluate_predictions, sim_sweep_spearman
-from .features import FEATURE_NAMES
+from .features import FEATURE_NAMES, LUNG_DETECTORS
 
 __all__ = ["TrainError", "featurize_samples", "fit_tpot", "train", "main", "REGRESSORS", "SCALERS"]
 
@@ -212,12 +212,20 @@ def train(
     progress: bool = True,
     write_card: bool = True,
     cv_folds: int = 5,
+    features: str = "all",
 ) -> dict[str, Any]:
-    """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report."""
+    """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
+
+    ``features``: ``"all"`` (every feature of :data:`FEATURE_NAMES`) or ``"detectors"`` (only
+    :data:`estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
+    ``FunctionTransformer`` so that it still takes the full feature vector).
+    """
     if structure not in ("heart", "lung"):
         raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
     if data_root is not None and not Path(data_root).is_dir():
         raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
+    if features not in ("all", "detectors"):
+        raise TrainError(f"features must be 'all' or 'detectors', got {features!r}")
     if not 0.0 < test_fraction < 0.9:
         raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
     sim_mod = importlib.import_module(sim_module) if sim_module else None
@@ -248,14 +256,21 @@ def train(
     gtr = [g for g, t in zip(groups, trainable, strict=True) if t]
     if log:
         log(f"TPOT: {int(trainable.sum())} rows, {generations} generations x {population}, cv {cv}")
-    pipe = fit_tpot(Xtr, ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed)
-
     from sklearn.inspection import permutation_importance
     from sklearn.linear_model import RidgeCV
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
+    from sklearn.pipeline import Pipeline, make_pipeline
+    from sklearn.preprocessing import FunctionTransformer, StandardScaler
 
-    linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13))).fit(Xtr, ytr)
+    used = list(FEATURE_NAMES) if features == "all" else list(LUNG_DETECTORS)
+    cols = [FEATURE_NAMES.index(n) for n in used]
+    pipe = fit_tpot(Xtr[:, cols], ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed)
+    linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13)))
+    if features != "all":
+        select = FunctionTransformer(np.take, kw_args={"indices": cols, "axis": 1})
+        steps = pipe.steps if isinstance(pipe, Pipeline) else [("model", pipe)]
+        pipe = Pipeline([("select_features", select), *steps])
+        linear = Pipeline([("select_features", select), *linear.steps])
+    linear.fit(Xtr, ytr)
     const = float(np.mean(ytr))
     test_idx = np.nonzero(is_test)[0]
     test_samples = [samples[i] for i in test_idx]
@@ -287,6 +302,7 @@ def train(
     report: dict[str, Any] = {
         "structure": structure,
         "pipeline": repr(pipe),
+        "features_used": used,
         "n_samples": len(samples),
         "n_train_rows": int(trainable.sum()),
         "n_test_rows": int(is_test.sum()),
@@ -335,6 +351,10 @@ def _group_cv(
 ) -> dict[str, Any]:
     """Patient-grouped k-fold CV of the found pipeline (refit per fold with ``sklearn.clone``).
 
+    Besides the per-fold metrics, ``pooled`` holds the metrics of all out-of-fold predictions together
+    (every real recording scored by a model that did not train on its patient; one AUC over all of
+    them rather than the mean of 5 small-fold AUCs) and ``pooled_reliability`` its calibration table.
+
     Per dataset, patients are dealt round-robin into ``k`` folds (so with 5 ICBHI patients and k=5 this is
     leave-one-patient-out). Returns the per-fold metrics and their mean and std.
     """
@@ -351,6 +371,7 @@ def _group_cv(
             fold_of[str(g)] = i % k
     folds = np.array([fold_of[g] for g in groups])
     per_fold: list[dict[str, Any]] = []
+    oof = np.full(len(samples), np.nan)
     for f in range(k):
         te = folds == f
         tr = ~te & ~flagged & np.isfinite(y)
@@ -358,9 +379,15 @@ def _group_cv(
             continue
         m = clone(pipe).fit(X[tr], y[tr])
         idx = np.nonzero(te)[0]
-        res = evaluate_predictions([samples[int(i)] for i in idx], _predict(m, X[idx], flagged[idx]))
+        oof[idx] = _predict(m, X[idx], flagged[idx])
+        res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx])
         per_fold.append({key: res.get(key) for key in _CV_KEYS})
     summary: dict[str, Any] = {"k": k, "folds": per_fold}
+    done = np.nonzero(np.isfinite(oof))[0]
+    if done.size:
+        pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done])
+        summary["pooled"] = {key: v for key, v in pooled.items() if not isinstance(v, list)}
+        summary["pooled_reliability"] = pooled.get("reliability", [])
     for key in _CV_KEYS:
         vals = [r[key] for r in per_fold if r.get(key) is not None]
         summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None
@@ -388,9 +415,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-jobs", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--n-degrade", type=int, default=None, help="degraded copies per source (6 heart, 12 lung)"
+        "--n-degrade", type=int, default=None, help="degraded copies per source crop (6 heart, 48 lung)"
     )
     p.add_argument("--cv-folds", type=int, default=5, help="patient-grouped CV folds for the report")
+    p.add_argument(
+        "--features",
+        choices=["all", "detectors"],
+        default=None,
+        help="model inputs: all features, or the level detectors only (default: all heart, detectors lung)",
+    )
     p.add_argument("--n-sim", type=int, default=150)
     p.add_argument("--max-sources", type=int, default=None)
     p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
@@ -423,8 +456,9 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             n_degrade=args.n_degrade
             if args.n_degrade is not None
-            else (6 if args.structure == "heart" else 12),
+            else (6 if args.structure == "heart" else 48),
             cv_folds=args.cv_folds,
+            features=args.features or ("all" if args.structure == "heart" else "detectors"),
             n_sim=args.n_sim,
             max_sources=args.max_sources,
             max_real=args.max_real,

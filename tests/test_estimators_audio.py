@@ -13,6 +13,7 @@ from estimators.audio import WORKING_RATE, preprocess, read_wav, to_working_rate
 from estimators.core import featurize
 from estimators.degrade import KINDS, DegradeError, degrade
 from estimators.features import FEATURE_NAMES, clip_fraction, extract_features, sample_entropy
+from tests.signals import heart_like as _heart_like
 
 
 class _Const:
@@ -20,14 +21,6 @@ class _Const:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         return np.full(len(x), 0.42)
-
-
-def _heart_like(seconds: float, fs: int, rng: np.random.Generator, noise: float = 0.05) -> np.ndarray:
-    t = np.arange(int(seconds * fs)) / fs
-    ph = np.mod(t, 0.8)
-    s = np.exp(-0.5 * ((ph - 0.05) / 0.02) ** 2) * np.sin(2 * np.pi * 60 * t)
-    s += 0.7 * np.exp(-0.5 * ((ph - 0.35) / 0.015) ** 2) * np.sin(2 * np.pi * 90 * t)
-    return 0.3 * s + noise * rng.standard_normal(t.size)
 
 
 EST = QualityEstimator("heart", _Const())

@@ -1,0 +1,106 @@
+"""Level detectors and heart-cycle regularity features added for issue 4, and the corpus rate fix."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimators.audio import WORKING_RATE, preprocess
+from estimators.degrade import degrade
+from estimators.features import FEATURE_NAMES, LUNG_DETECTORS, extract_features
+from tests.signals import heart_like as _heart_like
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def _lung_like(seconds: float, fs: int, rng: np.random.Generator) -> np.ndarray:
+    """Band-limited noise (200-1000 Hz) amplitude-modulated at a breathing rate of 15 /min."""
+    from scipy import signal
+
+    n = int(seconds * fs)
+    sos = signal.butter(4, [200, 1000], btype="bandpass", fs=fs, output="sos")
+    t = np.arange(n) / fs
+    return 0.1 * signal.sosfilt(sos, rng.standard_normal(n)) * (1.2 + np.sin(2 * np.pi * 0.25 * t))
+
+
+def _feats(x: np.ndarray, structure: str = "lung") -> dict[str, float]:
+    raw, clean = preprocess(x, 4000, structure)  # type: ignore[arg-type]
+    v = extract_features(raw, clean, structure, original=x)  # type: ignore[arg-type]
+    return dict(zip(FEATURE_NAMES, v, strict=True))
+
+
+def test_new_features_are_named_once_and_detectors_exist() -> None:
+    assert len(set(FEATURE_NAMES)) == len(FEATURE_NAMES)
+    assert set(LUNG_DETECTORS) <= set(FEATURE_NAMES)
+    for name in ("tonal_prom", "tonal_share", "beat_regularity", "seg_periodic_share", "hi_band_loss"):
+        assert name in FEATURE_NAMES
+
+
+def test_tonal_features_follow_hum_level() -> None:
+    rng = np.random.default_rng(10)
+    x = _lung_like(10.0, 4000, rng)
+    clean = _feats(x)
+    lo = _feats(degrade(x, 4000, "hum", 0.2, np.random.default_rng(1)))
+    hi = _feats(degrade(x, 4000, "hum", 0.8, np.random.default_rng(1)))
+    assert clean["tonal_prom"] < 1.0 < lo["tonal_prom"]
+    assert clean["tonal_share"] < lo["tonal_share"] < hi["tonal_share"]
+
+
+def test_dropout_frac_grows_with_dropout_level() -> None:
+    """With the old median reference a recording that is mostly dropout scored near 0."""
+    rng = np.random.default_rng(11)
+    x = _lung_like(10.0, 4000, rng)
+    f0 = _feats(x)["dropout_frac"]
+    f5 = _feats(degrade(x, 4000, "dropout", 0.5, np.random.default_rng(2)))["dropout_frac"]
+    f9 = _feats(degrade(x, 4000, "dropout", 0.95, np.random.default_rng(2)))["dropout_frac"]
+    assert f0 < 0.02
+    assert 0.3 < f5 < f9
+    assert f9 > 0.7
+
+
+def test_lost_frac_combines_clipping_and_dropout() -> None:
+    rng = np.random.default_rng(14)
+    x = _lung_like(10.0, 4000, rng)
+    assert _feats(x)["lost_frac"] < 0.05
+    clipped = _feats(degrade(x, 4000, "clip", 0.6, np.random.default_rng(5)))
+    assert clipped["lost_frac"] == pytest.approx(0.6, abs=0.05)
+    dropped = _feats(degrade(x, 4000, "dropout", 0.5, np.random.default_rng(5)))
+    assert dropped["lost_frac"] == pytest.approx(dropped["dropout_frac"]) and dropped["lost_frac"] > 0.3
+
+
+def test_heart_regularity_features_separate_beats_from_noise() -> None:
+    rng = np.random.default_rng(12)
+    beats = _feats(_heart_like(8.0, 4000, rng), "heart")
+    noise = _feats(rng.standard_normal(32000), "heart")
+    assert beats["beat_regularity"] > noise["beat_regularity"] + 0.3
+    assert beats["seg_periodicity_med"] > noise["seg_periodicity_med"] + 0.2
+    assert beats["seg_periodic_share"] == pytest.approx(1.0)
+    assert beats["env_peak_interval_cv"] < noise["env_peak_interval_cv"]
+
+
+def test_muffle_and_rub_move_their_detectors() -> None:
+    rng = np.random.default_rng(13)
+    x = _lung_like(10.0, 4000, rng)
+    clean = _feats(x)
+    muffled = degrade(x, 4000, "muffle", 0.6, np.random.default_rng(3), band_hi=1000.0)
+    assert _feats(muffled)["hi_band_loss"] < clean["hi_band_loss"] - 0.3
+    rub = _feats(degrade(x, 4000, "rub", 0.7, np.random.default_rng(4)))
+    assert rub["hf_burst_share"] > clean["hf_burst_share"]
+
+
+@pytest.mark.skipif(not (DATA / "lung" / "icbhi2017").is_dir(), reason="../shared/data/lung/icbhi2017 absent")
+def test_lung_degradations_are_made_at_the_working_rate() -> None:
+    from estimators.corpus import build_corpus
+
+    samples = build_corpus("lung", DATA, seed=0, n_degrade=1, n_sim=0, max_sources=3)
+    deg = [s for s in samples if s.kind == "degraded"]
+    assert deg and all(s.rate == WORKING_RATE for s in deg)
+
+
+def test_train_rejects_unknown_feature_set(tmp_path: Path) -> None:
+    from estimators.train import TrainError, train
+
+    with pytest.raises(TrainError, match="features"):
+        train("lung", None, tmp_path, features="some", sim_module=None, progress=False)
