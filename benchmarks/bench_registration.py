@@ -214,6 +214,18 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
     out["patient_given_wrong_judged_good"] = sum(
         1 for t in patient_trials if t.max_err > WRONG_M and t.verdict == "good"
     )
+    out["per_subject_patient_given"] = [
+        {
+            "subject": t.subject,
+            "side": t.side,
+            "errors_m": t.errors,
+            "max_m": t.max_err,
+            "verdict": t.verdict,
+            "reasons": t.reasons,
+            "seconds": t.seconds,
+        }
+        for t in patient_trials
+    ]
     return out
 
 

@@ -98,6 +98,7 @@ BREAST_NO_SNAP_M = 0.005
 PTOSIS_M = 0.02  # fitted breast_drop beyond which the breasts are taken to overhang the chest wall
 CHILD_M = 1.35  # references below this stature are child models
 CHILD_MARGIN = 0.08  # a child model within 8 % of an adult best fit: the adult landmark rules are in doubt
+MIN_ADULT_HEIGHT_M = 1.40  # a given patient height below this is a child's
 MIN_TORSO_M = 0.45  # pelvis-to-neck length of a 1.45 m adult woman; shorter bodies are children
 
 
@@ -607,7 +608,16 @@ def register(
         except BodyModelError as exc:
             raise RegistrationInputError(str(exc)) from None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        return _register(points, normals, side, references, seed, n_shortlist=n_shortlist)
+        res = _register(points, normals, side, references, seed, n_shortlist=n_shortlist)
+    if patient_height_m is not None and patient_height_m < MIN_ADULT_HEIGHT_M:
+        # The landmark rules are adult anatomy (measured on the MakeHuman 11-year-old with her height
+        # given: the worst landmark 31-41 mm off); a child's points are the operator's to confirm.
+        msg = (
+            f"the patient is {patient_height_m:.2f} m tall, below the adult range the landmark rules hold for "
+            f"(>= {MIN_ADULT_HEIGHT_M} m); confirm the landmarks"
+        )
+        res = replace(res, verdict="doubtful", reasons=(*res.reasons, msg))
+    return res
 
 
 def _register(

@@ -220,6 +220,15 @@ def test_known_height_registers_a_short_adult() -> None:
         register(pts, None, "front", patient_height_m=3.0)
 
 
+def test_a_child_by_the_record_is_always_doubtful() -> None:
+    rng = np.random.default_rng(6)
+    body = make_body(BodyShape(bmi=17.0, height_m=1.3, sex="male"), rng)
+    pts, _n, _c = simulate_scan(body, "front", rng, world_from_body=random_rigid(rng))
+    res = register(pts, None, "front", seed=0, patient_sex="male", patient_height_m=1.3)
+    assert res.verdict == "doubtful"
+    assert any("1.30 m tall" in r for r in res.reasons), res.reasons
+
+
 def test_simulate_scan_frames_and_errors() -> None:
     from planning.scan_sim import ScanSimError
 
