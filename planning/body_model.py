@@ -237,18 +237,23 @@ class TorsoProfile:
         tt = np.clip(np.abs(t), 0.0, 1.0)
         return np.power(np.clip(1.0 - tt**n, 0.0, 1.0), 1.0 / n)
 
-    def surface_z(self, x: np.ndarray, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
-        """z of the front (positive) or back (negative) surface above (x, y); 0 outside the silhouette."""
+    def surface_z(
+        self, x: np.ndarray, y: np.ndarray, side: Literal["front", "back"], *, bumps: bool = True
+    ) -> np.ndarray:
+        """z of the front (positive) or back (negative) surface above (x, y); 0 outside the silhouette.
+        ``bumps=False``: the front chest wall under the soft-tissue bumps (breasts, pectorals)."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         g = self.shape_fn(x / self.half_width(y), y)
         if side == "front":
-            return (self.depth(y, "front") + self.bump(x, y)) * g
+            return (self.depth(y, "front") + (self.bump(x, y) if bumps else 0.0)) * g
         return -self.depth(y, "back") * g
 
-    def surface_point(self, x: float, y: float, side: Literal["front", "back"]) -> np.ndarray:
-        """The surface point above (x, y) on one side, as a (3,) array."""
-        z = float(self.surface_z(np.array([x]), np.array([y]), side)[0])
+    def surface_point(
+        self, x: float, y: float, side: Literal["front", "back"], *, bumps: bool = True
+    ) -> np.ndarray:
+        """The surface point above (x, y) on one side, as a (3,) array (``bumps`` as in :meth:`surface_z`)."""
+        z = float(self.surface_z(np.array([x]), np.array([y]), side, bumps=bumps)[0])
         return np.array([x, y, z], dtype=np.float64)
 
 

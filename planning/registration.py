@@ -12,7 +12,8 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    is ``+d`` for the front and ``-d`` for the back, so only the roll is unknown), from a middle-sized and
    the smallest reference, and keep the two poses with the lowest symmetric truncated residual
    ``mean(min(dist, 0.03)^2)`` (scan points to the model plus the model's central visible torso to the
-   scan: with the scan-to-model half alone a child's scan lies happily on part of an adult model). Reason: deterministic, several times faster than RANSAC on these clouds
+   scan: with the scan-to-model half alone a child's scan lies happily on part of an adult model).
+   Reason: deterministic, several times faster than RANSAC on these clouds
    (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH matches ambiguous
    (measured: the paper pipeline's RANSAC lands on wrong poses on MakeHuman scans, see the benchmark).
    Every reference is then ICP-refined (0.025 m) from those poses and ranked by the same residual.
@@ -34,8 +35,8 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    front scans also fit ``breast_drop`` (ptosis): with the breasts' height tied to the rib cage, the fit
    stretched the whole torso to lower them (MakeHuman old heavy female: L 0.60 m for a 0.48 m torso).
    Landmarks are then placed by the anatomical rules of the fitted shape, moved along their normal onto
-   the scan (median of nearby scan points) and mapped to the scan frame; under a hanging breast (fitted drop > ``PTOSIS_M``) they
-   stay on the model's chest wall, which the camera cannot see.
+   the scan (median of nearby scan points) and mapped to the scan frame; under a hanging breast (fitted
+   drop > ``PTOSIS_M``) they stay on the model's chest wall, which the camera cannot see.
 4. **Verdict** (for the Review state; each failed check adds a one-line reason and makes it
    "doubtful"): ``fitness`` = share of the scan points inside the fitted torso's silhouette band
    (``|x| <= a(y) + 0.02``; arms beside it are not the model's business) within 0.01 m of the surface,
@@ -94,7 +95,7 @@ SIDE_MARGIN = 1.10  # front: the back model's robust cost must be at least this 
 MIN_TORSO_SHARE = 0.35
 AMBIGUITY_MARGIN = 0.10  # another fit within 10 % of the best robust cost ...
 AMBIGUITY_M = 0.035  # ... that moves a landmark by more than this makes the verdict doubtful
-BREAST_NO_SNAP_M = 0.005
+BREAST_NO_SNAP_M = 0.005  # under a hanging breast, points more than this above the chest wall go onto it
 PTOSIS_M = 0.02  # fitted breast_drop beyond which the breasts are taken to overhang the chest wall
 CHILD_M = 1.35  # references below this stature are child models
 CHILD_MARGIN = 0.08  # a child model within 8 % of an adult best fit: the adult landmark rules are in doubt
@@ -479,7 +480,8 @@ def _icp(cloud: _Cloud, target, init_model_from_scan: np.ndarray, dists: Sequenc
 
 
 @lru_cache(maxsize=64)
-def _central_vertices_cached(body: BodyModel, side: str) -> np.ndarray:
+def _central_vertices(body: BodyModel, side: str) -> np.ndarray:
+    """About 300 vertices of a parametric reference's visible central torso (0.25-0.85 L, |x| < 0.6 a)."""
     v = body.vertices[body.side_vertices("front" if side == "front" else "back")]
     prof = body.profile
     assert prof is not None
@@ -487,11 +489,6 @@ def _central_vertices_cached(body: BodyModel, side: str) -> np.ndarray:
     keep &= np.abs(v[:, 0]) < 0.6 * prof.half_width(v[:, 1])
     c = v[keep]
     return c[:: max(1, len(c) // 300)]
-
-
-def _central_vertices(body: BodyModel, side: str) -> np.ndarray:
-    """About 300 vertices of a parametric reference's visible central torso (0.25-0.85 L, |x| < 0.6 a)."""
-    return _central_vertices_cached(body, side)
 
 
 def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) -> float:
@@ -742,13 +739,9 @@ def _finish(
             # front camera does not see: place it on the model's bump-free surface instead of snapping it
             # onto the breast (MakeHuman old heavy female: mitral and lower lung points 4-6 cm in front of
             # the skin). Without ptosis the breast's surface is the skin the stethoscope touches.
-            bump = float(fit.prof.bump(np.array([p[0]]), np.array([p[1]]))[0])
-            if bump > BREAST_NO_SNAP_M:
-                g = fit.prof.shape_fn(
-                    np.array([p[0]]) / fit.prof.half_width(np.array([p[1]])), np.array([p[1]])
-                )
-                q = np.array([p[0], p[1], float(fit.prof.depth(np.array([p[1]]), "front")[0] * g[0])])
-                lms[k] = _transform(s_b, q[None])[0]
+            wall = fit.prof.surface_point(float(p[0]), float(p[1]), "front", bumps=False)
+            if p[2] - wall[2] > BREAST_NO_SNAP_M:
+                lms[k] = _transform(s_b, wall[None])[0]
                 continue
         n_body = _surface_normal(fit.prof, p, side)
         ps = _transform(s_b, p[None])[0]
@@ -805,10 +798,9 @@ def _finish(
 
 
 def _ambiguity(fits: Sequence[tuple[_Fit, BodyModel]], side: str) -> float:
-    """Largest landmark displacement (m, scan frame) between the best fit and any other shortlisted fit whose
-    robust cost is within ``AMBIGUITY_MARGIN`` of it and of the same sex: two body types that explain the scan about equally
-    well but place the landmarks far apart leave the answer to the operator (measured: a child's scan is
-    fitted about as well by a stretched adult model, which puts the heart points 6 cm off)."""
+    """Largest landmark displacement (m, scan frame) between the best fit and any other shortlisted fit of
+    the same sex whose robust cost is within ``AMBIGUITY_MARGIN`` of it: two body types that explain the
+    scan about equally well but place the landmarks far apart leave the answer to the operator."""
     best = fits[0][0]
 
     def scan_landmarks(f: _Fit) -> np.ndarray:
