@@ -206,27 +206,7 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
             pts, _n, _c = simulate_scan(body, "back", rng, world_from_body=random_rigid(rng))
             verdict_rows["back-as-front"].append(register(pts, None, "front", seed=seed).verdict)
             prog.advance(task)
-    out = _summarise(trials, base_trials, verdict_rows, have_mh=bool(mhs))
-    out["groups"]["makehuman_patient_given"] = _stats(patient_trials)
-    out["groups"]["makehuman_patient_given_judged_good"] = _stats(
-        [t for t in patient_trials if t.verdict == "good"]
-    )
-    out["patient_given_wrong_judged_good"] = sum(
-        1 for t in patient_trials if t.max_err > WRONG_M and t.verdict == "good"
-    )
-    out["per_subject_patient_given"] = [
-        {
-            "subject": t.subject,
-            "side": t.side,
-            "errors_m": t.errors,
-            "max_m": t.max_err,
-            "verdict": t.verdict,
-            "reasons": t.reasons,
-            "seconds": t.seconds,
-        }
-        for t in patient_trials
-    ]
-    return out
+    return _summarise(trials, base_trials, patient_trials, verdict_rows, have_mh=bool(mhs))
 
 
 def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
@@ -246,7 +226,28 @@ def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
     }
 
 
-def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[str]], have_mh: bool) -> dict:
+def _trial_row(t: Trial) -> dict:
+    return {
+        "subject": t.subject,
+        "group": t.group,
+        "side": t.side,
+        "bmi": t.bmi,
+        "errors_m": t.errors,
+        "max_m": t.max_err,
+        "verdict": t.verdict,
+        "reasons": t.reasons,
+        "seconds": t.seconds,
+        "cpu_seconds": t.cpu_seconds,
+    }
+
+
+def _summarise(
+    trials: list[Trial],
+    base: list[Trial],
+    patient: list[Trial],
+    verdicts: dict[str, list[str]],
+    have_mh: bool,
+) -> dict:
     nip = ("nipple-l", "nipple-r")
     groups = {
         "all": _stats(trials),
@@ -266,6 +267,8 @@ def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[
         "baseline_makehuman_nipples": _stats([t for t in base if t.group == "makehuman"], nip),
         "baseline_makehuman_front": _stats([t for t in base if t.group == "makehuman"]),
         "baseline_sim_front": _stats([t for t in base if t.group == "sim"]),
+        "makehuman_patient_given": _stats(patient),
+        "makehuman_patient_given_judged_good": _stats([t for t in patient if t.verdict == "good"]),
         "ours_sim_front_same_subjects": _stats(
             [
                 t
@@ -293,25 +296,15 @@ def _summarise(trials: list[Trial], base: list[Trial], verdicts: dict[str, list[
         "time_max_s": overall.get("time_max_s"),
         "wrong_judged_good": sum(1 for t in wrong if t.verdict == "good"),
         "wrong": len(wrong),
+        "patient_given_wrong_judged_good": sum(
+            1 for t in patient if t.max_err > WRONG_M and t.verdict == "good"
+        ),
         "groups": groups,
         "verdict_doubtful_rate": caught,
         "makehuman_present": have_mh,
         "paper": PAPER,
-        "per_subject": [
-            {
-                "subject": t.subject,
-                "group": t.group,
-                "side": t.side,
-                "bmi": t.bmi,
-                "errors_m": t.errors,
-                "max_m": t.max_err,
-                "verdict": t.verdict,
-                "reasons": t.reasons,
-                "seconds": t.seconds,
-                "cpu_seconds": t.cpu_seconds,
-            }
-            for t in trials
-        ],
+        "per_subject": [_trial_row(t) for t in trials],
+        "per_subject_patient_given": [_trial_row(t) for t in patient],
     }
 
 
@@ -345,8 +338,7 @@ def _print(summary: dict) -> None:
     row("ours, MakeHuman unseen 4 bodies", g["makehuman_unseen"])
     row("ours, MakeHuman unseen, judged good", g["makehuman_unseen_judged_good"])
     row("ours, MakeHuman nipples (front)", g["makehuman_nipples"])
-    if "makehuman_patient_given" in g:
-        row("ours, MakeHuman, patient's sex + height given", g["makehuman_patient_given"])
+    row("ours, MakeHuman, patient's sex + height given", g["makehuman_patient_given"])
     row("baseline (paper pipeline), MakeHuman nipples", g["baseline_makehuman_nipples"])
     row("baseline, MakeHuman front, all landmarks", g["baseline_makehuman_front"])
     row("baseline, simulated front", g["baseline_sim_front"])
@@ -383,11 +375,10 @@ def _print(summary: dict) -> None:
         f"wrong registrations (max err > {WRONG_M} m): {summary['wrong']}, of which judged good: "
         f"{summary['wrong_judged_good']} (target 0)"
     )
-    if "patient_given_wrong_judged_good" in summary:
-        con.print(
-            "with the patient's sex and height given, wrong registrations judged good: "
-            f"{summary['patient_given_wrong_judged_good']}"
-        )
+    con.print(
+        "with the patient's sex and height given, wrong registrations judged good: "
+        f"{summary['patient_given_wrong_judged_good']}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
