@@ -611,7 +611,7 @@ def patient_references(sex: Literal["male", "female"] | None, height_m: float | 
     With a height: the parametric body at that height (to the centimetre) for four BMIs (child BMIs below
     1.5 m) and the given sex, or both sexes; with only the sex: that sex's part of :func:`reference_models`.
     Known stature removes the ambiguity a one-side scan leaves about the torso's length (a child's front
-    is fitted about as well by a stretched adult, see :mod:`planning.registration`). Cached per argument.
+    is fitted almost as well by a small adult, see :mod:`planning.registration`). Cached per argument.
     Raises :class:`BodyModelError` for a height outside 1.2-2.3 m.
     """
     if height_m is not None and not (1.2 <= height_m <= 2.3):

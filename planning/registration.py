@@ -31,9 +31,14 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    pitch, depth and z-offset nearly degenerate) and 4x weight on points above 0.78 L (shoulders and neck
    base anchor the vertical position, the issue's "slide"). This runs from the best three references (the
    paper's proposed fix for its BMI 35.8 failure), plus the best-ranked reference of every stature (child
-   1.30 m, small 1.40 m, adult) of the leading sex not among them; the lowest robust cost wins. Female
-   front scans also fit ``breast_drop`` (ptosis): with the breasts' height tied to the rib cage, the fit
-   stretched the whole torso to lower them (MakeHuman old heavy female: L 0.60 m for a 0.48 m torso).
+   1.30 m, small 1.40 m, adult) of the leading sex not among them. The fits are ranked by a symmetric
+   score, the robust scan-to-model cost plus half the robust cost of the fitted model's visible central
+   torso (0.15 L up to the neck base) to the scan (:func:`_reverse_cost`): the fit alone lets a model
+   longer than the body run past the scan for free (measured: a 1.63 m female model beat every child
+   model on the MakeHuman child's front, heart points 6 cm off; with the score a child model wins, 22-29
+   mm). Female front scans (adult and small references) also fit ``breast_drop`` (ptosis): with the
+   breasts' height tied to the rib cage, the fit stretched the whole torso to lower them (MakeHuman old
+   heavy female: L 0.60 m for a 0.48 m torso).
    Landmarks are then placed by the anatomical rules of the fitted shape, moved along their normal onto
    the scan (median of nearby scan points) and mapped to the scan frame; under a hanging breast (fitted
    drop > ``PTOSIS_M``) they stay on the model's chest wall, which the camera cannot see.
@@ -46,12 +51,11 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    a fitted torso at least ``MIN_TORSO_M`` long (the rules are adult anatomy; children go to manual);
    a *side test*: the other side of the model, fitted from the mirrored pose, must be at least
    ``SIDE_MARGIN`` times worse for a front scan (a back given as the front fails it); and an *ambiguity
-   test*: no other fitted body type of the same sex within ``AMBIGUITY_MARGIN`` of the best cost may
+   test*: no other fitted body type of the same sex within ``AMBIGUITY_MARGIN`` of the best score may
    move a landmark by more than ``AMBIGUITY_M``; and a *child test*: when an adult model wins, no child
-   model (1.30 m) may come within ``CHILD_MARGIN`` of its cost. The surface alone barely tells an
-   11-year-old from a small adult stretched to fit (the torso length is weakly observed from one side:
-   the MakeHuman child's front is fitted by a 1.63 m female model 3 % better than by a child model, with
-   the heart points 5-6 cm off), so the adult landmark rules are then left to the operator.
+   model (1.30 m) may come within ``CHILD_MARGIN`` of its score. The surface alone barely tells an
+   11-year-old from a small adult (the torso's length is weakly observed from one side), so when the two
+   are that close the adult landmark rules are left to the operator.
 
 A user-given, non-parametric reference (:func:`planning.body_model.load_reference`) is registered by the
 paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead. :func:`manual_registration` is the operator's
@@ -355,6 +359,12 @@ class _Fit:
     prof: TorsoProfile
     residuals: np.ndarray  # per down-sampled scan point (m)
     at_bound: tuple[str, ...]
+    reverse: float = 0.0  # robust cost of the model's visible torso to the scan (:func:`_reverse_cost`)
+
+    @property
+    def score(self) -> float:
+        """What fits are ranked by: scan-to-model plus ``REVERSE_WEIGHT`` times model-to-scan cost."""
+        return self.cost + REVERSE_WEIGHT * self.reverse
 
 
 def _shape_of(base: BodyShape, x: np.ndarray, keys: tuple[str, ...] = _SHAPE_KEYS) -> BodyShape:
@@ -372,7 +382,9 @@ def _fit_shape(
     cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, side: str, max_iter: int = 15
 ) -> _Fit:
     """Least-squares fit of shape parameters and a rigid correction (module docstring, step 3)."""
-    keys = _FEMALE_FRONT_KEYS if base.sex == "female" and side == "front" else _SHAPE_KEYS
+    # Not on child models (below CHILD_M): a child's chest has no hanging breast to fit.
+    ptosis = base.sex == "female" and side == "front" and base.height_m >= CHILD_M
+    keys = _FEMALE_FRONT_KEYS if ptosis else _SHAPE_KEYS
     p0 = _transform(body_from_scan0, cloud.points)
     p0 = p0[:: max(1, len(p0) // 1500)]
     c0 = np.median(p0, axis=0)
@@ -418,7 +430,37 @@ def _fit_shape(
         # no breast tissue (breast_scale = 0) is a normal body, not a fit pinned at a limit
         if (v - lo_ < 0.01 * s and n not in ("breast_scale", "breast_drop")) or hi_ - v < 0.01 * s
     )
-    return _Fit(_robust_cost(res), b_s, shape, prof, res, at_bound)
+    return _Fit(_robust_cost(res), b_s, shape, prof, res, at_bound, _reverse_cost(cloud, prof, b_s, side))
+
+
+#: Weight of the model-to-scan half in a fit's score (measured on the MakeHuman bodies, see _reverse_cost).
+REVERSE_WEIGHT = 0.5
+
+
+@lru_cache(maxsize=1)
+def _reverse_grid() -> tuple[np.ndarray, np.ndarray]:
+    """A fixed 24 x 25 grid of (u, v): height share 0.15..1.0 of L and width share -0.6..0.6 of a(y)."""
+    u, v = np.meshgrid(np.linspace(0.15, 1.0, 24), np.linspace(-0.6, 0.6, 25), indexing="ij")
+    return u.ravel(), v.ravel()
+
+
+def _reverse_cost(cloud: _Cloud, prof: TorsoProfile, body_from_scan: np.ndarray, side: str) -> float:
+    """Robust cost (as :func:`_robust_cost`) of the fitted model's visible central torso, from 0.15 L up
+    to the neck base L and |x| < 0.6 a(y), to the nearest scan point.
+
+    The fit itself only pulls scan points onto the model, so a model longer than the body costs nothing
+    where it runs past the scan. A front camera sees the neck, so the model's torso up to its neck base
+    must find scan points. Measured on the MakeHuman child's front: a 1.63 m female model beat every
+    child model on the one-sided cost (0.415 vs 0.428), with its shoulders 5 cm above the child's and the
+    heart points 6 cm off; its reverse cost is 0.26 against 0.19 for the child models, whose landmarks
+    are 24-26 mm off. On the five adult bodies the right model's reverse cost is 0.20-0.25.
+    """
+    u, v = _reverse_grid()
+    y = u * prof.length
+    x = v * prof.half_width(y)
+    z = prof.surface_z(x, y, "front" if side == "front" else "back")
+    d, _ = cloud.tree.query(_transform(_inv(body_from_scan), np.stack([x, y, z], axis=1)), k=1)
+    return _robust_cost(d)
 
 
 # ------------------------------------------------------------------------------------------ rigid step
@@ -674,7 +716,7 @@ def _register(
         fits.append((_fit_shape(cloud, t, r.shape, side), r))
         if len(fits) >= n_shortlist:
             break
-    fits.sort(key=lambda f: f[0].cost)
+    fits.sort(key=lambda f: f[0].score)
     # For the ambiguity test, the best fit's sex must have been tried at every stature of the reference
     # set (child, small, adult): the ranking above can leave the right stature out of the shortlist.
     statures = {r.shape.height_m for r in param_refs if r.shape.sex == fits[0][1].shape.sex}
@@ -683,14 +725,14 @@ def _register(
         if r.shape.sex == fits[0][1].shape.sex and r.shape.height_m in statures - tried:
             tried.add(r.shape.height_m)
             fits.append((_fit_shape(cloud, t, r.shape, side), r))
-    fits.sort(key=lambda f: f[0].cost)
+    fits.sort(key=lambda f: f[0].score)
     best, ref = fits[0]
     ambiguity = _ambiguity(fits, side)
-    child = [f.cost for f, r in fits if r.shape.height_m < CHILD_M]
+    child = [f.score for f, r in fits if r.shape.height_m < CHILD_M]
     # Front scans only: from the back, child models reach adult costs on adult backs too (measured: the
     # MakeHuman young woman's back, ratio 1.02), and back points barely depend on the body's scale.
     adult_front = side == "front" and ref.shape.height_m >= CHILD_M
-    child_ratio = min(child) / max(best.cost, 1e-12) if child and adult_front else math.inf
+    child_ratio = min(child) / max(best.score, 1e-12) if child and adult_front else math.inf
     # Side test: the other side's model, fitted from the mirrored pose (180 degrees about the body's y
     # axis, which puts the model's other side onto the scanned surface).
     flip = np.diag([-1.0, 1.0, -1.0, 1.0])
@@ -812,7 +854,7 @@ def _ambiguity(fits: Sequence[tuple[_Fit, BodyModel]], side: str) -> float:
     for f, _r in fits[1:]:
         # Same sex only: the sexes' landmark rules differ (female back points lie nearer the spine), and a
         # back scan cannot tell the sexes apart; that is the operator's knowledge, not an ambiguity.
-        if f.shape.sex == best.shape.sex and f.cost <= best.cost * (1.0 + AMBIGUITY_MARGIN):
+        if f.shape.sex == best.shape.sex and f.score <= best.score * (1.0 + AMBIGUITY_MARGIN):
             worst = max(worst, float(np.max(np.linalg.norm(scan_landmarks(f) - ref, axis=1))))
     return worst
 

@@ -264,9 +264,11 @@ MH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_mesh
 
 
 @pytest.mark.skipif(not MH.is_dir(), reason="../shared/data/body_meshes/makehuman_hm08 absent")
-def test_child_front_is_not_judged_good_and_adult_is() -> None:
-    """The MakeHuman 11-year-old's front is fitted about as well by a stretched adult model (heart points
-    5 cm off): the child test must make it doubtful, while the average adult male stays good and accurate."""
+def test_child_front_gets_a_child_model_and_adult_an_adult_one() -> None:
+    """The MakeHuman 11-year-old's front: on the scan-to-model cost alone a 1.63 m female model won (heart
+    points 6 cm off, its shoulders above the child's); the symmetric score must pick a child-size model and
+    land every point within 35 mm, while the average adult male stays good, accurate and clear of the
+    child test."""
     from planning.reference.makehuman_hm08 import load_makehuman
 
     out = {}
@@ -277,10 +279,33 @@ def test_child_front_is_not_judged_good_and_adult_is() -> None:
         pts, _n, _c = simulate_scan(body, "front", rng, world_from_body=world)
         res = register(pts, None, "front", seed=0)
         out[name] = (res, max(_err(res.landmarks, body.landmarks, world).values()))
-    child, _child_err = out["mh_child_11y"]
-    assert child.verdict == "doubtful"
-    assert any("child" in r or "below the adult range" in r for r in child.reasons), child.reasons
+    child, child_err = out["mh_child_11y"]
+    assert "-child" in child.reference or "-small" in child.reference, child.reference
+    assert child_err < 0.035, (child.reference, child_err)
     adult, adult_err = out["mh_male_young_average"]
     assert adult.verdict == "good", adult.reasons
+    assert "-child" not in adult.reference and "-small" not in adult.reference
     assert adult_err < 0.02
     assert adult.metrics["child_ratio"] > 1.08
+
+
+def test_reverse_cost_penalises_a_model_running_past_the_scan() -> None:
+    """The model-to-scan half of the fit score: the true shape at the true pose scores low; the same body
+    25 % longer (its upper torso and neck base above the scanned shoulders) scores clearly higher."""
+    from dataclasses import replace
+
+    from planning.body_model import _profile
+    from planning.registration import _inv, _prepare, _reverse_cost
+
+    rng = np.random.default_rng(2)
+    shape = BodyShape(bmi=18.0, height_m=1.32, sex="female")
+    body = make_body(shape)
+    world = random_rigid(rng)
+    pts, _n, _c = simulate_scan(body, "front", rng, world_from_body=world)
+    cloud = _prepare(pts, None)
+    b_s = _inv(world)
+    true_prof, long_prof = _profile(shape), _profile(replace(shape, torso_scale=1.25))
+    rev_true = _reverse_cost(cloud, true_prof, b_s, "front")
+    rev_long = _reverse_cost(cloud, long_prof, b_s, "front")
+    assert rev_true < 0.3
+    assert rev_long > rev_true + 0.15, (rev_true, rev_long)
