@@ -603,13 +603,15 @@ def reference_models() -> list[BodyModel]:
 
 #: BMIs of the patient-specific reference set: adult and child ranges (an 11-year-old's median BMI is ~18).
 PATIENT_BMIS = {"adult": (19.0, 24.0, 30.0, 35.0), "child": (15.0, 18.0, 22.0, 27.0)}
+CHILD_BMI_BELOW_M = 1.40  # statures below this get the child BMIs
 
 
 def patient_references(sex: Literal["male", "female"] | None, height_m: float | None) -> list[BodyModel]:
     """References for a patient whose sex and/or standing height are known (from the record or the operator).
 
     With a height: the parametric body at that height (to the centimetre) for four BMIs (child BMIs below
-    1.5 m) and the given sex, or both sexes; with only the sex: that sex's part of :func:`reference_models`.
+    1.40 m, the adult ones above: a 1.47 m heavy woman registered with child BMIs put the mitral point
+    34-41 mm off, with adult BMIs 24-33 mm) and the given sex, or both sexes; with only the sex: that sex's part of :func:`reference_models`.
     Known stature removes the ambiguity a one-side scan leaves about the torso's length (a child's front
     is fitted almost as well by a small adult, see :mod:`planning.registration`). Cached per argument.
     Raises :class:`BodyModelError` for a height outside 1.2-2.3 m.
@@ -628,7 +630,7 @@ def _patient_references(
     sexes: tuple[Literal["male", "female"], ...] = (sex,) if sex is not None else ("male", "female")
     if height_m is None:
         return tuple(r for r in _reference_models_cached() if r.shape.sex in sexes)
-    bmis = PATIENT_BMIS["child" if height_m < 1.5 else "adult"]
+    bmis = PATIENT_BMIS["child" if height_m < CHILD_BMI_BELOW_M else "adult"]
     return tuple(
         make_body(
             BodyShape(bmi=b, height_m=height_m, sex=sx), name=f"patient-{sx}-h{height_m:.2f}-bmi{b:.0f}"
