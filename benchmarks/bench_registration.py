@@ -12,8 +12,9 @@
 * **MakeHuman bodies** (``../shared/data/body_meshes/makehuman_hm08``, skipped with a note if absent): six
   real-shaped CC0 bodies (arms, neck, a child) cropped from the pelvis to the neck, clinical points from
   :data:`planning.reference.makehuman_hm08.CLINICAL_VERTICES`, nipples as given. The body model's mean
-  shapes and landmark rules were calibrated on ``mh_male_young_average`` and ``mh_female_young_average``;
-  the other four (thin tall male, heavy male, old heavy female, child) are unseen shapes.
+  shapes and landmark rules were calibrated on ``mh_male_young_average`` and ``mh_female_young_average``,
+  and the ptosis, child and symmetric-score rules of :mod:`planning.registration` were tuned while looking
+  at ``mh_female_old_heavy`` and ``mh_child_11y``; only the thin tall and the heavy male are unseen shapes.
 * **Baseline, same run**: the paper's pipeline (:func:`planning.registration.register_paper_pipeline`,
   FPFH + RANSAC, ICP, trimesh ``nricp_amberg`` on a 600-vertex template of the BMI-24 male reference) on
   the MakeHuman front scans and on the first simulated subjects.
@@ -47,6 +48,9 @@ PAPER = {"mae_m": 0.0173, "max_m": 0.0389, "time_min_s": 148.0, "time_max_s": 18
 WRONG_M = 0.035
 #: MakeHuman bodies the parametric model was calibrated on (its mean shapes and landmark rules).
 CALIBRATION = frozenset({"mh_male_young_average", "mh_female_young_average"})
+#: Bodies looked at while tuning the ptosis, child and symmetric-score rules: no longer unseen either.
+TUNED_ON = frozenset({"mh_female_old_heavy", "mh_child_11y"})
+SEEN = CALIBRATION | TUNED_ON
 SIDES: tuple[Literal["front", "back"], ...] = ("front", "back")
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_meshes" / "makehuman_hm08"
 
@@ -254,13 +258,13 @@ def _summarise(
         "sim": _stats([t for t in trials if t.group == "sim"]),
         "makehuman": _stats([t for t in trials if t.group == "makehuman"]),
         "makehuman_unseen": _stats(
-            [t for t in trials if t.group == "makehuman" and t.subject not in CALIBRATION]
+            [t for t in trials if t.group == "makehuman" and t.subject not in SEEN]
         ),
         "makehuman_unseen_judged_good": _stats(
             [
                 t
                 for t in trials
-                if t.group == "makehuman" and t.subject not in CALIBRATION and t.verdict == "good"
+                if t.group == "makehuman" and t.subject not in SEEN and t.verdict == "good"
             ]
         ),
         "makehuman_nipples": _stats([t for t in trials if t.group == "makehuman" and t.side == "front"], nip),
@@ -335,7 +339,7 @@ def _print(summary: dict) -> None:
     row("ours, all scans", g["all"])
     row("ours, simulated (front+back)", g["sim"])
     row("ours, MakeHuman (front+back)", g["makehuman"])
-    row("ours, MakeHuman unseen 4 bodies", g["makehuman_unseen"])
+    row(f"ours, MakeHuman unseen {6 - len(SEEN)} bodies", g["makehuman_unseen"])
     row("ours, MakeHuman unseen, judged good", g["makehuman_unseen_judged_good"])
     row("ours, MakeHuman nipples (front)", g["makehuman_nipples"])
     row("ours, MakeHuman, patient's sex + height given", g["makehuman_patient_given"])
