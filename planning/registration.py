@@ -649,8 +649,8 @@ def register(
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         res = _register(points, normals, side, references, seed, n_shortlist=n_shortlist)
     if patient_height_m is not None and patient_height_m < MIN_ADULT_HEIGHT_M:
-        # The landmark rules are adult anatomy (measured on the MakeHuman 11-year-old with her height
-        # given: the worst landmark 31-41 mm off); a child's points are the operator's to confirm.
+        # The landmark rules are adult anatomy, checked on one child body only (the MakeHuman 11-year-old
+        # with her height given: worst landmark 22-25 mm off); a child's points are the operator's to confirm.
         msg = (
             f"the patient is {patient_height_m:.2f} m tall, below the adult range the landmark rules hold for "
             f"(>= {MIN_ADULT_HEIGHT_M} m); confirm the landmarks"
