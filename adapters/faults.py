@@ -18,7 +18,8 @@ How each fault misbehaves (see ``docs/faults.md`` for the expected outcome of ea
   decode: :class:`~adapters.contracts.PayloadError`.
 * ``arm.force_spike`` — the press trace gets a spike of ``1.5 x`` the request's force limit at its middle
   sample, the trace ends there and the reply says ``reason="force_limit"`` (a patient cough or movement);
-  ``arm.unreachable`` — ``move_linear`` raises ``DeviceFault(kind="unreachable")`` without moving;
+  ``arm.unreachable`` — ``move_linear`` (in Approach) or ``press`` (in Press) raises
+  ``DeviceFault(kind="unreachable")`` without moving;
   ``arm.no_contact`` — the press reply reports no contact (the patient leaned away);
   ``arm.wrench_dropout`` — state samples stop arriving while in the state: subscribers get none and
   ``state()`` keeps returning the last sample from before the dropout (its ``t_ns`` ages, which is what the
@@ -99,7 +100,7 @@ EXAM_STATES: tuple[str, ...] = (
 
 FAULT_KINDS: dict[str, str] = {
     "arm.timeout": "the arm acts but its reply never comes (DeviceTimeout)",
-    "arm.unreachable": "move_linear is refused: the pose is out of reach (DeviceFault kind=unreachable)",
+    "arm.unreachable": "move_linear or press is refused: out of reach (DeviceFault kind=unreachable)",
     "arm.force_spike": "the press force spikes to 1.5x the force limit (reply reason=force_limit)",
     "arm.no_contact": "the press ends without touching the patient (reply reason=no_contact)",
     "arm.wrench_dropout": "no new arm state/wrench samples while in the state: the stream goes stale (watchdog)",
@@ -120,7 +121,7 @@ _DEVICE_CALLS = ("Scan", "Approach", "Press", "Record", "Retract")
 #: Where each fault can happen: the states in which the exam calls the device concerned.
 FAULT_STATES: dict[str, tuple[str, ...]] = {
     "arm.timeout": _ARM_MOTION,
-    "arm.unreachable": ("Approach",),
+    "arm.unreachable": ("Approach", "Press"),
     "arm.force_spike": ("Press",),
     "arm.no_contact": ("Press",),
     "arm.wrench_dropout": ("Press", "Record"),
@@ -313,6 +314,9 @@ class FaultyArm(_Faulty, Arm):
         return self._motion(req.TYPE, lambda: self.inner.retract(req))
 
     def press(self, req: PressRequest) -> PressResult:
+        if self.inj.take(("arm.unreachable",), req.TYPE):
+            raise DeviceFault("arm", "the press line leaves the arm's reach (injected)", kind="unreachable")
+
         def run() -> PressResult:
             out = self.inner.press(req)
             kind = self.inj.take(("arm.force_spike", "arm.no_contact", "arm.timeout"), req.TYPE)

@@ -629,7 +629,16 @@ class Exam(ExamModel):
             max_travel=mc.approach_distance_m + sc.travel_past_surface_m,
             hold_s=mc.hold_s,
         )
-        r: m.PressResult = self._call("arm", self.arm.press, req)
+        try:
+            r: m.PressResult = self._call("arm", self.arm.press, req)
+        except DeviceError as e:
+            if e.kind not in ("unreachable", "workspace"):
+                raise
+            # Refused before moving (the press line leaves the arm's reach): no contact, nothing to retract.
+            self.note(f"press {e.kind}: {e.detail}; skipping this point", "warning")
+            self._press, self._audio = None, None
+            self.fire("no_contact")
+            return
         self._press = r
         if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
             raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
@@ -710,11 +719,12 @@ class Exam(ExamModel):
         mc = self.cfg.motion
         assert self._sel_normal is not None
         travel = self._press.travel_m if self._press is not None else 0.0
-        self._call(
-            "arm",
-            self.arm.retract,
-            m.RetractRequest(direction=_vec(self._sel_normal), distance=max(travel, 0.0), speed=mc.v_max),
-        )
+        if travel > 0.0:  # a press refused before moving left nothing to retract
+            self._call(
+                "arm",
+                self.arm.retract,
+                m.RetractRequest(direction=_vec(self._sel_normal), distance=travel, speed=mc.v_max),
+            )
         self.fire("retracted")
 
     def _do_Update(self) -> None:

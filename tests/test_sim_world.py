@@ -191,6 +191,31 @@ def test_move_through_the_patient_is_a_collision() -> None:
     assert clock.now_ns() == t0
 
 
+def test_press_out_of_reach_is_refused_before_moving_and_retract_always_works() -> None:
+    """A press whose line leaves the arm's reach is refused up front (the arm, its joints and the clock
+    unchanged); before, the press ended at a pose with stale joints and the retract then faulted."""
+    clock = SimClock()
+    devs, world = make_sim_devices(3, clock)
+    lm = world.patient.body.landmarks["heart-mitral"]
+    p, n = surface_at(world, float(lm[0]), float(lm[1]))
+    devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
+    pose0, q0, t0 = world.tool_pose, world.joints.copy(), clock.now_ns()
+    away = tuple(float(v) for v in p[:3] / np.linalg.norm(p[:3]))  # outwards from the base, 0.5 m more
+    with pytest.raises(DeviceFault) as ei:
+        devs.arm.press(PressRequest(direction=away, speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.5))
+    assert ei.value.kind == "unreachable"
+    assert world.tool_pose == pose0 and np.array_equal(world.joints, q0) and clock.now_ns() == t0
+    # a reachable press ends with joints whose forward kinematics is the pressed pose, and retracts
+    pr = devs.arm.press(
+        PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15)
+    )
+    assert pr.contact
+    fk = world.kin.fk(world.joints)
+    assert np.linalg.norm(fk[:3, 3] - np.asarray(pr.pose[:3])) < 2e-3
+    devs.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=V))
+    assert not world.in_contact
+
+
 # ------------------------------------------------------------------------------------ sound
 def _snr_db(x: np.ndarray, src: np.ndarray) -> float:
     """Simple SNR from the known clean source: r^2 is the target's share of the power."""

@@ -29,6 +29,10 @@ for 0.25 s and ``hold_s`` has passed. The filtered force above ``force_limit`` e
 reason ``"force_limit"``; travel beyond ``max_travel`` ends it with ``"max_travel"`` (touching) or
 ``"no_contact"`` (never touched). Integration is semi-implicit Euler. The returned trace is block-averaged
 to at most 2000 samples. The state stream is emitted at 50 Hz of simulated time during a press.
+Before a press starts, IK is solved along the whole press line out to ``max_travel`` (as for a move);
+if any of it is out of reach the press is ``DeviceFault(kind="unreachable")`` and the arm does not move,
+so the arm never ends a press where it could not have gone or cannot retract from (before, a press could
+end at a pose without an IK solution and the following retract faulted; seen in ``bench exam``, BMI 33).
 """
 
 from __future__ import annotations
@@ -168,6 +172,14 @@ class SimArm(Arm):
         """Joint waypoints along the straight line to ``target``, or a DeviceFault."""
         w = self.world
         start = w.tool_pose
+        out = self._ik_line(start, target, w.joints)
+        if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
+            raise _fault("the straight line to the target passes through the patient", "collision")
+        return out
+
+    def _ik_line(self, start: Pose7, target: Sequence[float], q_start: np.ndarray) -> list[np.ndarray]:
+        """IK at waypoints every ``WAYPOINT_M`` / ``WAYPOINT_RAD`` along the line from ``start`` to
+        ``target``, warm-started from ``q_start``; an unreachable waypoint is a DeviceFault."""
         try:
             dist, ang = pose_distance(start, target)
         except MotionError as e:
@@ -175,13 +187,11 @@ class SimArm(Arm):
         n = max(2, math.ceil(max(dist / WAYPOINT_M, ang / WAYPOINT_RAD)))
         fractions = np.arange(0, n + 1) / n
         poses = interpolate_pose(start, target, fractions)
-        q = w.joints.copy()
+        q = np.asarray(q_start, dtype=np.float64).copy()
         out: list[np.ndarray] = []
         for i in range(n):
             out.extend(self._solve_step(poses[i], poses[i + 1], q, SUBDIVISIONS, f"{i + 1}/{n}"))
             q = out[-1]
-        if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
-            raise _fault("the straight line to the target passes through the patient", "collision")
         return out
 
     def _solve_step(self, pa: Pose7, pb: Pose7, qa: np.ndarray, depth: int, where: str) -> list[np.ndarray]:
@@ -285,6 +295,13 @@ class SimArm(Arm):
         if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
             raise _fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
         p0 = w.tool[:3, 3].copy()
+        q0 = w.joints.copy()
+        start_pose = w.tool_pose
+        # The whole press line, out to max_travel, must be reachable before the arm moves: a press it could
+        # not finish (or retract from) is refused as "unreachable" with the arm where it was.
+        end = w.tool.copy()
+        end[:3, 3] = p0 + max_travel * d
+        self._ik_line(start_pose, pose_from_matrix(end), q0)
         back = 0.10
         hit = w.raycast(p0 - back * d, d, back + max_travel + 0.02)
         s = hit.t - back if (hit is not None and hit.entering) else math.inf
@@ -354,12 +371,10 @@ class SimArm(Arm):
         duration = t
         delta = x - s
         contact = delta > 0.0
-        # final pose along the press line; joints by IK warm-started at the start configuration
-        q0 = w.joints.copy()
+        # final pose along the press line; joints by IK along the line from the start configuration
         tool = w.tool.copy()
         tool[:3, 3] = p0 + x * d
-        r = w.kin.ik(tool, q0)
-        q1 = r.joints if r.ok else q0
+        q1 = self._ik_line(start_pose, pose_from_matrix(tool), q0)[-1] if abs(x) > 1e-6 else q0
         w.set_tool(tool, q1)
         w.release_contact()
         if contact:
