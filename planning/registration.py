@@ -829,6 +829,7 @@ def _finish(
         "torso_share": torso_share,
         "side_ratio": side_ratio,
         "cost": fit.cost,
+        "reverse_cost": fit.reverse,
         "n_points": float(len(cloud.points)),
         "fitted_bmi": fit.shape.bmi,
         "ambiguity_m": ambiguity_m,
