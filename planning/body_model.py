@@ -609,9 +609,10 @@ CHILD_BMI_BELOW_M = 1.40  # statures below this get the child BMIs
 def patient_references(sex: Literal["male", "female"] | None, height_m: float | None) -> list[BodyModel]:
     """References for a patient whose sex and/or standing height are known (from the record or the operator).
 
-    With a height: the parametric body at that height (to the centimetre) for four BMIs (child BMIs below
-    1.40 m, the adult ones above: a 1.47 m heavy woman registered with child BMIs put the mitral point
-    34-41 mm off, with adult BMIs 24-33 mm) and the given sex, or both sexes; with only the sex: that sex's part of :func:`reference_models`.
+    With a height: the parametric body at that height (to the centimetre) for four BMIs and the given sex,
+    or both sexes; with only the sex: that sex's part of :func:`reference_models`. Child BMIs below
+    ``CHILD_BMI_BELOW_M``, adult ones above (the MakeHuman 1.47 m heavy woman registered with child BMIs:
+    mitral point 34-55 mm off, once judged good; with adult BMIs 24-41 mm).
     Known stature removes the ambiguity a one-side scan leaves about the torso's length (a child's front
     is fitted almost as well by a small adult, see :mod:`planning.registration`). Cached per argument.
     Raises :class:`BodyModelError` for a height outside 1.2-2.3 m.

@@ -842,8 +842,8 @@ def _finish(
 
 def _ambiguity(fits: Sequence[tuple[_Fit, BodyModel]], side: str) -> float:
     """Largest landmark displacement (m, scan frame) between the best fit and any other shortlisted fit of
-    the same sex whose score (:attr:`_Fit.score`) is within ``AMBIGUITY_MARGIN`` of it: two body types that explain the
-    scan about equally well but place the landmarks far apart leave the answer to the operator."""
+    the same sex whose score (:attr:`_Fit.score`) is within ``AMBIGUITY_MARGIN`` of it: two body types that
+    explain the scan about equally well but place the landmarks far apart leave the answer to the operator."""
     best = fits[0][0]
 
     def scan_landmarks(f: _Fit) -> np.ndarray:
