@@ -24,6 +24,11 @@ LICENSES = """\
 """
 
 
+def _means(cv_: dict[str, Any]) -> dict[str, Any]:
+    """``{metric: mean over folds}`` from a grouped-CV summary (keys ``<metric>_mean``)."""
+    return {k[: -len("_mean")]: v for k, v in cv_.items() if k.endswith("_mean")}
+
+
 def _limits(s: str, rep: dict[str, Any]) -> str:
     """The limitations paragraph, with this report's numbers."""
     m = rep["model"]
@@ -31,19 +36,29 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
     pool = cv_.get("pooled") or {}
     f = _fmt
     if s == "heart":
+        views = (("the split", m), ("the CV mean of folds", _means(cv_)), ("the pooled CV", pool))
+
+        def where(key: str, req: float) -> str:
+            met = [name for name, d in views if d.get(key) is not None and d[key] >= req]
+            missed = [name for name, d in views if d.get(key) is not None and d[key] < req]
+            if not missed:
+                return "met on all three"
+            if not met:
+                return "not met on any of the three"
+            return f"met on {' and '.join(met)}, not on {' and '.join(missed)}"
+
         return (
             "**Limitations.** The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
-            f" a convention. The held-out split has only {m.get('n_real')} real recordings, and its AUC"
-            f" ({f(m.get('auc_real'))}) sits well below the patient-grouped CV ({f(cv_.get('auc_real_mean'))}"
-            f" mean of folds, {f(pool.get('auc_real'))} pooled out-of-fold over all {pool.get('n_real')}"
-            " recordings; fold AUCs range over about +-0.06): this split is a hard one. The pooled"
-            " out-of-fold figure (every recording scored by a model that never saw its patient) is the most"
-            " stable estimate. **The 0.90 AUC target is not met** on any of the three; the 4 s crop AUC"
-            f" is {f(cv_.get('auc_crop4_mean'))} / {f(pool.get('auc_crop4'))} in CV (mean / pooled) and"
-            f" {f(m.get('auc_crop4'))} on the split, against its 0.82 target. A logistic model"
-            " trained on the real labels alone reaches about 0.89 on the same folds, which bounds what these"
-            " features carry; see *What was tried*. PhysioNet 2016 is not used (no quality labels in the"
-            " bundle)."
+            f" a convention. The held-out split has only {m.get('n_real')} real recordings (AUC"
+            f" {f(m.get('auc_real'))}); the patient-grouped CV gives {f(cv_.get('auc_real_mean'))} as the"
+            f" mean of folds and {f(pool.get('auc_real'))} pooled out-of-fold over all {pool.get('n_real')}"
+            " recordings (every recording scored by a model that never saw its patient; the most stable of"
+            " the three, since with about 40 recordings per fold a fold AUC moves by about +-0.05). The 0.90"
+            f" AUC target is **{where('auc_real', 0.90)}**; the 4 s crop target (0.82) is"
+            f" **{where('auc_crop4', 0.82)}**. The weak spot is murmurs: among PASCAL *murmur* recordings"
+            f" clean vs noisy has AUC {f(pool.get('auc_real_murmur'))} pooled, against"
+            f" {f(pool.get('auc_real_normal'))} among *normal* ones. PhysioNet 2016 is not used (no quality"
+            " labels in the bundle)."
         )
     return (
         "**Limitations.** No real lung quality labels exist here: the score is learnt from degradations of"
@@ -77,6 +92,25 @@ TRIED = {
         " MAE 0.084 -> 0.079, AUC 0.865 -> 0.872 (kept);",
         "* SNR of the degradations measured inside the heart band instead of over the whole signal: AUC"
         " 0.858, MAE 0.088 (no gain; not kept).",
+        "",
+        "Later study (fixed ExtraTrees of the previous card, pooled out-of-fold over patient-grouped 5-fold"
+        " CV, mean of 5 fold assignments; AUC full / AUC 4 s crops / MAE degradations; baseline on the 61"
+        " earlier features 0.860 / 0.840 / 0.0815):",
+        "* where the errors were: AUC 0.93 between PASCAL *normal* and *noisy normal*, but 0.70 between"
+        " *murmur* and *noisy murmur*; clean murmur recordings scored 0.54 on average, clean normal ones"
+        " 0.68, noisy ones 0.43-0.46. A murmur's 100-600 Hz energy looked like noise to the model (a"
+        " clinical hazard too: the exam would steer away from where a murmur is loudest);",
+        "* log-mel (32 bands) and MFCC statistics, spectral flux and contrast (185 values): logistic AUC"
+        " 0.79 alone, no gain with the others; not kept;",
+        "* broadband-click statistics of the short-time spectrum (`hf_*`, `mid_q95_spread`,"
+        " `lf_q95_spread`): 0.866-0.873; alone, `hf_peak_ratio_800_1600` (loudest 800-1600 Hz frame over"
+        " loudest 25-200 Hz frame) has AUC 0.85 on full recordings and 0.84 on 4 s crops;",
+        "* band-wise envelope periodicity at the heart cycle and band synchrony (`bandper_*`, `sync_*`):"
+        " 0.880 / 0.871 / 0.0813; with the click statistics 0.894 / 0.886 / 0.0817; plus spectro-temporal"
+        " periodicity (`st_periodicity_*`): 0.896 / 0.894 / 0.0809; the same 27 features as implemented"
+        " in `features.py`: **0.899 / 0.894 / 0.0808** (kept); murmur-vs-noisy-murmur AUC 0.70 -> 0.78;",
+        "* synchronous-average explained variance per band and lagged band cross-correlation: no further"
+        " gain (0.892); real rows weighted x2 with the new features: AUC 0.893, MAE 0.086; not kept.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
@@ -96,6 +130,9 @@ TRIED = {
         " better, CV unchanged, not kept; HistGradientBoosting, additive HGB, KNN, SVR, RF: no better than"
         " ExtraTrees; balancing patients' weights: no change.",
         "* per-kind MAE that remains high: real noise (heart over lung) 0.13-0.14 and ambient 0.10.",
+        "* the heart model's beat-synchrony and click features (27, added later) as extra lung inputs:"
+        " leave-one-patient-out MAE 0.095 -> 0.107 (all), 0.119 (click statistics), 0.095 (periodicity"
+        " ones); not used by the lung model.",
     ],
 }
 
@@ -115,6 +152,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     keys = [
         "auc_real",
         "auc_crop4",
+        "auc_real_normal",
+        "auc_real_murmur",
         "mae_real",
         "mae_degraded",
         "auc_weak_circor",
@@ -212,6 +251,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         for key in (
             "auc_real",
             "auc_crop4",
+            "auc_real_normal",
+            "auc_real_murmur",
             "mae_degraded",
             "auc_weak_circor",
             "spearman_sim_mixed",

@@ -77,6 +77,10 @@ def evaluate_predictions(samples: Sequence[Sample], pred: np.ndarray) -> dict[st
     out["n_crop4"] = len(crop)
     out["auc_crop4"] = _auc([bool(good[i]) for i in crop], pred[crop]) if crop else None
     out["reliability"] = reliability_table([bool(good[i]) for i in real], pred[real]) if real else []
+    # clean vs noisy within each of PASCAL's classes (details "normal", "murmur/noisymurmur", ...)
+    for cls in ("normal", "murmur"):
+        sub = [i for i in real if samples[i].detail.split("/")[0] == cls]
+        out[f"auc_real_{cls}"] = _auc([bool(good[i]) for i in sub], pred[sub]) if sub else None
     if real:
         yr = np.array([samples[i].quality for i in real])
         out["mae_real"] = float(np.mean(np.abs(pred[real] - yr)))

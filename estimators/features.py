@@ -99,6 +99,25 @@ FEATURE_NAMES: tuple[str, ...] = (
     "hf_burst_share",
     "hi_band_loss",
     "lost_frac",
+    *(f"bandper_{b}_hr" for b in ("25_100", "100_200", "200_400", "400_800", "800_1600")),
+    *(f"bandper_{b}_max" for b in ("25_100", "100_200", "200_400", "400_800", "800_1600")),
+    "sync_200_400",
+    "sync_800_1600",
+    "hf_at_beats_excess",
+    "hf_at_beats",
+    "hf_lf_corr",
+    "hf_kurtosis",
+    "hf_click_rate",
+    "hf_q95_spread",
+    "mid_q95_spread",
+    "lf_q95_spread",
+    "hf_lf_peak99",
+    "hf_peak_ratio_800_1600",
+    "hf_peak_ratio_500_1000",
+    "st_periodicity_hr",
+    "st_periodicity_hi",
+    "st_periodicity_mid",
+    "st_periodicity_best",
 )
 """Feature order of the model's input vector."""
 
@@ -316,7 +335,9 @@ def extract_features(
       recording ``clipped`` (a combined usable-signal detector; with it the fixed-model experiments'
       grouped-CV MAE fell by 0.005 for heart and lung, and by 0.02 on lung clip/dropout copies).
     * Later features (``tonal_*``, ``seg_*``, ``beat_regularity``, ``env_peak_interval_cv``,
-      ``hf_burst_share``, ``hi_band_loss``): see :func:`_extra_features`.
+      ``hf_burst_share``, ``hi_band_loss``): see :func:`_extra_features`; the beat-synchrony and
+      transient features (``bandper_*``, ``sync_*``, ``hf_*`` of the short-time spectrum,
+      ``st_periodicity_*``): see :func:`_beat_sync_features`.
     """
     x = raw
     y = clean
@@ -434,6 +455,7 @@ def extract_features(
     er = _envelope(bx, fs)
     feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
     feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p)))
+    feats.update(_beat_sync_features(x, fs))
 
     for i, name in enumerate(FEATURE_NAMES):
         v = feats.get(name, 0.0)
@@ -538,4 +560,133 @@ def _extra_features(
             (_band_power(f, p, 0.6 * top, top) + 1e-20) / (_band_power(f, p, 0.2 * top, 0.6 * top) + 1e-20)
         )
     )
+    return out
+
+
+_SYNC_BANDS = ((25, 100), (100, 200), (200, 400), (400, 800), (800, 1600))
+_SYNC_NPERSEG, _SYNC_HOP = 128, 40  # 32 ms Hann frames every 10 ms at 4 kHz
+_SYNC_LAGS = (0.35, 1.6)  # s: heart cycles of 37-170 bpm
+
+
+def _norm_acf(u: np.ndarray) -> np.ndarray:
+    """Normalised autocorrelation of ``u`` (mean removed) by FFT, ``r(0) = 1`` (zeros when flat)."""
+    u = u - u.mean()
+    n = u.size
+    m = sp_fft.next_fast_len(2 * n, real=True)
+    spec = np.fft.rfft(u, m)
+    a = np.fft.irfft(spec * np.conj(spec), m)[:n]
+    return a / a[0] if a[0] > 0 else np.zeros(n)
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    return float(np.dot(a.ravel(), b.ravel()) / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12))
+
+
+def _beat_sync_features(x: np.ndarray, fs: int) -> dict[str, float]:
+    """Beat-synchrony and transient features of the short-time spectrum of ``x`` (added for issue 4).
+
+    Why: on PASCAL, the earlier features told *normal* recordings from *noisy normal* ones well (pooled
+    grouped-CV AUC 0.93) but scored clean **murmur** recordings almost as low as noisy ones (AUC 0.70
+    among murmur recordings): a murmur puts energy at 100-600 Hz, as noise does. What sets them apart is
+    timing: a murmur repeats with every heart cycle, noise does not; and the noise in PASCAL's *noisy*
+    recordings is mostly broadband clicks and friction reaching 800-1600 Hz, well above any heart sound.
+    All are our own design for this project (band-wise envelope periodicity after the autocorrelation
+    SQIs of Springer et al. 2016 and Grooby et al.; the others are frame-energy statistics).
+
+    ``X(f, t)``: STFT of ``x`` (128-sample Hann frames = 32 ms, hop 10 ms at 4 kHz);
+    ``E_b(t) = log10 sum_{f in b} |X(f, t)|^2`` per band ``b`` (Hz); ``T``: the heart-cycle lag, the
+    argmax over 0.35-1.6 s of ``r_{25-100} + r_{100-200}`` with ``r_b`` the normalised autocorrelation
+    of ``E_b``.
+
+    * ``bandper_{b}_hr``: ``r_b(T)`` for ``b`` = 25-100, 100-200, 200-400, 400-800, 800-1600 (the band
+      repeats with the heart cycle: heart sounds and murmurs do, noise does not);
+      ``bandper_{b}_max``: ``max r_b`` over the lag range (the band's own best periodicity).
+    * ``sync_200_400``, ``sync_800_1600``: Pearson correlation of ``E_b`` with ``E_{100-200}`` at zero lag
+      (energy there rises and falls with the heart sounds).
+    * With ``L = E_{25-200}``, ``M = E_{250-500}``, ``H = E_{500-1500}``:
+      ``hf_at_beats = median(H - L | L >= q90(L))`` (how much high band the loudest heart-sound frames
+      carry; a click at every beat raises it) and ``hf_at_beats_excess`` = that minus ``median(H - L)``;
+      ``hf_lf_corr = corr(L, H)``; ``hf_kurtosis``: Fisher kurtosis of ``10^H`` (impulsiveness of the
+      high band); ``hf_click_rate``: share of frames with ``H > median(H) + 1.5`` (15 dB over the
+      floor); ``hf_q95_spread``, ``mid_q95_spread``, ``lf_q95_spread``: ``q95 - median`` of ``H``,
+      ``M``, ``L``; ``hf_lf_peak99 = q99(H) - q99(L)``.
+    * ``hf_peak_ratio_800_1600``, ``hf_peak_ratio_500_1000``: ``q99.9(E_b) - q99.9(L)``, the loudest
+      high-band frame over the loudest heart-sound frame in decades (alone, AUC 0.85 on PASCAL full
+      recordings and 0.84 on 4 s crops; recording length alone gives 0.74 and 0.50). For a recording
+      sampled at 2 kHz the 800-1600 Hz band is empty; the 500-1000 Hz one still reads it.
+    * ``st_periodicity_hr``: Pearson correlation of the log spectrogram ``log10 |X|^2`` (25-1600 Hz,
+      each frequency's mean removed) with itself ``T`` later (the whole spectro-temporal pattern of a beat
+      repeats); ``st_periodicity_hi``, ``st_periodicity_mid``: the same over 200-1600 and 200-800 Hz;
+      ``st_periodicity_best``: its maximum over the lag range.
+
+    Under 1.7 s of audio (too short for the lag range) the features are 0.
+    """
+    out: dict[str, float] = {}
+    if x.size < _SYNC_NPERSEG * 2:
+        return out
+    win = np.hanning(_SYNC_NPERSEG)
+    frames = np.lib.stride_tricks.sliding_window_view(x, _SYNC_NPERSEG)[::_SYNC_HOP] * win
+    pw = (np.abs(np.fft.rfft(frames, axis=1)) ** 2).T
+    f = np.fft.rfftfreq(_SYNC_NPERSEG, 1.0 / fs)
+
+    def band(lo: float, hi: float) -> np.ndarray:
+        return np.asarray(np.log10(pw[(f >= lo) & (f < hi)].sum(axis=0) + 1e-10))
+
+    low, mid, high = band(25, 200), band(250, 500), band(500, 1500)
+    top = low >= np.quantile(low, 0.9)
+    rel = high - low
+    out["hf_at_beats"] = float(np.median(rel[top]))
+    out["hf_at_beats_excess"] = out["hf_at_beats"] - float(np.median(rel))
+    out["hf_lf_corr"] = _pearson(low, high)
+    out["hf_kurtosis"] = float(stats.kurtosis(10.0**high))
+    med_h = float(np.median(high))
+    out["hf_click_rate"] = float(np.mean(high > med_h + 1.5))
+    out["hf_q95_spread"] = float(np.quantile(high, 0.95)) - med_h
+    out["mid_q95_spread"] = float(np.quantile(mid, 0.95) - np.median(mid))
+    out["lf_q95_spread"] = float(np.quantile(low, 0.95) - np.median(low))
+    out["hf_lf_peak99"] = float(np.quantile(high, 0.99) - np.quantile(low, 0.99))
+    peak_low = float(np.quantile(low, 0.999))
+    out["hf_peak_ratio_800_1600"] = float(np.quantile(band(800, 1600), 0.999)) - peak_low
+    out["hf_peak_ratio_500_1000"] = float(np.quantile(band(500, 1000), 0.999)) - peak_low
+
+    hop_s = _SYNC_HOP / fs
+    lo, hi = int(_SYNC_LAGS[0] / hop_s), int(_SYNC_LAGS[1] / hop_s)
+    n = pw.shape[1]
+    if n <= hi + 5:
+        return out
+    envs = {f"{a}_{b}": band(a, b) for a, b in _SYNC_BANDS}
+    acfs = {k: _norm_acf(v) for k, v in envs.items()}
+    lag = lo + int(np.argmax((acfs["25_100"] + acfs["100_200"])[lo:hi]))
+    for k, a in acfs.items():
+        out[f"bandper_{k}_hr"] = float(a[lag])
+        out[f"bandper_{k}_max"] = float(a[lo:hi].max())
+    out["sync_200_400"] = _pearson(envs["200_400"], envs["100_200"])
+    out["sync_800_1600"] = _pearson(envs["800_1600"], envs["100_200"])
+
+    keep = (f >= 25) & (f < 1600)
+    g = np.log10(pw[keep] + 1e-10)
+    g -= g.mean(axis=1, keepdims=True)
+    fk = f[keep]
+
+    m = sp_fft.next_fast_len(2 * n, real=True)
+    spec = np.fft.rfft(g, m, axis=1)
+    power = spec.real**2 + spec.imag**2
+    energy = g * g
+    sh = np.arange(n)
+
+    def shifted(rows: np.ndarray) -> np.ndarray:
+        """Correlation of ``g[rows]`` with itself ``s`` frames later, for every ``s < n``:
+        ``sum u v / sqrt(sum u^2 sum v^2)`` with ``u = g[rows, :-s]``, ``v = g[rows, s:]`` (numerator by
+        FFT along time, the norms from cumulative sums)."""
+        num = np.fft.irfft(power[rows].sum(axis=0), m)[:n]
+        c = np.concatenate(([0.0], np.cumsum(energy[rows].sum(axis=0))))
+        return np.asarray(num / (np.sqrt(c[n - sh] * (c[n] - c[sh])) + 1e-12))
+
+    full = shifted(np.ones(fk.size, dtype=bool))
+    out["st_periodicity_hr"] = float(full[lag])
+    out["st_periodicity_hi"] = float(shifted(fk >= 200)[lag])
+    out["st_periodicity_mid"] = float(shifted((fk >= 200) & (fk < 800))[lag])
+    out["st_periodicity_best"] = float(full[lo:hi].max())
     return out

@@ -337,7 +337,16 @@ def train(
     return report
 
 
-_CV_KEYS = ("auc_real", "auc_crop4", "mae_degraded", "auc_weak_circor", "spearman_sim_mixed", "mae_sim")
+_CV_KEYS = (
+    "auc_real",
+    "auc_crop4",
+    "auc_real_normal",
+    "auc_real_murmur",
+    "mae_degraded",
+    "auc_weak_circor",
+    "spearman_sim_mixed",
+    "mae_sim",
+)
 
 
 def _group_cv(

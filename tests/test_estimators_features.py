@@ -104,3 +104,53 @@ def test_train_rejects_unknown_feature_set(tmp_path: Path) -> None:
 
     with pytest.raises(TrainError, match="features"):
         train("lung", None, tmp_path, features="some", sim_module=None, progress=False)
+
+
+def _band_noise(n: int, lo: float, hi: float, rng: np.random.Generator) -> np.ndarray:
+    from scipy import signal
+
+    sos = signal.butter(4, [lo, hi], btype="bandpass", fs=4000, output="sos")
+    return np.asarray(signal.sosfilt(sos, rng.standard_normal(n)))
+
+
+def test_beat_synchrony_tells_a_murmur_from_noise_of_the_same_band() -> None:
+    """A systolic murmur (150-500 Hz noise gated to every systole) repeats with the heart cycle; the
+    same noise gated at random times does not. The older features scored both alike."""
+    rng = np.random.default_rng(20)
+    fs, secs = 4000, 10.0
+    beats = _heart_like(secs, fs, rng, noise=0.01)
+    n = beats.size
+    t = np.arange(n) / fs
+    hiss = _band_noise(n, 150.0, 500.0, rng)
+    systole = ((np.mod(t, 0.8) > 0.1) & (np.mod(t, 0.8) < 0.3)).astype(float)
+    shuffled = np.zeros(n)
+    for _ in range(int(secs / 0.8)):  # as many 0.2 s bursts, at random times
+        s = int(rng.integers(0, n - int(0.2 * fs)))
+        shuffled[s : s + int(0.2 * fs)] = 1.0
+    murmur = _feats(beats + 0.15 * hiss * systole, "heart")
+    noise = _feats(beats + 0.15 * hiss * shuffled, "heart")
+    assert murmur["bandper_200_400_hr"] > noise["bandper_200_400_hr"] + 0.3
+    assert murmur["st_periodicity_mid"] > noise["st_periodicity_mid"] + 0.2
+    assert murmur["st_periodicity_best"] >= murmur["st_periodicity_hr"] - 1e-9
+    assert murmur["st_periodicity_hr"] > 0.5
+
+
+def test_broadband_clicks_raise_the_peak_high_band_ratio() -> None:
+    rng = np.random.default_rng(21)
+    beats = _heart_like(8.0, 4000, rng, noise=0.01)
+    clicks = np.zeros(beats.size)
+    for s in rng.integers(0, beats.size - 40, size=12):
+        clicks[s : s + 40] += rng.standard_normal(40) * np.hanning(40)
+    clean = _feats(beats, "heart")
+    clicky = _feats(beats + 0.3 * clicks, "heart")
+    for name in ("hf_peak_ratio_800_1600", "hf_peak_ratio_500_1000", "hf_lf_peak99"):
+        assert clicky[name] > clean[name] + 0.5, name
+    assert clicky["hf_click_rate"] > clean["hf_click_rate"]
+
+
+def test_beat_sync_features_on_a_short_recording_skip_only_the_cycle_lags() -> None:
+    """1.2 s is shorter than the longest heart-cycle lag searched (1.6 s): the lag features stay 0,
+    the frame statistics are still computed."""
+    f = _feats(_heart_like(1.2, 4000, np.random.default_rng(22)), "heart")
+    assert f["bandper_25_100_hr"] == 0.0 and f["st_periodicity_best"] == 0.0
+    assert f["lf_q95_spread"] > 0.5
