@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from .evaluate import CV_KEYS
 from .features import FEATURE_NAMES
 
 __all__ = ["write_model_card", "main"]
@@ -248,16 +249,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "| metric | mean | std | per fold |",
             "| --- | --- | --- | --- |",
         ]
-        for key in (
-            "auc_real",
-            "auc_crop4",
-            "auc_real_normal",
-            "auc_real_murmur",
-            "mae_degraded",
-            "auc_weak_circor",
-            "spearman_sim_mixed",
-            "mae_sim",
-        ):
+        for key in CV_KEYS:
             if cvr.get(f"{key}_mean") is None:
                 continue
             per = ", ".join(_fmt(f.get(key)) for f in cvr["folds"])

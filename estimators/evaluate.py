@@ -24,9 +24,22 @@ from sklearn.metrics import roc_auc_score
 
 from .corpus import Sample
 
-__all__ = ["evaluate_predictions", "reliability_table", "sim_sweep_spearman"]
+__all__ = ["CV_KEYS", "evaluate_predictions", "reliability_table", "sim_sweep_spearman"]
 
 BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
+
+
+CV_KEYS: tuple[str, ...] = (
+    "auc_real",
+    "auc_crop4",
+    "auc_real_normal",
+    "auc_real_murmur",
+    "mae_degraded",
+    "auc_weak_circor",
+    "spearman_sim_mixed",
+    "mae_sim",
+)
+"""The metrics kept per fold of the patient-grouped CV (train) and tabulated in the model card."""
 
 
 def _spearman(a: np.ndarray, b: Sequence[float] | np.ndarray) -> float | None:

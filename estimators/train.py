@@ -33,7 +33,7 @@ import numpy as np
 
 from .core import MODELS_DIR, QualityEstimator, featurize, save_model
 from .corpus import Sample, build_corpus, split_groups
-from .evaluate import evaluate_predictions, sim_sweep_spearman
+from .evaluate import CV_KEYS, evaluate_predictions, sim_sweep_spearman
 from .features import FEATURE_NAMES, LUNG_DETECTORS
 
 __all__ = ["TrainError", "featurize_samples", "fit_tpot", "train", "main", "REGRESSORS", "SCALERS"]
@@ -337,18 +337,6 @@ def train(
     return report
 
 
-_CV_KEYS = (
-    "auc_real",
-    "auc_crop4",
-    "auc_real_normal",
-    "auc_real_murmur",
-    "mae_degraded",
-    "auc_weak_circor",
-    "spearman_sim_mixed",
-    "mae_sim",
-)
-
-
 def _group_cv(
     pipe: Any,
     X: np.ndarray,
@@ -390,14 +378,14 @@ def _group_cv(
         idx = np.nonzero(te)[0]
         oof[idx] = _predict(m, X[idx], flagged[idx])
         res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx])
-        per_fold.append({key: res.get(key) for key in _CV_KEYS})
+        per_fold.append({key: res.get(key) for key in CV_KEYS})
     summary: dict[str, Any] = {"k": k, "folds": per_fold}
     done = np.nonzero(np.isfinite(oof))[0]
     if done.size:
         pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done])
         summary["pooled"] = {key: v for key, v in pooled.items() if not isinstance(v, list)}
         summary["pooled_reliability"] = pooled.get("reliability", [])
-    for key in _CV_KEYS:
+    for key in CV_KEYS:
         vals = [r[key] for r in per_fold if r.get(key) is not None]
         summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None
         summary[f"{key}_std"] = float(np.std(vals)) if vals else None
