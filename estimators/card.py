@@ -37,15 +37,21 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
     pool = cv_.get("pooled") or {}
     f = _fmt
     if s == "heart":
-        views = (("the split", m), ("the CV mean of folds", _means(cv_)), ("the pooled CV", pool))
+        rpt = {k: v["mean"] for k, v in (cv_.get("repeated") or {}).items() if isinstance(v, dict)}
+        views = (
+            ("the split", m),
+            ("the CV mean of folds", _means(cv_)),
+            ("the pooled CV", pool),
+            ("the pooled CV averaged over fold assignments", rpt),
+        )
 
         def where(key: str, req: float) -> str:
             met = [name for name, d in views if d.get(key) is not None and d[key] >= req]
             missed = [name for name, d in views if d.get(key) is not None and d[key] < req]
             if not missed:
-                return "met on all three"
+                return "met on all of them"
             if not met:
-                return "not met on any of the three"
+                return "not met on any of them"
             return f"met on {' and '.join(met)}, not on {' and '.join(missed)}"
 
         return (
@@ -53,8 +59,10 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
             f" a convention. The held-out split has only {m.get('n_real')} real recordings (AUC"
             f" {f(m.get('auc_real'))}); the patient-grouped CV gives {f(cv_.get('auc_real_mean'))} as the"
             f" mean of folds and {f(pool.get('auc_real'))} pooled out-of-fold over all {pool.get('n_real')}"
-            " recordings (every recording scored by a model that never saw its patient; the most stable of"
-            " the three, since with about 40 recordings per fold a fold AUC moves by about +-0.05). The 0.90"
+            " recordings (every recording scored by a model that never saw its patient), and"
+            f" {_fmt(rpt.get('auc_real'))} pooled, averaged over"
+            f" {(cv_.get('repeated') or {}).get('n', 'n/a')} fold assignments (the most stable figure: which"
+            " patients share a fold moves the pooled AUC by about +-0.01-0.02). The 0.90"
             f" AUC target is **{where('auc_real', 0.90)}**; the 4 s crop target (0.82) is"
             f" **{where('auc_crop4', 0.82)}**. The weak spot is murmurs: among PASCAL *murmur* recordings"
             f" clean vs noisy has AUC {f(pool.get('auc_real_murmur'))} pooled, against"
@@ -111,7 +119,13 @@ TRIED = {
         " periodicity (`st_periodicity_*`): 0.896 / 0.894 / 0.0809; the same 27 features as implemented"
         " in `features.py`: **0.899 / 0.894 / 0.0808** (kept); murmur-vs-noisy-murmur AUC 0.70 -> 0.78;",
         "* synchronous-average explained variance per band and lagged band cross-correlation: no further"
-        " gain (0.892); real rows weighted x2 with the new features: AUC 0.893, MAE 0.086; not kept.",
+        " gain (0.892); real rows weighted x2 with the new features: AUC 0.893, MAE 0.086; CirCor's weak"
+        " labels as training rows (`Unknown` with segmented fraction < 0.3 -> 0.25, decided with >= 0.6 ->"
+        " 0.8): AUC 0.891, MAE 0.078; not kept;",
+        "* the pipeline TPOT then picked on these features (HistGradientBoosting) against the earlier"
+        " ExtraTrees, both refit on the same folds over 5 fold assignments: AUC 0.886 +- 0.016 vs 0.898 +-"
+        " 0.005, crops 0.872 vs 0.898, MAE 0.0813 vs 0.0812. TPOT's objective is the MAE alone, which"
+        " cannot tell them apart; the ranking of real recordings is not part of it.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
@@ -304,28 +318,35 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         ]
     lines += ["", "## Targets (issue 4) and where this model stands", ""]
 
-    def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any]:
-        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key)
+    rpt = cv_.get("repeated") or {}
 
+    def _rep(key: str) -> str:
+        r = rpt.get(key)
+        return f"{r['mean']:.4f} +- {r['std']:.4f}" if isinstance(r, dict) else "n/a"
+
+    def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any, str]:
+        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key), _rep(key)
+
+    sim = m.get("spearman_sim_sweep")
     targets = (
         [
             _t("AUC good/poor, full recordings", ">= 0.90", "auc_real"),
             _t("AUC good/poor, 4 s crops", ">= 0.82", "auc_crop4"),
             _t("MAE graded degradations", "<= 0.0945", "mae_degraded"),
-            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None, None),
+            ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a"),
         ]
         if s == "heart"
         else [
             _t("MAE graded degradations", "<= 0.0733", "mae_degraded"),
-            ("Spearman on simulator sweep", ">= 0.8", m.get("spearman_sim_sweep"), None, None),
+            ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a"),
         ]
     )
     lines += [
         "| target | required | held-out split (25 % of patients) | grouped CV, mean of folds |"
-        " grouped CV, pooled out-of-fold |",
-        "| --- | --- | --- | --- | --- |",
+        f" grouped CV, pooled out-of-fold | pooled, mean +- std over {rpt.get('n', 'n/a')} fold assignments |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
-    lines += [f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} |" for a, b, c, d, e in targets]
+    lines += [f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} | {r} |" for a, b, c, d, e, r in targets]
     lines += ["", _limits(s, rep), "", "### What was tried for issue 4's targets", ""]
     lines += TRIED[s]
     lines += ["", "## Package versions", ""]

@@ -337,6 +337,23 @@ def train(
     return report
 
 
+def _dataset_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
+    """Fold per row: per dataset (group prefix), patients dealt round-robin into ``k`` folds (seeded)."""
+    rng = np.random.default_rng(seed)
+    fold_of: dict[str, int] = {}
+    by_prefix: dict[str, list[str]] = {}
+    for g in sorted(set(groups)):
+        by_prefix.setdefault(g.split("_", 1)[0], []).append(g)
+    for _, gs in sorted(by_prefix.items()):
+        for i, g in enumerate(rng.permutation(gs)):
+            fold_of[str(g)] = i % k
+    return np.array([fold_of[g] for g in groups])
+
+
+REPEATED_KEYS = ("auc_real", "auc_crop4", "auc_real_normal", "auc_real_murmur", "mae_degraded")
+"""Pooled out-of-fold metrics reported over several fold assignments (``group_cv["repeated"]``)."""
+
+
 def _group_cv(
     pipe: Any,
     X: np.ndarray,
@@ -345,12 +362,17 @@ def _group_cv(
     samples: Sequence[Sample],
     k: int,
     seed: int,
+    repeats: int = 5,
 ) -> dict[str, Any]:
     """Patient-grouped k-fold CV of the found pipeline (refit per fold with ``sklearn.clone``).
 
     Besides the per-fold metrics, ``pooled`` holds the metrics of all out-of-fold predictions together
     (every real recording scored by a model that did not train on its patient; one AUC over all of
     them rather than the mean of 5 small-fold AUCs) and ``pooled_reliability`` its calibration table.
+    ``repeated`` holds the pooled metrics of :data:`REPEATED_KEYS` for ``repeats`` fold assignments
+    (seeds ``seed + 1 ... seed + repeats``, the first being the one above): with ~40 real recordings per
+    fold, which patients share a fold moves the pooled AUC by about +-0.01-0.02, so one assignment is
+    not enough to compare a figure with a target.
 
     Per dataset, patients are dealt round-robin into ``k`` folds (so with 5 ICBHI patients and k=5 this is
     leave-one-patient-out). Returns the per-fold metrics and their mean and std.
@@ -358,33 +380,41 @@ def _group_cv(
     from sklearn.base import clone
 
     groups = [s.group for s in samples]
-    rng = np.random.default_rng(seed + 1)
-    fold_of: dict[str, int] = {}
-    by_prefix: dict[str, list[str]] = {}
-    for g in sorted(set(groups)):
-        by_prefix.setdefault(g.split("_", 1)[0], []).append(g)
-    for _, gs in sorted(by_prefix.items()):
-        for i, g in enumerate(rng.permutation(gs)):
-            fold_of[str(g)] = i % k
-    folds = np.array([fold_of[g] for g in groups])
     per_fold: list[dict[str, Any]] = []
-    oof = np.full(len(samples), np.nan)
-    for f in range(k):
-        te = folds == f
-        tr = ~te & ~flagged & np.isfinite(y)
-        if tr.sum() < 10 or te.sum() == 0:
-            continue
-        m = clone(pipe).fit(X[tr], y[tr])
-        idx = np.nonzero(te)[0]
-        oof[idx] = _predict(m, X[idx], flagged[idx])
-        res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx])
-        per_fold.append({key: res.get(key) for key in CV_KEYS})
     summary: dict[str, Any] = {"k": k, "folds": per_fold}
-    done = np.nonzero(np.isfinite(oof))[0]
-    if done.size:
+    repeated: dict[str, list[float]] = {key: [] for key in REPEATED_KEYS}
+    for r in range(max(1, repeats)):
+        folds = _dataset_folds(groups, k, seed + 1 + r)
+        oof = np.full(len(samples), np.nan)
+        for f in range(k):
+            te = folds == f
+            tr = ~te & ~flagged & np.isfinite(y)
+            if tr.sum() < 10 or te.sum() == 0:
+                continue
+            m = clone(pipe).fit(X[tr], y[tr])
+            idx = np.nonzero(te)[0]
+            oof[idx] = _predict(m, X[idx], flagged[idx])
+            if r == 0:
+                res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx])
+                per_fold.append({key: res.get(key) for key in CV_KEYS})
+        done = np.nonzero(np.isfinite(oof))[0]
+        if not done.size:
+            continue
         pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done])
-        summary["pooled"] = {key: v for key, v in pooled.items() if not isinstance(v, list)}
-        summary["pooled_reliability"] = pooled.get("reliability", [])
+        if r == 0:
+            summary["pooled"] = {key: v for key, v in pooled.items() if not isinstance(v, list)}
+            summary["pooled_reliability"] = pooled.get("reliability", [])
+        for key in REPEATED_KEYS:
+            if pooled.get(key) is not None:
+                repeated[key].append(float(pooled[key]))
+    summary["repeated"] = {
+        "n": max(1, repeats),
+        **{
+            key: {"mean": float(np.mean(v)), "std": float(np.std(v)), "values": v}
+            for key, v in repeated.items()
+            if v
+        },
+    }
     for key in CV_KEYS:
         vals = [r[key] for r in per_fold if r.get(key) is not None]
         summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None

@@ -126,3 +126,34 @@ def test_load_model_errors(tmp_path: Path) -> None:
     joblib.dump({"format": "something-else"}, tmp_path / "other.joblib")
     with pytest.raises(ModelError, match="not an auscultate"):
         load_model(tmp_path / "other.joblib")
+
+
+def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
+    """The repeated pooled figures come from different fold assignments (so they differ), the first one
+    is the reported pooled figure, and no patient's rows are split across folds."""
+    from sklearn.linear_model import Ridge
+
+    from estimators.corpus import Sample
+    from estimators.train import _dataset_folds, _group_cv
+
+    rng = np.random.default_rng(3)
+    samples, rows, ys = [], [], []
+    for p in range(30):
+        for j in range(4):
+            good = bool((p + j) % 2)
+            q = 0.8 if good else 0.25
+            kind = "real" if j < 2 else "degraded"
+            samples.append(Sample(np.zeros(1), 4000, q, f"pascal_p{p}", kind, "pascal", good if j < 2 else None, "normal"))
+            rows.append([q + rng.normal(0, 0.25), rng.normal()])
+            ys.append(q)
+    X, y = np.array(rows), np.array(ys)
+    groups = [s.group for s in samples]
+    folds = _dataset_folds(groups, 5, 7)
+    for g in set(groups):
+        assert len({int(f) for f, gg in zip(folds, groups, strict=True) if gg == g}) == 1
+    summary = _group_cv(Ridge(), X, y, np.zeros(len(y), dtype=bool), samples, 5, 0, repeats=4)
+    rep = summary["repeated"]
+    assert rep["n"] == 4 and len(rep["auc_real"]["values"]) == 4
+    assert rep["auc_real"]["values"][0] == pytest.approx(summary["pooled"]["auc_real"])
+    assert len(set(rep["auc_real"]["values"])) > 1 and rep["auc_real"]["std"] > 0
+    assert 0.6 < rep["auc_real"]["mean"] <= 1.0 and len(summary["folds"]) == 5
