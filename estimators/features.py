@@ -568,16 +568,6 @@ _SYNC_NPERSEG, _SYNC_HOP = 128, 40  # 32 ms Hann frames every 10 ms at 4 kHz
 _SYNC_LAGS = (0.35, 1.6)  # s: heart cycles of 37-170 bpm
 
 
-def _norm_acf(u: np.ndarray) -> np.ndarray:
-    """Normalised autocorrelation of ``u`` (mean removed) by FFT, ``r(0) = 1`` (zeros when flat)."""
-    u = u - u.mean()
-    n = u.size
-    m = sp_fft.next_fast_len(2 * n, real=True)
-    spec = np.fft.rfft(u, m)
-    a = np.fft.irfft(spec * np.conj(spec), m)[:n]
-    return a / a[0] if a[0] > 0 else np.zeros(n)
-
-
 def _pearson(a: np.ndarray, b: np.ndarray) -> float:
     a = a - a.mean()
     b = b - b.mean()
@@ -657,7 +647,7 @@ def _beat_sync_features(x: np.ndarray, fs: int) -> dict[str, float]:
     if n <= hi + 5:
         return out
     envs = {f"{a}_{b}": band(a, b) for a, b in _SYNC_BANDS}
-    acfs = {k: _norm_acf(v) for k, v in envs.items()}
+    acfs = {k: _autocorr(v - v.mean()) for k, v in envs.items()}
     lag = lo + int(np.argmax((acfs["25_100"] + acfs["100_200"])[lo:hi]))
     for k, a in acfs.items():
         out[f"bandper_{k}_hr"] = float(a[lag])
