@@ -76,11 +76,27 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
         " the grouped CV is leave-one-patient-out (per-fold MAE "
         + ", ".join(f(x.get("mae_degraded")) for x in cv_.get("folds", []))
         + f"; mean {f(cv_.get('mae_degraded_mean'))}, pooled out-of-fold {f(pool.get('mae_degraded'))},"
-        " pooled weighs patient 104's 6 recordings most). **The 0.0733 target is not met**: the"
-        " sources differ (patient 105's Meditron recording is mostly hiss above 1 kHz, 102's has 95 % of"
+        " pooled weighs patient 104's 6 recordings most). **The 0.0733 target is "
+        + _where_le(
+            (("the split", m), ("the CV mean of folds", _means(cv_)), ("the pooled CV", pool)),
+            "mae_degraded",
+            0.0733,
+        )
+        + "**. What makes it hard: the sources differ (patient 105's Meditron recording is mostly hiss above 1 kHz, 102's has 95 % of"
         " its power below 50 Hz), and a model trained on four patients misjudges the fifth's clean sound."
         " Crackles and wheezes are treated as part of the lung sound, not as noise."
     )
+
+
+def _where_le(views: Any, key: str, req: float) -> str:
+    """Which of ``views`` (name, metrics) meet ``metrics[key] <= req``, in words."""
+    met = [n for n, d in views if d.get(key) is not None and d[key] <= req]
+    missed = [n for n, d in views if d.get(key) is not None and d[key] > req]
+    if not missed:
+        return "met on all of them"
+    if not met:
+        return "not met on any of them"
+    return f"met on {' and '.join(met)}, not on {' and '.join(missed)}"
 
 
 TRIED = {
@@ -126,6 +142,21 @@ TRIED = {
         " ExtraTrees, both refit on the same folds over 5 fold assignments: AUC 0.886 +- 0.016 vs 0.898 +-"
         " 0.005, crops 0.872 vs 0.898, MAE 0.0813 vs 0.0812. TPOT's objective is the MAE alone, which"
         " cannot tell them apart; the ranking of real recordings is not part of it.",
+        "",
+        "Model selection study (same 88 features; pooled out-of-fold over 5 fold assignments of the"
+        " patient-grouped 5-fold CV; AUC full / crops / MAE):",
+        "* real rows weighted x3 (ExtraTrees) or x3, x6 (HistGradientBoosting): 0.894 / 0.903 / 0.087,"
+        " 0.888 / 0.897 / 0.082, 0.889 / 0.896 / 0.083; not kept (MAE worse, AUC no better);",
+        "* the unweighted mean of the HistGradientBoosting and ExtraTrees pipelines above: 0.901 / 0.895 /"
+        " 0.078, the first hint that averaging families helps; this led to `select_model` (TPOT's best"
+        " pipeline per family and their averages, chosen on the training patients' inner CV by real-label"
+        " AUC within 5 % of the lowest MAE). With it, the members of the chosen 4-family average alone"
+        " and in part: ExtraTrees 0.895 / 0.897 / 0.079, ExtraTrees + RandomForest + HistGradientBoosting"
+        " 0.893 / 0.893 / 0.080; every variant lies within 0.886-0.901: a plateau on these features;",
+        "* where the plateau comes from (pooled out-of-fold, ExtraTrees): AUC by recording length 0.75"
+        " under 3 s (37 recordings), 0.81 for 3-6 s (49), 0.95 for 6-10 s (40), 0.97 over 10 s (42); short"
+        " noisy recordings score 0.51 on average against 0.36-0.39 for long ones. Short degraded crops"
+        " (30 % of copies 1.5-4 s long) in training: 0.888 / 0.896 / 0.085, worse; not kept.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
@@ -148,8 +179,43 @@ TRIED = {
         "* the heart model's beat-synchrony and click features (27, added later) as extra lung inputs:"
         " leave-one-patient-out MAE 0.095 -> 0.107 (all), 0.119 (click statistics), 0.095 (periodicity"
         " ones); not used by the lung model.",
+        "* of those, the heart-leak detectors only (periodicity of the 25-100 and 100-200 Hz envelopes at"
+        " the heart cycle, `bandper_25_100_*`, `bandper_100_200_*`): mean of folds 0.081 -> 0.075, pooled"
+        " 0.093 -> 0.086, real noise (heart over lung) 0.139 -> 0.120 (kept, in `LUNG_DETECTORS`); adding"
+        " breathing periodicity (`inband_mod_breath`, `periodicity_lung`, `acf_max_lung`, `sdr_lung`),"
+        " `sync_200_400` or `st_periodicity_hr` on top: 0.074-0.079, no gain; not kept;",
+        "* random device equalisation of the sources (smooth gain over 25-3200 Hz, sd 4 or 8 dB per octave"
+        " point, optionally a steep low-pass at 0.8-2 kHz) on top of the tilt: mean of folds 0.079-0.084"
+        " against 0.081 (within noise); not kept. Patient 104 is the only Litt3200 patient (6 of the 10"
+        " recordings, almost no power above 1.5 kHz) and 105 the only tracheal recording (most power at"
+        " 1-1.5 kHz): leave-one-patient-out asks the model about a device it has never heard;",
+        "* averaging ExtraTrees with HistGradientBoosting or RandomForest: 0.076-0.077 against 0.075 for"
+        " ExtraTrees alone (`select_model` keeps the lowest inner-CV MAE for lung).",
     ],
 }
+
+
+def _selection_lines(sel: dict[str, Any]) -> list[str]:
+    """The model-selection table: TPOT's best pipeline per regressor family and their averages, scored
+    by the inner patient-grouped CV on the training patients only."""
+    if not sel.get("candidates"):
+        return [f"Model selection: {sel.get('rule', 'TPOT pick')}.", ""] if sel else []
+    out = [
+        "### Model selection (training patients only)",
+        "",
+        "TPOT ranks pipelines by inner-CV MAE alone. The best pipeline of each of its best regressor"
+        " families, and the unweighted averages of the best 2, 3, ... families, were refit on TPOT's"
+        " inner patient-grouped folds; out-of-fold MAE over all training rows and AUC against the real"
+        f" good/poor labels of the training patients. Rule: {sel['rule']}. Chosen:"
+        f" **{' + '.join(sel['chosen'])}**.",
+        "",
+        "| candidate | inner-CV MAE | inner-CV AUC (real labels) |",
+        "|---|---|---|",
+    ]
+    for c in sel["candidates"]:
+        mark = " (chosen)" if c["families"] == sel["chosen"] else ""
+        out.append(f"| {' + '.join(c['families'])}{mark} | {_fmt(c['mae'])} | {_fmt(c.get('auc'))} |")
+    return [*out, ""]
 
 
 def _fmt(v: Any) -> str:
@@ -184,15 +250,17 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     lines = [
         f"# Model card: {s} sound-quality estimator",
         "",
-        f"File: `estimators/models/{s}.joblib` (joblib dict; `pipeline` is a fitted scikit-learn Pipeline,",
-        "loads without TPOT). Output: quality in [0, 1] (clipped); flags `silent`, `clipped`, `too_short` give 0.",
+        f"File: `estimators/models/{s}.joblib` (joblib dict; `pipeline` is a fitted scikit-learn Pipeline or",
+        "an unweighted VotingRegressor of Pipelines; it loads without TPOT). Output: quality in [0, 1]",
+        "(clipped); flags `silent`, `clipped`, `too_short` give 0.",
         "",
         "## How it was made",
         "",
         f"Command: `{rep['command']}`",
         "",
-        f"Pipeline found by TPOT: `{rep['pipeline']}`",
+        f"Model (chosen from TPOT's search, see *Model selection*): `{rep['pipeline']}`",
         "",
+        *_selection_lines(rep.get("selection") or {}),
         f"Budget: {rep['budget']}, seed {rep['seed']}. The paper used generations 100, population 100",
         "(`--paper-budget`).",
         "",

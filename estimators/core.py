@@ -98,44 +98,13 @@ class QualityEstimator:
     def predict_features(self, feats: np.ndarray) -> np.ndarray:
         """Quality for rows of features, clipped to [0, 1].
 
-        For a pipeline ending in a scikit-learn forest, the trees are evaluated in a plain loop
-        (sum in tree order, then divide: what ``ForestRegressor.predict`` computes) to skip joblib's
-        per-call overhead (~4 ms for 100 trees on one row); anything else calls ``predict``.
+        Same values as ``pipeline.predict``, computed by :func:`_predict_fast`: a scikit-learn forest's
+        trees are evaluated in a plain loop (sum in tree order, then divide: what
+        ``ForestRegressor.predict`` computes) to skip joblib's per-call overhead (~4 ms for 100 trees on
+        one row), and an unweighted ``VotingRegressor`` averages its members computed the same way.
         """
         x = np.atleast_2d(np.asarray(feats, dtype=float))
-        fast = self._fast_forest()
-        if fast is None:
-            y = np.asarray(self.pipeline.predict(x), dtype=float)
-        else:
-            pre, trees = fast
-            xt = np.asarray(pre.transform(x) if pre is not None else x, dtype=np.float32)
-            acc = np.zeros(xt.shape[0], dtype=np.float64)
-            for t in trees:
-                acc += t.predict(xt, check_input=False)
-            y = acc / len(trees)
-        return np.clip(y, 0.0, 1.0)
-
-    def _fast_forest(self) -> tuple[Any, list[Any]] | None:
-        if not hasattr(self, "_fast"):
-            self._fast: tuple[Any, list[Any]] | None = None
-            try:
-                from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
-                from sklearn.pipeline import Pipeline
-
-                last = self.pipeline.steps[-1][1] if isinstance(self.pipeline, Pipeline) else self.pipeline
-                if (
-                    type(last) in (ExtraTreesRegressor, RandomForestRegressor)
-                    and getattr(last, "n_outputs_", 1) == 1
-                ):
-                    pre = (
-                        self.pipeline[:-1]
-                        if isinstance(self.pipeline, Pipeline) and len(self.pipeline) > 1
-                        else None
-                    )
-                    self._fast = (pre, list(last.estimators_))
-            except (AttributeError, ImportError):
-                self._fast = None
-        return self._fast
+        return np.clip(_predict_fast(self.pipeline, x), 0.0, 1.0)
 
     def score(self, audio: np.ndarray, sample_rate: int) -> QualityScore:
         """Score one mono recording (deterministic). Invalid input raises :class:`AudioError`."""
@@ -145,6 +114,61 @@ class QualityEstimator:
             return QualityScore(0.0, flags, named)
         q = float(self.predict_features(feats)[0])
         return QualityScore(q, (), named)
+
+
+def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
+    """``model.predict(x)`` for pipelines, unweighted voting ensembles and forests, without joblib."""
+    from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor, VotingRegressor
+    from sklearn.pipeline import Pipeline
+
+    if isinstance(model, Pipeline):
+        for _, step in model.steps[:-1]:
+            x = step.transform(x)
+        return _predict_fast(model.steps[-1][1], x)
+    if isinstance(model, VotingRegressor) and model.weights is None:
+        return np.mean([_predict_fast(m, x) for m in model.estimators_], axis=0)
+    if type(model) in (ExtraTreesRegressor, RandomForestRegressor) and getattr(model, "n_outputs_", 1) == 1:
+        xt = np.asarray(x, dtype=np.float32)
+        acc = np.zeros(xt.shape[0], dtype=np.float64)
+        for t in model.estimators_:
+            acc += t.predict(xt, check_input=False)
+        return acc / len(model.estimators_)
+    if _is_plain_knn(model):
+        return _knn_predict(model, x)
+    return np.asarray(model.predict(x), dtype=float)
+
+
+def _is_plain_knn(model: Any) -> bool:
+    from sklearn.neighbors import KNeighborsRegressor
+
+    return (
+        type(model) is KNeighborsRegressor
+        and getattr(model, "effective_metric_", None) in ("manhattan", "euclidean")
+        and model.weights in ("uniform", "distance")
+        and np.ndim(getattr(model, "_y", np.zeros((0, 0)))) == 1
+    )
+
+
+def _knn_predict(model: Any, x: np.ndarray) -> np.ndarray:
+    """``KNeighborsRegressor.predict`` by brute force (scipy ``cdist``), skipping its per-call set-up
+    (~5 ms on one row): the ``n_neighbors`` nearest training rows, mean of their targets, or weighted by
+    ``1 / distance`` (rows at distance 0 alone when there are any), as scikit-learn does."""
+    from scipy.spatial.distance import cdist
+
+    fit_x = model._fit_X
+    d = cdist(x, fit_x, "cityblock" if model.effective_metric_ == "manhattan" else "euclidean")
+    k = min(int(model.n_neighbors), fit_x.shape[0])
+    ind = np.argsort(d, axis=1, kind="stable")[:, :k]
+    dk = np.take_along_axis(d, ind, axis=1)
+    yk = np.asarray(model._y, dtype=float)[ind]
+    if model.weights == "uniform":
+        return np.asarray(yk.mean(axis=1))
+    with np.errstate(divide="ignore"):
+        w = 1.0 / dk
+    zero = dk == 0.0
+    exact = zero.any(axis=1)
+    w[exact] = zero[exact].astype(float)
+    return np.asarray((yk * w).sum(axis=1) / w.sum(axis=1))
 
 
 def save_model(path: Path, estimator: QualityEstimator) -> None:

@@ -140,13 +140,19 @@ LUNG_DETECTORS: tuple[str, ...] = (
     "hi_band_loss",
     "energy_peak_ratio",
     "lost_frac",
+    "bandper_25_100_hr",
+    "bandper_25_100_max",
+    "bandper_100_200_hr",
+    "bandper_100_200_max",
 )
 """The lung model's inputs (``--features detectors``): the level detectors of the degradations (clipping,
-dropout, hum lines, rub/handling bursts, noise floor, in-band SNR and depth, muffling tilt), without the
+dropout, hum lines, rub/handling bursts, noise floor, in-band SNR and depth, muffling tilt, and heart
+sounds leaking in: the periodicity of the 25-100 and 100-200 Hz envelopes at the heart cycle), without the
 absolute spectral-shape features (band shares, cepstrum, centroid, out-of-band fractions). Those differ
 more between the 5 ICBHI patients' chest pieces than between quality levels and made the lung model
 read the device; with this subset leave-one-patient-out MAE fell from 0.12 to about 0.08-0.10 in
-fixed-model experiments (model card).
+fixed-model experiments (model card). The four heart-leak detectors lowered the fixed-model mean of
+the five leave-one-patient-out folds from 0.081 to 0.075 (real heart sounds over lung: 0.139 -> 0.120).
 """
 
 # heart rate range (bpm) and respiratory rate range (breaths/min) searched in the autocorrelation

@@ -79,14 +79,6 @@ def featurize_samples(
     return X, flagged
 
 
-def _group_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
-    """Fold index per row with whole groups per fold (seeded), for ``PredefinedSplit``."""
-    rng = np.random.default_rng(seed)
-    uniq = rng.permutation(sorted(set(groups)))
-    fold_of = {g: i % k for i, g in enumerate(uniq)}
-    return np.array([fold_of[g] for g in groups])
-
-
 def fit_tpot(
     X: np.ndarray,
     y: np.ndarray,
@@ -97,8 +89,16 @@ def fit_tpot(
     max_time_mins: float,
     n_jobs: int,
     seed: int,
-) -> Any:
-    """Run ``TPOTRegressor`` (MAE objective) and return its fitted scikit-learn ``Pipeline``."""
+    good: Sequence[bool | None] | None = None,
+    families: int = 4,
+    mae_tol: float = 0.05,
+) -> tuple[Any, dict[str, Any]]:
+    """Run ``TPOTRegressor`` (MAE objective), then choose the model by :func:`select_model`.
+
+    Returns the fitted model (a scikit-learn ``Pipeline``, or a ``VotingRegressor`` of several) and the
+    selection record. ``good``: per row, the real good/poor label (None for rows without one: degraded,
+    simulated); with ``families=1`` TPOT's own pick is returned unchanged.
+    """
     if generations < 1 or population < 2 or cv < 2:
         raise TrainError("need generations >= 1, population >= 2 and cv >= 2")
     from dask.distributed import Client, LocalCluster
@@ -113,7 +113,9 @@ def fit_tpot(
             get_search_space(list(REGRESSORS), random_state=seed, n_samples=len(y), n_features=X.shape[1]),
         ]
     )
-    folds = PredefinedSplit(_group_folds(groups, cv, seed))
+    # whole patients per fold, dealt round-robin per dataset: with 4 ICBHI training patients and cv=4
+    # the inner CV is leave-one-patient-out, like the evaluation
+    fold_ids = _dataset_folds(groups, cv, seed)
     cluster = LocalCluster(
         n_workers=n_jobs,
         threads_per_worker=1,
@@ -127,7 +129,7 @@ def fit_tpot(
             search_space=space,
             scorers=["neg_mean_absolute_error"],
             scorers_weights=[1],
-            cv=folds,
+            cv=PredefinedSplit(fold_ids),
             generations=generations,
             population_size=population,
             max_time_mins=max_time_mins,
@@ -139,15 +141,126 @@ def fit_tpot(
         )
         est.fit(X, y)
         pipe = est.fitted_pipeline_
+        table = _family_table(est.evaluated_individuals, est.objective_names[0], families)
     finally:
         client.close()
         cluster.close()
-    for _, step in getattr(pipe, "steps", [("model", pipe)]):
-        if type(step).__module__.split(".")[0] == "tpot":
-            raise TrainError(
-                f"TPOT returned a TPOT-specific step {type(step).__name__}; it would need TPOT to load"
+    if families > 1 and len(table) > 1:
+        pipe, record = select_model(table, X, y, fold_ids, good, mae_tol)
+    else:
+        record = {"rule": "TPOT's pick (one family)", "chosen": repr(pipe), "candidates": []}
+    members = (
+        pipe.estimators_ if hasattr(pipe, "estimators_") and isinstance(pipe.estimators_, list) else [pipe]
+    )
+    for m in members:
+        for _, step in getattr(m, "steps", [("model", m)]):
+            if type(step).__module__.split(".")[0] == "tpot":
+                raise TrainError(
+                    f"TPOT returned a TPOT-specific step {type(step).__name__}; it would need TPOT to load"
+                )
+    return pipe, record
+
+
+def _family_table(evaluated: Any, objective: str, k: int) -> list[dict[str, Any]]:
+    """The best unfitted pipeline of each of the ``k`` best final-regressor families TPOT evaluated.
+
+    ``evaluated`` is ``TPOTRegressor.evaluated_individuals`` (one row per pipeline, the objective column
+    holding the negated MAE, the unfitted pipeline in ``Instance``); best family first.
+    """
+    from sklearn.base import clone
+
+    if evaluated is None or objective not in evaluated or "Instance" not in evaluated:
+        return []
+    scores = evaluated[objective].astype(float)
+    table = evaluated[np.isfinite(scores)].sort_values(objective, ascending=False, kind="stable")
+    out: list[dict[str, Any]] = []
+    for _, row in table.iterrows():
+        inst = row["Instance"]
+        last = inst.steps[-1][1] if hasattr(inst, "steps") else inst
+        family = type(last).__name__
+        if family not in {m["family"] for m in out}:
+            out.append({"family": family, "inner_mae": -float(row[objective]), "pipeline": clone(inst)})
+        if len(out) >= k:
+            break
+    return out
+
+
+def choose_candidate(cands: Sequence[dict[str, Any]], mae_tol: float) -> dict[str, Any]:
+    """The rule of :func:`select_model`: among candidates (``mae``, ``auc`` or None, ``members``) with
+    MAE within ``mae_tol`` (relative) of the lowest, the highest AUC, then fewer members, then lower
+    MAE; when no candidate has an AUC, the lowest MAE, then fewer members."""
+    if not cands:
+        raise TrainError("no candidate pipelines to choose from")
+    best_mae = min(c["mae"] for c in cands)
+    ok = [c for c in cands if c["mae"] <= best_mae * (1.0 + mae_tol)]
+    if all(c.get("auc") is not None for c in ok):
+        return max(ok, key=lambda c: (c["auc"], -len(c["members"]), -c["mae"]))
+    return min(ok, key=lambda c: (c["mae"], len(c["members"])))
+
+
+def select_model(
+    table: Sequence[dict[str, Any]],
+    X: np.ndarray,
+    y: np.ndarray,
+    fold_ids: np.ndarray,
+    good: Sequence[bool | None] | None,
+    mae_tol: float = 0.05,
+) -> tuple[Any, dict[str, Any]]:
+    """Choose among TPOT's best family pipelines and their averages, on the training patients only.
+
+    Candidates: each family's best pipeline, and the unweighted mean of the best 2, 3, ... families
+    (a ``VotingRegressor``). Each is scored by the inner patient-grouped CV (``fold_ids``, TPOT's own
+    folds; an average's out-of-fold prediction is the mean of its members', since each member is fitted
+    alone): MAE over all rows, and the AUC of the score against the real good/poor labels (``good``).
+    Rule: among the candidates whose MAE is within ``mae_tol`` (relative) of the lowest, the highest AUC
+    (fewer members on a tie); without real labels, the lowest MAE. TPOT ranks by MAE alone, and on the
+    heart corpus pipelines within 0.002 MAE of each other ranged 0.87-0.90 in pooled AUC over 5 CV
+    assignments (model card): the MAE cannot tell them apart, the real labels can.
+    """
+    from sklearn.base import clone
+    from sklearn.ensemble import VotingRegressor
+    from sklearn.metrics import roc_auc_score
+
+    lab = np.array([np.nan if g is None else float(bool(g)) for g in (good or [None] * len(y))])
+    has_lab = np.isfinite(lab)
+    use_auc = bool(has_lab.any()) and len(set(lab[has_lab].tolist())) == 2
+    oofs = []
+    for m in table:
+        oof = np.zeros(len(y))
+        for f in np.unique(fold_ids):
+            te = fold_ids == f
+            oof[te] = np.clip(clone(m["pipeline"]).fit(X[~te], y[~te]).predict(X[te]), 0.0, 1.0)
+        oofs.append(oof)
+    cands: list[dict[str, Any]] = []
+    for n in range(1, len(table) + 1):
+        combos = [[i] for i in range(len(table))] if n == 1 else [list(range(n))]
+        for idx in combos:
+            oof = np.mean([oofs[i] for i in idx], axis=0)
+            auc = float(roc_auc_score(lab[has_lab], oof[has_lab])) if use_auc else None
+            names = [table[i]["family"] for i in idx]
+            cands.append(
+                {"members": idx, "families": names, "mae": float(np.mean(np.abs(oof - y))), "auc": auc}
             )
-    return pipe
+    chosen = choose_candidate(cands, mae_tol)
+    idx = chosen["members"]
+    if len(idx) == 1:
+        model = clone(table[idx[0]]["pipeline"]).fit(X, y)
+    else:
+        model = VotingRegressor(
+            [(f"m{j}_{table[i]['family']}", clone(table[i]["pipeline"])) for j, i in enumerate(idx)]
+        ).fit(X, y)
+    rule = (
+        f"highest real-label AUC within {mae_tol:.0%} of the lowest inner-CV MAE"
+        if use_auc
+        else "lowest inner-CV MAE (no real labels)"
+    )
+    record = {
+        "rule": rule,
+        "chosen": chosen["families"],
+        "candidates": cands,
+        "families": [{k: v if k != "pipeline" else repr(v) for k, v in m.items()} for m in table],
+    }
+    return model, record
 
 
 def _sha256(path: Path) -> str:
@@ -213,12 +326,14 @@ def train(
     write_card: bool = True,
     cv_folds: int = 5,
     features: str = "all",
+    families: int = 4,
 ) -> dict[str, Any]:
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
 
     ``features``: ``"all"`` (every feature of :data:`FEATURE_NAMES`) or ``"detectors"`` (only
     :data:`estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
-    ``FunctionTransformer`` so that it still takes the full feature vector).
+    ``FunctionTransformer`` so that it still takes the full feature vector). ``families``: how many of
+    TPOT's best regressor families :func:`select_model` chooses among (1 = TPOT's own pick).
     """
     if structure not in ("heart", "lung"):
         raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
@@ -263,7 +378,10 @@ def train(
 
     used = list(FEATURE_NAMES) if features == "all" else list(LUNG_DETECTORS)
     cols = [FEATURE_NAMES.index(n) for n in used]
-    pipe = fit_tpot(Xtr[:, cols], ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed)
+    good_tr = [samples[i].good if samples[i].kind == "real" else None for i in np.nonzero(trainable)[0]]
+    pipe, selection = fit_tpot(
+        Xtr[:, cols], ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed, good_tr, families
+    )
     linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13)))
     if features != "all":
         select = FunctionTransformer(np.take, kw_args={"indices": cols, "axis": 1})
@@ -302,6 +420,7 @@ def train(
     report: dict[str, Any] = {
         "structure": structure,
         "pipeline": repr(pipe),
+        "selection": selection,
         "features_used": used,
         "n_samples": len(samples),
         "n_train_rows": int(trainable.sum()),
@@ -319,6 +438,7 @@ def train(
             "population": population,
             "cv": cv,
             "max_time_mins": max_time_mins,
+            "families": families,
         },
         "seed": seed,
         "versions": _versions(),
@@ -451,6 +571,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="model inputs: all features, or the level detectors only (default: all heart, detectors lung)",
     )
+    p.add_argument(
+        "--families",
+        type=int,
+        default=4,
+        help="choose among the best pipelines of this many regressor families TPOT found, and their"
+        " averages, by inner CV (1: TPOT's own pick)",
+    )
     p.add_argument("--n-sim", type=int, default=150)
     p.add_argument("--max-sources", type=int, default=None)
     p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
@@ -485,6 +612,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.n_degrade is not None
             else (6 if args.structure == "heart" else 48),
             cv_folds=args.cv_folds,
+            families=args.families,
             features=args.features or ("all" if args.structure == "heart" else "detectors"),
             n_sim=args.n_sim,
             max_sources=args.max_sources,

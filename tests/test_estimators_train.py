@@ -157,3 +157,75 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
     assert rep["auc_real"]["values"][0] == pytest.approx(summary["pooled"]["auc_real"])
     assert len(set(rep["auc_real"]["values"])) > 1 and rep["auc_real"]["std"] > 0
     assert 0.6 < rep["auc_real"]["mean"] <= 1.0 and len(summary["folds"]) == 5
+
+
+def test_choose_candidate_rule() -> None:
+    """Highest AUC among the candidates near the lowest MAE; a better AUC far off in MAE loses."""
+    from estimators.train import TrainError, choose_candidate
+
+    cands = [
+        {"members": [0], "mae": 0.080, "auc": 0.88},
+        {"members": [1], "mae": 0.082, "auc": 0.90},
+        {"members": [0, 1], "mae": 0.079, "auc": 0.90},
+        {"members": [2], "mae": 0.120, "auc": 0.95},
+    ]
+    assert choose_candidate(cands, 0.05)["members"] == [1]  # tie on AUC: fewer members
+    assert choose_candidate(cands, 0.01)["members"] == [0, 1]  # [1] is now too far in MAE
+    no_auc = [dict(c, auc=None) for c in cands]
+    assert choose_candidate(no_auc, 0.05)["members"] == [0, 1]  # lowest MAE
+    with pytest.raises(TrainError, match="no candidate"):
+        choose_candidate([], 0.05)
+
+
+def test_select_model_scores_families_and_their_average() -> None:
+    """select_model fits what it chose, on inner-CV out-of-fold figures; an average is a VotingRegressor
+    whose fast prediction path equals predict()."""
+    from sklearn.ensemble import ExtraTreesRegressor, VotingRegressor
+    from sklearn.linear_model import Ridge
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    from estimators.core import QualityEstimator
+    from estimators.train import _dataset_folds, select_model
+
+    rng = np.random.default_rng(0)
+    n = 240
+    y = rng.uniform(0.0, 0.8, n)
+    good: list[bool | None] = [None] * n
+    for i in range(0, 60):
+        good[i] = bool(i % 2)
+        y[i] = 0.8 if good[i] else 0.25
+    X = np.column_stack([y + 0.05 * rng.standard_normal(n), rng.standard_normal((n, 3))])
+    groups = [f"p_{i // 4}" for i in range(n)]
+    folds = _dataset_folds(groups, 4, 0)
+    table = [
+        {"family": "Ridge", "inner_mae": 0.05, "pipeline": make_pipeline(StandardScaler(), Ridge())},
+        {"family": "ExtraTrees", "inner_mae": 0.06, "pipeline": ExtraTreesRegressor(20, random_state=0)},
+    ]
+    model, rec = select_model(table, X, y, folds, good, mae_tol=0.05)
+    assert [c["families"] for c in rec["candidates"]] == [["Ridge"], ["ExtraTrees"], ["Ridge", "ExtraTrees"]]
+    assert all(0.9 < c["auc"] <= 1.0 for c in rec["candidates"])
+    best = min(c["mae"] for c in rec["candidates"])
+    chosen = next(c for c in rec["candidates"] if c["families"] == rec["chosen"])
+    assert chosen["mae"] <= best * 1.05
+    pred = model.predict(X)
+    assert np.mean(np.abs(pred - y)) < 0.06  # fitted on all rows
+    vote = VotingRegressor([("r", table[0]["pipeline"]), ("e", table[1]["pipeline"])]).fit(X, y)
+    est = QualityEstimator("heart", vote)
+    assert np.allclose(est.predict_features(X[:5]), np.clip(vote.predict(X[:5]), 0.0, 1.0), atol=1e-12)
+    _, rec_mae = select_model(table, X, y, folds, None)
+    assert rec_mae["rule"].startswith("lowest inner-CV MAE")
+
+
+@pytest.mark.parametrize(("weights", "p"), [("distance", 1), ("uniform", 2), ("distance", 2)])
+def test_fast_knn_path_matches_predict(weights: str, p: int) -> None:
+    from sklearn.neighbors import KNeighborsRegressor
+
+    from estimators.core import _predict_fast
+
+    rng = np.random.default_rng(1)
+    X = rng.standard_normal((300, 6))
+    y = X[:, 0] + 0.1 * rng.standard_normal(300)
+    knn = KNeighborsRegressor(7, weights=weights, p=p).fit(X, y)
+    q = np.vstack([rng.standard_normal((20, 6)), X[:3]])  # 3 rows at distance 0 from a training row
+    assert np.allclose(_predict_fast(knn, q), knn.predict(q), rtol=0, atol=1e-12)
