@@ -66,7 +66,9 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
             f" AUC target is **{where('auc_real', 0.90)}**; the 4 s crop target (0.82) is"
             f" **{where('auc_crop4', 0.82)}**. The weak spot is murmurs: among PASCAL *murmur* recordings"
             f" clean vs noisy has AUC {f(pool.get('auc_real_murmur'))} pooled, against"
-            f" {f(pool.get('auc_real_normal'))} among *normal* ones. PhysioNet 2016 is not used (no quality"
+            f" {f(pool.get('auc_real_normal'))} among *normal* ones. Short recordings are the other: in the"
+            " model-selection study below, AUC was 0.75 under 3 s and 0.81 for 3-6 s, against 0.95-0.97 for"
+            " longer ones (an exam records 10 s). PhysioNet 2016 is not used (no quality"
             " labels in the bundle)."
         )
     return (

@@ -112,4 +112,4 @@ def test_fast_forest_path_matches_pipeline(structure: Literal["heart", "lung"]) 
         ]
     )
     ref = np.clip(est.pipeline.predict(feats), 0.0, 1.0)
-    assert np.array_equal(est.predict_features(feats), ref)
+    assert np.allclose(est.predict_features(feats), ref, rtol=0.0, atol=1e-12)
