@@ -200,8 +200,14 @@ TRIED = {
 def _selection_lines(sel: dict[str, Any]) -> list[str]:
     """The model-selection table: TPOT's best pipeline per regressor family and their averages, scored
     by the inner patient-grouped CV on the training patients only."""
+    gens = (
+        f" TPOT evaluated {sel['tpot_generations_reached']} of {sel['tpot_generations_asked']} generations"
+        " (fewer would mean `--max-time-mins` stopped it: the result would then depend on machine speed)."
+        if "tpot_generations_reached" in sel
+        else ""
+    )
     if not sel.get("candidates"):
-        return [f"Model selection: {sel.get('rule', 'TPOT pick')}.", ""] if sel else []
+        return [f"Model selection: {sel.get('rule', 'TPOT pick')}.{gens}", ""] if sel else []
     out = [
         "### Model selection (training patients only)",
         "",
@@ -209,7 +215,7 @@ def _selection_lines(sel: dict[str, Any]) -> list[str]:
         " families, and the unweighted averages of the best 2, 3, ... families, were refit on TPOT's"
         " inner patient-grouped folds; out-of-fold MAE over all training rows and AUC against the real"
         f" good/poor labels of the training patients. Rule: {sel['rule']}. Chosen:"
-        f" **{' + '.join(sel['chosen'])}**.",
+        f" **{' + '.join(sel['chosen'])}**.{gens}",
         "",
         "| candidate | inner-CV MAE | inner-CV AUC (real labels) |",
         "|---|---|---|",

@@ -142,6 +142,8 @@ def fit_tpot(
         est.fit(X, y)
         pipe = est.fitted_pipeline_
         table = _family_table(est.evaluated_individuals, est.objective_names[0], families)
+        gens = est.evaluated_individuals.get("Generation")
+        reached = int(np.nanmax(gens.astype(float))) + 1 if gens is not None and len(gens) else 0
     finally:
         client.close()
         cluster.close()
@@ -149,6 +151,10 @@ def fit_tpot(
         pipe, record = select_model(table, X, y, fold_ids, good, mae_tol)
     else:
         record = {"rule": "TPOT's pick (one family)", "chosen": repr(pipe), "candidates": []}
+    # generations TPOT evaluated (the initial population counts as the first): fewer than asked means
+    # max_time_mins stopped it, and the result then depends on the machine's speed
+    record["tpot_generations_reached"] = reached
+    record["tpot_generations_asked"] = generations
     members = (
         pipe.estimators_ if hasattr(pipe, "estimators_") and isinstance(pipe.estimators_, list) else [pipe]
     )

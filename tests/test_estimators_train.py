@@ -101,6 +101,8 @@ def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
     )
     assert (out / "heart.joblib").is_file() and (out / "MODEL_CARD_heart.md").is_file()
     assert rep["n_train_rows"] > 10
+    sel = rep["selection"]
+    assert 1 <= sel["tpot_generations_reached"] <= sel["tpot_generations_asked"] == 2, sel
     est = load_model(out / "heart.joblib")
     x = sim.synthesize("heart", 0.9, 4.0, 4000, np.random.default_rng(5))
     s1, s2 = est.score(x, 4000), est.score(x, 4000)
