@@ -192,7 +192,12 @@ TRIED = {
         " recordings, almost no power above 1.5 kHz) and 105 the only tracheal recording (most power at"
         " 1-1.5 kHz): leave-one-patient-out asks the model about a device it has never heard;",
         "* averaging ExtraTrees with HistGradientBoosting or RandomForest: 0.076-0.077 against 0.075 for"
-        " ExtraTrees alone (`select_model` keeps the lowest inner-CV MAE for lung).",
+        " ExtraTrees alone (`select_model` keeps the lowest inner-CV MAE for lung);",
+        "* TPOT budget, with the heart-leak detectors and leave-one-patient-out inner folds (split / mean of"
+        " folds / pooled / pooled over 5 assignments): `--generations 8 --population 16` chose RandomForest"
+        " + ExtraTrees, 0.104 / 0.077 / 0.088 / 0.088; `--generations 20 --population 24` (this model, all"
+        " 20 generations within the time limit) chose ExtraTrees, 0.104 / 0.070 / 0.081 / 0.082; the same"
+        " budget cut at 15 min by `--max-time-mins` 0.104 / 0.072 / 0.082 / 0.084.",
     ],
 }
 
