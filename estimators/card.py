@@ -46,13 +46,7 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
         )
 
         def where(key: str, req: float) -> str:
-            met = [name for name, d in views if d.get(key) is not None and d[key] >= req]
-            missed = [name for name, d in views if d.get(key) is not None and d[key] < req]
-            if not missed:
-                return "met on all of them"
-            if not met:
-                return "not met on any of them"
-            return f"met on {' and '.join(met)}, not on {' and '.join(missed)}"
+            return _where(views, key, req, higher_is_better=True)
 
         return (
             "**Limitations.** The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
@@ -79,10 +73,11 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
         + ", ".join(f(x.get("mae_degraded")) for x in cv_.get("folds", []))
         + f"; mean {f(cv_.get('mae_degraded_mean'))}, pooled out-of-fold {f(pool.get('mae_degraded'))},"
         " pooled weighs patient 104's 6 recordings most). **The 0.0733 target is "
-        + _where_le(
+        + _where(
             (("the split", m), ("the CV mean of folds", _means(cv_)), ("the pooled CV", pool)),
             "mae_degraded",
             0.0733,
+            higher_is_better=False,
         )
         + "**. What makes it hard: the sources differ (patient 105's Meditron recording is mostly hiss above 1 kHz, 102's has 95 % of"
         " its power below 50 Hz), and a model trained on four patients misjudges the fifth's clean sound."
@@ -90,10 +85,11 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
     )
 
 
-def _where_le(views: Any, key: str, req: float) -> str:
-    """Which of ``views`` (name, metrics) meet ``metrics[key] <= req``, in words."""
-    met = [n for n, d in views if d.get(key) is not None and d[key] <= req]
-    missed = [n for n, d in views if d.get(key) is not None and d[key] > req]
+def _where(views: Any, key: str, req: float, higher_is_better: bool) -> str:
+    """Which of ``views`` (name, metrics) meet ``metrics[key] >= req`` (or ``<=``), in words."""
+    have = [(n, d[key]) for n, d in views if d.get(key) is not None]
+    met = [n for n, v in have if (v >= req if higher_is_better else v <= req)]
+    missed = [n for n, _ in have if n not in met]
     if not missed:
         return "met on all of them"
     if not met:

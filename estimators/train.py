@@ -237,16 +237,13 @@ def select_model(
             te = fold_ids == f
             oof[te] = np.clip(clone(m["pipeline"]).fit(X[~te], y[~te]).predict(X[te]), 0.0, 1.0)
         oofs.append(oof)
+    subsets = [[i] for i in range(len(table))] + [list(range(n)) for n in range(2, len(table) + 1)]
     cands: list[dict[str, Any]] = []
-    for n in range(1, len(table) + 1):
-        combos = [[i] for i in range(len(table))] if n == 1 else [list(range(n))]
-        for idx in combos:
-            oof = np.mean([oofs[i] for i in idx], axis=0)
-            auc = float(roc_auc_score(lab[has_lab], oof[has_lab])) if use_auc else None
-            names = [table[i]["family"] for i in idx]
-            cands.append(
-                {"members": idx, "families": names, "mae": float(np.mean(np.abs(oof - y))), "auc": auc}
-            )
+    for idx in subsets:
+        oof = np.mean([oofs[i] for i in idx], axis=0)
+        auc = float(roc_auc_score(lab[has_lab], oof[has_lab])) if use_auc else None
+        names = [table[i]["family"] for i in idx]
+        cands.append({"members": idx, "families": names, "mae": float(np.mean(np.abs(oof - y))), "auc": auc})
     chosen = choose_candidate(cands, mae_tol)
     idx = chosen["members"]
     if len(idx) == 1:
