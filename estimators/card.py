@@ -62,8 +62,14 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
             f" clean vs noisy has AUC {f(pool.get('auc_real_murmur'))} pooled, against"
             f" {f(pool.get('auc_real_normal'))} among *normal* ones. Short recordings are the other: in the"
             " model-selection study below, AUC was 0.75 under 3 s and 0.81 for 3-6 s, against 0.95-0.97 for"
-            " longer ones (an exam records 10 s). PhysioNet 2016 is not used (no quality"
-            " labels in the bundle)."
+            " longer ones (an exam records 10 s). The estimator flags"
+            f" {pool.get('n_real_flagged', 'n/a')} of the {pool.get('n_real')} recordings (a 0.86 s PASCAL"
+            " recording labelled clean is `too_short`, under one heart cycle) and scores them 0 by rule;"
+            " over the recordings it does score, the pooled AUC is"
+            f" {f(pool.get('auc_real_scorable'))} ({_fmt(rpt.get('auc_real_scorable'))} averaged over fold"
+            " assignments; target 0.90 **"
+            + where("auc_real_scorable", 0.90)
+            + "**). PhysioNet 2016 is not used (no quality labels in the bundle)."
         )
     return (
         "**Limitations.** No real lung quality labels exist here: the score is learnt from degradations of"
@@ -155,6 +161,28 @@ TRIED = {
         " under 3 s (37 recordings), 0.81 for 3-6 s (49), 0.95 for 6-10 s (40), 0.97 over 10 s (42); short"
         " noisy recordings score 0.51 on average against 0.36-0.39 for long ones. Short degraded crops"
         " (30 % of copies 1.5-4 s long) in training: 0.888 / 0.896 / 0.085, worse; not kept.",
+        "",
+        "Where the real labels and the graded degradations disagree (same 88 features, pooled"
+        " out-of-fold over 5 fold assignments, AUC full / crops / MAE; the chosen 4-family average on all"
+        " training rows: 0.890 / 0.895 / 0.078; AUC as `auc_real`, the flagged recording at 0):",
+        "* an ExtraTrees model trained on the real labelled rows alone (full recordings and 4 s crops):"
+        " 0.906 / 0.910, and +- 0.002 over fold assignments, but MAE 0.188 on degradations it never saw;"
+        " with the simulator rows too 0.903 / 0.907 / 0.162. The same ExtraTrees on all rows: 0.892 /"
+        " 0.893 / 0.079. The degraded rows, not the hyperparameters, cost about 0.015 of real-label AUC;",
+        "* real and simulator rows plus one degradation kind at a time (ExtraTrees, 3 fold assignments): ambient 0.906, hum 0.907,"
+        " muffle 0.906, dropout 0.905, clip 0.900, real noise 0.898, rub 0.892: rub and real-noise copies"
+        " pull the ranking of real recordings away from PASCAL's labels most;",
+        "* the 4-family average trained without rub and real-noise copies: 0.903 / 0.906 / 0.092 (MAE"
+        " measured on all 7 kinds); with 30 % of them kept: 0.901 / 0.909 / 0.084. Checked on the"
+        " training patients only (the split's test patients removed): 0.883 -> 0.894 and 0.889, within"
+        " the +- 0.011-0.015 spread over fold assignments; not kept: the evidence does not separate from"
+        " noise, and the model would be blind to two kinds of noise an exam meets;",
+        "* real-only classifier and regressor combined after the fact, `r (1 + a (2p - 1))` or"
+        " `min(r, 0.25 + 0.55 p)`: 0.901 / 0.906 / 0.093 (a = 0.2) and 0.910 / 0.918 / 0.106; a monotone"
+        " boosted blend of (r, p) fitted on all rows: 0.889-0.899 with MAE 0.081-0.102; the probability as"
+        " a stacked input to the regressor: 0.890 / 0.904 / 0.078; weighting real rows x5, x15"
+        " (ExtraTrees): 0.897 / 0.897 / 0.094-0.100; real-labelled random 1.5-4 s crops as extra rows:"
+        " 0.889 / 0.894 / 0.084. Each trades the degradation MAE for AUC or gains nothing; not kept.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
@@ -241,6 +269,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     m, lin, con = rep["model"], rep["baseline_linear"], rep["baseline_constant"]
     keys = [
         "auc_real",
+        "auc_real_scorable",
+        "n_real_flagged",
         "auc_crop4",
         "auc_real_normal",
         "auc_real_murmur",
@@ -408,6 +438,11 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     targets = (
         [
             _t("AUC good/poor, full recordings", ">= 0.90", "auc_real"),
+            _t(
+                "AUC good/poor, full recordings the estimator scores (flagged ones left out)",
+                "(>= 0.90)",
+                "auc_real_scorable",
+            ),
             _t("AUC good/poor, 4 s crops", ">= 0.82", "auc_crop4"),
             _t("MAE graded degradations", "<= 0.0945", "mae_degraded"),
             ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a"),

@@ -127,8 +127,9 @@ def evaluate(
         samples = build_corpus(structure.value, data, seed=seed, n_degrade=nd, sim_module=sim_mod)  # type: ignore[arg-type]
         test = split_groups([s.group for s in samples], 0.25, seed)
         chosen = samples if all_patients else [s for s in samples if s.group in test]
-        pred = np.array([est.score(s.audio, s.rate).quality for s in chosen])
-        res = evaluate_predictions(chosen, pred)
+        scores = [est.score(s.audio, s.rate) for s in chosen]
+        pred = np.array([sc.quality for sc in scores])
+        res = evaluate_predictions(chosen, pred, [bool(sc.flags) for sc in scores])
         if sim_mod is not None:
             res.update(sim_sweep_spearman(lambda a, r: est.score(a, r).quality, structure.value, sim_mod))
     except ValueError as exc:

@@ -32,6 +32,7 @@ BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
 CV_KEYS: tuple[str, ...] = (
     "auc_real",
     "auc_crop4",
+    "auc_real_scorable",
     "auc_real_normal",
     "auc_real_murmur",
     "mae_degraded",
@@ -77,15 +78,27 @@ def reliability_table(good: Sequence[bool], score: np.ndarray) -> list[dict[str,
     return rows
 
 
-def evaluate_predictions(samples: Sequence[Sample], pred: np.ndarray) -> dict[str, Any]:
-    """All metrics for ``samples`` (already the held-out ones) and their predicted scores."""
+def evaluate_predictions(
+    samples: Sequence[Sample], pred: np.ndarray, flagged: Sequence[bool] | np.ndarray | None = None
+) -> dict[str, Any]:
+    """All metrics for ``samples`` (already the held-out ones) and their predicted scores.
+
+    ``flagged`` marks the samples the run-time code flags unusable (their ``pred`` is 0 by rule); without
+    it ``auc_real_scorable`` equals ``auc_real``.
+    """
     pred = np.asarray(pred, dtype=float)
+    flag = np.zeros(len(samples), dtype=bool) if flagged is None else np.asarray(flagged, dtype=bool)
+    if flag.shape != (len(samples),):
+        raise ValueError(f"flagged has {flag.size} entries for {len(samples)} samples")
     kinds = np.array([s.kind for s in samples])
     good = [s.good for s in samples]
     out: dict[str, Any] = {"n": len(samples)}
     real = [i for i, s in enumerate(samples) if s.kind == "real" and s.good is not None]
     out["n_real"] = len(real)
     out["auc_real"] = _auc([bool(good[i]) for i in real], pred[real]) if real else None
+    scorable = [i for i in real if not flag[i]]
+    out["n_real_flagged"] = len(real) - len(scorable)
+    out["auc_real_scorable"] = _auc([bool(good[i]) for i in scorable], pred[scorable]) if scorable else None
     crop = [i for i, s in enumerate(samples) if s.kind == "real_crop4" and s.good is not None]
     out["n_crop4"] = len(crop)
     out["auc_crop4"] = _auc([bool(good[i]) for i in crop], pred[crop]) if crop else None

@@ -395,11 +395,12 @@ def train(
     const = float(np.mean(ytr))
     test_idx = np.nonzero(is_test)[0]
     test_samples = [samples[i] for i in test_idx]
-    res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], flagged[test_idx]))
-    res_linear = evaluate_predictions(test_samples, _predict(linear, X[test_idx], flagged[test_idx]))
+    tflag = flagged[test_idx]
+    res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], tflag), tflag)
+    res_linear = evaluate_predictions(test_samples, _predict(linear, X[test_idx], tflag), tflag)
     cpred = np.full(test_idx.size, const)
     cpred[flagged[test_idx]] = 0.0
-    res_const = evaluate_predictions(test_samples, cpred)
+    res_const = evaluate_predictions(test_samples, cpred, tflag)
     est = QualityEstimator(structure, pipe)
     if sim_mod is not None:
         res_model.update(sim_sweep_spearman(lambda a, r: est.score(a, r).quality, structure, sim_mod))
@@ -473,7 +474,14 @@ def _dataset_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
     return np.array([fold_of[g] for g in groups])
 
 
-REPEATED_KEYS = ("auc_real", "auc_crop4", "auc_real_normal", "auc_real_murmur", "mae_degraded")
+REPEATED_KEYS = (
+    "auc_real",
+    "auc_crop4",
+    "auc_real_scorable",
+    "auc_real_normal",
+    "auc_real_murmur",
+    "mae_degraded",
+)
 """Pooled out-of-fold metrics reported over several fold assignments (``group_cv["repeated"]``)."""
 
 
@@ -518,12 +526,12 @@ def _group_cv(
             idx = np.nonzero(te)[0]
             oof[idx] = _predict(m, X[idx], flagged[idx])
             if r == 0:
-                res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx])
+                res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
                 per_fold.append({key: res.get(key) for key in CV_KEYS})
         done = np.nonzero(np.isfinite(oof))[0]
         if not done.size:
             continue
-        pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done])
+        pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done], flagged[done])
         if r == 0:
             summary["pooled"] = {key: v for key, v in pooled.items() if not isinstance(v, list)}
             summary["pooled_reliability"] = pooled.get("reliability", [])

@@ -145,7 +145,11 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
             good = bool((p + j) % 2)
             q = 0.8 if good else 0.25
             kind = "real" if j < 2 else "degraded"
-            samples.append(Sample(np.zeros(1), 4000, q, f"pascal_p{p}", kind, "pascal", good if j < 2 else None, "normal"))
+            samples.append(
+                Sample(
+                    np.zeros(1), 4000, q, f"pascal_p{p}", kind, "pascal", good if j < 2 else None, "normal"
+                )
+            )
             rows.append([q + rng.normal(0, 0.25), rng.normal()])
             ys.append(q)
     X, y = np.array(rows), np.array(ys)
@@ -159,6 +163,28 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
     assert rep["auc_real"]["values"][0] == pytest.approx(summary["pooled"]["auc_real"])
     assert len(set(rep["auc_real"]["values"])) > 1 and rep["auc_real"]["std"] > 0
     assert 0.6 < rep["auc_real"]["mean"] <= 1.0 and len(summary["folds"]) == 5
+
+
+def test_scorable_auc_leaves_flagged_recordings_out() -> None:
+    """A good recording the estimator flags (scored 0 by rule) costs ``auc_real`` its rank, not
+    ``auc_real_scorable``; the flagged ones are counted, and a wrong-length mask is an error."""
+    from estimators.corpus import Sample
+    from estimators.evaluate import evaluate_predictions
+
+    good = [True, True, True, False, False, False]
+    samples = [
+        Sample(np.zeros(1), 4000, 0.8 if g else 0.25, f"pascal_p{i}", "real", "pascal", g)
+        for i, g in enumerate(good)
+    ]
+    pred = np.array([0.0, 0.7, 0.8, 0.3, 0.4, 0.5])  # the first good one is flagged: 0 by rule
+    flagged = np.array([True, False, False, False, False, False])
+    res = evaluate_predictions(samples, pred, flagged)
+    assert res["auc_real"] == pytest.approx(6 / 9)
+    assert res["auc_real_scorable"] == pytest.approx(1.0) and res["n_real_flagged"] == 1
+    plain = evaluate_predictions(samples, pred)
+    assert plain["auc_real_scorable"] == plain["auc_real"] and plain["n_real_flagged"] == 0
+    with pytest.raises(ValueError, match="flagged has 2 entries for 6 samples"):
+        evaluate_predictions(samples, pred, [True, False])
 
 
 def test_choose_candidate_rule() -> None:
