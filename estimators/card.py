@@ -182,7 +182,9 @@ TRIED = {
         " boosted blend of (r, p) fitted on all rows: 0.889-0.899 with MAE 0.081-0.102; the probability as"
         " a stacked input to the regressor: 0.890 / 0.904 / 0.078; weighting real rows x5, x15"
         " (ExtraTrees): 0.897 / 0.897 / 0.094-0.100; real-labelled random 1.5-4 s crops as extra rows:"
-        " 0.889 / 0.894 / 0.084. Each trades the degradation MAE for AUC or gains nothing; not kept.",
+        " 0.889 / 0.894 / 0.084. Each trades the degradation MAE for AUC or gains nothing; not kept;",
+        "* a friction-like rub instead (50-300 ms bursts, 1-5 /s, 150-1800 Hz), corpus rebuilt: 0.880 /"
+        " 0.888 / 0.081, worse; not kept.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
