@@ -474,15 +474,9 @@ def _dataset_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
     return np.array([fold_of[g] for g in groups])
 
 
-REPEATED_KEYS = (
-    "auc_real",
-    "auc_crop4",
-    "auc_real_scorable",
-    "auc_real_normal",
-    "auc_real_murmur",
-    "mae_degraded",
-)
-"""Pooled out-of-fold metrics reported over several fold assignments (``group_cv["repeated"]``)."""
+REPEATED_KEYS = CV_KEYS[: CV_KEYS.index("mae_degraded") + 1]
+"""Pooled out-of-fold metrics reported over several fold assignments (``group_cv["repeated"]``): the
+real-label AUCs and the degradation MAE, the leading part of :data:`CV_KEYS`."""
 
 
 def _group_cv(
