@@ -399,7 +399,7 @@ def train(
     res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], tflag), tflag)
     res_linear = evaluate_predictions(test_samples, _predict(linear, X[test_idx], tflag), tflag)
     cpred = np.full(test_idx.size, const)
-    cpred[flagged[test_idx]] = 0.0
+    cpred[tflag] = 0.0
     res_const = evaluate_predictions(test_samples, cpred, tflag)
     est = QualityEstimator(structure, pipe)
     if sim_mod is not None:
