@@ -185,6 +185,11 @@ TRIED = {
         " 0.889 / 0.894 / 0.084. Each trades the degradation MAE for AUC or gains nothing; not kept;",
         "* a friction-like rub instead (50-300 ms bursts, 1-5 /s, 150-1800 Hz), corpus rebuilt: 0.880 /"
         " 0.888 / 0.081, worse; not kept.",
+        "* the lung model's training-only augmented copies (`--n-augment`, recoloured up to +-9"
+        " dB/octave), 3 assignments: 6 per source 0.886 / 0.900 / 0.066, 18 per source 0.877 / 0.886 /"
+        " 0.058 (without: 0.887 / 0.891 / 0.078). The MAE improves, the real-label AUC, this model's open"
+        " target, does not: more degraded rows pull the score further from PASCAL's labels. Heart keeps"
+        " `--n-augment 0`.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
@@ -221,9 +226,20 @@ TRIED = {
         " ExtraTrees alone (`select_model` keeps the lowest inner-CV MAE for lung);",
         "* TPOT budget, with the heart-leak detectors and leave-one-patient-out inner folds (split / mean of"
         " folds / pooled / pooled over 5 assignments): `--generations 8 --population 16` chose RandomForest"
-        " + ExtraTrees, 0.104 / 0.077 / 0.088 / 0.088; `--generations 20 --population 24` (this model, all"
-        " 20 generations within the time limit) chose ExtraTrees, 0.104 / 0.070 / 0.081 / 0.082; the same"
+        " + ExtraTrees, 0.104 / 0.077 / 0.088 / 0.088; `--generations 20 --population 24` (this model's"
+        " search, all 20 generations within the time limit) chose ExtraTrees, 0.104 / 0.070 / 0.081 /"
+        " 0.082 before the augmented copies below; the same"
         " budget cut at 15 min by `--max-time-mins` 0.104 / 0.072 / 0.082 / 0.084.",
+        "* training-only augmented copies (`--n-augment`), the ExtraTrees pipeline above fixed, scored"
+        " leave-one-patient-out on an independent evaluation corpus (seed 7, 144 copies per crop, +-3"
+        " dB/octave): without them 0.084; 96 more copies at +-3 dB/octave 0.077-0.081 (two draws); at"
+        " +-9 dB/octave 0.067-0.070 (two draws), +-12 dB/octave 0.069, 192 copies at +-9 dB/octave 0.067;"
+        " simulator Spearman 0.98 throughout. Kept: 96 at +-9 dB/octave (`AUGMENT_TILT`). Recolouring"
+        " the evaluated copies at +-9 dB/octave as well (the earlier trial above) makes the test itself"
+        " harder: 0.075 on those copies with 96 per crop. With the same TPOT search refitted on them"
+        " (this model): split 0.104 -> 0.088, mean of folds 0.070 -> 0.057, pooled 0.081 -> 0.067, over 5"
+        " assignments 0.082 -> 0.067 +- 0.0005; simulator sweep Spearman 0.977; the model file grows from"
+        " 2.5 to 6.9 MB (deeper trees), scoring time about the same.",
     ],
 }
 
@@ -340,6 +356,13 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "  noise (PASCAL clean heart recordings = heart over lung), pink ambient noise, rub, motor hum,",
             "  clipping, muffling, dropout. Degraded copies are made at the 4 kHz working rate (44.1 kHz",
             "  sources are resampled first).",
+        ]
+    if rep.get("n_augment"):
+        lines += [
+            f"* **Augmented copies (training only)**: {rep['n_augment']} more degraded copies per source crop,",
+            "  recoloured up to +-9 dB/octave (the evaluated copies: +-3 dB/octave), from their own random",
+            "  stream. Every model, the split's and each CV fold's, trains on its training patients' copies;",
+            "  none is ever scored, so every figure below is on the same copies as without them.",
         ]
     lines += [
         "* **Simulator** recordings (`adapters.sim.sound.synthesize`): label `quality * force_factor(force)`,",

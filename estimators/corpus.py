@@ -33,7 +33,16 @@ from .audio import WORKING_RATE, read_wav, to_working_rate
 from .datasets import Recording, load_circor, load_icbhi, load_labeled_folder, load_pascal
 from .degrade import KINDS, degrade, recolor
 
-__all__ = ["Sample", "GOOD_Q", "POOR_Q", "build_corpus", "split_groups", "SimFn"]
+__all__ = [
+    "Sample",
+    "GOOD_Q",
+    "POOR_Q",
+    "DEVICE_TILT",
+    "AUGMENT_TILT",
+    "build_corpus",
+    "split_groups",
+    "SimFn",
+]
 
 GOOD_Q = 0.8
 POOR_Q = 0.25
@@ -50,7 +59,7 @@ class Sample:
     rate: int
     quality: float
     group: str
-    kind: str  # "real" | "real_crop4" (centre 4 s) | "degraded" | "sim" | "weak" (evaluation only)
+    kind: str  # "real" | "real_crop4" (centre 4 s) | "degraded" | "augmented" (training only) | "sim" | "weak" (evaluation only)
     dataset: str
     good: bool | None = None
     detail: str = ""
@@ -96,6 +105,54 @@ class _Cache:
         return self._d[p]
 
 
+DEVICE_TILT = 0.5
+"""``max_tilt`` of :func:`estimators.degrade.recolor` on the evaluated degraded copies (+-3 dB/octave)."""
+AUGMENT_TILT = 1.5
+"""``max_tilt`` on the training-only ``augmented`` copies (+-9 dB/octave): see :func:`build_corpus`."""
+
+
+@dataclass
+class _Copies:
+    """Degraded copies of one clean source: random crop, recolour, kind and level per copy."""
+
+    x: np.ndarray
+    fs: int
+    src: Recording
+    noises: list[Recording]
+    cache: _Cache
+    band_hi: float
+    recolor_sources: bool
+
+    def make(self, n: int, rng: np.random.Generator, tilt: float, kind: str) -> Iterator[Sample]:
+        x, fs = self.x, self.fs
+        for _ in range(n):
+            secs = 4.0 if rng.random() < 0.2 else 10.0
+            xc = (
+                recolor(_crop(x, fs, secs, rng), fs, rng, tilt)
+                if self.recolor_sources
+                else _crop(x, fs, secs, rng)
+            )
+            deg = str(rng.choice(KINDS))
+            level = float(rng.uniform(0.0, 1.0))
+            noise = None
+            if deg == "noise":
+                nrec = self.noises[int(rng.integers(0, len(self.noises)))]
+                nx, nfs = self.cache.get(nrec.path)
+                noise = to_working_rate(nx, nfs, fs) if nfs != fs else nx
+            y = degrade(xc, fs, deg, level, rng, noise=noise, band_hi=self.band_hi)
+            q = GOOD_Q * (1.0 - level)
+            yield Sample(
+                y.astype(np.float32),
+                fs,
+                q,
+                self.src.patient,
+                kind,
+                self.src.dataset,
+                None,
+                f"{deg}@{level:.2f}",
+            )
+
+
 def _sim_samples(structure: Structure, n: int, rng: np.random.Generator, sim_module: Any) -> Iterator[Sample]:
     sim: SimFn = sim_module.synthesize
     force_factor: Callable[[float], float] = sim_module.force_factor
@@ -132,6 +189,8 @@ def build_corpus(
     sim_module: Any | None = None,
     max_real: int | None = None,
     recolor_sources: bool = True,
+    n_augment: int = 0,
+    augment_tilt: float = AUGMENT_TILT,
 ) -> list[Sample]:
     """Build the corpus for ``structure`` from ``data_root`` (the ``shared/data`` layout).
 
@@ -139,7 +198,15 @@ def build_corpus(
     ``n_sim`` simulator recordings; ``labeled`` adds a clinic's rated folder; ``max_sources`` caps the
     number of clean sources and ``max_real`` the recordings kept per real dataset (both for quick
     tests); ``recolor_sources`` applies :func:`estimators.degrade.recolor` (device augmentation) to every
-    degraded copy before degrading it; ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound module (an object
+    degraded copy before degrading it.
+
+    ``n_augment`` adds that many more degraded copies per source crop, of kind ``"augmented"``, recoloured
+    up to ``augment_tilt`` (default +-9 dB/octave) and drawn from their own seeded random stream, so the
+    rest of the corpus is the same with or without them. They are for training only: the trainer fits on
+    the augmented copies of its training patients and never scores one (the evaluated copies keep the
+    +-3 dB/octave of :data:`DEVICE_TILT`). With 5 ICBHI patients and 4 chest pieces, a held-out patient's
+    device is often one no training patient had; 96 such copies per crop took the leave-one-patient-out
+    lung MAE from 0.084 to about 0.067-0.070 on an independent corpus (model card). ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound module (an object
     with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in by the caller so
     that this package imports no other project package; without it no simulator samples are made.
     """
@@ -148,6 +215,7 @@ def build_corpus(
     out: list[Sample] = []
     sources: list[Recording] = []
     noises: list[Recording] = []
+    augmented: list[Sample] = []
     band_hi = 250.0 if structure == "heart" else 1000.0
     if data_root is None:
         pascal: list[Recording] = []
@@ -198,6 +266,7 @@ def build_corpus(
         noises = [r for r in pascal if r.good and r.path.parent.name == "set_b"]
     if max_sources is not None:
         sources = sources[:max_sources]
+    aug_rng = np.random.default_rng([seed, 1])  # its own stream: the evaluated corpus is unchanged
     for i, src in enumerate(sources):
         if progress:
             progress(f"degrading {i + 1}/{len(sources)} {src.path.name}")
@@ -205,34 +274,14 @@ def build_corpus(
         if fs != WORKING_RATE:  # degrade at the rate the estimator works at (see the module docstring)
             x, fs = to_working_rate(x, fs), WORKING_RATE
         n_crops = 1 if structure == "heart" else max(1, int(x.size / fs // 7))
-        for _c in range(n_crops):
-            for _j in range(n_degrade):
-                secs = 4.0 if rng.random() < 0.2 else 10.0
-                xc = recolor(_crop(x, fs, secs, rng), fs, rng) if recolor_sources else _crop(x, fs, secs, rng)
-                kind = str(rng.choice(KINDS))
-                level = float(rng.uniform(0.0, 1.0))
-                noise = None
-                if kind == "noise":
-                    nrec = noises[int(rng.integers(0, len(noises)))]
-                    nx, nfs = cache.get(nrec.path)
-                    noise = to_working_rate(nx, nfs, fs) if nfs != fs else nx
-                y = degrade(xc, fs, kind, level, rng, noise=noise, band_hi=band_hi)
-                out.append(
-                    Sample(
-                        y.astype(np.float32),
-                        fs,
-                        GOOD_Q * (1.0 - level),
-                        src.patient,
-                        "degraded",
-                        src.dataset,
-                        None,
-                        f"{kind}@{level:.2f}",
-                    )
-                )
+        copies = _Copies(x, fs, src, noises, cache, band_hi, recolor_sources)
+        out.extend(copies.make(n_crops * n_degrade, rng, DEVICE_TILT, "degraded"))
+        if n_augment > 0:
+            augmented.extend(copies.make(n_crops * n_augment, aug_rng, augment_tilt, "augmented"))
     if labeled is not None:
         for r in load_labeled_folder(labeled):
             x, fs = cache.get(r.path)
             out.append(Sample(x, fs, float(r.quality or 0.0), r.patient, "real", "labeled", r.good))
     if sim_module is not None and n_sim > 0:
         out.extend(_sim_samples(structure, n_sim, rng, sim_module))
-    return out
+    return out + augmented

@@ -330,6 +330,7 @@ def train(
     cv_folds: int = 5,
     features: str = "all",
     families: int = 4,
+    n_augment: int = 0,
 ) -> dict[str, Any]:
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
 
@@ -337,6 +338,10 @@ def train(
     :data:`estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
     ``FunctionTransformer`` so that it still takes the full feature vector). ``families``: how many of
     TPOT's best regressor families :func:`select_model` chooses among (1 = TPOT's own pick).
+    ``n_augment``: training-only recoloured degraded copies per source crop (see
+    :func:`estimators.corpus.build_corpus`). TPOT searches on the other rows (its search is then the same
+    with or without them); the chosen pipeline is refitted on the training patients' rows including
+    their augmented copies, and so is every CV fold's model. No augmented copy is ever scored.
     """
     if structure not in ("heart", "lung"):
         raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
@@ -359,6 +364,7 @@ def train(
         sim_module=sim_mod,
         progress=None,
         max_real=max_real,
+        n_augment=n_augment,
     )
     if log:
         log(f"{structure}: {len(samples)} samples; featurising")
@@ -367,7 +373,9 @@ def train(
     test_groups = split_groups(groups, test_fraction, seed)
     is_test = np.array([g in test_groups for g in groups])
     y = np.array([s.quality for s in samples])
-    trainable = ~is_test & ~flagged & np.isfinite(y)
+    augmented = np.array([s.kind == "augmented" for s in samples])
+    fit_rows = ~is_test & ~flagged & np.isfinite(y)
+    trainable = fit_rows & ~augmented
     if trainable.sum() < 10:
         raise TrainError(f"only {int(trainable.sum())} usable training samples; add data")
     Xtr, ytr = X[trainable], y[trainable]
@@ -385,15 +393,19 @@ def train(
     pipe, selection = fit_tpot(
         Xtr[:, cols], ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed, good_tr, families
     )
+    if augmented.any():
+        from sklearn.base import clone
+
+        pipe = clone(pipe).fit(X[fit_rows][:, cols], y[fit_rows])
     linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13)))
     if features != "all":
         select = FunctionTransformer(np.take, kw_args={"indices": cols, "axis": 1})
         steps = pipe.steps if isinstance(pipe, Pipeline) else [("model", pipe)]
         pipe = Pipeline([("select_features", select), *steps])
         linear = Pipeline([("select_features", select), *linear.steps])
-    linear.fit(Xtr, ytr)
-    const = float(np.mean(ytr))
-    test_idx = np.nonzero(is_test)[0]
+    linear.fit(X[fit_rows], y[fit_rows])
+    const = float(np.mean(y[fit_rows]))
+    test_idx = np.nonzero(is_test & ~augmented)[0]
     test_samples = [samples[i] for i in test_idx]
     tflag = flagged[test_idx]
     res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], tflag), tflag)
@@ -409,7 +421,7 @@ def train(
                 lambda a, r: QualityEstimator(structure, linear).score(a, r).quality, structure, sim_mod
             )
         )
-    imp_rows = is_test & ~flagged & np.isfinite(y)
+    imp_rows = is_test & ~augmented & ~flagged & np.isfinite(y)
     imp = permutation_importance(
         pipe, X[imp_rows], y[imp_rows], scoring="neg_mean_absolute_error", n_repeats=5, random_state=seed
     )
@@ -427,9 +439,10 @@ def train(
         "selection": selection,
         "features_used": used,
         "n_samples": len(samples),
-        "n_train_rows": int(trainable.sum()),
-        "n_test_rows": int(is_test.sum()),
-        "train_counts": _counts([samples[i] for i in np.nonzero(trainable)[0]]),
+        "n_train_rows": int(fit_rows.sum()),
+        "n_test_rows": int(test_idx.size),
+        "n_augment": n_augment,
+        "train_counts": _counts([samples[i] for i in np.nonzero(fit_rows)[0]]),
         "test_counts": _counts(test_samples),
         "test_groups": sorted(test_groups),
         "model": res_model,
@@ -499,12 +512,14 @@ def _group_cv(
     fold, which patients share a fold moves the pooled AUC by about +-0.01-0.02, so one assignment is
     not enough to compare a figure with a target.
 
-    Per dataset, patients are dealt round-robin into ``k`` folds (so with 5 ICBHI patients and k=5 this is
+    Each fold's model also trains on the ``augmented`` copies of its training patients; augmented copies
+    are never scored. Per dataset, patients are dealt round-robin into ``k`` folds (so with 5 ICBHI patients and k=5 this is
     leave-one-patient-out). Returns the per-fold metrics and their mean and std.
     """
     from sklearn.base import clone
 
     groups = [s.group for s in samples]
+    augmented = np.array([s.kind == "augmented" for s in samples])
     per_fold: list[dict[str, Any]] = []
     summary: dict[str, Any] = {"k": k, "folds": per_fold}
     repeated: dict[str, list[float]] = {key: [] for key in REPEATED_KEYS}
@@ -512,8 +527,8 @@ def _group_cv(
         folds = _dataset_folds(groups, k, seed + 1 + r)
         oof = np.full(len(samples), np.nan)
         for f in range(k):
-            te = folds == f
-            tr = ~te & ~flagged & np.isfinite(y)
+            te = (folds == f) & ~augmented  # augmented copies train, never score
+            tr = (folds != f) & ~flagged & np.isfinite(y)
             if tr.sum() < 10 or te.sum() == 0:
                 continue
             m = clone(pipe).fit(X[tr], y[tr])
@@ -569,6 +584,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--n-degrade", type=int, default=None, help="degraded copies per source crop (6 heart, 48 lung)"
     )
+    p.add_argument(
+        "--n-augment",
+        type=int,
+        default=None,
+        help="training-only recoloured degraded copies per source crop (0 heart, 96 lung)",
+    )
     p.add_argument("--cv-folds", type=int, default=5, help="patient-grouped CV folds for the report")
     p.add_argument(
         "--features",
@@ -616,6 +637,9 @@ def main(argv: list[str] | None = None) -> int:
             n_degrade=args.n_degrade
             if args.n_degrade is not None
             else (6 if args.structure == "heart" else 48),
+            n_augment=args.n_augment
+            if args.n_augment is not None
+            else (0 if args.structure == "heart" else 96),
             cv_folds=args.cv_folds,
             families=args.families,
             features=args.features or ("all" if args.structure == "heart" else "detectors"),

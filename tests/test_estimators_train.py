@@ -257,3 +257,69 @@ def test_fast_knn_path_matches_predict(weights: str, p: int) -> None:
     knn = KNeighborsRegressor(7, weights=weights, p=p).fit(X, y)
     q = np.vstack([rng.standard_normal((20, 6)), X[:3]])  # 3 rows at distance 0 from a training row
     assert np.allclose(_predict_fast(knn, q), knn.predict(q), rtol=0, atol=1e-12)
+
+
+class _Spy:
+    """A regressor that records the rows it is fitted on and asked to predict (column 2: augmented?,
+    column 3: patient number), and predicts column 0."""
+
+    fitted: list[np.ndarray] = []
+    predicted: list[np.ndarray] = []
+
+    def get_params(self, deep: bool = True) -> dict[str, object]:
+        return {}
+
+    def set_params(self, **params: object) -> _Spy:
+        return self
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> _Spy:
+        _Spy.fitted.append(X.copy())
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        _Spy.predicted.append(X.copy())
+        return X[:, 0]
+
+
+def test_grouped_cv_trains_on_augmented_copies_and_never_scores_them() -> None:
+    """Every fold's model sees the augmented copies of its training patients only, and no augmented
+    copy is ever predicted or counted in the metrics."""
+    from estimators.corpus import Sample
+    from estimators.train import _group_cv
+
+    samples, rows = [], []
+    for p in range(10):
+        for kind in ("degraded", "degraded", "augmented", "augmented", "augmented"):
+            samples.append(Sample(np.zeros(1), 4000, 0.5, f"icbhi_{p}", kind, "icbhi", None, "noise@0.3"))
+            rows.append([0.4, 0.0, float(kind == "augmented"), float(p)])
+    X, y = np.array(rows), np.full(len(rows), 0.5)
+    _Spy.fitted, _Spy.predicted = [], []
+    summary = _group_cv(_Spy(), X, y, np.zeros(len(y), dtype=bool), samples, 5, 0, repeats=2)
+    assert summary["pooled"]["n_degraded"] == 20 and summary["pooled"]["n"] == 20
+    assert summary["pooled"]["mae_degraded"] == pytest.approx(0.1)
+    assert len(_Spy.fitted) == len(_Spy.predicted) == 10
+    for fit, pred in zip(_Spy.fitted, _Spy.predicted, strict=True):
+        assert not pred[:, 2].any(), "an augmented copy was scored"
+        assert fit[:, 2].sum() == 3 * 8, "each fold trains on the 8 training patients' augmented copies"
+        assert not set(fit[:, 3]) & set(pred[:, 3]), "a test patient's rows were trained on"
+
+
+@needs_data
+def test_augmented_copies_leave_the_evaluated_corpus_unchanged() -> None:
+    """``n_augment`` appends training-only copies from their own random stream: the rest of the corpus
+    is the same sample for sample, and the copies carry their source's patient and a graded label."""
+    from estimators.corpus import GOOD_Q, build_corpus
+
+    kw = dict(seed=0, n_degrade=2, n_sim=3, max_sources=2, sim_module=sim)
+    plain = build_corpus("lung", DATA, **kw)  # type: ignore[arg-type]
+    more = build_corpus("lung", DATA, n_augment=3, **kw)  # type: ignore[arg-type]
+    aug = [s for s in more if s.kind == "augmented"]
+    rest = [s for s in more if s.kind != "augmented"]
+    assert len(rest) == len(plain) and len(aug) == 3 * sum(s.kind == "degraded" for s in plain) // 2
+    for a, b in zip(plain, rest, strict=True):
+        assert (a.kind, a.group, a.detail, a.quality) == (b.kind, b.group, b.detail, b.quality)
+        assert np.array_equal(a.audio, b.audio)
+    assert {s.group for s in aug} == {s.group for s in plain if s.kind == "degraded"}
+    for s in aug:
+        level = float(s.detail.split("@")[1])
+        assert s.quality == pytest.approx(GOOD_Q * (1 - level), abs=0.006)
