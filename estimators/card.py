@@ -189,7 +189,10 @@ TRIED = {
         " dB/octave), 3 assignments: 6 per source 0.886 / 0.900 / 0.066, 18 per source 0.877 / 0.886 /"
         " 0.058 (without: 0.887 / 0.891 / 0.078). The MAE improves, the real-label AUC, this model's open"
         " target, does not: more degraded rows pull the score further from PASCAL's labels. Heart keeps"
-        " `--n-augment 0`.",
+        " `--n-augment 0`. The 6 augmented copies (all kinds) with the evaluated rub and real-noise copies"
+        " left out of training, 5 assignments: 0.900 / 0.905 / 0.069 against 0.890 / 0.895 / 0.078 for"
+        " this model on the same harness. Not kept: the kinds to leave out were chosen on these same"
+        " recordings (the per-kind study above), so 0.900 is not independent evidence for the 0.90 target.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
