@@ -247,7 +247,7 @@ TRIED = {
 }
 
 
-def _selection_lines(sel: dict[str, Any]) -> list[str]:
+def _selection_lines(sel: dict[str, Any], n_augment: int = 0) -> list[str]:
     """The model-selection table: TPOT's best pipeline per regressor family and their averages, scored
     by the inner patient-grouped CV on the training patients only."""
     gens = (
@@ -256,6 +256,11 @@ def _selection_lines(sel: dict[str, Any]) -> list[str]:
         if "tpot_generations_reached" in sel
         else ""
     )
+    if n_augment:
+        gens += (
+            " TPOT's search and this table use the training rows without the augmented copies; the"
+            " chosen model was then refit with them."
+        )
     if not sel.get("candidates"):
         return [f"Model selection: {sel.get('rule', 'TPOT pick')}.{gens}", ""] if sel else []
     out = [
@@ -320,7 +325,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         "",
         f"Model (chosen from TPOT's search, see *Model selection*): `{rep['pipeline']}`",
         "",
-        *_selection_lines(rep.get("selection") or {}),
+        *_selection_lines(rep.get("selection") or {}, int(rep.get("n_augment") or 0)),
         f"Budget: {rep['budget']}, seed {rep['seed']}. The paper used generations 100, population 100",
         "(`--paper-budget`).",
         "",
