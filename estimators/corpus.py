@@ -59,7 +59,9 @@ class Sample:
     rate: int
     quality: float
     group: str
-    kind: str  # "real" | "real_crop4" (centre 4 s) | "degraded" | "augmented" (training only) | "sim" | "weak" (evaluation only)
+    # "real" | "real_crop4" (centre 4 s) | "degraded" | "augmented" (training only) | "sim" |
+    # "weak" (evaluation only)
+    kind: str
     dataset: str
     good: bool | None = None
     detail: str = ""
@@ -206,9 +208,12 @@ def build_corpus(
     the augmented copies of its training patients and never scores one (the evaluated copies keep the
     +-3 dB/octave of :data:`DEVICE_TILT`). With 5 ICBHI patients and 4 chest pieces, a held-out patient's
     device is often one no training patient had; 96 such copies per crop took the leave-one-patient-out
-    lung MAE from 0.084 to about 0.067-0.070 on an independent corpus (model card). ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound module (an object
-    with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in by the caller so
-    that this package imports no other project package; without it no simulator samples are made.
+    lung MAE from 0.084 to about 0.067-0.070 on an independent corpus (model card).
+
+    ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound
+    module (an object with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in
+    by the caller so that this package imports no other project package; without it no simulator
+    samples are made.
     """
     rng = np.random.default_rng(seed)
     cache = _Cache()
