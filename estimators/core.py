@@ -100,8 +100,9 @@ class QualityEstimator:
 
         Same values as ``pipeline.predict``, computed by :func:`_predict_fast`: a scikit-learn forest's
         trees are evaluated in a plain loop (sum in tree order, then divide: what
-        ``ForestRegressor.predict`` computes) to skip joblib's per-call overhead (~4 ms for 100 trees on
-        one row), and an unweighted ``VotingRegressor`` averages its members computed the same way.
+        ``ForestRegressor.predict`` computes) on each tree's ``tree_`` directly, skipping joblib's
+        per-call overhead (~4 ms for 100 trees on one row) and each tree's input checks (~30 us a tree),
+        and an unweighted ``VotingRegressor`` averages its members computed the same way.
         """
         x = np.atleast_2d(np.asarray(feats, dtype=float))
         return np.clip(_predict_fast(self.pipeline, x), 0.0, 1.0)
@@ -128,10 +129,10 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
     if isinstance(model, VotingRegressor) and model.weights is None:
         return np.mean([_predict_fast(m, x) for m in model.estimators_], axis=0)
     if type(model) in (ExtraTreesRegressor, RandomForestRegressor) and getattr(model, "n_outputs_", 1) == 1:
-        xt = np.asarray(x, dtype=np.float32)
+        xt = np.ascontiguousarray(x, dtype=np.float32)
         acc = np.zeros(xt.shape[0], dtype=np.float64)
-        for t in model.estimators_:
-            acc += t.predict(xt, check_input=False)
+        for t in model.estimators_:  # DecisionTreeRegressor.predict, one output: tree_.predict(X)[:, 0]
+            acc += t.tree_.predict(xt)[:, 0]
         return acc / len(model.estimators_)
     if _is_plain_knn(model):
         return _knn_predict(model, x)
