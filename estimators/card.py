@@ -192,7 +192,11 @@ TRIED = {
         " `--n-augment 0`. The 6 augmented copies (all kinds) with the evaluated rub and real-noise copies"
         " left out of training, 5 assignments: 0.900 / 0.905 / 0.069 against 0.890 / 0.895 / 0.078 for"
         " this model on the same harness. Not kept: the kinds to leave out were chosen on these same"
-        " recordings (the per-kind study above), so 0.900 is not independent evidence for the 0.90 target.",
+        " recordings (the per-kind study above), so 0.900 is not independent evidence for the 0.90 target."
+        " Made as a nested choice instead (per outer fold, among these rows, the committed ones and all"
+        " augmented copies, by `select_model`'s rule on the training patients' inner folds), 2"
+        " assignments: 0.891 and 0.887 pooled. The rule picks the lowest-MAE rows, and the inner AUCs of"
+        " the three differ by about 0.01, inside the spread between folds.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
