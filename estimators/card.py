@@ -239,7 +239,7 @@ TRIED = {
         " budget cut at 15 min by `--max-time-mins` 0.104 / 0.072 / 0.082 / 0.084.",
         "* training-only augmented copies (`--n-augment`), the ExtraTrees pipeline above fixed, scored"
         " leave-one-patient-out on an independent evaluation corpus (seed 7, 144 copies per crop, +-3"
-        " dB/octave): without them 0.084; 96 more copies at +-3 dB/octave 0.077-0.081 (two draws); at"
+        " dB/octave): without them 0.084; 96 more copies at +-3 dB/octave 0.077, 144 more 0.081; 96 at"
         " +-9 dB/octave 0.067-0.070 (two draws), +-12 dB/octave 0.069, 192 copies at +-9 dB/octave 0.067;"
         " simulator Spearman 0.98 throughout. Kept: 96 at +-9 dB/octave (`AUGMENT_TILT`). Recolouring"
         " the evaluated copies at +-9 dB/octave as well (the earlier trial above) makes the test itself"
