@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
+from .corpus import AUGMENT_TILT, DEVICE_TILT
 from .evaluate import CV_KEYS
 from .features import FEATURE_NAMES
 
@@ -251,6 +253,11 @@ TRIED = {
 }
 
 
+def _db_per_octave(tilt: float) -> str:
+    """The largest spectral tilt of :func:`estimators.degrade.recolor` (``|H| ~ f ** tilt``) in dB/octave."""
+    return f"{20 * tilt * math.log10(2):.0f}"
+
+
 def _selection_lines(sel: dict[str, Any], n_augment: int = 0) -> list[str]:
     """The model-selection table: TPOT's best pipeline per regressor family and their averages, scored
     by the inner patient-grouped CV on the training patients only."""
@@ -372,7 +379,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     if rep.get("n_augment"):
         lines += [
             f"* **Augmented copies (training only)**: {rep['n_augment']} more degraded copies per source crop,",
-            "  recoloured up to +-9 dB/octave (the evaluated copies: +-3 dB/octave), from their own random",
+            f"  recoloured up to +-{_db_per_octave(AUGMENT_TILT)} dB/octave (the evaluated copies:"
+            f" +-{_db_per_octave(DEVICE_TILT)} dB/octave), from their own random",
             "  stream. Every model, the split's and each CV fold's, trains on its training patients' copies;",
             "  none is ever scored, so every figure below is on the same copies as without them.",
         ]
