@@ -199,6 +199,23 @@ TRIED = {
         " augmented copies, by `select_model`'s rule on the training patients' inner folds), 2"
         " assignments: 0.891 and 0.887 pooled. The rule picks the lowest-MAE rows, and the inner AUCs of"
         " the three differ by about 0.01, inside the spread between folds.",
+        "",
+        "Scoring by windows (the committed 4-family average fixed, fitted on whole-recording rows as"
+        " always; pooled out-of-fold over the same 5 fold assignments; AUC full / crops / MAE; whole"
+        " recordings 0.890 / 0.895 / 0.078):",
+        "* a recording scored by its 3 s windows (every 3 s, the last ending at the recording's end,"
+        " pre-processed once over the whole recording), aggregated by the mean 0.897 / 0.897 / 0.078,"
+        " the median 0.899 / 0.897 / 0.079, the lower quartile **0.905 / 0.896 / 0.081**, the minimum"
+        " 0.903 / 0.895 / 0.086; the lower quartile averaged with the whole-recording score 0.901 / 0.899"
+        " / 0.078. The lower quartile gained on every one of the 5 assignments (+0.010 to +0.019 over the"
+        " same folds). Reading: PASCAL's *noisy* recordings are noisy in part (a cry, a knock, a few"
+        " seconds of rub), and one feature vector of the whole recording averages that part away;"
+        "* as a nested choice, to check that the training patients alone would choose it (per outer fold,"
+        " among whole recordings, mean, lower quartile and minimum of 3 s windows every 1.5 s, each window"
+        " pre-processed on its own, by `select_model`'s rule on the training patients' inner folds, 3"
+        " assignments): the lower quartile was chosen in 13 of 15 outer folds, pooled 0.902, 0.888, 0.899"
+        " against 0.894, 0.882, 0.884 for whole recordings. Kept: the heart model scores by the lower"
+        " quartile of 3 s windows (`--window-seconds 3 --window-quantile 0.25`, the heart default).",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
@@ -323,12 +340,26 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         "n_crop4",
         "n_degraded",
     ]
+    win = rep.get("windows")
     lines = [
         f"# Model card: {s} sound-quality estimator",
         "",
         f"File: `estimators/models/{s}.joblib` (joblib dict; `pipeline` is a fitted scikit-learn Pipeline or",
         "an unweighted VotingRegressor of Pipelines; it loads without TPOT). Output: quality in [0, 1]",
         "(clipped); flags `silent`, `clipped`, `too_short` give 0.",
+        *(
+            [
+                "",
+                f"Scored by windows: a recording's quality is the {win['quantile']:g} quantile of the scores of"
+                f" its {win['seconds']:g} s windows (one every {win['hop']:g} s, the last ending at the",
+                f"recording's end; a recording of at most {win['seconds']:g} s is scored whole). It is"
+                " pre-processed once; each window's features are computed on its slice. The model is fitted"
+                " on whole-recording rows; every figure below scores recordings by windows, as the run time"
+                " does (`meta['windows']` in the model file).",
+            ]
+            if win
+            else []
+        ),
         "",
         "## How it was made",
         "",

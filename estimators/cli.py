@@ -170,7 +170,8 @@ def score(
     model: Annotated[Path | None, typer.Option(help="model file (default: the committed one)")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="one JSON object per line")] = False,
 ) -> None:
-    """Score recordings: quality in [0, 1] and flags (silent, clipped, too_short)."""
+    """Score recordings: quality in [0, 1] and flags (silent, clipped, too_short); with ``--json`` also
+    each window's score when the model scores by windows (the heart model: 3 s windows)."""
     from .audio import read_wav
     from .core import load_default, load_model
 
@@ -186,7 +187,15 @@ def score(
     for f, s in results:
         if json_out:
             sys.stdout.write(
-                json.dumps({"file": str(f), "quality": round(s.quality, 4), "flags": list(s.flags)}) + "\n"
+                json.dumps(
+                    {
+                        "file": str(f),
+                        "quality": round(s.quality, 4),
+                        "flags": list(s.flags),
+                        "windows": [round(w, 4) for w in s.windows],
+                    }
+                )
+                + "\n"
             )
         else:
             flag = f"  [{', '.join(s.flags)}]" if s.flags else ""

@@ -14,7 +14,7 @@ from typing import Any, Literal
 import joblib
 import numpy as np
 
-from .audio import AudioError, preprocess, validate_audio
+from .audio import WORKING_RATE, AudioError, preprocess, validate_audio
 from .features import FEATURE_NAMES, clip_fraction, extract_features
 
 __all__ = [
@@ -24,6 +24,8 @@ __all__ = [
     "QualityScore",
     "QualityEstimator",
     "featurize",
+    "featurize_windows",
+    "WindowRule",
     "load_default",
     "load_model",
     "save_model",
@@ -53,6 +55,8 @@ class QualityScore:
     quality: float
     flags: tuple[str, ...] = ()
     features: dict[str, float] = field(default_factory=dict)
+    windows: tuple[float, ...] = ()
+    """Each window's score, in time order, when the model scores by windows (:class:`WindowRule`)."""
 
 
 def _check_structure(structure: str) -> None:
@@ -70,6 +74,15 @@ def featurize(
     """
     _check_structure(structure)
     x = validate_audio(audio, sample_rate)
+    flags = _flags(x, sample_rate)
+    if flags:
+        return np.zeros(len(FEATURE_NAMES)), flags
+    raw, clean = preprocess(x, sample_rate, structure)
+    return extract_features(raw, clean, structure, original=x), ()
+
+
+def _flags(x: np.ndarray, sample_rate: int) -> tuple[str, ...]:
+    """The flags of a validated recording (see :func:`featurize`)."""
     flags: list[str] = []
     if x.size < MIN_SECONDS * sample_rate:
         flags.append("too_short")
@@ -78,10 +91,88 @@ def featurize(
         flags.append("silent")
     elif clip_fraction(x) >= CLIPPED_FRACTION:
         flags.append("clipped")
+    return tuple(flags)
+
+
+@dataclass(frozen=True)
+class WindowRule:
+    """Score a recording by its windows: the ``quantile`` of the window scores.
+
+    Windows are ``seconds`` long, start every ``hop`` seconds, and the last one ends at the recording's
+    end; a recording no longer than one window is scored whole. Noise in a recording comes and goes
+    (a cry, a bumped chest piece, a few seconds of rub), and a clinician calls a recording noisy when
+    part of it is: a low quantile of its parts says that, where one feature vector of the whole
+    recording averages the noisy part away. On the heart corpus the lower quartile of 3 s windows
+    raised the pooled patient-grouped AUC against PASCAL's labels by about 0.01 (model card).
+    """
+
+    seconds: float = 3.0
+    hop: float = 3.0
+    quantile: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not (
+            self.seconds >= MIN_SECONDS and 0.0 < self.hop <= self.seconds and 0.0 <= self.quantile <= 1.0
+        ):
+            raise ValueError(
+                f"window rule needs seconds >= {MIN_SECONDS}, 0 < hop <= seconds and 0 <= quantile <= 1;"
+                f" got seconds={self.seconds}, hop={self.hop}, quantile={self.quantile}"
+            )
+
+    def as_dict(self) -> dict[str, float]:
+        return {"seconds": self.seconds, "hop": self.hop, "quantile": self.quantile}
+
+    @staticmethod
+    def from_meta(meta: dict[str, Any] | None) -> WindowRule | None:
+        w = (meta or {}).get("windows")
+        return None if not w else WindowRule(float(w["seconds"]), float(w["hop"]), float(w["quantile"]))
+
+    def aggregate(self, scores: np.ndarray) -> float:
+        return float(np.quantile(np.asarray(scores, dtype=float), self.quantile))
+
+
+def window_starts(n: int, rate: int, rule: WindowRule) -> list[int]:
+    """Start samples of ``rule``'s windows over ``n`` samples at ``rate`` (``[0]`` when it fits one)."""
+    w, h = int(round(rule.seconds * rate)), max(1, int(round(rule.hop * rate)))
+    if n <= w:
+        return [0]
+    starts = list(range(0, n - w + 1, h))
+    if starts[-1] != n - w:
+        starts.append(n - w)
+    return starts
+
+
+def featurize_windows(
+    audio: np.ndarray, sample_rate: int, structure: Structure, rule: WindowRule
+) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Validate ``audio`` and return ``(one feature row per window, flags)``, as :func:`featurize` does
+    for the whole recording (flags are the whole recording's; a flagged recording gives one zero row).
+
+    The recording is pre-processed once (resampling, spectral gating over the whole recording, band-pass)
+    and each window's features are computed on its slice, rescaled to unit RMS as :func:`featurize`
+    scales a whole recording; a recording no longer than one window gives :func:`featurize`'s row.
+    """
+    _check_structure(structure)
+    x = validate_audio(audio, sample_rate)
+    starts = window_starts(x.size, sample_rate, rule)
+    if len(starts) == 1:
+        f, flags = featurize(x, sample_rate, structure)
+        return f[None, :], flags
+    flags = _flags(x, sample_rate)
     if flags:
-        return np.zeros(len(FEATURE_NAMES)), tuple(flags)
+        return np.zeros((1, len(FEATURE_NAMES))), flags
     raw, clean = preprocess(x, sample_rate, structure)
-    return extract_features(raw, clean, structure, original=x), ()
+    w = int(round(rule.seconds * sample_rate))
+    ratio = WORKING_RATE / sample_rate
+    rows = []
+    for a in starts:
+        lo, hi = int(round(a * ratio)), min(raw.size, int(round((a + w) * ratio)))
+        r, c = raw[lo:hi], clean[lo:hi]
+        rms = float(np.sqrt(np.mean(r * r)))
+        if rms > 0:
+            r, c = r / rms, c / rms
+        rows.append(extract_features(r, c, structure, original=x[a : a + w]))
+    return np.array(rows), ()
 
 
 class QualityEstimator:
@@ -94,6 +185,7 @@ class QualityEstimator:
         self.structure: str = structure
         self.pipeline = pipeline
         self.meta: dict[str, Any] = dict(meta or {})
+        self.windows: WindowRule | None = WindowRule.from_meta(self.meta)
 
     def predict_features(self, feats: np.ndarray) -> np.ndarray:
         """Quality for rows of features, clipped to [0, 1].
@@ -108,13 +200,29 @@ class QualityEstimator:
         return np.clip(_predict_fast(self.pipeline, x), 0.0, 1.0)
 
     def score(self, audio: np.ndarray, sample_rate: int) -> QualityScore:
-        """Score one mono recording (deterministic). Invalid input raises :class:`AudioError`."""
-        feats, flags = featurize(audio, sample_rate, self.structure)  # type: ignore[arg-type]
-        named = {n: float(v) for n, v in zip(FEATURE_NAMES, feats, strict=True)}
+        """Score one mono recording (deterministic). Invalid input raises :class:`AudioError`.
+
+        With a window rule (``meta["windows"]``) the score is the rule's quantile of the window scores,
+        and ``features`` holds the median of each feature over the windows.
+        """
+        if self.windows is None:
+            feats, flags = featurize(audio, sample_rate, self.structure)  # type: ignore[arg-type]
+            named = {n: float(v) for n, v in zip(FEATURE_NAMES, feats, strict=True)}
+            if flags:
+                return QualityScore(0.0, flags, named)
+            q = float(self.predict_features(feats)[0])
+            return QualityScore(q, (), named)
+        rows, flags = featurize_windows(audio, sample_rate, self.structure, self.windows)  # type: ignore[arg-type]
+        named = {n: float(v) for n, v in zip(FEATURE_NAMES, np.median(rows, axis=0), strict=True)}
         if flags:
             return QualityScore(0.0, flags, named)
-        q = float(self.predict_features(feats)[0])
-        return QualityScore(q, (), named)
+        ws = self.predict_features(rows)
+        return QualityScore(self.windows.aggregate(ws), (), named, tuple(float(v) for v in ws))
+
+    def predict_windows(self, rows: np.ndarray) -> float:
+        """The score of one recording from its window feature rows (whole-recording row without a rule)."""
+        ws = self.predict_features(rows)
+        return float(ws[0]) if self.windows is None else self.windows.aggregate(ws)
 
 
 def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from .core import MODELS_DIR, QualityEstimator, featurize, save_model
+from .core import MODELS_DIR, QualityEstimator, WindowRule, featurize, featurize_windows, save_model
 from .corpus import Sample, build_corpus, split_groups
 from .evaluate import CV_KEYS, evaluate_predictions, sim_sweep_spearman
 from .features import FEATURE_NAMES, LUNG_DETECTORS
@@ -77,6 +77,24 @@ def featurize_samples(
             flagged[i] = bool(flags)
             bar.advance(task)
     return X, flagged
+
+
+def featurize_sample_windows(
+    samples: Sequence[Sample], structure: Structure, rule: WindowRule, progress: bool = True
+) -> list[np.ndarray | None]:
+    """Per sample, its window feature rows (:func:`estimators.core.featurize_windows`), ``None`` for
+    ``augmented`` copies (never scored)."""
+    from rich.progress import Progress
+
+    out: list[np.ndarray | None] = []
+    with Progress(transient=True, disable=not progress) as bar:
+        task = bar.add_task(f"window features ({structure})", total=len(samples))
+        for s in samples:
+            out.append(
+                None if s.kind == "augmented" else featurize_windows(s.audio, s.rate, structure, rule)[0]
+            )
+            bar.advance(task)
+    return out
 
 
 def fit_tpot(
@@ -301,8 +319,22 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _predict(pipe: Any, X: np.ndarray, flagged: np.ndarray) -> np.ndarray:
-    p = np.clip(np.asarray(pipe.predict(X), dtype=float), 0.0, 1.0)
+def _predict(
+    pipe: Any,
+    X: np.ndarray,
+    flagged: np.ndarray,
+    windows: Sequence[np.ndarray | None] | None = None,
+    rule: WindowRule | None = None,
+) -> np.ndarray:
+    """Scores of rows ``X`` (flagged ones 0); with a window ``rule``, each row's score is the rule's
+    quantile of its ``windows`` rows' scores, as :meth:`QualityEstimator.score` computes it."""
+    if rule is None or windows is None:
+        p = np.clip(np.asarray(pipe.predict(X), dtype=float), 0.0, 1.0)
+    else:
+        rows = [np.asarray(w) for w in windows]
+        allp = np.clip(np.asarray(pipe.predict(np.vstack(rows)), dtype=float), 0.0, 1.0)
+        ends = np.cumsum([r.shape[0] for r in rows])
+        p = np.array([rule.aggregate(part) for part in np.split(allp, ends[:-1])])
     p[flagged] = 0.0
     return p
 
@@ -331,6 +363,7 @@ def train(
     features: str = "all",
     families: int = 4,
     n_augment: int = 0,
+    windows: WindowRule | None = None,
 ) -> dict[str, Any]:
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
 
@@ -342,6 +375,8 @@ def train(
     :func:`estimators.corpus.build_corpus`). TPOT searches on the other rows (its search is then the same
     with or without them); the chosen pipeline is refitted on the training patients' rows including
     their augmented copies, and so is every CV fold's model. No augmented copy is ever scored.
+    ``windows``: score each evaluated recording by its windows (:class:`estimators.core.WindowRule`, saved
+    in the model so that run-time scoring does the same); the model is fitted on whole-recording rows.
     """
     if structure not in ("heart", "lung"):
         raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
@@ -369,6 +404,7 @@ def train(
     if log:
         log(f"{structure}: {len(samples)} samples; featurising")
     X, flagged = featurize_samples(samples, structure, progress)
+    win = featurize_sample_windows(samples, structure, windows, progress) if windows is not None else None
     groups = [s.group for s in samples]
     test_groups = split_groups(groups, test_fraction, seed)
     is_test = np.array([g in test_groups for g in groups])
@@ -408,17 +444,23 @@ def train(
     test_idx = np.nonzero(is_test & ~augmented)[0]
     test_samples = [samples[i] for i in test_idx]
     tflag = flagged[test_idx]
-    res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], tflag), tflag)
-    res_linear = evaluate_predictions(test_samples, _predict(linear, X[test_idx], tflag), tflag)
+    twin = [win[i] for i in test_idx] if win is not None else None
+    res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], tflag, twin, windows), tflag)
+    res_linear = evaluate_predictions(
+        test_samples, _predict(linear, X[test_idx], tflag, twin, windows), tflag
+    )
     cpred = np.full(test_idx.size, const)
     cpred[tflag] = 0.0
     res_const = evaluate_predictions(test_samples, cpred, tflag)
-    est = QualityEstimator(structure, pipe)
+    wmeta = {"windows": windows.as_dict()} if windows is not None else {}
+    est = QualityEstimator(structure, pipe, wmeta)
     if sim_mod is not None:
         res_model.update(sim_sweep_spearman(lambda a, r: est.score(a, r).quality, structure, sim_mod))
         res_linear.update(
             sim_sweep_spearman(
-                lambda a, r: QualityEstimator(structure, linear).score(a, r).quality, structure, sim_mod
+                lambda a, r: QualityEstimator(structure, linear, wmeta).score(a, r).quality,
+                structure,
+                sim_mod,
             )
         )
     imp_rows = is_test & ~augmented & ~flagged & np.isfinite(y)
@@ -432,7 +474,7 @@ def train(
         ),
         key=lambda t: -t[1],
     )
-    cv_rep = _group_cv(pipe, X, y, flagged, samples, cv_folds, seed)
+    cv_rep = _group_cv(pipe, X, y, flagged, samples, cv_folds, seed, windows=win, rule=windows)
     report: dict[str, Any] = {
         "structure": structure,
         "pipeline": repr(pipe),
@@ -442,6 +484,7 @@ def train(
         "n_train_rows": int(fit_rows.sum()),
         "n_test_rows": int(test_idx.size),
         "n_augment": n_augment,
+        "windows": windows.as_dict() if windows is not None else None,
         "train_counts": _counts([samples[i] for i in np.nonzero(fit_rows)[0]]),
         "test_counts": _counts(test_samples),
         "test_groups": sorted(test_groups),
@@ -463,6 +506,7 @@ def train(
         "command": command,
     }
     est.meta = {k: report[k] for k in ("structure", "pipeline", "seed", "versions", "command", "budget")}
+    est.meta.update(wmeta)
     est.meta["metrics"] = {k: v for k, v in res_model.items() if not isinstance(v, list | dict)}
     out_dir = Path(out_dir)
     save_model(out_dir / f"{structure}.joblib", est)
@@ -501,6 +545,8 @@ def _group_cv(
     k: int,
     seed: int,
     repeats: int = 5,
+    windows: Sequence[np.ndarray | None] | None = None,
+    rule: WindowRule | None = None,
 ) -> dict[str, Any]:
     """Patient-grouped k-fold CV of the found pipeline (refit per fold with ``sklearn.clone``).
 
@@ -533,7 +579,8 @@ def _group_cv(
                 continue
             m = clone(pipe).fit(X[tr], y[tr])
             idx = np.nonzero(te)[0]
-            oof[idx] = _predict(m, X[idx], flagged[idx])
+            widx = [windows[int(i)] for i in idx] if windows is not None else None
+            oof[idx] = _predict(m, X[idx], flagged[idx], widx, rule)
             if r == 0:
                 res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
                 per_fold.append({key: res.get(key) for key in CV_KEYS})
@@ -592,6 +639,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--cv-folds", type=int, default=5, help="patient-grouped CV folds for the report")
     p.add_argument(
+        "--window-seconds",
+        type=float,
+        default=None,
+        help="score a recording by windows this long (3 heart; 0 = whole recordings, lung's default)",
+    )
+    p.add_argument("--window-hop", type=float, default=None, help="seconds between window starts (= window)")
+    p.add_argument("--window-quantile", type=float, default=0.25, help="quantile of the window scores (0.25)")
+    p.add_argument(
         "--features",
         choices=["all", "detectors"],
         default=None,
@@ -623,7 +678,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.paper_budget:
         args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
     cmd = "python -m estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
+    wsec = (
+        args.window_seconds
+        if args.window_seconds is not None
+        else (3.0 if args.structure == "heart" else 0.0)
+    )
     try:
+        windows = (
+            WindowRule(wsec, args.window_hop if args.window_hop is not None else wsec, args.window_quantile)
+            if wsec > 0
+            else None
+        )
         rep = train(
             args.structure,
             None if args.no_data else args.data,
@@ -643,6 +708,7 @@ def main(argv: list[str] | None = None) -> int:
             cv_folds=args.cv_folds,
             families=args.families,
             features=args.features or ("all" if args.structure == "heart" else "detectors"),
+            windows=windows,
             n_sim=args.n_sim,
             max_sources=args.max_sources,
             max_real=args.max_real,
