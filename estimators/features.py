@@ -21,7 +21,7 @@ from typing import Literal
 
 import numpy as np
 from scipy import fft as sp_fft
-from scipy import signal, stats
+from scipy import signal
 
 __all__ = [
     "FEATURE_NAMES",
@@ -200,6 +200,33 @@ def sample_entropy(u: np.ndarray, m: int = 2, r: float = 0.2) -> float:
     return float(-np.log(a / b))
 
 
+def _central_moments(a: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """``(mean, m2, a - mean)`` as ``scipy.stats`` computes them (mean with ``keepdims``)."""
+    mean = np.mean(a, keepdims=True)
+    d = a - mean
+    return mean, float(np.mean(d**2)), d
+
+
+def _kurtosis(a: np.ndarray) -> float:
+    """``scipy.stats.kurtosis(a, fisher=True, bias=True)`` of a 1-D array, the same arithmetic in the
+    same order (so bit-identical; a test checks it) without its array-API and nan-policy wrappers, which
+    cost ~0.3 ms a call here against ~0.03 ms for the arithmetic."""
+    mean, m2, d = _central_moments(a)
+    if m2 <= (np.finfo(float).eps * float(mean[0])) ** 2:
+        return float("nan")
+    return float(np.mean((d**2) ** 2) / m2**2.0) - 3.0
+
+
+def _skew(a: np.ndarray) -> float:
+    """``scipy.stats.skew(a, bias=True)`` of a 1-D array, bit-identical (see :func:`_kurtosis`)."""
+    mean, m2, d = _central_moments(a)
+    if m2 <= (np.finfo(float).eps * float(mean[0])) ** 2:
+        return float("nan")
+    s = d**2
+    s *= d
+    return float(np.mean(s) / m2**1.5)
+
+
 _LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
 
 
@@ -354,8 +381,8 @@ def extract_features(
         return out
     feats: dict[str, float] = {}
     yz = y / sd_y
-    feats["kurtosis"] = float(np.log1p(max(stats.kurtosis(yz, fisher=True, bias=True) + 3.0, 0.0)))
-    feats["skewness"] = float(stats.skew(yz, bias=True))
+    feats["kurtosis"] = float(np.log1p(max(_kurtosis(yz) + 3.0, 0.0)))
+    feats["skewness"] = _skew(yz)
     feats["zcr"] = float(np.count_nonzero(np.diff(np.signbit(y)))) / n
     dy = np.diff(y)
     ddy = np.diff(dy)
@@ -636,7 +663,7 @@ def _beat_sync_features(x: np.ndarray, fs: int) -> dict[str, float]:
     out["hf_at_beats"] = float(np.median(rel[top]))
     out["hf_at_beats_excess"] = out["hf_at_beats"] - float(np.median(rel))
     out["hf_lf_corr"] = _pearson(low, high)
-    out["hf_kurtosis"] = float(stats.kurtosis(10.0**high))
+    out["hf_kurtosis"] = _kurtosis(10.0**high)
     med_h = float(np.median(high))
     out["hf_click_rate"] = float(np.mean(high > med_h + 1.5))
     out["hf_q95_spread"] = float(np.quantile(high, 0.95)) - med_h

@@ -154,3 +154,18 @@ def test_beat_sync_features_on_a_short_recording_skip_only_the_cycle_lags() -> N
     f = _feats(_heart_like(1.2, 4000, np.random.default_rng(22)), "heart")
     assert f["bandper_25_100_hr"] == 0.0 and f["st_periodicity_best"] == 0.0
     assert f["lf_q95_spread"] > 0.5
+
+
+def test_kurtosis_and_skew_match_scipy_bit_for_bit() -> None:
+    from scipy import stats
+
+    from estimators.features import _kurtosis, _skew
+
+    rng = np.random.default_rng(9)
+    for i in range(60):
+        x = rng.standard_normal(int(rng.integers(20, 30000))) * rng.uniform(0.01, 100) + rng.uniform(-5, 5)
+        if i % 3 == 0:
+            x = x**3
+        assert _kurtosis(x) == float(stats.kurtosis(x, fisher=True, bias=True))
+        assert _skew(x) == float(stats.skew(x, bias=True))
+    assert np.isnan(_kurtosis(np.ones(100))) and np.isnan(_skew(np.ones(100)))
