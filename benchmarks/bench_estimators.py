@@ -3,7 +3,8 @@
 Prints a table of median / p90 latency per structure and sample rate, with the ratio against a
 baseline measured in the same run: the paper's pre-processing alone (spectral-gating denoise +
 band-pass at 4 kHz), i.e. how much the features and the model add on top. Target: median <= 50 ms
-for a 10 s recording. ``--json`` prints the rows as JSON instead.
+for a 10 s recording. The heart model scores by 3 s windows (four for 10 s); a row with the same model
+scoring the whole recording shows what the windows cost. ``--json`` prints the rows as JSON instead.
 
     python -m benchmarks.bench_estimators [--repeats 30] [--json]
 """
@@ -33,7 +34,7 @@ def _time(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
 
 def run(repeats: int = 30, seconds: float = 10.0) -> list[dict[str, Any]]:
     import adapters.sim.sound as sim
-    from estimators import load_default
+    from estimators import QualityEstimator, load_default
     from estimators.audio import bandpass, denoise, to_working_rate
 
     rng = np.random.default_rng(0)
@@ -50,6 +51,19 @@ def run(repeats: int = 30, seconds: float = 10.0) -> list[dict[str, Any]]:
             "ratio": 1.0,
         }
     )
+    heart = load_default("heart")
+    if heart.windows is not None:  # the same model scoring the whole recording: what the windows cost
+        whole = QualityEstimator("heart", heart.pipeline)
+        med, p90 = _time(lambda: whole.score(x4, 4000), repeats)
+        rows.append(
+            {
+                "case": "score heart 4000 Hz, whole recording (no windows)",
+                "median_ms": med,
+                "p90_ms": p90,
+                "ratio": med / base_med if base_med > 0 else float("nan"),
+                "meets_50ms": med <= TARGET_MS,
+            }
+        )
     for structure in ("heart", "lung"):
         est = load_default(structure)  # type: ignore[arg-type]
         for rate in (2000, 4000, 44100):

@@ -56,7 +56,8 @@ class QualityScore:
     flags: tuple[str, ...] = ()
     features: dict[str, float] = field(default_factory=dict)
     windows: tuple[float, ...] = ()
-    """Each window's score, in time order, when the model scores by windows (:class:`WindowRule`)."""
+    """Each window's score, in time order, when the model scored the recording by windows
+    (:class:`WindowRule`); empty when it scored it whole (no rule, or no longer than one window)."""
 
 
 def _check_structure(structure: str) -> None:
@@ -217,6 +218,8 @@ class QualityEstimator:
         if flags:
             return QualityScore(0.0, flags, named)
         ws = self.predict_features(rows)
+        if ws.size == 1:  # no longer than one window: scored whole
+            return QualityScore(float(ws[0]), (), named)
         return QualityScore(self.windows.aggregate(ws), (), named, tuple(float(v) for v in ws))
 
     def predict_windows(self, rows: np.ndarray) -> float:

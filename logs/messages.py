@@ -20,7 +20,7 @@ from typing import Literal
 
 import numpy as np
 
-from logs.codec import Message, message
+from logs.codec import Message, message, register_upcaster
 
 Pose7 = tuple[float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -266,8 +266,12 @@ class ApproachPlanned(Message):
     detail: str = ""
 
 
-@message("exam.quality_estimated", 1, "decision")
+@message("exam.quality_estimated", 2, "decision")
 class QualityEstimated(Message):
+    """One recording's estimate. ``windows``: each window's score in time order when the estimator
+    scores by windows (the heart model: 3 s windows, the quality is their lower quartile; version 2);
+    ``features``: the whole recording's, or with windows each feature's median over them."""
+
     structure: Literal["heart", "lung"]
     region: str
     attempt: int
@@ -275,6 +279,10 @@ class QualityEstimated(Message):
     quality: float
     flags: tuple[str, ...]
     features: dict[str, float]
+    windows: tuple[float, ...] = ()
+
+
+register_upcaster("exam.quality_estimated", 1, lambda d: {**d, "windows": []})
 
 
 @message("exam.posterior", 1, "decision")
@@ -339,5 +347,13 @@ class Note(Message):
     text: str
 
 
-REQUEST_TYPES = (HomeRequest, MoveLinearRequest, PressRequest, RetractRequest, StopRequest, ScanRequest, RecordRequest)
+REQUEST_TYPES = (
+    HomeRequest,
+    MoveLinearRequest,
+    PressRequest,
+    RetractRequest,
+    StopRequest,
+    ScanRequest,
+    RecordRequest,
+)
 RETRACTING_REQUESTS = (RetractRequest, HomeRequest)

@@ -692,8 +692,9 @@ class Exam(ExamModel):
         try:
             score = self.comp.estimators[ph.structure].score(np.asarray(a.samples), int(a.sample_rate))
             q, flags, feats = float(score.quality), tuple(score.flags), dict(score.features)
+            wins = tuple(float(w) for w in getattr(score, "windows", ()))
         except ValueError as e:
-            q, flags, feats = 0.0, ("invalid_audio",), {}
+            q, flags, feats, wins = 0.0, ("invalid_audio",), {}, ()
             self.note(f"recording rejected by the estimator: {e}", "warning")
         if RERECORD_FLAGS.intersection(flags) and self._rerecords < self.cfg.recording.rerecord_silent:
             self._rerecords += 1
@@ -708,6 +709,7 @@ class Exam(ExamModel):
             quality=q,
             flags=flags,
             features={k: float(v) for k, v in feats.items()},
+            windows=wins,
         )
         self.emit(self._quality)
         key = f"{ph.side}:{ph.structure}:{self._sel.region}"

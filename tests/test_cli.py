@@ -142,3 +142,19 @@ def test_help_describes_every_option():
     r = cli("--help")
     for cmd in ("exam", "replay", "view", "devices", "operator", "abort", "register", "estimators", "bench", "config", "faults"):
         assert cmd in r.stdout
+
+
+def test_heart_estimates_in_the_log_carry_their_window_scores(tmp_path):
+    """A 7 s heart recording is scored by its three 3 s windows; the log keeps each window's score."""
+    import numpy as np
+
+    from logs.messages import QualityEstimated
+
+    out = tmp_path / "w"
+    args = ["--set", "phases=front:heart", "--set", "recording.seconds=7", "--set", "bo.n_max=2"]
+    r = cli("exam", "--seed", "5", "--out", str(out), "--json", *args)
+    assert r.returncode == 0, r.stderr[-2000:]
+    qs = [e.payload for e in read_log(out / "session.mcap") if isinstance(e.payload, QualityEstimated)]
+    scored = [q for q in qs if not q.flags]
+    assert scored and all(len(q.windows) == 3 for q in scored)
+    assert all(q.quality == pytest.approx(float(np.quantile(q.windows, 0.25))) for q in scored)

@@ -137,3 +137,24 @@ def test_newer_versions_are_refused_and_older_ones_upcast():
             decode_wire(newer)
     finally:
         REGISTRY.pop("test.upcast_demo", None)
+
+
+def test_quality_estimated_version_1_reads_with_no_window_scores():
+    """Logs written before the estimator scored by windows (version 1) still read, as version 2."""
+    from logs.codec import decode_dict
+    from logs.messages import QualityEstimated
+
+    v1 = {
+        "structure": "heart",
+        "region": "heart-aortic",
+        "attempt": 1,
+        "index": 3,
+        "quality": 0.61,
+        "flags": [],
+        "features": {"kurtosis": 1.5},
+    }
+    got = decode_dict("exam.quality_estimated", 1, v1)
+    assert isinstance(got, QualityEstimated) and got.windows == () and got.quality == 0.61
+    now = QualityEstimated("heart", "heart-aortic", 1, 3, 0.61, (), {"kurtosis": 1.5}, (0.7, 0.55, 0.6))
+    back = decode_wire(encode_wire(now))
+    assert back == now and back.windows == (0.7, 0.55, 0.6)

@@ -67,7 +67,7 @@ def test_training_scores_recordings_as_the_run_time_does() -> None:
     pred = _predict(model, X, np.zeros(3, dtype=bool), wins, rule)
     scores = [est.score(x, 4000) for x in xs]
     assert np.allclose(pred, [s.quality for s in scores], atol=1e-12)
-    assert [len(s.windows) for s in scores] == [4, 3, 1]  # 2 s: one window, the whole recording
+    assert [len(s.windows) for s in scores] == [4, 3, 0]  # 2 s: scored whole, no window list
     assert scores[0].quality == pytest.approx(rule.aggregate(np.array(scores[0].windows)))
     assert est.predict_windows(wins[0]) == pytest.approx(scores[0].quality)
 
