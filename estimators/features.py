@@ -516,7 +516,8 @@ def _tonal_lines(x: np.ndarray, fs: int, lo: float = 40.0, hi: float = 1000.0) -
     if not sel.any():
         return 0.0, -9.0
     ratio = p[sel] / base[sel]
-    prom = float(np.log10(ratio.max()))
+    with np.errstate(divide="ignore"):  # a digitally silent stretch gives log10(0) = -inf, stored as 0
+        prom = float(np.log10(ratio.max()))
     excess = np.where(p > 4.0 * base, p - base, 0.0)
     share = float(np.log10(excess[(f >= lo) & (f < 2000)].sum() / (p.sum() + 1e-30) + 1e-9))
     return prom, share

@@ -86,3 +86,19 @@ def test_default_heart_model_finds_a_noisy_episode() -> None:
     assert len(noisy_s.windows) == 4
     assert int(np.argmin(noisy_s.windows)) in (0, 1)  # the burst spans samples 6000-18000 (windows 0 and 1)
     assert noisy_s.quality < clean_s.quality - 0.05
+
+
+def test_default_heart_model_finds_lost_contact_in_one_window() -> None:
+    """3 s of digital silence (contact lost) in a clean 10 s recording: that window scores lowest, the
+    recording scores lower than the clean one, and no numpy warning escapes."""
+    import warnings
+
+    heart = load_default("heart")
+    x = sim.synthesize("heart", 0.9, 10.0, 4000, np.random.default_rng(6))
+    lost = x.copy()
+    lost[12000:24000] = 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        s = heart.score(lost, 4000)
+    assert len(s.windows) == 4 and int(np.argmin(s.windows)) == 1
+    assert s.quality < heart.score(x, 4000).quality - 0.05
