@@ -117,6 +117,36 @@ def to_working_rate(x: np.ndarray, sample_rate: int, target: int = WORKING_RATE)
 _SOS_CACHE: dict[tuple[str, int], np.ndarray] = {}
 
 
+_ZI_CACHE: dict[bytes, np.ndarray] = {}
+
+
+def sosfiltfilt(sos: np.ndarray, x: np.ndarray, padlen: int | None = None) -> np.ndarray:
+    """``scipy.signal.sosfiltfilt(sos, x, padlen=padlen)`` for a 1-D float array, bit for bit (a test
+    checks it): odd extension, forward then backward ``sosfilt`` from the steady-state initial
+    conditions, trimmed. The same steps in the same order, with ``sosfilt_zi(sos)`` cached per filter and
+    without scipy's array-API wrappers, which cost more than the filtering on a 3 s window."""
+    n_sections = sos.shape[0]
+    if padlen is None:
+        ntaps = 2 * n_sections + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
+        edge = 3 * ntaps
+    else:
+        edge = padlen
+    if x.shape[-1] <= edge:
+        raise ValueError(f"The length of the input vector x must be greater than padlen, which is {edge}.")
+    key = sos.tobytes()
+    zi = _ZI_CACHE.get(key)
+    if zi is None:
+        zi = _ZI_CACHE.setdefault(key, np.asarray(signal.sosfilt_zi(sos)).reshape(n_sections, 2))
+    if edge > 0:
+        ext = np.concatenate((2 * x[:1] - x[edge:0:-1], x, 2 * x[-1:] - x[-2 : -(edge + 2) : -1]))
+    else:
+        ext = x
+    y, _ = signal.sosfilt(sos, ext, zi=zi * ext[:1])
+    y, _ = signal.sosfilt(sos, y[::-1], zi=zi * y[-1:])
+    y = y[::-1]
+    return np.asarray(y[edge:-edge] if edge > 0 else y)
+
+
 def bandpass(x: np.ndarray, structure: Structure, fs: int = WORKING_RATE) -> np.ndarray:
     """Zero-phase (forward-backward, ``sosfiltfilt``) 4th-order Butterworth band-pass for the structure."""
     key = (structure, fs)
@@ -127,7 +157,7 @@ def bandpass(x: np.ndarray, structure: Structure, fs: int = WORKING_RATE) -> np.
         sos = signal.butter(4, [lo, hi], btype="bandpass", fs=fs, output="sos")
         _SOS_CACHE[key] = sos
     padlen = min(3 * (2 * len(sos) + 1), x.size - 1)
-    return np.asarray(signal.sosfiltfilt(sos, x, padlen=max(padlen, 0)))
+    return sosfiltfilt(sos, x, padlen=max(padlen, 0))
 
 
 def denoise(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:

@@ -21,7 +21,9 @@ from typing import Literal
 
 import numpy as np
 from scipy import fft as sp_fft
-from scipy import signal
+from scipy import ndimage, signal
+
+from .audio import sosfiltfilt
 
 __all__ = [
     "FEATURE_NAMES",
@@ -234,7 +236,7 @@ def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
     """Homomorphic envelope at :data:`FE` Hz, z-normalised (Schmidt et al. 2010)."""
     h = np.abs(signal.hilbert(y, N=sp_fft.next_fast_len(y.size))[: y.size])
     lp = _LP_ENV if fs == 4000 else signal.butter(2, 8.0, btype="lowpass", fs=fs, output="sos")
-    env = np.exp(signal.sosfiltfilt(lp, np.log(h + 1e-10 * (1.0 + float(h.max())))))
+    env = np.exp(sosfiltfilt(lp, np.log(h + 1e-10 * (1.0 + float(h.max())))))
     step = fs // FE
     env = env[: (env.size // step) * step].reshape(-1, step).mean(axis=1)
     sd = float(np.std(env))
@@ -295,7 +297,7 @@ _LP_400 = signal.butter(2, 400.0, btype="lowpass", fs=4000, output="sos")
 def _smooth(x: np.ndarray, fs: int) -> np.ndarray:
     """Zero-phase 400 Hz low-pass (so ``x - _smooth(x)`` keeps what lies above about 400 Hz)."""
     sos = _LP_400 if fs == 4000 else signal.butter(2, 400.0, btype="lowpass", fs=fs, output="sos")
-    return np.asarray(signal.sosfiltfilt(sos, x))
+    return sosfiltfilt(sos, x)
 
 
 def _welch(x: np.ndarray, fs: int, nperseg: int = 512) -> tuple[np.ndarray, np.ndarray]:
@@ -509,9 +511,9 @@ def _tonal_lines(x: np.ndarray, fs: int, lo: float = 40.0, hi: float = 1000.0) -
     f, p = _welch(x, fs, nperseg=nper)
     df = f[1] - f[0]
     half = max(2, int(round(25.0 / df)))
-    pad = np.pad(p, half, mode="edge")
-    win = np.lib.stride_tricks.sliding_window_view(pad, 2 * half + 1)
-    base = np.median(win, axis=1)[: p.size] + 1e-30
+    # running median over 2 half + 1 bins, edges repeated (an odd count: the middle value, so the same as
+    # np.median over an edge-padded sliding window, 15x faster)
+    base = ndimage.median_filter(p, size=2 * half + 1, mode="nearest") + 1e-30
     sel = (f >= lo) & (f < hi)
     if not sel.any():
         return 0.0, -9.0

@@ -143,3 +143,26 @@ def test_read_wav(tmp_path: Path) -> None:
         read_wav(tmp_path / "bad.wav")
     with pytest.raises(AudioError, match="does not exist"):
         read_wav(tmp_path / "nope.wav")
+
+
+def test_sosfiltfilt_matches_scipy_bit_for_bit() -> None:
+    from scipy import signal
+
+    from estimators.audio import sosfiltfilt
+
+    rng = np.random.default_rng(4)
+    filters = [
+        signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos"),
+        signal.butter(2, 400.0, btype="lowpass", fs=4000, output="sos"),
+        signal.butter(4, [50.0, 250.0], btype="bandpass", fs=4000, output="sos"),
+        signal.butter(4, [200.0, 1000.0], btype="bandpass", fs=2000 * 2, output="sos"),
+    ]
+    for sos in filters:
+        for n in (40, 1000, 12000, 40001):
+            x = rng.standard_normal(n) * 3.0 + 0.5
+            assert np.array_equal(sosfiltfilt(sos, x), signal.sosfiltfilt(sos, x))
+            pad = min(3 * (2 * len(sos) + 1), n - 1)
+            assert np.array_equal(sosfiltfilt(sos, x, padlen=pad), signal.sosfiltfilt(sos, x, padlen=pad))
+        assert np.array_equal(sosfiltfilt(sos, x, padlen=0), signal.sosfiltfilt(sos, x, padlen=0))
+    with pytest.raises(ValueError, match="greater than padlen"):
+        sosfiltfilt(filters[0], np.ones(5))
