@@ -66,6 +66,10 @@ def train(
     paper_budget: Annotated[
         bool, typer.Option(help="generations 100, population 100 as in the paper")
     ] = False,
+    window_seconds: Annotated[
+        float | None,
+        typer.Option(help="score by windows this long, lower quartile (3 heart; 0 = whole recordings, lung)"),
+    ] = None,
 ) -> None:
     """Train a quality estimator with TPOT and write the model, its report and model card."""
     from .train import main as train_main
@@ -82,6 +86,8 @@ def train(
         argv += ["--labeled", str(labeled)]
     if paper_budget:
         argv.append("--paper-budget")
+    if window_seconds is not None:
+        argv += ["--window-seconds", str(window_seconds)]
     rc = train_main(argv)
     if rc:
         raise typer.Exit(code=rc)

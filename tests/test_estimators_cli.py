@@ -70,3 +70,22 @@ def test_evaluate_and_train_reject_missing_data(tmp_path: Path) -> None:
         res = runner.invoke(app, args)
         assert res.exit_code == 2, (args, res.output)
         assert res.stderr.strip().startswith("error: ") and "\n" not in res.stderr.strip()
+
+
+def test_train_rejects_a_bad_window_rule_in_one_line(tmp_path: Path) -> None:
+    res = runner.invoke(
+        app, ["train", "--structure", "heart", "--window-seconds", "0.5", "--out", str(tmp_path / "m")]
+    )
+    assert res.exit_code == 2, res.output
+    err = res.stderr.strip()
+    assert err.startswith("error: window rule needs seconds >= 1.0") and "\n" not in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_score_json_lists_the_window_scores(tmp_path: Path) -> None:
+    a = _wav(tmp_path / "a.wav", 0.9, seconds=10.0)
+    res = runner.invoke(app, ["score", "--structure", "heart", str(a), "--json"])
+    row = json.loads(res.stdout)
+    assert len(row["windows"]) == 4 and min(row["windows"]) <= row["quality"] <= max(row["windows"])
+    res = runner.invoke(app, ["score", "--structure", "lung", str(a), "--json"])
+    assert json.loads(res.stdout)["windows"] == []
