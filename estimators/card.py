@@ -214,8 +214,12 @@ TRIED = {
         " among whole recordings, mean, lower quartile and minimum of 3 s windows every 1.5 s, each window"
         " pre-processed on its own, by `select_model`'s rule on the training patients' inner folds, 3"
         " assignments): the lower quartile was chosen in 13 of 15 outer folds, pooled 0.902, 0.888, 0.899"
-        " against 0.894, 0.882, 0.884 for whole recordings. Kept: the heart model scores by the lower"
-        " quartile of 3 s windows (`--window-seconds 3 --window-quantile 0.25`, the heart default).",
+        " against 0.894, 0.882, 0.884 for whole recordings. The same nested choice with the windows as"
+        " kept (every 3 s, pre-processed once), 5 assignments: the lower quartile in 23 of 25 outer folds"
+        " (whole recordings and the mean once each), pooled 0.901, 0.897, 0.900, 0.908, 0.911 (mean"
+        " 0.903) against 0.894, 0.882, 0.884, 0.893, 0.897 (0.890) for whole recordings. Kept: the heart"
+        " model scores by the lower quartile of 3 s windows (`--window-seconds 3 --window-quantile 0.25`,"
+        " the heart default).",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
