@@ -156,14 +156,13 @@ def featurize_windows(
     """
     _check_structure(structure)
     x = validate_audio(audio, sample_rate)
-    starts = window_starts(x.size, sample_rate, rule)
-    if len(starts) == 1:
-        f, flags = featurize(x, sample_rate, structure)
-        return f[None, :], flags
     flags = _flags(x, sample_rate)
     if flags:
         return np.zeros((1, len(FEATURE_NAMES))), flags
     raw, clean = preprocess(x, sample_rate, structure)
+    starts = window_starts(x.size, sample_rate, rule)
+    if len(starts) == 1:
+        return extract_features(raw, clean, structure, original=x)[None, :], ()
     w = int(round(rule.seconds * sample_rate))
     ratio = WORKING_RATE / sample_rate
     rows = []
