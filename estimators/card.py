@@ -32,9 +32,10 @@ def _means(cv_: dict[str, Any]) -> dict[str, Any]:
     return {k[: -len("_mean")]: v for k, v in cv_.items() if k.endswith("_mean")}
 
 
-def _limits(s: str, rep: dict[str, Any]) -> str:
-    """The limitations paragraph, with this report's numbers."""
+def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -> str:
+    """The limitations paragraph, with this report's numbers (and the nested CV report's, if any)."""
     m = rep["model"]
+    nest_view = (("the nested CV, pooled", nested.get("pooled") or {}),) if nested else ()
     cv_ = rep.get("group_cv") or {}
     pool = cv_.get("pooled") or {}
     f = _fmt
@@ -45,6 +46,7 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
             ("the CV mean of folds", _means(cv_)),
             ("the pooled CV", pool),
             ("the pooled CV averaged over fold assignments", rpt),
+            *nest_view,
         )
 
         def where(key: str, req: float) -> str:
@@ -73,6 +75,7 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
             + where("auc_real_scorable", 0.90)
             + "**). PhysioNet 2016 is not used (no quality labels in the bundle)."
         )
+    nmean = (nested or {}).get("mae_degraded_mean")
     return (
         "**Limitations.** No real lung quality labels exist here: the score is learnt from degradations of"
         " 10 ICBHI recordings of 5 patients (4 devices) and from the simulator, and is checked only on"
@@ -82,7 +85,17 @@ def _limits(s: str, rep: dict[str, Any]) -> str:
         + f"; mean {f(cv_.get('mae_degraded_mean'))}, pooled out-of-fold {f(pool.get('mae_degraded'))},"
         " pooled weighs patient 104's 6 recordings most). **The 0.0733 target is "
         + _where(
-            (("the split", m), ("the CV mean of folds", _means(cv_)), ("the pooled CV", pool)),
+            (
+                ("the split", m),
+                ("the CV mean of folds", _means(cv_)),
+                ("the pooled CV", pool),
+                *nest_view,
+                *(
+                    (("the nested CV, mean of patients", {"mae_degraded": nmean}),)
+                    if nmean is not None
+                    else ()
+                ),
+            ),
             "mae_degraded",
             0.0733,
             higher_is_better=False,
@@ -103,6 +116,75 @@ def _where(views: Any, key: str, req: float, higher_is_better: bool) -> str:
     if not met:
         return "not met on any of them"
     return f"met on {' and '.join(met)}, not on {' and '.join(missed)}"
+
+
+def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | None, list[str]]:
+    """``(nested report or None, card lines)`` for ``nested_<structure>.json`` beside the card
+    (:mod:`estimators.nested`); a nested report made with other settings than ``rep`` is named, not used."""
+    import json
+
+    from .nested import matches
+    from .train import REPEATED_KEYS
+
+    if not file.is_file():
+        return None, []
+    try:
+        nest = json.loads(file.read_text())
+    except (OSError, ValueError) as exc:
+        return None, ["", f"`{file.name}` could not be read ({exc}); rerun `python -m estimators.nested`."]
+    diff = matches(nest, rep)
+    if diff:
+        return None, [
+            "",
+            f"`{file.name}` was made with other settings than this model (they differ in: {', '.join(diff)});"
+            " its figures are not shown. Rerun it with this model's settings:"
+            f" `{str(rep.get('command', '')).replace('estimators.train', 'estimators.nested', 1)}`.",
+        ]
+    folds = nest.get("folds") or []
+    pool = nest.get("pooled") or {}
+    lines = [
+        "",
+        f"### Nested patient-grouped {nest.get('outer_folds')}-fold CV of the whole training procedure",
+        "",
+        f"Command: `{nest.get('command')}`",
+        "",
+        "Each outer fold reruns the whole procedure on its training patients only: TPOT's search, the"
+        " choice among its families and their averages, the fit. Its held-out patients are scored as the"
+        " run time scores them. So every recording below is scored by a model whose making never saw its"
+        " patient, and the pooled figures cover all of them. The outer folds are the first fold assignment"
+        " of the grouped CV above (seed " + str(nest.get("fold_seed")) + ").",
+        "",
+        "| metric | pooled out-of-fold | mean of folds | per fold |",
+        "| --- | --- | --- | --- |",
+    ]
+    for key in REPEATED_KEYS:
+        if pool.get(key) is None:
+            continue
+        per = ", ".join(_fmt(f.get(key)) for f in folds)
+        lines.append(f"| {key} | {_fmt(pool.get(key))} | {_fmt(nest.get(f'{key}_mean'))} | {per} |")
+    lines += [
+        "",
+        "Chosen per outer fold (TPOT generations reached): "
+        + "; ".join(
+            f"{f['fold']}: {' + '.join(f.get('chosen') or []) if isinstance(f.get('chosen'), list) else f.get('chosen')}"
+            f" ({f.get('tpot_generations_reached')})"
+            for f in folds
+        )
+        + ".",
+    ]
+    if nest.get("pooled_reliability"):
+        lines += [
+            "",
+            "Reliability on real labels (nested, pooled out-of-fold):",
+            "",
+            "| score bin | n | mean score | share labelled good |",
+            "| --- | --- | --- | --- |",
+        ]
+        for r in nest["pooled_reliability"]:
+            lines.append(
+                f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
+            )
+    return nest, lines
 
 
 TRIED = {
@@ -325,6 +407,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     """Write the markdown card for a training report from :func:`estimators.train.train`."""
     s = rep["structure"]
     m, lin, con = rep["model"], rep["baseline_linear"], rep["baseline_constant"]
+    nested, nested_lines = _nested_section(Path(path).parent / f"nested_{s}.json", rep)
     keys = [
         "auc_real",
         "auc_real_scorable",
@@ -503,6 +586,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "MAE on degradations by kind (pooled out-of-fold, grouped CV): "
             + ", ".join(f"{k} {v:.3f}" for k, v in pool["mae_degraded_by_kind"].items()),
         ]
+    lines += nested_lines
     lines += ["", "## Targets (issue 4) and where this model stands", ""]
 
     rpt = cv_.get("repeated") or {}
@@ -511,8 +595,10 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         r = rpt.get(key)
         return f"{r['mean']:.4f} +- {r['std']:.4f}" if isinstance(r, dict) else "n/a"
 
-    def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any, str]:
-        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key), _rep(key)
+    npool = (nested or {}).get("pooled") or {}
+
+    def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any, str, Any]:
+        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key), _rep(key), npool.get(key)
 
     sim = m.get("spearman_sim_sweep")
     targets = (
@@ -525,21 +611,26 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             ),
             _t("AUC good/poor, 4 s crops", ">= 0.82", "auc_crop4"),
             _t("MAE graded degradations", "<= 0.0945", "mae_degraded"),
-            ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a"),
+            ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a", None),
         ]
         if s == "heart"
         else [
             _t("MAE graded degradations", "<= 0.0733", "mae_degraded"),
-            ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a"),
+            ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a", None),
         ]
     )
+    ncol = " nested CV of the whole procedure, pooled |" if nested else ""
     lines += [
         "| target | required | held-out split (25 % of patients) | grouped CV, mean of folds |"
-        f" grouped CV, pooled out-of-fold | pooled, mean +- std over {rpt.get('n', 'n/a')} fold assignments |",
-        "| --- | --- | --- | --- | --- | --- |",
+        f" grouped CV, pooled out-of-fold | pooled, mean +- std over {rpt.get('n', 'n/a')} fold"
+        f" assignments |{ncol}",
+        "| --- | --- | --- | --- | --- | --- |" + (" --- |" if nested else ""),
     ]
-    lines += [f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} | {r} |" for a, b, c, d, e, r in targets]
-    lines += ["", _limits(s, rep), "", "### What was tried for issue 4's targets", ""]
+    lines += [
+        f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} | {r} |" + (f" {_fmt(n)} |" if nested else "")
+        for a, b, c, d, e, r, n in targets
+    ]
+    lines += ["", _limits(s, rep, nested), "", "### What was tried for issue 4's targets", ""]
     lines += TRIED[s]
     lines += ["", "## Package versions", ""]
     lines += [f"* {k} {v}" for k, v in rep["versions"].items()]

@@ -70,8 +70,16 @@ def train(
         float | None,
         typer.Option(help="score by windows this long, lower quartile (3 heart; 0 = whole recordings, lung)"),
     ] = None,
+    nested_folds: Annotated[
+        int,
+        typer.Option(
+            help="instead of training, evaluate the whole procedure by nested patient-grouped CV with this"
+            " many outer folds (TPOT rerun per fold; writes <out>/nested_<structure>.json, no model)"
+        ),
+    ] = 0,
 ) -> None:
     """Train a quality estimator with TPOT and write the model, its report and model card."""
+    from .nested import main as nested_main
     from .train import main as train_main
 
     argv = [
@@ -88,7 +96,7 @@ def train(
         argv.append("--paper-budget")
     if window_seconds is not None:
         argv += ["--window-seconds", str(window_seconds)]
-    rc = train_main(argv)
+    rc = nested_main([*argv, "--outer-folds", str(nested_folds)]) if nested_folds else train_main(argv)
     if rc:
         raise typer.Exit(code=rc)
 

@@ -388,7 +388,7 @@ def train(
         raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
     sim_mod = importlib.import_module(sim_module) if sim_module else None
     log = (lambda m: print(m, file=sys.stderr)) if progress else None
-    samples = build_corpus(
+    samples, X, flagged, win = prepare_corpus(
         structure,
         data_root,
         seed=seed,
@@ -397,47 +397,41 @@ def train(
         labeled=labeled,
         max_sources=max_sources,
         sim_module=sim_mod,
-        progress=None,
         max_real=max_real,
         n_augment=n_augment,
+        windows=windows,
+        progress=progress,
     )
-    if log:
-        log(f"{structure}: {len(samples)} samples; featurising")
-    X, flagged = featurize_samples(samples, structure, progress)
-    win = featurize_sample_windows(samples, structure, windows, progress) if windows is not None else None
     groups = [s.group for s in samples]
     test_groups = split_groups(groups, test_fraction, seed)
     is_test = np.array([g in test_groups for g in groups])
     y = np.array([s.quality for s in samples])
     augmented = np.array([s.kind == "augmented" for s in samples])
     fit_rows = ~is_test & ~flagged & np.isfinite(y)
-    trainable = fit_rows & ~augmented
-    if trainable.sum() < 10:
-        raise TrainError(f"only {int(trainable.sum())} usable training samples; add data")
-    Xtr, ytr = X[trainable], y[trainable]
-    gtr = [g for g, t in zip(groups, trainable, strict=True) if t]
-    if log:
-        log(f"TPOT: {int(trainable.sum())} rows, {generations} generations x {population}, cv {cv}")
     from sklearn.inspection import permutation_importance
     from sklearn.linear_model import RidgeCV
     from sklearn.pipeline import Pipeline, make_pipeline
     from sklearn.preprocessing import FunctionTransformer, StandardScaler
 
-    used = list(FEATURE_NAMES) if features == "all" else list(LUNG_DETECTORS)
-    cols = [FEATURE_NAMES.index(n) for n in used]
-    good_tr = [samples[i].good if samples[i].kind == "real" else None for i in np.nonzero(trainable)[0]]
-    pipe, selection = fit_tpot(
-        Xtr[:, cols], ytr, gtr, generations, population, cv, max_time_mins, n_jobs, seed, good_tr, families
+    pipe, selection, used = fit_procedure(
+        samples,
+        X,
+        flagged,
+        ~is_test,
+        generations=generations,
+        population=population,
+        cv=cv,
+        max_time_mins=max_time_mins,
+        n_jobs=n_jobs,
+        seed=seed,
+        features=features,
+        families=families,
+        log=log,
     )
-    if augmented.any():
-        from sklearn.base import clone
-
-        pipe = clone(pipe).fit(X[fit_rows][:, cols], y[fit_rows])
+    cols = [FEATURE_NAMES.index(n) for n in used]
     linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13)))
     if features != "all":
         select = FunctionTransformer(np.take, kw_args={"indices": cols, "axis": 1})
-        steps = pipe.steps if isinstance(pipe, Pipeline) else [("model", pipe)]
-        pipe = Pipeline([("select_features", select), *steps])
         linear = Pipeline([("select_features", select), *linear.steps])
     linear.fit(X[fit_rows], y[fit_rows])
     const = float(np.mean(y[fit_rows]))
@@ -516,6 +510,105 @@ def train(
 
         write_model_card(out_dir / f"MODEL_CARD_{structure}.md", report)
     return report
+
+
+def prepare_corpus(
+    structure: Structure,
+    data_root: Path | None,
+    *,
+    seed: int,
+    n_degrade: int,
+    n_sim: int,
+    labeled: Path | None,
+    max_sources: int | None,
+    sim_module: Any,
+    max_real: int | None,
+    n_augment: int,
+    windows: WindowRule | None,
+    progress: bool,
+) -> tuple[list[Sample], np.ndarray, np.ndarray, list[np.ndarray | None] | None]:
+    """``(samples, X, flagged, window_rows)``: the corpus (:func:`estimators.corpus.build_corpus`) and
+    its features as the run time computes them (window rows only with a window rule)."""
+    samples = build_corpus(
+        structure,
+        data_root,
+        seed=seed,
+        n_degrade=n_degrade,
+        n_sim=n_sim,
+        labeled=labeled,
+        max_sources=max_sources,
+        sim_module=sim_module,
+        progress=None,
+        max_real=max_real,
+        n_augment=n_augment,
+    )
+    if progress:
+        print(f"{structure}: {len(samples)} samples; featurising", file=sys.stderr)
+    X, flagged = featurize_samples(samples, structure, progress)
+    win = featurize_sample_windows(samples, structure, windows, progress) if windows is not None else None
+    return samples, X, flagged, win
+
+
+def fit_procedure(
+    samples: Sequence[Sample],
+    X: np.ndarray,
+    flagged: np.ndarray,
+    train_patients: np.ndarray,
+    *,
+    generations: int,
+    population: int,
+    cv: int,
+    max_time_mins: float,
+    n_jobs: int,
+    seed: int,
+    features: str,
+    families: int,
+    log: Any = None,
+) -> tuple[Any, dict[str, Any], list[str]]:
+    """The whole training procedure on the rows of ``train_patients`` (a row mask): TPOT's search and
+    :func:`select_model` on the usable non-augmented rows, the chosen model refitted with the augmented
+    copies when there are any, and with ``features="detectors"`` a column-selecting first step so that
+    the model takes the full feature vector. Returns ``(model, selection record, features used)``.
+
+    :func:`train` runs it once on the split's training patients; :mod:`estimators.nested` once per outer
+    fold, so that no choice of the procedure sees the patients a fold scores."""
+    from sklearn.base import clone
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import FunctionTransformer
+
+    y = np.array([s.quality for s in samples])
+    augmented = np.array([s.kind == "augmented" for s in samples])
+    fit_rows = train_patients & ~flagged & np.isfinite(y)
+    trainable = fit_rows & ~augmented
+    if trainable.sum() < 10:
+        raise TrainError(f"only {int(trainable.sum())} usable training samples; add data")
+    used = list(FEATURE_NAMES) if features == "all" else list(LUNG_DETECTORS)
+    cols = [FEATURE_NAMES.index(n) for n in used]
+    rows = [int(i) for i in np.nonzero(trainable)[0]]
+    gtr = [samples[i].group for i in rows]
+    good_tr = [samples[i].good if samples[i].kind == "real" else None for i in rows]
+    if log:
+        log(f"TPOT: {len(rows)} rows, {generations} generations x {population}, cv {cv}")
+    pipe, selection = fit_tpot(
+        X[rows][:, cols],
+        y[rows],
+        gtr,
+        generations,
+        population,
+        cv,
+        max_time_mins,
+        n_jobs,
+        seed,
+        good_tr,
+        families,
+    )
+    if augmented[fit_rows].any():
+        pipe = clone(pipe).fit(X[fit_rows][:, cols], y[fit_rows])
+    if features != "all":
+        select = FunctionTransformer(np.take, kw_args={"indices": cols, "axis": 1})
+        steps = pipe.steps if isinstance(pipe, Pipeline) else [("model", pipe)]
+        pipe = Pipeline([("select_features", select), *steps])
+    return pipe, selection, used
 
 
 def _dataset_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
@@ -673,22 +766,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.paper_budget:
-        args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
-    cmd = "python -m estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
+def window_rule_from_args(args: argparse.Namespace) -> WindowRule | None:
+    """The window rule the parsed ``--window-*`` options ask for (heart default 3 s, lung none); a bad
+    rule raises ``ValueError`` with what was wrong."""
     wsec = (
         args.window_seconds
         if args.window_seconds is not None
         else (3.0 if args.structure == "heart" else 0.0)
     )
+    if wsec <= 0:
+        return None
+    return WindowRule(wsec, args.window_hop if args.window_hop is not None else wsec, args.window_quantile)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.paper_budget:
+        args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
+    cmd = "python -m estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        windows = (
-            WindowRule(wsec, args.window_hop if args.window_hop is not None else wsec, args.window_quantile)
-            if wsec > 0
-            else None
-        )
+        windows = window_rule_from_args(args)
         rep = train(
             args.structure,
             None if args.no_data else args.data,

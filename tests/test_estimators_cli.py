@@ -82,6 +82,20 @@ def test_train_rejects_a_bad_window_rule_in_one_line(tmp_path: Path) -> None:
     assert not (tmp_path / "m").exists()
 
 
+def test_train_nested_folds_runs_the_nested_cv_and_checks_its_arguments(tmp_path: Path) -> None:
+    """`train --nested-folds K` goes to the nested CV with the same options: a bad fold count or a
+    missing data folder is a one-line error, and no model or report is written."""
+    for extra, msg in (
+        (["--data", str(tmp_path), "--nested-folds", "1"], "error: need at least 2 outer folds"),
+        (["--data", str(tmp_path / "none"), "--nested-folds", "5"], "error: data folder"),
+    ):
+        res = runner.invoke(app, ["train", "--structure", "heart", *extra, "--out", str(tmp_path / "m")])
+        assert res.exit_code == 2, res.output
+        err = res.stderr.strip()
+        assert err.startswith(msg) and "\n" not in err, err
+    assert not (tmp_path / "m").exists()
+
+
 def test_score_json_lists_the_window_scores(tmp_path: Path) -> None:
     a = _wav(tmp_path / "a.wav", 0.9, seconds=10.0)
     res = runner.invoke(app, ["score", "--structure", "heart", str(a), "--json"])

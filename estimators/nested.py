@@ -1,0 +1,231 @@
+"""Nested patient-grouped cross-validation of the whole training procedure.
+
+::
+
+    python -m estimators.nested --structure heart --data ../shared/data --out estimators/models/ \\
+        --generations 8 --population 16 --cv 4 --max-time-mins 7 --seed 0
+
+:func:`estimators.train.train` searches (TPOT), selects (:func:`estimators.train.select_model`) and fits
+on the training patients of one 25 % split, and its ``group_cv`` then refits *that* chosen pipeline on
+other folds: the pipeline's design has seen most of the patients those folds score. Here every step of
+the procedure, TPOT's search, the choice among its families and the final fit, runs again inside each
+outer fold, on that fold's training patients only (:func:`estimators.train.fit_procedure`); the
+held-out patients are scored as the run time scores them (windows included). Every real recording is
+then scored by a model whose whole making never saw its patient, and the pooled figures cover all of
+them, not the 44 recordings of one split.
+
+The outer folds are the first fold assignment of the training report's ``group_cv`` (seed + 1), so the
+two can be compared fold by fold. Writes ``<out>/nested_<structure>.json``; the model card shows it
+(:mod:`estimators.card`). No model is saved. Cost: about one TPOT budget per outer fold.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .core import WindowRule
+from .evaluate import CV_KEYS, evaluate_predictions
+from .train import (
+    REPEATED_KEYS,
+    Structure,
+    TrainError,
+    _data_hashes,
+    _dataset_folds,
+    _predict,
+    _versions,
+    build_parser,
+    fit_procedure,
+    prepare_corpus,
+    window_rule_from_args,
+)
+
+__all__ = ["nested_cv", "matches", "main", "SETTINGS"]
+
+SETTINGS = ("seed", "n_augment", "windows", "budget", "data_hashes")
+"""Keys that must be equal in the nested report and the training report for the model card to show the
+nested figures beside the training report's (:func:`matches`)."""
+
+
+def matches(nested: dict[str, Any], report: dict[str, Any]) -> list[str]:
+    """The :data:`SETTINGS` in which a nested report differs from a training report (empty: same)."""
+    return [k for k in SETTINGS if nested.get(k) != report.get(k)]
+
+
+def nested_cv(
+    structure: Structure,
+    data_root: Path | None,
+    outer_folds: int = 5,
+    generations: int = 5,
+    population: int = 20,
+    cv: int = 4,
+    max_time_mins: float = 6.0,
+    n_jobs: int = 1,
+    seed: int = 0,
+    n_degrade: int = 6,
+    n_sim: int = 150,
+    max_sources: int | None = None,
+    max_real: int | None = None,
+    labeled: Path | None = None,
+    sim_module: str | None = "adapters.sim.sound",
+    features: str = "all",
+    families: int = 4,
+    n_augment: int = 0,
+    windows: WindowRule | None = None,
+    progress: bool = True,
+    command: str = "",
+) -> dict[str, Any]:
+    """Run the nested CV (module docstring) and return its report (no file written)."""
+    if structure not in ("heart", "lung"):
+        raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
+    if data_root is not None and not Path(data_root).is_dir():
+        raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
+    if features not in ("all", "detectors"):
+        raise TrainError(f"features must be 'all' or 'detectors', got {features!r}")
+    if outer_folds < 2:
+        raise TrainError(f"need at least 2 outer folds, got {outer_folds}")
+    from rich.progress import Progress
+
+    sim_mod = importlib.import_module(sim_module) if sim_module else None
+    samples, X, flagged, win = prepare_corpus(
+        structure,
+        data_root,
+        seed=seed,
+        n_degrade=n_degrade,
+        n_sim=n_sim,
+        labeled=labeled,
+        max_sources=max_sources,
+        sim_module=sim_mod,
+        max_real=max_real,
+        n_augment=n_augment,
+        windows=windows,
+        progress=progress,
+    )
+    groups = [s.group for s in samples]
+    augmented = np.array([s.kind == "augmented" for s in samples])
+    folds = _dataset_folds(groups, outer_folds, seed + 1)
+    oof = np.full(len(samples), np.nan)
+    per_fold: list[dict[str, Any]] = []
+    with Progress(disable=not progress) as bar:
+        task = bar.add_task(f"nested CV ({structure}): outer folds", total=outer_folds)
+        for f in range(outer_folds):
+            te = (folds == f) & ~augmented
+            if not te.any():
+                bar.advance(task)
+                continue
+            pipe, selection, _ = fit_procedure(
+                samples,
+                X,
+                flagged,
+                folds != f,
+                generations=generations,
+                population=population,
+                cv=cv,
+                max_time_mins=max_time_mins,
+                n_jobs=n_jobs,
+                seed=seed,
+                features=features,
+                families=families,
+            )
+            idx = np.nonzero(te)[0]
+            widx = [win[int(i)] for i in idx] if win is not None else None
+            oof[idx] = _predict(pipe, X[idx], flagged[idx], widx, windows)
+            res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
+            per_fold.append(
+                {
+                    "fold": f,
+                    "test_groups": sorted({groups[int(i)] for i in idx}),
+                    "chosen": selection.get("chosen"),
+                    "tpot_generations_reached": selection.get("tpot_generations_reached"),
+                    "pipeline": repr(pipe),
+                    **{k: res.get(k) for k in CV_KEYS},
+                }
+            )
+            bar.advance(task)
+    done = np.nonzero(np.isfinite(oof))[0]
+    pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done], flagged[done])
+    summary: dict[str, Any] = {
+        "structure": structure,
+        "outer_folds": outer_folds,
+        "fold_seed": seed + 1,
+        "folds": per_fold,
+        "pooled": {k: v for k, v in pooled.items() if not isinstance(v, list)},
+        "pooled_reliability": pooled.get("reliability", []),
+        "seed": seed,
+        "n_degrade": n_degrade,
+        "n_augment": n_augment,
+        "n_sim": n_sim,
+        "features": features,
+        "families": families,
+        "windows": windows.as_dict() if windows is not None else None,
+        "budget": {
+            "generations": generations,
+            "population": population,
+            "cv": cv,
+            "max_time_mins": max_time_mins,
+            "families": families,
+        },
+        "versions": _versions(),
+        "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},
+        "command": command,
+    }
+    for key in REPEATED_KEYS:
+        vals = [r[key] for r in per_fold if r.get(key) is not None]
+        summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    p.prog = "python -m estimators.nested"
+    p.description = __doc__.split("\n")[0]
+    p.add_argument("--outer-folds", type=int, default=5, help="patient-grouped outer folds (5)")
+    args = p.parse_args(argv)
+    if args.paper_budget:
+        args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
+    cmd = "python -m estimators.nested " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        rep = nested_cv(
+            args.structure,
+            None if args.no_data else args.data,
+            outer_folds=args.outer_folds,
+            generations=args.generations,
+            population=args.population,
+            cv=args.cv,
+            max_time_mins=args.max_time_mins,
+            n_jobs=args.n_jobs,
+            seed=args.seed,
+            n_degrade=args.n_degrade
+            if args.n_degrade is not None
+            else (6 if args.structure == "heart" else 48),
+            n_augment=args.n_augment
+            if args.n_augment is not None
+            else (0 if args.structure == "heart" else 96),
+            features=args.features or ("all" if args.structure == "heart" else "detectors"),
+            families=args.families,
+            windows=window_rule_from_args(args),
+            n_sim=args.n_sim,
+            max_sources=args.max_sources,
+            max_real=args.max_real,
+            labeled=args.labeled,
+            sim_module=args.sim_module or None,
+            command=cmd,
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) / f"nested_{args.structure}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rep, indent=1, default=str))
+    print(json.dumps({k: v for k, v in rep["pooled"].items() if not isinstance(v, dict)}, indent=1))
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,114 @@
+"""Nested CV of the whole training procedure: no fold's procedure sees the patients it scores."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import estimators.nested as nested
+from estimators.card import write_model_card
+from estimators.train import _dataset_folds
+from tests.test_estimators_train import _labeled_folder
+
+
+def _tiny(tmp_path: Path, **kw: Any) -> dict[str, Any]:
+    (tmp_path / "lab").mkdir(exist_ok=True)
+    args: dict[str, Any] = dict(
+        outer_folds=3,
+        generations=1,
+        population=4,
+        cv=2,
+        max_time_mins=0.5,
+        seed=0,
+        n_sim=12,
+        labeled=_labeled_folder(tmp_path / "lab"),
+        progress=False,
+    )
+    args.update(kw)
+    return nested.nested_cv("heart", None, **args)
+
+
+def test_each_fold_trains_without_the_patients_it_scores(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Record what every outer fold's procedure trains on: never a row of a patient that fold scores,
+    and every scored sample is scored once, by the fold holding its patient."""
+    seen: list[set[str]] = []
+    corpus: list[Any] = []
+    real_fit = nested.fit_procedure
+
+    def spy(samples: Any, X: Any, flagged: Any, train_patients: np.ndarray, **kw: Any) -> Any:
+        corpus[:] = list(samples)
+        seen.append({s.group for s, t in zip(samples, train_patients, strict=True) if t})
+        return real_fit(samples, X, flagged, train_patients, **kw)
+
+    monkeypatch.setattr(nested, "fit_procedure", spy)
+    rep = _tiny(tmp_path)
+    assert len(seen) == len(rep["folds"]) == 3
+    scored: list[str] = []
+    for train_groups, fold in zip(seen, rep["folds"], strict=True):
+        assert train_groups and not train_groups & set(fold["test_groups"]), (
+            "a fold trained on a patient it scores"
+        )
+        scored += fold["test_groups"]
+    assert len(scored) == len(set(scored)), "a patient was scored by two folds"
+    assert set(scored) == {s.group for s in corpus}, "a patient was never scored"
+    assert rep["pooled"]["n"] == len(corpus), "the pooled figures must cover every sample"
+    assert rep["fold_seed"] == 1 and rep["budget"]["generations"] == 1
+    assert 0.0 <= rep["pooled"]["mae_sim"] <= 1.0
+
+
+def test_outer_folds_are_the_reports_first_cv_assignment() -> None:
+    groups = [f"sim_{i}" for i in range(20)] + [f"pascal_b{i}" for i in range(10)]
+    a = _dataset_folds(groups, 5, 0 + 1)
+    assert set(a.tolist()) == set(range(5))
+    # patients never straddle folds
+    for g in set(groups):
+        assert len({int(f) for f, h in zip(a, groups, strict=True) if h == g}) == 1
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="at least 2 outer folds"):
+        nested.nested_cv("heart", None, outer_folds=1)
+    with pytest.raises(ValueError, match="does not exist"):
+        nested.nested_cv("heart", tmp_path / "nope")
+    assert (
+        nested.main(["--structure", "heart", "--no-data", "--outer-folds", "1", "--out", str(tmp_path)]) == 2
+    )
+
+
+def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) -> None:
+    """The card puts the nested pooled figures beside the report's when the settings match, and names
+    the mismatch (with the command to rerun) when they do not."""
+    rep = json.loads((Path(nested.__file__).parent / "models" / "report_heart.json").read_text())
+    nest = {
+        **{k: rep.get(k) for k in nested.SETTINGS},
+        "outer_folds": 5,
+        "fold_seed": 1,
+        "command": "python -m estimators.nested --structure heart",
+        "folds": [
+            {"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 8, "auc_real": 0.91}
+        ],
+        "pooled": {"auc_real": 0.9123, "mae_degraded": 0.0811},
+        "auc_real_mean": 0.91,
+        "pooled_reliability": [],
+    }
+    (tmp_path / "nested_heart.json").write_text(json.dumps(nest))
+    write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
+    card = (tmp_path / "MODEL_CARD_heart.md").read_text()
+    assert (
+        "### Nested patient-grouped 5-fold CV" in card
+        and "nested CV of the whole procedure, pooled |" in card
+    )
+    assert "| AUC good/poor, full recordings | >= 0.90 |" in card and "| 0.9123 |" in card
+    nest["budget"] = {**nest["budget"], "generations": 1}
+    (tmp_path / "nested_heart.json").write_text(json.dumps(nest))
+    write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
+    card = (tmp_path / "MODEL_CARD_heart.md").read_text()
+    assert "### Nested" not in card and "0.9123" not in card
+    assert "differ in: budget" in card and "python -m estimators.nested --structure heart" in card
+    assert nested.matches(nest, rep) == ["budget"]
