@@ -6,13 +6,20 @@ band-pass at 4 kHz), i.e. how much the features and the model add on top. Target
 for a 10 s recording. The heart model scores by 3 s windows (four for 10 s); a row with the same model
 scoring the whole recording shows what the windows cost. ``--json`` prints the rows as JSON instead.
 
-    python -m benchmarks.bench_estimators [--repeats 30] [--json]
+The last two rows score heart at 4 kHz while ``--load`` busy processes (default: one per CPU) keep
+every core busy, as an exam's other threads (Zenoh, logging, planning) may: once as scored
+(HistGradientBoosting on one OpenMP thread, :data:`estimators.core.SCORING_OPENMP_THREADS`) and once
+with OpenMP's default thread count, whose per-iteration parallel regions then wait for busy cores.
+
+    python -m benchmarks.bench_estimators [--repeats 30] [--load N] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -32,7 +39,38 @@ def _time(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
-def run(repeats: int = 30, seconds: float = 10.0) -> list[dict[str, Any]]:
+def _spin() -> None:
+    while True:
+        pass
+
+
+def _under_load(
+    est: Any, x: np.ndarray, rate: int, repeats: int, load: int
+) -> list[tuple[str, float, float]]:
+    """(label, median, p90) scoring ``x`` while ``load`` processes spin: as scored, then with OpenMP's
+    default threads for HistGradientBoosting."""
+    import estimators.core as core
+
+    procs = [mp.get_context("spawn").Process(target=_spin, daemon=True) for _ in range(load)]
+    for pr in procs:
+        pr.start()
+    out = []
+    try:
+        time.sleep(0.5)
+        for label, threads in (("one OpenMP thread, as scored", 1), ("OpenMP default threads", None)):
+            core.SCORING_OPENMP_THREADS = threads
+            med, p90 = _time(lambda: est.score(x, rate), repeats)
+            out.append((label, med, p90))
+    finally:
+        core.SCORING_OPENMP_THREADS = 1
+        for pr in procs:
+            pr.terminate()
+        for pr in procs:
+            pr.join()
+    return out
+
+
+def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> list[dict[str, Any]]:
     import adapters.sim.sound as sim
     from estimators import QualityEstimator, load_default
     from estimators.audio import bandpass, denoise, to_working_rate
@@ -82,6 +120,18 @@ def run(repeats: int = 30, seconds: float = 10.0) -> list[dict[str, Any]]:
                     "meets_50ms": med <= TARGET_MS,
                 }
             )
+    n_load = (os.cpu_count() or 1) if load is None else load
+    if n_load > 0:
+        for label, med, p90 in _under_load(heart, x4, 4000, repeats, n_load):
+            rows.append(
+                {
+                    "case": f"score heart 4000 Hz, {n_load} busy processes, {label}",
+                    "median_ms": med,
+                    "p90_ms": p90,
+                    "ratio": med / base_med if base_med > 0 else float("nan"),
+                    "meets_50ms": med <= TARGET_MS,
+                }
+            )
     return rows
 
 
@@ -90,8 +140,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--load", type=int, default=None, help="busy processes for the loaded rows (CPUs; 0: none)"
+    )
     args = p.parse_args(argv)
-    rows = run(args.repeats, args.seconds)
+    if args.load is not None and args.load < 0:
+        p.error(f"--load must be >= 0, got {args.load}")
+    rows = run(args.repeats, args.seconds, args.load)
     if args.json:
         print(json.dumps(rows))
         return 0

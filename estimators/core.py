@@ -247,7 +247,28 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
         return acc / len(model.estimators_)
     if _is_plain_knn(model):
         return _knn_predict(model, x)
+    if type(model).__name__ == "HistGradientBoostingRegressor":
+        # one OpenMP thread: its predictor opens a parallel region per boosting iteration, and on a
+        # loaded machine each region waits for a busy core (10 s heart score with 2 busy processes on
+        # 2 cores: 113 ms median with OpenMP's threads, 48-55 ms with one; benchmarks/bench_estimators)
+        with _openmp_controller().limit(limits=SCORING_OPENMP_THREADS, user_api="openmp"):
+            return np.asarray(model.predict(x), dtype=float)
     return np.asarray(model.predict(x), dtype=float)
+
+
+SCORING_OPENMP_THREADS: int | None = 1
+"""OpenMP threads for HistGradientBoosting while scoring (None: OpenMP's default, for the benchmark's
+comparison row only)."""
+_OPENMP: list[Any] = []
+
+
+def _openmp_controller() -> Any:
+    """A ``threadpoolctl.ThreadpoolController``, made once (it inspects the loaded libraries)."""
+    if not _OPENMP:
+        from threadpoolctl import ThreadpoolController
+
+        _OPENMP.append(ThreadpoolController())
+    return _OPENMP[0]
 
 
 def _is_plain_knn(model: Any) -> bool:

@@ -259,6 +259,40 @@ def test_fast_knn_path_matches_predict(weights: str, p: int) -> None:
     assert np.allclose(_predict_fast(knn, q), knn.predict(q), rtol=0, atol=1e-12)
 
 
+def test_hist_gradient_boosting_scores_on_one_openmp_thread_with_the_same_values() -> None:
+    """The scoring path runs HistGradientBoosting on one OpenMP thread (a loaded machine made each of
+    its per-iteration parallel regions wait), gives predict's values bit for bit, and restores the
+    thread limit afterwards."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+    from threadpoolctl import threadpool_info
+
+    import estimators.core as core
+
+    rng = np.random.default_rng(2)
+    X = rng.standard_normal((400, 5))
+    y = X[:, 0] - X[:, 1] ** 2 + 0.1 * rng.standard_normal(400)
+    hgb = HistGradientBoostingRegressor(max_iter=40, random_state=0).fit(X, y)
+    q = rng.standard_normal((7, 5))
+    before = [
+        (i.get("prefix"), i.get("num_threads")) for i in threadpool_info() if i.get("user_api") == "openmp"
+    ]
+    seen: list[list[int]] = []
+    real = hgb.predict
+
+    def spy(x: np.ndarray) -> np.ndarray:
+        seen.append([i["num_threads"] for i in threadpool_info() if i.get("user_api") == "openmp"])
+        return real(x)
+
+    hgb.predict = spy  # type: ignore[method-assign]
+    out = core._predict_fast(hgb, q)
+    assert np.array_equal(out, real(q))
+    assert seen and seen[0] and all(n == 1 for n in seen[0]), seen  # an OpenMP library is loaded, at 1
+    after = [
+        (i.get("prefix"), i.get("num_threads")) for i in threadpool_info() if i.get("user_api") == "openmp"
+    ]
+    assert after == before
+
+
 class _Spy:
     """A regressor that records the rows it is fitted on and asked to predict (column 2: augmented?,
     column 3: patient number), and predicts column 0."""
