@@ -40,9 +40,10 @@ from .train import (
     _predict,
     _versions,
     build_parser,
+    check_arguments,
     fit_procedure,
     prepare_corpus,
-    window_rule_from_args,
+    procedure_kwargs,
 )
 
 __all__ = ["nested_cv", "matches", "main", "SETTINGS"]
@@ -81,12 +82,7 @@ def nested_cv(
     command: str = "",
 ) -> dict[str, Any]:
     """Run the nested CV (module docstring) and return its report (no file written)."""
-    if structure not in ("heart", "lung"):
-        raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
-    if data_root is not None and not Path(data_root).is_dir():
-        raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
-    if features not in ("all", "detectors"):
-        raise TrainError(f"features must be 'all' or 'detectors', got {features!r}")
+    check_arguments(structure, data_root, features)
     if outer_folds < 2:
         raise TrainError(f"need at least 2 outer folds, got {outer_folds}")
     from rich.progress import Progress
@@ -186,35 +182,14 @@ def main(argv: list[str] | None = None) -> int:
     p.description = __doc__.split("\n")[0]
     p.add_argument("--outer-folds", type=int, default=5, help="patient-grouped outer folds (5)")
     args = p.parse_args(argv)
-    if args.paper_budget:
-        args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
     cmd = "python -m estimators.nested " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         rep = nested_cv(
             args.structure,
             None if args.no_data else args.data,
             outer_folds=args.outer_folds,
-            generations=args.generations,
-            population=args.population,
-            cv=args.cv,
-            max_time_mins=args.max_time_mins,
-            n_jobs=args.n_jobs,
-            seed=args.seed,
-            n_degrade=args.n_degrade
-            if args.n_degrade is not None
-            else (6 if args.structure == "heart" else 48),
-            n_augment=args.n_augment
-            if args.n_augment is not None
-            else (0 if args.structure == "heart" else 96),
-            features=args.features or ("all" if args.structure == "heart" else "detectors"),
-            families=args.families,
-            windows=window_rule_from_args(args),
-            n_sim=args.n_sim,
-            max_sources=args.max_sources,
-            max_real=args.max_real,
-            labeled=args.labeled,
-            sim_module=args.sim_module or None,
             command=cmd,
+            **procedure_kwargs(args),
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -36,7 +36,19 @@ from .corpus import Sample, build_corpus, split_groups
 from .evaluate import CV_KEYS, evaluate_predictions, sim_sweep_spearman
 from .features import FEATURE_NAMES, LUNG_DETECTORS
 
-__all__ = ["TrainError", "featurize_samples", "fit_tpot", "train", "main", "REGRESSORS", "SCALERS"]
+__all__ = [
+    "TrainError",
+    "check_arguments",
+    "featurize_samples",
+    "fit_procedure",
+    "fit_tpot",
+    "prepare_corpus",
+    "procedure_kwargs",
+    "train",
+    "main",
+    "REGRESSORS",
+    "SCALERS",
+]
 
 Structure = Literal["heart", "lung"]
 
@@ -378,12 +390,7 @@ def train(
     ``windows``: score each evaluated recording by its windows (:class:`estimators.core.WindowRule`, saved
     in the model so that run-time scoring does the same); the model is fitted on whole-recording rows.
     """
-    if structure not in ("heart", "lung"):
-        raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
-    if data_root is not None and not Path(data_root).is_dir():
-        raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
-    if features not in ("all", "detectors"):
-        raise TrainError(f"features must be 'all' or 'detectors', got {features!r}")
+    check_arguments(structure, data_root, features)
     if not 0.0 < test_fraction < 0.9:
         raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
     sim_mod = importlib.import_module(sim_module) if sim_module else None
@@ -510,6 +517,16 @@ def train(
 
         write_model_card(out_dir / f"MODEL_CARD_{structure}.md", report)
     return report
+
+
+def check_arguments(structure: str, data_root: Path | None, features: str) -> None:
+    """Raise :class:`TrainError` naming what is wrong with a structure, data folder or feature set."""
+    if structure not in ("heart", "lung"):
+        raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
+    if data_root is not None and not Path(data_root).is_dir():
+        raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
+    if features not in ("all", "detectors"):
+        raise TrainError(f"features must be 'all' or 'detectors', got {features!r}")
 
 
 def prepare_corpus(
@@ -779,39 +796,44 @@ def window_rule_from_args(args: argparse.Namespace) -> WindowRule | None:
     return WindowRule(wsec, args.window_hop if args.window_hop is not None else wsec, args.window_quantile)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def procedure_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The keyword arguments of :func:`train` (and :func:`estimators.nested.nested_cv`) that the parsed
+    options give, with the per-structure defaults filled in; a bad window rule raises ``ValueError``."""
+    heart = args.structure == "heart"
     if args.paper_budget:
         args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
+    return {
+        "generations": args.generations,
+        "population": args.population,
+        "cv": args.cv,
+        "max_time_mins": args.max_time_mins,
+        "n_jobs": args.n_jobs,
+        "seed": args.seed,
+        "n_degrade": args.n_degrade if args.n_degrade is not None else (6 if heart else 48),
+        "n_augment": args.n_augment if args.n_augment is not None else (0 if heart else 96),
+        "families": args.families,
+        "features": args.features or ("all" if heart else "detectors"),
+        "windows": window_rule_from_args(args),
+        "n_sim": args.n_sim,
+        "max_sources": args.max_sources,
+        "max_real": args.max_real,
+        "labeled": args.labeled,
+        "sim_module": args.sim_module or None,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     cmd = "python -m estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
-        windows = window_rule_from_args(args)
+        kw = procedure_kwargs(args)
         rep = train(
             args.structure,
             None if args.no_data else args.data,
             args.out,
-            generations=args.generations,
-            population=args.population,
-            cv=args.cv,
-            max_time_mins=args.max_time_mins,
-            n_jobs=args.n_jobs,
-            seed=args.seed,
-            n_degrade=args.n_degrade
-            if args.n_degrade is not None
-            else (6 if args.structure == "heart" else 48),
-            n_augment=args.n_augment
-            if args.n_augment is not None
-            else (0 if args.structure == "heart" else 96),
             cv_folds=args.cv_folds,
-            families=args.families,
-            features=args.features or ("all" if args.structure == "heart" else "detectors"),
-            windows=windows,
-            n_sim=args.n_sim,
-            max_sources=args.max_sources,
-            max_real=args.max_real,
-            labeled=args.labeled,
-            sim_module=args.sim_module or None,
             command=cmd,
+            **kw,
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
