@@ -30,7 +30,9 @@ from typing import Any
 import numpy as np
 
 from .core import WindowRule
+from .corpus import Sample
 from .evaluate import CV_KEYS, evaluate_predictions
+from .features import FEATURE_NAMES, LUNG_DETECTORS
 from .train import (
     REPEATED_KEYS,
     Structure,
@@ -80,12 +82,16 @@ def nested_cv(
     windows: WindowRule | None = None,
     progress: bool = True,
     command: str = "",
+    assignments: int = 1,
 ) -> dict[str, Any]:
     """Run the nested CV (module docstring) and return its report (no file written)."""
     check_arguments(structure, data_root, features)
     if outer_folds < 2:
         raise TrainError(f"need at least 2 outer folds, got {outer_folds}")
+    if assignments < 1:
+        raise TrainError(f"need at least 1 fold assignment, got {assignments}")
     from rich.progress import Progress
+    from sklearn.base import clone
 
     sim_mod = importlib.import_module(sim_module) if sim_module else None
     samples, X, flagged, win = prepare_corpus(
@@ -104,54 +110,98 @@ def nested_cv(
     )
     groups = [s.group for s in samples]
     augmented = np.array([s.kind == "augmented" for s in samples])
-    folds = _dataset_folds(groups, outer_folds, seed + 1)
-    oof = np.full(len(samples), np.nan)
-    per_fold: list[dict[str, Any]] = []
+    y = np.array([s.quality for s in samples])
+    cols = [FEATURE_NAMES.index(n) for n in (FEATURE_NAMES if features == "all" else LUNG_DETECTORS)]
+    runs: list[dict[str, Any]] = []
     with Progress(disable=not progress) as bar:
-        task = bar.add_task(f"nested CV ({structure}): outer folds", total=outer_folds)
-        for f in range(outer_folds):
-            te = (folds == f) & ~augmented
-            if not te.any():
+        task = bar.add_task(f"nested CV ({structure}): outer folds", total=outer_folds * assignments)
+        for r in range(assignments):
+            folds = _dataset_folds(groups, outer_folds, seed + 1 + r)
+            oof = np.full(len(samples), np.nan)
+            coof: np.ndarray | None = None
+            per_fold: list[dict[str, Any]] = []
+            for f in range(outer_folds):
+                te = (folds == f) & ~augmented
+                if not te.any():
+                    bar.advance(task)
+                    continue
+                pipe, selection, _ = fit_procedure(
+                    samples,
+                    X,
+                    flagged,
+                    folds != f,
+                    generations=generations,
+                    population=population,
+                    cv=cv,
+                    max_time_mins=max_time_mins,
+                    n_jobs=n_jobs,
+                    seed=seed,
+                    features=features,
+                    families=families,
+                    keep_table=True,
+                )
+                table = selection.pop("table", [])
+                idx = np.nonzero(te)[0]
+                widx = [win[int(i)] for i in idx] if win is not None else None
+                oof[idx] = _predict(pipe, X[idx], flagged[idx], widx, windows)
+                res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
+                # every candidate the selection weighed, fitted as the chosen one was and scored on the
+                # same held-out rows: what another selection rule would have given (no TPOT rerun)
+                fit_rows = (folds != f) & ~flagged & np.isfinite(y)
+                cands = selection.get("candidates") or []
+                members = (
+                    [clone(m["pipeline"]).fit(X[fit_rows][:, cols], y[fit_rows]) for m in table]
+                    if cands
+                    else []
+                )
+                if coof is None and cands:
+                    coof = np.full((len(cands), len(samples)), np.nan)
+                for c, cand in enumerate(cands):
+                    if coof is not None and c < coof.shape[0]:
+                        coof[c, idx] = _predict_mean(
+                            [members[k] for k in cand["members"]],
+                            X[idx][:, cols],
+                            flagged[idx],
+                            widx,
+                            cols,
+                            windows,
+                        )
+                per_fold.append(
+                    {
+                        "fold": f,
+                        "test_groups": sorted({groups[int(i)] for i in idx}),
+                        "chosen": selection.get("chosen"),
+                        "tpot_generations_reached": selection.get("tpot_generations_reached"),
+                        "pipeline": repr(pipe),
+                        "candidates": [
+                            {
+                                "families": c.get("families"),
+                                "inner_mae": c.get("mae"),
+                                "inner_auc": c.get("auc"),
+                            }
+                            for c in cands
+                        ],
+                        **{k: res.get(k) for k in CV_KEYS},
+                    }
+                )
                 bar.advance(task)
-                continue
-            pipe, selection, _ = fit_procedure(
-                samples,
-                X,
-                flagged,
-                folds != f,
-                generations=generations,
-                population=population,
-                cv=cv,
-                max_time_mins=max_time_mins,
-                n_jobs=n_jobs,
-                seed=seed,
-                features=features,
-                families=families,
-            )
-            idx = np.nonzero(te)[0]
-            widx = [win[int(i)] for i in idx] if win is not None else None
-            oof[idx] = _predict(pipe, X[idx], flagged[idx], widx, windows)
-            res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
-            per_fold.append(
+            done = np.nonzero(np.isfinite(oof))[0]
+            pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done], flagged[done])
+            runs.append(
                 {
-                    "fold": f,
-                    "test_groups": sorted({groups[int(i)] for i in idx}),
-                    "chosen": selection.get("chosen"),
-                    "tpot_generations_reached": selection.get("tpot_generations_reached"),
-                    "pipeline": repr(pipe),
-                    **{k: res.get(k) for k in CV_KEYS},
+                    "fold_seed": seed + 1 + r,
+                    "folds": per_fold,
+                    "pooled": {k: v for k, v in pooled.items() if not isinstance(v, list)},
+                    "pooled_reliability": pooled.get("reliability", []),
+                    "candidates_pooled": _candidates_pooled(samples, coof, flagged),
                 }
             )
-            bar.advance(task)
-    done = np.nonzero(np.isfinite(oof))[0]
-    pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done], flagged[done])
+    first = runs[0]
     summary: dict[str, Any] = {
         "structure": structure,
         "outer_folds": outer_folds,
-        "fold_seed": seed + 1,
-        "folds": per_fold,
-        "pooled": {k: v for k, v in pooled.items() if not isinstance(v, list)},
-        "pooled_reliability": pooled.get("reliability", []),
+        **first,
+        "assignments": runs,
         "seed": seed,
         "n_degrade": n_degrade,
         "n_augment": n_augment,
@@ -171,9 +221,63 @@ def nested_cv(
         "command": command,
     }
     for key in REPEATED_KEYS:
-        vals = [r[key] for r in per_fold if r.get(key) is not None]
+        vals = [fr[key] for fr in first["folds"] if fr.get(key) is not None]
         summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None
+    summary["repeated"] = {
+        "n": assignments,
+        **{
+            key: {
+                "mean": float(np.mean([a["pooled"][key] for a in runs])),
+                "std": float(np.std([a["pooled"][key] for a in runs])),
+                "values": [a["pooled"][key] for a in runs],
+            }
+            for key in REPEATED_KEYS
+            if all(a["pooled"].get(key) is not None for a in runs)
+        },
+    }
     return summary
+
+
+def _predict_mean(
+    members: list[Any],
+    Xc: np.ndarray,
+    flagged: np.ndarray,
+    windows: list[np.ndarray | None] | None,
+    cols: list[int],
+    rule: WindowRule | None,
+) -> np.ndarray:
+    """Scores of the unweighted average of fitted ``members`` (as a ``VotingRegressor`` of them), on
+    column-selected rows ``Xc`` or, with a rule, on each row's window rows (full columns, selected here)."""
+
+    class _Mean:
+        def predict(self, A: np.ndarray) -> np.ndarray:
+            return np.mean([np.asarray(m.predict(A), dtype=float) for m in members], axis=0)
+
+    wsel = [np.asarray(w)[:, cols] for w in windows] if windows is not None else None  # type: ignore[union-attr]
+    return _predict(_Mean(), Xc, flagged, wsel, rule)
+
+
+def _candidates_pooled(
+    samples: list[Sample], coof: np.ndarray | None, flagged: np.ndarray
+) -> list[dict[str, Any]]:
+    """Pooled metrics of each candidate position (same member indices in every fold)."""
+    out: list[dict[str, Any]] = []
+    if coof is None:
+        return out
+    n = coof.shape[0]
+    k = (n + 1) // 2  # select_model's candidates: k single families, then the best 2..k averaged
+    labels = [f"family {i + 1} of TPOT's best" for i in range(k)] + [
+        f"best {j} averaged" for j in range(2, k + 1)
+    ]
+    for c, row in enumerate(coof):
+        done = np.nonzero(np.isfinite(row))[0]
+        if not done.size:
+            continue
+        res = evaluate_predictions([samples[int(i)] for i in done], row[done], flagged[done])
+        out.append(
+            {"candidate": labels[c] if c < len(labels) else str(c), **{k: res.get(k) for k in REPEATED_KEYS}}
+        )
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -181,6 +285,12 @@ def main(argv: list[str] | None = None) -> int:
     p.prog = "python -m estimators.nested"
     p.description = __doc__.split("\n")[0]
     p.add_argument("--outer-folds", type=int, default=5, help="patient-grouped outer folds (5)")
+    p.add_argument(
+        "--assignments",
+        type=int,
+        default=1,
+        help="fold assignments (seeds seed+1, seed+2, ...: the training report's); each costs outer-folds TPOT runs",
+    )
     args = p.parse_args(argv)
     cmd = "python -m estimators.nested " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
@@ -188,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
             args.structure,
             None if args.no_data else args.data,
             outer_folds=args.outer_folds,
+            assignments=args.assignments,
             command=cmd,
             **procedure_kwargs(args),
         )

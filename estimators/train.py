@@ -122,6 +122,7 @@ def fit_tpot(
     good: Sequence[bool | None] | None = None,
     families: int = 4,
     mae_tol: float = 0.05,
+    keep_table: bool = False,
 ) -> tuple[Any, dict[str, Any]]:
     """Run ``TPOTRegressor`` (MAE objective), then choose the model by :func:`select_model`.
 
@@ -181,6 +182,8 @@ def fit_tpot(
         pipe, record = select_model(table, X, y, fold_ids, good, mae_tol)
     else:
         record = {"rule": "TPOT's pick (one family)", "chosen": repr(pipe), "candidates": []}
+    if keep_table:  # the unfitted family pipelines themselves (not JSON): for estimators.nested
+        record["table"] = table
     # generations TPOT evaluated (the initial population counts as the first): fewer than asked means
     # max_time_mins stopped it, and the result then depends on the machine's speed
     record["tpot_generations_reached"] = reached
@@ -581,6 +584,7 @@ def fit_procedure(
     features: str,
     families: int,
     log: Any = None,
+    keep_table: bool = False,
 ) -> tuple[Any, dict[str, Any], list[str]]:
     """The whole training procedure on the rows of ``train_patients`` (a row mask): TPOT's search and
     :func:`select_model` on the usable non-augmented rows, the chosen model refitted with the augmented
@@ -618,6 +622,7 @@ def fit_procedure(
         seed,
         good_tr,
         families,
+        keep_table=keep_table,
     )
     if augmented[fit_rows].any():
         pipe = clone(pipe).fit(X[fit_rows][:, cols], y[fit_rows])
