@@ -162,6 +162,37 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
             continue
         per = ", ".join(_fmt(f.get(key)) for f in folds)
         lines.append(f"| {key} | {_fmt(pool.get(key))} | {_fmt(nest.get(f'{key}_mean'))} | {per} |")
+    rpt = nest.get("repeated") or {}
+    if int(rpt.get("n") or 1) > 1:
+        lines += [
+            "",
+            f"Over {rpt['n']} fold assignments (seeds {nest.get('fold_seed')}, ...), pooled: "
+            + "; ".join(
+                f"{key} {rpt[key]['mean']:.4f} +- {rpt[key]['std']:.4f} ("
+                + ", ".join(f"{v:.4f}" for v in rpt[key]["values"])
+                + ")"
+                for key in REPEATED_KEYS
+                if isinstance(rpt.get(key), dict)
+            )
+            + ".",
+        ]
+    cands = [a.get("candidates_pooled") or [] for a in nest.get("assignments") or []]
+    if cands and all(cands):
+        lines += [
+            "",
+            "What each of the selection's candidates would have given, had it been taken in every outer"
+            " fold (each fitted as the chosen model was and scored on the same held-out patients; pooled"
+            " AUC full / AUC 4 s crops / MAE per fold assignment):",
+            "",
+            "| candidate | " + " | ".join(f"assignment {i + 1}" for i in range(len(cands))) + " |",
+            "| --- |" + " --- |" * len(cands),
+        ]
+        for c in range(min(len(x) for x in cands)):
+            cells = [
+                f"{_fmt(x[c].get('auc_real'))} / {_fmt(x[c].get('auc_crop4'))} / {_fmt(x[c].get('mae_degraded'))}"
+                for x in cands
+            ]
+            lines.append(f"| {cands[0][c].get('candidate')} | " + " | ".join(cells) + " |")
     lines += [
         "",
         "Chosen per outer fold (TPOT generations reached): "

@@ -60,6 +60,9 @@ def test_each_fold_trains_without_the_patients_it_scores(
     assert rep["pooled"]["n"] == len(corpus), "the pooled figures must cover every sample"
     assert rep["fold_seed"] == 1 and rep["budget"]["generations"] == 1
     assert 0.0 <= rep["pooled"]["mae_sim"] <= 1.0
+    assert rep["repeated"]["n"] == 1 and rep["assignments"][0]["pooled"] == rep["pooled"]
+    assert all(f["candidates"] and f["candidates"][0]["inner_mae"] > 0 for f in rep["folds"])
+    assert len(rep["candidates_pooled"]) == len(rep["folds"][0]["candidates"])
 
 
 def test_outer_folds_are_the_reports_first_cv_assignment() -> None:
@@ -112,3 +115,31 @@ def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) ->
     assert "### Nested" not in card and "0.9123" not in card
     assert "differ in: budget" in card and "python -m estimators.nested --structure heart" in card
     assert nested.matches(nest, rep) == ["budget"]
+
+
+def test_candidate_average_scores_as_the_voting_regressor_does() -> None:
+    """The candidates' held-out scores are those a ``VotingRegressor`` of the same fitted members gives,
+    on whole rows and by windows (column selection included)."""
+    from sklearn.ensemble import ExtraTreesRegressor, VotingRegressor
+    from sklearn.linear_model import Ridge
+
+    from estimators.core import WindowRule
+    from estimators.train import _predict
+
+    rng = np.random.default_rng(3)
+    X = rng.standard_normal((200, 6))
+    y = np.clip(0.5 + 0.2 * X[:, 0] - 0.1 * X[:, 2], 0, 1)
+    cols = [0, 2, 4]
+    members = [Ridge().fit(X[:, cols], y), ExtraTreesRegressor(20, random_state=0).fit(X[:, cols], y)]
+    vote = VotingRegressor([("r", Ridge()), ("e", ExtraTreesRegressor(20, random_state=0))]).fit(
+        X[:, cols], y
+    )
+    flagged = np.zeros(10, dtype=bool)
+    flagged[3] = True
+    got = nested._predict_mean(members, X[:10][:, cols], flagged, None, cols, None)
+    assert np.allclose(got, _predict(vote, X[:10][:, cols], flagged), atol=1e-12) and got[3] == 0.0
+    wins = [rng.standard_normal((int(n), 6)) for n in rng.integers(1, 5, size=10)]
+    rule = WindowRule(3.0, 3.0, 0.25)
+    got_w = nested._predict_mean(members, X[:10][:, cols], flagged, wins, cols, rule)
+    want_w = _predict(vote, X[:10][:, cols], flagged, [w[:, cols] for w in wins], rule)
+    assert np.allclose(got_w, want_w, atol=1e-12)
