@@ -250,7 +250,7 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
     if type(model).__name__ == "HistGradientBoostingRegressor":
         # one OpenMP thread: its predictor opens a parallel region per boosting iteration, and on a
         # loaded machine each region waits for a busy core (10 s heart score with 2 busy processes on
-        # 2 cores: 113 ms median with OpenMP's threads, 48-55 ms with one; benchmarks/bench_estimators)
+        # 2 cores: 888 ms median with OpenMP's threads, 42 ms with one; benchmarks/bench_estimators)
         with _openmp_controller().limit(limits=SCORING_OPENMP_THREADS, user_api="openmp"):
             return np.asarray(model.predict(x), dtype=float)
     return np.asarray(model.predict(x), dtype=float)
