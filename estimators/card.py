@@ -151,8 +151,10 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         "Each outer fold reruns the whole procedure on its training patients only: TPOT's search, the"
         " choice among its families and their averages, the fit. Its held-out patients are scored as the"
         " run time scores them. So every recording below is scored by a model whose making never saw its"
-        " patient, and the pooled figures cover all of them. The outer folds are the first fold assignment"
-        " of the grouped CV above (seed " + str(nest.get("fold_seed")) + ").",
+        " patient, and the pooled figures cover all of them. Outer fold assignment seed "
+        + str(nest.get("fold_seed"))
+        + f" (the grouped CV above starts at seed {int(rep.get('seed') or 0) + 1}; with the same seed the"
+        " folds are the same).",
         "",
         "| metric | pooled out-of-fold | mean of folds | per fold |",
         "| --- | --- | --- | --- |",

@@ -83,13 +83,16 @@ def nested_cv(
     progress: bool = True,
     command: str = "",
     assignments: int = 1,
+    first_assignment: int = 0,
 ) -> dict[str, Any]:
     """Run the nested CV (module docstring) and return its report (no file written)."""
     check_arguments(structure, data_root, features)
     if outer_folds < 2:
         raise TrainError(f"need at least 2 outer folds, got {outer_folds}")
-    if assignments < 1:
-        raise TrainError(f"need at least 1 fold assignment, got {assignments}")
+    if assignments < 1 or first_assignment < 0:
+        raise TrainError(
+            f"need assignments >= 1 and first assignment >= 0, got {assignments}, {first_assignment}"
+        )
     from rich.progress import Progress
     from sklearn.base import clone
 
@@ -116,7 +119,8 @@ def nested_cv(
     with Progress(disable=not progress) as bar:
         task = bar.add_task(f"nested CV ({structure}): outer folds", total=outer_folds * assignments)
         for r in range(assignments):
-            folds = _dataset_folds(groups, outer_folds, seed + 1 + r)
+            fold_seed = seed + 1 + first_assignment + r
+            folds = _dataset_folds(groups, outer_folds, fold_seed)
             oof = np.full(len(samples), np.nan)
             coof: np.ndarray | None = None
             per_fold: list[dict[str, Any]] = []
@@ -189,7 +193,7 @@ def nested_cv(
             pooled = evaluate_predictions([samples[int(i)] for i in done], oof[done], flagged[done])
             runs.append(
                 {
-                    "fold_seed": seed + 1 + r,
+                    "fold_seed": fold_seed,
                     "folds": per_fold,
                     "pooled": {k: v for k, v in pooled.items() if not isinstance(v, list)},
                     "pooled_reliability": pooled.get("reliability", []),
@@ -286,6 +290,12 @@ def main(argv: list[str] | None = None) -> int:
     p.description = __doc__.split("\n")[0]
     p.add_argument("--outer-folds", type=int, default=5, help="patient-grouped outer folds (5)")
     p.add_argument(
+        "--first-assignment",
+        type=int,
+        default=0,
+        help="start at this fold assignment (0: seed+1, the training report's first)",
+    )
+    p.add_argument(
         "--assignments",
         type=int,
         default=1,
@@ -299,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             None if args.no_data else args.data,
             outer_folds=args.outer_folds,
             assignments=args.assignments,
+            first_assignment=args.first_assignment,
             command=cmd,
             **procedure_kwargs(args),
         )

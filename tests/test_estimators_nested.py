@@ -77,6 +77,8 @@ def test_outer_folds_are_the_reports_first_cv_assignment() -> None:
 def test_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="at least 2 outer folds"):
         nested.nested_cv("heart", None, outer_folds=1)
+    with pytest.raises(ValueError, match="first assignment >= 0"):
+        nested.nested_cv("heart", None, first_assignment=-1)
     with pytest.raises(ValueError, match="does not exist"):
         nested.nested_cv("heart", tmp_path / "nope")
     assert (
