@@ -70,6 +70,13 @@ def train(
         float | None,
         typer.Option(help="score by windows this long, lower quartile (3 heart; 0 = whole recordings, lung)"),
     ] = None,
+    selection: Annotated[
+        str | None,
+        typer.Option(
+            help="choose among TPOT's best families by 'average' (their mean; heart default) or 'inner-cv'"
+            " (the training patients' inner CV; lung default)"
+        ),
+    ] = None,
     nested_folds: Annotated[
         int,
         typer.Option(
@@ -96,6 +103,8 @@ def train(
         argv.append("--paper-budget")
     if window_seconds is not None:
         argv += ["--window-seconds", str(window_seconds)]
+    if selection is not None:
+        argv += ["--selection", selection]
     rc = nested_main([*argv, "--outer-folds", str(nested_folds)]) if nested_folds else train_main(argv)
     if rc:
         raise typer.Exit(code=rc)

@@ -3,7 +3,7 @@
 ::
 
     python -m estimators.nested --structure heart --data ../shared/data --out estimators/models/ \\
-        --generations 8 --population 16 --cv 4 --max-time-mins 7 --seed 0
+        --generations 8 --population 16 --cv 4 --max-time-mins 15 --seed 0
 
 :func:`estimators.train.train` searches (TPOT), selects (:func:`estimators.train.select_model`) and fits
 on the training patients of one 25 % split, and its ``group_cv`` then refits *that* chosen pipeline on
@@ -56,8 +56,15 @@ nested figures beside the training report's (:func:`matches`)."""
 
 
 def matches(nested: dict[str, Any], report: dict[str, Any]) -> list[str]:
-    """The :data:`SETTINGS` in which a nested report differs from a training report (empty: same)."""
-    return [k for k in SETTINGS if nested.get(k) != report.get(k)]
+    """The :data:`SETTINGS` in which a nested report differs from a training report (empty: same).
+
+    A budget without a ``selection`` entry was made before the rule could be chosen, by ``inner-cv``."""
+
+    def norm(rep: dict[str, Any], key: str) -> Any:
+        v = rep.get(key)
+        return {"selection": "inner-cv", **v} if key == "budget" and isinstance(v, dict) else v
+
+    return [k for k in SETTINGS if norm(nested, k) != norm(report, k)]
 
 
 def nested_cv(
@@ -78,6 +85,7 @@ def nested_cv(
     sim_module: str | None = "adapters.sim.sound",
     features: str = "all",
     families: int = 4,
+    selection_rule: str = "inner-cv",
     n_augment: int = 0,
     windows: WindowRule | None = None,
     progress: bool = True,
@@ -86,7 +94,7 @@ def nested_cv(
     first_assignment: int = 0,
 ) -> dict[str, Any]:
     """Run the nested CV (module docstring) and return its report (no file written)."""
-    check_arguments(structure, data_root, features)
+    check_arguments(structure, data_root, features, selection_rule)
     if outer_folds < 2:
         raise TrainError(f"need at least 2 outer folds, got {outer_folds}")
     if assignments < 1 or first_assignment < 0:
@@ -143,6 +151,7 @@ def nested_cv(
                     features=features,
                     families=families,
                     keep_table=True,
+                    selection_rule=selection_rule,
                 )
                 table = selection.pop("table", [])
                 idx = np.nonzero(te)[0]
@@ -219,6 +228,7 @@ def nested_cv(
             "cv": cv,
             "max_time_mins": max_time_mins,
             "families": families,
+            "selection": selection_rule,
         },
         "versions": _versions(),
         "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},

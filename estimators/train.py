@@ -123,6 +123,7 @@ def fit_tpot(
     families: int = 4,
     mae_tol: float = 0.05,
     keep_table: bool = False,
+    selection_rule: str = "inner-cv",
 ) -> tuple[Any, dict[str, Any]]:
     """Run ``TPOTRegressor`` (MAE objective), then choose the model by :func:`select_model`.
 
@@ -179,7 +180,7 @@ def fit_tpot(
         client.close()
         cluster.close()
     if families > 1 and len(table) > 1:
-        pipe, record = select_model(table, X, y, fold_ids, good, mae_tol)
+        pipe, record = select_model(table, X, y, fold_ids, good, mae_tol, selection_rule)
     else:
         record = {"rule": "TPOT's pick (one family)", "chosen": repr(pipe), "candidates": []}
     if keep_table:  # the unfitted family pipelines themselves (not JSON): for estimators.nested
@@ -224,12 +225,25 @@ def _family_table(evaluated: Any, objective: str, k: int) -> list[dict[str, Any]
     return out
 
 
-def choose_candidate(cands: Sequence[dict[str, Any]], mae_tol: float) -> dict[str, Any]:
-    """The rule of :func:`select_model`: among candidates (``mae``, ``auc`` or None, ``members``) with
-    MAE within ``mae_tol`` (relative) of the lowest, the highest AUC, then fewer members, then lower
-    MAE; when no candidate has an AUC, the lowest MAE, then fewer members."""
+SELECTION_RULES = ("average", "inner-cv")
+""":func:`select_model`'s rules. ``average``: the unweighted mean of all the best families' pipelines,
+fixed in advance. ``inner-cv``: the candidate that the training patients' inner CV scores best (real-label
+AUC within a tolerance of the lowest MAE; the lowest MAE without real labels)."""
+
+
+def choose_candidate(
+    cands: Sequence[dict[str, Any]], mae_tol: float, rule: str = "inner-cv"
+) -> dict[str, Any]:
+    """The rule of :func:`select_model` (:data:`SELECTION_RULES`). ``inner-cv``: among candidates
+    (``mae``, ``auc`` or None, ``members``) with MAE within ``mae_tol`` (relative) of the lowest, the
+    highest AUC, then fewer members, then lower MAE; when no candidate has an AUC, the lowest MAE, then
+    fewer members. ``average``: the candidate with the most members (the mean of all families)."""
     if not cands:
         raise TrainError("no candidate pipelines to choose from")
+    if rule not in SELECTION_RULES:
+        raise TrainError(f"selection rule must be one of {', '.join(SELECTION_RULES)}, got {rule!r}")
+    if rule == "average":
+        return max(cands, key=lambda c: len(c["members"]))
     best_mae = min(c["mae"] for c in cands)
     ok = [c for c in cands if c["mae"] <= best_mae * (1.0 + mae_tol)]
     if all(c.get("auc") is not None for c in ok):
@@ -244,6 +258,7 @@ def select_model(
     fold_ids: np.ndarray,
     good: Sequence[bool | None] | None,
     mae_tol: float = 0.05,
+    rule: str = "inner-cv",
 ) -> tuple[Any, dict[str, Any]]:
     """Choose among TPOT's best family pipelines and their averages, on the training patients only.
 
@@ -255,6 +270,11 @@ def select_model(
     (fewer members on a tie); without real labels, the lowest MAE. TPOT ranks by MAE alone, and on the
     heart corpus pipelines within 0.002 MAE of each other ranged 0.87-0.90 in pooled AUC over 5 CV
     assignments (model card): the MAE cannot tell them apart, the real labels can.
+
+    ``rule="average"`` takes the mean of all the families whatever the inner figures say (they are still
+    computed and recorded). In the nested CV of the whole procedure (heart model card), the inner-CV
+    choice, made on about 100 real recordings, lost pooled AUC against this fixed average on each of 3
+    fold assignments (0.896 / 0.895 / 0.879 against 0.901 / 0.903 / 0.894): the heart default.
     """
     from sklearn.base import clone
     from sklearn.ensemble import VotingRegressor
@@ -277,7 +297,7 @@ def select_model(
         auc = float(roc_auc_score(lab[has_lab], oof[has_lab])) if use_auc else None
         names = [table[i]["family"] for i in idx]
         cands.append({"members": idx, "families": names, "mae": float(np.mean(np.abs(oof - y))), "auc": auc})
-    chosen = choose_candidate(cands, mae_tol)
+    chosen = choose_candidate(cands, mae_tol, rule)
     idx = chosen["members"]
     if len(idx) == 1:
         model = clone(table[idx[0]]["pipeline"]).fit(X, y)
@@ -285,13 +305,15 @@ def select_model(
         model = VotingRegressor(
             [(f"m{j}_{table[i]['family']}", clone(table[i]["pipeline"])) for j, i in enumerate(idx)]
         ).fit(X, y)
-    rule = (
-        f"highest real-label AUC within {mae_tol:.0%} of the lowest inner-CV MAE"
-        if use_auc
-        else "lowest inner-CV MAE (no real labels)"
-    )
+    if rule == "average":
+        text = f"the unweighted average of the best {len(table)} families (fixed in advance)"
+    elif use_auc:
+        text = f"highest real-label AUC within {mae_tol:.0%} of the lowest inner-CV MAE"
+    else:
+        text = "lowest inner-CV MAE (no real labels)"
     record = {
-        "rule": rule,
+        "rule": text,
+        "selection": rule,
         "chosen": chosen["families"],
         "candidates": cands,
         "families": [{k: v if k != "pipeline" else repr(v) for k, v in m.items()} for m in table],
@@ -379,13 +401,15 @@ def train(
     families: int = 4,
     n_augment: int = 0,
     windows: WindowRule | None = None,
+    selection_rule: str = "inner-cv",
 ) -> dict[str, Any]:
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
 
     ``features``: ``"all"`` (every feature of :data:`FEATURE_NAMES`) or ``"detectors"`` (only
     :data:`estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
     ``FunctionTransformer`` so that it still takes the full feature vector). ``families``: how many of
-    TPOT's best regressor families :func:`select_model` chooses among (1 = TPOT's own pick).
+    TPOT's best regressor families :func:`select_model` chooses among (1 = TPOT's own pick), by the rule
+    ``selection_rule`` (:data:`SELECTION_RULES`).
     ``n_augment``: training-only recoloured degraded copies per source crop (see
     :func:`estimators.corpus.build_corpus`). TPOT searches on the other rows (its search is then the same
     with or without them); the chosen pipeline is refitted on the training patients' rows including
@@ -393,7 +417,7 @@ def train(
     ``windows``: score each evaluated recording by its windows (:class:`estimators.core.WindowRule`, saved
     in the model so that run-time scoring does the same); the model is fitted on whole-recording rows.
     """
-    check_arguments(structure, data_root, features)
+    check_arguments(structure, data_root, features, selection_rule)
     if not 0.0 < test_fraction < 0.9:
         raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
     sim_mod = importlib.import_module(sim_module) if sim_module else None
@@ -437,6 +461,7 @@ def train(
         features=features,
         families=families,
         log=log,
+        selection_rule=selection_rule,
     )
     cols = [FEATURE_NAMES.index(n) for n in used]
     linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13)))
@@ -503,6 +528,7 @@ def train(
             "cv": cv,
             "max_time_mins": max_time_mins,
             "families": families,
+            "selection": selection_rule,
         },
         "seed": seed,
         "versions": _versions(),
@@ -522,14 +548,19 @@ def train(
     return report
 
 
-def check_arguments(structure: str, data_root: Path | None, features: str) -> None:
-    """Raise :class:`TrainError` naming what is wrong with a structure, data folder or feature set."""
+def check_arguments(
+    structure: str, data_root: Path | None, features: str, selection: str = "inner-cv"
+) -> None:
+    """Raise :class:`TrainError` naming what is wrong with a structure, data folder, feature set or
+    selection rule."""
     if structure not in ("heart", "lung"):
         raise TrainError(f"structure must be 'heart' or 'lung', got {structure!r}")
     if data_root is not None and not Path(data_root).is_dir():
         raise TrainError(f"data folder {data_root} does not exist; pass --data <shared/data>")
     if features not in ("all", "detectors"):
         raise TrainError(f"features must be 'all' or 'detectors', got {features!r}")
+    if selection not in SELECTION_RULES:
+        raise TrainError(f"selection must be one of {', '.join(SELECTION_RULES)}, got {selection!r}")
 
 
 def prepare_corpus(
@@ -585,6 +616,7 @@ def fit_procedure(
     families: int,
     log: Any = None,
     keep_table: bool = False,
+    selection_rule: str = "inner-cv",
 ) -> tuple[Any, dict[str, Any], list[str]]:
     """The whole training procedure on the rows of ``train_patients`` (a row mask): TPOT's search and
     :func:`select_model` on the usable non-augmented rows, the chosen model refitted with the augmented
@@ -623,6 +655,7 @@ def fit_procedure(
         good_tr,
         families,
         keep_table=keep_table,
+        selection_rule=selection_rule,
     )
     if augmented[fit_rows].any():
         pipe = clone(pipe).fit(X[fit_rows][:, cols], y[fit_rows])
@@ -774,6 +807,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="choose among the best pipelines of this many regressor families TPOT found, and their"
         " averages, by inner CV (1: TPOT's own pick)",
     )
+    p.add_argument(
+        "--selection",
+        choices=list(SELECTION_RULES),
+        default=None,
+        help="how to choose among them: 'average' (the mean of all, heart default) or 'inner-cv' (the"
+        " best by the training patients' inner CV, lung default)",
+    )
     p.add_argument("--n-sim", type=int, default=150)
     p.add_argument("--max-sources", type=int, default=None)
     p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
@@ -817,6 +857,7 @@ def procedure_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         "n_degrade": args.n_degrade if args.n_degrade is not None else (6 if heart else 48),
         "n_augment": args.n_augment if args.n_augment is not None else (0 if heart else 96),
         "families": args.families,
+        "selection_rule": args.selection or ("average" if heart else "inner-cv"),
         "features": args.features or ("all" if heart else "detectors"),
         "windows": window_rule_from_args(args),
         "n_sim": args.n_sim,

@@ -117,6 +117,10 @@ def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) ->
     assert "### Nested" not in card and "0.9123" not in card
     assert "differ in: budget" in card and "python -m estimators.nested --structure heart" in card
     assert nested.matches(nest, rep) == ["budget"]
+    # a budget recorded before the selection rule was an option means the inner-CV rule
+    old = {**nest, "budget": {k: v for k, v in rep["budget"].items() if k != "selection"}}
+    assert nested.matches(old, {**rep, "budget": {**rep["budget"], "selection": "inner-cv"}}) == []
+    assert nested.matches(old, {**rep, "budget": {**rep["budget"], "selection": "average"}}) == ["budget"]
 
 
 def test_candidate_average_scores_as_the_voting_regressor_does() -> None:

@@ -203,6 +203,24 @@ def test_choose_candidate_rule() -> None:
     assert choose_candidate(no_auc, 0.05)["members"] == [0, 1]  # lowest MAE
     with pytest.raises(TrainError, match="no candidate"):
         choose_candidate([], 0.05)
+    # the fixed rule takes the mean of all families, whatever the inner figures
+    assert choose_candidate(cands, 0.05, "average")["members"] == [0, 1]
+    with pytest.raises(TrainError, match="selection rule must be one of average, inner-cv"):
+        choose_candidate(cands, 0.05, "best")
+
+
+def test_selection_rule_defaults_and_errors() -> None:
+    """Heart averages its families by default, lung keeps the inner-CV choice; a bad rule is a one-line
+    error naming the choices."""
+    from estimators.train import TrainError, build_parser, check_arguments, procedure_kwargs
+
+    heart = procedure_kwargs(build_parser().parse_args(["--structure", "heart"]))
+    lung = procedure_kwargs(build_parser().parse_args(["--structure", "lung"]))
+    assert heart["selection_rule"] == "average" and lung["selection_rule"] == "inner-cv"
+    asked = procedure_kwargs(build_parser().parse_args(["--structure", "heart", "--selection", "inner-cv"]))
+    assert asked["selection_rule"] == "inner-cv"
+    with pytest.raises(TrainError, match="selection must be one of average, inner-cv, got 'best'"):
+        check_arguments("heart", None, "all", "best")
 
 
 def test_select_model_scores_families_and_their_average() -> None:
@@ -243,6 +261,13 @@ def test_select_model_scores_families_and_their_average() -> None:
     assert np.allclose(est.predict_features(X[:5]), np.clip(vote.predict(X[:5]), 0.0, 1.0), atol=1e-12)
     _, rec_mae = select_model(table, X, y, folds, None)
     assert rec_mae["rule"].startswith("lowest inner-CV MAE")
+    # the fixed average: the same candidates scored and recorded, the mean of both families fitted
+    avg, rec_avg = select_model(table, X, y, folds, good, rule="average")
+    assert rec_avg["chosen"] == ["Ridge", "ExtraTrees"] and rec_avg["selection"] == "average"
+    assert rec_avg["candidates"] == rec["candidates"]
+    assert rec_avg["rule"].startswith("the unweighted average of the best 2 families")
+    assert isinstance(avg, VotingRegressor)
+    assert np.allclose(avg.predict(X[:5]), vote.predict(X[:5]), atol=1e-12)
 
 
 @pytest.mark.parametrize(("weights", "p"), [("distance", 1), ("uniform", 2), ("distance", 2)])
