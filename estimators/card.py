@@ -335,6 +335,24 @@ TRIED = {
         " 0.903) against 0.894, 0.882, 0.884, 0.893, 0.897 (0.890) for whole recordings. Kept: the heart"
         " model scores by the lower quartile of 3 s windows (`--window-seconds 3 --window-quantile 0.25`,"
         " the heart default).",
+        "",
+        "The selection rule (nested CV of the whole procedure, which scores every candidate of every outer"
+        " fold's selection on the held-out patients; the previous rule's runs, fold assignment seeds 1, 2,"
+        " 3; pooled AUC full): chosen by the inner-CV rule (highest real-label AUC within 5 % of the lowest"
+        " MAE) 0.896 / 0.895 / 0.879; TPOT's own best family 0.903 / 0.902 / 0.872; the average of the best"
+        " 4 families 0.9005 / 0.9029 / 0.894. The inner-CV AUC rests on about 100 real recordings per outer"
+        " fold and mostly picks noise: the fixed average beat it on all 3 assignments (+0.005 to +0.015)."
+        " Kept: `--selection average`, the heart default (lung keeps the lowest inner MAE). It was chosen"
+        " after seeing these held-out figures, so they are no independent evidence for it; averaging is"
+        " the usual fix for a choice made on too few labels.",
+        "",
+        "Window rows as training rows (the committed 4-family average fixed, 5 assignments, AUC full /"
+        " crops / MAE, against 0.905 / 0.896 / 0.081): the 3 s windows of the degraded recordings whose"
+        " degradation is uniform in time (ambient, hum, muffle, clip) and of the simulator's, each with"
+        " its recording's label: 0.906 / 0.893 / 0.073; with the episodic kinds too (real noise, rub,"
+        " dropout, where a window need not carry the recording's level): 0.889 / 0.889 / 0.067. The MAE"
+        " improves, the real-label AUC does not; not kept yet (the MAE target is met; it would need its own"
+        " nested check).",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
