@@ -176,11 +176,15 @@ def replay(
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable report.")] = False,
     config: Annotated[Path | None, typer.Option(help="Replay the logged inputs under another protocol (TOML).")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Change one protocol setting for the replay, key=value.")] = None,
+    tolerance: Annotated[
+        float,
+        typer.Option(help="Relative tolerance for floats (CPUs round vector math differently in the last bit); 0: byte for byte."),
+    ] = 1e-9,
 ) -> None:
     """Re-run the exam code on the logged inputs and compare every decision with the log."""
     from replay.replayer import format_report, replay_log
 
-    rep = replay_log(log, config=config, overrides=list(set_ or []), stop_at_first=not all_)
+    rep = replay_log(log, config=config, overrides=list(set_ or []), stop_at_first=not all_, tolerance=tolerance)
     if json_out:
         print(json.dumps(rep.to_dict(), indent=2))
     else:
@@ -319,6 +323,18 @@ def _mount() -> None:
 _mount()
 
 
+def _click_errors() -> tuple[type[Exception], ...]:
+    """Click's usage-error class: typer >= 0.2x vendors click as ``typer._click`` and raises its own
+    ``ClickException``, older typer raises click's; both are caught."""
+    out: list[type[Exception]] = []
+    for mod in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            out.append(importlib.import_module(mod).ClickException)
+        except (ImportError, AttributeError):
+            pass
+    return tuple(out)
+
+
 def main() -> None:
     errors = _user_errors()
     try:
@@ -331,11 +347,9 @@ def main() -> None:
     except errors as e:
         err.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
         sys.exit(EXIT_USAGE)
-    except Exception as e:  # click usage errors
-        import click
-
-        if isinstance(e, click.ClickException):
-            e.show()
+    except Exception as e:  # click usage errors (an unknown option, a bad value)
+        if isinstance(e, _click_errors()):
+            e.show()  # type: ignore[attr-defined]
             sys.exit(EXIT_USAGE)
         raise
     sys.exit(rc if isinstance(rc, int) else 0)

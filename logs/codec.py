@@ -2,7 +2,7 @@
 
 A message is a frozen dataclass registered under a stable type name (``"exam.location_selected"``,
 never a module path) and a schema version. It is encoded as canonical JSON (sorted keys, no spaces),
-so that equal messages encode to equal bytes (replay compares decisions byte for byte) and any JSON
+so that equal messages encode to equal bytes (replay compares decisions by their bytes first) and any JSON
 tool can read the log. Numpy arrays are encoded as ``{"dtype": ..., "shape": [...], "b64": ...}``
 (little-endian raw bytes, base64), which is also how Foxglove's JSON encoding carries byte fields.
 

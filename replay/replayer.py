@@ -3,7 +3,13 @@
 The same exam code runs again; a replay implementation of every device contract answers each request
 with the reply the log recorded for it (or raises the fault the log recorded), the clock follows the
 logged times, and the operator says what it said, at the same point of the exam. Every decision (and
-every command sent to a device) of the re-run is compared with the logged one, byte for byte.
+every command sent to a device) of the re-run is compared with the logged one: its structure and every
+value that is not a float exactly, its floats (scalars and arrays) to within a relative
+:data:`FLOAT_RTOL` (``tolerance=0``: byte for byte). On the machine that wrote the log a replay is bit
+for bit; on another CPU NumPy's vector math (``exp``, ``log``, reductions) may round differently in the
+last bit (measured: the prior map 3e-16 relative, features 1e-12, BO decisions 3e-13 apart between two
+x86-64 machines with the same packages), and that is no change of what the exam decided. The report says
+how many decisions were equal only to within the tolerance, and by how much at most.
 
 With another protocol (``--config`` / ``--set``) the same logged inputs are replayed under the new
 settings; the report says where the decisions part.
@@ -11,13 +17,17 @@ settings; the report says where the decisions part.
 
 from __future__ import annotations
 
+import base64
 import difflib
 import json
+import math
 from collections import defaultdict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from adapters.contracts import (
     Arm,
@@ -39,6 +49,67 @@ from statemachine.config import ExamConfig, config_from_json, load_config
 from statemachine.exam import Components, Exam
 
 COMPARED_KINDS = ("decision", "request")
+FLOAT_RTOL = 1e-9
+"""Default relative tolerance for floats in a replay: 1000x the largest cross-CPU rounding difference
+measured on the fixtures (9e-13), far below any physical resolution of the exam (0.1 um, 1 ms, 0.001)."""
+FLOAT_ATOL = 1e-12
+"""Absolute floor of that tolerance, for values near zero (a skewness of 1e-17 against 3e-17)."""
+
+
+def _float_close(x: float, y: float, rtol: float) -> tuple[bool, float]:
+    if x == y or (math.isnan(x) and math.isnan(y)):
+        return True, 0.0
+    d = abs(x - y)
+    rel = d / max(abs(x), abs(y))
+    return bool(d <= rtol * max(abs(x), abs(y)) + FLOAT_ATOL * (rtol > 0)), rel
+
+
+def json_close(a: Any, b: Any, rtol: float) -> tuple[bool, float]:
+    """Whether two decoded JSON payloads (arrays as ``{"dtype", "shape", "b64"}``) are the same decision:
+    equal structure, keys, strings, ints, bools and non-float arrays, floats within ``rtol`` relative.
+    Also returns the largest relative float difference seen (0.0 when bit-identical)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if a.keys() != b.keys():
+            return False, math.inf
+        if {"dtype", "shape", "b64"} <= a.keys():
+            if a["dtype"] != b["dtype"] or a["shape"] != b["shape"]:
+                return False, math.inf
+            if a["b64"] == b["b64"]:
+                return True, 0.0
+            dt = np.dtype(a["dtype"])
+            x = np.frombuffer(base64.b64decode(a["b64"]), dtype=dt).astype(np.float64, copy=False)
+            y = np.frombuffer(base64.b64decode(b["b64"]), dtype=dt).astype(np.float64, copy=False)
+            if dt.kind != "f" or x.shape != y.shape:
+                return False, math.inf
+            both_nan = np.isnan(x) & np.isnan(y)
+            d = np.where(both_nan | (x == y), 0.0, np.abs(x - y))
+            scale = np.maximum(np.abs(x), np.abs(y))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rel = np.where(d > 0, d / scale, 0.0)
+            ok = bool(np.all(d <= rtol * scale + FLOAT_ATOL * (rtol > 0)))
+            return ok, float(np.nanmax(rel)) if rel.size else 0.0
+        worst = 0.0
+        for k in a:
+            ok, r = json_close(a[k], b[k], rtol)
+            if not ok:
+                return False, r
+            worst = max(worst, r)
+        return True, worst
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return False, math.inf
+        worst = 0.0
+        for x, y in zip(a, b, strict=True):
+            ok, r = json_close(x, y, rtol)
+            if not ok:
+                return False, r
+            worst = max(worst, r)
+        return True, worst
+    if isinstance(a, float) and isinstance(b, float) and not isinstance(a, bool):
+        return _float_close(a, b, rtol)
+    if type(a) is not type(b) or a != b:
+        return False, math.inf
+    return True, 0.0
 
 
 class ReplayError(ValueError):
@@ -64,9 +135,18 @@ _FAULTS: dict[str, type[DeviceError]] = {"timeout": DeviceTimeout, "lost": Devic
 class ReplayLog:
     """The logged request → reply pairs, per device family, and the operator's inputs by seq."""
 
-    def __init__(self, events: Sequence[Event], clock: ReplayClock, next_seq: Callable[[], int]) -> None:
+    def __init__(
+        self,
+        events: Sequence[Event],
+        clock: ReplayClock,
+        next_seq: Callable[[], int],
+        rtol: float = FLOAT_RTOL,
+    ) -> None:
         self.clock = clock
         self.next_seq = next_seq
+        self.rtol = rtol
+        self.rounded = 0  # requests that matched the logged one only to within rtol
+        self.max_rel_diff = 0.0
         self.pairs: dict[str, deque[tuple[Event, Event]]] = defaultdict(deque)
         self.operator: dict[int, Event] = {}
         self.states: deque[Event] = deque()
@@ -93,7 +173,17 @@ class ReplayLog:
         if not q:
             raise ReplayStop(f"the exam sent {req.TYPE} but the log has no more {family} replies", seq, "exhausted")
         logged_req, reply = q.popleft()
-        if logged_req.payload.TYPE != req.TYPE or encode_payload(logged_req.payload) != encode_payload(req):
+        same = logged_req.payload.TYPE == req.TYPE
+        if same and encode_payload(logged_req.payload) != encode_payload(req):
+            same, rel = (
+                json_close(json.loads(encode_payload(logged_req.payload)), json.loads(encode_payload(req)), self.rtol)
+                if self.rtol > 0
+                else (False, math.inf)
+            )
+            if same:
+                self.rounded += 1
+                self.max_rel_diff = max(self.max_rel_diff, rel)
+        if not same:
             raise ReplayStop(
                 f"the exam sent {req.TYPE} {_short(req)} where the log has {logged_req.payload.TYPE} {_short(logged_req.payload)}",
                 seq,
@@ -207,6 +297,9 @@ class ReplayReport:
     compared: int = 0
     identical: bool = True
     divergences: list[Divergence] = field(default_factory=list)
+    tolerance: float = FLOAT_RTOL
+    rounded: int = 0  # decisions (and device requests) equal only to within the float tolerance
+    max_rel_diff: float = 0.0
     logged_decisions: int = 0
     stopped: str = ""
     log_note: str = ""
@@ -216,6 +309,10 @@ class ReplayReport:
         return {
             "log": str(self.path),
             "identical": self.identical,
+            "bit_identical": self.identical and self.rounded == 0,
+            "tolerance": self.tolerance,
+            "rounded": self.rounded,
+            "max_rel_diff": self.max_rel_diff,
             "compared": self.compared,
             "logged_decisions": self.logged_decisions,
             "divergences": [d.to_dict() for d in self.divergences],
@@ -245,8 +342,9 @@ def _neutral_config(ev: Event) -> Event:
 
 def compare(logged: Sequence[Event], new: Sequence[Event], stop_at_first: bool, rep: ReplayReport,
             changed_config: bool = False) -> None:
-    """Compare decisions and commands in order. Under a deliberately changed protocol, the config hash
-    in ``exam.started`` is expected to differ and is not reported."""
+    """Compare decisions and commands in order, floats to within ``rep.tolerance`` (module docstring).
+    Under a deliberately changed protocol, the config hash in ``exam.started`` is expected to differ and
+    is not reported."""
     a = [e for e in logged if e.kind in COMPARED_KINDS]
     b = [e for e in new if e.kind in COMPARED_KINDS]
     if changed_config:
@@ -255,7 +353,14 @@ def compare(logged: Sequence[Event], new: Sequence[Event], stop_at_first: bool, 
     n = min(len(a), len(b))
     for i in range(n):
         ea, eb = a[i], b[i]
-        if encode_event(ea) != encode_event(eb):
+        ba, bb = encode_event(ea), encode_event(eb)
+        same, rel = (True, 0.0) if ba == bb else (False, math.inf)
+        if not same and rep.tolerance > 0:
+            same, rel = json_close(json.loads(ba), json.loads(bb), rep.tolerance)
+            if same:
+                rep.rounded += 1
+                rep.max_rel_diff = max(rep.max_rel_diff, rel)
+        if not same:
             rep.divergences.append(Divergence(ea.seq, ea.type, _short(ea.payload), _short(eb.payload), _diff(ea, eb)))
             if stop_at_first:
                 break
@@ -282,8 +387,12 @@ def replay_events(
     components: Components | None = None,
     stop_at_first: bool = True,
     path: Path = Path("<events>"),
+    tolerance: float = FLOAT_RTOL,
 ) -> tuple[ReplayReport, list[Event]]:
-    """Re-run the exam on the logged inputs; returns the report and the re-run's events."""
+    """Re-run the exam on the logged inputs; returns the report and the re-run's events. ``tolerance``:
+    relative tolerance for floats (0: byte for byte)."""
+    if not (isinstance(tolerance, int | float) and 0.0 <= tolerance < 1e-3):
+        raise ReplayError(f"tolerance must be a relative float tolerance in [0, 1e-3), got {tolerance!r}; 0 compares byte for byte")
     try:
         exam_meta = metadata["exam"]
         seed = int(exam_meta["seed"])
@@ -297,11 +406,11 @@ def replay_events(
         patient = started[0].patient
     changed = cfg is not None and cfg.sha256() != logged_cfg.sha256()
     cfg = cfg or logged_cfg
-    rep = ReplayReport(path)
+    rep = ReplayReport(path, tolerance=float(tolerance))
     clock = ReplayClock()
     new: list[Event] = []
     holder: list[Exam] = []
-    log = ReplayLog(events, clock, lambda: holder[0]._seq + 1 if holder else 1)
+    log = ReplayLog(events, clock, lambda: holder[0]._seq + 1 if holder else 1, rtol=float(tolerance))
     ids = {p.device: p.device_id for p in (e.payload for e in events) if isinstance(p, m.DeviceIdentity)}
     devices = Devices(
         arm=_ReplayArm(log, ids.get("arm", "arm")),
@@ -317,6 +426,8 @@ def replay_events(
         rep.stopped = f"stopped at seq {e.seq}: {e.why}"
     rep.sim_time_s = clock.now_ns() / 1e9
     compare(events, new, stop_at_first, rep, changed_config=changed)
+    rep.rounded += log.rounded
+    rep.max_rel_diff = max(rep.max_rel_diff, log.max_rel_diff)
     if rep.stopped and rep.identical:
         # everything compared was identical, but the re-run needed more than the log holds
         rep.identical = False
@@ -331,6 +442,7 @@ def replay_log(
     overrides: Sequence[str] = (),
     stop_at_first: bool = True,
     components: Components | None = None,
+    tolerance: float = FLOAT_RTOL,
 ) -> ReplayReport:
     path = Path(path)
     rr = ReadReport(path)
@@ -344,7 +456,9 @@ def replay_log(
     if config is not None or overrides:
         base = config_from_json(rr.metadata.get("protocol", {}).get("config", "{}")).to_dict() if config is None else None
         cfg = load_config(config, list(overrides), base=_as_toml_dict(base) if base else None)
-    rep, _ = replay_events(events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path)
+    rep, _ = replay_events(
+        events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path, tolerance=tolerance
+    )
     if rr.recovered:
         rep.log_note = rr.note
     return rep
@@ -360,6 +474,12 @@ def format_report(rep: ReplayReport, all_: bool = False) -> str:
         lines.append(f"note: {rep.log_note}")
     if rep.identical:
         lines.append(f"identical: {rep.compared} decisions")
+        if rep.rounded:
+            lines.append(
+                f"  {rep.rounded} of them (decisions or device commands) equal to within {rep.tolerance:g} relative,"
+                f" not bit for bit (largest float difference {rep.max_rel_diff:.1e}): floating-point rounding,"
+                " as on another CPU; --tolerance 0 compares byte for byte"
+            )
         return "\n".join(lines)
     lines.append(f"diverged after {rep.compared} identical decisions (of {rep.logged_decisions} logged)")
     if rep.stopped:

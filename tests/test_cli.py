@@ -102,6 +102,7 @@ def test_a_fault_that_aborts_exits_3_with_the_reason(tmp_path):
         (["view", "pyproject.toml", "--save", "/tmp/x.rrd"], "not an MCAP file"),
         (["bench", "nosuchbench"], "no benchmark named"),
         (["exam", "--supervised"], "needs an operator at a terminal"),
+        (["replay", "tests/fixtures/heart-abort-s3/session.mcap", "--tolerance", "0.5"], "tolerance must be"),
     ],
 )
 def test_user_mistakes_get_one_line_errors(args, needle):
@@ -158,3 +159,12 @@ def test_heart_estimates_in_the_log_carry_their_window_scores(tmp_path):
     scored = [q for q in qs if not q.flags]
     assert scored and all(len(q.windows) == 3 for q in scored)
     assert all(q.quality == pytest.approx(float(np.quantile(q.windows, 0.25))) for q in scored)
+
+
+def test_click_usage_errors_are_short_not_tracebacks():
+    """An unknown option or a missing argument prints click's usage message and exits 2 (typer vendors
+    click as typer._click in newer releases; both kinds of exception are caught)."""
+    for args in (["exam", "--bogus"], ["estimators", "score", "--structure", "heart"]):
+        r = cli(*args)
+        assert r.returncode == 2, (args, r.stderr[-800:])
+        assert "Traceback" not in r.stderr and "Error:" in r.stderr and "Usage:" in r.stderr, r.stderr

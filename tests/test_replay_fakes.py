@@ -61,3 +61,47 @@ def test_replay_of_a_log_cut_short_says_how_far_it_got(tmp_path):
     assert "cut short" in rep.log_note
     assert "no more" in rep.stopped or rep.divergences
     assert rep.compared > 10
+
+
+def _nudged(ev, scale: float):
+    """``ev`` with its float arrays moved by ``scale`` relative (a rounding difference when tiny)."""
+    import dataclasses
+
+    import numpy as np
+
+    from logs.codec import Event
+
+    p = ev.payload
+    changes = {
+        f.name: getattr(p, f.name) * (1.0 + scale)
+        for f in dataclasses.fields(p)
+        if isinstance(getattr(p, f.name), np.ndarray) and getattr(p, f.name).dtype.kind == "f"
+    }
+    assert changes, f"{ev.type} has no float array"
+    return Event(ev.session_id, ev.seq, ev.t_ns, dataclasses.replace(p, **changes))
+
+
+def test_compare_accepts_float_rounding_within_tolerance_only(tmp_path):
+    """A decision whose floats differ in the last bits (another CPU's vector math) is the same decision,
+    counted as rounded; a difference beyond the tolerance, or any with tolerance 0, is a divergence."""
+    from replay.replayer import FLOAT_RTOL, ReplayReport, compare, json_close
+
+    events = read_log(record(tmp_path, ExamConfig()))
+    i = next(k for k, e in enumerate(events) if e.type == "exam.plan")
+    for scale, tol, same in ((1e-13, FLOAT_RTOL, True), (1e-6, FLOAT_RTOL, False), (1e-13, 0.0, False)):
+        new = [*events[:i], _nudged(events[i], scale), *events[i + 1 :]]
+        rep = ReplayReport(tmp_path, tolerance=tol)
+        compare(events, new, True, rep)
+        assert rep.identical is same, (scale, tol, format_report(rep))
+        if same:
+            assert rep.rounded == 1 and 0 < rep.max_rel_diff < 1e-12
+            assert "equal to within 1e-09 relative, not bit for bit" in format_report(rep)
+            assert rep.to_dict()["bit_identical"] is False
+        else:
+            assert rep.divergences[0].type == "exam.plan"
+    # structure and non-float values are compared exactly, whatever the tolerance
+    assert json_close({"a": [1, 2.0]}, {"a": [1, 2.0 + 1e-15]}, FLOAT_RTOL)[0]
+    assert not json_close({"a": [1, 2.0]}, {"a": [2, 2.0]}, FLOAT_RTOL)[0]
+    assert not json_close({"a": "heart"}, {"a": "lung"}, 1e-3)[0]
+    assert not json_close({"a": 1.0}, {"b": 1.0}, 1e-3)[0]
+    assert not json_close([1.0], [1.0, 1.0], 1e-3)[0]
