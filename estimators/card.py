@@ -350,7 +350,9 @@ TRIED = {
         " crops / MAE, against 0.905 / 0.896 / 0.081): the 3 s windows of the degraded recordings whose"
         " degradation is uniform in time (ambient, hum, muffle, clip) and of the simulator's, each with"
         " its recording's label: 0.906 / 0.893 / 0.073; with the episodic kinds too (real noise, rub,"
-        " dropout, where a window need not carry the recording's level): 0.889 / 0.889 / 0.067. The MAE"
+        " dropout, where a window need not carry the recording's level): 0.889 / 0.889 / 0.067; the"
+        " windows of the real recordings labelled clean (whose parts are clean too) alone: 0.898 / 0.903 /"
+        " 0.078, with the uniform kinds' and the simulator's: 0.901 / 0.902 / 0.071. The MAE"
         " improves, the real-label AUC does not; not kept yet (the MAE target is met; it would need its own"
         " nested check).",
     ],
