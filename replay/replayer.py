@@ -7,8 +7,8 @@ every command sent to a device) of the re-run is compared with the logged one: i
 value that is not a float exactly, its floats (scalars and arrays) to within a relative
 :data:`FLOAT_RTOL` (``tolerance=0``: byte for byte). On the machine that wrote the log a replay is bit
 for bit; on another CPU NumPy's vector math (``exp``, ``log``, reductions) may round differently in the
-last bit (measured: the prior map 3e-16 relative, features 1e-12, BO decisions 3e-13 apart between two
-x86-64 machines with the same packages), and that is no change of what the exam decided. The report says
+last bit (measured: the prior map 3e-16 relative, features 1e-12, later BO decisions up to 2e-11 apart
+between two x86-64 machines with the same packages), and that is no change of what the exam decided. The report says
 how many decisions were equal only to within the tolerance, and by how much at most.
 
 With another protocol (``--config`` / ``--set``) the same logged inputs are replayed under the new
@@ -50,8 +50,8 @@ from statemachine.exam import Components, Exam
 
 COMPARED_KINDS = ("decision", "request")
 FLOAT_RTOL = 1e-9
-"""Default relative tolerance for floats in a replay: 1000x the largest cross-CPU rounding difference
-measured on the fixtures (9e-13), far below any physical resolution of the exam (0.1 um, 1 ms, 0.001)."""
+"""Default relative tolerance for floats in a replay: 50x the largest cross-CPU rounding difference
+measured on the fixtures (2e-11), far below any physical resolution of the exam (0.1 um, 1 ms, 0.001)."""
 FLOAT_ATOL = 1e-12
 """Absolute floor of that tolerance, for values near zero (a skewness of 1e-17 against 3e-17)."""
 
@@ -62,6 +62,16 @@ def _float_close(x: float, y: float, rtol: float) -> tuple[bool, float]:
     d = abs(x - y)
     rel = d / max(abs(x), abs(y))
     return bool(d <= rtol * max(abs(x), abs(y)) + FLOAT_ATOL * (rtol > 0)), rel
+
+
+def _all_close(pairs: Any, rtol: float) -> tuple[bool, float]:
+    worst = 0.0
+    for x, y in pairs:
+        ok, r = json_close(x, y, rtol)
+        if not ok:
+            return False, r
+        worst = max(worst, r)
+    return True, worst
 
 
 def json_close(a: Any, b: Any, rtol: float) -> tuple[bool, float]:
@@ -88,24 +98,12 @@ def json_close(a: Any, b: Any, rtol: float) -> tuple[bool, float]:
                 rel = np.where(d > 0, d / scale, 0.0)
             ok = bool(np.all(d <= rtol * scale + FLOAT_ATOL * (rtol > 0)))
             return ok, float(np.nanmax(rel)) if rel.size else 0.0
-        worst = 0.0
-        for k in a:
-            ok, r = json_close(a[k], b[k], rtol)
-            if not ok:
-                return False, r
-            worst = max(worst, r)
-        return True, worst
+        return _all_close(((a[k], b[k]) for k in a), rtol)
     if isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             return False, math.inf
-        worst = 0.0
-        for x, y in zip(a, b, strict=True):
-            ok, r = json_close(x, y, rtol)
-            if not ok:
-                return False, r
-            worst = max(worst, r)
-        return True, worst
-    if isinstance(a, float) and isinstance(b, float) and not isinstance(a, bool):
+        return _all_close(zip(a, b, strict=True), rtol)
+    if isinstance(a, float) and isinstance(b, float):
         return _float_close(a, b, rtol)
     if type(a) is not type(b) or a != b:
         return False, math.inf
