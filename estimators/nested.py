@@ -17,6 +17,11 @@ them, not the 44 recordings of one split.
 The outer folds are the first fold assignment of the training report's ``group_cv`` (seed + 1), so the
 two can be compared fold by fold. Writes ``<out>/nested_<structure>.json``; the model card shows it
 (:mod:`estimators.card`). No model is saved. Cost: about one TPOT budget per outer fold.
+
+TPOT runs on one core (``--n-jobs 1``), so on a machine with more, run fold assignments side by side
+(``--first-assignment 0 --assignments 1`` into one folder, ``--first-assignment 1 --assignments 1``
+into another) and merge them: ``python -m estimators.nested merge OUT.json A/nested_heart.json
+B/nested_heart.json`` (:func:`merge`) gives the report one ``--assignments 2`` run would have given.
 """
 
 from __future__ import annotations
@@ -48,7 +53,7 @@ from .train import (
     procedure_kwargs,
 )
 
-__all__ = ["nested_cv", "matches", "main", "SETTINGS"]
+__all__ = ["nested_cv", "merge", "matches", "main", "SETTINGS", "HEADER_KEYS"]
 
 SETTINGS = ("seed", "n_augment", "windows", "budget", "data_hashes")
 """Keys that must be equal in the nested report and the training report for the model card to show the
@@ -209,12 +214,9 @@ def nested_cv(
                     "candidates_pooled": _candidates_pooled(samples, coof, flagged),
                 }
             )
-    first = runs[0]
-    summary: dict[str, Any] = {
+    header: dict[str, Any] = {
         "structure": structure,
         "outer_folds": outer_folds,
-        **first,
-        "assignments": runs,
         "seed": seed,
         "n_degrade": n_degrade,
         "n_augment": n_augment,
@@ -234,11 +236,42 @@ def nested_cv(
         "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},
         "command": command,
     }
+    return _summarize(header, runs)
+
+
+HEADER_KEYS = (
+    "structure",
+    "outer_folds",
+    "seed",
+    "n_degrade",
+    "n_augment",
+    "n_sim",
+    "features",
+    "families",
+    "windows",
+    "budget",
+    "versions",
+    "data_hashes",
+)
+"""What every part of a :func:`merge` must share: the same procedure, data and packages."""
+
+
+def _summarize(header: dict[str, Any], runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The report: ``header`` (settings, command), the first assignment's figures at the top level, every
+    assignment under ``assignments`` and the spread of their pooled figures under ``repeated``."""
+    first = runs[0]
+    summary: dict[str, Any] = {
+        "structure": header["structure"],
+        "outer_folds": header["outer_folds"],
+        **first,
+        "assignments": runs,
+        **{k: v for k, v in header.items() if k not in ("structure", "outer_folds")},
+    }
     for key in REPEATED_KEYS:
         vals = [fr[key] for fr in first["folds"] if fr.get(key) is not None]
         summary[f"{key}_mean"] = float(np.mean(vals)) if vals else None
     summary["repeated"] = {
-        "n": assignments,
+        "n": len(runs),
         **{
             key: {
                 "mean": float(np.mean([a["pooled"][key] for a in runs])),
@@ -250,6 +283,36 @@ def nested_cv(
         },
     }
     return summary
+
+
+def merge(parts: list[dict[str, Any]], command: str = "") -> dict[str, Any]:
+    """One report from nested reports of other fold assignments of the same procedure (for instance
+    ``--first-assignment 0`` and ``--first-assignment 1`` run side by side, one per core), as if one run
+    with ``--assignments`` covering them all had made it: assignments in fold-seed order.
+
+    Raises :class:`TrainError` when a part is not a nested report, when the parts differ in a
+    :data:`HEADER_KEYS` setting, or when two parts ran the same fold assignment."""
+    if not parts:
+        raise TrainError("nothing to merge: give at least one nested report")
+    for i, part in enumerate(parts):
+        missing = [k for k in (*HEADER_KEYS, "assignments") if k not in part]
+        if missing:
+            raise TrainError(f"part {i + 1} is not a nested CV report (it lacks {', '.join(missing)})")
+    for i, part in enumerate(parts[1:], start=2):
+        diff = [k for k in HEADER_KEYS if part[k] != parts[0][k]]
+        if diff:
+            raise TrainError(
+                f"part {i} was made with other settings than part 1 (they differ in: {', '.join(diff)});"
+                " rerun it with the same command and another --first-assignment"
+            )
+    runs = sorted((a for part in parts for a in part["assignments"]), key=lambda a: a["fold_seed"])
+    seeds = [a["fold_seed"] for a in runs]
+    if len(set(seeds)) != len(seeds):
+        raise TrainError(f"two parts ran the same fold assignment (fold seeds {seeds}); merge distinct ones")
+    cmds = " && ".join(str(part.get("command", "")) for part in parts)
+    header = {k: parts[0][k] for k in HEADER_KEYS}
+    header["command"] = f"{cmds} && {command}" if command else cmds
+    return _summarize(header, runs)
 
 
 def _predict_mean(
@@ -294,7 +357,42 @@ def _candidates_pooled(
     return out
 
 
+def merge_main(argv: list[str]) -> int:
+    """``python -m estimators.nested merge OUT.json PART.json PART.json ...`` (:func:`merge`)."""
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m estimators.nested merge",
+        description="Merge nested CV reports of distinct fold assignments of the same procedure into one.",
+    )
+    p.add_argument(
+        "out", type=Path, help="the merged report to write (e.g. estimators/models/nested_heart.json)"
+    )
+    p.add_argument("parts", type=Path, nargs="+", help="nested reports, each of other fold assignments")
+    args = p.parse_args(argv)
+    try:
+        parts = []
+        for f in args.parts:
+            try:
+                parts.append(json.loads(f.read_text()))
+            except (OSError, ValueError) as exc:
+                raise TrainError(f"cannot read {f} as a nested report: {exc}") from exc
+        cmd = "python -m estimators.nested merge " + " ".join(argv)
+        rep = merge(parts, command=cmd)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(rep, indent=1, default=str))
+    print(json.dumps({k: v for k, v in rep["repeated"].items()}, indent=1))
+    print(f"wrote {args.out} ({rep['repeated']['n']} fold assignments)", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["merge"]:
+        return merge_main(argv[1:])
     p = build_parser()
     p.prog = "python -m estimators.nested"
     p.description = __doc__.split("\n")[0]
@@ -312,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         help="fold assignments (seeds seed+1, seed+2, ...: the training report's); each costs outer-folds TPOT runs",
     )
     args = p.parse_args(argv)
-    cmd = "python -m estimators.nested " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python -m estimators.nested " + " ".join(argv)
     try:
         rep = nested_cv(
             args.structure,

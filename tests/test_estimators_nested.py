@@ -149,3 +149,33 @@ def test_candidate_average_scores_as_the_voting_regressor_does() -> None:
     got_w = nested._predict_mean(members, X[:10][:, cols], flagged, wins, cols, rule)
     want_w = _predict(vote, X[:10][:, cols], flagged, [w[:, cols] for w in wins], rule)
     assert np.allclose(got_w, want_w, atol=1e-12)
+
+
+def test_merged_parts_equal_one_run_of_both_assignments(tmp_path: Path) -> None:
+    """Assignments run side by side and merged give the report of one run covering both; parts of other
+    settings, or of the same assignment, are refused with the reason."""
+    both = _tiny(tmp_path, outer_folds=2, assignments=2)
+    a = _tiny(tmp_path, outer_folds=2, first_assignment=0)
+    b = _tiny(tmp_path, outer_folds=2, first_assignment=1)
+    merged = nested.merge([b, a], command="merge")
+    assert [r["fold_seed"] for r in merged["assignments"]] == [1, 2]
+    for key in ("pooled", "folds", "repeated", "auc_real_mean", "budget", "data_hashes"):
+        got, want = json.dumps(merged[key], sort_keys=True), json.dumps(both[key], sort_keys=True)
+        assert got == want, key
+    assert merged["command"].endswith("&& merge") and merged["repeated"]["n"] == 2
+    with pytest.raises(ValueError, match="same fold assignment"):
+        nested.merge([a, a])
+    other = {**b, "budget": {**b["budget"], "generations": 2}}
+    with pytest.raises(ValueError, match="differ in: budget"):
+        nested.merge([a, other])
+    with pytest.raises(ValueError, match="not a nested CV report"):
+        nested.merge([a, {"pooled": {}}])
+    # the CLI: writes the merged file; a bad part is a one-line error, nothing written
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    out = tmp_path / "m" / "nested_heart.json"
+    assert nested.main(["merge", str(out), str(tmp_path / "a.json"), str(tmp_path / "b.json")]) == 0
+    assert json.loads(out.read_text())["repeated"] == json.loads(json.dumps(both["repeated"]))
+    (tmp_path / "bad.json").write_text("{not json")
+    bad = tmp_path / "n" / "x.json"
+    assert nested.main(["merge", str(bad), str(tmp_path / "bad.json")]) == 2 and not bad.exists()
