@@ -25,6 +25,7 @@ import importlib.metadata as md
 import json
 import platform
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -171,7 +172,14 @@ def fit_tpot(
             client=client,
             verbose=0,
         )
-        est.fit(X, y)
+        with warnings.catch_warnings():
+            # TPOT 1.1's own notices, not the user's to act on: both limits are set on purpose (the
+            # generations reached are recorded below); its search space's `friedman_mse` criterion and
+            # its positional pandas calls are deprecations inside TPOT
+            warnings.filterwarnings("ignore", message="Both generations and max_time_mins are set")
+            warnings.filterwarnings("ignore", message='Value `"friedman_mse"` for `criterion`')
+            warnings.filterwarnings("ignore", message="Starting with pandas version 4.0")
+            est.fit(X, y)
         pipe = est.fitted_pipeline_
         table = _family_table(est.evaluated_individuals, est.objective_names[0], families)
         gens = est.evaluated_individuals.get("Generation")
