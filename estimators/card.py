@@ -168,7 +168,9 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
     if int(rpt.get("n") or 1) > 1:
         lines += [
             "",
-            f"Over {rpt['n']} fold assignments (seeds {nest.get('fold_seed')}, ...), pooled: "
+            f"Over {rpt['n']} fold assignments (seeds "
+            + ", ".join(str(a.get("fold_seed")) for a in nest.get("assignments") or [])
+            + "), pooled: "
             + "; ".join(
                 f"{key} {rpt[key]['mean']:.4f} +- {rpt[key]['std']:.4f} ("
                 + ", ".join(f"{v:.4f}" for v in rpt[key]["values"])

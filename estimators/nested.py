@@ -51,6 +51,7 @@ from .train import (
     fit_procedure,
     prepare_corpus,
     procedure_kwargs,
+    tpot_notices_silenced,
 )
 
 __all__ = ["nested_cv", "merge", "matches", "main", "SETTINGS", "HEADER_KEYS"]
@@ -167,11 +168,12 @@ def nested_cv(
                 # same held-out rows: what another selection rule would have given (no TPOT rerun)
                 fit_rows = (folds != f) & ~flagged & np.isfinite(y)
                 cands = selection.get("candidates") or []
-                members = (
-                    [clone(m["pipeline"]).fit(X[fit_rows][:, cols], y[fit_rows]) for m in table]
-                    if cands
-                    else []
-                )
+                with tpot_notices_silenced():
+                    members = (
+                        [clone(m["pipeline"]).fit(X[fit_rows][:, cols], y[fit_rows]) for m in table]
+                        if cands
+                        else []
+                    )
                 if coof is None and cands:
                     coof = np.full((len(cands), len(samples)), np.nan)
                 for c, cand in enumerate(cands):

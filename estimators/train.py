@@ -19,6 +19,7 @@ on a loopback dask client (see PITFALLS.md).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import importlib
 import importlib.metadata as md
@@ -26,7 +27,7 @@ import json
 import platform
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -43,6 +44,7 @@ __all__ = [
     "featurize_samples",
     "fit_procedure",
     "fit_tpot",
+    "tpot_notices_silenced",
     "prepare_corpus",
     "procedure_kwargs",
     "train",
@@ -110,6 +112,20 @@ def featurize_sample_windows(
     return out
 
 
+@contextlib.contextmanager
+def tpot_notices_silenced() -> Iterator[None]:
+    """Ignore TPOT 1.1's own notices while it searches and its pipelines are refit: none is the user's to
+    act on. Both limits are set on purpose (the generations reached are recorded); the `friedman_mse`
+    criterion its search space gives the forests, and its positional pandas calls, are deprecations
+    inside TPOT. Everything else (convergence warnings included) still shows."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Both generations and max_time_mins are set")
+        warnings.filterwarnings("ignore", message='Value `"friedman_mse"` for `criterion`')
+        warnings.filterwarnings("ignore", message="Starting with pandas version 4.0")
+        warnings.filterwarnings("ignore", message="The inplace keyword in DataFrame.reset_index")
+        yield
+
+
 def fit_tpot(
     X: np.ndarray,
     y: np.ndarray,
@@ -172,13 +188,7 @@ def fit_tpot(
             client=client,
             verbose=0,
         )
-        with warnings.catch_warnings():
-            # TPOT 1.1's own notices, not the user's to act on: both limits are set on purpose (the
-            # generations reached are recorded below); its search space's `friedman_mse` criterion and
-            # its positional pandas calls are deprecations inside TPOT
-            warnings.filterwarnings("ignore", message="Both generations and max_time_mins are set")
-            warnings.filterwarnings("ignore", message='Value `"friedman_mse"` for `criterion`')
-            warnings.filterwarnings("ignore", message="Starting with pandas version 4.0")
+        with tpot_notices_silenced():
             est.fit(X, y)
         pipe = est.fitted_pipeline_
         table = _family_table(est.evaluated_individuals, est.objective_names[0], families)
@@ -188,7 +198,8 @@ def fit_tpot(
         client.close()
         cluster.close()
     if families > 1 and len(table) > 1:
-        pipe, record = select_model(table, X, y, fold_ids, good, mae_tol, selection_rule)
+        with tpot_notices_silenced():
+            pipe, record = select_model(table, X, y, fold_ids, good, mae_tol, selection_rule)
     else:
         record = {"rule": "TPOT's pick (one family)", "chosen": repr(pipe), "candidates": []}
     if keep_table:  # the unfitted family pipelines themselves (not JSON): for estimators.nested
