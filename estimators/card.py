@@ -35,7 +35,19 @@ def _means(cv_: dict[str, Any]) -> dict[str, Any]:
 def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -> str:
     """The limitations paragraph, with this report's numbers (and the nested CV report's, if any)."""
     m = rep["model"]
-    nest_view = (("the nested CV, pooled", nested.get("pooled") or {}),) if nested else ()
+    nest_view: tuple[tuple[str, dict[str, Any]], ...] = ()
+    if nested:
+        nrep = nested.get("repeated") or {}
+        if int(nrep.get("n") or 1) > 1:  # pooled per fold assignment: the first, and the mean of all
+            nest_view = (
+                ("the nested CV's first fold assignment", nested.get("pooled") or {}),
+                (
+                    f"the nested CV averaged over its {nrep['n']} fold assignments",
+                    {k: v["mean"] for k, v in nrep.items() if isinstance(v, dict)},
+                ),
+            )
+        else:
+            nest_view = (("the nested CV, pooled", nested.get("pooled") or {}),)
     cv_ = rep.get("group_cv") or {}
     pool = cv_.get("pooled") or {}
     f = _fmt
@@ -651,9 +663,18 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         return f"{r['mean']:.4f} +- {r['std']:.4f}" if isinstance(r, dict) else "n/a"
 
     npool = (nested or {}).get("pooled") or {}
+    nrpt = (nested or {}).get("repeated") or {}
+    n_nested = int(nrpt.get("n") or 1)
+
+    def _nested_cell(key: str) -> str:
+        """The nested CV's pooled figure (first fold assignment), and its mean +- std over all of them."""
+        r = nrpt.get(key)
+        if n_nested > 1 and isinstance(r, dict):
+            return f"{_fmt(npool.get(key))} ({r['mean']:.4f} +- {r['std']:.4f})"
+        return _fmt(npool.get(key))
 
     def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any, str, Any]:
-        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key), _rep(key), npool.get(key)
+        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key), _rep(key), _nested_cell(key)
 
     sim = m.get("spearman_sim_sweep")
     targets = (
@@ -674,7 +695,15 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             ("Spearman on simulator sweep", ">= 0.8", sim, None, None, "n/a", None),
         ]
     )
-    ncol = " nested CV of the whole procedure, pooled |" if nested else ""
+    ncol = (
+        (
+            " nested CV of the whole procedure, pooled"
+            + (f" (first assignment; mean +- std over {n_nested})" if n_nested > 1 else "")
+            + " |"
+        )
+        if nested
+        else ""
+    )
     lines += [
         "| target | required | held-out split (25 % of patients) | grouped CV, mean of folds |"
         f" grouped CV, pooled out-of-fold | pooled, mean +- std over {rpt.get('n', 'n/a')} fold"
@@ -682,7 +711,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         "| --- | --- | --- | --- | --- | --- |" + (" --- |" if nested else ""),
     ]
     lines += [
-        f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} | {r} |" + (f" {_fmt(n)} |" if nested else "")
+        f"| {a} | {b} | {_fmt(c)} | {_fmt(d)} | {_fmt(e)} | {r} |"
+        + (f" {n if isinstance(n, str) else _fmt(n)} |" if nested else "")
         for a, b, c, d, e, r, n in targets
     ]
     lines += ["", _limits(s, rep, nested), "", "### What was tried for issue 4's targets", ""]

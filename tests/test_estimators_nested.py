@@ -110,6 +110,19 @@ def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) ->
         and "nested CV of the whole procedure, pooled |" in card
     )
     assert "| AUC good/poor, full recordings | >= 0.90 |" in card and "| 0.9123 |" in card
+    # several fold assignments: the table gives the first one's figure and the mean +- std of all,
+    # and the limitations weigh both
+    many = {
+        **nest,
+        "assignments": [{"fold_seed": 1}, {"fold_seed": 2}],
+        "repeated": {"n": 2, "auc_real": {"mean": 0.8921, "std": 0.0202, "values": [0.9123, 0.8719]}},
+    }
+    (tmp_path / "nested_heart.json").write_text(json.dumps(many))
+    write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
+    card = (tmp_path / "MODEL_CARD_heart.md").read_text()
+    assert "| 0.9123 (0.8921 +- 0.0202) |" in card and "(first assignment; mean +- std over 2)" in card
+    assert "Over 2 fold assignments (seeds 1, 2), pooled: auc_real 0.8921 +- 0.0202" in card
+    assert "not on the split and the nested CV averaged over its 2 fold assignments**" in card
     nest["budget"] = {**nest["budget"], "generations": 1}
     (tmp_path / "nested_heart.json").write_text(json.dumps(nest))
     write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
