@@ -384,11 +384,16 @@ def merge_main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(rep, indent=1, default=str))
-    print(json.dumps({k: v for k, v in rep["repeated"].items()}, indent=1))
+    _write(rep, args.out)
+    print(json.dumps(rep["repeated"], indent=1))
     print(f"wrote {args.out} ({rep['repeated']['n']} fold assignments)", file=sys.stderr)
     return 0
+
+
+def _write(rep: dict[str, Any], out: Path) -> None:
+    """Write a nested report as JSON (its folder made if needed)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(rep, indent=1, default=str))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -427,8 +432,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) / f"nested_{args.structure}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rep, indent=1, default=str))
+    _write(rep, out)
     print(json.dumps({k: v for k, v in rep["pooled"].items() if not isinstance(v, dict)}, indent=1))
     print(f"wrote {out}", file=sys.stderr)
     return 0
