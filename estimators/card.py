@@ -72,8 +72,13 @@ def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -
             " recordings (every recording scored by a model that never saw its patient), and"
             f" {_fmt(rpt.get('auc_real'))} pooled, averaged over"
             f" {(cv_.get('repeated') or {}).get('n', 'n/a')} fold assignments (the most stable figure: which"
-            " patients share a fold moves the pooled AUC by about +-0.01-0.02). The 0.90"
-            f" AUC target is **{where('auc_real', 0.90)}**; the 4 s crop target (0.82) is"
+            " patients share a fold moves the pooled AUC by about +-0.01-0.02)."
+            + _interval_sentence(
+                (("the split", rep.get("model_intervals")), ("the pooled CV", cv_.get("pooled_intervals"))),
+                "auc_real",
+                0.90,
+            )
+            + f" The 0.90 AUC target is **{where('auc_real', 0.90)}**; the 4 s crop target (0.82) is"
             f" **{where('auc_crop4', 0.82)}**. The weak spot is murmurs: among PASCAL *murmur* recordings"
             f" clean vs noisy has AUC {f(pool.get('auc_real_murmur'))} pooled, against"
             f" {f(pool.get('auc_real_normal'))} among *normal* ones. Short recordings are the other: in the"
@@ -116,6 +121,40 @@ def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -
         " its power below 50 Hz), and a model trained on four patients misjudges the fifth's clean sound."
         " Crackles and wheezes are treated as part of the lung sound, not as noise."
     )
+
+
+INTERVALS_NOTE = (
+    "Figures in brackets: 95 % patient-clustered bootstrap intervals (`estimators.evaluate."
+    "bootstrap_intervals`: the patients are drawn with replacement, each with all its recordings, 2000"
+    " draws). They show how far a figure could move with other patients of the same kind; a target"
+    " inside an interval is neither shown met nor shown missed by that view alone."
+)
+
+
+def _with_interval(value: Any, intervals: dict[str, Any] | None, key: str) -> Any:
+    """``value`` as a table cell with its bootstrap interval ``[lo, hi]`` when ``intervals`` has ``key``."""
+    ci = (intervals or {}).get(key)
+    if not isinstance(ci, dict) or value is None:
+        return value
+    d = 4 if key.startswith("mae") else 3  # an MAE target is given to 4 decimals, an AUC to 2
+    return f"{value if isinstance(value, str) else _fmt(value)} [{ci['lo']:.{d}f}, {ci['hi']:.{d}f}]"
+
+
+def _interval_sentence(views: Any, key: str, req: float) -> str:
+    """`` The 95 % patient-bootstrap interval of <key> is [..] on <view> (n patients) ...`` and whether
+    ``req`` lies inside each; empty without intervals."""
+    have = [(n, ci[key]) for n, ci in views if isinstance((ci or {}).get(key), dict)]
+    if not have:
+        return ""
+    parts = [f"[{c['lo']:.3f}, {c['hi']:.3f}] on {n} ({c['n_groups']} patients)" for n, c in have]
+    inside = [n for n, c in have if c["lo"] <= req <= c["hi"]]
+    tail = (
+        f"; {req:g} lies inside {'both' if len(inside) == 2 == len(have) else ' and '.join(inside)}, so"
+        " these recordings can neither confirm nor rule out the target"
+        if len(inside) == len(have)
+        else (f"; {req:g} lies inside the interval of {' and '.join(inside)}" if inside else "")
+    )
+    return f" The 95 % patient-bootstrap interval of `{key}` is {' and '.join(parts)}{tail}."
 
 
 def _where(views: Any, key: str, req: float, higher_is_better: bool) -> str:
@@ -676,7 +715,15 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         return _fmt(npool.get(key))
 
     def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any, str, Any]:
-        return label, req, m.get(key), cv_.get(f"{key}_mean"), pool.get(key), _rep(key), _nested_cell(key)
+        return (
+            label,
+            req,
+            _with_interval(m.get(key), rep.get("model_intervals"), key),
+            cv_.get(f"{key}_mean"),
+            _with_interval(pool.get(key), cv_.get("pooled_intervals"), key),
+            _rep(key),
+            _with_interval(_nested_cell(key), (nested or {}).get("pooled_intervals"), key),
+        )
 
     sim = m.get("spearman_sim_sweep")
     targets = (
@@ -717,6 +764,8 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         + (f" {n if isinstance(n, str) else _fmt(n)} |" if nested else "")
         for a, b, c, d, e, r, n in targets
     ]
+    if rep.get("model_intervals") or cv_.get("pooled_intervals"):
+        lines += ["", INTERVALS_NOTE]
     lines += ["", _limits(s, rep, nested), "", "### What was tried for issue 4's targets", ""]
     lines += TRIED[s]
     lines += ["", "## Package versions", ""]

@@ -11,6 +11,10 @@ Metrics (each returned in a plain dict so the model card and the CLI can print t
 * ``spearman_sim``: Spearman correlation of the score with the simulator's true quality.
 * ``reliability``: per score bin, the number of real labelled recordings, mean score and share
   labelled good (a calibration table: a score near 0.5 should mean about half good).
+
+:func:`bootstrap_intervals` gives patient-clustered bootstrap intervals of the target metrics: with 44
+real recordings in a split (168 in all), how far a figure could move with other patients matters as much
+as the figure.
 """
 
 from __future__ import annotations
@@ -24,7 +28,14 @@ from sklearn.metrics import roc_auc_score
 
 from .corpus import Sample
 
-__all__ = ["CV_KEYS", "evaluate_predictions", "reliability_table", "sim_sweep_spearman"]
+__all__ = [
+    "CV_KEYS",
+    "INTERVAL_KEYS",
+    "bootstrap_intervals",
+    "evaluate_predictions",
+    "reliability_table",
+    "sim_sweep_spearman",
+]
 
 BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
 
@@ -57,6 +68,17 @@ def _auc(y: Sequence[bool], s: np.ndarray) -> float | None:
     if ya.size < 2 or ya.all() or (~ya).all():
         return None
     return float(roc_auc_score(ya, s))
+
+
+def _rank_auc(y: np.ndarray, s: np.ndarray) -> float | None:
+    """ROC AUC as the Mann-Whitney statistic (ties count half): ``roc_auc_score``'s value, ~20x faster
+    for the many small draws of :func:`bootstrap_intervals`; None with one class only."""
+    n_pos = int(y.sum())
+    n_neg = y.size - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return None
+    ranks = stats.rankdata(s)
+    return float((ranks[y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 
 
 def reliability_table(good: Sequence[bool], score: np.ndarray) -> list[dict[str, float]]:
@@ -131,6 +153,75 @@ def evaluate_predictions(
         y = np.array([samples[i].quality for i in sim])
         out["mae_sim"] = float(np.mean(np.abs(pred[sim] - y)))
         out["spearman_sim_mixed"] = _spearman(pred[sim], y)
+    return out
+
+
+INTERVAL_KEYS: tuple[str, ...] = ("auc_real", "auc_crop4", "mae_degraded")
+"""The target metrics that :func:`bootstrap_intervals` gives intervals for (where they apply)."""
+
+MIN_INTERVAL_GROUPS = 5
+"""Fewer patients than this give no interval: resampling 1-4 clusters says nothing about other patients."""
+
+_INTERVAL_ROWS: dict[str, Callable[[Sample], bool]] = {
+    "auc_real": lambda s: s.kind == "real" and s.good is not None,
+    "auc_crop4": lambda s: s.kind == "real_crop4" and s.good is not None,
+    "mae_degraded": lambda s: s.kind == "degraded",
+}
+
+
+def bootstrap_intervals(
+    samples: Sequence[Sample],
+    pred: np.ndarray,
+    keys: Sequence[str] = INTERVAL_KEYS,
+    n_boot: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, dict[str, float]]:
+    """Patient-clustered percentile bootstrap intervals of ``keys`` (metrics of :func:`evaluate_predictions`).
+
+    For each metric, the patients (``Sample.group``) with rows of that metric are drawn with replacement,
+    as many as there are, each bringing all its rows (a patient's recordings are not independent, so
+    resampling rows would make the interval too narrow); the metric is recomputed on each of ``n_boot``
+    draws and the interval is the central ``level`` share of the values. ``pred`` is scored as given
+    (flagged recordings at 0, as :func:`evaluate_predictions` takes them). Returns ``{key: {"lo", "hi",
+    "n_groups", "n_boot"}}`` for the keys that apply and have at least :data:`MIN_INTERVAL_GROUPS`
+    patients; draws where an AUC is undefined (one class only) are skipped. Seeded: the same inputs give
+    the same intervals.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    pred = np.asarray(pred, dtype=float)
+    if pred.shape != (len(samples),):
+        raise ValueError(f"pred has {pred.size} entries for {len(samples)} samples")
+    good = np.array([bool(s.good) for s in samples])
+    target = np.array([s.quality for s in samples])
+
+    def metric(key: str, idx: np.ndarray) -> float | None:
+        if key.startswith("auc"):
+            return _rank_auc(good[idx], pred[idx])
+        return float(np.mean(np.abs(pred[idx] - target[idx])))
+
+    out: dict[str, dict[str, float]] = {}
+    for key in keys:
+        if key not in _INTERVAL_ROWS:
+            raise ValueError(f"no interval for {key!r}; choose from {', '.join(_INTERVAL_ROWS)}")
+        rows = [i for i, s in enumerate(samples) if _INTERVAL_ROWS[key](s)]
+        by_group: dict[str, list[int]] = {}
+        for i in rows:
+            by_group.setdefault(samples[i].group, []).append(i)
+        if len(by_group) < MIN_INTERVAL_GROUPS:
+            continue
+        members = [np.array(v) for _, v in sorted(by_group.items())]
+        rng = np.random.default_rng([seed, list(_INTERVAL_ROWS).index(key)])
+        vals = []
+        for draw in rng.integers(0, len(members), size=(n_boot, len(members))):
+            v = metric(key, np.concatenate([members[g] for g in draw]))
+            if v is not None:
+                vals.append(v)
+        if len(vals) < n_boot // 2:
+            continue
+        lo, hi = np.quantile(vals, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+        out[key] = {"lo": float(lo), "hi": float(hi), "n_groups": len(members), "n_boot": len(vals)}
     return out
 
 

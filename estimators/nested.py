@@ -36,7 +36,7 @@ import numpy as np
 
 from .core import WindowRule
 from .corpus import Sample
-from .evaluate import CV_KEYS, evaluate_predictions
+from .evaluate import CV_KEYS, bootstrap_intervals, evaluate_predictions
 from .features import FEATURE_NAMES, LUNG_DETECTORS
 from .train import (
     REPEATED_KEYS,
@@ -213,6 +213,9 @@ def nested_cv(
                     "folds": per_fold,
                     "pooled": {k: v for k, v in pooled.items() if not isinstance(v, list)},
                     "pooled_reliability": pooled.get("reliability", []),
+                    "pooled_intervals": bootstrap_intervals(
+                        [samples[int(i)] for i in done], oof[done], seed=seed
+                    ),
                     "candidates_pooled": _candidates_pooled(samples, coof, flagged),
                 }
             )

@@ -35,7 +35,7 @@ import numpy as np
 
 from .core import MODELS_DIR, QualityEstimator, WindowRule, featurize, featurize_windows, save_model
 from .corpus import Sample, build_corpus, split_groups
-from .evaluate import CV_KEYS, evaluate_predictions, sim_sweep_spearman
+from .evaluate import CV_KEYS, bootstrap_intervals, evaluate_predictions, sim_sweep_spearman
 from .features import FEATURE_NAMES, LUNG_DETECTORS
 
 __all__ = [
@@ -493,7 +493,8 @@ def train(
     test_samples = [samples[i] for i in test_idx]
     tflag = flagged[test_idx]
     twin = [win[i] for i in test_idx] if win is not None else None
-    res_model = evaluate_predictions(test_samples, _predict(pipe, X[test_idx], tflag, twin, windows), tflag)
+    test_pred = _predict(pipe, X[test_idx], tflag, twin, windows)
+    res_model = evaluate_predictions(test_samples, test_pred, tflag)
     res_linear = evaluate_predictions(
         test_samples, _predict(linear, X[test_idx], tflag, twin, windows), tflag
     )
@@ -537,6 +538,7 @@ def train(
         "test_counts": _counts(test_samples),
         "test_groups": sorted(test_groups),
         "model": res_model,
+        "model_intervals": bootstrap_intervals(test_samples, test_pred, seed=seed),
         "baseline_linear": res_linear,
         "baseline_constant": res_const | {"value": const},
         "importance": importance,
@@ -758,6 +760,9 @@ def _group_cv(
         if r == 0:
             summary["pooled"] = {key: v for key, v in pooled.items() if not isinstance(v, list)}
             summary["pooled_reliability"] = pooled.get("reliability", [])
+            summary["pooled_intervals"] = bootstrap_intervals(
+                [samples[int(i)] for i in done], oof[done], seed=seed
+            )
         for key in REPEATED_KEYS:
             if pooled.get(key) is not None:
                 repeated[key].append(float(pooled[key]))
