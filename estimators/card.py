@@ -149,10 +149,10 @@ def _interval_sentence(views: Any, key: str, req: float) -> str:
     parts = [f"[{c['lo']:.3f}, {c['hi']:.3f}] on {n} ({c['n_groups']} patients)" for n, c in have]
     inside = [n for n, c in have if c["lo"] <= req <= c["hi"]]
     tail = (
-        f"; {req:g} lies inside {'both' if len(inside) == 2 == len(have) else ' and '.join(inside)}, so"
+        f"; {req:.2f} lies inside {'both' if len(inside) == 2 == len(have) else ' and '.join(inside)}, so"
         " these recordings can neither confirm nor rule out the target"
         if len(inside) == len(have)
-        else (f"; {req:g} lies inside the interval of {' and '.join(inside)}" if inside else "")
+        else (f"; {req:.2f} lies inside the interval of {' and '.join(inside)}" if inside else "")
     )
     return f" The 95 % patient-bootstrap interval of `{key}` is {' and '.join(parts)}{tail}."
 

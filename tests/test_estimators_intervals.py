@@ -112,7 +112,7 @@ def test_card_shows_the_intervals_and_weighs_the_target_against_them(tmp_path: P
     assert "0.0829 [0.0735, 0.0921]" in mae and "95 % patient-clustered bootstrap intervals" in card
     assert (
         "interval of `auc_real` is [0.751, 0.954] on the split (30 patients) and [0.848, 0.951] on the"
-        " pooled CV (111 patients); 0.9 lies inside both" in card
+        " pooled CV (111 patients); 0.90 lies inside both" in card
     )
     # without intervals (an older report) the card is as before
     del rep["model_intervals"], rep["group_cv"]["pooled_intervals"]
