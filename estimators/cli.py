@@ -122,37 +122,67 @@ def evaluate(
     all_patients: Annotated[
         bool, typer.Option(help="score every patient, not only the held-out split")
     ] = False,
+    labeled: Annotated[
+        Path | None,
+        typer.Option(
+            help="instead of --data, score every recording of a clinic's folder of WAVs with labels.csv"
+            " (file,quality[,patient]; good = quality >= 0.5)"
+        ),
+    ] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print the metrics as JSON")] = False,
 ) -> None:
-    """Evaluate a model on the held-out patients (AUC, 4 s crops, degradation MAE, reliability, sim).
+    """Evaluate a model on the held-out patients (AUC, 4 s crops, degradation MAE, reliability, sim),
+    with 95 % patient-clustered bootstrap intervals of the AUCs and the MAE.
 
     With the training seed and defaults this rebuilds the training run's corpus, so the held-out rows
-    are the ones in the model card.
+    are the ones in the model card. With ``--labeled`` it scores a clinic's own rated recordings instead
+    (AUC of good vs poor, MAE and Spearman against the ratings, reliability).
     """
     import numpy as np
 
+    from .audio import read_wav
     from .core import load_default, load_model
-    from .corpus import build_corpus, split_groups
-    from .evaluate import evaluate_predictions, sim_sweep_spearman
+    from .corpus import Sample, build_corpus, split_groups
+    from .datasets import load_labeled_folder
+    from .evaluate import INTERVAL_KEYS, bootstrap_intervals, evaluate_predictions, sim_sweep_spearman
 
     try:
         est = load_model(model) if model is not None else load_default(structure.value)  # type: ignore[arg-type]
-        if not data.is_dir():
-            _fail(f"data folder {data} does not exist; pass --data <shared/data>")
-        sim_mod: Any = None
-        try:
-            import importlib
+        if labeled is not None:
+            chosen = []
+            for rec in load_labeled_folder(labeled):
+                x, rate = read_wav(rec.path)
+                chosen.append(
+                    Sample(
+                        x,
+                        rate,
+                        float(rec.quality or 0.0),
+                        rec.patient,
+                        "real",
+                        "labeled",
+                        rec.good,
+                        rec.path.name,
+                    )
+                )
+            sim_mod: Any = None
+        else:
+            if not data.is_dir():
+                _fail(f"data folder {data} does not exist; pass --data <shared/data> or --labeled <folder>")
+            try:
+                import importlib
 
-            sim_mod = importlib.import_module("adapters.sim.sound")
-        except ImportError:
-            sim_mod = None
-        nd = n_degrade if n_degrade is not None else (6 if structure.value == "heart" else 48)
-        samples = build_corpus(structure.value, data, seed=seed, n_degrade=nd, sim_module=sim_mod)  # type: ignore[arg-type]
-        test = split_groups([s.group for s in samples], 0.25, seed)
-        chosen = samples if all_patients else [s for s in samples if s.group in test]
+                sim_mod = importlib.import_module("adapters.sim.sound")
+            except ImportError:
+                sim_mod = None
+            nd = n_degrade if n_degrade is not None else (6 if structure.value == "heart" else 48)
+            samples = build_corpus(structure.value, data, seed=seed, n_degrade=nd, sim_module=sim_mod)  # type: ignore[arg-type]
+            test = split_groups([s.group for s in samples], 0.25, seed)
+            chosen = samples if all_patients else [s for s in samples if s.group in test]
         scores = [est.score(s.audio, s.rate) for s in chosen]
         pred = np.array([sc.quality for sc in scores])
         res = evaluate_predictions(chosen, pred, [bool(sc.flags) for sc in scores])
+        keys = ("auc_real", "mae_real", "spearman_real") if labeled is not None else INTERVAL_KEYS
+        res["intervals"] = bootstrap_intervals(chosen, pred, keys=keys, seed=seed)
         if sim_mod is not None:
             res.update(sim_sweep_spearman(lambda a, r: est.score(a, r).quality, structure.value, sim_mod))
     except ValueError as exc:
@@ -164,13 +194,20 @@ def evaluate(
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"{structure.value} estimator, {'all' if all_patients else 'held-out'} patients")
+    who = f"{labeled}" if labeled is not None else ("all" if all_patients else "held-out") + " patients"
+    t = Table(title=f"{structure.value} estimator, {who}")
     t.add_column("metric")
     t.add_column("value", justify="right")
+    t.add_column("95 % interval (patients resampled)", justify="right")
     for k, v in res.items():
         if isinstance(v, list | dict):
             continue
-        t.add_row(k, "n/a" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v)))
+        ci = res["intervals"].get(k)
+        t.add_row(
+            k,
+            "n/a" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v)),
+            f"{ci['lo']:.4f} - {ci['hi']:.4f} ({ci['n_groups']} patients)" if ci else "",
+        )
     Console().print(t)
     if res.get("reliability"):
         r = Table(title="reliability on real labels")

@@ -7,6 +7,9 @@ Metrics (each returned in a plain dict so the model card and the CLI can print t
   (recording length is a shortcut in PASCAL, crops remove it).
 * ``auc_weak_circor``: AUC of the score against CirCor's weak label (murmur decided vs ``Unknown``);
   ``spearman_weak_segfrac``: Spearman correlation with CirCor's segmented fraction.
+* ``mae_real``, ``spearman_real``: MAE and Spearman correlation against the real labels (PASCAL's are
+  0.8/0.25; a clinic's labelled folder can rate recordings on the whole 0-1 scale, as the paper's
+  clinicians did).
 * ``mae_degraded``: MAE against ``q0 * (1 - level)`` on graded degradations of held-out recordings.
 * ``spearman_sim``: Spearman correlation of the score with the simulator's true quality.
 * ``reliability``: per score bin, the number of real labelled recordings, mean score and share
@@ -132,6 +135,7 @@ def evaluate_predictions(
     if real:
         yr = np.array([samples[i].quality for i in real])
         out["mae_real"] = float(np.mean(np.abs(pred[real] - yr)))
+        out["spearman_real"] = _spearman(pred[real], yr) if len(real) > 2 else None
     weak = [i for i, s in enumerate(samples) if s.kind == "weak" and s.good is not None]
     out["auc_weak_circor"] = _auc([bool(good[i]) for i in weak], pred[weak]) if weak else None
     seg = [i for i in weak if samples[i].weak is not None]
@@ -157,7 +161,8 @@ def evaluate_predictions(
 
 
 INTERVAL_KEYS: tuple[str, ...] = ("auc_real", "auc_crop4", "mae_degraded")
-"""The target metrics that :func:`bootstrap_intervals` gives intervals for (where they apply)."""
+"""The target metrics that :func:`bootstrap_intervals` gives intervals for by default (where they apply);
+it also knows ``mae_real`` and ``spearman_real``, for a clinic's rated recordings."""
 
 MIN_INTERVAL_GROUPS = 5
 """Fewer patients than this give no interval: resampling 1-4 clusters says nothing about other patients."""
@@ -166,6 +171,8 @@ _INTERVAL_ROWS: dict[str, Callable[[Sample], bool]] = {
     "auc_real": lambda s: s.kind == "real" and s.good is not None,
     "auc_crop4": lambda s: s.kind == "real_crop4" and s.good is not None,
     "mae_degraded": lambda s: s.kind == "degraded",
+    "mae_real": lambda s: s.kind == "real" and s.good is not None,
+    "spearman_real": lambda s: s.kind == "real" and s.good is not None,
 }
 
 
@@ -199,6 +206,8 @@ def bootstrap_intervals(
     def metric(key: str, idx: np.ndarray) -> float | None:
         if key.startswith("auc"):
             return _rank_auc(good[idx], pred[idx])
+        if key.startswith("spearman"):
+            return _spearman(pred[idx], target[idx])
         return float(np.mean(np.abs(pred[idx] - target[idx])))
 
     out: dict[str, dict[str, float]] = {}

@@ -103,3 +103,28 @@ def test_score_json_lists_the_window_scores(tmp_path: Path) -> None:
     assert len(row["windows"]) == 4 and min(row["windows"]) <= row["quality"] <= max(row["windows"])
     res = runner.invoke(app, ["score", "--structure", "lung", str(a), "--json"])
     assert json.loads(res.stdout)["windows"] == []
+
+
+def test_evaluate_a_clinics_labelled_folder(tmp_path: Path) -> None:
+    """``evaluate --labeled``: the committed model on a folder of rated recordings, no data root needed;
+    AUC, MAE and Spearman against the ratings, each with a patient-bootstrap interval."""
+    from tests.test_estimators_train import _labeled_folder
+
+    folder = _labeled_folder(tmp_path)
+    res = runner.invoke(app, ["evaluate", "--structure", "heart", "--labeled", str(folder), "--json"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout)
+    assert out["n_real"] == 12 and out["spearman_real"] > 0.7 and out["auc_real"] > 0.8, out
+    ci = out["intervals"]
+    assert set(ci) == {"auc_real", "mae_real", "spearman_real"} and ci["mae_real"]["n_groups"] == 12
+    for key in ci:
+        assert ci[key]["lo"] <= out[key] <= ci[key]["hi"], key
+    text = runner.invoke(app, ["evaluate", "--structure", "heart", "--labeled", str(folder)])
+    assert text.exit_code == 0 and "95 % interval" in text.stdout and "(12 patients)" in text.stdout
+    sf.write(folder / "r3.wav", np.zeros((8000, 2)), 4000)  # a stereo file among them: named, exit 2
+    bad = runner.invoke(app, ["evaluate", "--structure", "heart", "--labeled", str(folder)])
+    err = bad.stderr.strip()
+    assert bad.exit_code == 2 and "r3.wav has 2 channels" in err and "\n" not in err
+    (folder / "labels.csv").unlink()
+    missing = runner.invoke(app, ["evaluate", "--structure", "heart", "--labeled", str(folder)])
+    assert missing.exit_code == 2 and "has no labels.csv" in missing.stderr

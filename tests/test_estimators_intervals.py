@@ -90,8 +90,8 @@ def test_degradation_mae_interval_and_what_gives_none() -> None:
     assert bootstrap_intervals(deg[:16], pred[:16], n_boot=300) == {}  # 4 patients: too few to resample
     with pytest.raises(ValueError, match="pred has 3 entries for 48 samples"):
         bootstrap_intervals(deg, pred[:3])
-    with pytest.raises(ValueError, match="no interval for 'mae_real'"):
-        bootstrap_intervals(deg, pred, keys=("mae_real",))
+    with pytest.raises(ValueError, match="no interval for 'auc_weak_circor'"):
+        bootstrap_intervals(deg, pred, keys=("auc_weak_circor",))
     with pytest.raises(ValueError, match="level must be in"):
         bootstrap_intervals(deg, pred, level=95)
 
