@@ -710,9 +710,10 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     def _nested_cell(key: str) -> str:
         """The nested CV's pooled figure (first fold assignment), and its mean +- std over all of them."""
         r = nrpt.get(key)
+        first = _fmt(_with_interval(npool.get(key), (nested or {}).get("pooled_intervals"), key))
         if n_nested > 1 and isinstance(r, dict):
-            return f"{_fmt(npool.get(key))} ({r['mean']:.4f} +- {r['std']:.4f})"
-        return _fmt(npool.get(key))
+            return f"{first} ({r['mean']:.4f} +- {r['std']:.4f})"
+        return first
 
     def _t(label: str, req: str, key: str) -> tuple[str, str, Any, Any, Any, str, Any]:
         return (
@@ -722,7 +723,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             cv_.get(f"{key}_mean"),
             _with_interval(pool.get(key), cv_.get("pooled_intervals"), key),
             _rep(key),
-            _with_interval(_nested_cell(key), (nested or {}).get("pooled_intervals"), key),
+            _nested_cell(key),
         )
 
     sim = m.get("spearman_sim_sweep")

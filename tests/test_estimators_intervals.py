@@ -114,6 +114,25 @@ def test_card_shows_the_intervals_and_weighs_the_target_against_them(tmp_path: P
         "interval of `auc_real` is [0.751, 0.954] on the split (30 patients) and [0.848, 0.951] on the"
         " pooled CV (111 patients); 0.90 lies inside both" in card
     )
+    # the nested CV's first fold assignment carries its own interval, before the mean over assignments
+    import estimators.nested as nested
+
+    nest = {
+        **{k: rep.get(k) for k in nested.SETTINGS},
+        "outer_folds": 5,
+        "fold_seed": 1,
+        "command": "python -m estimators.nested --structure heart",
+        "folds": [{"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 8}],
+        "pooled": {"auc_real": 0.9123},
+        "pooled_intervals": {"auc_real": {"lo": 0.85, "hi": 0.96, "n_groups": 111, "n_boot": 2000}},
+        "pooled_reliability": [],
+        "assignments": [{"fold_seed": 1}, {"fold_seed": 2}],
+        "repeated": {"n": 2, "auc_real": {"mean": 0.8921, "std": 0.0202, "values": [0.9123, 0.8719]}},
+    }
+    (tmp_path / "nested_heart.json").write_text(json.dumps(nest))
+    write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
+    assert "| 0.9123 [0.850, 0.960] (0.8921 +- 0.0202) |" in (tmp_path / "MODEL_CARD_heart.md").read_text()
+    (tmp_path / "nested_heart.json").unlink()
     # without intervals (an older report) the card is as before
     del rep["model_intervals"], rep["group_cv"]["pooled_intervals"]
     write_model_card(tmp_path / "old.md", rep)
