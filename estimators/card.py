@@ -410,6 +410,25 @@ TRIED = {
         " 0.078, with the uniform kinds' and the simulator's: 0.901 / 0.902 / 0.071. The MAE"
         " improves, the real-label AUC does not; not kept yet (the MAE target is met; it would need its own"
         " nested check).",
+        "",
+        "Where the plateau's errors lie, and three more tries (the committed 4-family average fixed, pooled"
+        " out-of-fold over the same 5 fold assignments, AUC full / crops / MAE against 0.905 / 0.896 /"
+        " 0.081):",
+        "* misranked pairs (first assignment): half of them (338 of 677) involve the 22 poor recordings of"
+        " 3-6 s, which score 0.48 on average against 0.33-0.38 for longer poor ones; good recordings score"
+        " 0.62-0.65 at every length;",
+        "* other window rules for scoring (windows of 1.5-4 s every 0.5-1 s, aggregated by the minimum,"
+        " the 0.1, 0.25 or 0.5 quantile): 2 s every 1 s at the 0.1 quantile 0.907 / 0.891 / 0.092, 2 s"
+        " every 0.5 s at 0.1 0.904 / 0.886 / 0.094, 3 s every 1 s at 0.25 0.901 / 0.896 / 0.081, 1.5 s"
+        " 0.79-0.82, 4 s 0.890-0.896; none beats the committed 3 s every 3 s at 0.25 on both targets;",
+        "* multiple-instance rows: each poor training recording's lowest-scoring 3 s window as an extra"
+        " row with its label: 0.903 / 0.899 / 0.084; with every window of the clean ones too: 0.897 /"
+        " 0.903 / 0.082;",
+        "* keeping the 25, 40 or 60 features an ExtraTrees model of the training fold ranks first:"
+        " 0.895 / 0.880 / 0.080, 0.899 / 0.890 / 0.080, 0.901 / 0.892 / 0.080.",
+        "",
+        "None is kept: each lies within the +-0.007 spread over fold assignments, and the 95 % interval of"
+        " the pooled AUC over these 111 patients is about +-0.05 wide.",
     ],
     "lung": [
         "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
