@@ -233,20 +233,22 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         ]
     cands = [a.get("candidates_pooled") or [] for a in nest.get("assignments") or []]
     if cands and all(cands):
+        # without real labels (lung) there is no AUC to show: the MAE alone
+        shown: tuple[str, ...] = ("auc_real", "auc_crop4", "mae_degraded")
+        if all(c.get("auc_real") is None for x in cands for c in x):
+            shown = ("mae_degraded",)
         lines += [
             "",
             "What each of the selection's candidates would have given, had it been taken in every outer"
             " fold (each fitted as the chosen model was and scored on the same held-out patients; pooled"
-            " AUC full / AUC 4 s crops / MAE per fold assignment):",
+            + (" AUC full / AUC 4 s crops / MAE" if len(shown) == 3 else " MAE on the degradations")
+            + " per fold assignment):",
             "",
             "| candidate | " + " | ".join(f"assignment {i + 1}" for i in range(len(cands))) + " |",
             "| --- |" + " --- |" * len(cands),
         ]
         for c in range(min(len(x) for x in cands)):
-            cells = [
-                f"{_fmt(x[c].get('auc_real'))} / {_fmt(x[c].get('auc_crop4'))} / {_fmt(x[c].get('mae_degraded'))}"
-                for x in cands
-            ]
+            cells = [" / ".join(_fmt(x[c].get(k)) for k in shown) for x in cands]
             lines.append(f"| {cands[0][c].get('candidate')} | " + " | ".join(cells) + " |")
     lines += [
         "",

@@ -192,3 +192,28 @@ def test_merged_parts_equal_one_run_of_both_assignments(tmp_path: Path) -> None:
     (tmp_path / "bad.json").write_text("{not json")
     bad = tmp_path / "n" / "x.json"
     assert nested.main(["merge", str(bad), str(tmp_path / "bad.json")]) == 2 and not bad.exists()
+
+
+def test_lung_candidates_table_shows_the_mae_alone(tmp_path: Path) -> None:
+    """Without real labels there is no AUC: the candidates table gives the MAE only, not 'n/a / n/a'."""
+    rep = json.loads((Path(nested.__file__).parent / "models" / "report_lung.json").read_text())
+    cands = [
+        {"candidate": "family 1 of TPOT's best", "auc_real": None, "auc_crop4": None, "mae_degraded": 0.0682},
+        {"candidate": "best 2 averaged", "auc_real": None, "auc_crop4": None, "mae_degraded": 0.0742},
+    ]
+    nest = {
+        **{k: rep.get(k) for k in nested.SETTINGS},
+        "outer_folds": 5,
+        "fold_seed": 1,
+        "command": "python -m estimators.nested --structure lung",
+        "folds": [{"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 20}],
+        "pooled": {"mae_degraded": 0.0735},
+        "mae_degraded_mean": 0.0595,
+        "pooled_reliability": [],
+        "assignments": [{"fold_seed": 1, "candidates_pooled": cands}],
+    }
+    (tmp_path / "nested_lung.json").write_text(json.dumps(nest))
+    write_model_card(tmp_path / "MODEL_CARD_lung.md", rep)
+    card = (tmp_path / "MODEL_CARD_lung.md").read_text()
+    assert "| family 1 of TPOT's best | 0.0682 |" in card and "| best 2 averaged | 0.0742 |" in card
+    assert "n/a / n/a" not in card and "pooled MAE on the degradations per fold assignment" in card
