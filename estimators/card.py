@@ -401,7 +401,9 @@ TRIED = {
         " after seeing these held-out figures, so they are no independent evidence for it; averaging is"
         " the usual fix for a choice made on too few labels. Rerun with this rule and the 15-minute budget"
         " (the nested section above, 4 fold assignments run two at a time and merged): 0.8999, 0.9043,"
-        " 0.8945 and 0.9064, mean 0.9013 +- 0.0046; seed 4 had not been looked at when the rule was fixed.",
+        " 0.8945 and 0.9064, mean 0.9013 +- 0.0046; seed 4 had not been looked at when the rule was fixed,"
+        " nor seed 5, run a session later: 0.9124 (95 % patient-bootstrap interval [0.859, 0.960]); over"
+        " the 5, 0.9035 +- 0.0060.",
         "",
         "Window rows as training rows (the committed 4-family average fixed, 5 assignments, AUC full /"
         " crops / MAE, against 0.905 / 0.896 / 0.081): the 3 s windows of the degraded recordings whose"
