@@ -137,4 +137,4 @@ def test_card_shows_the_intervals_and_weighs_the_target_against_them(tmp_path: P
     del rep["model_intervals"], rep["group_cv"]["pooled_intervals"]
     write_model_card(tmp_path / "old.md", rep)
     old = (tmp_path / "old.md").read_text()
-    assert "patient-clustered bootstrap" not in old and "patient-bootstrap" not in old
+    assert "Figures in brackets" not in old and "patient-bootstrap interval of `auc_real`" not in old
