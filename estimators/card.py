@@ -255,7 +255,7 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         "Chosen per outer fold (TPOT generations reached): "
         + "; ".join(
             f"{f['fold']}: {' + '.join(f.get('chosen') or []) if isinstance(f.get('chosen'), list) else f.get('chosen')}"
-            f" ({f.get('tpot_generations_reached')})"
+            f" ({f.get('tpot_generations_reached')}{', clock-bound' if f.get('tpot_clock_bound') else ''})"
             for f in folds
         )
         + ".",
@@ -492,15 +492,33 @@ def _db_per_octave(tilt: float) -> str:
     return f"{20 * tilt * math.log10(2):.0f}"
 
 
+def _search_sentence(sel: dict[str, Any]) -> str:
+    """Whether the generations or the clock ended TPOT's search (see ``estimators.train.search_record``)."""
+    if "tpot_generations_reached" not in sel:
+        return ""
+    out = f" TPOT evaluated {sel['tpot_generations_reached']} of {sel['tpot_generations_asked']} generations"
+    if "tpot_clock_bound" not in sel:  # a report from before the clock was checked pipeline by pipeline
+        return (
+            out
+            + " (fewer would mean `--max-time-mins` stopped it: the result would then depend on machine speed)."
+        )
+    cut, timeouts = sel.get("tpot_unevaluated_by_clock", 0), sel.get("tpot_eval_timeouts", 0)
+    if not sel["tpot_clock_bound"]:
+        return (
+            out
+            + "; no pipeline was left unevaluated by `--max-time-mins` or timed out, so the machine's speed did not shape the search."
+        )
+    return (
+        out + f"; `--max-time-mins` left {cut} pipeline(s) unevaluated and {timeouts} timed out, so **the"
+        " machine's speed shaped this search**: a rerun on a faster or slower machine can pick other"
+        " pipelines. Raise `--max-time-mins` until none is cut."
+    )
+
+
 def _selection_lines(sel: dict[str, Any], n_augment: int = 0) -> list[str]:
     """The model-selection table: TPOT's best pipeline per regressor family and their averages, scored
     by the inner patient-grouped CV on the training patients only."""
-    gens = (
-        f" TPOT evaluated {sel['tpot_generations_reached']} of {sel['tpot_generations_asked']} generations"
-        " (fewer would mean `--max-time-mins` stopped it: the result would then depend on machine speed)."
-        if "tpot_generations_reached" in sel
-        else ""
-    )
+    gens = _search_sentence(sel)
     if n_augment:
         gens += (
             " TPOT's search and this table use the training rows without the augmented copies; the"

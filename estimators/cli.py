@@ -140,30 +140,14 @@ def evaluate(
     """
     import numpy as np
 
-    from .audio import read_wav
     from .core import load_default, load_model
-    from .corpus import Sample, build_corpus, split_groups
-    from .datasets import load_labeled_folder
+    from .corpus import build_corpus, labeled_samples, split_groups
     from .evaluate import INTERVAL_KEYS, bootstrap_intervals, evaluate_predictions, sim_sweep_spearman
 
     try:
         est = load_model(model) if model is not None else load_default(structure.value)  # type: ignore[arg-type]
         if labeled is not None:
-            chosen = []
-            for rec in load_labeled_folder(labeled):
-                x, rate = read_wav(rec.path)
-                chosen.append(
-                    Sample(
-                        x,
-                        rate,
-                        float(rec.quality or 0.0),
-                        rec.patient,
-                        "real",
-                        "labeled",
-                        rec.good,
-                        rec.path.name,
-                    )
-                )
+            chosen = labeled_samples(labeled)
             sim_mod: Any = None
         else:
             if not data.is_dir():

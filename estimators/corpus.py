@@ -97,6 +97,16 @@ def _thin(recs: list[Recording], k: int | None, seed: int) -> list[Recording]:
     return [r for i, r in enumerate(recs) if i in keep]
 
 
+def labeled_samples(folder: Path, read: Callable[[Path], tuple[np.ndarray, int]] = read_wav) -> list[Sample]:
+    """One real sample per rated recording of a clinic's folder (``labels.csv``, see
+    :func:`estimators.datasets.load_labeled_folder`), at its own rate, named by its file."""
+    out = []
+    for r in load_labeled_folder(folder):
+        x, fs = read(r.path)
+        out.append(Sample(x, fs, float(r.quality or 0.0), r.patient, "real", "labeled", r.good, r.path.name))
+    return out
+
+
 class _Cache:
     def __init__(self) -> None:
         self._d: dict[Path, tuple[np.ndarray, int]] = {}
@@ -284,9 +294,7 @@ def build_corpus(
         if n_augment > 0:
             augmented.extend(copies.make(n_crops * n_augment, aug_rng, augment_tilt, "augmented"))
     if labeled is not None:
-        for r in load_labeled_folder(labeled):
-            x, fs = cache.get(r.path)
-            out.append(Sample(x, fs, float(r.quality or 0.0), r.patient, "real", "labeled", r.good))
+        out.extend(labeled_samples(labeled, cache.get))
     if sim_module is not None and n_sim > 0:
         out.extend(_sim_samples(structure, n_sim, rng, sim_module))
     return out + augmented

@@ -192,6 +192,7 @@ def nested_cv(
                         "test_groups": sorted({groups[int(i)] for i in idx}),
                         "chosen": selection.get("chosen"),
                         "tpot_generations_reached": selection.get("tpot_generations_reached"),
+                        "tpot_clock_bound": selection.get("tpot_clock_bound"),
                         "pipeline": repr(pipe),
                         "candidates": [
                             {

@@ -24,6 +24,7 @@ import hashlib
 import importlib
 import importlib.metadata as md
 import json
+import math
 import platform
 import sys
 import warnings
@@ -192,8 +193,7 @@ def fit_tpot(
             est.fit(X, y)
         pipe = est.fitted_pipeline_
         table = _family_table(est.evaluated_individuals, est.objective_names[0], families)
-        gens = est.evaluated_individuals.get("Generation")
-        reached = int(np.nanmax(gens.astype(float))) + 1 if gens is not None and len(gens) else 0
+        search = search_record(est.evaluated_individuals, est.objective_names[0])
     finally:
         client.close()
         cluster.close()
@@ -204,10 +204,15 @@ def fit_tpot(
         record = {"rule": "TPOT's pick (one family)", "chosen": repr(pipe), "candidates": []}
     if keep_table:  # the unfitted family pipelines themselves (not JSON): for estimators.nested
         record["table"] = table
-    # generations TPOT evaluated (the initial population counts as the first): fewer than asked means
-    # max_time_mins stopped it, and the result then depends on the machine's speed
-    record["tpot_generations_reached"] = reached
+    # whether the clock shaped the search: fewer generations than asked, pipelines the overall limit
+    # left unevaluated or a per-pipeline timeout each make the result depend on the machine's speed
+    record.update(search)
     record["tpot_generations_asked"] = generations
+    record["tpot_clock_bound"] = bool(
+        search["tpot_generations_reached"] < generations
+        or search["tpot_unevaluated_by_clock"]
+        or search["tpot_eval_timeouts"]
+    )
     members = (
         pipe.estimators_ if hasattr(pipe, "estimators_") and isinstance(pipe.estimators_, list) else [pipe]
     )
@@ -218,6 +223,36 @@ def fit_tpot(
                     f"TPOT returned a TPOT-specific step {type(step).__name__}; it would need TPOT to load"
                 )
     return pipe, record
+
+
+def search_record(evaluated: Any, objective: str) -> dict[str, int]:
+    """What TPOT's search did, from ``evaluated_individuals``: the generations it started (the initial
+    population counts as the first), the pipelines its overall ``max_time_mins`` left unevaluated (no
+    score and no error: TPOT cancels whatever is still running when the limit passes, even mid-way
+    through the last generation), and those its per-pipeline ``max_eval_time_mins`` stopped
+    (``TIMEOUT``). Any of the last two means the machine's speed chose part of the search."""
+    out = {"tpot_generations_reached": 0, "tpot_unevaluated_by_clock": 0, "tpot_eval_timeouts": 0}
+    if evaluated is None or not len(evaluated):
+        return out
+    gens = evaluated.get("Generation")
+    if gens is not None:
+        g = gens.astype(float).to_numpy()
+        if np.isfinite(g).any():
+            out["tpot_generations_reached"] = int(np.nanmax(g)) + 1
+    errors = evaluated.get("Eval Error")
+    if errors is not None and objective in evaluated:
+        err = errors.astype(object).to_numpy()
+        score = _scores_as_float(evaluated[objective])
+        out["tpot_eval_timeouts"] = int(sum(e == "TIMEOUT" for e in err))
+        no_error = np.array([e is None or (isinstance(e, float) and math.isnan(e)) for e in err])
+        out["tpot_unevaluated_by_clock"] = int((no_error & ~np.isfinite(score)).sum())
+    return out
+
+
+def _scores_as_float(column: Any) -> np.ndarray:
+    """A score column as floats, with TPOT's ``"TIMEOUT"`` / ``"INVALID"`` markers as NaN."""
+    vals = column.astype(object).to_numpy()
+    return np.array([float(v) if isinstance(v, (int, float, np.number)) else np.nan for v in vals], float)
 
 
 def _family_table(evaluated: Any, objective: str, k: int) -> list[dict[str, Any]]:

@@ -103,6 +103,8 @@ def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
     assert rep["n_train_rows"] > 10
     sel = rep["selection"]
     assert 1 <= sel["tpot_generations_reached"] <= sel["tpot_generations_asked"] == 2, sel
+    assert isinstance(sel["tpot_clock_bound"], bool)
+    assert sel["tpot_unevaluated_by_clock"] >= 0 and sel["tpot_eval_timeouts"] >= 0
     est = load_model(out / "heart.joblib")
     x = sim.synthesize("heart", 0.9, 4.0, 4000, np.random.default_rng(5))
     s1, s2 = est.score(x, 4000), est.score(x, 4000)
@@ -114,6 +116,64 @@ def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
         "assert 'tpot' not in sys.modules, 'tpot imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO, timeout=120)
+
+
+def test_search_record_counts_what_the_clock_cut() -> None:
+    """TPOT marks a pipeline that the overall limit cancelled with no score and no error, and one its
+    per-pipeline limit stopped with ``TIMEOUT``; a failed one (``INVALID``) is the pipeline's own fault."""
+    import pandas as pd
+
+    from estimators.train import search_record
+
+    obj = "mean_absolute_error"
+    full = pd.DataFrame(
+        {
+            "Generation": [0.0, 0.0, 1.0, 1.0],
+            obj: [-0.1, -0.2, -0.15, np.nan],
+            "Eval Error": [None, None, None, "INVALID"],
+        }
+    )
+    assert search_record(full, obj) == {
+        "tpot_generations_reached": 2,
+        "tpot_unevaluated_by_clock": 0,
+        "tpot_eval_timeouts": 0,
+    }
+    # the limit passed in generation 2: one pipeline cancelled, one timed out
+    cut = pd.concat(
+        [
+            full,
+            pd.DataFrame(
+                {
+                    "Generation": [2.0, 2.0, 2.0],
+                    obj: [-0.1, np.nan, np.nan],
+                    "Eval Error": [None, None, "TIMEOUT"],
+                }
+            ),
+        ],
+        ignore_index=True,
+    )
+    assert search_record(cut, obj) == {
+        "tpot_generations_reached": 3,
+        "tpot_unevaluated_by_clock": 1,
+        "tpot_eval_timeouts": 1,
+    }
+    assert search_record(None, obj)["tpot_generations_reached"] == 0
+
+
+def test_card_says_whether_the_clock_shaped_the_search() -> None:
+    from estimators.card import _search_sentence
+
+    base = {"tpot_generations_reached": 20, "tpot_generations_asked": 20}
+    assert "fewer would mean" in _search_sentence(base)  # an older report
+    free = _search_sentence(
+        {**base, "tpot_clock_bound": False, "tpot_unevaluated_by_clock": 0, "tpot_eval_timeouts": 0}
+    )
+    assert "did not shape" in free and "shaped this search" not in free
+    bound = _search_sentence(
+        {**base, "tpot_clock_bound": True, "tpot_unevaluated_by_clock": 7, "tpot_eval_timeouts": 0}
+    )
+    assert "left 7 pipeline(s) unevaluated" in bound and "shaped this search" in bound
+    assert _search_sentence({}) == ""
 
 
 def test_load_model_errors(tmp_path: Path) -> None:
