@@ -713,6 +713,13 @@ def fit_procedure(
         keep_table=keep_table,
         selection_rule=selection_rule,
     )
+    if log and selection.get("tpot_clock_bound"):
+        log(
+            f"warning: the clock shaped TPOT's search ({selection['tpot_generations_reached']} of"
+            f" {generations} generations, {selection['tpot_unevaluated_by_clock']} pipelines left"
+            f" unevaluated, {selection['tpot_eval_timeouts']} timed out): another machine can pick other"
+            " pipelines; raise --max-time-mins for a reproducible model"
+        )
     if augmented[fit_rows].any():
         pipe = clone(pipe).fit(X[fit_rows][:, cols], y[fit_rows])
     if features != "all":

@@ -176,6 +176,37 @@ def test_card_says_whether_the_clock_shaped_the_search() -> None:
     assert _search_sentence({}) == ""
 
 
+def test_training_warns_when_the_clock_shaped_the_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A clock-bound search is said on the console, not only in the report."""
+    from sklearn.linear_model import Ridge
+
+    from estimators import train as tr
+    from estimators.corpus import Sample
+    from estimators.features import FEATURE_NAMES
+
+    def fake_tpot(X: np.ndarray, y: np.ndarray, *a: object, **k: object) -> tuple[object, dict[str, object]]:
+        rec = {"tpot_generations_reached": 3, "tpot_unevaluated_by_clock": 5, "tpot_eval_timeouts": 0}
+        return Ridge().fit(X, y), {**rec, "tpot_clock_bound": bound}
+
+    monkeypatch.setattr(tr, "fit_tpot", fake_tpot)
+    rng = np.random.default_rng(0)
+    samples = [
+        Sample(np.zeros(8), 4000, float(q), f"g{i % 4}", "degraded", "d")
+        for i, q in enumerate(rng.random(20))
+    ]
+    X = rng.standard_normal((20, len(FEATURE_NAMES)))
+    args = dict(
+        generations=8, population=4, cv=2, max_time_mins=1.0, n_jobs=1, seed=0, features="all", families=1
+    )
+    warned = {}
+    for bound in (True, False):
+        said: list[str] = []
+        tr.fit_procedure(samples, X, np.zeros(20, bool), np.ones(20, bool), log=said.append, **args)  # type: ignore[arg-type]
+        warned[bound] = [m for m in said if m.startswith("warning: the clock shaped")]
+    assert not warned[False]
+    assert len(warned[True]) == 1 and "3 of 8 generations, 5 pipelines left unevaluated" in warned[True][0]
+
+
 def test_load_model_errors(tmp_path: Path) -> None:
     with pytest.raises(ModelError, match="does not exist"):
         load_model(tmp_path / "none.joblib")
