@@ -169,6 +169,34 @@ def _where(views: Any, key: str, req: float, higher_is_better: bool) -> str:
     return f"met on {' and '.join(met)}, not on {' and '.join(missed)}"
 
 
+def _clock_only_difference(nest: dict[str, Any], rep: dict[str, Any]) -> str | None:
+    """A sentence when a nested report's budget differs from the training report's in the time limit
+    alone (``max_time_mins`` changes a result only where it cut TPOT's search); None otherwise."""
+    a, b = dict(nest.get("budget") or {}), dict(rep.get("budget") or {})
+    ta, tb = a.pop("max_time_mins", None), b.pop("max_time_mins", None)
+    a.setdefault("selection", "inner-cv")
+    b.setdefault("selection", "inner-cv")
+    if a != b or ta == tb:
+        return None
+    bound = [f.get("tpot_clock_bound") for f in nest.get("folds") or []]
+    if bound and all(x is False for x in bound):
+        known = "no outer fold's search was clock-bound, so the figures stand for this budget too."
+    elif any(x for x in bound):
+        known = (
+            f"{sum(bool(x) for x in bound)} outer fold(s) were clock-bound, so rerun it with this model's"
+            " budget before relying on it."
+        )
+    else:
+        known = (
+            "this run predates the record of whether the clock cut a search, so that is not known: rerun it"
+            " with this model's budget to be sure."
+        )
+    return (
+        f"Made with `--max-time-mins {ta:g}`, where this model used {tb:g}; every other setting is the same."
+        f" The time limit changes a result only where it cut TPOT's search: {known}"
+    )
+
+
 def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | None, list[str]]:
     """``(nested report or None, card lines)`` for ``nested_<structure>.json`` beside the card
     (:mod:`estimators.nested`); a nested report made with other settings than ``rep`` is named, not used."""
@@ -184,7 +212,8 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
     except (OSError, ValueError) as exc:
         return None, ["", f"`{file.name}` could not be read ({exc}); rerun `python -m estimators.nested`."]
     diff = matches(nest, rep)
-    if diff:
+    clock_note = _clock_only_difference(nest, rep) if diff == ["budget"] else None
+    if diff and clock_note is None:
         return None, [
             "",
             f"`{file.name}` was made with other settings than this model (they differ in: {', '.join(diff)});"
@@ -199,6 +228,7 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         "",
         f"Command: `{nest.get('command')}`",
         "",
+        *([clock_note, ""] if clock_note else []),
         "Each outer fold reruns the whole procedure on its training patients only: TPOT's search, the"
         " choice among its families and their averages, the fit. Its held-out patients are scored as the"
         " run time scores them. So every recording below is scored by a model whose making never saw its"
@@ -469,8 +499,8 @@ TRIED = {
         " ExtraTrees alone (`select_model` keeps the lowest inner-CV MAE for lung);",
         "* TPOT budget, with the heart-leak detectors and leave-one-patient-out inner folds (split / mean of"
         " folds / pooled / pooled over 5 assignments): `--generations 8 --population 16` chose RandomForest"
-        " + ExtraTrees, 0.104 / 0.077 / 0.088 / 0.088; `--generations 20 --population 24` (this model's"
-        " search, all 20 generations within the time limit) chose ExtraTrees, 0.104 / 0.070 / 0.081 /"
+        " + ExtraTrees, 0.104 / 0.077 / 0.088 / 0.088; `--generations 20 --population 24` (this budget;"
+        " all 20 generations started within the time limit) chose ExtraTrees, 0.104 / 0.070 / 0.081 /"
         " 0.082 before the augmented copies below; the same"
         " budget cut at 15 min by `--max-time-mins` 0.104 / 0.072 / 0.082 / 0.084.",
         "* training-only augmented copies (`--n-augment`), the ExtraTrees pipeline above fixed, scored"
@@ -480,9 +510,17 @@ TRIED = {
         " simulator Spearman 0.98 throughout. Kept: 96 at +-9 dB/octave (`AUGMENT_TILT`). Recolouring"
         " the evaluated copies at +-9 dB/octave as well (the earlier trial above) makes the test itself"
         " harder: 0.075 on those copies with 96 per crop. With the same TPOT search refitted on them"
-        " (this model): split 0.104 -> 0.088, mean of folds 0.070 -> 0.057, pooled 0.081 -> 0.067, over 5"
-        " assignments 0.082 -> 0.067 +- 0.0005; simulator sweep Spearman 0.977; the model file grows from"
-        " 2.5 to 6.9 MB (deeper trees), scoring time about the same.",
+        " (the previous model): split 0.104 -> 0.088, mean of folds 0.070 -> 0.057, pooled 0.081 -> 0.067,"
+        " over 5 assignments 0.082 -> 0.067 +- 0.0005; simulator sweep Spearman 0.977; the model file grows"
+        " from 2.5 to 6.9 MB (deeper trees), scoring time about the same;",
+        "* reproducing the model: the previous one (MinMaxScaler + ExtraTrees, figures just above) was made"
+        " by an earlier version of the code, and its command no longer gave it. This model is what the"
+        " command gives now. Three runs chose the same pipeline, with identical trees and figures: one at"
+        " `--max-time-mins 40` beside another job, two at 120 side by side on the 2 cores (73 min each, no"
+        " pipeline cut by the clock or timed out). Split 0.088 -> 0.090, mean of folds 0.057 ->"
+        " 0.058, pooled 0.067 both, over 5 assignments 0.0668 -> 0.0677 +- 0.0007, simulator sweep Spearman"
+        " 0.977 -> 0.982, model file 6.9 -> 4.6 MB. The limit is now 120 min so that the generations, not"
+        " the clock, end the search on a slower or busier machine.",
     ],
 }
 

@@ -136,6 +136,40 @@ def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) ->
     assert nested.matches(old, {**rep, "budget": {**rep["budget"], "selection": "average"}}) == ["budget"]
 
 
+def test_card_shows_a_nested_run_that_differs_only_in_the_time_limit_with_a_caveat(tmp_path: Path) -> None:
+    """The time limit changes a result only where it cut the search: a nested report made with another
+    ``max_time_mins`` (and nothing else) is shown, saying whether its folds were clock-bound."""
+    rep = json.loads((Path(nested.__file__).parent / "models" / "report_heart.json").read_text())
+    fold = {"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 8, "auc_real": 0.91}
+    nest = {
+        **{k: rep.get(k) for k in nested.SETTINGS},
+        "budget": {**rep["budget"], "max_time_mins": rep["budget"]["max_time_mins"] / 3},
+        "outer_folds": 5,
+        "fold_seed": 1,
+        "command": "python -m estimators.nested --structure heart",
+        "folds": [fold],
+        "pooled": {"auc_real": 0.9123, "mae_degraded": 0.0811},
+    }
+
+    def card_for(n: dict[str, object]) -> str:
+        (tmp_path / "nested_heart.json").write_text(json.dumps(n))
+        write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
+        return (tmp_path / "MODEL_CARD_heart.md").read_text()
+
+    assert nested.matches(nest, rep) == ["budget"]
+    card = card_for(nest)  # an old run: not known
+    assert "### Nested" in card and "| 0.9123 |" in card and "that is not known" in card
+    assert f"Made with `--max-time-mins {rep['budget']['max_time_mins'] / 3:g}`" in card
+    card = card_for({**nest, "folds": [{**fold, "tpot_clock_bound": False}]})
+    assert "no outer fold's search was clock-bound" in card
+    card = card_for({**nest, "folds": [{**fold, "tpot_clock_bound": True}]})
+    assert "1 outer fold(s) were clock-bound" in card
+    # the time limit and anything else: not shown
+    other = {**nest, "budget": {**nest["budget"], "population": 2}}
+    card = card_for(other)
+    assert "### Nested" not in card and "differ in: budget" in card
+
+
 def test_candidate_average_scores_as_the_voting_regressor_does() -> None:
     """The candidates' held-out scores are those a ``VotingRegressor`` of the same fitted members gives,
     on whole rows and by windows (column selection included)."""
