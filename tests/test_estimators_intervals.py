@@ -115,20 +115,18 @@ def test_card_shows_the_intervals_and_weighs_the_target_against_them(tmp_path: P
         " pooled CV (111 patients); 0.90 lies inside both" in card
     )
     # the nested CV's first fold assignment carries its own interval, before the mean over assignments
-    import estimators.nested as nested
+    from tests.test_estimators_nested import nested_stub
 
-    nest = {
-        **{k: rep.get(k) for k in nested.SETTINGS},
-        "outer_folds": 5,
-        "fold_seed": 1,
-        "command": "python -m estimators.nested --structure heart",
-        "folds": [{"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 8}],
-        "pooled": {"auc_real": 0.9123},
-        "pooled_intervals": {"auc_real": {"lo": 0.85, "hi": 0.96, "n_groups": 111, "n_boot": 2000}},
-        "pooled_reliability": [],
-        "assignments": [{"fold_seed": 1}, {"fold_seed": 2}],
-        "repeated": {"n": 2, "auc_real": {"mean": 0.8921, "std": 0.0202, "values": [0.9123, 0.8719]}},
-    }
+    nest = nested_stub(
+        rep,
+        "heart",
+        8,
+        pooled={"auc_real": 0.9123},
+        pooled_intervals={"auc_real": {"lo": 0.85, "hi": 0.96, "n_groups": 111, "n_boot": 2000}},
+        pooled_reliability=[],
+        assignments=[{"fold_seed": 1}, {"fold_seed": 2}],
+        repeated={"n": 2, "auc_real": {"mean": 0.8921, "std": 0.0202, "values": [0.9123, 0.8719]}},
+    )
     (tmp_path / "nested_heart.json").write_text(json.dumps(nest))
     write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
     assert "| 0.9123 [0.850, 0.960] (0.8921 +- 0.0202) |" in (tmp_path / "MODEL_CARD_heart.md").read_text()

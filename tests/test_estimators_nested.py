@@ -15,6 +15,20 @@ from estimators.train import _dataset_folds
 from tests.test_estimators_train import _labeled_folder
 
 
+def nested_stub(rep: dict[str, Any], structure: str, generations: int, **fields: Any) -> dict[str, Any]:
+    """A nested report made with ``rep``'s settings: one outer fold assignment (seed 1) whose first fold
+    chose ExtraTrees after ``generations`` generations, plus ``fields``."""
+    fold = {"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": generations}
+    return {
+        **{k: rep.get(k) for k in nested.SETTINGS},
+        "outer_folds": 5,
+        "fold_seed": 1,
+        "command": f"python -m estimators.nested --structure {structure}",
+        "folds": [fold],
+        **fields,
+    }
+
+
 def _tiny(tmp_path: Path, **kw: Any) -> dict[str, Any]:
     (tmp_path / "lab").mkdir(exist_ok=True)
     args: dict[str, Any] = dict(
@@ -90,18 +104,15 @@ def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) ->
     """The card puts the nested pooled figures beside the report's when the settings match, and names
     the mismatch (with the command to rerun) when they do not."""
     rep = json.loads((Path(nested.__file__).parent / "models" / "report_heart.json").read_text())
-    nest = {
-        **{k: rep.get(k) for k in nested.SETTINGS},
-        "outer_folds": 5,
-        "fold_seed": 1,
-        "command": "python -m estimators.nested --structure heart",
-        "folds": [
-            {"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 8, "auc_real": 0.91}
-        ],
-        "pooled": {"auc_real": 0.9123, "mae_degraded": 0.0811},
-        "auc_real_mean": 0.91,
-        "pooled_reliability": [],
-    }
+    nest = nested_stub(
+        rep,
+        "heart",
+        8,
+        pooled={"auc_real": 0.9123, "mae_degraded": 0.0811},
+        auc_real_mean=0.91,
+        pooled_reliability=[],
+    )
+    nest["folds"][0]["auc_real"] = 0.91
     (tmp_path / "nested_heart.json").write_text(json.dumps(nest))
     write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
     card = (tmp_path / "MODEL_CARD_heart.md").read_text()
@@ -140,16 +151,14 @@ def test_card_shows_a_nested_run_that_differs_only_in_the_time_limit_with_a_cave
     """The time limit changes a result only where it cut the search: a nested report made with another
     ``max_time_mins`` (and nothing else) is shown, saying whether its folds were clock-bound."""
     rep = json.loads((Path(nested.__file__).parent / "models" / "report_heart.json").read_text())
-    fold = {"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 8, "auc_real": 0.91}
-    nest = {
-        **{k: rep.get(k) for k in nested.SETTINGS},
-        "budget": {**rep["budget"], "max_time_mins": rep["budget"]["max_time_mins"] / 3},
-        "outer_folds": 5,
-        "fold_seed": 1,
-        "command": "python -m estimators.nested --structure heart",
-        "folds": [fold],
-        "pooled": {"auc_real": 0.9123, "mae_degraded": 0.0811},
-    }
+    nest = nested_stub(
+        rep,
+        "heart",
+        8,
+        budget={**rep["budget"], "max_time_mins": rep["budget"]["max_time_mins"] / 3},
+        pooled={"auc_real": 0.9123, "mae_degraded": 0.0811},
+    )
+    fold = {**nest["folds"][0], "auc_real": 0.91}
 
     def card_for(n: dict[str, object]) -> str:
         (tmp_path / "nested_heart.json").write_text(json.dumps(n))
@@ -235,17 +244,15 @@ def test_lung_candidates_table_shows_the_mae_alone(tmp_path: Path) -> None:
         {"candidate": "family 1 of TPOT's best", "auc_real": None, "auc_crop4": None, "mae_degraded": 0.0682},
         {"candidate": "best 2 averaged", "auc_real": None, "auc_crop4": None, "mae_degraded": 0.0742},
     ]
-    nest = {
-        **{k: rep.get(k) for k in nested.SETTINGS},
-        "outer_folds": 5,
-        "fold_seed": 1,
-        "command": "python -m estimators.nested --structure lung",
-        "folds": [{"fold": 0, "chosen": ["ExtraTreesRegressor"], "tpot_generations_reached": 20}],
-        "pooled": {"mae_degraded": 0.0735},
-        "mae_degraded_mean": 0.0595,
-        "pooled_reliability": [],
-        "assignments": [{"fold_seed": 1, "candidates_pooled": cands}],
-    }
+    nest = nested_stub(
+        rep,
+        "lung",
+        20,
+        pooled={"mae_degraded": 0.0735},
+        mae_degraded_mean=0.0595,
+        pooled_reliability=[],
+        assignments=[{"fold_seed": 1, "candidates_pooled": cands}],
+    )
     (tmp_path / "nested_lung.json").write_text(json.dumps(nest))
     write_model_card(tmp_path / "MODEL_CARD_lung.md", rep)
     card = (tmp_path / "MODEL_CARD_lung.md").read_text()
