@@ -242,17 +242,11 @@ def search_record(evaluated: Any, objective: str) -> dict[str, int]:
     errors = evaluated.get("Eval Error")
     if errors is not None and objective in evaluated:
         err = errors.astype(object).to_numpy()
-        score = _scores_as_float(evaluated[objective])
+        score = evaluated[objective].astype(float).to_numpy()  # TPOT scores a failed pipeline NaN
         out["tpot_eval_timeouts"] = int(sum(e == "TIMEOUT" for e in err))
         no_error = np.array([e is None or (isinstance(e, float) and math.isnan(e)) for e in err])
         out["tpot_unevaluated_by_clock"] = int((no_error & ~np.isfinite(score)).sum())
     return out
-
-
-def _scores_as_float(column: Any) -> np.ndarray:
-    """A score column as floats, with TPOT's ``"TIMEOUT"`` / ``"INVALID"`` markers as NaN."""
-    vals = column.astype(object).to_numpy()
-    return np.array([float(v) if isinstance(v, (int, float, np.number)) else np.nan for v in vals], float)
 
 
 def _family_table(evaluated: Any, objective: str, k: int) -> list[dict[str, Any]]:
