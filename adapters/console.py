@@ -1,6 +1,6 @@
 """The operator console: a terminal UI (``rich.live.Live``) and single-key commands for a supervised exam.
 
-:class:`ConsoleOperator` is an :class:`~adapters.contracts.Operator`. ``show(status)`` redraws the panel;
+:class:`ConsoleOperator` is an :class:`~auscultate.adapters.contracts.Operator`. ``show(status)`` redraws the panel;
 keys are read by a background thread from the terminal in cbreak mode (no Enter needed, no echo;
 ``select`` on the terminal and a wake-up pipe, so it never blocks the exam and stops at once), and
 ``poll()`` hands the queued messages to the exam. When the input is not a terminal (a pipe, a service,
@@ -55,8 +55,8 @@ from rich.panel import Panel
 from rich.table import Table
 from rich.text import Text
 
-from adapters.contracts import Operator, OperatorInput
-from logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision, Vec3
+from auscultate.adapters.contracts import Operator, OperatorInput
+from auscultate.logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision, Vec3
 
 __all__ = ["KEYS", "ConsoleOperator", "parse_landmark_line", "remaining_seconds", "render_status"]
 
@@ -291,7 +291,7 @@ class ConsoleOperator(Operator):
     # ------------------------------------------------------------------------------- contract
     def wait(self, seconds: float) -> None:
         """A person answers in real time: the exam waits for real while it awaits a decision."""
-        from adapters.contracts import real_time_wait
+        from auscultate.adapters.contracts import real_time_wait
 
         real_time_wait(seconds)
 

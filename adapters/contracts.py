@@ -3,7 +3,7 @@
 One small abstract interface per device family, with one error family. Implementations are chosen by
 a ``type`` name (``sim``, ``zenoh``, ``replay``, and test fakes). Constructing an implementation does
 no I/O; ``connect()`` fails early with :class:`DeviceNotConnected`. Every request and reply is a
-message of :mod:`logs.messages`, so the same definitions serve the log and the wire.
+message of :mod:`auscultate.logs.messages`, so the same definitions serve the log and the wire.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import abc
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from logs.messages import (
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     Audio,

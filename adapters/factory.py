@@ -8,10 +8,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
-from adapters.contracts import Devices, Operator, SimClock
+from auscultate.adapters.contracts import Devices, Operator, SimClock
 
 if TYPE_CHECKING:
-    from adapters.sim.world import SimWorld
+    from auscultate.adapters.sim.world import SimWorld
 
 __all__ = ["DeviceConfigError", "make_devices"]
 
@@ -35,12 +35,12 @@ def make_devices(
     """Devices of ``kind``; the SimWorld is returned for ``sim`` (None for ``zenoh``: it lives remotely).
 
     ``zenoh``: clients of the devices served at ``connect`` under ``auscultation/<cell>/``; the operator
-    is ``operator`` if given, else a :class:`~adapters.zenoh.client.ZenohOperator` inbox (for
+    is ``operator`` if given, else a :class:`~auscultate.adapters.zenoh.client.ZenohOperator` inbox (for
     ``auscultate abort``). ``seed``, ``bmi``, ``sample_rate``, ``clean_sources`` only apply to ``sim``
     (the remote process was started with its own). Nothing connects until ``Devices.connect()``.
     """
     if kind == "sim":
-        from adapters.sim import make_sim_devices
+        from auscultate.adapters.sim import make_sim_devices
 
         devices, world = make_sim_devices(
             seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources, operator=operator
@@ -51,8 +51,14 @@ def make_devices(
             raise DeviceConfigError(
                 "zenoh devices need an endpoint: pass connect='tcp/127.0.0.1:7447' (--connect)"
             )
-        from adapters.zenoh.client import ZenohArm, ZenohCamera, ZenohLink, ZenohOperator, ZenohStethoscope
-        from adapters.zenoh.config import ZenohConfigError
+        from auscultate.adapters.zenoh.client import (
+            ZenohArm,
+            ZenohCamera,
+            ZenohLink,
+            ZenohOperator,
+            ZenohStethoscope,
+        )
+        from auscultate.adapters.zenoh.config import ZenohConfigError
 
         try:
             link = ZenohLink(connect)

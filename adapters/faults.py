@@ -11,11 +11,11 @@ Spec syntax: ``KIND@STATE`` or ``KIND@STATE:COUNT``, e.g. ``arm.timeout@Press``,
 How each fault misbehaves (see ``docs/faults.md`` for the expected outcome of each):
 
 * ``*.timeout`` — the device does the work (the arm moves, the microphone records) but the reply is lost:
-  :class:`~adapters.contracts.DeviceTimeout`. This is the harder case for the exam: after an
+  :class:`~auscultate.adapters.contracts.DeviceTimeout`. This is the harder case for the exam: after an
   ``arm.timeout@Press`` the stethoscope may be on the patient.
-* ``device.lost`` — the first device call in the state raises :class:`~adapters.contracts.DeviceLost` before
+* ``device.lost`` — the first device call in the state raises :class:`~auscultate.adapters.contracts.DeviceLost` before
   the device acts (liveliness token gone); ``payload.malformed`` — the device acts and its reply fails to
-  decode: :class:`~adapters.contracts.PayloadError`.
+  decode: :class:`~auscultate.adapters.contracts.PayloadError`.
 * ``arm.force_spike`` — the press trace gets a spike of ``1.5 x`` the request's force limit at its middle
   sample, the trace ends there and the reply says ``reason="force_limit"`` (a patient cough or movement);
   ``arm.unreachable`` — ``move_linear`` (in Approach) or ``press`` (in Press) raises
@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adapters.contracts import (
+from auscultate.adapters.contracts import (
     Arm,
     DepthCamera,
     Device,
@@ -53,7 +53,7 @@ from adapters.contracts import (
     PayloadError,
     Stethoscope,
 )
-from logs.messages import (
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     Audio,
@@ -81,7 +81,7 @@ __all__ = [
     "parse_fault",
 ]
 
-#: The exam machine's states (``statemachine.machine.STATES`` less ``Done`` and ``Abort``; a test checks
+#: The exam machine's states (``auscultate.statemachine.machine.STATES`` less ``Done`` and ``Abort``; a test checks
 #: that they agree: this package cannot import ``statemachine``).
 EXAM_STATES: tuple[str, ...] = (
     "Idle",

@@ -1,6 +1,6 @@
 """Safety limits enforced at the adapter boundary, and the wrench/liveliness watchdog.
 
-:class:`SafeArm` wraps any :class:`~adapters.contracts.Arm`. Every request passes through it on its way to
+:class:`SafeArm` wraps any :class:`~auscultate.adapters.contracts.Arm`. Every request passes through it on its way to
 the arm, and it changes or refuses requests so that the arm is never asked for more than the
 :class:`SafetyLimits` allow:
 
@@ -18,7 +18,7 @@ the arm, and it changes or refuses requests so that the arm is never asked for m
   distance ``d_o = approach_distance_m`` (the paper's 0.08 m; a press that starts farther away ends without
   contact rather than travelling on), and ``d_o`` itself when no contact point was given;
 * a pose outside the workspace box (robot base frame), or any non-finite number, is refused with
-  :class:`~adapters.contracts.DeviceFault` (``kind="workspace"`` / ``"invalid_request"``) and nothing is sent;
+  :class:`~auscultate.adapters.contracts.DeviceFault` (``kind="workspace"`` / ``"invalid_request"``) and nothing is sent;
   a retract that would leave the box is shortened to end on its boundary;
 * a press reply whose force trace exceeds the force limit, or whose indentation exceeds the travel limit,
   makes SafeArm stop the arm first and then raise :class:`ForceLimitExceeded` /
@@ -45,9 +45,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adapters.contracts import Arm, ArmState, DeviceError, DeviceFault, Operator, OperatorInput
-from logs.codec import Message
-from logs.messages import (
+from auscultate.adapters.contracts import Arm, ArmState, DeviceError, DeviceFault, Operator, OperatorInput
+from auscultate.logs.codec import Message
+from auscultate.logs.messages import (
     AbortRequest,
     HomeRequest,
     MoveLinearRequest,

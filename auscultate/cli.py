@@ -30,21 +30,21 @@ EXIT_USAGE = 2
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
-    from logs.codec import CodecError
-    from logs.mcap_log import LogError
-    from statemachine.config import ConfigError
-    from statemachine.runner import UsageError
+    from auscultate.logs.codec import CodecError
+    from auscultate.logs.mcap_log import LogError
+    from auscultate.statemachine.config import ConfigError
+    from auscultate.statemachine.runner import UsageError
 
     errs: list[type[BaseException]] = [ConfigError, UsageError, LogError, CodecError, FileNotFoundError]
     for mod, name in (
-        ("replay.replayer", "ReplayError"),
-        ("adapters.faults", "FaultSpecError"),
-        ("adapters.zenoh.cli", "DevicesCommandError"),
-        ("adapters.factory", "DeviceConfigError"),
-        ("adapters.safety", "SafetyConfigError"),
-        ("planning.registration", "RegistrationInputError"),
-        ("estimators.core", "AudioError"),
-        ("estimators.core", "ModelError"),
+        ("auscultate.replay.replayer", "ReplayError"),
+        ("auscultate.adapters.faults", "FaultSpecError"),
+        ("auscultate.adapters.zenoh.cli", "DevicesCommandError"),
+        ("auscultate.adapters.factory", "DeviceConfigError"),
+        ("auscultate.adapters.safety", "SafetyConfigError"),
+        ("auscultate.planning.registration", "RegistrationInputError"),
+        ("auscultate.estimators.core", "AudioError"),
+        ("auscultate.estimators.core", "ModelError"),
     ):
         try:
             errs.append(getattr(importlib.import_module(mod), name))
@@ -60,7 +60,7 @@ def fail(msg: str, code: int = EXIT_USAGE) -> None:
 
 # ------------------------------------------------------------------------------------------ exam
 def _progress_printer(quiet: bool) -> Any:
-    from logs import messages as m
+    from auscultate.logs import messages as m
 
     def show(ev: Any) -> None:
         if quiet:
@@ -114,8 +114,8 @@ def exam(
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout at the end.")] = False,
 ) -> None:
     """Run a complete supervised-in-simulation exam: heart on the front, lungs front and back."""
-    from statemachine.config import load_config
-    from statemachine.runner import RunOptions, run_exam
+    from auscultate.statemachine.config import load_config
+    from auscultate.statemachine.runner import RunOptions, run_exam
 
     if rerun not in ("spawn", "connect", "save", "none"):
         fail(f"--rerun {rerun!r}: use spawn, connect, save or none")
@@ -124,7 +124,7 @@ def exam(
     if bmi is not None and not 15.0 <= bmi <= 40.0:
         fail(f"--bmi {bmi}: out of range; allowed [15, 40]")
     if fault:
-        from adapters.faults import parse_fault
+        from auscultate.adapters.faults import parse_fault
 
         for f in fault:  # checked before anything is written
             parse_fault(f)
@@ -139,7 +139,7 @@ def exam(
         fail(f"autonomy {cfg.autonomy} needs an operator at a terminal (the console reads keys); "
              "run it in a terminal, or use --connect and supervise with `auscultate operator`")
     if cfg.autonomy != "auto" and connect is None:  # with --connect, `auscultate operator` supervises remotely
-        from adapters.console import ConsoleOperator
+        from auscultate.adapters.console import ConsoleOperator
 
         operator = ConsoleOperator()
     opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, rerun=rerun, faults=tuple(fault or ()),
@@ -164,7 +164,7 @@ def config_cmd(
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override key=value (repeatable).")] = None,
 ) -> None:
     """Print the exam protocol (every number of the paper as a default) as TOML."""
-    from statemachine.config import load_config, to_toml
+    from auscultate.statemachine.config import load_config, to_toml
 
     print(to_toml(load_config(config, list(set_ or []))), end="")
 
@@ -182,7 +182,7 @@ def replay(
     ] = 1e-9,
 ) -> None:
     """Re-run the exam code on the logged inputs and compare every decision with the log."""
-    from replay.replayer import format_report, replay_log
+    from auscultate.replay.replayer import format_report, replay_log
 
     rep = replay_log(log, config=config, overrides=list(set_ or []), stop_at_first=not all_, tolerance=tolerance)
     if json_out:
@@ -198,14 +198,14 @@ def view(
     save: Annotated[Path | None, typer.Option(help="Write the Rerun recording to this .rrd file instead of opening the viewer.")] = None,
 ) -> None:
     """Build the Rerun recording of a session from its log (MCAP is the record; .rrd is a view)."""
-    from logs.mcap_log import ReadReport, read_log
-    from logs.rerun_sink import build_recording
+    from auscultate.logs.mcap_log import ReadReport, read_log
+    from auscultate.logs.rerun_sink import build_recording
 
     rep = ReadReport(log)
     events = read_log(log, rep)
     if rep.recovered:
         err.print(f"[yellow]note:[/] {rep.note}")
-    from logs.rerun_sink import RerunSinkError
+    from auscultate.logs.rerun_sink import RerunSinkError
 
     try:
         summary = build_recording(events, save=save, spawn=save is None)
@@ -219,8 +219,8 @@ def view(
 @app.command()
 def info(log: Annotated[Path, typer.Argument(help="A session.mcap.")]) -> None:
     """Summarize a session log: metadata, channels, events, outcome."""
-    from logs.mcap_log import ReadReport, read_log
-    from statemachine.state import fold
+    from auscultate.logs.mcap_log import ReadReport, read_log
+    from auscultate.statemachine.state import fold
 
     rep = ReadReport(log)
     events = read_log(log, rep)
@@ -236,7 +236,7 @@ def info(log: Annotated[Path, typer.Argument(help="A session.mcap.")]) -> None:
 @app.command()
 def faults() -> None:
     """List the fault kinds that `auscultate exam --fault KIND@STATE` can inject, and what the exam does."""
-    from adapters.faults import FAULT_KINDS
+    from auscultate.adapters.faults import FAULT_KINDS
 
     t = Table(title="Injectable faults (KIND@STATE)")
     t.add_column("kind")
@@ -273,7 +273,7 @@ def devices(
     allow_remote: Annotated[bool, typer.Option(help="Allow a non-loopback listen endpoint (use the TLS setup of docs/deployment.md).")] = False,
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
-    from adapters.zenoh.cli import devices_command
+    from auscultate.adapters.zenoh.cli import devices_command
 
     if not sim:
         fail("only simulated devices can be served here: pass --sim")
@@ -290,7 +290,7 @@ def operator(
     cell: Annotated[str, typer.Option(help="Cell name in the key expressions.")] = "sim",
 ) -> None:
     """Send one operator input to a running exam over Zenoh (supervise from another machine)."""
-    from adapters.zenoh.cli import operator_command
+    from auscultate.adapters.zenoh.cli import operator_command
 
     raise typer.Exit(operator_command(action=action, connect=connect, side=side, reason=reason, cell=cell))
 
@@ -302,18 +302,18 @@ def abort(
     cell: Annotated[str, typer.Option(help="Cell name in the key expressions.")] = "sim",
 ) -> None:
     """Abort a running exam over Zenoh (it stops, retracts, goes home and logs the reason)."""
-    from adapters.zenoh.cli import abort_command
+    from auscultate.adapters.zenoh.cli import abort_command
 
     raise typer.Exit(abort_command(connect=connect, reason=reason, cell=cell))
 
 
 def _mount() -> None:
-    for mod, attr, name in (("estimators.cli", "app", "estimators"),):
+    for mod, attr, name in (("auscultate.estimators.cli", "app", "estimators"),):
         try:
             app.add_typer(getattr(importlib.import_module(mod), attr), name=name)
         except (ImportError, AttributeError):
             pass
-    for mod, attr, name in (("planning.reg_cli", "register_command", "register"),):
+    for mod, attr, name in (("auscultate.planning.reg_cli", "register_command", "register"),):
         try:
             app.command(name)(getattr(importlib.import_module(mod), attr))
         except (ImportError, AttributeError):

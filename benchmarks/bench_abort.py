@@ -3,14 +3,14 @@
 A small exam-like loop (Approach -> Press -> Record -> Retract, repeated) drives a sim-like fake arm and
 stethoscope whose calls block for their simulated duration scaled to wall time (``--time-scale`` real
 seconds per simulated second; the arm's control loop ticks every millisecond and ends a motion at once
-when stopped). The arm is wrapped in :class:`adapters.safety.SafeArm`, so the stop goes through the
+when stopped). The arm is wrapped in :class:`auscultate.adapters.safety.SafeArm`, so the stop goes through the
 safety layer. An operator thread queues an ``AbortRequest`` at a seeded random moment of the cycle.
 
 Two ways for the exam to react, measured in the same run:
 
 * ``between-calls`` (baseline): the loop polls the operator before each device call, so an abort waits for
   the current blocking call (a press, a 10 s recording) to finish;
-* ``watcher``: the same loop with the operator wrapped in :class:`adapters.safety.AbortWatcher`, whose
+* ``watcher``: the same loop with the operator wrapped in :class:`auscultate.adapters.safety.AbortWatcher`, whose
   thread polls the operator every ``--poll-ms`` and calls ``arm.stop`` at once, while the loop's device
   call is still blocked (the stop is not serialised behind it: SafeArm holds no lock); the loop still
   gets every message, the abort included.
@@ -32,9 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from adapters.contracts import Arm, Operator, OperatorInput, Stethoscope
-from adapters.safety import AbortWatcher, SafeArm, SafetyLimits
-from logs.messages import (
+from auscultate.adapters.contracts import Arm, Operator, OperatorInput, Stethoscope
+from auscultate.adapters.safety import AbortWatcher, SafeArm, SafetyLimits
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     Audio,

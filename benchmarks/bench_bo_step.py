@@ -2,13 +2,13 @@
 
 ``auscultate bench bo_step [--candidates 2000] [--obs 40] [--repeats 200] [--json]``
 
-The step is what ``planning.policy.BOPolicy`` does between two presses: ``SparGP.observe`` (L-BFGS-B MAP of
+The step is what ``auscultate.planning.policy.BOPolicy`` does between two presses: ``SparGP.observe`` (L-BFGS-B MAP of
 ``theta`` with the analytic gradient, then a Cholesky refit of the residual GP) followed by the posterior
 over ``--candidates`` points and closed-form EI with an argmax. The baseline does the *same* step with
 scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
 fit and the prediction (same MAP, same EI), measured in the same run. The medians are compared; the
 target is a median of at most 3 ms for ours at 2,000 candidates and 40 observations. The ``EBP`` column
-times ``bo-plus``'s extra last-pick score (``planning.policy.BestOfPicksSelector``) over one 3 cm region.
+times ``bo-plus``'s extra last-pick score (``auscultate.planning.policy.BestOfPicksSelector``) over one 3 cm region.
 Timing uses ``time.perf_counter`` after a warm-up; BLAS is limited to one thread for both.
 """
 
@@ -24,9 +24,9 @@ import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF
 
-from planning.acquisition import expected_improvement
-from planning.prior import PriorMap
-from planning.spargp import SparGP
+from auscultate.planning.acquisition import expected_improvement
+from auscultate.planning.prior import PriorMap
+from auscultate.planning.spargp import SparGP
 
 CENTERS = np.array([[-0.03, 0.05], [0.03, 0.05], [0.015, -0.03], [0.08, -0.05]])
 ALPHA = 0.0417
@@ -124,7 +124,7 @@ def run(n_cands: int, n_obs: int, repeats: int, seed: int) -> dict[str, float | 
 
 def time_ebp(base: SparGP, x: np.ndarray, e: float, repeats: int) -> float:
     """Median ms of bo-plus's last-pick score (theta-grid posterior + EBP) over a 3 cm region (0.5 cm grid)."""
-    from planning.policy import BestOfPicksSelector
+    from auscultate.planning.policy import BestOfPicksSelector
 
     gp = copy.deepcopy(base)
     gp.observe(x, e)

@@ -9,7 +9,7 @@ Measured in one run, each against a baseline measured in the same run:
   press to 7 N, record 10 s, retract; scan back; 4 lung regions x N; home), in-process and over Zenoh:
   simulated seconds / wall seconds (target >= 50) - the exam's planning compute is not included.
 
-``python -m benchmarks.bench_devices [--json] [--attempts 4] [--n-record 20] [--n-scan 8]``
+``python -m auscultate.benchmarks.bench_devices [--json] [--attempts 4] [--n-record 20] [--n-scan 8]``
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from adapters.contracts import DeviceFault, Devices, SimClock
-from adapters.factory import make_devices
-from adapters.sim.patient import Patient
-from logs.messages import (
+from auscultate.adapters.contracts import DeviceFault, Devices, SimClock
+from auscultate.adapters.factory import make_devices
+from auscultate.adapters.sim.patient import Patient
+from auscultate.logs.messages import (
     HomeRequest,
     MoveLinearRequest,
     PressRequest,
@@ -39,8 +39,8 @@ from logs.messages import (
     RetractRequest,
     ScanRequest,
 )
-from planning.motion import approach_pose
-from planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
+from auscultate.planning.motion import approach_pose
+from auscultate.planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
 
 REPO = Path(__file__).resolve().parents[1]
 V, W = 0.065, 1.0
@@ -58,7 +58,7 @@ def _start_server(seed: int, bmi: float) -> tuple[subprocess.Popen[str], str]:
     cmd = [
         sys.executable,
         "-m",
-        "adapters.zenoh.cli",
+        "auscultate.adapters.zenoh.cli",
         "--sim",
         "--listen",
         ep,

@@ -8,10 +8,10 @@ scoring the whole recording shows what the windows cost. ``--json`` prints the r
 
 The last two rows score heart at 4 kHz while ``--load`` busy processes (default: one per CPU) keep
 every core busy, as an exam's other threads (Zenoh, logging, planning) may: once as scored
-(HistGradientBoosting on one OpenMP thread, :data:`estimators.core.SCORING_OPENMP_THREADS`) and once
+(HistGradientBoosting on one OpenMP thread, :data:`auscultate.estimators.core.SCORING_OPENMP_THREADS`) and once
 with OpenMP's default thread count, whose per-iteration parallel regions then wait for busy cores.
 
-    python -m benchmarks.bench_estimators [--repeats 30] [--load N] [--json]
+    python -m auscultate.benchmarks.bench_estimators [--repeats 30] [--load N] [--json]
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def _under_load(
 ) -> list[tuple[str, float, float]]:
     """(label, median, p90) scoring ``x`` while ``load`` processes spin: as scored, then with OpenMP's
     default threads for HistGradientBoosting."""
-    import estimators.core as core
+    import auscultate.estimators.core as core
 
     procs = [mp.get_context("spawn").Process(target=_spin, daemon=True) for _ in range(load)]
     for pr in procs:
@@ -71,9 +71,9 @@ def _under_load(
 
 
 def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> list[dict[str, Any]]:
-    import adapters.sim.sound as sim
-    from estimators import QualityEstimator, load_default
-    from estimators.audio import bandpass, denoise, to_working_rate
+    import auscultate.adapters.sim.sound as sim
+    from auscultate.estimators import QualityEstimator, load_default
+    from auscultate.estimators.audio import bandpass, denoise, to_working_rate
 
     rng = np.random.default_rng(0)
     rows: list[dict[str, Any]] = []

@@ -41,11 +41,11 @@ POLICIES = ("bo", "ro", "bo-plus")
 
 
 def run_one(seed: int, bmi: float, policy: str, tmp: Path) -> dict[str, Any]:
-    from adapters.contracts import SimClock
-    from adapters.factory import make_devices
-    from statemachine.config import load_config
-    from statemachine.exam import default_components
-    from statemachine.runner import RunOptions, run_with_devices, session_id_for
+    from auscultate.adapters.contracts import SimClock
+    from auscultate.adapters.factory import make_devices
+    from auscultate.statemachine.config import load_config
+    from auscultate.statemachine.exam import default_components
+    from auscultate.statemachine.runner import RunOptions, run_with_devices, session_id_for
 
     cfg = load_config(None, [f"bo.policy={policy}"])
     comp = default_components()
@@ -155,9 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         t.add_row(f"ours {mth['method']}", f"{mth['registration_time_s']:.1f}", f"{mth['total_time_s']:.0f} (max {mth['total_time_s_max']:.0f})",
                   f"{mth['auscultations']:.1f}", f"{mth['avg_max_quality']:.3f}", f"{mth['min_max_quality']:.3f}",
                   f"{mth['avg_max_quality_estimated']:.2f}/{mth['min_max_quality_estimated']:.2f}", str(mth["aborted"]))
-    for mth, subj in PAPER.items():
+    for paper_method, subj in PAPER.items():
         for i, (reg, tot, n, avg, mn) in enumerate(subj, 1):
-            t.add_row(f"paper {mth} s{i}", str(reg), str(tot), str(n), f"{avg:.3f}", f"{mn:.3f}", "", "")
+            t.add_row(f"paper {paper_method} s{i}", str(reg), str(tot), str(n), f"{avg:.3f}", f"{mn:.3f}", "", "")
     c.print(t)
     bo, ro = methods[0], methods[1]
     c.print(f"BO/RO avg best quality: {bo['avg_max_quality'] / max(ro['avg_max_quality'], 1e-9):.2f}x; "

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
-from logs import messages as m
-from logs.codec import Event, encode_event
-from logs.mcap_log import SessionLog
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event, encode_event
+from auscultate.logs.mcap_log import SessionLog
 
 
 def _payloads(rng: np.random.Generator) -> dict[str, m.Message]:
@@ -70,9 +70,9 @@ def throughput(n: int, tmp: Path) -> list[dict[str, Any]]:
 def loop_overhead() -> dict[str, Any]:
     import sys
 
-    from adapters.contracts import SimClock
-    from statemachine.config import ExamConfig
-    from statemachine.exam import Exam
+    from auscultate.adapters.contracts import SimClock
+    from auscultate.statemachine.config import ExamConfig
+    from auscultate.statemachine.exam import Exam
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the scripted fakes live in tests/
     from tests.fakes import fake_components, fake_devices

@@ -4,23 +4,23 @@
 
 * **Simulated bodies**: ``--subjects`` body types with BMI evenly spread over 17-36, alternating male and
   female, height uniform in 1.55-1.92 m (male) / 1.50-1.78 m (female), each with patient-specific shape
-  noise (:func:`planning.body_model.make_body` with an rng, landmark offsets off: the error measured is
-  the registration's, not the anatomy's). Front and back scans by :func:`planning.scan_sim.simulate_scan`
+  noise (:func:`auscultate.planning.body_model.make_body` with an rng, landmark offsets off: the error measured is
+  the registration's, not the anatomy's). Front and back scans by :func:`auscultate.planning.scan_sim.simulate_scan`
   (random "robot base" pose, camera aimed at a random point near the chest, 2 mm depth noise, 2 %
   dropouts). The simulated bodies come from the same parametric family as the references, so this part
   checks the pipeline, not the model's realism.
 * **MakeHuman bodies** (``../shared/data/body_meshes/makehuman_hm08``, skipped with a note if absent): six
   real-shaped CC0 bodies (arms, neck, a child) cropped from the pelvis to the neck, clinical points from
-  :data:`planning.reference.makehuman_hm08.CLINICAL_VERTICES`, nipples as given. The body model's mean
+  :data:`auscultate.planning.reference.makehuman_hm08.CLINICAL_VERTICES`, nipples as given. The body model's mean
   shapes and landmark rules were calibrated on ``mh_male_young_average`` and ``mh_female_young_average``,
-  and the ptosis, child and symmetric-score rules of :mod:`planning.registration` were tuned while looking
+  and the ptosis, child and symmetric-score rules of :mod:`auscultate.planning.registration` were tuned while looking
   at ``mh_female_old_heavy`` and ``mh_child_11y``; only the thin tall and the heavy male are unseen shapes.
-* **Baseline, same run**: the paper's pipeline (:func:`planning.registration.register_paper_pipeline`,
+* **Baseline, same run**: the paper's pipeline (:func:`auscultate.planning.registration.register_paper_pipeline`,
   FPFH + RANSAC, ICP, trimesh ``nricp_amberg`` on a 600-vertex template of the BMI-24 male reference) on
   the MakeHuman front scans and on the first simulated subjects.
 * **Patient record given**: the same MakeHuman bodies again with ``register(..., patient_sex=,
   patient_height_m=)`` from the data set's metadata (sex left unknown for the 11-year-old, whose phenotype
-  is half way), i.e. the references of :func:`planning.body_model.patient_references`; reported apart.
+  is half way), i.e. the references of :func:`auscultate.planning.body_model.patient_references`; reported apart.
 * **Verdict**: ``--trials`` scans each of a box, a plain cylinder and a back given as the front; the share
   judged doubtful, and the share of good registrations (max landmark error <= 0.035 m) judged doubtful.
   A registration is *wrong* when its max landmark error exceeds 0.035 m; none may be judged good.
@@ -84,7 +84,7 @@ def _errors(
 
 
 def _sim_bodies(n: int, seed: int):
-    from planning.body_model import BodyShape, make_body
+    from auscultate.planning.body_model import BodyShape, make_body
 
     rng = np.random.default_rng(seed)
     bmis = np.linspace(17.0, 36.0, n)
@@ -103,7 +103,7 @@ def _sim_bodies(n: int, seed: int):
 
 
 def _mh_bodies():
-    from planning.reference.makehuman_hm08 import load_makehuman
+    from auscultate.planning.reference.makehuman_hm08 import load_makehuman
 
     if not DATA.is_dir():
         return []
@@ -127,7 +127,7 @@ def _shape_mesh(kind: str, rng: np.random.Generator):
     """A box or a plain cylinder of torso size, as a BodyModel without landmarks."""
     import trimesh
 
-    from planning.body_model import body_from_arrays
+    from auscultate.planning.body_model import body_from_arrays
 
     if kind == "box":
         m = trimesh.creation.box(
@@ -145,9 +145,9 @@ def _shape_mesh(kind: str, rng: np.random.Generator):
 def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: bool) -> dict:
     from rich.progress import Progress
 
-    from planning.body_model import reference_models
-    from planning.registration import register, register_paper_pipeline
-    from planning.scan_sim import random_rigid, simulate_scan
+    from auscultate.planning.body_model import reference_models
+    from auscultate.planning.registration import register, register_paper_pipeline
+    from auscultate.planning.scan_sim import random_rigid, simulate_scan
 
     refs = reference_models()
     rng = np.random.default_rng(seed)

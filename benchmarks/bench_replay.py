@@ -27,11 +27,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
 
-    from logs.mcap_log import read_log
-    from logs.rerun_sink import build_recording
-    from replay.replayer import replay_log
-    from statemachine.config import ExamConfig
-    from statemachine.runner import RunOptions, run_exam
+    from auscultate.logs.mcap_log import read_log
+    from auscultate.logs.rerun_sink import build_recording
+    from auscultate.replay.replayer import replay_log
+    from auscultate.statemachine.config import ExamConfig
+    from auscultate.statemachine.runner import RunOptions, run_exam
 
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:

@@ -8,7 +8,7 @@ Protocol (paper Sec. "Simulation Experiment"), as run here:
   x in [-0.10, 0.16] m, y in [-0.12, 0.12] m (2,597 points). 0.5 cm: the paper voxelises its point cloud
   at 1 cm, and the projection of a curved chest onto the coronal plane crowds points closer than that.
 * Ground truth heart quality map: ``q(x) = max_k A exp(-||x - l_k|| / W)`` (the prior's shape,
-  ``planning.prior.PriorMap``) at four true landmarks ``TRUE_HEART_XY`` laid out like the clinical
+  ``auscultate.planning.prior.PriorMap``) at four true landmarks ``TRUE_HEART_XY`` laid out like the clinical
   points: aortic (right 2nd intercostal space) and pulmonic (left 2nd) 6 cm apart, tricuspid at the
   lower left sternal border, mitral at the apex, 6-9 cm apart (body frame: +x is the subject's left).
 * Each run draws a registration error ``d ~ U(-0.02, 0.02)^2`` m and a patient scale ``s ~ U(0.7, 1.3)``;
@@ -29,7 +29,7 @@ We scanned ``A in {0.65, 0.70, 0.75, 0.80, 0.85}`` x ``W in {0.010, 0.015, 0.020
 Fixed 0.621, deviation 0.011; the runner-up A = 0.70, W = 0.03 deviated 0.012). Nothing was tuned after
 that. Note the oracle of this map is 0.75 (a grid point lies on each true landmark).
 
-Measured (``python -m benchmarks.bench_table1 --runs 50``, seed 0; oracle 0.750): SPAR beats Zero and
+Measured (``python -m auscultate.benchmarks.bench_table1 --runs 50``, seed 0; oracle 0.750): SPAR beats Zero and
 Fixed at budget 3 for every acquisition; SPAR-EI at budget 3 is 0.557 (paper 0.549), 1.40x Fixed (paper
 1.26x), 74 % of the oracle; ``bo-plus`` EI at budget 3 is 0.686, 91.5 % of the oracle. Other seeds
 (budget 3): SPAR-EI 0.560 (seed 1), 0.538 (seed 2, below the paper's 0.549: the 95 % CI is about
@@ -39,7 +39,7 @@ readings an exploitative UCB-0.5 hill-climbs the cusp-shaped map, so our Zero/Fi
 0.62-0.66, ours spread 0.57-0.75 (SPAR 0.72-0.75, near the oracle).
 
 Our policies beside the paper's (``--policies``): ``bo`` is Algorithm 1 (the Table I cells);
-``bo-revisit``, ``bo-ebp`` and ``bo-plus`` (see ``planning.policy``) run with the SPAR prior only.
+``bo-revisit``, ``bo-ebp`` and ``bo-plus`` (see ``auscultate.planning.policy``) run with the SPAR prior only.
 
 JSON (``--json``): a list of rows ``{"policy", "acquisition", "prior", "budget", "mean", "ci95": [lo, hi],
 "oracle", "fraction_of_oracle", "paper"}``, one per (policy, acquisition, prior, budget); the Table I
@@ -58,9 +58,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from planning.policy import make_policy
-from planning.prior import PriorMap
-from planning.types import HEART_LANDMARKS, CandidateSet, Region
+from auscultate.planning.policy import make_policy
+from auscultate.planning.prior import PriorMap
+from auscultate.planning.types import HEART_LANDMARKS, CandidateSet, Region
 
 #: True heart landmark positions (coronal x, y in metres): aortic, pulmonic, tricuspid, mitral.
 TRUE_HEART_XY = np.array([[-0.03, 0.05], [0.03, 0.05], [0.015, -0.03], [0.08, -0.05]])

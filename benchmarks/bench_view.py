@@ -5,9 +5,9 @@ A synthetic but exam-shaped session (2 scans of 20k points, 3 phases x 4 regions
 with the project's session log (Foxglove views included). Timed in the same run:
 
 * ``decode``   -- baseline: read and decode the log, no Rerun (what ``view`` must do anyway);
-* ``view``     -- read and decode the log, then :func:`logs.rerun_sink.build_recording` with ``save``;
+* ``view``     -- read and decode the log, then :func:`auscultate.logs.rerun_sink.build_recording` with ``save``;
 * ``map only`` -- ``build_recording`` on already-decoded events, saved (the Rerun part alone);
-* ``foxglove`` -- :func:`logs.foxglove.foxglove_views` over every event (the MCAP writer's extra cost);
+* ``foxglove`` -- :func:`auscultate.logs.foxglove.foxglove_views` over every event (the MCAP writer's extra cost);
 * ``cold``     -- both of the above in a fresh interpreter (imports included), as the CLI runs them;
   the 10 s target is checked on the cold ``view --save``;
 * live sink per event (mean and worst, per event type): how much a live ``RerunSink("save")`` adds to
@@ -31,14 +31,14 @@ from typing import Literal, cast
 
 import numpy as np
 
-from statemachine.machine import STATES as _MACHINE_STATES
+from auscultate.statemachine.machine import STATES as _MACHINE_STATES
 
 _REPO = Path(__file__).resolve().parents[1]
 if __package__ in (None, ""):  # run as a script: make the repository importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from logs.codec import Event, Message, decode_event, encode_event  # noqa: E402
-from logs.messages import (  # noqa: E402
+from auscultate.logs.codec import Event, Message, decode_event, encode_event  # noqa: E402
+from auscultate.logs.messages import (  # noqa: E402
     ApproachPlanned,
     ArmState,
     Audio,
@@ -444,17 +444,17 @@ def synthetic_exam(
 # --------------------------------------------------------------------------------------------- bench
 def _write_mcap(events: list[Event], path: Path) -> str:
     """Write the session with the project's MCAP writer (Foxglove views on); fall back to raw MCAP."""
-    from logs.foxglove import foxglove_views
+    from auscultate.logs.foxglove import foxglove_views
 
     try:
-        from logs.mcap_log import SessionLog
+        from auscultate.logs.mcap_log import SessionLog
     except ImportError:  # the writer is another helper's; keep the bench usable without it
         SessionLog = None  # type: ignore[assignment,misc]  # noqa: N806
     if SessionLog is not None:
         with SessionLog(path, extra_views=foxglove_views) as w:
             for ev in events:
                 w.write(ev)
-        return "logs.mcap_log.SessionLog"
+        return "auscultate.logs.mcap_log.SessionLog"
     from mcap.writer import Writer
 
     with open(path, "wb") as f:
@@ -472,7 +472,7 @@ def _write_mcap(events: list[Event], path: Path) -> str:
 
 def _read(path: Path) -> list[Event]:
     try:
-        from logs.mcap_log import read_log
+        from auscultate.logs.mcap_log import read_log
     except ImportError:
         read_log = None  # type: ignore[assignment]
     if read_log is not None:
@@ -486,15 +486,15 @@ def _read(path: Path) -> list[Event]:
 _COLD_DECODE = """
 import sys
 sys.path.insert(0, {repo!r})
-from logs.mcap_log import read_log
+from auscultate.logs.mcap_log import read_log
 read_log({log!r})
 """
 _COLD_VIEW = """
 import sys
 from pathlib import Path
 sys.path.insert(0, {repo!r})
-from logs.mcap_log import read_log
-from logs.rerun_sink import build_recording
+from auscultate.logs.mcap_log import read_log
+from auscultate.logs.rerun_sink import build_recording
 build_recording(read_log({log!r}), save=Path({rrd!r}))
 """
 
@@ -519,8 +519,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = ap.parse_args(argv)
 
-    from logs.foxglove import foxglove_views
-    from logs.rerun_sink import RerunSink, build_recording
+    from auscultate.logs.foxglove import foxglove_views
+    from auscultate.logs.rerun_sink import RerunSink, build_recording
 
     events = synthetic_exam(args.seed, audio_s=args.audio_s, scan_points=args.scan_points)
     n_audio = sum(1 for e in events if isinstance(e.payload, Audio))

@@ -2,7 +2,7 @@
 
 Run time: :func:`load_default` / :func:`load_model` give a :class:`QualityEstimator` whose
 :meth:`~QualityEstimator.score` maps one mono recording to a :class:`QualityScore` in [0, 1].
-Training (TPOT, imported lazily) lives in :mod:`estimators.train`.
+Training (TPOT, imported lazily) lives in :mod:`auscultate.estimators.train`.
 """
 
 from .audio import AudioError

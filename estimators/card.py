@@ -124,7 +124,7 @@ def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -
 
 
 INTERVALS_NOTE = (
-    "Figures in brackets: 95 % patient-clustered bootstrap intervals (`estimators.evaluate."
+    "Figures in brackets: 95 % patient-clustered bootstrap intervals (`auscultate.estimators.evaluate."
     "bootstrap_intervals`: the patients are drawn with replacement, each with all its recordings, 2000"
     " draws). They show how far a figure could move with other patients of the same kind; a target"
     " inside an interval is neither shown met nor shown missed by that view alone."
@@ -199,7 +199,7 @@ def _clock_only_difference(nest: dict[str, Any], rep: dict[str, Any]) -> str | N
 
 def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | None, list[str]]:
     """``(nested report or None, card lines)`` for ``nested_<structure>.json`` beside the card
-    (:mod:`estimators.nested`); a nested report made with other settings than ``rep`` is named, not used."""
+    (:mod:`auscultate.estimators.nested`); a nested report made with other settings than ``rep`` is named, not used."""
     import json
 
     from .nested import matches
@@ -210,7 +210,7 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
     try:
         nest = json.loads(file.read_text())
     except (OSError, ValueError) as exc:
-        return None, ["", f"`{file.name}` could not be read ({exc}); rerun `python -m estimators.nested`."]
+        return None, ["", f"`{file.name}` could not be read ({exc}); rerun `python -m auscultate.estimators.nested`."]
     diff = matches(nest, rep)
     clock_note = _clock_only_difference(nest, rep) if diff == ["budget"] else None
     if diff and clock_note is None:
@@ -218,7 +218,7 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
             "",
             f"`{file.name}` was made with other settings than this model (they differ in: {', '.join(diff)});"
             " its figures are not shown. Rerun it with this model's settings:"
-            f" `{str(rep.get('command', '')).replace('estimators.train', 'estimators.nested', 1)}`.",
+            f" `{str(rep.get('command', '')).replace('auscultate.estimators.train', 'auscultate.estimators.nested', 1)}`.",
         ]
     folds = nest.get("folds") or []
     pool = nest.get("pooled") or {}
@@ -526,12 +526,12 @@ TRIED = {
 
 
 def _db_per_octave(tilt: float) -> str:
-    """The largest spectral tilt of :func:`estimators.degrade.recolor` (``|H| ~ f ** tilt``) in dB/octave."""
+    """The largest spectral tilt of :func:`auscultate.estimators.degrade.recolor` (``|H| ~ f ** tilt``) in dB/octave."""
     return f"{20 * tilt * math.log10(2):.0f}"
 
 
 def _search_sentence(sel: dict[str, Any]) -> str:
-    """Whether the generations or the clock ended TPOT's search (see ``estimators.train.search_record``)."""
+    """Whether the generations or the clock ended TPOT's search (see ``auscultate.estimators.train.search_record``)."""
     if "tpot_generations_reached" not in sel:
         return ""
     out = f" TPOT evaluated {sel['tpot_generations_reached']} of {sel['tpot_generations_asked']} generations"
@@ -591,7 +591,7 @@ def _fmt(v: Any) -> str:
 
 
 def write_model_card(path: Path, rep: dict[str, Any]) -> None:
-    """Write the markdown card for a training report from :func:`estimators.train.train`."""
+    """Write the markdown card for a training report from :func:`auscultate.estimators.train.train`."""
     s = rep["structure"]
     m, lin, con = rep["model"], rep["baseline_linear"], rep["baseline_constant"]
     nested, nested_lines = _nested_section(Path(path).parent / f"nested_{s}.json", rep)
@@ -690,7 +690,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "  none is ever scored, so every figure below is on the same copies as without them.",
         ]
     lines += [
-        "* **Simulator** recordings (`adapters.sim.sound.synthesize`): label `quality * force_factor(force)`,",
+        "* **Simulator** recordings (`auscultate.adapters.sim.sound.synthesize`): label `quality * force_factor(force)`,",
         "  0 without contact.",
         "",
         f"Split: by patient, 25 % of patients of each dataset held out (seed {rep['seed']}).",
@@ -861,7 +861,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 2:
-        print("usage: python -m estimators.card REPORT.json CARD.md", file=sys.stderr)
+        print("usage: python -m auscultate.estimators.card REPORT.json CARD.md", file=sys.stderr)
         return 2
     write_model_card(Path(args[1]), json.loads(Path(args[0]).read_text()))
     return 0

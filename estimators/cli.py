@@ -155,7 +155,7 @@ def evaluate(
             try:
                 import importlib
 
-                sim_mod = importlib.import_module("adapters.sim.sound")
+                sim_mod = importlib.import_module("auscultate.adapters.sim.sound")
             except ImportError:
                 sim_mod = None
             nd = n_degrade if n_degrade is not None else (6 if structure.value == "heart" else 48)

@@ -99,7 +99,7 @@ def _thin(recs: list[Recording], k: int | None, seed: int) -> list[Recording]:
 
 def labeled_samples(folder: Path, read: Callable[[Path], tuple[np.ndarray, int]] = read_wav) -> list[Sample]:
     """One real sample per rated recording of a clinic's folder (``labels.csv``, see
-    :func:`estimators.datasets.load_labeled_folder`), at its own rate, named by its file."""
+    :func:`auscultate.estimators.datasets.load_labeled_folder`), at its own rate, named by its file."""
     out = []
     for r in load_labeled_folder(folder):
         x, fs = read(r.path)
@@ -118,7 +118,7 @@ class _Cache:
 
 
 DEVICE_TILT = 0.5
-"""``max_tilt`` of :func:`estimators.degrade.recolor` on the evaluated degraded copies (+-3 dB/octave)."""
+"""``max_tilt`` of :func:`auscultate.estimators.degrade.recolor` on the evaluated degraded copies (+-3 dB/octave)."""
 AUGMENT_TILT = 1.5
 """``max_tilt`` on the training-only ``augmented`` copies (+-9 dB/octave): see :func:`build_corpus`."""
 
@@ -209,7 +209,7 @@ def build_corpus(
     ``n_degrade`` degraded versions (random kind, level uniform in [0, 1]) per clean source crop;
     ``n_sim`` simulator recordings; ``labeled`` adds a clinic's rated folder; ``max_sources`` caps the
     number of clean sources and ``max_real`` the recordings kept per real dataset (both for quick
-    tests); ``recolor_sources`` applies :func:`estimators.degrade.recolor` (device augmentation) to every
+    tests); ``recolor_sources`` applies :func:`auscultate.estimators.degrade.recolor` (device augmentation) to every
     degraded copy before degrading it.
 
     ``n_augment`` adds that many more degraded copies per source crop, of kind ``"augmented"``, recoloured
@@ -221,7 +221,7 @@ def build_corpus(
     lung MAE from 0.084 to about 0.067-0.070 on an independent corpus (model card).
 
     ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound
-    module (an object with ``synthesize`` and ``force_factor``, e.g. ``adapters.sim.sound``), passed in
+    module (an object with ``synthesize`` and ``force_factor``, e.g. ``auscultate.adapters.sim.sound``), passed in
     by the caller so that this package imports no other project package; without it no simulator
     samples are made.
     """

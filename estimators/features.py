@@ -366,7 +366,7 @@ def extract_features(
       frame RMS (dropouts, lost contact). The reference is the 95th percentile, not the median, so that a
       recording that is mostly dropout still scores high (with a median reference it scored near 0).
     * ``lost_frac``: ``min(1, max(clip_frac / 0.25, dropout_frac))``, the share of the recording lost
-      to clipping or dropout, clipping scaled by the 25 % at which :mod:`estimators.core` flags a
+      to clipping or dropout, clipping scaled by the 25 % at which :mod:`auscultate.estimators.core` flags a
       recording ``clipped`` (a combined usable-signal detector; with it the fixed-model experiments'
       grouped-CV MAE fell by 0.005 for heart and lung, and by 0.02 on lung clip/dropout copies).
     * Later features (``tonal_*``, ``seg_*``, ``beat_regularity``, ``env_peak_interval_cv``,

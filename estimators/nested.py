@@ -2,25 +2,25 @@
 
 ::
 
-    python -m estimators.nested --structure heart --data ../shared/data --out estimators/models/ \\
+    python -m auscultate.estimators.nested --structure heart --data ../shared/data --out estimators/models/ \\
         --generations 8 --population 16 --cv 4 --max-time-mins 15 --seed 0
 
-:func:`estimators.train.train` searches (TPOT), selects (:func:`estimators.train.select_model`) and fits
+:func:`auscultate.estimators.train.train` searches (TPOT), selects (:func:`auscultate.estimators.train.select_model`) and fits
 on the training patients of one 25 % split, and its ``group_cv`` then refits *that* chosen pipeline on
 other folds: the pipeline's design has seen most of the patients those folds score. Here every step of
 the procedure, TPOT's search, the choice among its families and the final fit, runs again inside each
-outer fold, on that fold's training patients only (:func:`estimators.train.fit_procedure`); the
+outer fold, on that fold's training patients only (:func:`auscultate.estimators.train.fit_procedure`); the
 held-out patients are scored as the run time scores them (windows included). Every real recording is
 then scored by a model whose whole making never saw its patient, and the pooled figures cover all of
 them, not the 44 recordings of one split.
 
 The outer folds are the first fold assignment of the training report's ``group_cv`` (seed + 1), so the
 two can be compared fold by fold. Writes ``<out>/nested_<structure>.json``; the model card shows it
-(:mod:`estimators.card`). No model is saved. Cost: about one TPOT budget per outer fold.
+(:mod:`auscultate.estimators.card`). No model is saved. Cost: about one TPOT budget per outer fold.
 
 TPOT runs on one core (``--n-jobs 1``), so on a machine with more, run fold assignments side by side
 (``--first-assignment 0 --assignments 1`` into one folder, ``--first-assignment 1 --assignments 1``
-into another) and merge them: ``python -m estimators.nested merge OUT.json A/nested_heart.json
+into another) and merge them: ``python -m auscultate.estimators.nested merge OUT.json A/nested_heart.json
 B/nested_heart.json`` (:func:`merge`) gives the report one ``--assignments 2`` run would have given.
 """
 
@@ -88,7 +88,7 @@ def nested_cv(
     max_sources: int | None = None,
     max_real: int | None = None,
     labeled: Path | None = None,
-    sim_module: str | None = "adapters.sim.sound",
+    sim_module: str | None = "auscultate.adapters.sim.sound",
     features: str = "all",
     families: int = 4,
     selection_rule: str = "inner-cv",
@@ -364,11 +364,11 @@ def _candidates_pooled(
 
 
 def merge_main(argv: list[str]) -> int:
-    """``python -m estimators.nested merge OUT.json PART.json PART.json ...`` (:func:`merge`)."""
+    """``python -m auscultate.estimators.nested merge OUT.json PART.json PART.json ...`` (:func:`merge`)."""
     import argparse
 
     p = argparse.ArgumentParser(
-        prog="python -m estimators.nested merge",
+        prog="python -m auscultate.estimators.nested merge",
         description="Merge nested CV reports of distinct fold assignments of the same procedure into one.",
     )
     p.add_argument(
@@ -383,7 +383,7 @@ def merge_main(argv: list[str]) -> int:
                 parts.append(json.loads(f.read_text()))
             except (OSError, ValueError) as exc:
                 raise TrainError(f"cannot read {f} as a nested report: {exc}") from exc
-        cmd = "python -m estimators.nested merge " + " ".join(argv)
+        cmd = "python -m auscultate.estimators.nested merge " + " ".join(argv)
         rep = merge(parts, command=cmd)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -405,7 +405,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["merge"]:
         return merge_main(argv[1:])
     p = build_parser()
-    p.prog = "python -m estimators.nested"
+    p.prog = "python -m auscultate.estimators.nested"
     p.description = __doc__.split("\n")[0]
     p.add_argument("--outer-folds", type=int, default=5, help="patient-grouped outer folds (5)")
     p.add_argument(
@@ -421,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
         help="fold assignments (seeds seed+1, seed+2, ...: the training report's); each costs outer-folds TPOT runs",
     )
     args = p.parse_args(argv)
-    cmd = "python -m estimators.nested " + " ".join(argv)
+    cmd = "python -m auscultate.estimators.nested " + " ".join(argv)
     try:
         rep = nested_cv(
             args.structure,

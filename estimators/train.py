@@ -2,10 +2,10 @@
 
 One command makes a committed default model and its card::
 
-    python -m estimators.train --structure heart --data ../shared/data --out estimators/models/
+    python -m auscultate.estimators.train --structure heart --data ../shared/data --out estimators/models/
 
-Steps: build the corpus (:mod:`estimators.corpus`), featurise every sample with the run-time code path
-(:func:`estimators.core.featurize`), split by patient (25 % of patients per dataset held out, the
+Steps: build the corpus (:mod:`auscultate.estimators.corpus`), featurise every sample with the run-time code path
+(:func:`auscultate.estimators.core.featurize`), split by patient (25 % of patients per dataset held out, the
 paper's 25 % test split), run ``TPOTRegressor`` (scikit-learn scalers + regressors only, so the saved
 ``fitted_pipeline_`` loads without TPOT) with patient-grouped inner CV folds, then evaluate on the
 held-out patients beside two baselines fitted on the same rows (a constant predictor and
@@ -98,7 +98,7 @@ def featurize_samples(
 def featurize_sample_windows(
     samples: Sequence[Sample], structure: Structure, rule: WindowRule, progress: bool = True
 ) -> list[np.ndarray | None]:
-    """Per sample, its window feature rows (:func:`estimators.core.featurize_windows`), ``None`` for
+    """Per sample, its window feature rows (:func:`auscultate.estimators.core.featurize_windows`), ``None`` for
     ``augmented`` copies (never scored)."""
     from rich.progress import Progress
 
@@ -440,7 +440,7 @@ def train(
     max_real: int | None = None,
     labeled: Path | None = None,
     test_fraction: float = 0.25,
-    sim_module: str | None = "adapters.sim.sound",
+    sim_module: str | None = "auscultate.adapters.sim.sound",
     command: str = "",
     progress: bool = True,
     write_card: bool = True,
@@ -454,15 +454,15 @@ def train(
     """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
 
     ``features``: ``"all"`` (every feature of :data:`FEATURE_NAMES`) or ``"detectors"`` (only
-    :data:`estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
+    :data:`auscultate.estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
     ``FunctionTransformer`` so that it still takes the full feature vector). ``families``: how many of
     TPOT's best regressor families :func:`select_model` chooses among (1 = TPOT's own pick), by the rule
     ``selection_rule`` (:data:`SELECTION_RULES`).
     ``n_augment``: training-only recoloured degraded copies per source crop (see
-    :func:`estimators.corpus.build_corpus`). TPOT searches on the other rows (its search is then the same
+    :func:`auscultate.estimators.corpus.build_corpus`). TPOT searches on the other rows (its search is then the same
     with or without them); the chosen pipeline is refitted on the training patients' rows including
     their augmented copies, and so is every CV fold's model. No augmented copy is ever scored.
-    ``windows``: score each evaluated recording by its windows (:class:`estimators.core.WindowRule`, saved
+    ``windows``: score each evaluated recording by its windows (:class:`auscultate.estimators.core.WindowRule`, saved
     in the model so that run-time scoring does the same); the model is fitted on whole-recording rows.
     """
     check_arguments(structure, data_root, features, selection_rule)
@@ -628,7 +628,7 @@ def prepare_corpus(
     windows: WindowRule | None,
     progress: bool,
 ) -> tuple[list[Sample], np.ndarray, np.ndarray, list[np.ndarray | None] | None]:
-    """``(samples, X, flagged, window_rows)``: the corpus (:func:`estimators.corpus.build_corpus`) and
+    """``(samples, X, flagged, window_rows)``: the corpus (:func:`auscultate.estimators.corpus.build_corpus`) and
     its features as the run time computes them (window rows only with a window rule)."""
     samples = build_corpus(
         structure,
@@ -673,7 +673,7 @@ def fit_procedure(
     copies when there are any, and with ``features="detectors"`` a column-selecting first step so that
     the model takes the full feature vector. Returns ``(model, selection record, features used)``.
 
-    :func:`train` runs it once on the split's training patients; :mod:`estimators.nested` once per outer
+    :func:`train` runs it once on the split's training patients; :mod:`auscultate.estimators.nested` once per outer
     fold, so that no choice of the procedure sees the patients a fold scores."""
     from sklearn.base import clone
     from sklearn.pipeline import Pipeline
@@ -826,7 +826,7 @@ def _counts(samples: Sequence[Sample]) -> dict[str, int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m estimators.train", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m auscultate.estimators.train", description=__doc__.split("\n")[0])
     p.add_argument("--structure", choices=["heart", "lung"], required=True)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--out", type=Path, default=MODELS_DIR)
@@ -880,7 +880,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-data", action="store_true", help="use only --labeled and the simulator")
     p.add_argument("--labeled", type=Path, default=None, help="folder with WAVs + labels.csv (file,quality)")
     p.add_argument(
-        "--sim-module", default="adapters.sim.sound", help="module with synthesize/force_factor; '' for none"
+        "--sim-module", default="auscultate.adapters.sim.sound", help="module with synthesize/force_factor; '' for none"
     )
     p.add_argument(
         "--paper-budget", action="store_true", help="generations 100, population 100 (the paper's)"
@@ -902,7 +902,7 @@ def window_rule_from_args(args: argparse.Namespace) -> WindowRule | None:
 
 
 def procedure_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The keyword arguments of :func:`train` (and :func:`estimators.nested.nested_cv`) that the parsed
+    """The keyword arguments of :func:`train` (and :func:`auscultate.estimators.nested.nested_cv`) that the parsed
     options give, with the per-structure defaults filled in; a bad window rule raises ``ValueError``."""
     heart = args.structure == "heart"
     if args.paper_budget:
@@ -930,7 +930,7 @@ def procedure_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    cmd = "python -m estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
+    cmd = "python -m auscultate.estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
         kw = procedure_kwargs(args)
         rep = train(

@@ -134,7 +134,7 @@ def encode_wire(msg: Message) -> bytes:
 def _hints(cls: type) -> dict[str, Any]:
     h = _HINTS.get(cls)
     if h is None:
-        import logs.messages as _m  # noqa: F401  (make every forward reference resolvable)
+        import auscultate.logs.messages as _m  # noqa: F401  (make every forward reference resolvable)
 
         h = typing.get_type_hints(cls)
         _HINTS[cls] = h
@@ -413,7 +413,7 @@ def event_schema(cls: type[Message]) -> bytes:
 
 
 def all_message_types(kinds: Iterable[Kind] | None = None) -> list[type[Message]]:
-    import logs.messages as _m  # noqa: F401
+    import auscultate.logs.messages as _m  # noqa: F401
 
     ks = set(kinds) if kinds is not None else None
     return [c for c in REGISTRY.values() if ks is None or c.KIND in ks]

@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from logs.codec import Event, Message
-from logs.messages import (
+from auscultate.logs.codec import Event, Message
+from auscultate.logs.messages import (
     ApproachPlanned,
     Audio,
     DeviceFault,

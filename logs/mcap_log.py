@@ -31,8 +31,8 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-import logs.messages  # noqa: F401  (registers every message type)
-from logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
+import auscultate.logs.messages  # noqa: F401  (registers every message type)
+from auscultate.logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "auscultate"

@@ -20,7 +20,7 @@ from typing import Literal
 
 import numpy as np
 
-from logs.codec import Message, message, register_upcaster
+from auscultate.logs.codec import Message, message, register_upcaster
 
 Pose7 = tuple[float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]

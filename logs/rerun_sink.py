@@ -73,8 +73,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from logs.codec import Event, Message
-from logs.messages import (
+from auscultate.logs.codec import Event, Message
+from auscultate.logs.messages import (
     AbortRequest,
     ApproachPlanned,
     ArmState,

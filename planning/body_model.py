@@ -1,6 +1,6 @@
 """Parametric, labelled upper-body surface models (reference models and simulated patients).
 
-Body frame (see :mod:`planning.types`): metres, +x the subject's left, +y up, +z out of the chest.
+Body frame (see :mod:`auscultate.planning.types`): metres, +x the subject's left, +y up, +z out of the chest.
 The origin is on the body's mid-line at the pelvis (bottom of the torso), with z = 0 the coronal plane
 that separates the front and back halves of the torso.
 
@@ -19,7 +19,7 @@ control values at fixed fractions of the torso length; the control values follow
 (anthropometric trends: girth grows with BMI, the abdomen grows fastest; shoulders are skeletal and
 scale with height; female torsos have narrower shoulders, wider hips and breasts). Because the surface is
 an explicit height field per side, the registration can fit its parameters to a scan by least squares
-(:mod:`planning.registration`).
+(:mod:`auscultate.planning.registration`).
 
 Landmarks are placed by the clinical rules (Bickley, *Bates' Guide to Physical Examination*): aortic =
 2nd intercostal space (ICS) right sternal border, pulmonic = 2nd ICS left sternal border, tricuspid =
@@ -45,7 +45,7 @@ from typing import Literal
 
 import numpy as np
 
-from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
+from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
 ALL_LANDMARKS: tuple[str, ...] = FRONT_LANDMARKS + BACK_LANDMARKS
 
@@ -614,7 +614,7 @@ def patient_references(sex: Literal["male", "female"] | None, height_m: float | 
     ``CHILD_BMI_BELOW_M``, adult ones above (the MakeHuman 1.47 m heavy woman registered with child BMIs:
     mitral point 34-55 mm off, once judged good; with adult BMIs 24-41 mm).
     Known stature removes the ambiguity a one-side scan leaves about the torso's length (a child's front
-    is fitted almost as well by a small adult, see :mod:`planning.registration`). Cached per argument.
+    is fitted almost as well by a small adult, see :mod:`auscultate.planning.registration`). Cached per argument.
     Raises :class:`BodyModelError` for a height outside 1.2-2.3 m.
     """
     if height_m is not None and not (1.2 <= height_m <= 2.3):

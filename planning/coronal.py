@@ -1,6 +1,6 @@
 """Coronal projection of a scan and the regions of interest around registered landmarks.
 
-After registration (:mod:`planning.registration`) the scan is voxel-down-sampled (0.01 m, the paper's
+After registration (:mod:`auscultate.planning.registration`) the scan is voxel-down-sampled (0.01 m, the paper's
 value, about half a stethoscope diameter), normals are estimated (Open3D, 30 nearest neighbours) and
 oriented out of the body, and every point is projected on the coronal plane of the registered body frame:
 
@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 
-from planning.types import CandidateSet, Region, Structure
+from auscultate.planning.types import CandidateSet, Region, Structure
 
 
 class CoronalError(ValueError):

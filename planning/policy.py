@@ -40,10 +40,10 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from planning.acquisition import AcquisitionSpec, argmax_masked, parse_acquisition
-from planning.prior import PriorMap
-from planning.spargp import PriorMode, SparGP
-from planning.types import CandidateSet, Region
+from auscultate.planning.acquisition import AcquisitionSpec, argmax_masked, parse_acquisition
+from auscultate.planning.prior import PriorMap
+from auscultate.planning.spargp import PriorMode, SparGP
+from auscultate.planning.types import CandidateSet, Region
 
 __all__ = [
     "BOPolicy",

@@ -152,7 +152,7 @@ def prior_from_landmarks(
 ) -> PriorMap:
     """Build ``mu_o`` from registered landmarks: one bump of height ``amplitude`` at each of ``names``.
 
-    ``landmarks_xy`` maps landmark names (``planning.types``) to coronal positions (2,) in metres.
+    ``landmarks_xy`` maps landmark names (``auscultate.planning.types``) to coronal positions (2,) in metres.
     ``amplitude`` is one peak quality for all landmarks or one per name.
     """
     if len(names) == 0:

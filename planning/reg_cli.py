@@ -1,7 +1,7 @@
 """`auscultate register SCAN.ply [--side front|back] [--sex male|female] [--height M] [--json]`.
 
 Registers a point-cloud file; ``--sex`` and ``--height`` (when the record gives them) select references of
-the patient's sex and stature (:func:`planning.body_model.patient_references`).
+the patient's sex and stature (:func:`auscultate.planning.body_model.patient_references`).
 
 Prints the landmarks (name, x, y, z in the scan's frame), the fitness and the verdict; with ``--json`` one
 object ``{"landmarks": {name: [x, y, z]}, "fitness", "residual_m", "verdict", "reasons", "reference",
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import typer
 
-from planning.registration import RegistrationInputError, read_point_cloud, register
+from auscultate.planning.registration import RegistrationInputError, read_point_cloud, register
 
 
 def register_command(

@@ -20,7 +20,7 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
 3. **Non-rigid registration by shape fitting** (Levenberg-Marquardt, Geman-McClure loss). Nearest-point
    non-rigid ICP (Amberg et al. 2007; trimesh ``nricp_amberg``) lets the template slide vertically along
    the featureless torso (the issue's prototype: nipple MAE 0.023 m). We instead fit the parameters of
-   the parametric body (:mod:`planning.body_model`: BMI, shoulder width, girth, chest, belly and breast
+   the parametric body (:mod:`auscultate.planning.body_model`: BMI, shoulder width, girth, chest, belly and breast
    depth, torso length) together with a rigid correction, minimising the radial distance of every scan
    point to the explicit surface,
 
@@ -57,7 +57,7 @@ Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
    11-year-old from a small adult (the torso's length is weakly observed from one side), so when the two
    are that close the adult landmark rules are left to the operator.
 
-A user-given, non-parametric reference (:func:`planning.body_model.load_reference`) is registered by the
+A user-given, non-parametric reference (:func:`auscultate.planning.body_model.load_reference`) is registered by the
 paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead. :func:`manual_registration` is the operator's
 path when the verdict is doubtful.
 """
@@ -75,7 +75,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from planning.body_model import (
+from auscultate.planning.body_model import (
     BodyModel,
     BodyModelError,
     BodyShape,
@@ -85,7 +85,7 @@ from planning.body_model import (
     patient_references,
     reference_models,
 )
-from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
+from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
 VOXEL_M = 0.01
 FIT_TOL_M = 0.01
@@ -631,7 +631,7 @@ def register(
     ``points`` (N, 3) metres in any rigid frame; ``normals`` optional (pointing to the camera). Returns
     the side's landmarks in the scan frame and the verdict figures (module docstring). Deterministic for
     a given ``seed``. ``patient_sex`` / ``patient_height_m``, when known and no ``references`` are given,
-    select :func:`planning.body_model.patient_references` instead of the built-in set. Raises
+    select :func:`auscultate.planning.body_model.patient_references` instead of the built-in set. Raises
     :class:`RegistrationInputError` for unusable input. Open3D's console warnings are silenced for the
     call (they go to stdout and would corrupt ``--json`` output).
     """

@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from planning.body_model import BodyModel
+from auscultate.planning.body_model import BodyModel
 
 
 class ScanSimError(ValueError):

@@ -1,7 +1,7 @@
 """SPAR-GP: a semi-parametric residual Gaussian process (Zhu, Smith, Hauser, RA-L 2022, Sec. "SPAR-GP").
 
 The quality field is modelled as ``e(x) ~ mu_theta(x) + f(x)`` with ``mu_theta`` the prior map
-(``planning.prior.PriorMap``) and ``f ~ GP(0, k)`` with the squared-exponential kernel
+(``auscultate.planning.prior.PriorMap``) and ``f ~ GP(0, k)`` with the squared-exponential kernel
 
     k(x, x') = s2 * exp(-||x - x'||^2 / (2 l^2)),     l = length_scale (0.02 m in the paper).
 
@@ -40,7 +40,7 @@ from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from scipy.optimize import minimize
 from scipy.spatial.distance import cdist
 
-from planning.prior import PriorMap
+from auscultate.planning.prior import PriorMap
 
 __all__ = ["PriorMode", "SparGP", "SparGPError", "se_kernel"]
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from adapters.contracts import (
+from auscultate.adapters.contracts import (
     Arm,
     DepthCamera,
     DeviceError,
@@ -42,11 +42,11 @@ from adapters.contracts import (
     SimClock,
     Stethoscope,
 )
-from logs import messages as m
-from logs.codec import Event, Message, encode_event, encode_payload
-from logs.mcap_log import LogError, ReadReport, read_log
-from statemachine.config import ExamConfig, config_from_json, load_config
-from statemachine.exam import Components, Exam
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event, Message, encode_event, encode_payload
+from auscultate.logs.mcap_log import LogError, ReadReport, read_log
+from auscultate.statemachine.config import ExamConfig, config_from_json, load_config
+from auscultate.statemachine.exam import Components, Exam
 
 COMPARED_KINDS = ("decision", "request")
 FLOAT_RTOL = 1e-9
@@ -429,7 +429,7 @@ def replay_events(
     if rep.stopped and rep.identical:
         # everything compared was identical, but the re-run needed more than the log holds
         rep.identical = False
-        rep.divergences.append(Divergence(new[-1].seq + 1 if new else 1, "replay.stopped", "", rep.stopped, ""))
+        rep.divergences.append(Divergence(new[-1].seq + 1 if new else 1, "auscultate.replay.stopped", "", rep.stopped, ""))
     return rep, new
 
 

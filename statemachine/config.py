@@ -90,7 +90,7 @@ class MotionConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Limits enforced at the arm adapter boundary (``adapters.safety.SafeArm``); the clamped command is
+    """Limits enforced at the arm adapter boundary (``auscultate.adapters.safety.SafeArm``); the clamped command is
     what gets logged. 15 N is far under ISO/TS 15066's 140 N quasi-static chest limit."""
 
     force_limit_n: float = field(default=15.0, metadata=_rng(1.0, 60.0))

@@ -2,11 +2,11 @@
 every request, reply and decision as an event.
 
 Each state has one handler (``_do_<State>``). A handler asks a device for something (through the
-contracts in :mod:`adapters.contracts`), emits the request and the reply as events, computes what
+contracts in :mod:`auscultate.adapters.contracts`), emits the request and the reply as events, computes what
 follows (registration, plans, BO choices, quality estimates: decisions), and fires the next trigger.
 Between handlers the loop polls the operator (abort, pause, review, confirmations) without blocking.
 
-Faults: a :class:`~adapters.contracts.DeviceError` is logged as a ``device.fault`` input and handled
+Faults: a :class:`~auscultate.adapters.contracts.DeviceError` is logged as a ``device.fault`` input and handled
 by :data:`FAULT_POLICY` — recover (re-record, skip the point) or abort safely. ``Abort`` always stops
 the arm, retracts along the contact normal, goes home and records the reason, whatever state it came
 from. Nothing here reads the wall clock, the environment or a global RNG: clock, seed, config and
@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from adapters.contracts import Arm, Clock, DeviceError, Devices
-from logs import messages as m
-from logs.codec import Event, Message
-from statemachine.config import ExamConfig
-from statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
-from statemachine.state import ExamState, apply
+from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event, Message
+from auscultate.statemachine.config import ExamConfig
+from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
+from auscultate.statemachine.state import ExamState, apply
 
 #: estimator flags on which the exam records once more before it accepts the (zero) score
 RERECORD_FLAGS = frozenset({"silent", "clipped", "invalid_audio"})
@@ -61,12 +61,12 @@ class Components:
 
 def default_components() -> Components:
     """The real registration, prior, SPAR-GP BO, motion planning and quality estimators."""
-    from estimators import load_default
-    from planning.coronal import build_regions, candidate_set, project_xy
-    from planning.motion import approach_pose
-    from planning.policy import make_policy
-    from planning.prior import prior_from_landmarks
-    from planning.registration import register
+    from auscultate.estimators import load_default
+    from auscultate.planning.coronal import build_regions, candidate_set, project_xy
+    from auscultate.planning.motion import approach_pose
+    from auscultate.planning.policy import make_policy
+    from auscultate.planning.prior import prior_from_landmarks
+    from auscultate.planning.registration import register
 
     return Components(
         register=register,
@@ -125,7 +125,7 @@ class Exam(ExamModel):
         self.on_event = on_event
         self.xs = ExamState()
         self._seq = 0
-        from adapters.safety import SafeArm, SafetyLimits
+        from auscultate.adapters.safety import SafeArm, SafetyLimits
 
         sc = cfg.safety
         limits = SafetyLimits(
@@ -257,7 +257,7 @@ class Exam(ExamModel):
         }
 
     def _regions_total(self) -> int:
-        from planning.types import landmarks_for
+        from auscultate.planning.types import landmarks_for
 
         return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)  # type: ignore[arg-type,misc]
 
@@ -477,7 +477,7 @@ class Exam(ExamModel):
         self.fire("accept")
 
     def _do_Plan(self) -> None:
-        from planning.types import landmarks_for
+        from auscultate.planning.types import landmarks_for
 
         ph = self.phase
         reg = self._regs[ph.side]

@@ -17,12 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from adapters.contracts import Devices, SimClock
-from logs.codec import Event
-from logs.mcap_log import SessionLog
-from statemachine import machine
-from statemachine.config import ExamConfig
-from statemachine.exam import Components, Exam, ExamResult
+from auscultate.adapters.contracts import Devices, SimClock
+from auscultate.logs.codec import Event
+from auscultate.logs.mcap_log import SessionLog
+from auscultate.statemachine import machine
+from auscultate.statemachine.config import ExamConfig
+from auscultate.statemachine.exam import Components, Exam, ExamResult
 
 PACKAGES = (
     "transitions", "rerun-sdk", "mcap", "numpy", "scipy", "open3d-cpu", "open3d", "scikit-learn",
@@ -100,7 +100,7 @@ class RunOutcome:
 
 def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
     """Run a complete exam with simulated devices (in process, or served over Zenoh with ``connect``)."""
-    from adapters.factory import make_devices
+    from auscultate.adapters.factory import make_devices
 
     sid = session_id_for(opts.seed, cfg)
     out = prepare_out(opts.out, sid, opts.force)
@@ -135,7 +135,7 @@ def run_with_devices(
         return exam_holder[0].machine.state if exam_holder else "Idle"
 
     if opts.faults:
-        from adapters.faults import inject_faults, parse_fault
+        from auscultate.adapters.faults import inject_faults, parse_fault
 
         devices = inject_faults(devices, [parse_fault(f) for f in opts.faults], state)
     bind = getattr(devices.operator, "bind_state", None)
@@ -163,7 +163,7 @@ def run_with_devices(
     log_path = out / "session.mcap"
     extra = None
     try:
-        from logs.foxglove import foxglove_views
+        from auscultate.logs.foxglove import foxglove_views
 
         extra = foxglove_views
     except ImportError:
@@ -173,7 +173,7 @@ def run_with_devices(
     rerun_sink = None
     rrd_path: Path | None = None
     if opts.rerun != "none":
-        from logs.rerun_sink import RerunSink
+        from auscultate.logs.rerun_sink import RerunSink
 
         rrd_path = out / "session.rrd" if opts.rerun == "save" else None
         rerun_sink = RerunSink(opts.rerun, session_id=sid, path=rrd_path, on_error=sink_errors.append)  # type: ignore[arg-type]

@@ -10,8 +10,8 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from logs import messages as m
-from logs.codec import Event
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event
 
 
 class FoldError(ValueError):

@@ -1,3 +1,3 @@
 """Test configuration: import ``planning`` first so Open3D runs single-threaded (bitwise-repeatable)."""
 
-import planning  # noqa: F401
+import auscultate.planning  # noqa: F401

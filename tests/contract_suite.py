@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from adapters.contracts import Clock, DeviceError, DeviceFault, Devices
-from logs.messages import (
+from auscultate.adapters.contracts import Clock, DeviceError, DeviceFault, Devices
+from auscultate.logs.messages import (
     ArmState,
     Audio,
     HomeRequest,
@@ -31,7 +31,7 @@ from logs.messages import (
     Stopped,
     StopRequest,
 )
-from planning.motion import approach_pose, linear_move_duration, pose_distance
+from auscultate.planning.motion import approach_pose, linear_move_duration, pose_distance
 
 V_MAX, W_MAX = 0.065, 1.0
 F_TARGET, F_LIMIT = 7.0, 15.0

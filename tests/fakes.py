@@ -14,9 +14,17 @@ from typing import Any
 
 import numpy as np
 
-from adapters.contracts import Arm, DepthCamera, DeviceFault, Devices, Operator, SimClock, Stethoscope
-from logs import messages as m
-from planning.types import CandidateSet, Region, landmarks_for
+from auscultate.adapters.contracts import (
+    Arm,
+    DepthCamera,
+    DeviceFault,
+    Devices,
+    Operator,
+    SimClock,
+    Stethoscope,
+)
+from auscultate.logs import messages as m
+from auscultate.planning.types import CandidateSet, Region, landmarks_for
 
 HOME: m.Pose7 = (0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0)
 
@@ -293,7 +301,7 @@ class RmsEstimator:
 
 
 def fake_components() -> Any:
-    from statemachine.exam import Components
+    from auscultate.statemachine.exam import Components
 
     return Components(
         register=fake_register,

@@ -10,10 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-from adapters.contracts import SimClock
-from logs.mcap_log import SessionLog
-from statemachine.config import ExamConfig
-from statemachine.exam import Exam
+from auscultate.adapters.contracts import SimClock
+from auscultate.logs.mcap_log import SessionLog
+from auscultate.statemachine.config import ExamConfig
+from auscultate.statemachine.exam import Exam
 from tests.fakes import FakeStethoscope, fake_components, fake_devices
 
 

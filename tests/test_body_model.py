@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planning.body_model import (
+from auscultate.planning.body_model import (
     ALL_LANDMARKS,
     BodyModelError,
     BodyShape,
@@ -88,7 +88,7 @@ def test_reference_models_cached_and_varied() -> None:
 
 
 def test_breast_drop_lowers_nipples_and_breasts_only() -> None:
-    from planning.body_model import _profile, landmark_xy
+    from auscultate.planning.body_model import _profile, landmark_xy
 
     base = BodyShape(bmi=30, height_m=1.6, sex="female")
     hung = BodyShape(bmi=30, height_m=1.6, sex="female", breast_drop=0.04)
@@ -129,7 +129,7 @@ def test_load_reference_round_trip_and_errors(tmp_path: Path) -> None:
 def test_makehuman_clinical_vertices_rederive() -> None:
     if not DATA.is_dir():
         pytest.skip(f"MakeHuman meshes not found at {DATA}")
-    from planning.reference.makehuman_hm08 import (
+    from auscultate.planning.reference.makehuman_hm08 import (
         CLINICAL_VERTICES,
         _read_obj,
         derive_clinical_vertices,

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from logs.codec import encode_event
-from logs.mcap_log import read_log
+from auscultate.logs.codec import encode_event
+from auscultate.logs.mcap_log import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ["--set", "phases=front:heart", "--set", "recording.seconds=2", "--set", "bo.n_max=2"]
@@ -149,7 +149,7 @@ def test_heart_estimates_in_the_log_carry_their_window_scores(tmp_path):
     """A 7 s heart recording is scored by its three 3 s windows; the log keeps each window's score."""
     import numpy as np
 
-    from logs.messages import QualityEstimated
+    from auscultate.logs.messages import QualityEstimated
 
     out = tmp_path / "w"
     args = ["--set", "phases=front:heart", "--set", "recording.seconds=7", "--set", "bo.n_max=2"]

@@ -13,9 +13,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import logs.messages  # noqa: F401
-from logs import codec
-from logs.codec import (
+import auscultate.logs.messages  # noqa: F401
+from auscultate.logs import codec
+from auscultate.logs.codec import (
     REGISTRY,
     CodecError,
     Event,
@@ -100,7 +100,7 @@ def test_type_names_are_stable_and_not_module_paths():
 
 
 def test_malformed_payloads_are_rejected_with_a_clear_message():
-    from logs.messages import Audio, PressRequest
+    from auscultate.logs.messages import Audio, PressRequest
 
     with pytest.raises(CodecError, match="not JSON"):
         decode_wire(b"\xff\x00garbage")
@@ -120,7 +120,7 @@ def test_malformed_payloads_are_rejected_with_a_clear_message():
 
 
 def test_newer_versions_are_refused_and_older_ones_upcast():
-    from logs.codec import Message, message, register_upcaster
+    from auscultate.logs.codec import Message, message, register_upcaster
 
     @message("test.upcast_demo", 2, "decision")
     class Demo(Message):
@@ -141,8 +141,8 @@ def test_newer_versions_are_refused_and_older_ones_upcast():
 
 def test_quality_estimated_version_1_reads_with_no_window_scores():
     """Logs written before the estimator scored by windows (version 1) still read, as version 2."""
-    from logs.codec import decode_dict
-    from logs.messages import QualityEstimated
+    from auscultate.logs.codec import decode_dict
+    from auscultate.logs.messages import QualityEstimated
 
     v1 = {
         "structure": "heart",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from statemachine.config import ConfigError, ExamConfig, config_from_json, load_config, to_toml
+from auscultate.statemachine.config import ConfigError, ExamConfig, config_from_json, load_config, to_toml
 
 
 def test_defaults_are_the_papers_numbers():

@@ -17,15 +17,15 @@ from pathlib import Path
 import pytest
 from rich.console import Console
 
-from adapters.console import (
+from auscultate.adapters.console import (
     ConsoleOperator,
     LandmarkLineError,
     parse_landmark_line,
     remaining_seconds,
     render_status,
 )
-from adapters.contracts import OperatorInput
-from logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision
+from auscultate.adapters.contracts import OperatorInput
+from auscultate.logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -234,7 +234,7 @@ def test_keys_under_tmux(tmp_path: Path) -> None:
             f"""
             import sys, time
             sys.path.insert(0, {str(REPO)!r})
-            from adapters.console import ConsoleOperator
+            from auscultate.adapters.console import ConsoleOperator
             op = ConsoleOperator()
             op.connect()
             op.show({{"state": "Press"}})

@@ -6,9 +6,9 @@ from collections.abc import Iterator
 
 import pytest
 
-from adapters.contracts import SimClock
-from adapters.sim import make_sim_devices
-from adapters.sim.camera import SCAN_DURATION_S
+from auscultate.adapters.contracts import SimClock
+from auscultate.adapters.sim import make_sim_devices
+from auscultate.adapters.sim.camera import SCAN_DURATION_S
 from tests.contract_suite import Cell, DeviceContract
 
 

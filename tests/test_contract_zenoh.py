@@ -1,6 +1,6 @@
 """The device contract suite over Zenoh: simulated devices served from a SEPARATE PROCESS on loopback.
 
-The server is ``python -m adapters.zenoh.cli --sim --listen tcp/127.0.0.1:<free port>``; the clients
+The server is ``python -m auscultate.adapters.zenoh.cli --sim --listen tcp/127.0.0.1:<free port>``; the clients
 (ZenohArm, ZenohCamera, ZenohStethoscope, ZenohOperator) run in the test process. Also checked here:
 malformed payloads in both directions, timeouts, lost liveliness and a missing server.
 """
@@ -23,19 +23,19 @@ from typing import Any
 import pytest
 import zenoh
 
-from adapters.contracts import (
+from auscultate.adapters.contracts import (
     DeviceLost,
     DeviceNotConnected,
     DeviceTimeout,
     PayloadError,
     SimClock,
 )
-from adapters.factory import make_devices
-from adapters.sim.camera import SCAN_DURATION_S
-from adapters.zenoh.client import Timeouts, ZenohCamera, ZenohLink, ZenohOperator, send_operator
-from adapters.zenoh.config import ZenohSettings, device_key, open_session
-from logs.codec import decode_wire, encode_wire
-from logs.messages import AbortRequest, DeviceFault, DeviceIdentity, RecordRequest, ScanRequest
+from auscultate.adapters.factory import make_devices
+from auscultate.adapters.sim.camera import SCAN_DURATION_S
+from auscultate.adapters.zenoh.client import Timeouts, ZenohCamera, ZenohLink, ZenohOperator, send_operator
+from auscultate.adapters.zenoh.config import ZenohSettings, device_key, open_session
+from auscultate.logs.codec import decode_wire, encode_wire
+from auscultate.logs.messages import AbortRequest, DeviceFault, DeviceIdentity, RecordRequest, ScanRequest
 from tests.contract_suite import Cell, DeviceContract
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,7 +49,7 @@ def free_port() -> int:
 
 
 class ServerProcess:
-    """``python -m adapters.zenoh.cli`` in a child process; waits for its READY line."""
+    """``python -m auscultate.adapters.zenoh.cli`` in a child process; waits for its READY line."""
 
     def __init__(self, seed: int = 11, bmi: float = 27.0) -> None:
         self.port = free_port()
@@ -59,7 +59,7 @@ class ServerProcess:
             [
                 sys.executable,
                 "-m",
-                "adapters.zenoh.cli",
+                "auscultate.adapters.zenoh.cli",
                 "--sim",
                 "--listen",
                 self.endpoint,
@@ -213,7 +213,7 @@ def test_missing_server_is_not_connected() -> None:
 
 
 def test_non_loopback_endpoint_is_refused() -> None:
-    from adapters.factory import DeviceConfigError
+    from auscultate.adapters.factory import DeviceConfigError
 
     with pytest.raises(DeviceConfigError, match="loopback"):
         make_devices("zenoh", seed=0, clock=SimClock(), connect="tcp/192.0.2.1:7447")
@@ -270,8 +270,8 @@ def test_abort_without_exam_times_out(server: ServerProcess) -> None:
 
 
 def test_operator_command_delivers_review_and_pause(server: ServerProcess) -> None:
-    from adapters.zenoh.cli import operator_command
-    from logs.messages import PauseRequest, ReviewDecision
+    from auscultate.adapters.zenoh.cli import operator_command
+    from auscultate.logs.messages import PauseRequest, ReviewDecision
 
     op = ZenohOperator(ZenohLink(server.endpoint), "sim")
     op.connect()
@@ -287,7 +287,7 @@ def test_operator_command_delivers_review_and_pause(server: ServerProcess) -> No
 
 
 def test_devices_command_refuses_bad_options() -> None:
-    from adapters.zenoh.cli import DevicesCommandError, devices_command
+    from auscultate.adapters.zenoh.cli import DevicesCommandError, devices_command
 
     with pytest.raises(DevicesCommandError, match="loopback"):
         devices_command(listen="tcp/10.1.2.3:7447")
@@ -301,9 +301,9 @@ def test_devices_command_refuses_bad_options() -> None:
 
 def test_remote_and_in_process_simulation_give_identical_replies_and_times() -> None:
     """Same seed, same requests: the served world answers byte for byte like the in-process one."""
-    from adapters.contracts import Devices
-    from logs.messages import MoveLinearRequest, PressRequest, RetractRequest
-    from planning.motion import approach_pose
+    from auscultate.adapters.contracts import Devices
+    from auscultate.logs.messages import MoveLinearRequest, PressRequest, RetractRequest
+    from auscultate.planning.motion import approach_pose
     from tests.contract_suite import surface_target
 
     def script(devs: Devices) -> list[object]:

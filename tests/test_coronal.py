@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planning.body_model import BodyShape, make_body
-from planning.coronal import CoronalError, build_regions, candidate_set, project_xy
-from planning.scan_sim import random_rigid, simulate_scan
-from planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS
+from auscultate.planning.body_model import BodyShape, make_body
+from auscultate.planning.coronal import CoronalError, build_regions, candidate_set, project_xy
+from auscultate.planning.scan_sim import random_rigid, simulate_scan
+from auscultate.planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS
 
 
 @pytest.fixture(scope="module")

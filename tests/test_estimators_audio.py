@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from estimators import AudioError, QualityEstimator
-from estimators.audio import WORKING_RATE, preprocess, read_wav, to_working_rate, validate_audio
-from estimators.core import featurize
-from estimators.degrade import KINDS, DegradeError, degrade
-from estimators.features import FEATURE_NAMES, clip_fraction, extract_features, sample_entropy
+from auscultate.estimators import AudioError, QualityEstimator
+from auscultate.estimators.audio import WORKING_RATE, preprocess, read_wav, to_working_rate, validate_audio
+from auscultate.estimators.core import featurize
+from auscultate.estimators.degrade import KINDS, DegradeError, degrade
+from auscultate.estimators.features import FEATURE_NAMES, clip_fraction, extract_features, sample_entropy
 from tests.signals import heart_like as _heart_like
 
 
@@ -148,7 +148,7 @@ def test_read_wav(tmp_path: Path) -> None:
 def test_sosfiltfilt_matches_scipy_bit_for_bit() -> None:
     from scipy import signal
 
-    from estimators.audio import sosfiltfilt
+    from auscultate.estimators.audio import sosfiltfilt
 
     rng = np.random.default_rng(4)
     filters = [

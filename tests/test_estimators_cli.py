@@ -1,4 +1,4 @@
-"""`estimators.cli`: score (text and --json), one-line errors with exit code 2."""
+"""`auscultate.estimators.cli`: score (text and --json), one-line errors with exit code 2."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import numpy as np
 import soundfile as sf
 from typer.testing import CliRunner
 
-import adapters.sim.sound as sim
-from estimators.cli import app
+import auscultate.adapters.sim.sound as sim
+from auscultate.estimators.cli import app
 
 runner = CliRunner()
 

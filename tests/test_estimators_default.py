@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-import adapters.sim.sound as sim
-from estimators import QualityEstimator, load_default
-from estimators.audio import read_wav
-from estimators.core import featurize
+import auscultate.adapters.sim.sound as sim
+from auscultate.estimators import QualityEstimator, load_default
+from auscultate.estimators.audio import read_wav
+from auscultate.estimators.core import featurize
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

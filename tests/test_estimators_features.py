@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimators.audio import WORKING_RATE, preprocess
-from estimators.degrade import degrade
-from estimators.features import FEATURE_NAMES, LUNG_DETECTORS, extract_features
+from auscultate.estimators.audio import WORKING_RATE, preprocess
+from auscultate.estimators.degrade import degrade
+from auscultate.estimators.features import FEATURE_NAMES, LUNG_DETECTORS, extract_features
 from tests.signals import heart_like as _heart_like
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -92,7 +92,7 @@ def test_muffle_and_rub_move_their_detectors() -> None:
 
 @pytest.mark.skipif(not (DATA / "lung" / "icbhi2017").is_dir(), reason="../shared/data/lung/icbhi2017 absent")
 def test_lung_degradations_are_made_at_the_working_rate() -> None:
-    from estimators.corpus import build_corpus
+    from auscultate.estimators.corpus import build_corpus
 
     samples = build_corpus("lung", DATA, seed=0, n_degrade=1, n_sim=0, max_sources=3)
     deg = [s for s in samples if s.kind == "degraded"]
@@ -100,7 +100,7 @@ def test_lung_degradations_are_made_at_the_working_rate() -> None:
 
 
 def test_train_rejects_unknown_feature_set(tmp_path: Path) -> None:
-    from estimators.train import TrainError, train
+    from auscultate.estimators.train import TrainError, train
 
     with pytest.raises(TrainError, match="features"):
         train("lung", None, tmp_path, features="some", sim_module=None, progress=False)
@@ -159,7 +159,7 @@ def test_beat_sync_features_on_a_short_recording_skip_only_the_cycle_lags() -> N
 def test_kurtosis_and_skew_match_scipy_bit_for_bit() -> None:
     from scipy import stats
 
-    from estimators.features import _kurtosis, _skew
+    from auscultate.estimators.features import _kurtosis, _skew
 
     rng = np.random.default_rng(9)
     for i in range(60):

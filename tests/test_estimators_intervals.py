@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from sklearn.metrics import roc_auc_score
 
-from estimators.card import write_model_card
-from estimators.corpus import Sample
-from estimators.evaluate import _rank_auc, bootstrap_intervals, evaluate_predictions
+from auscultate.estimators.card import write_model_card
+from auscultate.estimators.corpus import Sample
+from auscultate.estimators.evaluate import _rank_auc, bootstrap_intervals, evaluate_predictions
 
 MODELS = Path(__file__).resolve().parents[1] / "estimators" / "models"
 

@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-import estimators.nested as nested
-from estimators.card import write_model_card
-from estimators.train import _dataset_folds
+import auscultate.estimators.nested as nested
+from auscultate.estimators.card import write_model_card
+from auscultate.estimators.train import _dataset_folds
 from tests.test_estimators_train import _labeled_folder
 
 
@@ -23,7 +23,7 @@ def nested_stub(rep: dict[str, Any], structure: str, generations: int, **fields:
         **{k: rep.get(k) for k in nested.SETTINGS},
         "outer_folds": 5,
         "fold_seed": 1,
-        "command": f"python -m estimators.nested --structure {structure}",
+        "command": f"python -m auscultate.estimators.nested --structure {structure}",
         "folds": [fold],
         **fields,
     }
@@ -139,7 +139,7 @@ def test_card_shows_nested_figures_only_for_matching_settings(tmp_path: Path) ->
     write_model_card(tmp_path / "MODEL_CARD_heart.md", rep)
     card = (tmp_path / "MODEL_CARD_heart.md").read_text()
     assert "### Nested" not in card and "0.9123" not in card
-    assert "differ in: budget" in card and "python -m estimators.nested --structure heart" in card
+    assert "differ in: budget" in card and "python -m auscultate.estimators.nested --structure heart" in card
     assert nested.matches(nest, rep) == ["budget"]
     # a budget recorded before the selection rule was an option means the inner-CV rule
     old = {**nest, "budget": {k: v for k, v in rep["budget"].items() if k != "selection"}}
@@ -185,8 +185,8 @@ def test_candidate_average_scores_as_the_voting_regressor_does() -> None:
     from sklearn.ensemble import ExtraTreesRegressor, VotingRegressor
     from sklearn.linear_model import Ridge
 
-    from estimators.core import WindowRule
-    from estimators.train import _predict
+    from auscultate.estimators.core import WindowRule
+    from auscultate.estimators.train import _predict
 
     rng = np.random.default_rng(3)
     X = rng.standard_normal((200, 6))

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-import adapters.sim.sound as sim
-from estimators import ModelError, load_model
-from estimators.datasets import (
+import auscultate.adapters.sim.sound as sim
+from auscultate.estimators import ModelError, load_model
+from auscultate.estimators.datasets import (
     DatasetError,
     load_circor,
     load_icbhi,
@@ -79,7 +79,7 @@ def test_real_loaders() -> None:
 
 def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
     """Train on a labelled folder + simulator with a tiny TPOT budget; the model loads without TPOT."""
-    from estimators.train import train
+    from auscultate.estimators.train import train
 
     (tmp_path / "lab").mkdir()
     folder = _labeled_folder(tmp_path / "lab")
@@ -95,7 +95,7 @@ def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
         seed=0,
         n_sim=16,
         labeled=folder,
-        sim_module="adapters.sim.sound",
+        sim_module="auscultate.adapters.sim.sound",
         progress=False,
         write_card=True,
     )
@@ -123,7 +123,7 @@ def test_search_record_counts_what_the_clock_cut() -> None:
     per-pipeline limit stopped with ``TIMEOUT``; a failed one (``INVALID``) is the pipeline's own fault."""
     import pandas as pd
 
-    from estimators.train import search_record
+    from auscultate.estimators.train import search_record
 
     obj = "mean_absolute_error"
     full = pd.DataFrame(
@@ -161,7 +161,7 @@ def test_search_record_counts_what_the_clock_cut() -> None:
 
 
 def test_card_says_whether_the_clock_shaped_the_search() -> None:
-    from estimators.card import _search_sentence
+    from auscultate.estimators.card import _search_sentence
 
     base = {"tpot_generations_reached": 20, "tpot_generations_asked": 20}
     assert "fewer would mean" in _search_sentence(base)  # an older report
@@ -180,9 +180,9 @@ def test_training_warns_when_the_clock_shaped_the_search(monkeypatch: pytest.Mon
     """A clock-bound search is said on the console, not only in the report."""
     from sklearn.linear_model import Ridge
 
-    from estimators import train as tr
-    from estimators.corpus import Sample
-    from estimators.features import FEATURE_NAMES
+    from auscultate.estimators import train as tr
+    from auscultate.estimators.corpus import Sample
+    from auscultate.estimators.features import FEATURE_NAMES
 
     def fake_tpot(X: np.ndarray, y: np.ndarray, *a: object, **k: object) -> tuple[object, dict[str, object]]:
         rec = {"tpot_generations_reached": 3, "tpot_unevaluated_by_clock": 5, "tpot_eval_timeouts": 0}
@@ -226,8 +226,8 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
     is the reported pooled figure, and no patient's rows are split across folds."""
     from sklearn.linear_model import Ridge
 
-    from estimators.corpus import Sample
-    from estimators.train import _dataset_folds, _group_cv
+    from auscultate.estimators.corpus import Sample
+    from auscultate.estimators.train import _dataset_folds, _group_cv
 
     rng = np.random.default_rng(3)
     samples, rows, ys = [], [], []
@@ -259,8 +259,8 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
 def test_scorable_auc_leaves_flagged_recordings_out() -> None:
     """A good recording the estimator flags (scored 0 by rule) costs ``auc_real`` its rank, not
     ``auc_real_scorable``; the flagged ones are counted, and a wrong-length mask is an error."""
-    from estimators.corpus import Sample
-    from estimators.evaluate import evaluate_predictions
+    from auscultate.estimators.corpus import Sample
+    from auscultate.estimators.evaluate import evaluate_predictions
 
     good = [True, True, True, False, False, False]
     samples = [
@@ -280,7 +280,7 @@ def test_scorable_auc_leaves_flagged_recordings_out() -> None:
 
 def test_choose_candidate_rule() -> None:
     """Highest AUC among the candidates near the lowest MAE; a better AUC far off in MAE loses."""
-    from estimators.train import TrainError, choose_candidate
+    from auscultate.estimators.train import TrainError, choose_candidate
 
     cands = [
         {"members": [0], "mae": 0.080, "auc": 0.88},
@@ -303,7 +303,7 @@ def test_choose_candidate_rule() -> None:
 def test_selection_rule_defaults_and_errors() -> None:
     """Heart averages its families by default, lung keeps the inner-CV choice; a bad rule is a one-line
     error naming the choices."""
-    from estimators.train import TrainError, build_parser, check_arguments, procedure_kwargs
+    from auscultate.estimators.train import TrainError, build_parser, check_arguments, procedure_kwargs
 
     heart = procedure_kwargs(build_parser().parse_args(["--structure", "heart"]))
     lung = procedure_kwargs(build_parser().parse_args(["--structure", "lung"]))
@@ -322,8 +322,8 @@ def test_select_model_scores_families_and_their_average() -> None:
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
 
-    from estimators.core import QualityEstimator
-    from estimators.train import _dataset_folds, select_model
+    from auscultate.estimators.core import QualityEstimator
+    from auscultate.estimators.train import _dataset_folds, select_model
 
     rng = np.random.default_rng(0)
     n = 240
@@ -365,7 +365,7 @@ def test_select_model_scores_families_and_their_average() -> None:
 def test_fast_knn_path_matches_predict(weights: str, p: int) -> None:
     from sklearn.neighbors import KNeighborsRegressor
 
-    from estimators.core import _predict_fast
+    from auscultate.estimators.core import _predict_fast
 
     rng = np.random.default_rng(1)
     X = rng.standard_normal((300, 6))
@@ -382,7 +382,7 @@ def test_hist_gradient_boosting_scores_on_one_openmp_thread_with_the_same_values
     from sklearn.ensemble import HistGradientBoostingRegressor
     from threadpoolctl import threadpool_info
 
-    import estimators.core as core
+    import auscultate.estimators.core as core
 
     rng = np.random.default_rng(2)
     X = rng.standard_normal((400, 5))
@@ -434,8 +434,8 @@ class _Spy:
 def test_grouped_cv_trains_on_augmented_copies_and_never_scores_them() -> None:
     """Every fold's model sees the augmented copies of its training patients only, and no augmented
     copy is ever predicted or counted in the metrics."""
-    from estimators.corpus import Sample
-    from estimators.train import _group_cv
+    from auscultate.estimators.corpus import Sample
+    from auscultate.estimators.train import _group_cv
 
     samples, rows = [], []
     for p in range(10):
@@ -458,7 +458,7 @@ def test_grouped_cv_trains_on_augmented_copies_and_never_scores_them() -> None:
 def test_augmented_copies_leave_the_evaluated_corpus_unchanged() -> None:
     """``n_augment`` appends training-only copies from their own random stream: the rest of the corpus
     is the same sample for sample, and the copies carry their source's patient and a graded label."""
-    from estimators.corpus import GOOD_Q, build_corpus
+    from auscultate.estimators.corpus import GOOD_Q, build_corpus
 
     kw = dict(seed=0, n_degrade=2, n_sim=3, max_sources=2, sim_module=sim)
     plain = build_corpus("lung", DATA, **kw)  # type: ignore[arg-type]

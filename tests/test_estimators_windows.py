@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from sklearn.ensemble import ExtraTreesRegressor
 
-import adapters.sim.sound as sim
-from estimators import QualityEstimator, load_default
-from estimators.core import WindowRule, featurize, featurize_windows, window_starts
-from estimators.train import _predict
+import auscultate.adapters.sim.sound as sim
+from auscultate.estimators import QualityEstimator, load_default
+from auscultate.estimators.core import WindowRule, featurize, featurize_windows, window_starts
+from auscultate.estimators.train import _predict
 
 
 def test_window_starts_cover_the_recording_and_end_at_its_end() -> None:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from adapters.contracts import SimClock
-from logs import messages as m
-from logs.codec import Event
-from statemachine.config import ExamConfig
-from statemachine.exam import EXIT_ABORTED, EXIT_DONE, Exam
-from statemachine.machine import STATES, TERMINAL, ExamMachine, ExamModel, InvalidTrigger
-from statemachine.state import FoldError, fold
+from auscultate.adapters.contracts import SimClock
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event
+from auscultate.statemachine.config import ExamConfig
+from auscultate.statemachine.exam import EXIT_ABORTED, EXIT_DONE, Exam
+from auscultate.statemachine.machine import STATES, TERMINAL, ExamMachine, ExamModel, InvalidTrigger
+from auscultate.statemachine.state import FoldError, fold
 from tests.fakes import ScriptedOperator, fake_components, fake_devices
 
 
@@ -89,7 +89,7 @@ def test_fold_rejects_gap_and_repeat():
 def test_same_seed_same_decisions():
     _, a, _ = run_exam(seed=3)
     _, b, _ = run_exam(seed=3)
-    from logs.codec import encode_event
+    from auscultate.logs.codec import encode_event
 
     assert [encode_event(e) for e in a] == [encode_event(e) for e in b]
 

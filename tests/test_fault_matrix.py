@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import pytest
 
-from adapters.contracts import SimClock
-from adapters.faults import FAULT_STATES, inject_faults, parse_fault
-from logs import messages as m
-from logs.codec import Event
-from statemachine.config import ExamConfig
-from statemachine.exam import EXIT_ABORTED, EXIT_DONE, Exam
-from statemachine.state import fold
+from auscultate.adapters.contracts import SimClock
+from auscultate.adapters.faults import FAULT_STATES, inject_faults, parse_fault
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event
+from auscultate.statemachine.config import ExamConfig
+from auscultate.statemachine.exam import EXIT_ABORTED, EXIT_DONE, Exam
+from auscultate.statemachine.state import fold
 from tests.fakes import ScriptedOperator, fake_components, fake_devices
 
 #: the documented outcome of each fault (docs/faults.md): "recover" ends Done, "abort" ends Abort

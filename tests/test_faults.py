@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from adapters.contracts import (
+from auscultate.adapters.contracts import (
     Arm,
     DepthCamera,
     DeviceError,
@@ -20,7 +20,7 @@ from adapters.contracts import (
     PayloadError,
     Stethoscope,
 )
-from adapters.faults import (
+from auscultate.adapters.faults import (
     EXAM_STATES,
     FAULT_KINDS,
     FAULT_STATES,
@@ -29,8 +29,8 @@ from adapters.faults import (
     inject_faults,
     parse_fault,
 )
-from adapters.safety import ForceLimitExceeded, SafeArm, SafetyLimits
-from logs.messages import (
+from auscultate.adapters.safety import ForceLimitExceeded, SafeArm, SafetyLimits
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     Audio,
@@ -196,7 +196,7 @@ def test_every_kind_is_described_and_placed() -> None:
 
 
 def test_exam_states_match_the_machine() -> None:
-    machine = pytest.importorskip("statemachine.machine")
+    machine = pytest.importorskip("auscultate.statemachine.machine")
     assert EXAM_STATES == tuple(s for s in machine.STATES if s not in ("Done", "Abort"))
 
 

@@ -18,9 +18,17 @@ import rerun as rr
 from mcap.writer import CompressionType, Writer
 
 from auscultate.benchmarks import load as load_benchmark
-from logs.codec import Event, encode_event, event_schema
-from logs.foxglove import FRAME_ID, LOG_LEVELS, NUMERIC_TYPES, SCHEMA_NAMES, foxglove_views, pcm_s16, schema
-from logs.messages import (
+from auscultate.logs.codec import Event, encode_event, event_schema
+from auscultate.logs.foxglove import (
+    FRAME_ID,
+    LOG_LEVELS,
+    NUMERIC_TYPES,
+    SCHEMA_NAMES,
+    foxglove_views,
+    pcm_s16,
+    schema,
+)
+from auscultate.logs.messages import (
     ApproachPlanned,
     Audio,
     ExamAborted,
@@ -304,7 +312,7 @@ def test_rerun_mcap_loader_recovers_a_log_cut_short(events: list[Event], tmp_pat
 def test_session_log_writer_adds_the_views_and_its_reader_skips_them(
     events: list[Event], tmp_path: Path
 ) -> None:
-    mcap_log = pytest.importorskip("logs.mcap_log")
+    mcap_log = pytest.importorskip("auscultate.logs.mcap_log")
     path = tmp_path / "s.mcap"
     with mcap_log.SessionLog(path, extra_views=foxglove_views) as w:
         for ev in events:

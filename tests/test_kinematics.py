@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from planning.kinematics import DH_A, DH_ALPHA, DH_D, HOME_JOINTS, KinematicsError, UR5eKinematics
-from planning.motion import (
+from auscultate.planning.kinematics import DH_A, DH_ALPHA, DH_D, HOME_JOINTS, KinematicsError, UR5eKinematics
+from auscultate.planning.motion import (
     MotionError,
     approach_pose,
     contact_pose,

@@ -10,8 +10,8 @@ import threading
 import time
 from pathlib import Path
 
-from logs.mcap_log import ReadReport, read_log
-from statemachine.state import fold
+from auscultate.logs.mcap_log import ReadReport, read_log
+from auscultate.statemachine.state import fold
 
 ROOT = Path(__file__).resolve().parents[1]
 

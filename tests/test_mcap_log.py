@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from logs import messages as m
-from logs.codec import Event
-from logs.mcap_log import LogError, ReadReport, SessionLog, read_log
+from auscultate.logs import messages as m
+from auscultate.logs.codec import Event
+from auscultate.logs.mcap_log import LogError, ReadReport, SessionLog, read_log
 
 
 def write_some(path, n=50):

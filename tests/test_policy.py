@@ -9,11 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from benchmarks import bench_table1 as bt
-from planning.acquisition import AcquisitionError, expected_improvement, parse_acquisition
-from planning.policy import BOPolicy, PolicyError, RegionEnd, Selection, make_policy
-from planning.prior import PriorMap
-from planning.types import HEART_LANDMARKS, CandidateSet, Region
+from auscultate.benchmarks import bench_table1 as bt
+from auscultate.planning.acquisition import AcquisitionError, expected_improvement, parse_acquisition
+from auscultate.planning.policy import BOPolicy, PolicyError, RegionEnd, Selection, make_policy
+from auscultate.planning.prior import PriorMap
+from auscultate.planning.types import HEART_LANDMARKS, CandidateSet, Region
 
 TRUTH = bt.ground_truth()
 
@@ -254,8 +254,8 @@ def test_policy_invariants_under_random_readings(
 
 
 def test_ebp_posterior_concentrates_on_the_true_shift() -> None:
-    from planning.policy import BestOfPicksSelector
-    from planning.spargp import SparGP
+    from auscultate.planning.policy import BestOfPicksSelector
+    from auscultate.planning.spargp import SparGP
 
     cands, prior, regions = setup(shift=(0.012, -0.01), scale=1.0)
     gp = SparGP(prior, "spar")

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planning.prior import PriorError, PriorMap, prior_from_landmarks
-from planning.types import HEART_LANDMARKS
+from auscultate.planning.prior import PriorError, PriorMap, prior_from_landmarks
+from auscultate.planning.types import HEART_LANDMARKS
 
 CENTERS = np.array([[-0.03, 0.05], [0.03, 0.05], [0.015, -0.03], [0.08, -0.05]])
 

@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planning.body_model import BodyShape, body_from_arrays, make_body
-from planning.registration import (
+from auscultate.planning.body_model import BodyShape, body_from_arrays, make_body
+from auscultate.planning.registration import (
     RegistrationInputError,
     manual_registration,
     read_point_cloud,
     register,
     register_paper_pipeline,
 )
-from planning.scan_sim import random_rigid, simulate_scan
-from planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
+from auscultate.planning.scan_sim import random_rigid, simulate_scan
+from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
 
 def _err(res_lm: dict, body_lm: dict, world: np.ndarray) -> dict[str, float]:
@@ -150,7 +150,7 @@ def test_manual_registration(rigid_case) -> None:
 
 
 def test_paper_pipeline_runs(rigid_case) -> None:
-    from planning.body_model import reference_models
+    from auscultate.planning.body_model import reference_models
 
     _b, _w, pts, _n, _r = rigid_case
     res = register_paper_pipeline(pts, None, "front", reference_models()[1], seed=0)
@@ -163,7 +163,7 @@ def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
     import typer
     from typer.testing import CliRunner
 
-    from planning.reg_cli import register_command
+    from auscultate.planning.reg_cli import register_command
 
     _b, _w, pts, _n, res = rigid_case
     o3d.io.write_point_cloud(tmp_path / "scan.ply", o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
@@ -191,7 +191,7 @@ def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
 
 
 def test_patient_references_follow_the_record() -> None:
-    from planning.body_model import BodyModelError, patient_references
+    from auscultate.planning.body_model import BodyModelError, patient_references
 
     child = patient_references(None, 1.31)
     assert {r.shape.sex for r in child} == {"male", "female"}
@@ -230,7 +230,7 @@ def test_a_child_by_the_record_is_always_doubtful() -> None:
 
 
 def test_simulate_scan_frames_and_errors() -> None:
-    from planning.scan_sim import ScanSimError
+    from auscultate.planning.scan_sim import ScanSimError
 
     rng = np.random.default_rng(2)
     body = make_body(BodyShape())
@@ -249,7 +249,7 @@ def test_simulate_scan_frames_and_errors() -> None:
 
 
 def test_user_reference_uses_paper_pipeline(tmp_path: Path, rigid_case) -> None:
-    from planning.body_model import ALL_LANDMARKS, load_reference
+    from auscultate.planning.body_model import ALL_LANDMARKS, load_reference
 
     body, _w, pts, _n, _r = rigid_case
     body.mesh.export(tmp_path / "ref.obj")
@@ -269,7 +269,7 @@ def test_child_front_gets_a_child_model_and_adult_an_adult_one() -> None:
     points 6 cm off, its shoulders above the child's); the symmetric score must pick a child-size model and
     land every point within 35 mm, while the average adult male stays good, accurate and clear of the
     child test."""
-    from planning.reference.makehuman_hm08 import load_makehuman
+    from auscultate.planning.reference.makehuman_hm08 import load_makehuman
 
     out = {}
     for name in ("mh_child_11y", "mh_male_young_average"):
@@ -294,8 +294,8 @@ def test_reverse_cost_penalises_a_model_running_past_the_scan() -> None:
     25 % longer (its upper torso and neck base above the scanned shoulders) scores clearly higher."""
     from dataclasses import replace
 
-    from planning.body_model import _profile
-    from planning.registration import _inv, _prepare, _reverse_cost
+    from auscultate.planning.body_model import _profile
+    from auscultate.planning.registration import _inv, _prepare, _reverse_cost
 
     rng = np.random.default_rng(2)
     shape = BodyShape(bmi=18.0, height_m=1.32, sex="female")

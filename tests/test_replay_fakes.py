@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from adapters.contracts import SimClock
-from logs import messages as m
-from logs.mcap_log import SessionLog, read_log
-from replay.replayer import format_report, replay_log
-from statemachine.config import ExamConfig
-from statemachine.exam import Exam
+from auscultate.adapters.contracts import SimClock
+from auscultate.logs import messages as m
+from auscultate.logs.mcap_log import SessionLog, read_log
+from auscultate.replay.replayer import format_report, replay_log
+from auscultate.statemachine.config import ExamConfig
+from auscultate.statemachine.exam import Exam
 from tests.fakes import ScriptedOperator, fake_components, fake_devices
 
 
@@ -69,7 +69,7 @@ def _nudged(ev, scale: float):
 
     import numpy as np
 
-    from logs.codec import Event
+    from auscultate.logs.codec import Event
 
     p = ev.payload
     changes = {
@@ -84,7 +84,7 @@ def _nudged(ev, scale: float):
 def test_compare_accepts_float_rounding_within_tolerance_only(tmp_path):
     """A decision whose floats differ in the last bits (another CPU's vector math) is the same decision,
     counted as rounded; a difference beyond the tolerance, or any with tolerance 0, is a divergence."""
-    from replay.replayer import FLOAT_RTOL, ReplayReport, compare, json_close
+    from auscultate.replay.replayer import FLOAT_RTOL, ReplayReport, compare, json_close
 
     events = read_log(record(tmp_path, ExamConfig()))
     i = next(k for k, e in enumerate(events) if e.type == "exam.plan")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from replay.replayer import format_report, replay_log
+from auscultate.replay.replayer import format_report, replay_log
 from tests.fixtures.regenerate import FIXTURES
 
 HERE = Path(__file__).resolve().parent / "fixtures"

@@ -14,8 +14,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from auscultate.benchmarks import load as load_benchmark
-from logs.codec import Event
-from logs.messages import (
+from auscultate.logs.codec import Event
+from auscultate.logs.messages import (
     ApproachPlanned,
     ArmState,
     Audio,
@@ -31,7 +31,7 @@ from logs.messages import (
     Stopped,
     Transition,
 )
-from logs.rerun_sink import (
+from auscultate.logs.rerun_sink import (
     ENVELOPE_HZ,
     RecordingSummary,
     RerunSink,
@@ -400,9 +400,9 @@ def test_connect_to_no_viewer_costs_the_exam_nothing(events: list[Event]) -> Non
 def _fake_exam_events() -> list[Event]:
     """A whole exam run by the project's exam code on the scripted fakes (skip if they are missing)."""
     try:
-        from adapters.contracts import SimClock
-        from statemachine.config import ExamConfig
-        from statemachine.exam import Exam
+        from auscultate.adapters.contracts import SimClock
+        from auscultate.statemachine.config import ExamConfig
+        from auscultate.statemachine.exam import Exam
         from tests.fakes import ScriptedOperator, fake_components, fake_devices
     except ImportError as e:
         pytest.skip(f"the exam core or its scripted fakes are not importable ({e})")
@@ -425,7 +425,7 @@ def _fake_exam_events() -> list[Event]:
 
 
 def test_a_real_exam_maps_every_input_and_decision(tmp_path: Path) -> None:
-    from logs.codec import all_message_types
+    from auscultate.logs.codec import all_message_types
 
     events = _fake_exam_events()
     summary = build_recording(events, save=tmp_path / "exam.rrd")

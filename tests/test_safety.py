@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from adapters.contracts import Arm, DeviceFault, DeviceTimeout, Operator, OperatorInput
-from adapters.safety import (
+from auscultate.adapters.contracts import Arm, DeviceFault, DeviceTimeout, Operator, OperatorInput
+from auscultate.adapters.safety import (
     AbortWatcher,
     ForceLimitExceeded,
     SafeArm,
@@ -21,8 +21,8 @@ from adapters.safety import (
     TravelLimitExceeded,
     Watchdog,
 )
-from logs.codec import Message
-from logs.messages import (
+from auscultate.logs.codec import Message
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     HomeRequest,
@@ -424,11 +424,11 @@ def test_watchdog_rejects_bad_timeouts() -> None:
 
 # ------------------------------------------------------------------------------------------ against the sim
 def test_safe_arm_over_the_simulated_arm() -> None:
-    sim = pytest.importorskip("adapters.sim")
+    sim = pytest.importorskip("auscultate.adapters.sim")
     helpers = pytest.importorskip("tests.test_sim_world")
-    from adapters.contracts import SimClock
-    from adapters.faults import inject_faults, parse_fault
-    from planning.motion import approach_pose
+    from auscultate.adapters.contracts import SimClock
+    from auscultate.adapters.faults import inject_faults, parse_fault
+    from auscultate.planning.motion import approach_pose
 
     clock = SimClock()
     devs, world = sim.make_sim_devices(3, clock, bmi=26.0)
@@ -463,7 +463,7 @@ def test_bench_abort_runs_and_the_watcher_is_faster() -> None:
     from contextlib import redirect_stdout
     from io import StringIO
 
-    from benchmarks.bench_abort import main
+    from auscultate.benchmarks.bench_abort import main
 
     buf = StringIO()
     with redirect_stdout(buf):
@@ -489,10 +489,10 @@ class TestSafeFaultyDevices(DeviceContract):  # type: ignore[misc,valid-type]
 
     @pytest.fixture
     def cell(self) -> Iterator[Cell]:
-        from adapters.contracts import Devices, SimClock
-        from adapters.faults import inject_faults, parse_fault
-        from adapters.sim import make_sim_devices
-        from adapters.sim.camera import SCAN_DURATION_S
+        from auscultate.adapters.contracts import Devices, SimClock
+        from auscultate.adapters.faults import inject_faults, parse_fault
+        from auscultate.adapters.sim import make_sim_devices
+        from auscultate.adapters.sim.camera import SCAN_DURATION_S
 
         clock = SimClock()
         raw, _world = make_sim_devices(11, clock, bmi=27.0)
@@ -519,7 +519,7 @@ class TestSafeFaultyDevices(DeviceContract):  # type: ignore[misc,valid-type]
         assert arm.state().pose == before
 
     def test_force_limit_stops_the_press(self, cell: Cell) -> None:
-        from planning.motion import approach_pose
+        from auscultate.planning.motion import approach_pose
         from tests.contract_suite import surface_target
 
         dev = cell.devices

@@ -12,13 +12,13 @@ import soundfile as sf
 import trimesh
 from scipy import stats
 
-from adapters.contracts import DeviceFault, SimClock
-from adapters.factory import DeviceConfigError, make_devices
-from adapters.sim import make_sim_devices
-from adapters.sim.operator import ScriptedOperator
-from adapters.sim.patient import Patient, PatientError
-from adapters.sim.world import SimWorld
-from logs.messages import (
+from auscultate.adapters.contracts import DeviceFault, SimClock
+from auscultate.adapters.factory import DeviceConfigError, make_devices
+from auscultate.adapters.sim import make_sim_devices
+from auscultate.adapters.sim.operator import ScriptedOperator
+from auscultate.adapters.sim.patient import Patient, PatientError
+from auscultate.adapters.sim.world import SimWorld
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     ConfirmPress,
@@ -31,9 +31,9 @@ from logs.messages import (
     ReviewDecision,
     ScanRequest,
 )
-from planning.body_model import landmark_xy
-from planning.motion import approach_pose
-from planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
+from auscultate.planning.body_model import landmark_xy
+from auscultate.planning.motion import approach_pose
+from auscultate.planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
 
 V, W = 0.065, 1.0
 
@@ -314,7 +314,7 @@ def test_light_press_and_no_contact_sound_worse(clean_folder: tuple[Path, np.nda
 
 
 def test_missing_clean_sources_fail_at_connect(tmp_path: Path) -> None:
-    from adapters.contracts import DeviceNotConnected
+    from auscultate.adapters.contracts import DeviceNotConnected
 
     devs, _world = make_sim_devices(1, SimClock(), clean_sources=tmp_path / "nope")
     with pytest.raises(DeviceNotConnected, match="does not exist"):

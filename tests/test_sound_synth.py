@@ -9,7 +9,7 @@ import pytest
 import soundfile as sf
 from scipy import stats
 
-from adapters.sim.sound import SoundSynthesisError, force_factor, load_clean_sources, synthesize
+from auscultate.adapters.sim.sound import SoundSynthesisError, force_factor, load_clean_sources, synthesize
 
 FS = 4000
 
@@ -137,7 +137,7 @@ def test_a_heartbeat_starting_on_the_last_sample_does_not_break_the_synthesizer(
     """Regression: a beat whose window covered only the final sample crashed (seen in `bench exam`)."""
     import numpy as np
 
-    from adapters.sim.sound import _tone_burst
+    from auscultate.adapters.sim.sound import _tone_burst
 
     t = np.array([9.99975])
     out = _tone_burst(t, 10.0, 0.1, 45.0, 65.0, np.random.default_rng(0))

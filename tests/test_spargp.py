@@ -7,8 +7,8 @@ import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF
 
-from planning.prior import PriorMap
-from planning.spargp import SparGP, SparGPError
+from auscultate.planning.prior import PriorMap
+from auscultate.planning.spargp import SparGP, SparGPError
 
 CENTERS = np.array([[-0.03, 0.05], [0.03, 0.05], [0.015, -0.03], [0.08, -0.05]])
 PRIOR = PriorMap(CENTERS, np.full(4, 0.75), 0.02)

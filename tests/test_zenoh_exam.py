@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from logs import messages as m
-from logs.mcap_log import read_log
-from statemachine.state import fold
+from auscultate.logs import messages as m
+from auscultate.logs.mcap_log import read_log
+from auscultate.statemachine.state import fold
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "auscultate.cli"]

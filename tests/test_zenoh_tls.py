@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from adapters.zenoh.secure import (
+from auscultate.adapters.zenoh.secure import (
     SecureConfigError,
     access_control,
     generate_dev_pki,

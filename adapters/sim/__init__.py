@@ -1,7 +1,7 @@
 """Simulated devices: a seeded patient in front of a UR5e-like arm, a depth camera, a stethoscope.
 
 ``make_sim_devices(seed, clock)`` builds the whole simulated cell in-process; see
-:mod:`adapters.sim.world` for the shared state and each device module for its model.
+:mod:`auscultate.adapters.sim.world` for the shared state and each device module for its model.
 """
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from adapters.contracts import Devices, Operator, SimClock
+from auscultate.adapters.contracts import Devices, Operator, SimClock
 
 if TYPE_CHECKING:
-    from adapters.sim.world import SimWorld
+    from auscultate.adapters.sim.world import SimWorld
 
 __all__ = ["make_sim_devices"]
 
@@ -30,11 +30,11 @@ def make_sim_devices(
 
     Same seed, same BMI -> same patient and the same replies to the same requests.
     """
-    from adapters.sim.arm import SimArm
-    from adapters.sim.camera import SimCamera
-    from adapters.sim.operator import ScriptedOperator
-    from adapters.sim.stethoscope import SimStethoscope
-    from adapters.sim.world import SimWorld
+    from auscultate.adapters.sim.arm import SimArm
+    from auscultate.adapters.sim.camera import SimCamera
+    from auscultate.adapters.sim.operator import ScriptedOperator
+    from auscultate.adapters.sim.stethoscope import SimStethoscope
+    from auscultate.adapters.sim.world import SimWorld
 
     world = SimWorld.generate(seed, clock, bmi=bmi)
     devices = Devices(

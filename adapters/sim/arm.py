@@ -3,13 +3,13 @@
 Moves
 -----
 ``move_linear`` is a Cartesian straight line (lerp + slerp) under the request's ``v_max`` / ``w_max``;
-it takes ``T = max(d / v_max, angle / w_max)`` (:func:`planning.motion.linear_move_duration`). Before
-moving, IK (:class:`planning.kinematics.UR5eKinematics`, ikpy) is solved at waypoints every 4 cm /
+it takes ``T = max(d / v_max, angle / w_max)`` (:func:`auscultate.planning.motion.linear_move_duration`). Before
+moving, IK (:class:`auscultate.planning.kinematics.UR5eKinematics`, ikpy) is solved at waypoints every 4 cm /
 0.25 rad along the line, warm-started from the previous waypoint; a waypoint without a solution, or a
 joint jump above 0.5 rad that does not shrink when the step is bisected
 (a configuration flip), is ``DeviceFault(kind="unreachable")``
 and the arm does not move. A line that enters the patient's body is ``DeviceFault(kind="collision")``.
-``home`` is a joint-space move to :data:`planning.kinematics.HOME_JOINTS` whose duration is the larger of
+``home`` is a joint-space move to :data:`auscultate.planning.kinematics.HOME_JOINTS` whose duration is the larger of
 the Cartesian-limited time and ``max |dq| / w_max``.
 
 Press (impedance control against tissue)
@@ -42,9 +42,9 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from adapters.contracts import Arm, DeviceFault
-from adapters.sim.world import SimWorld
-from logs.messages import (
+from auscultate.adapters.contracts import Arm, DeviceFault
+from auscultate.adapters.sim.world import SimWorld
+from auscultate.logs.messages import (
     ArmState,
     HomeRequest,
     MoveLinearRequest,
@@ -55,8 +55,8 @@ from logs.messages import (
     Stopped,
     StopRequest,
 )
-from planning.kinematics import HOME_JOINTS
-from planning.motion import (
+from auscultate.planning.kinematics import HOME_JOINTS
+from auscultate.planning.motion import (
     MotionError,
     Pose7,
     interpolate_pose,

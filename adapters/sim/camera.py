@@ -1,8 +1,8 @@
 """The simulated depth camera: a ray-cast, noisy, partial scan of the side facing the robot.
 
 ``scan(ScanRequest(side))`` first makes the patient present ``side`` to the robot (the world pose of the
-body changes, see :func:`adapters.sim.patient.world_from_body_for`), then calls
-:func:`planning.scan_sim.simulate_scan` (Open3D ``RaycastingScene``, depth noise ``0.002 m * depth^2``,
+body changes, see :func:`auscultate.adapters.sim.patient.world_from_body_for`), then calls
+:func:`auscultate.planning.scan_sim.simulate_scan` (Open3D ``RaycastingScene``, depth noise ``0.002 m * depth^2``,
 2 % missing returns, a camera 1 m from the body with a random aim and tilt) in the robot base frame.
 A scan takes :data:`SCAN_DURATION_S` of simulated time (the Zenoh client advances its clock by the same
 amount, so an exam sees the same time in-process or remote).
@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from adapters.contracts import DepthCamera, DeviceFault
-from adapters.sim.world import SimWorld
-from logs.messages import PointCloud, ScanRequest
-from planning.motion import pose_from_matrix
+from auscultate.adapters.contracts import DepthCamera, DeviceFault
+from auscultate.adapters.sim.world import SimWorld
+from auscultate.logs.messages import PointCloud, ScanRequest
+from auscultate.planning.motion import pose_from_matrix
 
 __all__ = ["SCAN_DURATION_S", "SimCamera"]
 
@@ -47,7 +47,7 @@ class SimCamera(DepthCamera):
         return self._device_id
 
     def scan(self, req: ScanRequest) -> PointCloud:
-        from planning.scan_sim import ScanSimError, simulate_scan
+        from auscultate.planning.scan_sim import ScanSimError, simulate_scan
 
         if req.side not in ("front", "back"):
             raise DeviceFault(

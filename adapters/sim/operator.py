@@ -21,8 +21,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-from adapters.contracts import Clock, Operator, OperatorInput
-from logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision
+from auscultate.adapters.contracts import Clock, Operator, OperatorInput
+from auscultate.logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision
 
 __all__ = ["ScriptedOperator"]
 

@@ -2,7 +2,7 @@
 
 Everything follows from one integer seed (``Patient.generate(seed)``): BMI (uniform 17-36 as in the
 paper's subjects, unless given), sex, height, a patient-specific body shape and *true* landmarks from
-:func:`planning.body_model.make_body` (moved 0.5-2 cm in the coronal plane from where the clinical rules
+:func:`auscultate.planning.body_model.make_body` (moved 0.5-2 cm in the coronal plane from where the clinical rules
 put them, i.e. where registration of the reference would), tissue stiffness, heart and respiratory rates,
 an optional murmur, and the patient's pose in front of the robot for each side.
 
@@ -15,7 +15,7 @@ point ``x = (x, y)``::
     r(x) = 1 - rho * (1 + cos(2 pi (y + |x| tan(beta) - y_ics) / P)) / 2
 
 * ``max_k A_k exp(-d / w)`` is the paper's negative exponential at each landmark (the same family as the
-  prior map of :mod:`planning.prior`, ``w`` = 2.2-2.8 cm), with a soft core ``c = 1.5 cm``: beyond a
+  prior map of :mod:`auscultate.planning.prior`, ``w`` = 2.2-2.8 cm), with a soft core ``c = 1.5 cm``: beyond a
   few cm it is the plain exponential, but it is smooth (quadratic) at the landmark instead of a cusp.
   A cusp's slope (1/w) would beat any smooth attenuation and pin every optimum to the landmark; with the
   soft core the rib pattern below moves the best point by up to about a centimetre.
@@ -41,8 +41,8 @@ from typing import Literal
 
 import numpy as np
 
-from planning.body_model import BodyModel, BodyShape, landmark_xy, make_body
-from planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
+from auscultate.planning.body_model import BodyModel, BodyShape, landmark_xy, make_body
+from auscultate.planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
 
 __all__ = ["Patient", "PatientError", "world_from_body_for"]
 

@@ -1,8 +1,8 @@
 """The simulated digital stethoscope: what the chest piece hears at the current contact.
 
 ``record(RecordRequest(seconds, structure))`` synthesizes ``seconds`` of audio at ``sample_rate`` with
-:func:`adapters.sim.sound.synthesize`: with contact, the quality is the patient's true quality field at
-the contact point (:meth:`adapters.sim.patient.Patient.true_quality`) and the force is the current
+:func:`auscultate.adapters.sim.sound.synthesize`: with contact, the quality is the patient's true quality field at
+the contact point (:meth:`auscultate.adapters.sim.patient.Patient.true_quality`) and the force is the current
 contact force; off the patient, ``contact=False`` (ambient and rub only). The patient's heart rate,
 respiratory rate and murmur are passed through. With ``clean_sources`` (a folder of WAV files,
 ``<folder>/heart/*.wav`` and ``<folder>/lung/*.wav`` or a flat folder), a real clean recording picked by
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from adapters.contracts import DeviceFault, DeviceNotConnected, Stethoscope
-from adapters.sim.world import SimWorld
-from logs.messages import Audio, RecordRequest
+from auscultate.adapters.contracts import DeviceFault, DeviceNotConnected, Stethoscope
+from auscultate.adapters.sim.world import SimWorld
+from auscultate.logs.messages import Audio, RecordRequest
 
 __all__ = ["MAX_RECORD_S", "SimStethoscope"]
 
@@ -55,7 +55,7 @@ class SimStethoscope(Stethoscope):
     def connect(self) -> None:
         """Load the clean sources now: a missing or empty folder fails early with DeviceNotConnected."""
         if self.clean_sources is not None:
-            from adapters.sim.sound import SoundSynthesisError
+            from auscultate.adapters.sim.sound import SoundSynthesisError
 
             for s in ("heart", "lung"):
                 try:
@@ -64,7 +64,7 @@ class SimStethoscope(Stethoscope):
                     raise DeviceNotConnected("stethoscope", str(e)) from None
 
     def _load(self, structure: str) -> list[tuple[np.ndarray, int]]:
-        from adapters.sim.sound import load_clean_sources
+        from auscultate.adapters.sim.sound import load_clean_sources
 
         if structure not in self._sources:
             assert self.clean_sources is not None
@@ -72,7 +72,7 @@ class SimStethoscope(Stethoscope):
         return self._sources[structure]
 
     def record(self, req: RecordRequest) -> Audio:
-        from adapters.sim.sound import SoundSynthesisError, synthesize
+        from auscultate.adapters.sim.sound import SoundSynthesisError, synthesize
 
         sec = req.seconds
         if (

@@ -2,7 +2,7 @@
 
 :class:`SimWorld` is the shared state the simulated devices act on: the patient (and which side faces
 the robot), the arm's joints and stethoscope pose, the contact state (point, normal, indentation, force)
-and the :class:`~adapters.contracts.SimClock`. Each device draws its randomness from its own
+and the :class:`~auscultate.adapters.contracts.SimClock`. Each device draws its randomness from its own
 ``np.random.Generator`` spawned from the world seed (``np.random.SeedSequence(seed).spawn``), so the
 same seed gives the same world and the same replies to the same requests, whatever the order of devices
 created. Simulated time never sleeps: devices advance the clock by the duration of their work.
@@ -17,10 +17,10 @@ from typing import Literal
 
 import numpy as np
 
-from adapters.contracts import SimClock
-from adapters.sim.patient import Patient
-from planning.kinematics import HOME_JOINTS, UR5eKinematics
-from planning.motion import Pose7, pose_from_matrix
+from auscultate.adapters.contracts import SimClock
+from auscultate.adapters.sim.patient import Patient
+from auscultate.planning.kinematics import HOME_JOINTS, UR5eKinematics
+from auscultate.planning.motion import Pose7, pose_from_matrix
 
 __all__ = ["DEVICE_STREAMS", "RayHit", "SimWorld"]
 

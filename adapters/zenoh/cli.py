@@ -1,7 +1,7 @@
 """Command-line entry points of the Zenoh device services.
 
 * :func:`devices_command` serves the simulated patient, arm, camera and stethoscope from one process
-  (``auscultate devices --sim --listen tcp/127.0.0.1:7447``; also ``python -m adapters.zenoh.cli``).
+  (``auscultate devices --sim --listen tcp/127.0.0.1:7447``; also ``python -m auscultate.adapters.zenoh.cli``).
   It prints one line ``READY <endpoint> cell=<cell> patient=<pseudonym>`` on stdout once every service is
   declared, then serves until SIGINT/SIGTERM (or ``--serve-seconds``).
 * :func:`abort_command` / :func:`operator_command` / :func:`send_operator` send an operator input to a
@@ -17,10 +17,16 @@ import sys
 import threading
 from pathlib import Path
 
-from adapters.contracts import DeviceError, SimClock
-from adapters.zenoh.client import send_operator
-from adapters.zenoh.config import DEFAULT_ENDPOINT, ZenohConfigError, ZenohSettings, check_cell, open_session
-from logs.messages import AbortRequest
+from auscultate.adapters.contracts import DeviceError, SimClock
+from auscultate.adapters.zenoh.client import send_operator
+from auscultate.adapters.zenoh.config import (
+    DEFAULT_ENDPOINT,
+    ZenohConfigError,
+    ZenohSettings,
+    check_cell,
+    open_session,
+)
+from auscultate.logs.messages import AbortRequest
 
 __all__ = ["abort_command", "devices_command", "operator_command", "send_operator"]
 
@@ -47,8 +53,8 @@ def devices_command(
     ``auscultate abort`` reach each other through it). Only simulated devices exist today: ``sim`` must
     be true (a hardware driver would be served by the same :class:`DeviceServer`).
     """
-    from adapters.sim import make_sim_devices
-    from adapters.zenoh.server import DeviceServer
+    from auscultate.adapters.sim import make_sim_devices
+    from auscultate.adapters.zenoh.server import DeviceServer
 
     if not sim:
         raise DevicesCommandError(
@@ -118,8 +124,8 @@ def operator_command(
 ) -> int:
     """Send one operator input to a running exam: abort, accept/reject (the registration of ``side``),
     pause/resume, confirm/skip (the next press). 0 when the exam acknowledged it, 1 otherwise."""
-    from adapters.contracts import OperatorInput
-    from logs.messages import ConfirmPress, PauseRequest, ReviewDecision
+    from auscultate.adapters.contracts import OperatorInput
+    from auscultate.logs.messages import ConfirmPress, PauseRequest, ReviewDecision
 
     if action not in OPERATOR_ACTIONS:
         raise DevicesCommandError(f"action {action!r} must be one of {', '.join(OPERATOR_ACTIONS)}")
@@ -144,10 +150,10 @@ def operator_command(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m adapters.zenoh.cli --sim --listen tcp/127.0.0.1:7447 --seed 3``."""
+    """``python -m auscultate.adapters.zenoh.cli --sim --listen tcp/127.0.0.1:7447 --seed 3``."""
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m adapters.zenoh.cli", description=devices_command.__doc__)
+    p = argparse.ArgumentParser(prog="python -m auscultate.adapters.zenoh.cli", description=devices_command.__doc__)
     p.add_argument("--sim", action="store_true", default=True)
     p.add_argument("--listen", default=DEFAULT_ENDPOINT)
     p.add_argument("--seed", type=int, default=0)

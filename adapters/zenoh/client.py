@@ -1,6 +1,6 @@
 """Zenoh clients of the device services: ZenohArm, ZenohCamera, ZenohStethoscope, ZenohOperator.
 
-Each implements its contract of :mod:`adapters.contracts` over the key expressions of ``docs/zenoh.md``.
+Each implements its contract of :mod:`auscultate.adapters.contracts` over the key expressions of ``docs/zenoh.md``.
 A request is one ``get`` on ``auscultation/<cell>/<device>/<op>`` with ``encode_wire(request)`` as payload:
 
 * no reply within the request's timeout (:class:`Timeouts`) -> :class:`DeviceTimeout`;
@@ -12,7 +12,7 @@ A request is one ``get`` on ``auscultation/<cell>/<device>/<op>`` with ``encode_
 * ``connect()`` without a session to the endpoint or without the device's token -> :class:`DeviceNotConnected`.
 
 Simulated time: the exam's clock is advanced by the durations the replies carry (move, press, retract,
-home: ``duration_s``; record: ``seconds``; scan: :data:`adapters.sim.camera.SCAN_DURATION_S`), exactly as
+home: ``duration_s``; record: ``seconds``; scan: :data:`auscultate.adapters.sim.camera.SCAN_DURATION_S`), exactly as
 the in-process simulated devices advance it, so an exam sees the same times either way (a real clock
 ignores ``advance``). The arm's state stream (``arm/joint_state``) is buffered by the subscriber callback
 and delivered to ``subscribe()`` callbacks on the caller's thread when a request completes, with
@@ -33,7 +33,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from adapters.contracts import (
+from auscultate.adapters.contracts import (
     Arm,
     Clock,
     DepthCamera,
@@ -46,9 +46,15 @@ from adapters.contracts import (
     PayloadError,
     Stethoscope,
 )
-from adapters.zenoh.config import DEFAULT_ENDPOINT, ZenohSettings, check_cell, device_key, open_session
-from logs.codec import CodecError, Message, decode_wire, encode_wire
-from logs.messages import (
+from auscultate.adapters.zenoh.config import (
+    DEFAULT_ENDPOINT,
+    ZenohSettings,
+    check_cell,
+    device_key,
+    open_session,
+)
+from auscultate.logs.codec import CodecError, Message, decode_wire, encode_wire
+from auscultate.logs.messages import (
     AbortRequest,
     ArmState,
     Audio,
@@ -68,7 +74,7 @@ from logs.messages import (
     Stopped,
     StopRequest,
 )
-from logs.messages import DeviceFault as FaultMsg
+from auscultate.logs.messages import DeviceFault as FaultMsg
 
 __all__ = [
     "Timeouts",
@@ -352,7 +358,7 @@ class ZenohArm(_ZenohDevice, Arm):
         return r
 
     def _expected_move(self, pose: Sequence[float], v_max: float, w_max: float) -> float:
-        from planning.motion import MotionError, linear_move_duration
+        from auscultate.planning.motion import MotionError, linear_move_duration
 
         cur = self._pose
         try:
@@ -405,7 +411,7 @@ class ZenohCamera(_ZenohDevice, DepthCamera):
     family = "camera"
 
     def scan(self, req: ScanRequest) -> PointCloud:
-        from adapters.sim.camera import SCAN_DURATION_S
+        from auscultate.adapters.sim.camera import SCAN_DURATION_S
 
         r = self._request("scan", req, PointCloud, self.timeouts.scan)
         self.clock.advance(SCAN_DURATION_S)
@@ -454,7 +460,7 @@ class ZenohOperator(Operator):
 
     def wait(self, seconds: float) -> None:
         """A remote person answers in real time: the exam waits for real while it awaits a decision."""
-        from adapters.contracts import real_time_wait
+        from auscultate.adapters.contracts import real_time_wait
 
         real_time_wait(seconds)
 

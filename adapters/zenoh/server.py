@@ -4,7 +4,7 @@ For each device ``<dev>`` in ``arm``, ``camera``, ``stethoscope`` under ``auscul
 
 * queryables ``<op>`` for every request (``arm/home``, ``arm/move_linear``, ``arm/press``,
   ``arm/retract``, ``arm/stop``, ``arm/state``, ``camera/scan``, ``stethoscope/record``) plus
-  ``<dev>/identity``; the query payload is ``logs.codec.encode_wire(request)``, the reply payload
+  ``<dev>/identity``; the query payload is ``auscultate.logs.codec.encode_wire(request)``, the reply payload
   ``encode_wire(reply)``;
 * a liveliness token ``<dev>/alive`` while served;
 * the arm's state stream as publications on ``arm/joint_state`` (``ArmState``).
@@ -27,10 +27,10 @@ from typing import Any
 
 import zenoh
 
-from adapters.contracts import Arm, DepthCamera, DeviceError, Stethoscope
-from adapters.zenoh.config import device_key
-from logs.codec import CodecError, Message, decode_wire, encode_wire
-from logs.messages import (
+from auscultate.adapters.contracts import Arm, DepthCamera, DeviceError, Stethoscope
+from auscultate.adapters.zenoh.config import device_key
+from auscultate.logs.codec import CodecError, Message, decode_wire, encode_wire
+from auscultate.logs.messages import (
     ArmState,
     DeviceFault,
     DeviceIdentity,

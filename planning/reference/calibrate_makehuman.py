@@ -1,6 +1,6 @@
 """Derivation of the parametric body's mean shape (``_MALE`` / ``_FEMALE`` in planning.body_model).
 
-Run ``python -m planning.reference.calibrate_makehuman DATA_DIR`` with the MakeHuman HM08 meshes of
+Run ``python -m auscultate.planning.reference.calibrate_makehuman DATA_DIR`` with the MakeHuman HM08 meshes of
 ``shared/data/body_meshes/makehuman_hm08``. For the young average male (BMI taken as 22, 1.75 m) and
 female (BMI 22, 1.63 m) it simulates front and back depth scans (3 camera poses each) of the mesh cropped
 from the pelvis to the neck joint, puts them in the model frame (origin at the pelvis joint, coronal plane
@@ -20,13 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
-from planning import body_model as bm
-from planning.registration import _irls_lm, _radial_residual
-from planning.scan_sim import simulate_scan
+from auscultate.planning import body_model as bm
+from auscultate.planning.registration import _irls_lm, _radial_residual
+from auscultate.planning.scan_sim import simulate_scan
 
 
 def calibrate(data: Path, stem: str, sex: str, height: float, seed: int = 0) -> dict[str, tuple[float, ...]]:
-    from planning.reference.makehuman_hm08 import load_makehuman
+    from auscultate.planning.reference.makehuman_hm08 import load_makehuman
 
     body = load_makehuman(data / f"{stem}.obj", data / f"{stem}_landmarks.json")
     joints = json.loads((data / f"{stem}_landmarks.json").read_text())
@@ -73,7 +73,7 @@ def calibrate(data: Path, stem: str, sex: str, height: float, seed: int = 0) -> 
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1 or not Path(args[0]).is_dir():
-        print("usage: python -m planning.reference.calibrate_makehuman DATA_DIR", file=sys.stderr)
+        print("usage: python -m auscultate.planning.reference.calibrate_makehuman DATA_DIR", file=sys.stderr)
         return 2
     data = Path(args[0])
     for stem, sex, h in (

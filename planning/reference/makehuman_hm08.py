@@ -3,17 +3,17 @@
 The MakeHuman meshes in ``shared/data/body_meshes/makehuman_hm08/`` (CC0) share one topology, so a
 landmark labelled as a vertex index on one body carries to all of them. The nipples are given by the data
 set (``nipple-l/r_nearest_vertex``); the heart and lung points are derived here ONCE on
-``mh_male_young_average`` by the clinical rules of :mod:`planning.body_model` and stored in
+``mh_male_young_average`` by the clinical rules of :mod:`auscultate.planning.body_model` and stored in
 :data:`CLINICAL_VERTICES` (``tests/test_body_model.py`` re-derives them when the data is present):
 
 * ``L`` = neck joint height minus pelvis joint height, ``r = L / 0.56`` (rib-spacing scale), sternal notch
   height ``s`` = the clavicle joints' height, ``a = |x_nipple| / 0.60`` (the model's chest half width).
-* Points (x, y) in the coronal plane with the same offsets as :func:`planning.body_model.landmark_xy`
+* Points (x, y) in the coronal plane with the same offsets as :func:`auscultate.planning.body_model.landmark_xy`
   (e.g. aortic ``(-0.028 r, s - 0.055 r)``, mitral ``(0.52 a, s - 0.19 r)``), cast onto the front
   surface along -z (back points along +z), then snapped to the nearest vertex.
 
 These rules are also the male landmark rules of the parametric model; its female rules were measured on
-``mh_female_young_average`` at the same vertices (``planning.body_model._LANDMARK_RULES``), and its mean
+``mh_female_young_average`` at the same vertices (``auscultate.planning.body_model._LANDMARK_RULES``), and its mean
 shapes were fitted to the same two meshes (``calibrate_makehuman.py``). The other four bodies (thin tall
 male, heavy male, old heavy female, 11-year-old) are unseen by the model. No mesh data is stored in the
 repository: only these indices and this derivation.
@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from planning.body_model import BodyModel, BodyModelError, BodyShape, body_from_arrays
+from auscultate.planning.body_model import BodyModel, BodyModelError, BodyShape, body_from_arrays
 
 #: Derived by :func:`derive_clinical_vertices` on mh_male_young_average (see the module docstring).
 CLINICAL_VERTICES: dict[str, int] = {
