@@ -116,13 +116,23 @@ class FakeCamera(DepthCamera):
 
 
 class FakeStethoscope(Stethoscope):
+    """Records a 60 Hz tone whose amplitude is the true quality under the chest piece (silence off the skin).
+
+    ``silent_takes`` lists the recordings (1-based, counted over the exam) that come back silent even in
+    contact, as when the diaphragm loses acoustic coupling.
+    """
+
     def __init__(self, clock: SimClock, arm: FakeArm, rate: int = 2000) -> None:
         self.clock, self.arm, self.rate = clock, arm, rate
+        self.silent_takes: set[int] = set()
+        self.takes = 0
 
     def record(self, req: m.RecordRequest) -> m.Audio:
+        self.takes += 1
         n = int(req.seconds * self.rate)
         t = np.arange(n) / self.rate
-        q = float(quality_field(np.array(self.arm.pose[:2]))) if self.arm.contact else 0.0
+        coupled = self.arm.contact and self.takes not in self.silent_takes
+        q = float(quality_field(np.array(self.arm.pose[:2]))) if coupled else 0.0
         x = (0.5 * q * np.sin(2 * np.pi * 60 * t)).astype(np.float32)
         self.clock.advance(req.seconds)
         return m.Audio(samples=x, sample_rate=self.rate, device_id="fake-steth", structure=req.structure)

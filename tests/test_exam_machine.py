@@ -15,10 +15,11 @@ from auscultate.statemachine.state import FoldError, fold
 from tests.fakes import ScriptedOperator, fake_components, fake_devices
 
 
-def run_exam(script=None, cfg: ExamConfig | None = None, seed: int = 1):
+def run_exam(script=None, cfg: ExamConfig | None = None, seed: int = 1, silent_takes=()):
     clock = SimClock()
     op = ScriptedOperator(script=list(script or []))
     devices, arm = fake_devices(clock, op)
+    devices.stethoscope.silent_takes = set(silent_takes)
     events: list[Event] = []
     exam = Exam(cfg or ExamConfig(), devices, clock, seed=seed, session_id="test", components=fake_components(), on_event=events.append)
     op.state = lambda: exam.machine.state
@@ -54,7 +55,8 @@ def test_abort_from_every_state_leaves_the_stethoscope_off_and_says_why(state):
     assert res.exit_code == EXIT_ABORTED
     last = events[-1].payload
     assert isinstance(last, m.ExamAborted)
-    assert last.state == state and state in last.reason or "test abort" in last.reason
+    assert last.state == state, (last.state, state)
+    assert f"test abort in {state}" in last.reason, last.reason
     assert last.stethoscope_off and last.homed
     assert not arm.contact and arm.commands[-1] == "home"
     st = fold(events)
@@ -94,10 +96,42 @@ def test_same_seed_same_decisions():
     assert [encode_event(e) for e in a] == [encode_event(e) for e in b]
 
 
-def test_silent_recording_is_recorded_again_once():
-    # a field of zero quality everywhere makes the fake stethoscope silent -> re-record once, then score 0
-    res, events, _ = run_exam(cfg=ExamConfig(phases=("front:heart",)))
-    assert res.exit_code == EXIT_DONE
+def _takes(events):
+    """The transitions Estimate -> Record, the recordings and the estimates logged."""
+    rerecords = [
+        e.payload
+        for e in events
+        if isinstance(e.payload, m.Transition) and e.payload.source == "Estimate" and e.payload.dest == "Record"
+    ]
+    records = [e.payload for e in events if isinstance(e.payload, m.Audio)]
     estimates = [e.payload for e in events if isinstance(e.payload, m.QualityEstimated)]
-    assert estimates and all(0.0 <= q.quality <= 1.0 for q in estimates)
-    assert np.isfinite([q.quality for q in estimates]).all()
+    return rerecords, records, estimates
+
+
+def test_silent_recording_is_recorded_again_once():
+    # the first take of the exam is silent although the chest piece is in contact
+    cfg = ExamConfig(phases=("front:heart",))
+    res, events, _ = run_exam(cfg=cfg, silent_takes={1})
+    assert res.exit_code == EXIT_DONE, res.reason
+    rerecords, records, estimates = _takes(events)
+    assert len(rerecords) == 1 and rerecords[0].trigger == "rerecord"
+    assert len(records) == len(estimates) + 1  # one take more than scored attempts
+    first = estimates[0]
+    assert first.attempt == 1 and first.flags == () and first.quality > 0.05  # the second take is scored
+    notes = [e.payload.text for e in events if isinstance(e.payload, m.Note) and "recording again" in e.payload.text]
+    assert notes == ["recording flagged silent; recording again"]
+    # the same exam without the silent take: no re-record, the same first estimate
+    _, clean, _ = run_exam(cfg=cfg)
+    r0, rec0, est0 = _takes(clean)
+    assert r0 == [] and len(rec0) == len(est0)
+    assert est0[0].quality == pytest.approx(first.quality, abs=1e-9)
+
+
+def test_second_silent_take_is_scored_zero_not_recorded_a_third_time():
+    cfg = ExamConfig(phases=("front:heart",))
+    res, events, _ = run_exam(cfg=cfg, silent_takes={1, 2})
+    assert res.exit_code == EXIT_DONE, res.reason
+    rerecords, records, estimates = _takes(events)
+    assert len(rerecords) == 1  # rerecord_silent = 1: once, then the silent take is accepted
+    assert estimates[0].quality == 0.0 and "silent" in estimates[0].flags
+    assert estimates[1].flags == ()
