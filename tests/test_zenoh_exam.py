@@ -58,7 +58,9 @@ def test_exam_against_devices_served_in_another_process(served, tmp_path):
 
 def test_remote_operator_accepts_then_aborts(served, tmp_path):
     ep, env = served
-    exam = subprocess.Popen([*CLI, "exam", "--connect", ep, "--out", str(tmp_path / "s"), "--set", "autonomy=supervised", *SHORT],
+    # step autonomy: after the accepted registration the exam waits for the operator to confirm the
+    # first press, so the remote abort always arrives while the exam is running (it cannot finish first)
+    exam = subprocess.Popen([*CLI, "exam", "--connect", ep, "--out", str(tmp_path / "s"), "--set", "autonomy=step", *SHORT],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 120
@@ -77,11 +79,12 @@ def test_remote_operator_accepts_then_aborts(served, tmp_path):
     finally:
         if exam.poll() is None:
             exam.kill()
+    assert a.returncode == 0, a.stderr
     ev = read_log(tmp_path / "s" / "session.mcap")
     st = fold(ev)
     reviews = [e.payload for e in ev if isinstance(e.payload, m.ReviewDecision)]
     assert reviews and reviews[0].operator == "remote" and reviews[0].decision == "accept"
-    if a.returncode == 0 and st.aborted:
-        assert rc == 3 and "remote test abort" in st.abort_reason and st.stethoscope_off
-    else:  # the exam may have finished before the abort arrived
-        assert rc == 0 and st.done
+    aborts = [e.payload for e in ev if isinstance(e.payload, m.AbortRequest)]
+    assert [x.reason for x in aborts] == ["remote test abort"]
+    assert rc == 3 and st.aborted and "remote test abort" in st.abort_reason and st.stethoscope_off
+    assert st.auscultations == 0  # no press was confirmed
