@@ -24,6 +24,7 @@ from auscultate.adapters.contracts import (
     Stethoscope,
 )
 from auscultate.logs import messages as m
+from auscultate.logs.codec import Event
 from auscultate.planning.types import CandidateSet, Region, landmarks_for
 
 HOME: m.Pose7 = (0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0)
@@ -328,3 +329,19 @@ def fake_components() -> Any:
 def fake_devices(clock: SimClock, operator: Operator | None = None) -> tuple[Devices, FakeArm]:
     arm = FakeArm(clock)
     return Devices(arm=arm, camera=FakeCamera(clock), stethoscope=FakeStethoscope(clock, arm), operator=operator or ScriptedOperator()), arm
+
+
+def run_fake_exam(cfg: Any = None, seed: int = 3, session_id: str = "fake-exam", script: Any = ()) -> list[Event]:
+    """The events of a whole exam run by the project's exam code on these fakes (real machine, real fold)."""
+    from auscultate.statemachine.config import ExamConfig
+    from auscultate.statemachine.exam import Exam
+
+    clock = SimClock()
+    op = ScriptedOperator(script=list(script))
+    devices, _arm = fake_devices(clock, op)
+    events: list[Event] = []
+    exam = Exam(cfg or ExamConfig(), devices, clock, seed=seed, session_id=session_id,
+                components=fake_components(), on_event=events.append)
+    op.state = lambda: exam.machine.state
+    exam.run()
+    return events

@@ -196,7 +196,8 @@ def test_every_kind_is_described_and_placed() -> None:
 
 
 def test_exam_states_match_the_machine() -> None:
-    machine = pytest.importorskip("auscultate.statemachine.machine")
+    from auscultate.statemachine import machine
+
     assert EXAM_STATES == tuple(s for s in machine.STATES if s not in ("Done", "Abort"))
 
 

@@ -9,7 +9,6 @@ import subprocess
 import sys
 from collections import Counter
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -17,7 +16,6 @@ import pytest
 import rerun as rr
 from mcap.writer import CompressionType, Writer
 
-from auscultate.benchmarks import load as load_benchmark
 from auscultate.logs.codec import Event, encode_event, event_schema
 from auscultate.logs.foxglove import (
     FRAME_ID,
@@ -39,26 +37,17 @@ from auscultate.logs.messages import (
     Registration,
     Transition,
 )
+from auscultate.statemachine.config import BOConfig, ExamConfig
+from tests.fakes import run_fake_exam
 
 REPO = Path(__file__).resolve().parents[1]
 SID = "fox-session"
 
 
-def _bench() -> ModuleType:
-    """The synthetic-exam generator lives in the view benchmark."""
-    return load_benchmark("view")
-
 @pytest.fixture(scope="module")
 def events() -> list[Event]:
-    return _bench().synthetic_exam(
-        3,
-        phases=("front:heart", "back:lung"),
-        regions_per_phase=2,
-        attempts=(1, 2),
-        scan_points=1500,
-        candidates=300,
-        audio_s=1.0,
-    )
+    """A real exam on the scripted fakes: two phases, at most 2 presses per region."""
+    return run_fake_exam(ExamConfig(phases=("front:heart", "back:lung"), bo=BOConfig(n_max=2)), seed=3, session_id="fox-session")
 
 
 def _one(ev: Event) -> tuple[str, str, bytes, dict[str, Any]]:
@@ -69,12 +58,12 @@ def _one(ev: Event) -> tuple[str, str, bytes, dict[str, Any]]:
 
 
 def _validate(name: str, body: dict[str, Any]) -> None:
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema  # a test extra: missing it is an install error, not a skip
     jsonschema.Draft202012Validator(json.loads(schema(name))).validate(body)
 
 
 def test_schemas_are_valid_json_schema_with_the_published_fields() -> None:
-    jsonschema = pytest.importorskip("jsonschema")
+    import jsonschema  # a test extra: missing it is an install error, not a skip
     fields = {
         "foxglove.PointCloud": {"timestamp", "frame_id", "pose", "point_stride", "fields", "data"},
         "foxglove.RawAudio": {"timestamp", "data", "format", "sample_rate", "number_of_channels"},
@@ -312,7 +301,8 @@ def test_rerun_mcap_loader_recovers_a_log_cut_short(events: list[Event], tmp_pat
 def test_session_log_writer_adds_the_views_and_its_reader_skips_them(
     events: list[Event], tmp_path: Path
 ) -> None:
-    mcap_log = pytest.importorskip("auscultate.logs.mcap_log")
+    from auscultate.logs import mcap_log
+
     path = tmp_path / "s.mcap"
     with mcap_log.SessionLog(path, extra_views=foxglove_views) as w:
         for ev in events:
@@ -327,8 +317,7 @@ def test_session_log_writer_adds_the_views_and_its_reader_skips_them(
 
 def test_rerun_cli_checks_and_converts_the_log(events: list[Event], tmp_path: Path) -> None:
     exe = Path(sys.executable).parent / "rerun"
-    if not exe.exists():
-        pytest.skip(f"the rerun CLI is not installed beside {sys.executable}")
+    assert exe.exists(), f"the rerun CLI (part of rerun-sdk, a core dependency) is missing beside {sys.executable}"
     path = tmp_path / "session.mcap"
     counts = _write_mcap(path, events)
     home = tmp_path / "home"
@@ -366,12 +355,8 @@ def test_rerun_cli_checks_and_converts_the_log(events: list[Event], tmp_path: Pa
 
 
 def test_every_view_of_a_real_exam_matches_its_schema() -> None:
-    jsonschema = pytest.importorskip("jsonschema")
-    try:
-        from tests.test_rerun_sink import _fake_exam_events
-    except ImportError as e:
-        pytest.skip(f"exam fakes not importable ({e})")
-    events = _fake_exam_events()
+    import jsonschema  # a test extra: missing it is an install error, not a skip
+    events = run_fake_exam(ExamConfig(), seed=3, session_id="fake-exam")
     validators = {n: jsonschema.Draft202012Validator(json.loads(schema(n))) for n in SCHEMA_NAMES}
     topics: Counter[str] = Counter()
     for ev in events:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import sys
 from collections import Counter
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -13,7 +12,6 @@ import pytest
 import rerun as rr
 import rerun.blueprint as rrb
 
-from auscultate.benchmarks import load as load_benchmark
 from auscultate.logs.codec import Event
 from auscultate.logs.messages import (
     ApproachPlanned,
@@ -44,26 +42,16 @@ from auscultate.logs.rerun_sink import (
     phase_name,
     spectrogram_image,
 )
+from auscultate.statemachine.config import BOConfig, ExamConfig
+from tests.fakes import run_fake_exam
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _bench() -> ModuleType:
-    """The synthetic-exam generator lives in the view benchmark."""
-    return load_benchmark("view")
-
 @pytest.fixture(scope="module")
 def events() -> list[Event]:
-    """Two phases on the front, two regions each, 2 + 1 attempts: 6 recordings of 2 s."""
-    return _bench().synthetic_exam(
-        7,
-        phases=("front:heart", "front:lung"),
-        regions_per_phase=2,
-        attempts=(2, 1),
-        scan_points=3000,
-        candidates=400,
-        audio_s=2.0,
-    )
+    """A real exam on the scripted fakes: two phases, at most 2 presses per region."""
+    return run_fake_exam(ExamConfig(phases=("front:heart", "front:lung"), bo=BOConfig(n_max=2)), seed=7, session_id="view-session")
 
 
 def _read_rrd(path: Path) -> tuple[Counter[str], Counter[str], dict[str, list[Any]]]:
@@ -398,30 +386,8 @@ def test_connect_to_no_viewer_costs_the_exam_nothing(events: list[Event]) -> Non
 
 
 def _fake_exam_events() -> list[Event]:
-    """A whole exam run by the project's exam code on the scripted fakes (skip if they are missing)."""
-    try:
-        from auscultate.adapters.contracts import SimClock
-        from auscultate.statemachine.config import ExamConfig
-        from auscultate.statemachine.exam import Exam
-        from tests.fakes import ScriptedOperator, fake_components, fake_devices
-    except ImportError as e:
-        pytest.skip(f"the exam core or its scripted fakes are not importable ({e})")
-    clock = SimClock()
-    op = ScriptedOperator(script=[])
-    devices, _arm = fake_devices(clock, op)
-    events: list[Event] = []
-    exam = Exam(
-        ExamConfig(),
-        devices,
-        clock,
-        seed=3,
-        session_id="fake-exam",
-        components=fake_components(),
-        on_event=events.append,
-    )
-    op.state = lambda: exam.machine.state  # type: ignore[attr-defined]
-    exam.run()
-    return events
+    """A whole default exam run by the project's exam code on the scripted fakes."""
+    return run_fake_exam(ExamConfig(), seed=3, session_id="fake-exam")
 
 
 def test_a_real_exam_maps_every_input_and_decision(tmp_path: Path) -> None:
@@ -456,8 +422,7 @@ def test_rerun_cli_verifies_the_saved_recording(events: list[Event], tmp_path: P
     import subprocess
 
     exe = Path(sys.executable).parent / "rerun"
-    if not exe.exists():
-        pytest.skip(f"the rerun CLI is not installed beside {sys.executable}")
+    assert exe.exists(), f"the rerun CLI (part of rerun-sdk, a core dependency) is missing beside {sys.executable}"
     rrd = tmp_path / "v.rrd"
     build_recording(events, save=rrd)
     home = tmp_path / "home"

@@ -424,8 +424,8 @@ def test_watchdog_rejects_bad_timeouts() -> None:
 
 # ------------------------------------------------------------------------------------------ against the sim
 def test_safe_arm_over_the_simulated_arm() -> None:
-    sim = pytest.importorskip("auscultate.adapters.sim")
-    helpers = pytest.importorskip("tests.test_sim_world")
+    import auscultate.adapters.sim as sim
+    import tests.test_sim_world as helpers
     from auscultate.adapters.contracts import SimClock
     from auscultate.adapters.faults import inject_faults, parse_fault
     from auscultate.planning.motion import approach_pose
@@ -474,14 +474,10 @@ def test_bench_abort_runs_and_the_watcher_is_faster() -> None:
 
 
 # ------------------------------------------------------------------------------------------ contract suite
-try:
-    from tests.contract_suite import Cell, DeviceContract
-except ImportError:  # the suite is the lead's; without it these tests are simply absent
-    DeviceContract = object  # type: ignore[assignment,misc]
+from tests.contract_suite import Cell, DeviceContract  # noqa: E402
 
 
-@pytest.mark.skipif(DeviceContract is object, reason="tests/contract_suite.py is not present")
-class TestSafeFaultyDevices(DeviceContract):  # type: ignore[misc,valid-type]
+class TestSafeFaultyDevices(DeviceContract):
     """The device contracts through both wrappers: fault injection (armed, but never in the current state)
     under SafeArm. Two contract cases differ on purpose and are overridden: SafeArm refuses a pose outside
     the workspace box before the arm's IK sees it, and turns a press stopped at the force limit into
