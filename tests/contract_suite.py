@@ -200,12 +200,22 @@ class ArmContract:
             PressRequest(direction=tuple(-n), speed=0.03, force_target=20.0, force_limit=5.0, max_travel=0.15)  # type: ignore[arg-type]
         )
         assert pr.reason == "force_limit"
-        assert pr.force_n < 7.0
+        # stopped at the limit it was given (5 N), not at the 7 N protocol target nor the 20 N one asked for
+        assert 5.0 <= pr.force_n <= 5.3, pr.force_n
+        assert pr.contact and pr.travel_m < 0.15
         dev.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=V_MAX))  # type: ignore[arg-type]
 
     def test_stop(self, cell: Cell) -> None:
-        s = cell.devices.arm.stop(StopRequest(reason="test"))
-        assert isinstance(s, Stopped) and len(s.pose) == 7
+        arm = cell.devices.arm
+        arm.home(HomeRequest(v_max=V_MAX, w_max=W_MAX))
+        goal = approach_pose((0.6, 0.0, 0.25), (-1.0, 0.0, 0.0), 0.1)
+        arm.move_linear(MoveLinearRequest(pose=goal, v_max=V_MAX, w_max=W_MAX))
+        s = arm.stop(StopRequest(reason="test"))
+        assert isinstance(s, Stopped) and "test" in s.detail
+        # the arm stopped where it was: the reported pose is the pose reached and the one its state gives
+        assert np.allclose(s.pose[:3], goal[:3], atol=2e-3), (s.pose, goal)
+        assert np.allclose(s.pose, arm.state().pose, atol=1e-6)
+        assert not arm.state().in_contact
 
     def test_state_stream_reaches_subscribers(self, cell: Cell) -> None:
         got: list[ArmState] = []
