@@ -152,10 +152,14 @@ def test_manual_registration(rigid_case) -> None:
 def test_paper_pipeline_runs(rigid_case) -> None:
     from auscultate.planning.body_model import reference_models
 
-    _b, _w, pts, _n, _r = rigid_case
+    body, world, pts, _n, _r = rigid_case
+    # the reference model given is the patient's own shape (BMI 24 male), so the paper's pipeline
+    # (global RANSAC + ICP on the reference, landmarks carried over) finds every landmark; measured
+    # 6.7 mm worst landmark, fitness 0.58 (seeds 0-2 alike)
     res = register_paper_pipeline(pts, None, "front", reference_models()[1], seed=0)
     assert set(res.landmarks) == set(FRONT_LANDMARKS)
-    assert 0.0 <= res.fitness <= 1.0
+    assert max(_err(res.landmarks, body.landmarks, world).values()) < 0.01
+    assert 0.5 < res.fitness <= 1.0
 
 
 def test_cli_json_and_errors(tmp_path: Path, rigid_case) -> None:
