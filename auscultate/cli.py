@@ -249,16 +249,42 @@ def faults() -> None:
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def bench(
     ctx: typer.Context,
-    name: Annotated[str, typer.Argument(help="registration, table1, exam, estimators, devices, log, bo_step, view, replay, abort")],
+    name: Annotated[str, typer.Argument(help="all, or one of: registration, table1, exam, estimators, devices, log, bo_step, view, replay, abort")],
+    markdown: Annotated[Path | None, typer.Option("--markdown", help="Also write the table into this Markdown file (its section for the benchmark, with date, machine and command), e.g. docs/measured.md.")] = None,
 ) -> None:
-    """Run a benchmark (prints a table with ratios against a baseline measured in the same run)."""
+    """Run a benchmark (prints a table with ratios against a baseline measured in the same run).
+
+    `all` runs every benchmark with the arguments behind the documented figures."""
+    import datetime
+
     from auscultate import benchmarks
 
-    try:
-        mod = benchmarks.load(name)
-    except KeyError:
-        fail(f"no benchmark named {name!r}; known: {', '.join(benchmarks.known())}")
-    raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
+    if name == "all" and ctx.args:
+        fail("bench all takes no benchmark arguments; run one benchmark to pass its own")
+    runs = list(benchmarks.ALL.items()) if name == "all" else [(name, list(ctx.args))]
+    for bench_name, _ in runs:
+        try:
+            benchmarks.load(bench_name)
+        except KeyError:
+            fail(f"no benchmark named {bench_name!r}; known: all, {', '.join(benchmarks.known())}")
+    if markdown is not None and markdown.is_dir():
+        fail(f"--markdown {markdown}: is a folder; give a Markdown file such as docs/measured.md")
+    worst = 0
+    for bench_name, argv in runs:
+        if markdown is None:
+            worst = max(worst, int(benchmarks.load(bench_name).main(argv) or 0))
+            continue
+        rc, text = benchmarks.run_captured(bench_name, argv)
+        worst = max(worst, rc)
+        # the date of a benchmark run is a fact about the measurement, not an input of the exam
+        when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        section = benchmarks.markdown_section(bench_name, argv, text, when, benchmarks.machine())
+        try:
+            benchmarks.update_markdown(str(markdown), bench_name, section)
+        except OSError as e:
+            fail(f"--markdown {markdown}: cannot write it ({e.strerror or e})")
+        err.print(f"{bench_name}: written into {markdown}")
+    raise typer.Exit(worst)
 
 
 @app.command()

@@ -168,3 +168,36 @@ def test_click_usage_errors_are_short_not_tracebacks():
         r = cli(*args)
         assert r.returncode == 2, (args, r.stderr[-800:])
         assert "Traceback" not in r.stderr and "Error:" in r.stderr and "Usage:" in r.stderr, r.stderr
+
+
+def test_bench_markdown_sections_are_replaced_one_benchmark_at_a_time(tmp_path) -> None:
+    from auscultate import benchmarks
+
+    md = tmp_path / "measured.md"
+    benchmarks.update_markdown(str(md), "table1", benchmarks.markdown_section("table1", ["--runs", "2"], "T1 v1\n", "d1", "m1"))
+    benchmarks.update_markdown(str(md), "exam", benchmarks.markdown_section("exam", [], "EXAM v1\n", "d2", "m2"))
+    benchmarks.update_markdown(str(md), "table1", benchmarks.markdown_section("table1", ["--runs", "50"], "T1 v2\n", "d3", "m3"))
+    text = md.read_text()
+    assert text.startswith("# Measured\n")
+    assert "T1 v1" not in text and "T1 v2" in text and "EXAM v1" in text
+    assert "`auscultate bench table1 --runs 50`, d3, on m3." in text
+    # sections in the order of `bench all` (exam before table1), each once, separated by a blank line
+    assert text.index("## exam") < text.index("## table1") and text.count("## table1") == 1
+    assert "```\n\n## table1" in text
+
+
+def test_bench_writes_its_table_into_the_markdown_file(tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from auscultate.cli import app
+
+    md = tmp_path / "m.md"
+    r = CliRunner().invoke(app, ["bench", "bo_step", "--markdown", str(md), "--repeats", "3", "--obs", "4"])
+    assert r.exit_code == 0, r.output
+    text = md.read_text()
+    assert "`auscultate bench bo_step --repeats 3 --obs 4`" in text and "cores" in text
+    assert "One BO step" in text  # the benchmark's own table, as printed
+    bad = CliRunner().invoke(app, ["bench", "all", "--runs", "3"])
+    assert bad.exit_code == 2
+    nope = CliRunner().invoke(app, ["bench", "nosuch"])
+    assert nope.exit_code == 2 and "known: all," in nope.output
