@@ -59,8 +59,12 @@ def test_replay_of_a_log_cut_short_says_how_far_it_got(tmp_path):
     rep = replay_log(cut, components=fake_components())
     assert not rep.identical
     assert "cut short" in rep.log_note
-    assert "no more" in rep.stopped or rep.divergences
-    assert rep.compared > 10
+    # the replay runs up to where the log ends, then says where and why it stopped
+    import re
+
+    last = int(re.search(r"up to seq (\d+)", rep.log_note).group(1))
+    assert rep.stopped.startswith(f"stopped at seq {last + 1}:") and "no more" in rep.stopped, rep.stopped
+    assert 10 < rep.compared <= last
 
 
 def _nudged(ev, scale: float):

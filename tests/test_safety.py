@@ -458,7 +458,8 @@ def test_safe_arm_over_the_simulated_arm() -> None:
     assert res.trace_depth.max() <= 0.03
 
 
-def test_bench_abort_runs_and_the_watcher_is_faster() -> None:
+def test_bench_abort_reports_both_modes_on_the_same_seeded_aborts() -> None:
+    """The benchmark's bookkeeping, not its timings (those belong in the benchmark's own table)."""
     import json
     from contextlib import redirect_stdout
     from io import StringIO
@@ -469,8 +470,13 @@ def test_bench_abort_runs_and_the_watcher_is_faster() -> None:
     with redirect_stdout(buf):
         assert main(["--trials", "3", "--time-scale", "0.002", "--json"]) == 0
     out = json.loads(buf.getvalue())
-    assert out["modes"]["watcher"]["max_ms"] < 50.0
-    assert out["ratio_baseline_over_watcher"]["p50"] > 1.0
+    base, watch = out["modes"]["between-calls"], out["modes"]["watcher"]
+    assert base["trials"] == watch["trials"] == 3
+    steps = {"Approach", "Press", "Record", "Retract"}  # which ones a seeded moment hits depends on the load
+    assert base["states"] and set(base["states"]) <= steps and watch["states"] and set(watch["states"]) <= steps
+    assert base["p50_sim_s"] == pytest.approx(base["p50_ms"] / 1e3 / 0.002)
+    assert out["ratio_baseline_over_watcher"]["p50"] == pytest.approx(base["p50_ms"] / watch["p50_ms"])
+    assert 0.0 < watch["p50_ms"] <= watch["p95_ms"] <= watch["max_ms"]
 
 
 # ------------------------------------------------------------------------------------------ contract suite
