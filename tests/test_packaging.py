@@ -8,6 +8,7 @@ from there, with the third-party packages of the test environment behind it.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -58,12 +59,15 @@ def test_no_top_level_imports_of_our_folders_remain() -> None:
 @pytest.fixture(scope="module")
 def installed_wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("wheel")
+    # setuptools builds in ROOT/build (ignored by git); a stale copy there would ship removed modules
+    shutil.rmtree(ROOT / "build", ignore_errors=True)
     build = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp / "dist"), str(ROOT)],
         capture_output=True,
         text=True,
         timeout=300,
     )
+    shutil.rmtree(ROOT / "build", ignore_errors=True)
     assert build.returncode == 0, build.stderr[-3000:]
     (wheel,) = (tmp / "dist").glob("auscultate-*.whl")
     target = tmp / "site"
