@@ -199,13 +199,13 @@ def view(
 ) -> None:
     """Build the Rerun recording of a session from its log (MCAP is the record; .rrd is a view)."""
     from auscultate.logs.mcap_log import ReadReport, read_log
-    from auscultate.logs.rerun_sink import build_recording
+    from auscultate.logs.rerun_view import build_recording
 
     rep = ReadReport(log)
     events = read_log(log, rep)
     if rep.recovered:
         err.print(f"[yellow]note:[/] {rep.note}")
-    from auscultate.logs.rerun_sink import RerunSinkError
+    from auscultate.logs.rerun_view import RerunSinkError
 
     try:
         summary = build_recording(events, save=save, spawn=save is None)

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
 
     from auscultate.logs.mcap_log import read_log
-    from auscultate.logs.rerun_sink import build_recording
+    from auscultate.logs.rerun_view import build_recording
     from auscultate.replay.replayer import replay_log
     from auscultate.statemachine.config import ExamConfig
     from auscultate.statemachine.runner import RunOptions, run_exam

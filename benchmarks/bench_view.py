@@ -5,7 +5,7 @@ A synthetic but exam-shaped session (2 scans of 20k points, 3 phases x 4 regions
 with the project's session log (Foxglove views included). Timed in the same run:
 
 * ``decode``   -- baseline: read and decode the log, no Rerun (what ``view`` must do anyway);
-* ``view``     -- read and decode the log, then :func:`auscultate.logs.rerun_sink.build_recording` with ``save``;
+* ``view``     -- read and decode the log, then :func:`auscultate.logs.rerun_view.build_recording` with ``save``;
 * ``map only`` -- ``build_recording`` on already-decoded events, saved (the Rerun part alone);
 * ``foxglove`` -- :func:`auscultate.logs.foxglove.foxglove_views` over every event (the MCAP writer's extra cost);
 * ``cold``     -- both of the above in a fresh interpreter (imports included), as the CLI runs them;
@@ -494,7 +494,7 @@ import sys
 from pathlib import Path
 sys.path.insert(0, {repo!r})
 from auscultate.logs.mcap_log import read_log
-from auscultate.logs.rerun_sink import build_recording
+from auscultate.logs.rerun_view import build_recording
 build_recording(read_log({log!r}), save=Path({rrd!r}))
 """
 
@@ -520,7 +520,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from auscultate.logs.foxglove import foxglove_views
-    from auscultate.logs.rerun_sink import RerunSink, build_recording
+    from auscultate.logs.rerun_sink import RerunSink
+    from auscultate.logs.rerun_view import build_recording
 
     events = synthetic_exam(args.seed, audio_s=args.audio_s, scan_points=args.scan_points)
     n_audio = sum(1 for e in events if isinstance(e.payload, Audio))

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import io
 import json
-import queue
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,6 +30,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 import auscultate.logs.messages  # noqa: F401  (registers every message type)
+from auscultate.logs.background import BackgroundWriter
 from auscultate.logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -81,30 +80,20 @@ class SessionLog:
         self._flush_now()
         # A writer thread owns the MCAP writer, so the exam loop only hands events over (its per-event
         # cost is a queue put); it flushes on the same schedule, and finish() drains the queue first.
-        self._q: queue.SimpleQueue[Event | None] | None = None
-        self._thread: threading.Thread | None = None
-        self._error: BaseException | None = None
+        # Its first error is reported to the exam at the next write and at finish().
+        self._writer: BackgroundWriter[Event] | None = None
         if background:
-            self._q = queue.SimpleQueue()
-            self._thread = threading.Thread(target=self._drain, name="session-log", daemon=True)
-            self._thread.start()
+            self._writer = BackgroundWriter(
+                self._write, name="session-log", idle=self._flush_if_dirty, idle_every_s=self._flush_every
+            )
 
-    def _drain(self) -> None:
-        assert self._q is not None
-        while True:
-            try:
-                ev = self._q.get(timeout=self._flush_every)
-            except queue.Empty:
-                if self._dirty:
-                    self._flush_now()
-                continue
-            if ev is None:
-                return
-            try:
-                self._write(ev)
-            except BaseException as e:  # noqa: BLE001 - reported to the writer's owner at the next call
-                self._error = e
-                return
+    @property
+    def _error(self) -> BaseException | None:
+        return self._writer.error if self._writer is not None else None
+
+    def _flush_if_dirty(self) -> None:
+        if self._dirty:
+            self._flush_now()
 
     def _channel(self, topic: str, schema_name: str, schema: bytes, encoding: str = "jsonschema") -> int:
         cid = self._channels.get(topic)
@@ -126,8 +115,8 @@ class SessionLog:
         if ev.seq <= self._last_seq:
             raise LogError(f"event seq {ev.seq} after {self._last_seq}: the log takes events in seq order")
         self._last_seq = ev.seq
-        if self._q is not None:
-            self._q.put(ev)
+        if self._writer is not None:
+            self._writer.put(ev)  # unbounded: never refused while open
         else:
             self._write(ev)
 
@@ -157,9 +146,8 @@ class SessionLog:
             return
         self._closed = True
         try:
-            if self._thread is not None and self._q is not None:
-                self._q.put(None)
-                self._thread.join()
+            if self._writer is not None:
+                self._writer.close()
             self._w.finish()
         finally:
             self._f.close()

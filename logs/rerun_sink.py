@@ -1,778 +1,40 @@
-"""The Rerun view of an exam: events in, a Rerun recording out (live or from a log).
+"""The live Rerun view of a running exam (:class:`RerunSink`): it can never stop or slow the exam.
 
-MCAP is the record; the ``.rrd`` this module writes is a derived view. The same mapping serves the
-live sink (:class:`RerunSink`, fed by the exam's single ``emit`` hook) and the offline build from a log
-(:func:`build_recording`, for ``auscultate view``).
-
-Recording: an explicit ``rr.RecordingStream("auscultate", recording_id=session_id)`` (no global
-recording), two timelines -- ``seq`` (sequence, the event's ``seq``) and ``sim_time`` (duration, the
-event's ``t_ns`` from the exam's injected clock). Rerun's own wall-clock timelines (``log_time``,
-``log_tick``) are switched off, so nothing here reads the wall clock.
-
-Entity paths (``{side}`` is ``front``/``back``, ``{phase}`` is ``{side}_{structure}``, names are
-sanitised to ``[A-Za-z0-9_-]``):
-
-==========================================  ======================================================
-``world/scan/{side}``                       PointCloud: the depth scan (Points3D)
-``world/landmarks/{side}``                  Registration: landmarks, labelled (Points3D)
-``world/body/{side}``                       Registration: registered body frame (Transform3D + axes)
-``world/plan/{phase}/map``                  RegionPlan: candidates coloured by the prior; then each
-                                            Posterior recolours them by the posterior mean
-``world/plan/{phase}/regions``              RegionPlan: region centroids with labels
-``world/chosen``                            LocationSelected: the chosen point, labelled
-``world/observed/{phase}``                  QualityEstimated: every observed point so far, coloured
-                                            by its estimated quality
-``world/approach/pose``                     ApproachPlanned: the approach pose (Transform3D + axes)
-``world/approach/arrow``                    ApproachPlanned: approach -> contact (Arrows3D; green if
-                                            reachable, red if not)
-``world/tool``                              MoveResult / PressResult / Stopped: reached tool pose
-``coronal/{phase}/{prior,mean,std}/map``    prior, posterior mean and posterior std over the
-                                            candidates in the coronal plane (Points2D, y flipped so
-                                            that the head is up)
-``coronal/{phase}/regions``                 region outlines (enclosing circle) and labels
-``coronal/{phase}/landmarks``               landmark projections
-``coronal/{phase}/observed``                QualityEstimated: observed candidates so far (green, as
-                                            in the paper's Fig. 9)
-``bo/{phase}/theta``                        Posterior: MAP latent theta = (t_x, t_y, c), 3 series
-``bo/{phase}/acquisition``                  LocationSelected: acquisition value of the choice
-``press/force``, ``press/depth``            PressResult: trace (N, mm) in ``sim_time`` (starts at
-                                            ``t_ns - duration_s``), one row per trace sample
-``press/peak_force``                        PressResult: final force, one row per press
-``audio/clip``                              Audio: the recording as a WAV asset (AudioView plays it)
-``audio/waveform``                          Audio: min/max envelope, decimated to ``ENVELOPE_HZ``,
-                                            in ``sim_time`` (starts at ``t_ns - len/rate``)
-``audio/spectrogram``                       Audio: log-magnitude spectrogram image, one per recording
-``quality/{phase}/{region}``                QualityEstimated: quality per attempt
-``arm/wrench_force``                        ArmState: |F| at the tool
-``state/machine``                           Transition: StateChange (state timeline view)
-``log/state``                               Transition: text line
-``log/quality``                             QualityEstimated: text line (region, attempt, flags)
-``log/events``                              Note, DeviceFault, SafetyAction, ExamAborted, ExamStarted,
-                                            ExamDone, RegionDone, AttemptSkipped, TriggerRejected,
-                                            operator inputs, device identities (TextLog + level)
-==========================================  ======================================================
-
-Requests (commands) are not drawn: their effect is drawn from the replies.
+The exam's ``emit`` hook hands each event to :meth:`RerunSink.log`; a background writer
+(:class:`auscultate.logs.background.BackgroundWriter`) draws it with
+:class:`auscultate.logs.rerun_view.RerunMapper` into a file, a spawned viewer or a running one.
 """
 
 from __future__ import annotations
 
-import io
 import logging
-import queue
-import re
-import sys
 import threading
-from collections import Counter
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
-import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
-from auscultate.logs.codec import Event, Message
-from auscultate.logs.messages import (
-    AbortRequest,
-    ApproachPlanned,
-    ArmState,
-    AttemptSkipped,
-    Audio,
-    ConfirmPress,
-    DeviceFault,
-    DeviceIdentity,
-    ExamAborted,
-    ExamDone,
-    ExamStarted,
-    LocationSelected,
-    MoveResult,
-    Note,
-    PauseRequest,
-    PointCloud,
-    Posterior,
-    PressResult,
-    QualityEstimated,
-    RegionDone,
-    RegionPlan,
-    Registration,
-    ReviewDecision,
-    SafetyAction,
-    Stopped,
-    Transition,
-    TriggerRejected,
+from auscultate.logs.background import BackgroundWriter
+from auscultate.logs.codec import Event
+from auscultate.logs.rerun_view import (
+    RecordingSummary,
+    RerunMapper,
+    RerunSinkConfigError,
+    RerunSinkError,
+    blueprint,
+    new_stream,
+    spawn_viewer,
 )
 
-__all__ = [
-    "APPLICATION_ID",
-    "DEFAULT_PHASES",
-    "ENVELOPE_HZ",
-    "RecordingSummary",
-    "RerunSink",
-    "RerunSinkConfigError",
-    "RerunSinkError",
-    "blueprint",
-    "build_recording",
-    "phase_name",
-]
+__all__ = ["GRPC_CLOSE_S", "Mode", "RerunSink"]
 
 _log = logging.getLogger(__name__)
-
-APPLICATION_ID = "auscultate"
-DEFAULT_PHASES: tuple[str, ...] = ("front:heart", "front:lung", "back:lung")
-"""The paper's exam plan; the blueprint gets one coronal tab per phase."""
-
-ENVELOPE_HZ = 500.0
-"""Rate of the decimated audio envelope (min/max per block): 4 kHz audio -> blocks of 8 samples."""
-
-SPEC_NPERSEG = 256
-"""Spectrogram window (samples). At 4 kHz: 64 ms windows, 15.6 Hz bins, 50 % overlap."""
-
-SPEC_DYNAMIC_RANGE_DB = 80.0
-"""The spectrogram image shows ``[max - 80 dB, max]``."""
 
 GRPC_CLOSE_S = 3.0
 """How long :meth:`RerunSink.close` waits for a ``spawn``/``connect`` sink (a viewer may be gone)."""
 
 Mode = Literal["spawn", "connect", "save", "none"]
-
-
-class RerunSinkError(RuntimeError):
-    """The Rerun backend failed (raised only by a ``strict`` sink; otherwise reported once)."""
-
-
-class RerunSinkConfigError(ValueError):
-    """The sink was configured wrongly (unknown mode, missing path or url, empty log)."""
-
-
-# ------------------------------------------------------------------------------------------ colours
-# The 11 published stops of matplotlib's viridis colormap (van der Walt & Smith, 2015), interpolated
-# linearly; written out so the sink needs no plotting library.
-_VIRIDIS = np.array(
-    [
-        [0x44, 0x01, 0x54],
-        [0x48, 0x24, 0x75],
-        [0x41, 0x44, 0x87],
-        [0x35, 0x5F, 0x8D],
-        [0x2A, 0x78, 0x8E],
-        [0x21, 0x91, 0x8C],
-        [0x22, 0xA8, 0x84],
-        [0x44, 0xBF, 0x70],
-        [0x7A, 0xD1, 0x51],
-        [0xBD, 0xDF, 0x26],
-        [0xFD, 0xE7, 0x25],
-    ],
-    dtype=np.float64,
-)
-_VIRIDIS_X = np.linspace(0.0, 1.0, len(_VIRIDIS))
-
-
-_LUT = np.stack([np.interp(np.linspace(0.0, 1.0, 256), _VIRIDIS_X, _VIRIDIS[:, c]) for c in range(3)], axis=1)
-_LUT = np.vstack([_LUT.round().astype(np.uint8), np.full((1, 3), 128, dtype=np.uint8)])  # row 256: grey
-
-
-def colormap(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Viridis RGB (uint8, shape ``values.shape + (3,)``) of ``t = clip((v - lo) / (hi - lo), 0, 1)``.
-
-    Like matplotlib's colormaps, a 256-entry table: ``LUT[round(255 t)]``. Non-finite values map to grey.
-    """
-    v = np.asarray(values, dtype=np.float64)
-    span = hi - lo if hi > lo else 1.0
-    with np.errstate(invalid="ignore"):
-        t = np.clip((v - lo) / span, 0.0, 1.0)
-    idx = np.where(np.isfinite(v), np.rint(np.nan_to_num(t) * 255.0), 256).astype(np.intp)
-    return _LUT[idx]
-
-
-_SEG = re.compile(r"[^A-Za-z0-9_\-]")
-
-
-def _seg(name: str) -> str:
-    """An entity-path segment: every character outside ``[A-Za-z0-9_-]`` becomes ``_``."""
-    return _SEG.sub("_", name) or "_"
-
-
-def phase_name(side: str, structure: str) -> str:
-    """``front`` + ``heart`` -> ``front_heart`` (the ``{phase}`` segment of the entity paths)."""
-    return f"{_seg(side)}_{_seg(structure)}"
-
-
-def _quat_xyzw(pose: Sequence[float]) -> rr.Quaternion:
-    return rr.Quaternion(xyzw=[float(pose[3]), float(pose[4]), float(pose[5]), float(pose[6])])
-
-
-def _pose_transform(pose: Sequence[float]) -> rr.Transform3D:
-    return rr.Transform3D(translation=[float(x) for x in pose[:3]], quaternion=_quat_xyzw(pose))
-
-
-def _tool_z(pose: Sequence[float]) -> np.ndarray:
-    """The tool z axis (third column of R(q)) of a pose ``(x, y, z, qx, qy, qz, qw)``.
-
-    R(q) e_z = (2(xz + wy), 2(yz - wx), 1 - 2(x^2 + y^2)) for a unit quaternion.
-    """
-    x, y, z, w = (float(pose[3]), float(pose[4]), float(pose[5]), float(pose[6]))
-    n = np.sqrt(x * x + y * y + z * z + w * w) or 1.0
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])
-
-
-# -------------------------------------------------------------------------------------- audio views
-def audio_envelope(
-    samples: np.ndarray, sample_rate: int, rate_hz: float = ENVELOPE_HZ
-) -> tuple[np.ndarray, np.ndarray]:
-    """Min/max envelope: block size ``k = max(1, round(sample_rate / rate_hz))``.
-
-    Returns ``(t_offset_s, minmax)`` with ``t_offset_s[i] = i * k / sample_rate`` (block start) and
-    ``minmax[i] = (min, max)`` of block ``i`` (the last, partial block included).
-    """
-    x = np.asarray(samples, dtype=np.float32).ravel()
-    k = max(1, int(round(sample_rate / rate_hz)))
-    n = len(x)
-    nb = -(-n // k)
-    if n == 0:
-        return np.zeros(0), np.zeros((0, 2))
-    pad = nb * k - n
-    if pad:
-        x = np.concatenate([x, np.full(pad, x[-1], dtype=np.float32)])
-    blocks = x.reshape(nb, k)
-    mm = np.stack([blocks.min(axis=1), blocks.max(axis=1)], axis=1).astype(np.float64)
-    return np.arange(nb) * (k / sample_rate), mm
-
-
-def spectrogram_image(samples: np.ndarray, sample_rate: int, nperseg: int = SPEC_NPERSEG) -> np.ndarray:
-    """Log-magnitude spectrogram as an RGB image (uint8, ``(freq_bins, frames, 3)``, low f at bottom).
-
-    ``scipy.signal.spectrogram`` on float32 (Hann window, ``nperseg`` samples, 50 % overlap, PSD
-    scaling, no detrending: a view, and 2-3x faster),
-    ``S_dB = 10 log10(S + 1e-20)``, shown over ``[max(S_dB) - 80 dB, max(S_dB)]`` with viridis.
-    """
-    from scipy.signal import spectrogram  # lazy: 0.5-1 s of import that `--rerun none` never needs
-
-    x = np.asarray(samples, dtype=np.float32).ravel()
-    nps = int(min(nperseg, max(len(x), 1)))
-    if len(x) < 2:
-        return np.zeros((1, 1, 3), dtype=np.uint8)
-    _, _, s = spectrogram(
-        x, fs=float(sample_rate), window="hann", nperseg=nps, noverlap=nps // 2, detrend=False
-    )
-    db = 10.0 * np.log10(s.astype(np.float64) + 1e-20)
-    top = float(db.max())
-    return colormap(db[::-1], top - SPEC_DYNAMIC_RANGE_DB, top)
-
-
-def wav_bytes(samples: np.ndarray, sample_rate: int) -> bytes:
-    """16-bit PCM WAV of ``clip(samples, -1, 1)`` (libsndfile through ``soundfile``)."""
-    import soundfile as sf  # lazy, like scipy above
-
-    buf = io.BytesIO()
-    x = np.clip(np.asarray(samples, dtype=np.float32).ravel(), -1.0, 1.0)
-    sf.write(buf, x, int(sample_rate), format="WAV", subtype="PCM_16")
-    return buf.getvalue()
-
-
-# ---------------------------------------------------------------------------------------- blueprint
-def blueprint(phases: Sequence[str] | None = None) -> rrb.Blueprint:
-    """The auditor's layout: the exam at a glance.
-
-    Left: the 3D scene (scan, registered body frames, landmarks, candidates coloured by prior then
-    posterior mean, chosen and observed points, approach poses, tool). Middle: one tab per phase
-    (``"side:structure"``, default :data:`DEFAULT_PHASES`) with the coronal prior / posterior mean /
-    posterior std maps side by side, above the audio (player, waveform, spectrogram). Right: the state
-    timeline, force trace (and wrench), quality per attempt, the BO latent theta and acquisition
-    values, and the text log. The time panel starts on
-    ``sim_time``.
-    """
-    ph = tuple(phases) if phases else DEFAULT_PHASES
-    tabs: list[rrb.Container] = []
-    for p in ph:
-        side, _, structure = p.partition(":")
-        name = phase_name(side, structure)
-        origin = f"/coronal/{name}"
-        shared = ["+ $origin/regions/**", "+ $origin/landmarks/**", "+ $origin/observed/**"]
-        tabs.append(
-            rrb.Horizontal(
-                *(
-                    rrb.Spatial2DView(origin=origin, contents=[f"+ $origin/{m}/**", *shared], name=f"{p} {m}")
-                    for m in ("prior", "mean", "std")
-                ),
-                name=p,
-            )
-        )
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(origin="/world", name="exam scene"),
-            rrb.Vertical(
-                rrb.Tabs(*tabs),
-                rrb.AudioView(origin="/audio/clip", name="audio"),
-                rrb.TimeSeriesView(origin="/audio/waveform", name="waveform (min/max envelope)"),
-                rrb.Spatial2DView(origin="/audio/spectrogram", name="spectrogram (log magnitude)"),
-                row_shares=[3, 1, 1, 2],
-            ),
-            rrb.Vertical(
-                rrb.StateTimelineView(origin="/state", name="machine state"),
-                rrb.TimeSeriesView(
-                    origin="/", contents=["+ /press/**", "+ /arm/**"], name="press: force (N), depth (mm)"
-                ),
-                rrb.TimeSeriesView(origin="/quality", name="quality per attempt"),
-                rrb.TimeSeriesView(origin="/bo", name="BO: theta, acquisition"),
-                rrb.TextLogView(origin="/log", name="log"),
-                row_shares=[1, 2, 2, 1, 2],
-            ),
-            column_shares=[3, 3, 2],
-        ),
-        rrb.TimePanel(timeline="sim_time"),
-        collapse_panels=False,
-    )
-
-
-# -------------------------------------------------------------------------------------------- mapper
-@dataclass(frozen=True)
-class RecordingSummary:
-    """What a recording holds: rows logged per entity path (temporal and static) and what was skipped."""
-
-    session_id: str
-    events: int
-    rows: dict[str, int]
-    static_rows: dict[str, int]
-    skipped: dict[str, int]
-    path: Path | None = None
-
-    @property
-    def total_rows(self) -> int:
-        return sum(self.rows.values())
-
-
-_LEVELS = {
-    "debug": rr.TextLogLevel.DEBUG,
-    "info": rr.TextLogLevel.INFO,
-    "warning": rr.TextLogLevel.WARN,
-    "error": rr.TextLogLevel.ERROR,
-}
-_GREEN = (40, 200, 60)
-_RED = (230, 50, 50)
-
-
-@dataclass
-class _Phase:
-    plan: RegionPlan
-    std_scale: float | None = None
-    observed_xyz: list[tuple[float, float, float]] = field(default_factory=list)
-    observed_q: list[float] = field(default_factory=list)
-    observed_idx: list[int] = field(default_factory=list)
-
-
-class _Mapper:
-    """Turns events into Rerun rows on one recording stream; keeps the little state the views need."""
-
-    def __init__(self, rec: rr.RecordingStream, blueprint_phases: tuple[str, ...] = DEFAULT_PHASES) -> None:
-        self.rec = rec
-        self.blueprint_phases = blueprint_phases
-        self.rows: Counter[str] = Counter()
-        self.static_rows: Counter[str] = Counter()
-        self.skipped: Counter[str] = Counter()
-        self.events = 0
-        self.phases: dict[str, _Phase] = {}
-        self.side_of: dict[str, str] = {}  # structure -> side of its latest selection
-        self.states: list[str] = []
-        self._static_done: set[str] = set()
-        self._handlers: dict[type[Message], Callable[[Event, Any], None]] = {
-            PointCloud: self._point_cloud,
-            Registration: self._registration,
-            RegionPlan: self._plan,
-            Posterior: self._posterior,
-            LocationSelected: self._selected,
-            ApproachPlanned: self._approach,
-            PressResult: self._press,
-            Audio: self._audio,
-            QualityEstimated: self._quality,
-            Transition: self._transition,
-            MoveResult: self._tool,
-            Stopped: self._tool,
-            ArmState: self._arm_state,
-        }
-
-    # ---------------------------------------------------------------------------------- plumbing
-    def _log(self, path: str, *arch: Any) -> None:
-        self.rec.log(path, *arch)
-        self.rows[path] += 1
-
-    def _static(self, path: str, *arch: Any) -> None:
-        if path in self._static_done:
-            return
-        self.rec.log(path, *arch, static=True)
-        self._static_done.add(path)
-        self.static_rows[path] += 1
-
-    def _columns(self, path: str, t0_ns: int, t_off_s: np.ndarray, seq: int, columns: Any) -> None:
-        """``len(t_off_s)`` rows at ``sim_time = t0 + t_off`` (all at ``seq``)."""
-        n = len(t_off_s)
-        if n == 0:
-            return
-        t_ns = (int(t0_ns) + np.round(np.asarray(t_off_s, dtype=np.float64) * 1e9)).astype(np.int64)
-        self.rec.send_columns(
-            path,
-            indexes=[
-                rr.TimeColumn("seq", sequence=np.full(n, seq, dtype=np.int64)),
-                rr.TimeColumn("sim_time", duration=t_ns.astype("timedelta64[ns]")),
-            ],
-            columns=columns,
-        )
-        self.rows[path] += n
-
-    def _text(self, path: str, text: str, level: rr.TextLogLevel | str) -> None:
-        self._log(path, rr.TextLog(text, level=level))
-
-    def apply(self, ev: Event) -> None:
-        self.events += 1
-        self.rec.set_time("seq", sequence=ev.seq)
-        self.rec.set_time("sim_time", duration=np.timedelta64(int(ev.t_ns), "ns"))
-        msg = ev.payload
-        handler = self._handlers.get(type(msg))
-        if handler is not None:
-            handler(ev, msg)
-            return
-        if isinstance(msg, ExamStarted) and msg.plan and tuple(msg.plan) != self.blueprint_phases:
-            # The exam's own plan decides the coronal tabs; re-send the layout once it is known.
-            self.blueprint_phases = tuple(msg.plan)
-            self.rec.send_blueprint(blueprint(self.blueprint_phases))
-        line = self._event_line(msg)
-        if line is None:
-            self.skipped[msg.TYPE] += 1
-            return
-        self._text("log/events", *line)
-
-    # ---------------------------------------------------------------------------------- text lines
-    @staticmethod
-    def _event_line(m: Message) -> tuple[str, rr.TextLogLevel | str] | None:
-        L = rr.TextLogLevel
-        if isinstance(m, Note):
-            return m.text, _LEVELS.get(m.level, L.INFO)
-        if isinstance(m, DeviceFault):
-            return f"device fault: {m.device} {m.kind}: {m.detail}" + (
-                f" (request {m.request})" if m.request else ""
-            ), L.ERROR
-        if isinstance(m, SafetyAction):
-            return f"safety {m.action}: {m.detail}" + (f" (request {m.request})" if m.request else ""), L.WARN
-        if isinstance(m, ExamAborted):
-            return (
-                f"exam ABORTED in {m.state}: {m.reason} (stethoscope off: {m.stethoscope_off}, "
-                f"homed: {m.homed})"
-            ), L.CRITICAL
-        if isinstance(m, ExamStarted):
-            return (
-                f"exam started: patient {m.patient}, seed {m.seed}, autonomy {m.autonomy}, "
-                f"policy {m.policy}, "
-                f"plan {', '.join(m.plan)}, config {m.config_sha256[:12]}"
-            ), L.INFO
-        if isinstance(m, ExamDone):
-            return (
-                f"exam done: {m.regions} regions, {m.auscultations} auscultations, {m.sim_time_s:.1f} s",
-                L.INFO,
-            )
-        if isinstance(m, RegionDone):
-            best = "none" if m.best_quality is None else f"{m.best_quality:.3f} at #{m.best_index}"
-            return (
-                f"region {m.side}:{m.structure}:{m.region} done ({m.reason}) after {m.attempts} attempts, "
-                f"best {best}",
-                L.INFO,
-            )
-        if isinstance(m, TriggerRejected):
-            return f"trigger {m.trigger!r} rejected in {m.state}: {m.error}", L.WARN
-        if isinstance(m, ReviewDecision):
-            return f"review {m.side}: {m.decision} by {m.operator}", L.INFO
-        if isinstance(m, AbortRequest):
-            return f"abort requested by {m.operator}: {m.reason}", L.WARN
-        if isinstance(m, PauseRequest):
-            return f"{'paused' if m.paused else 'resumed'} by {m.operator}", L.INFO
-        if isinstance(m, ConfirmPress):
-            return f"press {'confirmed' if m.accept else 'skipped'} by {m.operator}", L.INFO
-        if isinstance(m, DeviceIdentity):
-            return f"device {m.device}: {m.implementation} {m.device_id} {m.detail}".rstrip(), L.DEBUG
-        if isinstance(m, AttemptSkipped):
-            return f"attempt skipped: {m.region} #{m.attempt} (candidate {m.index}): {m.reason}", L.WARN
-        return None
-
-    # ---------------------------------------------------------------------------------- handlers
-    def _point_cloud(self, ev: Event, m: PointCloud) -> None:
-        pts = np.asarray(m.points, dtype=np.float32).reshape(-1, 3)
-        z = pts[:, 2] if len(pts) else np.zeros(0, dtype=np.float32)
-        lo, hi = (float(z.min()), float(z.max())) if len(z) else (0.0, 1.0)
-        self._log(f"world/scan/{_seg(m.side)}", rr.Points3D(pts, radii=0.002, colors=colormap(z, lo, hi)))
-
-    def _registration(self, ev: Event, m: Registration) -> None:
-        side = _seg(m.side)
-        names = sorted(m.landmarks)
-        pos = np.array([m.landmarks[k] for k in names], dtype=np.float64).reshape(-1, 3)
-        color = _GREEN if m.verdict == "good" else (240, 170, 30)
-        self._log(
-            f"world/landmarks/{side}",
-            rr.Points3D(pos, radii=0.008, colors=color, labels=names, show_labels=True),
-        )
-        T = np.asarray(m.body_frame, dtype=np.float64).reshape(4, 4)
-        self._log(
-            f"world/body/{side}",
-            rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]),
-            rr.TransformAxes3D(0.15),
-        )
-        reasons = f" ({'; '.join(m.reasons)})" if m.reasons else ""
-        self._text(
-            "log/events",
-            f"registration {m.side} [{m.source}] {m.verdict}: fitness {m.fitness:.3f}, "
-            f"residual {m.residual_m * 1000:.1f} mm, reference {m.reference}{reasons}",
-            rr.TextLogLevel.INFO if m.verdict == "good" else rr.TextLogLevel.WARN,
-        )
-
-    def _plan(self, ev: Event, m: RegionPlan) -> None:
-        ph = phase_name(m.side, m.structure)
-        self.phases[ph] = _Phase(plan=m)
-        self.side_of[m.structure] = m.side
-        pts = np.asarray(m.points, dtype=np.float64).reshape(-1, 3)
-        xy = np.asarray(m.xy, dtype=np.float64).reshape(-1, 2) * np.array([1.0, -1.0])
-        prior = np.asarray(m.prior, dtype=np.float64).ravel()
-        col = colormap(prior, 0.0, 1.0)
-        self._log(f"world/plan/{ph}/map", rr.Points3D(pts, radii=0.003, colors=col))
-        self._log(f"coronal/{ph}/prior/map", rr.Points2D(xy, radii=0.004, colors=col))
-        cent3, cent2, strips, labels = [], [], [], []
-        ang = np.linspace(0.0, 2 * np.pi, 49)
-        for name, idx in zip(m.region_names, m.region_indices, strict=False):
-            ii = np.asarray(idx, dtype=np.int64)
-            ii = ii[(ii >= 0) & (ii < len(pts))]
-            if len(ii) == 0:
-                continue
-            c3 = pts[ii].mean(axis=0)
-            c2 = xy[ii].mean(axis=0)
-            r = float(np.max(np.linalg.norm(xy[ii] - c2, axis=1))) if len(ii) > 1 else 0.01
-            cent3.append(c3)
-            cent2.append(c2)
-            strips.append(np.stack([c2[0] + r * np.cos(ang), c2[1] + r * np.sin(ang)], axis=1))
-            labels.append(name)
-        if labels:
-            self._log(
-                f"world/plan/{ph}/regions",
-                rr.Points3D(np.array(cent3), radii=0.004, labels=labels, show_labels=True),
-            )
-            self._log(
-                f"coronal/{ph}/regions",
-                rr.LineStrips2D(
-                    strips, radii=0.0015, colors=(255, 255, 255), labels=labels, show_labels=True
-                ),
-            )
-        if m.landmarks_xy:
-            lxy = np.asarray(m.landmarks_xy, dtype=np.float64).reshape(-1, 2) * np.array([1.0, -1.0])
-            self._log(f"coronal/{ph}/landmarks", rr.Points2D(lxy, radii=0.006, colors=(255, 80, 200)))
-        self._text(
-            "log/events",
-            f"plan {m.side}:{m.structure}: {len(pts)} candidates, regions {', '.join(m.region_names)}",
-            rr.TextLogLevel.INFO,
-        )
-
-    def _posterior(self, ev: Event, m: Posterior) -> None:
-        ph = phase_name(m.side, m.structure)
-        mean = np.asarray(m.mean, dtype=np.float64).ravel()
-        std = np.asarray(m.std, dtype=np.float64).ravel()
-        st = self.phases.get(ph)
-        self._static(f"bo/{ph}/theta", rr.SeriesLines(names=["t_x (m)", "t_y (m)", "c"]))
-        self._log(f"bo/{ph}/theta", rr.Scalars([float(v) for v in m.theta]))
-        if st is None or len(st.plan.xy) != len(mean):
-            self._text(
-                "log/events",
-                f"posterior {ph}: no matching plan ({len(mean)} values); map not drawn",
-                rr.TextLogLevel.WARN,
-            )
-            return
-        if st.std_scale is None:
-            finite = std[np.isfinite(std)]
-            st.std_scale = float(finite.max()) if len(finite) and finite.max() > 0 else 1.0
-        xy = np.asarray(st.plan.xy, dtype=np.float64).reshape(-1, 2) * np.array([1.0, -1.0])
-        mcol = colormap(mean, 0.0, 1.0)
-        self._log(
-            f"world/plan/{ph}/map",
-            rr.Points3D(np.asarray(st.plan.points).reshape(-1, 3), radii=0.003, colors=mcol),
-        )
-        self._log(f"coronal/{ph}/mean/map", rr.Points2D(xy, radii=0.004, colors=mcol))
-        self._log(
-            f"coronal/{ph}/std/map", rr.Points2D(xy, radii=0.004, colors=colormap(std, 0.0, st.std_scale))
-        )
-
-    def _selected(self, ev: Event, m: LocationSelected) -> None:
-        ph = phase_name(m.side, m.structure)
-        self.side_of[m.structure] = m.side
-        self._log(
-            "world/chosen",
-            rr.Points3D(
-                [m.point],
-                radii=0.01,
-                colors=(255, 140, 0),
-                labels=[f"{m.region} #{m.attempt}"],
-                show_labels=True,
-            ),
-        )
-        self._static(f"bo/{ph}/acquisition", rr.SeriesPoints(names=["acquisition"], markers=["circle"]))
-        self._log(f"bo/{ph}/acquisition", rr.Scalars([float(m.value)]))
-
-    def _approach(self, ev: Event, m: ApproachPlanned) -> None:
-        self._log("world/approach/pose", _pose_transform(m.approach_pose), rr.TransformAxes3D(0.05))
-        a = np.asarray(m.approach_pose[:3], dtype=np.float64)
-        c = np.asarray(m.contact_pose[:3], dtype=np.float64)
-        self._log(
-            "world/approach/arrow",
-            rr.Arrows3D(
-                origins=[a],
-                vectors=[c - a],
-                radii=0.002,
-                colors=_GREEN if m.reachable else _RED,
-                labels=[f"{m.region} #{m.attempt}"],
-            ),
-        )
-        if not m.reachable:
-            self._text(
-                "log/events",
-                f"approach {m.region} #{m.attempt} unreachable: {m.detail}",
-                rr.TextLogLevel.WARN,
-            )
-
-    def _tool(self, ev: Event, m: MoveResult | Stopped) -> None:
-        self._log("world/tool", _pose_transform(m.pose), rr.TransformAxes3D(0.08))
-
-    def _press(self, ev: Event, m: PressResult) -> None:
-        self._tool(ev, m)  # type: ignore[arg-type]
-        t0 = max(0, int(ev.t_ns) - int(round(m.duration_s * 1e9)))
-        tt = np.asarray(m.trace_t, dtype=np.float64).ravel()
-        n = min(len(tt), len(m.trace_force), len(m.trace_depth))
-        self._static("press/force", rr.SeriesLines(names=["force (N)"], colors=[(230, 80, 40)]))
-        self._static("press/depth", rr.SeriesLines(names=["depth (mm)"], colors=[(60, 140, 230)]))
-        self._columns(
-            "press/force",
-            t0,
-            tt[:n],
-            ev.seq,
-            rr.Scalars.columns(scalars=np.asarray(m.trace_force, dtype=np.float64)[:n]),
-        )
-        self._columns(
-            "press/depth",
-            t0,
-            tt[:n],
-            ev.seq,
-            rr.Scalars.columns(scalars=1e3 * np.asarray(m.trace_depth, dtype=np.float64)[:n]),
-        )
-        self._static("press/peak_force", rr.SeriesPoints(names=["final force (N)"], markers=["diamond"]))
-        self._log("press/peak_force", rr.Scalars([float(m.force_n)]))
-        if m.reason != "reached":
-            self._text(
-                "log/events",
-                f"press ended: {m.reason} (force {m.force_n:.2f} N, travel {m.travel_m * 1000:.1f} mm)",
-                rr.TextLogLevel.WARN,
-            )
-
-    def _audio(self, ev: Event, m: Audio) -> None:
-        x = np.asarray(m.samples, dtype=np.float32).ravel()
-        sr = int(m.sample_rate)
-        if sr <= 0:
-            self._text(
-                "log/events",
-                f"audio from {m.device_id} has sample rate {sr}; not drawn",
-                rr.TextLogLevel.WARN,
-            )
-            return
-        t0 = max(0, int(ev.t_ns) - int(round(len(x) / sr * 1e9)))
-        # The clip starts playing where it was logged: at the start of the recording in sim_time.
-        self.rec.set_time("sim_time", duration=np.timedelta64(t0, "ns"))
-        self._log("audio/clip", rr.AssetAudio(contents=wav_bytes(x, sr), media_type="audio/wav"))
-        self.rec.set_time("sim_time", duration=np.timedelta64(int(ev.t_ns), "ns"))
-        toff, mm = audio_envelope(x, sr)
-        self._static(
-            "audio/waveform", rr.SeriesLines(names=["min", "max"], colors=[(120, 120, 220), (120, 120, 220)])
-        )
-        self._columns("audio/waveform", t0, toff, ev.seq, rr.Scalars.columns(scalars=mm))
-        self._log("audio/spectrogram", rr.Image(spectrogram_image(x, sr)))
-
-    def _quality(self, ev: Event, m: QualityEstimated) -> None:
-        side = self.side_of.get(m.structure, "unknown")
-        ph = phase_name(side, m.structure)
-        path = f"quality/{ph}/{_seg(m.region)}"
-        self._static(
-            path,
-            rr.SeriesPoints(
-                names=[f"{side}:{m.structure}:{m.region}"], markers=["circle"], marker_sizes=[4.0]
-            ),
-        )
-        self._log(path, rr.Scalars([float(m.quality)]))
-        flags = f" flags {', '.join(m.flags)}" if m.flags else ""
-        self._text(
-            "log/quality",
-            f"{side}:{m.structure}:{m.region} attempt {m.attempt} (#{m.index}): "
-            f"quality {m.quality:.3f}{flags}",
-            rr.TextLogLevel.WARN if m.flags else rr.TextLogLevel.INFO,
-        )
-        st = self.phases.get(ph)
-        if st is not None and 0 <= m.index < len(st.plan.points):
-            x, y, z = (float(v) for v in np.asarray(st.plan.points)[m.index])
-            st.observed_xyz.append((x, y, z))
-            st.observed_q.append(float(m.quality))
-            st.observed_idx.append(int(m.index))
-            self._log(
-                f"world/observed/{ph}",
-                rr.Points3D(
-                    np.array(st.observed_xyz), radii=0.008, colors=colormap(np.array(st.observed_q), 0.0, 1.0)
-                ),
-            )
-            xy = np.asarray(st.plan.xy, dtype=np.float64).reshape(-1, 2)[st.observed_idx] * np.array(
-                [1.0, -1.0]
-            )
-            self._log(f"coronal/{ph}/observed", rr.Points2D(xy, radii=0.006, colors=_GREEN))
-
-    def _transition(self, ev: Event, m: Transition) -> None:
-        if m.dest not in self.states:
-            self.states.append(m.dest)
-        self._log("state/machine", rr.StateChange(state=m.dest))
-        phase = f" [{m.phase}]" if m.phase else ""
-        self._text(
-            "log/state",
-            f"{m.source} --{m.trigger}--> {m.dest}{phase}",
-            rr.TextLogLevel.WARN if m.dest.lower().startswith("abort") else rr.TextLogLevel.DEBUG,
-        )
-
-    def _arm_state(self, ev: Event, m: ArmState) -> None:
-        self._log(
-            "arm/wrench_force",
-            rr.Scalars([float(np.linalg.norm(np.asarray(m.wrench[:3], dtype=np.float64)))]),
-        )
-
-    def summary(self, session_id: str, path: Path | None) -> RecordingSummary:
-        return RecordingSummary(
-            session_id=session_id,
-            events=self.events,
-            rows=dict(self.rows),
-            static_rows=dict(self.static_rows),
-            skipped=dict(self.skipped),
-            path=path,
-        )
-
-
-def _viewer_path() -> str | None:
-    """The ``rerun`` viewer installed beside this interpreter (a venv's ``bin/``), else ``None`` (PATH)."""
-    exe = Path(sys.executable).parent / ("rerun.exe" if sys.platform == "win32" else "rerun")
-    return str(exe) if exe.exists() else None
-
-
-def _spawn(rec: rr.RecordingStream, bp: rrb.Blueprint | None, connect: bool = True) -> None:
-    """Start a viewer and stream ``rec`` to it; a typed, one-line error when there is none to start."""
-    try:
-        rr.spawn(executable_path=_viewer_path(), connect=connect, default_blueprint=bp, recording=rec)
-    except Exception as e:  # noqa: BLE001 - Rerun raises RuntimeError with install instructions
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise RerunSinkError(
-            f"could not start the Rerun viewer ({first}); write the recording to a file instead (--save FILE.rrd)"
-        ) from None
-
-
-def _new_stream(session_id: str) -> rr.RecordingStream:
-    """Explicit stream, no wall-clock timelines (``log_time``/``log_tick``) and no default recording."""
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=session_id)
-    rec.set_log_time_enabled(False)
-    rec.set_log_tick_enabled(False)
-    return rec
 
 
 # ---------------------------------------------------------------------------------------------- sink
@@ -829,18 +91,22 @@ class RerunSink:
         self._lock = threading.Lock()
         self._closed = mode == "none"
         self._rec: rr.RecordingStream | None = None
-        self._mapper: _Mapper | None = None
+        self._mapper: RerunMapper | None = None
         self._summary: RecordingSummary | None = None
-        self._q: queue.Queue[Event | None] | None = None
-        self._thread: threading.Thread | None = None
+        self._writer: BackgroundWriter[Event] | None = None
         if mode == "none":
             return
         if strict or mode == "save":
             self._open()  # a local file opens in microseconds: fail early, on the caller's thread
         if not strict:
-            self._q = queue.Queue(maxsize=queue_size)
-            self._thread = threading.Thread(target=self._run, name=f"rerun-sink-{session_id}", daemon=True)
-            self._thread.start()
+            # gRPC (spawn / connect) may block for seconds when it opens: on the worker, never the exam
+            self._writer = BackgroundWriter(
+                self._apply,
+                name=f"rerun-sink-{session_id}",
+                maxsize=queue_size,
+                on_start=self._open if mode != "save" else None,
+                on_stop=self._finish,
+            )
 
     # ------------------------------------------------------------------------------------ state
     @property
@@ -863,18 +129,18 @@ class RerunSink:
     # ---------------------------------------------------------------------------------- backend
     def _open(self) -> None:
         try:
-            rec = _new_stream(self.session_id)
+            rec = new_stream(self.session_id)
             bp = blueprint()
             if self.mode == "save":
                 assert self.path is not None
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 rec.save(self.path, default_blueprint=bp)
             elif self.mode == "spawn":
-                _spawn(rec, bp)
+                spawn_viewer(rec, bp)
             else:
                 rec.connect_grpc(self.url, default_blueprint=bp)
             self._rec = rec
-            self._mapper = _Mapper(rec)
+            self._mapper = RerunMapper(rec)
         except Exception as e:  # noqa: BLE001 - the sink must never take the exam down
             self._fail(f"Rerun sink ({self.mode}) could not start: {type(e).__name__}: {e}", e)
 
@@ -908,17 +174,6 @@ class RerunSink:
             except Exception:  # noqa: BLE001, S110 - nothing more to report
                 pass
 
-    def _run(self) -> None:
-        assert self._q is not None
-        if self.mode != "save":
-            self._open()  # gRPC (spawn / connect) may block for seconds: never on the exam's thread
-        while True:
-            ev = self._q.get()
-            if ev is None:
-                break
-            self._apply(ev)
-        self._finish()
-
     def _fail(self, text: str, exc: BaseException | None) -> None:
         with self._lock:  # the worker and the exam's thread (queue full) may both get here
             if self._failed is None:
@@ -942,14 +197,12 @@ class RerunSink:
         """Draw one event (see the module docstring for the mapping). Never blocks, never raises."""
         if self._closed or self._failed is not None:
             return
-        if self._q is None:  # strict: on the caller's thread
+        if self._writer is None:  # strict: on the caller's thread
             self._apply(event)
             return
-        try:
-            self._q.put_nowait(event)
-        except queue.Full:
+        if not self._writer.put(event):
             self._fail(
-                f"Rerun sink fell {self._q.maxsize} events behind at seq {event.seq} (backend stalled); "
+                f"Rerun sink fell {self._writer.maxsize} events behind at seq {event.seq} (backend stalled); "
                 "the view stops here",
                 None,
             )
@@ -961,23 +214,21 @@ class RerunSink:
         if self._closed:
             return
         self._closed = True
-        t = self._thread
-        if t is None:
+        w = self._writer
+        if w is None:
             self._finish()
-            return
-        assert self._q is not None
-        try:
-            self._q.put(None, timeout=self.close_timeout_s)
-        except queue.Full:
-            self._fail(
-                "Rerun sink could not finish: its backend is stalled; the view may be incomplete", None
-            )
             return
         # A file gets time to be complete; a viewer that does not answer gets a few seconds.
         wait = self.close_timeout_s + 3.0 if self.mode == "save" else min(self.close_timeout_s, GRPC_CLOSE_S)
-        t.join(timeout=wait)
-        if t.is_alive():
+        status = w.close(put_timeout_s=self.close_timeout_s, join_timeout_s=wait)
+        if status == "stalled":
+            self._fail(
+                "Rerun sink could not finish: its backend is stalled; the view may be incomplete", None
+            )
+        elif status == "timeout":
             self._fail(f"Rerun sink did not finish within {wait:.0f} s; the view may be incomplete", None)
+        elif w.error is not None:  # pragma: no cover - _apply, _open and _finish catch their own errors
+            self._fail(f"Rerun sink failed: {type(w.error).__name__}: {w.error}", w.error)
 
     def __enter__(self) -> RerunSink:
         return self
@@ -986,55 +237,3 @@ class RerunSink:
         self.close()
 
 
-# ------------------------------------------------------------------------------------------- offline
-def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool = False) -> RecordingSummary:
-    """The recording of a logged session (``auscultate view``): the same mapping as the live sink.
-
-    ``save`` writes an ``.rrd`` there; ``spawn`` opens a viewer; with neither, the recording is built
-    in memory (useful to count). The recording id is the session id of the first event. Returns rows
-    per entity path. Raises :class:`RerunSinkConfigError` for an empty log and
-    :class:`RerunSinkError` when ``spawn`` finds no viewer to start or the recording cannot be
-    delivered (a viewer that cannot open a window, headless, never takes it).
-    """
-    it: Iterator[Event] = iter(events)
-    first = next(it, None)
-    if first is None:
-        raise RerunSinkConfigError("the log holds no events: nothing to view (is it the right file?)")
-    rec = _new_stream(first.session_id)
-    phases: tuple[str, ...] = DEFAULT_PHASES
-    if isinstance(first.payload, ExamStarted) and first.payload.plan:
-        phases = tuple(first.payload.plan)
-    bp = blueprint(phases)
-    if save is not None:
-        save = Path(save)
-        save.parent.mkdir(parents=True, exist_ok=True)
-    if save is not None and spawn:
-        _spawn(rec, None, connect=False)
-        rec.set_sinks(rr.FileSink(str(save)), rr.GrpcSink(), default_blueprint=bp)
-    elif save is not None:
-        rec.save(save, default_blueprint=bp)
-    elif spawn:
-        _spawn(rec, bp)
-    else:
-        rec.memory_recording()
-    mapper = _Mapper(rec, blueprint_phases=phases)
-    flush_error: str | None = None
-    try:
-        mapper.apply(first)
-        for ev in it:
-            mapper.apply(ev)
-    finally:
-        try:
-            rec.flush(timeout_sec=60.0)
-        except Exception as e:  # noqa: BLE001 - reported below as a typed error
-            flush_error = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        rec.disconnect()
-    if flush_error is not None:
-        where = (
-            f"the viewer{' and ' + str(save) if save is not None else ''}" if spawn else str(save or "memory")
-        )
-        raise RerunSinkError(
-            f"the recording did not reach {where} ({flush_error})"
-            + ("; write it to a file instead (--save FILE.rrd)" if spawn and save is None else "")
-        )
-    return mapper.summary(first.session_id, save)

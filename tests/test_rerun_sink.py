@@ -29,19 +29,16 @@ from auscultate.logs.messages import (
     Stopped,
     Transition,
 )
-from auscultate.logs.rerun_sink import (
-    ENVELOPE_HZ,
+from auscultate.logs.rerun_sink import RerunSink
+from auscultate.logs.rerun_view import (
     RecordingSummary,
-    RerunSink,
     RerunSinkConfigError,
     RerunSinkError,
-    audio_envelope,
     blueprint,
     build_recording,
-    colormap,
     phase_name,
-    spectrogram_image,
 )
+from auscultate.logs.signals import ENVELOPE_HZ, audio_envelope, colormap, spectrogram_image
 from auscultate.statemachine.config import BOConfig, ExamConfig
 from tests.fakes import run_fake_exam
 
