@@ -6,7 +6,10 @@ Nothing here is random: the same specs on the same exam give the same faults.
 
 Spec syntax: ``KIND@STATE`` or ``KIND@STATE:COUNT``, e.g. ``arm.timeout@Press``,
 ``stethoscope.silent@Record:2``. ``FAULT_KINDS`` lists every kind with a one-line description and
-``FAULT_STATES`` the exam states where each kind can happen (where that device is called).
+``FAULT_STATES`` the exam states where each kind can happen (where that device is called). ``Abort`` is
+one of them for the faults that hit the abort itself (its stop, retract, home and operator polls):
+``arm.retract_timeout@Abort``, ``arm.lost@Abort``, ``operator.abort@Abort`` (a second abort), ...; arm
+them together with a fault that starts the abort, e.g. ``operator.abort@Record``.
 
 How each fault misbehaves (see ``docs/faults.md`` for the expected outcome of each):
 
@@ -28,7 +31,14 @@ How each fault misbehaves (see ``docs/faults.md`` for the expected outcome of ea
   NaN, the invalid-depth pixels of a real RGB-D camera.
 * ``stethoscope.silent`` — all-zero samples (a disconnected chest piece); ``stethoscope.clipped`` — the
   samples amplified until about half of them saturate at +-1 (gain = ``1 / median(|x|)``, then clipped).
-* ``operator.abort`` — the operator's next ``poll()`` in the state returns an extra ``AbortRequest``.
+* ``arm.retract_timeout`` — a retract stalls: the arm does not move (a protective stop, a blocked joint)
+  and no reply comes: ``DeviceTimeout``. Unlike ``arm.timeout`` the stethoscope is still where it was.
+* ``arm.lost`` — the arm's link drops at its next motion command (before the arm acts) and stays down
+  for the rest of the state: every arm call, ``stop`` and ``state`` included, raises ``DeviceLost`` and
+  no state samples arrive; the simulated arm holds where it is (a real arm's controller stops on its own
+  when its command link drops).
+* ``operator.abort`` — the operator's next ``poll()`` in the state returns an extra ``AbortRequest``
+  (``operator.abort@Abort``: a second abort while the exam is already aborting).
 """
 
 from __future__ import annotations
@@ -71,6 +81,8 @@ from auscultate.logs.messages import (
 )
 
 __all__ = [
+    "ABORT_STATE",
+    "ARMABLE_STATES",
     "EXAM_STATES",
     "FAULT_KINDS",
     "FAULT_STATES",
@@ -82,7 +94,8 @@ __all__ = [
 ]
 
 #: The exam machine's states (``auscultate.statemachine.machine.STATES`` less ``Done`` and ``Abort``; a test checks
-#: that they agree: this package cannot import ``statemachine``).
+#: that they agree: this package cannot import ``statemachine``). :data:`FAULT_STATES` may also name
+#: :data:`ABORT_STATE` (faults during the abort); ``Done`` calls no device and has none.
 EXAM_STATES: tuple[str, ...] = (
     "Idle",
     "Scan",
@@ -97,6 +110,9 @@ EXAM_STATES: tuple[str, ...] = (
     "Retract",
     "Update",
 )
+ABORT_STATE = "Abort"
+#: every state a fault can be armed for
+ARMABLE_STATES: tuple[str, ...] = (*EXAM_STATES, ABORT_STATE)
 
 FAULT_KINDS: dict[str, str] = {
     "arm.timeout": "the arm acts but its reply never comes (DeviceTimeout)",
@@ -104,6 +120,8 @@ FAULT_KINDS: dict[str, str] = {
     "arm.force_spike": "the press force spikes to 1.5x the force limit (reply reason=force_limit)",
     "arm.no_contact": "the press ends without touching the patient (reply reason=no_contact)",
     "arm.wrench_dropout": "no new arm state/wrench samples while in the state: the stream goes stale (watchdog)",
+    "arm.retract_timeout": "a retract stalls: the arm does not move and its reply never comes (DeviceTimeout)",
+    "arm.lost": "the arm's link drops at its next motion and stays down for the state: every arm call (stop, state too) raises DeviceLost",
     "camera.timeout": "the scan's reply never comes (DeviceTimeout)",
     "camera.empty": "the scan returns a point cloud with no points",
     "camera.nan": "30% of the scan's points are NaN (invalid depth pixels)",
@@ -112,28 +130,31 @@ FAULT_KINDS: dict[str, str] = {
     "stethoscope.clipped": "the recording is saturated at +-1 (input gain far too high)",
     "device.lost": "the next device call raises DeviceLost (liveliness token gone) before acting",
     "payload.malformed": "the next device reply cannot be decoded (PayloadError)",
-    "operator.abort": "the operator presses abort (an AbortRequest from poll())",
+    "operator.abort": "the operator presses abort (an AbortRequest from poll()); @Abort: a second abort while aborting",
 }
 
 _ARM_MOTION = ("Approach", "Press", "Retract")
 _DEVICE_CALLS = ("Scan", "Approach", "Press", "Record", "Retract")
+_A = ABORT_STATE  # the abort calls only the arm (stop, retract, home) and polls the operator
 
 #: Where each fault can happen: the states in which the exam calls the device concerned.
 FAULT_STATES: dict[str, tuple[str, ...]] = {
-    "arm.timeout": _ARM_MOTION,
+    "arm.timeout": (*_ARM_MOTION, _A),
     "arm.unreachable": ("Approach", "Press"),
     "arm.force_spike": ("Press",),
     "arm.no_contact": ("Press",),
     "arm.wrench_dropout": ("Press", "Record"),
+    "arm.retract_timeout": ("Retract", _A),
+    "arm.lost": (_A,),
     "camera.timeout": ("Scan",),
     "camera.empty": ("Scan",),
     "camera.nan": ("Scan",),
     "stethoscope.timeout": ("Record",),
     "stethoscope.silent": ("Record",),
     "stethoscope.clipped": ("Record",),
-    "device.lost": _DEVICE_CALLS,
-    "payload.malformed": _DEVICE_CALLS,
-    "operator.abort": EXAM_STATES,
+    "device.lost": (*_DEVICE_CALLS, _A),
+    "payload.malformed": (*_DEVICE_CALLS, _A),
+    "operator.abort": ARMABLE_STATES,
 }
 
 _SPEC_RE = re.compile(r"^\s*(?P<kind>[a-z_]+\.[a-z_]+)@(?P<state>[A-Za-z]+)(?::(?P<count>\d+))?\s*$")
@@ -172,7 +193,7 @@ def parse_fault(text: str) -> FaultSpec:
     if m is None:
         raise FaultSpecError(
             f"fault spec {text!r} is not KIND@STATE[:COUNT] (e.g. arm.timeout@Press); "
-            f"valid kinds: {', '.join(FAULT_KINDS)}; states: {', '.join(EXAM_STATES)}"
+            f"valid kinds: {', '.join(FAULT_KINDS)}; states: {', '.join(ARMABLE_STATES)}"
         )
     return FaultSpec(m["kind"], m["state"], int(m["count"]) if m["count"] else 1)
 
@@ -288,8 +309,28 @@ class FaultyArm(_Faulty, Arm):
     def __init__(self, inner: Arm, inj: FaultInjector) -> None:
         super().__init__(inner, inj)
         self._last_state: ArmState | None = None
+        self._lost_in: str | None = None  # arm.lost: the state in which the link dropped
+
+    def _is_lost(self) -> bool:
+        """``arm.lost``: the link stays down for the rest of the state it dropped in."""
+        if self._lost_in is not None and self._lost_in != self.inj.current_state():
+            self._lost_in = None
+        return self._lost_in is not None
+
+    def _check_lost(self, what: str) -> None:
+        if self._is_lost():
+            raise DeviceLost(
+                "arm", f"no link to {self.inner.device_id}: it was lost in {self._lost_in} ({what} not sent; injected)"
+            )
 
     def _motion(self, what: str, act: Callable[[], MoveResult]) -> MoveResult:
+        self._check_lost(what)
+        if self.inj.take(("arm.lost",), what):
+            self._lost_in = self.inj.current_state()
+            raise DeviceLost(
+                "arm", f"liveliness token of {self.inner.device_id} disappeared: {what} not done (injected arm.lost)"
+            )
+
         def run() -> MoveResult:
             out = act()
             if self.inj.take(("arm.timeout",), what):
@@ -302,6 +343,7 @@ class FaultyArm(_Faulty, Arm):
         return self._motion(req.TYPE, lambda: self.inner.home(req))
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
+        self._check_lost(req.TYPE)
         if self.inj.take(("arm.unreachable",), req.TYPE):
             raise DeviceFault(
                 "arm",
@@ -311,9 +353,13 @@ class FaultyArm(_Faulty, Arm):
         return self._motion(req.TYPE, lambda: self.inner.move_linear(req))
 
     def retract(self, req: RetractRequest) -> MoveResult:
+        self._check_lost(req.TYPE)
+        if self.inj.take(("arm.retract_timeout",), req.TYPE):
+            raise DeviceTimeout("arm", "no reply to arm.retract: the arm stalled where it was, it did not move (injected)")
         return self._motion(req.TYPE, lambda: self.inner.retract(req))
 
     def press(self, req: PressRequest) -> PressResult:
+        self._check_lost(req.TYPE)
         if self.inj.take(("arm.unreachable",), req.TYPE):
             raise DeviceFault("arm", "the press line leaves the arm's reach (injected)", kind="unreachable")
 
@@ -334,9 +380,12 @@ class FaultyArm(_Faulty, Arm):
         return _common(self.inj, self, req.TYPE, run)  # type: ignore[return-value]
 
     def stop(self, req: StopRequest) -> Stopped:
-        return self.inner.stop(req)  # never faulted: the exam's last resort must stay testable on its own
+        # never faulted (the exam's last resort must stay testable on its own), except by a lost arm
+        self._check_lost(req.TYPE)
+        return self.inner.stop(req)
 
     def state(self) -> ArmState:
+        self._check_lost("arm.state")
         if self.inj.dropout("arm.state"):
             if self._last_state is None:
                 raise DeviceTimeout("arm", "no arm state sample yet (injected wrench dropout)")
@@ -347,7 +396,7 @@ class FaultyArm(_Faulty, Arm):
 
     def subscribe(self, callback: Callable[[ArmState], None]) -> None:
         def filtered(s: ArmState) -> None:
-            if not self.inj.dropout("arm.state"):
+            if not self._is_lost() and not self.inj.dropout("arm.state"):
                 self._last_state = s
                 callback(s)
 

@@ -153,7 +153,9 @@ def exam(
                   f"log {res.log_path}" + (f", view {res.rrd_path}" if res.rrd_path else ""), highlight=False)
         if res.sink_error:
             err.print(f"[yellow]warning:[/] the Rerun view failed and was turned off: {res.sink_error}")
-    if res.result.exit_code != 0:
+    if res.result.alarm:  # the abort could not confirm the stethoscope off the patient
+        err.print(f"[bold red]exam aborted, {res.result.alarm}[/] (abort reason: {res.result.reason})", highlight=False)
+    elif res.result.exit_code != 0:
         err.print(f"[bold yellow]exam aborted safely:[/] {res.result.reason}", highlight=False)
     raise typer.Exit(res.result.exit_code)
 

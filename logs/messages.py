@@ -331,12 +331,20 @@ class ExamDone(Message):
     sim_time_s: float
 
 
-@message("exam.aborted", 1, "decision")
+@message("exam.aborted", 2, "decision")
 class ExamAborted(Message):
+    """How an abort ended. ``stethoscope_off``: the arm confirmed it off the patient (a retract or home
+    done, or its state showing no contact); ``alarm`` (version 2): empty, or what the operator must do
+    because the stethoscope may still be on the patient."""
+
     reason: str
     state: str
     stethoscope_off: bool
     homed: bool
+    alarm: str = ""
+
+
+register_upcaster("exam.aborted", 1, lambda d: {**d, "alarm": ""})
 
 
 @message("exam.note", 1, "decision")

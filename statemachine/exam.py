@@ -9,7 +9,9 @@ Between handlers the loop polls the operator (abort, pause, review, confirmation
 Faults: a :class:`~auscultate.adapters.contracts.DeviceError` is logged as a ``device.fault`` input and handled
 by :data:`FAULT_POLICY` — recover (re-record, skip the point) or abort safely. ``Abort`` always stops
 the arm, retracts along the contact normal, goes home and records the reason, whatever state it came
-from. Nothing here reads the wall clock, the environment or a global RNG: clock, seed, config and
+from; when the abort's own retract fails it stops the arm, reads its state and retracts once more, and
+it homes only once the stethoscope is off: otherwise it records ``stethoscope_off=False`` with an alarm
+for the operator (see :meth:`Exam._abort`). Nothing here reads the wall clock, the environment or a global RNG: clock, seed, config and
 devices are injected.
 """
 
@@ -22,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices
+from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices, OperatorInput
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message
 from auscultate.statemachine.config import ExamConfig
@@ -87,6 +89,7 @@ class ExamResult:
     reason: str
     sim_time_s: float
     best_audio: dict[str, m.Audio] = field(default_factory=dict)  # region key -> best recording
+    alarm: str = ""  # the abort could not confirm the stethoscope off the patient: what the operator must do
 
 
 @dataclass
@@ -162,6 +165,8 @@ class Exam(ExamModel):
         self._paused = False
         self._awaiting = ""
         self._abort_reason = ""
+        self._abort_alarm = ""
+        self._late_inputs: list[OperatorInput] = []  # operator input that came after an abort in the same poll
 
     # ------------------------------------------------------------------------------------ events
     @property
@@ -226,9 +231,11 @@ class Exam(ExamModel):
 
     # --------------------------------------------------------------------------------- operator
     def _poll(self) -> None:
-        for msg in self.devices.operator.poll():
+        msgs = list(self.devices.operator.poll())
+        for i, msg in enumerate(msgs):
             self.emit(msg)
             if isinstance(msg, m.AbortRequest):
+                self._late_inputs = msgs[i + 1 :]  # logged (and ignored) by the abort path
                 raise ExamAbort(f"operator abort: {msg.reason}")
             if isinstance(msg, m.PauseRequest):
                 self._paused = msg.paused
@@ -325,10 +332,22 @@ class Exam(ExamModel):
             reason="done" if done else self._abort_reason,
             sim_time_s=self.clock.now_ns() / 1e9,
             best_audio={k: a for k, (_, a) in self._best_audio.items()},
+            alarm="" if done else self._abort_alarm,
         )
 
     # ------------------------------------------------------------------------------------ abort
     def _abort(self, reason: str) -> None:
+        """Bring the arm to a safe end and record it (``exam.aborted``); faults here never escape.
+
+        Stop the arm; when the stethoscope may be on the patient, retract along the contact normal. A
+        retract that fails (no reply, refused, link lost) is followed by a stop and a read of the arm's own
+        state: no contact there means the stethoscope is off (the motion was done, only its reply was
+        lost); contact, or no answer, gets one more retract (of what is left of the distance). Home only
+        once the stethoscope is off: a joint-space move from a pose on the patient could drag the
+        stethoscope across them. If it is not known to be off, the record says ``stethoscope_off=False``
+        with an alarm (also an ``error`` note and the operator's console) telling the operator to free the
+        patient by hand. Operator input during the abort is logged and ignored (a second abort is a
+        duplicate). Every step is one bounded device call: nothing here waits or loops."""
         if self.machine.state in TERMINAL:
             return
         from_state = self.machine.state
@@ -336,30 +355,133 @@ class Exam(ExamModel):
         self.note(f"aborting from {from_state}: {reason}", "warning")
         self.fire("abort")
         mc = self.cfg.motion
-        arm = self.arm
-        with contextlib.suppress(DeviceError):
-            self._call("arm", arm.stop, m.StopRequest(reason=reason))
+        self._abort_stop(reason)
+        self._abort_poll()
         off = not self.xs.in_contact
         near = from_state in ("Approach", "Press", "Record", "Estimate", "Retract") or self.xs.in_contact
+        failure = "" if off else "the stethoscope is in contact and there is no contact normal to retract along"
+        stopped = True
         if near and self._sel_normal is not None:
             dist = mc.approach_distance_m + (self._press.travel_m if self._press is not None else 0.0)
+            off, failure, stopped = self._abort_retract(dist)
+        homed = False
+        if off:
+            try:
+                r = self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+                homed = bool(r.ok)
+                why = "" if homed else f"the arm reported: {r.detail}"
+            except DeviceError as e:
+                why = f"{e.device}.{e.kind}: {e.detail}"
+            if not homed:
+                self.note(
+                    f"abort: the arm did not confirm it is home ({why}); it is off the patient; stopping it. "
+                    "Check the arm before the next exam",
+                    "warning",
+                )
+                self._abort_stop(f"home failed during the abort: {why}")
+        self._abort_poll()
+        if not off:
+            todo = "Free" if stopped else "Press the arm's emergency stop (the exam cannot reach it), then free"
+            self._abort_alarm = (
+                f"ALARM: the stethoscope may still be on the patient: the abort could not retract the arm "
+                f"({failure}); the arm was not sent home. {todo} the patient by hand (the arm's freedrive or "
+                "brake release) and check the arm before any new exam"
+            )
+            self.note(self._abort_alarm, "error")
+            with contextlib.suppress(AttributeError):
+                self.devices.operator.show({**self._status(), "alarm": self._abort_alarm, "message": self._abort_alarm})
+        self.emit(
+            m.ExamAborted(
+                reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=self._abort_alarm
+            )
+        )
+
+    def _abort_retract(self, dist: float) -> tuple[bool, str, bool]:
+        """The abort's retract, tried at most twice (see :meth:`_abort`). Returns whether the stethoscope is
+        off the patient, what went wrong when not, and whether the arm confirmed the last stop."""
+        assert self._sel_normal is not None
+        normal = _vec(self._sel_normal)
+        start = getattr(self.arm.inner, "pose", None)  # the last pose the arm reported (_PoseTracker)
+        failure = ""
+        for attempt in (1, 2):
             try:
                 r = self._call(
                     "arm",
-                    arm.retract,
-                    m.RetractRequest(direction=_vec(self._sel_normal), distance=dist, speed=mc.v_max),
+                    self.arm.retract,
+                    m.RetractRequest(direction=normal, distance=dist, speed=self.cfg.motion.v_max),
                 )
-                off = bool(r.ok)
-            except DeviceError:
-                off = False
-        homed = False
+                if r.ok:
+                    return True, "", True
+                failure = f"the arm reported the retract not done: {r.detail}"
+            except DeviceError as e:
+                failure = f"{e.device}.{e.kind}: {e.detail}"
+            self.note(
+                f"abort: retract {attempt} of 2 failed ({failure}); stopping the arm and reading its state",
+                "warning",
+            )
+            stopped = self._abort_stop(f"retract failed during the abort: {failure}")
+            st = self._abort_read_state()
+            self._abort_poll()
+            if st is not None and not st.in_contact:
+                self.note(
+                    f"abort: the arm reports no contact at ({st.pose[0]:.3f}, {st.pose[1]:.3f}, {st.pose[2]:.3f}) m "
+                    "after the failed retract: the stethoscope is off the patient",
+                    "warning",
+                )
+                return True, "", stopped
+            where = (
+                "the arm does not answer"
+                if st is None
+                else f"the arm reports contact at ({st.pose[0]:.3f}, {st.pose[1]:.3f}, {st.pose[2]:.3f}) m, "
+                f"{float(np.linalg.norm(st.wrench[:3])):.1f} N"
+            )
+            failure = f"{failure}; {where}" + ("" if stopped else "; the stop was not confirmed")
+            if st is not None and start is not None and len(start) == 7:
+                progress = float(np.dot(np.subtract(st.pose[:3], start[:3]), normal))
+                if 1e-3 < dist - progress < dist:
+                    dist = dist - progress  # what is left of the way back to the approach pose
+        return False, f"{failure}; tried twice", stopped
+
+    def _abort_stop(self, reason: str) -> bool:
+        """Stop the arm (logged; a failure is logged and swallowed). Returns whether the arm confirmed it."""
         try:
-            r = self._call("arm", arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
-            homed = bool(r.ok)
-            off = off or homed
+            self._call("arm", self.arm.stop, m.StopRequest(reason=reason))
         except DeviceError:
-            pass
-        self.emit(m.ExamAborted(reason=reason, state=from_state, stethoscope_off=off, homed=homed))
+            return False
+        return True
+
+    def _abort_read_state(self) -> m.ArmState | None:
+        """The arm's own state sample (logged, so replay answers it), or ``None`` when it does not answer."""
+        try:
+            st = self.devices.arm.state()
+        except DeviceError as e:
+            self.emit(m.DeviceFault(device="arm", kind=e.kind, detail=e.detail, request="arm.state"))
+            return None
+        self.emit(st)
+        return st
+
+    def _abort_poll(self) -> None:
+        """Operator input during the abort is logged, then ignored with a note: a second abort is a duplicate
+        of the one running, and a pause, review or confirmation has nothing left to act on. All of one
+        poll is logged before its notes (so replay's operator gives the same messages at the same point)."""
+        try:
+            msgs = self._late_inputs + list(self.devices.operator.poll())
+        except Exception as e:  # noqa: BLE001 - a failing operator link must not stop the abort
+            self._late_inputs = []
+            self.note(f"abort: the operator could not be polled ({e.__class__.__name__}: {e})", "warning")
+            return
+        self._late_inputs = []
+        for msg in msgs:
+            self.emit(msg)
+        for msg in msgs:
+            if isinstance(msg, m.AbortRequest):
+                self.note(
+                    f"duplicate abort ignored (from {msg.operator}: {msg.reason}): the exam is already aborting "
+                    f"({self._abort_reason})",
+                    "warning",
+                )
+            else:
+                self.note(f"operator input {msg.TYPE} ignored: the exam is aborting", "warning")
 
     # ---------------------------------------------------------------------------------- handlers
     def _do_Scan(self) -> None:

@@ -21,6 +21,7 @@ from auscultate.adapters.contracts import (
     Stethoscope,
 )
 from auscultate.adapters.faults import (
+    ARMABLE_STATES,
     EXAM_STATES,
     FAULT_KINDS,
     FAULT_STATES,
@@ -155,7 +156,7 @@ class Exam:
             return d.arm.press(PRESS)
         if state == "Record":
             return d.stethoscope.record(RecordRequest(seconds=1.0, structure="heart"))
-        if state == "Retract":
+        if state in ("Retract", "Abort"):  # the abort's first motion is its retract
             return d.arm.retract(RetractRequest(direction=(0.0, 0.0, 1.0), distance=0.08, speed=0.03))
         return d.operator.poll()
 
@@ -192,12 +193,17 @@ def test_every_kind_is_described_and_placed() -> None:
     }  # fmt: skip
     assert required <= set(FAULT_KINDS)
     for k, states in FAULT_STATES.items():
-        assert states and set(states) <= set(EXAM_STATES), k
+        # the exam's states, and Abort for the faults that hit the abort itself; never Done (no device call)
+        assert states and set(states) <= set(ARMABLE_STATES) and "Done" not in states, k
+    assert {k for k, states in FAULT_STATES.items() if "Abort" in states} >= {
+        "arm.retract_timeout", "arm.lost", "operator.abort",
+    }  # fmt: skip
 
 
 def test_exam_states_match_the_machine() -> None:
     machine = pytest.importorskip("auscultate.statemachine.machine")
     assert EXAM_STATES == tuple(s for s in machine.STATES if s not in ("Done", "Abort"))
+    assert ARMABLE_STATES == tuple(s for s in machine.STATES if s != "Done")
 
 
 def test_docs_list_every_kind() -> None:
@@ -250,6 +256,8 @@ def test_every_fault_at_every_state_misbehaves_as_documented(kind: str, state: s
         return
     expect_raise: dict[str, type[DeviceError]] = {
         "arm.timeout": DeviceTimeout,
+        "arm.retract_timeout": DeviceTimeout,
+        "arm.lost": DeviceLost,
         "camera.timeout": DeviceTimeout,
         "stethoscope.timeout": DeviceTimeout,
         "arm.unreachable": DeviceFault,
@@ -262,6 +270,24 @@ def test_every_fault_at_every_state_misbehaves_as_documented(kind: str, state: s
         assert "injected" in str(ei.value)
         if kind == "arm.unreachable":
             assert ei.value.kind == "unreachable" and ex.raw.arm.calls == []  # type: ignore[attr-defined]
+        if kind == "arm.retract_timeout":  # a stall: the arm did not move
+            assert ex.raw.arm.calls == []  # type: ignore[attr-defined]
+        if kind == "arm.timeout":  # the reply was lost, the arm did move
+            assert len(ex.raw.arm.calls) == 1  # type: ignore[attr-defined]
+        if kind == "arm.lost":  # the link stays down for the rest of the state, stop and state included
+            n = len(ex.notes)
+            for call in (
+                lambda: ex.dev.arm.stop(StopRequest(reason="x")),
+                ex.dev.arm.state,
+                lambda: ex.dev.arm.home(HomeRequest(v_max=0.05, w_max=0.5)),
+                lambda: ex.call(state),
+            ):
+                with pytest.raises(DeviceLost, match="lost in Abort"):
+                    call()
+            assert ex.raw.arm.calls == [] and len(ex.notes) == n  # type: ignore[attr-defined]
+            ex.state = "Update"  # another state: the link is back
+            assert isinstance(ex.dev.arm.stop(StopRequest(reason="x")), Stopped)
+            return
     else:
         out = ex.call(state, operator=kind.startswith("operator."))
         if kind == "arm.force_spike":
