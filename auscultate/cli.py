@@ -238,13 +238,14 @@ def info(log: Annotated[Path, typer.Argument(help="A session.mcap.")]) -> None:
 @app.command()
 def faults() -> None:
     """List the fault kinds that `auscultate exam --fault KIND@STATE` can inject, and what the exam does."""
-    from auscultate.adapters.faults import FAULT_KINDS
+    from auscultate.adapters.faults import FAULT_KINDS, FAULT_STATES
 
-    t = Table(title="Injectable faults (KIND@STATE)")
+    t = Table(title="Injectable faults (KIND@STATE[:COUNT]; @Abort hits the abort itself, with a fault that starts it)")
     t.add_column("kind")
+    t.add_column("states")
     t.add_column("what happens")
     for k, v in FAULT_KINDS.items():
-        t.add_row(k, v)
+        t.add_row(k, ", ".join(FAULT_STATES[k]), v)
     out.print(t)
 
 

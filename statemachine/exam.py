@@ -388,8 +388,12 @@ class Exam(ExamModel):
                 "brake release) and check the arm before any new exam"
             )
             self.note(self._abort_alarm, "error")
-            with contextlib.suppress(AttributeError):
+            try:
                 self.devices.operator.show({**self._status(), "alarm": self._abort_alarm, "message": self._abort_alarm})
+            except AttributeError:
+                pass
+            except Exception as e:  # noqa: BLE001 - the record below must be written whatever the console does
+                self.note(f"abort: the alarm could not be shown to the operator ({e.__class__.__name__}: {e})", "error")
         self.emit(
             m.ExamAborted(
                 reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=self._abort_alarm

@@ -150,5 +150,8 @@ def test_an_unsafe_end_says_alarm_on_the_command_line_and_exits_3(tmp_path, comp
     text = " ".join(r.output.split())  # rich wraps long lines
     assert r.exit_code == 3, r.output[-2000:]
     assert "ALARM: the stethoscope may still be on the patient" in text and "aborted safely" not in text
-    assert "Traceback" not in r.output and r.exception is None or isinstance(r.exception, SystemExit)
+    assert "Traceback" not in r.output
+    assert r.exception is None or isinstance(r.exception, SystemExit)
     assert read_log(tmp_path / "cli" / "session.mcap")[-1].payload.stethoscope_off is False
+    listing = " ".join(CliRunner().invoke(app, ["faults"]).output.split())
+    assert "arm.retract_timeout" in listing and "arm.lost" in listing and "Abort" in listing
