@@ -155,3 +155,15 @@ def test_an_unsafe_end_says_alarm_on_the_command_line_and_exits_3(tmp_path, comp
     assert read_log(tmp_path / "cli" / "session.mcap")[-1].payload.stethoscope_off is False
     listing = " ".join(CliRunner().invoke(app, ["faults"]).output.split())
     assert "arm.retract_timeout" in listing and "arm.lost" in listing and "Abort" in listing
+
+
+def test_version_1_abort_records_read_with_no_alarm():
+    """exam.aborted gained ``alarm`` in version 2; a version-1 log (the heart-abort-s3 fixture) still reads."""
+    from auscultate.logs.codec import decode_dict
+
+    path = Path(__file__).resolve().parent / "fixtures" / "heart-abort-s3" / "session.mcap"
+    last = read_log(path)[-1].payload
+    assert isinstance(last, m.ExamAborted) and last.alarm == "" and last.stethoscope_off and last.homed
+    old = {"reason": "r", "state": "Press", "stethoscope_off": True, "homed": True}
+    assert decode_dict("exam.aborted", 1, old) == m.ExamAborted(**old, alarm="")
+    assert m.ExamAborted.VERSION == 2
