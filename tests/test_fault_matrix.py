@@ -181,3 +181,36 @@ def test_two_aborts_in_one_poll_are_both_logged_and_one_is_processed():
     rec = payloads[-1]
     assert isinstance(rec, m.ExamAborted) and rec.stethoscope_off and rec.homed and not arm.contact
     assert sum(isinstance(p, m.ExamAborted) for p in payloads) == 1
+
+
+def test_a_retract_that_stalls_part_way_is_retried_for_what_is_left():
+    """A retract that moves 5 mm (still pressed: the stethoscope is 8.75 mm deep) and then stalls without
+    a reply: the second retract asks for the first one's distance less the 5 mm done."""
+    from auscultate.adapters.contracts import DeviceTimeout
+
+    clock = SimClock()
+    op = ScriptedOperator(script=[("Record", m.AbortRequest(reason="stall test"))])
+    devices, arm = fake_devices(clock, op)
+    real_retract = arm.retract
+    stalls = [1]
+
+    def retract(req):
+        if not stalls:
+            return real_retract(req)
+        stalls.pop()
+        arm.commands.append("retract")
+        arm.pose = (arm.pose[0], arm.pose[1], arm.pose[2] + 0.005, *arm.pose[3:])
+        raise DeviceTimeout("arm", "stalled 5 mm out")
+
+    arm.retract = retract  # type: ignore[method-assign]
+    events: list[Event] = []
+    exam = Exam(ExamConfig(phases=("front:heart",)), devices, clock, seed=0, session_id="p",
+                components=fake_components(), on_event=events.append)
+    op.state = lambda: exam.machine.state
+    res = exam.run()
+    reqs = [e.payload for e in events if isinstance(e.payload, m.RetractRequest)]
+    first, second = reqs[-2], reqs[-1]
+    assert second.distance == pytest.approx(first.distance - 0.005)
+    rec = events[-1].payload
+    assert isinstance(rec, m.ExamAborted) and rec.stethoscope_off and rec.homed and not arm.contact
+    assert res.exit_code == EXIT_ABORTED and res.alarm == ""
