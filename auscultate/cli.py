@@ -153,7 +153,9 @@ def exam(
                   f"log {res.log_path}" + (f", view {res.rrd_path}" if res.rrd_path else ""), highlight=False)
         if res.sink_error:
             err.print(f"[yellow]warning:[/] the Rerun view failed and was turned off: {res.sink_error}")
-    if res.result.exit_code != 0:
+    if res.result.alarm:  # the abort could not confirm the stethoscope off the patient
+        err.print(f"[bold red]exam aborted, {res.result.alarm}[/] (abort reason: {res.result.reason})", highlight=False)
+    elif res.result.exit_code != 0:
         err.print(f"[bold yellow]exam aborted safely:[/] {res.result.reason}", highlight=False)
     raise typer.Exit(res.result.exit_code)
 
@@ -236,13 +238,14 @@ def info(log: Annotated[Path, typer.Argument(help="A session.mcap.")]) -> None:
 @app.command()
 def faults() -> None:
     """List the fault kinds that `auscultate exam --fault KIND@STATE` can inject, and what the exam does."""
-    from auscultate.adapters.faults import FAULT_KINDS
+    from auscultate.adapters.faults import FAULT_KINDS, FAULT_STATES
 
-    t = Table(title="Injectable faults (KIND@STATE)")
+    t = Table(title="Injectable faults (KIND@STATE[:COUNT]; @Abort hits the abort itself, with a fault that starts it)")
     t.add_column("kind")
+    t.add_column("states")
     t.add_column("what happens")
     for k, v in FAULT_KINDS.items():
-        t.add_row(k, v)
+        t.add_row(k, ", ".join(FAULT_STATES[k]), v)
     out.print(t)
 
 
