@@ -346,7 +346,8 @@ def _log_line(m: Message) -> tuple[str, str] | None:
     if isinstance(m, ExamAborted):
         return (
             "fatal",
-            f"exam aborted in {m.state}: {m.reason} (stethoscope off: {m.stethoscope_off}, homed: {m.homed})",
+            f"exam aborted in {m.state}: {m.reason} (stethoscope off: {m.stethoscope_off}, homed: {m.homed})"
+            + (f"; {m.alarm}" if m.alarm else ""),
         )
     if isinstance(m, TriggerRejected):
         return "warning", f"trigger {m.trigger!r} rejected in {m.state}: {m.error}"

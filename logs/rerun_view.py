@@ -349,7 +349,7 @@ class RerunMapper:
         if isinstance(m, ExamAborted):
             return (
                 f"exam ABORTED in {m.state}: {m.reason} (stethoscope off: {m.stethoscope_off}, "
-                f"homed: {m.homed})"
+                f"homed: {m.homed})" + (f"; {m.alarm}" if m.alarm else "")
             ), L.CRITICAL
         if isinstance(m, ExamStarted):
             return (

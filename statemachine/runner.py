@@ -229,6 +229,7 @@ def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int
         "patient": result.state.patient,
         "outcome": "done" if result.exit_code == 0 else "aborted",
         "reason": result.reason,
+        "alarm": result.alarm,  # non-empty when the patient may not be free of the stethoscope
         "auscultations": result.state.auscultations,
         "sim_time_s": round(result.sim_time_s, 3),
         "avg_max_quality": float(np.mean(q)) if q else None,
