@@ -60,26 +60,46 @@ def fail(msg: str, code: int = EXIT_USAGE) -> None:
 
 # ------------------------------------------------------------------------------------------ exam
 def _progress_printer(quiet: bool) -> Any:
+    """The exam's progress lines on stderr: one formatter per event type (types not listed print nothing)."""
     from auscultate.logs import messages as m
 
+    def transition(t: float, p: m.Transition) -> str | None:
+        if p.dest not in ("Scan", "Register", "Review", "Plan", "Done", "Abort"):
+            return None
+        return f"[dim]{t:7.1f} s[/]  [cyan]{p.dest:<8}[/] {p.phase}"
+
+    def registration(t: float, p: m.Registration) -> str:
+        return (f"[dim]{t:7.1f} s[/]  registration {p.side}: fitness {p.fitness:.2f}, residual "
+                f"{p.residual_m * 1000:.1f} mm, [bold]{p.verdict}[/] ({p.reference})")
+
+    def quality(t: float, p: m.QualityEstimated) -> str:
+        return (f"[dim]{t:7.1f} s[/]  {p.structure:<5} {p.region:<20} attempt {p.attempt}: quality "
+                f"[bold]{p.quality:.2f}[/]{' ' + ','.join(p.flags) if p.flags else ''}")
+
+    def region_done(t: float, p: m.RegionDone) -> str:
+        bq = "-" if p.best_quality is None else f"{p.best_quality:.2f}"
+        return f"[dim]{t:7.1f} s[/]  [green]region done[/] {p.region} ({p.reason}), best {bq}"
+
+    def warning(t: float, p: Any) -> str | None:
+        if isinstance(p, m.Note) and p.level not in ("warning", "error"):
+            return None
+        return f"[dim]{t:7.1f} s[/]  [yellow]{p.TYPE}[/] {getattr(p, 'detail', '') or getattr(p, 'text', '')}"
+
+    lines: dict[type, Any] = {
+        m.Transition: transition,
+        m.Registration: registration,
+        m.QualityEstimated: quality,
+        m.RegionDone: region_done,
+        m.DeviceFault: warning,
+        m.SafetyAction: warning,
+        m.Note: warning,
+    }
+
     def show(ev: Any) -> None:
-        if quiet:
-            return
-        p = ev.payload
-        t = ev.t_ns / 1e9
-        if isinstance(p, m.Transition) and p.dest in ("Scan", "Register", "Review", "Plan", "Done", "Abort"):
-            err.print(f"[dim]{t:7.1f} s[/]  [cyan]{p.dest:<8}[/] {p.phase}", highlight=False)
-        elif isinstance(p, m.Registration):
-            err.print(f"[dim]{t:7.1f} s[/]  registration {p.side}: fitness {p.fitness:.2f}, residual "
-                      f"{p.residual_m * 1000:.1f} mm, [bold]{p.verdict}[/] ({p.reference})", highlight=False)
-        elif isinstance(p, m.QualityEstimated):
-            err.print(f"[dim]{t:7.1f} s[/]  {p.structure:<5} {p.region:<20} attempt {p.attempt}: quality "
-                      f"[bold]{p.quality:.2f}[/]{' ' + ','.join(p.flags) if p.flags else ''}", highlight=False)
-        elif isinstance(p, m.RegionDone):
-            bq = "-" if p.best_quality is None else f"{p.best_quality:.2f}"
-            err.print(f"[dim]{t:7.1f} s[/]  [green]region done[/] {p.region} ({p.reason}), best {bq}", highlight=False)
-        elif isinstance(p, (m.DeviceFault, m.SafetyAction)) or (isinstance(p, m.Note) and p.level in ("warning", "error")):
-            err.print(f"[dim]{t:7.1f} s[/]  [yellow]{p.TYPE}[/] {getattr(p, 'detail', '') or getattr(p, 'text', '')}", highlight=False)
+        fmt = None if quiet else lines.get(type(ev.payload))
+        line = fmt(ev.t_ns / 1e9, ev.payload) if fmt is not None else None
+        if line is not None:
+            err.print(line, highlight=False)
 
     return show
 

@@ -7,11 +7,12 @@ start at 1 and increase by exactly one, within one session.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 from auscultate.logs import messages as m
-from auscultate.logs.codec import Event
+from auscultate.logs.codec import Event, Message
 
 
 class FoldError(ValueError):
@@ -86,59 +87,9 @@ def apply(s: ExamState, ev: Event) -> ExamState:
     s.last_seq = ev.seq
     s.t_ns = ev.t_ns
     s.events += 1
-    p = ev.payload
-    if isinstance(p, m.ExamStarted):
-        s.started, s.seed, s.patient = True, p.seed, p.patient
-    elif isinstance(p, m.Transition):
-        s.state = p.dest
-        if p.phase:
-            s.phase = p.phase
-    elif isinstance(p, m.Registration):
-        s.registrations[p.side] = p
-    elif isinstance(p, m.ReviewDecision):
-        s.reviews[p.side] = p.decision
-    elif isinstance(p, m.RegionPlan):
-        for name in p.region_names:
-            s.regions.setdefault(s.region_key(p.structure, p.side, name), RegionSummary(p.structure, p.side, name))
-    elif isinstance(p, m.LocationSelected):
-        s.current_region, s.attempt = p.region, p.attempt
-    elif isinstance(p, m.RETRACTING_REQUESTS):
-        s.last_request = p.TYPE
-    elif isinstance(p, (m.MoveLinearRequest, m.PressRequest)):
-        s.last_request = p.TYPE
-    elif isinstance(p, m.MoveResult):
-        if p.ok and s.last_request in ("arm.retract", "arm.home"):
-            s.in_contact, s.stethoscope_off = False, True
-        s.homed = p.ok and s.last_request == "arm.home"
-    elif isinstance(p, m.PressResult):
-        s.last_force_n = p.force_n
-        s.in_contact = p.contact
-        s.stethoscope_off = not p.contact
-    elif isinstance(p, m.QualityEstimated):
-        s.last_quality = p.quality
-        s.auscultations += 1
-        side = s.phase.split(":")[0] if s.phase else "front"
-        r = s.regions.get(s.region_key(p.structure, side, p.region))
-        if r is not None:
-            r.attempts += 1
-            if r.best_quality is None or p.quality > r.best_quality:
-                r.best_quality, r.best_index = p.quality, p.index
-    elif isinstance(p, m.RegionDone):
-        r = s.regions.setdefault(s.region_key(p.structure, p.side, p.region), RegionSummary(p.structure, p.side, p.region))
-        r.done, r.reason, r.best_point = True, p.reason, p.best_point
-        if p.best_quality is not None:
-            r.best_quality, r.best_index = p.best_quality, p.best_index
-    elif isinstance(p, (m.DeviceFault,)):
-        s.faults.append(f"{p.device}.{p.kind}: {p.detail}")
-    elif isinstance(p, m.TriggerRejected):
-        s.rejected_triggers += 1
-    elif isinstance(p, m.PauseRequest):
-        s.paused = p.paused
-    elif isinstance(p, m.ExamDone):
-        s.done = True
-    elif isinstance(p, m.ExamAborted):
-        s.aborted, s.abort_reason = True, p.reason
-        s.stethoscope_off, s.homed = p.stethoscope_off, p.homed
+    handler = _FOLD.get(type(ev.payload))
+    if handler is not None:
+        handler(s, ev.payload)
     return s
 
 
@@ -148,3 +99,117 @@ def fold(events: Iterable[Event]) -> ExamState:
     for ev in events:
         apply(s, ev)
     return s
+
+
+# --------------------------------------------------------------------------- what each event changes
+_FOLD: dict[type[Message], Callable[[ExamState, Any], None]] = {}
+
+
+def _on(*types: type[Message]) -> Callable[[Callable[[ExamState, Any], None]], Callable[[ExamState, Any], None]]:
+    """Register the fold step of these message types (one table; types not in it change nothing)."""
+
+    def register(fn: Callable[[ExamState, Any], None]) -> Callable[[ExamState, Any], None]:
+        for t in types:
+            assert t not in _FOLD, f"{t.__name__} folded twice"
+            _FOLD[t] = fn
+        return fn
+
+    return register
+
+
+@_on(m.ExamStarted)
+def _started(s: ExamState, p: m.ExamStarted) -> None:
+    s.started, s.seed, s.patient = True, p.seed, p.patient
+
+
+@_on(m.Transition)
+def _transition(s: ExamState, p: m.Transition) -> None:
+    s.state = p.dest
+    if p.phase:
+        s.phase = p.phase
+
+
+@_on(m.Registration)
+def _registration(s: ExamState, p: m.Registration) -> None:
+    s.registrations[p.side] = p
+
+
+@_on(m.ReviewDecision)
+def _review(s: ExamState, p: m.ReviewDecision) -> None:
+    s.reviews[p.side] = p.decision
+
+
+@_on(m.RegionPlan)
+def _plan(s: ExamState, p: m.RegionPlan) -> None:
+    for name in p.region_names:
+        s.regions.setdefault(s.region_key(p.structure, p.side, name), RegionSummary(p.structure, p.side, name))
+
+
+@_on(m.LocationSelected)
+def _selected(s: ExamState, p: m.LocationSelected) -> None:
+    s.current_region, s.attempt = p.region, p.attempt
+
+
+@_on(*m.RETRACTING_REQUESTS, m.MoveLinearRequest, m.PressRequest)
+def _arm_request(s: ExamState, p: Message) -> None:
+    s.last_request = p.TYPE
+
+
+@_on(m.MoveResult)
+def _moved(s: ExamState, p: m.MoveResult) -> None:
+    if p.ok and s.last_request in ("arm.retract", "arm.home"):
+        s.in_contact, s.stethoscope_off = False, True
+    s.homed = p.ok and s.last_request == "arm.home"
+
+
+@_on(m.PressResult)
+def _pressed(s: ExamState, p: m.PressResult) -> None:
+    s.last_force_n = p.force_n
+    s.in_contact = p.contact
+    s.stethoscope_off = not p.contact
+
+
+@_on(m.QualityEstimated)
+def _quality(s: ExamState, p: m.QualityEstimated) -> None:
+    s.last_quality = p.quality
+    s.auscultations += 1
+    side = s.phase.split(":")[0] if s.phase else "front"
+    r = s.regions.get(s.region_key(p.structure, side, p.region))
+    if r is not None:
+        r.attempts += 1
+        if r.best_quality is None or p.quality > r.best_quality:
+            r.best_quality, r.best_index = p.quality, p.index
+
+
+@_on(m.RegionDone)
+def _region_done(s: ExamState, p: m.RegionDone) -> None:
+    r = s.regions.setdefault(s.region_key(p.structure, p.side, p.region), RegionSummary(p.structure, p.side, p.region))
+    r.done, r.reason, r.best_point = True, p.reason, p.best_point
+    if p.best_quality is not None:
+        r.best_quality, r.best_index = p.best_quality, p.best_index
+
+
+@_on(m.DeviceFault)
+def _fault(s: ExamState, p: m.DeviceFault) -> None:
+    s.faults.append(f"{p.device}.{p.kind}: {p.detail}")
+
+
+@_on(m.TriggerRejected)
+def _rejected(s: ExamState, p: m.TriggerRejected) -> None:
+    s.rejected_triggers += 1
+
+
+@_on(m.PauseRequest)
+def _paused(s: ExamState, p: m.PauseRequest) -> None:
+    s.paused = p.paused
+
+
+@_on(m.ExamDone)
+def _done(s: ExamState, p: m.ExamDone) -> None:
+    s.done = True
+
+
+@_on(m.ExamAborted)
+def _aborted(s: ExamState, p: m.ExamAborted) -> None:
+    s.aborted, s.abort_reason = True, p.reason
+    s.stethoscope_off, s.homed = p.stethoscope_off, p.homed
