@@ -134,8 +134,6 @@ def encode_wire(msg: Message) -> bytes:
 def _hints(cls: type) -> dict[str, Any]:
     h = _HINTS.get(cls)
     if h is None:
-        import auscultate.logs.messages as _m  # noqa: F401  (make every forward reference resolvable)
-
         h = typing.get_type_hints(cls)
         _HINTS[cls] = h
     return h
@@ -413,7 +411,7 @@ def event_schema(cls: type[Message]) -> bytes:
 
 
 def all_message_types(kinds: Iterable[Kind] | None = None) -> list[type[Message]]:
-    import auscultate.logs.messages as _m  # noqa: F401
-
+    """Every registered message type (all of :mod:`auscultate.logs.messages`, which the package
+    ``auscultate.logs`` imports first), optionally only those of the given kinds."""
     ks = set(kinds) if kinds is not None else None
     return [c for c in REGISTRY.values() if ks is None or c.KIND in ks]

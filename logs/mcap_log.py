@@ -29,7 +29,6 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-import auscultate.logs.messages  # noqa: F401  (registers every message type)
 from auscultate.logs.background import BackgroundWriter
 from auscultate.logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
 
