@@ -17,7 +17,6 @@ devices are injected.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -271,8 +270,7 @@ class Exam(ExamModel):
     def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         waited = 0.0
         self._awaiting = what
-        with contextlib.suppress(AttributeError):
-            self.devices.operator.show(self._status())
+        self.devices.operator.show(self._status())
         while not ready():
             if waited >= timeout_s:
                 raise ExamAbort(f"no operator {what} within {timeout_s:.0f} s")
@@ -310,8 +308,7 @@ class Exam(ExamModel):
                 self._poll()
                 if self._paused:
                     self._wait_for("resume", lambda: not self._paused, cfg.safety.review_timeout_s)
-                with contextlib.suppress(AttributeError):
-                    self.devices.operator.show(self._status())
+                self.devices.operator.show(self._status())
                 getattr(self, f"_do_{self.machine.state}")()
         except ExamAbort as e:
             self._abort(e.reason)

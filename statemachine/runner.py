@@ -138,10 +138,6 @@ def run_with_devices(
         from auscultate.adapters.faults import inject_faults, parse_fault
 
         devices = inject_faults(devices, [parse_fault(f) for f in opts.faults], state)
-    bind = getattr(devices.operator, "bind_state", None)
-    if callable(bind):
-        bind(state)
-
     meta = {
         "exam": {
             "session_id": sid,
