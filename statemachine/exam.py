@@ -38,6 +38,27 @@ EXIT_USAGE = 2
 EXIT_ABORTED = 3
 
 
+
+def _registration_message(side: str, res: Any, source: str) -> m.Registration:
+    """The logged decision of a registration result.
+
+    Registration's floating point differs between processes in the last bits (measured: 1e-13 m;
+    Open3D/NumPy reductions depend on memory alignment), so its results are quantized where they become
+    a decision: 0.1 µm for positions, far below the mm accuracy of a registration. Everything downstream
+    uses the quantized values, so replay is byte for byte.
+    """
+    return m.Registration(
+        side=side,  # type: ignore[arg-type]
+        landmarks={k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())},
+        body_frame=np.round(np.asarray(res.body_frame, np.float64), 9),
+        fitness=round(float(res.fitness), 6),
+        residual_m=round(float(res.residual_m), 9),
+        verdict=res.verdict,
+        reasons=tuple(res.reasons),
+        reference=res.reference,
+        source=source,  # type: ignore[arg-type]
+    )
+
 class ExamAbort(Exception):
     """Raised inside a handler to abort the exam safely with ``reason``."""
 
@@ -58,6 +79,8 @@ class Components:
     make_policy: Callable[..., Any]
     approach_pose: Callable[..., Any]
     estimators: dict[str, Any]
+    #: the operator's landmarks -> a registration (validated; raises ValueError on a bad set)
+    manual_register: Callable[..., Any]
 
 
 def default_components() -> Components:
@@ -67,7 +90,7 @@ def default_components() -> Components:
     from auscultate.planning.motion import approach_pose
     from auscultate.planning.policy import make_policy
     from auscultate.planning.prior import prior_from_landmarks
-    from auscultate.planning.registration import register
+    from auscultate.planning.registration import manual_registration, register
 
     return Components(
         register=register,
@@ -78,6 +101,7 @@ def default_components() -> Components:
         make_policy=make_policy,
         approach_pose=approach_pose,
         estimators={"heart": load_default("heart"), "lung": load_default("lung")},
+        manual_register=manual_registration,
     )
 
 
@@ -526,22 +550,7 @@ class Exam(ExamModel):
         if rc.patient_height_m > 0:
             patient["patient_height_m"] = rc.patient_height_m
         res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed, **patient)
-        # Registration's floating point differs between processes in the last bits (measured: 1e-13 m;
-        # Open3D/NumPy reductions depend on memory alignment), so its results are quantized where they
-        # become a decision: 0.1 µm for positions, far below the mm accuracy of a registration. Everything
-        # downstream uses the quantized values, so replay is byte for byte.
-        reg = m.Registration(
-            side=side,  # type: ignore[arg-type]
-            landmarks={
-                k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())
-            },
-            body_frame=np.round(np.asarray(res.body_frame, np.float64), 9),
-            fitness=round(float(res.fitness), 6),
-            residual_m=round(float(res.residual_m), 9),
-            verdict=res.verdict,
-            reasons=tuple(res.reasons),
-            reference=res.reference,
-        )
+        reg = _registration_message(side, res, "auto")  # quantized: see _registration_message
         self.emit(reg)
         self._regs[side] = reg
         self.fire("registered")
@@ -576,12 +585,14 @@ class Exam(ExamModel):
         else:
             if not dec.landmarks:
                 raise ExamAbort("manual registration without landmarks")
-            manual = reg.replace(
-                landmarks={**reg.landmarks, **{k: tuple(map(float, v)) for k, v in dec.landmarks.items()}},
-                source="manual",
-                verdict="good",
-                reasons=(),
-            )
+            pts = np.asarray(self._scans[side].points, np.float64)
+            try:
+                res = self.comp.manual_register(dict(dec.landmarks), pts, side)
+            except ValueError as e:  # the operator's set is incomplete or not finite: ask again
+                self.note(f"manual landmarks refused ({e}); waiting for another review decision", "warning")
+                return
+            # the body frame comes from the operator's landmarks (Kabsch), not from the doubtful fit
+            manual = _registration_message(side, res, "manual")
             self.emit(manual)
             self._regs[side] = manual
             self._accept(side)

@@ -312,6 +312,7 @@ class RmsEstimator:
 
 
 def fake_components() -> Any:
+    from auscultate.planning.registration import manual_registration
     from auscultate.statemachine.exam import Components
 
     return Components(
@@ -323,6 +324,7 @@ def fake_components() -> Any:
         make_policy=fake_make_policy,
         approach_pose=fake_approach_pose,
         estimators={"heart": RmsEstimator(), "lung": RmsEstimator()},
+        manual_register=manual_registration,  # the real one: a pure function of the landmarks and the scan
     )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from auscultate.adapters.contracts import SimClock
@@ -134,3 +135,46 @@ def test_second_silent_take_is_scored_zero_not_recorded_a_third_time():
     assert len(rerecords) == 1  # rerecord_silent = 1: once, then the silent take is accepted
     assert estimates[0].quality == 0.0 and "silent" in estimates[0].flags
     assert estimates[1].flags == ()
+
+
+def _front_names():
+    from auscultate.planning.registration import FRONT_LANDMARKS
+
+    return [k for k in FRONT_LANDMARKS if not k.startswith("nipple")]
+
+
+def test_manual_landmarks_go_through_manual_registration_and_set_the_body_frame():
+    from tests.fakes import FakeCamera
+
+    pts = np.asarray(FakeCamera(SimClock()).scan(m.ScanRequest(side="front")).points, np.float64)
+    # the operator clicks every landmark of the front 2 cm to the patient's right of the scan's centre row
+    names = _front_names()
+    clicked = {k: tuple(float(v) for v in pts[(i * 97) % len(pts)] + np.array([0.02, 0.0, 0.0])) for i, k in enumerate(names)}
+    decision = m.ReviewDecision(side="front", decision="manual", landmarks=clicked, operator="test")
+    accept_back = m.ReviewDecision(side="back", decision="accept", operator="test")
+    cfg = ExamConfig(autonomy="supervised", phases=("front:heart", "back:lung"))
+    res, events, _ = run_exam(script=[("Review", decision), ("Review", accept_back)], cfg=cfg)
+    assert res.exit_code == EXIT_DONE, res.reason
+    regs = [e.payload for e in events if isinstance(e.payload, m.Registration) and e.payload.side == "front"]
+    auto, manual = regs
+    assert auto.source == "auto" and manual.source == "manual" and manual.reasons == ("manual",)
+    # every clicked landmark is snapped to a scan point, and the frame is fitted to them, not kept
+    assert set(manual.landmarks) == set(clicked)
+    for v in manual.landmarks.values():
+        assert np.min(np.linalg.norm(pts - np.asarray(v), axis=1)) < 1e-6
+    assert not np.allclose(manual.body_frame, auto.body_frame)
+
+
+def test_an_incomplete_manual_set_is_refused_and_the_operator_asked_again():
+    names = _front_names()
+    partial = m.ReviewDecision(side="front", decision="manual", landmarks={names[0]: (0.0, 0.0, 0.0)}, operator="test")
+    accept = m.ReviewDecision(side="front", decision="accept", operator="test")
+    accept_back = m.ReviewDecision(side="back", decision="accept", operator="test")
+    cfg = ExamConfig(autonomy="supervised", phases=("front:heart", "back:lung"))
+    script = [("Review", partial)]
+    res, events, _ = run_exam(script=script + [("Review", accept), ("Review", accept_back)], cfg=cfg)
+    assert res.exit_code == EXIT_DONE, res.reason
+    notes = [e.payload.text for e in events if isinstance(e.payload, m.Note) and "manual landmarks refused" in e.payload.text]
+    assert len(notes) == 1 and "lacks landmarks" in notes[0]
+    front = [e.payload for e in events if isinstance(e.payload, m.Registration) and e.payload.side == "front"]
+    assert [r.source for r in front] == ["auto"]  # the automatic one was accepted afterwards
