@@ -42,6 +42,7 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -68,8 +69,11 @@ __all__ = [
     "SafeArm",
     "SafetyConfigError",
     "SafetyLimits",
+    "StreamWatch",
     "TravelLimitExceeded",
     "Watchdog",
+    "check_request",
+    "sample_violation",
 ]
 
 #: ISO/TS 15066:2016, Annex A, Table A.2: permissible quasi-static contact force on the chest.
@@ -169,6 +173,162 @@ class SafetyLimits:
             lo <= x <= hi for x, lo, hi in zip(p[:3], self.workspace_min, self.workspace_max, strict=True)
         )
 
+    @property
+    def force_target_max_n(self) -> float:
+        """The highest press force target: the force limit less the controller-overshoot margin."""
+        return self.force_limit_n - self.force_margin_n
+
+    @property
+    def press_travel_max_m(self) -> float:
+        """The longest press travel: the approach distance to the surface plus the travel past it."""
+        return self.approach_distance_m + self.max_travel_past_surface_m
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> SafetyLimits:
+        """The limits of an exam protocol (``ExamConfig``: its ``safety`` and ``motion`` sections)."""
+        sc, mc = cfg.safety, cfg.motion
+        return cls(
+            force_limit_n=sc.force_limit_n,
+            max_travel_past_surface_m=sc.travel_past_surface_m,
+            v_max=sc.v_max,
+            w_max=sc.w_max,
+            press_speed_max=sc.press_speed_max,
+            wrench_timeout_s=sc.wrench_timeout_s,
+            approach_distance_m=mc.approach_distance_m,
+        )
+
+
+#: a request number within this (relative) of a limit is at the limit, not over it
+LIMIT_RTOL = 1e-9
+
+
+def _over(value: float, limit: float) -> bool:
+    return value > limit * (1.0 + LIMIT_RTOL)
+
+
+def check_request(
+    limits: SafetyLimits, req: Message, position: Sequence[float] | np.ndarray | None
+) -> tuple[str, str] | None:
+    """The limit that arm request ``req`` breaks, as ``(kind, detail)``, or ``None`` when it is within them.
+
+    Refuses (it never changes a request; that is :class:`SafeArm`'s job): non-finite or non-positive
+    numbers (``kind="invalid_request"``); and with ``kind="limit"``: speeds over ``v_max`` / ``w_max``
+    (home, move_linear, retract) or ``press_speed_max`` (press); a press ``force_limit`` over
+    ``force_limit_n`` or ``force_target`` over :attr:`SafetyLimits.force_target_max_n`; a press
+    ``max_travel`` over :attr:`SafetyLimits.press_travel_max_m`; a move target, or the end of a press or
+    retract line from ``position`` (the tool's position now; ``None``: unknown, the end is not checked),
+    outside the workspace box. ``stop`` is never refused. The detail names the limit and the value.
+    """
+    lim = limits
+    box = f"{lim.workspace_min}..{lim.workspace_max}"
+    if isinstance(req, (HomeRequest, MoveLinearRequest)):
+        if not _finite(req.v_max, req.w_max) or req.v_max <= 0 or req.w_max <= 0:
+            return "invalid_request", f"v_max={req.v_max}, w_max={req.w_max} must be positive and finite"
+        if _over(req.v_max, lim.v_max):
+            return "limit", f"v_max={req.v_max:g} m/s is over the cell's limit v_max={lim.v_max:g} m/s"
+        if _over(req.w_max, lim.w_max):
+            return "limit", f"w_max={req.w_max:g} rad/s is over the cell's limit w_max={lim.w_max:g} rad/s"
+        if isinstance(req, MoveLinearRequest):
+            if len(req.pose) != 7 or not _finite(*req.pose):
+                return "invalid_request", f"pose {req.pose!r} must be seven finite numbers"
+            if not lim.in_workspace(req.pose):
+                p = req.pose
+                return "limit", f"workspace: target ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m is outside the box {box}"
+        return None
+    if isinstance(req, PressRequest):
+        u = _unit(req.direction)
+        nums = (req.speed, req.force_target, req.force_limit, req.max_travel, req.hold_s)
+        if u is None or not _finite(*nums) or min(req.speed, req.force_target, req.force_limit, req.max_travel) <= 0:
+            return "invalid_request", (
+                f"direction={req.direction!r}, speed={req.speed}, force_target={req.force_target}, "
+                f"force_limit={req.force_limit}, max_travel={req.max_travel} must be finite, non-zero and positive"
+            )
+        if req.hold_s < 0:
+            return "invalid_request", f"hold_s={req.hold_s} must be >= 0"
+        if _over(req.speed, lim.press_speed_max):
+            return "limit", f"press speed={req.speed:g} m/s is over the cell's limit press_speed_max={lim.press_speed_max:g} m/s"
+        if _over(req.force_limit, lim.force_limit_n):
+            return "limit", f"force_limit={req.force_limit:g} N is over the cell's force limit {lim.force_limit_n:g} N"
+        if _over(req.force_target, lim.force_target_max_n):
+            return "limit", (
+                f"force_target={req.force_target:g} N is over the cell's target limit {lim.force_target_max_n:g} N "
+                f"(force limit {lim.force_limit_n:g} N less a {lim.force_margin_n:g} N margin)"
+            )
+        if req.max_travel > lim.press_travel_max_m + TRAVEL_TOLERANCE_M:
+            return "limit", (
+                f"max_travel={req.max_travel:g} m is over the cell's press travel limit {lim.press_travel_max_m:g} m "
+                f"(approach {lim.approach_distance_m:g} m + {lim.max_travel_past_surface_m:g} m past the surface)"
+            )
+        return _line_end(lim, position, u, req.max_travel, "press", box)
+    if isinstance(req, RetractRequest):
+        u = _unit(req.direction)
+        if u is None or not _finite(req.distance, req.speed) or req.distance < 0 or req.speed <= 0:
+            return "invalid_request", (
+                f"retract direction={req.direction!r}, distance={req.distance}, speed={req.speed} must be finite, "
+                "with a non-zero direction, distance >= 0 and speed > 0"
+            )
+        if _over(req.speed, lim.v_max):
+            return "limit", f"retract speed={req.speed:g} m/s is over the cell's limit v_max={lim.v_max:g} m/s"
+        return _line_end(lim, position, u, req.distance, "retract", box)
+    return None
+
+
+def _line_end(
+    lim: SafetyLimits, position: Sequence[float] | np.ndarray | None, u: np.ndarray, length: float, what: str, box: str
+) -> tuple[str, str] | None:
+    if position is None:
+        return None
+    p = np.asarray(position[:3], dtype=float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return None
+    end = p + length * u
+    if lim.in_workspace(end):
+        return None
+    return "limit", (
+        f"workspace: the {what} line ends at ({end[0]:.3f}, {end[1]:.3f}, {end[2]:.3f}) m, outside the box {box}"
+    )
+
+
+def sample_violation(limits: SafetyLimits, st: ArmState) -> str | None:
+    """What is wrong with a state sample: a force over ``force_limit_n`` (whether or not the sample says it
+    is in contact), a pose outside the workspace box, or a non-finite number; ``None`` when all is well."""
+    w = st.wrench[:3]
+    if len(st.wrench) < 3 or not _finite(*w) or len(st.pose) < 3 or not _finite(*st.pose[:3]):
+        return f"state sample at t={st.t_ns / 1e9:.3f} s has a non-finite wrench or pose"
+    f = math.sqrt(sum(float(x) * float(x) for x in w))
+    if _over(f, limits.force_limit_n):
+        return (
+            f"force {f:.2f} N at t={st.t_ns / 1e9:.3f} s is over the force limit {limits.force_limit_n:g} N"
+            + (" (in contact)" if st.in_contact else "")
+        )
+    if not limits.in_workspace(st.pose):
+        p = st.pose
+        return (
+            f"pose ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m at t={st.t_ns / 1e9:.3f} s is outside the workspace box "
+            f"{limits.workspace_min}..{limits.workspace_max}"
+        )
+    return None
+
+
+class StreamWatch:
+    """Watches every arm state sample (``feed``, from any thread) and latches the first one that breaks the
+    limits (:func:`sample_violation`): :attr:`tripped` is its reason, :attr:`sample` the sample. ``feed``
+    never blocks and never raises; the owner checks :attr:`tripped` and acts (the exam aborts)."""
+
+    def __init__(self, limits: SafetyLimits) -> None:
+        self.limits = limits
+        self._lock = threading.Lock()
+        self.tripped: str | None = None
+        self.sample: ArmState | None = None
+        self.samples = 0
+
+    def feed(self, st: ArmState) -> None:
+        why = sample_violation(self.limits, st)
+        with self._lock:
+            self.samples += 1
+            if why is not None and self.tripped is None:
+                self.tripped, self.sample = why, st
+
 
 def _unit(v: Sequence[float]) -> np.ndarray | None:
     a = np.asarray(v, dtype=float)
@@ -180,7 +340,7 @@ def _unit(v: Sequence[float]) -> np.ndarray | None:
     return a / n
 
 
-def _ray_box_exit(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
+def ray_box_exit(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
     """Largest ``t >= 0`` with ``p + t u`` inside the box ``[lo, hi]`` (``p`` inside): slab method."""
     t = math.inf
     for i in range(3):
@@ -418,7 +578,7 @@ class SafeArm(Arm):
             speed = self.limits.v_max
         p = self._current_position()
         if p is not None and self.limits.in_workspace(p):
-            t_exit = _ray_box_exit(
+            t_exit = ray_box_exit(
                 p, u, np.asarray(self.limits.workspace_min), np.asarray(self.limits.workspace_max)
             )
             if distance > t_exit:

@@ -125,22 +125,16 @@ class Exam(ExamModel):
         self.on_event = on_event
         self.xs = ExamState()
         self._seq = 0
-        from auscultate.adapters.safety import SafeArm, SafetyLimits
+        from auscultate.adapters.safety import SafeArm, SafetyLimits, StreamWatch
 
-        sc = cfg.safety
-        limits = SafetyLimits(
-            force_limit_n=sc.force_limit_n,
-            max_travel_past_surface_m=sc.travel_past_surface_m,
-            v_max=sc.v_max,
-            w_max=sc.w_max,
-            press_speed_max=sc.press_speed_max,
-            wrench_timeout_s=sc.wrench_timeout_s,
-            approach_distance_m=cfg.motion.approach_distance_m,
-        )
+        limits = SafetyLimits.from_config(cfg)
         #: every arm command goes through the safety layer, which logs what it actually sends
         self.arm = SafeArm(
             _PoseTracker(devices.arm), limits, on_action=self._emit_none, on_command=self._emit_none
         )
+        #: every arm state sample is checked against the limits (force, workspace); see _check_watch
+        self.watch = StreamWatch(limits)
+        devices.arm.subscribe(self.watch.feed)
         self.machine = ExamMachine(self, self._on_transition)
         self._phases = [_Phase(p.split(":")[0], p.split(":")[1]) for p in cfg.phases]
         self._phase_i = 0
@@ -162,6 +156,7 @@ class Exam(ExamModel):
         self._paused = False
         self._awaiting = ""
         self._abort_reason = ""
+        self._watch_fired = False
 
     # ------------------------------------------------------------------------------------ events
     @property
@@ -222,7 +217,18 @@ class Exam(ExamModel):
             )
             raise
         self.emit(reply)
+        self._check_watch()
         return reply
+
+    def _check_watch(self) -> None:
+        """Abort when an arm state sample broke the limits (a force over the limit, a pose outside the box):
+        the stream is watched, not only timed. Checked after every device reply and before every handler."""
+        why = self.watch.tripped
+        if why is None or self.machine.state in TERMINAL or self._watch_fired:
+            return
+        self._watch_fired = True
+        self.emit(m.SafetyAction(action="watchdog", detail=f"arm state stream: {why}", request="arm.state"))
+        raise ExamAbort(f"stream watch: {why}")
 
     # --------------------------------------------------------------------------------- operator
     def _poll(self) -> None:
@@ -300,6 +306,7 @@ class Exam(ExamModel):
             self._poll()
             self.fire("start")
             while self.machine.state not in TERMINAL:
+                self._check_watch()
                 self._poll()
                 if self._paused:
                     self._wait_for("resume", lambda: not self._paused, cfg.safety.review_timeout_s)
@@ -660,6 +667,8 @@ class Exam(ExamModel):
             self.emit(m.DeviceFault(device="arm", kind=e.kind, detail=e.detail, request="arm.state"))
             raise ExamAbort(f"watchdog: no wrench sample while in contact ({e.kind}: {e.detail})") from None
         self.emit(st)
+        self.watch.feed(st)
+        self._check_watch()
         if self.xs.in_contact and st.t_ns > 0:
             age = (self.clock.now_ns() - st.t_ns) / 1e9
             if age > self.cfg.safety.wrench_timeout_s:

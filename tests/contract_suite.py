@@ -35,6 +35,8 @@ from auscultate.planning.motion import approach_pose, linear_move_duration, pose
 
 V_MAX, W_MAX = 0.065, 1.0
 F_TARGET, F_LIMIT = 7.0, 15.0
+#: the longest press a cell allows (SafetyLimits: 0.08 m approach + 0.03 m past the surface)
+MAX_TRAVEL = 0.11
 
 
 @dataclass
@@ -132,7 +134,8 @@ class ArmContract:
         t0 = cell.clock.now_ns()
         with pytest.raises(DeviceFault) as ei:
             arm.move_linear(
-                MoveLinearRequest(pose=(0.0, 0.0, 2.5, 0.0, 0.0, 0.0, 1.0), v_max=V_MAX, w_max=W_MAX)
+                # inside the cell's workspace box (a device server refuses targets outside it) but out of reach
+                MoveLinearRequest(pose=(0.8, 0.8, 0.9, 0.0, 0.0, 0.0, 1.0), v_max=V_MAX, w_max=W_MAX)
             )
         assert ei.value.kind == "unreachable"
         assert cell.clock.now_ns() == t0
@@ -158,7 +161,7 @@ class ArmContract:
         t0 = cell.clock.now_ns()
         pr = dev.arm.press(
             PressRequest(
-                direction=tuple(-n), speed=0.03, force_target=F_TARGET, force_limit=F_LIMIT, max_travel=0.15
+                direction=tuple(-n), speed=0.03, force_target=F_TARGET, force_limit=F_LIMIT, max_travel=MAX_TRAVEL
             )  # type: ignore[arg-type]
         )
         assert isinstance(pr, PressResult)
@@ -197,7 +200,9 @@ class ArmContract:
         p, n = surface_target(dev.camera.scan(ScanRequest(side="front")))
         dev.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.05), v_max=V_MAX, w_max=W_MAX))
         pr = dev.arm.press(
-            PressRequest(direction=tuple(-n), speed=0.03, force_target=20.0, force_limit=5.0, max_travel=0.15)  # type: ignore[arg-type]
+            # a target over the press's own force limit (both within the cell's limits, which a device server
+            # enforces): the force limit ends the press
+            PressRequest(direction=tuple(-n), speed=0.03, force_target=12.0, force_limit=5.0, max_travel=MAX_TRAVEL)  # type: ignore[arg-type]
         )
         assert pr.reason == "force_limit"
         assert pr.force_n < 7.0

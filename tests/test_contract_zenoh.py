@@ -316,7 +316,7 @@ def test_remote_and_in_process_simulation_give_identical_replies_and_times() -> 
         out.append(
             devs.arm.press(
                 PressRequest(
-                    direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15
+                    direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.11
                 )  # type: ignore[arg-type]
             )
         )

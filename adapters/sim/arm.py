@@ -28,7 +28,8 @@ a first-order low-pass of ``F_m`` (25 Hz). Approach: ``v_d = speed``. Once the f
 for 0.25 s and ``hold_s`` has passed. The filtered force above ``force_limit`` ends the press with
 reason ``"force_limit"``; travel beyond ``max_travel`` ends it with ``"max_travel"`` (touching) or
 ``"no_contact"`` (never touched). Integration is semi-implicit Euler. The returned trace is block-averaged
-to at most 2000 samples. The state stream is emitted at 50 Hz of simulated time during a press.
+to at most 2000 samples. With :meth:`SimArm.configure_safety` (the device server does it) the press also
+ends with ``"max_travel"`` once the tool is that far past the skin. The state stream is emitted at 50 Hz of simulated time during a press.
 Before a press starts, IK is solved along the whole press line out to ``max_travel`` (as for a move);
 if any of it is out of reach the press is ``DeviceFault(kind="unreachable")`` and the arm does not move,
 so the arm never ends a press where it could not have gone or cannot retract from (before, a press could
@@ -137,6 +138,17 @@ class SimArm(Arm):
         self._device_id = device_id
         self._rng = world.rngs["arm"]
         self._callbacks: list[Callable[[ArmState], None]] = []
+        #: the controller's own indentation limit (``configure_safety``); None: none (in-process default)
+        self.max_depth_m: float | None = None
+
+    def configure_safety(self, max_travel_past_surface_m: float) -> None:
+        """Set the arm controller's protective limit: a press ends (reason ``"max_travel"``) as soon as the
+        tool is ``max_travel_past_surface_m`` past the skin, measured from where the press line meets the
+        surface, so also for a press that starts already in contact. The device server sets it from its
+        cell's limits; the in-process simulation leaves it off (the exam's SafeArm bounds the travel)."""
+        if not (math.isfinite(max_travel_past_surface_m) and max_travel_past_surface_m > 0):
+            raise ValueError(f"max_travel_past_surface_m={max_travel_past_surface_m!r} must be positive")
+        self.max_depth_m = float(max_travel_past_surface_m)
 
     @property
     def device_id(self) -> str:
@@ -324,6 +336,7 @@ class SimArm(Arm):
         ds: list[float] = []
         stream_every = max(1, int(round(pr.control_hz / STREAM_HZ)))
         stream: list[tuple[float, float]] = []
+        max_depth = self.max_depth_m
         t = 0.0
         i = 0
         for i in range(n_max):
@@ -351,6 +364,9 @@ class SimArm(Arm):
                 stream.append((x, f_true))
             if ff > f_limit:
                 reason = "force_limit"
+                break
+            if max_depth is not None and x - s >= max_depth:
+                reason = "max_travel"  # the controller's indentation limit: stop where we are
                 break
             if not regulate:
                 if ff >= f_target:

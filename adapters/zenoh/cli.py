@@ -18,6 +18,7 @@ import threading
 from pathlib import Path
 
 from auscultate.adapters.contracts import DeviceError, SimClock
+from auscultate.adapters.safety import SafetyLimits
 from auscultate.adapters.zenoh.client import send_operator
 from auscultate.adapters.zenoh.config import (
     DEFAULT_ENDPOINT,
@@ -46,8 +47,12 @@ def devices_command(
     mode: str = "router",
     allow_remote: bool = False,
     serve_seconds: float | None = None,
+    limits: SafetyLimits | None = None,
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
+
+    ``limits`` are the cell's safety limits the server enforces whoever calls (default: ``SafetyLimits()``,
+    the exam protocol's defaults: 15 N, 12 N targets, 0.065 m/s, 3 cm past the surface, the workspace box).
 
     ``mode`` is the Zenoh mode of this process (``router`` by default, so that the exam and
     ``auscultate abort`` reach each other through it). Only simulated devices exist today: ``sim`` must
@@ -78,7 +83,12 @@ def devices_command(
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     server = DeviceServer(
-        session, cell, arm=devices.arm, camera=devices.camera, stethoscope=devices.stethoscope
+        session,
+        cell,
+        arm=devices.arm,
+        camera=devices.camera,
+        stethoscope=devices.stethoscope,
+        limits=limits if limits is not None else SafetyLimits(),
     )
     try:
         server.start()

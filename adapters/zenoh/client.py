@@ -20,6 +20,18 @@ and delivered to ``subscribe()`` callbacks on the caller's thread when a request
 
 Waiting uses ``queue.Queue.get`` with a short poll so a lost token interrupts a long request; the wait
 is bounded by Zenoh's own query timeout (this module never reads the wall clock).
+
+Replies only from the device server: ``connect()`` asks ``<device>/identity`` of every queryable (query
+target ``ALL``, no consolidation) and refuses (:class:`DeviceNotConnected`) when more than one Zenoh session
+answers; the one that does is the device server, and every later reply whose ``replier_id`` is another
+session's is dropped (counted in ``rejected_replies``), so a client that declares a queryable on a device
+key cannot answer for the device (without TLS this is no authentication: it stops forged replies from a
+session that appears after the exam connected; ``docs/deployment.md`` has the access list that stops the
+rest).
+
+The arm lease (:meth:`ZenohArm.acquire_lease`): the exam declares the liveliness token
+``arm/lease/<lease id>`` and asks ``arm/lease``; every arm request then carries the lease id as its Zenoh
+attachment (the payloads are unchanged). :class:`LeaseRefused` names the exam that holds the arm.
 """
 
 from __future__ import annotations
@@ -77,6 +89,7 @@ from auscultate.logs.messages import (
 from auscultate.logs.messages import DeviceFault as FaultMsg
 
 __all__ = [
+    "LeaseRefused",
     "Timeouts",
     "ZenohArm",
     "ZenohCamera",
@@ -162,6 +175,21 @@ class ZenohLink:
                 self._session = None
 
 
+class LeaseRefused(DeviceFault):
+    """The arm is leased by another exam (``holder``); the message names it."""
+
+    kind = "leased"
+
+    def __init__(self, detail: str, holder: str = "") -> None:
+        super().__init__("arm", detail, kind="leased")
+        self.holder = holder
+
+
+def _replier(r: zenoh.Reply) -> str | None:
+    rid = r.replier_id
+    return str(rid.zid) if rid is not None else None
+
+
 def _get(
     session: zenoh.Session,
     key: str,
@@ -169,11 +197,24 @@ def _get(
     timeout_s: float,
     lost: threading.Event | None,
     device: str,
+    *,
+    attachment: bytes | None = None,
+    accept_from: str | None = None,
+    on_rejected: Callable[[zenoh.Reply], None] | None = None,
 ) -> zenoh.Reply:
-    """One query; returns the first reply or raises DeviceTimeout / DeviceLost."""
+    """One query; returns the first reply (from session ``accept_from`` only, when given: others are
+    passed to ``on_rejected`` and skipped) or raises DeviceTimeout / DeviceLost."""
     q: queue.Queue[zenoh.Reply | None] = queue.Queue()
     handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
-    session.get(key, handler, payload=payload, timeout=timeout_s)
+    session.get(
+        key,
+        handler,
+        payload=payload,
+        timeout=timeout_s,
+        attachment=attachment,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
     while True:
         if lost is not None and lost.is_set():
             raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
@@ -187,7 +228,39 @@ def _get(
             raise DeviceTimeout(
                 device, f"no reply from {key} within {timeout_s:.1f} s (or no device answers there)"
             )
+        if accept_from is not None:
+            who = _replier(r)
+            router_timeout = who is None and r.err is not None and r.err.payload.to_bytes() == b"Timeout"
+            if who != accept_from and not router_timeout:
+                if on_rejected is not None:
+                    on_rejected(r)
+                continue
         return r
+
+
+def _get_all(
+    session: zenoh.Session, key: str, timeout_s: float, device: str, attachment: bytes | None = None
+) -> list[zenoh.Reply]:
+    """Every reply to one query (target ALL, no consolidation) until Zenoh ends it."""
+    q: queue.Queue[zenoh.Reply | None] = queue.Queue()
+    handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
+    session.get(
+        key,
+        handler,
+        timeout=timeout_s,
+        attachment=attachment,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    out: list[zenoh.Reply] = []
+    while True:
+        try:
+            r = q.get(timeout=timeout_s + 5.0)
+        except queue.Empty:
+            raise DeviceTimeout(device, f"the query {key} did not end within {timeout_s + 5.0:.1f} s") from None
+        if r is None:
+            return out
+        out.append(r)
 
 
 def _decode_reply(device: str, key: str, r: zenoh.Reply, expect: type[T]) -> T:
@@ -224,6 +297,9 @@ class _ZenohDevice:
         self._alive = threading.Event()
         self._liveliness_sub: Any = None
         self._remote_id = ""
+        #: the Zenoh session id of the device server (learnt at connect); replies from others are dropped
+        self.server_zid: str | None = None
+        self.rejected_replies = 0
 
     @property
     def device_id(self) -> str:
@@ -257,6 +333,7 @@ class _ZenohDevice:
                     f"{self.timeouts.connect * self.timeouts.scale:.1f} s)",
                 )
             self._session = session
+            self.server_zid = self._find_server(session)
             ident = self._request("identity", None, DeviceIdentity, self.timeouts.short)
             self._remote_id = ident.device_id
         except BaseException:
@@ -266,6 +343,22 @@ class _ZenohDevice:
                 self._liveliness_sub = None
             self.link.release()
             raise
+
+    def _find_server(self, session: zenoh.Session) -> str | None:
+        """The one Zenoh session that answers ``<device>/identity``; two or more: refuse to connect."""
+        key = self._key("identity")
+        replies = _get_all(session, key, self.timeouts.short * self.timeouts.scale, self.family)
+        zids = sorted({z for z in (_replier(r) for r in replies) if z is not None})
+        if len(zids) > 1:
+            raise DeviceNotConnected(
+                self.family,
+                f"{len(zids)} Zenoh sessions answer {key} ({', '.join(zids)}): only the device server may; "
+                "another process is answering for the device (a forger, or a second device server on this cell)",
+            )
+        return zids[0] if zids else None
+
+    def _rejected(self, r: zenoh.Reply) -> None:
+        self.rejected_replies += 1
 
     def disconnect(self) -> None:
         if self._session is None:
@@ -288,14 +381,37 @@ class _ZenohDevice:
             )
         key = self._key(op)
         payload = encode_wire(req) if req is not None else None
-        r = _get(self._session, key, payload, timeout_s * self.timeouts.scale, self._lost, self.family)
+        r = _get(
+            self._session,
+            key,
+            payload,
+            timeout_s * self.timeouts.scale,
+            self._lost,
+            self.family,
+            attachment=self._attachment(),
+            accept_from=self.server_zid,
+            on_rejected=self._rejected,
+        )
         return _decode_reply(self.family, key, r, expect)
+
+    def _attachment(self) -> bytes | None:
+        return None
 
     def request_raw(self, op: str, payload: bytes, timeout_s: float = 2.0) -> zenoh.Reply:
         """Send raw bytes to ``op`` (diagnostics and tests of malformed payloads)."""
         if self._session is None:
             raise DeviceNotConnected(self.family, "not connected; call connect() first")
-        return _get(self._session, self._key(op), payload, timeout_s, self._lost, self.family)
+        return _get(
+            self._session,
+            self._key(op),
+            payload,
+            timeout_s,
+            self._lost,
+            self.family,
+            attachment=self._attachment(),
+            accept_from=self.server_zid,
+            on_rejected=self._rejected,
+        )
 
 
 class ZenohArm(_ZenohDevice, Arm):
@@ -309,6 +425,9 @@ class ZenohArm(_ZenohDevice, Arm):
         self._buffer: queue.Queue[ArmState] = queue.Queue()
         self._stream_sub: Any = None
         self._pose: tuple[float, ...] | None = None
+        #: the lease id this client's requests carry (``acquire_lease``), and its liveliness token
+        self.lease_id: str | None = None
+        self._lease_token: Any = None
 
     def connect(self) -> None:
         super().connect()
@@ -322,7 +441,51 @@ class ZenohArm(_ZenohDevice, Arm):
             except zenoh.ZError:
                 pass
             self._stream_sub = None
+        self.release_lease()
         super().disconnect()
+
+    def _attachment(self) -> bytes | None:
+        return self.lease_id.encode() if self.lease_id else None
+
+    def acquire_lease(self, session_id: str) -> str:
+        """Lease the arm for exam ``session_id`` before moving it; returns the lease id.
+
+        Declares the liveliness token ``arm/lease/<session_id>-<this Zenoh session's id>`` (unique even when
+        two exams have the same session id) and asks ``arm/lease``. Raises :class:`LeaseRefused` when
+        another exam holds the arm (the message names it). The lease lasts as long as the token: until
+        :meth:`release_lease`, ``disconnect`` or the end of this process.
+        """
+        if self._session is None:
+            raise DeviceNotConnected(self.family, "not connected; call connect() first")
+        if self.lease_id is not None:
+            return self.lease_id
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in session_id) or "exam"
+        lease_id = f"{safe}-{self._session.zid()}"
+        token = self._session.liveliness().declare_token(f"{self._key('lease')}/{lease_id}")
+        self.lease_id = lease_id
+        self._lease_token = token
+        try:
+            self._request("lease", None, DeviceIdentity, self.timeouts.short + 2.0)
+        except DeviceFault as e:
+            self.release_lease()
+            if e.kind == "leased":
+                holder = e.detail.split("leased by exam ", 1)[-1].split(";", 1)[0]
+                raise LeaseRefused(e.detail, holder=holder) from None
+            raise
+        except BaseException:
+            self.release_lease()
+            raise
+        return lease_id
+
+    def release_lease(self) -> None:
+        """Undeclare the lease token (the server stops the arm and frees the lease when it sees it go)."""
+        token, self._lease_token = self._lease_token, None
+        self.lease_id = None
+        if token is not None:
+            try:
+                token.undeclare()
+            except zenoh.ZError:
+                pass
 
     def _on_state(self, sample: zenoh.Sample) -> None:  # Zenoh thread: decode and buffer only
         try:
