@@ -134,6 +134,7 @@ def run_with_devices(
     def state() -> str:
         return exam_holder[0].machine.state if exam_holder else "Idle"
 
+    raw_arm = devices.arm  # the device client itself (fault injection wraps it): it holds the lease
     if opts.faults:
         from auscultate.adapters.faults import inject_faults, parse_fault
 
@@ -183,6 +184,7 @@ def run_with_devices(
     log = SessionLog(log_path, meta, extra_views=extra)
     try:
         devices.connect()
+        take_lease(raw_arm, sid)
         exam = Exam(cfg, devices, clock, seed=opts.seed, session_id=sid, patient=patient, sinks=sinks,
                     components=opts.components, on_event=log.write)
         exam_holder.append(exam)
@@ -194,6 +196,22 @@ def run_with_devices(
         devices.disconnect()
     summary = write_outputs(out, result, exam, sid, opts.seed)
     return RunOutcome(result, out, sid, summary, log_path, rrd_path, sink_errors[0] if sink_errors else None)
+
+
+def take_lease(arm: Any, sid: str) -> str | None:
+    """Lease a remote arm for exam ``sid`` before anything moves (``ZenohArm.acquire_lease``); in-process
+    devices have no lease. Another exam holding the arm is a :class:`UsageError` naming it (exit 2)."""
+    from auscultate.adapters.contracts import DeviceFault
+
+    acquire = getattr(arm, "acquire_lease", None)
+    if not callable(acquire):
+        return None
+    try:
+        return str(acquire(sid))
+    except DeviceFault as e:
+        if e.kind != "leased":
+            raise
+        raise UsageError(f"{e.detail}; this exam moved nothing (run it when the other exam has ended)") from None
 
 
 def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int) -> dict[str, Any]:
