@@ -29,6 +29,11 @@ reported with ``on_command(request)`` *before* it is sent, so the exam logs the 
 requested one (the habit of lerobot's ``ensure_safe_goal_position``). ``stop`` is never changed, refused
 or serialised behind a running motion: it can be called from another thread while ``press`` blocks.
 
+:func:`check_request` is the refusing twin of SafeArm's clamps (the device server uses it: a request outside
+the limits is refused, never changed); :func:`sample_violation` / :class:`StreamWatch` check each arm state
+sample for a force over the limit or a pose outside the box (the exam and the device server watch the
+stream with them).
+
 :class:`Watchdog` is pure logic on injected timestamps: it says when to abort because no wrench sample
 arrived for longer than ``wrench_timeout_s`` while in contact, or because a device's liveliness was lost.
 
@@ -73,6 +78,7 @@ __all__ = [
     "TravelLimitExceeded",
     "Watchdog",
     "check_request",
+    "ray_box_exit",
     "sample_violation",
 ]
 
