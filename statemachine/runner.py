@@ -211,7 +211,7 @@ def take_lease(arm: Any, sid: str) -> str | None:
     except DeviceFault as e:
         if e.kind != "leased":
             raise
-        raise UsageError(f"{e.detail}; this exam moved nothing (run it when the other exam has ended)") from None
+        raise UsageError(f"{e.detail}; this exam moved nothing") from None
 
 
 def write_outputs(out: Path, result: ExamResult, exam: Exam, sid: str, seed: int) -> dict[str, Any]:

@@ -43,13 +43,14 @@ class CoughArm(SimArm):
             self.spike_n = None
         return r
 
-    def cough(self, newtons: float) -> None:
+    def cough(self, newtons: float, pose: tuple[float, ...] | None = None) -> None:
+        """Report one state sample: a push of ``newtons`` (and, given ``pose``, the tool there: a drift)."""
         w = self.world
         f = -newtons * w.press_direction  # the patient pushes the tool back out, as in the press stream
         self._emit(
             ArmState(
                 joints=tuple(float(q) for q in w.joints),
-                pose=w.tool_pose,
+                pose=w.tool_pose if pose is None else pose,  # type: ignore[arg-type]
                 wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
                 in_contact=True,
                 t_ns=w.clock.now_ns(),

@@ -43,6 +43,22 @@ def test_a_force_over_the_limit_in_the_stream_aborts_the_in_process_exam() -> No
     assert not any(isinstance(p, m.ExamDone) for p in events)
 
 
+def test_a_pose_outside_the_workspace_in_the_stream_aborts_the_exam() -> None:
+    cfg = load_config(None, SMALL)
+    devices, world, arm = sim_devices(seed=4)
+    from tests.served_cell import HookedStethoscope
+
+    def drift(n: int) -> None:
+        p = world.tool_pose
+        arm.cough(5.0, pose=(p[0], p[1], 1.25, *p[3:]))  # z = 1.25 m, over the box's 1.0 m
+
+    devices.stethoscope = HookedStethoscope(devices.stethoscope, drift)
+    exam = Exam(cfg, devices, world.clock, seed=4, session_id="watch-pose")
+    res = exam.run()
+    assert res.exit_code == 3 and res.reason.startswith("stream watch: pose"), res.reason
+    assert "outside the workspace box" in res.reason and "1.250" in res.reason
+
+
 def test_over_zenoh_a_second_client_cannot_press_and_the_exam_aborts_on_the_stream(tmp_path: Path) -> None:
     """During the exam's first recording a second client presses 90 N with a 190 N limit: refused (leased;
     and with the holder's lease id copied into its attachment, refused for the limit). During the third

@@ -12,6 +12,7 @@ Both functions take plain typed keyword arguments, so ``typer`` can mount them d
 
 from __future__ import annotations
 
+import logging
 import signal
 import sys
 import threading
@@ -71,6 +72,12 @@ def devices_command(
         settings.validate()
     except ZenohConfigError as e:
         raise DevicesCommandError(str(e)) from None
+    audit = logging.getLogger("auscultate.devices")
+    if not audit.handlers:  # refusals, safety stops and lease changes: one line each on stderr
+        to_stderr = logging.StreamHandler(sys.stderr)
+        to_stderr.setFormatter(logging.Formatter("%(asctime)s devices %(levelname)s %(message)s"))
+        audit.addHandler(to_stderr)
+        audit.setLevel(logging.INFO)
     clock = SimClock()
     devices, world = make_sim_devices(
         seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources

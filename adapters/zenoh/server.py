@@ -230,10 +230,10 @@ class DeviceServer:
             except zenoh.ZError:  # pragma: no cover - already finalized
                 pass
 
-    def _record(self, event: str, **info: Any) -> None:
+    def _record(self, event: str, level: int = logging.WARNING, **info: Any) -> None:
         entry = {"event": event, "cell": self.cell, **info}
         self.audit.append(entry)
-        log.warning("%s: %s", event, "; ".join(f"{k}={v}" for k, v in info.items()))
+        log.log(level, "%s: %s", event, "; ".join(f"{k}={v}" for k, v in info.items()))
 
     def _reply_err(self, query: zenoh.Query, dev: str, kind: str, detail: str, request: str) -> None:
         fault = DeviceFault(device=dev, kind=kind, detail=detail, request=request)
@@ -485,7 +485,9 @@ class DeviceServer:
             except DeviceError as e:
                 log.error("stop on lease loss failed: %s", e)
         self.lease_holder = None
-        self._record("lease_released", holder=lease_id, why="its liveliness token disappeared; arm stopped")
+        self._record(
+            "lease_released", logging.INFO, holder=lease_id, why="its liveliness token disappeared; arm stopped"
+        )
 
     def _handle_lease(self, query: zenoh.Query, who: str) -> None:
         key = device_key(self.cell, "arm", "lease")
@@ -524,7 +526,7 @@ class DeviceServer:
             return
         if holder is None:
             self.lease_holder = who
-            self._record("lease_granted", holder=who)
+            self._record("lease_granted", logging.INFO, holder=who)
         reply = DeviceIdentity(device="arm", implementation="lease", device_id=who, detail=f"lease of cell {self.cell} held by {who}")
         try:
             query.reply(query.key_expr, encode_wire(reply))
