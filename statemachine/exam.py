@@ -10,8 +10,8 @@ Faults: a :class:`~auscultate.adapters.contracts.DeviceError` is logged as a ``d
 by :data:`FAULT_POLICY` — recover (re-record, skip the point) or abort safely. ``Abort`` always stops
 the arm, retracts along the contact normal, goes home and records the reason, whatever state it came
 from. Every arm state sample is also checked against the force limit and the workspace box
-(:class:`~auscultate.adapters.safety.StreamWatch`); a bad one aborts the exam. Nothing here reads the wall clock, the environment or a global RNG: clock, seed, config and
-devices are injected.
+(:class:`~auscultate.adapters.safety.StreamWatch`); a bad one aborts the exam. Nothing here reads the
+wall clock, the environment or a global RNG: clock, seed, config and devices are injected.
 """
 
 from __future__ import annotations
