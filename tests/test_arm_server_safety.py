@@ -109,6 +109,19 @@ def test_sample_violation() -> None:
     assert "outside the workspace" in (sample_violation(LIM, ok.replace(pose=(0.4, 0.0, 1.2, 0, 0, 0, 1))) or "")
 
 
+def test_stream_watch_keeps_the_first_bad_sample() -> None:
+    from auscultate.adapters.safety import StreamWatch
+
+    w = StreamWatch(LIM)
+    good = ArmState(joints=(), pose=(0.4, 0.0, 0.3, 0, 0, 0, 1), wrench=(0.0, 0.0, 7.0, 0, 0, 0), in_contact=True)
+    w.feed(good)
+    assert w.tripped is None
+    w.feed(good.replace(wrench=(0.0, 0.0, 16.0, 0, 0, 0), t_ns=2_000_000_000))
+    w.feed(good.replace(pose=(0.4, 0.0, 3.0, 0, 0, 0, 1), t_ns=3_000_000_000))
+    assert w.tripped is not None and "16.00 N at t=2.000 s" in w.tripped and w.samples == 3
+    assert w.sample is not None and w.sample.t_ns == 2_000_000_000
+
+
 # ------------------------------------------------------------------------------- the device server
 def test_a_90_newton_press_from_any_client_is_refused_and_logged(served: ServedCell) -> None:
     """The attack of the issue: a client without credentials asks for 90 N with a 190 N limit."""
