@@ -12,12 +12,14 @@ Both functions take plain typed keyword arguments, so ``typer`` can mount them d
 
 from __future__ import annotations
 
+import logging
 import signal
 import sys
 import threading
 from pathlib import Path
 
 from auscultate.adapters.contracts import DeviceError, SimClock
+from auscultate.adapters.safety import SafetyLimits
 from auscultate.adapters.zenoh.client import send_operator
 from auscultate.adapters.zenoh.config import (
     DEFAULT_ENDPOINT,
@@ -46,8 +48,12 @@ def devices_command(
     mode: str = "router",
     allow_remote: bool = False,
     serve_seconds: float | None = None,
+    limits: SafetyLimits | None = None,
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
+
+    ``limits`` are the cell's safety limits the server enforces whoever calls (default: ``SafetyLimits()``,
+    the exam protocol's defaults: 15 N, 12 N targets, 0.065 m/s, 3 cm past the surface, the workspace box).
 
     ``mode`` is the Zenoh mode of this process (``router`` by default, so that the exam and
     ``auscultate abort`` reach each other through it). Only simulated devices exist today: ``sim`` must
@@ -66,6 +72,12 @@ def devices_command(
         settings.validate()
     except ZenohConfigError as e:
         raise DevicesCommandError(str(e)) from None
+    audit = logging.getLogger("auscultate.devices")
+    if not audit.handlers:  # refusals, safety stops and lease changes: one line each on stderr
+        to_stderr = logging.StreamHandler(sys.stderr)
+        to_stderr.setFormatter(logging.Formatter("%(asctime)s devices %(levelname)s %(message)s"))
+        audit.addHandler(to_stderr)
+        audit.setLevel(logging.INFO)
     clock = SimClock()
     devices, world = make_sim_devices(
         seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
@@ -78,7 +90,12 @@ def devices_command(
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     server = DeviceServer(
-        session, cell, arm=devices.arm, camera=devices.camera, stethoscope=devices.stethoscope
+        session,
+        cell,
+        arm=devices.arm,
+        camera=devices.camera,
+        stethoscope=devices.stethoscope,
+        limits=limits if limits is not None else SafetyLimits(),
     )
     try:
         server.start()
