@@ -664,8 +664,8 @@ class Watchdog:
         gap_s = (now_ns - ref) / 1e9
         if gap_s > self.timeout_s:
             if self._last_ns is None:
-                return f"no wrench sample for {gap_s:.3f} s while in contact (limit {self.timeout_s:g} s; none received)"
-            return f"no wrench sample for {gap_s:.3f} s while in contact (limit {self.timeout_s:g} s)"
+                return f"no wrench sample for {gap_s:.2f} s while in contact (limit {self.timeout_s:.2f} s; none received)"
+            return f"no wrench sample for {gap_s:.2f} s while in contact (limit {self.timeout_s:.2f} s)"
         return None
 
 

@@ -153,7 +153,7 @@ class Exam(ExamModel):
         self.on_event = on_event
         self.xs = ExamState()
         self._seq = 0
-        from auscultate.adapters.safety import SafeArm, SafetyLimits, StreamWatch
+        from auscultate.adapters.safety import SafeArm, SafetyLimits, StreamWatch, Watchdog
 
         limits = SafetyLimits.from_config(cfg)
         #: every arm command goes through the safety layer, which logs what it actually sends
@@ -163,6 +163,8 @@ class Exam(ExamModel):
         #: every arm state sample is checked against the limits (force, workspace); see _check_watch
         self.watch = StreamWatch(limits)
         devices.arm.subscribe(self.watch.feed)
+        #: the wrench stream must keep coming while in contact (sample times of the exam's clock)
+        self.watchdog = Watchdog.from_limits(limits)
         self.machine = ExamMachine(self, self._on_transition)
         self._phases = [_Phase(p.split(":")[0], p.split(":")[1]) for p in cfg.phases]
         self._phase_i = 0
@@ -805,13 +807,11 @@ class Exam(ExamModel):
         self.emit(st)
         self.watch.feed(st)
         self._check_watch()
-        if self.xs.in_contact and st.t_ns > 0:
-            age = (self.clock.now_ns() - st.t_ns) / 1e9
-            if age > self.cfg.safety.wrench_timeout_s:
-                raise ExamAbort(
-                    f"watchdog: no wrench sample for {age:.2f} s while in contact "
-                    f"(limit {self.cfg.safety.wrench_timeout_s:.2f} s)"
-                )
+        if st.t_ns > 0:
+            self.watchdog.feed(st.t_ns)
+            reason = self.watchdog.check(self.clock.now_ns(), self.xs.in_contact)
+            if reason is not None:
+                raise ExamAbort(f"watchdog: {reason}")
 
     def _do_Record(self) -> None:
         rc = self.cfg.recording
