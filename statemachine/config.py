@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -126,6 +127,9 @@ class ExamConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
 
+    def __post_init__(self) -> None:
+        _check_motion_within_safety(self.motion, self.safety)
+
     # ------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -141,6 +145,32 @@ class ExamConfig:
 
     def sigma_theta(self) -> tuple[float, float, float]:
         return (self.bo.sigma_tx, self.bo.sigma_ty, self.bo.sigma_c)
+
+
+def _check_motion_within_safety(mc: MotionConfig, sc: SafetyConfig) -> None:
+    """Refuse a motion setting that the safety layer (``adapters/safety.py``, ``SafeArm``) would clamp: the
+    exam would silently press or move less than the protocol says. The press target may be at most the
+    force limit less the safety layer's margin (``SafetyLimits.force_margin_n``)."""
+    from auscultate.adapters.safety import SafetyLimits
+
+    margin = SafetyLimits.force_margin_n
+    f_max = sc.force_limit_n - margin
+    if mc.force_target_n > f_max:
+        raise ConfigError(
+            f"motion.force_target_n: {mc.force_target_n} N is above {f_max:g} N, the most the safety layer lets a "
+            f"press aim for (safety.force_limit_n {sc.force_limit_n:g} N less a {margin:g} N margin); "
+            "lower the target or raise safety.force_limit_n"
+        )
+    for key, v, lim_key, lim in (
+        ("v_max", mc.v_max, "v_max", sc.v_max),
+        ("w_max", mc.w_max, "w_max", sc.w_max),
+        ("press_speed", mc.press_speed, "press_speed_max", sc.press_speed_max),
+    ):
+        if v > lim:
+            raise ConfigError(
+                f"motion.{key}: {v} is above safety.{lim_key} {lim:g}, which the safety layer would clamp it to; "
+                f"lower motion.{key} or raise safety.{lim_key}"
+            )
 
 
 # ---------------------------------------------------------------------------------------- building
@@ -177,8 +207,13 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
                 raise ConfigError(f"{key}: expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
-        if hint is int and float(value) != int(value):
+        if isinstance(value, float) and not math.isfinite(value):
+            # NaN passes every comparison (nan < lo is false) and inf is not TOML: refuse both here
+            raise ConfigError(f"{key}: {value} is not a finite number; give a number in range")
+        if hint is int and isinstance(value, float) and not value.is_integer():
             raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        if hint is float and isinstance(value, int) and abs(value) > 1e300:
+            raise ConfigError(f"{key}: {value} is too large")
         value = hint(value)
         rng = meta.get("range")
         if rng:
@@ -187,7 +222,8 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
                 hi is not None and value > hi
             ):
                 left = "(" if lo_open else "["
-                raise ConfigError(f"{key}: {value} is out of range; allowed {left}{lo}, {hi}]")
+                shown = value if len(str(value)) <= 24 else f"{value:.3g}"
+                raise ConfigError(f"{key}: {shown} is out of range; allowed {left}{lo}, {hi}]")
         return value
     # str / Literal
     if not isinstance(value, str):
