@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
+import re
 import sys
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 app = typer.Typer(
@@ -45,6 +50,13 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("auscultate.planning.registration", "RegistrationInputError"),
         ("auscultate.estimators.core", "AudioError"),
         ("auscultate.estimators.core", "ModelError"),
+        ("auscultate.estimators.datasets", "DatasetError"),
+        ("auscultate.estimators.train", "TrainError"),
+        ("auscultate.adapters.sim.patient", "PatientError"),
+        ("auscultate.adapters.sim.sound", "SoundSynthesisError"),
+        ("auscultate.adapters.zenoh.config", "ZenohConfigError"),
+        ("auscultate.adapters.zenoh.secure", "SecureConfigError"),
+        ("auscultate.logs.rerun_sink", "RerunSinkConfigError"),
     ):
         try:
             errs.append(getattr(importlib.import_module(mod), name))
@@ -54,8 +66,73 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 
 def fail(msg: str, code: int = EXIT_USAGE) -> None:
-    err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    _error_line(msg)
     raise typer.Exit(code)
+
+
+def _error_line(msg: object) -> None:
+    """``error: MSG`` on stderr, on one line (never wrapped; brackets in MSG are text, not markup)."""
+    err.print(f"[bold red]error:[/] {escape(_one_line(msg))}", highlight=False, soft_wrap=True)
+
+
+def _one_line(msg: object) -> str:
+    """A message on one line: whitespace (newlines) collapsed; the Rust source location that zenoh appends
+    to its errors (`` at /root/.cargo/.../x.rs:12.``) dropped."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(msg))
+    return " ".join(text.split())
+
+
+#: seeds are passed on to Open3D's RANSAC, whose seed is a C int
+SEED_MAX = 2**31 - 1
+#: no integer option of this CLI means more than this; a larger one is refused before anything runs
+INT_LIMIT = 2**31 - 1
+
+
+def _check_seed(seed: int) -> None:
+    if not 0 <= seed <= SEED_MAX:
+        fail(f"--seed {seed}: out of range; allowed 0..{SEED_MAX}")
+
+
+def _check_writable_file(path: Path, opt: str) -> None:
+    """Fail unless ``path`` can be created or overwritten as a file (checked before any work is done)."""
+    if path.is_dir():
+        fail(f"{opt} {path} is a folder; give a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        fail(f"{opt} {path}: the folder {parent} does not exist or is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+        if path.exists():
+            with open(path, "ab"):
+                pass
+    except OSError as e:
+        fail(f"{opt} {path}: cannot write there ({e.strerror or e})")
+
+
+def _check_writable_dir(path: Path, opt: str) -> None:
+    """Fail unless files can be written in ``path`` (or, when it does not exist yet, in its nearest existing
+    parent, where it would be created)."""
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        fail(f"{opt} {path}: {p} is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as e:
+        fail(f"{opt} {path}: cannot write in {p} ({e.strerror or e})")
+
+
+def _check_clean_sources(folder: Path) -> None:
+    from auscultate.adapters.sim.sound import SoundSynthesisError, load_clean_sources
+
+    for structure in ("heart", "lung"):
+        try:
+            load_clean_sources(folder, structure)  # type: ignore[arg-type]
+        except SoundSynthesisError as e:
+            fail(f"--clean-sources: {e}")
 
 
 # ------------------------------------------------------------------------------------------ exam
@@ -117,6 +194,7 @@ def exam(
     from auscultate.statemachine.config import load_config
     from auscultate.statemachine.runner import RunOptions, run_exam
 
+    _check_seed(seed)
     if rerun not in ("spawn", "connect", "save", "none"):
         fail(f"--rerun {rerun!r}: use spawn, connect, save or none")
     if sum([supervised, step, auto]) > 1:
@@ -134,6 +212,13 @@ def exam(
     elif step:
         overrides.append("autonomy=step")
     cfg = load_config(config, overrides)
+    if connect is not None:
+        from auscultate.adapters.zenoh.config import check_endpoint
+
+        check_endpoint(connect)
+    if clean_sources is not None:
+        _check_clean_sources(clean_sources)
+    _check_writable_dir(out_dir if out_dir is not None else Path("runs"), "--out")
     operator = None
     if cfg.autonomy != "auto" and connect is None and not sys.stdin.isatty():
         fail(f"autonomy {cfg.autonomy} needs an operator at a terminal (the console reads keys); "
@@ -144,7 +229,15 @@ def exam(
         operator = ConsoleOperator()
     opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, rerun=rerun, faults=tuple(fault or ()),
                       bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator)
-    res = run_exam(cfg, opts)
+    from auscultate.adapters.contracts import DeviceNotConnected
+
+    try:
+        res = run_exam(cfg, opts)
+    except DeviceNotConnected as e:
+        if connect is None:
+            raise
+        fail(f"cannot reach the devices at --connect {connect}: {e}; start them first "
+             f"(`auscultate devices --sim --listen {connect}`) or check the endpoint")
     if json_out:
         print(json.dumps(res.summary, indent=2))
     else:
@@ -201,10 +294,14 @@ def view(
     from auscultate.logs.mcap_log import ReadReport, read_log
     from auscultate.logs.rerun_sink import build_recording
 
+    if save is not None:
+        _check_writable_file(save, "--save")
     rep = ReadReport(log)
     events = read_log(log, rep)
+    if not events:
+        fail(f"{log} holds no events, nothing to view" + (f" ({rep.note})" if rep.recovered else ""))
     if rep.recovered:
-        err.print(f"[yellow]note:[/] {rep.note}")
+        err.print(f"[yellow]note:[/] {escape(rep.note)}")
     from auscultate.logs.rerun_sink import RerunSinkError
 
     try:
@@ -335,23 +432,95 @@ def _click_errors() -> tuple[type[Exception], ...]:
     return tuple(out)
 
 
-def main() -> None:
+class _OptionError(Exception):
+    """A converted option value that no command accepts (NaN, inf, an integer beyond INT_LIMIT)."""
+
+    def __init__(self, msg: str, command_path: str) -> None:
+        super().__init__(msg)
+        self.command_path = command_path
+
+
+def _bad_number(v: Any) -> str | None:
+    if isinstance(v, float) and not math.isfinite(v):
+        return f"{v} is not a finite number"
+    if isinstance(v, int) and not isinstance(v, bool) and abs(v) > INT_LIMIT:
+        return f"{v if len(str(v)) <= 24 else f'{v:.3g}'} is too large (at most {INT_LIMIT})"
+    return None
+
+
+def _guard_numbers(command: Any, path: str) -> None:
+    """Wrap the callback of every (sub)command of the click tree so that a NaN, an infinity or a huge integer
+    given to *any* numeric option or argument is refused before the command runs; a subcommand added later
+    is covered without being listed here."""
+    subs = getattr(command, "commands", None)
+    if isinstance(subs, dict):
+        for name, sub in subs.items():
+            _guard_numbers(sub, f"{path} {name}")
+    callback = getattr(command, "callback", None)
+    if callback is None or getattr(callback, "_numbers_guarded", False):
+        return
+    names = {p.name: (p.opts[0] if getattr(p, "opts", None) and p.opts[0].startswith("-") else (p.name or "").upper())
+             for p in command.params}
+
+    def guarded(*args: Any, **kwargs: Any) -> Any:
+        for k, v in kwargs.items():
+            for item in v if isinstance(v, (list, tuple)) else (v,):
+                why = _bad_number(item)
+                if why is not None:
+                    raise _OptionError(f"{names.get(k, k)}: {why}", path)
+        return callback(*args, **kwargs)
+
+    guarded._numbers_guarded = True  # type: ignore[attr-defined]
+    command.callback = guarded
+
+
+def _usage_line(e: Exception) -> str:
+    """Click's usage error (unknown option, missing argument, bad value) as one line with a hint."""
+    fmt: Callable[[], str] = getattr(e, "format_message", lambda: str(e))
+    msg = _one_line(fmt())
+    msg = msg[:1].lower() + msg[1:]
+    ctx = getattr(e, "ctx", None)
+    cmd = ctx.command_path if ctx is not None else "auscultate"
+    return f"{msg} (see {cmd} --help)"
+
+
+def _os_line(e: OSError) -> str:
+    return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else _one_line(e)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """The ``auscultate`` console script; ``argv`` (default ``sys.argv[1:]``) lets tests run it in process."""
+    args = sys.argv[1:] if argv is None else list(argv)
     errors = _user_errors()
+    command = typer.main.get_command(app)
+    _guard_numbers(command, "auscultate")
     try:
-        rc = app(standalone_mode=False)  # click returns the code of a typer.Exit here
+        rc = command.main(args=args, prog_name="auscultate", standalone_mode=False)  # returns a typer.Exit's code
     except typer.Exit as e:
         sys.exit(e.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         err.print("interrupted")
         sys.exit(130)
-    except errors as e:
-        err.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+    except _OptionError as e:
+        _error_line(f"{e} (see {e.command_path} --help)")
         sys.exit(EXIT_USAGE)
-    except Exception as e:  # click usage errors (an unknown option, a bad value)
-        if isinstance(e, _click_errors()):
+    except errors as e:
+        _error_line(_os_line(e) if isinstance(e, OSError) else e)
+        sys.exit(EXIT_USAGE)
+    except (IsADirectoryError, NotADirectoryError, PermissionError) as e:  # a path given where it cannot be used
+        _error_line(_os_line(e))
+        sys.exit(EXIT_USAGE)
+    except ConnectionError as e:  # a zenoh endpoint that cannot be listened on or reached
+        _error_line(e)
+        sys.exit(EXIT_USAGE)
+    except Exception as e:  # click usage errors (an unknown option, a missing argument, a bad value)
+        if not isinstance(e, _click_errors()):
+            raise
+        if type(e).__name__ == "NoArgsIsHelpError":  # a bare group (`auscultate`): its help, as before
             e.show()  # type: ignore[attr-defined]
-            sys.exit(EXIT_USAGE)
-        raise
+        else:
+            _error_line(_usage_line(e))
+        sys.exit(EXIT_USAGE)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

@@ -242,6 +242,12 @@ def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
         events.append(_decode(data, topic))
     events.sort(key=lambda e: e.seq)
     rep.events = len(events)
+    if rep.recovered and not events and not rep.metadata:
+        size = path.stat().st_size
+        raise LogError(
+            f"{path} holds no complete record after the MCAP header ({size} bytes, cut short at the start); "
+            "nothing can be read from it"
+        )
     if rep.recovered:
         last = events[-1].seq if events else 0
         rep.note = f"log was cut short (no summary): recovered {len(events)} events, up to seq {last}"

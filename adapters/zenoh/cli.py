@@ -12,6 +12,7 @@ Both functions take plain typed keyword arguments, so ``typer`` can mount them d
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 import threading
@@ -28,11 +29,44 @@ from auscultate.adapters.zenoh.config import (
 )
 from auscultate.logs.messages import AbortRequest
 
-__all__ = ["abort_command", "devices_command", "operator_command", "send_operator"]
+__all__ = ["abort_command", "check_device_options", "devices_command", "operator_command", "send_operator"]
 
 
 class DevicesCommandError(ValueError):
     """A bad option of ``auscultate devices`` (the message says which and what to give)."""
+
+
+#: the simulated stethoscope's sample rates (Hz) and the simulated patients' BMI range (kg/m^2)
+SAMPLE_RATE_RANGE = (1000, 48000)
+BMI_RANGE = (15.0, 40.0)
+SEED_MAX = 2**31 - 1  # seeds reach Open3D's RANSAC, whose seed is a C int
+
+
+def check_device_options(
+    seed: int = 0,
+    bmi: float | None = None,
+    sample_rate: int = 4000,
+    clean_sources: Path | None = None,
+    serve_seconds: float | None = None,
+) -> None:
+    """Refuse a bad numeric option or folder of ``devices`` before anything is served (one-line message)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise DevicesCommandError(f"--seed {seed!r}: out of range; allowed 0..{SEED_MAX}")
+    if bmi is not None and not (math.isfinite(bmi) and BMI_RANGE[0] <= bmi <= BMI_RANGE[1]):
+        raise DevicesCommandError(f"--bmi {bmi}: out of range; allowed [{BMI_RANGE[0]:g}, {BMI_RANGE[1]:g}] kg/m^2")
+    lo, hi = SAMPLE_RATE_RANGE
+    if isinstance(sample_rate, bool) or not isinstance(sample_rate, int) or not lo <= sample_rate <= hi:
+        raise DevicesCommandError(f"--sample-rate {sample_rate!r}: out of range; allowed {lo}..{hi} Hz")
+    if serve_seconds is not None and not (math.isfinite(serve_seconds) and serve_seconds > 0):
+        raise DevicesCommandError(f"--serve-seconds {serve_seconds}: give a positive number of seconds")
+    if clean_sources is not None:
+        from auscultate.adapters.sim.sound import SoundSynthesisError, load_clean_sources
+
+        for structure in ("heart", "lung"):
+            try:
+                load_clean_sources(Path(clean_sources), structure)  # type: ignore[arg-type]
+            except SoundSynthesisError as e:
+                raise DevicesCommandError(f"--clean-sources: {e}") from None
 
 
 def devices_command(
@@ -60,12 +94,19 @@ def devices_command(
         raise DevicesCommandError(
             "only simulated devices can be served (--sim); hardware drivers are not part of this build"
         )
+    check_device_options(seed=seed, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources,
+                         serve_seconds=serve_seconds)
     try:
         check_cell(cell)
         settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote)  # type: ignore[arg-type]
         settings.validate()
     except ZenohConfigError as e:
         raise DevicesCommandError(str(e)) from None
+    if listen.strip().startswith(("tls/", "quic/")):
+        raise DevicesCommandError(
+            f"--listen {listen}: a TLS endpoint needs certificates, and none are configured; pass --tls DIR "
+            "(see docs/deployment.md), or listen on tcp/127.0.0.1:PORT"
+        )
     clock = SimClock()
     devices, world = make_sim_devices(
         seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
