@@ -355,7 +355,18 @@ def bench(
         mod = benchmarks.load(name)
     except KeyError:
         fail(f"no benchmark named {name!r}; known: {', '.join(benchmarks.known())}")
-    raise typer.Exit(int(mod.main(list(ctx.args)) or 0))
+    import argparse
+
+    def one_line_usage(parser: argparse.ArgumentParser, message: str) -> Any:  # instead of usage + exit(2)
+        raise _OptionError(f"bench {name}: {message}", "auscultate bench")
+
+    plain_error = argparse.ArgumentParser.error
+    setattr(argparse.ArgumentParser, "error", one_line_usage)  # noqa: B010 - patched for this call only
+    try:
+        rc = mod.main(list(ctx.args))
+    finally:
+        setattr(argparse.ArgumentParser, "error", plain_error)  # noqa: B010
+    raise typer.Exit(int(rc or 0))
 
 
 @app.command()

@@ -6,7 +6,9 @@ Bad input prints one line ``error: ...`` to stderr and exits with code 2 (no tra
 from __future__ import annotations
 
 import json
+import math
 import sys
+import tempfile
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -41,6 +43,37 @@ def _finite(v: Any) -> Any:
 def _fail(msg: str) -> None:
     typer.echo(f"error: {msg}", err=True)
     raise typer.Exit(code=2)
+
+
+SEED_MAX = 2**31 - 1
+
+
+def _check_numbers(**named: tuple[float | int | None, float, float | None]) -> None:
+    """``name=(value, lo, hi)``: fail unless value is None or a finite number in [lo, hi] (hi None: no bound)."""
+    for name, (v, lo, hi) in named.items():
+        if v is None:
+            continue
+        opt = "--" + name.replace("_", "-")
+        if not math.isfinite(v) or v < lo or (hi is not None and v > hi):
+            _fail(f"{opt} {v}: out of range; allowed {lo:g}..{'' if hi is None else f'{hi:g}'}")
+
+
+def _check_folder(path: Path | None, opt: str) -> None:
+    if path is not None and not path.is_dir():
+        _fail(f"{opt} {path}: " + ("not a folder" if path.exists() else "does not exist") + "; give a folder")
+
+
+def _check_out_folder(path: Path) -> None:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        _fail(f"--out {path}: {p} is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as e:
+        _fail(f"--out {path}: cannot write in {p} ({e.strerror or e})")
 
 
 @app.command()
@@ -87,7 +120,23 @@ def train(
 ) -> None:
     """Train a quality estimator with TPOT and write the model, its report and model card."""
     from .nested import main as nested_main
+    from .train import SELECTION_RULES
     from .train import main as train_main
+
+    # every option is checked here, before the corpus is built and TPOT runs (minutes to hours)
+    _check_numbers(generations=(generations, 1, None), population=(population, 2, None), cv=(cv, 2, None),
+                   max_time_mins=(max_time_mins, 1e-3, None), seed=(seed, 0, SEED_MAX),
+                   n_degrade=(n_degrade, 0, None), n_sim=(n_sim, 0, None), window_seconds=(window_seconds, 0, None),
+                   nested_folds=(nested_folds, 0, None))  # fmt: skip
+    if n_jobs == 0 or n_jobs < -1:
+        _fail(f"--n-jobs {n_jobs}: give a number of workers >= 1, or -1 for one per core")
+    if nested_folds == 1:
+        _fail("--nested-folds 1: nested CV needs at least 2 outer folds (0: train instead)")
+    if selection is not None and selection not in SELECTION_RULES:
+        _fail(f"--selection {selection!r}: use one of {', '.join(SELECTION_RULES)}")
+    _check_folder(data, "--data")
+    _check_folder(labeled, "--labeled")
+    _check_out_folder(out)
 
     argv = [
         "--structure", structure.value, "--data", str(data), "--out", str(out),
@@ -144,6 +193,8 @@ def evaluate(
     from .corpus import build_corpus, labeled_samples, split_groups
     from .evaluate import INTERVAL_KEYS, bootstrap_intervals, evaluate_predictions, sim_sweep_spearman
 
+    _check_numbers(seed=(seed, 0, SEED_MAX), n_degrade=(n_degrade, 0, None))
+    _check_folder(labeled, "--labeled")
     try:
         est = load_model(model) if model is not None else load_default(structure.value)  # type: ignore[arg-type]
         if labeled is not None:
