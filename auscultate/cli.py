@@ -6,6 +6,7 @@ prints one line, ``error: ...``, and exits with code 2; an aborted exam exits 3;
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import math
@@ -34,6 +35,7 @@ out = Console()
 EXIT_USAGE = 2
 
 
+@functools.cache
 def _user_errors() -> tuple[type[BaseException], ...]:
     from auscultate.logs.codec import CodecError
     from auscultate.logs.mcap_log import LogError
@@ -499,12 +501,19 @@ def _os_line(e: OSError) -> str:
     return f"{e.filename}: {e.strerror}" if e.filename and e.strerror else _one_line(e)
 
 
+@functools.cache
+def _command() -> Any:
+    """The click command tree of ``app`` with the number guard (built once per process)."""
+    command = typer.main.get_command(app)
+    _guard_numbers(command, "auscultate")
+    return command
+
+
 def main(argv: list[str] | None = None) -> None:
     """The ``auscultate`` console script; ``argv`` (default ``sys.argv[1:]``) lets tests run it in process."""
     args = sys.argv[1:] if argv is None else list(argv)
     errors = _user_errors()
-    command = typer.main.get_command(app)
-    _guard_numbers(command, "auscultate")
+    command = _command()
     try:
         rc = command.main(args=args, prog_name="auscultate", standalone_mode=False)  # returns a typer.Exit's code
     except typer.Exit as e:

@@ -131,10 +131,11 @@ def train(
     if n_jobs == 0 or n_jobs < -1:
         _fail(f"--n-jobs {n_jobs}: give a number of workers >= 1, or -1 for one per core")
     if nested_folds == 1:
-        _fail("--nested-folds 1: nested CV needs at least 2 outer folds (0: train instead)")
+        _fail("need at least 2 outer folds for nested CV (--nested-folds 1; 0 trains instead)")
     if selection is not None and selection not in SELECTION_RULES:
         _fail(f"--selection {selection!r}: use one of {', '.join(SELECTION_RULES)}")
-    _check_folder(data, "--data")
+    if not data.is_dir():
+        _fail(f"data folder {data} does not exist; pass --data <shared/data>")
     _check_folder(labeled, "--labeled")
     _check_out_folder(out)
 

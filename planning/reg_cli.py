@@ -11,6 +11,7 @@ object ``{"landmarks": {name: [x, y, z]}, "fitness", "residual_m", "verdict", "r
 from __future__ import annotations
 
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -35,6 +36,9 @@ def register_command(
         raise typer.Exit(2)
     if sex not in (None, "male", "female"):
         print(f"error: --sex must be 'male' or 'female', got {sex!r}", file=sys.stderr)
+        raise typer.Exit(2)
+    if height is not None and not (math.isfinite(height) and 1.2 <= height <= 2.3):
+        print(f"error: --height {height}: give the standing height in metres, 1.2-2.3", file=sys.stderr)
         raise typer.Exit(2)
     t0 = time.perf_counter()
     try:

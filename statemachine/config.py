@@ -222,7 +222,9 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
                 hi is not None and value > hi
             ):
                 left = "(" if lo_open else "["
-                shown = value if len(str(value)) <= 24 else f"{value:.3g}"
+                shown = value if abs(value) < 1e20 else (
+                    f"{value:.3g}" if isinstance(value, float) else f"an integer of {len(str(abs(value)))} digits"
+                )
                 raise ConfigError(f"{key}: {shown} is out of range; allowed {left}{lo}, {hi}]")
         return value
     # str / Literal

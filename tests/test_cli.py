@@ -162,9 +162,13 @@ def test_heart_estimates_in_the_log_carry_their_window_scores(tmp_path):
 
 
 def test_click_usage_errors_are_short_not_tracebacks():
-    """An unknown option or a missing argument prints click's usage message and exits 2 (typer vendors
-    click as typer._click in newer releases; both kinds of exception are caught)."""
-    for args in (["exam", "--bogus"], ["estimators", "score", "--structure", "heart"]):
+    """An unknown option or a missing argument prints one line, ``error: ...`` with a hint to the command's
+    help, and exits 2 (typer vendors click as typer._click in newer releases; both kinds of exception are
+    caught). Was: click's usage message, four lines."""
+    for args, needle in ((["exam", "--bogus"], "no such option: --bogus"),
+                         (["estimators", "score", "--structure", "heart"], "missing argument")):
         r = cli(*args)
         assert r.returncode == 2, (args, r.stderr[-800:])
-        assert "Traceback" not in r.stderr and "Error:" in r.stderr and "Usage:" in r.stderr, r.stderr
+        line = one_line_error(r)
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+        assert needle in line.lower() and f"(see auscultate {args[0]}" in line and "--help)" in line, line
