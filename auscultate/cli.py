@@ -457,7 +457,8 @@ def _bad_number(v: Any) -> str | None:
     if isinstance(v, float) and not math.isfinite(v):
         return f"{v} is not a finite number"
     if isinstance(v, int) and not isinstance(v, bool) and abs(v) > INT_LIMIT:
-        return f"{v if len(str(v)) <= 24 else f'{v:.3g}'} is too large (at most {INT_LIMIT})"
+        shown = v if v.bit_length() <= 80 else f"an integer of {len(str(abs(v)))} digits"
+        return f"{shown} is too large (at most {INT_LIMIT})"
     return None
 
 

@@ -174,6 +174,12 @@ def _check_motion_within_safety(mc: MotionConfig, sc: SafetyConfig) -> None:
 
 
 # ---------------------------------------------------------------------------------------- building
+def _short(value: Any) -> str:
+    """``repr(value)``, cut to 40 characters (a 5000-digit value does not fill the error line)."""
+    r = repr(value)
+    return r if len(r) <= 40 else f"{r[:37]}... ({len(r)} characters)"
+
+
 def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
     origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
@@ -197,21 +203,21 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {_short(value)}")
         return value
     if hint in (int, float):
         if isinstance(value, str):
             try:
                 value = int(value) if hint is int else float(value)
             except ValueError:
-                raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+                raise ConfigError(f"{key}: expected a number, got {_short(value)}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {_short(value)}")
         if isinstance(value, float) and not math.isfinite(value):
             # NaN passes every comparison (nan < lo is false) and inf is not TOML: refuse both here
             raise ConfigError(f"{key}: {value} is not a finite number; give a number in range")
         if hint is int and isinstance(value, float) and not value.is_integer():
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {_short(value)}")
         if hint is float and isinstance(value, int) and abs(value) > 1e300:
             raise ConfigError(f"{key}: {value} is too large")
         value = hint(value)
@@ -229,7 +235,7 @@ def _coerce(key: str, hint: Any, value: Any, meta: Any) -> Any:
         return value
     # str / Literal
     if not isinstance(value, str):
-        raise ConfigError(f"{key}: expected a string, got {value!r}")
+        raise ConfigError(f"{key}: expected a string, got {_short(value)}")
     choices = meta.get("choices")
     if choices and value not in choices:
         raise ConfigError(f"{key}: {value!r} is not allowed; use one of {', '.join(choices)}")

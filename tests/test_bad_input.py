@@ -146,7 +146,7 @@ REQUIRED: dict[str, list[str]] = {
     "auscultate estimators score": ["README.md", "--structure", "heart"],
 }
 BAD_FLOATS = ["nan", "inf", "-inf", "1e999", "-nan"]
-BAD_INTS = ["99999999999999999999", "-99999999999999999999", "abc", "1.5", ""]
+BAD_INTS = ["99999999999999999999", "-99999999999999999999", "9" * 400, "abc", "1.5", ""]
 
 
 def test_every_command_is_swept():
@@ -549,3 +549,22 @@ def test_main_is_the_console_script():
     """The sweep runs main(argv) in process; the console script calls the same main()."""
     sig = inspect.signature(cli.main)
     assert list(sig.parameters) == ["argv"]
+
+
+def test_a_listen_port_already_in_use_is_one_line(capsys, monkeypatch):
+    import socket
+
+    import auscultate.adapters.zenoh.server as server
+
+    monkeypatch.setattr(server, "DeviceServer", _accepted)  # if the port were taken anyway: fail, not serve
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        line = refused(["devices", "--sim", "--listen", f"tcp/127.0.0.1:{port}"], capsys, "Address already in use")
+    assert ".rs:" not in line
+
+
+def test_replay_under_a_bad_protocol_is_refused(capsys):
+    for kv in ("bo.beta=nan", "motion.force_target_n=20", "safety.force_limit_n=inf", "bo.n_max=0"):
+        refused(["replay", FIXTURE, "--set", kv], capsys, kv.split("=")[0])
