@@ -45,7 +45,7 @@ def no_long_runs(monkeypatch):
     import auscultate.adapters.zenoh.cli as zcli
     import auscultate.estimators.nested as nested
     import auscultate.estimators.train as train
-    import auscultate.logs.rerun_sink as rerun_sink
+    import auscultate.logs.rerun_view as rerun_view
     import auscultate.planning.reg_cli as reg_cli
     import auscultate.statemachine.runner as runner
 
@@ -54,7 +54,7 @@ def no_long_runs(monkeypatch):
     monkeypatch.setattr(train, "main", _accepted)
     monkeypatch.setattr(nested, "main", _accepted)
     monkeypatch.setattr(reg_cli, "register", _accepted)
-    monkeypatch.setattr(rerun_sink, "build_recording", _accepted)
+    monkeypatch.setattr(rerun_view, "build_recording", _accepted)
     real_read = o3d.io.read_point_cloud
 
     def read_guarded(path, *a, **k):  # a header promising 10^9 points must never get here (24 GB)
