@@ -26,18 +26,21 @@ def make_devices(
     seed: int,
     clock: SimClock,
     connect: str | None = None,
-    cell: str = "sim",
+    cell: str | None = None,
     sample_rate: int = 4000,
     bmi: float | None = None,
     clean_sources: Path | None = None,
     operator: Operator | None = None,
+    tls: Path | None = None,
 ) -> tuple[Devices, SimWorld | None]:
     """Devices of ``kind``; the SimWorld is returned for ``sim`` (None for ``zenoh``: it lives remotely).
 
     ``zenoh``: clients of the devices served at ``connect`` under ``auscultation/<cell>/``; the operator
     is ``operator`` if given, else a :class:`~auscultate.adapters.zenoh.client.ZenohOperator` inbox (for
     ``auscultate abort``). ``seed``, ``bmi``, ``sample_rate``, ``clean_sources`` only apply to ``sim``
-    (the remote process was started with its own). Nothing connects until ``Devices.connect()``.
+    (the remote process was started with its own). ``tls``: a cell folder (``auscultate cell init``);
+    the clients use its exam certificate and its cell name (``cell`` defaults to it, else ``sim``).
+    Nothing connects until ``Devices.connect()``.
     """
     if kind == "sim":
         from auscultate.adapters.sim import make_sim_devices
@@ -58,10 +61,19 @@ def make_devices(
             ZenohOperator,
             ZenohStethoscope,
         )
-        from auscultate.adapters.zenoh.config import ZenohConfigError
+        from auscultate.adapters.zenoh.config import TlsSettings, ZenohConfigError
 
         try:
-            link = ZenohLink(connect)
+            link_tls = None
+            if tls is not None:
+                from auscultate.adapters.zenoh.secure import CellDir
+
+                tls_cell = CellDir.load(tls).cell
+                if cell is not None and cell != tls_cell:
+                    raise ZenohConfigError(f"cell {cell!r} is not the cell of --tls {tls} ({tls_cell!r})")
+                cell, link_tls = tls_cell, TlsSettings(Path(tls), "exam")
+            cell = cell or "sim"
+            link = ZenohLink(connect, tls=link_tls)
             devs = Devices(
                 arm=ZenohArm(link, cell, clock),
                 camera=ZenohCamera(link, cell, clock),

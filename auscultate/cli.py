@@ -27,6 +27,8 @@ err = Console(stderr=True)
 out = Console()
 
 EXIT_USAGE = 2
+TLS_HELP = ("Cell folder of `auscultate cell init`: mutual TLS with this command's certificate and the cell's "
+            "access list (needed for a tls/ or non-loopback endpoint).")
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -103,6 +105,7 @@ def exam(
     set_: Annotated[list[str] | None, typer.Option("--set", help="Override one protocol setting, key=value (repeatable), e.g. bo.n_max=3.")] = None,
     force: Annotated[bool, typer.Option(help="Write into a non-empty --out folder.")] = False,
     connect: Annotated[str | None, typer.Option(help="Zenoh endpoint of devices served by `auscultate devices`, e.g. tcp/127.0.0.1:7447.")] = None,
+    tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
     rerun: Annotated[str, typer.Option(help="Rerun view while the exam runs: spawn, connect, save (DIR/session.rrd) or none.")] = "save",
     fault: Annotated[list[str] | None, typer.Option(help="Inject a fault into the simulated devices, KIND@STATE (repeatable); see `auscultate faults`.")] = None,
     supervised: Annotated[bool, typer.Option("--supervised", help="Ask the operator (console) to accept each registration.")] = False,
@@ -119,6 +122,15 @@ def exam(
 
     if rerun not in ("spawn", "connect", "save", "none"):
         fail(f"--rerun {rerun!r}: use spawn, connect, save or none")
+    if tls is not None and connect is None:
+        fail("--tls is for devices over Zenoh: give --connect tls/HOST:PORT too")
+    if connect is not None:  # endpoint and certificates checked before anything is written
+        from auscultate.adapters.zenoh.config import TlsSettings, ZenohConfigError, ZenohSettings
+
+        try:
+            ZenohSettings.of("client", connect=connect, tls=None if tls is None else TlsSettings(tls, "exam")).validate()
+        except ZenohConfigError as e:
+            fail(str(e))
     if sum([supervised, step, auto]) > 1:
         fail("choose one of --auto, --supervised, --step")
     if bmi is not None and not 15.0 <= bmi <= 40.0:
@@ -142,7 +154,7 @@ def exam(
         from auscultate.adapters.console import ConsoleOperator
 
         operator = ConsoleOperator()
-    opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, rerun=rerun, faults=tuple(fault or ()),
+    opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, tls=tls, rerun=rerun, faults=tuple(fault or ()),
                       bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator)
     res = run_exam(cfg, opts)
     if json_out:
@@ -264,13 +276,14 @@ def bench(
 @app.command()
 def devices(
     sim: Annotated[bool, typer.Option("--sim", help="Serve the simulated patient, arm, camera and stethoscope.")] = False,
-    listen: Annotated[str, typer.Option(help="Zenoh endpoint to listen on (loopback unless --allow-remote).")] = "tcp/127.0.0.1:7447",
+    listen: Annotated[str, typer.Option(help="Zenoh endpoint to listen on (loopback, or tls/HOST:PORT with --tls).")] = "tcp/127.0.0.1:7447",
     seed: Annotated[int, typer.Option(help="Seed of the simulated patient.")] = 0,
-    cell: Annotated[str, typer.Option(help="Cell name in the key expressions auscultation/<cell>/...")] = "sim",
+    cell: Annotated[str | None, typer.Option(help="Cell name in the key expressions auscultation/<cell>/... (default: the --tls folder's, else sim).")] = None,
     bmi: Annotated[float | None, typer.Option(help="BMI of the simulated patient.")] = None,
     sample_rate: Annotated[int, typer.Option(help="Stethoscope sample rate (Hz).")] = 4000,
     clean_sources: Annotated[Path | None, typer.Option(help="Folder of real clean recordings to play instead of the synthesizer.")] = None,
-    allow_remote: Annotated[bool, typer.Option(help="Allow a non-loopback listen endpoint (use the TLS setup of docs/deployment.md).")] = False,
+    tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
+    allow_remote: Annotated[bool, typer.Option(hidden=True, help="Obsolete: a non-loopback endpoint needs --tls.")] = False,
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
     from auscultate.adapters.zenoh.cli import devices_command
@@ -278,7 +291,7 @@ def devices(
     if not sim:
         fail("only simulated devices can be served here: pass --sim")
     raise typer.Exit(devices_command(sim=True, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
-                                     clean_sources=clean_sources, allow_remote=allow_remote))
+                                     clean_sources=clean_sources, allow_remote=allow_remote, tls=tls))
 
 
 @app.command()
@@ -287,24 +300,49 @@ def operator(
     connect: Annotated[str, typer.Option(help="Zenoh endpoint of the cell (the `auscultate devices` router).")] = "tcp/127.0.0.1:7447",
     side: Annotated[str, typer.Option(help="Side whose registration is accepted/rejected.")] = "front",
     reason: Annotated[str, typer.Option(help="Why (recorded in the log) for abort.")] = "operator abort",
-    cell: Annotated[str, typer.Option(help="Cell name in the key expressions.")] = "sim",
+    cell: Annotated[str | None, typer.Option(help="Cell name in the key expressions (default: the --tls folder's, else sim).")] = None,
+    tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
 ) -> None:
     """Send one operator input to a running exam over Zenoh (supervise from another machine)."""
     from auscultate.adapters.zenoh.cli import operator_command
 
-    raise typer.Exit(operator_command(action=action, connect=connect, side=side, reason=reason, cell=cell))
+    raise typer.Exit(operator_command(action=action, connect=connect, side=side, reason=reason, cell=cell, tls=tls))
 
 
 @app.command()
 def abort(
     connect: Annotated[str, typer.Option(help="Zenoh endpoint of the cell, e.g. tcp/127.0.0.1:7447.")] = "tcp/127.0.0.1:7447",
     reason: Annotated[str, typer.Option(help="Why (recorded in the log).")] = "operator abort",
-    cell: Annotated[str, typer.Option(help="Cell name in the key expressions.")] = "sim",
+    cell: Annotated[str | None, typer.Option(help="Cell name in the key expressions (default: the --tls folder's, else sim).")] = None,
+    tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
 ) -> None:
     """Abort a running exam over Zenoh (it stops, retracts, goes home and logs the reason)."""
     from auscultate.adapters.zenoh.cli import abort_command
 
-    raise typer.Exit(abort_command(connect=connect, reason=reason, cell=cell))
+    raise typer.Exit(abort_command(connect=connect, reason=reason, cell=cell, tls=tls))
+
+
+cell_app = typer.Typer(help="A cell's Zenoh security: certificates and access list (docs/deployment.md).", no_args_is_help=True)
+app.add_typer(cell_app, name="cell")
+
+
+@cell_app.command("init")
+def cell_init(
+    directory: Annotated[Path, typer.Argument(metavar="DIR", help="Folder to write (must be empty unless --force).")],
+    cell: Annotated[str, typer.Option(help="Cell name: letters, digits, '-', '_' (keys auscultation/<cell>/...).")],
+    host: Annotated[list[str] | None, typer.Option(help="Name or IP the exam and operators use to reach the device host (repeatable; localhost and 127.0.0.1 are always in).")] = None,
+    days: Annotated[int, typer.Option(help="Validity of the certificates in days.")] = 30,
+    force: Annotated[bool, typer.Option(help="Overwrite the cell files in a non-empty DIR.")] = False,
+) -> None:
+    """Write a TEST PKI (CA, device, exam and operator certificates) and the cell's access list into DIR."""
+    from auscultate.adapters.zenoh.secure import SecureConfigError, init_cell
+
+    try:
+        files = init_cell(directory, cell, host or (), days=days, force=force)
+    except SecureConfigError as e:
+        fail(str(e))
+    err.print(f"wrote cell {cell} into {directory}: {', '.join(sorted(p.name for p in files.values()))}; "
+              f"ca.key can issue certificates for this cell: keep it off the cell's computers", highlight=False, soft_wrap=True)
 
 
 def _mount() -> None:

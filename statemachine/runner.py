@@ -77,6 +77,7 @@ class RunOptions:
     out: Path | None = None
     force: bool = False
     connect: str | None = None
+    tls: Path | None = None  # a cell folder (`auscultate cell init`) for --connect over mutual TLS
     rerun: str = "save"
     faults: Sequence[str] = ()
     bmi: float | None = None
@@ -114,6 +115,7 @@ def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
         bmi=opts.bmi,
         clean_sources=opts.clean_sources,
         operator=opts.operator,
+        tls=opts.tls,
     )
     patient = getattr(getattr(world, "patient", None), "pseudonym", "remote-patient")
     return run_with_devices(cfg, opts, devices, clock, out, sid, patient, world=world)

@@ -6,6 +6,9 @@
   declared, then serves until SIGINT/SIGTERM (or ``--serve-seconds``).
 * :func:`abort_command` / :func:`operator_command` / :func:`send_operator` send an operator input to a
   running exam (``auscultate abort --connect tcp/127.0.0.1:7447``, ``auscultate operator accept``).
+* ``tls``: a cell folder of ``auscultate cell init`` (:mod:`auscultate.adapters.zenoh.secure`); the devices
+  use its device certificate and access list, ``abort``/``operator`` its operator certificate, and the
+  cell name is the folder's. A non-loopback endpoint needs it.
 
 Both functions take plain typed keyword arguments, so ``typer`` can mount them directly.
 """
@@ -21,6 +24,7 @@ from auscultate.adapters.contracts import DeviceError, SimClock
 from auscultate.adapters.zenoh.client import send_operator
 from auscultate.adapters.zenoh.config import (
     DEFAULT_ENDPOINT,
+    TlsSettings,
     ZenohConfigError,
     ZenohSettings,
     check_cell,
@@ -35,23 +39,50 @@ class DevicesCommandError(ValueError):
     """A bad option of ``auscultate devices`` (the message says which and what to give)."""
 
 
+def _tls_cell(tls: Path | None, cell: str | None, role: str) -> tuple[TlsSettings | None, str]:
+    """The TLS settings of ``role`` from the cell folder ``tls`` and the cell name (the folder's, else
+    ``cell``, else ``sim``); a ``--cell`` other than the folder's is an error."""
+    if tls is None:
+        return None, check_cell(cell or "sim")
+    from auscultate.adapters.zenoh.secure import CellDir
+
+    d = CellDir.load(tls)
+    if cell is not None and cell != d.cell:
+        raise ZenohConfigError(f"--cell {cell} is not the cell of --tls {tls} ({d.cell}); leave --cell out")
+    return TlsSettings(Path(tls), role), d.cell
+
+
+def _operator_link(
+    connect: str, cell: str | None, tls: Path | None, allow_remote: bool
+) -> tuple[TlsSettings | None, str]:
+    """Check the options of ``abort`` / ``operator`` before anything is sent (a mistake is a usage error)."""
+    try:
+        tls_settings, cell = _tls_cell(tls, cell, "operator")
+        ZenohSettings.of("client", connect=connect, allow_non_loopback=allow_remote, tls=tls_settings).validate()
+    except ZenohConfigError as e:
+        raise DevicesCommandError(str(e)) from None
+    return tls_settings, cell
+
+
 def devices_command(
     sim: bool = True,
     listen: str = DEFAULT_ENDPOINT,
     seed: int = 0,
-    cell: str = "sim",
+    cell: str | None = None,
     bmi: float | None = None,
     sample_rate: int = 4000,
     clean_sources: Path | None = None,
     mode: str = "router",
     allow_remote: bool = False,
     serve_seconds: float | None = None,
+    tls: Path | None = None,
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
 
     ``mode`` is the Zenoh mode of this process (``router`` by default, so that the exam and
     ``auscultate abort`` reach each other through it). Only simulated devices exist today: ``sim`` must
-    be true (a hardware driver would be served by the same :class:`DeviceServer`).
+    be true (a hardware driver would be served by the same :class:`DeviceServer`). With ``tls`` (a cell
+    folder) the router listens with mutual TLS and the folder's access list; without it only on loopback.
     """
     from auscultate.adapters.sim import make_sim_devices
     from auscultate.adapters.zenoh.server import DeviceServer
@@ -61,8 +92,8 @@ def devices_command(
             "only simulated devices can be served (--sim); hardware drivers are not part of this build"
         )
     try:
-        check_cell(cell)
-        settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote)  # type: ignore[arg-type]
+        tls_settings, cell = _tls_cell(tls, cell, "device")
+        settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote, tls=tls_settings)  # type: ignore[arg-type]
         settings.validate()
     except ZenohConfigError as e:
         raise DevicesCommandError(str(e)) from None
@@ -70,7 +101,10 @@ def devices_command(
     devices, world = make_sim_devices(
         seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
     )
-    session = open_session(settings)
+    try:
+        session = open_session(settings)
+    except ZenohConfigError as e:
+        raise DevicesCommandError(str(e)) from None
     stop = threading.Event()
 
     def _stop(*_: object) -> None:
@@ -83,7 +117,8 @@ def devices_command(
     try:
         server.start()
         print(
-            f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}",
+            f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}"
+            + (" tls=mtls+acl" if tls_settings is not None else ""),
             flush=True,
         )
         stop.wait(timeout=serve_seconds)
@@ -98,12 +133,16 @@ def devices_command(
 def abort_command(
     connect: str = DEFAULT_ENDPOINT,
     reason: str = "operator abort",
-    cell: str = "sim",
+    cell: str | None = None,
     allow_remote: bool = False,
+    tls: Path | None = None,
 ) -> int:
     """Send an ``AbortRequest`` to the exam on ``cell``; 0 when the exam acknowledged it, 1 otherwise."""
+    tls_settings, cell = _operator_link(connect, cell, tls, allow_remote)
     try:
-        send_operator(connect, AbortRequest(reason=reason), cell=cell, allow_non_loopback=allow_remote)
+        send_operator(
+            connect, AbortRequest(reason=reason), cell=cell, allow_non_loopback=allow_remote, tls=tls_settings
+        )
     except (DeviceError, ZenohConfigError) as e:
         print(f"abort not delivered: {e}", file=sys.stderr)
         return 1
@@ -119,8 +158,9 @@ def operator_command(
     connect: str = DEFAULT_ENDPOINT,
     side: str = "front",
     reason: str = "operator abort",
-    cell: str = "sim",
+    cell: str | None = None,
     allow_remote: bool = False,
+    tls: Path | None = None,
 ) -> int:
     """Send one operator input to a running exam: abort, accept/reject (the registration of ``side``),
     pause/resume, confirm/skip (the next press). 0 when the exam acknowledged it, 1 otherwise."""
@@ -131,6 +171,7 @@ def operator_command(
         raise DevicesCommandError(f"action {action!r} must be one of {', '.join(OPERATOR_ACTIONS)}")
     if side not in ("front", "back"):
         raise DevicesCommandError(f"side {side!r} must be 'front' or 'back'")
+    tls_settings, cell = _operator_link(connect, cell, tls, allow_remote)
     msg: OperatorInput
     if action == "abort":
         msg = AbortRequest(reason=reason, operator="remote")
@@ -141,7 +182,7 @@ def operator_command(
     else:
         msg = ConfirmPress(accept=action == "confirm", operator="remote")
     try:
-        send_operator(connect, msg, cell=cell, allow_non_loopback=allow_remote)
+        send_operator(connect, msg, cell=cell, allow_non_loopback=allow_remote, tls=tls_settings)
     except (DeviceError, ZenohConfigError) as e:
         print(f"{action} not delivered: {e}", file=sys.stderr)
         return 1
@@ -157,13 +198,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sim", action="store_true", default=True)
     p.add_argument("--listen", default=DEFAULT_ENDPOINT)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--cell", default="sim")
+    p.add_argument("--cell", default=None)
     p.add_argument("--bmi", type=float, default=None)
     p.add_argument("--sample-rate", type=int, default=4000)
     p.add_argument("--clean-sources", type=Path, default=None)
     p.add_argument("--mode", default="router", choices=["router", "peer"])
     p.add_argument("--allow-remote", action="store_true")
     p.add_argument("--serve-seconds", type=float, default=None)
+    p.add_argument("--tls", type=Path, default=None)
     a = p.parse_args(argv)
     try:
         return devices_command(
@@ -177,6 +219,7 @@ def main(argv: list[str] | None = None) -> int:
             mode=a.mode,
             allow_remote=a.allow_remote,
             serve_seconds=a.serve_seconds,
+            tls=a.tls,
         )
     except (DevicesCommandError, ConnectionError, ValueError, DeviceError) as e:
         print(f"error: {e}", file=sys.stderr)

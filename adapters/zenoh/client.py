@@ -48,6 +48,7 @@ from auscultate.adapters.contracts import (
 )
 from auscultate.adapters.zenoh.config import (
     DEFAULT_ENDPOINT,
+    TlsSettings,
     ZenohSettings,
     check_cell,
     device_key,
@@ -127,8 +128,9 @@ class ZenohLink:
         mode: str = "client",
         allow_non_loopback: bool = False,
         session: zenoh.Session | None = None,
+        tls: TlsSettings | None = None,
     ) -> None:
-        self.settings = ZenohSettings.of(mode, connect=connect, allow_non_loopback=allow_non_loopback)  # type: ignore[arg-type]
+        self.settings = ZenohSettings.of(mode, connect=connect, allow_non_loopback=allow_non_loopback, tls=tls)  # type: ignore[arg-type]
         self.settings.validate()
         self._session = session
         self._owned = session is None
@@ -526,6 +528,7 @@ def send_operator(
     cell: str = "sim",
     timeout_s: float = 5.0,
     allow_non_loopback: bool = False,
+    tls: TlsSettings | None = None,
 ) -> OperatorInput:
     """Send an operator input (e.g. ``AbortRequest``) to the exam listening on ``cell`` via ``connect``.
 
@@ -537,7 +540,7 @@ def send_operator(
         raise TypeError(
             f"send_operator takes an operator input ({', '.join(c.__name__ for c in OPERATOR_INPUTS)})"
         )
-    link = ZenohLink(connect, allow_non_loopback=allow_non_loopback)
+    link = ZenohLink(connect, allow_non_loopback=allow_non_loopback, tls=tls)
     session = link.acquire("operator")
     try:
         key = device_key(cell, "operator", "input")

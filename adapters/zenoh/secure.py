@@ -1,23 +1,19 @@
 """A Zenoh configuration for a real cell: mutual TLS and an access-control list (see ``docs/deployment.md``).
 
 Topology: the **device host** (the computer wired to the arm, camera and stethoscope) runs a Zenoh
-*router* listening on ``tls/...`` only; the **exam host** and any **operator** consoles connect to it as
-*clients*. Clients only talk through the router, so the router's access-control list (ACL) sees, and
-filters, every message. Every link is TLS 1.3 with client certificates (mTLS): a peer without a
-certificate signed by the cell's CA cannot open a session at all, and plain TCP is not offered.
+*router* listening on ``tls/...`` only, with the device servers in its own session; the **exam host**
+and any **operator** consoles connect to it as *clients*. Clients only talk through the router, so the
+router's access-control list (ACL) sees, and filters, every message. Every link is TLS 1.3 with client
+certificates (mTLS): a peer without a certificate signed by the cell's CA cannot open a session at all,
+and plain TCP is not offered. The router identifies each client by its certificate's common name (CN,
+``<role>.<cell>``) and applies :func:`access_control` (default deny).
 
-The router identifies each client by its certificate's common name (CN) and applies (default deny):
-
-* exam host (``exam.<cell>``): everything under ``auscultation/<cell>/**`` (commands, replies, state
-  streams, liveliness);
-* operator consoles (``operator.<cell>``): read-only monitoring of ``auscultation/<cell>/**`` (subscribe,
-  liveliness) and ``put``/``get`` on ``auscultation/<cell>/operator/**`` (abort, pause, review). They
-  cannot query or put the arm's command keys ``auscultation/<cell>/arm/**``;
-* anyone else (a valid certificate with another CN): nothing.
-
-Certificates live in one folder per host: ``ca.pem`` (the cell CA), ``<role>.pem`` and ``<role>.key``
-(PEM, PKCS#8 key). :func:`generate_dev_pki` makes such folders with the ``openssl`` CLI for tests and
-bench cells; a hospital deployment uses its own PKI.
+A **cell folder** (``auscultate cell init DIR --cell NAME``, :func:`init_cell`) holds ``ca.pem`` (the
+cell CA), ``<role>.pem``/``<role>.key`` for ``device``, ``exam`` and ``operator``, the router's ACL
+``access_control.json5`` (read back by the router: edit it to add certificate names) and ``cell.json``
+(the cell name). ``--tls DIR`` on ``auscultate devices``, ``exam --connect``, ``operator`` and ``abort``
+reads it (:class:`CellDir`); each command uses its role's certificate. The certificates are made with the
+``openssl`` CLI (the ``cryptography`` package is not a dependency); a hospital deployment uses its own PKI.
 
 Config keys are those of zenoh 1.x (checked on eclipse-zenoh 1.10.2 against ``zenoh.Config()`` defaults
 and exercised in ``tests/test_zenoh_tls.py``): ``transport/link/tls/{root_ca_certificate,
@@ -34,18 +30,25 @@ import re
 import shutil
 import subprocess
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
 
+from auscultate.adapters.zenoh.config import ZenohConfigError
+
 __all__ = [
+    "ACL_FILE",
+    "CELL_FILE",
     "ROLES",
+    "CellDir",
     "SecureConfigError",
     "access_control",
     "cert_paths",
     "common_name",
     "generate_dev_pki",
+    "init_cell",
     "issue_certificate",
     "secure_config",
     "secure_config_dict",
@@ -70,7 +73,7 @@ ALL_MESSAGES = (
 )
 
 
-class SecureConfigError(ValueError):
+class SecureConfigError(ZenohConfigError):
     """A secure configuration could not be built (bad role, endpoint, cell name, missing certificate)."""
 
 
@@ -92,9 +95,13 @@ def cert_paths(certs_dir: str | Path, role: str) -> tuple[Path, Path, Path]:
         if not p.is_file():
             raise SecureConfigError(
                 f"certificate file {p} is missing; put the cell CA as ca.pem and this host's {role}.pem/{role}.key "
-                "there (see docs/deployment.md, or generate_dev_pki() for a test cell)"
+                "there (see docs/deployment.md; `auscultate cell init DIR --cell NAME` makes a test cell)"
             )
     return paths
+
+
+def _rule(rid: str, flows: Sequence[str], messages: Sequence[str], keys: Sequence[str]) -> dict[str, Any]:
+    return {"id": rid, "permission": "allow", "flows": list(flows), "messages": list(messages), "key_exprs": list(keys)}
 
 
 def access_control(
@@ -102,54 +109,61 @@ def access_control(
     exam_names: Sequence[str] | None = None,
     operator_names: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """The router's ACL (zenoh 1.x ``access_control`` section) for ``cell``; see the module doc."""
+    """The router's ACL (zenoh 1.x ``access_control`` section) for ``cell``; default deny.
+
+    ``ingress`` is what the router accepts from a client, ``egress`` what it forwards to one. The device
+    servers run in the router's own session, which the ACL does not filter: only the device host
+    declares queryables on device keys and answers them; no rule lets a client do so.
+
+    * exam (``exam.<cell>``): query the device keys ``arm/*``, ``camera/*``, ``stethoscope/*`` (motion,
+      scans, audio) and get the replies; watch ``arm/joint_state`` and every liveliness token; declare its
+      lease token ``arm/lease/**`` and its operator inbox (queryable ``operator/input``, publisher
+      ``operator/status``, token ``operator/alive``);
+    * operator (``operator.<cell>``): query ``operator/input`` (abort, pause, review, confirm) and get the
+      exam's acknowledgement; watch ``operator/status``, ``arm/joint_state`` and liveliness tokens. No
+      query on a device key (so no motion, no scan, no audio), no queryable, no token;
+    * anyone else, with a certificate of the cell CA: nothing.
+    """
     _check_cell(cell)
     exam = list(exam_names) if exam_names is not None else [common_name("exam", cell)]
     ops = list(operator_names) if operator_names is not None else [common_name("operator", cell)]
     if not exam:
         raise SecureConfigError("at least one exam host certificate name is needed")
     root = f"auscultation/{cell}"
+    devices = [f"{root}/arm/*", f"{root}/camera/*", f"{root}/stethoscope/*"]
+    state = [f"{root}/arm/joint_state"]
+    inbox, status = f"{root}/operator/input", f"{root}/operator/status"
+    live = ["declare_liveliness_subscriber", "liveliness_query"]
     rules = [
-        {
-            "id": "exam-all",
-            "permission": "allow",
-            "flows": ["ingress", "egress"],
-            "messages": list(ALL_MESSAGES),
-            "key_exprs": [f"{root}/**"],
-        },
-        {
-            "id": "watch-in",
-            "permission": "allow",
-            "flows": ["ingress"],
-            "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
-            "key_exprs": [f"{root}/**"],
-        },
-        {
-            "id": "watch-out",
-            "permission": "allow",
-            "flows": ["egress"],
-            "messages": ["put", "delete", "liveliness_token", "reply"],
-            "key_exprs": [f"{root}/**"],
-        },
-        {
-            "id": "operator-commands",
-            "permission": "allow",
-            "flows": ["ingress", "egress"],
-            "messages": ["put", "query", "reply", "declare_queryable", "declare_subscriber"],
-            "key_exprs": [f"{root}/operator/**"],
-        },
+        _rule("exam-query-devices", ["ingress"], ["query"], devices),
+        _rule("exam-device-replies", ["egress"], ["reply"], devices),
+        _rule("watch-state", ["ingress"], ["declare_subscriber"], state),
+        _rule("watch-state-out", ["egress"], ["put"], state),
+        _rule("watch-liveliness", ["ingress"], live, [f"{root}/**"]),
+        _rule("watch-liveliness-out", ["egress"], ["liveliness_token"], [f"{root}/**"]),
+        _rule("exam-lease", ["ingress"], ["liveliness_token"], [f"{root}/arm/lease/**"]),
+        _rule("exam-inbox", ["ingress"], ["declare_queryable", "reply"], [inbox]),
+        _rule("exam-inbox-out", ["egress"], ["query"], [inbox]),
+        _rule("exam-status", ["ingress"], ["put", "liveliness_token"], [status, f"{root}/operator/alive"]),
+        _rule("exam-status-out", ["egress"], ["declare_subscriber"], [status]),
+        _rule("operator-send", ["ingress"], ["query"], [inbox]),
+        _rule("operator-send-out", ["egress"], ["reply"], [inbox]),
+        _rule("operator-watch", ["ingress"], ["declare_subscriber"], [status]),
+        _rule("operator-watch-out", ["egress"], ["put"], [status]),
     ]
+    exam_rules = [
+        "exam-query-devices", "exam-device-replies", "watch-state", "watch-state-out", "watch-liveliness",
+        "watch-liveliness-out", "exam-lease", "exam-inbox", "exam-inbox-out", "exam-status", "exam-status-out",
+    ]  # fmt: skip
+    op_rules = [
+        "operator-send", "operator-send-out", "operator-watch", "operator-watch-out", "watch-state",
+        "watch-state-out", "watch-liveliness", "watch-liveliness-out",
+    ]  # fmt: skip
     subjects = [{"id": "exam-host", "cert_common_names": exam}]
-    policies = [{"id": "exam", "rules": ["exam-all"], "subjects": ["exam-host"]}]
+    policies = [{"id": "exam", "rules": exam_rules, "subjects": ["exam-host"]}]
     if ops:
         subjects.append({"id": "operators", "cert_common_names": ops})
-        policies.append(
-            {
-                "id": "operators",
-                "rules": ["watch-in", "watch-out", "operator-commands"],
-                "subjects": ["operators"],
-            }
-        )
+        policies.append({"id": "operators", "rules": op_rules, "subjects": ["operators"]})
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -168,6 +182,7 @@ def secure_config_dict(
     connect: Sequence[str] = (),
     exam_names: Sequence[str] | None = None,
     operator_names: Sequence[str] | None = None,
+    acl: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The configuration of :func:`secure_config` as a plain dict (JSON5-ready: write it for ``zenohd -c``)."""
     if role not in ROLES:
@@ -204,7 +219,7 @@ def secure_config_dict(
         "transport": {"link": {"protocols": ["tls"], "tls": tls}},
     }
     if role == "device":
-        conf["access_control"] = access_control(cell, exam_names, operator_names)
+        conf["access_control"] = acl if acl is not None else access_control(cell, exam_names, operator_names)
     return conf
 
 
@@ -217,9 +232,11 @@ def secure_config(
     connect: Sequence[str] = (),
     exam_names: Sequence[str] | None = None,
     operator_names: Sequence[str] | None = None,
+    acl: dict[str, Any] | None = None,
 ) -> zenoh.Config:
     """A ``zenoh.Config`` for ``role`` (``device`` listens as a router with the ACL; ``exam`` and ``operator``
-    connect as clients) with mutual TLS from ``certs_dir`` (``ca.pem``, ``<role>.pem``, ``<role>.key``)."""
+    connect as clients) with mutual TLS from ``certs_dir`` (``ca.pem``, ``<role>.pem``, ``<role>.key``).
+    ``acl`` replaces the router's :func:`access_control` (e.g. the one read from a cell folder)."""
     d = secure_config_dict(
         role,
         certs_dir,
@@ -228,6 +245,7 @@ def secure_config(
         connect=connect,
         exam_names=exam_names,
         operator_names=operator_names,
+        acl=acl,
     )
     conf = zenoh.Config()
     try:
@@ -334,4 +352,134 @@ def generate_dev_pki(
             openssl=openssl,
         )
         out[role] = pem
+    return out
+
+
+# ------------------------------------------------------------------------------------- cell folder
+CELL_FILE = "cell.json"
+ACL_FILE = "access_control.json5"
+_HOST_RE = re.compile(r"^(?:[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+_CELL_FILES = ("ca.pem", "ca.key", "ca.srl", CELL_FILE, ACL_FILE) + tuple(
+    f"{r}.{ext}" for r in ROLES for ext in ("pem", "key")
+)
+
+
+def _check_host(host: str) -> str:
+    import ipaddress
+
+    h = host.strip()
+    try:
+        return str(ipaddress.ip_address(h.strip("[]")))
+    except ValueError:
+        pass
+    if not _HOST_RE.match(h) or len(h) > 253:
+        raise SecureConfigError(
+            f"--host {host!r} is not a host name or an IP address (the name clients use to reach the device host)"
+        )
+    return h
+
+
+@dataclass(frozen=True)
+class CellDir:
+    """A cell folder made by :func:`init_cell` (``auscultate cell init``): certificates, ACL, cell name."""
+
+    path: Path
+    cell: str
+
+    @staticmethod
+    def load(path: str | Path) -> CellDir:
+        d = Path(path)
+        hint = f"run `auscultate cell init {d} --cell NAME` first (or give the folder it wrote)"
+        if not d.is_dir():
+            raise SecureConfigError(f"--tls {d}: no such folder; {hint}")
+        f = d / CELL_FILE
+        try:
+            meta = json.loads(f.read_text())
+            cell = meta["cell"]
+        except FileNotFoundError:
+            raise SecureConfigError(f"--tls {d} is not a cell folder (no {CELL_FILE}); {hint}") from None
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise SecureConfigError(f"--tls {d}: {f} is unreadable ({type(e).__name__}); {hint}") from None
+        _check_cell(cell)
+        return CellDir(d, cell)
+
+    def acl(self) -> dict[str, Any]:
+        """The router's ACL as written in ``access_control.json5`` (parsed and checked by zenoh itself)."""
+        f = self.path / ACL_FILE
+        if not f.is_file():
+            raise SecureConfigError(f"{f} is missing: the device host needs the cell's access list")
+        try:
+            acl = json.loads(zenoh.Config.from_file(str(f)).get_json("access_control"))
+        except Exception as e:  # noqa: BLE001 - zenoh raises its own ZError for a bad file
+            raise SecureConfigError(f"{f} is not a valid zenoh access_control file: {e}") from None
+        if not isinstance(acl, dict) or acl.get("enabled") is not True:
+            raise SecureConfigError(f"{f}: access_control must be enabled (the router refuses to run open)")
+        return acl
+
+    def config(self, role: str, *, listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+        """The ``zenoh.Config`` of ``role`` (the device host's includes the ACL from this folder)."""
+        acl = self.acl() if role == "device" else None
+        return secure_config(role, self.path, cell=self.cell, listen=listen, connect=connect, acl=acl)
+
+    def check(self, role: str) -> None:
+        """Raise :class:`SecureConfigError` unless this folder has what ``role`` needs."""
+        cert_paths(self.path, role)
+        if role == "device":
+            self.acl()
+
+
+def init_cell(
+    path: str | Path,
+    cell: str,
+    hosts: Sequence[str] = (),
+    *,
+    days: int = 30,
+    force: bool = False,
+    openssl: str = "openssl",
+) -> dict[str, Path]:
+    """Write a test cell folder: a CA, the device/exam/operator certificates, the ACL and ``cell.json``.
+
+    The device certificate names ``localhost``, ``127.0.0.1`` and ``hosts`` (how clients reach the
+    device host; checked on connect). A non-empty folder is refused unless ``force``. Returns the paths
+    written, by name."""
+    _check_cell(cell)
+    names = list(dict.fromkeys(["localhost", "127.0.0.1", *(_check_host(h) for h in hosts)]))
+    if not isinstance(days, int) or not 1 <= days <= 3650:
+        raise SecureConfigError(f"--days {days}: give a whole number of days, 1 to 3650")
+    d = Path(path)
+    if d.exists() and not d.is_dir():
+        raise SecureConfigError(f"{d} exists and is not a folder; give a folder path")
+    if d.is_dir() and any(d.iterdir()) and not force:
+        raise SecureConfigError(f"{d} is not empty; use --force to overwrite a cell folder there or pick another")
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        for name in _CELL_FILES:
+            (d / name).unlink(missing_ok=True)
+    except OSError as e:
+        raise SecureConfigError(f"cannot write the cell folder {d}: {e.strerror}") from None
+    out = generate_dev_pki(d, cell, hosts=names, days=days, openssl=openssl)
+    acl = access_control(cell)
+    try:
+        (d / ACL_FILE).write_text(
+            "// Access list of cell " + cell + " (zenoh 1.x access_control; default deny). Written by\n"
+            "// `auscultate cell init`; the device host reads it at start. See docs/deployment.md.\n"
+            + json.dumps({"access_control": acl}, indent=2)
+            + "\n"
+        )
+        (d / CELL_FILE).write_text(
+            json.dumps(
+                {
+                    "cell": cell,
+                    "device_hosts": names,
+                    "common_names": {r: common_name(r, cell) for r in ROLES},
+                    "days": days,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
+    except OSError as e:
+        raise SecureConfigError(f"cannot write the cell folder {d}: {e.strerror}") from None
+    out["acl"] = d / ACL_FILE
+    out["cell"] = d / CELL_FILE
     return out
