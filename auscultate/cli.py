@@ -328,7 +328,7 @@ app.add_typer(cell_app, name="cell")
 
 @cell_app.command("init")
 def cell_init(
-    directory: Annotated[Path, typer.Argument(metavar="DIR", help="Folder to write (must be empty unless --force).")],
+    directory: Annotated[Path, typer.Argument(help="Folder to write (must be empty unless --force).")],
     cell: Annotated[str, typer.Option(help="Cell name: letters, digits, '-', '_' (keys auscultation/<cell>/...).")],
     host: Annotated[list[str] | None, typer.Option(help="Name or IP the exam and operators use to reach the device host (repeatable; localhost and 127.0.0.1 are always in).")] = None,
     days: Annotated[int, typer.Option(help="Validity of the certificates in days.")] = 30,
