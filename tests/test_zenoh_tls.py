@@ -355,6 +355,11 @@ def test_operator_watches_and_reaches_the_exam_inbox(host: DeviceHost) -> None:
         assert isinstance(ack, m.AbortRequest)
         got = inbox.poll()
         assert len(got) == 1 and isinstance(got[0], m.AbortRequest) and got[0].reason == "tls abort"
+        for action in ("pause", "confirm"):  # `auscultate operator ACTION --tls DIR`, the cell from the folder
+            r = _main("operator", action, "--connect", host.endpoint, "--tls", str(host.dir))
+            assert r.returncode == 0 and f"delivered to cell {CELL}" in r.stdout, r.stderr
+        got = inbox.poll()
+        assert isinstance(got[0], m.PauseRequest) and got[0].paused and isinstance(got[1], m.ConfirmPress)
     finally:
         arm.disconnect()
         inbox.disconnect()
@@ -392,6 +397,26 @@ def test_declared_device_queryables_never_answer_the_exam(host: DeviceHost, pki:
     assert _wait(lambda: f"{K}/arm/lease/forger2" in _alive(host.router))
     leases = {k for k in _alive(host.router) if "/lease/" in k}
     assert leases == {f"{K}/arm/lease/forger2"}, leases
+
+
+def test_the_exam_lease_token_comes_and_goes_through_the_access_list(host: DeviceHost) -> None:
+    """The device host sees the exam's lease token appear, and disappear when it is undeclared or the exam's
+    session ends (what releases the arm); an operator's token on the same key never appears."""
+    seen: list[tuple[str, str]] = []
+    host.entities.append(host.router.liveliness().declare_subscriber(
+        f"{K}/arm/lease/**", lambda s: seen.append(("DELETE" if s.kind == zenoh.SampleKind.DELETE else "PUT", str(s.key_expr))), history=True))  # fmt: skip
+    op = host.client("operator")
+    host.entities.append(op.liveliness().declare_token(f"{K}/arm/lease/operator"))
+    exam = zenoh.open(secure_config("exam", host.dir, cell=CELL, connect=[host.endpoint]))
+    tok = exam.liveliness().declare_token(f"{K}/arm/lease/exam-1")
+    assert _wait(lambda: ("PUT", f"{K}/arm/lease/exam-1") in seen)
+    tok.undeclare()
+    assert _wait(lambda: ("DELETE", f"{K}/arm/lease/exam-1") in seen)
+    exam.liveliness().declare_token(f"{K}/arm/lease/exam-2")
+    assert _wait(lambda: ("PUT", f"{K}/arm/lease/exam-2") in seen)
+    exam.close()  # the exam process goes away without undeclaring
+    assert _wait(lambda: ("DELETE", f"{K}/arm/lease/exam-2") in seen)
+    assert not [k for _, k in seen if k.endswith("/operator")]
 
 
 def test_control_without_tls_and_access_list_a_forger_answers_the_exam(pki: dict[str, Path]) -> None:
