@@ -465,7 +465,7 @@ def test_certificate_of_another_ca_is_refused(host: DeviceHost, pki: dict[str, P
         with pytest.raises(zenoh.ZError):
             zenoh.open(secure_config(role, pki["rogue"], cell=CELL, connect=[host.endpoint]))
     link = ZenohLink(host.endpoint, tls=TlsSettings(pki["rogue"], "exam"))
-    with pytest.raises(DeviceNotConnected, match="cannot open"):  # what the exam's own client says
+    with pytest.raises(DeviceNotConnected, match="same cell CA"):  # what the exam's own client says
         ZenohArm(link, CELL, SimClock()).connect()
     # and a client of the right CA refuses a device host with another CA's certificate
     fake = DeviceHost(pki["rogue"])
@@ -636,10 +636,9 @@ def test_config_dict_names_the_subjects(pki: dict[str, Path]) -> None:
     # no rule lets any client declare a queryable on or reply from a device key
     rules = {r["id"]: r for r in acl["rules"]}
     ops = next(p for p in acl["policies"] if p["id"] == "operators")["rules"]
-    for rid in ops:
-        assert "declare_queryable" not in rules[rid]["messages"] and "liveliness_token" not in (
-            rules[rid]["messages"] if rules[rid]["flows"] == ["ingress"] else []
-        )
+    for rid in ops:  # an operator sends queries on operator/input and subscriptions, nothing else
+        if "ingress" in rules[rid]["flows"]:
+            assert not {"declare_queryable", "reply", "liveliness_token", "put"} & set(rules[rid]["messages"]), rid
     for r in acl["rules"]:
         if "ingress" in r["flows"] and {"declare_queryable", "reply"} & set(r["messages"]):
             assert r["key_exprs"] == [f"{K}/operator/input"], r

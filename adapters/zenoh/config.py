@@ -190,4 +190,10 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         return zenoh.open(conf)
     except zenoh.ZError as e:
         eps = ", ".join(settings.listen + settings.connect)
-        raise ConnectionError(f"cannot open a zenoh {settings.mode} session on {eps}: {e}") from None
+        hint = ""
+        if settings.tls is not None and settings.connect:
+            hint = (
+                f" (with --tls {settings.tls.certs_dir}: is the device host up, and does it trust the same cell CA,"
+                " with a certificate for this host name?)"
+            )
+        raise ConnectionError(f"cannot open a zenoh {settings.mode} session on {eps}: {e}{hint}") from None
