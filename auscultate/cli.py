@@ -246,10 +246,6 @@ def exam(
     elif step:
         overrides.append("autonomy=step")
     cfg = load_config(config, overrides)
-    if connect is not None:
-        from auscultate.adapters.zenoh.config import check_endpoint
-
-        check_endpoint(connect)
     if clean_sources is not None:
         _check_clean_sources(clean_sources)
     _check_writable_dir(out_dir if out_dir is not None else Path("runs"), "--out")
