@@ -1,4 +1,11 @@
-"""Model card writer: features, versions, data and hashes, metrics with baselines, command, licenses."""
+"""Model cards: :func:`render_card` renders the card of a training report (intended use, data, metrics
+with intervals, limitations, how to retrain, licenses) and :func:`render_details` the figure tables
+behind it, both pure; :func:`write_model_card` writes them (``MODEL_CARD_<structure>.md``,
+``DETAILS_<structure>.md``). The experiment diary is ``models/STUDIES_<structure>.md``, which the card
+links to. Re-render the committed cards without retraining::
+
+    python -m auscultate.estimators.card estimators/models/report_heart.json estimators/models/MODEL_CARD_heart.md
+"""
 
 from __future__ import annotations
 
@@ -7,10 +14,11 @@ from pathlib import Path
 from typing import Any
 
 from .corpus import AUGMENT_TILT, DEVICE_TILT
-from .evaluate import CV_KEYS
+from .evaluate import CV_KEYS, REPEATED_KEYS
 from .features import FEATURE_NAMES
+from .provenance import matches
 
-__all__ = ["write_model_card", "main"]
+__all__ = ["render_card", "render_details", "write_model_card", "main"]
 
 LICENSES = """\
 * **PASCAL CHSC 2011** (heart, real good/poor labels): license **UNCLEAR** - no data license was found
@@ -65,7 +73,7 @@ def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -
             return _where(views, key, req, higher_is_better=True)
 
         return (
-            "**Limitations.** The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
+            "The real good/poor labels are binary (PASCAL), so their mapping to 0.8/0.25 is"
             f" a convention. The held-out split has only {m.get('n_real')} real recordings (AUC"
             f" {f(m.get('auc_real'))}); the patient-grouped CV gives {f(cv_.get('auc_real_mean'))} as the"
             f" mean of folds and {f(pool.get('auc_real'))} pooled out-of-fold over all {pool.get('n_real')}"
@@ -82,7 +90,7 @@ def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -
             f" **{where('auc_crop4', 0.82)}**. The weak spot is murmurs: among PASCAL *murmur* recordings"
             f" clean vs noisy has AUC {f(pool.get('auc_real_murmur'))} pooled, against"
             f" {f(pool.get('auc_real_normal'))} among *normal* ones. Short recordings are the other: in the"
-            " model-selection study below, AUC was 0.75 under 3 s and 0.81 for 3-6 s, against 0.95-0.97 for"
+            " model-selection study (STUDIES_heart.md), AUC was 0.75 under 3 s and 0.81 for 3-6 s, against 0.95-0.97 for"
             " longer ones (an exam records 10 s). The estimator flags"
             f" {pool.get('n_real_flagged', 'n/a')} of the {pool.get('n_real')} recordings (`too_short`"
             " under 1 s, less than one heart cycle; `silent`; `clipped`) and scores them 0 by rule;"
@@ -94,7 +102,7 @@ def _limits(s: str, rep: dict[str, Any], nested: dict[str, Any] | None = None) -
         )
     nmean = (nested or {}).get("mae_degraded_mean")
     return (
-        "**Limitations.** No real lung quality labels exist here: the score is learnt from degradations of"
+        "No real lung quality labels exist here: the score is learnt from degradations of"
         " 10 ICBHI recordings of 5 patients (4 devices) and from the simulator, and is checked only on"
         f" them. With 5 patients the held-out split is a single patient (MAE {f(m.get('mae_degraded'))});"
         " the grouped CV is leave-one-patient-out (per-fold MAE "
@@ -197,45 +205,61 @@ def _clock_only_difference(nest: dict[str, Any], rep: dict[str, Any]) -> str | N
     )
 
 
-def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | None, list[str]]:
-    """``(nested report or None, card lines)`` for ``nested_<structure>.json`` beside the card
-    (:mod:`auscultate.estimators.nested`); a nested report made with other settings than ``rep`` is named, not used."""
-    import json
+def _nested_command(rep: dict[str, Any]) -> str:
+    """The training report's command as the nested CV's (same options)."""
+    return str(rep.get("command", "")).replace(
+        "auscultate.estimators.train", "auscultate.estimators.nested", 1
+    )
 
-    from .nested import matches
-    from .train import REPEATED_KEYS
 
-    if not file.is_file():
-        return None, []
-    try:
-        nest = json.loads(file.read_text())
-    except (OSError, ValueError) as exc:
-        return None, ["", f"`{file.name}` could not be read ({exc}); rerun `python -m auscultate.estimators.nested`."]
+def _nested_section(
+    nest: dict[str, Any] | None,
+    rep: dict[str, Any],
+    name: str,
+    error: str | None = None,
+    details: str = "DETAILS.md",
+) -> tuple[dict[str, Any] | None, list[str], list[str]]:
+    """``(nested report or None, card lines, details lines)`` for a nested report (``name``: its file
+    name, :mod:`auscultate.estimators.nested`); one made with other settings than ``rep`` is named, not
+    used. ``error``: why the file could not be read; ``details``: the details file the card links to."""
+    if error is not None:
+        return (
+            None,
+            ["", f"`{name}` could not be read ({error}); rerun `python -m auscultate.estimators.nested`."],
+            [],
+        )
+    if nest is None:
+        return None, [], []
     diff = matches(nest, rep)
     clock_note = _clock_only_difference(nest, rep) if diff == ["budget"] else None
     if diff and clock_note is None:
-        return None, [
-            "",
-            f"`{file.name}` was made with other settings than this model (they differ in: {', '.join(diff)});"
-            " its figures are not shown. Rerun it with this model's settings:"
-            f" `{str(rep.get('command', '')).replace('auscultate.estimators.train', 'auscultate.estimators.nested', 1)}`.",
-        ]
+        return (
+            None,
+            [
+                "",
+                f"`{name}` was made with other settings than this model (they differ in: {', '.join(diff)});"
+                " its figures are not shown. Rerun it with this model's settings:"
+                f" `{_nested_command(rep)}`.",
+            ],
+            [],
+        )
     folds = nest.get("folds") or []
     pool = nest.get("pooled") or {}
     lines = [
         "",
         f"### Nested patient-grouped {nest.get('outer_folds')}-fold CV of the whole training procedure",
         "",
-        f"Command: `{nest.get('command')}`",
-        "",
         *([clock_note, ""] if clock_note else []),
-        "Each outer fold reruns the whole procedure on its training patients only: TPOT's search, the"
-        " choice among its families and their averages, the fit. Its held-out patients are scored as the"
-        " run time scores them. So every recording below is scored by a model whose making never saw its"
-        " patient, and the pooled figures cover all of them. Outer fold assignment seed "
+        "Each outer fold reruns the whole procedure (TPOT's search, the choice among its families, the"
+        " fit) on its training patients only, so every recording is scored by a model whose making never"
+        f" saw its patient; per-fold figures and the selection's candidates: [{details}]({details}).",
+    ]
+    table = [
+        "",
+        "Outer fold assignment seed "
         + str(nest.get("fold_seed"))
-        + f" (the grouped CV above starts at seed {int(rep.get('seed') or 0) + 1}; with the same seed the"
-        " folds are the same).",
+        + f" (the report's grouped CV starts at seed {int(rep.get('seed') or 0) + 1}; with the same seed the"
+        " folds are the same):",
         "",
         "| metric | pooled out-of-fold | mean of folds | per fold |",
         "| --- | --- | --- | --- |",
@@ -244,7 +268,7 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         if pool.get(key) is None:
             continue
         per = ", ".join(_fmt(f.get(key)) for f in folds)
-        lines.append(f"| {key} | {_fmt(pool.get(key))} | {_fmt(nest.get(f'{key}_mean'))} | {per} |")
+        table.append(f"| {key} | {_fmt(pool.get(key))} | {_fmt(nest.get(f'{key}_mean'))} | {per} |")
     rpt = nest.get("repeated") or {}
     if int(rpt.get("n") or 1) > 1:
         lines += [
@@ -261,13 +285,20 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
             )
             + ".",
         ]
+    more = [
+        "",
+        f"## Nested CV of the whole training procedure (`{name}`)",
+        "",
+        f"Command: `{nest.get('command')}`",
+        *table,
+    ]
     cands = [a.get("candidates_pooled") or [] for a in nest.get("assignments") or []]
     if cands and all(cands):
         # without real labels (lung) there is no AUC to show: the MAE alone
         shown: tuple[str, ...] = ("auc_real", "auc_crop4", "mae_degraded")
         if all(c.get("auc_real") is None for x in cands for c in x):
             shown = ("mae_degraded",)
-        lines += [
+        more += [
             "",
             "What each of the selection's candidates would have given, had it been taken in every outer"
             " fold (each fitted as the chosen model was and scored on the same held-out patients; pooled"
@@ -279,8 +310,8 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         ]
         for c in range(min(len(x) for x in cands)):
             cells = [" / ".join(_fmt(x[c].get(k)) for k in shown) for x in cands]
-            lines.append(f"| {cands[0][c].get('candidate')} | " + " | ".join(cells) + " |")
-    lines += [
+            more.append(f"| {cands[0][c].get('candidate')} | " + " | ".join(cells) + " |")
+    more += [
         "",
         "Chosen per outer fold (TPOT generations reached): "
         + "; ".join(
@@ -291,7 +322,7 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
         + ".",
     ]
     if nest.get("pooled_reliability"):
-        lines += [
+        more += [
             "",
             "Reliability on real labels (nested, pooled out-of-fold):",
             "",
@@ -299,230 +330,10 @@ def _nested_section(file: Path, rep: dict[str, Any]) -> tuple[dict[str, Any] | N
             "| --- | --- | --- | --- |",
         ]
         for r in nest["pooled_reliability"]:
-            lines.append(
+            more.append(
                 f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
             )
-    return nest, lines
-
-
-TRIED = {
-    "heart": [
-        "Measured with a fixed ExtraTrees (or logistic) model on cached features, 25 % patient split and"
-        " patient-grouped 5-fold CV (pooled out-of-fold AUC / MAE on degradations), against 0.870 / 0.084"
-        " for the same fixed model on the previous features:",
-        "* weighting the real labelled rows x2, x4, x8: AUC 0.867-0.869, MAE 0.090-0.107 (worse);",
-        "* 4 extra random 3-6 s crops per PASCAL recording as training rows: AUC 0.848 (worse; a crop of a"
-        " 'noisy' recording is often clean, so the crops add label noise); not kept;",
-        "* blending with a logistic model fitted on the real labels only, `(1-w) reg + w (0.25 + 0.55 p)`:"
-        " w 0.2-0.5 gives AUC 0.878-0.885 but MAE 0.104-0.150; a gated blend likewise; not kept;",
-        "* stacking the (cross-fitted) logistic probability as an extra regressor input: AUC 0.868-0.875,"
-        " MAE 0.077-0.093; not kept (no AUC gain worth a custom estimator);",
-        "* new features: windowed periodicity, beat regularity, envelope peak-interval CV, high-frequency"
-        " burst share, tonal lines, in-band tilt: AUC about unchanged (0.865-0.872); frame-wise percentiles"
-        " of the >250/600/1000 Hz power shares: no gain (not kept); `lost_frac` (clipping/dropout share):"
-        " MAE 0.084 -> 0.079, AUC 0.865 -> 0.872 (kept);",
-        "* SNR of the degradations measured inside the heart band instead of over the whole signal: AUC"
-        " 0.858, MAE 0.088 (no gain; not kept).",
-        "",
-        "Later study (fixed ExtraTrees of the previous card, pooled out-of-fold over patient-grouped 5-fold"
-        " CV, mean of 5 fold assignments; AUC full / AUC 4 s crops / MAE degradations; baseline on the 61"
-        " earlier features 0.860 / 0.840 / 0.0815):",
-        "* where the errors were: AUC 0.93 between PASCAL *normal* and *noisy normal*, but 0.70 between"
-        " *murmur* and *noisy murmur*; clean murmur recordings scored 0.54 on average, clean normal ones"
-        " 0.68, noisy ones 0.43-0.46. A murmur's 100-600 Hz energy looked like noise to the model (a"
-        " clinical hazard too: the exam would steer away from where a murmur is loudest);",
-        "* log-mel (32 bands) and MFCC statistics, spectral flux and contrast (185 values): logistic AUC"
-        " 0.79 alone, no gain with the others; not kept;",
-        "* broadband-click statistics of the short-time spectrum (`hf_*`, `mid_q95_spread`,"
-        " `lf_q95_spread`): 0.866-0.873; alone, `hf_peak_ratio_800_1600` (loudest 800-1600 Hz frame over"
-        " loudest 25-200 Hz frame) has AUC 0.85 on full recordings and 0.84 on 4 s crops;",
-        "* band-wise envelope periodicity at the heart cycle and band synchrony (`bandper_*`, `sync_*`):"
-        " 0.880 / 0.871 / 0.0813; with the click statistics 0.894 / 0.886 / 0.0817; plus spectro-temporal"
-        " periodicity (`st_periodicity_*`): 0.896 / 0.894 / 0.0809; the same 27 features as implemented"
-        " in `features.py`: **0.899 / 0.894 / 0.0808** (kept); murmur-vs-noisy-murmur AUC 0.70 -> 0.78;",
-        "* synchronous-average explained variance per band and lagged band cross-correlation: no further"
-        " gain (0.892); real rows weighted x2 with the new features: AUC 0.893, MAE 0.086; CirCor's weak"
-        " labels as training rows (`Unknown` with segmented fraction < 0.3 -> 0.25, decided with >= 0.6 ->"
-        " 0.8): AUC 0.891, MAE 0.078; not kept;",
-        "* the pipeline TPOT then picked on these features (HistGradientBoosting) against the earlier"
-        " ExtraTrees, both refit on the same folds over 5 fold assignments: AUC 0.886 +- 0.016 vs 0.898 +-"
-        " 0.005, crops 0.872 vs 0.898, MAE 0.0813 vs 0.0812. TPOT's objective is the MAE alone, which"
-        " cannot tell them apart; the ranking of real recordings is not part of it.",
-        "",
-        "Model selection study (same 88 features; pooled out-of-fold over 5 fold assignments of the"
-        " patient-grouped 5-fold CV; AUC full / crops / MAE):",
-        "* real rows weighted x3 (ExtraTrees) or x3, x6 (HistGradientBoosting): 0.894 / 0.903 / 0.087,"
-        " 0.888 / 0.897 / 0.082, 0.889 / 0.896 / 0.083; not kept (MAE worse, AUC no better);",
-        "* the unweighted mean of the HistGradientBoosting and ExtraTrees pipelines above: 0.901 / 0.895 /"
-        " 0.078, the first hint that averaging families helps; this led to `select_model` (TPOT's best"
-        " pipeline per family and their averages, chosen on the training patients' inner CV by real-label"
-        " AUC within 5 % of the lowest MAE). With it, the members of the chosen 4-family average alone"
-        " and in part: ExtraTrees 0.895 / 0.897 / 0.079, ExtraTrees + RandomForest + HistGradientBoosting"
-        " 0.893 / 0.893 / 0.080; every variant lies within 0.886-0.901: a plateau on these features;",
-        "* where the plateau comes from (pooled out-of-fold, ExtraTrees): AUC by recording length 0.75"
-        " under 3 s (37 recordings), 0.81 for 3-6 s (49), 0.95 for 6-10 s (40), 0.97 over 10 s (42); short"
-        " noisy recordings score 0.51 on average against 0.36-0.39 for long ones. Short degraded crops"
-        " (30 % of copies 1.5-4 s long) in training: 0.888 / 0.896 / 0.085, worse; not kept.",
-        "",
-        "Where the real labels and the graded degradations disagree (same 88 features, pooled"
-        " out-of-fold over 5 fold assignments, AUC full / crops / MAE; the chosen 4-family average on all"
-        " training rows: 0.890 / 0.895 / 0.078; AUC as `auc_real`, the flagged recording at 0):",
-        "* an ExtraTrees model trained on the real labelled rows alone (full recordings and 4 s crops):"
-        " 0.906 / 0.910, and +- 0.002 over fold assignments, but MAE 0.188 on degradations it never saw;"
-        " with the simulator rows too 0.903 / 0.907 / 0.162. The same ExtraTrees on all rows: 0.892 /"
-        " 0.893 / 0.079. The degraded rows, not the hyperparameters, cost about 0.015 of real-label AUC;",
-        "* real and simulator rows plus one degradation kind at a time (ExtraTrees, 3 fold assignments): ambient 0.906, hum 0.907,"
-        " muffle 0.906, dropout 0.905, clip 0.900, real noise 0.898, rub 0.892: rub and real-noise copies"
-        " pull the ranking of real recordings away from PASCAL's labels most;",
-        "* the 4-family average trained without rub and real-noise copies: 0.903 / 0.906 / 0.092 (MAE"
-        " measured on all 7 kinds); with 30 % of them kept: 0.901 / 0.909 / 0.084. Checked on the"
-        " training patients only (the split's test patients removed): 0.883 -> 0.894 and 0.889, within"
-        " the +- 0.011-0.015 spread over fold assignments; not kept: the evidence does not separate from"
-        " noise, and the model would be blind to two kinds of noise an exam meets;",
-        "* real-only classifier and regressor combined after the fact, `r (1 + a (2p - 1))` or"
-        " `min(r, 0.25 + 0.55 p)`: 0.901 / 0.906 / 0.093 (a = 0.2) and 0.910 / 0.918 / 0.106; a monotone"
-        " boosted blend of (r, p) fitted on all rows: 0.889-0.899 with MAE 0.081-0.102; the probability as"
-        " a stacked input to the regressor: 0.890 / 0.904 / 0.078; weighting real rows x5, x15"
-        " (ExtraTrees): 0.897 / 0.897 / 0.094-0.100; real-labelled random 1.5-4 s crops as extra rows:"
-        " 0.889 / 0.894 / 0.084. Each trades the degradation MAE for AUC or gains nothing; not kept;",
-        "* a friction-like rub instead (50-300 ms bursts, 1-5 /s, 150-1800 Hz), corpus rebuilt: 0.880 /"
-        " 0.888 / 0.081, worse; not kept.",
-        "* the lung model's training-only augmented copies (`--n-augment`, recoloured up to +-9"
-        " dB/octave), 3 assignments: 6 per source 0.886 / 0.900 / 0.066, 18 per source 0.877 / 0.886 /"
-        " 0.058 (without: 0.887 / 0.891 / 0.078). The MAE improves, the real-label AUC, this model's open"
-        " target, does not: more degraded rows pull the score further from PASCAL's labels. Heart keeps"
-        " `--n-augment 0`. The 6 augmented copies (all kinds) with the evaluated rub and real-noise copies"
-        " left out of training, 5 assignments: 0.900 / 0.905 / 0.069 against 0.890 / 0.895 / 0.078 for"
-        " this model on the same harness. Not kept: the kinds to leave out were chosen on these same"
-        " recordings (the per-kind study above), so 0.900 is not independent evidence for the 0.90 target."
-        " Made as a nested choice instead (per outer fold, among these rows, the committed ones and all"
-        " augmented copies, by `select_model`'s rule on the training patients' inner folds), 2"
-        " assignments: 0.891 and 0.887 pooled. The rule picks the lowest-MAE rows, and the inner AUCs of"
-        " the three differ by about 0.01, inside the spread between folds.",
-        "",
-        "Scoring by windows (the committed 4-family average fixed, fitted on whole-recording rows as"
-        " always; pooled out-of-fold over the same 5 fold assignments; AUC full / crops / MAE; whole"
-        " recordings 0.890 / 0.895 / 0.078):",
-        "* a recording scored by its 3 s windows (every 3 s, the last ending at the recording's end,"
-        " pre-processed once over the whole recording), aggregated by the mean 0.897 / 0.897 / 0.078,"
-        " the median 0.899 / 0.897 / 0.079, the lower quartile **0.905 / 0.896 / 0.081**, the minimum"
-        " 0.903 / 0.895 / 0.086; the lower quartile averaged with the whole-recording score 0.901 / 0.899"
-        " / 0.078. The lower quartile gained on every one of the 5 assignments (+0.010 to +0.019 over the"
-        " same folds). Reading: PASCAL's *noisy* recordings are noisy in part (a cry, a knock, a few"
-        " seconds of rub), and one feature vector of the whole recording averages that part away;"
-        "* as a nested choice, to check that the training patients alone would choose it (per outer fold,"
-        " among whole recordings, mean, lower quartile and minimum of 3 s windows every 1.5 s, each window"
-        " pre-processed on its own, by `select_model`'s rule on the training patients' inner folds, 3"
-        " assignments): the lower quartile was chosen in 13 of 15 outer folds, pooled 0.902, 0.888, 0.899"
-        " against 0.894, 0.882, 0.884 for whole recordings. The same nested choice with the windows as"
-        " kept (every 3 s, pre-processed once), 5 assignments: the lower quartile in 23 of 25 outer folds"
-        " (whole recordings and the mean once each), pooled 0.901, 0.897, 0.900, 0.908, 0.911 (mean"
-        " 0.903) against 0.894, 0.882, 0.884, 0.893, 0.897 (0.890) for whole recordings. Kept: the heart"
-        " model scores by the lower quartile of 3 s windows (`--window-seconds 3 --window-quantile 0.25`,"
-        " the heart default).",
-        "",
-        "The selection rule (nested CV of the whole procedure, which scores every candidate of every outer"
-        " fold's selection on the held-out patients; the previous rule's runs, fold assignment seeds 1, 2,"
-        " 3; pooled AUC full): chosen by the inner-CV rule (highest real-label AUC within 5 % of the lowest"
-        " MAE) 0.896 / 0.895 / 0.879; TPOT's own best family 0.903 / 0.902 / 0.872; the average of the best"
-        " 4 families 0.9005 / 0.9029 / 0.894. The inner-CV AUC rests on about 100 real recordings per outer"
-        " fold and mostly picks noise: the fixed average beat it on all 3 assignments (+0.005 to +0.015)."
-        " Kept: `--selection average`, the heart default (lung keeps the lowest inner MAE). It was chosen"
-        " after seeing these held-out figures, so they are no independent evidence for it; averaging is"
-        " the usual fix for a choice made on too few labels. Rerun with this rule and the 15-minute budget"
-        " (the nested section above, 4 fold assignments run two at a time and merged): 0.8999, 0.9043,"
-        " 0.8945 and 0.9064, mean 0.9013 +- 0.0046; seed 4 had not been looked at when the rule was fixed,"
-        " nor seed 5, run a session later: 0.9124 (95 % patient-bootstrap interval [0.859, 0.960]); over"
-        " the 5, 0.9035 +- 0.0060.",
-        "",
-        "Window rows as training rows (the committed 4-family average fixed, 5 assignments, AUC full /"
-        " crops / MAE, against 0.905 / 0.896 / 0.081): the 3 s windows of the degraded recordings whose"
-        " degradation is uniform in time (ambient, hum, muffle, clip) and of the simulator's, each with"
-        " its recording's label: 0.906 / 0.893 / 0.073; with the episodic kinds too (real noise, rub,"
-        " dropout, where a window need not carry the recording's level): 0.889 / 0.889 / 0.067; the"
-        " windows of the real recordings labelled clean (whose parts are clean too) alone: 0.898 / 0.903 /"
-        " 0.078, with the uniform kinds' and the simulator's: 0.901 / 0.902 / 0.071. The MAE"
-        " improves, the real-label AUC does not; not kept yet (the MAE target is met; it would need its own"
-        " nested check).",
-        "",
-        "Where the plateau's errors lie, and three more tries (the committed 4-family average fixed, pooled"
-        " out-of-fold over the same 5 fold assignments, AUC full / crops / MAE against 0.905 / 0.896 /"
-        " 0.081):",
-        "* misranked pairs (first assignment): half of them (338 of 677) involve the 22 poor recordings of"
-        " 3-6 s, which score 0.48 on average against 0.33-0.38 for longer poor ones; good recordings score"
-        " 0.62-0.65 at every length;",
-        "* other window rules for scoring (windows of 1.5-4 s every 0.5-1 s, aggregated by the minimum,"
-        " the 0.1, 0.25 or 0.5 quantile): 2 s every 1 s at the 0.1 quantile 0.907 / 0.891 / 0.092, 2 s"
-        " every 0.5 s at 0.1 0.904 / 0.886 / 0.094, 3 s every 1 s at 0.25 0.901 / 0.896 / 0.081, 1.5 s"
-        " 0.79-0.82, 4 s 0.890-0.896; none beats the committed 3 s every 3 s at 0.25 on both targets;",
-        "* multiple-instance rows: each poor training recording's lowest-scoring 3 s window as an extra"
-        " row with its label: 0.903 / 0.899 / 0.084; with every window of the clean ones too: 0.897 /"
-        " 0.903 / 0.082;",
-        "* keeping the 25, 40 or 60 features an ExtraTrees model of the training fold ranks first:"
-        " 0.895 / 0.880 / 0.080, 0.899 / 0.890 / 0.080, 0.901 / 0.892 / 0.080.",
-        "",
-        "None is kept: each lies within the +-0.007 spread over fold assignments, and the 95 % interval of"
-        " the pooled AUC over these 111 patients is about +-0.05 wide.",
-    ],
-    "lung": [
-        "Measured with a fixed ExtraTrees model on cached features, leave-one-patient-out CV (pooled"
-        " out-of-fold MAE; the same fixed model on the previous features and corpus: 0.163 pooled, 0.138"
-        " mean of folds):",
-        "* `dropout_frac` fixed (its median reference made a mostly-dropped recording score near 0) and"
-        " new level detectors (`tonal_prom`/`tonal_share` for hum, `hf_burst_share` for rub,"
-        " `hi_band_loss` for muffling): 0.163 -> 0.145 (with 24 copies per crop);",
-        "* 48 degraded copies per 7 s of source instead of 12: 0.145 -> 0.120; 96: no further gain;",
-        "* only the level detectors as inputs (`--features detectors`, dropping absolute spectral shape"
-        " that reads the chest piece): 0.120 -> 0.096;",
-        "* degrading at the 4 kHz working rate (white noise of `muffle` made at 44.1 kHz lost ~10 dB when"
-        " resampled): muffle MAE 0.16 -> 0.085;",
-        "* `lost_frac`: 0.096 -> 0.087 (clip 0.079 -> 0.058, dropout 0.092 -> 0.074);",
-        "* SNR measured inside the 200-1000 Hz band (all additive kinds, or real noise only): worse (0.131"
-        " and 0.110 with detectors), not kept; stronger device recolouring (tilt +-1.0, +-1.5): split"
-        " better, CV unchanged, not kept; HistGradientBoosting, additive HGB, KNN, SVR, RF: no better than"
-        " ExtraTrees; balancing patients' weights: no change.",
-        "* per-kind MAE that remains high: real noise (heart over lung) 0.13-0.14 and ambient 0.10.",
-        "* the heart model's beat-synchrony and click features (27, added later) as extra lung inputs:"
-        " leave-one-patient-out MAE 0.095 -> 0.107 (all), 0.119 (click statistics), 0.095 (periodicity"
-        " ones); not used by the lung model.",
-        "* of those, the heart-leak detectors only (periodicity of the 25-100 and 100-200 Hz envelopes at"
-        " the heart cycle, `bandper_25_100_*`, `bandper_100_200_*`): mean of folds 0.081 -> 0.075, pooled"
-        " 0.093 -> 0.086, real noise (heart over lung) 0.139 -> 0.120 (kept, in `LUNG_DETECTORS`); adding"
-        " breathing periodicity (`inband_mod_breath`, `periodicity_lung`, `acf_max_lung`, `sdr_lung`),"
-        " `sync_200_400` or `st_periodicity_hr` on top: 0.074-0.079, no gain; not kept;",
-        "* random device equalisation of the sources (smooth gain over 25-3200 Hz, sd 4 or 8 dB per octave"
-        " point, optionally a steep low-pass at 0.8-2 kHz) on top of the tilt: mean of folds 0.079-0.084"
-        " against 0.081 (within noise); not kept. Patient 104 is the only Litt3200 patient (6 of the 10"
-        " recordings, almost no power above 1.5 kHz) and 105 the only tracheal recording (most power at"
-        " 1-1.5 kHz): leave-one-patient-out asks the model about a device it has never heard;",
-        "* averaging ExtraTrees with HistGradientBoosting or RandomForest: 0.076-0.077 against 0.075 for"
-        " ExtraTrees alone (`select_model` keeps the lowest inner-CV MAE for lung);",
-        "* TPOT budget, with the heart-leak detectors and leave-one-patient-out inner folds (split / mean of"
-        " folds / pooled / pooled over 5 assignments): `--generations 8 --population 16` chose RandomForest"
-        " + ExtraTrees, 0.104 / 0.077 / 0.088 / 0.088; `--generations 20 --population 24` (this budget;"
-        " all 20 generations started within the time limit) chose ExtraTrees, 0.104 / 0.070 / 0.081 /"
-        " 0.082 before the augmented copies below; the same"
-        " budget cut at 15 min by `--max-time-mins` 0.104 / 0.072 / 0.082 / 0.084.",
-        "* training-only augmented copies (`--n-augment`), the ExtraTrees pipeline above fixed, scored"
-        " leave-one-patient-out on an independent evaluation corpus (seed 7, 144 copies per crop, +-3"
-        " dB/octave): without them 0.084; 96 more copies at +-3 dB/octave 0.077, 144 more 0.081; 96 at"
-        " +-9 dB/octave 0.067-0.070 (two draws), +-12 dB/octave 0.069, 192 copies at +-9 dB/octave 0.067;"
-        " simulator Spearman 0.98 throughout. Kept: 96 at +-9 dB/octave (`AUGMENT_TILT`). Recolouring"
-        " the evaluated copies at +-9 dB/octave as well (the earlier trial above) makes the test itself"
-        " harder: 0.075 on those copies with 96 per crop. With the same TPOT search refitted on them"
-        " (the previous model): split 0.104 -> 0.088, mean of folds 0.070 -> 0.057, pooled 0.081 -> 0.067,"
-        " over 5 assignments 0.082 -> 0.067 +- 0.0005; simulator sweep Spearman 0.977; the model file grows"
-        " from 2.5 to 6.9 MB (deeper trees), scoring time about the same;",
-        "* reproducing the model: the previous one (MinMaxScaler + ExtraTrees, figures just above) was made"
-        " by an earlier version of the code, and its command no longer gave it. This model is what the"
-        " command gives now. Three runs chose the same pipeline, with identical trees and figures: one at"
-        " `--max-time-mins 40` beside another job, two at 120 side by side on the 2 cores (73 min each, no"
-        " pipeline cut by the clock or timed out). Split 0.088 -> 0.090, mean of folds 0.057 ->"
-        " 0.058, pooled 0.067 both, over 5 assignments 0.0668 -> 0.0677 +- 0.0007, simulator sweep Spearman"
-        " 0.977 -> 0.982, model file 6.9 -> 4.6 MB. The limit is now 120 min so that the generations, not"
-        " the clock, end the search on a slower or busier machine.",
-    ],
-}
+    return nest, lines, more
 
 
 def _db_per_octave(tilt: float) -> str:
@@ -590,81 +401,106 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def write_model_card(path: Path, rep: dict[str, Any]) -> None:
-    """Write the markdown card for a training report from :func:`auscultate.estimators.train.train`."""
+METRIC_KEYS = (
+    "auc_real",
+    "auc_real_scorable",
+    "n_real_flagged",
+    "auc_crop4",
+    "auc_real_normal",
+    "auc_real_murmur",
+    "mae_real",
+    "mae_degraded",
+    "auc_weak_circor",
+    "spearman_weak_segfrac",
+    "spearman_sim_sweep",
+    "mae_sim_sweep",
+    "spearman_sim_mixed",
+    "mae_sim",
+    "n_real",
+    "n_crop4",
+    "n_degraded",
+)
+"""The held-out metrics tabulated against the two baselines."""
+
+INTENDED_USE = {
+    "heart": (
+        "Scores how usable a heart-sound recording is, as the robotic exam needs it: the quality is the"
+        " feedback its Bayesian optimisation uses to choose where to place the stethoscope next and when"
+        " a location is good enough. It judges the recording, not the heart: it detects no murmur or"
+        " disease and must not be used to. It was trained and checked on public recordings made by hand"
+        " with clinical stethoscopes (PASCAL, CirCor; ICBHI lung sounds as noise) and on the simulator,"
+        " never on recordings from the robot's own stethoscope."
+    ),
+    "lung": (
+        "Scores how usable a lung-sound recording is, as the robotic exam needs it: the quality is the"
+        " feedback its Bayesian optimisation uses to choose where to place the stethoscope next and when"
+        " a location is good enough. It judges the recording, not the lungs: crackles and wheezes count"
+        " as lung sound, and it detects no disease. No real lung quality labels exist here: it learnt"
+        " from graded degradations of 10 ICBHI recordings (5 patients) and the simulator, and was never"
+        " checked on recordings from the robot's own stethoscope."
+    ),
+}
+"""What each model is for, and what it must not be used for."""
+
+SEEN_WHEN_FIXED = {"heart": (1, 2, 3)}
+"""Fold assignment seeds of the nested CV whose held-out figures were seen when the heart model's
+``--selection average`` rule was fixed (the later ones were not)."""
+
+
+def _clean_note(s: str, nested: dict[str, Any] | None) -> str:
+    """Which figures are not independent evidence, because a choice of the procedure saw them."""
+    if s == "lung":
+        return (
+            "**Not independent evidence.** The training-only augmentation (`--n-augment`, recoloured"
+            f" copies up to +-{_db_per_octave(AUGMENT_TILT)} dB/octave) was tuned leave-one-patient-out on"
+            " the same 5 patients whose figures meet the 0.0733 target here, so those figures are"
+            " optimistic; only recordings of other patients and devices can confirm it."
+        )
+    seen = SEEN_WHEN_FIXED.get(s, ())
+    runs = (nested or {}).get("assignments") or []
+    auc = {a.get("fold_seed"): (a.get("pooled") or {}).get("auc_real") for a in runs}
+    ivs: dict[Any, dict[str, Any]] = {}
+    for a in runs:
+        ci = (a.get("pooled_intervals") or {}).get("auc_real")
+        if isinstance(ci, dict):
+            ivs[a.get("fold_seed")] = ci
+
+    def figs(seeds: list[Any]) -> str:
+        return ", ".join(_fmt(auc[k]) for k in seeds if auc.get(k) is not None)
+
+    before, after = [k for k in auc if k in seen], [k for k in auc if k not in seen]
+    iv = [f"seed {k}: [{ivs[k]['lo']:.3f}, {ivs[k]['hi']:.3f}]" for k in after if k in ivs]
+    text = (
+        "**Not independent evidence.** The selection rule (`--selection average`, the mean of TPOT's best"
+        " families) was chosen after seeing the nested CV's held-out figures of fold assignments "
+        + ", ".join(str(k) for k in seen)
+        + (f" (pooled AUC {figs(before)})" if before else "")
+        + ", so those are not independent evidence for it"
+    )
+    if after:
+        text += f"; assignments {', '.join(str(k) for k in after)} ({figs(after)}) had not been seen when it was fixed"
+        text += f" (95 % patient-bootstrap interval {'; '.join(iv)})" if iv else ""
+    return text + "."
+
+
+def _table(rows: list[dict[str, Any]], cols: tuple[str, ...]) -> list[str]:
+    """A reliability table (``lo``, ``hi``, ``n``, ``mean_score``, ``frac_good`` rows)."""
+    out = ["| " + " | ".join(cols) + " |", "|" + " --- |" * len(cols)]
+    for r in rows:
+        out.append(
+            f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
+        )
+    return out
+
+
+RELIABILITY_COLS = ("score bin", "n", "mean score", "share labelled good")
+
+
+def _data_lines(rep: dict[str, Any]) -> list[str]:
+    """The training data, its labels, the split and the data hashes."""
     s = rep["structure"]
-    m, lin, con = rep["model"], rep["baseline_linear"], rep["baseline_constant"]
-    nested, nested_lines = _nested_section(Path(path).parent / f"nested_{s}.json", rep)
-    keys = [
-        "auc_real",
-        "auc_real_scorable",
-        "n_real_flagged",
-        "auc_crop4",
-        "auc_real_normal",
-        "auc_real_murmur",
-        "mae_real",
-        "mae_degraded",
-        "auc_weak_circor",
-        "spearman_weak_segfrac",
-        "spearman_sim_sweep",
-        "mae_sim_sweep",
-        "spearman_sim_mixed",
-        "mae_sim",
-        "n_real",
-        "n_crop4",
-        "n_degraded",
-    ]
-    win = rep.get("windows")
-    lines = [
-        f"# Model card: {s} sound-quality estimator",
-        "",
-        f"File: `estimators/models/{s}.joblib` (joblib dict; `pipeline` is a fitted scikit-learn Pipeline or",
-        "an unweighted VotingRegressor of Pipelines; it loads without TPOT). Output: quality in [0, 1]",
-        "(clipped); flags `silent`, `clipped`, `too_short` give 0.",
-        *(
-            [
-                "",
-                f"Scored by windows: a recording's quality is the {win['quantile']:g} quantile of the scores of"
-                f" its {win['seconds']:g} s windows (one every {win['hop']:g} s, the last ending at the",
-                f"recording's end; a recording of at most {win['seconds']:g} s is scored whole). It is"
-                " pre-processed once; each window's features are computed on its slice. The model is fitted"
-                " on whole-recording rows; every figure below scores recordings by windows, as the run time"
-                " does (`meta['windows']` in the model file).",
-            ]
-            if win
-            else []
-        ),
-        "",
-        "## How it was made",
-        "",
-        f"Command: `{rep['command']}`",
-        "",
-        f"Model (chosen from TPOT's search, see *Model selection*): `{rep['pipeline']}`",
-        "",
-        *_selection_lines(rep.get("selection") or {}, int(rep.get("n_augment") or 0)),
-        f"Budget: {rep['budget']}, seed {rep['seed']}. The paper used generations 100, population 100",
-        "(`--paper-budget`).",
-        "",
-        "Pre-processing: resample to 4 kHz, spectral-gating noise reduction (noisereduce, stationary,",
-        f"n_fft 256), zero-phase Butterworth band-pass ({'50-250' if s == 'heart' else '200-1000'} Hz).",
-        "",
-        "Features computed (formulas and sources in `estimators/features.py`): "
-        + ", ".join(f"`{n}`" for n in FEATURE_NAMES),
-        "",
-        "Features this model uses: "
-        + (
-            "all of them."
-            if list(rep.get("features_used", FEATURE_NAMES)) == list(FEATURE_NAMES)
-            else ", ".join(f"`{n}`" for n in rep["features_used"])
-            + " (`--features detectors`: the degradation level detectors only; the absolute spectral"
-            " shape features read the ICBHI chest piece more than the quality, see `LUNG_DETECTORS`)."
-        ),
-        "",
-        "## Training data and labels",
-        "",
-    ]
     if s == "heart":
-        lines += [
+        lines = [
             "* **Real labels**: PASCAL set_b clean (`normal`, `murmur`) -> 0.8, noisy (`noisynormal`,",
             "  `noisymurmur`) -> 0.25; set_a `artifact` -> 0.25, `normal` -> 0.8. Full recordings and centre 4 s crops.",
             "* **Graded degradations** (continuous labels `0.8 * (1 - level)`): PASCAL-clean set_b and CirCor",
@@ -674,7 +510,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
             "* **Weak labels (evaluation only)**: CirCor `Murmur = Unknown` and `segmented_fraction`.",
         ]
     else:
-        lines += [
+        lines = [
             "* **No real lung quality labels** are at hand. ICBHI 2017 recordings are taken as clean sources",
             "  (quality 0.8) and **graded degradations** of them give continuous labels `0.8 * (1 - level)`: real",
             "  noise (PASCAL clean heart recordings = heart over lung), pink ambient noise, rub, motor hum,",
@@ -700,82 +536,15 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         "Data hashes (sha256; `SHA256SUMS` covers every file of the bundle):",
         "",
     ]
-    lines += [f"* `{k}`: `{v}`" for k, v in rep["data_hashes"].items()]
-    lines += [
-        "",
-        "## Held-out metrics (patients not trained on)",
-        "",
-        "| metric | model | linear (StandardScaler+RidgeCV) | constant |",
-        "| --- | --- | --- | --- |",
-    ]
-    for k in keys:
-        if k in m or k in lin:
-            lines.append(f"| {k} | {_fmt(m.get(k))} | {_fmt(lin.get(k))} | {_fmt(con.get(k))} |")
-    cvr = rep.get("group_cv") or {}
-    if cvr.get("folds"):
-        lines += [
-            "",
-            f"### Patient-grouped {cvr['k']}-fold cross-validation of the same pipeline (refit per fold)",
-            "",
-            "| metric | mean | std | per fold |",
-            "| --- | --- | --- | --- |",
-        ]
-        for key in CV_KEYS:
-            if cvr.get(f"{key}_mean") is None:
-                continue
-            per = ", ".join(_fmt(f.get(key)) for f in cvr["folds"])
-            lines.append(f"| {key} | {_fmt(cvr[f'{key}_mean'])} | {_fmt(cvr[f'{key}_std'])} | {per} |")
-    if m.get("mae_degraded_by_kind"):
-        lines += [
-            "",
-            "MAE on degradations by kind (model): "
-            + ", ".join(f"{k} {v:.3f}" for k, v in m["mae_degraded_by_kind"].items()),
-        ]
-    if m.get("reliability"):
-        lines += [
-            "",
-            "### Reliability on real labels (held-out)",
-            "",
-            "| score bin | n | mean score | share labelled good |",
-            "| --- | --- | --- | --- |",
-        ]
-        for r in m["reliability"]:
-            lines.append(
-                f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
-            )
-    lines += [
-        "",
-        "### Permutation importance (held-out rows, increase in MAE when a feature is shuffled)",
-        "",
-        "| feature | mean | std |",
-        "| --- | --- | --- |",
-    ]
-    for name, mean, std in rep["importance"]:
-        lines.append(f"| {name} | {mean:.4f} | {std:.4f} |")
+    return lines + [f"* `{k}`: `{v}`" for k, v in rep["data_hashes"].items()]
+
+
+def _targets_lines(rep: dict[str, Any], nested: dict[str, Any] | None) -> list[str]:
+    """The targets table: each target on the split, the grouped CV and the nested CV, with intervals."""
+    s = rep["structure"]
+    m = rep["model"]
     cv_ = rep.get("group_cv") or {}
     pool = cv_.get("pooled") or {}
-    if cv_.get("pooled_reliability"):
-        lines += [
-            "",
-            "### Reliability on real labels (pooled out-of-fold, grouped CV: every recording scored by a"
-            " model that did not train on its patient)",
-            "",
-            "| score bin | n | mean score | share labelled good |",
-            "| --- | --- | --- | --- |",
-        ]
-        for r in cv_["pooled_reliability"]:
-            lines.append(
-                f"| {r['lo']:.1f}-{r['hi']:.1f} | {r['n']} | {_fmt(r['mean_score'])} | {_fmt(r['frac_good'])} |"
-            )
-    if pool.get("mae_degraded_by_kind"):
-        lines += [
-            "",
-            "MAE on degradations by kind (pooled out-of-fold, grouped CV): "
-            + ", ".join(f"{k} {v:.3f}" for k, v in pool["mae_degraded_by_kind"].items()),
-        ]
-    lines += nested_lines
-    lines += ["", "## Targets (issue 4) and where this model stands", ""]
-
     rpt = cv_.get("repeated") or {}
 
     def _rep(key: str) -> str:
@@ -833,7 +602,7 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
         if nested
         else ""
     )
-    lines += [
+    lines = [
         "| target | required | held-out split (25 % of patients) | grouped CV, mean of folds |"
         f" grouped CV, pooled out-of-fold | pooled, mean +- std over {rpt.get('n', 'n/a')} fold"
         f" assignments |{ncol}",
@@ -846,12 +615,246 @@ def write_model_card(path: Path, rep: dict[str, Any]) -> None:
     ]
     if rep.get("model_intervals") or cv_.get("pooled_intervals"):
         lines += ["", INTERVALS_NOTE]
-    lines += ["", _limits(s, rep, nested), "", "### What was tried for issue 4's targets", ""]
-    lines += TRIED[s]
-    lines += ["", "## Package versions", ""]
-    lines += [f"* {k} {v}" for k, v in rep["versions"].items()]
-    lines += ["", "## Data licenses and attribution", "", LICENSES]
-    Path(path).write_text("\n".join(lines) + "\n")
+    return lines
+
+
+CARD_METRIC_KEYS = ("auc_real", "auc_crop4", "mae_degraded", "spearman_sim_sweep", "n_real", "n_degraded")
+"""The held-out metrics the card compares with the baselines (the targets' and the counts)."""
+
+
+def _baseline_lines(rep: dict[str, Any], keys: tuple[str, ...]) -> list[str]:
+    """The model's held-out figures beside the linear and constant baselines' (metrics with a value)."""
+    m, lin, con = rep["model"], rep["baseline_linear"], rep["baseline_constant"]
+    lines = ["| metric | model | linear (StandardScaler+RidgeCV) | constant |", "| --- | --- | --- | --- |"]
+    for k in keys:
+        if m.get(k) is not None or lin.get(k) is not None:
+            lines.append(f"| {k} | {_fmt(m.get(k))} | {_fmt(lin.get(k))} | {_fmt(con.get(k))} |")
+    return lines
+
+
+def render_card(
+    rep: dict[str, Any],
+    nested: dict[str, Any] | None = None,
+    *,
+    nested_name: str | None = None,
+    nested_error: str | None = None,
+    details: str | None = None,
+    studies: str | None = None,
+) -> str:
+    """The model card (Markdown) of a training report (:func:`auscultate.estimators.train.train`): intended
+    use, data, metrics with intervals, limitations, how to retrain, licenses. No I/O.
+
+    ``nested``: the nested CV report (:mod:`auscultate.estimators.nested`, file ``nested_name``), shown
+    beside the report's figures when made with the same settings; ``nested_error``: why its file could
+    not be read. The card links to ``details`` (:func:`render_details`, default
+    ``DETAILS_<structure>.md``) and to ``studies``, the experiment diary (``STUDIES_<structure>.md``)."""
+    s = rep["structure"]
+    nested_name = nested_name or f"nested_{s}.json"
+    details = details or f"DETAILS_{s}.md"
+    studies = studies or f"STUDIES_{s}.md"
+    nest, nested_lines, _ = _nested_section(nested, rep, nested_name, nested_error, details)
+    win = rep.get("windows")
+    sel = rep.get("selection") or {}
+    chosen = sel.get("chosen")
+    lines = [
+        f"# Model card: {s} sound-quality estimator",
+        "",
+        f"Every figure is from `report_{s}.json`" + (f" and `{nested_name}`" if nest else "") + ";"
+        f" the tables behind them (per fold, reliability, feature importance, model selection) are in"
+        f" [{details}]({details}), and what was tried on the way, with its figures, in [{studies}]({studies}).",
+        "",
+        "## Intended use",
+        "",
+        INTENDED_USE.get(s, ""),
+        "",
+        f"File: `estimators/models/{s}.joblib` (joblib dict; `pipeline` is a fitted scikit-learn Pipeline or",
+        "an unweighted VotingRegressor of Pipelines; it loads without TPOT). Output: quality in [0, 1]",
+        "(clipped); flags `silent`, `clipped`, `too_short` give 0.",
+        *(
+            [
+                "",
+                f"Scored by windows: a recording's quality is the {win['quantile']:g} quantile of the scores of"
+                f" its {win['seconds']:g} s windows (one every {win['hop']:g} s, the last ending at the",
+                f"recording's end; a recording of at most {win['seconds']:g} s is scored whole). It is"
+                " pre-processed once; each window's features are computed on its slice. The model is fitted"
+                " on whole-recording rows; every figure below scores recordings by windows, as the run time"
+                " does (`meta['windows']` in the model file).",
+            ]
+            if win
+            else []
+        ),
+        "",
+        "## Training data and labels",
+        "",
+        *_data_lines(rep),
+        "",
+        "## Metrics",
+        "",
+        "### Targets (issue 4) and where this model stands",
+        "",
+        *_targets_lines(rep, nest),
+        *nested_lines,
+        "",
+        "### Held-out split against two baselines fitted on the same rows (all metrics: details)",
+        "",
+        *_baseline_lines(rep, CARD_METRIC_KEYS),
+    ]
+    lines += [
+        "",
+        "## Limitations",
+        "",
+        _limits(s, rep, nest),
+        "",
+        _clean_note(s, nest),
+        "",
+        "## How to retrain",
+        "",
+        f"Command: `{rep['command']}`",
+        "",
+        f"Budget: {rep['budget']}, seed {rep['seed']}. The paper used generations 100, population 100"
+        " (`--paper-budget`)." + _search_sentence(sel),
+        "",
+        "Model: "
+        + (
+            f"{sel.get('rule')}: **{' + '.join(chosen)}**"
+            if isinstance(chosen, list)
+            else str(sel.get("rule", "TPOT's pick"))
+        )
+        + f" (the pipeline and the selection table: [{details}]({details})).",
+        "",
+        f"The nested CV of the whole procedure with the same options: `{_nested_command(rep)}`"
+        " (`--assignments N` for more fold assignments). Re-render this card and its details from the"
+        f" reports, without retraining: `python -m auscultate.estimators.card estimators/models/report_{s}.json"
+        f" estimators/models/MODEL_CARD_{s}.md`.",
+        "",
+        "Package versions: " + ", ".join(f"{k} {v}" for k, v in rep["versions"].items()) + ".",
+        "",
+        "## Data licenses and attribution",
+        "",
+        LICENSES,
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def render_details(
+    rep: dict[str, Any],
+    nested: dict[str, Any] | None = None,
+    *,
+    nested_name: str | None = None,
+    card: str | None = None,
+) -> str:
+    """The figure tables behind the model card (Markdown): the model and its selection, features,
+    per-fold CV, reliability, MAE by degradation kind, permutation importance and the nested CV's
+    candidates. No I/O; ``card``: the card's file name it links back to."""
+    s = rep["structure"]
+    nested_name = nested_name or f"nested_{s}.json"
+    card = card or f"MODEL_CARD_{s}.md"
+    m = rep["model"]
+    nest, _, nested_details = _nested_section(nested, rep, nested_name, details=card)
+    cvr = rep.get("group_cv") or {}
+    pool = cvr.get("pooled") or {}
+    lines = [
+        f"# Figures behind the {s} model card",
+        "",
+        f"Rendered with [{card}]({card}) from `report_{s}.json`"
+        + (f" and `{nested_name}`" if nest else "")
+        + ".",
+        "",
+        "## Held-out metrics (patients not trained on)",
+        "",
+        *_baseline_lines(rep, METRIC_KEYS),
+        "",
+        "## The model",
+        "",
+        f"Model (chosen from TPOT's search, see *Model selection*): `{rep['pipeline']}`",
+        "",
+        *_selection_lines(rep.get("selection") or {}, int(rep.get("n_augment") or 0)),
+        "Pre-processing: resample to 4 kHz, spectral-gating noise reduction (noisereduce, stationary,",
+        f"n_fft 256), zero-phase Butterworth band-pass ({'50-250' if s == 'heart' else '200-1000'} Hz).",
+        "",
+        "Features computed (formulas and sources in `estimators/features.py`): "
+        + ", ".join(f"`{n}`" for n in FEATURE_NAMES),
+        "",
+        "Features this model uses: "
+        + (
+            "all of them."
+            if list(rep.get("features_used", FEATURE_NAMES)) == list(FEATURE_NAMES)
+            else ", ".join(f"`{n}`" for n in rep["features_used"])
+            + " (`--features detectors`: the degradation level detectors only; the absolute spectral"
+            " shape features read the ICBHI chest piece more than the quality, see `LUNG_DETECTORS`)."
+        ),
+    ]
+    if cvr.get("folds"):
+        lines += [
+            "",
+            f"## Patient-grouped {cvr['k']}-fold cross-validation of the same pipeline (refit per fold)",
+            "",
+            "| metric | mean | std | per fold |",
+            "| --- | --- | --- | --- |",
+        ]
+        for key in CV_KEYS:
+            if cvr.get(f"{key}_mean") is None:
+                continue
+            per = ", ".join(_fmt(f.get(key)) for f in cvr["folds"])
+            lines.append(f"| {key} | {_fmt(cvr[f'{key}_mean'])} | {_fmt(cvr[f'{key}_std'])} | {per} |")
+    lines += ["", "## Held-out split and pooled CV: reliability, degradation kinds, feature importance"]
+    if m.get("mae_degraded_by_kind"):
+        lines += [
+            "",
+            "MAE on degradations by kind (model): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in m["mae_degraded_by_kind"].items()),
+        ]
+    if pool.get("mae_degraded_by_kind"):
+        lines += [
+            "",
+            "MAE on degradations by kind (pooled out-of-fold, grouped CV): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in pool["mae_degraded_by_kind"].items()),
+        ]
+    if m.get("reliability"):
+        lines += [
+            "",
+            "### Reliability on real labels (held-out)",
+            "",
+            *_table(m["reliability"], RELIABILITY_COLS),
+        ]
+    if cvr.get("pooled_reliability"):
+        lines += [
+            "",
+            "### Reliability on real labels (pooled out-of-fold, grouped CV: every recording scored by a"
+            " model that did not train on its patient)",
+            "",
+            *_table(cvr["pooled_reliability"], RELIABILITY_COLS),
+        ]
+    lines += [
+        "",
+        "### Permutation importance (held-out rows, increase in MAE when a feature is shuffled)",
+        "",
+        "| feature | mean | std |",
+        "| --- | --- | --- |",
+    ]
+    for name, mean, std in rep["importance"]:
+        lines.append(f"| {name} | {mean:.4f} | {std:.4f} |")
+    lines += nested_details
+    return "\n".join(lines) + "\n"
+
+
+def write_model_card(path: Path, rep: dict[str, Any]) -> None:
+    """Write the card of a training report (:func:`render_card`) and ``DETAILS_<structure>.md`` beside
+    it (:func:`render_details`), with the ``nested_<structure>.json`` beside it when there is one."""
+    import json
+
+    path = Path(path)
+    s = rep["structure"]
+    file = path.parent / f"nested_{s}.json"
+    nested, error = None, None
+    if file.is_file():
+        try:
+            nested = json.loads(file.read_text())
+        except (OSError, ValueError) as exc:
+            error = str(exc)
+    details = f"DETAILS_{s}.md"
+    path.write_text(render_card(rep, nested, nested_name=file.name, nested_error=error, details=details))
+    (path.parent / details).write_text(render_details(rep, nested, nested_name=file.name, card=path.name))
 
 
 def main(argv: list[str] | None = None) -> int:

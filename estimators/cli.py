@@ -5,11 +5,12 @@ Bad input prints one line ``error: ...`` to stderr and exits with code 2 (no tra
 
 from __future__ import annotations
 
+import inspect
 import json
 import sys
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import typer
 
@@ -43,71 +44,45 @@ def _fail(msg: str) -> None:
     raise typer.Exit(code=2)
 
 
-@app.command()
-def train(
-    structure: Annotated[StructureOpt, typer.Option(help="heart or lung")],
-    data: Annotated[Path, typer.Option(help="data root in the shared/data layout")] = DEFAULT_DATA,
-    out: Annotated[Path, typer.Option(help="output folder for <structure>.joblib and its model card")] = Path(
-        "estimators/models"
-    ),
-    generations: int = 5,
-    population: int = 20,
-    cv: int = 4,
-    max_time_mins: float = 6.0,
-    n_jobs: int = 1,
-    seed: int = 0,
-    n_degrade: Annotated[
-        int | None, typer.Option(help="degraded copies per source crop (6 heart, 48 lung)")
-    ] = None,
-    n_sim: int = 150,
-    labeled: Annotated[
-        Path | None, typer.Option(help="folder of WAVs with labels.csv (file,quality)")
-    ] = None,
-    paper_budget: Annotated[
-        bool, typer.Option(help="generations 100, population 100 as in the paper")
-    ] = False,
-    window_seconds: Annotated[
-        float | None,
-        typer.Option(help="score by windows this long, lower quartile (3 heart; 0 = whole recordings, lung)"),
-    ] = None,
-    selection: Annotated[
-        str | None,
-        typer.Option(
-            help="choose among TPOT's best families by 'average' (their mean; heart default) or 'inner-cv'"
-            " (the training patients' inner CV; lung default)"
-        ),
-    ] = None,
-    nested_folds: Annotated[
-        int,
-        typer.Option(
-            help="instead of training, evaluate the whole procedure by nested patient-grouped CV with this"
-            " many outer folds (TPOT rerun per fold; writes <out>/nested_<structure>.json, no model)"
-        ),
-    ] = 0,
-) -> None:
+def train(**opts: Any) -> None:
     """Train a quality estimator with TPOT and write the model, its report and model card."""
-    from .nested import main as nested_main
-    from .train import main as train_main
+    from .nested import run_nested
+    from .spec import NestedSpec, TrainSpec, options, to_argv
+    from .train import run_train
 
-    argv = [
-        "--structure", structure.value, "--data", str(data), "--out", str(out),
-        "--generations", str(generations), "--population", str(population), "--cv", str(cv),
-        "--max-time-mins", str(max_time_mins), "--n-jobs", str(n_jobs), "--seed", str(seed),
-        "--n-sim", str(n_sim),
-    ]  # fmt: skip
-    if n_degrade is not None:
-        argv += ["--n-degrade", str(n_degrade)]
-    if labeled is not None:
-        argv += ["--labeled", str(labeled)]
-    if paper_budget:
-        argv.append("--paper-budget")
-    if window_seconds is not None:
-        argv += ["--window-seconds", str(window_seconds)]
-    if selection is not None:
-        argv += ["--selection", selection]
-    rc = nested_main([*argv, "--outer-folds", str(nested_folds)]) if nested_folds else train_main(argv)
+    outer = opts.pop("nested_folds")
+    if outer:
+        nspec = NestedSpec(outer_folds=outer, **opts)
+        rc = run_nested(nspec, "python -m auscultate.estimators.nested " + " ".join(to_argv(nspec)))
+    else:
+        spec = TrainSpec(**{o.name: opts[o.name] for o in options(TrainSpec)})
+        rc = run_train(spec, "python -m auscultate.estimators.train " + " ".join(to_argv(spec)))
     if rc:
         raise typer.Exit(code=rc)
+
+
+def _train_signature() -> inspect.Signature:
+    """``train``'s options: every field of the training spec, the nested CV's fold assignments, and
+    ``--nested-folds`` (0: train; K: the nested CV with K outer folds instead)."""
+    from .spec import NestedSpec, typer_parameters
+
+    nested_folds = inspect.Parameter(
+        "nested_folds",
+        inspect.Parameter.KEYWORD_ONLY,
+        default=0,
+        annotation=Annotated[
+            int,
+            typer.Option(
+                help="instead of training, evaluate the whole procedure by nested patient-grouped CV with"
+                " this many outer folds (TPOT rerun per fold; writes <out>/nested_<structure>.json, no model)"
+            ),
+        ],
+    )
+    return inspect.Signature([*typer_parameters(NestedSpec, skip=("outer_folds",)), nested_folds])
+
+
+cast(Any, train).__signature__ = _train_signature()
+app.command()(train)
 
 
 @app.command()

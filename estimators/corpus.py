@@ -22,7 +22,7 @@ audible noise for a 44.1 kHz source than for a 4 kHz one, an inconsistent label 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -41,6 +41,7 @@ __all__ = [
     "AUGMENT_TILT",
     "build_corpus",
     "split_groups",
+    "dataset_folds",
     "SimFn",
 ]
 
@@ -79,6 +80,22 @@ def split_groups(groups: list[str], test_fraction: float, seed: int) -> set[str]
         k = max(1, int(round(test_fraction * len(gs)))) if len(gs) > 1 else 0
         test.update(rng.permutation(gs)[:k].tolist())
     return test
+
+
+def dataset_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
+    """Fold per row: per dataset (group prefix), patients dealt round-robin into ``k`` folds (seeded).
+
+    A patient's rows share a fold. TPOT's inner CV, the report's grouped CV and the nested CV's outer
+    folds all use it (with 5 ICBHI patients and ``k=5`` it is leave-one-patient-out)."""
+    rng = np.random.default_rng(seed)
+    fold_of: dict[str, int] = {}
+    by_prefix: dict[str, list[str]] = {}
+    for g in sorted(set(groups)):
+        by_prefix.setdefault(g.split("_", 1)[0], []).append(g)
+    for _, gs in sorted(by_prefix.items()):
+        for i, g in enumerate(rng.permutation(gs)):
+            fold_of[str(g)] = i % k
+    return np.array([fold_of[g] for g in groups])
 
 
 def _crop(x: np.ndarray, rate: int, seconds: float, rng: np.random.Generator) -> np.ndarray:

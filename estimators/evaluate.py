@@ -29,13 +29,16 @@ import numpy as np
 from scipy import stats
 from sklearn.metrics import roc_auc_score
 
+from .core import WindowRule
 from .corpus import Sample
 
 __all__ = [
     "CV_KEYS",
     "INTERVAL_KEYS",
+    "REPEATED_KEYS",
     "bootstrap_intervals",
     "evaluate_predictions",
+    "predict_scores",
     "reliability_table",
     "sim_sweep_spearman",
 ]
@@ -55,6 +58,31 @@ CV_KEYS: tuple[str, ...] = (
     "mae_sim",
 )
 """The metrics kept per fold of the patient-grouped CV (train) and tabulated in the model card."""
+
+REPEATED_KEYS = CV_KEYS[: CV_KEYS.index("mae_degraded") + 1]
+"""Pooled out-of-fold metrics reported over several fold assignments (``group_cv["repeated"]``): the
+real-label AUCs and the degradation MAE, the leading part of :data:`CV_KEYS`."""
+
+
+def predict_scores(
+    pipe: Any,
+    X: np.ndarray,
+    flagged: np.ndarray,
+    windows: Sequence[np.ndarray | None] | None = None,
+    rule: WindowRule | None = None,
+) -> np.ndarray:
+    """Scores of feature rows ``X`` by a fitted ``pipe``, clipped to [0, 1], flagged rows 0; with a window
+    ``rule``, each row's score is the rule's quantile of its ``windows`` rows' scores, as
+    :meth:`auscultate.estimators.core.QualityEstimator.score` computes it."""
+    if rule is None or windows is None:
+        p = np.clip(np.asarray(pipe.predict(X), dtype=float), 0.0, 1.0)
+    else:
+        rows = [np.asarray(w) for w in windows]
+        allp = np.clip(np.asarray(pipe.predict(np.vstack(rows)), dtype=float), 0.0, 1.0)
+        ends = np.cumsum([r.shape[0] for r in rows])
+        p = np.array([rule.aggregate(part) for part in np.split(allp, ends[:-1])])
+    p[flagged] = 0.0
+    return p
 
 
 def _spearman(a: np.ndarray, b: Sequence[float] | np.ndarray) -> float | None:

@@ -35,72 +35,23 @@ from typing import Any
 import numpy as np
 
 from .core import WindowRule
-from .corpus import Sample
-from .evaluate import CV_KEYS, bootstrap_intervals, evaluate_predictions
+from .corpus import Sample, dataset_folds
+from .evaluate import CV_KEYS, REPEATED_KEYS, bootstrap_intervals, evaluate_predictions, predict_scores
 from .features import FEATURE_NAMES, LUNG_DETECTORS
-from .train import (
-    REPEATED_KEYS,
-    Structure,
-    TrainError,
-    _data_hashes,
-    _dataset_folds,
-    _predict,
-    _versions,
-    build_parser,
-    check_arguments,
-    fit_procedure,
-    prepare_corpus,
-    procedure_kwargs,
-    tpot_notices_silenced,
-)
+from .provenance import SETTINGS, data_hashes, matches, package_versions
+from .spec import NestedSpec, build_parser, spec_from_args
+from .train import TrainError, check_arguments, fit_procedure, prepare_corpus, tpot_notices_silenced
 
-__all__ = ["nested_cv", "merge", "matches", "main", "SETTINGS", "HEADER_KEYS"]
-
-SETTINGS = ("seed", "n_augment", "windows", "budget", "data_hashes")
-"""Keys that must be equal in the nested report and the training report for the model card to show the
-nested figures beside the training report's (:func:`matches`)."""
+__all__ = ["nested_cv", "merge", "matches", "main", "run_nested", "SETTINGS", "HEADER_KEYS"]
 
 
-def matches(nested: dict[str, Any], report: dict[str, Any]) -> list[str]:
-    """The :data:`SETTINGS` in which a nested report differs from a training report (empty: same).
-
-    A budget without a ``selection`` entry was made before the rule could be chosen, by ``inner-cv``."""
-
-    def norm(rep: dict[str, Any], key: str) -> Any:
-        v = rep.get(key)
-        return {"selection": "inner-cv", **v} if key == "budget" and isinstance(v, dict) else v
-
-    return [k for k in SETTINGS if norm(nested, k) != norm(report, k)]
-
-
-def nested_cv(
-    structure: Structure,
-    data_root: Path | None,
-    outer_folds: int = 5,
-    generations: int = 5,
-    population: int = 20,
-    cv: int = 4,
-    max_time_mins: float = 6.0,
-    n_jobs: int = 1,
-    seed: int = 0,
-    n_degrade: int = 6,
-    n_sim: int = 150,
-    max_sources: int | None = None,
-    max_real: int | None = None,
-    labeled: Path | None = None,
-    sim_module: str | None = "auscultate.adapters.sim.sound",
-    features: str = "all",
-    families: int = 4,
-    selection_rule: str = "inner-cv",
-    n_augment: int = 0,
-    windows: WindowRule | None = None,
-    progress: bool = True,
-    command: str = "",
-    assignments: int = 1,
-    first_assignment: int = 0,
-) -> dict[str, Any]:
-    """Run the nested CV (module docstring) and return its report (no file written)."""
-    check_arguments(structure, data_root, features, selection_rule)
+def nested_cv(spec: NestedSpec, *, command: str = "", progress: bool = True) -> dict[str, Any]:
+    """Run the nested CV (module docstring) of the procedure ``spec`` gives and return its report (no
+    file written); ``command`` is recorded in it."""
+    structure, data_root, seed = spec.structure, spec.data_root, spec.seed
+    outer_folds, assignments, first_assignment = spec.outer_folds, spec.assignments, spec.first_assignment
+    features, windows = spec.feature_set, spec.window_rule()
+    check_arguments(structure, data_root, features, spec.selection_rule)
     if outer_folds < 2:
         raise TrainError(f"need at least 2 outer folds, got {outer_folds}")
     if assignments < 1 or first_assignment < 0:
@@ -110,21 +61,8 @@ def nested_cv(
     from rich.progress import Progress
     from sklearn.base import clone
 
-    sim_mod = importlib.import_module(sim_module) if sim_module else None
-    samples, X, flagged, win = prepare_corpus(
-        structure,
-        data_root,
-        seed=seed,
-        n_degrade=n_degrade,
-        n_sim=n_sim,
-        labeled=labeled,
-        max_sources=max_sources,
-        sim_module=sim_mod,
-        max_real=max_real,
-        n_augment=n_augment,
-        windows=windows,
-        progress=progress,
-    )
+    sim_mod = importlib.import_module(spec.sim) if spec.sim else None
+    samples, X, flagged, win = prepare_corpus(spec, sim_mod, windows, progress)
     groups = [s.group for s in samples]
     augmented = np.array([s.kind == "augmented" for s in samples])
     y = np.array([s.quality for s in samples])
@@ -134,7 +72,7 @@ def nested_cv(
         task = bar.add_task(f"nested CV ({structure}): outer folds", total=outer_folds * assignments)
         for r in range(assignments):
             fold_seed = seed + 1 + first_assignment + r
-            folds = _dataset_folds(groups, outer_folds, fold_seed)
+            folds = dataset_folds(groups, outer_folds, fold_seed)
             oof = np.full(len(samples), np.nan)
             coof: np.ndarray | None = None
             per_fold: list[dict[str, Any]] = []
@@ -144,25 +82,12 @@ def nested_cv(
                     bar.advance(task)
                     continue
                 pipe, selection, _ = fit_procedure(
-                    samples,
-                    X,
-                    flagged,
-                    folds != f,
-                    generations=generations,
-                    population=population,
-                    cv=cv,
-                    max_time_mins=max_time_mins,
-                    n_jobs=n_jobs,
-                    seed=seed,
-                    features=features,
-                    families=families,
-                    keep_table=True,
-                    selection_rule=selection_rule,
+                    samples, X, flagged, folds != f, spec=spec, keep_table=True
                 )
                 table = selection.pop("table", [])
                 idx = np.nonzero(te)[0]
                 widx = [win[int(i)] for i in idx] if win is not None else None
-                oof[idx] = _predict(pipe, X[idx], flagged[idx], widx, windows)
+                oof[idx] = predict_scores(pipe, X[idx], flagged[idx], widx, windows)
                 res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
                 # every candidate the selection weighed, fitted as the chosen one was and scored on the
                 # same held-out rows: what another selection rule would have given (no TPOT rerun)
@@ -224,22 +149,15 @@ def nested_cv(
         "structure": structure,
         "outer_folds": outer_folds,
         "seed": seed,
-        "n_degrade": n_degrade,
-        "n_augment": n_augment,
-        "n_sim": n_sim,
+        "n_degrade": spec.degrade_copies,
+        "n_augment": spec.augment_copies,
+        "n_sim": spec.n_sim,
         "features": features,
-        "families": families,
+        "families": spec.families,
         "windows": windows.as_dict() if windows is not None else None,
-        "budget": {
-            "generations": generations,
-            "population": population,
-            "cv": cv,
-            "max_time_mins": max_time_mins,
-            "families": families,
-            "selection": selection_rule,
-        },
-        "versions": _versions(),
-        "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},
+        "budget": spec.budget(),
+        "versions": package_versions(),
+        "data_hashes": data_hashes(data_root) if data_root is not None else {},
         "command": command,
     }
     return _summarize(header, runs)
@@ -337,7 +255,7 @@ def _predict_mean(
             return np.mean([np.asarray(m.predict(A), dtype=float) for m in members], axis=0)
 
     wsel = [np.asarray(w)[:, cols] for w in windows] if windows is not None else None  # type: ignore[union-attr]
-    return _predict(_Mean(), Xc, flagged, wsel, rule)
+    return predict_scores(_Mean(), Xc, flagged, wsel, rule)
 
 
 def _candidates_pooled(
@@ -400,46 +318,28 @@ def _write(rep: dict[str, Any], out: Path) -> None:
     out.write_text(json.dumps(rep, indent=1, default=str))
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["merge"]:
-        return merge_main(argv[1:])
-    p = build_parser()
-    p.prog = "python -m auscultate.estimators.nested"
-    p.description = __doc__.split("\n")[0]
-    p.add_argument("--outer-folds", type=int, default=5, help="patient-grouped outer folds (5)")
-    p.add_argument(
-        "--first-assignment",
-        type=int,
-        default=0,
-        help="start at this fold assignment (0: seed+1, the training report's first)",
-    )
-    p.add_argument(
-        "--assignments",
-        type=int,
-        default=1,
-        help="fold assignments (seeds seed+1, seed+2, ...: the training report's); each costs outer-folds TPOT runs",
-    )
-    args = p.parse_args(argv)
-    cmd = "python -m auscultate.estimators.nested " + " ".join(argv)
+def run_nested(spec: NestedSpec, command: str, *, progress: bool = True) -> int:
+    """Run the nested CV (:func:`nested_cv`) and write ``<out>/nested_<structure>.json``; a bad option is
+    one line ``error: ...`` on stderr and exit code 2, nothing written."""
     try:
-        rep = nested_cv(
-            args.structure,
-            None if args.no_data else args.data,
-            outer_folds=args.outer_folds,
-            assignments=args.assignments,
-            first_assignment=args.first_assignment,
-            command=cmd,
-            **procedure_kwargs(args),
-        )
+        rep = nested_cv(spec, command=command, progress=progress)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out) / f"nested_{args.structure}.json"
+    out = Path(spec.out) / f"nested_{spec.structure}.json"
     _write(rep, out)
     print(json.dumps({k: v for k, v in rep["pooled"].items() if not isinstance(v, dict)}, indent=1))
     print(f"wrote {out}", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["merge"]:
+        return merge_main(argv[1:])
+    prog = "python -m auscultate.estimators.nested"
+    args = build_parser(NestedSpec, prog, (__doc__ or "").split("\n")[0]).parse_args(argv)
+    return run_nested(spec_from_args(NestedSpec, args), f"{prog} " + " ".join(argv))
 
 
 if __name__ == "__main__":

@@ -18,26 +18,32 @@ on a loopback dask client (see PITFALLS.md).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import hashlib
 import importlib
-import importlib.metadata as md
 import json
 import math
-import platform
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from .core import MODELS_DIR, QualityEstimator, WindowRule, featurize, featurize_windows, save_model
-from .corpus import Sample, build_corpus, split_groups
-from .evaluate import CV_KEYS, bootstrap_intervals, evaluate_predictions, sim_sweep_spearman
+from .card import write_model_card
+from .core import QualityEstimator, WindowRule, featurize, featurize_windows, save_model
+from .corpus import Sample, build_corpus, dataset_folds, split_groups
+from .evaluate import (
+    CV_KEYS,
+    REPEATED_KEYS,
+    bootstrap_intervals,
+    evaluate_predictions,
+    predict_scores,
+    sim_sweep_spearman,
+)
 from .features import FEATURE_NAMES, LUNG_DETECTORS
+from .provenance import data_hashes, package_versions
+from .spec import SELECTION_RULES, Structure, TrainSpec, build_parser, spec_from_args
 
 __all__ = [
     "TrainError",
@@ -46,15 +52,14 @@ __all__ = [
     "fit_procedure",
     "fit_tpot",
     "tpot_notices_silenced",
+    "group_cv",
     "prepare_corpus",
-    "procedure_kwargs",
+    "run_train",
     "train",
     "main",
     "REGRESSORS",
     "SCALERS",
 ]
-
-Structure = Literal["heart", "lung"]
 
 REGRESSORS = (
     "ExtraTreesRegressor",
@@ -165,7 +170,7 @@ def fit_tpot(
     )
     # whole patients per fold, dealt round-robin per dataset: with 4 ICBHI training patients and cv=4
     # the inner CV is leave-one-patient-out, like the evaluation
-    fold_ids = _dataset_folds(groups, cv, seed)
+    fold_ids = dataset_folds(groups, cv, seed)
     cluster = LocalCluster(
         n_workers=n_jobs,
         threads_per_worker=1,
@@ -273,12 +278,6 @@ def _family_table(evaluated: Any, objective: str, k: int) -> list[dict[str, Any]
     return out
 
 
-SELECTION_RULES = ("average", "inner-cv")
-""":func:`select_model`'s rules. ``average``: the unweighted mean of all the best families' pipelines,
-fixed in advance. ``inner-cv``: the candidate that the training patients' inner CV scores best (real-label
-AUC within a tolerance of the lowest MAE; the lowest MAE without real labels)."""
-
-
 def choose_candidate(
     cands: Sequence[dict[str, Any]], mae_tol: float, rule: str = "inner-cv"
 ) -> dict[str, Any]:
@@ -369,90 +368,11 @@ def select_model(
     return model, record
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def train(spec: TrainSpec, *, command: str = "", progress: bool = True) -> dict[str, Any]:
+    """Build, fit, evaluate, save ``<spec.out>/<structure>.joblib`` and ``report_<structure>.json``;
+    return the report (the model card is rendered from it: :func:`run_train`).
 
-
-def _data_hashes(data_root: Path, structure: Structure) -> dict[str, str]:
-    """sha256 of the bundle's SHA256SUMS (covers every file) and of each dataset's label tables."""
-    root = Path(data_root)
-    files = [root / "SHA256SUMS", root / "MANIFEST.md"]
-    files += [
-        root / "heart/pascal_chsc2011/INCLUDED_files_with_labels.csv",
-        root / "heart/circor_2022/DERIVED_quality_proxy.csv",
-        root / "heart/circor_2022/training_data.csv",
-    ]
-    out = {}
-    for f in files:
-        if f.is_file():
-            out[str(f.relative_to(root))] = _sha256(f)
-    return out
-
-
-def _versions() -> dict[str, str]:
-    pk = ["numpy", "scipy", "scikit-learn", "noisereduce", "soundfile", "joblib", "tpot", "dask"]
-    out = {"python": platform.python_version()}
-    for p in pk:
-        try:
-            out[p] = md.version(p)
-        except md.PackageNotFoundError:
-            out[p] = "absent"
-    return out
-
-
-def _predict(
-    pipe: Any,
-    X: np.ndarray,
-    flagged: np.ndarray,
-    windows: Sequence[np.ndarray | None] | None = None,
-    rule: WindowRule | None = None,
-) -> np.ndarray:
-    """Scores of rows ``X`` (flagged ones 0); with a window ``rule``, each row's score is the rule's
-    quantile of its ``windows`` rows' scores, as :meth:`QualityEstimator.score` computes it."""
-    if rule is None or windows is None:
-        p = np.clip(np.asarray(pipe.predict(X), dtype=float), 0.0, 1.0)
-    else:
-        rows = [np.asarray(w) for w in windows]
-        allp = np.clip(np.asarray(pipe.predict(np.vstack(rows)), dtype=float), 0.0, 1.0)
-        ends = np.cumsum([r.shape[0] for r in rows])
-        p = np.array([rule.aggregate(part) for part in np.split(allp, ends[:-1])])
-    p[flagged] = 0.0
-    return p
-
-
-def train(
-    structure: Structure,
-    data_root: Path | None,
-    out_dir: Path = MODELS_DIR,
-    generations: int = 5,
-    population: int = 20,
-    cv: int = 4,
-    max_time_mins: float = 6.0,
-    n_jobs: int = 1,
-    seed: int = 0,
-    n_degrade: int = 6,
-    n_sim: int = 150,
-    max_sources: int | None = None,
-    max_real: int | None = None,
-    labeled: Path | None = None,
-    test_fraction: float = 0.25,
-    sim_module: str | None = "auscultate.adapters.sim.sound",
-    command: str = "",
-    progress: bool = True,
-    write_card: bool = True,
-    cv_folds: int = 5,
-    features: str = "all",
-    families: int = 4,
-    n_augment: int = 0,
-    windows: WindowRule | None = None,
-    selection_rule: str = "inner-cv",
-) -> dict[str, Any]:
-    """Build, fit, evaluate, save ``<out_dir>/<structure>.joblib`` (+ model card); return the report.
-
+    ``command`` is recorded in the report (the command line that makes it). Options (``spec``):
     ``features``: ``"all"`` (every feature of :data:`FEATURE_NAMES`) or ``"detectors"`` (only
     :data:`auscultate.estimators.features.LUNG_DETECTORS`; the saved pipeline then starts with a column-selecting
     ``FunctionTransformer`` so that it still takes the full feature vector). ``families``: how many of
@@ -465,25 +385,15 @@ def train(
     ``windows``: score each evaluated recording by its windows (:class:`auscultate.estimators.core.WindowRule`, saved
     in the model so that run-time scoring does the same); the model is fitted on whole-recording rows.
     """
-    check_arguments(structure, data_root, features, selection_rule)
+    structure, seed, data_root = spec.structure, spec.seed, spec.data_root
+    windows = spec.window_rule()
+    check_arguments(structure, data_root, spec.feature_set, spec.selection_rule)
+    test_fraction = spec.test_fraction
     if not 0.0 < test_fraction < 0.9:
         raise TrainError(f"test_fraction must be in (0, 0.9), got {test_fraction}")
-    sim_mod = importlib.import_module(sim_module) if sim_module else None
+    sim_mod = importlib.import_module(spec.sim) if spec.sim else None
     log = (lambda m: print(m, file=sys.stderr)) if progress else None
-    samples, X, flagged, win = prepare_corpus(
-        structure,
-        data_root,
-        seed=seed,
-        n_degrade=n_degrade,
-        n_sim=n_sim,
-        labeled=labeled,
-        max_sources=max_sources,
-        sim_module=sim_mod,
-        max_real=max_real,
-        n_augment=n_augment,
-        windows=windows,
-        progress=progress,
-    )
+    samples, X, flagged, win = prepare_corpus(spec, sim_mod, windows, progress)
     groups = [s.group for s in samples]
     test_groups = split_groups(groups, test_fraction, seed)
     is_test = np.array([g in test_groups for g in groups])
@@ -495,25 +405,10 @@ def train(
     from sklearn.pipeline import Pipeline, make_pipeline
     from sklearn.preprocessing import FunctionTransformer, StandardScaler
 
-    pipe, selection, used = fit_procedure(
-        samples,
-        X,
-        flagged,
-        ~is_test,
-        generations=generations,
-        population=population,
-        cv=cv,
-        max_time_mins=max_time_mins,
-        n_jobs=n_jobs,
-        seed=seed,
-        features=features,
-        families=families,
-        log=log,
-        selection_rule=selection_rule,
-    )
+    pipe, selection, used = fit_procedure(samples, X, flagged, ~is_test, spec=spec, log=log)
     cols = [FEATURE_NAMES.index(n) for n in used]
     linear = make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 3, 13)))
-    if features != "all":
+    if spec.feature_set != "all":
         select = FunctionTransformer(np.take, kw_args={"indices": cols, "axis": 1})
         linear = Pipeline([("select_features", select), *linear.steps])
     linear.fit(X[fit_rows], y[fit_rows])
@@ -522,10 +417,10 @@ def train(
     test_samples = [samples[i] for i in test_idx]
     tflag = flagged[test_idx]
     twin = [win[i] for i in test_idx] if win is not None else None
-    test_pred = _predict(pipe, X[test_idx], tflag, twin, windows)
+    test_pred = predict_scores(pipe, X[test_idx], tflag, twin, windows)
     res_model = evaluate_predictions(test_samples, test_pred, tflag)
     res_linear = evaluate_predictions(
-        test_samples, _predict(linear, X[test_idx], tflag, twin, windows), tflag
+        test_samples, predict_scores(linear, X[test_idx], tflag, twin, windows), tflag
     )
     cpred = np.full(test_idx.size, const)
     cpred[tflag] = 0.0
@@ -552,7 +447,7 @@ def train(
         ),
         key=lambda t: -t[1],
     )
-    cv_rep = _group_cv(pipe, X, y, flagged, samples, cv_folds, seed, windows=win, rule=windows)
+    cv_rep = group_cv(pipe, X, y, flagged, samples, spec.cv_folds, seed, windows=win, rule=windows)
     report: dict[str, Any] = {
         "structure": structure,
         "pipeline": repr(pipe),
@@ -561,7 +456,7 @@ def train(
         "n_samples": len(samples),
         "n_train_rows": int(fit_rows.sum()),
         "n_test_rows": int(test_idx.size),
-        "n_augment": n_augment,
+        "n_augment": spec.augment_copies,
         "windows": windows.as_dict() if windows is not None else None,
         "train_counts": _counts([samples[i] for i in np.nonzero(fit_rows)[0]]),
         "test_counts": _counts(test_samples),
@@ -572,29 +467,18 @@ def train(
         "baseline_constant": res_const | {"value": const},
         "importance": importance,
         "group_cv": cv_rep,
-        "budget": {
-            "generations": generations,
-            "population": population,
-            "cv": cv,
-            "max_time_mins": max_time_mins,
-            "families": families,
-            "selection": selection_rule,
-        },
+        "budget": spec.budget(),
         "seed": seed,
-        "versions": _versions(),
-        "data_hashes": _data_hashes(Path(data_root), structure) if data_root is not None else {},
+        "versions": package_versions(),
+        "data_hashes": data_hashes(data_root) if data_root is not None else {},
         "command": command,
     }
     est.meta = {k: report[k] for k in ("structure", "pipeline", "seed", "versions", "command", "budget")}
     est.meta.update(wmeta)
     est.meta["metrics"] = {k: v for k, v in res_model.items() if not isinstance(v, list | dict)}
-    out_dir = Path(out_dir)
+    out_dir = Path(spec.out)
     save_model(out_dir / f"{structure}.joblib", est)
     (out_dir / f"report_{structure}.json").write_text(json.dumps(report, indent=1, default=str))
-    if write_card:
-        from .card import write_model_card
-
-        write_model_card(out_dir / f"MODEL_CARD_{structure}.md", report)
     return report
 
 
@@ -614,34 +498,23 @@ def check_arguments(
 
 
 def prepare_corpus(
-    structure: Structure,
-    data_root: Path | None,
-    *,
-    seed: int,
-    n_degrade: int,
-    n_sim: int,
-    labeled: Path | None,
-    max_sources: int | None,
-    sim_module: Any,
-    max_real: int | None,
-    n_augment: int,
-    windows: WindowRule | None,
-    progress: bool,
+    spec: TrainSpec, sim_module: Any, windows: WindowRule | None, progress: bool
 ) -> tuple[list[Sample], np.ndarray, np.ndarray, list[np.ndarray | None] | None]:
     """``(samples, X, flagged, window_rows)``: the corpus (:func:`auscultate.estimators.corpus.build_corpus`) and
     its features as the run time computes them (window rows only with a window rule)."""
+    structure = spec.structure
     samples = build_corpus(
         structure,
-        data_root,
-        seed=seed,
-        n_degrade=n_degrade,
-        n_sim=n_sim,
-        labeled=labeled,
-        max_sources=max_sources,
+        spec.data_root,
+        seed=spec.seed,
+        n_degrade=spec.degrade_copies,
+        n_sim=spec.n_sim,
+        labeled=spec.labeled,
+        max_sources=spec.max_sources,
         sim_module=sim_module,
         progress=None,
-        max_real=max_real,
-        n_augment=n_augment,
+        max_real=spec.max_real,
+        n_augment=spec.augment_copies,
     )
     if progress:
         print(f"{structure}: {len(samples)} samples; featurising", file=sys.stderr)
@@ -656,22 +529,15 @@ def fit_procedure(
     flagged: np.ndarray,
     train_patients: np.ndarray,
     *,
-    generations: int,
-    population: int,
-    cv: int,
-    max_time_mins: float,
-    n_jobs: int,
-    seed: int,
-    features: str,
-    families: int,
+    spec: TrainSpec,
     log: Any = None,
     keep_table: bool = False,
-    selection_rule: str = "inner-cv",
 ) -> tuple[Any, dict[str, Any], list[str]]:
     """The whole training procedure on the rows of ``train_patients`` (a row mask): TPOT's search and
     :func:`select_model` on the usable non-augmented rows, the chosen model refitted with the augmented
     copies when there are any, and with ``features="detectors"`` a column-selecting first step so that
-    the model takes the full feature vector. Returns ``(model, selection record, features used)``.
+    the model takes the full feature vector. The search budget, seed, features, families and selection
+    rule are ``spec``'s. Returns ``(model, selection record, features used)``.
 
     :func:`train` runs it once on the split's training patients; :mod:`auscultate.estimators.nested` once per outer
     fold, so that no choice of the procedure sees the patients a fold scores."""
@@ -685,27 +551,28 @@ def fit_procedure(
     trainable = fit_rows & ~augmented
     if trainable.sum() < 10:
         raise TrainError(f"only {int(trainable.sum())} usable training samples; add data")
+    features, generations = spec.feature_set, spec.generations
     used = list(FEATURE_NAMES) if features == "all" else list(LUNG_DETECTORS)
     cols = [FEATURE_NAMES.index(n) for n in used]
     rows = [int(i) for i in np.nonzero(trainable)[0]]
     gtr = [samples[i].group for i in rows]
     good_tr = [samples[i].good if samples[i].kind == "real" else None for i in rows]
     if log:
-        log(f"TPOT: {len(rows)} rows, {generations} generations x {population}, cv {cv}")
+        log(f"TPOT: {len(rows)} rows, {generations} generations x {spec.population}, cv {spec.cv}")
     pipe, selection = fit_tpot(
         X[rows][:, cols],
         y[rows],
         gtr,
         generations,
-        population,
-        cv,
-        max_time_mins,
-        n_jobs,
-        seed,
+        spec.population,
+        spec.cv,
+        spec.max_time_mins,
+        spec.n_jobs,
+        spec.seed,
         good_tr,
-        families,
+        spec.families,
         keep_table=keep_table,
-        selection_rule=selection_rule,
+        selection_rule=spec.selection_rule,
     )
     if log and selection.get("tpot_clock_bound"):
         log(
@@ -723,25 +590,7 @@ def fit_procedure(
     return pipe, selection, used
 
 
-def _dataset_folds(groups: Sequence[str], k: int, seed: int) -> np.ndarray:
-    """Fold per row: per dataset (group prefix), patients dealt round-robin into ``k`` folds (seeded)."""
-    rng = np.random.default_rng(seed)
-    fold_of: dict[str, int] = {}
-    by_prefix: dict[str, list[str]] = {}
-    for g in sorted(set(groups)):
-        by_prefix.setdefault(g.split("_", 1)[0], []).append(g)
-    for _, gs in sorted(by_prefix.items()):
-        for i, g in enumerate(rng.permutation(gs)):
-            fold_of[str(g)] = i % k
-    return np.array([fold_of[g] for g in groups])
-
-
-REPEATED_KEYS = CV_KEYS[: CV_KEYS.index("mae_degraded") + 1]
-"""Pooled out-of-fold metrics reported over several fold assignments (``group_cv["repeated"]``): the
-real-label AUCs and the degradation MAE, the leading part of :data:`CV_KEYS`."""
-
-
-def _group_cv(
+def group_cv(
     pipe: Any,
     X: np.ndarray,
     y: np.ndarray,
@@ -775,7 +624,7 @@ def _group_cv(
     summary: dict[str, Any] = {"k": k, "folds": per_fold}
     repeated: dict[str, list[float]] = {key: [] for key in REPEATED_KEYS}
     for r in range(max(1, repeats)):
-        folds = _dataset_folds(groups, k, seed + 1 + r)
+        folds = dataset_folds(groups, k, seed + 1 + r)
         oof = np.full(len(samples), np.nan)
         for f in range(k):
             te = (folds == f) & ~augmented  # augmented copies train, never score
@@ -785,7 +634,7 @@ def _group_cv(
             m = clone(pipe).fit(X[tr], y[tr])
             idx = np.nonzero(te)[0]
             widx = [windows[int(i)] for i in idx] if windows is not None else None
-            oof[idx] = _predict(m, X[idx], flagged[idx], widx, rule)
+            oof[idx] = predict_scores(m, X[idx], flagged[idx], widx, rule)
             if r == 0:
                 res = evaluate_predictions([samples[int(i)] for i in idx], oof[idx], flagged[idx])
                 per_fold.append({key: res.get(key) for key in CV_KEYS})
@@ -825,128 +674,26 @@ def _counts(samples: Sequence[Sample]) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m auscultate.estimators.train", description=__doc__.split("\n")[0])
-    p.add_argument("--structure", choices=["heart", "lung"], required=True)
-    p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    p.add_argument("--out", type=Path, default=MODELS_DIR)
-    p.add_argument("--generations", type=int, default=5)
-    p.add_argument("--population", type=int, default=20)
-    p.add_argument("--cv", type=int, default=4)
-    p.add_argument("--max-time-mins", type=float, default=6.0)
-    p.add_argument("--n-jobs", type=int, default=1)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--n-degrade", type=int, default=None, help="degraded copies per source crop (6 heart, 48 lung)"
-    )
-    p.add_argument(
-        "--n-augment",
-        type=int,
-        default=None,
-        help="training-only recoloured degraded copies per source crop (0 heart, 96 lung)",
-    )
-    p.add_argument("--cv-folds", type=int, default=5, help="patient-grouped CV folds for the report")
-    p.add_argument(
-        "--window-seconds",
-        type=float,
-        default=None,
-        help="score a recording by windows this long (3 heart; 0 = whole recordings, lung's default)",
-    )
-    p.add_argument("--window-hop", type=float, default=None, help="seconds between window starts (= window)")
-    p.add_argument("--window-quantile", type=float, default=0.25, help="quantile of the window scores (0.25)")
-    p.add_argument(
-        "--features",
-        choices=["all", "detectors"],
-        default=None,
-        help="model inputs: all features, or the level detectors only (default: all heart, detectors lung)",
-    )
-    p.add_argument(
-        "--families",
-        type=int,
-        default=4,
-        help="choose among the best pipelines of this many regressor families TPOT found, and their"
-        " averages, by inner CV (1: TPOT's own pick)",
-    )
-    p.add_argument(
-        "--selection",
-        choices=list(SELECTION_RULES),
-        default=None,
-        help="how to choose among them: 'average' (the mean of all, heart default) or 'inner-cv' (the"
-        " best by the training patients' inner CV, lung default)",
-    )
-    p.add_argument("--n-sim", type=int, default=150)
-    p.add_argument("--max-sources", type=int, default=None)
-    p.add_argument("--max-real", type=int, default=None, help="cap recordings per real dataset (quick runs)")
-    p.add_argument("--no-data", action="store_true", help="use only --labeled and the simulator")
-    p.add_argument("--labeled", type=Path, default=None, help="folder with WAVs + labels.csv (file,quality)")
-    p.add_argument(
-        "--sim-module", default="auscultate.adapters.sim.sound", help="module with synthesize/force_factor; '' for none"
-    )
-    p.add_argument(
-        "--paper-budget", action="store_true", help="generations 100, population 100 (the paper's)"
-    )
-    return p
-
-
-def window_rule_from_args(args: argparse.Namespace) -> WindowRule | None:
-    """The window rule the parsed ``--window-*`` options ask for (heart default 3 s, lung none); a bad
-    rule raises ``ValueError`` with what was wrong."""
-    wsec = (
-        args.window_seconds
-        if args.window_seconds is not None
-        else (3.0 if args.structure == "heart" else 0.0)
-    )
-    if wsec <= 0:
-        return None
-    return WindowRule(wsec, args.window_hop if args.window_hop is not None else wsec, args.window_quantile)
-
-
-def procedure_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The keyword arguments of :func:`train` (and :func:`auscultate.estimators.nested.nested_cv`) that the parsed
-    options give, with the per-structure defaults filled in; a bad window rule raises ``ValueError``."""
-    heart = args.structure == "heart"
-    if args.paper_budget:
-        args.generations, args.population, args.max_time_mins = 100, 100, 24 * 60.0
-    return {
-        "generations": args.generations,
-        "population": args.population,
-        "cv": args.cv,
-        "max_time_mins": args.max_time_mins,
-        "n_jobs": args.n_jobs,
-        "seed": args.seed,
-        "n_degrade": args.n_degrade if args.n_degrade is not None else (6 if heart else 48),
-        "n_augment": args.n_augment if args.n_augment is not None else (0 if heart else 96),
-        "families": args.families,
-        "selection_rule": args.selection or ("average" if heart else "inner-cv"),
-        "features": args.features or ("all" if heart else "detectors"),
-        "windows": window_rule_from_args(args),
-        "n_sim": args.n_sim,
-        "max_sources": args.max_sources,
-        "max_real": args.max_real,
-        "labeled": args.labeled,
-        "sim_module": args.sim_module or None,
-    }
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    cmd = "python -m auscultate.estimators.train " + " ".join(argv if argv is not None else sys.argv[1:])
+def run_train(spec: TrainSpec, command: str, *, progress: bool = True) -> int:
+    """Train (:func:`train`), then write the model card rendered from the report
+    (:func:`auscultate.estimators.card.write_model_card`) and print the held-out figures; a bad option is
+    one line ``error: ...`` on stderr and exit code 2. The command-line entry points call it."""
     try:
-        kw = procedure_kwargs(args)
-        rep = train(
-            args.structure,
-            None if args.no_data else args.data,
-            args.out,
-            cv_folds=args.cv_folds,
-            command=cmd,
-            **kw,
-        )
+        rep = train(spec, command=command, progress=progress)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    write_model_card(Path(spec.out) / f"MODEL_CARD_{spec.structure}.md", rep)
     m = rep["model"]
     print(json.dumps({k: v for k, v in m.items() if not isinstance(v, list | dict)}, indent=1))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    prog = "python -m auscultate.estimators.train"
+    args = build_parser(TrainSpec, prog, (__doc__ or "").split("\n")[0]).parse_args(argv)
+    return run_train(spec_from_args(TrainSpec, args), f"{prog} " + " ".join(argv))
 
 
 if __name__ == "__main__":

@@ -100,10 +100,14 @@ def test_lung_degradations_are_made_at_the_working_rate() -> None:
 
 
 def test_train_rejects_unknown_feature_set(tmp_path: Path) -> None:
+    from typing import Any, cast
+
+    from auscultate.estimators.spec import TrainSpec
     from auscultate.estimators.train import TrainError, train
 
     with pytest.raises(TrainError, match="features"):
-        train("lung", None, tmp_path, features="some", sim_module=None, progress=False)
+        spec = TrainSpec("lung", no_data=True, out=tmp_path, features=cast(Any, "some"), sim_module="")
+        train(spec, progress=False)
 
 
 def _band_noise(n: int, lo: float, hi: float, rng: np.random.Generator) -> np.ndarray:

@@ -11,7 +11,8 @@ import pytest
 
 import auscultate.estimators.nested as nested
 from auscultate.estimators.card import write_model_card
-from auscultate.estimators.train import _dataset_folds
+from auscultate.estimators.corpus import dataset_folds
+from auscultate.estimators.spec import NestedSpec
 from tests.test_estimators_train import _labeled_folder
 
 
@@ -38,12 +39,14 @@ def _tiny(tmp_path: Path, **kw: Any) -> dict[str, Any]:
         cv=2,
         max_time_mins=0.5,
         seed=0,
+        n_degrade=6,
         n_sim=12,
         labeled=_labeled_folder(tmp_path / "lab"),
-        progress=False,
+        selection="inner-cv",
+        window_seconds=0.0,
     )
     args.update(kw)
-    return nested.nested_cv("heart", None, **args)
+    return nested.nested_cv(NestedSpec("heart", no_data=True, **args), progress=False)
 
 
 def test_each_fold_trains_without_the_patients_it_scores(
@@ -81,7 +84,7 @@ def test_each_fold_trains_without_the_patients_it_scores(
 
 def test_outer_folds_are_the_reports_first_cv_assignment() -> None:
     groups = [f"sim_{i}" for i in range(20)] + [f"pascal_b{i}" for i in range(10)]
-    a = _dataset_folds(groups, 5, 0 + 1)
+    a = dataset_folds(groups, 5, 0 + 1)
     assert set(a.tolist()) == set(range(5))
     # patients never straddle folds
     for g in set(groups):
@@ -90,11 +93,11 @@ def test_outer_folds_are_the_reports_first_cv_assignment() -> None:
 
 def test_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="at least 2 outer folds"):
-        nested.nested_cv("heart", None, outer_folds=1)
+        nested.nested_cv(NestedSpec("heart", no_data=True, outer_folds=1))
     with pytest.raises(ValueError, match="first assignment >= 0"):
-        nested.nested_cv("heart", None, first_assignment=-1)
+        nested.nested_cv(NestedSpec("heart", no_data=True, first_assignment=-1))
     with pytest.raises(ValueError, match="does not exist"):
-        nested.nested_cv("heart", tmp_path / "nope")
+        nested.nested_cv(NestedSpec("heart", data=tmp_path / "nope"))
     assert (
         nested.main(["--structure", "heart", "--no-data", "--outer-folds", "1", "--out", str(tmp_path)]) == 2
     )
@@ -186,7 +189,7 @@ def test_candidate_average_scores_as_the_voting_regressor_does() -> None:
     from sklearn.linear_model import Ridge
 
     from auscultate.estimators.core import WindowRule
-    from auscultate.estimators.train import _predict
+    from auscultate.estimators.evaluate import predict_scores
 
     rng = np.random.default_rng(3)
     X = rng.standard_normal((200, 6))
@@ -199,11 +202,11 @@ def test_candidate_average_scores_as_the_voting_regressor_does() -> None:
     flagged = np.zeros(10, dtype=bool)
     flagged[3] = True
     got = nested._predict_mean(members, X[:10][:, cols], flagged, None, cols, None)
-    assert np.allclose(got, _predict(vote, X[:10][:, cols], flagged), atol=1e-12) and got[3] == 0.0
+    assert np.allclose(got, predict_scores(vote, X[:10][:, cols], flagged), atol=1e-12) and got[3] == 0.0
     wins = [rng.standard_normal((int(n), 6)) for n in rng.integers(1, 5, size=10)]
     rule = WindowRule(3.0, 3.0, 0.25)
     got_w = nested._predict_mean(members, X[:10][:, cols], flagged, wins, cols, rule)
-    want_w = _predict(vote, X[:10][:, cols], flagged, [w[:, cols] for w in wins], rule)
+    want_w = predict_scores(vote, X[:10][:, cols], flagged, [w[:, cols] for w in wins], rule)
     assert np.allclose(got_w, want_w, atol=1e-12)
 
 
@@ -238,7 +241,8 @@ def test_merged_parts_equal_one_run_of_both_assignments(tmp_path: Path) -> None:
 
 
 def test_lung_candidates_table_shows_the_mae_alone(tmp_path: Path) -> None:
-    """Without real labels there is no AUC: the candidates table gives the MAE only, not 'n/a / n/a'."""
+    """Without real labels there is no AUC: the candidates table (in the card's details) gives the MAE
+    only, not 'n/a / n/a'."""
     rep = json.loads((Path(nested.__file__).parent / "models" / "report_lung.json").read_text())
     cands = [
         {"candidate": "family 1 of TPOT's best", "auc_real": None, "auc_crop4": None, "mae_degraded": 0.0682},
@@ -255,6 +259,6 @@ def test_lung_candidates_table_shows_the_mae_alone(tmp_path: Path) -> None:
     )
     (tmp_path / "nested_lung.json").write_text(json.dumps(nest))
     write_model_card(tmp_path / "MODEL_CARD_lung.md", rep)
-    card = (tmp_path / "MODEL_CARD_lung.md").read_text()
+    card = (tmp_path / "DETAILS_lung.md").read_text()
     assert "| family 1 of TPOT's best | 0.0682 |" in card and "| best 2 averaged | 0.0742 |" in card
     assert "n/a / n/a" not in card and "pooled MAE on the degradations per fold assignment" in card

@@ -78,28 +78,36 @@ def test_real_loaders() -> None:
 
 
 def test_tiny_tpot_training_round_trip(tmp_path: Path) -> None:
-    """Train on a labelled folder + simulator with a tiny TPOT budget; the model loads without TPOT."""
-    from auscultate.estimators.train import train
+    """Train on a labelled folder + simulator with a tiny TPOT budget, as the command line does (the
+    card rendered from the report after training); the model loads without TPOT."""
+    import json
+
+    from auscultate.estimators.spec import TrainSpec
+    from auscultate.estimators.train import run_train
 
     (tmp_path / "lab").mkdir()
     folder = _labeled_folder(tmp_path / "lab")
     out = tmp_path / "models"
-    rep = train(
+    spec = TrainSpec(
         "heart",
-        None,
-        out,
+        no_data=True,
+        out=out,
         generations=2,
         population=4,
         cv=2,
         max_time_mins=0.5,
         seed=0,
+        n_degrade=6,
         n_sim=16,
         labeled=folder,
         sim_module="auscultate.adapters.sim.sound",
-        progress=False,
-        write_card=True,
+        selection="inner-cv",
+        window_seconds=0.0,
     )
+    assert run_train(spec, "tiny", progress=False) == 0
+    rep = json.loads((out / "report_heart.json").read_text())
     assert (out / "heart.joblib").is_file() and (out / "MODEL_CARD_heart.md").is_file()
+    assert rep["command"] == "tiny" and "](STUDIES_heart.md)" in (out / "MODEL_CARD_heart.md").read_text()
     assert rep["n_train_rows"] > 10
     sel = rep["selection"]
     assert 1 <= sel["tpot_generations_reached"] <= sel["tpot_generations_asked"] == 2, sel
@@ -183,6 +191,7 @@ def test_training_warns_when_the_clock_shaped_the_search(monkeypatch: pytest.Mon
     from auscultate.estimators import train as tr
     from auscultate.estimators.corpus import Sample
     from auscultate.estimators.features import FEATURE_NAMES
+    from auscultate.estimators.spec import TrainSpec
 
     def fake_tpot(X: np.ndarray, y: np.ndarray, *a: object, **k: object) -> tuple[object, dict[str, object]]:
         rec = {"tpot_generations_reached": 3, "tpot_unevaluated_by_clock": 5, "tpot_eval_timeouts": 0}
@@ -195,13 +204,21 @@ def test_training_warns_when_the_clock_shaped_the_search(monkeypatch: pytest.Mon
         for i, q in enumerate(rng.random(20))
     ]
     X = rng.standard_normal((20, len(FEATURE_NAMES)))
-    args = dict(
-        generations=8, population=4, cv=2, max_time_mins=1.0, n_jobs=1, seed=0, features="all", families=1
+    spec = TrainSpec(
+        "heart",
+        generations=8,
+        population=4,
+        cv=2,
+        max_time_mins=1.0,
+        n_jobs=1,
+        seed=0,
+        features="all",
+        families=1,
     )
     warned = {}
     for bound in (True, False):
         said: list[str] = []
-        tr.fit_procedure(samples, X, np.zeros(20, bool), np.ones(20, bool), log=said.append, **args)  # type: ignore[arg-type]
+        tr.fit_procedure(samples, X, np.zeros(20, bool), np.ones(20, bool), spec=spec, log=said.append)
         warned[bound] = [m for m in said if m.startswith("warning: the clock shaped")]
     assert not warned[False]
     assert len(warned[True]) == 1 and "3 of 8 generations, 5 pipelines left unevaluated" in warned[True][0]
@@ -226,8 +243,8 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
     is the reported pooled figure, and no patient's rows are split across folds."""
     from sklearn.linear_model import Ridge
 
-    from auscultate.estimators.corpus import Sample
-    from auscultate.estimators.train import _dataset_folds, _group_cv
+    from auscultate.estimators.corpus import Sample, dataset_folds
+    from auscultate.estimators.train import group_cv
 
     rng = np.random.default_rng(3)
     samples, rows, ys = [], [], []
@@ -245,10 +262,10 @@ def test_grouped_cv_repeats_fold_assignments_and_keeps_patients_apart() -> None:
             ys.append(q)
     X, y = np.array(rows), np.array(ys)
     groups = [s.group for s in samples]
-    folds = _dataset_folds(groups, 5, 7)
+    folds = dataset_folds(groups, 5, 7)
     for g in set(groups):
         assert len({int(f) for f, gg in zip(folds, groups, strict=True) if gg == g}) == 1
-    summary = _group_cv(Ridge(), X, y, np.zeros(len(y), dtype=bool), samples, 5, 0, repeats=4)
+    summary = group_cv(Ridge(), X, y, np.zeros(len(y), dtype=bool), samples, 5, 0, repeats=4)
     rep = summary["repeated"]
     assert rep["n"] == 4 and len(rep["auc_real"]["values"]) == 4
     assert rep["auc_real"]["values"][0] == pytest.approx(summary["pooled"]["auc_real"])
@@ -303,13 +320,17 @@ def test_choose_candidate_rule() -> None:
 def test_selection_rule_defaults_and_errors() -> None:
     """Heart averages its families by default, lung keeps the inner-CV choice; a bad rule is a one-line
     error naming the choices."""
-    from auscultate.estimators.train import TrainError, build_parser, check_arguments, procedure_kwargs
+    from auscultate.estimators.spec import TrainSpec, build_parser, spec_from_args
+    from auscultate.estimators.train import TrainError, check_arguments
 
-    heart = procedure_kwargs(build_parser().parse_args(["--structure", "heart"]))
-    lung = procedure_kwargs(build_parser().parse_args(["--structure", "lung"]))
-    assert heart["selection_rule"] == "average" and lung["selection_rule"] == "inner-cv"
-    asked = procedure_kwargs(build_parser().parse_args(["--structure", "heart", "--selection", "inner-cv"]))
-    assert asked["selection_rule"] == "inner-cv"
+    def parse(argv: list[str]) -> TrainSpec:
+        return spec_from_args(TrainSpec, build_parser(TrainSpec, "train", "").parse_args(argv))
+
+    heart = parse(["--structure", "heart"])
+    lung = parse(["--structure", "lung"])
+    assert heart.selection_rule == "average" and lung.selection_rule == "inner-cv"
+    asked = parse(["--structure", "heart", "--selection", "inner-cv"])
+    assert asked.selection_rule == "inner-cv"
     with pytest.raises(TrainError, match="selection must be one of average, inner-cv, got 'best'"):
         check_arguments("heart", None, "all", "best")
 
@@ -323,7 +344,8 @@ def test_select_model_scores_families_and_their_average() -> None:
     from sklearn.preprocessing import StandardScaler
 
     from auscultate.estimators.core import QualityEstimator
-    from auscultate.estimators.train import _dataset_folds, select_model
+    from auscultate.estimators.corpus import dataset_folds
+    from auscultate.estimators.train import select_model
 
     rng = np.random.default_rng(0)
     n = 240
@@ -334,7 +356,7 @@ def test_select_model_scores_families_and_their_average() -> None:
         y[i] = 0.8 if good[i] else 0.25
     X = np.column_stack([y + 0.05 * rng.standard_normal(n), rng.standard_normal((n, 3))])
     groups = [f"p_{i // 4}" for i in range(n)]
-    folds = _dataset_folds(groups, 4, 0)
+    folds = dataset_folds(groups, 4, 0)
     table = [
         {"family": "Ridge", "inner_mae": 0.05, "pipeline": make_pipeline(StandardScaler(), Ridge())},
         {"family": "ExtraTrees", "inner_mae": 0.06, "pipeline": ExtraTreesRegressor(20, random_state=0)},
@@ -435,7 +457,7 @@ def test_grouped_cv_trains_on_augmented_copies_and_never_scores_them() -> None:
     """Every fold's model sees the augmented copies of its training patients only, and no augmented
     copy is ever predicted or counted in the metrics."""
     from auscultate.estimators.corpus import Sample
-    from auscultate.estimators.train import _group_cv
+    from auscultate.estimators.train import group_cv
 
     samples, rows = [], []
     for p in range(10):
@@ -444,7 +466,7 @@ def test_grouped_cv_trains_on_augmented_copies_and_never_scores_them() -> None:
             rows.append([0.4, 0.0, float(kind == "augmented"), float(p)])
     X, y = np.array(rows), np.full(len(rows), 0.5)
     _Spy.fitted, _Spy.predicted = [], []
-    summary = _group_cv(_Spy(), X, y, np.zeros(len(y), dtype=bool), samples, 5, 0, repeats=2)
+    summary = group_cv(_Spy(), X, y, np.zeros(len(y), dtype=bool), samples, 5, 0, repeats=2)
     assert summary["pooled"]["n_degraded"] == 20 and summary["pooled"]["n"] == 20
     assert summary["pooled"]["mae_degraded"] == pytest.approx(0.1)
     assert len(_Spy.fitted) == len(_Spy.predicted) == 10

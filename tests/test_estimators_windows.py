@@ -9,7 +9,7 @@ from sklearn.ensemble import ExtraTreesRegressor
 import auscultate.adapters.sim.sound as sim
 from auscultate.estimators import QualityEstimator, load_default
 from auscultate.estimators.core import WindowRule, featurize, featurize_windows, window_starts
-from auscultate.estimators.train import _predict
+from auscultate.estimators.evaluate import predict_scores
 
 
 def test_window_starts_cover_the_recording_and_end_at_its_end() -> None:
@@ -54,7 +54,7 @@ def test_window_features_one_row_per_window_and_whole_recording_when_it_fits_one
 
 
 def test_training_scores_recordings_as_the_run_time_does() -> None:
-    """``train._predict`` with window rows (what the report's figures use) equals ``score()``."""
+    """``evaluate.predict_scores`` with window rows (what the report's figures use) equals ``score()``."""
     rng = np.random.default_rng(3)
     rule = WindowRule(3.0, 3.0, 0.25)
     xs = [sim.synthesize("heart", float(q), float(d), 4000, rng) for q, d in ((0.9, 10), (0.4, 7), (0.7, 2))]
@@ -64,7 +64,7 @@ def test_training_scores_recordings_as_the_run_time_does() -> None:
     )
     est = QualityEstimator("heart", model, {"windows": rule.as_dict()})
     wins = [featurize_windows(x, 4000, "heart", rule)[0] for x in xs]
-    pred = _predict(model, X, np.zeros(3, dtype=bool), wins, rule)
+    pred = predict_scores(model, X, np.zeros(3, dtype=bool), wins, rule)
     scores = [est.score(x, 4000) for x in xs]
     assert np.allclose(pred, [s.quality for s in scores], atol=1e-12)
     assert [len(s.windows) for s in scores] == [4, 3, 0]  # 2 s: scored whole, no window list
