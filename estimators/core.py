@@ -105,7 +105,7 @@ class WindowRule:
     part of it is: a low quantile of its parts says that, where one feature vector of the whole
     recording averages the noisy part away. On the heart corpus the lower quartile of 3 s windows
     raised the pooled patient-grouped CV AUC against PASCAL's labels from 0.890 to 0.905 (mean of 5 fold
-    assignments), with the same fitted model (heart model card).
+    assignments), with the same fitted model (``models/STUDIES_heart.md``).
     """
 
     seconds: float = 3.0

@@ -235,7 +235,7 @@ def build_corpus(
     the augmented copies of its training patients and never scores one (the evaluated copies keep the
     +-3 dB/octave of :data:`DEVICE_TILT`). With 5 ICBHI patients and 4 chest pieces, a held-out patient's
     device is often one no training patient had; 96 such copies per crop took the leave-one-patient-out
-    lung MAE from 0.084 to about 0.067-0.070 on an independent corpus (model card).
+    lung MAE from 0.084 to about 0.067-0.070 on an independent corpus (``models/STUDIES_lung.md``).
 
     ``data_root=None`` uses only ``labeled`` and the simulator. ``sim_module`` is the simulator's sound
     module (an object with ``synthesize`` and ``force_factor``, e.g. ``auscultate.adapters.sim.sound``), passed in

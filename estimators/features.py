@@ -153,7 +153,7 @@ sounds leaking in: the periodicity of the 25-100 and 100-200 Hz envelopes at the
 absolute spectral-shape features (band shares, cepstrum, centroid, out-of-band fractions). Those differ
 more between the 5 ICBHI patients' chest pieces than between quality levels and made the lung model
 read the device; with this subset leave-one-patient-out MAE fell from 0.12 to about 0.08-0.10 in
-fixed-model experiments (model card). The four heart-leak detectors lowered the fixed-model mean of
+fixed-model experiments (``models/STUDIES_lung.md``). The four heart-leak detectors lowered the fixed-model mean of
 the five leave-one-patient-out folds from 0.081 to 0.075 (real heart sounds over lung: 0.139 -> 0.120).
 """
 

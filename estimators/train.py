@@ -316,10 +316,10 @@ def select_model(
     Rule: among the candidates whose MAE is within ``mae_tol`` (relative) of the lowest, the highest AUC
     (fewer members on a tie); without real labels, the lowest MAE. TPOT ranks by MAE alone, and on the
     heart corpus pipelines within 0.002 MAE of each other ranged 0.87-0.90 in pooled AUC over 5 CV
-    assignments (model card): the MAE cannot tell them apart, the real labels can.
+    assignments (``models/STUDIES_heart.md``): the MAE cannot tell them apart, the real labels can.
 
     ``rule="average"`` takes the mean of all the families whatever the inner figures say (they are still
-    computed and recorded). In the nested CV of the whole procedure (heart model card), the inner-CV
+    computed and recorded). In the nested CV of the whole procedure (``models/STUDIES_heart.md``), the inner-CV
     choice, made on about 100 real recordings, lost pooled AUC against this fixed average on each of 3
     fold assignments (0.896 / 0.895 / 0.879 against 0.901 / 0.903 / 0.894): the heart default.
     """
