@@ -5,13 +5,14 @@ Bad input prints one line ``error: ...`` to stderr and exits with code 2 (no tra
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import sys
 import tempfile
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, cast
 
 import typer
 
@@ -76,88 +77,72 @@ def _check_out_folder(path: Path) -> None:
         _fail(f"--out {path}: cannot write in {p} ({e.strerror or e})")
 
 
-@app.command()
-def train(
-    structure: Annotated[StructureOpt, typer.Option(help="heart or lung")],
-    data: Annotated[Path, typer.Option(help="data root in the shared/data layout")] = DEFAULT_DATA,
-    out: Annotated[Path, typer.Option(help="output folder for <structure>.joblib and its model card")] = Path(
-        "estimators/models"
-    ),
-    generations: int = 5,
-    population: int = 20,
-    cv: int = 4,
-    max_time_mins: float = 6.0,
-    n_jobs: int = 1,
-    seed: int = 0,
-    n_degrade: Annotated[
-        int | None, typer.Option(help="degraded copies per source crop (6 heart, 48 lung)")
-    ] = None,
-    n_sim: int = 150,
-    labeled: Annotated[
-        Path | None, typer.Option(help="folder of WAVs with labels.csv (file,quality)")
-    ] = None,
-    paper_budget: Annotated[
-        bool, typer.Option(help="generations 100, population 100 as in the paper")
-    ] = False,
-    window_seconds: Annotated[
-        float | None,
-        typer.Option(help="score by windows this long, lower quartile (3 heart; 0 = whole recordings, lung)"),
-    ] = None,
-    selection: Annotated[
-        str | None,
-        typer.Option(
-            help="choose among TPOT's best families by 'average' (their mean; heart default) or 'inner-cv'"
-            " (the training patients' inner CV; lung default)"
-        ),
-    ] = None,
-    nested_folds: Annotated[
-        int,
-        typer.Option(
-            help="instead of training, evaluate the whole procedure by nested patient-grouped CV with this"
-            " many outer folds (TPOT rerun per fold; writes <out>/nested_<structure>.json, no model)"
-        ),
-    ] = 0,
-) -> None:
-    """Train a quality estimator with TPOT and write the model, its report and model card."""
-    from .nested import main as nested_main
+def _check_train_options(opts: dict[str, Any]) -> None:
     from .train import SELECTION_RULES
-    from .train import main as train_main
 
-    # every option is checked here, before the corpus is built and TPOT runs (minutes to hours)
-    _check_numbers(generations=(generations, 1, None), population=(population, 2, None), cv=(cv, 2, None),
-                   max_time_mins=(max_time_mins, 1e-3, None), seed=(seed, 0, SEED_MAX),
-                   n_degrade=(n_degrade, 0, None), n_sim=(n_sim, 0, None), window_seconds=(window_seconds, 0, None),
-                   nested_folds=(nested_folds, 0, None))  # fmt: skip
-    if n_jobs == 0 or n_jobs < -1:
+    g = opts.get
+    _check_numbers(generations=(g("generations"), 1, None), population=(g("population"), 2, None),
+                   cv=(g("cv"), 2, None), max_time_mins=(g("max_time_mins"), 1e-3, None),
+                   seed=(g("seed"), 0, SEED_MAX), n_degrade=(g("n_degrade"), 0, None), n_sim=(g("n_sim"), 0, None),
+                   window_seconds=(g("window_seconds"), 0, None), nested_folds=(g("nested_folds"), 0, None))  # fmt: skip
+    n_jobs = g("n_jobs")
+    if n_jobs is not None and (n_jobs == 0 or n_jobs < -1):
         _fail(f"--n-jobs {n_jobs}: give a number of workers >= 1, or -1 for one per core")
-    if nested_folds == 1:
+    if g("nested_folds") == 1:
         _fail("need at least 2 outer folds for nested CV (--nested-folds 1; 0 trains instead)")
+    selection = g("selection")
     if selection is not None and selection not in SELECTION_RULES:
         _fail(f"--selection {selection!r}: use one of {', '.join(SELECTION_RULES)}")
-    if not data.is_dir():
+    data = g("data")
+    if data is not None and not g("no_data") and not Path(data).is_dir():
         _fail(f"data folder {data} does not exist; pass --data <shared/data>")
-    _check_folder(labeled, "--labeled")
-    _check_out_folder(out)
+    _check_folder(g("labeled"), "--labeled")
+    out = g("out")
+    if out is not None:
+        _check_out_folder(Path(out))
 
-    argv = [
-        "--structure", structure.value, "--data", str(data), "--out", str(out),
-        "--generations", str(generations), "--population", str(population), "--cv", str(cv),
-        "--max-time-mins", str(max_time_mins), "--n-jobs", str(n_jobs), "--seed", str(seed),
-        "--n-sim", str(n_sim),
-    ]  # fmt: skip
-    if n_degrade is not None:
-        argv += ["--n-degrade", str(n_degrade)]
-    if labeled is not None:
-        argv += ["--labeled", str(labeled)]
-    if paper_budget:
-        argv.append("--paper-budget")
-    if window_seconds is not None:
-        argv += ["--window-seconds", str(window_seconds)]
-    if selection is not None:
-        argv += ["--selection", selection]
-    rc = nested_main([*argv, "--outer-folds", str(nested_folds)]) if nested_folds else train_main(argv)
+
+def train(**opts: Any) -> None:
+    """Train a quality estimator with TPOT and write the model, its report and model card."""
+    from .nested import run_nested
+    from .spec import NestedSpec, TrainSpec, options, to_argv
+    from .train import run_train
+
+    # every option is checked here, before the corpus is built and TPOT runs (minutes to hours)
+    _check_train_options(opts)
+    outer = opts.pop("nested_folds")
+    if outer:
+        nspec = NestedSpec(outer_folds=outer, **opts)
+        rc = run_nested(nspec, "python -m auscultate.estimators.nested " + " ".join(to_argv(nspec)))
+    else:
+        spec = TrainSpec(**{o.name: opts[o.name] for o in options(TrainSpec)})
+        rc = run_train(spec, "python -m auscultate.estimators.train " + " ".join(to_argv(spec)))
     if rc:
         raise typer.Exit(code=rc)
+
+
+def _train_signature() -> inspect.Signature:
+    """``train``'s options: every field of the training spec, the nested CV's fold assignments, and
+    ``--nested-folds`` (0: train; K: the nested CV with K outer folds instead)."""
+    from .spec import NestedSpec, typer_parameters
+
+    nested_folds = inspect.Parameter(
+        "nested_folds",
+        inspect.Parameter.KEYWORD_ONLY,
+        default=0,
+        annotation=Annotated[
+            int,
+            typer.Option(
+                help="instead of training, evaluate the whole procedure by nested patient-grouped CV with"
+                " this many outer folds (TPOT rerun per fold; writes <out>/nested_<structure>.json, no model)"
+            ),
+        ],
+    )
+    return inspect.Signature([*typer_parameters(NestedSpec, skip=("outer_folds",)), nested_folds])
+
+
+cast(Any, train).__signature__ = _train_signature()
+app.command()(train)
 
 
 @app.command()
