@@ -126,7 +126,9 @@ def numeric_options(command: object) -> list[tuple[str, type]]:
     hints = typing.get_type_hints(cb, include_extras=True)
     found = []
     for p in command.params:  # type: ignore[attr-defined]
-        t = _base(hints.get(p.name, str))
+        # the Python hint, else typer's own (a command generated from a spec takes **options)
+        desc = getattr(p, "type_descriptor", None)
+        t = _base(hints[p.name] if p.name in hints else getattr(desc, "annotation", str))
         if t in (int, float) and p.opts[0].startswith("--"):
             found.append((p.opts[0], t))
     return found
@@ -144,6 +146,7 @@ REQUIRED: dict[str, list[str]] = {
     "auscultate estimators train": ["--structure", "heart"],
     "auscultate estimators evaluate": ["--structure", "heart"],
     "auscultate estimators score": ["README.md", "--structure", "heart"],
+    "auscultate cell init": ["/tmp/auscultate-bad-input-never-written", "--cell", "c1"],
 }
 BAD_FLOATS = ["nan", "inf", "-inf", "1e999", "-nan"]
 BAD_INTS = ["99999999999999999999", "-99999999999999999999", "9" * 400, "abc", "1.5", ""]

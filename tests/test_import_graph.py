@@ -9,9 +9,9 @@ from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "auscultate"
 
-KNOWN_CYCLES = [{"auscultate.logs.codec", "auscultate.logs.messages"}]
-"""Cycles still to remove: the codec imports the message module lazily to resolve forward references.
-Remove an entry once its cycle is gone (the test below then fails until it is)."""
+KNOWN_CYCLES: list[set[str]] = []
+"""Cycles still to remove (none now). Remove an entry once its cycle is gone (the test below then fails
+until it is)."""
 
 
 def _modules() -> dict[str, Path]:
@@ -94,7 +94,7 @@ def test_the_graph_sees_lazy_and_relative_imports() -> None:
     g = import_graph()
     assert "auscultate.estimators.core" in g["auscultate.estimators.train"]  # from .core import ...
     assert "auscultate.estimators.card" in g["auscultate.estimators.train"]
-    assert "auscultate.logs.messages" in g["auscultate.logs.codec"]  # a lazy import in a function
+    assert "auscultate.adapters.zenoh.secure" in g["auscultate.adapters.zenoh.config"]  # lazy, in a function
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
 
 

@@ -79,7 +79,7 @@ def _tls_cell(tls: Path | None, cell: str | None, role: str) -> tuple[TlsSetting
     """The TLS settings of ``role`` from the cell folder ``tls`` and the cell name (the folder's, else
     ``cell``, else ``sim``); a ``--cell`` other than the folder's is an error."""
     if tls is None:
-        return None, check_cell(cell or "sim")
+        return None, check_cell(cell if cell is not None else "sim")
     from auscultate.adapters.zenoh.secure import CellDir
 
     d = CellDir.load(tls)

@@ -23,6 +23,8 @@ from typing import Literal
 
 import zenoh
 
+from auscultate.adapters.zenoh.errors import ZenohConfigError
+
 __all__ = [
     "DEFAULT_ENDPOINT",
     "KEY_ROOT",
@@ -47,10 +49,6 @@ NEEDS_TLS = (
     "a cell reachable from other machines runs with mutual TLS only: run `auscultate cell init DIR --cell NAME "
     "--host HOST` and pass --tls DIR with a tls/HOST:PORT endpoint"
 )
-
-
-class ZenohConfigError(ValueError):
-    """A bad endpoint, mode or cell name (the message says what to give instead)."""
 
 
 def is_loopback(host: str) -> bool:

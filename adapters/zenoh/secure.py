@@ -36,7 +36,7 @@ from typing import Any, Literal
 
 import zenoh
 
-from auscultate.adapters.zenoh.config import ZenohConfigError
+from auscultate.adapters.zenoh.errors import ZenohConfigError
 
 __all__ = [
     "ACL_FILE",
