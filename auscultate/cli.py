@@ -420,12 +420,13 @@ def bench(
             with one_line_usage(bench_name):
                 worst = max(worst, int(benchmarks.load(bench_name).main(argv) or 0))
             continue
+        where = benchmarks.machine()  # read before the run: the load average at its start
         with one_line_usage(bench_name):
             rc, text = benchmarks.run_captured(bench_name, argv)
         worst = max(worst, rc)
         # the date of a benchmark run is a fact about the measurement, not an input of the exam
         when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
-        section = benchmarks.markdown_section(bench_name, argv, text, when, benchmarks.machine())
+        section = benchmarks.markdown_section(bench_name, argv, text, when, where)
         try:
             benchmarks.update_markdown(str(markdown), bench_name, section)
         except OSError as e:

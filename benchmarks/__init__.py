@@ -57,7 +57,13 @@ def machine() -> str:
         mem = f", {kb / 2**20:.0f} GiB"
     except (OSError, StopIteration, ValueError):
         pass
-    return f"{cpu}, {os.cpu_count()} cores{mem}; {platform.system()} {platform.release()}; Python {platform.python_version()}"
+    load = ""
+    try:
+        load = f"; load average {os.getloadavg()[0]:.1f} at the start"  # other work on the machine skews timings
+    except OSError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} cores{mem}; {platform.system()} {platform.release()}; "
+            f"Python {platform.python_version()}{load}")
 
 
 def run_captured(name: str, argv: list[str], width: int = 150) -> tuple[int, str]:
