@@ -1,65 +1,14 @@
-"""Visual registration of labelled reference body models onto a single-view depth scan.
+"""Registration of labelled reference body models onto a single-view depth scan.
 
-Pipeline of :func:`register` (measured by ``benchmarks/bench_registration.py``):
+:func:`register` is what the exam runs: pre-processing (Open3D), a rigid fit over 12 rolls about the
+camera axis, a non-rigid fit of the parametric body's shape (Levenberg-Marquardt, Geman-McClure loss),
+landmarks placed by the fitted shape's anatomy, and a verdict ("good" or "doubtful", with one-line
+reasons) for the Review state. :func:`manual_registration` turns the operator's clicked landmarks into a
+registration; :func:`register_paper_pipeline` is the paper's RANSAC + ICP + non-rigid ICP baseline (used
+by the benchmark, and for a user-given non-parametric reference). ``docs/registration.md`` explains each
+step and why it departs from the paper.
 
-1. **Pre-processing** (Open3D): voxel down-sampling at 0.01 m (the paper's value), normals from 30
-   nearest neighbours. The camera direction ``d`` (outward for the scanned side) is the mean of the given
-   normals, or, without normals, the PCA thickness axis signed so that the middle half of the cloud
-   (the torso, not the arms) bulges towards it (a fit ``h = alpha + beta r^2`` of height over the in-plane
-   radius has ``beta < 0``); without normals the opposite sign is tried too and the better rigid fit wins.
-2. **Rigid registration** (Open3D point-to-plane ICP, 0.08 then 0.04 m, on at most 1,000 scan points).
-   Instead of the paper's FPFH + RANSAC we enumerate 12 rolls about ``d`` (the body's out-of-chest axis
-   is ``+d`` for the front and ``-d`` for the back, so only the roll is unknown), from a middle-sized and
-   the smallest reference, and keep the two poses with the lowest symmetric truncated residual
-   ``mean(min(dist, 0.03)^2)`` (scan points to the model plus the model's central visible torso to the
-   scan: with the scan-to-model half alone a child's scan lies happily on part of an adult model).
-   Reason: deterministic, several times faster than RANSAC on these clouds
-   (PITFALLS: RANSAC 1.7 s) and immune to the torso's near-symmetries that make FPFH matches ambiguous
-   (measured: the paper pipeline's RANSAC lands on wrong poses on MakeHuman scans, see the benchmark).
-   Every reference is then ICP-refined (0.025 m) from those poses and ranked by the same residual.
-3. **Non-rigid registration by shape fitting** (Levenberg-Marquardt, Geman-McClure loss). Nearest-point
-   non-rigid ICP (Amberg et al. 2007; trimesh ``nricp_amberg``) lets the template slide vertically along
-   the featureless torso (the issue's prototype: nipple MAE 0.023 m). We instead fit the parameters of
-   the parametric body (:mod:`auscultate.planning.body_model`: BMI, shoulder width, girth, chest, belly and breast
-   depth, torso length) together with a rigid correction, minimising the radial distance of every scan
-   point to the explicit surface,
-
-       r_i = |(x_i, z_i)| - rho(psi_i; y_i),   rho = (|cos psi|^n / a^n + |sin psi|^n / d^n)^(-1/n),
-
-   with the Geman-McClure loss ``f^2 r^2 / (f^2 + r^2)`` (f = 0.01 m: arms and clutter get no pull), a
-   Gaussian prior on the parameters (and 0.03 rad on the rotation correction: a front-only scan leaves
-   pitch, depth and z-offset nearly degenerate) and 4x weight on points above 0.78 L (shoulders and neck
-   base anchor the vertical position, the issue's "slide"). This runs from the best three references (the
-   paper's proposed fix for its BMI 35.8 failure), plus the best-ranked reference of every stature (child
-   1.30 m, small 1.40 m, adult) of the leading sex not among them. The fits are ranked by a symmetric
-   score, the robust scan-to-model cost plus half the robust cost of the fitted model's visible central
-   torso (0.15 L up to the neck base) to the scan (:func:`_reverse_cost`): the fit alone lets a model
-   longer than the body run past the scan for free (measured: a 1.63 m female model beat every child
-   model on the MakeHuman child's front, heart points 6 cm off; with the score a child model wins, 22-29
-   mm). Female front scans (adult and small references) also fit ``breast_drop`` (ptosis): with the
-   breasts' height tied to the rib cage, the fit stretched the whole torso to lower them (MakeHuman old
-   heavy female: L 0.60 m for a 0.48 m torso).
-   Landmarks are then placed by the anatomical rules of the fitted shape, moved along their normal onto
-   the scan (median of nearby scan points) and mapped to the scan frame; under a hanging breast (fitted
-   drop > ``PTOSIS_M``) they stay on the model's chest wall, which the camera cannot see.
-4. **Verdict** (for the Review state; each failed check adds a one-line reason and makes it
-   "doubtful"): ``fitness`` = share of the scan points inside the fitted torso's silhouette band
-   (``|x| <= a(y) + 0.02``; arms beside it are not the model's business) within 0.01 m of the surface,
-   >= ``MIN_FITNESS``; ``residual_m`` = RMS distance of those points within 0.03 m, <= ``MAX_RESIDUAL_M``;
-   coverage = share of the model's visible central torso with a scan point within 0.02 m,
-   >= ``MIN_COVERAGE``; torso share >= ``MIN_TORSO_SHARE``; no fitted shape parameter pinned at a bound;
-   a fitted torso at least ``MIN_TORSO_M`` long (the rules are adult anatomy; children go to manual);
-   a *side test*: the other side of the model, fitted from the mirrored pose, must be at least
-   ``SIDE_MARGIN`` times worse for a front scan (a back given as the front fails it); and an *ambiguity
-   test*: no other fitted body type of the same sex within ``AMBIGUITY_MARGIN`` of the best score may
-   move a landmark by more than ``AMBIGUITY_M``; and a *child test*: when an adult model wins, no child
-   model (1.30 m) may come within ``CHILD_MARGIN`` of its score. The surface alone barely tells an
-   11-year-old from a small adult (the torso's length is weakly observed from one side), so when the two
-   are that close the adult landmark rules are left to the operator.
-
-A user-given, non-parametric reference (:func:`auscultate.planning.body_model.load_reference`) is registered by the
-paper pipeline (RANSAC + ICP + ``nricp_amberg``) instead. :func:`manual_registration` is the operator's
-path when the verdict is doubtful.
+    res = register(points, normals, "front", seed=0)   # RegistrationResult: landmarks, body_frame, verdict
 """
 
 from __future__ import annotations
