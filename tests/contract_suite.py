@@ -205,9 +205,9 @@ class ArmContract:
             PressRequest(direction=tuple(-n), speed=0.03, force_target=12.0, force_limit=5.0, max_travel=MAX_TRAVEL)  # type: ignore[arg-type]
         )
         assert pr.reason == "force_limit"
-        # stopped at the limit it was given (5 N), not at the 7 N protocol target nor the 20 N one asked for
+        # stopped at the limit it was given (5 N), not at the 7 N protocol target nor the 12 N one asked for
         assert 5.0 <= pr.force_n <= 5.3, pr.force_n
-        assert pr.contact and pr.travel_m < 0.15
+        assert pr.contact and pr.travel_m < MAX_TRAVEL
         dev.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=V_MAX))  # type: ignore[arg-type]
 
     def test_stop(self, cell: Cell) -> None:
