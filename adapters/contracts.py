@@ -167,6 +167,12 @@ class Arm(Device):
     def subscribe(self, callback: Callable[[ArmState], None]) -> None:  # noqa: B027
         """Receive the state stream (at the control rate where the implementation has one)."""
 
+    def watch(self, callback: Callable[[ArmState], None]) -> None:
+        """Receive every state sample as soon as it arrives, on whatever thread it arrives (for a safety
+        tripwire, never for decisions). Where samples already arrive on the caller's thread, as in the
+        simulation, this is :meth:`subscribe`."""
+        self.subscribe(callback)
+
 
 class DepthCamera(Device):
     family = "camera"
@@ -208,6 +214,9 @@ class Devices:
     camera: DepthCamera
     stethoscope: Stethoscope
     operator: Operator
+    #: cut short the device calls in flight (a reason in words), for devices that block in real time
+    #: (over Zenoh): the exam calls it when a state sample breaks the limits; None where calls cannot block
+    interrupt: Callable[[str], None] | None = None
 
     def all(self) -> list[Device]:
         return [self.arm, self.camera, self.stethoscope, self.operator]

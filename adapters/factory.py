@@ -79,6 +79,7 @@ def make_devices(
                 camera=ZenohCamera(link, cell, clock),
                 stethoscope=ZenohStethoscope(link, cell, clock),
                 operator=operator if operator is not None else ZenohOperator(link, cell),
+                interrupt=link.interrupt,
             )
         except ZenohConfigError as e:
             raise DeviceConfigError(str(e)) from None

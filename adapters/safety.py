@@ -321,8 +321,9 @@ class StreamWatch:
     limits (:func:`sample_violation`): :attr:`tripped` is its reason, :attr:`sample` the sample. ``feed``
     never blocks and never raises; the owner checks :attr:`tripped` and acts (the exam aborts)."""
 
-    def __init__(self, limits: SafetyLimits) -> None:
+    def __init__(self, limits: SafetyLimits, on_trip: Callable[[str], None] | None = None) -> None:
         self.limits = limits
+        self.on_trip = on_trip  # called once, on the feeding thread, with the reason (e.g. cut a call short)
         self._lock = threading.Lock()
         self.tripped: str | None = None
         self.sample: ArmState | None = None
@@ -330,10 +331,17 @@ class StreamWatch:
 
     def feed(self, st: ArmState) -> None:
         why = sample_violation(self.limits, st)
+        first = False
         with self._lock:
             self.samples += 1
             if why is not None and self.tripped is None:
                 self.tripped, self.sample = why, st
+                first = True
+        if first and why is not None and self.on_trip is not None:
+            try:
+                self.on_trip(why)
+            except Exception:  # noqa: BLE001, S110 - feed never raises; the owner still sees tripped
+                pass
 
 
 def _unit(v: Sequence[float]) -> np.ndarray | None:

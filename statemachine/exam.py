@@ -163,6 +163,8 @@ class Exam(ExamModel):
         #: every arm state sample is checked against the limits (force, workspace); see _check_watch
         self.watch = StreamWatch(limits)
         devices.arm.subscribe(self.watch.feed)
+        if devices.interrupt is not None:  # calls block in real time: a bad sample cuts them short at once
+            devices.arm.watch(StreamWatch(limits, on_trip=devices.interrupt).feed)
         #: the wrench stream must keep coming while in contact (sample times of the exam's clock)
         self.watchdog = Watchdog.from_limits(limits)
         self.machine = ExamMachine(self, self._on_transition)
@@ -247,6 +249,10 @@ class Exam(ExamModel):
             self.emit(
                 m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE)
             )
+            if e.kind == "safety_stop" and not self._watch_fired:  # a device call cut short by the tripwire
+                self._watch_fired = True
+                self.emit(m.SafetyAction(action="watchdog", detail=f"arm state stream: {e.detail}", request=req.TYPE))
+                raise ExamAbort(f"stream watch: {e.detail}") from None
             raise
         self.emit(reply)
         self._check_watch()

@@ -108,3 +108,32 @@ def test_over_zenoh_a_second_client_cannot_press_and_the_exam_aborts_on_the_stre
     assert max_force(cell.samples) == pytest.approx(25.0, abs=0.01)  # only the cough; no press went past 15 N
     st = [e.payload for e in read_log(out.log_path) if isinstance(e.payload, m.ExamAborted)]
     assert st and st[0].state == "Record"
+
+
+def test_over_zenoh_a_bad_sample_cuts_a_recording_short_instead_of_waiting_for_it(tmp_path: Path) -> None:
+    """A recording blocks the exam in real time (here 4 s). A 25 N push during it trips the exam's stream
+    watch, which interrupts the wait for the recording's reply within a poll period: the exam aborts on
+    the sample while the device is still 'recording', instead of after the recording ends."""
+    import time
+
+    pushed: list[float] = []
+
+    def hook(n: int) -> None:
+        if n == 1:
+            cell.arm.cough(25.0)
+            pushed.append(time.monotonic())
+            time.sleep(4.0)  # the recording goes on on the device side
+
+    cell = serve_cell(seed=4, stethoscope_hook=hook)
+    try:
+        cfg = load_config(None, SMALL)
+        out = run_exam(cfg, RunOptions(seed=4, out=tmp_path / "o", connect=cell.endpoint, rerun="none"))
+    finally:
+        cell.close()
+    assert out.result.exit_code == 3 and out.result.reason.startswith("stream watch: force 25.00 N"), out.result.reason
+    ev = [e.payload for e in read_log(out.log_path)]
+    cut = [p for p in ev if isinstance(p, m.DeviceFault) and p.kind == "safety_stop" and p.device == "stethoscope"]
+    assert len(cut) == 1 and "was cut short" in cut[0].detail, cut
+    assert not [p for p in ev if isinstance(p, m.Audio)]  # the first recording never came back to the exam
+    aborted = [p for p in ev if isinstance(p, m.ExamAborted)]
+    assert aborted and aborted[0].state == "Record"

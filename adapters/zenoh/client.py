@@ -149,6 +149,23 @@ class ZenohLink:
         self._owned = session is None
         self._users = 0
         self._lock = threading.Lock()
+        self._halts = 0  # interrupt() count: a query cut short when it changes while the query waits
+        self._halt_reason = ""
+
+    def interrupt(self, reason: str) -> None:
+        """Cut short every query waiting now (not later ones): each raises a ``safety_stop`` DeviceFault
+        within one poll period (20 ms). Called from any thread, e.g. by the exam's stream watch when a
+        state sample breaks the limits while it waits for a 10 s recording."""
+        with self._lock:
+            self._halt_reason = reason
+            self._halts += 1
+
+    def halt_mark(self) -> int:
+        return self._halts
+
+    def halted_since(self, mark: int) -> str | None:
+        """The reason of an interrupt after ``mark`` (from :meth:`halt_mark`), or None."""
+        return self._halt_reason if self._halts != mark else None
 
     @property
     def session(self) -> zenoh.Session:
@@ -203,9 +220,12 @@ def _get(
     attachment: bytes | None = None,
     accept_from: str | None = None,
     on_rejected: Callable[[zenoh.Reply], None] | None = None,
+    link: ZenohLink | None = None,
 ) -> zenoh.Reply:
     """One query; returns the first reply (from session ``accept_from`` only, when given: others are
-    passed to ``on_rejected`` and skipped) or raises DeviceTimeout / DeviceLost."""
+    passed to ``on_rejected`` and skipped) or raises DeviceTimeout / DeviceLost, or a ``safety_stop``
+    DeviceFault when ``link`` is interrupted while it waits."""
+    mark = link.halt_mark() if link is not None else 0
     q: queue.Queue[zenoh.Reply | None] = queue.Queue()
     handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
     session.get(
@@ -220,6 +240,9 @@ def _get(
     while True:
         if lost is not None and lost.is_set():
             raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
+        why = link.halted_since(mark) if link is not None else None
+        if why is not None:
+            raise DeviceFault(device, f"{why} (the wait for {key} was cut short)", kind="safety_stop")
         try:
             r = q.get(timeout=_POLL_S)
         except queue.Empty:
@@ -393,6 +416,7 @@ class _ZenohDevice:
             attachment=self._attachment(),
             accept_from=self.server_zid,
             on_rejected=self._rejected,
+            link=self.link,
         )
         return _decode_reply(self.family, key, r, expect)
 
@@ -424,6 +448,7 @@ class ZenohArm(_ZenohDevice, Arm):
     def __init__(self, link: ZenohLink, cell: str, clock: Clock, timeouts: Timeouts | None = None) -> None:
         super().__init__(link, cell, clock, timeouts)
         self._callbacks: list[Callable[[ArmState], None]] = []
+        self._watchers: list[Callable[[ArmState], None]] = []  # called on the Zenoh thread (tripwires)
         self._buffer: queue.Queue[ArmState] = queue.Queue()
         self._stream_sub: Any = None
         self._pose: tuple[float, ...] | None = None
@@ -489,15 +514,21 @@ class ZenohArm(_ZenohDevice, Arm):
             except zenoh.ZError:
                 pass
 
-    def _on_state(self, sample: zenoh.Sample) -> None:  # Zenoh thread: decode and buffer only
+    def _on_state(self, sample: zenoh.Sample) -> None:  # Zenoh thread: decode and buffer, tripwires now
         try:
             st = decode_wire(sample.payload.to_bytes(), expect=ArmState)
         except CodecError:
             return
+        for cb in self._watchers:
+            cb(st)
         self._buffer.put(st)
 
     def subscribe(self, callback: Callable[[ArmState], None]) -> None:
         self._callbacks.append(callback)
+
+    def watch(self, callback: Callable[[ArmState], None]) -> None:
+        """On the Zenoh thread, as each sample arrives (``callback`` must not block)."""
+        self._watchers.append(callback)
 
     def _deliver(self) -> None:
         batch: list[ArmState] = []
