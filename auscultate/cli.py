@@ -115,18 +115,12 @@ def _check_writable_file(path: Path, opt: str) -> None:
 
 
 def _check_writable_dir(path: Path, opt: str) -> None:
-    """Fail unless files can be written in ``path`` (or, when it does not exist yet, in its nearest existing
-    parent, where it would be created)."""
-    p = path
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if not p.is_dir():
-        fail(f"{opt} {path}: {p} is not a folder")
-    try:
-        with tempfile.TemporaryFile(dir=p):
-            pass
-    except OSError as e:
-        fail(f"{opt} {path}: cannot write in {p} ({e.strerror or e})")
+    """Fail unless files can be written in ``path`` (or in the nearest existing parent that would hold it)."""
+    from auscultate.checks import unwritable_dir
+
+    problem = unwritable_dir(path, opt)
+    if problem is not None:
+        fail(problem)
 
 
 def _check_clean_sources(folder: Path) -> None:

@@ -9,7 +9,6 @@ import inspect
 import json
 import math
 import sys
-import tempfile
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, cast
@@ -65,16 +64,11 @@ def _check_folder(path: Path | None, opt: str) -> None:
 
 
 def _check_out_folder(path: Path) -> None:
-    p = path
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    if not p.is_dir():
-        _fail(f"--out {path}: {p} is not a folder")
-    try:
-        with tempfile.TemporaryFile(dir=p):
-            pass
-    except OSError as e:
-        _fail(f"--out {path}: cannot write in {p} ({e.strerror or e})")
+    from auscultate.checks import unwritable_dir
+
+    problem = unwritable_dir(path, "--out")
+    if problem is not None:
+        _fail(problem)
 
 
 def _check_train_options(opts: dict[str, Any]) -> None:
