@@ -445,14 +445,18 @@ def devices(
     clean_sources: Annotated[Path | None, typer.Option(help="Folder of real clean recordings to play instead of the synthesizer.")] = None,
     tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
     allow_remote: Annotated[bool, typer.Option(hidden=True, help="Obsolete: a non-loopback endpoint needs --tls.")] = False,
+    cell_file: Annotated[Path | None, typer.Option(help="A real cell's TOML file (docs/real-cell.md): the UR arm, RealSense camera and audio stethoscope it names are served, the others simulated.")] = None,
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
     from auscultate.adapters.zenoh.cli import devices_command
 
-    if not sim:
-        fail("only simulated devices can be served here: pass --sim")
-    raise typer.Exit(devices_command(sim=True, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
-                                     clean_sources=clean_sources, allow_remote=allow_remote, tls=tls))
+    if not sim and cell_file is None:
+        fail("give --sim (the simulated cell) or --cell-file CELL.toml (a real cell, see docs/real-cell.md)")
+    if sim and cell_file is not None:
+        fail("--sim and --cell-file exclude each other: a cell file serves the devices it names, the others simulated")
+    raise typer.Exit(devices_command(sim=sim, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
+                                     clean_sources=clean_sources, allow_remote=allow_remote, tls=tls,
+                                     cell_file=cell_file))
 
 
 @app.command()

@@ -113,6 +113,7 @@ def devices_command(
     serve_seconds: float | None = None,
     limits: SafetyLimits | None = None,
     tls: Path | None = None,
+    cell_file: Path | None = None,
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
 
@@ -123,17 +124,36 @@ def devices_command(
     ``auscultate abort`` reach each other through it). Only simulated devices exist today: ``sim`` must
     be true (a hardware driver would be served by the same :class:`DeviceServer`). With ``tls`` (a cell
     folder) the router listens with mutual TLS and the folder's access list; without it only on loopback.
+
+    ``cell_file`` (a TOML cell file, :mod:`auscultate.adapters.cellfile`, ``docs/real-cell.md``) serves the
+    real drivers it names (UR arm, RealSense camera, audio stethoscope), the simulated device of patient
+    ``seed`` for the others, with its ``[safety]`` limits (``limits`` must then be left out).
     """
     from auscultate.adapters.sim import make_sim_devices
     from auscultate.adapters.zenoh.server import DeviceServer
 
-    if not sim:
+    cellf = None
+    if cell_file is not None:
+        from auscultate.adapters.cellfile import CellFileError, load_cell_file
+
+        try:
+            cellf = load_cell_file(cell_file)
+        except CellFileError as e:
+            raise DevicesCommandError(str(e)) from None
+        if limits is not None:
+            raise DevicesCommandError("--cell-file: the safety limits come from its [safety] section")
+        limits = cellf.safety
+        if cell is None and tls is None:
+            cell = cellf.name
+    elif not sim:
         raise DevicesCommandError(
-            "only simulated devices can be served (--sim); hardware drivers are not part of this build"
+            "give --sim (the simulated cell) or --cell-file CELL.toml (a real cell, see docs/real-cell.md)"
         )
     check_device_options(seed=seed, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources,
                          serve_seconds=serve_seconds)
     try:
+        if cellf is not None and cellf.name is not None and tls is not None and cell is None:
+            cell = cellf.name  # must then be the --tls folder's cell
         tls_settings, cell = _tls_cell(tls, cell, "device")
         settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote, tls=tls_settings)  # type: ignore[arg-type]
         settings.validate()
@@ -154,6 +174,14 @@ def devices_command(
     devices, world = make_sim_devices(
         seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
     )
+    arm, camera, stethoscope = devices.arm, devices.camera, devices.stethoscope
+    if cellf is not None:
+        from auscultate.adapters.cellfile import CellFileError, build_devices
+
+        try:
+            arm, camera, stethoscope = build_devices(cellf, devices)
+        except CellFileError as e:
+            raise DevicesCommandError(str(e)) from None
     try:
         session = open_session(settings)
     except ZenohConfigError as e:
@@ -167,16 +195,21 @@ def devices_command(
     server = DeviceServer(
         session,
         cell,
-        arm=devices.arm,
-        camera=devices.camera,
-        stethoscope=devices.stethoscope,
+        arm=arm,
+        camera=camera,
+        stethoscope=stethoscope,
         limits=limits if limits is not None else SafetyLimits(),
     )
     try:
-        server.start()
+        try:
+            server.start()  # connects every device: a robot in a stop, a missing camera... end here
+        except DeviceError as e:
+            raise DevicesCommandError(f"{e.device} not served: {e.detail}") from None
+        real = f" real={','.join(cellf.real()) or 'none'}" if cellf is not None else ""
+        ids = (" ids=" + ",".join(d.device_id for d in (arm, camera, stethoscope))) if cellf is not None else ""
         print(
             f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}"
-            + (" tls=mtls+acl" if tls_settings is not None else ""),
+            + (" tls=mtls+acl" if tls_settings is not None else "") + real + ids,
             flush=True,
         )
         stop.wait(timeout=serve_seconds)
@@ -264,6 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--allow-remote", action="store_true")
     p.add_argument("--serve-seconds", type=float, default=None)
     p.add_argument("--tls", type=Path, default=None)
+    p.add_argument("--cell-file", type=Path, default=None)
     a = p.parse_args(argv)
     try:
         return devices_command(
@@ -278,6 +312,7 @@ def main(argv: list[str] | None = None) -> int:
             allow_remote=a.allow_remote,
             serve_seconds=a.serve_seconds,
             tls=a.tls,
+            cell_file=a.cell_file,
         )
     except (DevicesCommandError, ConnectionError, ValueError, DeviceError) as e:
         print(f"error: {e}", file=sys.stderr)
