@@ -44,6 +44,19 @@ class Cell:
     devices: Devices
     clock: Clock
     scan_duration_s: float = 0.5
+    #: an arm that accelerates (a real controller's trapezoidal profile, m/s^2); None: speed at once
+    accel_m_s2: float | None = None
+    #: how finely the arm's motion times are measured (a driver polling its controller: its period)
+    timing_tol_s: float = 1e-3
+
+
+def _move_s(cell: Cell, dist: float, duration_at_speed: float) -> float:
+    """The time of a straight move of ``dist`` that takes ``duration_at_speed`` at full speed, on ``cell``'s arm."""
+    a = cell.accel_m_s2
+    if a is None or dist <= 0 or duration_at_speed <= 0:
+        return duration_at_speed
+    v = dist / duration_at_speed
+    return dist / v + v / a if dist >= v * v / a else 2.0 * math.sqrt(dist / a)
 
 
 def surface_target(pc: PointCloud) -> tuple[np.ndarray, np.ndarray]:
@@ -123,8 +136,8 @@ class ArmContract:
         assert r.ok
         d, a = pose_distance(r.pose, target)
         assert d < 2e-3 and a < 0.02
-        expected = linear_move_duration(start, target, V_MAX, W_MAX)
-        assert math.isclose(r.duration_s, expected, rel_tol=1e-3, abs_tol=1e-3)
+        expected = _move_s(cell, pose_distance(start, target)[0], linear_move_duration(start, target, V_MAX, W_MAX))
+        assert math.isclose(r.duration_s, expected, rel_tol=1e-3, abs_tol=max(1e-3, cell.timing_tol_s))
         assert math.isclose(_elapsed(cell.clock, t0), r.duration_s, abs_tol=1e-8)
 
     def test_unreachable_pose_is_a_fault_and_the_arm_stays(self, cell: Cell) -> None:
@@ -178,7 +191,8 @@ class ArmContract:
         audio = dev.stethoscope.record(RecordRequest(seconds=1.0, structure="heart"))
         assert audio.samples.size == audio.sample_rate
         r = dev.arm.retract(RetractRequest(direction=tuple(n), distance=pr.travel_m, speed=V_MAX))  # type: ignore[arg-type]
-        assert r.ok and math.isclose(r.duration_s, pr.travel_m / V_MAX, rel_tol=1e-6)
+        assert r.ok and math.isclose(r.duration_s, _move_s(cell, pr.travel_m, pr.travel_m / V_MAX), rel_tol=1e-6,
+                                     abs_tol=0.0 if cell.accel_m_s2 is None else cell.timing_tol_s)
         assert not dev.arm.state().in_contact
 
     def test_press_into_air_has_no_contact(self, cell: Cell) -> None:
