@@ -104,7 +104,7 @@ def ur_from_pose7(p: Sequence[float]) -> list[float]:
     return [float(p[0]), float(p[1]), float(p[2]), *(float(v) for v in rv)]
 
 
-def pose7_from_ur(x: Sequence[float]) -> tuple[float, float, float, float, float, float, float]:
+def pose7_from_ur(x: Sequence[float] | np.ndarray) -> tuple[float, float, float, float, float, float, float]:
     q = Rotation.from_rotvec(np.asarray(x[3:6], dtype=np.float64)).as_quat()
     if q[3] < 0:
         q = -q

@@ -6,6 +6,7 @@ the safety statuses and the >= 100 Hz stream are exercised on the fake's spring 
 
 from __future__ import annotations
 
+import functools
 import inspect
 import re
 import threading
@@ -128,9 +129,17 @@ def test_the_driver_calls_only_methods_of_the_installed_classes_and_the_fake():
 
 
 # --------------------------------------------------------------------------------------- press
+@functools.cache
+def _target(seed: int = 11) -> tuple[np.ndarray, np.ndarray]:
+    """A chest point and its normal from a scan of patient ``seed`` (the same world in every test)."""
+    c, _, _ = _cell(seed)
+    return surface_target(c.devices.camera.scan(ScanRequest(side="front")))
+
+
 def _at_surface(cell: Cell, arm: URArm, standoff: float = 0.08) -> np.ndarray:
     arm.home(HomeRequest(v_max=V, w_max=W))
-    p, n = surface_target(cell.devices.camera.scan(ScanRequest(side="front")))
+    p, n = _target()
+    assert cell.devices.camera.world.facing == "front"  # type: ignore[attr-defined]
     arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, standoff), v_max=V, w_max=W))
     return n
 
@@ -187,24 +196,41 @@ def test_press_into_air_ends_at_max_travel_without_contact():
 
 
 # ---------------------------------------------------------------------------------- safety status
-@pytest.mark.parametrize(
-    "attr, value, kind, says",
-    [
-        ("safety_mode", 3, "protective_stop", "protective stop"),
-        ("safety_mode", 5, "safeguard_stop", "safeguard stop"),
-        ("safety_mode", 7, "emergency_stop", "emergency stop"),
-        ("safety_mode", 6, "emergency_stop", "emergency stop"),
-        ("safety_mode", 9, "safety_fault", "safety fault"),
-        ("robot_status", 0, "powered_off", "powered off"),
-    ],
-)
-def test_a_robot_in_a_stop_is_refused_at_connect_and_stops_a_press(attr, value, kind, says):
+STOPS = [
+    ("safety_mode", 3, "protective_stop", "protective stop"),
+    ("safety_mode", 5, "safeguard_stop", "safeguard stop"),
+    ("safety_mode", 7, "emergency_stop", "emergency stop"),
+    ("safety_mode", 6, "emergency_stop", "emergency stop"),
+    ("safety_mode", 12, "safeguard_stop", "safeguard stop"),
+    ("safety_mode", 4, "safety_recovery", "recovery mode"),
+    ("safety_mode", 9, "safety_fault", "safety fault"),
+    ("robot_status", 0, "powered_off", "powered off"),
+]
+
+
+@pytest.mark.parametrize("attr, value, kind, says", STOPS)
+def test_a_robot_in_a_stop_is_refused_at_connect_and_at_each_command(attr, value, kind, says):
     cell, robot, arm = _cell()
     setattr(robot, attr, value)
     with pytest.raises(DeviceNotConnected, match=f"refusing to start: .*{says}"):
         arm.connect()
-    assert "forceMode" not in robot.calls and "moveL" not in robot.calls and "setTcp" not in robot.calls
+    assert "setTcp" not in robot.calls  # the control interface was never opened
     setattr(robot, attr, 1 if attr == "safety_mode" else 3)
+    arm.connect()
+    setattr(robot, attr, value)
+    for call in (lambda: arm.home(HomeRequest(v_max=V, w_max=W)),
+                 lambda: arm.press(PressRequest(direction=(-1.0, 0.0, 0.0), speed=0.03, force_target=7.0,
+                                                force_limit=15.0, max_travel=0.03))):
+        with pytest.raises(DeviceFault) as ei:
+            call()
+        assert ei.value.kind == kind and says in ei.value.detail
+    assert "moveJ" not in robot.calls and "forceMode" not in robot.calls
+    arm.disconnect()
+
+
+@pytest.mark.parametrize("attr, value, kind, says", [STOPS[0], STOPS[2]])
+def test_a_stop_during_a_press_ends_force_mode_and_is_the_fault(attr, value, kind, says):
+    cell, robot, arm = _cell()
     arm.connect()
     n = _at_surface(cell, arm)
     robot.schedule(cell.clock.now_ns() + int(2.9e9), attr, value)  # just after contact (8 cm at 3 cm/s)

@@ -98,6 +98,7 @@ class FakeUR:
         self.payload: tuple[float, list[float]] | None = None
         self.force_mode_args: tuple[Any, ...] | None = None
         self.zeroed = 0
+        self._fk_due = False
 
     # ---------------------------------------------------------------------------------- physics
     def schedule(self, t_ns: int, attr: str, value: Any) -> None:
@@ -129,6 +130,9 @@ class FakeUR:
                 if self.safety_mode not in (1, 2) or not self.connected:
                     self._halt()
                 self._step(step * 1e-9)
+            if self._fk_due:  # a joint move: the pose by forward kinematics, once per call
+                self.tool = self.world.kin.fk(self.q)
+                self._fk_due = False
             self._sync_world()
 
     def _step(self, dt: float) -> None:
@@ -143,7 +147,7 @@ class FakeUR:
                 self.q = m["q0"] + frac * (m["q1"] - m["q0"])
             else:
                 self.q = m["q0"] + frac * (m["q1"] - m["q0"])
-                self.tool = self.world.kin.fk(self.q)
+                self._fk_due = True
             if t >= m["T"]:
                 self.motion = None
         f = self.force
