@@ -1,0 +1,169 @@
+"""An audio-class digital stethoscope over ``sounddevice`` (PortAudio) (``pip install 'auscultate[audio]'``).
+
+``connect`` finds the input device by index or by a case-insensitive part of its name (none, or more
+than one, is a one-line error listing the inputs), takes its native sample rate (or the cell file's
+``native_rate``) and checks that PortAudio accepts it. ``record`` opens an input stream at the native rate,
+collects the callback's blocks for the request's length, mixes the channels to mono and resamples to the
+protocol's rate with a polyphase filter (``scipy.signal.resample_poly``). An input overflow (samples lost)
+is ``DeviceFault(kind="malformed")`` (the exam records again once, as for a reply it cannot decode); no
+block for 1 s (the device unplugged; 3 s for a stream's first block) is :class:`DeviceLost`, never a
+hang. Silence and clipping are not
+refused here: the recording is returned and the estimators flag them, as for the simulated stethoscope.
+
+Tested through a real sound server (PulseAudio, a null sink's monitor) on a machine with no sound card;
+never with a stethoscope.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+from typing import Any
+
+import numpy as np
+
+from auscultate.adapters.cellfile import AudioSpec, require
+from auscultate.adapters.contracts import (
+    Clock,
+    DeviceFault,
+    DeviceLost,
+    DeviceNotConnected,
+    Stethoscope,
+    WallClock,
+)
+from auscultate.logs.messages import Audio, RecordRequest
+
+__all__ = ["AudioStethoscope", "find_input"]
+
+MAX_RECORD_S = 60.0
+BLOCK_S = 0.05
+LOST_AFTER_S = 1.0
+#: the first block of a stream may take longer (measured: 0.8 s through PulseAudio after PortAudio starts)
+START_TIMEOUT_S = 3.0
+
+
+def find_input(sd: Any, device: str | int) -> int:
+    """The PortAudio index of the input device ``device`` (an index, or part of a name)."""
+    devs = list(sd.query_devices())
+    inputs = [(i, d["name"]) for i, d in enumerate(devs) if d["max_input_channels"] > 0]
+    listing = "; ".join(f"{i}: {n}" for i, n in inputs) or "none"
+    if isinstance(device, int):
+        if device not in [i for i, _ in inputs]:
+            raise DeviceNotConnected("stethoscope", f"no audio input device {device}; inputs: {listing}")
+        return device
+    hits = [(i, n) for i, n in inputs if device.lower() in n.lower()]
+    exact = [(i, n) for i, n in hits if n.lower() == device.lower()]
+    if len(exact) == 1:
+        return exact[0][0]
+    if not hits:
+        raise DeviceNotConnected("stethoscope", f"no audio input device named like {device!r}; inputs: {listing}")
+    if len(hits) > 1:
+        raise DeviceNotConnected(
+            "stethoscope", f"{device!r} names {len(hits)} inputs ({'; '.join(f'{i}: {n}' for i, n in hits)}); "
+            "give more of the name or the index"
+        )
+    return hits[0][0]
+
+
+class AudioStethoscope(Stethoscope):
+    """A stethoscope that is an audio input (see the module docstring)."""
+
+    def __init__(
+        self,
+        device: str | int,
+        *,
+        sample_rate: int = 4000,
+        native_rate: int = 0,
+        channels: int = 1,
+        clock: Clock | None = None,
+    ) -> None:
+        self.device = device
+        self.sample_rate = int(sample_rate)
+        self.native_rate = int(native_rate)
+        self.channels = int(channels)
+        self.clock = clock if clock is not None else WallClock()
+        self._index: int | None = None
+        self._name = ""
+        self.overflows = 0
+
+    @classmethod
+    def from_spec(cls, spec: AudioSpec, *, clock: Clock | None = None) -> AudioStethoscope:
+        require("audio")
+        return cls(spec.device, sample_rate=spec.sample_rate, native_rate=spec.native_rate,
+                   channels=spec.channels, clock=clock)
+
+    @property
+    def device_id(self) -> str:
+        return f"audio-{self._name or self.device}@{self.native_rate or '?'}Hz"
+
+    def connect(self) -> None:
+        sd = require("audio")
+        self._sd = sd
+        if hasattr(sd, "_terminate") and hasattr(sd, "_initialize"):
+            sd._terminate()  # PortAudio lists devices once, at start: list them again (a device plugged in
+            sd._initialize()  # since, the sound server's environment), as sounddevice's documentation advises
+        try:
+            idx = find_input(sd, self.device)
+            info = sd.query_devices(idx)
+            rate = self.native_rate or int(round(info["default_samplerate"]))
+            sd.check_input_settings(device=idx, samplerate=rate, channels=self.channels, dtype="float32")
+        except sd.PortAudioError as e:
+            raise DeviceNotConnected(
+                "stethoscope", f"cannot open audio input {self.device!r} ({e}); check the device and that this "
+                "user may use it (the audio group)"
+            ) from None
+        self._index, self._name, self.native_rate = idx, str(info["name"]), rate
+
+    def record(self, req: RecordRequest) -> Audio:
+        sec = req.seconds
+        if isinstance(sec, bool) or not isinstance(sec, (int, float)) or not math.isfinite(sec) or not 0.05 <= sec <= MAX_RECORD_S:
+            raise DeviceFault("stethoscope", f"seconds={sec!r} must be in [0.05, {MAX_RECORD_S:.0f}]", kind="invalid_request")
+        if req.structure not in ("heart", "lung"):
+            raise DeviceFault("stethoscope", f"structure={req.structure!r} must be 'heart' or 'lung'", kind="invalid_request")
+        if self._index is None:
+            raise DeviceNotConnected("stethoscope", "not connected")
+        sd = self._sd
+        need = int(math.ceil(sec * self.native_rate))
+        blocks: queue.Queue[np.ndarray] = queue.Queue()
+        lost: list[str] = []
+
+        def callback(indata: np.ndarray, frames: int, time_info: Any, status: Any) -> None:
+            if status.input_overflow:
+                lost.append("input overflow")
+            blocks.put(indata.copy())
+
+        got: list[np.ndarray] = []
+        n = 0
+        try:
+            with sd.InputStream(device=self._index, samplerate=self.native_rate, channels=self.channels,
+                                dtype="float32", blocksize=int(self.native_rate * BLOCK_S), callback=callback):
+                while n < need:
+                    wait = LOST_AFTER_S if got else START_TIMEOUT_S
+                    try:
+                        b = blocks.get(timeout=wait)
+                    except queue.Empty:
+                        raise DeviceLost(
+                            "stethoscope", f"no audio from {self._name} for {wait:g} s; is it still plugged in?"
+                        ) from None
+                    got.append(b)
+                    n += len(b)
+        except sd.PortAudioError as e:
+            raise DeviceLost("stethoscope", f"the audio input {self._name} failed: {e}") from None
+        if lost:
+            self.overflows += 1
+            raise DeviceFault("stethoscope", f"{lost[0]}: samples were lost; recording again", kind="malformed")
+        x = np.concatenate(got, axis=0)[:need].astype(np.float64).mean(axis=1)
+        y = self._resample(x)
+        out = int(round(sec * self.sample_rate))
+        y = np.pad(y, (0, max(0, out - len(y))))[:out]
+        self.clock.advance(float(sec))  # a simulated clock: the recording's length; a real one: no-op
+        return Audio(samples=np.clip(y, -1.0, 1.0).astype(np.float32), sample_rate=self.sample_rate,
+                     device_id=self.device_id, structure=req.structure)
+
+    def _resample(self, x: np.ndarray) -> np.ndarray:
+        if self.native_rate == self.sample_rate:
+            return x
+        from scipy.signal import resample_poly
+
+        g = math.gcd(self.native_rate, self.sample_rate)
+        return resample_poly(x, self.sample_rate // g, self.native_rate // g)

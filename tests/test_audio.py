@@ -1,0 +1,155 @@
+"""AudioStethoscope through a real sound server: a known tone played into a PulseAudio null sink
+(``paplay``) is recorded from the sink's monitor through PortAudio (``sounddevice``), resampled to the
+protocol's rate; its frequency and level must be the tone's. Skipped, with the reason, where PulseAudio,
+paplay or PortAudio are missing (Debian: pulseaudio pulseaudio-utils libportaudio2)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from auscultate.adapters.contracts import DeviceLost, DeviceNotConnected, Devices, SimClock
+from auscultate.logs.messages import RecordRequest
+from tests.contract_suite import Cell, StethoscopeContract
+
+SINK = "auscultate_test_sink"
+TONE_HZ, TONE_AMP = 180.0, 0.4
+
+
+def _need() -> None:
+    for exe in ("pulseaudio", "paplay"):
+        if shutil.which(exe) is None:
+            pytest.skip(f"{exe} is not installed (Debian: pulseaudio pulseaudio-utils)")
+    try:
+        import sounddevice  # noqa: F401
+    except (ImportError, OSError) as e:
+        pytest.skip(f"sounddevice/PortAudio unusable ({e}); pip install 'auscultate[audio]', Debian libportaudio2")
+
+
+def _start_server(run: Path) -> int:
+    run.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PULSE_RUNTIME_PATH": str(run)}
+    r = subprocess.run(
+        ["pulseaudio", "--daemonize=yes", "--exit-idle-time=-1", "-n", "--load=module-native-protocol-unix",
+         f"--load=module-null-sink sink_name={SINK}"], env=env, capture_output=True, text=True, timeout=20)
+    for _ in range(50):
+        if (run / "pid").exists():
+            return int((run / "pid").read_text().split()[0])
+        time.sleep(0.1)
+    pytest.skip(f"pulseaudio did not start: {r.stderr.strip()[-300:]}")
+
+
+@pytest.fixture(scope="module")
+def pulse(tmp_path_factory) -> Iterator[Path]:
+    _need()
+    run = tmp_path_factory.mktemp("pulse")
+    pid = _start_server(run)  # (the driver lists the devices again at connect: this server's 'pulse' device)
+    old = {k: os.environ.get(k) for k in ("PULSE_RUNTIME_PATH", "PULSE_SOURCE")}
+    os.environ["PULSE_RUNTIME_PATH"] = str(run)
+    os.environ["PULSE_SOURCE"] = f"{SINK}.monitor"  # what the ALSA 'pulse' device records
+    yield run
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    try:
+        os.kill(pid, 15)
+    except ProcessLookupError:
+        pass
+
+
+def _tone(path: Path, seconds: float = 4.0, rate: int = 44100) -> Path:
+    import soundfile as sf
+
+    t = np.arange(int(seconds * rate)) / rate
+    sf.write(path, (TONE_AMP * np.sin(2 * np.pi * TONE_HZ * t)).astype(np.float32), rate, subtype="FLOAT")
+    return path
+
+
+def _play(run: Path, wav: Path) -> subprocess.Popen:
+    p = subprocess.Popen(["paplay", f"--device={SINK}", str(wav)], env={**os.environ, "PULSE_RUNTIME_PATH": str(run)})
+    time.sleep(0.4)  # the stream is up and the tone is in the monitor
+    return p
+
+
+def _steth(clock=None):
+    from auscultate.adapters.audio import AudioStethoscope
+
+    s = AudioStethoscope("pulse", sample_rate=4000, clock=clock or SimClock())
+    s.connect()
+    return s
+
+
+def test_a_tone_played_into_the_sink_is_recorded_at_its_frequency_and_level(pulse, tmp_path):
+    steth = _steth()
+    assert steth.native_rate == 44100  # the sound server's rate, resampled to the protocol's 4 kHz
+    player = _play(pulse, _tone(tmp_path / "tone.wav"))
+    try:
+        a = steth.record(RecordRequest(seconds=1.5, structure="heart"))
+    finally:
+        player.wait(timeout=10)
+    assert a.sample_rate == 4000 and a.samples.size == 6000 and a.samples.dtype == np.float32
+    x = a.samples.astype(np.float64)[1000:]  # past the stream's start
+    spec = np.abs(np.fft.rfft(x * np.hanning(len(x)), n=1 << 16))
+    f = np.fft.rfftfreq(1 << 16, 1 / 4000)[int(np.argmax(spec))]
+    assert abs(f - TONE_HZ) < 1.0, f
+    rms = float(np.sqrt(np.mean(x**2)))
+    assert abs(rms - TONE_AMP / np.sqrt(2)) < 0.1 * TONE_AMP, rms
+    assert "pulse" in a.device_id and "44100" in a.device_id
+
+
+def test_silence_when_nothing_plays(pulse):
+    a = _steth().record(RecordRequest(seconds=0.5, structure="lung"))
+    assert float(np.max(np.abs(a.samples))) < 1e-3 and a.samples.size == 2000
+
+
+def test_an_unknown_device_is_one_line_listing_the_inputs(pulse):
+    from auscultate.adapters.audio import AudioStethoscope
+
+    with pytest.raises(DeviceNotConnected) as ei:
+        AudioStethoscope("Littmann 3200").connect()
+    msg = str(ei.value)
+    assert "no audio input device named like 'Littmann 3200'" in msg and "pulse" in msg and "\n" not in msg
+
+
+def test_the_server_going_away_mid_recording_is_device_lost_within_a_second(tmp_path):
+    _need()
+    run = tmp_path / "pulse-lost"
+    pid = _start_server(run)
+    old = {k: os.environ.get(k) for k in ("PULSE_RUNTIME_PATH", "PULSE_SOURCE")}
+    os.environ["PULSE_RUNTIME_PATH"], os.environ["PULSE_SOURCE"] = str(run), f"{SINK}.monitor"
+    try:
+        steth = _steth()
+        import threading
+
+        threading.Timer(2.0, lambda: os.kill(pid, 9)).start()  # mid-recording (the first block comes in < 1 s)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceLost, match="no audio from pulse for 1 s"):
+            steth.record(RecordRequest(seconds=5.0, structure="heart"))
+        assert time.monotonic() - t0 < 2.0 + 1.0 + 0.5
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        try:
+            os.kill(pid, 9)
+        except ProcessLookupError:
+            pass
+
+
+class TestAudioStethoscopeContract(StethoscopeContract):
+    @pytest.fixture
+    def cell(self, pulse) -> Iterator[Cell]:
+        clock = SimClock()
+        yield Cell(devices=Devices(arm=None, camera=None, stethoscope=_steth(clock), operator=None),  # type: ignore[arg-type]
+                   clock=clock)
