@@ -41,10 +41,11 @@ classes' signatures); never run on a robot.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -147,13 +148,49 @@ def _block_average(a: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([head, [a[m:].mean()]]) if m < len(a) else head
 
 
+@contextlib.contextmanager
+def _sdk_stderr() -> Iterator[list[str]]:
+    """Hold what ur-rtde's C++ code prints on stderr (e.g. ``connect: Connection refused``) while it connects:
+    on failure it goes into the one-line error, on success back to stderr."""
+    import os
+    import sys
+    import tempfile
+
+    held: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        ok = False
+        try:
+            yield held
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode("utf-8", "replace").strip()
+            if text and ok:
+                print(text, file=sys.stderr)
+            held.extend(ln.strip() for ln in text.splitlines() if ln.strip())
+
+
 def _real_interfaces(host: str, frequency: float) -> tuple[Any, Any]:
     require("ur")
     import rtde_control
     import rtde_receive
 
-    rcv = rtde_receive.RTDEReceiveInterface(host, frequency)
-    return rcv, lambda: rtde_control.RTDEControlInterface(host, frequency)
+    def quietly(make: Callable[[], Any]) -> Any:
+        said: list[str] = []
+        try:
+            with _sdk_stderr() as said:
+                return make()
+        except RuntimeError as e:
+            extra = f" [{'; '.join(said)}]" if said else ""
+            raise RuntimeError(f"{e}{extra}") from None
+
+    rcv = quietly(lambda: rtde_receive.RTDEReceiveInterface(host, frequency))
+    return rcv, lambda: quietly(lambda: rtde_control.RTDEControlInterface(host, frequency))
 
 
 class URArm(Arm):

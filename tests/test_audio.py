@@ -153,3 +153,46 @@ class TestAudioStethoscopeContract(StethoscopeContract):
         clock = SimClock()
         yield Cell(devices=Devices(arm=None, camera=None, stethoscope=_steth(clock), operator=None),  # type: ignore[arg-type]
                    clock=clock)
+
+
+def test_served_over_zenoh_from_a_cell_file_with_the_simulated_arm(pulse, tmp_path):
+    """``devices --cell-file`` naming only the stethoscope: the real driver over Zenoh, the arm simulated."""
+    import select
+    import sys
+
+    from auscultate.adapters.factory import make_devices
+    from auscultate.logs.messages import HomeRequest
+    from tests.test_contract_zenoh import free_port
+
+    cell = tmp_path / "cell.toml"
+    cell.write_text('[cell]\nname = "audiotest"\n\n[stethoscope]\ndriver = "audio"\ndevice = "pulse"\nsample_rate = 4000\n')
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-m", "auscultate.adapters.zenoh.cli", "--cell-file", str(cell),
+                             "--listen", ep, "--serve-seconds", "60"], cwd=root,
+                            env={**os.environ, "PYTHONPATH": str(root)}, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = ""
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not line.startswith("READY"):
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            if select.select([proc.stdout], [], [], 0.2)[0]:
+                line = proc.stdout.readline()
+        assert "cell=audiotest" in line and "real=stethoscope" in line and "audio-pulse@44100Hz" in line, line
+        devices, _ = make_devices("zenoh", seed=0, clock=SimClock(), connect=ep, cell="audiotest")
+        devices.connect()
+        try:
+            assert devices.arm.home(HomeRequest(v_max=0.065, w_max=1.0)).ok  # the simulated arm
+            player = _play(pulse, _tone(tmp_path / "tone.wav"))
+            a = devices.stethoscope.record(RecordRequest(seconds=1.5, structure="heart"))
+            player.wait(timeout=10)
+        finally:
+            devices.disconnect()
+        x = a.samples.astype(np.float64)[1000:]
+        f = np.fft.rfftfreq(1 << 16, 1 / 4000)[int(np.argmax(np.abs(np.fft.rfft(x * np.hanning(len(x)), n=1 << 16))))]
+        assert a.sample_rate == 4000 and abs(f - TONE_HZ) < 1.0
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)

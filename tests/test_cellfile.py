@@ -143,7 +143,7 @@ def test_devices_cli_cannot_reach_the_robot_in_one_line(tmp_path):
     pytest.importorskip("rtde_control", reason="the ur extra is not installed")
     p = _write(tmp_path, '[arm]\ndriver = "ur"\nhost = "127.0.0.1"\n')
     line = _one_line(_devices("--cell-file", str(p), "--listen", "tcp/127.0.0.1:0"))
-    assert "arm not served" in line and "127.0.0.1" in line, line
+    assert "arm not served" in line and "127.0.0.1" in line and "Connection refused" in line, line
 
 
 def test_limits_read_back(tmp_path):

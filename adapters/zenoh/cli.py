@@ -176,7 +176,8 @@ def devices_command(
     )
     arm, camera, stethoscope = devices.arm, devices.camera, devices.stethoscope
     if cellf is not None:
-        from auscultate.adapters.cellfile import CellFileError, build_devices
+        from auscultate.adapters.cellfile import CellFileError
+        from auscultate.adapters.realcell import build_devices
 
         try:
             arm, camera, stethoscope = build_devices(cellf, devices)
