@@ -55,7 +55,6 @@ from auscultate.adapters.cellfile import ArmSpec, require
 from auscultate.adapters.contracts import (
     Arm,
     Clock,
-    DeviceError,
     DeviceFault,
     DeviceLost,
     DeviceNotConnected,
@@ -366,7 +365,7 @@ class URArm(Arm):
                 if self.rcv is None or not self.rcv.isConnected():
                     return  # no samples: the watchdog sees the silence
                 self._emit(self._sample())
-            except (RuntimeError, DeviceError):
+            except Exception:  # noqa: BLE001 - a failing read or subscriber must not end the stream
                 self.stream_errors += 1
             nxt += period
             self._stream_stop.wait(max(0.0, nxt - time.monotonic()))

@@ -136,6 +136,10 @@ def test_devices_cli_refuses_a_bad_cell_file_in_one_line(tmp_path):
     assert "[arm] payload_kg: 9 is out of range" in _one_line(_devices("--cell-file", str(p)))
     assert "exclude each other" in _one_line(_devices("--sim", "--cell-file", str(p)))
     assert "give --sim" in _one_line(_devices())
+    named = tmp_path / "named.toml"
+    named.write_text('[cell]\nname = "lab1"\n')
+    line = _one_line(_devices("--cell-file", str(named), "--cell", "lab2"))
+    assert "[cell] name = 'lab1', but the cell is 'lab2' (--cell)" in line, line
 
 
 def test_devices_cli_cannot_reach_the_robot_in_one_line(tmp_path):

@@ -314,3 +314,39 @@ def test_stethoscope_hears_the_contact_the_fake_makes():
     arm.retract(RetractRequest(direction=tuple(n), distance=0.03, speed=V))  # type: ignore[arg-type]
     assert not robot.world.in_contact and robot.surface is None
     arm.disconnect()
+
+
+def test_the_device_servers_limits_stop_a_request_before_it_reaches_ur_rtde():
+    """URArm-on-fake served by a real DeviceServer on a loopback router: a request outside the cell's limits
+    is refused by the server and no robot command is sent; an allowed one is."""
+    from auscultate.adapters.safety import SafetyLimits
+    from auscultate.adapters.zenoh.client import Timeouts, ZenohArm, ZenohLink
+    from auscultate.adapters.zenoh.config import ZenohSettings, open_session
+    from auscultate.adapters.zenoh.server import DeviceServer
+    from tests.served_cell import free_port
+
+    cell, robot, arm = _cell()
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    session = open_session(ZenohSettings.of("router", listen=ep))
+    limits = SafetyLimits(workspace_min=(-0.2, -0.6, 0.0), workspace_max=(0.9, 0.6, 0.9))
+    server = DeviceServer(session, "urtest", arm=arm, limits=limits).start()
+    client = ZenohArm(ZenohLink(ep), "urtest", SimClock(), Timeouts(connect=5.0))
+    try:
+        client.connect()
+        assert arm.max_depth_m == limits.max_travel_past_surface_m  # the server configured the press limit
+        assert client.home(HomeRequest(v_max=V, w_max=W)).ok and "moveJ" in robot.calls
+        before = list(robot.calls)
+        with pytest.raises(DeviceFault) as ei:  # below the box's floor
+            client.move_linear(MoveLinearRequest(pose=(0.5, 0.0, -0.1, 0.0, 0.0, 0.0, 1.0), v_max=V, w_max=W))
+        assert ei.value.kind in ("limit", "workspace"), ei.value
+        with pytest.raises(DeviceFault) as ei:  # over the cell's force limit
+            client.press(PressRequest(direction=(1.0, 0.0, 0.0), speed=0.03, force_target=7.0, force_limit=190.0,
+                                      max_travel=0.05))
+        assert ei.value.kind == "limit" and "force_limit=190" in ei.value.detail
+        sent = [c for c in robot.calls[len(before):] if c in ("moveL", "moveJ", "forceMode", "zeroFtSensor")]
+        assert sent == [], sent
+    finally:
+        client.disconnect()
+        server.close()
+        session.close()
+        arm.disconnect()

@@ -152,9 +152,12 @@ def devices_command(
     check_device_options(seed=seed, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources,
                          serve_seconds=serve_seconds)
     try:
-        if cellf is not None and cellf.name is not None and tls is not None and cell is None:
-            cell = cellf.name  # must then be the --tls folder's cell
         tls_settings, cell = _tls_cell(tls, cell, "device")
+        if cellf is not None and cellf.name is not None and cellf.name != cell:
+            raise ZenohConfigError(
+                f"--cell-file {cell_file}: [cell] name = {cellf.name!r}, but the cell is {cell!r} "
+                f"({'the --tls folder' if tls is not None else '--cell'}); make them the same or leave name out"
+            )
         settings = ZenohSettings.of(mode, listen=listen, allow_non_loopback=allow_remote, tls=tls_settings)  # type: ignore[arg-type]
         settings.validate()
     except ZenohConfigError as e:
