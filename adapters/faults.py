@@ -79,6 +79,7 @@ from auscultate.logs.messages import (
     Stopped,
     StopRequest,
 )
+from auscultate.logs.vocabulary import TERMINAL, State
 
 __all__ = [
     "ABORT_STATE",
@@ -93,24 +94,11 @@ __all__ = [
     "parse_fault",
 ]
 
-#: The exam machine's states (``auscultate.statemachine.machine.STATES`` less ``Done`` and ``Abort``; a test checks
-#: that they agree: this package cannot import ``statemachine``). :data:`FAULT_STATES` may also name
-#: :data:`ABORT_STATE` (faults during the abort); ``Done`` calls no device and has none.
-EXAM_STATES: tuple[str, ...] = (
-    "Idle",
-    "Scan",
-    "Register",
-    "Review",
-    "Plan",
-    "SelectLocation",
-    "Approach",
-    "Press",
-    "Record",
-    "Estimate",
-    "Retract",
-    "Update",
-)
-ABORT_STATE = "Abort"
+#: The exam machine's working states (:class:`~auscultate.logs.vocabulary.State` less ``Done`` and ``Abort``).
+#: :data:`FAULT_STATES` may also name :data:`ABORT_STATE` (faults during the abort); ``Done`` calls no
+#: device and has none.
+EXAM_STATES: tuple[str, ...] = tuple(s.value for s in State if s not in TERMINAL)
+ABORT_STATE: str = State.Abort.value
 #: every state a fault can be armed for
 ARMABLE_STATES: tuple[str, ...] = (*EXAM_STATES, ABORT_STATE)
 

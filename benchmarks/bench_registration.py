@@ -44,6 +44,8 @@ from typing import Literal
 
 import numpy as np
 
+from auscultate.logs.vocabulary import Side
+
 PAPER = {"mae_m": 0.0173, "max_m": 0.0389, "time_min_s": 148.0, "time_max_s": 183.0}
 WRONG_M = 0.035
 #: MakeHuman bodies the parametric model was calibrated on (its mean shapes and landmark rules).
@@ -51,7 +53,7 @@ CALIBRATION = frozenset({"mh_male_young_average", "mh_female_young_average"})
 #: Bodies looked at while tuning the ptosis, child and symmetric-score rules: no longer unseen either.
 TUNED_ON = frozenset({"mh_female_old_heavy", "mh_child_11y"})
 SEEN = CALIBRATION | TUNED_ON
-SIDES: tuple[Literal["front", "back"], ...] = ("front", "back")
+SIDES: tuple[Side, ...] = ("front", "back")
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_meshes" / "makehuman_hm08"
 
 
@@ -59,7 +61,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "body_me
 class Trial:
     subject: str
     group: str  # "sim" | "makehuman"
-    side: Literal["front", "back"]
+    side: Side
     bmi: float | None
     errors: dict[str, float]
     verdict: str
@@ -165,7 +167,7 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
         def one(
             body,
             group: str,
-            side: Literal["front", "back"],
+            side: Side,
             bmi: float | None,
             base: bool = False,
             patient: dict | None = None,

@@ -27,10 +27,10 @@ import time
 from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Literal, cast
 
 import numpy as np
 
+from auscultate.logs.vocabulary import Phase
 from auscultate.statemachine.machine import STATES as _MACHINE_STATES
 
 _REPO = Path(__file__).resolve().parents[1]
@@ -66,8 +66,6 @@ from auscultate.logs.messages import (  # noqa: E402
 )
 
 # ------------------------------------------------------------------------------- synthetic session
-Side = Literal["front", "back"]
-Structure = Literal["heart", "lung"]
 REGIONS: dict[tuple[str, str], dict[str, tuple[float, float]]] = {
     # coronal (x lateral, y up) coordinates in metres, origin at the sternal notch projection
     ("front", "heart"): {
@@ -188,11 +186,10 @@ def synthetic_exam(
             policy="spar-gp-ei",
         )
     )
-    sides = list(dict.fromkeys(p.split(":")[0] for p in phases))
+    sides = list(dict.fromkeys(Phase.parse(p).side for p in phases))
     scans: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     pose_home = (0.0, 0.2, 1.2, 0.0, 0.0, 0.0, 1.0)
-    for side_name in sides:
-        side = cast(Side, side_name)
+    for side in sides:
         log.go("scan", "Scan")
         log.emit(ScanRequest(side=side))
         log.work(1.5)
@@ -239,8 +236,8 @@ def synthetic_exam(
             )
         )
     for ph in phases:
-        side_s, structure_s = ph.split(":")
-        side, structure = cast(Side, side_s), cast(Structure, structure_s)
+        phase = Phase.parse(ph)
+        side, structure = phase.side, phase.structure
         log.go("plan", "Plan", ph)
         pts, nrm = scans[side]
         names_locs = list(REGIONS.get((side, structure), REGIONS[("front", "lung")]).items())[

@@ -12,11 +12,12 @@ from __future__ import annotations
 from fractions import Fraction
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import soundfile as sf
 from scipy import signal
+
+from auscultate.logs.vocabulary import Structure
 
 __all__ = [
     "AudioError",
@@ -32,7 +33,6 @@ __all__ = [
     "preprocess",
 ]
 
-Structure = Literal["heart", "lung"]
 
 WORKING_RATE = 4000
 """Hz. Every recording is resampled to this rate before filtering and features."""

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import joblib
 import numpy as np
+
+from auscultate.logs.vocabulary import Structure
 
 from .audio import WORKING_RATE, AudioError, preprocess, validate_audio
 from .features import FEATURE_NAMES, clip_fraction, extract_features
@@ -41,7 +43,6 @@ SILENT_RMS = 1e-4
 CLIPPED_FRACTION = 0.25
 """Recordings with at least this share of samples on the rail get quality 0 with flag ``clipped``."""
 
-Structure = Literal["heart", "lung"]
 
 
 class ModelError(ValueError):

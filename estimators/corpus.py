@@ -25,9 +25,11 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
+
+from auscultate.logs.vocabulary import Structure
 
 from .audio import WORKING_RATE, read_wav, to_working_rate
 from .datasets import Recording, load_circor, load_icbhi, load_labeled_folder, load_pascal
@@ -48,7 +50,6 @@ __all__ = [
 GOOD_Q = 0.8
 POOR_Q = 0.25
 
-Structure = Literal["heart", "lung"]
 SimFn = Callable[..., np.ndarray]
 
 

@@ -17,11 +17,11 @@ few tens of milliseconds.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage, signal
+
+from auscultate.logs.vocabulary import Structure
 
 from .audio import sosfiltfilt
 
@@ -34,7 +34,6 @@ __all__ = [
     "clip_fraction",
 ]
 
-Structure = Literal["heart", "lung"]
 
 FE = 50
 """Hz, sampling rate of the envelope used for periodicity features."""

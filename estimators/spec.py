@@ -22,6 +22,8 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin, get_type_hints
 
+from auscultate.logs.vocabulary import Structure
+
 from .core import MODELS_DIR, WindowRule
 
 __all__ = [
@@ -37,7 +39,6 @@ __all__ = [
     "typer_parameters",
 ]
 
-Structure = Literal["heart", "lung"]
 Features = Literal["all", "detectors"]
 Selection = Literal["average", "inner-cv"]
 

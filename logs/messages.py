@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 
 from auscultate.logs.codec import Message, message, register_upcaster
+from auscultate.logs.vocabulary import Side, Structure
 
 Pose7 = tuple[float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -72,13 +73,13 @@ class StopRequest(Message):
 
 @message("camera.scan", 1, "request")
 class ScanRequest(Message):
-    side: Literal["front", "back"]
+    side: Side
 
 
 @message("stethoscope.record", 1, "request")
 class RecordRequest(Message):
     seconds: float
-    structure: Literal["heart", "lung"]
+    structure: Structure
 
 
 # ====================================================================================== device inputs
@@ -127,7 +128,7 @@ class ArmState(Message):
 class PointCloud(Message):
     """A depth scan in the robot base frame (metres)."""
 
-    side: Literal["front", "back"]
+    side: Side
     points: np.ndarray  # (N, 3) float32
     normals: np.ndarray  # (N, 3) float32, or shape (0, 3) when unknown
     camera_pose: Pose7
@@ -139,7 +140,7 @@ class Audio(Message):
     samples: np.ndarray  # (N,) float32 mono in [-1, 1]
     sample_rate: int
     device_id: str
-    structure: Literal["heart", "lung"] = "heart"
+    structure: Structure = "heart"
 
 
 @message("device.fault", 1, "input")
@@ -162,7 +163,7 @@ class DeviceIdentity(Message):
 
 @message("operator.review", 1, "input")
 class ReviewDecision(Message):
-    side: Literal["front", "back"]
+    side: Side
     decision: Literal["accept", "reject", "manual"]
     landmarks: dict[str, Vec3] = field(default_factory=dict)  # manual landmarks (scan frame)
     operator: str = "auto"
@@ -216,7 +217,7 @@ class TriggerRejected(Message):
 
 @message("exam.registration", 1, "decision")
 class Registration(Message):
-    side: Literal["front", "back"]
+    side: Side
     landmarks: dict[str, Vec3]
     body_frame: np.ndarray  # (4, 4)
     fitness: float
@@ -231,8 +232,8 @@ class Registration(Message):
 class RegionPlan(Message):
     """The candidate points of one phase (structure on a side), its regions and the prior map."""
 
-    side: Literal["front", "back"]
-    structure: Literal["heart", "lung"]
+    side: Side
+    structure: Structure
     points: np.ndarray  # (N, 3) candidate points, scan frame
     normals: np.ndarray  # (N, 3)
     xy: np.ndarray  # (N, 2) coronal coordinates
@@ -244,8 +245,8 @@ class RegionPlan(Message):
 
 @message("exam.location_selected", 1, "decision")
 class LocationSelected(Message):
-    structure: Literal["heart", "lung"]
-    side: Literal["front", "back"]
+    structure: Structure
+    side: Side
     region: str
     attempt: int
     index: int
@@ -272,7 +273,7 @@ class QualityEstimated(Message):
     scores by windows (the heart model: 3 s windows, the quality is their lower quartile; version 2);
     ``features``: the whole recording's, or with windows each feature's median over them."""
 
-    structure: Literal["heart", "lung"]
+    structure: Structure
     region: str
     attempt: int
     index: int
@@ -287,8 +288,8 @@ register_upcaster("exam.quality_estimated", 1, lambda d: {**d, "windows": []})
 
 @message("exam.posterior", 1, "decision")
 class Posterior(Message):
-    structure: Literal["heart", "lung"]
-    side: Literal["front", "back"]
+    structure: Structure
+    side: Side
     theta: Vec3
     mean: np.ndarray  # (N,) over the phase's candidates
     std: np.ndarray  # (N,)
@@ -297,8 +298,8 @@ class Posterior(Message):
 
 @message("exam.region_done", 1, "decision")
 class RegionDone(Message):
-    structure: Literal["heart", "lung"]
-    side: Literal["front", "back"]
+    structure: Structure
+    side: Side
     region: str
     reason: str
     attempts: int

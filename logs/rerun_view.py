@@ -101,6 +101,7 @@ from auscultate.logs.messages import (
     TriggerRejected,
 )
 from auscultate.logs.signals import audio_envelope, colormap, spectrogram_image, wav_bytes
+from auscultate.logs.vocabulary import Phase
 
 __all__ = [
     "APPLICATION_ID",
@@ -177,8 +178,8 @@ def blueprint(phases: Sequence[str] | None = None) -> rrb.Blueprint:
     ph = tuple(phases) if phases else DEFAULT_PHASES
     tabs: list[rrb.Container] = []
     for p in ph:
-        side, _, structure = p.partition(":")
-        name = phase_name(side, structure)
+        phase = Phase.parse(p)
+        name = phase_name(phase.side, phase.structure)
         origin = f"/coronal/{name}"
         shared = ["+ $origin/regions/**", "+ $origin/landmarks/**", "+ $origin/observed/**"]
         tabs.append(

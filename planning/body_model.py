@@ -45,6 +45,7 @@ from typing import Literal
 
 import numpy as np
 
+from auscultate.logs.vocabulary import Side
 from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
 ALL_LANDMARKS: tuple[str, ...] = FRONT_LANDMARKS + BACK_LANDMARKS
@@ -199,7 +200,7 @@ class TorsoProfile:
         """a(y), clamped to the torso's height range."""
         return _pchip_eval(self._knots, self.a_ctrl, self._a_d, np.clip(y, 0.0, self.top))
 
-    def depth(self, y: np.ndarray, side: Literal["front", "back"]) -> np.ndarray:
+    def depth(self, y: np.ndarray, side: Side) -> np.ndarray:
         """d_f(y) or d_b(y), clamped to the torso's height range."""
         if side == "front":
             return _pchip_eval(self._knots, self.df_ctrl, self._df_d, np.clip(y, 0.0, self.top))
@@ -238,7 +239,7 @@ class TorsoProfile:
         return np.power(np.clip(1.0 - tt**n, 0.0, 1.0), 1.0 / n)
 
     def surface_z(
-        self, x: np.ndarray, y: np.ndarray, side: Literal["front", "back"], *, bumps: bool = True
+        self, x: np.ndarray, y: np.ndarray, side: Side, *, bumps: bool = True
     ) -> np.ndarray:
         """z of the front (positive) or back (negative) surface above (x, y); 0 outside the silhouette.
         ``bumps=False``: the front chest wall under the soft-tissue bumps (breasts, pectorals)."""
@@ -250,7 +251,7 @@ class TorsoProfile:
         return -self.depth(y, "back") * g
 
     def surface_point(
-        self, x: float, y: float, side: Literal["front", "back"], *, bumps: bool = True
+        self, x: float, y: float, side: Side, *, bumps: bool = True
     ) -> np.ndarray:
         """The surface point above (x, y) on one side, as a (3,) array (``bumps`` as in :meth:`surface_z`)."""
         z = float(self.surface_z(np.array([x]), np.array([y]), side, bumps=bumps)[0])
@@ -358,7 +359,7 @@ def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
 #: positions of the module docstring as labelled on the MakeHuman average male
 #: (planning.reference.makehuman_hm08). Female: the same labelled vertices measured on the MakeHuman
 #: average female, whose notch (clavicle joints) sits lower relative to the ribs.
-_LANDMARK_RULES: dict[str, dict[str, tuple[float, str, float, Literal["front", "back"]]]] = {
+_LANDMARK_RULES: dict[str, dict[str, tuple[float, str, float, Side]]] = {
     "male": {
         "heart-aortic": (-0.029, "r", 0.054, "front"),
         "heart-pulmonic": (0.029, "r", 0.054, "front"),
@@ -392,13 +393,13 @@ _LANDMARK_RULES: dict[str, dict[str, tuple[float, str, float, Literal["front", "
 
 def landmark_xy(
     prof: TorsoProfile, shape: BodyShape
-) -> dict[str, tuple[float, float, Literal["front", "back"]]]:
+) -> dict[str, tuple[float, float, Side]]:
     """Coronal (x, y) and side of every landmark by the rules of :data:`_LANDMARK_RULES`."""
     s = prof.notch_y
     r = prof.rib_scale
     nx, ny = _nipple_xy(prof, shape)
     a_ref = nx / 0.60
-    out: dict[str, tuple[float, float, Literal["front", "back"]]] = {}
+    out: dict[str, tuple[float, float, Side]] = {}
     for name, (xf, unit, dy, side) in _LANDMARK_RULES[shape.sex].items():
         out[name] = (xf * (r if unit == "r" else a_ref), s - dy * r, side)
     out["nipple-l"] = (nx, ny, "front")
@@ -452,7 +453,7 @@ class BodyModel:
             nn = float(np.linalg.norm(n))
         return n / nn
 
-    def side_vertices(self, side: Literal["front", "back"]) -> np.ndarray:
+    def side_vertices(self, side: Side) -> np.ndarray:
         """Indices of the vertices whose outward normal faces the side's camera (z>0 front, z<0 back)."""
         nz = self.vertex_normals[:, 2]
         return np.flatnonzero(nz > 0.05 if side == "front" else nz < -0.05)

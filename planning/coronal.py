@@ -15,11 +15,11 @@ and Sound Quality Prior"; R = 0.0389 m there, the maximum registration error).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Literal
 
 import numpy as np
 
-from auscultate.planning.types import CandidateSet, Region, Structure
+from auscultate.logs.vocabulary import Side, Structure
+from auscultate.planning.types import CandidateSet, Region
 
 
 class CoronalError(ValueError):
@@ -54,7 +54,7 @@ def candidate_set(
     points: np.ndarray,
     normals: np.ndarray | None,
     body_frame: np.ndarray,
-    side: Literal["front", "back"],
+    side: Side,
     voxel_m: float = 0.01,
 ) -> CandidateSet:
     """Voxel-down-sample the scan, orient normals out of the body, project on the coronal plane.
@@ -98,7 +98,7 @@ def build_regions(
     names: Sequence[str],
     radius_m: float,
     structure: Structure,
-    side: Literal["front", "back"],
+    side: Side,
 ) -> list[Region]:
     """One :class:`Region` per name: the candidates within ``radius_m`` (coronal plane) of the landmark."""
     if radius_m <= 0 or not np.isfinite(radius_m):

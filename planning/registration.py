@@ -75,6 +75,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from auscultate.logs.vocabulary import Side
 from auscultate.planning.body_model import (
     BodyModel,
     BodyModelError,
@@ -720,7 +721,7 @@ def _coverage(cloud_body: np.ndarray, prof: TorsoProfile, side: str, rng: np.ran
 def register(
     points: np.ndarray,
     normals: np.ndarray | None,
-    side: Literal["front", "back"],
+    side: Side,
     references: Sequence[BodyModel] | None = None,
     seed: int = 0,
     *,
@@ -764,7 +765,7 @@ def register(
 def _register(
     points: np.ndarray,
     normals: np.ndarray | None,
-    side: Literal["front", "back"],
+    side: Side,
     references: Sequence[BodyModel] | None = None,
     seed: int = 0,
     *,
@@ -964,7 +965,7 @@ def _ambiguity(fits: Sequence[tuple[_Fit, BodyModel]], side: str) -> float:
 
 def _surface_normal(prof: TorsoProfile, p: np.ndarray, side: str, h: float = 0.004) -> np.ndarray:
     """Outward normal of the height field z(x, y) at p: (-dz/dx, -dz/dy, 1) (front) by central differences."""
-    sd: Literal["front", "back"] = "front" if side == "front" else "back"
+    sd: Side = "front" if side == "front" else "back"
     x, y = float(p[0]), float(p[1])
     zx = (
         prof.surface_z(np.array([x + h]), np.array([y]), sd)
@@ -986,7 +987,7 @@ def _surface_normal(prof: TorsoProfile, p: np.ndarray, side: str, h: float = 0.0
 def register_paper_pipeline(
     points: np.ndarray,
     normals: np.ndarray | None,
-    side: Literal["front", "back"],
+    side: Side,
     reference: BodyModel,
     seed: int = 0,
     *,
@@ -1009,7 +1010,7 @@ def register_paper_pipeline(
 def _paper_pipeline(
     points: np.ndarray,
     normals: np.ndarray | None,
-    side: Literal["front", "back"],
+    side: Side,
     reference: BodyModel,
     seed: int = 0,
     *,
@@ -1097,7 +1098,7 @@ def _paper_pipeline(
 def manual_registration(
     landmarks: Mapping[str, np.ndarray | Sequence[float]],
     points: np.ndarray,
-    side: Literal["front", "back"],
+    side: Side,
     reference: BodyModel | None = None,
 ) -> RegistrationResult:
     """The operator's path when the verdict is doubtful: landmarks clicked in the scan frame.

@@ -11,10 +11,11 @@ in that frame (identity when None).
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
+from auscultate.logs.vocabulary import Side
 from auscultate.planning.body_model import BodyModel
 
 
@@ -36,7 +37,7 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
 
 def simulate_scan(
     body: BodyModel,
-    side: Literal["front", "back"],
+    side: Side,
     rng: np.random.Generator,
     camera_distance_m: float = 1.0,
     noise_m: float = 0.002,

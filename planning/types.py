@@ -6,12 +6,10 @@ These are pure values (numpy arrays and strings); nothing here does I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 
-Side = Literal["front", "back"]
-Structure = Literal["heart", "lung"]
+from auscultate.logs.vocabulary import Side, Structure
 
 #: Canonical landmark names. Body frame convention (reference models, simulated patients and the
 #: MakeHuman meshes alike): metres, +x is the subject's left, +y is up, +z is the direction the subject

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
 from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices, OperatorInput
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message
+from auscultate.logs.vocabulary import Phase, Side, Structure
 from auscultate.statemachine.config import ExamConfig
 from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
 from auscultate.statemachine.state import ExamState, apply
@@ -35,13 +36,15 @@ from auscultate.statemachine.state import ExamState, apply
 #: estimator flags on which the exam records once more before it accepts the (zero) score
 RERECORD_FLAGS = frozenset({"silent", "clipped", "invalid_audio"})
 
+_R = TypeVar("_R")
+
 EXIT_DONE = 0
 EXIT_USAGE = 2
 EXIT_ABORTED = 3
 
 
 
-def _registration_message(side: str, res: Any, source: str) -> m.Registration:
+def _registration_message(side: Side, res: Any, source: Literal["auto", "manual"]) -> m.Registration:
     """The logged decision of a registration result.
 
     Registration's floating point differs between processes in the last bits (measured: 1e-13 m;
@@ -50,7 +53,7 @@ def _registration_message(side: str, res: Any, source: str) -> m.Registration:
     uses the quantized values, so replay is byte for byte.
     """
     return m.Registration(
-        side=side,  # type: ignore[arg-type]
+        side=side,
         landmarks={k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())},
         body_frame=np.round(np.asarray(res.body_frame, np.float64), 9),
         fitness=round(float(res.fitness), 6),
@@ -58,7 +61,7 @@ def _registration_message(side: str, res: Any, source: str) -> m.Registration:
         verdict=res.verdict,
         reasons=tuple(res.reasons),
         reference=res.reference,
-        source=source,  # type: ignore[arg-type]
+        source=source,
     )
 
 class ExamAbort(Exception):
@@ -119,8 +122,8 @@ class ExamResult:
 
 @dataclass
 class _Phase:
-    side: str
-    structure: str
+    side: Side
+    structure: Structure
     policy: Any = None
     cands: Any = None
     plan: m.RegionPlan | None = None
@@ -166,7 +169,7 @@ class Exam(ExamModel):
         #: the wrench stream must keep coming while in contact (sample times of the exam's clock)
         self.watchdog = Watchdog.from_limits(limits)
         self.machine = ExamMachine(self, self._on_transition)
-        self._phases = [_Phase(p.split(":")[0], p.split(":")[1]) for p in cfg.phases]
+        self._phases = [_Phase(ph.side, ph.structure) for ph in map(Phase.parse, cfg.phases)]
         self._phase_i = 0
         self._scans: dict[str, m.PointCloud] = {}
         self._regs: dict[str, m.Registration] = {}
@@ -197,7 +200,7 @@ class Exam(ExamModel):
 
     @property
     def phase_name(self) -> str:
-        return f"{self.phase.side}:{self.phase.structure}"
+        return str(Phase(self.phase.side, self.phase.structure))
 
     def emit(self, payload: Message) -> Event:
         self._seq += 1
@@ -220,8 +223,8 @@ class Exam(ExamModel):
     def _emit_none(self, payload: Message) -> None:
         self.emit(payload)
 
-    def note(self, text: str, level: str = "info") -> None:
-        self.emit(m.Note(level=level, text=text))  # type: ignore[arg-type]
+    def note(self, text: str, level: Literal["debug", "info", "warning", "error"] = "info") -> None:
+        self.emit(m.Note(level=level, text=text))
 
     def _on_transition(self, trigger: str, source: str, dest: str) -> None:
         self.emit(m.Transition(trigger=trigger, source=source, dest=dest, phase=self.phase_name))
@@ -299,7 +302,7 @@ class Exam(ExamModel):
     def _regions_total(self) -> int:
         from auscultate.planning.types import landmarks_for
 
-        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)  # type: ignore[arg-type,misc]
+        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)
 
     def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         waited = 0.0
@@ -526,7 +529,7 @@ class Exam(ExamModel):
         if not self.xs.homed:
             self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
         try:
-            pc: m.PointCloud = self._call("camera", self.devices.camera.scan, m.ScanRequest(side=side))  # type: ignore[arg-type]
+            pc: m.PointCloud = self._call("camera", self.devices.camera.scan, m.ScanRequest(side=side))
         except DeviceError as e:
             if e.kind in ("timeout", "malformed") and self._reg_attempts.get(side, 0) < 1:
                 self._reg_attempts[side] = self._reg_attempts.get(side, 0) + 1
@@ -571,13 +574,13 @@ class Exam(ExamModel):
         reg = self._regs[side]
         if self.cfg.autonomy == "auto":
             if reg.verdict == "good":
-                self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))  # type: ignore[arg-type]
+                self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))
                 self._accept(side)
                 return
             n = self._reg_attempts.get(side, 0)
             if n < 1:
                 self._reg_attempts[side] = n + 1
-                self.emit(m.ReviewDecision(side=side, decision="reject", operator="auto"))  # type: ignore[arg-type]
+                self.emit(m.ReviewDecision(side=side, decision="reject", operator="auto"))
                 self.note(
                     f"registration of the {side} is doubtful ({'; '.join(reg.reasons)}); scanning again"
                 )
@@ -627,7 +630,7 @@ class Exam(ExamModel):
         ph = self.phase
         reg = self._regs[ph.side]
         cands = self._cands[ph.side]
-        names = landmarks_for(ph.structure, ph.side)  # type: ignore[arg-type]
+        names = landmarks_for(ph.structure, ph.side)
         lm = {k: np.asarray(reg.landmarks[k], np.float64) for k in names}
         lm_xy_arr = self.comp.project_xy(np.stack([lm[k] for k in names]), reg.body_frame)
         lm_xy = {k: lm_xy_arr[i] for i, k in enumerate(names)}
@@ -654,8 +657,8 @@ class Exam(ExamModel):
         )
         ph.cands = cands
         ph.plan = m.RegionPlan(
-            side=ph.side,  # type: ignore[arg-type]
-            structure=ph.structure,  # type: ignore[arg-type]
+            side=ph.side,
+            structure=ph.structure,
             points=np.asarray(cands.points, np.float64),
             normals=np.asarray(cands.normals, np.float64),
             xy=np.asarray(cands.xy, np.float64),
@@ -696,8 +699,8 @@ class Exam(ExamModel):
         self._rerecords = 0
         self.emit(
             m.LocationSelected(
-                structure=ph.structure,  # type: ignore[arg-type]
-                side=ph.side,  # type: ignore[arg-type]
+                structure=ph.structure,
+                side=ph.side,
                 region=sel.region,
                 attempt=self._attempts[key],
                 index=int(sel.index),
@@ -713,17 +716,14 @@ class Exam(ExamModel):
     def _do_Approach(self) -> None:
         mc = self.cfg.motion
         assert self._sel_point is not None and self._sel_normal is not None
-        pose = tuple(
-            float(v)
-            for v in self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m)
-        )
-        contact = tuple(float(v) for v in self.comp.approach_pose(self._sel_point, self._sel_normal, 0.0))
+        pose = _pose7(self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m))
+        contact = _pose7(self.comp.approach_pose(self._sel_point, self._sel_normal, 0.0))
         self.emit(
             m.ApproachPlanned(
                 region=self._sel.region,
                 attempt=self.xs.attempt,
-                approach_pose=pose,  # type: ignore[arg-type]
-                contact_pose=contact,  # type: ignore[arg-type]
+                approach_pose=pose,
+                contact_pose=contact,
                 reachable=True,
             )
         )
@@ -739,7 +739,7 @@ class Exam(ExamModel):
             r = self._call(
                 "arm",
                 self.arm.move_linear,
-                m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),  # type: ignore[arg-type]
+                m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),
             )
         except DeviceError as e:
             if e.kind in ("unreachable", "workspace", "collision"):
@@ -749,7 +749,7 @@ class Exam(ExamModel):
         if not r.ok:
             self._skip(f"approach failed: {r.detail}")
             return
-        self.arm.expect_contact(contact)  # type: ignore[arg-type]
+        self.arm.expect_contact(contact)
         self.fire("approached")
 
     def _skip(self, reason: str) -> None:
@@ -819,7 +819,7 @@ class Exam(ExamModel):
             self._audio = self._call(
                 "stethoscope",
                 self.devices.stethoscope.record,
-                m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),  # type: ignore[arg-type]
+                m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),
             )
         except DeviceError as e:
             if e.kind in ("malformed", "timeout") and self._rerecords < rc.rerecord_silent:
@@ -847,7 +847,7 @@ class Exam(ExamModel):
             self.fire("rerecord")
             return
         self._quality = m.QualityEstimated(
-            structure=ph.structure,  # type: ignore[arg-type]
+            structure=ph.structure,
             region=self._sel.region,
             attempt=self.xs.attempt,
             index=int(self._sel.index),
@@ -886,8 +886,8 @@ class Exam(ExamModel):
         observed = tuple(int(k) for k in getattr(ph.policy, "observed_indices", lambda: ())())
         self.emit(
             m.Posterior(
-                structure=ph.structure,  # type: ignore[arg-type]
-                side=ph.side,  # type: ignore[arg-type]
+                structure=ph.structure,
+                side=ph.side,
                 theta=_vec(ph.policy.theta),
                 mean=np.asarray(mean, np.float64),
                 std=np.asarray(std, np.float64),
@@ -904,8 +904,8 @@ class Exam(ExamModel):
             bp = _vec(ph.cands.points[end.best_index])
         self.emit(
             m.RegionDone(
-                structure=ph.structure,  # type: ignore[arg-type]
-                side=ph.side,  # type: ignore[arg-type]
+                structure=ph.structure,
+                side=ph.side,
                 region=end.region,
                 reason=end.reason,
                 attempts=int(end.attempts),
@@ -939,31 +939,36 @@ class _PoseTracker(Arm):
     def disconnect(self) -> None:
         self.inner.disconnect()
 
-    def _track(self, r: Any) -> Any:
+    def _track(self, r: _R) -> _R:
         p = getattr(r, "pose", None)
         if p is not None and len(p) == 7:
             self.pose = p
         return r
 
     def home(self, req: m.HomeRequest) -> m.MoveResult:
-        return self._track(self.inner.home(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.home(req))
 
     def move_linear(self, req: m.MoveLinearRequest) -> m.MoveResult:
-        return self._track(self.inner.move_linear(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.move_linear(req))
 
     def press(self, req: m.PressRequest) -> m.PressResult:
-        return self._track(self.inner.press(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.press(req))
 
     def retract(self, req: m.RetractRequest) -> m.MoveResult:
-        return self._track(self.inner.retract(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.retract(req))
 
     def stop(self, req: m.StopRequest) -> m.Stopped:
-        return self._track(self.inner.stop(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.stop(req))
 
     def state(self) -> m.ArmState:
         if self.pose is None:
             raise DeviceError("arm", "no pose reported yet")
         return m.ArmState(joints=(), pose=self.pose, wrench=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+def _pose7(v: Any) -> m.Pose7:
+    x, y, z, qx, qy, qz, qw = (float(c) for c in v)
+    return (x, y, z, qx, qy, qz, qw)
 
 
 def _vec(v: Any) -> tuple[float, float, float]:

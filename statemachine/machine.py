@@ -17,25 +17,14 @@ from typing import Any
 
 from transitions import EventData, Machine, MachineError
 
+from auscultate.logs.vocabulary import TERMINAL as TERMINAL_STATES
+from auscultate.logs.vocabulary import State
+
 logging.getLogger("transitions.core").setLevel(logging.ERROR)  # model_override skips are by design
 
-STATES: tuple[str, ...] = (
-    "Idle",
-    "Scan",
-    "Register",
-    "Review",
-    "Plan",
-    "SelectLocation",
-    "Approach",
-    "Press",
-    "Record",
-    "Estimate",
-    "Retract",
-    "Update",
-    "Done",
-    "Abort",
-)
-TERMINAL: frozenset[str] = frozenset({"Done", "Abort"})
+#: the machine's states (plain strings, in the order of :class:`~auscultate.logs.vocabulary.State`)
+STATES: tuple[str, ...] = tuple(s.value for s in State)
+TERMINAL: frozenset[str] = frozenset(s.value for s in TERMINAL_STATES)
 
 #: (trigger, source, dest)
 TRANSITIONS: tuple[tuple[str, str, str], ...] = (

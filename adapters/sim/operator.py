@@ -23,6 +23,7 @@ from typing import Literal
 
 from auscultate.adapters.contracts import Clock, Operator, OperatorInput
 from auscultate.logs.messages import AbortRequest, ConfirmPress, PauseRequest, ReviewDecision
+from auscultate.logs.vocabulary import Phase, Side
 
 __all__ = ["ScriptedOperator"]
 
@@ -66,8 +67,8 @@ class ScriptedOperator(Operator):
         if not entered:
             return
         if state == "Review":
-            phase = str(status.get("phase", "front:"))
-            side: Literal["front", "back"] = "back" if phase.startswith("back") else "front"
+            phase = status.get("phase")
+            side: Side = Phase.parse(phase).side if isinstance(phase, str) and phase else "front"
             if isinstance(self.review, str):
                 dec: Decision = self.review
             else:

@@ -41,13 +41,12 @@ from typing import Literal
 
 import numpy as np
 
+from auscultate.logs.vocabulary import Side, Structure
 from auscultate.planning.body_model import BodyModel, BodyShape, landmark_xy, make_body
 from auscultate.planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
 
 __all__ = ["Patient", "PatientError", "world_from_body_for"]
 
-Side = Literal["front", "back"]
-Structure = Literal["heart", "lung"]
 
 #: Distance (m) from the robot base to the most protruding landmark of the side facing the robot.
 SURFACE_X_M = 0.62

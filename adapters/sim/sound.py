@@ -37,11 +37,12 @@ from __future__ import annotations
 
 from fractions import Fraction
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import soundfile as sf
 from scipy import signal
+
+from auscultate.logs.vocabulary import Structure
 
 __all__ = [
     "SoundSynthesisError",
@@ -228,7 +229,7 @@ def _fit_source(source: np.ndarray, source_rate: int, sample_rate: int, n: int) 
 
 
 def synthesize(
-    structure: Literal["heart", "lung"],
+    structure: Structure,
     quality: float,
     seconds: float,
     sample_rate: int,
@@ -306,7 +307,7 @@ def synthesize(
     return out.astype(np.float32)
 
 
-def load_clean_sources(folder: Path, structure: Literal["heart", "lung"]) -> list[tuple[np.ndarray, int]]:
+def load_clean_sources(folder: Path, structure: Structure) -> list[tuple[np.ndarray, int]]:
     """Read clean recordings to use as ``synthesize(source=...)``: ``[(mono float64 audio, rate), ...]``.
 
     Looks in ``folder/<structure>/`` when it exists, else in ``folder`` itself, for ``*.wav`` files

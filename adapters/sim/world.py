@@ -13,18 +13,17 @@ Contact geometry uses Open3D's ``RaycastingScene`` on the patient mesh posed in 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 
 from auscultate.adapters.contracts import SimClock
 from auscultate.adapters.sim.patient import Patient
+from auscultate.logs.vocabulary import Side, Structure
 from auscultate.planning.kinematics import HOME_JOINTS, UR5eKinematics
 from auscultate.planning.motion import Pose7, pose_from_matrix
 
 __all__ = ["DEVICE_STREAMS", "RayHit", "SimWorld"]
 
-Side = Literal["front", "back"]
 
 #: The random streams of a world, in spawn order (never reorder: it changes every seeded reply).
 DEVICE_STREAMS: tuple[str, ...] = ("arm", "camera", "stethoscope", "operator")
@@ -172,7 +171,7 @@ class SimWorld:
         self.contact_point = None
         self.contact_normal = None
 
-    def quality_at_contact(self, structure: Literal["heart", "lung"]) -> float:
+    def quality_at_contact(self, structure: Structure) -> float:
         """True quality of ``structure`` at the current contact point (0 without contact)."""
         if not self.in_contact or self.contact_point is None:
             return 0.0
