@@ -3,7 +3,9 @@ every request, reply and decision as an event.
 
 Each state has one handler (``_do_<State>``). A handler asks a device for something (through the
 contracts in :mod:`auscultate.adapters.contracts`), emits the request and the reply as events, computes what
-follows (registration, plans, BO choices, quality estimates: decisions), and fires the next trigger.
+follows (registration, plans, BO choices, quality estimates: decisions), and returns its outcome (a
+trigger); the loop fires it, and the machine's table (:data:`~auscultate.statemachine.machine.TRANSITIONS`)
+says which state comes next.
 Between handlers the loop polls the operator (abort, pause, review, confirmations) without blocking.
 
 Faults: a :class:`~auscultate.adapters.contracts.DeviceError` is logged as a ``device.fault`` input and handled
@@ -28,9 +30,9 @@ import numpy as np
 from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices, OperatorInput
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message
-from auscultate.logs.vocabulary import Phase, Side, Structure
+from auscultate.logs.vocabulary import Phase, Side, State, Structure
 from auscultate.statemachine.config import ExamConfig
-from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
+from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger, Trigger
 from auscultate.statemachine.state import ExamState, apply
 
 #: estimator flags on which the exam records once more before it accepts the (zero) score
@@ -229,7 +231,7 @@ class Exam(ExamModel):
     def _on_transition(self, trigger: str, source: str, dest: str) -> None:
         self.emit(m.Transition(trigger=trigger, source=source, dest=dest, phase=self.phase_name))
 
-    def fire(self, trigger: str) -> None:
+    def fire(self, trigger: Trigger) -> None:
         try:
             self.machine.fire(trigger)
         except InvalidTrigger as e:
@@ -338,6 +340,7 @@ class Exam(ExamModel):
             self.emit(
                 m.DeviceIdentity(device=d.family, implementation=type(d).__name__, device_id=d.device_id)
             )
+        handlers = self._handlers()
         try:
             self._poll()
             self.fire("start")
@@ -347,7 +350,9 @@ class Exam(ExamModel):
                 if self._paused:
                     self._wait_for("resume", lambda: not self._paused, cfg.safety.review_timeout_s)
                 self.devices.operator.show(self._status())
-                getattr(self, f"_do_{self.machine.state}")()
+                outcome = handlers[State(self.machine.state)]()
+                if outcome is not None:  # None: the state's work is not done (a retry): run it again
+                    self.fire(outcome)
         except ExamAbort as e:
             self._abort(e.reason)
         except DeviceError as e:
@@ -523,7 +528,25 @@ class Exam(ExamModel):
                 self.note(f"operator input {msg.TYPE} ignored: the exam is aborting", "warning")
 
     # ---------------------------------------------------------------------------------- handlers
-    def _do_Scan(self) -> None:
+    def _handlers(self) -> dict[State, Callable[[], Trigger | None]]:
+        """Each working state's handler: it does the state's work and returns its outcome (the trigger
+        the loop fires; the machine's table says where it leads), or ``None`` to run the state again.
+        ``Idle`` (the loop fires ``start``), ``Done`` and ``Abort`` have none."""
+        return {
+            State.Scan: self._do_Scan,
+            State.Register: self._do_Register,
+            State.Review: self._do_Review,
+            State.Plan: self._do_Plan,
+            State.SelectLocation: self._do_SelectLocation,
+            State.Approach: self._do_Approach,
+            State.Press: self._do_Press,
+            State.Record: self._do_Record,
+            State.Estimate: self._do_Estimate,
+            State.Retract: self._do_Retract,
+            State.Update: self._do_Update,
+        }
+
+    def _do_Scan(self) -> Trigger | None:
         side = self.phase.side
         mc = self.cfg.motion
         if not self.xs.homed:
@@ -534,7 +557,7 @@ class Exam(ExamModel):
             if e.kind in ("timeout", "malformed") and self._reg_attempts.get(side, 0) < 1:
                 self._reg_attempts[side] = self._reg_attempts.get(side, 0) + 1
                 self.note(f"scan failed ({e.kind}); scanning again")
-                return
+                return None  # stay: the loop runs this state again
             raise
         pts = np.asarray(pc.points, dtype=np.float64)
         finite = np.isfinite(pts).all(axis=1) if pts.ndim == 2 and len(pts) else np.zeros(0, bool)
@@ -544,16 +567,16 @@ class Exam(ExamModel):
                 self.note(
                     f"scan of the {side} has {int(finite.sum())} valid points; scanning again", "warning"
                 )
-                return
+                return None  # stay: the loop runs this state again
             raise ExamAbort(f"scan of the {side} has {int(finite.sum())} valid points (need at least 500)")
         if not finite.all():
             self.note(f"dropped {int((~finite).sum())} non-finite scan points", "warning")
             normals = pc.normals[finite] if len(pc.normals) == len(pts) else pc.normals
             pc = pc.replace(points=pc.points[finite], normals=normals)
         self._scans[side] = pc
-        self.fire("scanned")
+        return "scanned"
 
-    def _do_Register(self) -> None:
+    def _do_Register(self) -> Trigger | None:
         side = self.phase.side
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
@@ -567,16 +590,15 @@ class Exam(ExamModel):
         reg = _registration_message(side, res, "auto")  # quantized: see _registration_message
         self.emit(reg)
         self._regs[side] = reg
-        self.fire("registered")
+        return "registered"
 
-    def _do_Review(self) -> None:
+    def _do_Review(self) -> Trigger | None:
         side = self.phase.side
         reg = self._regs[side]
         if self.cfg.autonomy == "auto":
             if reg.verdict == "good":
                 self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))
-                self._accept(side)
-                return
+                return self._accept(side)
             n = self._reg_attempts.get(side, 0)
             if n < 1:
                 self._reg_attempts[side] = n + 1
@@ -584,8 +606,7 @@ class Exam(ExamModel):
                 self.note(
                     f"registration of the {side} is doubtful ({'; '.join(reg.reasons)}); scanning again"
                 )
-                self.fire("reject")
-                return
+                return "reject"
             raise ExamAbort(
                 f"registration of the {side} stayed doubtful ({'; '.join(reg.reasons)}) and no operator is supervising"
             )
@@ -593,9 +614,9 @@ class Exam(ExamModel):
         self._wait_for("review", lambda: bool(self._pending_review), self.cfg.safety.review_timeout_s)
         dec = self._pending_review.pop(0)
         if dec.decision == "accept":
-            self._accept(side)
+            return self._accept(side)
         elif dec.decision == "reject":
-            self.fire("reject")
+            return "reject"
         else:
             if not dec.landmarks:
                 raise ExamAbort("manual registration without landmarks")
@@ -604,14 +625,14 @@ class Exam(ExamModel):
                 res = self.comp.manual_register(dict(dec.landmarks), pts, side)
             except ValueError as e:  # the operator's set is incomplete or not finite: ask again
                 self.note(f"manual landmarks refused ({e}); waiting for another review decision", "warning")
-                return
+                return None  # stay: the loop runs this state again
             # the body frame comes from the operator's landmarks (Kabsch), not from the doubtful fit
             manual = _registration_message(side, res, "manual")
             self.emit(manual)
             self._regs[side] = manual
-            self._accept(side)
+            return self._accept(side)
 
-    def _accept(self, side: str) -> None:
+    def _accept(self, side: Side) -> Trigger:
         reg = self._regs[side]
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
@@ -622,9 +643,9 @@ class Exam(ExamModel):
             side,
             voxel_m=self.cfg.registration.voxel_m,
         )
-        self.fire("accept")
+        return "accept"
 
-    def _do_Plan(self) -> None:
+    def _do_Plan(self) -> Trigger | None:
         from auscultate.planning.types import landmarks_for
 
         ph = self.phase
@@ -668,9 +689,9 @@ class Exam(ExamModel):
             landmarks_xy=tuple((float(lm_xy[k][0]), float(lm_xy[k][1])) for k in names),
         )
         self.emit(ph.plan)
-        self.fire("planned")
+        return "planned"
 
-    def _do_SelectLocation(self) -> None:
+    def _do_SelectLocation(self) -> Trigger | None:
         ph = self.phase
         sel = ph.policy.next()
         if sel is None:
@@ -685,12 +706,11 @@ class Exam(ExamModel):
                         sim_time_s=self.clock.now_ns() / 1e9,
                     )
                 )
-                self.fire("finish")
+                return "finish"
             elif self._phases[self._phase_i].side == ph.side:
-                self.fire("next_structure")
+                return "next_structure"
             else:
-                self.fire("next_side")
-            return
+                return "next_side"
         key = f"{ph.side}:{ph.structure}:{sel.region}"
         self._attempts[key] = self._attempts.get(key, 0) + 1
         pt = np.asarray(ph.cands.points[sel.index], np.float64)
@@ -711,9 +731,9 @@ class Exam(ExamModel):
                 theta=_vec(sel.theta),
             )
         )
-        self.fire("select")
+        return "select"
 
-    def _do_Approach(self) -> None:
+    def _do_Approach(self) -> Trigger | None:
         mc = self.cfg.motion
         assert self._sel_point is not None and self._sel_normal is not None
         pose = _pose7(self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m))
@@ -733,8 +753,7 @@ class Exam(ExamModel):
                 "confirm_press", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s
             )
             if not self._pending_confirm.pop(0).accept:
-                self._skip("operator skipped the press")
-                return
+                return self._skip("operator skipped the press")
         try:
             r = self._call(
                 "arm",
@@ -743,16 +762,14 @@ class Exam(ExamModel):
             )
         except DeviceError as e:
             if e.kind in ("unreachable", "workspace", "collision"):
-                self._skip(f"approach {e.kind}: {e.detail}")
-                return
+                return self._skip(f"approach {e.kind}: {e.detail}")
             raise
         if not r.ok:
-            self._skip(f"approach failed: {r.detail}")
-            return
+            return self._skip(f"approach failed: {r.detail}")
         self.arm.expect_contact(contact)
-        self.fire("approached")
+        return "approached"
 
-    def _skip(self, reason: str) -> None:
+    def _skip(self, reason: str) -> Trigger:
         ph = self.phase
         self.emit(
             m.AttemptSkipped(
@@ -761,9 +778,9 @@ class Exam(ExamModel):
         )
         for end in ph.policy.skip(self._sel, reason):
             self._region_done(end)
-        self.fire("skip")
+        return "skip"
 
-    def _do_Press(self) -> None:
+    def _do_Press(self) -> Trigger | None:
         mc, sc = self.cfg.motion, self.cfg.safety
         assert self._sel_normal is not None
         req = m.PressRequest(
@@ -782,8 +799,7 @@ class Exam(ExamModel):
             # Refused before moving (the press line leaves the arm's reach): no contact, nothing to retract.
             self.note(f"press {e.kind}: {e.detail}; skipping this point", "warning")
             self._press, self._audio = None, None
-            self.fire("no_contact")
-            return
+            return "no_contact"
         self._press = r
         if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
             raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
@@ -792,10 +808,9 @@ class Exam(ExamModel):
                 f"no contact within {req.max_travel:.3f} m ({r.reason}); skipping this point", "warning"
             )
             self._audio = None
-            self.fire("no_contact")
-            return
+            return "no_contact"
         self._check_contact_stream()
-        self.fire("pressed")
+        return "pressed"
 
     def _check_contact_stream(self) -> None:
         """Watchdog: abort if the wrench stream went quiet for longer than its timeout while in contact."""
@@ -813,7 +828,7 @@ class Exam(ExamModel):
             if reason is not None:
                 raise ExamAbort(f"watchdog: {reason}")
 
-    def _do_Record(self) -> None:
+    def _do_Record(self) -> Trigger | None:
         rc = self.cfg.recording
         try:
             self._audio = self._call(
@@ -825,12 +840,12 @@ class Exam(ExamModel):
             if e.kind in ("malformed", "timeout") and self._rerecords < rc.rerecord_silent:
                 self._rerecords += 1
                 self.note(f"recording failed ({e.kind}); recording again", "warning")
-                return
+                return None  # stay: the loop runs this state again
             raise
         self._check_contact_stream()
-        self.fire("recorded")
+        return "recorded"
 
-    def _do_Estimate(self) -> None:
+    def _do_Estimate(self) -> Trigger | None:
         ph = self.phase
         a = self._audio
         assert a is not None
@@ -844,8 +859,7 @@ class Exam(ExamModel):
         if RERECORD_FLAGS.intersection(flags) and self._rerecords < self.cfg.recording.rerecord_silent:
             self._rerecords += 1
             self.note(f"recording flagged {', '.join(flags)}; recording again", "warning")
-            self.fire("rerecord")
-            return
+            return "rerecord"
         self._quality = m.QualityEstimated(
             structure=ph.structure,
             region=self._sel.region,
@@ -860,9 +874,9 @@ class Exam(ExamModel):
         key = f"{ph.side}:{ph.structure}:{self._sel.region}"
         if key not in self._best_audio or q > self._best_audio[key][0]:
             self._best_audio[key] = (q, a)
-        self.fire("estimated")
+        return "estimated"
 
-    def _do_Retract(self) -> None:
+    def _do_Retract(self) -> Trigger | None:
         mc = self.cfg.motion
         assert self._sel_normal is not None
         travel = self._press.travel_m if self._press is not None else 0.0
@@ -872,9 +886,9 @@ class Exam(ExamModel):
                 self.arm.retract,
                 m.RetractRequest(direction=_vec(self._sel_normal), distance=travel, speed=mc.v_max),
             )
-        self.fire("retracted")
+        return "retracted"
 
-    def _do_Update(self) -> None:
+    def _do_Update(self) -> Trigger | None:
         ph = self.phase
         if self._audio is None or self._quality is None or self._quality.index != int(self._sel.index):
             ends = ph.policy.skip(self._sel, "no recording")
@@ -895,7 +909,7 @@ class Exam(ExamModel):
             )
         )
         self._audio, self._quality, self._press = None, None, None
-        self.fire("updated")
+        return "updated"
 
     def _region_done(self, end: Any) -> None:
         ph = self.phase
@@ -915,7 +929,6 @@ class Exam(ExamModel):
             )
         )
 
-    # Idle/Done/Abort have no work: the loop never calls them.
 
 
 class _PoseTracker(Arm):

@@ -3,17 +3,21 @@
 ``Idle → Scan → Register → Review → Plan → (per structure and region: SelectLocation → Approach →
 Press → Record → Estimate → Retract → Update) → Done``, and ``Abort`` from every state.
 
-Triggers are queued (``queued=True``): a trigger fired from inside a callback runs after the current
-transition completes, on the same thread. The trigger methods are declared on :class:`ExamModel`
-(``model_override=True``) so type checkers see them. An invalid trigger raises
-:class:`InvalidTrigger` (and the exam logs it).
+The states are :class:`~auscultate.logs.vocabulary.State`; the wiring is one table,
+:data:`TRANSITIONS`. A state's handler (in :mod:`auscultate.statemachine.exam`) returns its outcome, a
+:data:`Trigger`, and the exam loop fires it: as in SMACH or FlexBE, a state does its work and names the
+outcome, the table says where it leads. Firing goes through ``transitions``' own ``trigger``
+(``may_trigger`` says whether a trigger is valid now); an invalid trigger raises
+:class:`InvalidTrigger` (and the exam logs it). Triggers are queued (``queued=True``): one fired from
+inside a callback runs after the current transition completes, on the same thread. :func:`mermaid`
+draws the table with ``transitions``' mermaid engine.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal, get_args
 
 from transitions import EventData, Machine, MachineError
 
@@ -26,29 +30,54 @@ logging.getLogger("transitions.core").setLevel(logging.ERROR)  # model_override 
 STATES: tuple[str, ...] = tuple(s.value for s in State)
 TERMINAL: frozenset[str] = frozenset(s.value for s in TERMINAL_STATES)
 
-#: (trigger, source, dest)
-TRANSITIONS: tuple[tuple[str, str, str], ...] = (
-    ("start", "Idle", "Scan"),
-    ("scanned", "Scan", "Register"),
-    ("registered", "Register", "Review"),
-    ("accept", "Review", "Plan"),
-    ("reject", "Review", "Scan"),
-    ("planned", "Plan", "SelectLocation"),
-    ("select", "SelectLocation", "Approach"),
-    ("next_structure", "SelectLocation", "Plan"),
-    ("next_side", "SelectLocation", "Scan"),
-    ("finish", "SelectLocation", "Done"),
-    ("approached", "Approach", "Press"),
-    ("skip", "Approach", "SelectLocation"),
-    ("pressed", "Press", "Record"),
-    ("no_contact", "Press", "Retract"),
-    ("recorded", "Record", "Estimate"),
-    ("rerecord", "Estimate", "Record"),
-    ("estimated", "Estimate", "Retract"),
-    ("retracted", "Retract", "Update"),
-    ("updated", "Update", "SelectLocation"),
+#: The triggers: the outcomes a state's handler returns, and ``abort``.
+Trigger = Literal[
+    "start",
+    "scanned",
+    "registered",
+    "accept",
+    "reject",
+    "planned",
+    "select",
+    "next_structure",
+    "next_side",
+    "finish",
+    "approached",
+    "skip",
+    "pressed",
+    "no_contact",
+    "recorded",
+    "rerecord",
+    "estimated",
+    "retracted",
+    "updated",
+    "abort",
+]
+TRIGGERS: tuple[Trigger, ...] = get_args(Trigger)
+
+#: The machine's table (trigger, source, dest): where each outcome of a state leads. ``abort`` goes from
+#: every state but the terminal ones to ``Abort``.
+TRANSITIONS: tuple[tuple[Trigger, State, State], ...] = (
+    ("start", State.Idle, State.Scan),
+    ("scanned", State.Scan, State.Register),
+    ("registered", State.Register, State.Review),
+    ("accept", State.Review, State.Plan),
+    ("reject", State.Review, State.Scan),
+    ("planned", State.Plan, State.SelectLocation),
+    ("select", State.SelectLocation, State.Approach),
+    ("next_structure", State.SelectLocation, State.Plan),
+    ("next_side", State.SelectLocation, State.Scan),
+    ("finish", State.SelectLocation, State.Done),
+    ("approached", State.Approach, State.Press),
+    ("skip", State.Approach, State.SelectLocation),
+    ("pressed", State.Press, State.Record),
+    ("no_contact", State.Press, State.Retract),
+    ("recorded", State.Record, State.Estimate),
+    ("rerecord", State.Estimate, State.Record),
+    ("estimated", State.Estimate, State.Retract),
+    ("retracted", State.Retract, State.Update),
+    ("updated", State.Update, State.SelectLocation),
 )
-TRIGGERS: tuple[str, ...] = tuple(dict.fromkeys(t for t, _, _ in TRANSITIONS)) + ("abort",)
 
 
 class InvalidTrigger(RuntimeError):
@@ -61,31 +90,27 @@ class InvalidTrigger(RuntimeError):
 
 
 class ExamModel:
-    """The model the machine drives. Trigger methods are declared here; ``transitions`` binds them."""
+    """The model the machine drives. ``transitions`` binds ``trigger`` and ``may_trigger`` (declared here
+    so that type checkers see them, ``model_override=True``); it binds nothing else to the model."""
 
-    state: str = "Idle"
+    state: str = State.Idle.value
 
-    # ---- declared triggers (bound by transitions; these bodies never run) -----------------------
-    def start(self) -> bool: raise NotImplementedError  # noqa: E704
-    def scanned(self) -> bool: raise NotImplementedError  # noqa: E704
-    def registered(self) -> bool: raise NotImplementedError  # noqa: E704
-    def accept(self) -> bool: raise NotImplementedError  # noqa: E704
-    def reject(self) -> bool: raise NotImplementedError  # noqa: E704
-    def planned(self) -> bool: raise NotImplementedError  # noqa: E704
-    def select(self) -> bool: raise NotImplementedError  # noqa: E704
-    def next_structure(self) -> bool: raise NotImplementedError  # noqa: E704
-    def next_side(self) -> bool: raise NotImplementedError  # noqa: E704
-    def finish(self) -> bool: raise NotImplementedError  # noqa: E704
-    def approached(self) -> bool: raise NotImplementedError  # noqa: E704
-    def skip(self) -> bool: raise NotImplementedError  # noqa: E704
-    def pressed(self) -> bool: raise NotImplementedError  # noqa: E704
-    def no_contact(self) -> bool: raise NotImplementedError  # noqa: E704
-    def recorded(self) -> bool: raise NotImplementedError  # noqa: E704
-    def rerecord(self) -> bool: raise NotImplementedError  # noqa: E704
-    def estimated(self) -> bool: raise NotImplementedError  # noqa: E704
-    def retracted(self) -> bool: raise NotImplementedError  # noqa: E704
-    def updated(self) -> bool: raise NotImplementedError  # noqa: E704
-    def abort(self) -> bool: raise NotImplementedError  # noqa: E704
+    def trigger(self, name: Trigger) -> bool:  # bound by transitions: this body never runs
+        raise NotImplementedError
+
+    def may_trigger(self, name: Trigger) -> bool:  # bound by transitions: this body never runs
+        raise NotImplementedError
+
+
+def _machine_args() -> dict[str, Any]:
+    """The states, the table and the initial state, as ``transitions`` takes them (plain strings)."""
+    return {
+        "states": list(STATES),
+        "transitions": [{"trigger": t, "source": s.value, "dest": d.value} for t, s, d in TRANSITIONS]
+        + [{"trigger": "abort", "source": [s for s in STATES if s not in TERMINAL], "dest": State.Abort.value}],
+        "initial": State.Idle.value,
+        "auto_transitions": False,
+    }
 
 
 class ExamMachine:
@@ -96,12 +121,8 @@ class ExamMachine:
         self._on_transition = on_transition
         self.machine = Machine(
             model=model,
-            states=list(STATES),
-            transitions=[{"trigger": t, "source": s, "dest": d} for t, s, d in TRANSITIONS]
-            + [{"trigger": "abort", "source": [s for s in STATES if s not in TERMINAL], "dest": "Abort"}],
-            initial="Idle",
+            **_machine_args(),
             queued=True,
-            auto_transitions=False,
             ignore_invalid_triggers=False,
             send_event=True,
             after_state_change=self._after,
@@ -116,20 +137,15 @@ class ExamMachine:
     def state(self) -> str:
         return self.model.state
 
-    def fire(self, trigger: str) -> None:
+    def fire(self, trigger: Trigger) -> None:
         """Fire ``trigger``; raise :class:`InvalidTrigger` if the current state has no such transition."""
         if trigger not in TRIGGERS:
             raise InvalidTrigger(trigger, self.state, "no such trigger")
         state = self.state
         try:
-            getattr(self.model, trigger)()
+            self.model.trigger(trigger)
         except MachineError as e:
             raise InvalidTrigger(trigger, state, str(e.value)) from None
-
-    def may(self, trigger: str) -> bool:
-        return any(t == trigger and s == self.state for t, s, _ in TRANSITIONS) or (
-            trigger == "abort" and self.state not in TERMINAL
-        )
 
 
 def definition() -> dict[str, Any]:
@@ -137,15 +153,15 @@ def definition() -> dict[str, Any]:
     return {
         "states": list(STATES),
         "terminal": sorted(TERMINAL),
-        "transitions": [list(t) for t in TRANSITIONS] + [["abort", "*", "Abort"]],
+        "transitions": [[t, s.value, d.value] for t, s, d in TRANSITIONS] + [["abort", "*", "Abort"]],
     }
 
 
 def mermaid() -> str:
-    """The machine as a Mermaid ``stateDiagram-v2`` (rendered in the docs)."""
-    lines = ["stateDiagram-v2", "    [*] --> Idle"]
-    for t, s, d in TRANSITIONS:
-        lines.append(f"    {s} --> {d}: {t}")
-    lines.append("    note right of Abort: abort from every state (retract, home, close the log)")
-    lines += ["    Done --> [*]", "    Abort --> [*]"]
-    return "\n".join(lines)
+    """The machine as a Mermaid ``stateDiagram-v2``, drawn by ``transitions``' mermaid engine from the
+    same table (in the README and in each log's metadata)."""
+    from transitions.extensions import GraphMachine
+
+    # the engine writes the title line verbatim between the front-matter fences
+    g = GraphMachine(**_machine_args(), graph_engine="mermaid", title="title: auscultate exam machine")
+    return str(g.get_graph().draw(None))

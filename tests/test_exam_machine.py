@@ -178,3 +178,70 @@ def test_an_incomplete_manual_set_is_refused_and_the_operator_asked_again():
     assert len(notes) == 1 and "lacks landmarks" in notes[0]
     front = [e.payload for e in events if isinstance(e.payload, m.Registration) and e.payload.side == "front"]
     assert [r.source for r in front] == ["auto"]  # the automatic one was accepted afterwards
+
+
+def test_readme_diagram_is_the_machines_table_drawn_by_transitions():
+    import re
+    from pathlib import Path
+
+    from auscultate.statemachine.machine import TRANSITIONS, mermaid
+
+    text = mermaid()
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = re.search(r"```mermaid\n(.*?)\n```", readme, re.S)
+    assert block is not None and block.group(1) == text, "README's diagram is stale: paste machine.mermaid()"
+    edges = set(re.findall(r"^\s*(\w+) --> (\w+): (\w+)$", text, re.M))
+    table = {(s.value, d.value, t) for t, s, d in TRANSITIONS}
+    aborts = {(s, "Abort", "abort") for s in STATES if s not in TERMINAL}
+    assert edges == table | aborts
+    assert re.search(r"^\s*\[\*\] --> Idle$", text, re.M)
+
+
+def test_may_trigger_follows_the_table_and_fire_uses_it():
+    from auscultate.statemachine.machine import TRANSITIONS, TRIGGERS
+
+    assert set(TRIGGERS) == {t for t, _, _ in TRANSITIONS} | {"abort"}
+    seen: list[tuple[str, str, str]] = []
+    model = ExamModel()
+    mm = ExamMachine(model, lambda *a: seen.append(a))
+    for state in STATES:
+        mm.machine.set_state(state, model)
+        valid = {t for t in TRIGGERS if model.may_trigger(t)}
+        expected = {t for t, s, _ in TRANSITIONS if s == state} | ({"abort"} if state not in TERMINAL else set())
+        assert valid == expected, state
+    mm.machine.set_state("Review", model)
+    mm.fire("reject")
+    assert model.state == "Scan" and seen[-1] == ("reject", "Review", "Scan")
+    with pytest.raises(InvalidTrigger, match="no such trigger"):
+        mm.fire("jump")  # type: ignore[arg-type]
+
+
+def test_every_handler_returns_only_outcomes_its_state_has():
+    """The handlers name outcomes; the table wires them. A handler (or the helper it returns through)
+    that returned a trigger its state has no transition for would fail at run time: read them all."""
+    import ast
+    import inspect
+    import textwrap
+
+    from auscultate.statemachine.machine import TRANSITIONS
+
+    src = ast.parse(textwrap.dedent(inspect.getsource(Exam)))
+    funcs = {f.name: f for f in ast.walk(src) if isinstance(f, ast.FunctionDef)}
+
+    def outcomes(name: str) -> set[str]:
+        out: set[str] = set()
+        for node in ast.walk(funcs[name]):
+            if isinstance(node, ast.Return) and node.value is not None:
+                v = node.value
+                if isinstance(v, ast.Constant) and isinstance(v.value, str):
+                    out.add(v.value)
+                elif isinstance(v, ast.Call) and isinstance(v.func, ast.Attribute):
+                    out |= outcomes(v.func.attr)
+        return out
+
+    for state in STATES:
+        if state in TERMINAL or state == "Idle":
+            assert f"_do_{state}" not in funcs
+            continue
+        got = outcomes(f"_do_{state}")
+        assert got == {t for t, s, _ in TRANSITIONS if s == state}, (state, got)
