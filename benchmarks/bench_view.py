@@ -371,6 +371,7 @@ def synthetic_exam(
                 log.emit(
                     QualityEstimated(
                         structure=structure,
+                        side=side,
                         region=rname,
                         attempt=a,
                         index=k,

@@ -16,7 +16,7 @@ stethoscope axis (pointing into the patient when pressing).
 from __future__ import annotations
 
 from dataclasses import field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -267,13 +267,15 @@ class ApproachPlanned(Message):
     detail: str = ""
 
 
-@message("exam.quality_estimated", 2, "decision")
+@message("exam.quality_estimated", 3, "decision")
 class QualityEstimated(Message):
-    """One recording's estimate. ``windows``: each window's score in time order when the estimator
-    scores by windows (the heart model: 3 s windows, the quality is their lower quartile; version 2);
-    ``features``: the whole recording's, or with windows each feature's median over them."""
+    """One recording's estimate. ``side`` (version 3): the side of the body it was recorded on.
+    ``windows``: each window's score in time order when the estimator scores by windows (the heart
+    model: 3 s windows, the quality is their lower quartile; version 2); ``features``: the whole
+    recording's, or with windows each feature's median over them."""
 
     structure: Structure
+    side: Side
     region: str
     attempt: int
     index: int
@@ -284,6 +286,15 @@ class QualityEstimated(Message):
 
 
 register_upcaster("exam.quality_estimated", 1, lambda d: {**d, "windows": []})
+
+
+def _quality_side_from_region(d: dict[str, Any]) -> dict[str, Any]:
+    """Version 2 has no side. Its region is a landmark name, and the only landmarks on the back are
+    the ``lung-back-*`` ones (``planning.types.BACK_LANDMARKS``; a test checks the rule against them)."""
+    return {**d, "side": "back" if str(d["region"]).startswith("lung-back-") else "front"}
+
+
+register_upcaster("exam.quality_estimated", 2, _quality_side_from_region)
 
 
 @message("exam.posterior", 1, "decision")

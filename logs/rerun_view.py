@@ -266,7 +266,6 @@ class RerunMapper:
         self.skipped: Counter[str] = Counter()
         self.events = 0
         self.phases: dict[str, _Phase] = {}
-        self.side_of: dict[str, str] = {}  # structure -> side of its latest selection
         self.states: list[str] = []
         self._static_done: set[str] = set()
         self._handlers: dict[type[Message], Callable[[Event, Any], None]] = {
@@ -419,7 +418,6 @@ class RerunMapper:
     def _plan(self, ev: Event, m: RegionPlan) -> None:
         ph = phase_name(m.side, m.structure)
         self.phases[ph] = _Phase(plan=m)
-        self.side_of[m.structure] = m.side
         pts = np.asarray(m.points, dtype=np.float64).reshape(-1, 3)
         xy = np.asarray(m.xy, dtype=np.float64).reshape(-1, 2) * np.array([1.0, -1.0])
         prior = np.asarray(m.prior, dtype=np.float64).ravel()
@@ -490,7 +488,6 @@ class RerunMapper:
 
     def _selected(self, ev: Event, m: LocationSelected) -> None:
         ph = phase_name(m.side, m.structure)
-        self.side_of[m.structure] = m.side
         self._log(
             "world/chosen",
             rr.Points3D(
@@ -581,7 +578,7 @@ class RerunMapper:
         self._log("audio/spectrogram", rr.Image(spectrogram_image(x, sr)))
 
     def _quality(self, ev: Event, m: QualityEstimated) -> None:
-        side = self.side_of.get(m.structure, "unknown")
+        side = m.side
         ph = phase_name(side, m.structure)
         path = f"quality/{ph}/{_seg(m.region)}"
         self._static(

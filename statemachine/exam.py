@@ -862,6 +862,7 @@ class Exam(ExamModel):
             return "rerecord"
         self._quality = m.QualityEstimated(
             structure=ph.structure,
+            side=ph.side,
             region=self._sel.region,
             attempt=self.xs.attempt,
             index=int(self._sel.index),

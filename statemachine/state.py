@@ -13,7 +13,6 @@ from typing import Any
 
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message
-from auscultate.logs.vocabulary import Phase
 
 
 class FoldError(ValueError):
@@ -174,8 +173,7 @@ def _pressed(s: ExamState, p: m.PressResult) -> None:
 def _quality(s: ExamState, p: m.QualityEstimated) -> None:
     s.last_quality = p.quality
     s.auscultations += 1
-    side = Phase.parse(s.phase).side if s.phase else "front"
-    r = s.regions.get(s.region_key(p.structure, side, p.region))
+    r = s.regions.get(s.region_key(p.structure, p.side, p.region))
     if r is not None:
         r.attempts += 1
         if r.best_quality is None or p.quality > r.best_quality:

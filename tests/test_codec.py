@@ -155,6 +155,38 @@ def test_quality_estimated_version_1_reads_with_no_window_scores():
     }
     got = decode_dict("exam.quality_estimated", 1, v1)
     assert isinstance(got, QualityEstimated) and got.windows == () and got.quality == 0.61
-    now = QualityEstimated("heart", "heart-aortic", 1, 3, 0.61, (), {"kurtosis": 1.5}, (0.7, 0.55, 0.6))
+    now = QualityEstimated("heart", "front", "heart-aortic", 1, 3, 0.61, (), {"kurtosis": 1.5}, (0.7, 0.55, 0.6))
     back = decode_wire(encode_wire(now))
     assert back == now and back.windows == (0.7, 0.55, 0.6)
+
+
+def test_quality_estimated_version_2_reads_with_the_side_of_its_region():
+    """Logs written before the estimate carried its side (version 2) read as version 3: the region is a
+    landmark name, and the side is that landmark's."""
+    from auscultate.logs.codec import decode_dict
+    from auscultate.logs.messages import QualityEstimated
+    from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS, NIPPLE_LANDMARKS
+
+    def v2(region: str, structure: str) -> dict:
+        return {
+            "structure": structure,
+            "region": region,
+            "attempt": 2,
+            "index": 7,
+            "quality": 0.4,
+            "flags": ["low_snr"],
+            "features": {},
+            "windows": [0.4],
+        }
+
+    regions = [(r, "front") for r in FRONT_LANDMARKS if r not in NIPPLE_LANDMARKS] + [(r, "back") for r in BACK_LANDMARKS]
+    assert {s for _, s in regions} == {"front", "back"}
+    for region, side in regions:
+        got = decode_dict("exam.quality_estimated", 2, v2(region, region.split("-")[0]))
+        assert isinstance(got, QualityEstimated) and got.VERSION == 3
+        assert got.side == side, region
+        assert (got.region, got.attempt, got.index, got.flags, got.windows) == (region, 2, 7, ("low_snr",), (0.4,))
+    # version 1 goes through both upcasters
+    v1 = {k: v for k, v in v2("lung-back-lower-l", "lung").items() if k != "windows"}
+    got = decode_dict("exam.quality_estimated", 1, v1)
+    assert got.side == "back" and got.windows == ()
