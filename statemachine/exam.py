@@ -123,6 +123,21 @@ class ExamResult:
 
 
 @dataclass
+class Attempt:
+    """The working values of one attempt at one location. A new record when a location is selected;
+    Approach, Press, Record and Estimate fill it in; Retract, Update and the abort (which retracts along
+    ``normal``) read it. Everything else the exam knows is the fold's (:attr:`Exam.xs`)."""
+
+    sel: Any  # the policy's selection: region, candidate index, acquisition value, theta
+    point: np.ndarray  # the candidate point, scan frame
+    normal: np.ndarray  # its outward surface normal
+    press: m.PressResult | None = None
+    audio: m.Audio | None = None
+    quality: m.QualityEstimated | None = None
+    rerecords: int = 0  # recordings taken again (a failed or flagged take)
+
+
+@dataclass
 class _Phase:
     side: Side
     structure: Structure
@@ -171,27 +186,21 @@ class Exam(ExamModel):
         #: the wrench stream must keep coming while in contact (sample times of the exam's clock)
         self.watchdog = Watchdog.from_limits(limits)
         self.machine = ExamMachine(self, self._on_transition)
+        # What the log says (state, phase, registrations, regions, pause, abort) is the fold's: self.xs.
+        # The exam keeps only what the log does not hold: the plan's progress and policies, the
+        # filtered scans and candidate sets, counters, the operator's queued answers and the attempt.
         self._phases = [_Phase(ph.side, ph.structure) for ph in map(Phase.parse, cfg.phases)]
         self._phase_i = 0
-        self._scans: dict[str, m.PointCloud] = {}
-        self._regs: dict[str, m.Registration] = {}
-        self._reg_attempts: dict[str, int] = {}
-        self._cands: dict[str, Any] = {}
-        self._sel: Any = None
-        self._sel_point: np.ndarray | None = None
-        self._sel_normal: np.ndarray | None = None
-        self._attempts: dict[str, int] = {}
-        self._audio: m.Audio | None = None
-        self._press: m.PressResult | None = None
-        self._rerecords = 0
-        self._quality: m.QualityEstimated | None = None
-        self._best_audio: dict[str, tuple[float, m.Audio]] = {}
+        self._scans: dict[str, m.PointCloud] = {}  # side -> the scan without its non-finite points
+        self._reg_attempts: dict[str, int] = {}  # side -> scans taken again
+        self._cands: dict[str, Any] = {}  # side -> candidate set
+        self._attempts: dict[str, int] = {}  # region key -> attempts so far
+        #: the attempt at the selected location (a new record at each selection; None before the first)
+        self._attempt: Attempt | None = None
+        self._best_audio: dict[str, tuple[float, m.Audio]] = {}  # region key -> (quality, recording)
         self._pending_review: list[m.ReviewDecision] = []
         self._pending_confirm: list[m.ConfirmPress] = []
-        self._paused = False
         self._awaiting = ""
-        self._abort_reason = ""
-        self._abort_alarm = ""
         self._late_inputs: list[OperatorInput] = []  # operator input that came after an abort in the same poll
         self._watch_fired = False
 
@@ -199,6 +208,11 @@ class Exam(ExamModel):
     @property
     def phase(self) -> _Phase:
         return self._phases[min(self._phase_i, len(self._phases) - 1)]
+
+    @property
+    def _at(self) -> Attempt:
+        assert self._attempt is not None, "no location selected"
+        return self._attempt
 
     @property
     def phase_name(self) -> str:
@@ -275,14 +289,13 @@ class Exam(ExamModel):
             if isinstance(msg, m.AbortRequest):
                 self._late_inputs = msgs[i + 1 :]  # logged (and ignored) by the abort path
                 raise ExamAbort(f"operator abort: {msg.reason}")
-            if isinstance(msg, m.PauseRequest):
-                self._paused = msg.paused
-            elif isinstance(msg, m.ReviewDecision):
+            if isinstance(msg, m.ReviewDecision):
                 self._pending_review.append(msg)
             elif isinstance(msg, m.ConfirmPress):
                 self._pending_confirm.append(msg)
 
     def _status(self) -> dict[str, object]:
+        regs = self.xs.registrations
         return {
             "state": self.machine.state,
             "phase": self.phase_name,
@@ -292,13 +305,13 @@ class Exam(ExamModel):
             "force_n": self.xs.last_force_n,
             "sim_time_s": self.clock.now_ns() / 1e9,
             "auscultations": self.xs.auscultations,
-            "paused": self._paused,
+            "paused": self.xs.paused,
             "autonomy": self.cfg.autonomy,
             "side": self.phase.side,
             "awaiting": self._awaiting,
             "regions_done": sum(1 for r in self.xs.regions.values() if r.done),
             "regions_total": self._regions_total(),
-            "landmarks": list(self._regs[self.phase.side].landmarks) if self.phase.side in self._regs else [],
+            "landmarks": list(regs[self.phase.side].landmarks) if self.phase.side in regs else [],
         }
 
     def _regions_total(self) -> int:
@@ -347,8 +360,8 @@ class Exam(ExamModel):
             while self.machine.state not in TERMINAL:
                 self._check_watch()
                 self._poll()
-                if self._paused:
-                    self._wait_for("resume", lambda: not self._paused, cfg.safety.review_timeout_s)
+                if self.xs.paused:
+                    self._wait_for("resume", lambda: not self.xs.paused, cfg.safety.review_timeout_s)
                 self.devices.operator.show(self._status())
                 outcome = handlers[State(self.machine.state)]()
                 if outcome is not None:  # None: the state's work is not done (a retry): run it again
@@ -369,10 +382,10 @@ class Exam(ExamModel):
         return ExamResult(
             state=self.xs,
             exit_code=EXIT_DONE if done else EXIT_ABORTED,
-            reason="done" if done else self._abort_reason,
+            reason="done" if done else self.xs.abort_reason,
             sim_time_s=self.clock.now_ns() / 1e9,
             best_audio={k: a for k, (_, a) in self._best_audio.items()},
-            alarm="" if done else self._abort_alarm,
+            alarm="" if done else self.xs.alarm,
         )
 
     # ------------------------------------------------------------------------------------ abort
@@ -391,19 +404,19 @@ class Exam(ExamModel):
         if self.machine.state in TERMINAL:
             return
         from_state = self.machine.state
-        self._abort_reason = reason
         self.note(f"aborting from {from_state}: {reason}", "warning")
         self.fire("abort")
         mc = self.cfg.motion
         self._abort_stop(reason)
-        self._abort_poll()
+        self._abort_poll(reason)
         off = not self.xs.in_contact
         near = from_state in ("Approach", "Press", "Record", "Estimate", "Retract") or self.xs.in_contact
         failure = "" if off else "the stethoscope is in contact and there is no contact normal to retract along"
         stopped = True
-        if near and self._sel_normal is not None:
-            dist = mc.approach_distance_m + (self._press.travel_m if self._press is not None else 0.0)
-            off, failure, stopped = self._abort_retract(dist)
+        at = self._attempt
+        if near and at is not None:
+            dist = mc.approach_distance_m + (at.press.travel_m if at.press is not None else 0.0)
+            off, failure, stopped = self._abort_retract(reason, at.normal, dist)
         homed = False
         if off:
             try:
@@ -419,32 +432,32 @@ class Exam(ExamModel):
                     "warning",
                 )
                 self._abort_stop(f"home failed during the abort: {why}")
-        self._abort_poll()
+        self._abort_poll(reason)
+        alarm = ""
         if not off:
             todo = "Free" if stopped else "Press the arm's emergency stop (the exam cannot reach it), then free"
-            self._abort_alarm = (
+            alarm = (
                 f"ALARM: the stethoscope may still be on the patient: the abort could not retract the arm "
                 f"({failure}); the arm was not sent home. {todo} the patient by hand (the arm's freedrive or "
                 "brake release) and check the arm before any new exam"
             )
-            self.note(self._abort_alarm, "error")
+            self.note(alarm, "error")
             try:
-                self.devices.operator.show({**self._status(), "alarm": self._abort_alarm, "message": self._abort_alarm})
+                self.devices.operator.show({**self._status(), "alarm": alarm, "message": alarm})
             except AttributeError:
                 pass
             except Exception as e:  # noqa: BLE001 - the record below must be written whatever the console does
                 self.note(f"abort: the alarm could not be shown to the operator ({e.__class__.__name__}: {e})", "error")
         self.emit(
             m.ExamAborted(
-                reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=self._abort_alarm
+                reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=alarm
             )
         )
 
-    def _abort_retract(self, dist: float) -> tuple[bool, str, bool]:
+    def _abort_retract(self, reason: str, contact_normal: np.ndarray, dist: float) -> tuple[bool, str, bool]:
         """The abort's retract, tried at most twice (see :meth:`_abort`). Returns whether the stethoscope is
         off the patient, what went wrong when not, and whether the arm confirmed the last stop."""
-        assert self._sel_normal is not None
-        normal = _vec(self._sel_normal)
+        normal = _vec(contact_normal)
         start = getattr(self.arm.inner, "pose", None)  # the last pose the arm reported (_PoseTracker)
         failure = ""
         for attempt in (1, 2):
@@ -465,7 +478,7 @@ class Exam(ExamModel):
             )
             stopped = self._abort_stop(f"retract failed during the abort: {failure}")
             st = self._abort_read_state()
-            self._abort_poll()
+            self._abort_poll(reason)
             if st is not None and not st.in_contact:
                 self.note(
                     f"abort: the arm reports no contact at ({st.pose[0]:.3f}, {st.pose[1]:.3f}, {st.pose[2]:.3f}) m "
@@ -504,7 +517,7 @@ class Exam(ExamModel):
         self.emit(st)
         return st
 
-    def _abort_poll(self) -> None:
+    def _abort_poll(self, reason: str) -> None:
         """Operator input during the abort is logged, then ignored with a note: a second abort is a duplicate
         of the one running, and a pause, review or confirmation has nothing left to act on. All of one
         poll is logged before its notes (so replay's operator gives the same messages at the same point)."""
@@ -521,7 +534,7 @@ class Exam(ExamModel):
             if isinstance(msg, m.AbortRequest):
                 self.note(
                     f"duplicate abort ignored (from {msg.operator}: {msg.reason}): the exam is already aborting "
-                    f"({self._abort_reason})",
+                    f"({reason})",
                     "warning",
                 )
             else:
@@ -588,13 +601,12 @@ class Exam(ExamModel):
             patient["patient_height_m"] = rc.patient_height_m
         res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed, **patient)
         reg = _registration_message(side, res, "auto")  # quantized: see _registration_message
-        self.emit(reg)
-        self._regs[side] = reg
+        self.emit(reg)  # the fold keeps it: self.xs.registrations
         return "registered"
 
     def _do_Review(self) -> Trigger | None:
         side = self.phase.side
-        reg = self._regs[side]
+        reg = self.xs.registrations[side]
         if self.cfg.autonomy == "auto":
             if reg.verdict == "good":
                 self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))
@@ -629,11 +641,10 @@ class Exam(ExamModel):
             # the body frame comes from the operator's landmarks (Kabsch), not from the doubtful fit
             manual = _registration_message(side, res, "manual")
             self.emit(manual)
-            self._regs[side] = manual
             return self._accept(side)
 
     def _accept(self, side: Side) -> Trigger:
-        reg = self._regs[side]
+        reg = self.xs.registrations[side]
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
         self._cands[side] = self.comp.candidate_set(
@@ -649,7 +660,7 @@ class Exam(ExamModel):
         from auscultate.planning.types import landmarks_for
 
         ph = self.phase
-        reg = self._regs[ph.side]
+        reg = self.xs.registrations[ph.side]
         cands = self._cands[ph.side]
         names = landmarks_for(ph.structure, ph.side)
         lm = {k: np.asarray(reg.landmarks[k], np.float64) for k in names}
@@ -715,8 +726,7 @@ class Exam(ExamModel):
         self._attempts[key] = self._attempts.get(key, 0) + 1
         pt = np.asarray(ph.cands.points[sel.index], np.float64)
         nr = np.asarray(ph.cands.normals[sel.index], np.float64)
-        self._sel, self._sel_point, self._sel_normal = sel, pt, nr
-        self._rerecords = 0
+        self._attempt = Attempt(sel, pt, nr)
         self.emit(
             m.LocationSelected(
                 structure=ph.structure,
@@ -735,12 +745,12 @@ class Exam(ExamModel):
 
     def _do_Approach(self) -> Trigger | None:
         mc = self.cfg.motion
-        assert self._sel_point is not None and self._sel_normal is not None
-        pose = _pose7(self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m))
-        contact = _pose7(self.comp.approach_pose(self._sel_point, self._sel_normal, 0.0))
+        at = self._at
+        pose = _pose7(self.comp.approach_pose(at.point, at.normal, mc.approach_distance_m))
+        contact = _pose7(self.comp.approach_pose(at.point, at.normal, 0.0))
         self.emit(
             m.ApproachPlanned(
-                region=self._sel.region,
+                region=at.sel.region,
                 attempt=self.xs.attempt,
                 approach_pose=pose,
                 contact_pose=contact,
@@ -770,21 +780,19 @@ class Exam(ExamModel):
         return "approached"
 
     def _skip(self, reason: str) -> Trigger:
-        ph = self.phase
+        ph, at = self.phase, self._at
         self.emit(
-            m.AttemptSkipped(
-                region=self._sel.region, attempt=self.xs.attempt, index=int(self._sel.index), reason=reason
-            )
+            m.AttemptSkipped(region=at.sel.region, attempt=self.xs.attempt, index=int(at.sel.index), reason=reason)
         )
-        for end in ph.policy.skip(self._sel, reason):
+        for end in ph.policy.skip(at.sel, reason):
             self._region_done(end)
         return "skip"
 
     def _do_Press(self) -> Trigger | None:
         mc, sc = self.cfg.motion, self.cfg.safety
-        assert self._sel_normal is not None
+        at = self._at
         req = m.PressRequest(
-            direction=_vec(-self._sel_normal),
+            direction=_vec(-at.normal),
             speed=mc.press_speed,
             force_target=mc.force_target_n,
             force_limit=sc.force_limit_n,
@@ -798,16 +806,16 @@ class Exam(ExamModel):
                 raise
             # Refused before moving (the press line leaves the arm's reach): no contact, nothing to retract.
             self.note(f"press {e.kind}: {e.detail}; skipping this point", "warning")
-            self._press, self._audio = None, None
+            at.press, at.audio = None, None
             return "no_contact"
-        self._press = r
+        at.press = r
         if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
             raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
         if not r.contact:
             self.note(
                 f"no contact within {req.max_travel:.3f} m ({r.reason}); skipping this point", "warning"
             )
-            self._audio = None
+            at.audio = None
             return "no_contact"
         self._check_contact_stream()
         return "pressed"
@@ -829,16 +837,16 @@ class Exam(ExamModel):
                 raise ExamAbort(f"watchdog: {reason}")
 
     def _do_Record(self) -> Trigger | None:
-        rc = self.cfg.recording
+        rc, at = self.cfg.recording, self._at
         try:
-            self._audio = self._call(
+            at.audio = self._call(
                 "stethoscope",
                 self.devices.stethoscope.record,
                 m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),
             )
         except DeviceError as e:
-            if e.kind in ("malformed", "timeout") and self._rerecords < rc.rerecord_silent:
-                self._rerecords += 1
+            if e.kind in ("malformed", "timeout") and at.rerecords < rc.rerecord_silent:
+                at.rerecords += 1
                 self.note(f"recording failed ({e.kind}); recording again", "warning")
                 return None  # stay: the loop runs this state again
             raise
@@ -846,8 +854,8 @@ class Exam(ExamModel):
         return "recorded"
 
     def _do_Estimate(self) -> Trigger | None:
-        ph = self.phase
-        a = self._audio
+        ph, at = self.phase, self._at
+        a = at.audio
         assert a is not None
         try:
             score = self.comp.estimators[ph.structure].score(np.asarray(a.samples), int(a.sample_rate))
@@ -856,45 +864,45 @@ class Exam(ExamModel):
         except ValueError as e:
             q, flags, feats, wins = 0.0, ("invalid_audio",), {}, ()
             self.note(f"recording rejected by the estimator: {e}", "warning")
-        if RERECORD_FLAGS.intersection(flags) and self._rerecords < self.cfg.recording.rerecord_silent:
-            self._rerecords += 1
+        if RERECORD_FLAGS.intersection(flags) and at.rerecords < self.cfg.recording.rerecord_silent:
+            at.rerecords += 1
             self.note(f"recording flagged {', '.join(flags)}; recording again", "warning")
             return "rerecord"
-        self._quality = m.QualityEstimated(
+        at.quality = m.QualityEstimated(
             structure=ph.structure,
             side=ph.side,
-            region=self._sel.region,
+            region=at.sel.region,
             attempt=self.xs.attempt,
-            index=int(self._sel.index),
+            index=int(at.sel.index),
             quality=q,
             flags=flags,
             features={k: float(v) for k, v in feats.items()},
             windows=wins,
         )
-        self.emit(self._quality)
-        key = f"{ph.side}:{ph.structure}:{self._sel.region}"
+        self.emit(at.quality)
+        key = f"{ph.side}:{ph.structure}:{at.sel.region}"
         if key not in self._best_audio or q > self._best_audio[key][0]:
             self._best_audio[key] = (q, a)
         return "estimated"
 
     def _do_Retract(self) -> Trigger | None:
         mc = self.cfg.motion
-        assert self._sel_normal is not None
-        travel = self._press.travel_m if self._press is not None else 0.0
+        at = self._at
+        travel = at.press.travel_m if at.press is not None else 0.0
         if travel > 0.0:  # a press refused before moving left nothing to retract
             self._call(
                 "arm",
                 self.arm.retract,
-                m.RetractRequest(direction=_vec(self._sel_normal), distance=travel, speed=mc.v_max),
+                m.RetractRequest(direction=_vec(at.normal), distance=travel, speed=mc.v_max),
             )
         return "retracted"
 
     def _do_Update(self) -> Trigger | None:
-        ph = self.phase
-        if self._audio is None or self._quality is None or self._quality.index != int(self._sel.index):
-            ends = ph.policy.skip(self._sel, "no recording")
+        ph, at = self.phase, self._at
+        if at.audio is None or at.quality is None or at.quality.index != int(at.sel.index):
+            ends = ph.policy.skip(at.sel, "no recording")
         else:
-            ends = ph.policy.observe(self._sel, float(self._quality.quality))
+            ends = ph.policy.observe(at.sel, float(at.quality.quality))
         for end in ends:
             self._region_done(end)
         mean, std = ph.policy.posterior()
@@ -909,7 +917,7 @@ class Exam(ExamModel):
                 observed=observed,
             )
         )
-        self._audio, self._quality, self._press = None, None, None
+        at.audio, at.quality, at.press = None, None, None
         return "updated"
 
     def _region_done(self, end: Any) -> None:

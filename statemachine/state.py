@@ -60,6 +60,7 @@ class ExamState:
     done: bool = False
     aborted: bool = False
     abort_reason: str = ""
+    alarm: str = ""  # the abort's alarm: the stethoscope may still be on the patient
     events: int = 0
 
     @property
@@ -210,5 +211,5 @@ def _done(s: ExamState, p: m.ExamDone) -> None:
 
 @_on(m.ExamAborted)
 def _aborted(s: ExamState, p: m.ExamAborted) -> None:
-    s.aborted, s.abort_reason = True, p.reason
+    s.aborted, s.abort_reason, s.alarm = True, p.reason, p.alarm
     s.stethoscope_off, s.homed = p.stethoscope_off, p.homed

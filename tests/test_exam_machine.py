@@ -137,6 +137,28 @@ def test_second_silent_take_is_scored_zero_not_recorded_a_third_time():
     assert estimates[1].flags == ()
 
 
+def test_each_attempt_starts_with_a_fresh_record_its_own_re_record_allowance():
+    """The per-attempt values live in one record, new at each selected location: a silent take in the
+    second attempt is recorded again although the first attempt already used its re-record."""
+    cfg = ExamConfig(phases=("front:heart",))
+    res, events, _ = run_exam(cfg=cfg, silent_takes={1, 3})
+    assert res.exit_code == EXIT_DONE, res.reason
+    rerecords, records, estimates = _takes(events)
+    assert len(rerecords) == 2 and len(records) == len(estimates) + 2
+    selected = [e.seq for e in events if isinstance(e.payload, m.LocationSelected)]
+    redone = [e.seq for e in events if isinstance(e.payload, m.Transition) and e.payload.trigger == "rerecord"]
+    assert selected[0] < redone[0] < selected[1] < redone[1] < selected[2]  # one in each of two attempts
+    assert estimates[0].flags == () and estimates[1].flags == ()  # both re-takes were scored, not the silent ones
+
+
+def test_the_fold_holds_what_the_exam_reads_back():
+    """Pause, registrations and the abort's reason and alarm are the fold's, not copies in the exam."""
+    res, events, _ = run_exam(script=[("Plan", m.AbortRequest(reason="enough"))])
+    st = fold(events)
+    assert res.state.registrations == st.registrations and set(st.registrations) == {"front"}
+    assert res.reason == st.abort_reason and "enough" in res.reason and res.alarm == st.alarm == ""
+
+
 def _front_names():
     from auscultate.planning.registration import FRONT_LANDMARKS
 
