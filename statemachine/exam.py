@@ -126,7 +126,8 @@ class ExamResult:
 class Attempt:
     """The working values of one attempt at one location. A new record when a location is selected;
     Approach, Press, Record and Estimate fill it in; Retract, Update and the abort (which retracts along
-    ``normal``) read it. Everything else the exam knows is the fold's (:attr:`Exam.xs`)."""
+    ``normal``) read it. What the log holds (state, registrations, regions, pause, abort) is the
+    fold's (:attr:`Exam.xs`), not copied here."""
 
     sel: Any  # the policy's selection: region, candidate index, acquisition value, theta
     point: np.ndarray  # the candidate point, scan frame

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 import pytest
 
@@ -235,7 +237,7 @@ def test_may_trigger_follows_the_table_and_fire_uses_it():
     mm.fire("reject")
     assert model.state == "Scan" and seen[-1] == ("reject", "Review", "Scan")
     with pytest.raises(InvalidTrigger, match="no such trigger"):
-        mm.fire("jump")  # type: ignore[arg-type]
+        mm.fire(cast(Any, "jump"))
 
 
 def test_every_handler_returns_only_outcomes_its_state_has():

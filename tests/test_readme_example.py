@@ -6,6 +6,7 @@ is regenerated with ``python -m tests.test_readme_example --write``.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -62,6 +63,13 @@ def test_readme_example_exam_matches_what_the_code_prints(tmp_path: Path) -> Non
     assert pm, "README has no progress block (first lines, '...', last line)"
     head = [ln.rstrip() for ln in pm.group(1).splitlines()]
     assert progress[: len(head)] == head and progress[-1] == pm.group(2).rstrip(), hint
+    # the machine diagram the log carries is the README's (and the machine's table, drawn by transitions)
+    from auscultate.logs.mcap_log import read_metadata
+    from auscultate.statemachine.machine import definition, mermaid
+
+    meta = read_metadata(tmp_path / "ex" / "session.mcap")["machine"]
+    assert meta["mermaid"] == mermaid() and f"```mermaid\n{mermaid()}\n```" in text
+    assert json.loads(meta["definition"]) == definition()
 
 
 def _write() -> None:  # pragma: no cover - the maintainer's regeneration command

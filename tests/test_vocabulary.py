@@ -3,6 +3,7 @@ in :mod:`auscultate.logs.vocabulary`, and the machine, the fault injector and th
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -28,8 +29,8 @@ def test_phase_parses_and_prints_side_and_structure():
     assert (ph.side, ph.structure) == ("back", "lung")
     assert str(ph) == "back:lung" and Phase.parse(str(ph)) == ph
     assert {str(Phase(s, t)) for s in SIDES for t in STRUCTURES} == {"front:heart", "front:lung", "back:heart", "back:lung"}
-    with pytest.raises(AttributeError):
-        ph.side = "front"  # type: ignore[misc]  # frozen
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ph.__setattr__("side", "front")
 
 
 @pytest.mark.parametrize("bad", ["", "front", "front:", ":heart", "side:heart", "front:liver", "front:heart:x", "Front:heart"])

@@ -41,7 +41,7 @@ from typing import Literal
 
 import numpy as np
 
-from auscultate.logs.vocabulary import Side, Structure
+from auscultate.logs.vocabulary import SIDES, Side, Structure
 from auscultate.planning.body_model import BodyModel, BodyShape, landmark_xy, make_body
 from auscultate.planning.types import HEART_LANDMARKS, LUNG_BACK_LANDMARKS, LUNG_FRONT_LANDMARKS
 
@@ -199,11 +199,11 @@ class Patient:
         assert body.profile is not None
         rules = landmark_xy(body.profile, body.shape)
         ics_y = float(rules["heart-aortic"][1])
-        poses = {}
-        for side in ("front", "back"):
+        poses: dict[str, np.ndarray] = {}
+        for side in SIDES:
             dx, dy = rng.uniform(-0.015, 0.015, size=2)
             yaw = math.radians(float(rng.uniform(-4.0, 4.0)))
-            poses[side] = world_from_body_for(body, side, float(dx), float(dy), yaw)  # type: ignore[arg-type]
+            poses[side] = world_from_body_for(body, side, float(dx), float(dy), yaw)
         pseud = "sim-" + hashlib.sha256(f"auscultate-sim-patient:{int(seed)}".encode()).hexdigest()[:6]
         return Patient(
             pseudonym=pseud,

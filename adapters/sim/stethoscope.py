@@ -19,6 +19,7 @@ import numpy as np
 from auscultate.adapters.contracts import DeviceFault, DeviceNotConnected, Stethoscope
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.messages import Audio, RecordRequest
+from auscultate.logs.vocabulary import STRUCTURES, Structure
 
 __all__ = ["MAX_RECORD_S", "SimStethoscope"]
 
@@ -57,18 +58,18 @@ class SimStethoscope(Stethoscope):
         if self.clean_sources is not None:
             from auscultate.adapters.sim.sound import SoundSynthesisError
 
-            for s in ("heart", "lung"):
+            for s in STRUCTURES:
                 try:
                     self._load(s)
                 except SoundSynthesisError as e:
                     raise DeviceNotConnected("stethoscope", str(e)) from None
 
-    def _load(self, structure: str) -> list[tuple[np.ndarray, int]]:
+    def _load(self, structure: Structure) -> list[tuple[np.ndarray, int]]:
         from auscultate.adapters.sim.sound import load_clean_sources
 
         if structure not in self._sources:
             assert self.clean_sources is not None
-            self._sources[structure] = load_clean_sources(self.clean_sources, structure)  # type: ignore[arg-type]
+            self._sources[structure] = load_clean_sources(self.clean_sources, structure)
         return self._sources[structure]
 
     def record(self, req: RecordRequest) -> Audio:
