@@ -195,7 +195,6 @@ class Exam(ExamModel):
         self._scans: dict[str, m.PointCloud] = {}  # side -> the scan without its non-finite points
         self._reg_attempts: dict[str, int] = {}  # side -> scans taken again
         self._cands: dict[str, Any] = {}  # side -> candidate set
-        self._attempts: dict[str, int] = {}  # region key -> attempts so far
         #: the attempt at the selected location (a new record at each selection; None before the first)
         self._attempt: Attempt | None = None
         self._best_audio: dict[str, tuple[float, m.Audio]] = {}  # region key -> (quality, recording)
@@ -723,8 +722,7 @@ class Exam(ExamModel):
                 return "next_structure"
             else:
                 return "next_side"
-        key = f"{ph.side}:{ph.structure}:{sel.region}"
-        self._attempts[key] = self._attempts.get(key, 0) + 1
+        attempt = self.xs.selections.get(self.xs.region_key(ph.structure, ph.side, sel.region), 0) + 1
         pt = np.asarray(ph.cands.points[sel.index], np.float64)
         nr = np.asarray(ph.cands.normals[sel.index], np.float64)
         self._attempt = Attempt(sel, pt, nr)
@@ -733,7 +731,7 @@ class Exam(ExamModel):
                 structure=ph.structure,
                 side=ph.side,
                 region=sel.region,
-                attempt=self._attempts[key],
+                attempt=attempt,
                 index=int(sel.index),
                 point=_vec(pt),
                 normal=_vec(nr),
@@ -881,7 +879,7 @@ class Exam(ExamModel):
             windows=wins,
         )
         self.emit(at.quality)
-        key = f"{ph.side}:{ph.structure}:{at.sel.region}"
+        key = self.xs.region_key(ph.structure, ph.side, at.sel.region)
         if key not in self._best_audio or q > self._best_audio[key][0]:
             self._best_audio[key] = (q, a)
         return "estimated"

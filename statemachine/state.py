@@ -46,6 +46,7 @@ class ExamState:
     reviews: dict[str, str] = field(default_factory=dict)
     regions: dict[str, RegionSummary] = field(default_factory=dict)
     current_region: str = ""
+    selections: dict[str, int] = field(default_factory=dict)  # region key -> locations selected in it
     attempt: int = 0
     last_quality: float | None = None
     auscultations: int = 0
@@ -149,6 +150,7 @@ def _plan(s: ExamState, p: m.RegionPlan) -> None:
 @_on(m.LocationSelected)
 def _selected(s: ExamState, p: m.LocationSelected) -> None:
     s.current_region, s.attempt = p.region, p.attempt
+    s.selections[s.region_key(p.structure, p.side, p.region)] = p.attempt
 
 
 @_on(*m.RETRACTING_REQUESTS, m.MoveLinearRequest, m.PressRequest)
