@@ -3,7 +3,9 @@ every request, reply and decision as an event.
 
 Each state has one handler (``_do_<State>``). A handler asks a device for something (through the
 contracts in :mod:`auscultate.adapters.contracts`), emits the request and the reply as events, computes what
-follows (registration, plans, BO choices, quality estimates: decisions), and fires the next trigger.
+follows (registration, plans, BO choices, quality estimates: decisions), and returns its outcome (a
+trigger); the loop fires it, and the machine's table (:data:`~auscultate.statemachine.machine.TRANSITIONS`)
+says which state comes next.
 Between handlers the loop polls the operator (abort, pause, review, confirmations) without blocking.
 
 Faults: a :class:`~auscultate.adapters.contracts.DeviceError` is logged as a ``device.fault`` input and handled
@@ -21,19 +23,22 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
 from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices, OperatorInput
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message
+from auscultate.logs.vocabulary import Phase, Side, State, Structure
 from auscultate.statemachine.config import ExamConfig
-from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger
+from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger, Trigger
 from auscultate.statemachine.state import ExamState, apply
 
 #: estimator flags on which the exam records once more before it accepts the (zero) score
 RERECORD_FLAGS = frozenset({"silent", "clipped", "invalid_audio"})
+
+_R = TypeVar("_R")
 
 EXIT_DONE = 0
 EXIT_USAGE = 2
@@ -41,7 +46,7 @@ EXIT_ABORTED = 3
 
 
 
-def _registration_message(side: str, res: Any, source: str) -> m.Registration:
+def _registration_message(side: Side, res: Any, source: Literal["auto", "manual"]) -> m.Registration:
     """The logged decision of a registration result.
 
     Registration's floating point differs between processes in the last bits (measured: 1e-13 m;
@@ -50,7 +55,7 @@ def _registration_message(side: str, res: Any, source: str) -> m.Registration:
     uses the quantized values, so replay is byte for byte.
     """
     return m.Registration(
-        side=side,  # type: ignore[arg-type]
+        side=side,
         landmarks={k: _vec(np.round(np.asarray(v, np.float64), 7)) for k, v in sorted(res.landmarks.items())},
         body_frame=np.round(np.asarray(res.body_frame, np.float64), 9),
         fitness=round(float(res.fitness), 6),
@@ -58,7 +63,7 @@ def _registration_message(side: str, res: Any, source: str) -> m.Registration:
         verdict=res.verdict,
         reasons=tuple(res.reasons),
         reference=res.reference,
-        source=source,  # type: ignore[arg-type]
+        source=source,
     )
 
 class ExamAbort(Exception):
@@ -118,9 +123,25 @@ class ExamResult:
 
 
 @dataclass
+class Attempt:
+    """The working values of one attempt at one location. A new record when a location is selected;
+    Approach, Press, Record and Estimate fill it in; Retract, Update and the abort (which retracts along
+    ``normal``) read it. What the log holds (state, registrations, regions, pause, abort) is the
+    fold's (:attr:`Exam.xs`), not copied here."""
+
+    sel: Any  # the policy's selection: region, candidate index, acquisition value, theta
+    point: np.ndarray  # the candidate point, scan frame
+    normal: np.ndarray  # its outward surface normal
+    press: m.PressResult | None = None
+    audio: m.Audio | None = None
+    quality: m.QualityEstimated | None = None
+    rerecords: int = 0  # recordings taken again (a failed or flagged take)
+
+
+@dataclass
 class _Phase:
-    side: str
-    structure: str
+    side: Side
+    structure: Structure
     policy: Any = None
     cands: Any = None
     plan: m.RegionPlan | None = None
@@ -168,27 +189,20 @@ class Exam(ExamModel):
         #: the wrench stream must keep coming while in contact (sample times of the exam's clock)
         self.watchdog = Watchdog.from_limits(limits)
         self.machine = ExamMachine(self, self._on_transition)
-        self._phases = [_Phase(p.split(":")[0], p.split(":")[1]) for p in cfg.phases]
+        # What the log says (state, phase, registrations, regions, pause, abort) is the fold's: self.xs.
+        # The exam keeps only what the log does not hold: the plan's progress and policies, the
+        # filtered scans and candidate sets, counters, the operator's queued answers and the attempt.
+        self._phases = [_Phase(ph.side, ph.structure) for ph in map(Phase.parse, cfg.phases)]
         self._phase_i = 0
-        self._scans: dict[str, m.PointCloud] = {}
-        self._regs: dict[str, m.Registration] = {}
-        self._reg_attempts: dict[str, int] = {}
-        self._cands: dict[str, Any] = {}
-        self._sel: Any = None
-        self._sel_point: np.ndarray | None = None
-        self._sel_normal: np.ndarray | None = None
-        self._attempts: dict[str, int] = {}
-        self._audio: m.Audio | None = None
-        self._press: m.PressResult | None = None
-        self._rerecords = 0
-        self._quality: m.QualityEstimated | None = None
-        self._best_audio: dict[str, tuple[float, m.Audio]] = {}
+        self._scans: dict[str, m.PointCloud] = {}  # side -> the scan without its non-finite points
+        self._reg_attempts: dict[str, int] = {}  # side -> scans taken again
+        self._cands: dict[str, Any] = {}  # side -> candidate set
+        #: the attempt at the selected location (a new record at each selection; None before the first)
+        self._attempt: Attempt | None = None
+        self._best_audio: dict[str, tuple[float, m.Audio]] = {}  # region key -> (quality, recording)
         self._pending_review: list[m.ReviewDecision] = []
         self._pending_confirm: list[m.ConfirmPress] = []
-        self._paused = False
         self._awaiting = ""
-        self._abort_reason = ""
-        self._abort_alarm = ""
         self._late_inputs: list[OperatorInput] = []  # operator input that came after an abort in the same poll
         self._watch_fired = False
 
@@ -198,8 +212,13 @@ class Exam(ExamModel):
         return self._phases[min(self._phase_i, len(self._phases) - 1)]
 
     @property
+    def _at(self) -> Attempt:
+        assert self._attempt is not None, "no location selected"
+        return self._attempt
+
+    @property
     def phase_name(self) -> str:
-        return f"{self.phase.side}:{self.phase.structure}"
+        return str(Phase(self.phase.side, self.phase.structure))
 
     def emit(self, payload: Message) -> Event:
         self._seq += 1
@@ -222,13 +241,13 @@ class Exam(ExamModel):
     def _emit_none(self, payload: Message) -> None:
         self.emit(payload)
 
-    def note(self, text: str, level: str = "info") -> None:
-        self.emit(m.Note(level=level, text=text))  # type: ignore[arg-type]
+    def note(self, text: str, level: Literal["debug", "info", "warning", "error"] = "info") -> None:
+        self.emit(m.Note(level=level, text=text))
 
     def _on_transition(self, trigger: str, source: str, dest: str) -> None:
         self.emit(m.Transition(trigger=trigger, source=source, dest=dest, phase=self.phase_name))
 
-    def fire(self, trigger: str) -> None:
+    def fire(self, trigger: Trigger) -> None:
         try:
             self.machine.fire(trigger)
         except InvalidTrigger as e:
@@ -276,14 +295,13 @@ class Exam(ExamModel):
             if isinstance(msg, m.AbortRequest):
                 self._late_inputs = msgs[i + 1 :]  # logged (and ignored) by the abort path
                 raise ExamAbort(f"operator abort: {msg.reason}")
-            if isinstance(msg, m.PauseRequest):
-                self._paused = msg.paused
-            elif isinstance(msg, m.ReviewDecision):
+            if isinstance(msg, m.ReviewDecision):
                 self._pending_review.append(msg)
             elif isinstance(msg, m.ConfirmPress):
                 self._pending_confirm.append(msg)
 
     def _status(self) -> dict[str, object]:
+        regs = self.xs.registrations
         return {
             "state": self.machine.state,
             "phase": self.phase_name,
@@ -293,19 +311,19 @@ class Exam(ExamModel):
             "force_n": self.xs.last_force_n,
             "sim_time_s": self.clock.now_ns() / 1e9,
             "auscultations": self.xs.auscultations,
-            "paused": self._paused,
+            "paused": self.xs.paused,
             "autonomy": self.cfg.autonomy,
             "side": self.phase.side,
             "awaiting": self._awaiting,
             "regions_done": sum(1 for r in self.xs.regions.values() if r.done),
             "regions_total": self._regions_total(),
-            "landmarks": list(self._regs[self.phase.side].landmarks) if self.phase.side in self._regs else [],
+            "landmarks": list(regs[self.phase.side].landmarks) if self.phase.side in regs else [],
         }
 
     def _regions_total(self) -> int:
         from auscultate.planning.types import landmarks_for
 
-        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)  # type: ignore[arg-type,misc]
+        return sum(len(landmarks_for(p.structure, p.side)) for p in self._phases)
 
     def _wait_for(self, what: str, ready: Callable[[], bool], timeout_s: float) -> None:
         waited = 0.0
@@ -341,16 +359,19 @@ class Exam(ExamModel):
             self.emit(
                 m.DeviceIdentity(device=d.family, implementation=type(d).__name__, device_id=d.device_id)
             )
+        handlers = self._handlers()
         try:
             self._poll()
             self.fire("start")
             while self.machine.state not in TERMINAL:
                 self._check_watch()
                 self._poll()
-                if self._paused:
-                    self._wait_for("resume", lambda: not self._paused, cfg.safety.review_timeout_s)
+                if self.xs.paused:
+                    self._wait_for("resume", lambda: not self.xs.paused, cfg.safety.review_timeout_s)
                 self.devices.operator.show(self._status())
-                getattr(self, f"_do_{self.machine.state}")()
+                outcome = handlers[State(self.machine.state)]()
+                if outcome is not None:  # None: the state's work is not done (a retry): run it again
+                    self.fire(outcome)
         except ExamAbort as e:
             self._abort(e.reason)
         except DeviceError as e:
@@ -367,10 +388,10 @@ class Exam(ExamModel):
         return ExamResult(
             state=self.xs,
             exit_code=EXIT_DONE if done else EXIT_ABORTED,
-            reason="done" if done else self._abort_reason,
+            reason="done" if done else self.xs.abort_reason,
             sim_time_s=self.clock.now_ns() / 1e9,
             best_audio={k: a for k, (_, a) in self._best_audio.items()},
-            alarm="" if done else self._abort_alarm,
+            alarm="" if done else self.xs.alarm,
         )
 
     # ------------------------------------------------------------------------------------ abort
@@ -389,19 +410,19 @@ class Exam(ExamModel):
         if self.machine.state in TERMINAL:
             return
         from_state = self.machine.state
-        self._abort_reason = reason
         self.note(f"aborting from {from_state}: {reason}", "warning")
         self.fire("abort")
         mc = self.cfg.motion
         self._abort_stop(reason)
-        self._abort_poll()
+        self._abort_poll(reason)
         off = not self.xs.in_contact
         near = from_state in ("Approach", "Press", "Record", "Estimate", "Retract") or self.xs.in_contact
         failure = "" if off else "the stethoscope is in contact and there is no contact normal to retract along"
         stopped = True
-        if near and self._sel_normal is not None:
-            dist = mc.approach_distance_m + (self._press.travel_m if self._press is not None else 0.0)
-            off, failure, stopped = self._abort_retract(dist)
+        at = self._attempt
+        if near and at is not None:
+            dist = mc.approach_distance_m + (at.press.travel_m if at.press is not None else 0.0)
+            off, failure, stopped = self._abort_retract(reason, at.normal, dist)
         homed = False
         if off:
             try:
@@ -417,32 +438,32 @@ class Exam(ExamModel):
                     "warning",
                 )
                 self._abort_stop(f"home failed during the abort: {why}")
-        self._abort_poll()
+        self._abort_poll(reason)
+        alarm = ""
         if not off:
             todo = "Free" if stopped else "Press the arm's emergency stop (the exam cannot reach it), then free"
-            self._abort_alarm = (
+            alarm = (
                 f"ALARM: the stethoscope may still be on the patient: the abort could not retract the arm "
                 f"({failure}); the arm was not sent home. {todo} the patient by hand (the arm's freedrive or "
                 "brake release) and check the arm before any new exam"
             )
-            self.note(self._abort_alarm, "error")
+            self.note(alarm, "error")
             try:
-                self.devices.operator.show({**self._status(), "alarm": self._abort_alarm, "message": self._abort_alarm})
+                self.devices.operator.show({**self._status(), "alarm": alarm, "message": alarm})
             except AttributeError:
                 pass
             except Exception as e:  # noqa: BLE001 - the record below must be written whatever the console does
                 self.note(f"abort: the alarm could not be shown to the operator ({e.__class__.__name__}: {e})", "error")
         self.emit(
             m.ExamAborted(
-                reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=self._abort_alarm
+                reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=alarm
             )
         )
 
-    def _abort_retract(self, dist: float) -> tuple[bool, str, bool]:
+    def _abort_retract(self, reason: str, contact_normal: np.ndarray, dist: float) -> tuple[bool, str, bool]:
         """The abort's retract, tried at most twice (see :meth:`_abort`). Returns whether the stethoscope is
         off the patient, what went wrong when not, and whether the arm confirmed the last stop."""
-        assert self._sel_normal is not None
-        normal = _vec(self._sel_normal)
+        normal = _vec(contact_normal)
         start = getattr(self.arm.inner, "pose", None)  # the last pose the arm reported (_PoseTracker)
         failure = ""
         for attempt in (1, 2):
@@ -463,7 +484,7 @@ class Exam(ExamModel):
             )
             stopped = self._abort_stop(f"retract failed during the abort: {failure}")
             st = self._abort_read_state()
-            self._abort_poll()
+            self._abort_poll(reason)
             if st is not None and not st.in_contact:
                 self.note(
                     f"abort: the arm reports no contact at ({st.pose[0]:.3f}, {st.pose[1]:.3f}, {st.pose[2]:.3f}) m "
@@ -502,7 +523,7 @@ class Exam(ExamModel):
         self.emit(st)
         return st
 
-    def _abort_poll(self) -> None:
+    def _abort_poll(self, reason: str) -> None:
         """Operator input during the abort is logged, then ignored with a note: a second abort is a duplicate
         of the one running, and a pause, review or confirmation has nothing left to act on. All of one
         poll is logged before its notes (so replay's operator gives the same messages at the same point)."""
@@ -519,25 +540,43 @@ class Exam(ExamModel):
             if isinstance(msg, m.AbortRequest):
                 self.note(
                     f"duplicate abort ignored (from {msg.operator}: {msg.reason}): the exam is already aborting "
-                    f"({self._abort_reason})",
+                    f"({reason})",
                     "warning",
                 )
             else:
                 self.note(f"operator input {msg.TYPE} ignored: the exam is aborting", "warning")
 
     # ---------------------------------------------------------------------------------- handlers
-    def _do_Scan(self) -> None:
+    def _handlers(self) -> dict[State, Callable[[], Trigger | None]]:
+        """Each working state's handler: it does the state's work and returns its outcome (the trigger
+        the loop fires; the machine's table says where it leads), or ``None`` to run the state again.
+        ``Idle`` (the loop fires ``start``), ``Done`` and ``Abort`` have none."""
+        return {
+            State.Scan: self._do_Scan,
+            State.Register: self._do_Register,
+            State.Review: self._do_Review,
+            State.Plan: self._do_Plan,
+            State.SelectLocation: self._do_SelectLocation,
+            State.Approach: self._do_Approach,
+            State.Press: self._do_Press,
+            State.Record: self._do_Record,
+            State.Estimate: self._do_Estimate,
+            State.Retract: self._do_Retract,
+            State.Update: self._do_Update,
+        }
+
+    def _do_Scan(self) -> Trigger | None:
         side = self.phase.side
         mc = self.cfg.motion
         if not self.xs.homed:
             self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
         try:
-            pc: m.PointCloud = self._call("camera", self.devices.camera.scan, m.ScanRequest(side=side))  # type: ignore[arg-type]
+            pc: m.PointCloud = self._call("camera", self.devices.camera.scan, m.ScanRequest(side=side))
         except DeviceError as e:
             if e.kind in ("timeout", "malformed") and self._reg_attempts.get(side, 0) < 1:
                 self._reg_attempts[side] = self._reg_attempts.get(side, 0) + 1
                 self.note(f"scan failed ({e.kind}); scanning again")
-                return
+                return None  # stay: the loop runs this state again
             raise
         pts = np.asarray(pc.points, dtype=np.float64)
         finite = np.isfinite(pts).all(axis=1) if pts.ndim == 2 and len(pts) else np.zeros(0, bool)
@@ -547,16 +586,16 @@ class Exam(ExamModel):
                 self.note(
                     f"scan of the {side} has {int(finite.sum())} valid points; scanning again", "warning"
                 )
-                return
+                return None  # stay: the loop runs this state again
             raise ExamAbort(f"scan of the {side} has {int(finite.sum())} valid points (need at least 500)")
         if not finite.all():
             self.note(f"dropped {int((~finite).sum())} non-finite scan points", "warning")
             normals = pc.normals[finite] if len(pc.normals) == len(pts) else pc.normals
             pc = pc.replace(points=pc.points[finite], normals=normals)
         self._scans[side] = pc
-        self.fire("scanned")
+        return "scanned"
 
-    def _do_Register(self) -> None:
+    def _do_Register(self) -> Trigger | None:
         side = self.phase.side
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
@@ -568,27 +607,24 @@ class Exam(ExamModel):
             patient["patient_height_m"] = rc.patient_height_m
         res = self.comp.register(np.asarray(pc.points, np.float64), normals, side, seed=self.seed, **patient)
         reg = _registration_message(side, res, "auto")  # quantized: see _registration_message
-        self.emit(reg)
-        self._regs[side] = reg
-        self.fire("registered")
+        self.emit(reg)  # the fold keeps it: self.xs.registrations
+        return "registered"
 
-    def _do_Review(self) -> None:
+    def _do_Review(self) -> Trigger | None:
         side = self.phase.side
-        reg = self._regs[side]
+        reg = self.xs.registrations[side]
         if self.cfg.autonomy == "auto":
             if reg.verdict == "good":
-                self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))  # type: ignore[arg-type]
-                self._accept(side)
-                return
+                self.emit(m.ReviewDecision(side=side, decision="accept", operator="auto"))
+                return self._accept(side)
             n = self._reg_attempts.get(side, 0)
             if n < 1:
                 self._reg_attempts[side] = n + 1
-                self.emit(m.ReviewDecision(side=side, decision="reject", operator="auto"))  # type: ignore[arg-type]
+                self.emit(m.ReviewDecision(side=side, decision="reject", operator="auto"))
                 self.note(
                     f"registration of the {side} is doubtful ({'; '.join(reg.reasons)}); scanning again"
                 )
-                self.fire("reject")
-                return
+                return "reject"
             raise ExamAbort(
                 f"registration of the {side} stayed doubtful ({'; '.join(reg.reasons)}) and no operator is supervising"
             )
@@ -596,9 +632,9 @@ class Exam(ExamModel):
         self._wait_for("review", lambda: bool(self._pending_review), self.cfg.safety.review_timeout_s)
         dec = self._pending_review.pop(0)
         if dec.decision == "accept":
-            self._accept(side)
+            return self._accept(side)
         elif dec.decision == "reject":
-            self.fire("reject")
+            return "reject"
         else:
             if not dec.landmarks:
                 raise ExamAbort("manual registration without landmarks")
@@ -607,15 +643,14 @@ class Exam(ExamModel):
                 res = self.comp.manual_register(dict(dec.landmarks), pts, side)
             except ValueError as e:  # the operator's set is incomplete or not finite: ask again
                 self.note(f"manual landmarks refused ({e}); waiting for another review decision", "warning")
-                return
+                return None  # stay: the loop runs this state again
             # the body frame comes from the operator's landmarks (Kabsch), not from the doubtful fit
             manual = _registration_message(side, res, "manual")
             self.emit(manual)
-            self._regs[side] = manual
-            self._accept(side)
+            return self._accept(side)
 
-    def _accept(self, side: str) -> None:
-        reg = self._regs[side]
+    def _accept(self, side: Side) -> Trigger:
+        reg = self.xs.registrations[side]
         pc = self._scans[side]
         normals = np.asarray(pc.normals, np.float64) if len(pc.normals) == len(pc.points) else None
         self._cands[side] = self.comp.candidate_set(
@@ -625,15 +660,15 @@ class Exam(ExamModel):
             side,
             voxel_m=self.cfg.registration.voxel_m,
         )
-        self.fire("accept")
+        return "accept"
 
-    def _do_Plan(self) -> None:
+    def _do_Plan(self) -> Trigger | None:
         from auscultate.planning.types import landmarks_for
 
         ph = self.phase
-        reg = self._regs[ph.side]
+        reg = self.xs.registrations[ph.side]
         cands = self._cands[ph.side]
-        names = landmarks_for(ph.structure, ph.side)  # type: ignore[arg-type]
+        names = landmarks_for(ph.structure, ph.side)
         lm = {k: np.asarray(reg.landmarks[k], np.float64) for k in names}
         lm_xy_arr = self.comp.project_xy(np.stack([lm[k] for k in names]), reg.body_frame)
         lm_xy = {k: lm_xy_arr[i] for i, k in enumerate(names)}
@@ -660,8 +695,8 @@ class Exam(ExamModel):
         )
         ph.cands = cands
         ph.plan = m.RegionPlan(
-            side=ph.side,  # type: ignore[arg-type]
-            structure=ph.structure,  # type: ignore[arg-type]
+            side=ph.side,
+            structure=ph.structure,
             points=np.asarray(cands.points, np.float64),
             normals=np.asarray(cands.normals, np.float64),
             xy=np.asarray(cands.xy, np.float64),
@@ -671,9 +706,9 @@ class Exam(ExamModel):
             landmarks_xy=tuple((float(lm_xy[k][0]), float(lm_xy[k][1])) for k in names),
         )
         self.emit(ph.plan)
-        self.fire("planned")
+        return "planned"
 
-    def _do_SelectLocation(self) -> None:
+    def _do_SelectLocation(self) -> Trigger | None:
         ph = self.phase
         sel = ph.policy.next()
         if sel is None:
@@ -688,24 +723,21 @@ class Exam(ExamModel):
                         sim_time_s=self.clock.now_ns() / 1e9,
                     )
                 )
-                self.fire("finish")
+                return "finish"
             elif self._phases[self._phase_i].side == ph.side:
-                self.fire("next_structure")
+                return "next_structure"
             else:
-                self.fire("next_side")
-            return
-        key = f"{ph.side}:{ph.structure}:{sel.region}"
-        self._attempts[key] = self._attempts.get(key, 0) + 1
+                return "next_side"
+        attempt = self.xs.selections.get(self.xs.region_key(ph.structure, ph.side, sel.region), 0) + 1
         pt = np.asarray(ph.cands.points[sel.index], np.float64)
         nr = np.asarray(ph.cands.normals[sel.index], np.float64)
-        self._sel, self._sel_point, self._sel_normal = sel, pt, nr
-        self._rerecords = 0
+        self._attempt = Attempt(sel, pt, nr)
         self.emit(
             m.LocationSelected(
-                structure=ph.structure,  # type: ignore[arg-type]
-                side=ph.side,  # type: ignore[arg-type]
+                structure=ph.structure,
+                side=ph.side,
                 region=sel.region,
-                attempt=self._attempts[key],
+                attempt=attempt,
                 index=int(sel.index),
                 point=_vec(pt),
                 normal=_vec(nr),
@@ -714,22 +746,19 @@ class Exam(ExamModel):
                 theta=_vec(sel.theta),
             )
         )
-        self.fire("select")
+        return "select"
 
-    def _do_Approach(self) -> None:
+    def _do_Approach(self) -> Trigger | None:
         mc = self.cfg.motion
-        assert self._sel_point is not None and self._sel_normal is not None
-        pose = tuple(
-            float(v)
-            for v in self.comp.approach_pose(self._sel_point, self._sel_normal, mc.approach_distance_m)
-        )
-        contact = tuple(float(v) for v in self.comp.approach_pose(self._sel_point, self._sel_normal, 0.0))
+        at = self._at
+        pose = _pose7(self.comp.approach_pose(at.point, at.normal, mc.approach_distance_m))
+        contact = _pose7(self.comp.approach_pose(at.point, at.normal, 0.0))
         self.emit(
             m.ApproachPlanned(
-                region=self._sel.region,
+                region=at.sel.region,
                 attempt=self.xs.attempt,
-                approach_pose=pose,  # type: ignore[arg-type]
-                contact_pose=contact,  # type: ignore[arg-type]
+                approach_pose=pose,
+                contact_pose=contact,
                 reachable=True,
             )
         )
@@ -739,41 +768,36 @@ class Exam(ExamModel):
                 "confirm_press", lambda: bool(self._pending_confirm), self.cfg.safety.review_timeout_s
             )
             if not self._pending_confirm.pop(0).accept:
-                self._skip("operator skipped the press")
-                return
+                return self._skip("operator skipped the press")
         try:
             r = self._call(
                 "arm",
                 self.arm.move_linear,
-                m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),  # type: ignore[arg-type]
+                m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),
             )
         except DeviceError as e:
             if e.kind in ("unreachable", "workspace", "collision"):
-                self._skip(f"approach {e.kind}: {e.detail}")
-                return
+                return self._skip(f"approach {e.kind}: {e.detail}")
             raise
         if not r.ok:
-            self._skip(f"approach failed: {r.detail}")
-            return
-        self.arm.expect_contact(contact)  # type: ignore[arg-type]
-        self.fire("approached")
+            return self._skip(f"approach failed: {r.detail}")
+        self.arm.expect_contact(contact)
+        return "approached"
 
-    def _skip(self, reason: str) -> None:
-        ph = self.phase
+    def _skip(self, reason: str) -> Trigger:
+        ph, at = self.phase, self._at
         self.emit(
-            m.AttemptSkipped(
-                region=self._sel.region, attempt=self.xs.attempt, index=int(self._sel.index), reason=reason
-            )
+            m.AttemptSkipped(region=at.sel.region, attempt=self.xs.attempt, index=int(at.sel.index), reason=reason)
         )
-        for end in ph.policy.skip(self._sel, reason):
+        for end in ph.policy.skip(at.sel, reason):
             self._region_done(end)
-        self.fire("skip")
+        return "skip"
 
-    def _do_Press(self) -> None:
+    def _do_Press(self) -> Trigger | None:
         mc, sc = self.cfg.motion, self.cfg.safety
-        assert self._sel_normal is not None
+        at = self._at
         req = m.PressRequest(
-            direction=_vec(-self._sel_normal),
+            direction=_vec(-at.normal),
             speed=mc.press_speed,
             force_target=mc.force_target_n,
             force_limit=sc.force_limit_n,
@@ -787,21 +811,19 @@ class Exam(ExamModel):
                 raise
             # Refused before moving (the press line leaves the arm's reach): no contact, nothing to retract.
             self.note(f"press {e.kind}: {e.detail}; skipping this point", "warning")
-            self._press, self._audio = None, None
-            self.fire("no_contact")
-            return
-        self._press = r
+            at.press, at.audio = None, None
+            return "no_contact"
+        at.press = r
         if r.reason == "force_limit" or r.force_n > sc.force_limit_n:
             raise ExamAbort(f"contact force {r.force_n:.1f} N exceeded the limit {sc.force_limit_n:.1f} N")
         if not r.contact:
             self.note(
                 f"no contact within {req.max_travel:.3f} m ({r.reason}); skipping this point", "warning"
             )
-            self._audio = None
-            self.fire("no_contact")
-            return
+            at.audio = None
+            return "no_contact"
         self._check_contact_stream()
-        self.fire("pressed")
+        return "pressed"
 
     def _check_contact_stream(self) -> None:
         """Watchdog: abort if the wrench stream went quiet for longer than its timeout while in contact."""
@@ -819,26 +841,26 @@ class Exam(ExamModel):
             if reason is not None:
                 raise ExamAbort(f"watchdog: {reason}")
 
-    def _do_Record(self) -> None:
-        rc = self.cfg.recording
+    def _do_Record(self) -> Trigger | None:
+        rc, at = self.cfg.recording, self._at
         try:
-            self._audio = self._call(
+            at.audio = self._call(
                 "stethoscope",
                 self.devices.stethoscope.record,
-                m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),  # type: ignore[arg-type]
+                m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),
             )
         except DeviceError as e:
-            if e.kind in ("malformed", "timeout") and self._rerecords < rc.rerecord_silent:
-                self._rerecords += 1
+            if e.kind in ("malformed", "timeout") and at.rerecords < rc.rerecord_silent:
+                at.rerecords += 1
                 self.note(f"recording failed ({e.kind}); recording again", "warning")
-                return
+                return None  # stay: the loop runs this state again
             raise
         self._check_contact_stream()
-        self.fire("recorded")
+        return "recorded"
 
-    def _do_Estimate(self) -> None:
-        ph = self.phase
-        a = self._audio
+    def _do_Estimate(self) -> Trigger | None:
+        ph, at = self.phase, self._at
+        a = at.audio
         assert a is not None
         try:
             score = self.comp.estimators[ph.structure].score(np.asarray(a.samples), int(a.sample_rate))
@@ -847,61 +869,61 @@ class Exam(ExamModel):
         except ValueError as e:
             q, flags, feats, wins = 0.0, ("invalid_audio",), {}, ()
             self.note(f"recording rejected by the estimator: {e}", "warning")
-        if RERECORD_FLAGS.intersection(flags) and self._rerecords < self.cfg.recording.rerecord_silent:
-            self._rerecords += 1
+        if RERECORD_FLAGS.intersection(flags) and at.rerecords < self.cfg.recording.rerecord_silent:
+            at.rerecords += 1
             self.note(f"recording flagged {', '.join(flags)}; recording again", "warning")
-            self.fire("rerecord")
-            return
-        self._quality = m.QualityEstimated(
-            structure=ph.structure,  # type: ignore[arg-type]
-            region=self._sel.region,
+            return "rerecord"
+        at.quality = m.QualityEstimated(
+            structure=ph.structure,
+            side=ph.side,
+            region=at.sel.region,
             attempt=self.xs.attempt,
-            index=int(self._sel.index),
+            index=int(at.sel.index),
             quality=q,
             flags=flags,
             features={k: float(v) for k, v in feats.items()},
             windows=wins,
         )
-        self.emit(self._quality)
-        key = f"{ph.side}:{ph.structure}:{self._sel.region}"
+        self.emit(at.quality)
+        key = self.xs.region_key(ph.structure, ph.side, at.sel.region)
         if key not in self._best_audio or q > self._best_audio[key][0]:
             self._best_audio[key] = (q, a)
-        self.fire("estimated")
+        return "estimated"
 
-    def _do_Retract(self) -> None:
+    def _do_Retract(self) -> Trigger | None:
         mc = self.cfg.motion
-        assert self._sel_normal is not None
-        travel = self._press.travel_m if self._press is not None else 0.0
+        at = self._at
+        travel = at.press.travel_m if at.press is not None else 0.0
         if travel > 0.0:  # a press refused before moving left nothing to retract
             self._call(
                 "arm",
                 self.arm.retract,
-                m.RetractRequest(direction=_vec(self._sel_normal), distance=travel, speed=mc.v_max),
+                m.RetractRequest(direction=_vec(at.normal), distance=travel, speed=mc.v_max),
             )
-        self.fire("retracted")
+        return "retracted"
 
-    def _do_Update(self) -> None:
-        ph = self.phase
-        if self._audio is None or self._quality is None or self._quality.index != int(self._sel.index):
-            ends = ph.policy.skip(self._sel, "no recording")
+    def _do_Update(self) -> Trigger | None:
+        ph, at = self.phase, self._at
+        if at.audio is None or at.quality is None or at.quality.index != int(at.sel.index):
+            ends = ph.policy.skip(at.sel, "no recording")
         else:
-            ends = ph.policy.observe(self._sel, float(self._quality.quality))
+            ends = ph.policy.observe(at.sel, float(at.quality.quality))
         for end in ends:
             self._region_done(end)
         mean, std = ph.policy.posterior()
         observed = tuple(int(k) for k in getattr(ph.policy, "observed_indices", lambda: ())())
         self.emit(
             m.Posterior(
-                structure=ph.structure,  # type: ignore[arg-type]
-                side=ph.side,  # type: ignore[arg-type]
+                structure=ph.structure,
+                side=ph.side,
                 theta=_vec(ph.policy.theta),
                 mean=np.asarray(mean, np.float64),
                 std=np.asarray(std, np.float64),
                 observed=observed,
             )
         )
-        self._audio, self._quality, self._press = None, None, None
-        self.fire("updated")
+        at.audio, at.quality, at.press = None, None, None
+        return "updated"
 
     def _region_done(self, end: Any) -> None:
         ph = self.phase
@@ -910,8 +932,8 @@ class Exam(ExamModel):
             bp = _vec(ph.cands.points[end.best_index])
         self.emit(
             m.RegionDone(
-                structure=ph.structure,  # type: ignore[arg-type]
-                side=ph.side,  # type: ignore[arg-type]
+                structure=ph.structure,
+                side=ph.side,
                 region=end.region,
                 reason=end.reason,
                 attempts=int(end.attempts),
@@ -921,7 +943,6 @@ class Exam(ExamModel):
             )
         )
 
-    # Idle/Done/Abort have no work: the loop never calls them.
 
 
 class _PoseTracker(Arm):
@@ -945,31 +966,36 @@ class _PoseTracker(Arm):
     def disconnect(self) -> None:
         self.inner.disconnect()
 
-    def _track(self, r: Any) -> Any:
+    def _track(self, r: _R) -> _R:
         p = getattr(r, "pose", None)
         if p is not None and len(p) == 7:
             self.pose = p
         return r
 
     def home(self, req: m.HomeRequest) -> m.MoveResult:
-        return self._track(self.inner.home(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.home(req))
 
     def move_linear(self, req: m.MoveLinearRequest) -> m.MoveResult:
-        return self._track(self.inner.move_linear(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.move_linear(req))
 
     def press(self, req: m.PressRequest) -> m.PressResult:
-        return self._track(self.inner.press(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.press(req))
 
     def retract(self, req: m.RetractRequest) -> m.MoveResult:
-        return self._track(self.inner.retract(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.retract(req))
 
     def stop(self, req: m.StopRequest) -> m.Stopped:
-        return self._track(self.inner.stop(req))  # type: ignore[no-any-return]
+        return self._track(self.inner.stop(req))
 
     def state(self) -> m.ArmState:
         if self.pose is None:
             raise DeviceError("arm", "no pose reported yet")
         return m.ArmState(joints=(), pose=self.pose, wrench=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+def _pose7(v: Any) -> m.Pose7:
+    x, y, z, qx, qy, qz, qw = (float(c) for c in v)
+    return (x, y, z, qx, qy, qz, qw)
 
 
 def _vec(v: Any) -> tuple[float, float, float]:

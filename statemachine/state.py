@@ -46,6 +46,7 @@ class ExamState:
     reviews: dict[str, str] = field(default_factory=dict)
     regions: dict[str, RegionSummary] = field(default_factory=dict)
     current_region: str = ""
+    selections: dict[str, int] = field(default_factory=dict)  # region key -> locations selected in it
     attempt: int = 0
     last_quality: float | None = None
     auscultations: int = 0
@@ -60,6 +61,7 @@ class ExamState:
     done: bool = False
     aborted: bool = False
     abort_reason: str = ""
+    alarm: str = ""  # the abort's alarm: the stethoscope may still be on the patient
     events: int = 0
 
     @property
@@ -148,6 +150,7 @@ def _plan(s: ExamState, p: m.RegionPlan) -> None:
 @_on(m.LocationSelected)
 def _selected(s: ExamState, p: m.LocationSelected) -> None:
     s.current_region, s.attempt = p.region, p.attempt
+    s.selections[s.region_key(p.structure, p.side, p.region)] = p.attempt
 
 
 @_on(*m.RETRACTING_REQUESTS, m.MoveLinearRequest, m.PressRequest)
@@ -173,8 +176,7 @@ def _pressed(s: ExamState, p: m.PressResult) -> None:
 def _quality(s: ExamState, p: m.QualityEstimated) -> None:
     s.last_quality = p.quality
     s.auscultations += 1
-    side = s.phase.split(":")[0] if s.phase else "front"
-    r = s.regions.get(s.region_key(p.structure, side, p.region))
+    r = s.regions.get(s.region_key(p.structure, p.side, p.region))
     if r is not None:
         r.attempts += 1
         if r.best_quality is None or p.quality > r.best_quality:
@@ -211,5 +213,5 @@ def _done(s: ExamState, p: m.ExamDone) -> None:
 
 @_on(m.ExamAborted)
 def _aborted(s: ExamState, p: m.ExamAborted) -> None:
-    s.aborted, s.abort_reason = True, p.reason
+    s.aborted, s.abort_reason, s.alarm = True, p.reason, p.alarm
     s.stethoscope_off, s.homed = p.stethoscope_off, p.homed
