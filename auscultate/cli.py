@@ -296,25 +296,96 @@ def config_cmd(
 
 @app.command()
 def replay(
-    log: Annotated[Path, typer.Argument(help="DIR/session.mcap of a past exam.")],
+    logs: Annotated[list[str], typer.Argument(help="Session logs: DIR/session.mcap files, folders (searched for *.mcap) or glob patterns.", show_default=False)],
     all_: Annotated[bool, typer.Option("--all", help="List every divergence, not only the first.")] = False,
-    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable report.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Machine-readable report (for many logs: one JSON line per log).")] = False,
     config: Annotated[Path | None, typer.Option(help="Replay the logged inputs under another protocol (TOML).")] = None,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Change one protocol setting for the replay, key=value.")] = None,
     tolerance: Annotated[
         float,
         typer.Option(help="Relative tolerance for floats (CPUs round vector math differently in the last bit); 0: byte for byte."),
     ] = 1e-9,
+    workers: Annotated[int | None, typer.Option(help="Replay on a local Dask cluster of N worker processes (needs auscultate[fleet]).")] = None,
+    scheduler: Annotated[str | None, typer.Option(help="Replay on an existing Dask cluster, e.g. tcp://127.0.0.1:8786 (its workers must see the logs).")] = None,
 ) -> None:
-    """Re-run the exam code on the logged inputs and compare every decision with the log."""
+    """Re-run the exam code on the logged inputs and compare every decision with the log.
+
+    One log: its report (exit 0 identical, 1 diverged). Many logs (several paths, a folder, a glob,
+    or --workers/--scheduler): a progress line per finished log on stderr, then a table; exit 1 if
+    any log diverged or could not be replayed."""
     from auscultate.replay.replayer import format_report, replay_log
 
-    rep = replay_log(log, config=config, overrides=list(set_ or []), stop_at_first=not all_, tolerance=tolerance)
+    single = (len(logs) == 1 and workers is None and scheduler is None and not Path(logs[0]).is_dir()
+              and not set("*?[") & set(logs[0]))
+    if not single:
+        raise typer.Exit(_replay_library(logs, all_, json_out, config, list(set_ or []), tolerance, workers, scheduler))
+    rep = replay_log(Path(logs[0]), config=config, overrides=list(set_ or []), stop_at_first=not all_, tolerance=tolerance)
     if json_out:
         print(json.dumps(rep.to_dict(), indent=2))
     else:
         print(format_report(rep, all_=all_))
     raise typer.Exit(0 if rep.identical else 1)
+
+
+def _replay_library(logs: list[str], all_: bool, json_out: bool, config: Path | None, overrides: list[str],
+                    tolerance: float, workers: int | None, scheduler: str | None) -> int:
+    from auscultate.replay import fleet
+    from auscultate.replay.cluster import ClusterError, check_options, client_for
+    from auscultate.statemachine.config import load_config
+
+    try:
+        check_options(workers, scheduler)
+        paths = fleet.expand_paths(logs)
+    except (ClusterError, fleet.FleetInputError) as e:
+        fail(str(e))
+    if not 0.0 <= tolerance < 1e-3:
+        fail(f"--tolerance {tolerance}: tolerance must be a relative float tolerance in [0, 1e-3); 0 compares byte for byte")
+    load_config(config, overrides)  # a bad --config/--set is one error for all logs, before any replay
+    opts = fleet.ReplayOptions(str(config) if config else None, tuple(overrides), tolerance, all_)
+    results: list[Any] = []
+    c = dict.fromkeys(fleet.STATUSES, 0)
+    try:
+        with client_for(workers, scheduler) as client:
+            where = ("in process" if client is None else
+                     f"on {len(client.scheduler_info().get('workers', {}))} Dask workers ({scheduler or 'local cluster'})")
+            err.print(f"replaying {len(paths)} logs {where}", highlight=False)
+            for res in fleet.run(paths, opts, client):
+                results.append(res)
+                c[res.status] += 1
+                err.print(escape(fleet.progress_line(len(results), len(paths), c, res)), highlight=False, soft_wrap=True)
+                if json_out:
+                    print(json.dumps(res.to_dict(), sort_keys=True), flush=True)
+    except ClusterError as e:
+        fail(str(e))
+    if not json_out:
+        out.print(_fleet_table(results, c))
+    return 0 if all(r.ok for r in results) and len(results) == len(paths) else 1
+
+
+def _fleet_table(results: list[Any], c: dict[str, int]) -> Any:
+    from rich.console import Group
+
+    from auscultate.replay import fleet
+
+    t = Table(title=f"Replay of {len(results)} logs", box=None, pad_edge=False)
+    t.add_column("result")
+    t.add_column("logs", justify="right")
+    for s in fleet.STATUSES:
+        if c[s] or s != "failed":
+            t.add_row(fleet.LABELS[s], str(c[s]))
+    bad = sorted((r for r in results if not r.ok), key=lambda r: r.log)
+    if not bad:
+        return t
+    d = Table(box=None, pad_edge=False, title="Not identical")
+    for col in ("log", "result", "first divergence / why"):
+        d.add_column(col, overflow="fold")
+    for r in bad:
+        why = r.detail
+        if r.status == "diverged" and r.first_divergence:
+            fd = r.first_divergence
+            why = f"{r.detail}: logged {fd['logged']} | new {fd['new']}"
+        d.add_row(escape(r.log), fleet.LABELS[r.status], escape(why))
+    return Group(t, d)
 
 
 @app.command()
