@@ -389,6 +389,36 @@ def _fleet_table(results: list[Any], c: dict[str, int]) -> Any:
 
 
 @app.command()
+def sessions(
+    folder: Annotated[Path, typer.Argument(help="A library of session logs (searched for *.mcap, recursively).")],
+    json_out: Annotated[bool, typer.Option("--json", help="One JSON line per session.")] = False,
+) -> None:
+    """The library's index: one line per session log (id, written, patient, outcome, exam time,
+    auscultations, lowest best quality), read from each log's summary and last records."""
+    from auscultate.replay.sessions import find_logs, read_entry
+
+    if not folder.is_dir():
+        fail(f"{folder}: not a folder; give the folder that holds the session logs" if folder.exists()
+             else f"{folder} does not exist; give the folder that holds the session logs")
+    logs = find_logs(folder)
+    if not logs:
+        fail(f"{folder}: the folder holds no .mcap log")
+    cols = ("session", "written_utc", "patient", "outcome", "exam_s", "auscultations", "lowest_best_q", "log")
+    if not json_out:
+        print("\t".join(cols))
+    for p in logs:  # one line per session as it is read (a plain, tab-separated line: for grep, cut, awk)
+        e = read_entry(p)
+        if json_out:
+            print(json.dumps(e.to_dict(), sort_keys=True))
+            continue
+        outcome = e.outcome + (f" ({e.note})" if e.note else "") + (f": {e.reason}" if e.reason else "")
+        print("\t".join((e.session_id or "-", e.written or "-", e.patient or "-", outcome,
+                         "-" if e.duration_s is None else f"{e.duration_s:.1f}",
+                         "-" if e.auscultations is None else str(e.auscultations),
+                         "-" if e.lowest_best_quality is None else f"{e.lowest_best_quality:.3f}", e.log)))
+
+
+@app.command()
 def view(
     log: Annotated[Path, typer.Argument(help="DIR/session.mcap of a past exam.")],
     save: Annotated[Path | None, typer.Option(help="Write the Rerun recording to this .rrd file instead of opening the viewer.")] = None,

@@ -23,7 +23,7 @@ from __future__ import annotations
 import glob
 import os
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -179,12 +179,14 @@ def counts(results: Iterable[LogResult]) -> dict[str, int]:
     return c
 
 
-def run(paths: Sequence[Path], opts: ReplayOptions, client: Any = None) -> Iterable[LogResult]:
-    """Replay every log; yields one result per log as it finishes (in order when ``client`` is None)."""
+def run(paths: Sequence[Path], opts: ReplayOptions, client: Any = None,
+        task: Callable[[str, ReplayOptions], LogResult] = replay_one) -> Iterable[LogResult]:
+    """Replay every log (``task``, one per log); yields one result per log as it finishes (in order when
+    ``client`` is None). A task that never comes back (its worker died too often) is a ``failed`` result."""
     from auscultate.replay.cluster import map_unordered
 
     items = [str(p) for p in paths]
-    for i, res, err in map_unordered(replay_one, items, client, opts, key_prefix="replay"):
+    for i, res, err in map_unordered(task, items, client, opts, key_prefix="replay"):
         yield res if err is None else lost_result(items[i], err)
 
 
