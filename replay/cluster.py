@@ -51,7 +51,7 @@ def require_dask() -> None:
 
 
 @contextlib.contextmanager
-def client_for(workers: int | None, scheduler: str | None, timeout_s: float = 20.0) -> Iterator[Any]:
+def client_for(workers: int | None, scheduler: str | None, timeout_s: float = 10.0) -> Iterator[Any]:
     """A ``dask.distributed.Client`` on a fresh local cluster (``workers``) or on ``scheduler``; ``None``
     when neither is given (the caller runs in process)."""
     if workers is None and scheduler is None:
