@@ -140,6 +140,7 @@ REQUIRED: dict[str, list[str]] = {
     "auscultate replay": [str(FIXTURE)],
     "auscultate view": [str(FIXTURE), "--save", "/tmp/never-written.rrd"],
     "auscultate info": [str(FIXTURE)],
+    "auscultate sessions": [str(FIXTURE.parent)],
     "auscultate bench": ["log"],
     "auscultate devices": ["--sim", "--listen", "tcp/127.0.0.1:7"],
     "auscultate register": ["SCAN"],  # replaced by a real scan file
@@ -338,7 +339,10 @@ def files(tmp_path_factory) -> dict[str, Path]:
 @pytest.mark.parametrize("cmd", ["replay", "view", "info"])
 def test_a_log_argument_that_is_not_a_log(capsys, no_long_runs, files, tmp_path, cmd, kind):
     extra = ["--save", tmp_path / "v.rrd"] if cmd == "view" else []
-    refused([cmd, files[kind], *extra], capsys)
+    arg = files[kind]
+    if cmd == "replay" and kind == "folder":  # replay takes a folder as a library of logs (#28): one with none is refused
+        arg = tmp_path
+    refused([cmd, arg, *extra], capsys)
 
 
 @pytest.mark.parametrize("kind", ["missing", "folder", "text", "binary", "magic"])
