@@ -1,6 +1,6 @@
 """Benchmark: whole simulated exams, BO against RO (registration only), in the paper's Table II terms.
 
-``auscultate bench exam [--patients 20] [--json] [--wall-runs 0]``
+``auscultate bench exam [--patients 20] [--json] [--wall-runs 0] [--workers N | --scheduler ADDR] [--set K=V]``
 
 Each method runs on the same simulated patients (BMI spread evenly over 17-36, seeds 0..N-1). Per
 method: registration time (wall seconds of computation, front + back), total exam time (simulated
@@ -9,6 +9,12 @@ computation), the number of auscultations, and per patient the average and the m
 of the best quality found. Quality is reported twice: the TRUE quality of the simulated field at the
 best point of each region (the analogue of the paper's human ratings), and the exam's own estimate.
 The paper's four subjects are printed beside ours.
+
+``--workers N`` runs the exams on a local Dask cluster of N worker processes, ``--scheduler
+tcp://HOST:8786`` on an existing one (one task per exam; needs ``auscultate[fleet]``): the figures
+depend on the seeds alone, so they are the same whatever the number of workers, except the
+registration's wall time (and the total, which adds it), a timing of the machine. ``--set`` changes
+the protocol for every exam (e.g. a tiny study for a test).
 
 ``--wall-runs K`` also times the default full exam (``auscultate exam`` with the Rerun recording
 saved) K times on this machine and reports the median wall time (target at most 60 s), against the
@@ -40,14 +46,14 @@ PAPER = {
 POLICIES = ("bo", "ro", "bo-plus")
 
 
-def run_one(seed: int, bmi: float, policy: str, tmp: Path) -> dict[str, Any]:
+def run_one(seed: int, bmi: float, policy: str, tmp: Path, overrides: tuple[str, ...] = ()) -> dict[str, Any]:
     from auscultate.adapters.contracts import SimClock
     from auscultate.adapters.factory import make_devices
     from auscultate.statemachine.config import load_config
     from auscultate.statemachine.exam import default_components
     from auscultate.statemachine.runner import RunOptions, run_with_devices, session_id_for
 
-    cfg = load_config(None, [f"bo.policy={policy}"])
+    cfg = load_config(None, [*overrides, f"bo.policy={policy}"])
     comp = default_components()
     reg_wall: list[float] = []
     inner = comp.register
@@ -82,6 +88,22 @@ def run_one(seed: int, bmi: float, policy: str, tmp: Path) -> dict[str, Any]:
         "avg_max_true": float(np.mean(true_q)), "min_max_true": float(np.min(true_q)),
         "avg_max_est": float(np.mean(est_q)), "min_max_est": float(np.min(est_q)),
     }
+
+
+def run_task(job: tuple[int, float, str], overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """One exam of the study as a task (in process or on a Dask worker): its own temporary folder."""
+    seed, bmi, policy = job
+    with tempfile.TemporaryDirectory() as d:
+        return run_one(seed, bmi, policy, Path(d), overrides)
+
+
+def study(patients: int, overrides: tuple[str, ...] = (), client: Any = None, on_done: Any = None) -> list[dict[str, Any]]:
+    """Every (patient, policy) exam of the study, in that order, on ``client`` when given."""
+    from auscultate.replay.cluster import map_ordered
+
+    bmis = np.linspace(17.0, 36.0, patients) if patients > 1 else np.array([26.0])
+    jobs = [(i, round(float(bmi), 1), policy) for i, bmi in enumerate(bmis) for policy in POLICIES]
+    return map_ordered(run_task, jobs, client, tuple(overrides), on_done=on_done, key_prefix="bench-exam")
 
 
 def summarize(rows: list[dict[str, Any]], method: str) -> dict[str, Any]:
@@ -125,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--patients", type=int, default=20)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--wall-runs", type=int, default=0, help="also time the default exam K times (median wall time)")
+    ap.add_argument("--workers", type=int, default=None, help="run the exams on a local Dask cluster of N workers")
+    ap.add_argument("--scheduler", default=None, help="run the exams on an existing Dask cluster (tcp://HOST:8786)")
+    ap.add_argument("--set", dest="set_", action="append", default=[], help="protocol override for every exam, key=value")
     a = ap.parse_args(argv)
     if a.patients < 1:
         print("error: --patients must be at least 1", file=sys.stderr)
@@ -132,14 +157,19 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.progress import Progress
 
-    bmis = np.linspace(17.0, 36.0, a.patients) if a.patients > 1 else np.array([26.0])
-    rows: list[dict[str, Any]] = []
-    with tempfile.TemporaryDirectory() as d, Progress(console=Console(stderr=True), transient=True) as prog:
-        task = prog.add_task("exams", total=len(POLICIES) * a.patients)
-        for i, bmi in enumerate(bmis):
-            for policy in POLICIES:
-                rows.append(run_one(i, round(float(bmi), 1), policy, Path(d)))
-                prog.advance(task)
+    from auscultate.replay.cluster import ClusterError, check_options, client_for
+    from auscultate.statemachine.config import ConfigError, load_config
+
+    try:
+        check_options(a.workers, a.scheduler)
+        load_config(None, list(a.set_))
+        with client_for(a.workers, a.scheduler) as client, \
+                Progress(console=Console(stderr=True), transient=True) as prog:
+            task = prog.add_task("exams", total=len(POLICIES) * a.patients)
+            rows = study(a.patients, tuple(a.set_), client, on_done=lambda: prog.advance(task))
+    except (ClusterError, ConfigError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     methods = [summarize(rows, p.upper()) for p in POLICIES]
     wall = wall_runs(a.wall_runs) if a.wall_runs > 0 else None
     if a.json:

@@ -1,6 +1,10 @@
 """Table I of Zhu, Smith, Hauser (RA-L 2022) reproduced by the paper's own simulation protocol.
 
-``auscultate bench table1 [--runs 50] [--json] [--seed N]``
+``auscultate bench table1 [--runs 50] [--json] [--seed N] [--jobs N | --workers N | --scheduler ADDR]``
+
+``--workers N`` spreads the configurations over a local Dask cluster of N worker processes,
+``--scheduler tcp://HOST:8786`` over an existing one (one task per configuration; needs
+``auscultate[fleet]``); ``--jobs N`` over joblib processes. The numbers depend on the seed alone.
 
 Protocol (paper Sec. "Simulation Experiment"), as run here:
 
@@ -244,6 +248,7 @@ def simulate(
     budgets: Sequence[int] = BUDGETS,
     progress: bool = False,
     jobs: int = 1,
+    client: object = None,
 ) -> list[Cell]:
     """Run every configuration on the same ``runs`` scenarios; deterministic given ``seed``.
 
@@ -259,6 +264,11 @@ def simulate(
     scenarios = make_scenarios(runs, seed, cands, truth)
     oracle = float(np.mean([s.oracle for s in scenarios]))
     confs = configurations(policies, acquisitions, budgets)
+    if client is not None:  # a Dask client (auscultate.replay.cluster.client_for): one task per configuration
+        from auscultate.replay.cluster import map_ordered
+
+        out = map_ordered(_cell_scores, confs, client, runs, seed, key_prefix="table1")
+        return [Cell(*c, np.asarray(sc), oracle) for c, sc in zip(confs, out, strict=True)]
     if jobs > 1:
         from joblib import Parallel, delayed
 
@@ -344,7 +354,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--acquisitions", default=",".join(ACQUISITIONS), help="comma list, e.g. EI,UCB-0.5")
     ap.add_argument("--budgets", default="3,10", help="comma list of N_max")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (same numbers; default 1)")
+    ap.add_argument("--workers", type=int, default=None, help="run on a local Dask cluster of N workers (same numbers)")
+    ap.add_argument("--scheduler", default=None, help="run on an existing Dask cluster, tcp://HOST:8786 (same numbers)")
     args = ap.parse_args(argv)
+    from auscultate.replay.cluster import ClusterError, check_options, client_for
+
+    try:
+        check_options(args.workers, args.scheduler)
+    except ClusterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.jobs > 1 and (args.workers is not None or args.scheduler is not None):
+        print("error: --jobs (joblib) and --workers/--scheduler (Dask) both spread the work: give one", file=sys.stderr)
+        return 2
     try:
         if args.policies is None:
             args.policies = "bo" if args.json else ",".join(("bo", *EXTRA_POLICIES))
@@ -365,12 +387,12 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         from threadpoolctl import threadpool_limits
 
-        with threadpool_limits(1):  # tiny matrices: BLAS threads only add contention
+        with threadpool_limits(1), client_for(args.workers, args.scheduler) as client:  # tiny matrices: 1 BLAS thread
             cells = simulate(
-                args.runs, args.seed, policies, acqs, budgets, progress=not args.json, jobs=args.jobs
+                args.runs, args.seed, policies, acqs, budgets, progress=not args.json, jobs=args.jobs, client=client
             )
         seconds = time.perf_counter() - t0
-    except BenchError as exc:
+    except (BenchError, ClusterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.json:
