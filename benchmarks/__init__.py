@@ -36,6 +36,7 @@ ALL: dict[str, list[str]] = {
     "estimators": [],
     "devices": [],
     "abort": [],
+    "fleet": ["--logs", "6"],
 }
 
 
