@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import glob
 import os
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -115,12 +116,11 @@ def replay_one(path: str | Path, opts: ReplayOptions = ReplayOptions()) -> LogRe
     res = _replay_one(str(path), opts)
     res.wall_s = time.perf_counter() - t0
     res.pid = os.getpid()
-    try:
-        from distributed import get_worker
-
-        res.worker = get_worker().address
-    except (ImportError, ValueError):
-        pass
+    if "distributed" in sys.modules:  # on a Dask worker: say which (in process nothing imports Dask)
+        try:
+            res.worker = sys.modules["distributed"].get_worker().address
+        except (AttributeError, ValueError):
+            pass
     return res
 
 
@@ -168,8 +168,11 @@ def _one_line(e: object) -> str:
 def lost_result(path: str | Path, error: BaseException) -> LogResult:
     """The result of a log whose task never came back (its worker died too often, the cluster went away)."""
     name = type(error).__name__
-    why = f"its worker died {_one_line(error)}" if name == "KilledWorker" else f"{name}: {_one_line(error)}"
-    return LogResult(str(path), "failed", detail=f"the task was lost ({why})")
+    if name == "KilledWorker":
+        why = "every worker that ran it died (the scheduler gave up after its retries)"
+    else:
+        why = f"{name}: {_one_line(error)}"
+    return LogResult(str(path), "failed", detail=f"the task was lost: {why}")
 
 
 def counts(results: Iterable[LogResult]) -> dict[str, int]:

@@ -147,7 +147,7 @@ def test_local_cluster_two_workers_every_log_gets_a_result_even_when_a_worker_di
     assert len(results) == len(paths) and set(by) == {p.name for p in paths}
     assert by["garbage.mcap"].status == "unreadable" and by["cut.mcap"].status == "unreadable"
     assert by["a-killonce.mcap"].status == "diverged" and (d / "a-killonce.killed").exists()  # retried, replayed
-    assert by["b-killalways.mcap"].status == "failed" and "worker died" in by["b-killalways.mcap"].detail
+    assert by["b-killalways.mcap"].status == "failed" and "every worker that ran it died" in by["b-killalways.mcap"].detail
     for name in ("c.mcap", "d.mcap", "ok.mcap"):
         assert by[name].status == "diverged" and by[name].first_divergence["type"] == "exam.started"
     assert len({r.pid for r in results if r.pid}) >= 2  # ran on more than one worker process
