@@ -127,10 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"Replay of a library of {a.logs} logs (copies of the fixtures), {os.cpu_count()} CPUs")
-    for c in ("", "logs/min", "x 1 worker", "wall s", "start-up s", "median per log s", "x simulated time"):
+    t = Table(title=f"Replay of {a.logs} logs (fixture copies), {os.cpu_count()} CPUs; s/log and x sim (simulated "
+                    "time / replay wall time): medians per log")
+    for c in ("", "logs/min", "x 1 worker", "wall s", "start s", "s/log", "x sim"):
         t.add_column(c, justify="right")
-    names = {None: "in process", 0: "in process", 1: "1 Dask worker (baseline)", 2: "2 Dask workers"}
+    names = {None: "in process", 0: "in process", 1: "1 worker (base)", 2: "2 workers"}
     for r in res["runs"]:
         t.add_row(names[r["workers"]], f"{r['logs_per_min']:.1f}", f"{r['logs_per_min'] / one['logs_per_min']:.2f}",
                   f"{r['wall_s']:.1f}", f"{r['startup_s']:.1f}", f"{r['median_log_wall_s']:.2f}", f"{r['median_speed_x']:.0f}")

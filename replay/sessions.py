@@ -15,15 +15,19 @@ as ``written`` and the simulated exam time as ``duration_s``.
 from __future__ import annotations
 
 import datetime
+import io
 import os
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Chunk, MessageIndex, Metadata
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, decode_event
@@ -76,7 +80,7 @@ def read_entry(path: Path) -> SessionEntry:
                 _from_records(e, StreamReader(f, skip_magic=False, validate_crcs=False).records)
                 e.note = "cut short, no summary: read record by record"
                 return e
-            _from_summary(e, f, reader, summary)
+            _from_summary(e, f, summary)
     except Exception as ex:  # noqa: BLE001 - one bad file is its own line, the index goes on
         e.outcome, e.note = "unreadable", " ".join(f"{type(ex).__name__}: {ex}".split())[:200]
     return e
@@ -87,7 +91,7 @@ def _exam_metadata(e: SessionEntry, md: dict[str, str]) -> None:
     e.patient = md.get("patient", "")
 
 
-def _from_summary(e: SessionEntry, f: Any, reader: Any, summary: Any) -> None:
+def _from_summary(e: SessionEntry, f: Any, summary: Any) -> None:
     for mi in summary.metadata_indexes:
         if mi.name == "exam":
             f.seek(mi.offset)
@@ -102,14 +106,33 @@ def _from_summary(e: SessionEntry, f: Any, reader: Any, summary: Any) -> None:
             counts[topics.get(cid, "?")] = counts.get(topics.get(cid, "?"), 0) + n
         e.duration_s = summary.statistics.message_end_time / 1e9
     e.auscultations = counts.get(QUALITY, 0)
-    wanted = [t for t in LAST_RECORDS if counts.get(t, 0) or t in topics.values()]
-    payloads = [decode_event(msg.data) for _s, _c, msg in reader.iter_messages(topics=wanted, log_time_order=False)] if wanted else []
-    _fold(e, payloads)
+    _fold(e, [decode_event(data) for data in _indexed_messages(f, summary, set(LAST_RECORDS))])
+
+
+def _indexed_messages(f: Any, summary: Any, topics: set[str]) -> Iterable[bytes]:
+    """The data of every message on ``topics``: only the chunks that hold one are read and decompressed
+    (the chunk index says which), and in each only those messages are parsed (its message index says
+    where they lie in the chunk)."""
+    wanted = {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+    for ci in summary.chunk_indexes:
+        cids = [cid for cid in ci.message_index_offsets if cid in wanted]
+        if not cids:
+            continue
+        f.seek(ci.chunk_start_offset + 1 + 8)  # past the record's opcode and length
+        stream, n = get_chunk_data_stream(Chunk.read(ReadDataStream(f)))
+        buf = io.BytesIO(stream.read(n))  # the decompressed chunk: its messages are read at their offsets
+        for cid in cids:
+            f.seek(ci.message_index_offsets[cid] + 1 + 8)
+            for _t, off in MessageIndex.read(ReadDataStream(f)).records:
+                buf.seek(off)
+                rec = ReadDataStream(buf)
+                if rec.read1() != Opcode.MESSAGE:
+                    raise ValueError(f"the message index of chunk at {ci.chunk_start_offset} points at no message")
+                yield McapMessage.read(rec, rec.read8()).data
 
 
 def _from_records(e: SessionEntry, records: Iterable[Any]) -> None:
     from mcap.records import Channel
-    from mcap.records import Message as McapMessage
 
     channels: dict[int, str] = {}
     payloads: list[Event] = []
