@@ -296,7 +296,7 @@ def config_cmd(
 
 @app.command()
 def replay(
-    logs: Annotated[list[str], typer.Argument(help="Session logs: DIR/session.mcap files, folders (searched for *.mcap) or glob patterns.", show_default=False)],
+    logs: Annotated[list[str], typer.Argument(help="Session logs: DIR/session.mcap files, folders (searched for *.mcap) or glob patterns.", show_default=False, metavar="PATH")],
     all_: Annotated[bool, typer.Option("--all", help="List every divergence, not only the first.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Machine-readable report (for many logs: one JSON line per log).")] = False,
     config: Annotated[Path | None, typer.Option(help="Replay the logged inputs under another protocol (TOML).")] = None,
@@ -305,14 +305,12 @@ def replay(
         float,
         typer.Option(help="Relative tolerance for floats (CPUs round vector math differently in the last bit); 0: byte for byte."),
     ] = 1e-9,
-    workers: Annotated[int | None, typer.Option(help="Replay on a local Dask cluster of N worker processes (needs auscultate[fleet]).")] = None,
+    workers: Annotated[int | None, typer.Option(help="Replay on a local Dask cluster of N worker processes (needs the extra auscultate\\[fleet]).")] = None,
     scheduler: Annotated[str | None, typer.Option(help="Replay on an existing Dask cluster, e.g. tcp://127.0.0.1:8786 (its workers must see the logs).")] = None,
 ) -> None:
     """Re-run the exam code on the logged inputs and compare every decision with the log.
 
-    One log: its report (exit 0 identical, 1 diverged). Many logs (several paths, a folder, a glob,
-    or --workers/--scheduler): a progress line per finished log on stderr, then a table; exit 1 if
-    any log diverged or could not be replayed."""
+    One log: its report (exit 0 identical, 1 diverged). Many logs (several paths, a folder, a glob, or --workers/--scheduler): a progress line per finished log on stderr, then a table (or --json lines); exit 1 if any log diverged or could not be replayed."""
     from auscultate.replay.replayer import format_report, replay_log
 
     single = (len(logs) == 1 and workers is None and scheduler is None and not Path(logs[0]).is_dir()
@@ -393,8 +391,7 @@ def sessions(
     folder: Annotated[Path, typer.Argument(help="A library of session logs (searched for *.mcap, recursively).")],
     json_out: Annotated[bool, typer.Option("--json", help="One JSON line per session.")] = False,
 ) -> None:
-    """The library's index: one line per session log (id, written, patient, outcome, exam time,
-    auscultations, lowest best quality), read from each log's summary and last records."""
+    """The library's index: one line per session log (id, written, patient, outcome, exam time, auscultations, lowest best quality), read from each log's summary and last records."""
     from auscultate.replay.sessions import find_logs, read_entry
 
     if not folder.is_dir():
