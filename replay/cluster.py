@@ -51,7 +51,8 @@ def require_dask() -> None:
 
 
 @contextlib.contextmanager
-def client_for(workers: int | None, scheduler: str | None, timeout_s: float = 10.0) -> Iterator[Any]:
+def client_for(workers: int | None, scheduler: str | None, timeout_s: float = 10.0,
+               workers_timeout_s: float = 30.0) -> Iterator[Any]:
     """A ``dask.distributed.Client`` on a fresh local cluster (``workers``) or on ``scheduler``; ``None``
     when neither is given (the caller runs in process)."""
     if workers is None and scheduler is None:
@@ -69,6 +70,11 @@ def client_for(workers: int | None, scheduler: str | None, timeout_s: float = 10
                 raise ClusterError(f"--scheduler {scheduler}: cannot reach a Dask scheduler there ({e}); "
                                    "start one (`dask scheduler`) or check the address") from None
             try:
+                try:
+                    client.wait_for_workers(1, timeout=workers_timeout_s)
+                except TimeoutError:
+                    raise ClusterError(f"--scheduler {scheduler}: the scheduler has no worker after {workers_timeout_s:g} s; "
+                                       "start some (`dask worker " + scheduler + "`)") from None
                 yield client
             finally:
                 client.close()
