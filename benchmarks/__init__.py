@@ -25,17 +25,17 @@ def load(name: str) -> ModuleType:
 
 
 #: what ``auscultate bench all`` runs, in this order, with the arguments behind the documented figures
-ALL: dict[str, list[str]] = {
-    "exam": ["--patients", "20", "--wall-runs", "3"],
-    "replay": [],
-    "view": [],
-    "log": [],
-    "registration": [],
-    "table1": ["--runs", "50"],
+ALL: dict[str, list[str]] = {  # the quick ones first
     "bo_step": [],
     "estimators": [],
-    "devices": [],
+    "log": [],
     "abort": [],
+    "replay": [],
+    "view": [],
+    "devices": [],
+    "table1": ["--runs", "50"],
+    "registration": [],
+    "exam": ["--patients", "20", "--wall-runs", "3"],
     "fleet": ["--logs", "6"],
 }
 

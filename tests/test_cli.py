@@ -186,9 +186,9 @@ def test_bench_markdown_sections_are_replaced_one_benchmark_at_a_time(tmp_path) 
     assert text.startswith("# Measured\n")
     assert "T1 v1" not in text and "T1 v2" in text and "EXAM v1" in text
     assert "`auscultate bench table1 --runs 50`, d3, on m3." in text
-    # sections in the order of `bench all` (exam before table1), each once, separated by a blank line
-    assert text.index("## exam") < text.index("## table1") and text.count("## table1") == 1
-    assert "```\n\n## table1" in text
+    # sections in the order of `bench all` (table1 before exam), each once, separated by a blank line
+    assert text.index("## table1") < text.index("## exam") and text.count("## table1") == 1
+    assert "```\n\n## exam" in text
 
 
 def test_bench_writes_its_table_into_the_markdown_file(tmp_path) -> None:
