@@ -127,7 +127,7 @@ def run_exam(
                 devices.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
                 pr = devices.arm.press(
                     PressRequest(
-                        direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15
+                        direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.11
                     )  # type: ignore[arg-type]
                 )
                 devices.stethoscope.record(RecordRequest(seconds=10.0, structure="lung"))
@@ -184,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             dev.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
             dev.arm.press(
                 PressRequest(
-                    direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.15
+                    direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.11
                 )
             )  # type: ignore[arg-type]
         for op, count, call in (
