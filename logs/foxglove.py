@@ -1,44 +1,68 @@
-"""Foxglove well-known schemas for the session log, so that it opens in standard tools.
+"""Foxglove well-known schemas for the session log, so that it opens in Foxglove and in Rerun natively.
 
-The event channels (``/<kind>/<type>``) stay the record; :func:`foxglove_views` derives extra,
-JSON-encoded channels under ``/foxglove/...`` that the MCAP writer adds beside them (``SessionLog(...,
-extra_views=foxglove_views)``). Our reader skips them; Foxglove draws them in its 3D, Log and
-(with a RawAudio-capable panel) audio views; Rerun's MCAP loader reads them as raw MCAP messages.
+The event channels (``/<kind>/<type>``, JSON) stay the record; :func:`foxglove_views` derives extra
+channels under ``/foxglove/...`` that the MCAP writer adds beside them (``SessionLog(...,
+extra_views=foxglove_views)``). They are written as Protobuf with the official Foxglove messages
+(package ``foxglove-schemas-protobuf``; the schema of a channel is the message's ``FileDescriptorSet``,
+built as ``mcap-protobuf-support`` builds it), because that is what both viewers decode: Foxglove draws
+them in its 3D, Log and audio panels, and Rerun's MCAP loader turns them into ``Points3D``,
+``InstancePoses3D``, ``Transform3D`` and ``TextLog`` entities (``rerun mcap convert -d protobuf -d
+foxglove``; its ``foxglove`` decoder works on the ``protobuf`` layer and does nothing alone). Our
+readers skip these channels.
 
-Schemas (JSON Schema text written here from the field lists Foxglove publishes for its message
-schemas; JSON encoding: ``time`` is ``{"sec", "nsec"}``, ``bytes`` are base64 strings, enums are
-their integer values):
+================================  ===========================  ======================================
+topic                             schema                       from
+================================  ===========================  ======================================
+``/foxglove/scan/{side}``         ``foxglove.PointCloud``      PointCloud (x, y, z float32; normals as
+                                                               normal_x/y/z when present)
+``/foxglove/landmarks/{side}``    ``foxglove.PointCloud``      Registration landmarks (x, y, z)
+``/foxglove/audio``               ``foxglove.RawAudio``        Audio (``pcm-s16``, mono)
+``/foxglove/log``                 ``foxglove.Log``             Note, Transition, DeviceFault,
+                                                               SafetyAction, ExamAborted,
+                                                               TriggerRejected
+``/foxglove/approach_pose``       ``foxglove.PoseInFrame``     ApproachPlanned.approach_pose
+``/foxglove/contact_pose``        ``foxglove.PoseInFrame``     ApproachPlanned.contact_pose
+``/foxglove/tool_pose``           ``foxglove.PoseInFrame``     MoveResult / PressResult / Stopped pose
+``/foxglove/tf``                  ``foxglove.FrameTransform``  ``base`` -> ``stethoscope`` (the tool
+                                                               poses), ``base`` -> ``camera_{side}``
+                                                               (PointCloud.camera_pose), ``base`` ->
+                                                               ``body_{side}`` (Registration.body_frame)
+================================  ===========================  ======================================
 
-================================  =====================  =========================================
-topic                             schema                 from
-================================  =====================  =========================================
-``/foxglove/scan/{side}``         ``foxglove.PointCloud``  PointCloud (x, y, z float32; normals as
-                                                         normal_x/y/z when present)
-``/foxglove/landmarks/{side}``    ``foxglove.PointCloud``  Registration landmarks (x, y, z float32)
-``/foxglove/audio``               ``foxglove.RawAudio``    Audio (``pcm-s16``, mono, little-endian)
-``/foxglove/log``                 ``foxglove.Log``         Note, Transition, DeviceFault,
-                                                         SafetyAction, ExamAborted, TriggerRejected
-``/foxglove/approach_pose``       ``foxglove.PoseInFrame`` ApproachPlanned.approach_pose
-``/foxglove/contact_pose``        ``foxglove.PoseInFrame`` ApproachPlanned.contact_pose
-``/foxglove/tool_pose``           ``foxglove.PoseInFrame`` MoveResult / PressResult / Stopped pose
-================================  =====================  =========================================
+A ``foxglove.Log`` line carries the event's type in ``name`` (e.g. ``exam.transition``), its text in
+``message``; ``file`` and ``line`` stay empty (the MCAP message's ``sequence`` is the event's ``seq``).
+Every pose and point is in the robot base frame, ``frame_id = "base"`` (:data:`FRAME_ID`). A view's
+``log_time`` and timestamp are the event's ``t_ns`` (the exam's clock), except the audio's: a clip's
+``log_time`` and timestamp are when the recording started (the reply's time minus the clip's length),
+its ``publish_time`` when the reply arrived.
 
-A ``foxglove.Log`` line carries ``name = "auscultate"``, ``file`` = the event's type name and
-``line`` = the event's ``seq``, so that a line in Foxglove's log panel points back at its event.
-Every pose and point is in the robot base frame, ``frame_id = "base"`` (:data:`FRAME_ID`). The
-message timestamp is the event's ``t_ns`` (the exam's clock): ``sec = t_ns // 10^9``,
-``nsec = t_ns mod 10^9``.
+Logs written before this change carry the same channels JSON-encoded (``jsonschema``);
+:func:`decode_view` and :func:`read_views` read both.
 """
 
 from __future__ import annotations
 
-import base64
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from functools import cache
-from typing import Any
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud as FoxPointCloud
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.RawAudio_pb2 import RawAudio
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf.descriptor_pb2 import FileDescriptorSet
+from google.protobuf.json_format import MessageToDict
+from google.protobuf.message import Message as PbMessage
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from auscultate.logs.codec import Event, Message
 from auscultate.logs.messages import (
@@ -60,18 +84,22 @@ from auscultate.logs.messages import (
 __all__ = [
     "FRAME_ID",
     "LOG_LEVELS",
+    "MESSAGE_TYPES",
     "NUMERIC_TYPES",
     "SCHEMA_NAMES",
+    "View",
+    "decode_view",
     "foxglove_views",
+    "read_views",
     "schema",
 ]
 
 FRAME_ID = "base"
-LOG_NAME = "auscultate"
+TOOL_FRAME = "stethoscope"
 
-# foxglove.LogLevel enum values.
+# foxglove.Log.Level enum values.
 LOG_LEVELS: dict[str, int] = {"unknown": 0, "debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
-# foxglove.NumericType enum values (PackedElementField.type).
+# foxglove.PackedElementField.NumericType enum values.
 NUMERIC_TYPES: dict[str, int] = {
     "unknown": 0,
     "uint8": 1,
@@ -84,227 +112,89 @@ NUMERIC_TYPES: dict[str, int] = {
     "float64": 8,
 }
 
-View = tuple[str, str, bytes, bytes]
-"""``(topic, schema_name, schema_json_bytes, message_json_bytes)``."""
-
-
-# -------------------------------------------------------------------------------------------- schemas
-def _time_schema(description: str) -> dict[str, Any]:
-    return {
-        "type": "object",
-        "title": "time",
-        "description": description,
-        "properties": {
-            "sec": {"type": "integer", "minimum": 0},
-            "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
-        },
-        "required": ["sec", "nsec"],
-    }
-
-
-def _vec3_schema(description: str) -> dict[str, Any]:
-    return {
-        "title": "foxglove.Vector3",
-        "description": description,
-        "type": "object",
-        "properties": {k: {"type": "number", "description": f"{k} component"} for k in "xyz"},
-        "required": ["x", "y", "z"],
-    }
-
-
-def _pose_schema(description: str) -> dict[str, Any]:
-    return {
-        "title": "foxglove.Pose",
-        "description": description,
-        "type": "object",
-        "properties": {
-            "position": _vec3_schema("Point denoting position in 3D space"),
-            "orientation": {
-                "title": "foxglove.Quaternion",
-                "description": "Quaternion denoting orientation in 3D space",
-                "type": "object",
-                "properties": {k: {"type": "number", "description": f"{k} value"} for k in "xyzw"},
-                "required": ["x", "y", "z", "w"],
-            },
-        },
-        "required": ["position", "orientation"],
-    }
-
-
-def _enum_schema(title: str, description: str, values: dict[str, int]) -> dict[str, Any]:
-    return {
-        "title": title,
-        "description": description,
-        "oneOf": [{"title": k.upper(), "const": v} for k, v in values.items()],
-    }
-
-
-_BYTES = {"type": "string", "contentEncoding": "base64"}
-
-
-def _point_cloud_schema() -> dict[str, Any]:
-    return {
-        "title": "foxglove.PointCloud",
-        "description": "A collection of N-dimensional points, which may contain additional fields with "
-        "information like normals, intensity, etc.",
-        "type": "object",
-        "properties": {
-            "timestamp": _time_schema("Timestamp of point cloud"),
-            "frame_id": {"type": "string", "description": "Frame of reference"},
-            "pose": _pose_schema("The origin of the point cloud relative to the frame of reference"),
-            "point_stride": {
-                "type": "integer",
-                "minimum": 0,
-                "description": "Number of bytes between points in the data",
-            },
-            "fields": {
-                "type": "array",
-                "description": "Fields in data. At least 2 coordinate fields from x, y, and z are required "
-                "for each point's position; red, green, blue, and alpha are optional for customizing each "
-                "point's color.",
-                "items": {
-                    "title": "foxglove.PackedElementField",
-                    "description": "A field present within each element in a byte array of packed elements.",
-                    "type": "object",
-                    "properties": {
-                        "name": {"type": "string", "description": "Name of the field"},
-                        "offset": {
-                            "type": "integer",
-                            "minimum": 0,
-                            "description": "Byte offset from start of data buffer",
-                        },
-                        "type": _enum_schema(
-                            "foxglove.NumericType",
-                            "Type of data in the field. Integers are stored using little-endian byte order.",
-                            NUMERIC_TYPES,
-                        ),
-                    },
-                    "required": ["name", "offset", "type"],
-                },
-            },
-            "data": {**_BYTES, "description": "Point data, interpreted using fields"},
-        },
-        "required": ["timestamp", "frame_id", "pose", "point_stride", "fields", "data"],
-    }
-
-
-def _raw_audio_schema() -> dict[str, Any]:
-    return {
-        "title": "foxglove.RawAudio",
-        "description": "A single block of an audio bitstream",
-        "type": "object",
-        "properties": {
-            "timestamp": _time_schema("Timestamp of the start of the audio block"),
-            "data": {
-                **_BYTES,
-                "description": "Audio data. The samples in the data must be interleaved and little-endian",
-            },
-            "format": {
-                "type": "string",
-                "description": "Audio format. Only 'pcm-s16' is currently supported",
-            },
-            "sample_rate": {"type": "integer", "minimum": 0, "description": "Sample rate in Hz"},
-            "number_of_channels": {
-                "type": "integer",
-                "minimum": 0,
-                "description": "Number of channels in the audio block",
-            },
-        },
-        "required": ["timestamp", "data", "format", "sample_rate", "number_of_channels"],
-    }
-
-
-def _log_schema() -> dict[str, Any]:
-    return {
-        "title": "foxglove.Log",
-        "description": "A log message",
-        "type": "object",
-        "properties": {
-            "timestamp": _time_schema("Timestamp of log message"),
-            "level": _enum_schema("foxglove.LogLevel", "Log level", LOG_LEVELS),
-            "message": {"type": "string", "description": "Log message"},
-            "name": {"type": "string", "description": "Process or node name"},
-            "file": {"type": "string", "description": "Filename"},
-            "line": {"type": "integer", "minimum": 0, "description": "Line number in the file"},
-        },
-        "required": ["timestamp", "level", "message", "name", "file", "line"],
-    }
-
-
-def _pose_in_frame_schema() -> dict[str, Any]:
-    return {
-        "title": "foxglove.PoseInFrame",
-        "description": "A timestamped pose for an object or reference frame in 3D space",
-        "type": "object",
-        "properties": {
-            "timestamp": _time_schema("Timestamp of pose"),
-            "frame_id": {
-                "type": "string",
-                "description": "Frame of reference for pose position and orientation",
-            },
-            "pose": _pose_schema("Pose in 3D space"),
-        },
-        "required": ["timestamp", "frame_id", "pose"],
-    }
-
-
-_SCHEMAS = {
-    "foxglove.PointCloud": _point_cloud_schema,
-    "foxglove.RawAudio": _raw_audio_schema,
-    "foxglove.Log": _log_schema,
-    "foxglove.PoseInFrame": _pose_in_frame_schema,
+MESSAGE_TYPES: dict[str, type[PbMessage]] = {
+    "foxglove.PointCloud": FoxPointCloud,
+    "foxglove.RawAudio": RawAudio,
+    "foxglove.Log": Log,
+    "foxglove.PoseInFrame": PoseInFrame,
+    "foxglove.FrameTransform": FrameTransform,
 }
-SCHEMA_NAMES: tuple[str, ...] = tuple(_SCHEMAS)
+SCHEMA_NAMES: tuple[str, ...] = tuple(MESSAGE_TYPES)
 
 
-def _dumps(obj: Any) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+class View(NamedTuple):
+    """One Foxglove message derived from an event, ready for the MCAP writer."""
+
+    topic: str
+    schema_name: str
+    schema: bytes  # serialized FileDescriptorSet (the same object for every call with one schema name)
+    data: bytes  # serialized Protobuf message
+    log_time: int
+    publish_time: int
+    schema_encoding: str = "protobuf"
+    message_encoding: str = "protobuf"
 
 
 @cache
 def schema(name: str) -> bytes:
-    """JSON Schema bytes of one of :data:`SCHEMA_NAMES` (canonical JSON: same bytes every call)."""
+    """The ``FileDescriptorSet`` bytes of one of :data:`SCHEMA_NAMES` (same bytes object every call)."""
     try:
-        return _dumps(_SCHEMAS[name]())
+        cls = MESSAGE_TYPES[name]
     except KeyError:
         raise ValueError(f"unknown Foxglove schema {name!r}: use one of {', '.join(SCHEMA_NAMES)}") from None
+    fds: FileDescriptorSet = build_file_descriptor_set(cls)
+    return fds.SerializeToString(deterministic=True)
 
 
 # ------------------------------------------------------------------------------------------ messages
-def _time(t_ns: int) -> dict[str, int]:
+def _time(t_ns: int) -> Timestamp:
     t = max(0, int(t_ns))
-    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+    return Timestamp(seconds=t // 1_000_000_000, nanos=t % 1_000_000_000)
 
 
-def _pose(p: Sequence[float]) -> dict[str, Any]:
-    return {
-        "position": {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])},
-        "orientation": {"x": float(p[3]), "y": float(p[4]), "z": float(p[5]), "w": float(p[6])},
-    }
+def _finite(x: float) -> float:
+    """Protobuf doubles take NaN, but the viewers draw nothing sensible from it: non-finite -> 0."""
+    v = float(x)
+    return v if np.isfinite(v) else 0.0
+
+
+def _pose(p: Sequence[float]) -> Pose:
+    v = [_finite(c) for c in p]
+    return Pose(
+        position=Vector3(x=v[0], y=v[1], z=v[2]),
+        orientation=Quaternion(x=v[3], y=v[4], z=v[5], w=v[6]),
+    )
+
+
+def _transform(t_ns: int, child: str, p: Sequence[float]) -> FrameTransform:
+    v = [_finite(c) for c in p]
+    return FrameTransform(
+        timestamp=_time(t_ns),
+        parent_frame_id=FRAME_ID,
+        child_frame_id=child,
+        translation=Vector3(x=v[0], y=v[1], z=v[2]),
+        rotation=Quaternion(x=v[3], y=v[4], z=v[5], w=v[6]),
+    )
+
+
+def _matrix_pose(T: np.ndarray) -> tuple[float, ...]:
+    """``(x, y, z, qx, qy, qz, qw)`` of a 4x4 rigid transform."""
+    from scipy.spatial.transform import Rotation
+
+    m = np.asarray(T, dtype=np.float64).reshape(4, 4)
+    if not np.all(np.isfinite(m)):
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    q = Rotation.from_matrix(m[:3, :3]).as_quat()  # x, y, z, w
+    return (*(float(c) for c in m[:3, 3]), *(float(c) for c in q))
 
 
 _IDENTITY = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
 
 
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN: non-finite floats become ``None`` (Foxglove shows them as missing)."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
+def point_cloud_message(t_ns: int, points: np.ndarray, normals: np.ndarray | None = None) -> FoxPointCloud:
+    """``foxglove.PointCloud``: float32 ``x, y, z`` (and ``normal_x/y/z`` when given) packed per point.
 
-
-def _msg(name: str, topic: str, body: dict[str, Any]) -> View:
-    return topic, name, schema(name), _dumps(_finite(body))
-
-
-def point_cloud_message(t_ns: int, points: np.ndarray, normals: np.ndarray | None = None) -> dict[str, Any]:
-    """``foxglove.PointCloud`` body: float32 ``x, y, z`` (and ``normal_x/y/z`` when given) packed per point.
-
-    ``point_stride = 4 * channels``; ``data`` is the little-endian float32 array, row-major, base64.
+    ``point_stride = 4 * channels``; ``data`` is the little-endian float32 array, row-major.
     """
     pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
     names = ["x", "y", "z"]
@@ -312,17 +202,17 @@ def point_cloud_message(t_ns: int, points: np.ndarray, normals: np.ndarray | Non
     if normals is not None and np.asarray(normals).size and np.asarray(normals).shape[0] == len(pts):
         cols = np.concatenate([pts, np.asarray(normals, dtype="<f4").reshape(-1, 3)], axis=1)
         names += ["normal_x", "normal_y", "normal_z"]
-    data = np.ascontiguousarray(cols, dtype="<f4").tobytes()
-    return {
-        "timestamp": _time(t_ns),
-        "frame_id": FRAME_ID,
-        "pose": _pose(_IDENTITY),
-        "point_stride": 4 * len(names),
-        "fields": [
-            {"name": n, "offset": 4 * i, "type": NUMERIC_TYPES["float32"]} for i, n in enumerate(names)
+    return FoxPointCloud(
+        timestamp=_time(t_ns),
+        frame_id=FRAME_ID,
+        pose=_pose(_IDENTITY),
+        point_stride=4 * len(names),
+        fields=[
+            PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32)
+            for i, n in enumerate(names)
         ],
-        "data": base64.b64encode(data).decode(),
-    }
+        data=np.ascontiguousarray(cols, dtype="<f4").tobytes(),
+    )
 
 
 def pcm_s16(samples: np.ndarray) -> bytes:
@@ -354,64 +244,83 @@ def _log_line(m: Message) -> tuple[str, str] | None:
     return None
 
 
-def foxglove_views(event: Event) -> list[View]:
-    """The Foxglove-schema views of one event (none for most events); see the module docstring.
+def _view(topic: str, msg: PbMessage, t_ns: int, publish_ns: int | None = None) -> View:
+    name = msg.DESCRIPTOR.full_name
+    t = max(0, int(t_ns))
+    return View(topic, name, schema(name), msg.SerializeToString(deterministic=True), t,
+                max(0, int(t if publish_ns is None else publish_ns)))
 
-    Returns ``(topic, schema_name, schema_json_bytes, message_json_bytes)`` tuples; the schema bytes
-    are the same object for every call with the same schema name.
-    """
+
+def foxglove_views(event: Event) -> list[View]:
+    """The Foxglove views of one event (none for most events); see the module docstring."""
     m = event.payload
     t = event.t_ns
     out: list[View] = []
     if isinstance(m, PointCloud):
-        out.append(
-            _msg(
-                "foxglove.PointCloud", f"/foxglove/scan/{m.side}", point_cloud_message(t, m.points, m.normals)
-            )
-        )
+        out.append(_view(f"/foxglove/scan/{m.side}", point_cloud_message(t, m.points, m.normals), t))
+        out.append(_view("/foxglove/tf", _transform(t, f"camera_{m.side}", m.camera_pose), t))
     elif isinstance(m, Registration):
         names = sorted(m.landmarks)
         pts = np.array([m.landmarks[k] for k in names], dtype=np.float64).reshape(-1, 3)
-        out.append(_msg("foxglove.PointCloud", f"/foxglove/landmarks/{m.side}", point_cloud_message(t, pts)))
+        out.append(_view(f"/foxglove/landmarks/{m.side}", point_cloud_message(t, pts), t))
+        out.append(_view("/foxglove/tf", _transform(t, f"body_{m.side}", _matrix_pose(m.body_frame)), t))
     elif isinstance(m, Audio):
         sr = int(m.sample_rate)
         n = int(np.asarray(m.samples).size)
-        # The audio block starts where the recording started: its reply arrives after `n / sr` seconds.
-        start = t - int(round(n / sr * 1e9)) if sr > 0 else t
-        body = {
-            "timestamp": _time(start),
-            "data": base64.b64encode(pcm_s16(m.samples)).decode(),
-            "format": "pcm-s16",
-            "sample_rate": max(sr, 0),
-            "number_of_channels": 1,
-        }
-        out.append(_msg("foxglove.RawAudio", "/foxglove/audio", body))
+        # The clip starts where the recording started: its reply arrives after `n / sr` seconds.
+        start = max(0, t - int(round(n / sr * 1e9))) if sr > 0 else t
+        body = RawAudio(
+            timestamp=_time(start),
+            data=pcm_s16(m.samples),
+            format="pcm-s16",
+            sample_rate=max(sr, 0),
+            number_of_channels=1,
+        )
+        out.append(_view("/foxglove/audio", body, start, publish_ns=t))
     elif isinstance(m, ApproachPlanned):
         for topic, pose in (
             ("/foxglove/approach_pose", m.approach_pose),
             ("/foxglove/contact_pose", m.contact_pose),
         ):
-            out.append(
-                _msg(
-                    "foxglove.PoseInFrame",
-                    topic,
-                    {"timestamp": _time(t), "frame_id": FRAME_ID, "pose": _pose(pose)},
-                )
-            )
+            out.append(_view(topic, PoseInFrame(timestamp=_time(t), frame_id=FRAME_ID, pose=_pose(pose)), t))
     elif isinstance(m, (MoveResult, PressResult, Stopped)):
-        body = {"timestamp": _time(t), "frame_id": FRAME_ID, "pose": _pose(m.pose)}
-        out.append(_msg("foxglove.PoseInFrame", "/foxglove/tool_pose", body))
+        out.append(_view("/foxglove/tool_pose", PoseInFrame(timestamp=_time(t), frame_id=FRAME_ID, pose=_pose(m.pose)), t))
+        out.append(_view("/foxglove/tf", _transform(t, TOOL_FRAME, m.pose), t))
     else:
         line = _log_line(m)
         if line is not None:
             level, text = line
-            body = {
-                "timestamp": _time(t),
-                "level": LOG_LEVELS.get(level, 0),
-                "message": text,
-                "name": LOG_NAME,
-                "file": m.TYPE,
-                "line": int(event.seq) if event.seq >= 0 else 0,
-            }
-            out.append(_msg("foxglove.Log", "/foxglove/log", body))
+            lv = Log.Level.Value(level.upper()) if level in LOG_LEVELS else Log.UNKNOWN
+            body = Log(timestamp=_time(t), level=lv, message=text, name=m.TYPE)
+            out.append(_view("/foxglove/log", body, t))
     return out
+
+
+# ------------------------------------------------------------------------------------------- reading
+def decode_view(schema_name: str, schema_encoding: str, data: bytes) -> dict[str, Any]:
+    """A Foxglove view as a dict, from either encoding: Protobuf (this writer) or JSON (logs written
+    before it). Protobuf fields come back under their proto names, bytes as base64 strings and times
+    as RFC 3339 strings (``google.protobuf.json_format``); JSON as written."""
+    if schema_encoding == "protobuf":
+        cls = MESSAGE_TYPES.get(schema_name)
+        if cls is None:
+            raise ValueError(f"unknown Foxglove schema {schema_name!r}")
+        msg = cls()
+        msg.ParseFromString(data)
+        return MessageToDict(msg, preserving_proto_field_name=True, always_print_fields_with_no_presence=True)
+    if schema_encoding == "jsonschema":
+        return dict(json.loads(data))
+    raise ValueError(f"Foxglove view {schema_name!r} has an unknown schema encoding {schema_encoding!r}")
+
+
+def read_views(path: Path) -> Iterator[tuple[str, str, int, dict[str, Any]]]:
+    """``(topic, schema_name, log_time, body)`` of every ``/foxglove/...`` message of a session log
+    (either encoding), in file order. The log must have a summary (use the project's readers for a cut one)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for sch, channel, msg in reader.iter_messages(log_time_order=False):
+            if not channel.topic.startswith("/foxglove/") or sch is None:
+                continue
+            yield channel.topic, sch.name, msg.log_time, decode_view(sch.name, sch.encoding, msg.data)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import io
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -41,6 +41,11 @@ class LogError(ValueError):
     """A log file could not be read (not MCAP, unreadable, unknown or newer schema)."""
 
 
+ExtraView = tuple[str, str, bytes, bytes, int, int, str, str]
+"""A derived message the writer adds beside an event (:class:`auscultate.logs.foxglove.View`): ``(topic,
+schema_name, schema, data, log_time, publish_time, schema_encoding, message_encoding)``."""
+
+
 def topic_of(msg: type[Message] | Message) -> str:
     return f"/{msg.KIND}/{msg.TYPE}"
 
@@ -56,7 +61,7 @@ class SessionLog:
         chunk_size: int = 64 * 1024,
         flush_every_s: float = 0.5,
         monotonic: Callable[[], float] = time.monotonic,
-        extra_views: Callable[[Event], list[tuple[str, str, bytes, bytes]]] | None = None,
+        extra_views: Callable[[Event], Sequence[ExtraView]] | None = None,
         background: bool = True,
     ) -> None:
         self.path = Path(path)
@@ -94,14 +99,16 @@ class SessionLog:
         if self._dirty:
             self._flush_now()
 
-    def _channel(self, topic: str, schema_name: str, schema: bytes, encoding: str = "jsonschema") -> int:
+    def _channel(
+        self, topic: str, schema_name: str, schema: bytes, encoding: str = "jsonschema", message_encoding: str = "json"
+    ) -> int:
         cid = self._channels.get(topic)
         if cid is None:
             sid = self._schemas.get(schema_name)
             if sid is None:
                 sid = self._w.register_schema(name=schema_name, encoding=encoding, data=schema)
                 self._schemas[schema_name] = sid
-            cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            cid = self._w.register_channel(topic=topic, message_encoding=message_encoding, schema_id=sid)
             self._channels[topic] = cid
         return cid
 
@@ -128,9 +135,11 @@ class SessionLog:
         self.events_written += 1
         self._dirty = True
         if self._extra is not None:
-            for topic, schema_name, schema, payload in self._extra(ev):
-                xid = self._channel(topic, schema_name, schema)
-                self._w.add_message(channel_id=xid, log_time=ev.t_ns, publish_time=ev.t_ns, sequence=ev.seq, data=payload)
+            for topic, schema_name, schema, payload, log_time, publish_time, s_enc, m_enc in self._extra(ev):
+                xid = self._channel(topic, schema_name, schema, s_enc, m_enc)
+                self._w.add_message(
+                    channel_id=xid, log_time=log_time, publish_time=publish_time, sequence=ev.seq, data=payload
+                )
         if self._mono() - self._last_flush >= self._flush_every:
             self._flush_now()
 

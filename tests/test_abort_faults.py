@@ -155,7 +155,7 @@ def test_an_unsafe_end_says_alarm_on_the_command_line_and_exits_3(tmp_path, comp
     assert read_log(tmp_path / "cli" / "session.mcap")[-1].payload.stethoscope_off is False
     import json
 
-    from auscultate.logs.foxglove import foxglove_views
+    from auscultate.logs.foxglove import decode_view, foxglove_views
     from auscultate.logs.rerun_view import RerunMapper
 
     last_event = read_log(tmp_path / "cli" / "session.mcap")[-1]
@@ -164,8 +164,8 @@ def test_an_unsafe_end_says_alarm_on_the_command_line_and_exits_3(tmp_path, comp
     # the alarm reaches both viewers' log lines
     line = RerunMapper._event_line(last_event.payload)
     assert line is not None and last_event.payload.alarm in line[0]
-    (view,) = [v for v in foxglove_views(last_event) if v[0] == "/foxglove/log"]
-    assert last_event.payload.alarm in json.loads(view[3])["message"]
+    (view,) = [v for v in foxglove_views(last_event) if v.topic == "/foxglove/log"]
+    assert last_event.payload.alarm in decode_view(view.schema_name, view.schema_encoding, view.data)["message"]
     listing = " ".join(CliRunner().invoke(app, ["faults"]).output.split())
     assert "arm.retract_timeout" in listing and "arm.lost" in listing and "Abort" in listing
 
