@@ -455,6 +455,22 @@ def info(log: Annotated[Path, typer.Argument(help="A session.mcap.")]) -> None:
 
 
 @app.command()
+def report(
+    log: Annotated[Path, typer.Argument(help="DIR/session.mcap of a past exam.")],
+    out_file: Annotated[Path | None, typer.Option("--out", help="The HTML file to write (default: report.html beside the log).")] = None,
+) -> None:
+    """Write the clinician's report of a session: one self-contained HTML page (offline, no server)."""
+    from auscultate.replay.report import write_report
+
+    dest = out_file if out_file is not None else log.with_name("report.html")
+    _check_writable_file(dest, "--out")
+    path, rep = write_report(log, dest)
+    if rep.note:
+        err.print(f"[yellow]note:[/] {escape(rep.note)}")
+    err.print(f"wrote {path} ({rep.outcome}, {len(rep.regions)} regions, {rep.auscultations} recordings)", highlight=False)
+
+
+@app.command()
 def faults() -> None:
     """List the fault kinds that `auscultate exam --fault KIND@STATE` can inject, and what the exam does."""
     from auscultate.adapters.faults import FAULT_KINDS, FAULT_STATES
