@@ -643,10 +643,10 @@ def render_html(rep: SessionReport) -> str:
                     '<meta name="viewport" content="width=device-width, initial-scale=1">',
                     f"<title>Auscultation report: {_e(rep.patient or rep.session_id)}</title><style>{_CSS}</style></head><body>"]
     o.append(f'<h1>Auscultation report</h1><dl class="meta">'
-             f"<dt>patient (pseudonym)</dt><dd id='patient'>{_e(rep.patient or 'not recorded')}</dd>"
-             f"<dt>date</dt><dd id='date'>{_e(rep.date or 'unknown')} <small>({_e(rep.date_source)})</small></dd>"
+             f"<dt>patient (pseudonym)</dt><dd id=\"patient\">{_e(rep.patient or 'not recorded')}</dd>"
+             f"<dt>date</dt><dd id=\"date\">{_e(rep.date or 'unknown')} <small>({_e(rep.date_source)})</small></dd>"
              f"<dt>session</dt><dd>{_e(rep.session_id)}</dd>"
-             f"<dt>outcome</dt><dd id='outcome' class='outcome-{_e(rep.outcome)}'>{_e(rep.outcome)}"
+             f"<dt>outcome</dt><dd id=\"outcome\" class=\"outcome-{_e(rep.outcome)}\">{_e(rep.outcome)}"
              + (f": {_e(rep.reason)}" if rep.reason else "") + "</dd>"
              f"<dt>plan</dt><dd>{_e(', '.join(rep.plan))} (policy {_e(rep.policy)}, autonomy {_e(rep.autonomy)}, seed {_e(rep.seed)})</dd>"
              f"<dt>recordings</dt><dd>{rep.auscultations} in {len(rep.regions)} regions, exam time {rep.sim_time_s:.1f} s</dd>"
@@ -677,7 +677,7 @@ def render_html(rep: SessionReport) -> str:
             px, psr = playback(x, sr)
             held = best.held
             held_s = "-" if held is None else f"{held[1]:.1f} N (range {held[0]:.1f}-{held[2]:.1f} N, {len(best.held_n)} samples)"
-            o.append(f"<p>best recording: attempt {best.attempt}, quality <b class='q'>{_f(best.quality)}</b>"
+            o.append(f"<p>best recording: attempt {best.attempt}, quality <b class=\"q\">{_f(best.quality)}</b>"
                      + (f" [{_e(', '.join(best.flags))}]" if best.flags else "")
                      + f", force held {_e(held_s)}, press reached {_f(best.press_force_n, '{:.1f} N')}; "
                      f"{dur:.2f} s at {sr} Hz" + (f" (played at {psr} Hz, upsampled)" if psr != sr else "") + "</p>")

@@ -140,6 +140,7 @@ REQUIRED: dict[str, list[str]] = {
     "auscultate replay": [str(FIXTURE)],
     "auscultate view": [str(FIXTURE), "--save", "/tmp/never-written.rrd"],
     "auscultate info": [str(FIXTURE)],
+    "auscultate report": [str(FIXTURE), "--out", "/tmp/never-written.html"],
     "auscultate sessions": [str(FIXTURE.parent)],
     "auscultate bench": ["log"],
     "auscultate devices": ["--sim", "--listen", "tcp/127.0.0.1:7"],
@@ -336,9 +337,9 @@ def files(tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.mark.parametrize("kind", ["missing", "folder", "text", "magic", "cut100", "empty"])
-@pytest.mark.parametrize("cmd", ["replay", "view", "info"])
+@pytest.mark.parametrize("cmd", ["replay", "view", "info", "report"])
 def test_a_log_argument_that_is_not_a_log(capsys, no_long_runs, files, tmp_path, cmd, kind):
-    extra = ["--save", tmp_path / "v.rrd"] if cmd == "view" else []
+    extra = ["--save", tmp_path / "v.rrd"] if cmd == "view" else ["--out", tmp_path / "r.html"] if cmd == "report" else []
     arg = files[kind]
     if cmd == "replay" and kind == "folder":  # replay takes a folder as a library of logs (#28): one with none is refused
         arg = tmp_path
@@ -370,6 +371,11 @@ def test_exam_out_that_cannot_be_written_is_refused_first(capsys, no_long_runs, 
 def test_view_save_that_cannot_be_written_is_refused_before_the_recording_is_built(capsys, no_long_runs, tmp_path):
     for save in [*_unwritable(tmp_path)[:2], tmp_path, tmp_path / "no" / "such" / "v.rrd"]:
         refused(["view", FIXTURE, "--save", save], capsys, "--save")
+
+
+def test_report_out_that_cannot_be_written_is_refused_before_the_log_is_read(capsys, tmp_path):
+    for out in [*_unwritable(tmp_path)[:2], tmp_path, tmp_path / "no" / "such" / "r.html"]:
+        refused(["report", FIXTURE, "--out", out], capsys, "--out")
 
 
 def test_clean_sources_that_are_not_a_folder_of_wavs(capsys, no_long_runs, tmp_path, files):
