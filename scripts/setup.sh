@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything this project needs on a fresh Debian/Ubuntu machine:
-#   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself.
+#   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself;
+#   with --test also Debian's chromium (the report's browser test).
 # Usage: bash scripts/setup.sh            # runtime only
 #        bash scripts/setup.sh --test     # runtime + test/lint/train extras
 set -euo pipefail
@@ -12,6 +13,12 @@ if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
   echo "setup: installing libusb-1.0-0 (open3d needs it)" >&2
   SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
   $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
+fi
+# The report's browser test (tests/test_report.py) drives Debian's chromium through Playwright.
+if [[ -n "$EXTRAS" ]] && [[ ! -x /usr/bin/chromium ]]; then
+  echo "setup: installing chromium (the report's browser test needs it)" >&2
+  SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
+  $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq chromium >/dev/null
 fi
 PY="${PYTHON:-python3}"
 if [[ ! -x .venv/bin/python ]]; then
