@@ -155,6 +155,8 @@ def _describe(ev: Event) -> str:
             continue
         if isinstance(v, float):
             v = round(v, 3)
+        elif isinstance(v, tuple) and v and all(isinstance(x, float) for x in v):
+            v = tuple(round(x, 3) for x in v)
         s = repr(v)
         if len(s) <= 80:
             parts.append(f"{name}={s}")
@@ -163,8 +165,9 @@ def _describe(ev: Event) -> str:
 
 def _cause_of(ev: Event, events: list[Event], pos: int, by_seq: dict[int, Event]) -> str:
     """The event's ``cause`` where the log has one; else the request it answers (a reply or a fault naming
-    its request), else the last input before ``pos`` (said as such: an inference, not a logged link)."""
-    c = getattr(ev.payload, "cause", None)
+    its request), else the last input before ``pos`` (said as such: an inference, not a logged link).
+    ``cause`` is read from the envelope or the payload, whichever has it."""
+    c = getattr(ev, "cause", None) or getattr(ev.payload, "cause", None)
     if isinstance(c, int) and not isinstance(c, bool) and c > 0 and c in by_seq:
         return "caused by " + _describe(by_seq[c])
     p = ev.payload

@@ -250,3 +250,20 @@ def test_the_page_loads_without_errors_shows_every_region_and_its_recordings_pla
             assert problems == []
         finally:
             browser.close()
+
+
+def test_a_logged_cause_is_named_instead_of_the_last_input() -> None:
+    """Where an event carries ``cause`` (the seq it follows from; on the envelope or the payload), the report
+    names that event; without it, it says the last input before it, as an inference."""
+    from types import SimpleNamespace
+
+    from auscultate.replay.report import _cause_of
+
+    events = read_log(ABORTED)
+    by_seq = {e.seq: e for e in events}
+    last = len(events) - 1
+    assert events[last].type == "exam.aborted"
+    guessed = _cause_of(events[last], events, last, by_seq)
+    assert guessed.startswith("last input before it: seq 38 arm.move_result")  # the home's reply, a guess
+    linked = SimpleNamespace(cause=30, payload=events[last].payload, seq=events[last].seq)
+    assert _cause_of(linked, events, last, by_seq).startswith("caused by seq 30 operator.abort(")  # type: ignore[arg-type]
