@@ -694,6 +694,9 @@ def render_html(rep: SessionReport) -> str:
                      f'(bottom to top), 70 dB range</span><span>{dur:.1f} s</span></div>')
         else:
             o.append("<p>no recording</p>")
+        if not r.attempts:
+            o.append("<p>no attempt: the exam did not reach this region</p></section>")
+            continue
         o.append("<table><tr><th>attempt</th><th>time</th><th class=num>quality</th><th>flags</th>"
                  "<th class=num>press force</th><th>press end</th><th class=num>force held (mean)</th><th>note</th></tr>")
         for at in r.attempts:

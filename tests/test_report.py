@@ -267,3 +267,13 @@ def test_a_logged_cause_is_named_instead_of_the_last_input() -> None:
     assert guessed.startswith("last input before it: seq 38 arm.move_result")  # the home's reply, a guess
     linked = SimpleNamespace(cause=30, payload=events[last].payload, seq=events[last].seq)
     assert _cause_of(linked, events, last, by_seq).startswith("caused by seq 30 operator.abort(")  # type: ignore[arg-type]
+
+
+def test_the_date_is_the_logged_utc_start_where_the_log_has_one() -> None:
+    events = read_log(DONE)
+    meta = {**read_metadata(DONE), "exam": {**read_metadata(DONE)["exam"], "start_utc": "2026-12-18T09:30:00Z"}}
+    rep = build_report(events, meta, DONE)
+    assert (rep.date, rep.date_source) == ("2026-12-18T09:30:00Z", "logged start (UTC)")
+    assert "2026-12-18T09:30:00Z" in render_html(rep)
+    old = build_report(events, read_metadata(DONE), DONE)  # written before start times were logged
+    assert old.date.endswith("Z") and "holds no start time" in old.date_source
