@@ -26,7 +26,9 @@ the arm, and it changes or refuses requests so that the arm is never asked for m
 
 Every change is reported with ``on_action(SafetyAction(...))`` and every request that is actually sent is
 reported with ``on_command(request)`` *before* it is sent, so the exam logs the clamped command, not the
-requested one (the habit of lerobot's ``ensure_safe_goal_position``). ``stop`` is never changed, refused
+requested one (the habit of lerobot's ``ensure_safe_goal_position``). With ``on_reply`` every reply of the arm is
+reported as soon as it arrives, *before* SafeArm acts on it, so a log keeps causal order: a press reply
+over the force limit comes before the stop and the refusal it causes. ``stop`` is never changed, refused
 or serialised behind a running motion: it can be called from another thread while ``press`` blocks.
 
 :func:`check_request` is the refusing twin of SafeArm's clamps (the device server uses it: a request outside
@@ -47,7 +49,7 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -81,6 +83,8 @@ __all__ = [
     "ray_box_exit",
     "sample_violation",
 ]
+
+_M = TypeVar("_M", bound=Message)
 
 #: ISO/TS 15066:2016, Annex A, Table A.2: permissible quasi-static contact force on the chest.
 ISO_TS_15066_CHEST_QUASI_STATIC_N = 140.0
@@ -369,7 +373,8 @@ class SafeArm(Arm):
     """An :class:`Arm` that enforces :class:`SafetyLimits` on every request to ``inner`` (see module doc).
 
     ``on_action`` receives a :class:`SafetyAction` for each clamp or refusal; ``on_command`` receives each
-    request exactly as it is sent to ``inner`` (after clamping), before it is sent.
+    request exactly as it is sent to ``inner`` (after clamping), before it is sent; ``on_reply`` (optional)
+    each reply of ``inner`` as it arrives, before SafeArm checks it (a refusal of a reply comes after it).
     """
 
     def __init__(
@@ -378,12 +383,19 @@ class SafeArm(Arm):
         limits: SafetyLimits,
         on_action: Callable[[SafetyAction], None],
         on_command: Callable[[Message], None],
+        on_reply: Callable[[Message], None] | None = None,
     ) -> None:
         self.inner = inner
         self.limits = limits
         self._on_action = on_action
         self._on_command = on_command
+        self._on_reply = on_reply
         self._contact: np.ndarray | None = None
+
+    def _reply(self, r: _M) -> _M:
+        if self._on_reply is not None:
+            self._on_reply(r)
+        return r
 
     # ------------------------------------------------------------------------------- lifecycle
     def connect(self) -> None:
@@ -447,7 +459,7 @@ class SafeArm(Arm):
         sent = req.replace(v_max=v, w_max=w) if changes else req
         self._clamped(req, changes)
         self._on_command(sent)
-        return self.inner.home(sent)
+        return self._reply(self.inner.home(sent))
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
         pose = req.pose
@@ -470,7 +482,7 @@ class SafeArm(Arm):
         sent = req.replace(v_max=v, w_max=w) if changes else req
         self._clamped(req, changes)
         self._on_command(sent)
-        return self.inner.move_linear(sent)
+        return self._reply(self.inner.move_linear(sent))
 
     def press(self, req: PressRequest) -> PressResult:
         lim = self.limits
@@ -534,7 +546,7 @@ class SafeArm(Arm):
         )
         self._clamped(req, changes)
         self._on_command(sent)
-        result = self.inner.press(sent)
+        result = self._reply(self.inner.press(sent))
         self._check_press(result, f_lim)
         return result
 
@@ -569,7 +581,7 @@ class SafeArm(Arm):
         req = StopRequest(reason=reason)
         self._on_command(req)
         try:
-            self.inner.stop(req)
+            self._reply(self.inner.stop(req))
         except DeviceError as e:
             return f" (the stop failed: {e})"
         return ""
@@ -601,12 +613,12 @@ class SafeArm(Arm):
         sent = RetractRequest(direction=tuple(float(x) for x in u), distance=distance, speed=speed)  # type: ignore[arg-type]
         self._clamped(req, changes)
         self._on_command(sent)
-        return self.inner.retract(sent)
+        return self._reply(self.inner.retract(sent))
 
     def stop(self, req: StopRequest) -> Stopped:
         """Pass ``stop`` through unchanged, at once (no lock: callable while another call blocks)."""
         self._on_command(req)
-        return self.inner.stop(req)
+        return self._reply(self.inner.stop(req))
 
     def state(self) -> ArmState:
         return self.inner.state()

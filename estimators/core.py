@@ -7,6 +7,8 @@ A model file is a joblib dict ``{"format": "auscultate-quality/1", "structure", 
 
 from __future__ import annotations
 
+import hashlib
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -188,6 +190,8 @@ class QualityEstimator:
         self.pipeline = pipeline
         self.meta: dict[str, Any] = dict(meta or {})
         self.windows: WindowRule | None = WindowRule.from_meta(self.meta)
+        #: the model file it was loaded from, ``<name>@sha256:<hex>`` (``load_model``); "" when built in memory
+        self.model_id: str = ""
 
     def predict_features(self, feats: np.ndarray) -> np.ndarray:
         """Quality for rows of features, clipped to [0, 1].
@@ -331,7 +335,9 @@ def load_model(path: Path) -> QualityEstimator:
         raise ModelError(f"{path} is not an auscultate quality model (format {MODEL_FORMAT})")
     if list(payload.get("feature_names", [])) != list(FEATURE_NAMES):
         raise ModelError(f"{path} was trained on other features; retrain it with this version")
-    return QualityEstimator(payload["structure"], payload["pipeline"], payload.get("meta"))
+    est = QualityEstimator(payload["structure"], payload["pipeline"], payload.get("meta"))
+    est.model_id = f"{path.name}@sha256:{hashlib.sha256(path.read_bytes()).hexdigest()}"
+    return est
 
 
 def load_default(structure: Structure) -> QualityEstimator:

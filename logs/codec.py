@@ -283,12 +283,20 @@ def decode_wire(data: bytes, expect: type[T] | tuple[type[Message], ...] | None 
 # ---------------------------------------------------------------------------------------- envelope
 @dataclass(frozen=True, eq=False)
 class Event:
-    """The envelope: who (session), order (seq, strictly increasing), when (t_ns, injected clock)."""
+    """The envelope: who (session), order (seq, strictly increasing and causal: an event is logged after
+    everything it follows from), when (t_ns, injected clock), why (``cause``: the seq of the input or
+    decision a decision or request follows from; ``None`` for inputs, for the first event, and in logs
+    written before causes were recorded).
+
+    ``filled`` (never encoded): the payload fields that an upcaster filled in on read, which the log did
+    not hold (replay does not compare them)."""
 
     session_id: str
     seq: int
     t_ns: int
     payload: Message
+    cause: int | None = None
+    filled: tuple[str, ...] = ()
 
     @property
     def type(self) -> str:
@@ -308,18 +316,23 @@ class Event:
     __hash__ = None  # type: ignore[assignment]
 
 
+def event_dict(ev: Event) -> dict[str, Any]:
+    d: dict[str, Any] = {
+        "session_id": ev.session_id,
+        "seq": ev.seq,
+        "t_ns": ev.t_ns,
+        "type": ev.type,
+        "version": ev.version,
+        "kind": ev.kind,
+        "payload": ev.payload.to_dict(),
+    }
+    if ev.cause is not None:
+        d["cause"] = ev.cause
+    return d
+
+
 def encode_event(ev: Event) -> bytes:
-    return _dumps(
-        {
-            "session_id": ev.session_id,
-            "seq": ev.seq,
-            "t_ns": ev.t_ns,
-            "type": ev.type,
-            "version": ev.version,
-            "kind": ev.kind,
-            "payload": ev.payload.to_dict(),
-        }
-    )
+    return _dumps(event_dict(ev))
 
 
 def decode_event(data: bytes) -> Event:
@@ -333,13 +346,25 @@ def decode_event(data: bytes) -> Event:
         )
     except (KeyError, TypeError):
         raise CodecError("event lacks its envelope (session_id, seq, t_ns, type, version, payload)") from None
+    cause = obj.get("cause")
     if not (isinstance(seq, int) and isinstance(t_ns, int) and isinstance(sid, str) and isinstance(payload, dict)):
         raise CodecError("event envelope has fields of the wrong type")
-    return Event(sid, seq, t_ns, decode_dict(typ, ver, payload))
+    if cause is not None and (isinstance(cause, bool) or not isinstance(cause, int)):
+        raise CodecError("event envelope has a cause that is not a seq (integer)")
+    msg = decode_dict(typ, ver, payload)
+    filled = tuple(sorted(set(msg.to_dict()) - set(payload))) if ver != msg.VERSION else ()
+    return Event(sid, seq, t_ns, msg, cause, filled)
 
 
 # ------------------------------------------------------------------------------------- json schema
+#: the dtypes an encoded array may have (what the messages hold)
+ARRAY_DTYPES = ("f8", "f4", "f2", "i8", "i4", "i2", "i1", "u8", "u4", "u2", "u1", "b1")
+
+
 def _schema_of(hint: Any) -> dict[str, Any]:
+    """The strict JSON Schema of a field: numbers as numbers (a float may also be one of the three
+    non-finite spellings the encoder writes), fixed-length tuples as fixed-length arrays, literals as
+    enums, objects closed (``additionalProperties: false``)."""
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
@@ -352,21 +377,32 @@ def _schema_of(hint: Any) -> dict[str, Any]:
         return {
             "type": "object",
             "properties": {
-                "dtype": {"type": "string"},
-                "shape": {"type": "array", "items": {"type": "integer"}},
+                "dtype": {"enum": list(ARRAY_DTYPES)},
+                "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
                 "b64": {"type": "string", "contentEncoding": "base64"},
             },
             "required": ["dtype", "shape", "b64"],
+            "additionalProperties": False,
         }
     if isinstance(hint, type) and issubclass(hint, Message):
         return payload_schema(hint)
-    if origin in (tuple, list):
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return {"type": "array", "items": _schema_of(args[0]) if args[0] is not Any else {}}
+        return {
+            "type": "array",
+            "prefixItems": [_schema_of(a) for a in args],
+            "items": False,
+            "minItems": len(args),
+            "maxItems": len(args),
+        }
+    if origin is list:
         item = args[0] if args else Any
         return {"type": "array", "items": _schema_of(item) if item is not Any else {}}
     if origin is dict:
         return {"type": "object", "additionalProperties": _schema_of(args[1])}
     if hint is float:
-        return {"type": ["number", "string"]}
+        return {"anyOf": [{"type": "number"}, {"enum": ["NaN", "Infinity", "-Infinity"]}]}
     if hint is int:
         return {"type": "integer"}
     if hint is bool:
@@ -386,6 +422,7 @@ def payload_schema(cls: type[Message]) -> dict[str, Any]:
         "required": [
             f.name for f in fs if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         ],
+        "additionalProperties": False,
     }
 
 
@@ -398,14 +435,16 @@ def event_schema(cls: type[Message]) -> bytes:
             "type": "object",
             "properties": {
                 "session_id": {"type": "string"},
-                "seq": {"type": "integer"},
-                "t_ns": {"type": "integer"},
+                "seq": {"type": "integer", "minimum": 1},
+                "t_ns": {"type": "integer", "minimum": 0},
                 "type": {"const": cls.TYPE},
-                "version": {"type": "integer"},
+                "version": {"const": cls.VERSION},
                 "kind": {"const": cls.KIND},
+                "cause": {"type": "integer", "minimum": 1},
                 "payload": payload_schema(cls),
             },
-            "required": ["session_id", "seq", "t_ns", "type", "version", "payload"],
+            "required": ["session_id", "seq", "t_ns", "type", "version", "kind", "payload"],
+            "additionalProperties": False,
         }
     )
 

@@ -21,7 +21,7 @@ from typing import Any, Literal
 import numpy as np
 
 from auscultate.logs.codec import Message, message, register_upcaster
-from auscultate.logs.vocabulary import Side, Structure
+from auscultate.logs.vocabulary import Side, StateName, Structure
 
 Pose7 = tuple[float, float, float, float, float, float, float]
 Vec3 = tuple[float, float, float]
@@ -124,6 +124,29 @@ class ArmState(Message):
     t_ns: int = 0  # sample time on the device's clock (the watchdog checks its age)
 
 
+@message("arm.wrench_history", 1, "input")
+class WrenchHistory(Message):
+    """The arm's state stream as the exam received it during one step (``phase``: a press, the hold while
+    recording, a retract), decimated to blocks of ``block_s`` (50 Hz by default) so that no peak is lost:
+    per block its start time ``t_s`` (s, the exam's clock), the number of samples ``n``, the force
+    magnitude ``|F|`` (N) as its minimum, maximum and mean, the mean wrench (Fx, Fy, Fz, Tx, Ty, Tz) and
+    the tool pose of the block's last sample. ``samples``: every sample received; ``peak_n`` the largest
+    ``|F|`` of them (also the largest block maximum)."""
+
+    phase: Literal["press", "record", "retract"]
+    block_s: float
+    samples: int
+    peak_n: float
+    t_s: np.ndarray  # (K,) float64
+    n: np.ndarray  # (K,) int32
+    force_min: np.ndarray  # (K,) float32
+    force_max: np.ndarray  # (K,) float32
+    force_mean: np.ndarray  # (K,) float32
+    wrench: np.ndarray  # (K, 6) float32
+    pose: np.ndarray  # (K, 7) float32
+    in_contact: np.ndarray  # (K,) bool: any sample of the block in contact
+
+
 @message("camera.point_cloud", 1, "input")
 class PointCloud(Message):
     """A depth scan in the robot base frame (metres)."""
@@ -203,15 +226,15 @@ class ExamStarted(Message):
 @message("exam.transition", 1, "decision")
 class Transition(Message):
     trigger: str
-    source: str
-    dest: str
+    source: StateName
+    dest: StateName
     phase: str = ""  # e.g. "front:heart"
 
 
 @message("exam.trigger_rejected", 1, "decision")
 class TriggerRejected(Message):
     trigger: str
-    state: str
+    state: StateName
     error: str
 
 
@@ -267,12 +290,14 @@ class ApproachPlanned(Message):
     detail: str = ""
 
 
-@message("exam.quality_estimated", 3, "decision")
+@message("exam.quality_estimated", 4, "decision")
 class QualityEstimated(Message):
     """One recording's estimate. ``side`` (version 3): the side of the body it was recorded on.
     ``windows``: each window's score in time order when the estimator scores by windows (the heart
     model: 3 s windows, the quality is their lower quartile; version 2); ``features``: the whole
-    recording's, or with windows each feature's median over them."""
+    recording's, or with windows each feature's median over them. ``model`` (version 4): the model that
+    scored it, ``<file name>@sha256:<hex>`` of its model file (the metadata's ``provenance`` lists
+    them); empty when unknown (a log written before version 4, or an estimator without a file)."""
 
     structure: Structure
     side: Side
@@ -283,9 +308,11 @@ class QualityEstimated(Message):
     flags: tuple[str, ...]
     features: dict[str, float]
     windows: tuple[float, ...] = ()
+    model: str = ""
 
 
 register_upcaster("exam.quality_estimated", 1, lambda d: {**d, "windows": []})
+register_upcaster("exam.quality_estimated", 3, lambda d: {**d, "model": ""})
 
 
 def _quality_side_from_region(d: dict[str, Any]) -> dict[str, Any]:
@@ -350,7 +377,7 @@ class ExamAborted(Message):
     because the stethoscope may still be on the patient."""
 
     reason: str
-    state: str
+    state: StateName
     stethoscope_off: bool
     homed: bool
     alarm: str = ""

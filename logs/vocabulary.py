@@ -71,5 +71,11 @@ class State(StrEnum):
     Abort = "Abort"
 
 
+StateName = Literal[
+    "Idle", "Scan", "Register", "Review", "Plan", "SelectLocation", "Approach", "Press", "Record", "Estimate",
+    "Retract", "Update", "Done", "Abort",
+]
+"""A state's name as a message field holds it (a JSON string enum); a test checks it against :class:`State`."""
+
 #: the states an exam ends in
 TERMINAL: frozenset[State] = frozenset({State.Done, State.Abort})

@@ -43,7 +43,7 @@ from auscultate.adapters.contracts import (
     Stethoscope,
 )
 from auscultate.logs import messages as m
-from auscultate.logs.codec import Event, Message, encode_event, encode_payload
+from auscultate.logs.codec import Event, Message, encode_event, encode_payload, event_dict
 from auscultate.logs.mcap_log import LogError, ReadReport, read_log
 from auscultate.statemachine.config import ExamConfig, config_from_json, load_config
 from auscultate.statemachine.exam import Components, Exam
@@ -148,9 +148,13 @@ class ReplayLog:
         self.pairs: dict[str, deque[tuple[Event, Event]]] = defaultdict(deque)
         self.operator: dict[int, Event] = {}
         self.states: deque[Event] = deque()
+        self.histories: dict[int, m.WrenchHistory] = {}  # seq -> the force history logged there
         pending: Event | None = None
         for ev in events:
             p = ev.payload
+            if isinstance(p, m.WrenchHistory):
+                self.histories[ev.seq] = p
+                continue
             if isinstance(p, m.ArmState) or (isinstance(p, m.DeviceFault) and p.request == "arm.state"):
                 self.states.append(ev)
                 continue
@@ -225,6 +229,11 @@ class _ReplayArm(Arm):
 
     def stop(self, req: m.StopRequest) -> m.Stopped:
         return self.log.answer("arm", req)  # type: ignore[no-any-return]
+
+    def wrench_history(self, phase: str) -> m.WrenchHistory | None:
+        """The force history the log holds at the seq the exam is at (none where the live exam logged none)."""
+        h = self.log.histories.get(self.log.next_seq())
+        return h if h is not None and h.phase == phase else None
 
     def state(self) -> m.ArmState:
         if not self.log.states:
@@ -334,15 +343,37 @@ def _diff(a: Event | None, b: Event | None) -> str:
 
 def _neutral_config(ev: Event) -> Event:
     if isinstance(ev.payload, m.ExamStarted):
-        return Event(ev.session_id, ev.seq, ev.t_ns, ev.payload.replace(config_sha256=""))
+        return Event(ev.session_id, ev.seq, ev.t_ns, ev.payload.replace(config_sha256=""), ev.cause, ev.filled)
     return ev
+
+
+def _as_logged(logged: Event, new: Event) -> bytes:
+    """The re-run's event as the logged one's writer would have written it: without a cause where the
+    log has none (written before causes were recorded), without the fields an upcaster filled in."""
+    d = event_dict(new)
+    if logged.cause is None:
+        d.pop("cause", None)
+    if logged.filled:
+        d["payload"] = {k: v for k, v in d["payload"].items() if k not in logged.filled}
+    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False).encode() if (
+        logged.cause is None or logged.filled
+    ) else encode_event(new)
+
+
+def _logged_bytes(ev: Event) -> bytes:
+    if not ev.filled:
+        return encode_event(ev)
+    d = event_dict(ev)
+    d["payload"] = {k: v for k, v in d["payload"].items() if k not in ev.filled}
+    return json.dumps(d, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
 
 
 def compare(logged: Sequence[Event], new: Sequence[Event], stop_at_first: bool, rep: ReplayReport,
             changed_config: bool = False) -> None:
     """Compare decisions and commands in order, floats to within ``rep.tolerance`` (module docstring).
     Under a deliberately changed protocol, the config hash in ``exam.started`` is expected to differ and
-    is not reported."""
+    is not reported. A log written by an older version is compared on what it holds (see
+    :func:`_as_logged`)."""
     a = [e for e in logged if e.kind in COMPARED_KINDS]
     b = [e for e in new if e.kind in COMPARED_KINDS]
     if changed_config:
@@ -351,7 +382,7 @@ def compare(logged: Sequence[Event], new: Sequence[Event], stop_at_first: bool, 
     n = min(len(a), len(b))
     for i in range(n):
         ea, eb = a[i], b[i]
-        ba, bb = encode_event(ea), encode_event(eb)
+        ba, bb = _logged_bytes(ea), _as_logged(ea, eb)
         same, rel = (True, 0.0) if ba == bb else (False, math.inf)
         if not same and rep.tolerance > 0:
             same, rel = json_close(json.loads(ba), json.loads(bb), rep.tolerance)

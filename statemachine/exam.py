@@ -21,6 +21,7 @@ devices are injected.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, TypeVar
@@ -136,6 +137,8 @@ class Attempt:
     audio: m.Audio | None = None
     quality: m.QualityEstimated | None = None
     rerecords: int = 0  # recordings taken again (a failed or flagged take)
+    audio_seq: int | None = None  # the seq of the recording (the cause of its estimate)
+    quality_seq: int | None = None  # the seq of the estimate (the cause of the posterior that uses it)
 
 
 @dataclass
@@ -174,16 +177,27 @@ class Exam(ExamModel):
         self.on_event = on_event
         self.xs = ExamState()
         self._seq = 0
+        #: the seq of the latest input or decision (not a note, not a request): what the next decision or
+        #: request follows from, unless it names its cause (see :meth:`emit`)
+        self._ctx: int | None = None
+        #: the arm's latest replies and their seqs (a refusal of a reply names it as its cause)
+        self._arm_replies: deque[tuple[Message, int]] = deque(maxlen=4)
         from auscultate.adapters.safety import SafeArm, SafetyLimits, StreamWatch, Watchdog
+        from auscultate.logs.history import WrenchRecorder
 
         limits = SafetyLimits.from_config(cfg)
-        #: every arm command goes through the safety layer, which logs what it actually sends
+        #: every arm command goes through the safety layer, which logs what it actually sends, and every
+        #: reply as it arrives (before the safety layer acts on it: causal order)
         self.arm = SafeArm(
-            _PoseTracker(devices.arm), limits, on_action=self._emit_none, on_command=self._emit_none
+            _PoseTracker(devices.arm), limits, on_action=self._emit_action, on_command=self._emit_none,
+            on_reply=self._emit_arm_reply,
         )
         #: every arm state sample is checked against the limits (force, workspace); see _check_watch
         self.watch = StreamWatch(limits)
         devices.arm.subscribe(self.watch.feed)
+        #: the force history through each press, recording and retract (logged as arm.wrench_history)
+        self.recorder = WrenchRecorder()
+        devices.arm.subscribe(self.recorder.feed)
         if devices.interrupt is not None:  # calls block in real time: a bad sample cuts them short at once
             devices.arm.watch(StreamWatch(limits, on_trip=devices.interrupt).feed)
         #: the wrench stream must keep coming while in contact (sample times of the exam's clock)
@@ -220,9 +234,18 @@ class Exam(ExamModel):
     def phase_name(self) -> str:
         return str(Phase(self.phase.side, self.phase.structure))
 
-    def emit(self, payload: Message) -> Event:
+    def emit(self, payload: Message, cause: int | None = None) -> Event:
+        """Log ``payload`` as the next event. A decision or request carries ``cause``: the seq it follows
+        from, by default the latest input or decision before it (notes and requests are effects, never
+        causes by default), so every cause precedes its effect."""
         self._seq += 1
-        ev = Event(self.session_id, self._seq, self.clock.now_ns(), payload)
+        if payload.KIND == "input":
+            cause = None
+        elif cause is None:
+            cause = self._ctx
+        ev = Event(self.session_id, self._seq, self.clock.now_ns(), payload, cause)
+        if payload.KIND != "request" and not isinstance(payload, m.Note | m.WrenchHistory):
+            self._ctx = ev.seq
         apply(self.xs, ev)
         if self.on_event is not None:
             self.on_event(ev)
@@ -240,6 +263,22 @@ class Exam(ExamModel):
 
     def _emit_none(self, payload: Message) -> None:
         self.emit(payload)
+
+    def _emit_arm_reply(self, payload: Message) -> None:
+        self._arm_replies.append((payload, self.emit(payload).seq))
+
+    def _emit_action(self, payload: m.SafetyAction) -> None:
+        """A safety action; one about an arm reply (a press over the force limit) names that reply."""
+        seqs = [seq for r, seq in self._arm_replies if r.TYPE == payload.request]
+        self.emit(payload, cause=seqs[-1] if seqs else None)
+
+    def _history(self, phase: Literal["press", "record", "retract"]) -> None:
+        """Log the arm's state stream since the recorder's start as one ``arm.wrench_history`` input (none
+        when no sample came). Replay answers it from the log (``wrench_history`` of its arm)."""
+        logged = getattr(self.devices.arm, "wrench_history", None)
+        h = logged(phase) if callable(logged) else self.recorder.drain(phase)
+        if h is not None:
+            self.emit(h)
 
     def note(self, text: str, level: Literal["debug", "info", "warning", "error"] = "info") -> None:
         self.emit(m.Note(level=level, text=text))
@@ -263,7 +302,8 @@ class Exam(ExamModel):
             reply = fn(req)
         except DeviceError as e:
             result = getattr(e, "result", None)
-            if isinstance(result, Message):  # e.g. the press trace that tripped the force limit
+            logged = any(r is result for r, _ in self._arm_replies)
+            if isinstance(result, Message) and not logged:  # e.g. a press trace a device refused
                 self.emit(result)
             self.emit(
                 m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE)
@@ -273,7 +313,8 @@ class Exam(ExamModel):
                 self.emit(m.SafetyAction(action="watchdog", detail=f"arm state stream: {e.detail}", request=req.TYPE))
                 raise ExamAbort(f"stream watch: {e.detail}") from None
             raise
-        self.emit(reply)
+        if device != "arm":  # the arm's replies are logged by the safety layer as they arrive
+            self.emit(reply)
         self._check_watch()
         return reply
 
@@ -467,12 +508,16 @@ class Exam(ExamModel):
         start = getattr(self.arm.inner, "pose", None)  # the last pose the arm reported (_PoseTracker)
         failure = ""
         for attempt in (1, 2):
+            self.recorder.start()
             try:
-                r = self._call(
-                    "arm",
-                    self.arm.retract,
-                    m.RetractRequest(direction=normal, distance=dist, speed=self.cfg.motion.v_max),
-                )
+                try:
+                    r = self._call(
+                        "arm",
+                        self.arm.retract,
+                        m.RetractRequest(direction=normal, distance=dist, speed=self.cfg.motion.v_max),
+                    )
+                finally:
+                    self._history("retract")
                 if r.ok:
                     return True, "", True
                 failure = f"the arm reported the retract not done: {r.detail}"
@@ -804,8 +849,12 @@ class Exam(ExamModel):
             max_travel=mc.approach_distance_m + sc.travel_past_surface_m,
             hold_s=mc.hold_s,
         )
+        self.recorder.start()
         try:
-            r: m.PressResult = self._call("arm", self.arm.press, req)
+            try:
+                r: m.PressResult = self._call("arm", self.arm.press, req)
+            finally:
+                self._history("press")
         except DeviceError as e:
             if e.kind not in ("unreachable", "workspace"):
                 raise
@@ -843,12 +892,17 @@ class Exam(ExamModel):
 
     def _do_Record(self) -> Trigger | None:
         rc, at = self.cfg.recording, self._at
+        self.recorder.start()
         try:
-            at.audio = self._call(
-                "stethoscope",
-                self.devices.stethoscope.record,
-                m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),
-            )
+            try:
+                at.audio = self._call(
+                    "stethoscope",
+                    self.devices.stethoscope.record,
+                    m.RecordRequest(seconds=rc.seconds, structure=self.phase.structure),
+                )
+                at.audio_seq = self._seq
+            finally:
+                self._history("record")
         except DeviceError as e:
             if e.kind in ("malformed", "timeout") and at.rerecords < rc.rerecord_silent:
                 at.rerecords += 1
@@ -883,8 +937,10 @@ class Exam(ExamModel):
             flags=flags,
             features={k: float(v) for k, v in feats.items()},
             windows=wins,
+            model=str(getattr(self.comp.estimators[ph.structure], "model_id", "")),
         )
-        self.emit(at.quality)
+        self.emit(at.quality, cause=at.audio_seq)
+        at.quality_seq = self._seq
         key = self.xs.region_key(ph.structure, ph.side, at.sel.region)
         if key not in self._best_audio or q > self._best_audio[key][0]:
             self._best_audio[key] = (q, a)
@@ -895,11 +951,15 @@ class Exam(ExamModel):
         at = self._at
         travel = at.press.travel_m if at.press is not None else 0.0
         if travel > 0.0:  # a press refused before moving left nothing to retract
-            self._call(
-                "arm",
-                self.arm.retract,
-                m.RetractRequest(direction=_vec(at.normal), distance=travel, speed=mc.v_max),
-            )
+            self.recorder.start()
+            try:
+                self._call(
+                    "arm",
+                    self.arm.retract,
+                    m.RetractRequest(direction=_vec(at.normal), distance=travel, speed=mc.v_max),
+                )
+            finally:
+                self._history("retract")
         return "retracted"
 
     def _do_Update(self) -> Trigger | None:
@@ -920,7 +980,8 @@ class Exam(ExamModel):
                 mean=np.asarray(mean, np.float64),
                 std=np.asarray(std, np.float64),
                 observed=observed,
-            )
+            ),
+            cause=at.quality_seq if at.quality is not None else None,
         )
         at.audio, at.quality, at.press = None, None, None
         return "updated"

@@ -138,6 +138,7 @@ class SimArm(Arm):
         self._device_id = device_id
         self._rng = world.rngs["arm"]
         self._callbacks: list[Callable[[ArmState], None]] = []
+        world.hold_listeners.append(self._stream_hold)
         #: the controller's own indentation limit (``configure_safety``); None: none (in-process default)
         self.max_depth_m: float | None = None
 
@@ -175,6 +176,16 @@ class SimArm(Arm):
     def state(self) -> ArmState:
         w = self.world
         return self._state(w.joints, w.tool_pose, w.force_n, w.in_contact)
+
+    def _stream_hold(self, t0_ns: int, seconds: float) -> None:
+        """The state stream while the arm holds still (a recording): one sample every 1/STREAM_HZ s of
+        the hold, each the held state (the impedance controller keeps the force it reached)."""
+        if not self._callbacks:
+            return
+        st = self.state()
+        n = int(seconds * STREAM_HZ + 1e-9)
+        for k in range(1, n + 1):
+            self._emit(st.replace(t_ns=t0_ns + int(round(k * 1e9 / STREAM_HZ))))
 
     # ----------------------------------------------------------------------------------- moves
     def _check_limits(self, v_max: float, w_max: float) -> tuple[float, float]:

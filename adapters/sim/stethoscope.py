@@ -121,7 +121,7 @@ class SimStethoscope(Stethoscope):
             )
         except SoundSynthesisError as e:
             raise DeviceFault("stethoscope", str(e), kind="synthesis") from None
-        w.advance(float(sec))
+        w.hold(float(sec))  # the arm holds the stethoscope meanwhile (its state stream goes on)
         return Audio(
             samples=x, sample_rate=self.sample_rate, device_id=self._device_id, structure=req.structure
         )

@@ -12,6 +12,7 @@ Contact geometry uses Open3D's ``RaycastingScene`` on the patient mesh posed in 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,6 +65,8 @@ class SimWorld:
         self.contact_normal: np.ndarray | None = None
         self.device_work_s = 0.0
         self._scenes: dict[str, object] = {}
+        #: called after each :meth:`hold` with (start ns, seconds): the simulated arm streams its state
+        self.hold_listeners: list[Callable[[int, float], None]] = []
 
     @classmethod
     def generate(cls, seed: int, clock: SimClock, bmi: float | None = None) -> SimWorld:
@@ -91,6 +94,14 @@ class SimWorld:
         """Advance the simulated clock by device work ``seconds`` (and count it)."""
         self.clock.advance(seconds)
         self.device_work_s += float(seconds)
+
+    def hold(self, seconds: float) -> None:
+        """Advance the clock by ``seconds`` in which the arm holds still (a recording): the arm's state
+        stream goes on meanwhile (:attr:`hold_listeners` get the start time and the duration)."""
+        t0 = self.clock.now_ns()
+        self.advance(seconds)
+        for cb in list(self.hold_listeners):
+            cb(t0, float(seconds))
 
     @property
     def sim_time_s(self) -> float:
