@@ -385,7 +385,7 @@ def sessions(
     folder: Annotated[Path, typer.Argument(help="A library of session logs (searched for *.mcap, recursively).")],
     json_out: Annotated[bool, typer.Option("--json", help="One JSON line per session.")] = False,
 ) -> None:
-    """The library's index: one line per session log (id, written, patient, outcome, exam time, auscultations, lowest best quality), read from each log's summary and last records."""
+    """The library's index: one line per session log (id, start in UTC, patient, outcome, exam time, auscultations, lowest best quality), read from each log's summary and last records. A log without a recorded start (an older log) shows the time its file was written, marked (file)."""
     from auscultate.replay.sessions import find_logs, read_entry
 
     if not folder.is_dir():
@@ -394,7 +394,7 @@ def sessions(
     logs = find_logs(folder)
     if not logs:
         fail(f"{folder}: the folder holds no .mcap log")
-    cols = ("session", "written_utc", "patient", "outcome", "exam_s", "auscultations", "lowest_best_q", "log")
+    cols = ("session", "start_utc", "patient", "outcome", "exam_s", "auscultations", "lowest_best_q", "log")
     if not json_out:
         print("\t".join(cols))
     for p in logs:  # one line per session as it is read (a plain, tab-separated line: for grep, cut, awk)
@@ -403,7 +403,8 @@ def sessions(
             print(json.dumps(e.to_dict(), sort_keys=True))
             continue
         outcome = e.outcome + (f" ({e.note})" if e.note else "") + (f": {e.reason}" if e.reason else "")
-        print("\t".join((e.session_id or "-", e.written or "-", e.patient or "-", outcome,
+        start = e.started or (f"{e.written} (file)" if e.written else "-")
+        print("\t".join((e.session_id or "-", start, e.patient or "-", outcome,
                          "-" if e.duration_s is None else f"{e.duration_s:.1f}",
                          "-" if e.auscultations is None else str(e.auscultations),
                          "-" if e.lowest_best_quality is None else f"{e.lowest_best_quality:.3f}", e.log)))
@@ -429,7 +430,9 @@ def view(
     from auscultate.logs.rerun_view import RerunSinkError
 
     try:
-        summary = build_recording(events, save=save, spawn=save is None)
+        summary = build_recording(
+            events, save=save, spawn=save is None, start_utc=rep.metadata.get("session", {}).get("start_utc")
+        )
     except RerunSinkError as e:
         fail(f"{e} (on a machine without a display, use --save FILE.rrd)")
     if save is not None:

@@ -87,9 +87,9 @@ def loop_overhead() -> dict[str, Any]:
         times: list[float] = []
         orig = exam.emit
 
-        def timed(payload: m.Message) -> Event:
+        def timed(payload: m.Message, cause: int | None = None) -> Event:
             t0 = time.perf_counter()
-            ev = orig(payload)
+            ev = orig(payload, cause)
             times.append(time.perf_counter() - t0)
             return ev
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from auscultate.logs.vocabulary import Phase
+from auscultate.logs.vocabulary import Phase, state_name
 from auscultate.statemachine.machine import STATES as _MACHINE_STATES
 
 _REPO = Path(__file__).resolve().parents[1]
@@ -108,7 +108,7 @@ class _Log:
         self.t_ns += int(round(seconds * 1e9))
 
     def go(self, trigger: str, dest: str, phase: str = "") -> None:
-        self.emit(Transition(trigger=trigger, source=self.state, dest=dest, phase=phase))
+        self.emit(Transition(trigger=trigger, source=state_name(self.state), dest=state_name(dest), phase=phase))
         self.state = dest
 
 

@@ -8,7 +8,6 @@ A model file is a joblib dict ``{"format": "auscultate-quality/1", "structure", 
 from __future__ import annotations
 
 import hashlib
-
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any

@@ -70,6 +70,7 @@ class RerunSink:
         on_error: Callable[[str], None] | None = None,
         queue_size: int = 4096,
         close_timeout_s: float = 15.0,
+        start_utc: str | None = None,
     ) -> None:
         if mode not in ("spawn", "connect", "save", "none"):
             raise RerunSinkConfigError(f"unknown Rerun mode {mode!r}: use one of spawn, connect, save, none")
@@ -81,6 +82,7 @@ class RerunSink:
             raise RerunSinkConfigError(f"queue_size must be at least 1, got {queue_size}")
         self.mode: Mode = mode
         self.session_id = session_id
+        self.start_utc = start_utc  # the session's start (ISO 8601 UTC): the recording's start time
         self.path = Path(path) if path is not None else None
         self.url = url
         self.strict = strict
@@ -129,7 +131,7 @@ class RerunSink:
     # ---------------------------------------------------------------------------------- backend
     def _open(self) -> None:
         try:
-            rec = new_stream(self.session_id)
+            rec = new_stream(self.session_id, self.start_utc)
             bp = blueprint()
             if self.mode == "save":
                 assert self.path is not None

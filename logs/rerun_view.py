@@ -5,7 +5,8 @@ sink (:class:`auscultate.logs.rerun_sink.RerunSink`, fed by the exam's ``emit`` 
 build from a log (:func:`build_recording`, for ``auscultate view``).
 
 Recording: an explicit ``rr.RecordingStream("auscultate", recording_id=session_id)`` (no global
-recording), two timelines -- ``seq`` (sequence, the event's ``seq``) and ``sim_time`` (duration, the
+recording) whose start time is the session's start in UTC from the log's metadata (``session.start_utc``,
+read once from the wall clock when the exam started, live and rebuilt alike), two timelines -- ``seq`` (sequence, the event's ``seq``) and ``sim_time`` (duration, the
 event's ``t_ns`` from the exam's injected clock). Rerun's own wall-clock timelines (``log_time``,
 ``log_tick``) are switched off, so nothing here reads the wall clock.
 
@@ -44,6 +45,9 @@ sanitised to ``[A-Za-z0-9_-]``):
 ``audio/spectrogram``                       Audio: log-magnitude spectrogram image, one per recording
 ``quality/{phase}/{region}``                QualityEstimated: quality per attempt
 ``arm/wrench_force``                        ArmState: |F| at the tool
+``arm/force_history/{min,max,mean}``        WrenchHistory: the force magnitude held through each
+                                            press, recording and retract, per 20 ms block (min, max
+                                            and mean of the block's samples), in ``sim_time``
 ``state/machine``                           Transition: StateChange (state timeline view)
 ``log/state``                               Transition: text line
 ``log/quality``                             QualityEstimated: text line (region, attempt, flags)
@@ -99,7 +103,9 @@ from auscultate.logs.messages import (
     Stopped,
     Transition,
     TriggerRejected,
+    WrenchHistory,
 )
+from auscultate.logs.provenance import parse_iso_utc
 from auscultate.logs.signals import audio_envelope, colormap, spectrogram_image, wav_bytes
 from auscultate.logs.vocabulary import Phase
 
@@ -282,6 +288,7 @@ class RerunMapper:
             MoveResult: self._tool,
             Stopped: self._tool,
             ArmState: self._arm_state,
+            WrenchHistory: self._history,
         }
 
     # ---------------------------------------------------------------------------------- plumbing
@@ -629,6 +636,20 @@ class RerunMapper:
             rr.Scalars([float(np.linalg.norm(np.asarray(m.wrench[:3], dtype=np.float64)))]),
         )
 
+    def _history(self, ev: Event, m: WrenchHistory) -> None:
+        t = np.asarray(m.t_s, dtype=np.float64).ravel()
+        k = min(len(t), len(m.force_min), len(m.force_max), len(m.force_mean))
+        colors = {"min": (90, 170, 90), "max": (200, 40, 40), "mean": (40, 40, 40)}
+        for name, arr in (("min", m.force_min), ("max", m.force_max), ("mean", m.force_mean)):
+            path = f"arm/force_history/{name}"
+            self._static(path, rr.SeriesLines(names=[f"|F| {name} per block (N)"], colors=[colors[name]]))
+            self._columns(path, 0, t[:k], ev.seq, rr.Scalars.columns(scalars=np.asarray(arr, np.float64)[:k]))
+        self._text(
+            "log/events",
+            f"force history of the {m.phase}: {m.samples} samples, peak {m.peak_n:.2f} N",
+            rr.TextLogLevel.DEBUG,
+        )
+
     def summary(self, session_id: str, path: Path | None) -> RecordingSummary:
         return RecordingSummary(
             session_id=session_id,
@@ -657,21 +678,28 @@ def spawn_viewer(rec: rr.RecordingStream, bp: rrb.Blueprint | None, connect: boo
         ) from None
 
 
-def new_stream(session_id: str) -> rr.RecordingStream:
-    """Explicit stream, no wall-clock timelines (``log_time``/``log_tick``) and no default recording."""
+def new_stream(session_id: str, start_utc: str | None = None) -> rr.RecordingStream:
+    """Explicit stream, no wall-clock timelines (``log_time``/``log_tick``) and no default recording;
+    its start time is ``start_utc`` (the log's ``session.start_utc``) when given."""
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=session_id)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
+    t = parse_iso_utc(start_utc) if start_utc else None
+    if t is not None:
+        rec.send_recording_start_time_nanos(int(t.timestamp()) * 1_000_000_000 + t.microsecond * 1000)
     return rec
 
 
 
 # ------------------------------------------------------------------------------------------- offline
-def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool = False) -> RecordingSummary:
+def build_recording(
+    events: Iterable[Event], *, save: Path | None, spawn: bool = False, start_utc: str | None = None
+) -> RecordingSummary:
     """The recording of a logged session (``auscultate view``): the same mapping as the live sink.
 
     ``save`` writes an ``.rrd`` there; ``spawn`` opens a viewer; with neither, the recording is built
-    in memory (useful to count). The recording id is the session id of the first event. Returns rows
+    in memory (useful to count). The recording id is the session id of the first event, its start time
+    ``start_utc`` (the log's ``session.start_utc``, as the live sink had it). Returns rows
     per entity path. Raises :class:`RerunSinkConfigError` for an empty log and
     :class:`RerunSinkError` when ``spawn`` finds no viewer to start or the recording cannot be
     delivered (a viewer that cannot open a window, headless, never takes it).
@@ -680,7 +708,7 @@ def build_recording(events: Iterable[Event], *, save: Path | None, spawn: bool =
     first = next(it, None)
     if first is None:
         raise RerunSinkConfigError("the log holds no events: nothing to view (is it the right file?)")
-    rec = new_stream(first.session_id)
+    rec = new_stream(first.session_id, start_utc)
     phases: tuple[str, ...] = DEFAULT_PHASES
     if isinstance(first.payload, ExamStarted) and first.payload.plan:
         phases = tuple(first.payload.plan)

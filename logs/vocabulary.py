@@ -76,6 +76,15 @@ StateName = Literal[
     "Retract", "Update", "Done", "Abort",
 ]
 """A state's name as a message field holds it (a JSON string enum); a test checks it against :class:`State`."""
+STATE_NAMES: tuple[StateName, ...] = get_args(StateName)
+
+
+def state_name(text: str) -> StateName:
+    """``text`` as a :data:`StateName`; ``ValueError`` when it names no state."""
+    for s in STATE_NAMES:
+        if s == text:
+            return s
+    raise ValueError(f"{text!r} is not a state of the exam machine (one of {', '.join(STATE_NAMES)})")
 
 #: the states an exam ends in
 TERMINAL: frozenset[State] = frozenset({State.Done, State.Abort})

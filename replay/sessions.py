@@ -7,9 +7,10 @@ exam's last records (``exam.done``, ``exam.aborted``, ``exam.region_done``) are 
 the chunk index. Nothing else is decompressed (the point clouds and recordings that make up most of
 a log are skipped). A log cut short (no summary) is read record by record instead, and says so.
 
-``start``: the exam itself never reads the wall clock (replay is deterministic), so a log holds no
-wall-clock start time; the index gives the time the file was last written (UTC, from the file system)
-as ``written`` and the simulated exam time as ``duration_s``.
+``started``: the session's start in UTC (ISO 8601) and ``host``, from the ``session`` metadata record
+(read once from the wall clock by the runner when the exam started; the exam itself never reads it, so
+replay stays deterministic). A log written before that record existed has none; ``written`` is the time
+the file was last written (UTC, from the file system), and ``duration_s`` the simulated exam time.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ class SessionEntry:
     log: str
     session_id: str = ""
     written: str = ""
+    started: str = ""  # the session's start, UTC ISO 8601, from the log's metadata ("" in older logs)
+    host: str = ""
     patient: str = ""
     outcome: str = ""  # done, aborted, incomplete (neither: the exam was cut short), unreadable
     duration_s: float | None = None
@@ -91,14 +94,18 @@ def _exam_metadata(e: SessionEntry, md: dict[str, str]) -> None:
     e.patient = md.get("patient", "")
 
 
+def _session_metadata(e: SessionEntry, md: dict[str, str]) -> None:
+    e.started = md.get("start_utc", "")
+    e.host = md.get("host", "")
+
+
 def _from_summary(e: SessionEntry, f: Any, summary: Any) -> None:
     for mi in summary.metadata_indexes:
-        if mi.name == "exam":
+        if mi.name in ("exam", "session"):
             f.seek(mi.offset)
             rec = next(StreamReader(f, skip_magic=True, validate_crcs=False).records)
             if isinstance(rec, Metadata):
-                _exam_metadata(e, dict(rec.metadata))
-            break
+                (_exam_metadata if mi.name == "exam" else _session_metadata)(e, dict(rec.metadata))
     topics = {c.id: c.topic for c in summary.channels.values()}
     counts: dict[str, int] = {}
     if summary.statistics is not None:
@@ -144,6 +151,8 @@ def _from_records(e: SessionEntry, records: Iterable[Any]) -> None:
                 channels[rec.id] = rec.topic
             elif isinstance(rec, Metadata) and rec.name == "exam":
                 _exam_metadata(e, dict(rec.metadata))
+            elif isinstance(rec, Metadata) and rec.name == "session":
+                _session_metadata(e, dict(rec.metadata))
             elif isinstance(rec, McapMessage):
                 end = max(end, rec.log_time)
                 t = channels.get(rec.channel_id)

@@ -31,7 +31,7 @@ import numpy as np
 from auscultate.adapters.contracts import Arm, Clock, DeviceError, Devices, OperatorInput
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message
-from auscultate.logs.vocabulary import Phase, Side, State, Structure
+from auscultate.logs.vocabulary import Phase, Side, State, Structure, state_name
 from auscultate.statemachine.config import ExamConfig
 from auscultate.statemachine.machine import TERMINAL, ExamMachine, ExamModel, InvalidTrigger, Trigger
 from auscultate.statemachine.state import ExamState, apply
@@ -284,13 +284,15 @@ class Exam(ExamModel):
         self.emit(m.Note(level=level, text=text))
 
     def _on_transition(self, trigger: str, source: str, dest: str) -> None:
-        self.emit(m.Transition(trigger=trigger, source=source, dest=dest, phase=self.phase_name))
+        self.emit(
+            m.Transition(trigger=trigger, source=state_name(source), dest=state_name(dest), phase=self.phase_name)
+        )
 
     def fire(self, trigger: Trigger) -> None:
         try:
             self.machine.fire(trigger)
         except InvalidTrigger as e:
-            self.emit(m.TriggerRejected(trigger=trigger, state=e.state, error=str(e)))
+            self.emit(m.TriggerRejected(trigger=trigger, state=state_name(e.state), error=str(e)))
             raise
 
     def _call(self, device: str, fn: Callable[[Any], Message], req: Message) -> Any:
@@ -497,7 +499,7 @@ class Exam(ExamModel):
                 self.note(f"abort: the alarm could not be shown to the operator ({e.__class__.__name__}: {e})", "error")
         self.emit(
             m.ExamAborted(
-                reason=reason, state=from_state, stethoscope_off=off, homed=homed, alarm=alarm
+                reason=reason, state=state_name(from_state), stethoscope_off=off, homed=homed, alarm=alarm
             )
         )
 

@@ -7,6 +7,7 @@ output folder, the MCAP file, the Rerun recording, the WAV files of the best rec
 
 from __future__ import annotations
 
+import datetime
 import json
 import platform
 from collections.abc import Callable, Sequence
@@ -86,6 +87,11 @@ class RunOptions:
     operator: Any = None
     components: Components | None = None
     extra_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: the wall clock, read once when the session starts (its UTC start goes into the log's metadata;
+    #: the exam itself runs on ``clock``); ``None``: the system's
+    wall_clock: Callable[[], datetime.datetime] | None = None
+    host: str | None = None  # the host name for the metadata; None: this machine's
+    code: dict[str, str] | None = None  # package version / git commit; None: read from this checkout
 
 
 @dataclass
@@ -141,7 +147,20 @@ def run_with_devices(
         from auscultate.adapters.faults import inject_faults, parse_fault
 
         devices = inject_faults(devices, [parse_fault(f) for f in opts.faults], state)
+    from auscultate.logs import provenance as prov
+    from auscultate.statemachine.exam import default_components
+
+    started = (opts.wall_clock or prov.utc_now)()  # the one read of the wall clock (infrastructure)
+    host = opts.host if opts.host is not None else prov.host_name()
+    comp = opts.components or default_components()
     meta = {
+        "session": prov.session_record(started, host),
+        "provenance": prov.provenance_record(
+            opts.code if opts.code is not None else prov.code_provenance(),
+            cfg.sha256(),
+            prov.model_ids(comp.estimators),
+            _reference_ids(cfg) if opts.components is None else [],
+        ),
         "exam": {
             "session_id": sid,
             "seed": str(opts.seed),
@@ -175,7 +194,10 @@ def run_with_devices(
         from auscultate.logs.rerun_sink import RerunSink
 
         rrd_path = out / "session.rrd" if opts.rerun == "save" else None
-        rerun_sink = RerunSink(opts.rerun, session_id=sid, path=rrd_path, on_error=sink_errors.append)  # type: ignore[arg-type]
+        rerun_sink = RerunSink(
+            opts.rerun, session_id=sid, path=rrd_path, on_error=sink_errors.append,  # type: ignore[arg-type]
+            start_utc=meta["session"]["start_utc"],
+        )
         sinks.append(rerun_sink.log)
     if opts.progress is not None:
         sinks.append(opts.progress)
@@ -184,7 +206,7 @@ def run_with_devices(
         devices.connect()
         take_lease(raw_arm, sid)
         exam = Exam(cfg, devices, clock, seed=opts.seed, session_id=sid, patient=patient, sinks=sinks,
-                    components=opts.components, on_event=log.write)
+                    components=comp, on_event=log.write)
         exam_holder.append(exam)
         result = exam.run()
     finally:
@@ -194,6 +216,21 @@ def run_with_devices(
         devices.disconnect()
     summary = write_outputs(out, result, exam, sid, opts.seed)
     return RunOutcome(result, out, sid, summary, log_path, rrd_path, sink_errors[0] if sink_errors else None)
+
+
+def _reference_ids(cfg: ExamConfig) -> list[dict[str, str]]:
+    """The reference body models the registration chooses from (the built-in set, or the patient's when
+    the protocol gives the sex or height), named and hashed."""
+    from auscultate.logs.provenance import body_model_ids
+    from auscultate.planning.body_model import patient_references, reference_models
+
+    rc = cfg.registration
+    if rc.patient_sex != "unknown" or rc.patient_height_m > 0:
+        sex = rc.patient_sex if rc.patient_sex in ("male", "female") else None
+        refs = patient_references(sex, rc.patient_height_m if rc.patient_height_m > 0 else None)  # type: ignore[arg-type]
+    else:
+        refs = reference_models()
+    return body_model_ids(refs)
 
 
 def take_lease(arm: Any, sid: str) -> str | None:
