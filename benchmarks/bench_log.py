@@ -8,7 +8,11 @@
    compression), and encoding alone.
 2. Per-event overhead inside the exam loop: the time ``Exam.emit`` spends per event (encode, fold,
    MCAP write) over a complete scripted exam, median and p99 (target p99 < 2 ms), against the same exam
-   with the log turned off.
+   with the log turned off; and with the arm streaming its state at 500 Hz (a UR's RTDE rate) through
+   every press and recording, so that the exam also logs its force history (``arm.wrench_history``),
+   against the same streaming exam without the history recorder (the baseline for the history: the
+   stream itself runs on the exam's thread here, as in the simulation); and the time each step's history
+   takes (decimate to 50 Hz blocks + emit), median and p99.
 """
 
 from __future__ import annotations
@@ -77,15 +81,57 @@ def loop_overhead() -> dict[str, Any]:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the scripted fakes live in tests/
     from tests.fakes import fake_components, fake_devices
 
-    def run(with_log: bool, tmp: Path) -> tuple[list[float], float, int]:
+    def streaming(devices: Any, clock: SimClock, hz: float = 500.0) -> list[Any]:
+        """The fake arm streams its state at ``hz`` through each press and each recording's hold."""
+        arm, steth = devices.arm, devices.stethoscope
+        subs: list[Any] = []
+        arm.subscribe = subs.append
+        press, record = arm.press, steth.record
+
+        def stream(t0: int) -> None:
+            st = arm.state()
+            for k in range(1, int((clock.now_ns() - t0) * hz / 1e9) + 1):
+                s = st.replace(t_ns=t0 + int(k * 1e9 / hz), wrench=(0.0, 0.0, st.wrench[2] + 0.01 * (k % 7), 0.0, 0.0, 0.0))
+                for cb in subs:
+                    cb(s)
+
+        def press_streaming(req: m.PressRequest) -> m.PressResult:
+            t0 = clock.now_ns()
+            r = press(req)
+            stream(t0)
+            return r
+
+        def record_streaming(req: m.RecordRequest) -> m.Audio:
+            t0 = clock.now_ns()
+            a = record(req)
+            stream(t0)
+            return a
+
+        arm.press, steth.record = press_streaming, record_streaming
+        return subs
+
+    def run(with_log: bool, tmp: Path, stream: str = "") -> tuple[list[float], float, int, list[float]]:
+        """``stream``: "" none, "stream" the 500 Hz stream without the history recorder, "history" with it."""
         clock = SimClock()
         devices, _ = fake_devices(clock)
+        subs = streaming(devices, clock) if stream else []
         cfg = ExamConfig()
         log = SessionLog(tmp / "loop.mcap") if with_log else None
         exam = Exam(cfg, devices, clock, seed=0, session_id="bench", components=fake_components(),
                     on_event=log.write if log else None)
+        if stream == "stream":
+            subs.remove(exam.recorder.feed)
         times: list[float] = []
+        hist: list[float] = []
         orig = exam.emit
+        orig_history = exam._history
+
+        def timed_history(phase: Any) -> None:
+            t0 = time.perf_counter()
+            orig_history(phase)
+            hist.append(time.perf_counter() - t0)
+
+        exam._history = timed_history  # type: ignore[method-assign]
 
         def timed(payload: m.Message, cause: int | None = None) -> Event:
             t0 = time.perf_counter()
@@ -99,13 +145,23 @@ def loop_overhead() -> dict[str, Any]:
         wall = time.perf_counter() - t0
         if log:
             log.finish()
-        return times, wall, len(times)
+        return times, wall, len(times), hist
 
     with tempfile.TemporaryDirectory() as d:
-        base, wall0, n0 = run(False, Path(d))
-        logged, wall1, n1 = run(True, Path(d))
-    b, lg = np.array(base) * 1e3, np.array(logged) * 1e3
+        base, wall0, n0, _ = run(False, Path(d))
+        logged, wall1, n1, _ = run(True, Path(d))
+        plain, wall3, n3, _ = run(True, Path(d), stream="stream")
+        streamed, wall2, n2, hist = run(True, Path(d), stream="history")
+    b, lg, sm, hs, pl = (np.array(x) * 1e3 for x in (base, logged, streamed, hist, plain))
     return {
+        "events_stream": n3, "emit_ms_median_stream": float(np.median(pl)), "emit_ms_p99_stream": float(np.percentile(pl, 99)),
+        "exam_wall_s_stream": wall3,
+        "events_history": n2, "history_steps": len(hs),
+        "emit_ms_median_history": float(np.median(sm)), "emit_ms_p99_history": float(np.percentile(sm, 99)),
+        "history_ms_median": float(np.median(hs)) if hs.size else 0.0,
+        "history_ms_p99": float(np.percentile(hs, 99)) if hs.size else 0.0,
+        "exam_wall_s_history": wall2,
+        "history_p99_ok": bool(not hs.size or np.percentile(hs, 99) < 2.0),
         "events": n1,
         "emit_ms_median_nolog": float(np.median(b)), "emit_ms_p99_nolog": float(np.percentile(b, 99)),
         "emit_ms_median": float(np.median(lg)), "emit_ms_p99": float(np.percentile(lg, 99)),
@@ -142,8 +198,16 @@ def main(argv: list[str] | None = None) -> int:
         t2.add_column(col, justify="right")
     t2.add_row("no log (baseline)", f"{loop['emit_ms_median_nolog']:.3f}", f"{loop['emit_ms_p99_nolog']:.3f}", f"{loop['exam_wall_s_nolog']:.2f}")
     t2.add_row("MCAP session log", f"{loop['emit_ms_median']:.3f}", f"{loop['emit_ms_p99']:.3f}", f"{loop['exam_wall_s']:.2f}")
+    t2.add_row(f"500 Hz state stream, no history (baseline; {loop['events_stream']} events)",
+               f"{loop['emit_ms_median_stream']:.3f}", f"{loop['emit_ms_p99_stream']:.3f}", f"{loop['exam_wall_s_stream']:.2f}")
+    t2.add_row(f"500 Hz stream + force history ({loop['events_history']} events)", f"{loop['emit_ms_median_history']:.3f}",
+               f"{loop['emit_ms_p99_history']:.3f}", f"{loop['exam_wall_s_history']:.2f}")
+    t2.add_row(f"  one step's history: decimate + emit ({loop['history_steps']} steps)", f"{loop['history_ms_median']:.3f}",
+               f"{loop['history_ms_p99']:.3f}", "")
     c.print(t2)
-    c.print(f"p99 target < 2 ms: {'met' if loop['p99_ok'] else 'NOT met'}")
+    c.print(f"p99 target < 2 ms (scripted exam): {'met' if loop['p99_ok'] else 'NOT met'}; "
+            f"one step's force history p99 < 2 ms: {'met' if loop['history_p99_ok'] else 'NOT met'}; "
+            f"p99 with the history / without it (same stream): {loop['emit_ms_p99_history'] / loop['emit_ms_p99_stream']:.2f}x")
     return 0
 
 

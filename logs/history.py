@@ -22,67 +22,119 @@ HistoryPhase = Literal["press", "record", "retract"]
 
 #: block length of the decimated history (s): 50 Hz
 BLOCK_S = 0.02
-#: samples kept per step at most (a 500 Hz stream for 10 min); older ones are dropped first
+#: samples taken per step at most (a 500 Hz stream for 10 min); later ones are not counted
 MAX_SAMPLES = 300_000
 
 
 class WrenchRecorder:
-    """Collects state samples between :meth:`start` and :meth:`drain` (see the module docstring)."""
+    """Collects state samples between :meth:`start` and :meth:`drain` (see the module docstring).
+
+    ``feed`` folds each sample into its block at once (a few microseconds, on the stream's thread; no
+    sample is kept), so a drain only turns at most a few hundred blocks into arrays."""
 
     def __init__(self, block_s: float = BLOCK_S) -> None:
         if not (math.isfinite(block_s) and block_s > 0):
             raise ValueError(f"block_s={block_s!r} must be a positive number of seconds")
         self.block_s = float(block_s)
+        self._step = int(round(block_s * 1e9))
         self._lock = threading.Lock()
-        self._buf: list[ArmState] = []
+        self._reset()
+
+    def _reset(self) -> None:
+        self._t0: int | None = None
+        # finished blocks, one list per column (a drain turns each into an array at once)
+        self._b: list[int] = []
+        self._n: list[int] = []
+        self._fmin: list[float] = []
+        self._fmax: list[float] = []
+        self._fsum: list[float] = []
+        self._w: list[list[float]] = []
+        self._pose: list[tuple[float, ...]] = []
+        self._c: list[bool] = []
+        self._cur = -1  # the block being filled (-1: none yet)
+        self._samples = 0
+        self._peak = -math.inf
 
     def feed(self, st: ArmState) -> None:
+        w = st.wrench
+        if len(w) >= 6:
+            w6 = [float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]), float(w[5])]
+        else:
+            w6 = [float(x) for x in w] + [math.nan] * (6 - len(w))
+        f = math.sqrt(w6[0] * w6[0] + w6[1] * w6[1] + w6[2] * w6[2])
+        fk = f if f < math.inf else math.inf  # NaN compares False: a non-finite reading is an infinite peak
         with self._lock:
-            self._buf.append(st)
-            if len(self._buf) > MAX_SAMPLES:
-                del self._buf[: len(self._buf) - MAX_SAMPLES]
+            if self._samples >= MAX_SAMPLES:
+                return
+            if self._t0 is None:
+                self._t0 = int(st.t_ns)
+            b = (int(st.t_ns) - self._t0) // self._step
+            self._samples += 1
+            if fk > self._peak:
+                self._peak = fk
+            if b != self._cur:
+                self._cur = b
+                self._b.append(b)
+                self._n.append(1)
+                self._fmin.append(fk)
+                self._fmax.append(fk)
+                self._fsum.append(f)
+                self._w.append(w6)
+                self._pose.append(tuple(st.pose))
+                self._c.append(bool(st.in_contact))
+                return
+            self._n[-1] += 1
+            if fk < self._fmin[-1]:
+                self._fmin[-1] = fk
+            if fk > self._fmax[-1]:
+                self._fmax[-1] = fk
+            self._fsum[-1] += f
+            ws = self._w[-1]
+            for i in range(6):
+                ws[i] += w6[i]
+            self._pose[-1] = tuple(st.pose)
+            if st.in_contact:
+                self._c[-1] = True
 
     def start(self) -> None:
         """Forget the samples so far (the step begins now)."""
         with self._lock:
-            self._buf = []
+            self._reset()
 
     def drain(self, phase: HistoryPhase) -> WrenchHistory | None:
         """The samples since :meth:`start` (or the last drain) as one history message; ``None`` when none came."""
         with self._lock:
-            buf, self._buf = self._buf, []
-        return decimate(buf, phase, self.block_s)
+            t0, b, n, fmin, fmax, fsum, w, pose, c = (
+                self._t0, self._b, self._n, self._fmin, self._fmax, self._fsum, self._w, self._pose, self._c,
+            )
+            samples, peak = self._samples, self._peak
+            self._reset()
+        if not b or t0 is None:
+            return None
+        na = np.array(n, dtype=np.int32)
+        try:
+            pa = np.array(pose, dtype=np.float32).reshape(len(b), 7)
+        except ValueError:  # a sample without a full pose
+            pa = np.full((len(b), 7), np.nan, np.float32)
+        return WrenchHistory(
+            phase=phase,
+            block_s=self.block_s,
+            samples=samples,
+            peak_n=float(peak),
+            t_s=(t0 + np.array(b, np.int64) * self._step) / 1e9,
+            n=na,
+            force_min=np.array(fmin, np.float32),
+            force_max=np.array(fmax, np.float32),
+            force_mean=(np.array(fsum, np.float64) / na).astype(np.float32),
+            wrench=(np.array(w, np.float64) / na[:, None]).astype(np.float32),
+            pose=pa,
+            in_contact=np.array(c, dtype=bool),
+        )
 
 
 def decimate(samples: list[ArmState], phase: HistoryPhase, block_s: float = BLOCK_S) -> WrenchHistory | None:
-    """Blocks of ``block_s`` with min/max/mean |F|, mean wrench and last pose (samples in time order)."""
-    if not samples:
-        return None
-    t_ns = np.array([s.t_ns for s in samples], dtype=np.int64)
-    order = np.argsort(t_ns, kind="stable")
-    t_ns = t_ns[order]
-    wr = np.array([tuple(s.wrench[:6]) + (0.0,) * (6 - len(s.wrench[:6])) for s in samples], dtype=np.float64)[order]
-    pose = np.array([tuple(s.pose[:7]) + (0.0,) * (7 - len(s.pose[:7])) for s in samples], dtype=np.float64)[order]
-    contact = np.array([bool(s.in_contact) for s in samples], dtype=bool)[order]
-    f = np.sqrt(np.sum(wr[:, :3] ** 2, axis=1))
-    step = int(round(block_s * 1e9))
-    t0 = int(t_ns[0])
-    blk = (t_ns - t0) // step
-    starts = np.flatnonzero(np.r_[True, blk[1:] != blk[:-1]])
-    ends = np.r_[starts[1:], len(blk)]
-    n = (ends - starts).astype(np.int32)
-    fin = np.where(np.isfinite(f), f, np.inf)  # a non-finite reading shows as an infinite peak
-    return WrenchHistory(
-        phase=phase,
-        block_s=float(block_s),
-        samples=len(samples),
-        peak_n=float(np.max(fin)),
-        t_s=((t0 + blk[starts] * step) / 1e9).astype(np.float64),
-        n=n,
-        force_min=np.minimum.reduceat(fin, starts).astype(np.float32),
-        force_max=np.maximum.reduceat(fin, starts).astype(np.float32),
-        force_mean=(np.add.reduceat(f, starts) / n).astype(np.float32),
-        wrench=(np.add.reduceat(wr, starts, axis=0) / n[:, None]).astype(np.float32),
-        pose=pose[ends - 1].astype(np.float32),
-        in_contact=np.logical_or.reduceat(contact, starts),
-    )
+    """The history of ``samples`` (in time order) as :class:`WrenchRecorder` would log it."""
+    r = WrenchRecorder(block_s)
+    for s in samples:
+        r.feed(s)
+    return r.drain(phase)

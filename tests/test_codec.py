@@ -161,8 +161,8 @@ def test_quality_estimated_version_1_reads_with_no_window_scores():
 
 
 def test_quality_estimated_version_2_reads_with_the_side_of_its_region():
-    """Logs written before the estimate carried its side (version 2) read as version 3: the region is a
-    landmark name, and the side is that landmark's."""
+    """Logs written before the estimate carried its side (version 2) read as the current version (through
+    version 3): the region is a landmark name, and the side is that landmark's."""
     from auscultate.logs.codec import decode_dict
     from auscultate.logs.messages import QualityEstimated
     from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS, NIPPLE_LANDMARKS
@@ -183,10 +183,30 @@ def test_quality_estimated_version_2_reads_with_the_side_of_its_region():
     assert {s for _, s in regions} == {"front", "back"}
     for region, side in regions:
         got = decode_dict("exam.quality_estimated", 2, v2(region, region.split("-")[0]))
-        assert isinstance(got, QualityEstimated) and got.VERSION == 3
+        assert isinstance(got, QualityEstimated) and got.VERSION == 4
         assert got.side == side, region
+        assert got.model == ""  # version 4's model: unknown for a log written before it
         assert (got.region, got.attempt, got.index, got.flags, got.windows) == (region, 2, 7, ("low_snr",), (0.4,))
     # version 1 goes through both upcasters
     v1 = {k: v for k, v in v2("lung-back-lower-l", "lung").items() if k != "windows"}
     got = decode_dict("exam.quality_estimated", 1, v1)
     assert got.side == "back" and got.windows == ()
+
+
+def test_quality_estimated_version_3_reads_with_an_unknown_model_and_says_what_was_filled():
+    """Version 3 has no model: it reads as version 4 with ``model=""``, and the event says the field was
+    filled in on read (replay does not compare what the log never held)."""
+    from auscultate.logs.codec import Event, decode_event, encode_event
+    from auscultate.logs.messages import QualityEstimated
+
+    now = QualityEstimated(
+        structure="heart", side="front", region="heart-mitral", attempt=1, index=3, quality=0.5, flags=(),
+        features={"snr": 1.0}, windows=(0.5,), model="heart.joblib@sha256:ab",
+    )
+    raw = json.loads(encode_event(Event("s", 5, 10, now, cause=4)))
+    assert raw["cause"] == 4 and raw["version"] == 4
+    del raw["payload"]["model"]
+    raw["version"] = 3
+    back = decode_event(json.dumps(raw).encode())
+    assert back.payload.model == "" and back.filled == ("model",) and back.cause == 4
+    assert decode_event(encode_event(Event("s", 5, 10, now))).filled == ()
