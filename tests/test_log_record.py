@@ -237,7 +237,8 @@ def test_the_fixtures_hold_the_force_history_through_press_record_and_retract(pa
     events = read_log(path)
     hist = [e for e in events if isinstance(e.payload, m.WrenchHistory)]
     phases = {h.payload.phase for h in hist}
-    assert {"press", "record"} <= phases
+    # the abort fixture is aborted by the operator when Record begins: its press, then the abort's retract
+    assert phases == ({"press", "retract"} if "abort" in path.parent.name else {"press", "record", "retract"})
     rec_s = json.loads(read_metadata_of(path)["protocol"]["config"])["recording"]["seconds"]
     for e in hist:
         h = e.payload
