@@ -82,7 +82,7 @@ def _nudged(ev, scale: float):
         if isinstance(getattr(p, f.name), np.ndarray) and getattr(p, f.name).dtype.kind == "f"
     }
     assert changes, f"{ev.type} has no float array"
-    return Event(ev.session_id, ev.seq, ev.t_ns, dataclasses.replace(p, **changes))
+    return Event(ev.session_id, ev.seq, ev.t_ns, dataclasses.replace(p, **changes), ev.cause)
 
 
 def test_compare_accepts_float_rounding_within_tolerance_only(tmp_path):
