@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import threading
+from array import array
 from typing import Literal
 
 import numpy as np
@@ -42,25 +43,29 @@ class WrenchRecorder:
 
     def _reset(self) -> None:
         self._t0: int | None = None
-        # finished blocks, one list per column (a drain turns each into an array at once)
-        self._b: list[int] = []
-        self._n: list[int] = []
-        self._fmin: list[float] = []
-        self._fmax: list[float] = []
-        self._fsum: list[float] = []
-        self._w: list[list[float]] = []
-        self._pose: list[tuple[float, ...]] = []
-        self._c: list[bool] = []
+        # finished blocks, one flat typed array per column (a drain wraps each as a NumPy array at once)
+        self._b = array("q")
+        self._n = array("l")
+        self._fmin = array("d")
+        self._fmax = array("d")
+        self._fsum = array("d")
+        self._w = array("d")  # 6 per block
+        self._pose = array("d")  # 7 per block
+        self._c = array("b")
         self._cur = -1  # the block being filled (-1: none yet)
+        self._cw = [0.0] * 6  # its wrench sums and last pose (written to the columns when it closes)
+        self._cp: tuple[float, ...] = ()
         self._samples = 0
         self._peak = -math.inf
 
     def feed(self, st: ArmState) -> None:
         w = st.wrench
         if len(w) >= 6:
-            w6 = [float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]), float(w[5])]
+            w6 = (float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]), float(w[5]))
         else:
-            w6 = [float(x) for x in w] + [math.nan] * (6 - len(w))
+            w6 = tuple(float(x) for x in w) + (math.nan,) * (6 - len(w))
+        p = st.pose
+        p7 = tuple(p) if len(p) == 7 else tuple(p[:7]) + (math.nan,) * (7 - len(p[:7]))
         f = math.sqrt(w6[0] * w6[0] + w6[1] * w6[1] + w6[2] * w6[2])
         fk = f if f < math.inf else math.inf  # NaN compares False: a non-finite reading is an infinite peak
         with self._lock:
@@ -73,14 +78,15 @@ class WrenchRecorder:
             if fk > self._peak:
                 self._peak = fk
             if b != self._cur:
+                self._close()
                 self._cur = b
                 self._b.append(b)
                 self._n.append(1)
                 self._fmin.append(fk)
                 self._fmax.append(fk)
                 self._fsum.append(f)
-                self._w.append(w6)
-                self._pose.append(tuple(st.pose))
+                self._cw = list(w6)
+                self._cp = p7
                 self._c.append(bool(st.in_contact))
                 return
             self._n[-1] += 1
@@ -89,12 +95,22 @@ class WrenchRecorder:
             if fk > self._fmax[-1]:
                 self._fmax[-1] = fk
             self._fsum[-1] += f
-            ws = self._w[-1]
-            for i in range(6):
-                ws[i] += w6[i]
-            self._pose[-1] = tuple(st.pose)
+            cw = self._cw
+            cw[0] += w6[0]
+            cw[1] += w6[1]
+            cw[2] += w6[2]
+            cw[3] += w6[3]
+            cw[4] += w6[4]
+            cw[5] += w6[5]
+            self._cp = p7
             if st.in_contact:
-                self._c[-1] = True
+                self._c[-1] = 1
+
+    def _close(self) -> None:
+        """Write the block being filled into the columns (under the lock)."""
+        if self._cur >= 0 and len(self._w) < 6 * len(self._b):
+            self._w.extend(self._cw)
+            self._pose.extend(self._cp)
 
     def start(self) -> None:
         """Forget the samples so far (the step begins now)."""
@@ -104,6 +120,7 @@ class WrenchRecorder:
     def drain(self, phase: HistoryPhase) -> WrenchHistory | None:
         """The samples since :meth:`start` (or the last drain) as one history message; ``None`` when none came."""
         with self._lock:
+            self._close()
             t0, b, n, fmin, fmax, fsum, w, pose, c = (
                 self._t0, self._b, self._n, self._fmin, self._fmax, self._fsum, self._w, self._pose, self._c,
             )
@@ -111,24 +128,21 @@ class WrenchRecorder:
             self._reset()
         if not b or t0 is None:
             return None
-        na = np.array(n, dtype=np.int32)
-        try:
-            pa = np.array(pose, dtype=np.float32).reshape(len(b), 7)
-        except ValueError:  # a sample without a full pose
-            pa = np.full((len(b), 7), np.nan, np.float32)
+        k = len(b)
+        na = np.frombuffer(n, dtype=np.dtype(f"i{n.itemsize}")).astype(np.int32)
         return WrenchHistory(
             phase=phase,
             block_s=self.block_s,
             samples=samples,
             peak_n=float(peak),
-            t_s=(t0 + np.array(b, np.int64) * self._step) / 1e9,
+            t_s=(t0 + np.frombuffer(b, np.int64) * self._step) / 1e9,
             n=na,
-            force_min=np.array(fmin, np.float32),
-            force_max=np.array(fmax, np.float32),
-            force_mean=(np.array(fsum, np.float64) / na).astype(np.float32),
-            wrench=(np.array(w, np.float64) / na[:, None]).astype(np.float32),
-            pose=pa,
-            in_contact=np.array(c, dtype=bool),
+            force_min=np.frombuffer(fmin, np.float64).astype(np.float32),
+            force_max=np.frombuffer(fmax, np.float64).astype(np.float32),
+            force_mean=(np.frombuffer(fsum, np.float64) / na).astype(np.float32),
+            wrench=(np.frombuffer(w, np.float64).reshape(k, 6) / na[:, None]).astype(np.float32),
+            pose=np.frombuffer(pose, np.float64).reshape(k, 7).astype(np.float32),
+            in_contact=np.frombuffer(c, np.int8).astype(bool),
         )
 
 
