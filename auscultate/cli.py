@@ -51,7 +51,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         ("auscultate.adapters.zenoh.cli", "DevicesCommandError"),
         ("auscultate.adapters.factory", "DeviceConfigError"),
         ("auscultate.adapters.safety", "SafetyConfigError"),
-        ("auscultate.planning.registration", "RegistrationInputError"),
+        ("auscultate.planning.reg_common", "RegistrationInputError"),
         ("auscultate.estimators.core", "AudioError"),
         ("auscultate.estimators.core", "ModelError"),
         ("auscultate.estimators.datasets", "DatasetError"),

@@ -15,7 +15,7 @@
   shapes and landmark rules were calibrated on ``mh_male_young_average`` and ``mh_female_young_average``,
   and the ptosis, child and symmetric-score rules of :mod:`auscultate.planning.registration` were tuned while looking
   at ``mh_female_old_heavy`` and ``mh_child_11y``; only the thin tall and the heavy male are unseen shapes.
-* **Baseline, same run**: the paper's pipeline (:func:`auscultate.planning.registration.register_paper_pipeline`,
+* **Baseline, same run**: the paper's pipeline (:func:`auscultate.planning.paper_pipeline.register_paper_pipeline`,
   FPFH + RANSAC, ICP, trimesh ``nricp_amberg`` on a 600-vertex template of the BMI-24 male reference) on
   the MakeHuman front scans and on the first simulated subjects.
 * **Patient record given**: the same MakeHuman bodies again with ``register(..., patient_sex=,
@@ -148,7 +148,8 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
     from rich.progress import Progress
 
     from auscultate.planning.body_model import reference_models
-    from auscultate.planning.registration import register, register_paper_pipeline
+    from auscultate.planning.paper_pipeline import register_paper_pipeline
+    from auscultate.planning.registration import register
     from auscultate.planning.scan_sim import random_rigid, simulate_scan
 
     refs = reference_models()

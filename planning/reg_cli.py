@@ -18,7 +18,9 @@ from pathlib import Path
 
 import typer
 
-from auscultate.planning.registration import RegistrationInputError, read_point_cloud, register
+from auscultate.planning.point_cloud import read_point_cloud
+from auscultate.planning.reg_common import RegistrationInputError
+from auscultate.planning.registration import register
 
 
 def register_command(

@@ -1,23 +1,23 @@
-"""Registration of labelled reference body models onto a single-view depth scan.
+"""The exam's registration: labelled reference body models fitted onto a single-view depth scan.
 
-:func:`register` is what the exam runs: pre-processing (Open3D), a rigid fit over 12 rolls about the
-camera axis, a non-rigid fit of the parametric body's shape (Levenberg-Marquardt, Geman-McClure loss),
-landmarks placed by the fitted shape's anatomy, and a verdict ("good" or "doubtful", with one-line
-reasons) for the Review state. :func:`manual_registration` turns the operator's clicked landmarks into a
-registration; :func:`register_paper_pipeline` is the paper's RANSAC + ICP + non-rigid ICP baseline (used
-by the benchmark, and for a user-given non-parametric reference). ``docs/registration.md`` explains each
-step and why it departs from the paper.
+:func:`register` pre-processes the scan (Open3D), fits rigidly over 12 rolls about the camera axis, fits the
+parametric body's shape (Levenberg-Marquardt, Geman-McClure loss), places the landmarks by the fitted
+shape's anatomy and gives a verdict ("good" or "doubtful", with one-line reasons) for the Review state.
+``docs/registration.md`` explains each step and why it departs from the paper.
 
     res = register(points, normals, "front", seed=0)   # RegistrationResult: landmarks, body_frame, verdict
+
+Shared pieces live in :mod:`~auscultate.planning.reg_common`; the paper's baseline in
+:mod:`~auscultate.planning.paper_pipeline`, clicked landmarks in :mod:`~auscultate.planning.manual_landmarks`,
+file reading in :mod:`~auscultate.planning.point_cloud`.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from functools import lru_cache
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -35,15 +35,22 @@ from auscultate.planning.body_model import (
     patient_references,
     reference_models,
 )
+from auscultate.planning.paper_pipeline import register_paper_pipeline
+from auscultate.planning.reg_common import (
+    FIT_TOL_M,
+    MAX_RESIDUAL_M,
+    MIN_FITNESS,
+    Cloud,
+    RegistrationInputError,
+    RegistrationResult,
+    apply_transform,
+    invert_transform,
+    prepare_cloud,
+    validate_scan,
+)
 from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
-VOXEL_M = 0.01
-FIT_TOL_M = 0.01
-MIN_POINTS = 300
-
 #: Verdict thresholds (chosen from the benchmark's good / wrong-shape distributions; see the bench).
-MIN_FITNESS = 0.55
-MAX_RESIDUAL_M = 0.009
 MIN_COVERAGE = 0.80
 SIDE_MARGIN = 1.10  # front: the back model's robust cost must be at least this many times ours
 MIN_TORSO_SHARE = 0.35
@@ -55,230 +62,6 @@ CHILD_M = 1.35  # references below this stature are child models
 CHILD_MARGIN = 0.08  # a child model within 8 % of an adult best fit: the adult landmark rules are in doubt
 MIN_ADULT_HEIGHT_M = 1.40  # a given patient height below this is a child's
 MIN_TORSO_M = 0.45  # pelvis-to-neck length of a 1.45 m adult woman; shorter bodies are children
-
-
-class RegistrationInputError(ValueError):
-    """The scan cannot be registered as given (empty, NaNs, too few points, wrong units, not a cloud)."""
-
-
-@dataclass(frozen=True, eq=False)
-class RegistrationResult:
-    """Registered landmarks (scan frame) and the figures the Review state shows."""
-
-    landmarks: dict[str, np.ndarray]
-    body_frame: np.ndarray
-    fitness: float
-    residual_m: float
-    verdict: Literal["good", "doubtful"]
-    reasons: tuple[str, ...]
-    reference: str
-    shape: BodyShape | None = None
-    metrics: dict[str, float] = field(default_factory=dict)
-
-
-# --------------------------------------------------------------------------------------------- input
-
-
-#: a point-cloud header longer than this is not one (real PLY/PCD headers are a few hundred bytes)
-_HEADER_MAX = 64 * 1024
-_PLY_SIZES = {
-    "char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
-    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
-}  # fmt: skip
-
-
-def _check_ply_header(name: str, head: bytes, size: int) -> None:
-    """Check a PLY header against the file's size before Open3D allocates what it claims: a header that
-    promises more vertices than the file can hold (10^9 vertices in 1.3 KB) is refused, not allocated.
-
-    The smallest body that holds the declared elements: binary, every fixed property's bytes plus each list's
-    count field; ASCII, one character and one separator per value."""
-    end = head.find(b"end_header")
-    if end < 0:
-        raise RegistrationInputError(f"{name}: no 'end_header' in the first {_HEADER_MAX // 1024} KiB; not a PLY file")
-    nl = head.find(b"\n", end)
-    body = size - (nl + 1 if nl >= 0 else len(head))
-    fmt = ""
-    elements: list[tuple[str, int, list[int]]] = []  # name, count, per-property minimal byte sizes
-    for raw in head[:end].decode("ascii", errors="replace").splitlines()[1:]:
-        tok = raw.split()
-        if not tok or tok[0] in ("comment", "obj_info"):
-            continue
-        bad = RegistrationInputError(f"{name}: malformed PLY header line {raw.strip()!r}")
-        if tok[0] == "format" and len(tok) >= 2:
-            fmt = tok[1]
-        elif tok[0] == "element" and len(tok) == 3:
-            try:
-                count = int(tok[2])
-            except ValueError:
-                raise bad from None
-            if count < 0:
-                raise bad
-            elements.append((tok[1], count, []))
-        elif tok[0] == "property" and elements:
-            if len(tok) == 5 and tok[1] == "list" and tok[2] in _PLY_SIZES and tok[3] in _PLY_SIZES:
-                elements[-1][2].append(_PLY_SIZES[tok[2]])  # a list holds at least its count
-            elif len(tok) == 3 and tok[1] in _PLY_SIZES:
-                elements[-1][2].append(_PLY_SIZES[tok[1]])
-            else:
-                raise bad
-        else:
-            raise bad
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise RegistrationInputError(f"{name}: unknown PLY format {fmt!r}")
-    if fmt == "ascii":
-        need = sum(max(0, 2 * count * len(props) - 1) for _, count, props in elements)
-    else:
-        need = sum(count * sum(props) for _, count, props in elements)
-    if need > body:
-        claim = ", ".join(f"{count} {el}" for el, count, _ in elements)
-        raise RegistrationInputError(
-            f"{name}: the header declares {claim}, which needs at least {need} bytes, but the file holds "
-            f"{max(body, 0)} after its header; the file is cut short or its header is wrong"
-        )
-
-
-def _check_pcd_header(name: str, head: bytes, size: int) -> None:
-    """The same check for a PCD header (``POINTS`` times the row size against the data that follows)."""
-    fields: dict[str, list[str]] = {}
-    pos = 0
-    for line in head.split(b"\n"):
-        pos += len(line) + 1
-        tok = line.decode("ascii", errors="replace").split()
-        if not tok or tok[0].startswith("#"):
-            continue
-        fields[tok[0].upper()] = tok[1:]
-        if tok[0].upper() == "DATA":
-            break
-    else:
-        raise RegistrationInputError(f"{name}: no DATA line in the first {_HEADER_MAX // 1024} KiB; not a PCD file")
-    try:
-        sizes = [int(v) for v in fields.get("SIZE", [])]
-        counts = [int(v) for v in fields.get("COUNT", ["1"] * len(sizes))]
-        points = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
-    except (ValueError, KeyError, IndexError):
-        raise RegistrationInputError(f"{name}: malformed PCD header (SIZE, COUNT, POINTS)") from None
-    if points < 0 or len(counts) != len(sizes) or any(v <= 0 for v in sizes + counts):
-        raise RegistrationInputError(f"{name}: malformed PCD header (SIZE, COUNT, POINTS)")
-    data = (fields.get("DATA") or [""])[0].lower()
-    body = size - pos
-    if data == "ascii":
-        need = max(0, 2 * points * sum(counts) - 1)
-    elif data == "binary":
-        need = points * sum(s * c for s, c in zip(sizes, counts, strict=True))
-    else:  # binary_compressed: LZF output; allow any plausible ratio but not 10^9 points in a few KiB
-        need = points * sum(s * c for s, c in zip(sizes, counts, strict=True)) // 1000
-    if need > body:
-        raise RegistrationInputError(
-            f"{name}: the header declares {points} points, which need at least {need} bytes, but the file holds "
-            f"{max(body, 0)} after its header; the file is cut short or its header is wrong"
-        )
-
-
-def read_point_cloud(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a .ply / .pcd / .xyz / .xyzn / .pts point cloud with Open3D: (points (N,3), normals or None)."""
-    import open3d as o3d
-
-    path = Path(path)
-    if path.is_dir():
-        raise RegistrationInputError(f"{path} is a folder; give a .ply/.pcd/.xyz point cloud file")
-    if not path.is_file():
-        raise RegistrationInputError(f"{path} does not exist; give a .ply/.pcd/.xyz point cloud file")
-    if path.suffix.lower() not in (".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"):
-        raise RegistrationInputError(f"{path.name}: unsupported extension; use .ply, .pcd or .xyz")
-    with open(path, "rb") as fh:
-        head = fh.read(_HEADER_MAX)
-    if path.suffix.lower() == ".ply" and not head.startswith(b"ply"):
-        raise RegistrationInputError(f"{path.name} is not a PLY file (no 'ply' header)")
-    if path.suffix.lower() == ".ply":
-        _check_ply_header(path.name, head, path.stat().st_size)
-    elif path.suffix.lower() == ".pcd":
-        _check_pcd_header(path.name, head, path.stat().st_size)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pcd = o3d.io.read_point_cloud(path)
-    pts = np.asarray(pcd.points, dtype=np.float64)
-    if len(pts) == 0:
-        raise RegistrationInputError(f"{path.name} holds no points (empty or not a point cloud)")
-    normals = np.asarray(pcd.normals, dtype=np.float64) if pcd.has_normals() else None
-    return pts, normals
-
-
-def _validate(
-    points: np.ndarray, normals: np.ndarray | None, side: str
-) -> tuple[np.ndarray, np.ndarray | None]:
-    if side not in ("front", "back"):
-        raise RegistrationInputError(f"side={side!r} must be 'front' or 'back'")
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise RegistrationInputError(f"points must be an (N, 3) array, got shape {pts.shape}")
-    if len(pts) == 0:
-        raise RegistrationInputError("the point cloud is empty; scan the patient again")
-    if not np.all(np.isfinite(pts)):
-        bad = int((~np.isfinite(pts).all(axis=1)).sum())
-        raise RegistrationInputError(
-            f"{bad} points are NaN/inf; drop invalid depth pixels before registering"
-        )
-    if len(pts) < MIN_POINTS:
-        raise RegistrationInputError(f"only {len(pts)} points; registration needs at least {MIN_POINTS}")
-    ext = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
-    if ext > 6.0:
-        raise RegistrationInputError(
-            f"the cloud spans {ext:.1f} units; give metres (millimetres?) of the upper body"
-        )
-    if ext < 0.15:
-        raise RegistrationInputError(
-            f"the cloud spans only {ext:.3f} m; it cannot be an upper body in metres"
-        )
-    nrm = None
-    if normals is not None:
-        nrm = np.asarray(normals, dtype=np.float64)
-        if nrm.shape != pts.shape or not np.all(np.isfinite(nrm)):
-            raise RegistrationInputError("normals must be finite and have the same (N, 3) shape as points")
-        ln = np.linalg.norm(nrm, axis=1)
-        if np.any(ln < 1e-9):
-            nrm = None
-        else:
-            nrm = nrm / ln[:, None]
-    return pts, nrm
-
-
-@dataclass(frozen=True)
-class _Cloud:
-    points: np.ndarray  # (M, 3) down-sampled
-    normals: np.ndarray  # (M, 3) oriented outwards (towards the camera)
-    view: np.ndarray  # (3,) unit, outward
-    tree: cKDTree
-
-
-def _prepare(points: np.ndarray, normals: np.ndarray | None) -> _Cloud:
-    import open3d as o3d
-
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    if normals is not None:
-        pcd.normals = o3d.utility.Vector3dVector(normals)
-    down = pcd.voxel_down_sample(VOXEL_M)
-    p = np.asarray(down.points, dtype=np.float64)
-    if len(p) < 100:
-        raise RegistrationInputError(
-            f"only {len(p)} points remain at {VOXEL_M} m voxels; the scan is too sparse"
-        )
-    c = p.mean(axis=0)
-    if normals is not None:
-        view = np.asarray(down.normals).mean(axis=0)
-        view = view / max(float(np.linalg.norm(view)), 1e-12)
-    else:
-        _, _, vt = np.linalg.svd(p - c, full_matrices=False)
-        view = vt[2]
-        h = (p - c) @ view
-        r2 = np.sum((p - c) ** 2, axis=1) - h**2
-        central = r2 <= np.quantile(r2, 0.5)  # the torso's middle; arms and edges lie outside it
-        beta = np.polyfit(r2[central], h[central], 1)[0]
-        if beta > 0:
-            view = -view
-    down.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
-    n = np.asarray(down.normals, dtype=np.float64).copy()
-    n[(n @ view) < 0] *= -1.0
-    return _Cloud(p, n, view, cKDTree(p))
 
 
 # ------------------------------------------------------------------------------------ surface residual
@@ -302,17 +85,6 @@ def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     res = r - rho
     over = np.maximum(y - prof.top, 0.0)
     return np.sign(res) * np.hypot(res, over)
-
-
-def _transform(t: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ t[:3, :3].T + t[:3, 3]
-
-
-def _inv(t: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = t[:3, :3].T
-    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
-    return out
 
 
 #: Extra weight (1 + ANCHOR_GAIN) on scan points above 0.78 L (shoulders, neck base): they fix the
@@ -431,13 +203,13 @@ def _robust_cost(res: np.ndarray, scale: float = FIT_TOL_M) -> float:
 
 
 def _fit_shape(
-    cloud: _Cloud, body_from_scan0: np.ndarray, base: BodyShape, side: str, max_iter: int = 15
+    cloud: Cloud, body_from_scan0: np.ndarray, base: BodyShape, side: str, max_iter: int = 15
 ) -> _Fit:
     """Least-squares fit of shape parameters and a rigid correction (module docstring, step 3)."""
     # Not on child models (below CHILD_M): a child's chest has no hanging breast to fit.
     ptosis = base.sex == "female" and side == "front" and base.height_m >= CHILD_M
     keys = _FEMALE_FRONT_KEYS if ptosis else _SHAPE_KEYS
-    p0 = _transform(body_from_scan0, cloud.points)
+    p0 = apply_transform(body_from_scan0, cloud.points)
     p0 = p0[:: max(1, len(p0) // 1500)]
     c0 = np.median(p0, axis=0)
     npts = len(p0)
@@ -473,7 +245,7 @@ def _fit_shape(
     corr[:3, :3] = rot
     corr[:3, 3] = c0 + x[3:6] - rot @ c0
     b_s = corr @ body_from_scan0
-    res = _radial_residual(prof, _transform(b_s, cloud.points))
+    res = _radial_residual(prof, apply_transform(b_s, cloud.points))
     names = ("bmi", *keys)
     span = hi[6:] - lo[6:]
     at_bound = tuple(
@@ -496,7 +268,7 @@ def _reverse_grid() -> tuple[np.ndarray, np.ndarray]:
     return u.ravel(), v.ravel()
 
 
-def _reverse_cost(cloud: _Cloud, prof: TorsoProfile, body_from_scan: np.ndarray, side: str) -> float:
+def _reverse_cost(cloud: Cloud, prof: TorsoProfile, body_from_scan: np.ndarray, side: str) -> float:
     """Robust cost (as :func:`_robust_cost`) of the fitted model's visible central torso, from 0.15 L up
     to the neck base L and |x| < 0.6 a(y), to the nearest scan point.
 
@@ -511,7 +283,9 @@ def _reverse_cost(cloud: _Cloud, prof: TorsoProfile, body_from_scan: np.ndarray,
     y = u * prof.length
     x = v * prof.half_width(y)
     z = prof.surface_z(x, y, "front" if side == "front" else "back")
-    d, _ = cloud.tree.query(_transform(_inv(body_from_scan), np.stack([x, y, z], axis=1)), k=1)
+    d, _ = cloud.tree.query(
+        apply_transform(invert_transform(body_from_scan), np.stack([x, y, z], axis=1)), k=1
+    )
     return _robust_cost(d)
 
 
@@ -529,7 +303,7 @@ def _model_cloud(body: BodyModel):  # -> o3d.geometry.PointCloud
     return pc
 
 
-def _frame_hypotheses(cloud: _Cloud, side: str, n_roll: int = 12) -> list[np.ndarray]:
+def _frame_hypotheses(cloud: Cloud, side: str, n_roll: int = 12) -> list[np.ndarray]:
     """scan_from_body guesses: z_body = +-view, 12 rolls about it, origin so that the centroids agree."""
     z = cloud.view if side == "front" else -cloud.view
     helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -547,13 +321,13 @@ def _frame_hypotheses(cloud: _Cloud, side: str, n_roll: int = 12) -> list[np.nda
     return out
 
 
-def _subcloud(cloud: _Cloud, n: int) -> _Cloud:
+def _subcloud(cloud: Cloud, n: int) -> Cloud:
     """Every k-th point (deterministic) so that about ``n`` remain."""
     k = max(1, len(cloud.points) // n)
-    return _Cloud(cloud.points[::k], cloud.normals[::k], cloud.view, cloud.tree)
+    return Cloud(cloud.points[::k], cloud.normals[::k], cloud.view, cloud.tree)
 
 
-def _icp(cloud: _Cloud, target, init_model_from_scan: np.ndarray, dists: Sequence[float]) -> np.ndarray:
+def _icp(cloud: Cloud, target, init_model_from_scan: np.ndarray, dists: Sequence[float]) -> np.ndarray:
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -591,19 +365,19 @@ def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) ->
 
 
 def _pose_cost(
-    cloud: _Cloud, body_tree: cKDTree, central: np.ndarray, sub: np.ndarray, b_s: np.ndarray
+    cloud: Cloud, body_tree: cKDTree, central: np.ndarray, sub: np.ndarray, b_s: np.ndarray
 ) -> float:
     """Symmetric truncated cost of a pose: scan points to the model plus the model's central visible torso
     to the scan. One direction alone is not enough: a child's scan lies on part of an adult model's surface
     at a low scan-to-model cost, and only the adult's torso finding no scan points near it tells them
     apart (measured on the MakeHuman child: the one-sided cost chose an adult model, 0.26 m error)."""
-    return _truncated_cost(body_tree, _transform(b_s, sub)) + _truncated_cost(
-        cloud.tree, _transform(_inv(b_s), central)
+    return _truncated_cost(body_tree, apply_transform(b_s, sub)) + _truncated_cost(
+        cloud.tree, apply_transform(invert_transform(b_s), central)
     )
 
 
 def _rigid_candidates(
-    cloud: _Cloud, body: BodyModel, side: str, keep: int = 2
+    cloud: Cloud, body: BodyModel, side: str, keep: int = 2
 ) -> list[tuple[float, np.ndarray]]:
     """(truncated cost, body_from_scan) of the best ``keep`` roll hypotheses after coarse ICP."""
     target = _model_cloud(body)
@@ -618,7 +392,7 @@ def _rigid_candidates(
     for s_b in _frame_hypotheses(cloud, side):
         s_b = s_b.copy()
         s_b[:3, 3] = cs - s_b[:3, :3] @ cm
-        b_s = _inv(s_b)
+        b_s = invert_transform(s_b)
         b_s = _icp(small, target, b_s, (0.08,))
         out.append((_pose_cost(cloud, tree, central, sub, b_s), b_s))
     out.sort(key=lambda t: t[0])
@@ -639,7 +413,7 @@ def _landmarks_body(prof: TorsoProfile, shape: BodyShape, side: str) -> dict[str
     return {k: prof.surface_point(lxy[k][0], lxy[k][1], lxy[k][2]) for k in names}
 
 
-def _snap_to_scan(cloud: _Cloud, p: np.ndarray, n: np.ndarray, radius: float = 0.015) -> np.ndarray:
+def _snap_to_scan(cloud: Cloud, p: np.ndarray, n: np.ndarray, radius: float = 0.015) -> np.ndarray:
     """Move ``p`` along ``n`` by the median normal offset of scan points within ``radius`` (tangentially)."""
     idx = cloud.tree.query_ball_point(p, 2.5 * radius)
     if len(idx) < 3:
@@ -722,16 +496,16 @@ def _register(
 ) -> RegistrationResult:
     import open3d as o3d
 
-    pts, nrm = _validate(points, normals, side)
+    pts, nrm = validate_scan(points, normals, side)
     o3d.utility.random.seed(int(seed))
     rng = np.random.default_rng(seed)
     refs = list(references) if references is not None else reference_models()
     if not refs:
         raise RegistrationInputError("no reference models given")
-    cloud = _prepare(pts, nrm)
+    cloud = prepare_cloud(pts, nrm)
     param_refs = [r for r in refs if r.profile is not None]
     if not param_refs:
-        return _paper_pipeline(pts, nrm, side, refs[0], seed=seed, _cloud=cloud)
+        return register_paper_pipeline(pts, nrm, side, refs[0], seed=seed, cloud=cloud)
     # Rigid step on a middle-sized and the smallest reference (roll hypotheses), then rank every reference
     # by its ICP cost from the best poses.
     mid = param_refs[len(param_refs) // 2] if len(param_refs) > 2 else param_refs[0]
@@ -742,7 +516,7 @@ def _register(
     poses = _rigid_candidates(cloud, mid, side)
     if nrm is None:
         # The camera direction was guessed from the cloud's curvature: also try the opposite sign.
-        flipped = _Cloud(cloud.points, -cloud.normals, -cloud.view, cloud.tree)
+        flipped = Cloud(cloud.points, -cloud.normals, -cloud.view, cloud.tree)
         poses_f = _rigid_candidates(flipped, mid, side)
         if poses_f[0][0] < poses[0][0]:
             cloud, poses = flipped, poses_f
@@ -803,7 +577,7 @@ def _register(
 
 
 def _finish(
-    cloud: _Cloud,
+    cloud: Cloud,
     fit: _Fit,
     ref_name: str,
     side: str,
@@ -813,18 +587,18 @@ def _finish(
     ambiguity_m: float = 0.0,
     child_ratio: float = math.inf,
 ) -> RegistrationResult:
-    s_b = _inv(fit.body_from_scan)
+    s_b = invert_transform(fit.body_from_scan)
     res = np.abs(fit.residuals)
     # Points the torso model claims to explain: inside its silhouette band (arms, hands and clutter
     # beside the torso are not the model's business; their share is reported as ``torso_share``).
-    pb = _transform(fit.body_from_scan, cloud.points)
+    pb = apply_transform(fit.body_from_scan, cloud.points)
     band = (np.abs(pb[:, 0]) <= fit.prof.half_width(pb[:, 1]) + 0.02) & (pb[:, 1] <= fit.prof.top + 0.02)
     torso_share = float(np.mean(band))
     res_t = res[band] if band.any() else res
     fitness = float(np.mean(res_t < FIT_TOL_M))
     inl = res_t[res_t < 0.03]
     residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
-    cov = _coverage(_transform(fit.body_from_scan, cloud.points), fit.prof, side, rng)
+    cov = _coverage(apply_transform(fit.body_from_scan, cloud.points), fit.prof, side, rng)
     lm_body = _landmarks_body(fit.prof, fit.shape, side)
     lms: dict[str, np.ndarray] = {}
     for k, p in lm_body.items():
@@ -835,10 +609,10 @@ def _finish(
             # the skin). Without ptosis the breast's surface is the skin the stethoscope touches.
             wall = fit.prof.surface_point(float(p[0]), float(p[1]), "front", bumps=False)
             if p[2] - wall[2] > BREAST_NO_SNAP_M:
-                lms[k] = _transform(s_b, wall[None])[0]
+                lms[k] = apply_transform(s_b, wall[None])[0]
                 continue
         n_body = _surface_normal(fit.prof, p, side)
-        ps = _transform(s_b, p[None])[0]
+        ps = apply_transform(s_b, p[None])[0]
         ns = s_b[:3, :3] @ n_body
         lms[k] = _snap_to_scan(cloud, ps, ns)
     reasons: list[str] = []
@@ -900,7 +674,7 @@ def _ambiguity(fits: Sequence[tuple[_Fit, BodyModel]], side: str) -> float:
 
     def scan_landmarks(f: _Fit) -> np.ndarray:
         lm = _landmarks_body(f.prof, f.shape, side)
-        return _transform(_inv(f.body_from_scan), np.array([lm[k] for k in sorted(lm)]))
+        return apply_transform(invert_transform(f.body_from_scan), np.array([lm[k] for k in sorted(lm)]))
 
     ref = scan_landmarks(best)
     worst = 0.0
@@ -928,154 +702,3 @@ def _surface_normal(prof: TorsoProfile, p: np.ndarray, side: str, h: float = 0.0
     if sd == "back":
         n = -n
     return n / np.linalg.norm(n)
-
-
-# ------------------------------------------------------------------------- paper pipeline (baseline)
-
-
-def register_paper_pipeline(
-    points: np.ndarray,
-    normals: np.ndarray | None,
-    side: Side,
-    reference: BodyModel,
-    seed: int = 0,
-    *,
-    n_template: int = 600,
-    _cloud: _Cloud | None = None,
-) -> RegistrationResult:
-    """The paper's pipeline: FPFH + RANSAC, point-to-plane ICP, then trimesh ``nricp_amberg``.
-
-    The reference's visible side is decimated to about ``n_template`` vertices (Open3D quadric
-    decimation) so that non-rigid ICP runs in about a second (PITFALLS: 2.5k vertices take 2.1 s). Each
-    landmark follows its nearest template vertex. Fitness / residual use scan-to-template distances; the
-    verdict uses the same thresholds as :func:`register` except the side test.
-    """
-    import open3d as o3d
-
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        return _paper_pipeline(points, normals, side, reference, seed, n_template=n_template, _cloud=_cloud)
-
-
-def _paper_pipeline(
-    points: np.ndarray,
-    normals: np.ndarray | None,
-    side: Side,
-    reference: BodyModel,
-    seed: int = 0,
-    *,
-    n_template: int = 600,
-    _cloud: _Cloud | None = None,
-) -> RegistrationResult:
-    import open3d as o3d
-    import trimesh
-    from trimesh.registration import nricp_amberg
-
-    pts, nrm = _validate(points, normals, side)
-    o3d.utility.random.seed(int(seed))
-    cloud = _cloud if _cloud is not None else _prepare(pts, nrm)
-    reg = o3d.pipelines.registration
-    # Template: the side of the reference that the camera sees.
-    keep = reference.side_vertices(side)
-    mask = np.zeros(len(reference.vertices), bool)
-    mask[keep] = True
-    fmask = mask[reference.faces].all(axis=1)
-    sub = trimesh.Trimesh(reference.vertices, reference.faces[fmask], process=False)
-    sub.remove_unreferenced_vertices()
-    om = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(sub.vertices), o3d.utility.Vector3iVector(sub.faces)
-    )
-    om = om.simplify_quadric_decimation(target_number_of_triangles=2 * n_template)
-    om.remove_unreferenced_vertices()
-    tv = np.asarray(om.vertices, dtype=np.float64)
-    tf = np.asarray(om.triangles, dtype=np.int64)
-    tmpl = trimesh.Trimesh(tv, tf, process=False)
-    # Rigid: RANSAC on FPFH features (model -> scan), then point-to-plane ICP.
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference.vertices[keep]))
-    src = src.voxel_down_sample(VOXEL_M)
-    src.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
-    src.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0 if side == "front" else -1.0]))
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-    dst.normals = o3d.utility.Vector3dVector(cloud.normals)
-    kp = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL_M, max_nn=100)
-    fs = reg.compute_fpfh_feature(src, kp)  # type: ignore[call-arg]
-    fd = reg.compute_fpfh_feature(dst, kp)  # type: ignore[call-arg]
-    ran = reg.registration_ransac_based_on_feature_matching(
-        src,
-        dst,
-        fs,
-        fd,
-        True,
-        1.5 * VOXEL_M,
-        reg.TransformationEstimationPointToPoint(False),
-        3,
-        [
-            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-            reg.CorrespondenceCheckerBasedOnDistance(1.5 * VOXEL_M),
-        ],
-        reg.RANSACConvergenceCriteria(100000, 0.999),
-    )
-    icp = reg.registration_icp(
-        src, dst, 2 * VOXEL_M, ran.transformation, reg.TransformationEstimationPointToPlane()
-    )
-    s_b = np.asarray(icp.transformation)
-    tmpl.apply_transform(s_b)
-    deformed = nricp_amberg(tmpl, cloud.points, distance_threshold=0.05, use_faces=False)
-    deformed = np.asarray(deformed, dtype=np.float64)
-    names = FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS
-    tree_t = cKDTree(tv)
-    lms = {}
-    for k in names:
-        _d, i = tree_t.query(reference.landmarks[k])
-        offset = s_b[:3, :3] @ (reference.landmarks[k] - tv[i])
-        lms[k] = deformed[i] + offset
-    dist, _ = cKDTree(deformed).query(cloud.points)
-    fitness = float(np.mean(dist < FIT_TOL_M))
-    inl = dist[dist < 0.03]
-    residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
-    reasons = []
-    if fitness < MIN_FITNESS:
-        reasons.append(f"fitness {fitness:.2f} < {MIN_FITNESS}")
-    if residual > MAX_RESIDUAL_M:
-        reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
-    verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
-    return RegistrationResult(lms, s_b, fitness, residual, verdict, tuple(reasons), reference.name, None, {})
-
-
-# ----------------------------------------------------------------------------------- manual landmarks
-
-
-def manual_registration(
-    landmarks: Mapping[str, np.ndarray | Sequence[float]],
-    points: np.ndarray,
-    side: Side,
-    reference: BodyModel | None = None,
-) -> RegistrationResult:
-    """The operator's path when the verdict is doubtful: landmarks clicked in the scan frame.
-
-    Every landmark of the side must be given (``FRONT_LANDMARKS`` or ``BACK_LANDMARKS``; nipples are
-    optional). Points are snapped to the nearest scan point; the body frame is the least-squares rigid
-    transform (Kabsch, ``scipy.spatial.transform.Rotation.align_vectors``) from the reference's landmarks
-    to the clicked ones. The verdict is "good" with reason "manual".
-    """
-    pts, _ = _validate(points, None, side)
-    need = [k for k in (FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS) if not k.startswith("nipple")]
-    missing = [k for k in need if k not in landmarks]
-    if missing:
-        raise RegistrationInputError("manual registration lacks landmarks: " + ", ".join(missing))
-    ref = reference if reference is not None else reference_models()[1]
-    tree = cKDTree(pts)
-    out: dict[str, np.ndarray] = {}
-    for k, v in landmarks.items():
-        arr = np.asarray(v, dtype=np.float64)
-        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-            raise RegistrationInputError(f"landmark {k} must be a finite [x, y, z]")
-        out[k] = pts[tree.query(arr)[1]]
-    keys = [k for k in out if k in ref.landmarks]
-    a = np.array([ref.landmarks[k] for k in keys])
-    b = np.array([out[k] for k in keys])
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    rot, _ = Rotation.align_vectors(b - cb, a - ca)
-    s_b = np.eye(4)
-    s_b[:3, :3] = rot.as_matrix()
-    s_b[:3, 3] = cb - s_b[:3, :3] @ ca
-    return RegistrationResult(out, s_b, float("nan"), float("nan"), "good", ("manual",), "manual")

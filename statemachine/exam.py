@@ -94,10 +94,11 @@ def default_components() -> Components:
     """The real registration, prior, SPAR-GP BO, motion planning and quality estimators."""
     from auscultate.estimators import load_default
     from auscultate.planning.coronal import build_regions, candidate_set, project_xy
+    from auscultate.planning.manual_landmarks import manual_registration
     from auscultate.planning.motion import approach_pose
     from auscultate.planning.policy import make_policy
     from auscultate.planning.prior import prior_from_landmarks
-    from auscultate.planning.registration import manual_registration, register
+    from auscultate.planning.registration import register
 
     return Components(
         register=register,

@@ -312,7 +312,7 @@ class RmsEstimator:
 
 
 def fake_components() -> Any:
-    from auscultate.planning.registration import manual_registration
+    from auscultate.planning.manual_landmarks import manual_registration
     from auscultate.statemachine.exam import Components
 
     return Components(

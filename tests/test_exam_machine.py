@@ -162,7 +162,7 @@ def test_the_fold_holds_what_the_exam_reads_back():
 
 
 def _front_names():
-    from auscultate.planning.registration import FRONT_LANDMARKS
+    from auscultate.planning.types import FRONT_LANDMARKS
 
     return [k for k in FRONT_LANDMARKS if not k.startswith("nipple")]
 

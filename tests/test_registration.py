@@ -9,13 +9,11 @@ import numpy as np
 import pytest
 
 from auscultate.planning.body_model import BodyShape, body_from_arrays, make_body
-from auscultate.planning.registration import (
-    RegistrationInputError,
-    manual_registration,
-    read_point_cloud,
-    register,
-    register_paper_pipeline,
-)
+from auscultate.planning.manual_landmarks import manual_registration
+from auscultate.planning.paper_pipeline import register_paper_pipeline
+from auscultate.planning.point_cloud import read_point_cloud
+from auscultate.planning.reg_common import RegistrationInputError
+from auscultate.planning.registration import register
 from auscultate.planning.scan_sim import random_rigid, simulate_scan
 from auscultate.planning.types import BACK_LANDMARKS, FRONT_LANDMARKS
 
@@ -299,15 +297,16 @@ def test_reverse_cost_penalises_a_model_running_past_the_scan() -> None:
     from dataclasses import replace
 
     from auscultate.planning.body_model import _profile
-    from auscultate.planning.registration import _inv, _prepare, _reverse_cost
+    from auscultate.planning.reg_common import invert_transform, prepare_cloud
+    from auscultate.planning.registration import _reverse_cost
 
     rng = np.random.default_rng(2)
     shape = BodyShape(bmi=18.0, height_m=1.32, sex="female")
     body = make_body(shape)
     world = random_rigid(rng)
     pts, _n, _c = simulate_scan(body, "front", rng, world_from_body=world)
-    cloud = _prepare(pts, None)
-    b_s = _inv(world)
+    cloud = prepare_cloud(pts, None)
+    b_s = invert_transform(world)
     true_prof, long_prof = _profile(shape), _profile(replace(shape, torso_scale=1.25))
     rev_true = _reverse_cost(cloud, true_prof, b_s, "front")
     rev_long = _reverse_cost(cloud, long_prof, b_s, "front")
