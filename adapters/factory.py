@@ -37,7 +37,8 @@ def make_devices(
 
     ``zenoh``: clients of the devices served at ``connect`` under ``auscultation/<cell>/``; the operator
     is ``operator`` if given, else a :class:`~auscultate.adapters.zenoh.client.ZenohOperator` inbox (for
-    ``auscultate abort``). ``seed``, ``bmi``, ``sample_rate``, ``clean_sources`` only apply to ``sim``
+    ``auscultate abort``), wrapped in an :class:`~auscultate.adapters.safety.AbortWatcher` (an abort cuts
+    the device call in flight short). ``seed``, ``bmi``, ``sample_rate``, ``clean_sources`` only apply to ``sim``
     (the remote process was started with its own). ``tls``: a cell folder (``auscultate cell init``);
     the clients use its exam certificate and its cell name (``cell`` defaults to it, else ``sim``).
     Nothing connects until ``Devices.connect()``.
@@ -54,6 +55,7 @@ def make_devices(
             raise DeviceConfigError(
                 "zenoh devices need an endpoint: pass connect='tcp/127.0.0.1:7447' (--connect)"
             )
+        from auscultate.adapters.safety import AbortWatcher
         from auscultate.adapters.zenoh.client import (
             ZenohArm,
             ZenohCamera,
@@ -74,11 +76,13 @@ def make_devices(
                 cell, link_tls = tls_cell, TlsSettings(Path(tls), "exam")
             cell = cell or "sim"
             link = ZenohLink(connect, tls=link_tls)
+            inbox = operator if operator is not None else ZenohOperator(link, cell)
             devs = Devices(
                 arm=ZenohArm(link, cell, clock),
                 camera=ZenohCamera(link, cell, clock),
                 stethoscope=ZenohStethoscope(link, cell, clock),
-                operator=operator if operator is not None else ZenohOperator(link, cell),
+                # calls block in real time: the operator's abort cuts the one in flight short at once
+                operator=AbortWatcher(inbox, on_abort=link.interrupt),
                 interrupt=link.interrupt,
             )
         except ZenohConfigError as e:

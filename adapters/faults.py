@@ -506,4 +506,5 @@ def inject_faults(
         camera=FaultyCamera(devices.camera, inj),
         stethoscope=FaultyStethoscope(devices.stethoscope, inj),
         operator=FaultyOperator(devices.operator, inj),
+        interrupt=devices.interrupt,
     )

@@ -37,8 +37,9 @@ stream with them).
 :class:`Watchdog` is pure logic on injected timestamps: it says when to abort because no wrench sample
 arrived for longer than ``wrench_timeout_s`` while in contact, or because a device's liveliness was lost.
 
-:class:`AbortWatcher` (for real devices) stops the arm the moment the operator aborts, while the exam's
-thread is still blocked in a device call; ``benchmarks/bench_abort.py`` measures what it gains.
+:class:`AbortWatcher` (devices that block in real time, i.e. over Zenoh) cuts the exam's waiting device call
+short the moment the operator aborts, so the exam's abort path starts at once; ``auscultate bench abort``
+measures it through ``auscultate exam``'s own path.
 """
 
 from __future__ import annotations
@@ -678,34 +679,38 @@ class Watchdog:
 
 
 class AbortWatcher(Operator):
-    """An :class:`Operator` wrapper that stops the arm as soon as the operator asks for an abort.
+    """An :class:`Operator` wrapper that cuts the exam's device call in flight short when the operator aborts.
 
-    A background thread polls ``inner`` every ``poll_s`` seconds; on an :class:`AbortRequest` it calls
-    ``arm.stop`` at once (pass the :class:`SafeArm`, so the stop is logged through ``on_command``), then
-    keeps the message for the exam: ``poll()`` returns every message of ``inner`` in order, the abort
-    included, so the exam runs its normal abort path (retract along the normal, home, close the log).
+    A background thread polls ``inner`` every ``poll_s`` seconds and keeps the messages for the exam:
+    ``poll()`` returns every message of ``inner`` in order, the abort included. On the first
+    :class:`AbortRequest` it calls ``on_abort(reason)`` after queueing it: the device link's ``interrupt``
+    (:attr:`auscultate.adapters.contracts.Devices.interrupt`), so that a call the exam is blocked in (a press,
+    a 10 s recording) ends at once with a ``safety_stop`` fault; the exam then finds the abort in the
+    operator's messages and runs its own abort path (stop, retract, home), every command logged on its thread.
 
-    For real devices only: with simulated devices the exam's thread owns the simulated clock, and a stop
-    issued from another thread would land at a nondeterministic point of the simulation (replay would
-    diverge); there, poll between steps. ``inner.poll`` must be thread-safe (the console's and a queue's
-    are). Only the first abort stops the arm; a failing stop is kept in :attr:`stop_error` and the exam's
-    abort path tries again.
+    :func:`auscultate.adapters.factory.make_devices` wraps the operator of Zenoh devices in it. Not for
+    simulated devices: their calls do not block in real time, and the exam polls between them. ``inner.poll``
+    must be thread-safe (the console's and the Zenoh inbox's are). A failing ``on_abort`` is kept in
+    :attr:`abort_error`; the exam still sees the abort on its next poll.
     """
 
-    def __init__(self, inner: Operator, arm: Arm, poll_s: float = 0.001) -> None:
+    def __init__(self, inner: Operator, on_abort: Callable[[str], None], poll_s: float = 0.001) -> None:
         if not _finite(poll_s) or poll_s <= 0:
             raise SafetyConfigError(
                 f"abort watcher poll period {poll_s!r} s must be a positive finite number"
             )
         self.inner = inner
-        self.arm = arm
+        self.on_abort = on_abort
         self.poll_s = poll_s
         self._lock = threading.Lock()
         self._queue: list[OperatorInput] = []
         self._halt = threading.Event()
         self._thread: threading.Thread | None = None
         self.aborted: AbortRequest | None = None
-        self.stop_error: DeviceError | None = None
+        self.abort_error: Exception | None = None
+        human_wait = getattr(inner, "wait", None)
+        if callable(human_wait):  # an operator that is a person: the exam waits for real (see Exam._wait_for)
+            self.wait: Callable[[float], None] = human_wait
 
     @property
     def device_id(self) -> str:
@@ -737,9 +742,9 @@ class AbortWatcher(Operator):
                 self.aborted = first_abort
         if first_abort is not None:
             try:
-                self.arm.stop(StopRequest(reason=f"operator abort: {first_abort.reason}"))
-            except DeviceError as e:
-                self.stop_error = e
+                self.on_abort(f"operator abort: {first_abort.reason}")
+            except Exception as e:  # noqa: BLE001 - the watcher must keep handing messages on
+                self.abort_error = e
 
     def _run(self) -> None:
         while not self._halt.wait(self.poll_s):
@@ -749,7 +754,7 @@ class AbortWatcher(Operator):
                 continue  # a lost operator link must not kill the watcher; the exam sees it on poll()
 
     def poll(self) -> list[OperatorInput]:
-        if self._thread is None:  # not started: behave as the plain operator (and still stop on abort)
+        if self._thread is None:  # not started: behave as the plain operator (and still call on_abort)
             self._take()
         with self._lock:
             out, self._queue = self._queue, []

@@ -1,43 +1,46 @@
-"""Abort latency: from an ``AbortRequest`` being queued by the operator to the arm's stop command being issued.
+"""Abort latency through ``auscultate exam``'s own path: from ``auscultate abort`` to the exam's Abort state.
 
-A small exam-like loop (Approach -> Press -> Record -> Retract, repeated) drives a sim-like fake arm and
-stethoscope whose calls block for their simulated duration scaled to wall time (``--time-scale`` real
-seconds per simulated second; the arm's control loop ticks every millisecond and ends a motion at once
-when stopped). The arm is wrapped in :class:`auscultate.adapters.safety.SafeArm`, so the stop goes through the
-safety layer. An operator thread queues an ``AbortRequest`` at a seeded random moment of the cycle.
+``auscultate bench abort [--trials 6] [--time-scale 0.1] [--seed 4] [--json]``
 
-Two ways for the exam to react, measured in the same run:
+Setup, per trial: a simulated cell served over Zenoh in this process (a real ``DeviceServer`` on a loopback
+router, as ``auscultate devices`` serves it), whose arm and stethoscope are paced in wall time: each reply
+waits the call's simulated duration times ``--time-scale`` (a stop ends the arm's wait at once, as a real
+arm's motion ends). The exam is ``auscultate exam --connect``'s (``run_with_devices`` with the devices
+``make_devices("zenoh")`` builds and the real components). When the exam enters Record (odd trials: Press),
+an ``AbortRequest`` is sent after a seeded random share of that call, as ``auscultate abort --connect``
+sends it (``send_operator``).
 
-* ``between-calls`` (baseline): the loop polls the operator before each device call, so an abort waits for
-  the current blocking call (a press, a 10 s recording) to finish;
-* ``watcher``: the same loop with the operator wrapped in :class:`auscultate.adapters.safety.AbortWatcher`, whose
-  thread polls the operator every ``--poll-ms`` and calls ``arm.stop`` at once, while the loop's device
-  call is still blocked (the stop is not serialised behind it: SafeArm holds no lock); the loop still
-  gets every message, the abort included.
+Two rows, same trials, same run:
 
-Latency = ``t(stop command reaches the arm) - t(AbortRequest queued)``, ``time.perf_counter``. Prints p50,
-p95 and max per mode and the baseline/watcher ratio; ``--json`` prints the same as JSON.
+* ``between-calls`` (baseline): the exam's Zenoh operator inbox unwrapped, polled between device calls only:
+  the abort waits for the call in flight to end;
+* ``exam``: what ``auscultate exam`` runs: the inbox in :class:`~auscultate.adapters.safety.AbortWatcher`,
+  whose ``link.interrupt`` cuts the exam's wait for the call short.
+
+Latency (``time.perf_counter`` from just before the send): to the exam's transition into Abort, to the stop
+reaching the arm on the device side, and to the exam's end (``exam.aborted``, after its retract and home).
+Not measured: a real arm or network; the device server still serves a retract after the call in flight.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import queue
 import sys
+import tempfile
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from auscultate.adapters.contracts import Arm, Operator, OperatorInput, Stethoscope
-from auscultate.adapters.safety import AbortWatcher, SafeArm, SafetyLimits
+from auscultate.adapters.contracts import SimClock, Stethoscope
+from auscultate.adapters.sim.arm import SimArm
 from auscultate.logs.messages import (
     AbortRequest,
-    ArmState,
     Audio,
+    ExamAborted,
     HomeRequest,
     MoveLinearRequest,
     MoveResult,
@@ -47,191 +50,198 @@ from auscultate.logs.messages import (
     RetractRequest,
     Stopped,
     StopRequest,
+    Transition,
 )
 
-POSE = (0.4, 0.0, 0.5, 1.0, 0.0, 0.0, 0.0)
-TICK_S = 0.001  # the fake arm's control period (wall time)
+MODES = ("between-calls", "exam")
 
 
-class TimedArm(Arm):
-    """Motions block for ``duration * scale`` wall seconds, ticking every millisecond; ``stop`` ends them."""
+class PacedArm(SimArm):
+    """The simulated arm, its replies held for the motion's simulated duration times ``scale`` (wall time);
+    ``stop`` ends the wait at once and records when it came."""
 
-    def __init__(self, scale: float) -> None:
+    def __init__(self, world: Any, scale: float) -> None:
+        super().__init__(world)
         self.scale = scale
-        self._stop = threading.Event()
-        self.stop_times: list[float] = []
+        self.stops: list[float] = []
+        self._halt = threading.Event()
 
-    def _run(self, sim_s: float) -> bool:
-        end = time.perf_counter() + sim_s * self.scale
-        while time.perf_counter() < end:
-            if self._stop.wait(TICK_S):
-                return False
-        return True
+    def _pace(self, sim_s: float) -> None:
+        self._halt.wait(max(0.0, sim_s) * self.scale)
+
+    def _begin(self) -> None:
+        self._halt.clear()
 
     def home(self, req: HomeRequest) -> MoveResult:
-        return MoveResult(ok=self._run(3.0), pose=POSE, duration_s=3.0)
+        self._begin()
+        r = super().home(req)
+        self._pace(r.duration_s)
+        return r
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
-        return MoveResult(ok=self._run(2.0), pose=req.pose, duration_s=2.0)
+        self._begin()
+        r = super().move_linear(req)
+        self._pace(r.duration_s)
+        return r
 
     def press(self, req: PressRequest) -> PressResult:
-        ok = self._run(3.0)
-        t = np.linspace(0.0, 3.0, 31)
-        f = np.clip(t - 2.0, 0.0, None) * 7.0
-        return PressResult(
-            ok, float(f[-1]), 0.09, 3.0, POSE, t, f, f / 800.0, reason="reached" if ok else "stopped"
-        )
+        self._begin()
+        r = super().press(req)
+        self._pace(r.duration_s)
+        return r
 
     def retract(self, req: RetractRequest) -> MoveResult:
-        return MoveResult(
-            ok=self._run(req.distance / req.speed), pose=POSE, duration_s=req.distance / req.speed
-        )
+        self._begin()
+        r = super().retract(req)
+        self._pace(r.duration_s)
+        return r
 
     def stop(self, req: StopRequest) -> Stopped:
-        self.stop_times.append(time.perf_counter())
-        self._stop.set()
-        return Stopped(pose=POSE, detail=req.reason)
-
-    def state(self) -> ArmState:
-        return ArmState(joints=(0.0,) * 6, pose=POSE, wrench=(0.0,) * 6)
-
-    def reset(self) -> None:
-        self._stop.clear()
-        self.stop_times.clear()
+        self.stops.append(time.perf_counter())
+        self._halt.set()
+        return super().stop(req)
 
 
-class TimedStethoscope(Stethoscope):
-    def __init__(self, scale: float, arm: TimedArm) -> None:
-        self.scale, self.arm = scale, arm
+class PacedStethoscope(Stethoscope):
+    """Records with the simulated stethoscope, its reply held for the recording's length times ``scale``."""
+
+    def __init__(self, inner: Stethoscope, scale: float) -> None:
+        self.inner, self.scale = inner, scale
+
+    @property
+    def device_id(self) -> str:
+        return self.inner.device_id
+
+    def connect(self) -> None:
+        self.inner.connect()
+
+    def disconnect(self) -> None:
+        self.inner.disconnect()
 
     def record(self, req: RecordRequest) -> Audio:
-        self.arm._run(req.seconds)  # a recording is cut short by the same stop (the arm lifts off)
-        return Audio(samples=np.zeros(16, dtype=np.float32), sample_rate=4000, device_id="bench")
+        a = self.inner.record(req)
+        time.sleep(req.seconds * self.scale)
+        return a
 
 
-class QueueOperator(Operator):
-    """A thread-safe operator: another thread queues messages, ``poll`` drains them (like the console)."""
+def _free_port() -> int:
+    import socket
 
-    def __init__(self) -> None:
-        self._q: queue.SimpleQueue[OperatorInput] = queue.SimpleQueue()
-
-    def put(self, m: OperatorInput) -> None:
-        self._q.put(m)
-
-    def poll(self) -> list[OperatorInput]:
-        out: list[OperatorInput] = []
-        while True:
-            try:
-                out.append(self._q.get_nowait())
-            except queue.Empty:
-                return out
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
-@dataclass
-class Trial:
-    latency_s: float
-    state: str
+def run_trial(mode: str, seed: int, target: str, share: float, scale: float, out: Path) -> dict[str, Any]:
+    """One exam over a freshly served cell, aborted ``share`` of the way into the first ``target`` call."""
+    from auscultate.adapters.factory import make_devices
+    from auscultate.adapters.safety import AbortWatcher
+    from auscultate.adapters.sim import make_sim_devices
+    from auscultate.adapters.zenoh.client import send_operator
+    from auscultate.adapters.zenoh.config import ZenohSettings, open_session
+    from auscultate.adapters.zenoh.server import DeviceServer
+    from auscultate.statemachine.config import load_config
+    from auscultate.statemachine.runner import RunOptions, run_with_devices, session_id_for
 
+    cfg = load_config(None, ["phases=front:heart", "bo.n_max=2"])
+    sim, world = make_sim_devices(seed, SimClock())
+    arm = PacedArm(world, scale)
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    session = open_session(ZenohSettings.of("router", listen=ep))
+    server = DeviceServer(
+        session, "sim", arm=arm, camera=sim.camera, stethoscope=PacedStethoscope(sim.stethoscope, scale)
+    ).start()
+    marks: dict[str, float] = {}
+    aborted_in: list[str] = []
+    senders: list[threading.Thread] = []
+    call_s = cfg.recording.seconds if target == "Record" else 1.0  # a press takes over 1 s simulated
 
-def _steps(arm: Arm, steth: Stethoscope) -> list[tuple[str, Callable[[], object]]]:
-    press = PressRequest(
-        direction=(0.0, 0.0, -1.0), speed=0.03, force_target=7.0, force_limit=15.0, max_travel=0.1
-    )
-    return [
-        ("Approach", lambda: arm.move_linear(MoveLinearRequest(pose=POSE, v_max=0.065, w_max=1.0))),
-        ("Press", lambda: arm.press(press)),
-        ("Record", lambda: steth.record(RecordRequest(seconds=10.0, structure="heart"))),
-        (
-            "Retract",
-            lambda: arm.retract(RetractRequest(direction=(0.0, 0.0, 1.0), distance=0.08, speed=0.03)),
-        ),
-    ]
+    def send() -> None:
+        marks["sent"] = time.perf_counter()
+        send_operator(ep, AbortRequest(reason="bench abort", operator="bench"))
 
+    def progress(ev: Any) -> None:  # the exam's thread: never block here
+        p = ev.payload
+        if isinstance(p, Transition) and p.dest == target and not senders:
+            senders.append(threading.Timer(share * call_s * scale, send))
+            senders[0].start()
+        elif isinstance(p, Transition) and p.dest == "Abort":
+            marks["abort_state"] = time.perf_counter()
+        elif isinstance(p, ExamAborted):
+            marks["ended"] = time.perf_counter()
+            aborted_in.append(p.state)
 
-def run_trial(mode: str, delay_s: float, scale: float, poll_s: float) -> Trial:
-    """One exam-like run until the abort; the only difference between modes is the operator wrapper."""
-    raw = TimedArm(scale)
-    arm = SafeArm(raw, SafetyLimits(), lambda a: None, lambda c: None)
-    steth = TimedStethoscope(scale, raw)
-    queue_op = QueueOperator()
-    operator: Operator = AbortWatcher(queue_op, arm, poll_s=poll_s) if mode == "watcher" else queue_op
-    queued_at: list[float] = []
-    state = "Idle"
-
-    def operator_thread() -> None:
-        time.sleep(delay_s)
-        queued_at.append(time.perf_counter())
-        queue_op.put(AbortRequest(reason="bench abort", operator="bench"))
-
-    t_op = threading.Thread(target=operator_thread)
-    operator.connect()
-    t_op.start()
-    abort_state = ""
     try:
-        for _ in range(1000):
-            for name, call in _steps(arm, steth):
-                if any(isinstance(m, AbortRequest) for m in operator.poll()):
-                    abort_state = state
-                    arm.stop(StopRequest(reason="bench abort"))  # the exam's own abort path
-                    break
-                state = name
-                call()
-            if abort_state:
-                break
+        clock = SimClock()
+        devices, _ = make_devices("zenoh", seed=seed, clock=clock, connect=ep)
+        if mode == "between-calls":
+            assert isinstance(devices.operator, AbortWatcher)
+            devices.operator = devices.operator.inner
+        opts = RunOptions(seed=seed, out=out, rerun="none", connect=ep, progress=progress)
+        sid = session_id_for(seed, cfg)
+        out.mkdir(parents=True, exist_ok=True)
+        run_with_devices(cfg, opts, devices, clock, out, sid, "remote-patient")
     finally:
-        t_op.join()
-        operator.disconnect()
-    return Trial(raw.stop_times[0] - queued_at[0], abort_state)
-
-
-def _stats(xs: list[float]) -> dict[str, float]:
-    a = np.asarray(xs) * 1e3
+        for t in senders:
+            t.join()
+        server.close()
+        session.close()
+    sent = marks.get("sent")
+    if sent is None or "abort_state" not in marks:
+        raise RuntimeError(f"trial {mode}/{target}: the exam ended before the abort was sent")
+    stop = next((t for t in arm.stops if t >= sent), float("nan"))
     return {
-        "p50_ms": float(np.percentile(a, 50)),
-        "p95_ms": float(np.percentile(a, 95)),
-        "max_ms": float(a.max()),
+        "abort_state_s": marks["abort_state"] - sent,
+        "arm_stop_s": stop - sent,
+        "ended_s": marks.get("ended", float("nan")) - sent,
+        "state": aborted_in[0] if aborted_in else "",
     }
+
+
+def _p(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs) * 1e3, q))
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="auscultate bench abort", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trials", type=int, default=20, help="aborts per mode (default 20)")
+    ap.add_argument("--trials", type=int, default=6, help="aborts per mode (default 6)")
     ap.add_argument(
-        "--time-scale", type=float, default=0.01, help="wall seconds per simulated second (default 0.01)"
+        "--time-scale", type=float, default=0.1, help="wall seconds per simulated second (default 0.1)"
     )
-    ap.add_argument("--poll-ms", type=float, default=1.0, help="watcher poll period in ms (default 1)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=4, help="the simulated patient (default 4)")
     ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
     args = ap.parse_args(argv)
-    if args.trials < 1 or args.time_scale <= 0 or args.poll_ms <= 0:
-        print("error: --trials must be >= 1, --time-scale and --poll-ms > 0", file=sys.stderr)
+    if args.trials < 1 or not 0 < args.time_scale <= 1:
+        print("error: --trials must be >= 1 and --time-scale in (0, 1]", file=sys.stderr)
         return 2
+    import logging
+
+    logging.getLogger("auscultate.devices").setLevel(logging.ERROR)  # the server's audit lines
     rng = np.random.default_rng(args.seed)
-    cycle_s = (2.0 + 3.0 + 10.0 + 0.08 / 0.03) * args.time_scale
-    delays = rng.uniform(0.0, cycle_s, size=args.trials)
-    results: dict[str, dict[str, object]] = {}
-    for mode in ("between-calls", "watcher"):
-        trials = [run_trial(mode, float(d), args.time_scale, args.poll_ms / 1e3) for d in delays]
-        lat = [t.latency_s for t in trials]
-        st = _stats(lat)
-        results[mode] = {
-            **st,
-            # what a real-time exam would see: only the baseline's latency scales with the calls' durations
-            "p50_sim_s": st["p50_ms"] / 1e3 / args.time_scale if mode == "between-calls" else None,
-            "trials": len(trials),
-            "states": sorted({t.state for t in trials}),
-        }
-    base, cand = results["between-calls"], results["watcher"]
-    ratio = {
-        "p50": float(base["p50_ms"]) / float(cand["p50_ms"]),  # type: ignore[arg-type]
-        "p95": float(base["p95_ms"]) / float(cand["p95_ms"]),  # type: ignore[arg-type]
-    }
-    out = {
-        "time_scale": args.time_scale,
-        "poll_ms": args.poll_ms,
-        "modes": results,
-        "ratio_baseline_over_watcher": ratio,
-    }
+    shares = rng.uniform(0.2, 0.8, size=args.trials)
+    results: dict[str, dict[str, Any]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for mode in MODES:
+            trials = [
+                run_trial(
+                    mode,
+                    args.seed,
+                    "Record" if i % 2 == 0 else "Press",
+                    float(shares[i]),
+                    args.time_scale,
+                    Path(tmp) / f"{mode}-{i}",
+                )
+                for i in range(args.trials)
+            ]
+            row: dict[str, Any] = {"trials": len(trials), "states": sorted({t["state"] for t in trials})}
+            for key in ("abort_state_s", "arm_stop_s", "ended_s"):
+                xs = [t[key] for t in trials]
+                row[key.removesuffix("_s") + "_p50_ms"] = _p(xs, 50)
+                row[key.removesuffix("_s") + "_max_ms"] = _p(xs, 100)
+            results[mode] = row
+    base, cand = results["between-calls"], results["exam"]
+    ratio = {k: base[f"{k}_p50_ms"] / cand[f"{k}_p50_ms"] for k in ("abort_state", "arm_stop")}
+    out = {"time_scale": args.time_scale, "seed": args.seed, "modes": results, "ratio_baseline_over_exam": ratio}
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -239,33 +249,28 @@ def main(argv: list[str] | None = None) -> int:
     from rich.table import Table
 
     t = Table(
-        title=f"abort latency (AbortRequest queued -> arm stop), {args.trials} aborts/mode, time scale {args.time_scale}"
+        title=f"abort latency over Zenoh (auscultate abort -> exam), {args.trials} aborts/mode, "
+        f"time scale {args.time_scale}"
     )
-    for col in (
-        "mode",
-        "p50 ms",
-        "p95 ms",
-        "max ms",
-        "p50 in sim time",
-        "states hit",
-        "p50 ratio vs baseline",
-    ):
+    for col in ("mode", "-> Abort p50 ms", "max", "-> arm stop p50 ms", "max", "-> end p50 ms", "states", "ratio"):
         t.add_column(col, justify="right")
     for mode, r in results.items():
         t.add_row(
             mode,
-            f"{r['p50_ms']:.2f}",
-            f"{r['p95_ms']:.2f}",
-            f"{r['max_ms']:.2f}",
-            f"{r['p50_sim_s']:.2f} s" if mode == "between-calls" else "-",
-            ",".join(r["states"]),  # type: ignore[arg-type]
-            f"{float(base['p50_ms']) / float(r['p50_ms']):.1f}x",  # type: ignore[arg-type]
+            f"{r['abort_state_p50_ms']:.1f}",
+            f"{r['abort_state_max_ms']:.1f}",
+            f"{r['arm_stop_p50_ms']:.1f}",
+            f"{r['arm_stop_max_ms']:.1f}",
+            f"{r['ended_p50_ms']:.0f}",
+            ",".join(r["states"]),
+            f"{base['abort_state_p50_ms'] / r['abort_state_p50_ms']:.1f}x",
         )
-    Console(width=150).print(t)
+    Console(width=120).print(t)
     print(
-        "baseline = poll the operator between blocking device calls; watcher = a thread polls every "
-        f"{args.poll_ms:g} ms and stops the arm during the call. 'p50 in sim time' = latency / time scale "
-        "(what a real-time exam would see for the baseline; the watcher's latency does not scale with it)."
+        "baseline = the exam's operator polled between device calls only; exam = auscultate exam's AbortWatcher, "
+        "which interrupts the call in flight. Ratio: baseline p50 / row p50 (to the Abort state). Calls are "
+        f"paced at {args.time_scale:g} wall s per simulated s: the baseline's wait grows with the scale, the "
+        "exam's does not."
     )
     return 0
 

@@ -269,6 +269,9 @@ class Exam(ExamModel):
             self.emit(
                 m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE)
             )
+            if e.kind == "safety_stop" and self.machine.state not in TERMINAL:
+                # a device call cut short: an operator abort already queued (AbortWatcher) is the cause
+                self._poll()
             if e.kind == "safety_stop" and not self._watch_fired:  # a device call cut short by the tripwire
                 self._watch_fired = True
                 self.emit(m.SafetyAction(action="watchdog", detail=f"arm state stream: {e.detail}", request=req.TYPE))

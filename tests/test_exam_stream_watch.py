@@ -137,3 +137,46 @@ def test_over_zenoh_a_bad_sample_cuts_a_recording_short_instead_of_waiting_for_i
     assert not [p for p in ev if isinstance(p, m.Audio)]  # the first recording never came back to the exam
     aborted = [p for p in ev if isinstance(p, m.ExamAborted)]
     assert aborted and aborted[0].state == "Record"
+
+
+def test_over_zenoh_the_operators_abort_cuts_a_recording_short_and_the_stop_is_served_at_once(tmp_path: Path) -> None:
+    """``auscultate abort`` during a recording that blocks for 4 s: the exam's AbortWatcher interrupts its wait
+    for the reply, so the exam aborts in Record with the operator's reason, and the device server serves the
+    exam's stop while the recording still runs (stop is not queued behind it)."""
+    import time
+
+    from auscultate.adapters.zenoh.client import send_operator
+
+    marks: dict[str, float] = {}
+
+    def send() -> None:
+        send_operator(cell.endpoint, m.AbortRequest(reason="patient moved", operator="test"))
+
+    def hook(n: int) -> None:
+        if n == 1:
+            threading.Thread(target=send).start()
+            time.sleep(4.0)  # the recording goes on on the device side
+            marks["recorded"] = time.monotonic()
+
+    def progress(ev: object) -> None:
+        if isinstance(getattr(ev, "payload", None), m.Stopped):
+            marks.setdefault("stopped", time.monotonic())
+
+    cell = serve_cell(seed=4, stethoscope_hook=hook)
+    try:
+        cfg = load_config(None, SMALL)
+        out = run_exam(
+            cfg, RunOptions(seed=4, out=tmp_path / "o", connect=cell.endpoint, rerun="none", progress=progress)
+        )
+    finally:
+        cell.close()
+    assert out.result.exit_code == 3 and out.result.reason == "operator abort: patient moved", out.result.reason
+    ev = [e.payload for e in read_log(out.log_path)]
+    cut = [p for p in ev if isinstance(p, m.DeviceFault) and p.kind == "safety_stop"]
+    assert len(cut) == 1 and cut[0].device == "stethoscope" and "operator abort: patient moved" in cut[0].detail
+    assert not [p for p in ev if isinstance(p, m.Audio)]  # the recording never came back to the exam
+    assert [p.operator for p in ev if isinstance(p, m.AbortRequest)] == ["test"]
+    assert not [p for p in ev if isinstance(p, m.SafetyAction) and p.action == "watchdog"]  # not the stream watch
+    aborted = [p for p in ev if isinstance(p, m.ExamAborted)]
+    assert aborted and aborted[0].state == "Record"
+    assert marks["stopped"] < marks["recorded"]  # the arm stopped while the device was still recording

@@ -459,7 +459,9 @@ def test_safe_arm_over_the_simulated_arm() -> None:
 
 
 def test_bench_abort_reports_both_modes_on_the_same_seeded_aborts() -> None:
-    """The benchmark's bookkeeping, not its timings (those belong in the benchmark's own table)."""
+    """The benchmark's bookkeeping, not its timings (those belong in the benchmark's own table): one abort
+    per mode during a recording over Zenoh; the exam's AbortWatcher aborts in Record, the baseline only
+    after the recording (in Estimate); the abort state comes before the arm's stop, the stop before the end."""
     import json
     from contextlib import redirect_stdout
     from io import StringIO
@@ -468,17 +470,17 @@ def test_bench_abort_reports_both_modes_on_the_same_seeded_aborts() -> None:
 
     buf = StringIO()
     with redirect_stdout(buf):
-        assert main(["--trials", "3", "--time-scale", "0.002", "--json"]) == 0
+        assert main(["--trials", "1", "--time-scale", "0.05", "--json"]) == 0
     out = json.loads(buf.getvalue())
-    base, watch = out["modes"]["between-calls"], out["modes"]["watcher"]
-    assert base["trials"] == watch["trials"] == 3
-    steps = {"Approach", "Press", "Record", "Retract"}  # which ones a seeded moment hits depends on the load
-    assert base["states"] and set(base["states"]) <= steps and watch["states"] and set(watch["states"]) <= steps
-    assert base["p50_sim_s"] == pytest.approx(base["p50_ms"] / 1e3 / 0.002)
-    assert out["ratio_baseline_over_watcher"]["p50"] == pytest.approx(base["p50_ms"] / watch["p50_ms"])
-    assert 0.0 < watch["p50_ms"] <= watch["p95_ms"] <= watch["max_ms"]
-
-
+    base, exam = out["modes"]["between-calls"], out["modes"]["exam"]
+    assert base["trials"] == exam["trials"] == 1
+    assert exam["states"] == ["Record"] and base["states"] == ["Estimate"]
+    ratio = out["ratio_baseline_over_exam"]
+    assert ratio["abort_state"] == pytest.approx(base["abort_state_p50_ms"] / exam["abort_state_p50_ms"])
+    assert ratio["arm_stop"] == pytest.approx(base["arm_stop_p50_ms"] / exam["arm_stop_p50_ms"])
+    for r in (base, exam):
+        assert 0.0 < r["abort_state_p50_ms"] <= r["arm_stop_p50_ms"] <= r["ended_p50_ms"]
+        assert r["abort_state_p50_ms"] <= r["abort_state_max_ms"]
 # ------------------------------------------------------------------------------------------ contract suite
 from tests.contract_suite import Cell, DeviceContract  # noqa: E402
 
@@ -558,7 +560,8 @@ class ListOperator(Operator):
 def test_abort_watcher_stops_a_blocked_press_and_hands_the_abort_on() -> None:
     arm, inner, rec = make(FakeArm(block_press=True))
     op = ListOperator()
-    w = AbortWatcher(op, arm, poll_s=0.001)
+    # on_abort as wired for Zenoh devices cuts the call in flight short; here it stops the blocked press
+    w = AbortWatcher(op, lambda why: arm.stop(StopRequest(reason=why)), poll_s=0.001)
     w.connect()
     out: list[PressResult] = []
     t = threading.Thread(target=lambda: out.append(arm.press(_press())))
@@ -583,7 +586,7 @@ def test_abort_watcher_stops_a_blocked_press_and_hands_the_abort_on() -> None:
     op.put(AbortRequest(reason="again"))
     threading.Event().wait(0.05)
     w.disconnect()
-    assert len([c for c in rec.commands if isinstance(c, StopRequest)]) == 1  # only the first abort stops
+    assert len([c for c in rec.commands if isinstance(c, StopRequest)]) == 1  # only the first abort calls on_abort
 
 
 def test_abort_watcher_without_a_thread_still_stops_on_poll() -> None:
@@ -593,9 +596,10 @@ def test_abort_watcher_without_a_thread_still_stops_on_poll() -> None:
 
     arm, _, _ = make(BadStop())
     op = ListOperator()
-    w = AbortWatcher(op, arm)
+    w = AbortWatcher(op, lambda why: arm.stop(StopRequest(reason=why)))
     op.put(AbortRequest(reason="x"))
     assert [type(m) for m in w.poll()] == [AbortRequest]
-    assert isinstance(w.stop_error, DeviceTimeout)
+    assert isinstance(w.abort_error, DeviceTimeout)
+    assert not hasattr(w, "wait")  # a scripted operator stays one: the exam does not wait for it in real time
     with pytest.raises(SafetyConfigError):
-        AbortWatcher(op, arm, poll_s=0.0)
+        AbortWatcher(op, print, poll_s=0.0)

@@ -12,7 +12,8 @@ For each device ``<dev>`` in ``arm``, ``camera``, ``stethoscope`` under ``auscul
 
 Queries are handed from Zenoh's callback threads to ONE worker thread through a queue (callbacks never
 block; the devices, e.g. one simulated world, are served strictly in arrival order, which keeps a seeded
-simulation deterministic). A payload that does not decode as the expected request type gets an error
+simulation deterministic), except ``arm/stop``: it is served at once on its own thread, never behind the
+motion or recording in flight. A payload that does not decode as the expected request type gets an error
 reply carrying a ``device.fault`` message with ``kind="malformed"``; a device error gets an error reply
 with the device's fault kind; an unexpected exception gets ``kind="internal"``. The server keeps
 serving in every case.
@@ -209,7 +210,13 @@ class DeviceServer:
         def cb(query: zenoh.Query) -> None:  # runs on a Zenoh thread: never block here
             self._queue.put(lambda: self._serve_query(dev, op, query))
 
-        return cb
+        def stop_now(query: zenoh.Query) -> None:
+            # A stop is served at once on its own thread, not behind the motion or recording in flight (a
+            # stop is callable while a motion runs): an exam whose wait was cut short by the operator's
+            # abort stops the arm this way. The after-trip retract stays on the worker.
+            threading.Thread(target=self._serve_query, args=(dev, op, query), name="zenoh-arm-stop", daemon=True).start()
+
+        return stop_now if (dev, op) == ("arm", "stop") else cb
 
     def _serve(self) -> None:
         while True:
@@ -278,6 +285,8 @@ class DeviceServer:
                 self._reply_err(query, dev, kind, detail, req_name)
                 return
         device = getattr(self, dev)
+        # the after-trip retract runs on the worker only (a stop is served on its own thread)
+        react = self._react if (dev, op) != ("arm", "stop") else (lambda: None)
         try:
             if op == "identity":
                 reply: Message = DeviceIdentity(
@@ -292,17 +301,17 @@ class DeviceServer:
                 reply = getattr(device, op)(req)
         except DeviceError as e:
             self.stats.faults += 1
-            self._react()
+            react()
             self._reply_err(query, e.device or dev, e.kind, e.detail, req_name)
             return
         except Exception as e:  # noqa: BLE001 - a device bug must not stop the server
             self.stats.internal += 1
-            self._react()
+            react()
             self._reply_err(query, dev, "internal", f"{type(e).__name__}: {e}", req_name)
             return
         if isinstance(reply, PressResult):
             self._check_press(reply)
-        report = self._react()
+        report = react()
         if report is not None and dev == "arm" and op != "stop":
             self._reply_err(query, "arm", report.kind, report.detail, req_name)
             return
