@@ -51,11 +51,11 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from auscultate.adapters.arm_checks import arm_fault, block_means, positive, unit
 from auscultate.adapters.cellfile import ArmSpec, require
 from auscultate.adapters.contracts import (
     Arm,
     Clock,
-    DeviceFault,
     DeviceLost,
     DeviceNotConnected,
     DeviceTimeout,
@@ -111,23 +111,6 @@ def pose7_from_ur(x: Sequence[float] | np.ndarray) -> tuple[float, float, float,
     return (float(x[0]), float(x[1]), float(x[2]), float(q[0]), float(q[1]), float(q[2]), float(q[3]))
 
 
-def _fault(detail: str, kind: str) -> DeviceFault:
-    return DeviceFault("arm", detail, kind=kind)
-
-
-def _pos(name: str, v: float, hi: float) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0.0 < v <= hi:
-        raise _fault(f"{name}={v!r} must be in (0, {hi}]", "invalid_request")
-    return float(v)
-
-
-def _unit(name: str, v: Sequence[float]) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or abs(float(np.linalg.norm(a)) - 1.0) > 0.05:
-        raise _fault(f"{name} must be a unit vector of 3 finite numbers", "invalid_request")
-    return a / float(np.linalg.norm(a))
-
-
 def _frame_z_along(p: np.ndarray, d: np.ndarray) -> list[float]:
     """A UR pose at ``p`` whose z axis is ``d`` (the force mode's task frame)."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -136,15 +119,6 @@ def _frame_z_along(p: np.ndarray, d: np.ndarray) -> list[float]:
     y = np.cross(d, x)
     rv = Rotation.from_matrix(np.column_stack([x, y, d])).as_rotvec()
     return [float(p[0]), float(p[1]), float(p[2]), *(float(v) for v in rv)]
-
-
-def _block_average(a: np.ndarray, n: int) -> np.ndarray:
-    if len(a) <= n:
-        return a
-    k = math.ceil(len(a) / n)
-    m = len(a) // k * k
-    head = a[:m].reshape(-1, k).mean(axis=1)
-    return np.concatenate([head, [a[m:].mean()]]) if m < len(a) else head
 
 
 @contextlib.contextmanager
@@ -323,7 +297,7 @@ class URArm(Arm):
             return
         if why[0] == "lost":
             raise DeviceLost("arm", why[1])
-        raise _fault(why[1], why[0])
+        raise arm_fault(why[1], why[0])
 
     # ----------------------------------------------------------------------------------- state
     def subscribe(self, callback: Callable[[ArmState], None]) -> None:
@@ -375,13 +349,13 @@ class URArm(Arm):
         try:
             dist, _ = pose_distance(start, target)
         except MotionError as e:
-            raise _fault(str(e), "invalid_request") from None
+            raise arm_fault(str(e), "invalid_request") from None
         n = max(1, math.ceil(dist / WAYPOINT_M))
         q = list(self.rcv.getActualQ())
         for i, p in enumerate(interpolate_pose(start, target, np.arange(1, n + 1) / n)):
             x = ur_from_pose7(p)
             if not self.ctl.getInverseKinematicsHasSolution(x, q):
-                raise _fault(
+                raise arm_fault(
                     f"pose ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) at waypoint {i + 1}/{n} has no IK solution", "unreachable"
                 )
 
@@ -394,7 +368,7 @@ class URArm(Arm):
             if why is not None:
                 if why[0] == "lost":
                     raise DeviceLost("arm", f"{what}: {why[1]}")
-                raise _fault(f"{what}: {why[1]}", why[0])
+                raise arm_fault(f"{what}: {why[1]}", why[0])
             if self._stop_evt.is_set():
                 return
             if self.ctl.getAsyncOperationProgress() < 0:
@@ -415,12 +389,12 @@ class URArm(Arm):
         t0 = self.clock.now_ns()
         if not self.ctl.moveL(ur_from_pose7(target), speed, self.acceleration, True):
             self._check()
-            raise _fault(f"{what}: the robot refused moveL", "motion_failed")
+            raise arm_fault(f"{what}: the robot refused moveL", "motion_failed")
         self._wait_motion(what, dist / speed + speed / self.acceleration)
         return self._finish(t0)
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
-        v_max, w_max = _pos("v_max", req.v_max, 0.5), _pos("w_max", req.w_max, 3.2)
+        v_max, w_max = positive("v_max", req.v_max, 0.5), positive("w_max", req.w_max, 3.2)
         with self._lock:
             self._check()
             start = pose7_from_ur(self.rcv.getActualTCPPose())
@@ -430,7 +404,7 @@ class URArm(Arm):
             return self._move_l(req.pose, speed, "move_linear", dist)
 
     def home(self, req: HomeRequest) -> MoveResult:
-        v_max, w_max = _pos("v_max", req.v_max, 0.5), _pos("w_max", req.w_max, 3.2)
+        v_max, w_max = positive("v_max", req.v_max, 0.5), positive("w_max", req.w_max, 3.2)
         with self._lock:
             self._check()
             q0 = np.asarray(self.rcv.getActualQ(), dtype=np.float64)
@@ -442,19 +416,19 @@ class URArm(Arm):
             t0 = self.clock.now_ns()
             if not self.ctl.moveJ(self.home_joints, speed, self.joint_acceleration, True):
                 self._check()
-                raise _fault("home: the robot refused moveJ", "motion_failed")
+                raise arm_fault("home: the robot refused moveJ", "motion_failed")
             self._wait_motion("home", dq / speed + speed / self.joint_acceleration)
             return self._finish(t0)
 
     def retract(self, req: RetractRequest) -> MoveResult:
-        d = _unit("direction", req.direction)
-        dist = _pos("distance", req.distance, 0.5)
-        speed = _pos("speed", req.speed, 0.5)
+        d = unit("direction", req.direction)
+        dist = positive("distance", req.distance, 0.5)
+        speed = positive("speed", req.speed, 0.5)
         with self._lock:
             self._check()
             pose, f, _ = self._read()
             if np.linalg.norm(f[:3]) > self.contact_threshold_n and float(d @ f[:3]) < 0.0:
-                raise _fault("retract direction points into the patient; retract along the outward normal",
+                raise arm_fault("retract direction points into the patient; retract along the outward normal",
                              "invalid_request")
             start = pose7_from_ur(pose)
             target = (start[0] + dist * d[0], start[1] + dist * d[1], start[2] + dist * d[2], *start[3:])
@@ -475,14 +449,14 @@ class URArm(Arm):
 
     # ----------------------------------------------------------------------------------- press
     def press(self, req: PressRequest) -> PressResult:
-        d = _unit("direction", req.direction)
-        speed = _pos("speed", req.speed, 0.25)
-        f_target = _pos("force_target", req.force_target, 100.0)
-        f_limit = _pos("force_limit", req.force_limit, 200.0)
-        max_travel = _pos("max_travel", req.max_travel, 0.5)
+        d = unit("direction", req.direction)
+        speed = positive("speed", req.speed, 0.25)
+        f_target = positive("force_target", req.force_target, 100.0)
+        f_limit = positive("force_limit", req.force_limit, 200.0)
+        max_travel = positive("max_travel", req.max_travel, 0.5)
         hold_s = float(req.hold_s)
         if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
-            raise _fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
+            raise arm_fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
         with self._lock:
             self._check()
             pose0 = np.asarray(self.rcv.getActualTCPPose(), dtype=np.float64)
@@ -492,14 +466,14 @@ class URArm(Arm):
             self._reachable_line(start, end)
             if not self.ctl.zeroFtSensor():
                 self._check()
-                raise _fault("press: the robot refused zeroFtSensor", "motion_failed")
+                raise arm_fault("press: the robot refused zeroFtSensor", "motion_failed")
             self._stop_evt.clear()
             task = _frame_z_along(p0, d)
             limits = [0.01, 0.01, speed, 0.1, 0.1, 0.1]
             t0 = self.clock.now_ns()
             if not self.ctl.forceMode(task, [0, 0, 1, 0, 0, 0], [0.0, 0.0, f_target, 0.0, 0.0, 0.0], 2, limits):
                 self._check()
-                raise _fault("press: the robot refused forceMode", "motion_failed")
+                raise arm_fault("press: the robot refused forceMode", "motion_failed")
             self._in_force_mode = True
             try:
                 trace, reason, f_now, x_now, touched = self._press_loop(d, p0, f_target, f_limit, max_travel, hold_s, speed)
@@ -517,9 +491,9 @@ class URArm(Arm):
                 travel_m=float(x_now),
                 duration_s=float(duration),
                 pose=st.pose,
-                trace_t=_block_average(tr[:, 0], MAX_TRACE),
-                trace_force=_block_average(tr[:, 1], MAX_TRACE),
-                trace_depth=_block_average(tr[:, 2], MAX_TRACE),
+                trace_t=block_means(tr[:, 0], MAX_TRACE),
+                trace_force=block_means(tr[:, 1], MAX_TRACE),
+                trace_depth=block_means(tr[:, 2], MAX_TRACE),
                 reason=reason,  # type: ignore[arg-type]
             )
 
@@ -541,7 +515,7 @@ class URArm(Arm):
             if why is not None:
                 if why[0] == "lost":
                     raise DeviceLost("arm", f"press: {why[1]}")
-                raise _fault(f"press: {why[1]}", why[0])
+                raise arm_fault(f"press: {why[1]}", why[0])
             pose, f, _ = self._read()
             f_along = -float(f[:3] @ d)
             x = float((pose[:3] - p0) @ d)

@@ -43,7 +43,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from auscultate.adapters.contracts import Arm, DeviceFault
+from auscultate.adapters.arm_checks import arm_fault, block_means, positive, unit
+from auscultate.adapters.contracts import Arm
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.messages import (
     ArmState,
@@ -107,26 +108,6 @@ class ImpedanceParams:
         self.max_regulate_s = max_regulate_s
 
 
-def _fault(detail: str, kind: str) -> DeviceFault:
-    return DeviceFault("arm", detail, kind=kind)
-
-
-def _finite_pos(name: str, v: float, hi: float) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not (0.0 < v <= hi):
-        raise _fault(f"{name}={v!r} must be in (0, {hi}]", "invalid_request")
-    return float(v)
-
-
-def _unit(name: str, v: Sequence[float]) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise _fault(f"{name} must be 3 finite numbers", "invalid_request")
-    n = float(np.linalg.norm(a))
-    if abs(n - 1.0) > 0.05:
-        raise _fault(f"{name} has norm {n:.3f}; give a unit vector", "invalid_request")
-    return a / n
-
-
 class SimArm(Arm):
     """A UR5e-like arm in a :class:`SimWorld` (see the module docstring)."""
 
@@ -178,7 +159,7 @@ class SimArm(Arm):
 
     # ----------------------------------------------------------------------------------- moves
     def _check_limits(self, v_max: float, w_max: float) -> tuple[float, float]:
-        return _finite_pos("v_max", v_max, 0.5), _finite_pos("w_max", w_max, 3.2)
+        return positive("v_max", v_max, 0.5), positive("w_max", w_max, 3.2)
 
     def _plan_line(self, target: Sequence[float]) -> list[np.ndarray]:
         """Joint waypoints along the straight line to ``target``, or a DeviceFault."""
@@ -186,7 +167,7 @@ class SimArm(Arm):
         start = w.tool_pose
         out = self._ik_line(start, target, w.joints)
         if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
-            raise _fault("the straight line to the target passes through the patient", "collision")
+            raise arm_fault("the straight line to the target passes through the patient", "collision")
         return out
 
     def _ik_line(self, start: Pose7, target: Sequence[float], q_start: np.ndarray) -> list[np.ndarray]:
@@ -195,7 +176,7 @@ class SimArm(Arm):
         try:
             dist, ang = pose_distance(start, target)
         except MotionError as e:
-            raise _fault(str(e), "invalid_request") from None
+            raise arm_fault(str(e), "invalid_request") from None
         n = max(2, math.ceil(max(dist / WAYPOINT_M, ang / WAYPOINT_RAD)))
         fractions = np.arange(0, n + 1) / n
         poses = interpolate_pose(start, target, fractions)
@@ -212,7 +193,7 @@ class SimArm(Arm):
         w = self.world
         r = w.kin.ik(matrix_from_pose(pb), qa)
         if not r.ok:
-            raise _fault(
+            raise arm_fault(
                 f"pose ({pb[0]:.3f}, {pb[1]:.3f}, {pb[2]:.3f}) at waypoint {where} has no IK solution "
                 f"(residual {r.pos_err_m * 1000:.1f} mm, {math.degrees(r.rot_err_rad):.1f} deg)",
                 "unreachable",
@@ -220,7 +201,7 @@ class SimArm(Arm):
         if float(np.max(np.abs(r.joints - qa))) <= MAX_JOINT_JUMP:
             return [r.joints]
         if depth == 0:
-            raise _fault(
+            raise arm_fault(
                 f"the line to ({pb[0]:.3f}, {pb[1]:.3f}, {pb[2]:.3f}) needs a configuration flip near waypoint {where}",
                 "unreachable",
             )
@@ -233,7 +214,7 @@ class SimArm(Arm):
         try:
             target_t = matrix_from_pose(req.pose)
         except MotionError as e:
-            raise _fault(str(e), "invalid_request") from None
+            raise arm_fault(str(e), "invalid_request") from None
         target = pose_from_matrix(target_t)
         duration = linear_move_duration(self.world.tool_pose, target, v_max, w_max)
         qs = self._plan_line(target)
@@ -261,11 +242,11 @@ class SimArm(Arm):
 
     def retract(self, req: RetractRequest) -> MoveResult:
         w = self.world
-        d = _unit("direction", req.direction)
-        dist = _finite_pos("distance", req.distance, 0.5)
-        speed = _finite_pos("speed", req.speed, 0.5)
+        d = unit("direction", req.direction)
+        dist = positive("distance", req.distance, 0.5)
+        speed = positive("speed", req.speed, 0.5)
         if w.in_contact and float(d @ w.press_direction) > 0.0:
-            raise _fault(
+            raise arm_fault(
                 "retract direction points into the patient; retract along the outward normal",
                 "invalid_request",
             )
@@ -298,14 +279,14 @@ class SimArm(Arm):
     def press(self, req: PressRequest) -> PressResult:
         w = self.world
         pr = self.params
-        d = _unit("direction", req.direction)
-        speed = _finite_pos("speed", req.speed, 0.25)
-        f_target = _finite_pos("force_target", req.force_target, 100.0)
-        f_limit = _finite_pos("force_limit", req.force_limit, 200.0)
-        max_travel = _finite_pos("max_travel", req.max_travel, 0.5)
+        d = unit("direction", req.direction)
+        speed = positive("speed", req.speed, 0.25)
+        f_target = positive("force_target", req.force_target, 100.0)
+        f_limit = positive("force_limit", req.force_limit, 200.0)
+        max_travel = positive("max_travel", req.max_travel, 0.5)
         hold_s = float(req.hold_s)
         if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
-            raise _fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
+            raise arm_fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
         p0 = w.tool[:3, 3].copy()
         q0 = w.joints.copy()
         start_pose = w.tool_pose
@@ -442,11 +423,7 @@ def _decimate(t: np.ndarray, f: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, 
         return z, z.copy(), z.copy()
     k = max(1, math.ceil(n / MAX_TRACE))
     m = (n // k) * k
-    parts = []
-    for a in (t, f, d):
-        head = a[:m].reshape(-1, k).mean(axis=1) if m else np.zeros(0)
-        tail = a[m:].mean(keepdims=True) if m < n else np.zeros(0)
-        parts.append(np.concatenate([head, tail]).astype(np.float32))
+    parts = [block_means(a, MAX_TRACE).astype(np.float32) for a in (t, f, d)]
     if k > 1:  # time stamps: the last sample of each block (the block's end)
         tt = np.concatenate([t[k - 1 : m : k], t[-1:] if m < n else np.zeros(0)]).astype(np.float32)
         parts[0] = tt
