@@ -11,6 +11,7 @@ from __future__ import annotations
 import abc
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 from auscultate.logs.messages import (
     AbortRequest,
@@ -140,6 +141,26 @@ class Device(abc.ABC):  # noqa: B024 - the families below declare the abstract m
     @property
     def device_id(self) -> str:
         return f"{self.family}-{type(self).__name__}"
+
+
+_D = TypeVar("_D", bound=Device)
+
+
+class Wrapper(Generic[_D]):
+    """What a device that wraps another shares: the identity and the lifecycle are ``inner``'s. Put it
+    first among the bases, e.g. ``class SafeArm(Wrapper[Arm], Arm)``, and set ``self.inner``."""
+
+    inner: _D
+
+    def connect(self) -> None:
+        self.inner.connect()
+
+    def disconnect(self) -> None:
+        self.inner.disconnect()
+
+    @property
+    def device_id(self) -> str:
+        return self.inner.device_id
 
 
 class Arm(Device):

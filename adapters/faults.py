@@ -47,6 +47,7 @@ import re
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -62,6 +63,7 @@ from auscultate.adapters.contracts import (
     OperatorInput,
     PayloadError,
     Stethoscope,
+    Wrapper,
 )
 from auscultate.logs.messages import (
     AbortRequest,
@@ -271,28 +273,23 @@ def _common(inj: FaultInjector, dev: Device, what: str, act: Callable[[], object
     return out
 
 
-class _Faulty:
+_D = TypeVar("_D", bound=Device)
+
+
+class _Faulty(Wrapper[_D]):
     """What every fault-injecting wrapper shares: it forwards the lifecycle to the wrapped device."""
 
-    def __init__(self, inner: Device, inj: FaultInjector) -> None:
+    def __init__(self, inner: _D, inj: FaultInjector) -> None:
         self.inner = inner
         self.inj = inj
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
 
     @property
     def device_id(self) -> str:
         return f"{self.inner.device_id}+faults"
 
 
-class FaultyArm(_Faulty, Arm):
+class FaultyArm(_Faulty[Arm], Arm):
     """An :class:`Arm` with injected faults (see module doc)."""
-
-    inner: Arm
 
     def __init__(self, inner: Arm, inj: FaultInjector) -> None:
         super().__init__(inner, inj)
@@ -409,9 +406,7 @@ def _spike(out: PressResult, peak: float) -> PressResult:
     )
 
 
-class FaultyCamera(_Faulty, DepthCamera):
-    inner: DepthCamera
-
+class FaultyCamera(_Faulty[DepthCamera], DepthCamera):
     def scan(self, req: ScanRequest) -> PointCloud:
         def run() -> PointCloud:
             if self.inj.take(("camera.timeout",), req.TYPE):
@@ -435,9 +430,7 @@ class FaultyCamera(_Faulty, DepthCamera):
         return _common(self.inj, self, req.TYPE, run)  # type: ignore[return-value]
 
 
-class FaultyStethoscope(_Faulty, Stethoscope):
-    inner: Stethoscope
-
+class FaultyStethoscope(_Faulty[Stethoscope], Stethoscope):
     def record(self, req: RecordRequest) -> Audio:
         def run() -> Audio:
             out = self.inner.record(req)
@@ -464,9 +457,7 @@ def _clip(x: np.ndarray) -> np.ndarray:
     return np.clip(x / med, -1.0, 1.0).astype(np.float32)
 
 
-class FaultyOperator(_Faulty, Operator):
-    inner: Operator
-
+class FaultyOperator(_Faulty[Operator], Operator):
     def poll(self) -> list[OperatorInput]:
         out = list(self.inner.poll())
         st_name = self.inj.current_state()

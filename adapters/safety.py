@@ -48,11 +48,19 @@ import math
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from auscultate.adapters.contracts import Arm, ArmState, DeviceError, DeviceFault, Operator, OperatorInput
+from auscultate.adapters.contracts import (
+    Arm,
+    ArmState,
+    DeviceError,
+    DeviceFault,
+    Operator,
+    OperatorInput,
+    Wrapper,
+)
 from auscultate.logs.codec import Message
 from auscultate.logs.messages import (
     AbortRequest,
@@ -345,6 +353,9 @@ class StreamWatch:
                 pass
 
 
+_Move = TypeVar("_Move", HomeRequest, MoveLinearRequest)
+
+
 def _unit(v: Sequence[float]) -> np.ndarray | None:
     a = np.asarray(v, dtype=float)
     if a.shape != (3,) or not np.all(np.isfinite(a)):
@@ -366,7 +377,7 @@ def ray_box_exit(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -
     return max(t, 0.0)
 
 
-class SafeArm(Arm):
+class SafeArm(Wrapper[Arm], Arm):
     """An :class:`Arm` that enforces :class:`SafetyLimits` on every request to ``inner`` (see module doc).
 
     ``on_action`` receives a :class:`SafetyAction` for each clamp or refusal; ``on_command`` receives each
@@ -385,17 +396,6 @@ class SafeArm(Arm):
         self._on_action = on_action
         self._on_command = on_command
         self._contact: np.ndarray | None = None
-
-    # ------------------------------------------------------------------------------- lifecycle
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
-
-    @property
-    def device_id(self) -> str:
-        return self.inner.device_id
 
     def expect_contact(self, contact_pose: Pose7 | Vec3 | None) -> None:
         """Set (or clear with ``None``) the planned contact point used by the travel limit of the next presses."""
@@ -442,13 +442,17 @@ class SafeArm(Arm):
         return p if p.shape == (3,) and np.all(np.isfinite(p)) else None
 
     # ------------------------------------------------------------------------------- commands
-    def home(self, req: HomeRequest) -> MoveResult:
+    def _send_clamped(self, req: _Move, call: Callable[[_Move], MoveResult]) -> MoveResult:
+        """Clamp the speeds of ``req`` (logged), log the command and send it with ``call``."""
         changes: list[str] = []
         v, w = self._speeds(req, changes)
         sent = req.replace(v_max=v, w_max=w) if changes else req
         self._clamped(req, changes)
         self._on_command(sent)
-        return self.inner.home(sent)
+        return call(sent)
+
+    def home(self, req: HomeRequest) -> MoveResult:
+        return self._send_clamped(req, self.inner.home)
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
         pose = req.pose
@@ -466,12 +470,7 @@ class SafeArm(Arm):
                 f"target position ({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f}) m is outside the workspace box "
                 f"{self.limits.workspace_min}..{self.limits.workspace_max}",
             )
-        changes: list[str] = []
-        v, w = self._speeds(req, changes)
-        sent = req.replace(v_max=v, w_max=w) if changes else req
-        self._clamped(req, changes)
-        self._on_command(sent)
-        return self.inner.move_linear(sent)
+        return self._send_clamped(req, self.inner.move_linear)
 
     def press(self, req: PressRequest) -> PressResult:
         lim = self.limits
@@ -678,7 +677,7 @@ class Watchdog:
         return None
 
 
-class AbortWatcher(Operator):
+class AbortWatcher(Wrapper[Operator], Operator):
     """An :class:`Operator` wrapper that cuts the exam's device call in flight short when the operator aborts.
 
     A background thread polls ``inner`` every ``poll_s`` seconds and keeps the messages for the exam:
@@ -711,10 +710,6 @@ class AbortWatcher(Operator):
         human_wait = getattr(inner, "wait", None)
         if callable(human_wait):  # an operator that is a person: the exam waits for real (see Exam._wait_for)
             self.wait: Callable[[float], None] = human_wait
-
-    @property
-    def device_id(self) -> str:
-        return self.inner.device_id
 
     def connect(self) -> None:
         self.inner.connect()

@@ -30,12 +30,13 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from auscultate.adapters.contracts import SimClock, Stethoscope
+from auscultate.adapters.contracts import SimClock, Stethoscope, Wrapper
 from auscultate.adapters.sim.arm import SimArm
 from auscultate.logs.messages import (
     AbortRequest,
@@ -54,6 +55,8 @@ from auscultate.logs.messages import (
 )
 
 MODES = ("between-calls", "exam")
+_Req = TypeVar("_Req", HomeRequest, MoveLinearRequest, PressRequest, RetractRequest)
+_Reply = TypeVar("_Reply", MoveResult, PressResult)
 
 
 class PacedArm(SimArm):
@@ -66,35 +69,24 @@ class PacedArm(SimArm):
         self.stops: list[float] = []
         self._halt = threading.Event()
 
-    def _pace(self, sim_s: float) -> None:
-        self._halt.wait(max(0.0, sim_s) * self.scale)
-
-    def _begin(self) -> None:
+    def _paced(self, call: Callable[[_Req], _Reply], req: _Req) -> _Reply:
+        """Run the simulated motion, then hold its reply for its duration times ``scale`` (or until a stop)."""
         self._halt.clear()
+        r = call(req)
+        self._halt.wait(max(0.0, r.duration_s) * self.scale)
+        return r
 
     def home(self, req: HomeRequest) -> MoveResult:
-        self._begin()
-        r = super().home(req)
-        self._pace(r.duration_s)
-        return r
+        return self._paced(super().home, req)
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
-        self._begin()
-        r = super().move_linear(req)
-        self._pace(r.duration_s)
-        return r
+        return self._paced(super().move_linear, req)
 
     def press(self, req: PressRequest) -> PressResult:
-        self._begin()
-        r = super().press(req)
-        self._pace(r.duration_s)
-        return r
+        return self._paced(super().press, req)
 
     def retract(self, req: RetractRequest) -> MoveResult:
-        self._begin()
-        r = super().retract(req)
-        self._pace(r.duration_s)
-        return r
+        return self._paced(super().retract, req)
 
     def stop(self, req: StopRequest) -> Stopped:
         self.stops.append(time.perf_counter())
@@ -102,21 +94,11 @@ class PacedArm(SimArm):
         return super().stop(req)
 
 
-class PacedStethoscope(Stethoscope):
+class PacedStethoscope(Wrapper[Stethoscope], Stethoscope):
     """Records with the simulated stethoscope, its reply held for the recording's length times ``scale``."""
 
     def __init__(self, inner: Stethoscope, scale: float) -> None:
         self.inner, self.scale = inner, scale
-
-    @property
-    def device_id(self) -> str:
-        return self.inner.device_id
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
 
     def record(self, req: RecordRequest) -> Audio:
         a = self.inner.record(req)

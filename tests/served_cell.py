@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from auscultate.adapters.contracts import Devices, SimClock, Stethoscope
+from auscultate.adapters.contracts import Devices, SimClock, Stethoscope, Wrapper
 from auscultate.adapters.safety import SafetyLimits
 from auscultate.adapters.sim import make_sim_devices
 from auscultate.adapters.sim.arm import SimArm
@@ -58,23 +58,13 @@ class CoughArm(SimArm):
         )
 
 
-class HookedStethoscope(Stethoscope):
+class HookedStethoscope(Wrapper[Stethoscope], Stethoscope):
     """Runs ``hook(n)`` before the n-th recording (n from 1), then records with the inner stethoscope."""
 
     def __init__(self, inner: Stethoscope, hook: Callable[[int], None]) -> None:
         self.inner = inner
         self.hook = hook
         self.calls = 0
-
-    @property
-    def device_id(self) -> str:
-        return self.inner.device_id
-
-    def connect(self) -> None:
-        self.inner.connect()
-
-    def disconnect(self) -> None:
-        self.inner.disconnect()
 
     def record(self, req: RecordRequest) -> Audio:
         self.calls += 1
