@@ -65,6 +65,7 @@ from auscultate.adapters.zenoh.config import (
     check_cell,
     device_key,
     open_session,
+    undeclare,
 )
 from auscultate.logs.codec import CodecError, Message, decode_wire, encode_wire
 from auscultate.logs.messages import (
@@ -209,6 +210,25 @@ def _replier(r: zenoh.Reply) -> str | None:
     return str(rid.zid) if rid is not None else None
 
 
+def _query(
+    session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float, attachment: bytes | None
+) -> queue.Queue[zenoh.Reply | None]:
+    """Send one query to every replier (target ALL, no consolidation); its replies arrive on the returned
+    queue, then ``None`` when Zenoh ends the query."""
+    q: queue.Queue[zenoh.Reply | None] = queue.Queue()
+    handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
+    session.get(
+        key,
+        handler,
+        payload=payload,
+        timeout=timeout_s,
+        attachment=attachment,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+    )
+    return q
+
+
 def _get(
     session: zenoh.Session,
     key: str,
@@ -226,17 +246,7 @@ def _get(
     passed to ``on_rejected`` and skipped) or raises DeviceTimeout / DeviceLost, or a ``safety_stop``
     DeviceFault when ``link`` is interrupted while it waits."""
     mark = link.halt_mark() if link is not None else 0
-    q: queue.Queue[zenoh.Reply | None] = queue.Queue()
-    handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
-    session.get(
-        key,
-        handler,
-        payload=payload,
-        timeout=timeout_s,
-        attachment=attachment,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-    )
+    q = _query(session, key, payload, timeout_s, attachment)
     while True:
         if lost is not None and lost.is_set():
             raise DeviceLost(device, f"liveliness token of {device} disappeared while waiting for {key}")
@@ -267,16 +277,7 @@ def _get_all(
     session: zenoh.Session, key: str, timeout_s: float, device: str, attachment: bytes | None = None
 ) -> list[zenoh.Reply]:
     """Every reply to one query (target ALL, no consolidation) until Zenoh ends it."""
-    q: queue.Queue[zenoh.Reply | None] = queue.Queue()
-    handler = zenoh.handlers.Callback(q.put, lambda: q.put(None))
-    session.get(
-        key,
-        handler,
-        timeout=timeout_s,
-        attachment=attachment,
-        target=zenoh.QueryTarget.ALL,
-        consolidation=zenoh.ConsolidationMode.NONE,
-    )
+    q = _query(session, key, None, timeout_s, attachment)
     out: list[zenoh.Reply] = []
     while True:
         try:
@@ -363,9 +364,8 @@ class _ZenohDevice:
             self._remote_id = ident.device_id
         except BaseException:
             self._session = None
-            if self._liveliness_sub is not None:
-                self._liveliness_sub.undeclare()
-                self._liveliness_sub = None
+            undeclare(self._liveliness_sub)
+            self._liveliness_sub = None
             self.link.release()
             raise
 
@@ -388,12 +388,8 @@ class _ZenohDevice:
     def disconnect(self) -> None:
         if self._session is None:
             return
-        if self._liveliness_sub is not None:
-            try:
-                self._liveliness_sub.undeclare()
-            except zenoh.ZError:
-                pass
-            self._liveliness_sub = None
+        undeclare(self._liveliness_sub)
+        self._liveliness_sub = None
         self._session = None
         self.link.release()
 
@@ -462,12 +458,8 @@ class ZenohArm(_ZenohDevice, Arm):
             self._stream_sub = self._session.declare_subscriber(self._key("joint_state"), self._on_state)
 
     def disconnect(self) -> None:
-        if self._stream_sub is not None:
-            try:
-                self._stream_sub.undeclare()
-            except zenoh.ZError:
-                pass
-            self._stream_sub = None
+        undeclare(self._stream_sub)
+        self._stream_sub = None
         self.release_lease()
         super().disconnect()
 
@@ -508,11 +500,7 @@ class ZenohArm(_ZenohDevice, Arm):
         """Undeclare the lease token (the server stops the arm and frees the lease when it sees it go)."""
         token, self._lease_token = self._lease_token, None
         self.lease_id = None
-        if token is not None:
-            try:
-                token.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare(token)
 
     def _on_state(self, sample: zenoh.Sample) -> None:  # Zenoh thread: decode and buffer, tripwires now
         try:
@@ -673,11 +661,7 @@ class ZenohOperator(Operator):
             self.inner.connect()
 
     def disconnect(self) -> None:
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare(*self._entities)
         self._entities.clear()
         self._publisher = None
         if self._session is not None:

@@ -19,7 +19,7 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 import zenoh
 
@@ -179,6 +179,24 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(settings.multicast_scouting)))
     conf.insert_json5("scouting/gossip/enabled", json.dumps(bool(settings.gossip)))
     return conf
+
+
+class Declared(Protocol):
+    """A Zenoh entity that is undeclared when done with (subscriber, queryable, publisher, token)."""
+
+    def undeclare(self) -> None: ...
+
+
+def undeclare(*entities: Declared | None) -> None:
+    """Undeclare Zenoh entities (subscribers, queryables, publishers, tokens), last first; ``None`` and
+    entities already gone (a closing session) are passed over."""
+    for e in reversed(entities):
+        if e is None:
+            continue
+        try:
+            e.undeclare()
+        except zenoh.ZError:
+            pass
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:

@@ -56,7 +56,7 @@ import zenoh
 
 from auscultate.adapters.contracts import Arm, DepthCamera, DeviceError, Stethoscope
 from auscultate.adapters.safety import SafetyLimits, check_request, ray_box_exit, sample_violation
-from auscultate.adapters.zenoh.config import device_key
+from auscultate.adapters.zenoh.config import device_key, undeclare
 from auscultate.logs.codec import CodecError, Message, decode_wire, encode_wire
 from auscultate.logs.messages import (
     ArmState,
@@ -187,11 +187,7 @@ class DeviceServer:
 
     def close(self) -> None:
         """Undeclare everything (liveliness tokens go first, so clients see the devices leave)."""
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except zenoh.ZError:
-                pass
+        undeclare(*self._entities)
         self._entities.clear()
         self._publisher = self._safety_pub = None
         if self._worker is not None:
