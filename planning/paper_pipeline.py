@@ -49,91 +49,76 @@ def register_paper_pipeline(
     scan already prepared by :func:`~auscultate.planning.reg_common.prepare_cloud` (else it is prepared).
     """
     import open3d as o3d
-
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        return _paper_pipeline(points, normals, side, reference, seed, n_template=n_template, cloud=cloud)
-
-
-def _paper_pipeline(
-    points: np.ndarray,
-    normals: np.ndarray | None,
-    side: Side,
-    reference: BodyModel,
-    seed: int = 0,
-    *,
-    n_template: int = 600,
-    cloud: Cloud | None = None,
-) -> RegistrationResult:
-    import open3d as o3d
     import trimesh
     from trimesh.registration import nricp_amberg
 
-    pts, nrm = validate_scan(points, normals, side)
-    o3d.utility.random.seed(int(seed))
-    cloud = cloud if cloud is not None else prepare_cloud(pts, nrm)
-    reg = o3d.pipelines.registration
-    # Template: the side of the reference that the camera sees.
-    keep = reference.side_vertices(side)
-    mask = np.zeros(len(reference.vertices), bool)
-    mask[keep] = True
-    fmask = mask[reference.faces].all(axis=1)
-    sub = trimesh.Trimesh(reference.vertices, reference.faces[fmask], process=False)
-    sub.remove_unreferenced_vertices()
-    om = o3d.geometry.TriangleMesh(
-        o3d.utility.Vector3dVector(sub.vertices), o3d.utility.Vector3iVector(sub.faces)
-    )
-    om = om.simplify_quadric_decimation(target_number_of_triangles=2 * n_template)
-    om.remove_unreferenced_vertices()
-    tv = np.asarray(om.vertices, dtype=np.float64)
-    tf = np.asarray(om.triangles, dtype=np.int64)
-    tmpl = trimesh.Trimesh(tv, tf, process=False)
-    # Rigid: RANSAC on FPFH features (model -> scan), then point-to-plane ICP.
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference.vertices[keep]))
-    src = src.voxel_down_sample(VOXEL_M)
-    src.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
-    src.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0 if side == "front" else -1.0]))
-    dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-    dst.normals = o3d.utility.Vector3dVector(cloud.normals)
-    kp = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL_M, max_nn=100)
-    fs = reg.compute_fpfh_feature(src, kp)  # type: ignore[call-arg]
-    fd = reg.compute_fpfh_feature(dst, kp)  # type: ignore[call-arg]
-    ran = reg.registration_ransac_based_on_feature_matching(
-        src,
-        dst,
-        fs,
-        fd,
-        True,
-        1.5 * VOXEL_M,
-        reg.TransformationEstimationPointToPoint(False),
-        3,
-        [
-            reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-            reg.CorrespondenceCheckerBasedOnDistance(1.5 * VOXEL_M),
-        ],
-        reg.RANSACConvergenceCriteria(100000, 0.999),
-    )
-    icp = reg.registration_icp(
-        src, dst, 2 * VOXEL_M, ran.transformation, reg.TransformationEstimationPointToPlane()
-    )
-    s_b = np.asarray(icp.transformation)
-    tmpl.apply_transform(s_b)
-    deformed = nricp_amberg(tmpl, cloud.points, distance_threshold=0.05, use_faces=False)
-    deformed = np.asarray(deformed, dtype=np.float64)
-    names = FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS
-    tree_t = cKDTree(tv)
-    lms = {}
-    for k in names:
-        _d, i = tree_t.query(reference.landmarks[k])
-        offset = s_b[:3, :3] @ (reference.landmarks[k] - tv[i])
-        lms[k] = deformed[i] + offset
-    dist, _ = cKDTree(deformed).query(cloud.points)
-    fitness = float(np.mean(dist < FIT_TOL_M))
-    inl = dist[dist < 0.03]
-    residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
-    reasons = []
-    if fitness < MIN_FITNESS:
-        reasons.append(f"fitness {fitness:.2f} < {MIN_FITNESS}")
-    if residual > MAX_RESIDUAL_M:
-        reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
-    verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
-    return RegistrationResult(lms, s_b, fitness, residual, verdict, tuple(reasons), reference.name, None, {})
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pts, nrm = validate_scan(points, normals, side)
+        o3d.utility.random.seed(int(seed))
+        cloud = cloud if cloud is not None else prepare_cloud(pts, nrm)
+        reg = o3d.pipelines.registration
+        # Template: the side of the reference that the camera sees.
+        keep = reference.side_vertices(side)
+        mask = np.zeros(len(reference.vertices), bool)
+        mask[keep] = True
+        fmask = mask[reference.faces].all(axis=1)
+        sub = trimesh.Trimesh(reference.vertices, reference.faces[fmask], process=False)
+        sub.remove_unreferenced_vertices()
+        om = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(sub.vertices), o3d.utility.Vector3iVector(sub.faces)
+        )
+        om = om.simplify_quadric_decimation(target_number_of_triangles=2 * n_template)
+        om.remove_unreferenced_vertices()
+        tv = np.asarray(om.vertices, dtype=np.float64)
+        tf = np.asarray(om.triangles, dtype=np.int64)
+        tmpl = trimesh.Trimesh(tv, tf, process=False)
+        # Rigid: RANSAC on FPFH features (model -> scan), then point-to-plane ICP.
+        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(reference.vertices[keep]))
+        src = src.voxel_down_sample(VOXEL_M)
+        src.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(30))
+        src.orient_normals_to_align_with_direction(np.array([0.0, 0.0, 1.0 if side == "front" else -1.0]))
+        dst = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+        dst.normals = o3d.utility.Vector3dVector(cloud.normals)
+        kp = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * VOXEL_M, max_nn=100)
+        fs = reg.compute_fpfh_feature(src, kp)  # type: ignore[call-arg]
+        fd = reg.compute_fpfh_feature(dst, kp)  # type: ignore[call-arg]
+        ran = reg.registration_ransac_based_on_feature_matching(
+            src,
+            dst,
+            fs,
+            fd,
+            True,
+            1.5 * VOXEL_M,
+            reg.TransformationEstimationPointToPoint(False),
+            3,
+            [
+                reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                reg.CorrespondenceCheckerBasedOnDistance(1.5 * VOXEL_M),
+            ],
+            reg.RANSACConvergenceCriteria(100000, 0.999),
+        )
+        icp = reg.registration_icp(
+            src, dst, 2 * VOXEL_M, ran.transformation, reg.TransformationEstimationPointToPlane()
+        )
+        s_b = np.asarray(icp.transformation)
+        tmpl.apply_transform(s_b)
+        deformed = nricp_amberg(tmpl, cloud.points, distance_threshold=0.05, use_faces=False)
+        deformed = np.asarray(deformed, dtype=np.float64)
+        names = FRONT_LANDMARKS if side == "front" else BACK_LANDMARKS
+        tree_t = cKDTree(tv)
+        lms = {}
+        for k in names:
+            _d, i = tree_t.query(reference.landmarks[k])
+            offset = s_b[:3, :3] @ (reference.landmarks[k] - tv[i])
+            lms[k] = deformed[i] + offset
+        dist, _ = cKDTree(deformed).query(cloud.points)
+        fitness = float(np.mean(dist < FIT_TOL_M))
+        inl = dist[dist < 0.03]
+        residual = float(np.sqrt(np.mean(inl**2))) if len(inl) else float("inf")
+        reasons = []
+        if fitness < MIN_FITNESS:
+            reasons.append(f"fitness {fitness:.2f} < {MIN_FITNESS}")
+        if residual > MAX_RESIDUAL_M:
+            reasons.append(f"residual {residual * 1000:.1f} mm > {MAX_RESIDUAL_M * 1000:.0f} mm")
+        verdict: Literal["good", "doubtful"] = "doubtful" if reasons else "good"
+        return RegistrationResult(lms, s_b, fitness, residual, verdict, tuple(reasons), reference.name, None, {})

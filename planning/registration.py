@@ -473,7 +473,7 @@ def register(
         except BodyModelError as exc:
             raise RegistrationInputError(str(exc)) from None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        res = _register(points, normals, side, references, seed, n_shortlist=n_shortlist)
+        res = _register(validate_scan(points, normals, side), side, references, seed, n_shortlist)
     if patient_height_m is not None and patient_height_m < MIN_ADULT_HEIGHT_M:
         # The landmark rules are adult anatomy, checked on one child body only (the MakeHuman 11-year-old
         # with her height given: worst landmark 22-25 mm off); a child's points are the operator's to confirm.
@@ -486,17 +486,16 @@ def register(
 
 
 def _register(
-    points: np.ndarray,
-    normals: np.ndarray | None,
+    scan: tuple[np.ndarray, np.ndarray | None],
     side: Side,
-    references: Sequence[BodyModel] | None = None,
-    seed: int = 0,
-    *,
-    n_shortlist: int = 3,
+    references: Sequence[BodyModel] | None,
+    seed: int,
+    n_shortlist: int,
 ) -> RegistrationResult:
+    """:func:`register` of a checked scan (points, unit normals or None), Open3D's warnings already off."""
     import open3d as o3d
 
-    pts, nrm = validate_scan(points, normals, side)
+    pts, nrm = scan
     o3d.utility.random.seed(int(seed))
     rng = np.random.default_rng(seed)
     refs = list(references) if references is not None else reference_models()
