@@ -58,6 +58,15 @@ def chest_points(served: ServedCell) -> tuple[np.ndarray, np.ndarray]:
     return pts[near][::25], nrm[near][::25]
 
 
+def approach_chest(arm: ZenohArm, served: ServedCell, div: int) -> tuple[np.ndarray, np.ndarray]:
+    """Home, then go 8 cm above the chest point ``len // div`` of :func:`chest_points`: (point, outward normal)."""
+    pts, nrm = chest_points(served)
+    i = len(pts) // div
+    arm.home(HOME)
+    arm.move_linear(MoveLinearRequest(pose=approach_pose(pts[i], nrm[i], 0.08), v_max=0.065, w_max=1.0))
+    return pts[i], nrm[i]
+
+
 @pytest.fixture(scope="module")
 def served() -> Iterator[ServedCell]:
     cell = serve_cell(seed=4)
@@ -260,11 +269,8 @@ def test_the_server_stops_and_retracts_on_a_stream_sample_over_the_limit() -> No
     )
     arm = client(cell)
     try:
-        pts, nrm = chest_points(cell)
-        i = len(pts) // 2
-        arm.home(HOME)
-        arm.move_linear(MoveLinearRequest(pose=approach_pose(pts[i], nrm[i], 0.08), v_max=0.065, w_max=1.0))
-        r = arm.press(PressRequest(direction=tuple(-nrm[i]), speed=0.03, force_target=7.0, force_limit=15.0,  # type: ignore[arg-type]
+        _p, n = approach_chest(arm, cell, 2)
+        r = arm.press(PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0,  # type: ignore[arg-type]
                                    max_travel=0.11))
         assert r.contact and cell.world.in_contact
         from auscultate.adapters.zenoh.client import ZenohStethoscope
@@ -295,14 +301,11 @@ def test_a_press_trace_over_the_limit_is_a_safety_stop(served: ServedCell) -> No
     retracts it and answers the press with the fault instead of the result."""
     arm = client(served)
     try:
-        pts, nrm = chest_points(served)
-        i = len(pts) // 3
-        arm.home(HOME)
-        arm.move_linear(MoveLinearRequest(pose=approach_pose(pts[i], nrm[i], 0.08), v_max=0.065, w_max=1.0))
+        _p, n = approach_chest(arm, served, 3)
         stops = served.server.stats.safety_stops
         served.arm.spike_n = 22.5
         with pytest.raises(DeviceFault) as ei:
-            arm.press(PressRequest(direction=tuple(-nrm[i]), speed=0.03, force_target=7.0, force_limit=15.0,  # type: ignore[arg-type]
+            arm.press(PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0,  # type: ignore[arg-type]
                                    max_travel=0.11))
         assert ei.value.kind == "safety_stop"
         assert "22.50 N" in ei.value.detail and "retracted" in ei.value.detail

@@ -5,6 +5,7 @@ paplay or PortAudio are missing (Debian: pulseaudio pulseaudio-utils libportaudi
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -46,24 +47,33 @@ def _start_server(run: Path) -> int:
     pytest.skip(f"pulseaudio did not start: {r.stderr.strip()[-300:]}")
 
 
-@pytest.fixture(scope="module")
-def pulse(tmp_path_factory) -> Iterator[Path]:
-    _need()
-    run = tmp_path_factory.mktemp("pulse")
+@contextlib.contextmanager
+def _served(run: Path, kill_with: int) -> Iterator[int]:
+    """A PulseAudio server in ``run`` that this process records from (its pid); killed with ``kill_with`` after."""
     pid = _start_server(run)  # (the driver lists the devices again at connect: this server's 'pulse' device)
     old = {k: os.environ.get(k) for k in ("PULSE_RUNTIME_PATH", "PULSE_SOURCE")}
     os.environ["PULSE_RUNTIME_PATH"] = str(run)
     os.environ["PULSE_SOURCE"] = f"{SINK}.monitor"  # what the ALSA 'pulse' device records
-    yield run
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
     try:
-        os.kill(pid, 15)
-    except ProcessLookupError:
-        pass
+        yield pid
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        try:
+            os.kill(pid, kill_with)
+        except ProcessLookupError:
+            pass
+
+
+@pytest.fixture(scope="module")
+def pulse(tmp_path_factory) -> Iterator[Path]:
+    _need()
+    run = tmp_path_factory.mktemp("pulse")
+    with _served(run, 15):
+        yield run
 
 
 def _tone(path: Path, seconds: float = 4.0, rate: int = 44100) -> Path:
@@ -122,11 +132,7 @@ def test_an_unknown_device_is_one_line_listing_the_inputs(pulse):
 
 def test_the_server_going_away_mid_recording_is_device_lost_within_a_second(tmp_path):
     _need()
-    run = tmp_path / "pulse-lost"
-    pid = _start_server(run)
-    old = {k: os.environ.get(k) for k in ("PULSE_RUNTIME_PATH", "PULSE_SOURCE")}
-    os.environ["PULSE_RUNTIME_PATH"], os.environ["PULSE_SOURCE"] = str(run), f"{SINK}.monitor"
-    try:
+    with _served(tmp_path / "pulse-lost", 9) as pid:
         steth = _steth()
         import threading
 
@@ -135,16 +141,6 @@ def test_the_server_going_away_mid_recording_is_device_lost_within_a_second(tmp_
         with pytest.raises(DeviceLost, match="no audio from pulse for 1 s"):
             steth.record(RecordRequest(seconds=5.0, structure="heart"))
         assert time.monotonic() - t0 < 2.0 + 1.0 + 0.5
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-        try:
-            os.kill(pid, 9)
-        except ProcessLookupError:
-            pass
 
 
 class TestAudioStethoscopeContract(StethoscopeContract):

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
-import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -39,6 +36,7 @@ from auscultate.logs.messages import (
 )
 from auscultate.statemachine.config import BOConfig, ExamConfig
 from tests.fakes import run_fake_exam
+from tests.rerun_cli import rerun_cli
 
 REPO = Path(__file__).resolve().parents[1]
 SID = "fox-session"
@@ -316,35 +314,16 @@ def test_session_log_writer_adds_the_views_and_its_reader_skips_them(
 
 
 def test_rerun_cli_checks_and_converts_the_log(events: list[Event], tmp_path: Path) -> None:
-    exe = Path(sys.executable).parent / "rerun"
-    assert exe.exists(), f"the rerun CLI (part of rerun-sdk, a core dependency) is missing beside {sys.executable}"
+    rerun = rerun_cli(tmp_path)
     path = tmp_path / "session.mcap"
     counts = _write_mcap(path, events)
-    home = tmp_path / "home"
-    home.mkdir()
-    # The CLI writes analytics settings on first run: keep them in a throwaway home, switched off.
-    env = {
-        **os.environ,
-        "HOME": str(home),
-        "XDG_CONFIG_HOME": str(home / ".config"),
-        "XDG_DATA_HOME": str(home / ".local" / "share"),
-    }
-    subprocess.run([str(exe), "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
-    chk = subprocess.run(
-        [str(exe), "mcap", "check", str(path)], env=env, capture_output=True, text=True, timeout=60
-    )
+    chk = rerun("mcap", "check", str(path))
     assert chk.returncode == 0, chk.stdout + chk.stderr
     lines = {ln.split()[-2]: ln.split()[0] for ln in chk.stdout.splitlines() if ln.strip().endswith("—")}
     for topic in counts:
         assert lines.get(topic) == "ok", (topic, chk.stdout)
     rrd = tmp_path / "converted.rrd"
-    conv = subprocess.run(
-        [str(exe), "mcap", "convert", str(path), "-o", str(rrd)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    conv = rerun("mcap", "convert", str(path), "-o", str(rrd))
     assert conv.returncode == 0, conv.stderr
     rows: Counter[str] = Counter()
     for c in rr.chunk.RrdReader(rrd).stream().to_chunks():

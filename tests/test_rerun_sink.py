@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -415,24 +414,10 @@ def test_a_real_exam_maps_every_input_and_decision(tmp_path: Path) -> None:
 
 
 def test_rerun_cli_verifies_the_saved_recording(events: list[Event], tmp_path: Path) -> None:
-    import os
-    import subprocess
+    from tests.rerun_cli import rerun_cli
 
-    exe = Path(sys.executable).parent / "rerun"
-    assert exe.exists(), f"the rerun CLI (part of rerun-sdk, a core dependency) is missing beside {sys.executable}"
+    rerun = rerun_cli(tmp_path)
     rrd = tmp_path / "v.rrd"
     build_recording(events, save=rrd)
-    home = tmp_path / "home"
-    home.mkdir()
-    # The CLI writes analytics settings on first run: keep them in a throwaway home, switched off.
-    env = {
-        **os.environ,
-        "HOME": str(home),
-        "XDG_CONFIG_HOME": str(home / ".config"),
-        "XDG_DATA_HOME": str(home / ".local" / "share"),
-    }
-    subprocess.run([str(exe), "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
-    out = subprocess.run(
-        [str(exe), "rrd", "verify", str(rrd)], env=env, capture_output=True, text=True, timeout=60
-    )
+    out = rerun("rrd", "verify", str(rrd))
     assert out.returncode == 0 and "without error" in out.stdout + out.stderr, out.stdout + out.stderr
