@@ -95,10 +95,11 @@ def default_components() -> Components:
     """The real registration, prior, SPAR-GP BO, motion planning and quality estimators."""
     from auscultate.estimators import load_default
     from auscultate.planning.coronal import build_regions, candidate_set, project_xy
+    from auscultate.planning.manual_landmarks import manual_registration
     from auscultate.planning.motion import approach_pose
     from auscultate.planning.policy import make_policy
     from auscultate.planning.prior import prior_from_landmarks
-    from auscultate.planning.registration import manual_registration, register
+    from auscultate.planning.registration import register
 
     return Components(
         register=register,
@@ -310,6 +311,9 @@ class Exam(ExamModel):
             self.emit(
                 m.DeviceFault(device=e.device or device, kind=e.kind, detail=e.detail, request=req.TYPE)
             )
+            if e.kind == "safety_stop" and self.machine.state not in TERMINAL:
+                # a device call cut short: an operator abort already queued (AbortWatcher) is the cause
+                self._poll()
             if e.kind == "safety_stop" and not self._watch_fired:  # a device call cut short by the tripwire
                 self._watch_fired = True
                 self.emit(m.SafetyAction(action="watchdog", detail=f"arm state stream: {e.detail}", request=req.TYPE))

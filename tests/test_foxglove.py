@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 
@@ -45,6 +42,7 @@ from auscultate.logs.messages import (
 )
 from auscultate.statemachine.config import BOConfig, ExamConfig, RecordingConfig
 from tests.fakes import run_fake_exam
+from tests.rerun_cli import rerun_cli
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO / "tests" / "fixtures"
@@ -294,34 +292,18 @@ def test_rerun_mcap_loader_reads_the_log_and_recovers_one_cut_short(log_path: Pa
     assert 0 < rows < info.message_count
 
 
-def _rerun_env(tmp_path: Path) -> tuple[Path, dict[str, str]]:
-    exe = Path(sys.executable).parent / "rerun"
-    assert exe.exists(), f"the rerun CLI (part of rerun-sdk, a core dependency) is missing beside {sys.executable}"
-    home = tmp_path / "home"
-    home.mkdir(exist_ok=True)
-    # The CLI writes analytics settings on first run: keep them in a throwaway home, switched off.
-    env = {**os.environ, "HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"),
-           "XDG_DATA_HOME": str(home / ".local" / "share")}
-    subprocess.run([str(exe), "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
-    return exe, env
-
-
 def test_rerun_decodes_scan_poses_transforms_and_log_natively(
     events: list[Event], log_path: Path, tmp_path: Path
 ) -> None:
     """``rerun mcap convert`` with only the semantic decoders (no raw fallback): the scan comes out as
     ``Points3D``, the poses as ``InstancePoses3D``, the transforms as ``Transform3D``, the log as ``TextLog``.
     (Rerun's ``foxglove`` decoder runs on its ``protobuf`` layer: ``-d foxglove`` alone converts nothing.)"""
-    exe, env = _rerun_env(tmp_path)
-    chk = subprocess.run([str(exe), "mcap", "check", str(log_path)], env=env, capture_output=True, text=True,
-                         timeout=60)
+    rerun = rerun_cli(tmp_path)
+    chk = rerun("mcap", "check", str(log_path))
     assert chk.returncode == 0, chk.stdout + chk.stderr
     rrd = tmp_path / "converted.rrd"
-    conv = subprocess.run(
-        [str(exe), "mcap", "convert", "-d", "protobuf", "-d", "foxglove", "--disable-raw-fallback", str(log_path),
-         "-o", str(rrd)],
-        env=env, capture_output=True, text=True, timeout=120,
-    )
+    conv = rerun("mcap", "convert", "-d", "protobuf", "-d", "foxglove", "--disable-raw-fallback", str(log_path),
+                 "-o", str(rrd))
     assert conv.returncode == 0, conv.stderr
     rows: Counter[str] = Counter()
     columns: dict[str, set[str]] = {}
@@ -352,7 +334,7 @@ def test_rerun_decodes_scan_poses_transforms_and_log_natively(
 def test_logs_written_with_json_views_still_read(tmp_path: Path) -> None:
     """The fixtures were written with the JSON-encoded Foxglove channels: the project's readers read them,
     and :func:`read_views` decodes their views in the old encoding."""
-    path = FIXTURES / "heart-bo-s1" / "session.mcap"
+    path = FIXTURES / "legacy" / "session.mcap"
     rep = mcap_log.ReadReport(path)
     evs = mcap_log.read_log(path, rep)
     assert evs and rep.skipped > 0
