@@ -457,6 +457,7 @@ class Exam(ExamModel):
         if self.machine.state in TERMINAL:
             return
         from_state = self.machine.state
+        cause = self._ctx  # what made the exam abort (the operator's abort, the fault, the safety action)
         self.note(f"aborting from {from_state}: {reason}", "warning")
         self.fire("abort")
         mc = self.cfg.motion
@@ -504,7 +505,8 @@ class Exam(ExamModel):
         self.emit(
             m.ExamAborted(
                 reason=reason, state=state_name(from_state), stethoscope_off=off, homed=homed, alarm=alarm
-            )
+            ),
+            cause=cause,
         )
 
     def _abort_retract(self, reason: str, contact_normal: np.ndarray, dist: float) -> tuple[bool, str, bool]:
