@@ -3,18 +3,21 @@
 * One channel per message type (``/<kind>/<type>``, e.g. ``/decision/exam.location_selected``), JSON
   encoded, with its JSON Schema registered; every message carries explicit ``log_time`` and
   ``publish_time`` (the event's ``t_ns`` from the exam's clock) and ``sequence`` (the event's ``seq``).
-* Chunked (64 KiB) and zstd-compressed. The writer closes the chunk in progress whenever
+* Chunked (64 KiB) and zstd-compressed in 4 KiB blocks, with the CRCs, the channels repeated per chunk and
+  the ``/audit/chain`` links of :mod:`auscultate.logs.mcap_writer`. The writer closes the chunk in progress whenever
   ``flush_every_s`` of wall time has passed since the last flush (the flush timer is infrastructure,
   injected as ``monotonic``, and never reaches the exam's decisions) and at every state transition,
-  so a killed process loses at most the last chunk (at most about one second of events).
+  so a killed process loses at most the last chunk (at most about one second of events); each flush is
+  fsynced (``fsync=False`` to skip).
 * ``finish()`` writes the summary; it runs on every exit path (context manager).
-* :func:`read_log` yields the typed events in ``seq`` order; a file cut short (no summary, or a torn
-  last chunk) is recovered record by record with a note saying how much was recovered.
+* :func:`read_log` yields the typed events in ``seq`` order. It reads through
+  :func:`auscultate.logs.integrity.scan_log`: every chunk's CRC is checked, a corrupt chunk is reported
+  (which chunk, which seq range) and the chunks after it are still read; a file cut short is read up to
+  the cut, the complete messages of a torn last chunk included; the audit chain is checked on every read.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from collections.abc import Callable
@@ -22,15 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Channel, Metadata
-from mcap.records import Message as McapMessage
-from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
-
 from auscultate.logs.background import BackgroundWriter
 from auscultate.logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
+from auscultate.logs.mcap_writer import ChunkWriter
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "auscultate"
@@ -58,10 +55,11 @@ class SessionLog:
         monotonic: Callable[[], float] = time.monotonic,
         extra_views: Callable[[Event], list[tuple[str, str, bytes, bytes]]] | None = None,
         background: bool = True,
+        fsync: bool = True,
     ) -> None:
         self.path = Path(path)
         self._f: BinaryIO = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w = ChunkWriter(self._f, chunk_size=chunk_size, fsync=fsync)
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
@@ -165,10 +163,16 @@ class SessionLog:
 class ReadReport:
     path: Path
     events: int = 0
-    recovered: bool = False  # the file had no summary (cut short) and was read record by record
+    recovered: bool = False  # the file was cut short (no footer) and was read up to the cut
     note: str = ""
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    skipped: int = 0  # messages of foreign channels (e.g. Foxglove views) not decoded
+    skipped: int = 0  # messages of foreign channels (e.g. Foxglove views, the audit chain) not decoded
+    damage: list[str] = field(default_factory=list)  # one line per damaged record (integrity.Damage.describe)
+    corrupt: bool = False  # a chunk (or record) holding events could not be read: events are missing
+    cut_at: int = 0  # the first seq that is missing (a cut or a corrupt chunk); 0: none missing
+    chain: str = ""  # the audit chain's verdict (integrity.ChainReport.message)
+    chain_status: str = ""  # intact, broken, cut, none
+    torn_messages: int = 0  # messages recovered from the torn last chunk
 
 
 def _check_magic(path: Path) -> None:
@@ -190,54 +194,72 @@ def _decode(data: bytes, topic: str) -> Event:
         raise LogError(f"cannot decode an event on {topic}: {e}") from None
 
 
+def _is_event_topic(topic: str) -> bool:
+    return topic.startswith(("/input/", "/decision/", "/request/"))
+
+
 def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
-    """All events of a session log in ``seq`` order (recovering a file cut short)."""
+    """All events of a session log in ``seq`` order: every chunk CRC-checked, damage reported in
+    ``report`` (the chunks after a corrupt one are still read), a file cut short read up to the cut."""
+    from auscultate.logs.integrity import IntegrityError, scan_log, verify_chain
+
     path = Path(path)
-    _check_magic(path)
     rep = report if report is not None else ReadReport(path)
-    raw: list[tuple[str, bytes]] = []
-    with open(path, "rb") as f:
-        try:
-            reader = make_reader(f)
-            summary = reader.get_summary()
-            if summary is None:
-                raise McapError("no summary")
-            rep.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-            for _schema, channel, msg in reader.iter_messages(log_time_order=False):
-                raw.append((channel.topic, msg.data))
-        except Exception:  # noqa: BLE001 - any failure of the indexed path falls back to recovery
-            raw.clear()
-            rep.recovered = True
-            f.seek(0)
-            buf = io.BytesIO(f.read())
-            channels: dict[int, str] = {}
-            try:
-                for rec in StreamReader(buf, validate_crcs=False).records:
-                    if isinstance(rec, Channel):
-                        channels[rec.id] = rec.topic
-                    elif isinstance(rec, McapMessage):
-                        raw.append((channels.get(rec.channel_id, "?"), rec.data))
-                    elif isinstance(rec, Metadata):
-                        rep.metadata[rec.name] = dict(rec.metadata)
-            except Exception:  # noqa: BLE001 - a torn record ends the recoverable part
-                pass
+    try:
+        sc = scan_log(path)
+    except IntegrityError as e:
+        raise LogError(str(e)) from None
+    rep.metadata = sc.metadata
+    rep.recovered = sc.cut_short
+    rep.torn_messages = sc.torn_messages
+    rep.damage = [d.describe() for d in sc.damage]
+    rep.corrupt = bool(sc.corrupt)
     events: list[Event] = []
-    for topic, data in raw:
-        if not (topic.startswith("/input/") or topic.startswith("/decision/") or topic.startswith("/request/")):
+    for msg in sc.messages:
+        if not _is_event_topic(msg.topic):
+            if msg.topic == "?":  # its channel record was lost with a corrupt chunk: an event if it decodes
+                try:
+                    events.append(decode_event(msg.data))
+                    continue
+                except CodecError:
+                    pass
             rep.skipped += 1
             continue
-        events.append(_decode(data, topic))
+        if not msg.checked:  # from a torn chunk: keep what decodes
+            try:
+                events.append(decode_event(msg.data))
+            except CodecError:
+                rep.torn_messages -= 1
+            continue
+        events.append(_decode(msg.data, msg.topic))
     events.sort(key=lambda e: e.seq)
     rep.events = len(events)
     if rep.recovered and not events and not rep.metadata:
-        size = path.stat().st_size
         raise LogError(
-            f"{path} holds no complete record after the MCAP header ({size} bytes, cut short at the start); "
+            f"{path} holds no complete record after the MCAP header ({sc.size} bytes, cut short at the start); "
             "nothing can be read from it"
         )
+    expect = 1
+    for e in events:
+        if e.seq != expect:
+            break
+        expect += 1
+    if rep.recovered or rep.corrupt:
+        rep.cut_at = expect
+    ch = verify_chain(sc)
+    rep.chain, rep.chain_status = ch.message, ch.status
+    notes = []
     if rep.recovered:
         last = events[-1].seq if events else 0
-        rep.note = f"log was cut short (no summary): recovered {len(events)} events, up to seq {last}"
+        notes.append(f"log was cut short (no summary): recovered {len(events)} events, up to seq {last}"
+                     + (f" ({rep.torn_messages} of them from the torn last chunk)" if rep.torn_messages else ""))
+    if rep.corrupt:
+        notes.append("log is damaged: " + "; ".join(d.describe() for d in sc.corrupt) + "; the chunks after it were read")
+    elif sc.damage and not rep.recovered:
+        notes.append("log is damaged, no event changed: " + "; ".join(d.describe() for d in sc.damage))
+    if ch.status == "broken":
+        notes.append("audit chain: " + ch.message)
+    rep.note = "; ".join(notes)
     return events
 
 

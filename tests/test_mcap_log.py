@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
 
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event
@@ -25,20 +27,24 @@ def test_standard_mcap_reader_lists_schemas_channels_and_messages(tmp_path):
     path = tmp_path / "session.mcap"
     write_some(path)
     with open(path, "rb") as f:
-        r = make_reader(f)
+        r = make_reader(f, validate_crcs=True)
         summary = r.get_summary()
         assert summary is not None
         topics = {c.topic for c in summary.channels.values()}
-        assert topics == {"/input/stethoscope.audio", "/decision/exam.note"}
+        assert topics == {"/input/stethoscope.audio", "/decision/exam.note", "/audit/chain"}
         for s in summary.schemas.values():
             assert s.encoding == "jsonschema" and json.loads(s.data)["type"] == "object"
-        msgs = list(r.iter_messages())
+        msgs = [x for x in r.iter_messages() if x[1].topic != "/audit/chain"]
         assert len(msgs) == 50
         assert [mm.sequence for _, _, mm in msgs] == list(range(1, 51))
         assert all(mm.log_time == mm.publish_time == mm.sequence * 1_000_000 for _, _, mm in msgs)
         assert {md.name for md in r.iter_metadata()} == {"protocol", "versions"}
-        assert summary.statistics.message_count == 50
+        links = summary.statistics.channel_message_counts[next(c.id for c in summary.channels.values() if c.topic == "/audit/chain")]
+        assert summary.statistics.message_count == 50 + links and links >= 1
         assert all(ci.compression == "zstd" for ci in summary.chunk_indexes)
+    with open(path, "rb") as f:  # the streaming reader checks every chunk CRC and the data section CRC
+        recs = list(StreamReader(f, validate_crcs=True).records)
+        assert sum(isinstance(x, McapMessage) for x in recs) == 50 + links
 
 
 def test_read_log_returns_typed_events_in_seq_order(tmp_path):
