@@ -316,7 +316,7 @@ def replay(
         print(json.dumps(rep.to_dict(), indent=2))
     else:
         print(format_report(rep, all_=all_))
-    raise typer.Exit(0 if rep.identical else 1)
+    raise typer.Exit(0 if rep.identical and not rep.damaged else 1)
 
 
 def _replay_library(logs: list[str], all_: bool, json_out: bool, config: Path | None, overrides: list[str],
@@ -438,20 +438,68 @@ def view(
 
 
 @app.command()
-def info(log: Annotated[Path, typer.Argument(help="A session.mcap.")]) -> None:
-    """Summarize a session log: metadata, channels, events, outcome."""
+def info(
+    log: Annotated[Path, typer.Argument(help="A session.mcap.")],
+    verify: Annotated[bool, typer.Option("--verify", help="Check the log's integrity: every CRC and the audit chain; "
+                                         "say intact (exit 0), or what is damaged and where the chain breaks (exit 1).")] = False,
+) -> None:
+    """Summarize a session log: metadata, channels, events, outcome, integrity."""
     from auscultate.logs.mcap_log import ReadReport, read_log
-    from auscultate.statemachine.state import fold
+    from auscultate.statemachine.state import FoldError, fold
 
     rep = ReadReport(log)
     events = read_log(log, rep)
-    st = fold(events)
+    if not events:
+        fail(f"{log} holds no events: not a session log, or cut short before its first event"
+             + (f" ({rep.note})" if rep.note else ""))
+    if verify:
+        lines = [f"damaged: {d}" for d in rep.damage]
+        if rep.recovered:
+            lines.append(f"cut short: {rep.note.split(';')[0]}")
+        lines.append(f"chain: {rep.chain}")
+        ok = rep.chain_status == "intact" and not rep.damage and not rep.recovered
+        print(("intact: " if ok else "NOT intact: ") + f"{log} ({len(events)} events)")
+        print("\n".join("  " + ln for ln in lines))
+        raise typer.Exit(0 if ok else 1)
+    try:
+        st = fold(events)
+        state: dict[str, Any] = {"session_id": st.session_id, "state": st.state, "done": st.done, "aborted": st.aborted,
+                                 "abort_reason": st.abort_reason, "auscultations": st.auscultations, "sim_time_s": st.t_ns / 1e9}
+    except FoldError as e:  # events are missing (a corrupt chunk): the state is that of the part before the gap
+        st = fold(events[: next((i for i, ev in enumerate(events) if ev.seq != i + 1), 0)])
+        state = {"session_id": st.session_id, "state": st.state, "done": st.done, "aborted": st.aborted,
+                 "abort_reason": st.abort_reason, "auscultations": st.auscultations, "sim_time_s": st.t_ns / 1e9,
+                 "state_note": f"folded up to seq {st.last_seq} only: {e}"}
     print(json.dumps({
-        "events": len(events), "recovered": rep.recovered, "note": rep.note,
-        "session_id": st.session_id, "state": st.state, "done": st.done, "aborted": st.aborted,
-        "abort_reason": st.abort_reason, "auscultations": st.auscultations, "sim_time_s": st.t_ns / 1e9,
+        "events": len(events), "recovered": rep.recovered, "note": rep.note, **state,
+        "damage": rep.damage, "chain": rep.chain_status, "chain_detail": rep.chain,
         "metadata": {k: v for k, v in rep.metadata.items() if k != "protocol"},
     }, indent=2))
+
+
+@app.command()
+def recover(
+    log: Annotated[Path, typer.Argument(help="A session.mcap cut short or damaged.")],
+    out_: Annotated[Path, typer.Argument(metavar="OUT", help="Where to write the recovered, indexed MCAP.")],
+) -> None:
+    """Write every record that can be read from a cut or damaged log (the messages of a torn last chunk
+    included) into a new, valid, indexed MCAP; the audit chain's links are kept as they were."""
+    from auscultate.logs.integrity import IntegrityError
+    from auscultate.logs.integrity import recover as recover_log
+
+    if out_.resolve() == log.resolve():
+        fail(f"OUT {out_} is the input log; give another file name (the input is never changed)")
+    _check_writable_file(out_, "OUT")
+    try:
+        sc = recover_log(log, out_)
+    except IntegrityError as e:
+        fail(str(e))
+    n = sum(1 for msg in sc.messages if msg.topic.startswith(("/input/", "/decision/", "/request/")))
+    what = "cut short" if sc.cut_short else ("damaged" if sc.damage else "intact")
+    err.print(escape(f"wrote {out_}: {len(sc.messages)} messages ({n} events, {sc.torn_messages} from a torn last chunk), "
+                     f"{len(sc.metadata)} metadata records; the input was {what}"), highlight=False, soft_wrap=True)
+    for d in sc.damage:
+        err.print(escape(f"  {d.describe()}"), highlight=False, soft_wrap=True)
 
 
 @app.command()

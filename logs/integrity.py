@@ -522,6 +522,8 @@ def _seq_ranges(sc: Scan) -> None:
         after = [q for at, q in seqs if at > d.offset]
         d.seq_lo = (max(before) + 1) if before else 1
         d.seq_hi = (min(after) - 1) if after else None
+        if not d.chunk and d.seq_hi is not None and d.seq_hi < d.seq_lo:
+            d.kind, d.what = "index", d.what + " (no event lost)"  # e.g. a message index between two chunks
 
 
 def scan_log(path: Path) -> Scan:
@@ -563,7 +565,8 @@ def verify_chain(sc: Scan) -> ChainReport:
     """Recompute the audit chain over the scanned records and compare it with every link."""
     links = [i for i in sc.items if isinstance(i, ScannedMessage) and i.topic == CHAIN_TOPIC]
     if not links:
-        return ChainReport("none", "no chain: written before tamper evidence")
+        return ChainReport("none", "no chain: written before tamper evidence"
+                           + (", or cut short before its first link" if sc.cut_short else ""))
     h, count, n_links, prev = CHAIN_GENESIS, 0, 0, CHAIN_GENESIS.hex()
     last_seq = 0
     final = False

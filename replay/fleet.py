@@ -141,6 +141,11 @@ def _replay_one(path: str, opts: ReplayOptions) -> LogResult:
     res = LogResult(path, "", compared=rep.compared, logged_decisions=rep.logged_decisions, rounded=rep.rounded,
                     max_rel_diff=rep.max_rel_diff, sim_time_s=rep.sim_time_s, divergences=d["divergences"],
                     first_divergence=d["divergences"][0] if d["divergences"] else None, log_note=rep.log_note)
+    if rep.identical and rep.cut_at:
+        # a log cut short (or damaged): the same decisions as far as it goes
+        res.status = "unreadable"
+        res.detail = f"{rep.log_note}; the replay is the same for its {rep.compared} decisions (up to seq {rep.cut_at})"
+        return res
     if rep.identical:
         res.status = "identical" if rep.rounded == 0 else "within_tolerance"
         if rep.rounded:

@@ -302,6 +302,8 @@ class ReplayReport:
     stopped: str = ""
     log_note: str = ""
     sim_time_s: float = 0.0
+    cut_at: int = 0  # the log ends (cut short) or is damaged at this seq: only the decisions before it were compared
+    damaged: bool = False  # events are missing because a chunk is corrupt (not only cut short)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -317,6 +319,8 @@ class ReplayReport:
             "stopped": self.stopped,
             "log_note": self.log_note,
             "sim_time_s": self.sim_time_s,
+            "cut_at": self.cut_at,
+            "damaged": self.damaged,
         }
 
 
@@ -386,9 +390,12 @@ def replay_events(
     stop_at_first: bool = True,
     path: Path = Path("<events>"),
     tolerance: float = FLOAT_RTOL,
+    cut_at: int = 0,
 ) -> tuple[ReplayReport, list[Event]]:
     """Re-run the exam on the logged inputs; returns the report and the re-run's events. ``tolerance``:
-    relative tolerance for floats (0: byte for byte)."""
+    relative tolerance for floats (0: byte for byte). ``cut_at``: the log ends at this seq (cut short or
+    damaged): only the events before it are used, only the decisions before it compared, and the re-run
+    needing more than the log holds from there on is no divergence."""
     if not (isinstance(tolerance, int | float) and 0.0 <= tolerance < 1e-3):
         raise ReplayError(f"tolerance must be a relative float tolerance in [0, 1e-3), got {tolerance!r}; 0 compares byte for byte")
     try:
@@ -404,7 +411,9 @@ def replay_events(
         patient = started[0].patient
     changed = cfg is not None and cfg.sha256() != logged_cfg.sha256()
     cfg = cfg or logged_cfg
-    rep = ReplayReport(path, tolerance=float(tolerance))
+    rep = ReplayReport(path, tolerance=float(tolerance), cut_at=int(cut_at))
+    if cut_at:
+        events = [e for e in events if e.seq < cut_at]
     clock = ReplayClock()
     new: list[Event] = []
     holder: list[Exam] = []
@@ -418,12 +427,16 @@ def replay_events(
     )
     exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components, on_event=new.append)
     holder.append(exam)
+    stop_seq = 0
     try:
         exam.run()
     except ReplayStop as e:
         rep.stopped = f"stopped at seq {e.seq}: {e.why}"
+        stop_seq = e.seq
     rep.sim_time_s = clock.now_ns() / 1e9
-    compare(events, new, stop_at_first, rep, changed_config=changed)
+    if cut_at and stop_seq >= cut_at:
+        rep.stopped = ""  # the re-run went on to where the log ends: that is the cut, not a divergence
+    compare(events, [e for e in new if e.seq < cut_at] if cut_at else new, stop_at_first, rep, changed_config=changed)
     rep.rounded += log.rounded
     rep.max_rel_diff = max(rep.max_rel_diff, log.max_rel_diff)
     if rep.stopped and rep.identical:
@@ -455,9 +468,11 @@ def replay_log(
         base = config_from_json(rr.metadata.get("protocol", {}).get("config", "{}")).to_dict() if config is None else None
         cfg = load_config(config, list(overrides), base=_as_toml_dict(base) if base else None)
     rep, _ = replay_events(
-        events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path, tolerance=tolerance
+        events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path, tolerance=tolerance,
+        cut_at=rr.cut_at,
     )
-    if rr.recovered:
+    rep.damaged = rr.corrupt
+    if rr.note:
         rep.log_note = rr.note
     return rep
 
@@ -470,8 +485,13 @@ def format_report(rep: ReplayReport, all_: bool = False) -> str:
     lines = []
     if rep.log_note:
         lines.append(f"note: {rep.log_note}")
-    if rep.identical:
+    if rep.identical and rep.cut_at:
+        how = "damaged (a corrupt chunk)" if rep.damaged else "cut short"
+        lines.append(f"{how} at seq {rep.cut_at}: {rep.compared} decisions identical"
+                     f" (of the {rep.logged_decisions} logged before it; the rest of the exam is not in the log)")
+    elif rep.identical:
         lines.append(f"identical: {rep.compared} decisions")
+    if rep.identical:
         if rep.rounded:
             lines.append(
                 f"  {rep.rounded} of them (decisions or device commands) equal to within {rep.tolerance:g} relative,"

@@ -133,7 +133,19 @@ def test_truncated_log_is_recovered_by_info_and_replay_reports_how_far(exam_dirs
     info = json.loads(cli("info", str(cut)).stdout)
     assert info["recovered"] and "cut short" in info["note"]
     r = cli("replay", str(cut))
-    assert r.returncode == 1 and "cut short" in r.stdout and "diverged after" in r.stdout
+    # the part that is there replays identically, and the report says where the log ends (#26)
+    assert r.returncode == 0 and "diverged" not in r.stdout, r.stdout
+    assert f"cut short at seq {info['events'] + 1}: " in r.stdout and "decisions identical" in r.stdout
+    # a complete log written now carries the audit chain, and verifies
+    r = cli("info", "--verify", str(out / "session.mcap"))
+    assert r.returncode == 0 and r.stdout.startswith("intact: ") and "final sha256" in r.stdout, r.stdout
+    r = cli("info", "--verify", str(cut))
+    assert r.returncode == 1 and "no final link: the log was cut short" in r.stdout, r.stdout
+    rec = tmp_path / "recovered.mcap"
+    r = cli("recover", str(cut), str(rec))
+    assert r.returncode == 0 and "cut short" in r.stderr, r.stderr
+    info2 = json.loads(cli("info", str(rec)).stdout)
+    assert not info2["recovered"] and info2["events"] == info["events"] and info2["chain"] == "cut"
 
 
 def test_help_describes_every_option():
