@@ -9,6 +9,9 @@
 2. Per-event overhead inside the exam loop: the time ``Exam.emit`` spends per event (encode, fold,
    MCAP write) over a complete scripted exam, median and p99 (target p99 < 2 ms), against the same exam
    with the log turned off.
+3. What ``fsync`` on every flush costs: the same exam's log with ``fsync=False`` against the default
+   (fsync on), per-event p99 in the exam loop and the time one flush takes on the writer thread, with
+   the ratio (the fsyncs run on the log's writer thread, not the exam's).
 """
 
 from __future__ import annotations
@@ -77,11 +80,23 @@ def loop_overhead() -> dict[str, Any]:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the scripted fakes live in tests/
     from tests.fakes import fake_components, fake_devices
 
-    def run(with_log: bool, tmp: Path) -> tuple[list[float], float, int]:
+    flush_s: dict[bool, list[float]] = {True: [], False: []}
+
+    def run(with_log: bool, tmp: Path, fsync: bool = True, flush_every_s: float = 0.5,
+            time_flushes: bool = False) -> tuple[list[float], float, int]:
         clock = SimClock()
         devices, _ = fake_devices(clock)
         cfg = ExamConfig()
-        log = SessionLog(tmp / "loop.mcap") if with_log else None
+        log = SessionLog(tmp / "loop.mcap", fsync=fsync, flush_every_s=flush_every_s) if with_log else None
+        if log is not None and time_flushes:
+            inner = log._flush_now
+
+            def timed_flush() -> None:
+                t = time.perf_counter()
+                inner()
+                flush_s[fsync].append(time.perf_counter() - t)
+
+            log._flush_now = timed_flush  # type: ignore[method-assign]
         exam = Exam(cfg, devices, clock, seed=0, session_id="bench", components=fake_components(),
                     on_event=log.write if log else None)
         times: list[float] = []
@@ -104,8 +119,18 @@ def loop_overhead() -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as d:
         base, wall0, n0 = run(False, Path(d))
         logged, wall1, n1 = run(True, Path(d))
-    b, lg = np.array(base) * 1e3, np.array(logged) * 1e3
+        # fsync cost: both with a flush every 20 ms (25x the default rate, so that there are flushes to time)
+        synced, wall3, _ = run(True, Path(d), fsync=True, flush_every_s=0.02, time_flushes=True)
+        nosync, wall2, _ = run(True, Path(d), fsync=False, flush_every_s=0.02, time_flushes=True)
+    b, lg, ns, sy = np.array(base) * 1e3, np.array(logged) * 1e3, np.array(nosync) * 1e3, np.array(synced) * 1e3
+    fl_on, fl_off = np.array(flush_s[True]) * 1e3, np.array(flush_s[False]) * 1e3
     return {
+        "emit_ms_p99_nofsync": float(np.percentile(ns, 99)), "exam_wall_s_nofsync": wall2,
+        "emit_ms_p99_fsync": float(np.percentile(sy, 99)), "exam_wall_s_fsync": wall3,
+        "p99_ok_fsync": bool(np.percentile(sy, 99) < 2.0),
+        "flushes": int(fl_on.size), "flush_ms_median": float(np.median(fl_on)), "flush_ms_p99": float(np.percentile(fl_on, 99)),
+        "flush_ms_median_nofsync": float(np.median(fl_off)), "flush_ms_p99_nofsync": float(np.percentile(fl_off, 99)),
+        "fsync_flush_ratio": float(np.median(fl_on) / max(np.median(fl_off), 1e-9)),
         "events": n1,
         "emit_ms_median_nolog": float(np.median(b)), "emit_ms_p99_nolog": float(np.percentile(b, 99)),
         "emit_ms_median": float(np.median(lg)), "emit_ms_p99": float(np.percentile(lg, 99)),
@@ -143,7 +168,17 @@ def main(argv: list[str] | None = None) -> int:
     t2.add_row("no log (baseline)", f"{loop['emit_ms_median_nolog']:.3f}", f"{loop['emit_ms_p99_nolog']:.3f}", f"{loop['exam_wall_s_nolog']:.2f}")
     t2.add_row("MCAP session log", f"{loop['emit_ms_median']:.3f}", f"{loop['emit_ms_p99']:.3f}", f"{loop['exam_wall_s']:.2f}")
     c.print(t2)
-    c.print(f"p99 target < 2 ms: {'met' if loop['p99_ok'] else 'NOT met'}")
+    t3 = Table(title=f"fsync on every flush: a flush every 20 ms ({loop['flushes']} flushes, on the log's writer thread)")
+    for col in ("", "flush median ms", "flush p99 ms", "emit p99 ms (exam loop)", "exam wall s"):
+        t3.add_column(col, justify="right")
+    t3.add_row("without fsync (baseline)", f"{loop['flush_ms_median_nofsync']:.3f}", f"{loop['flush_ms_p99_nofsync']:.3f}",
+               f"{loop['emit_ms_p99_nofsync']:.3f}", f"{loop['exam_wall_s_nofsync']:.2f}")
+    t3.add_row("with fsync (default)", f"{loop['flush_ms_median']:.3f}", f"{loop['flush_ms_p99']:.3f}",
+               f"{loop['emit_ms_p99_fsync']:.3f}", f"{loop['exam_wall_s_fsync']:.2f}")
+    t3.add_row("ratio", f"{loop['fsync_flush_ratio']:.1f}x", "", "", "")
+    c.print(t3)
+    c.print(f"p99 target < 2 ms: {'met' if loop['p99_ok'] else 'NOT met'} (default log);"
+            f" {'met' if loop['p99_ok_fsync'] else 'NOT met'} with fsync on a flush every 20 ms")
     return 0
 
 

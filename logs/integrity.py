@@ -24,6 +24,7 @@ elsewhere (e.g. in the clinic's record) to detect that too.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import re
@@ -153,6 +154,10 @@ def _strict(read: Callable[[ReadDataStream], Any], body: bytes) -> Any:
     return rec
 
 
+def _read_message(s: ReadDataStream, length: int) -> Message:
+    return Message.read(s, length)
+
+
 def _chunk_fields(body: bytes) -> tuple[int, int, str, int, int]:
     """(uncompressed size, crc, compression, data start, data length) of a chunk record's body."""
     if len(body) < 40:
@@ -197,7 +202,7 @@ def _inner(data: bytes, partial: bool) -> list[tuple[int, McapRecord]]:
             raise _Bad("chunk content cut inside a record")
         body = data[pos + 9:pos + 9 + ln]
         if op == Opcode.MESSAGE:
-            out.append((pos, _strict(lambda s, n=ln: Message.read(s, n), body)))
+            out.append((pos, _strict(functools.partial(_read_message, length=ln), body)))
         elif op == Opcode.CHANNEL:
             out.append((pos, _strict(Channel.read, body)))
         elif op == Opcode.SCHEMA:
@@ -417,7 +422,7 @@ class _Scanner:
         elif op in (Opcode.SCHEMA, Opcode.CHANNEL):
             self.add_def(_strict(Schema.read if op == Opcode.SCHEMA else Channel.read, body))
         elif op == Opcode.MESSAGE:
-            self.add_message(_strict(lambda s: Message.read(s, len(body)), body), 0, True)
+            self.add_message(_strict(functools.partial(_read_message, length=len(body)), body), 0, True)
         elif op == Opcode.DATA_END:
             if len(body) != 4:
                 raise _Bad("Data End record of the wrong length")

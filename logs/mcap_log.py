@@ -240,8 +240,8 @@ def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
             "nothing can be read from it"
         )
     expect = 1
-    for e in events:
-        if e.seq != expect:
+    for ev in events:
+        if ev.seq != expect:
             break
         expect += 1
     if rep.recovered or rep.corrupt:
