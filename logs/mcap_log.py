@@ -27,7 +27,7 @@ from typing import Any, BinaryIO
 
 from auscultate.logs.background import BackgroundWriter
 from auscultate.logs.codec import CodecError, Event, Message, decode_event, encode_event, event_schema
-from auscultate.logs.mcap_writer import ChunkWriter
+from auscultate.logs.mcap_writer import CHAIN_TOPIC, ChunkWriter
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 PROFILE = "auscultate"
@@ -166,7 +166,8 @@ class ReadReport:
     recovered: bool = False  # the file was cut short (no footer) and was read up to the cut
     note: str = ""
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    skipped: int = 0  # messages of foreign channels (e.g. Foxglove views, the audit chain) not decoded
+    skipped: int = 0  # messages of foreign channels (e.g. Foxglove views) not decoded
+    chain_links: int = 0  # messages of the audit chain (/audit/chain), checked by verify_chain, no events
     damage: list[str] = field(default_factory=list)  # one line per damaged record (integrity.Damage.describe)
     corrupt: bool = False  # a chunk (or record) holding events could not be read: events are missing
     cut_at: int = 0  # the first seq that is missing (a cut or a corrupt chunk); 0: none missing
@@ -216,6 +217,9 @@ def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
     rep.corrupt = bool(sc.corrupt)
     events: list[Event] = []
     for msg in sc.messages:
+        if msg.topic == CHAIN_TOPIC:
+            rep.chain_links += 1
+            continue
         if not _is_event_topic(msg.topic):
             if msg.topic == "?":  # its channel record was lost with a corrupt chunk: an event if it decodes
                 try:

@@ -434,12 +434,11 @@ def replay_events(
         rep.stopped = f"stopped at seq {e.seq}: {e.why}"
         stop_seq = e.seq
     rep.sim_time_s = clock.now_ns() / 1e9
-    if cut_at and stop_seq >= cut_at:
-        rep.stopped = ""  # the re-run went on to where the log ends: that is the cut, not a divergence
+    at_the_cut = bool(cut_at) and stop_seq >= cut_at  # the re-run went on to where the log ends: no divergence
     compare(events, [e for e in new if e.seq < cut_at] if cut_at else new, stop_at_first, rep, changed_config=changed)
     rep.rounded += log.rounded
     rep.max_rel_diff = max(rep.max_rel_diff, log.max_rel_diff)
-    if rep.stopped and rep.identical:
+    if rep.stopped and rep.identical and not at_the_cut:
         # everything compared was identical, but the re-run needed more than the log holds
         rep.identical = False
         rep.divergences.append(Divergence(new[-1].seq + 1 if new else 1, "auscultate.replay.stopped", "", rep.stopped, ""))

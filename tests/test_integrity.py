@@ -193,7 +193,8 @@ def test_the_audit_chain_is_no_event(tmp_path):
     path = write_log(tmp_path / "s.mcap", n=30)
     rep = ReadReport(path)
     ev = read_log(path, rep)
-    assert len(ev) == 30 and rep.skipped == sum(1 for x in scan_log(path).messages if x.topic == "/audit/chain") > 0
+    links = sum(1 for x in scan_log(path).messages if x.topic == "/audit/chain")
+    assert len(ev) == 30 and rep.chain_links == links > 0 and rep.skipped == 0
 
 
 @pytest.mark.parametrize("content", [b"", "h100", b"this is not an MCAP file\n" * 8])

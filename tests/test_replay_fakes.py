@@ -57,14 +57,17 @@ def test_replay_of_a_log_cut_short_says_how_far_it_got(tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     rep = replay_log(cut, components=fake_components())
-    assert not rep.identical
     assert "cut short" in rep.log_note
-    # the replay runs up to where the log ends, then says where and why it stopped
+    # the replay runs up to where the log ends and says so: the part that is there is identical (#26)
     import re
 
+    from auscultate.replay.replayer import format_report
+
     last = int(re.search(r"up to seq (\d+)", rep.log_note).group(1))
+    assert rep.identical and rep.cut_at == last + 1 and not rep.divergences
     assert rep.stopped.startswith(f"stopped at seq {last + 1}:") and "no more" in rep.stopped, rep.stopped
     assert 10 < rep.compared <= last
+    assert f"cut short at seq {last + 1}: {rep.compared} decisions identical" in format_report(rep)
 
 
 def _nudged(ev, scale: float):
