@@ -424,7 +424,7 @@ def view(
     events = read_log(log, rep)
     if not events:
         fail(f"{log} holds no events, nothing to view" + (f" ({rep.note})" if rep.recovered else ""))
-    if rep.recovered:
+    if rep.note:
         err.print(f"[yellow]note:[/] {escape(rep.note)}")
     from auscultate.logs.rerun_view import RerunSinkError
 

@@ -215,3 +215,26 @@ def test_flush_fsyncs_unless_told_not_to(tmp_path):
         log._flush_now()
         log.finish()
         assert (log._w.fsyncs > 0) is expect
+
+
+def test_an_independent_reader_accepts_the_log_and_its_recovered_copy(tmp_path):
+    """Rerun's MCAP reader (Rust, part of rerun-sdk) checks the writer's own layout: zstd frames in blocks,
+    channels repeated per chunk, the data section CRC."""
+    exe = Path(sys.executable).parent / "rerun"
+    assert exe.exists(), "the rerun CLI (part of rerun-sdk, a core dependency) is missing"
+    path = write_log(tmp_path / "s.mcap", n=200, chunk_size=1 << 20, flush_every=40)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size * 2 // 3])
+    rec = tmp_path / "rec.mcap"
+    recover(cut, rec)
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {"HOME": str(home), "XDG_CONFIG_HOME": str(home / ".config"), "XDG_DATA_HOME": str(home / ".local" / "share"),
+           "PATH": "/usr/bin:/bin"}
+    subprocess.run([str(exe), "analytics", "disable"], env=env, check=True, capture_output=True, timeout=60)
+    for p in (path, rec):
+        chk = subprocess.run([str(exe), "mcap", "check", str(p)], env=env, capture_output=True, text=True, timeout=60)
+        assert chk.returncode == 0, chk.stdout + chk.stderr
+        rows = [ln.split() for ln in chk.stdout.splitlines() if ln.strip().endswith("—")]
+        assert {r[-2] for r in rows} == {"/decision/exam.note", "/input/stethoscope.audio", "/audit/chain"}, chk.stdout
+        assert all(r[0] == "ok" for r in rows), chk.stdout
