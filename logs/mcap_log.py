@@ -173,7 +173,7 @@ class ReadReport:
     cut_at: int = 0  # the first seq that is missing (a cut or a corrupt chunk); 0: none missing
     chain: str = ""  # the audit chain's verdict (integrity.ChainReport.message)
     chain_status: str = ""  # intact, broken, cut, none
-    torn_messages: int = 0  # messages recovered from the torn last chunk
+    torn_messages: int = 0  # events recovered from the torn last chunk
 
 
 def _check_magic(path: Path) -> None:
@@ -212,7 +212,7 @@ def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
         raise LogError(str(e)) from None
     rep.metadata = sc.metadata
     rep.recovered = sc.cut_short
-    rep.torn_messages = sc.torn_messages
+    torn = 0
     rep.damage = [d.describe() for d in sc.damage]
     rep.corrupt = bool(sc.corrupt)
     events: list[Event] = []
@@ -232,12 +232,14 @@ def read_log(path: Path, report: ReadReport | None = None) -> list[Event]:
         if not msg.checked:  # from a torn chunk: keep what decodes
             try:
                 events.append(decode_event(msg.data))
+                torn += 1
             except CodecError:
-                rep.torn_messages -= 1
+                pass
             continue
         events.append(_decode(msg.data, msg.topic))
     events.sort(key=lambda e: e.seq)
     rep.events = len(events)
+    rep.torn_messages = torn
     if rep.recovered and not events and not rep.metadata:
         raise LogError(
             f"{path} holds no complete record after the MCAP header ({sc.size} bytes, cut short at the start); "

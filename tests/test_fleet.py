@@ -54,7 +54,8 @@ def library(tmp_path_factory) -> Path:
         (d / f.parent.name).mkdir()
         shutil.copy(f, d / f.parent.name / "session.mcap")
     data = ABORT.read_bytes()
-    (d / "cut-empty.mcap").write_bytes(data[:100_000])
+    # 40 KB: inside the first chunk's first zstd block (at 100 KB the torn chunk already yields 9 events)
+    (d / "cut-empty.mcap").write_bytes(data[:40_000])
     (d / "garbage.mcap").write_bytes(b"this is no MCAP file\n" * 10)
     return d
 

@@ -112,3 +112,23 @@ def test_compare_accepts_float_rounding_within_tolerance_only(tmp_path):
     assert not json_close({"a": "heart"}, {"a": "lung"}, 1e-3)[0]
     assert not json_close({"a": 1.0}, {"b": 1.0}, 1e-3)[0]
     assert not json_close([1.0], [1.0, 1.0], 1e-3)[0]
+
+
+def test_replay_of_a_log_with_a_corrupt_chunk_stops_at_the_gap_and_says_so(tmp_path):
+    """A chunk in the middle damaged (one bit of its compressed data): the replay is the same up to the
+    gap, the report names the damage, and it is no divergence (#26)."""
+    from auscultate.logs.integrity import scan_log
+
+    path = record(tmp_path, ExamConfig())
+    starts = sorted({msg.at for msg in scan_log(path).messages})
+    assert len(starts) > 4
+    data = bytearray(path.read_bytes())
+    data[starts[len(starts) // 2] + 100] ^= 0x04
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rep = replay_log(bad, components=fake_components())
+    assert rep.identical and rep.damaged and rep.cut_at > 1 and not rep.divergences
+    assert f"chunk {len(starts) // 2 + 1} at byte" in rep.log_note and "lost" in rep.log_note
+    text = format_report(rep)
+    assert f"damaged (a corrupt chunk) at seq {rep.cut_at}: {rep.compared} decisions identical" in text
+    assert 10 < rep.compared
