@@ -140,6 +140,7 @@ REQUIRED: dict[str, list[str]] = {
     "auscultate replay": [str(FIXTURE)],
     "auscultate view": [str(FIXTURE), "--save", "/tmp/never-written.rrd"],
     "auscultate info": [str(FIXTURE)],
+    "auscultate recover": [str(FIXTURE), "/tmp/auscultate-bad-input-never-written.mcap"],
     "auscultate sessions": [str(FIXTURE.parent)],
     "auscultate bench": ["log"],
     "auscultate devices": ["--sim", "--listen", "tcp/127.0.0.1:7"],

@@ -238,3 +238,22 @@ def test_an_independent_reader_accepts_the_log_and_its_recovered_copy(tmp_path):
         rows = [ln.split() for ln in chk.stdout.splitlines() if ln.strip().endswith("—")]
         assert {r[-2] for r in rows} == {"/decision/exam.note", "/input/stethoscope.audio", "/audit/chain"}, chk.stdout
         assert all(r[0] == "ok" for r in rows), chk.stdout
+
+
+def test_recover_mistakes_are_one_line_errors(tmp_path):
+    good = write_log(tmp_path / "s.mcap", n=10)
+    garbage = tmp_path / "g.mcap"
+    garbage.write_bytes(b"no mcap here\n" * 10)
+    for args, words in (
+        ([str(tmp_path / "missing.mcap"), str(tmp_path / "o.mcap")], "does not exist"),
+        ([str(garbage), str(tmp_path / "o.mcap")], "not an MCAP file"),
+        ([str(good), str(good)], "is the input log"),
+        ([str(good), str(tmp_path)], "is a folder"),
+    ):
+        r = cli("recover", *args)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:") and words in lines[0], r.stderr
+    assert not (tmp_path / "o.mcap").exists()
+    r = cli("recover", str(good), str(tmp_path / "o.mcap"))
+    assert r.returncode == 0 and "the input was intact" in r.stderr
+    assert [encode_event(e) for e in read_log(tmp_path / "o.mcap")] == [encode_event(e) for e in read_log(good)]
