@@ -193,8 +193,17 @@ def test_the_audit_chain_is_no_event(tmp_path):
     path = write_log(tmp_path / "s.mcap", n=30)
     rep = ReadReport(path)
     ev = read_log(path, rep)
-    links = sum(1 for x in scan_log(path).messages if x.topic == "/audit/chain")
-    assert len(ev) == 30 and rep.chain_links == links > 0 and rep.skipped == 0
+    links = [x for x in scan_log(path).messages if x.topic == "/audit/chain"]
+    assert len(ev) == 30 and rep.chain_links == len(links) > 0 and rep.skipped == 0
+    import jsonschema
+
+    from auscultate.logs.mcap_writer import CHAIN_SCHEMA
+
+    v = jsonschema.Draft202012Validator(json.loads(CHAIN_SCHEMA))
+    for x in links:  # the links validate against their strict schema, and it rejects an extra field
+        v.validate(json.loads(x.data))
+    assert not v.is_valid({**json.loads(links[0].data), "extra": 1})
+    assert json.loads(links[-1].data)["final"] and not any(json.loads(x.data)["final"] for x in links[:-1])
 
 
 @pytest.mark.parametrize("content", [b"", "h100", b"this is not an MCAP file\n" * 8])
