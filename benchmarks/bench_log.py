@@ -13,6 +13,9 @@
    against the same streaming exam without the history recorder (the baseline for the history: the
    stream itself runs on the exam's thread here, as in the simulation); and the time each step's history
    takes (decimate to 50 Hz blocks + emit), median and p99.
+3. What ``fsync`` on every flush costs: the same exam's log with ``fsync=False`` against the default
+   (fsync on), per-event p99 in the exam loop and the time one flush takes on the writer thread, with
+   the ratio (the fsyncs run on the log's writer thread, not the exam's).
 """
 
 from __future__ import annotations
@@ -110,13 +113,25 @@ def loop_overhead() -> dict[str, Any]:
         arm.press, steth.record = press_streaming, record_streaming
         return subs
 
-    def run(with_log: bool, tmp: Path, stream: str = "") -> tuple[list[float], float, int, list[float]]:
+    flush_s: dict[bool, list[float]] = {True: [], False: []}
+
+    def run(with_log: bool, tmp: Path, stream: str = "", fsync: bool = True, flush_every_s: float = 0.5,
+            time_flushes: bool = False) -> tuple[list[float], float, int, list[float]]:
         """``stream``: "" none, "stream" the 500 Hz stream without the history recorder, "history" with it."""
         clock = SimClock()
         devices, _ = fake_devices(clock)
         subs = streaming(devices, clock) if stream else []
         cfg = ExamConfig()
-        log = SessionLog(tmp / "loop.mcap") if with_log else None
+        log = SessionLog(tmp / "loop.mcap", fsync=fsync, flush_every_s=flush_every_s) if with_log else None
+        if log is not None and time_flushes:
+            inner = log._flush_now
+
+            def timed_flush() -> None:
+                t = time.perf_counter()
+                inner()
+                flush_s[fsync].append(time.perf_counter() - t)
+
+            log._flush_now = timed_flush  # type: ignore[method-assign]
         exam = Exam(cfg, devices, clock, seed=0, session_id="bench", components=fake_components(),
                     on_event=log.write if log else None)
         if stream == "stream":
@@ -152,7 +167,12 @@ def loop_overhead() -> dict[str, Any]:
         logged, wall1, n1, _ = run(True, Path(d))
         plain, wall3, n3, _ = run(True, Path(d), stream="stream")
         streamed, wall2, n2, hist = run(True, Path(d), stream="history")
+        # fsync cost: both with a flush every 20 ms (25x the default rate, so that there are flushes to time)
+        synced, wall5, _, _ = run(True, Path(d), fsync=True, flush_every_s=0.02, time_flushes=True)
+        nosync, wall4, _, _ = run(True, Path(d), fsync=False, flush_every_s=0.02, time_flushes=True)
     b, lg, sm, hs, pl = (np.array(x) * 1e3 for x in (base, logged, streamed, hist, plain))
+    ns, sy = np.array(nosync) * 1e3, np.array(synced) * 1e3
+    fl_on, fl_off = np.array(flush_s[True]) * 1e3, np.array(flush_s[False]) * 1e3
     return {
         "events_stream": n3, "emit_ms_median_stream": float(np.median(pl)), "emit_ms_p99_stream": float(np.percentile(pl, 99)),
         "exam_wall_s_stream": wall3,
@@ -162,6 +182,12 @@ def loop_overhead() -> dict[str, Any]:
         "history_ms_p99": float(np.percentile(hs, 99)) if hs.size else 0.0,
         "exam_wall_s_history": wall2,
         "history_p99_ok": bool(not hs.size or np.percentile(hs, 99) < 2.0),
+        "emit_ms_p99_nofsync": float(np.percentile(ns, 99)), "exam_wall_s_nofsync": wall4,
+        "emit_ms_p99_fsync": float(np.percentile(sy, 99)), "exam_wall_s_fsync": wall5,
+        "p99_ok_fsync": bool(np.percentile(sy, 99) < 2.0),
+        "flushes": int(fl_on.size), "flush_ms_median": float(np.median(fl_on)), "flush_ms_p99": float(np.percentile(fl_on, 99)),
+        "flush_ms_median_nofsync": float(np.median(fl_off)), "flush_ms_p99_nofsync": float(np.percentile(fl_off, 99)),
+        "fsync_flush_ratio": float(np.median(fl_on) / max(np.median(fl_off), 1e-9)),
         "events": n1,
         "emit_ms_median_nolog": float(np.median(b)), "emit_ms_p99_nolog": float(np.percentile(b, 99)),
         "emit_ms_median": float(np.median(lg)), "emit_ms_p99": float(np.percentile(lg, 99)),
@@ -205,6 +231,17 @@ def main(argv: list[str] | None = None) -> int:
     t2.add_row(f"  one step's history: decimate + emit ({loop['history_steps']} steps)", f"{loop['history_ms_median']:.3f}",
                f"{loop['history_ms_p99']:.3f}", "")
     c.print(t2)
+    t3 = Table(title=f"fsync on every flush: a flush every 20 ms ({loop['flushes']} flushes, on the log's writer thread)")
+    for col in ("", "flush median ms", "flush p99 ms", "emit p99 ms (exam loop)", "exam wall s"):
+        t3.add_column(col, justify="right")
+    t3.add_row("without fsync (baseline)", f"{loop['flush_ms_median_nofsync']:.3f}", f"{loop['flush_ms_p99_nofsync']:.3f}",
+               f"{loop['emit_ms_p99_nofsync']:.3f}", f"{loop['exam_wall_s_nofsync']:.2f}")
+    t3.add_row("with fsync (default)", f"{loop['flush_ms_median']:.3f}", f"{loop['flush_ms_p99']:.3f}",
+               f"{loop['emit_ms_p99_fsync']:.3f}", f"{loop['exam_wall_s_fsync']:.2f}")
+    t3.add_row("ratio", f"{loop['fsync_flush_ratio']:.1f}x", "", "", "")
+    c.print(t3)
+    c.print(f"p99 target < 2 ms: {'met' if loop['p99_ok'] else 'NOT met'} (default log);"
+            f" {'met' if loop['p99_ok_fsync'] else 'NOT met'} with fsync on a flush every 20 ms")
     c.print(f"p99 target < 2 ms (scripted exam): {'met' if loop['p99_ok'] else 'NOT met'}; "
             f"one step's force history p99 < 2 ms: {'met' if loop['history_p99_ok'] else 'NOT met'}; "
             f"p99 with the history / without it (same stream): {loop['emit_ms_p99_history'] / loop['emit_ms_p99_stream']:.2f}x")

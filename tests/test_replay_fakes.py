@@ -57,14 +57,17 @@ def test_replay_of_a_log_cut_short_says_how_far_it_got(tmp_path):
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     rep = replay_log(cut, components=fake_components())
-    assert not rep.identical
     assert "cut short" in rep.log_note
-    # the replay runs up to where the log ends, then says where and why it stopped
+    # the replay runs up to where the log ends and says so: the part that is there is identical (#26)
     import re
 
+    from auscultate.replay.replayer import format_report
+
     last = int(re.search(r"up to seq (\d+)", rep.log_note).group(1))
+    assert rep.identical and rep.cut_at == last + 1 and not rep.divergences
     assert rep.stopped.startswith(f"stopped at seq {last + 1}:") and "no more" in rep.stopped, rep.stopped
     assert 10 < rep.compared <= last
+    assert f"cut short at seq {last + 1}: {rep.compared} decisions identical" in format_report(rep)
 
 
 def _nudged(ev, scale: float):
@@ -109,3 +112,23 @@ def test_compare_accepts_float_rounding_within_tolerance_only(tmp_path):
     assert not json_close({"a": "heart"}, {"a": "lung"}, 1e-3)[0]
     assert not json_close({"a": 1.0}, {"b": 1.0}, 1e-3)[0]
     assert not json_close([1.0], [1.0, 1.0], 1e-3)[0]
+
+
+def test_replay_of_a_log_with_a_corrupt_chunk_stops_at_the_gap_and_says_so(tmp_path):
+    """A chunk in the middle damaged (one bit of its compressed data): the replay is the same up to the
+    gap, the report names the damage, and it is no divergence (#26)."""
+    from auscultate.logs.integrity import scan_log
+
+    path = record(tmp_path, ExamConfig())
+    starts = sorted({msg.at for msg in scan_log(path).messages})
+    assert len(starts) > 4
+    data = bytearray(path.read_bytes())
+    data[starts[len(starts) // 2] + 100] ^= 0x04
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rep = replay_log(bad, components=fake_components())
+    assert rep.identical and rep.damaged and rep.cut_at > 1 and not rep.divergences
+    assert f"chunk {len(starts) // 2 + 1} at byte" in rep.log_note and "lost" in rep.log_note
+    text = format_report(rep)
+    assert f"damaged (a corrupt chunk) at seq {rep.cut_at}: {rep.compared} decisions identical" in text
+    assert 10 < rep.compared
