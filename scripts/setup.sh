@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything this project needs on a fresh Debian/Ubuntu machine:
 #   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself;
-#   with --test also Debian's chromium (the report's browser test).
+#   with --test also Debian's chromium (the report's browser test) and, where npm is, the TypeScript MCAP reader.
 # Usage: bash scripts/setup.sh            # runtime only
 #        bash scripts/setup.sh --test     # runtime + test/lint/train extras
 set -euo pipefail
@@ -19,6 +19,12 @@ if [[ -n "$EXTRAS" ]] && [[ ! -x /usr/bin/chromium ]]; then
   echo "setup: installing chromium (the report's browser test needs it)" >&2
   SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
   $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq chromium >/dev/null
+fi
+# The TypeScript MCAP reader (tests/test_mcap_ts_reader.py reads our logs with it), when Node.js is there.
+if [[ -n "$EXTRAS" ]] && command -v npm >/dev/null && [[ ! -d tests/mcap_ts/node_modules/@mcap/core ]]; then
+  echo "setup: installing the TypeScript MCAP reader into tests/mcap_ts (npm)" >&2
+  npm install --prefix tests/mcap_ts --no-audit --no-fund --silent >/dev/null 2>&1 \
+    || echo "setup: npm install failed; tests/test_mcap_ts_reader.py will skip" >&2
 fi
 PY="${PYTHON:-python3}"
 if [[ ! -x .venv/bin/python ]]; then
