@@ -6,8 +6,12 @@ The step is what ``auscultate.planning.policy.BOPolicy`` does between two presse
 ``theta`` with the analytic gradient, then a Cholesky refit of the residual GP) followed by the posterior
 over ``--candidates`` points and closed-form EI with an argmax. The baseline does the *same* step with
 scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
-fit and the prediction (same MAP, same EI), measured in the same run. The medians are compared; the
-target is a median of at most 3 ms for ours at 2,000 candidates and 40 observations. The ``EBP`` column
+fit and the prediction (same MAP, same EI), measured in the same run; a second baseline, ``before``, is
+ours as it was before issue 28 (the MAP through ``scipy.optimize.minimize`` and the kernel to the
+readings computed whole at every prediction), which gives the same numbers bit for bit. The GP has
+predicted over the candidates once before the step, as a policy has after its previous reading (so
+ours computes the new reading's kernel column only). The medians are compared; the target is a median
+of at most 1.5 ms for ours at 2,000 candidates and 40 observations. The ``EBP`` column
 times ``bo-plus``'s extra last-pick score (``auscultate.planning.policy.BestOfPicksSelector``) over one 3 cm region.
 Timing uses ``time.perf_counter`` after a warm-up; BLAS is limited to one thread for both.
 """
@@ -43,12 +47,26 @@ def _state(n_cands: int, n_obs: int, seed: int) -> tuple[SparGP, np.ndarray, np.
     for i in pick[:-1]:
         gp.observe(cands[i], float(truth(cands[i])[0]))
     last = cands[pick[-1]]
+    gp.predict(cands)  # the previous step's prediction over the candidates
     return gp, cands, last, float(truth(last)[0])
 
 
 def step_ours(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     gp.observe(x, e)
     mean, std = gp.predict(cands)
+    best = float(gp.e_obs.max())
+    return int(np.argmax(expected_improvement(mean, std, best)))
+
+
+def step_before(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
+    """Ours before issue 28: the MAP through scipy.optimize.minimize, the whole kernel per prediction."""
+    gp._ks_cache.clear()
+    gp._x = np.vstack([gp._x, x[None, :]])
+    gp._e = np.append(gp._e, e)
+    gp._fit_theta_scipy()
+    gp._refit_gp()
+    mean, std = gp.predict(cands)
+    gp._ks_cache.clear()
     best = float(gp.e_obs.max())
     return int(np.argmax(expected_improvement(mean, std, best)))
 
@@ -105,9 +123,13 @@ def time_parts(base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats
 
 def run(n_cands: int, n_obs: int, repeats: int, seed: int) -> dict[str, float | int]:
     base, cands, x, e = _state(n_cands, n_obs, seed)
-    same = step_ours(copy.deepcopy(base), cands, x, e) == step_sklearn(copy.deepcopy(base), cands, x, e)
+    a, b = copy.deepcopy(base), copy.deepcopy(base)
+    pick = step_ours(a, cands, x, e)
+    same = pick == step_sklearn(copy.deepcopy(base), cands, x, e)
+    same_before = pick == step_before(b, cands, x, e) and np.array_equal(a.theta, b.theta)
     ours = time_steps(step_ours, base, cands, x, e, repeats)
     skl = time_steps(step_sklearn, base, cands, x, e, repeats)
+    before = time_steps(step_before, base, cands, x, e, repeats)
     row: dict[str, float | int] = {
         "candidates": n_cands,
         "observations": n_obs,
@@ -115,7 +137,10 @@ def run(n_cands: int, n_obs: int, repeats: int, seed: int) -> dict[str, float | 
         "ours_p90_ms": 1e3 * float(np.quantile(ours, 0.9)),
         "sklearn_median_ms": 1e3 * float(np.median(skl)),
         "speedup": float(np.median(skl) / np.median(ours)),
+        "before_median_ms": 1e3 * float(np.median(before)),
+        "before_over_ours": float(np.median(before) / np.median(ours)),
         "same_choice": int(same),
+        "same_as_before": int(same_before),
     }
     row.update(time_parts(base, cands, x, e, repeats))
     row["ebp_ms"] = time_ebp(base, x, e, repeats)
@@ -171,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
         "ours p90",
         "sklearn ms",
         "sklearn/ours",
+        "before ms",
+        "before/ours",
         "MAP",
         "fit",
         "pred+EI",
@@ -185,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['ours_p90_ms']:.2f}",
             f"{r['sklearn_median_ms']:.2f}",
             f"{r['speedup']:.2f}x",
+            f"{r['before_median_ms']:.2f}",
+            f"{r['before_over_ours']:.2f}x",
             f"{r['map_ms']:.2f}",
             f"{r['gp_fit_ms']:.3f}",
             f"{r['predict_acq_ms']:.2f}",
@@ -192,7 +221,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     Console(width=max(Console().width, 110)).print(t)
     ok = all(r["same_choice"] for r in rows)
-    print(f"same argmax as the sklearn step: {'yes' if ok else 'NO'}; target: ours median <= 3 ms")
+    ok_b = all(r["same_as_before"] for r in rows)
+    met = all(float(r["ours_median_ms"]) <= 1.5 for r in rows if r["observations"] == 40)
+    print(
+        f"same argmax as the sklearn step: {'yes' if ok else 'NO'}; same argmax and theta as before: "
+        f"{'yes' if ok_b else 'NO'}; target: ours median <= 1.5 ms at 40 observations"
+        f" ({'met' if met else 'NOT met'})"
+    )
     return 0
 
 

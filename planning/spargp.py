@@ -32,8 +32,8 @@ Modes: ``"spar"`` (MAP of theta), ``"fixed"`` (residual GP on ``mu_theta_o``, th
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Literal
+from collections.abc import Callable, Sequence
+from typing import Any, Literal
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
@@ -41,6 +41,11 @@ from scipy.optimize import minimize
 from scipy.spatial.distance import cdist
 
 from auscultate.planning.prior import PriorMap
+
+try:  # the L-BFGS-B routine that scipy.optimize.minimize calls (see lbfgsb_minimize)
+    from scipy.optimize import _lbfgsb
+except ImportError:  # pragma: no cover
+    _lbfgsb = None
 
 __all__ = ["PriorMode", "SparGP", "SparGPError", "se_kernel"]
 
@@ -59,6 +64,88 @@ def se_kernel(a: np.ndarray, b: np.ndarray, length_scale: float, signal_var: flo
     if signal_var != 1.0:
         k *= signal_var
     return k
+
+
+def _prior_value_and_grad(prior: PriorMap, pts: np.ndarray, th: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``prior.value_and_grad(pts, th)`` for ``pts`` (N, 2) float64 and ``th`` (3,) float64: the same
+    operations on the same values (``(diff**2).sum(axis=2)`` over two coordinates is ``dx*dx + dy*dy``),
+    without the input checks and the (N, K, 2) temporaries."""
+    c = prior.centers
+    z = pts - th[:2]
+    dx = z[:, 0:1] - c[None, :, 0]
+    dy = z[:, 1:2] - c[None, :, 1]
+    d = np.sqrt(dx * dx + dy * dy)
+    vals = prior.amplitudes[None, :] * np.exp(-d / prior.decay_m)
+    k = vals.argmax(axis=1)
+    rows = np.arange(pts.shape[0])
+    b = vals[rows, k]
+    r = d[rows, k]
+    pos = r > 0
+    coef = np.where(pos, th[2] * b / prior.decay_m / np.where(pos, r, 1.0), 0.0)
+    grad = np.empty((pts.shape[0], 3))
+    grad[:, 0] = coef * dx[rows, k]
+    grad[:, 1] = coef * dy[rows, k]
+    grad[:, 2] = b
+    return th[2] * b, grad
+
+
+def lbfgsb_minimize(
+    fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    x0: np.ndarray,
+    bounds: Sequence[tuple[float, float]],
+) -> tuple[np.ndarray, float, float, int]:
+    """Minimise ``fun`` (value, gradient) from ``x0`` inside finite ``bounds`` with L-BFGS-B:
+    ``(x, fun(x), fun(x0), evaluations)``.
+
+    The loop of ``scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds)`` with its
+    defaults (``maxcor=10``, ``ftol=2.22e-9``, ``gtol=1e-5``, ``maxls=20``), calling the same
+    ``setulb`` routine with the same arguments, so the iterates and the result are the same bit for bit
+    (``tests/test_spargp.py`` checks it); what it skips is ``minimize``'s per-call set-up (option
+    checks, ``ScalarFunction``, the result object and its inverse-Hessian operator), which cost more
+    than the dozen objective evaluations of a SPAR-GP MAP. ``x0`` must lie inside the bounds.
+    """
+    if _lbfgsb is None:  # pragma: no cover - a SciPy without the private module: the public route
+        res = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds)
+        return np.asarray(res.x, dtype=np.float64), float(fun(res.x)[0]), float(fun(x0)[0]), int(res.nfev)
+    n = x0.shape[0]
+    m = 10
+    low = np.array([b[0] for b in bounds], dtype=np.float64)
+    up = np.array([b[1] for b in bounds], dtype=np.float64)
+    nbd = np.full(n, 2, dtype=np.int32)  # both bounds finite
+    x = np.array(x0, dtype=np.float64)
+    f: Any = np.array(0.0, dtype=np.float64)
+    g = np.zeros((n,), dtype=np.float64)
+    wa = np.zeros(2 * m * n + 5 * n + 11 * m * m + 8 * m, np.float64)
+    iwa = np.zeros(3 * n, dtype=np.int32)
+    task = np.zeros(2, dtype=np.int32)
+    ln_task = np.zeros(2, dtype=np.int32)
+    lsave = np.zeros(4, dtype=np.int32)
+    isave = np.zeros(44, dtype=np.int32)
+    dsave = np.zeros(29, dtype=np.float64)
+    factr = 2.2204460492503131e-09 / np.finfo(float).eps
+    f0, g0 = fun(x.copy())
+    last_x, last_f, last_g = x.copy(), f0, np.atleast_1d(g0)
+    nfev, iters = 1, 0
+    while True:
+        g = g.astype(np.float64)
+        _lbfgsb.setulb(m, x, low, up, nbd, f, g, factr, 1e-5, wa, iwa, task, lsave, isave, dsave, 20, ln_task)
+        if task[0] == 3:  # f and g wanted at x
+            if not np.array_equal(x, last_x):
+                last_x = x.copy()
+                fx, gx = fun(x.copy())
+                last_f, last_g = fx, np.atleast_1d(gx)
+                nfev += 1
+            f, g = last_f, last_g
+        elif task[0] == 1:  # a new iteration
+            iters += 1
+            if iters >= 15000:
+                task[0], task[1] = 5, 504
+            elif nfev > 15000:
+                task[0], task[1] = 5, 502
+        else:
+            break
+    fx = last_f if np.array_equal(x, last_x) else fun(x.copy())[0]
+    return x, float(fx), float(f0), nfev
 
 
 class SparGP:
@@ -112,6 +199,8 @@ class SparGP:
         self._w = np.empty(0)  # (K + alpha I)^-1 y
         self._linv = np.empty((0, 0))  # L^-1 with L L^T = K + alpha I
         self.map_evals = 0  # objective evaluations of the last MAP (diagnostics)
+        # point set -> (points, readings' points, kernel matrix between them): see _kernel_to_obs
+        self._ks_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     # ------------------------------------------------------------------ state
     @property
@@ -140,9 +229,14 @@ class SparGP:
 
     # ------------------------------------------------------------------ MAP
     def neg_log_posterior(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """``-log L(theta) h(theta)`` up to a constant, and its gradient (3,)."""
+        """``-log L(theta) h(theta)`` up to a constant, and its gradient (3,).
+
+        The prior's value and gradient come from :func:`_prior_value_and_grad`, the arithmetic of
+        :meth:`PriorMap.value_and_grad` in fewer NumPy calls (the same values bit for bit; a test checks
+        it): the MAP evaluates this a dozen times per reading on a few dozen points, where each NumPy
+        call's overhead costs more than its arithmetic."""
         assert self.prior is not None
-        mu, g = self.prior.value_and_grad(self._x, theta)
+        mu, g = _prior_value_and_grad(self.prior, self._x, theta)
         r = self._e - mu
         dth = theta - self.theta0
         val = 0.5 * float(r @ r) / self.alpha + 0.5 * float((dth * dth / self.sigma_theta).sum())
@@ -150,13 +244,22 @@ class SparGP:
         return val, grad
 
     def _fit_theta(self) -> None:
+        """The MAP of theta by L-BFGS-B from ``theta_o`` (:func:`lbfgsb_minimize`: the iterates of
+        ``scipy.optimize.minimize(method="L-BFGS-B")``, bit for bit, without its per-call set-up)."""
+        x, f, f0, nfev = lbfgsb_minimize(self.neg_log_posterior, self.theta0, self._bounds)
+        self.map_evals = nfev
+        # keep the better of the optimum and the start (L-BFGS-B may stop at a kink of the max-of-bumps)
+        self._theta = x if f <= f0 else self.theta0.copy()
+
+    def _fit_theta_scipy(self) -> None:
+        """:meth:`_fit_theta` through ``scipy.optimize.minimize`` (the reference a test compares with)."""
+
         def fun(th: np.ndarray) -> tuple[float, np.ndarray]:
             return self.neg_log_posterior(th)
 
         res = minimize(fun, self.theta0, jac=True, method="L-BFGS-B", bounds=self._bounds)
         self.map_evals = int(res.nfev)
         cand = np.asarray(res.x, dtype=np.float64)
-        # keep the better of the optimum and the start (L-BFGS-B may stop at a kink of the max-of-bumps)
         self._theta = cand if fun(cand)[0] <= fun(self.theta0)[0] else self.theta0.copy()
 
     # ------------------------------------------------------------------ GP
@@ -217,12 +320,35 @@ class SparGP:
         pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if self._chol is None:
             return np.zeros(pts.shape[0]), np.full(pts.shape[0], np.sqrt(self.signal_var))
-        ks = se_kernel(pts, self._x, self.length_scale, self.signal_var)  # (N, n)
+        ks = self._kernel_to_obs(pts)  # (N, n)
         mean = ks @ self._w
         v = ks @ self._linv.T  # rows: (L^-1 k*)^T
         var = self.signal_var - np.einsum("ij,ij->i", v, v)
         np.maximum(var, 0.0, out=var)
         return mean, np.sqrt(var, out=var)
+
+    def _kernel_to_obs(self, pts: np.ndarray) -> np.ndarray:
+        """``se_kernel(pts, x_obs)``, keeping the matrix per point set: readings are only ever appended,
+        so the next call with the same points computes the new readings' columns alone (each entry
+        depends on its two points only, so the matrix is the same bit for bit; a test checks it). A
+        policy predicts over the same candidate sets after every reading."""
+        n = self._x.shape[0]
+        key = (pts.shape[0], hash(pts.tobytes()))
+        hit = self._ks_cache.get(key)
+        if hit is not None:
+            cpts, cx, ks = hit
+            m = cx.shape[0]
+            if m <= n and np.array_equal(cpts, pts) and np.array_equal(cx, self._x[:m]):
+                if m < n:
+                    new = se_kernel(pts, self._x[m:], self.length_scale, self.signal_var)
+                    ks = np.hstack([ks, new])
+                    self._ks_cache[key] = (cpts, self._x.copy(), ks)
+                return ks
+        ks = se_kernel(pts, self._x, self.length_scale, self.signal_var)
+        if len(self._ks_cache) >= 32:  # a policy has a few regions plus all candidates
+            self._ks_cache.pop(next(iter(self._ks_cache)))
+        self._ks_cache[key] = (pts.copy(), self._x.copy(), ks)
+        return ks
 
     def predict(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Total mean ``mu_theta(x) + mean_f(x)`` and the GP std ``sd_f(x)`` at ``xy`` (N, 2)."""
