@@ -1,9 +1,11 @@
 """Benchmark: time to score one 10 s recording with the committed default estimators.
 
 Prints a table of median / p90 latency per structure and sample rate, with the ratio against a
-baseline measured in the same run: the paper's pre-processing alone (spectral-gating denoise +
-band-pass at 4 kHz), i.e. how much the features and the model add on top. Target: median <= 50 ms
-for a 10 s recording. The heart model scores by 3 s windows (four for 10 s); a row with the same model
+baseline measured in the same run: the heart model scoring at 4 kHz by the code path before issue 28
+(the spectral gate through ``noisereduce.reduce_noise`` itself, :func:`auscultate.estimators.audio.denoise_reference`), which
+gives the same scores bit for bit (``tests/test_estimators_exact.py``). A row times the paper's
+pre-processing alone (denoise + band-pass). Targets: heart median <= 30 ms for a 10 s recording
+(issue 28), lung <= 50 ms. The heart model scores by 3 s windows (four for 10 s); a row with the same model
 scoring the whole recording shows what the windows cost. ``--json`` prints the rows as JSON instead.
 
 The last two rows score heart at 4 kHz while ``--load`` busy processes (default: one per CPU) keep
@@ -27,6 +29,7 @@ from typing import Any
 import numpy as np
 
 TARGET_MS = 50.0
+HEART_TARGET_MS = 30.0
 
 
 def _time(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
@@ -70,6 +73,18 @@ def _under_load(
     return out
 
 
+def _reference_score(est: Any, x: np.ndarray, rate: int) -> Any:
+    """``est.score(x, rate)`` by the path before issue 28 (noisereduce's own spectral gate)."""
+    import auscultate.estimators.audio as audio_mod
+
+    fast = audio_mod.denoise
+    audio_mod.denoise = audio_mod.denoise_reference  # type: ignore[assignment]
+    try:
+        return est.score(x, rate)
+    finally:
+        audio_mod.denoise = fast  # type: ignore[assignment]
+
+
 def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> list[dict[str, Any]]:
     import auscultate.adapters.sim.sound as sim
     from auscultate.estimators import QualityEstimator, load_default
@@ -78,15 +93,38 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
     rng = np.random.default_rng(0)
     rows: list[dict[str, Any]] = []
     x4 = sim.synthesize("heart", 0.7, seconds, 4000, rng)
-    base_med, base_p90 = _time(
+    heart0 = load_default("heart")
+    base_med, base_p90 = _time(lambda: _reference_score(heart0, x4, 4000), repeats)
+    rows.append(
+        {
+            "case": "baseline: score heart 4000 Hz, before (noisereduce's own gate)",
+            "median_ms": base_med,
+            "p90_ms": base_p90,
+            "ratio": 1.0,
+        }
+    )
+    med, p90 = _time(lambda: heart0.score(x4, 4000), repeats)
+    same = heart0.score(x4, 4000) == _reference_score(heart0, x4, 4000)
+    rows.append(
+        {
+            "case": f"score heart 4000 Hz, now (same recording; same score bit for bit: {'yes' if same else 'NO'})",
+            "median_ms": med,
+            "p90_ms": p90,
+            "ratio": med / base_med if base_med > 0 else float("nan"),
+            "target_ms": HEART_TARGET_MS,
+            "meets_target": med <= HEART_TARGET_MS,
+            "same_as_before": same,
+        }
+    )
+    pre_med, pre_p90 = _time(
         lambda: bandpass(denoise(to_working_rate(x4.astype(float), 4000)), "heart"), repeats
     )
     rows.append(
         {
-            "case": "baseline: denoise+band-pass (heart, 4 kHz)",
-            "median_ms": base_med,
-            "p90_ms": base_p90,
-            "ratio": 1.0,
+            "case": "denoise+band-pass only (heart, 4 kHz)",
+            "median_ms": pre_med,
+            "p90_ms": pre_p90,
+            "ratio": pre_med / base_med if base_med > 0 else float("nan"),
         }
     )
     heart = load_default("heart")
@@ -99,7 +137,6 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
                 "median_ms": med,
                 "p90_ms": p90,
                 "ratio": med / base_med if base_med > 0 else float("nan"),
-                "meets_50ms": med <= TARGET_MS,
             }
         )
     for structure in ("heart", "lung"):
@@ -117,7 +154,8 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
                     "median_ms": med,
                     "p90_ms": p90,
                     "ratio": med / base_med if base_med > 0 else float("nan"),
-                    "meets_50ms": med <= TARGET_MS,
+                    "target_ms": HEART_TARGET_MS if structure == "heart" else TARGET_MS,
+                    "meets_target": med <= (HEART_TARGET_MS if structure == "heart" else TARGET_MS),
                 }
             )
     n_load = (os.cpu_count() or 1) if load is None else load
@@ -129,7 +167,8 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
                     "median_ms": med,
                     "p90_ms": p90,
                     "ratio": med / base_med if base_med > 0 else float("nan"),
-                    "meets_50ms": med <= TARGET_MS,
+                    "target_ms": HEART_TARGET_MS,
+                    "meets_target": med <= HEART_TARGET_MS,
                 }
             )
     return rows
@@ -154,18 +193,19 @@ def main(argv: list[str] | None = None) -> int:
     from rich.table import Table
 
     t = Table(
-        title=f"scoring one {args.seconds:g} s recording ({args.repeats} repeats, target median <= 50 ms)"
+        title=f"scoring one {args.seconds:g} s recording ({args.repeats} repeats; target median heart <= 30 ms,"
+        " lung <= 50 ms)"
     )
-    for c in ("case", "median ms", "p90 ms", "x baseline", "<= 50 ms"):
+    for c in ("case", "median ms", "p90 ms", "x baseline", "target"):
         t.add_column(c, justify="right" if c != "case" else "left")
     for r in rows:
-        ok = r.get("meets_50ms")
+        ok = r.get("meets_target")
         t.add_row(
             r["case"],
             f"{r['median_ms']:.1f}",
             f"{r['p90_ms']:.1f}",
             f"{r['ratio']:.2f}",
-            "" if ok is None else ("yes" if ok else "NO"),
+            "" if ok is None else f"<= {r['target_ms']:g} ms: {'yes' if ok else 'NO'}",
         )
     Console().print(t)
     return 0

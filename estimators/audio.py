@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import soundfile as sf
+from scipy import fft as sp_fft
 from scipy import signal
 
 from auscultate.logs.vocabulary import Structure
@@ -30,6 +31,7 @@ __all__ = [
     "to_working_rate",
     "bandpass",
     "denoise",
+    "denoise_reference",
     "preprocess",
 ]
 
@@ -160,14 +162,9 @@ def bandpass(x: np.ndarray, structure: Structure, fs: int = WORKING_RATE) -> np.
     return sosfiltfilt(sos, x, padlen=max(padlen, 0))
 
 
-def denoise(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:
-    """Spectral-gating noise reduction (Sainburg et al. 2020) with ``noisereduce.reduce_noise``.
-
-    Stationary gating: the noise threshold per frequency is mean + 1.5 std of the recording's own
-    short-time spectrum (in dB); bins under it are attenuated. ``n_fft = 256`` at 4 kHz (64 ms), and edge
-    padding of 1024 samples instead of noisereduce's default 30000 (which triples the work on 10 s of
-    audio; the output differs only within the first and last few frames).
-    """
+def denoise_reference(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:
+    """:func:`denoise` through ``noisereduce.reduce_noise`` itself (the reference that tests and
+    ``bench estimators`` compare :func:`denoise` with)."""
     import noisereduce as nr  # local: keeps module import light
 
     if x.size < 4 * NR_N_FFT:
@@ -176,6 +173,108 @@ def denoise(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:
         nr.reduce_noise(y=x, sr=fs, stationary=True, n_fft=NR_N_FFT, n_jobs=1, padding=4 * NR_N_FFT),
         dtype=np.float64,
     )
+
+
+NR_CHUNK = 600_000
+"""noisereduce's default chunk size (samples): longer recordings go through noisereduce itself."""
+
+
+def denoise(x: np.ndarray, fs: int = WORKING_RATE) -> np.ndarray:
+    """Spectral-gating noise reduction (Sainburg et al. 2020), as ``noisereduce.reduce_noise`` computes it.
+
+    Stationary gating: the noise threshold per frequency is mean + 1.5 std of the recording's own
+    short-time spectrum (in dB); bins under it are attenuated. ``n_fft = 256`` at 4 kHz (64 ms), and edge
+    padding of 1024 samples instead of noisereduce's default 30000 (which triples the work on 10 s of
+    audio; the output differs only within the first and last few frames).
+
+    The output is :func:`denoise_reference`'s (``noisereduce.reduce_noise(stationary=True, ...)``) bit for
+    bit (``tests/test_estimators_exact.py`` checks it on real and synthetic recordings), from the same
+    SciPy and NumPy calls with two costs removed: the noise statistics come from the frames of the
+    padded recording's STFT that are the unpadded recording's frames (noisereduce computes a second STFT
+    for them), and the inverse STFT's overlap-add runs as four array additions, in the same order per
+    sample as ``scipy.signal.istft``'s loop over the ~650 frames. A recording over noisereduce's chunk
+    size (150 s at 4 kHz) goes through noisereduce itself.
+    """
+    if x.size < 4 * NR_N_FFT:
+        return x
+    if x.size > NR_CHUNK:
+        return denoise_reference(x, fs)
+    return _spectral_gate(np.asarray(x, dtype=np.float64), fs)
+
+
+_GATE_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _gate_constants(fs: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(mask smoothing filter, inverse-STFT window)`` as noisereduce and ``scipy.signal.istft`` make them."""
+    got = _GATE_CACHE.get(fs)
+    if got is None:
+        import inspect
+
+        from noisereduce.spectralgate.base import _smoothing_filter
+
+        hop = NR_N_FFT // 4
+        n_grad_freq = int(500 / (fs / (NR_N_FFT / 2)))  # freq_mask_smooth_hz = 500
+        n_grad_time = int(50 / ((hop / fs) * 1000))  # time_mask_smooth_ms = 50
+        if n_grad_freq < 1 or n_grad_time < 1 or (n_grad_freq == 1 and n_grad_time == 1):
+            raise ValueError(f"no spectral-gate smoothing at {fs} Hz")  # never at the working rate
+        window = inspect.signature(signal.istft).parameters["window"].default
+        win = np.asarray(signal.get_window(window, NR_N_FFT))
+        got = _GATE_CACHE.setdefault(fs, (_smoothing_filter(n_grad_freq, n_grad_time), win))
+    return got
+
+
+def _spectral_gate(x: np.ndarray, fs: int) -> np.ndarray:
+    """noisereduce's ``SpectralGateStationary`` on one channel of at most :data:`NR_CHUNK` samples,
+    padding ``4 * NR_N_FFT`` (see :func:`denoise`)."""
+    smoothing, win = _gate_constants(fs)
+    n_fft = NR_N_FFT
+    hop = n_fft // 4
+    pad = 4 * n_fft
+    n = x.size
+    chunk = np.zeros(n + 2 * pad)
+    chunk[pad : pad + n] = x
+    _, _, sig = signal.stft(chunk, nfft=n_fft, noverlap=n_fft - hop, nperseg=n_fft, padded=False)
+    # noisereduce's _amp_to_db (20 log10(|X| + eps), floored at each frequency's maximum - 80 dB) of the
+    # padded recording's STFT and of the unpadded one's, whose frames are frames pad/hop onwards of the
+    # padded one's (the same samples in each frame): noisereduce computes that STFT a second time
+    db = 20 * np.log10(np.abs(sig) + np.finfo(np.float64).eps)
+    noise_raw = db[:, pad // hop : pad // hop + n // hop + 1]
+    noise_db = np.maximum(noise_raw, np.max(noise_raw, axis=-1, keepdims=True) - 80.0)
+    thresh = np.mean(noise_db, axis=1) + np.std(noise_db, axis=1) * 1.5
+    sig_db = np.maximum(db, np.max(db, axis=-1, keepdims=True) - 80.0)
+    # the mask, prop_decrease = 1: noisereduce's mask * 1.0 + ones * 0.0 is the mask as 0.0 / 1.0
+    mask = (sig_db > thresh[:, None]).astype(np.float64)
+    mask = signal.fftconvolve(mask, smoothing, mode="same")
+    out = _istft(sig * mask, win, hop)
+    den = np.zeros(chunk.shape)
+    den[: out.size] = out
+    return np.asarray(den[pad : pad + n], dtype=np.float64)
+
+
+def _istft(zxx: np.ndarray, win: np.ndarray, hop: int) -> np.ndarray:
+    """``scipy.signal.istft(zxx, nfft=n, noverlap=n - hop, nperseg=n)[1]`` for a 2-D (freq, time) STFT of
+    ``n = len(win)``-sample frames, with ``n`` a multiple of ``hop``: the same inverse FFT, window and
+    normalisation; the overlap-add adds each frame's ``n / hop`` blocks as whole arrays, one block offset
+    at a time from the last to the first, so that every output sample sums its frames in frame order
+    from zero, as scipy's loop does."""
+    nperseg = win.size
+    zxx = np.asarray(zxx) + 0j
+    nseg = zxx.shape[-1]
+    xsubs = sp_fft.irfft(zxx, axis=-2, n=nperseg)[..., :nperseg, :]
+    xsubs *= win.sum()
+    r = nperseg // hop
+    frames = (xsubs.T * win).reshape(nseg, r, hop)
+    wsq = (win**2).reshape(r, hop)
+    blocks = np.zeros((nseg + r - 1, hop), dtype=xsubs.dtype)
+    norm = np.zeros((nseg + r - 1, hop), dtype=xsubs.dtype)
+    for j in range(r - 1, -1, -1):  # block b gets frame b - j's block j: frames b-r+1, ..., b in order
+        blocks[j : j + nseg] += frames[:, j, :]
+        norm[j : j + nseg] += wsq[j]
+    x = blocks.reshape(-1)[nperseg // 2 : -(nperseg // 2)]
+    nrm = norm.reshape(-1)[nperseg // 2 : -(nperseg // 2)]
+    x = x / np.where(nrm > 1e-10, nrm, 1.0)
+    return np.asarray(x.real)
 
 
 def preprocess(x: np.ndarray, sample_rate: int, structure: Structure) -> tuple[np.ndarray, np.ndarray]:

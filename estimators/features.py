@@ -17,6 +17,8 @@ few tens of milliseconds.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy import fft as sp_fft
 from scipy import ndimage, signal
@@ -304,13 +306,22 @@ def _welch(x: np.ndarray, fs: int, nperseg: int = 512) -> tuple[np.ndarray, np.n
     its defaults but vectorised with numpy (scipy's per-segment detrend loop costs ~10 ms here)."""
     if x.size < nperseg:
         nperseg = max(8, x.size)
-    win = signal.get_window("hann", nperseg)
+    win = _window("scipy-hann", nperseg)
     frames = np.lib.stride_tricks.sliding_window_view(x, nperseg)[:: nperseg // 2]
     frames = (frames - frames.mean(axis=1, keepdims=True)) * win
     spec = np.abs(np.fft.rfft(frames, axis=1)) ** 2
     p = spec.mean(axis=0) / (fs * float((win * win).sum()))
     p[1:-1] *= 2.0
     return np.fft.rfftfreq(nperseg, 1.0 / fs), p
+
+
+@lru_cache(maxsize=32)
+def _window(kind: str, n: int) -> np.ndarray:
+    """``scipy.signal.get_window("hann", n)`` (periodic) or ``np.hanning(n)`` (symmetric), made once per
+    length (read-only)."""
+    w = np.asarray(signal.get_window("hann", n) if kind == "scipy-hann" else np.hanning(n))
+    w.setflags(write=False)
+    return w
 
 
 def _band_power(f: np.ndarray, p: np.ndarray, lo: float, hi: float) -> float:
@@ -462,7 +473,7 @@ def extract_features(
     # log10 share of a band) and the spread of frame energy
     nper, hop = fs // 10, fs // 20
     if x.size >= nper:
-        frames = np.lib.stride_tricks.sliding_window_view(x, nper)[::hop] * np.hanning(nper)
+        frames = np.lib.stride_tricks.sliding_window_view(x, nper)[::hop] * _window("numpy-hanning", nper)
         pw = np.abs(np.fft.rfft(frames, axis=1).T) ** 2
     else:
         pw = np.zeros((nper // 2 + 1, 1))
@@ -651,7 +662,7 @@ def _beat_sync_features(x: np.ndarray, fs: int) -> dict[str, float]:
     out: dict[str, float] = {}
     if x.size < _SYNC_NPERSEG * 2:
         return out
-    win = np.hanning(_SYNC_NPERSEG)
+    win = _window("numpy-hanning", _SYNC_NPERSEG)
     frames = np.lib.stride_tricks.sliding_window_view(x, _SYNC_NPERSEG)[::_SYNC_HOP] * win
     pw = (np.abs(np.fft.rfft(frames, axis=1)) ** 2).T
     f = np.fft.rfftfreq(_SYNC_NPERSEG, 1.0 / fs)
