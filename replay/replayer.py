@@ -45,6 +45,7 @@ from auscultate.adapters.contracts import (
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event, Message, encode_event, encode_payload
 from auscultate.logs.mcap_log import LogError, ReadReport, read_log
+from auscultate.replay.memo import DerivationCache
 from auscultate.statemachine.config import ExamConfig, config_from_json, load_config
 from auscultate.statemachine.exam import Components, Exam
 
@@ -386,9 +387,13 @@ def replay_events(
     stop_at_first: bool = True,
     path: Path = Path("<events>"),
     tolerance: float = FLOAT_RTOL,
+    cache: DerivationCache | None = None,
 ) -> tuple[ReplayReport, list[Event]]:
     """Re-run the exam on the logged inputs; returns the report and the re-run's events. ``tolerance``:
-    relative tolerance for floats (0: byte for byte)."""
+    relative tolerance for floats (0: byte for byte). Without ``components`` the exam's default
+    components are used, loaded once per process (the models take ~0.8 s to load); ``cache`` lets their
+    registrations and scores reuse earlier derivations of the same input by the same code
+    (:mod:`auscultate.replay.memo`)."""
     if not (isinstance(tolerance, int | float) and 0.0 <= tolerance < 1e-3):
         raise ReplayError(f"tolerance must be a relative float tolerance in [0, 1e-3), got {tolerance!r}; 0 compares byte for byte")
     try:
@@ -416,10 +421,15 @@ def replay_events(
         stethoscope=_ReplayStethoscope(log, ids.get("stethoscope", "stethoscope")),
         operator=_ReplayOperator(log, ids.get("operator", "operator")),
     )
+    if components is None:
+        components = _default_components()
+        if cache is not None:
+            components = cache.components(components)
     exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components, on_event=new.append)
     holder.append(exam)
     try:
-        exam.run()
+        with _one_blas_thread():
+            exam.run()
     except ReplayStop as e:
         rep.stopped = f"stopped at seq {e.seq}: {e.why}"
     rep.sim_time_s = clock.now_ns() / 1e9
@@ -433,6 +443,34 @@ def replay_events(
     return rep, new
 
 
+_BLAS: list[Any] = []
+
+
+def _one_blas_thread() -> Any:
+    """BLAS limited to one thread while the exam re-runs. Its matrices are tiny (40 x 40 at most), too
+    small for OpenBLAS to split the arithmetic, but a call may still wake its worker threads: on a busy
+    machine each wake-up waits for a core (measured on 2 loaded cores: 6 ms per L-BFGS-B step and 18 ms
+    per 40 x 40 triangular solve with 2 threads, 0.1 ms with one). The results are the same (the
+    fixtures replay bit for bit either way)."""
+    if not _BLAS:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=1, user_api="blas")
+
+
+_DEFAULT_COMPONENTS: list[Components] = []
+
+
+def _default_components() -> Components:
+    """The exam's default components, made once per process (pure functions and the loaded models)."""
+    if not _DEFAULT_COMPONENTS:
+        from auscultate.statemachine.exam import default_components
+
+        _DEFAULT_COMPONENTS.append(default_components())
+    return _DEFAULT_COMPONENTS[0]
+
+
 def replay_log(
     path: Path,
     *,
@@ -441,6 +479,7 @@ def replay_log(
     stop_at_first: bool = True,
     components: Components | None = None,
     tolerance: float = FLOAT_RTOL,
+    cache: DerivationCache | None = None,
 ) -> ReplayReport:
     path = Path(path)
     rr = ReadReport(path)
@@ -455,7 +494,8 @@ def replay_log(
         base = config_from_json(rr.metadata.get("protocol", {}).get("config", "{}")).to_dict() if config is None else None
         cfg = load_config(config, list(overrides), base=_as_toml_dict(base) if base else None)
     rep, _ = replay_events(
-        events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path, tolerance=tolerance
+        events, rr.metadata, cfg=cfg, components=components, stop_at_first=stop_at_first, path=path, tolerance=tolerance,
+        cache=cache,
     )
     if rr.recovered:
         rep.log_note = rr.note
