@@ -301,6 +301,7 @@ def replay(
     ] = 1e-9,
     workers: Annotated[int | None, typer.Option(help="Replay on a local Dask cluster of N worker processes (needs the extra auscultate\\[fleet]).")] = None,
     scheduler: Annotated[str | None, typer.Option(help="Replay on an existing Dask cluster, e.g. tcp://127.0.0.1:8786 (its workers must see the logs).")] = None,
+    cache: Annotated[Path | None, typer.Option(help="Reuse registrations and quality scores derived before from the same input by the same code and libraries, kept in this folder (docs/replay.md); everything else is re-derived.")] = None,
 ) -> None:
     """Re-run the exam code on the logged inputs and compare every decision with the log.
 
@@ -310,8 +311,9 @@ def replay(
     single = (len(logs) == 1 and workers is None and scheduler is None and not Path(logs[0]).is_dir()
               and not set("*?[") & set(logs[0]))
     if not single:
-        raise typer.Exit(_replay_library(logs, all_, json_out, config, list(set_ or []), tolerance, workers, scheduler))
-    rep = replay_log(Path(logs[0]), config=config, overrides=list(set_ or []), stop_at_first=not all_, tolerance=tolerance)
+        raise typer.Exit(_replay_library(logs, all_, json_out, config, list(set_ or []), tolerance, workers, scheduler, cache))
+    rep = replay_log(Path(logs[0]), config=config, overrides=list(set_ or []), stop_at_first=not all_, tolerance=tolerance,
+                     cache=_replay_cache(cache))
     if json_out:
         print(json.dumps(rep.to_dict(), indent=2))
     else:
@@ -319,8 +321,19 @@ def replay(
     raise typer.Exit(0 if rep.identical else 1)
 
 
+def _replay_cache(cache: Path | None) -> Any:
+    if cache is None:
+        return None
+    from auscultate.replay.memo import DerivationCache
+
+    try:
+        return DerivationCache(cache)
+    except OSError as e:
+        fail(f"--cache {cache}: cannot use it as a cache folder ({e.strerror or e}); pass a folder you can write")
+
+
 def _replay_library(logs: list[str], all_: bool, json_out: bool, config: Path | None, overrides: list[str],
-                    tolerance: float, workers: int | None, scheduler: str | None) -> int:
+                    tolerance: float, workers: int | None, scheduler: str | None, cache: Path | None = None) -> int:
     from auscultate.replay import fleet
     from auscultate.replay.cluster import ClusterError, check_options, client_for
     from auscultate.statemachine.config import load_config
@@ -333,7 +346,10 @@ def _replay_library(logs: list[str], all_: bool, json_out: bool, config: Path | 
     if not 0.0 <= tolerance < 1e-3:
         fail(f"--tolerance {tolerance}: tolerance must be a relative float tolerance in [0, 1e-3); 0 compares byte for byte")
     load_config(config, overrides)  # a bad --config/--set is one error for all logs, before any replay
-    opts = fleet.ReplayOptions(str(config) if config else None, tuple(overrides), tolerance, all_)
+    if cache is not None:
+        _replay_cache(cache)  # a folder that cannot be one is one error, before any replay
+    opts = fleet.ReplayOptions(str(config) if config else None, tuple(overrides), tolerance, all_,
+                               str(cache.resolve()) if cache is not None else None)
     results: list[Any] = []
     c = dict.fromkeys(fleet.STATUSES, 0)
     try:

@@ -45,6 +45,8 @@ class ReplayOptions:
     overrides: tuple[str, ...] = ()
     tolerance: float = 1e-9
     all_divergences: bool = False
+    cache: str | None = None
+    """A :class:`auscultate.replay.memo.DerivationCache` folder that every worker can read and write."""
 
 
 @dataclass
@@ -132,7 +134,7 @@ def _replay_one(path: str, opts: ReplayOptions) -> LogResult:
 
     try:
         rep = replay_log(Path(path), config=Path(opts.config) if opts.config else None, overrides=list(opts.overrides),
-                         stop_at_first=not opts.all_divergences, tolerance=opts.tolerance)
+                         stop_at_first=not opts.all_divergences, tolerance=opts.tolerance, cache=_cache(opts.cache))
     except (LogError, ReplayError, CodecError, ConfigError, OSError) as e:
         return LogResult(path, "unreadable", detail=_one_line(e))
     except Exception as e:  # noqa: BLE001 - the exam code raised on this log: its result, the others go on
@@ -155,6 +157,20 @@ def _replay_one(path: str, opts: ReplayOptions) -> LogResult:
     res.status = "diverged"
     res.detail = f"after {rep.compared} of {rep.logged_decisions} decisions, at seq {first.seq} ({first.type})"
     return res
+
+
+_CACHES: dict[str, Any] = {}
+
+
+def _cache(folder: str | None) -> Any:
+    """The process's :class:`DerivationCache` on ``folder`` (one per folder: its memory is kept between tasks)."""
+    if folder is None:
+        return None
+    if folder not in _CACHES:
+        from auscultate.replay.memo import DerivationCache
+
+        _CACHES[folder] = DerivationCache(folder)
+    return _CACHES[folder]
 
 
 def _ends_with_the_log(d: Any) -> bool:
