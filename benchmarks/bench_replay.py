@@ -62,12 +62,12 @@ def main(argv: list[str] | None = None) -> int:
         res["cache_entries"] = cache.misses
         warm = []
         for _ in range(a.runs):
-            c = DerivationCache(Path(d) / "cache")  # a fresh process's view: entries read from the folder
+            fresh = DerivationCache(Path(d) / "cache")  # a fresh process's view: entries read from the folder
             t0 = time.perf_counter()
-            rep = replay_log(oc.log_path, cache=c)
+            rep = replay_log(oc.log_path, cache=fresh)
             warm.append(time.perf_counter() - t0)
-            if not rep.identical or c.misses:
-                raise SystemExit(f"cached replay diverged or derived again: {rep.divergences[:1]}, {c.misses} misses")
+            if not rep.identical or fresh.misses:
+                raise SystemExit(f"cached replay diverged or derived again: {rep.divergences[:1]}, {fresh.misses} misses")
         res["cached_wall_s_median"] = statistics.median(warm)
         res["cached_speed_x"] = res["sim_time_s"] / res["cached_wall_s_median"]
         t0 = time.perf_counter()
@@ -84,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
 
     t = Table(title=f"Replay of a full simulated exam (seed {a.seed}, {res['sim_time_s']:.0f} s simulated, "
                     f"{res['decisions']} decisions, log {res['log_mb']:.1f} MB)")
-    for c in ("", "wall s", "x simulated time", "x live exam"):
-        t.add_column(c, justify="right")
+    for col in ("", "wall s", "x simulated time", "x live exam"):
+        t.add_column(col, justify="right")
     t.add_row("live exam (baseline)", f"{res['live_wall_s']:.2f}", f"{res['sim_time_s'] / res['live_wall_s']:.0f}", "1.00")
     t.add_row(f"replay (median of {a.runs})", f"{res['replay_wall_s_median']:.2f}", f"{res['replay_speed_x']:.0f}",
               f"{res['replay_vs_live']:.2f}")
