@@ -2,7 +2,8 @@
 
 Prints a table of median / p90 latency per structure and sample rate, with the ratio against a
 baseline measured in the same run: the heart model scoring at 4 kHz by the code path before issue 28
-(the spectral gate through ``noisereduce.reduce_noise`` itself, :func:`auscultate.estimators.audio.denoise_reference`), which
+(the spectral gate through ``noisereduce.reduce_noise`` itself, :func:`auscultate.estimators.audio.denoise_reference`,
+and ``scipy.signal.sosfilt`` itself), which
 gives the same scores bit for bit (``tests/test_estimators_exact.py``). A row times the paper's
 pre-processing alone (denoise + band-pass). Targets: heart median <= 30 ms for a 10 s recording
 (issue 28), lung <= 50 ms. The heart model scores by 3 s windows (four for 10 s); a row with the same model
@@ -74,15 +75,17 @@ def _under_load(
 
 
 def _reference_score(est: Any, x: np.ndarray, rate: int) -> Any:
-    """``est.score(x, rate)`` by the path before issue 28 (noisereduce's own spectral gate)."""
+    """``est.score(x, rate)`` by the path before issue 28 (noisereduce's own spectral gate, scipy's
+    ``sosfilt``)."""
     import auscultate.estimators.audio as audio_mod
 
-    fast = audio_mod.denoise
+    fast, kernel = audio_mod.denoise, audio_mod._SOSFILT
     audio_mod.denoise = audio_mod.denoise_reference  # type: ignore[assignment]
+    audio_mod._SOSFILT = None  # scipy.signal.sosfilt itself
     try:
         return est.score(x, rate)
     finally:
-        audio_mod.denoise = fast  # type: ignore[assignment]
+        audio_mod.denoise, audio_mod._SOSFILT = fast, kernel  # type: ignore[assignment]
 
 
 def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> list[dict[str, Any]]:

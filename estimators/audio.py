@@ -118,6 +118,11 @@ def to_working_rate(x: np.ndarray, sample_rate: int, target: int = WORKING_RATE)
 
 _SOS_CACHE: dict[tuple[str, int], np.ndarray] = {}
 
+try:  # the compiled kernel that scipy.signal.sosfilt calls (see _sosfilt_1d)
+    from scipy.signal._sosfilt import _sosfilt as _SOSFILT
+except ImportError:  # pragma: no cover - another SciPy layout: the public function
+    _SOSFILT = None
+
 
 _ZI_CACHE: dict[bytes, np.ndarray] = {}
 
@@ -143,10 +148,22 @@ def sosfiltfilt(sos: np.ndarray, x: np.ndarray, padlen: int | None = None) -> np
         ext = np.concatenate((2 * x[:1] - x[edge:0:-1], x, 2 * x[-1:] - x[-2 : -(edge + 2) : -1]))
     else:
         ext = x
-    y, _ = signal.sosfilt(sos, ext, zi=zi * ext[:1])
-    y, _ = signal.sosfilt(sos, y[::-1], zi=zi * y[-1:])
+    y = _sosfilt_1d(sos, ext, zi * ext[:1])
+    y = _sosfilt_1d(sos, y[::-1], zi * y[-1:])
     y = y[::-1]
     return np.asarray(y[edge:-edge] if edge > 0 else y)
+
+
+def _sosfilt_1d(sos: np.ndarray, x: np.ndarray, zi: np.ndarray) -> np.ndarray:
+    """``scipy.signal.sosfilt(sos, x, zi=zi)[0]`` for float64 1-D ``x``, ``sos`` (n, 6) and ``zi`` (n, 2):
+    the same compiled kernel on the same C-ordered copies, without the array-API and shape handling
+    (~0.15 ms a call, 30-odd calls per heart score)."""
+    if _SOSFILT is None or x.dtype != np.float64 or sos.dtype != np.float64 or zi.dtype != np.float64:
+        return np.asarray(signal.sosfilt(sos, x, zi=zi)[0])
+    xx = np.array(x.reshape(1, -1), np.float64, order="C")
+    z = np.array(zi.reshape(1, sos.shape[0], 2), np.float64, order="C")
+    _SOSFILT(sos, xx, z)
+    return xx.reshape(-1)
 
 
 def bandpass(x: np.ndarray, structure: Structure, fs: int = WORKING_RATE) -> np.ndarray:

@@ -205,8 +205,19 @@ def run(paths: Sequence[Path], opts: ReplayOptions, client: Any = None,
     from auscultate.replay.cluster import map_unordered
 
     items = [str(p) for p in paths]
+    if client is not None:
+        # largest logs first (the longest exams, as a rule): the last task to finish is then a short
+        # one, so the workers run out of work at nearly the same time (results come as they finish)
+        items.sort(key=_size, reverse=True)
     for i, res, err in map_unordered(task, items, client, opts, key_prefix="replay"):
         yield res if err is None else lost_result(items[i], err)
+
+
+def _size(path: str) -> int:
+    try:
+        return os.stat(path).st_size
+    except OSError:
+        return 0
 
 
 def progress_line(done: int, total: int, c: dict[str, int], last: LogResult) -> str:

@@ -1,6 +1,6 @@
 """The fast scoring path (issue 28) scores bit for bit as before: :func:`denoise` against
 noisereduce itself (:func:`denoise_reference`), and whole scores (quality, window scores, features) with
-the reference denoise patched in, on real recordings (skipped without the data bundle) and synthetic ones."""
+the reference denoise and ``scipy.signal.sosfilt`` itself patched in, on real recordings (skipped without the data bundle) and synthetic ones."""
 
 from __future__ import annotations
 
@@ -23,6 +23,7 @@ def _same_score(est, x: np.ndarray, rate: int, monkeypatch: pytest.MonkeyPatch) 
     new = est.score(x, rate)
     with monkeypatch.context() as mp:
         mp.setattr(audio, "denoise", denoise_reference)
+        mp.setattr(audio, "_SOSFILT", None)  # scipy.signal.sosfilt itself
         old = est.score(x, rate)
     assert new.quality == old.quality and new.flags == old.flags and new.windows == old.windows
     assert new.features == old.features  # every float equal (dict equality compares them exactly)
