@@ -9,7 +9,8 @@ after another (``auscultate replay`` without options), then a local Dask cluster
 baseline) and of 2 workers (``--workers 1|2``). Cluster start-up is timed apart: each cluster is
 started and every worker has run one short replay (imports, models) before the clock starts.
 Reports logs per minute, the ratio to 1 worker, the scaling efficiency at 2 workers (rate(2) /
-(2 rate(1)), target >= 0.8) and, per log, the replay speed as a multiple of simulated exam time
+(2 rate(1)), target >= 0.8), the CPU time each log took (whose ratio, 1 worker over 2, is what the
+efficiency would be with two cores free of other work), the load average, and, per log, the replay speed as a multiple of simulated exam time
 (median over the in-process run; target >= 200x). ``--index N`` also times ``auscultate sessions``
 over N hard-linked copies (target: a few seconds for 1,000).
 """
@@ -68,6 +69,8 @@ def _replay_all(paths: list[Path], workers: int | None) -> dict[str, Any]:
         raise SystemExit(f"error: {len(bad)} logs did not replay the same: {bad[0].log}: {bad[0].status} {bad[0].detail}")
     speeds = [r.sim_time_s / r.wall_s for r in results if r.wall_s > 0]
     return {
+        "cpu_s_per_log": sum(r.cpu_s for r in results) / len(results),
+        "load_avg_end": os.getloadavg()[0],
         "workers": workers or 0, "logs": len(results), "wall_s": wall, "startup_s": start_s,
         "logs_per_min": 60.0 * len(results) / wall, "median_speed_x": statistics.median(speeds),
         "median_log_wall_s": statistics.median(r.wall_s for r in results),
@@ -111,12 +114,14 @@ def main(argv: list[str] | None = None) -> int:
     except ClusterError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    res: dict[str, Any] = {}
+    res: dict[str, Any] = {"load_avg_start": os.getloadavg()[0]}
     with tempfile.TemporaryDirectory() as d:
         paths = _library(Path(d), a.logs)
         res["runs"] = [_replay_all(paths, w) for w in (None, 1, 2)]
     one, two = res["runs"][1], res["runs"][2]
     res["scaling_efficiency_2"] = two["logs_per_min"] / (2 * one["logs_per_min"])
+    # what each log cost in CPU time with 2 workers against 1: what scaling would be with two free cores
+    res["cpu_efficiency_2"] = one["cpu_s_per_log"] / two["cpu_s_per_log"] if two["cpu_s_per_log"] > 0 else 0.0
     res["replay_speed_x"] = res["runs"][0]["median_speed_x"]
     res["index"] = _index(a.index) if a.index else None
     res["targets"] = {"scaling_efficiency_2": 0.8, "replay_speed_x": 200.0, "index_1000_s": 5.0}
@@ -129,17 +134,20 @@ def main(argv: list[str] | None = None) -> int:
 
     t = Table(title=f"Replay of {a.logs} logs (fixture copies), {os.cpu_count()} CPUs; s/log and x sim (simulated "
                     "time / replay wall time): medians per log")
-    for c in ("", "logs/min", "x 1 worker", "wall s", "start s", "s/log", "x sim"):
+    for c in ("", "logs/min", "x 1 worker", "wall s", "start s", "s/log", "CPU s/log", "x sim", "load"):
         t.add_column(c, justify="right")
     names = {None: "in process", 0: "in process", 1: "1 worker (base)", 2: "2 workers"}
     for r in res["runs"]:
         t.add_row(names[r["workers"]], f"{r['logs_per_min']:.1f}", f"{r['logs_per_min'] / one['logs_per_min']:.2f}",
-                  f"{r['wall_s']:.1f}", f"{r['startup_s']:.1f}", f"{r['median_log_wall_s']:.2f}", f"{r['median_speed_x']:.0f}")
+                  f"{r['wall_s']:.1f}", f"{r['startup_s']:.1f}", f"{r['median_log_wall_s']:.2f}", f"{r['cpu_s_per_log']:.2f}", f"{r['median_speed_x']:.0f}",
+                  f"{r['load_avg_end']:.1f}")
     Console().print(t)
     eff = res["scaling_efficiency_2"]
     print(f"scaling efficiency at 2 workers {eff:.2f} (target >= 0.8: {'met' if eff >= 0.8 else 'NOT met'}); "
           f"replay speed {res['replay_speed_x']:.0f}x simulated time per log (target >= 200x: "
           f"{'met' if res['replay_speed_x'] >= 200 else 'NOT met'})")
+    print(f"CPU time per log with 2 workers against 1: efficiency {res['cpu_efficiency_2']:.2f} (what the scaling would be "
+          f"with two free cores); load average at the start {res['load_avg_start']:.1f} (the 'load' column: at the end of each)")
     if res["index"]:
         ix = res["index"]
         print(f"sessions index of {ix['logs']} logs: {ix['wall_s']:.2f} s ({ix['per_log_ms']:.2f} ms per log)")

@@ -60,6 +60,8 @@ class LogResult:
     max_rel_diff: float = 0.0
     sim_time_s: float = 0.0
     wall_s: float = 0.0
+    cpu_s: float = 0.0
+    """CPU time of the process running the task (all its threads), for the benchmark's per-log cost."""
     first_divergence: dict[str, Any] | None = None
     divergences: list[dict[str, Any]] = field(default_factory=list)
     log_note: str = ""
@@ -114,9 +116,10 @@ def expand_paths(args: Iterable[str | Path]) -> list[Path]:
 
 def replay_one(path: str | Path, opts: ReplayOptions = ReplayOptions()) -> LogResult:
     """Replay one log and classify the outcome; never raises (a failure is the result)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = _replay_one(str(path), opts)
     res.wall_s = time.perf_counter() - t0
+    res.cpu_s = time.process_time() - c0
     res.pid = os.getpid()
     if "distributed" in sys.modules:  # on a Dask worker: say which (in process nothing imports Dask)
         try:
