@@ -88,12 +88,21 @@ def time_steps(fn, base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, rep
     for _ in range(max(20, repeats // 4)):  # warm-up: first touches of fresh memory are not the step
         fn(copy.deepcopy(base), cands, x, e)
     out = np.empty(repeats)
+    cpu = np.empty(repeats)
     for r in range(repeats):
         gp = copy.deepcopy(base)
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         fn(gp, cands, x, e)
         out[r] = time.perf_counter() - t0
+        cpu[r] = time.thread_time() - c0
+    _CPU[fn.__name__] = cpu
     return out
+
+
+_CPU: dict[str, np.ndarray] = {}
+"""The CPU time (this thread's) of each timed step, per step function: on a machine that other jobs
+keep busy, wall time also counts the time the step waited for a core, CPU time does not."""
 
 
 def time_parts(base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats: int) -> dict[str, float]:
@@ -139,6 +148,8 @@ def run(n_cands: int, n_obs: int, repeats: int, seed: int) -> dict[str, float | 
         "speedup": float(np.median(skl) / np.median(ours)),
         "before_median_ms": 1e3 * float(np.median(before)),
         "before_over_ours": float(np.median(before) / np.median(ours)),
+        "ours_cpu_median_ms": 1e3 * float(np.median(_CPU["step_ours"])),
+        "before_cpu_median_ms": 1e3 * float(np.median(_CPU["step_before"])),
         "same_choice": int(same),
         "same_as_before": int(same_before),
     }
@@ -198,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         "sklearn/ours",
         "before ms",
         "before/ours",
+        "ours CPU ms",
+        "before CPU ms",
         "MAP",
         "fit",
         "pred+EI",
@@ -214,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['speedup']:.2f}x",
             f"{r['before_median_ms']:.2f}",
             f"{r['before_over_ours']:.2f}x",
+            f"{r['ours_cpu_median_ms']:.2f}",
+            f"{r['before_cpu_median_ms']:.2f}",
             f"{r['map_ms']:.2f}",
             f"{r['gp_fit_ms']:.3f}",
             f"{r['predict_acq_ms']:.2f}",
@@ -223,10 +238,14 @@ def main(argv: list[str] | None = None) -> int:
     ok = all(r["same_choice"] for r in rows)
     ok_b = all(r["same_as_before"] for r in rows)
     met = all(float(r["ours_median_ms"]) <= 1.5 for r in rows if r["observations"] == 40)
+    met_cpu = all(float(r["ours_cpu_median_ms"]) <= 1.5 for r in rows if r["observations"] == 40)
+    import os
+
     print(
         f"same argmax as the sklearn step: {'yes' if ok else 'NO'}; same argmax and theta as before: "
-        f"{'yes' if ok_b else 'NO'}; target: ours median <= 1.5 ms at 40 observations"
-        f" ({'met' if met else 'NOT met'})"
+        f"{'yes' if ok_b else 'NO'}; target: ours median <= 1.5 ms at 40 observations:"
+        f" {'met' if met else 'NOT met'} in wall time, {'met' if met_cpu else 'NOT met'} in CPU time;"
+        f" load average {os.getloadavg()[0]:.1f} at the end"
     )
     return 0
 

@@ -33,13 +33,21 @@ TARGET_MS = 50.0
 HEART_TARGET_MS = 30.0
 
 
+_CPU_MS: list[float] = []
+"""The median CPU time (this thread's) of the last :func:`_time`: on a machine other jobs keep busy,
+wall time also counts the waits for a core, CPU time does not."""
+
+
 def _time(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     fn()  # warm-up (imports, filter design caches)
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         fn()
         ts.append((time.perf_counter() - t0) * 1000.0)
+        cs.append((time.thread_time() - c0) * 1000.0)
+    _CPU_MS[:] = [float(np.median(cs))]
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
@@ -103,16 +111,19 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
             "case": "baseline: score heart 4000 Hz, before (noisereduce's own gate)",
             "median_ms": base_med,
             "p90_ms": base_p90,
+            "cpu_ms": _CPU_MS[0],
             "ratio": 1.0,
         }
     )
     med, p90 = _time(lambda: heart0.score(x4, 4000), repeats)
+    cpu_now = _CPU_MS[0]
     same = heart0.score(x4, 4000) == _reference_score(heart0, x4, 4000)
     rows.append(
         {
             "case": f"score heart 4000 Hz, now (same recording; same score bit for bit: {'yes' if same else 'NO'})",
             "median_ms": med,
             "p90_ms": p90,
+            "cpu_ms": cpu_now,
             "ratio": med / base_med if base_med > 0 else float("nan"),
             "target_ms": HEART_TARGET_MS,
             "meets_target": med <= HEART_TARGET_MS,
@@ -127,6 +138,7 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
             "case": "denoise+band-pass only (heart, 4 kHz)",
             "median_ms": pre_med,
             "p90_ms": pre_p90,
+            "cpu_ms": _CPU_MS[0],
             "ratio": pre_med / base_med if base_med > 0 else float("nan"),
         }
     )
@@ -139,6 +151,7 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
                 "case": "score heart 4000 Hz, whole recording (no windows)",
                 "median_ms": med,
                 "p90_ms": p90,
+                "cpu_ms": _CPU_MS[0],
                 "ratio": med / base_med if base_med > 0 else float("nan"),
             }
         )
@@ -156,6 +169,7 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
                     "case": f"score {structure} {rate} Hz",
                     "median_ms": med,
                     "p90_ms": p90,
+                    "cpu_ms": _CPU_MS[0],
                     "ratio": med / base_med if base_med > 0 else float("nan"),
                     "target_ms": HEART_TARGET_MS if structure == "heart" else TARGET_MS,
                     "meets_target": med <= (HEART_TARGET_MS if structure == "heart" else TARGET_MS),
@@ -199,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         title=f"scoring one {args.seconds:g} s recording ({args.repeats} repeats; target median heart <= 30 ms,"
         " lung <= 50 ms)"
     )
-    for c in ("case", "median ms", "p90 ms", "x baseline", "target"):
+    for c in ("case", "median ms", "p90 ms", "CPU ms", "x baseline", "target"):
         t.add_column(c, justify="right" if c != "case" else "left")
     for r in rows:
         ok = r.get("meets_target")
@@ -207,10 +221,13 @@ def main(argv: list[str] | None = None) -> int:
             r["case"],
             f"{r['median_ms']:.1f}",
             f"{r['p90_ms']:.1f}",
+            f"{r['cpu_ms']:.1f}" if "cpu_ms" in r else "",
             f"{r['ratio']:.2f}",
             "" if ok is None else f"<= {r['target_ms']:g} ms: {'yes' if ok else 'NO'}",
         )
     Console().print(t)
+    print(f"CPU ms: the median CPU time of the scoring thread (wall time also counts waits for a core); "
+          f"load average {os.getloadavg()[0]:.1f} at the end")
     return 0
 
 
