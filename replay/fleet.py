@@ -45,6 +45,8 @@ class ReplayOptions:
     overrides: tuple[str, ...] = ()
     tolerance: float = 1e-9
     all_divergences: bool = False
+    cache: str | None = None
+    """A :class:`auscultate.replay.memo.DerivationCache` folder that every worker can read and write."""
 
 
 @dataclass
@@ -58,6 +60,8 @@ class LogResult:
     max_rel_diff: float = 0.0
     sim_time_s: float = 0.0
     wall_s: float = 0.0
+    cpu_s: float = 0.0
+    """CPU time of the process running the task (all its threads), for the benchmark's per-log cost."""
     first_divergence: dict[str, Any] | None = None
     divergences: list[dict[str, Any]] = field(default_factory=list)
     log_note: str = ""
@@ -112,9 +116,10 @@ def expand_paths(args: Iterable[str | Path]) -> list[Path]:
 
 def replay_one(path: str | Path, opts: ReplayOptions = ReplayOptions()) -> LogResult:
     """Replay one log and classify the outcome; never raises (a failure is the result)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = _replay_one(str(path), opts)
     res.wall_s = time.perf_counter() - t0
+    res.cpu_s = time.process_time() - c0
     res.pid = os.getpid()
     if "distributed" in sys.modules:  # on a Dask worker: say which (in process nothing imports Dask)
         try:
@@ -132,7 +137,7 @@ def _replay_one(path: str, opts: ReplayOptions) -> LogResult:
 
     try:
         rep = replay_log(Path(path), config=Path(opts.config) if opts.config else None, overrides=list(opts.overrides),
-                         stop_at_first=not opts.all_divergences, tolerance=opts.tolerance)
+                         stop_at_first=not opts.all_divergences, tolerance=opts.tolerance, cache=_cache(opts.cache))
     except (LogError, ReplayError, CodecError, ConfigError, OSError) as e:
         return LogResult(path, "unreadable", detail=_one_line(e))
     except Exception as e:  # noqa: BLE001 - the exam code raised on this log: its result, the others go on
@@ -160,6 +165,20 @@ def _replay_one(path: str, opts: ReplayOptions) -> LogResult:
     res.status = "diverged"
     res.detail = f"after {rep.compared} of {rep.logged_decisions} decisions, at seq {first.seq} ({first.type})"
     return res
+
+
+_CACHES: dict[str, Any] = {}
+
+
+def _cache(folder: str | None) -> Any:
+    """The process's :class:`DerivationCache` on ``folder`` (one per folder: its memory is kept between tasks)."""
+    if folder is None:
+        return None
+    if folder not in _CACHES:
+        from auscultate.replay.memo import DerivationCache
+
+        _CACHES[folder] = DerivationCache(folder)
+    return _CACHES[folder]
 
 
 def _ends_with_the_log(d: Any) -> bool:
@@ -194,8 +213,19 @@ def run(paths: Sequence[Path], opts: ReplayOptions, client: Any = None,
     from auscultate.replay.cluster import map_unordered
 
     items = [str(p) for p in paths]
+    if client is not None:
+        # largest logs first (the longest exams, as a rule): the last task to finish is then a short
+        # one, so the workers run out of work at nearly the same time (results come as they finish)
+        items.sort(key=_size, reverse=True)
     for i, res, err in map_unordered(task, items, client, opts, key_prefix="replay"):
         yield res if err is None else lost_result(items[i], err)
+
+
+def _size(path: str) -> int:
+    try:
+        return os.stat(path).st_size
+    except OSError:
+        return 0
 
 
 def progress_line(done: int, total: int, c: dict[str, int], last: LogResult) -> str:
