@@ -42,6 +42,11 @@ missing (or says ``driver = "sim"``) stays simulated, so a real stethoscope with
     native_rate = 0               # the device's own rate; 0 = its default
     channels = 1
 
+Drivers that check the real SDKs without a device: ``[camera] driver = "realsense-software"`` (the simulated
+patient's depth frames through a pyrealsense2 software device; ``extrinsic`` places that camera, default
+1 m in front of the chest; ``max_depth_m`` default 1.6 m) and ``[stethoscope] driver = "audio-loopback"``
+(the simulated chest sound played into the PulseAudio null sink ``sink`` and recorded from its monitor).
+
 Every mistake is one :class:`CellFileError` line naming the key (``cell.toml: [arm] host: ...``).
 """
 
@@ -117,6 +122,7 @@ class CameraSpec:
     height: int = 480
     fps: int = 30
     frames: int = 8
+    max_depth_m: float = 0.0
     extrinsic: tuple[tuple[float, ...], ...] = tuple(tuple(r) for r in np.eye(4).tolist())
     decimation: int = 2
     spatial: bool = True
@@ -131,6 +137,7 @@ class AudioSpec:
     sample_rate: int = 4000
     native_rate: int = 0
     channels: int = 1
+    sink: str = "auscultate_loopback"
 
 
 @dataclass(frozen=True)
@@ -257,7 +264,7 @@ def _arm(path: Path, table: Any) -> ArmSpec:
 
 def _camera(path: Path, table: Any) -> CameraSpec:
     s = _Section(path, "camera", table)
-    drv = _driver(s, ("sim", "realsense"))
+    drv = _driver(s, ("sim", "realsense", "realsense-software"))
     d = CameraSpec()
     filt = _Section(path, "camera.filters", s.t.pop("filters", {}))
     spec = CameraSpec(
@@ -267,20 +274,21 @@ def _camera(path: Path, table: Any) -> CameraSpec:
         height=s.get("height", d.height, _num(16, 4096, integer=True)),
         fps=s.get("fps", d.fps, _num(1, 300, integer=True)),
         frames=s.get("frames", d.frames, _num(1, 60, integer=True)),
+        max_depth_m=s.get("max_depth_m", d.max_depth_m, _num(0.0, 10.0)),
         extrinsic=s.get("extrinsic", d.extrinsic, _extrinsic),
         decimation=filt.get("decimation", d.decimation, _num(1, 8, integer=True)),
         spatial=filt.get("spatial", d.spatial, _bool),
         temporal=filt.get("temporal", d.temporal, _bool),
         hole_filling=filt.get("hole_filling", d.hole_filling, _num(-1, 2, integer=True)),
     )
-    s.done(["driver", "serial", "width", "height", "fps", "frames", "extrinsic", "filters"])
+    s.done(["driver", "serial", "width", "height", "fps", "frames", "max_depth_m", "extrinsic", "filters"])
     filt.done(["decimation", "spatial", "temporal", "hole_filling"])
     return spec
 
 
 def _stethoscope(path: Path, table: Any) -> AudioSpec:
     s = _Section(path, "stethoscope", table)
-    drv = _driver(s, ("sim", "audio"))
+    drv = _driver(s, ("sim", "audio", "audio-loopback"))
     d = AudioSpec()
 
     def device(v: Any) -> str | int:
@@ -296,12 +304,20 @@ def _stethoscope(path: Path, table: Any) -> AudioSpec:
         sample_rate=s.get("sample_rate", d.sample_rate, _num(1000, 48000, integer=True)),
         native_rate=s.get("native_rate", d.native_rate, _num(0, 384000, integer=True)),
         channels=s.get("channels", d.channels, _num(1, 8, integer=True)),
+        sink=s.get("sink", d.sink, _sink),
     )
     s.done([f.name for f in fields(AudioSpec)])
     if drv == "audio" and spec.device == "":
         raise s.err("device", "missing; give the input device's name (or part of it) or index "
                     "(`python -m sounddevice` lists them)")
     return spec
+
+
+def _sink(v: Any) -> str:
+    name = _str(v)
+    if not all(c.isalnum() or c in "_-." for c in name):
+        raise ValueError(f"{name!r}: a PulseAudio sink name is letters, digits, '_', '-' and '.'")
+    return name
 
 
 def _safety(path: Path, table: Any) -> SafetyLimits:

@@ -6,14 +6,17 @@ the temporal filter is fresh for each scan, so two scans never mix), deprojects 
 (``rs.pointcloud().calculate``) and averages the points pixel by pixel over the frames where that pixel is
 valid (deprojection is linear in depth along each pixel's ray, so this is the deprojection of the mean
 depth). A pixel valid in fewer than half of the frames is dropped. Normals come from the organised point
-grid (cross product of the neighbouring points' differences), oriented towards the camera. Points and
+grid (cross product of the neighbouring points' differences), oriented towards the camera. With
+``max_depth_m``, pixels farther than that (the room behind the patient) are dropped before the normals,
+after the filters (the hole filler works on the whole image, as it should). Points and
 normals are then moved into the robot's base frame by the cell's extrinsic (base <- camera, the camera's
 optical frame: x right, y down, z forward); ``camera_pose`` is that extrinsic.
 
 Where the frames come from is a :class:`DepthSource`: :class:`PipelineSource` (a real camera,
 ``rs.pipeline`` with the serial number) or :class:`SoftwareSource` (``rs.software_device``: depth images
-pushed in by the caller, with intrinsics; the tests feed it a synthetic scene). Everything after the
-source is the same code.
+pushed in by the caller, with intrinsics; the tests feed it a synthetic scene, and the cell driver
+``realsense-software`` the simulated patient, :mod:`auscultate.adapters.sim.depth_render`). Everything
+after the source is the same code.
 
 Only the software path was run (``tests/test_realsense.py``); no RealSense camera has been attached.
 """
@@ -54,6 +57,9 @@ class DepthSource(abc.ABC):
 
     @abc.abstractmethod
     def next_frame(self) -> Any: ...
+
+    def begin_scan(self, side: str) -> None:  # noqa: B027
+        """A scan of ``side`` begins (a real camera: nothing; the simulated scene turns the patient)."""
 
     def stop(self) -> None:  # noqa: B027
         pass
@@ -232,6 +238,7 @@ class RealSenseCamera(DepthCamera):
         clock: Clock | None = None,
         source: DepthSource | None = None,
         min_points: int = 1000,
+        max_depth_m: float = 0.0,
     ) -> None:
         self.serial, self.width, self.height, self.fps = serial, width, height, fps
         self.frames = int(frames)
@@ -240,6 +247,7 @@ class RealSenseCamera(DepthCamera):
         self.clock = clock if clock is not None else WallClock()
         self._source = source
         self.min_points = min_points
+        self.max_depth_m = float(max_depth_m)
         self.identity: dict[str, str] = {}
 
     @classmethod
@@ -248,7 +256,7 @@ class RealSenseCamera(DepthCamera):
         return cls(
             serial=spec.serial, width=spec.width, height=spec.height, fps=spec.fps, frames=spec.frames,
             extrinsic=spec.extrinsic, decimation=spec.decimation, spatial=spec.spatial, temporal=spec.temporal,
-            hole_filling=spec.hole_filling, clock=clock, source=source,
+            hole_filling=spec.hole_filling, clock=clock, source=source, max_depth_m=spec.max_depth_m,
         )
 
     @property
@@ -295,6 +303,7 @@ class RealSenseCamera(DepthCamera):
         if self._source is None or not hasattr(self, "_rs"):
             raise DeviceNotConnected("camera", "not connected")
         rs = self._rs
+        self._source.begin_scan(req.side)
         filters = self._filters()
         pc = rs.pointcloud()
         acc: np.ndarray | None = None
@@ -314,6 +323,8 @@ class RealSenseCamera(DepthCamera):
         self.clock.advance(self.frames / self.fps)  # a simulated clock: the capture time; a real one: no-op
         assert acc is not None and cnt is not None
         valid = cnt * 2 >= self.frames
+        if self.max_depth_m > 0:  # the background (a wall, the room) beyond the patient
+            valid &= acc[..., 2] <= self.max_depth_m * np.maximum(cnt, 1)
         p = np.where(valid[..., None], acc / np.maximum(cnt, 1)[..., None], 0.0)
         n, nok = grid_normals(p, valid)
         keep = valid & nok

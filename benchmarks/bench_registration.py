@@ -25,6 +25,13 @@
   judged doubtful, and the share of good registrations (max landmark error <= 0.035 m) judged doubtful.
   A registration is *wrong* when its max landmark error exceeds 0.035 m; none may be judged good.
 
+* **Through the RealSense SDK** (``--realsense N``): the first ``N`` simulated bodies, both sides, scanned
+  twice from the same camera pose, by the simulated camera and by the ``realsense-software`` camera
+  (D435-like depth frames of the same posed body and a wall behind it, fed to a pyrealsense2
+  ``software_device`` and read by the RealSense driver: librealsense's filters, ``rs.pointcloud``, 8
+  frames averaged, the extrinsic, the room cropped at 1.6 m; :mod:`auscultate.adapters.sim.depth_render`).
+  Target: its MAE within 0.002 m of the simulated camera's. Skipped with a note without pyrealsense2.
+
 Times are wall-clock (``time.perf_counter``) and CPU (``time.process_time``, all threads) seconds per
 ``register`` call, references already built; on a shared machine the wall time varies with the load.
 Errors are Euclidean distances (m) in the scan frame between registered and true landmarks; MAE is over
@@ -215,6 +222,87 @@ def run(n_subjects: int, n_trials: int, baseline: bool, seed: int, progress: boo
     return _summarise(trials, base_trials, patient_trials, verdict_rows, have_mh=bool(mhs))
 
 
+REALSENSE_MAE_MARGIN_M = 0.002
+
+
+def realsense_pair(body, side: Side, rng: np.random.Generator, seed: int = 0) -> tuple[Trial, Trial]:
+    """One body and side scanned from the same pose by the simulated camera and by ``realsense-software``;
+    both registered: ``(simulated camera trial, realsense-software trial)``."""
+    from auscultate.adapters.contracts import SimClock
+    from auscultate.adapters.realsense import RealSenseCamera
+    from auscultate.adapters.sim.depth_render import SimDepthSource
+    from auscultate.logs.messages import ScanRequest
+    from auscultate.planning.registration import register
+    from auscultate.planning.scan_sim import random_rigid, simulate_scan
+
+    world = random_rigid(rng)
+    pts, _n, cam = simulate_scan(body, side, rng, world_from_body=world)
+    src = SimDepthSource(body=body, world_from_body=world, extrinsic=cam, rng=rng)
+    rs_cam = RealSenseCamera(extrinsic=cam, frames=8, clock=SimClock(), source=src, max_depth_m=1.6)
+    rs_cam.connect()
+    try:
+        rs_pts = rs_cam.scan(ScanRequest(side=side)).points.astype(np.float64)
+    finally:
+        rs_cam.disconnect()
+    out = []
+    for group, p in (("sim", pts), ("realsense-software", rs_pts)):
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = register(p, None, side, seed=seed)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        tr = Trial(body.name, group, side, body.shape.bmi, _errors(res.landmarks, body.landmarks, world), res.verdict, dt)
+        tr.cpu_seconds, tr.reasons = dc, list(res.reasons)
+        out.append(tr)
+    return out[0], out[1]
+
+
+def run_realsense(n_subjects: int, seed: int) -> dict:
+    """The ``--realsense`` comparison (module docstring): per-camera stats and the MAE difference."""
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError as e:
+        return {"skipped": f"pyrealsense2 is not installed ({e}); pip install 'auscultate[realsense]'"}
+    rng = np.random.default_rng(seed + 25)
+    sim, rs = [], []
+    for b in _sim_bodies(max(n_subjects, 1), seed)[:n_subjects]:
+        for side in SIDES:
+            a, r = realsense_pair(b, side, rng, seed)
+            sim.append(a)
+            rs.append(r)
+    st_sim, st_rs = _stats(sim), _stats(rs)
+    diff = st_rs["mae_m"] - st_sim["mae_m"]
+    return {
+        "sim_camera": st_sim,
+        "realsense_software": st_rs,
+        "mae_diff_m": diff,
+        "margin_m": REALSENSE_MAE_MARGIN_M,
+        "within_margin": bool(abs(diff) <= REALSENSE_MAE_MARGIN_M),
+        "judged_good": f"{sum(t.verdict == 'good' for t in rs)}/{len(rs)}",
+        "per_scan": [_trial_row(t) for t in sim + rs],
+    }
+
+
+def _print_realsense(rsum: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    if "skipped" in rsum:
+        con.print(f"[yellow]realsense comparison skipped: {rsum['skipped']}[/yellow]")
+        return
+    tab = Table(title="Same bodies and poses: simulated camera vs realsense-software (pyrealsense2)")
+    for col in ("camera", "scans", "MAE", "max", "median s"):
+        tab.add_column(col)
+    for name, k in (("simulated camera", "sim_camera"), ("realsense-software", "realsense_software")):
+        st = rsum[k]
+        tab.add_row(name, str(st["n"]), f"{st['mae_m']:.4f}", f"{st['max_m']:.4f}", f"{st['time_median_s']:.2f}")
+    con.print(tab)
+    con.print(
+        f"realsense-software MAE - simulated camera MAE: {rsum['mae_diff_m'] * 1000:+.2f} mm "
+        f"(target within {rsum['margin_m'] * 1000:.0f} mm: {'yes' if rsum['within_margin'] else 'NO'}); "
+        f"judged good {rsum['judged_good']}"
+    )
+
+
 def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
     errs = [e for t in trials for k, e in t.errors.items() if names is None or k in names]
     secs = [t.seconds for t in trials]
@@ -395,16 +483,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="skip the paper-pipeline baseline")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--realsense", type=int, default=0, metavar="N",
+                    help="also compare the simulated camera with realsense-software on N simulated bodies")
+    ap.add_argument("--realsense-only", action="store_true", help="run only the --realsense comparison")
     a = ap.parse_args(argv)
+    if a.realsense < 0 or (a.realsense_only and a.realsense < 1):
+        print("error: --realsense N needs N >= 1 (with --realsense-only too)", file=sys.stderr)
+        return 2
+    if a.realsense_only:
+        rsum = run_realsense(a.realsense, a.seed)
+        print(json.dumps(rsum)) if a.json else _print_realsense(rsum)
+        return 0
     n_sub, n_tri = (6, 4) if a.quick else (a.subjects, a.trials)
     if n_sub < 1 or n_tri < 0:
         print("error: --subjects must be >= 1 and --trials >= 0", file=sys.stderr)
         return 2
     summary = run(n_sub, n_tri, not a.no_baseline, a.seed, progress=sys.stderr.isatty())
+    if a.realsense:
+        summary["realsense"] = run_realsense(a.realsense, a.seed)
     if a.json:
         print(json.dumps(summary))
     else:
         _print(summary)
+        if a.realsense:
+            _print_realsense(summary["realsense"])
     return 0
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up everything this project needs on a fresh Debian/Ubuntu machine:
-#   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself.
+#   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself;
+#   with --test also PulseAudio and PortAudio (the audio driver's tests), each only if missing.
 # Usage: bash scripts/setup.sh            # runtime only
 #        bash scripts/setup.sh --test     # runtime + test/lint/train extras
 set -euo pipefail
@@ -12,6 +13,17 @@ if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
   echo "setup: installing libusb-1.0-0 (open3d needs it)" >&2
   SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
   $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null
+fi
+if [[ -n "$EXTRAS" ]]; then  # the audio driver's tests record through a real sound server (tests/test_audio.py)
+  MISSING=""
+  command -v pulseaudio >/dev/null 2>&1 || MISSING="$MISSING pulseaudio"
+  command -v paplay >/dev/null 2>&1 || MISSING="$MISSING pulseaudio-utils"
+  ldconfig -p 2>/dev/null | grep -q "libportaudio.so.2" || MISSING="$MISSING libportaudio2"
+  if [[ -n "$MISSING" ]]; then
+    echo "setup: installing$MISSING (the audio driver's tests)" >&2
+    SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
+    $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq --no-install-recommends $MISSING >/dev/null
+  fi
 fi
 PY="${PYTHON:-python3}"
 if [[ ! -x .venv/bin/python ]]; then

@@ -130,11 +130,16 @@ def test_the_server_going_away_mid_recording_is_device_lost_within_a_second(tmp_
         steth = _steth()
         import threading
 
-        threading.Timer(2.0, lambda: os.kill(pid, 9)).start()  # mid-recording (the first block comes in < 1 s)
-        t0 = time.monotonic()
-        with pytest.raises(DeviceLost, match="no audio from pulse for 1 s"):
+        killed: list[float] = []
+
+        def kill() -> None:
+            os.kill(pid, 9)
+            killed.append(time.monotonic())
+
+        threading.Timer(2.0, kill).start()  # mid-recording (after connect's probe the first block comes at once)
+        with pytest.raises(DeviceLost, match="no audio from pulse for 0.5 s"):
             steth.record(RecordRequest(seconds=5.0, structure="heart"))
-        assert time.monotonic() - t0 < 2.0 + 1.0 + 0.5
+        assert killed and time.monotonic() - killed[0] < 1.0
     finally:
         for k, v in old.items():
             if v is None:
@@ -196,3 +201,105 @@ def test_served_over_zenoh_from_a_cell_file_with_the_simulated_arm(pulse, tmp_pa
     finally:
         proc.terminate()
         proc.wait(timeout=15)
+
+
+# ------------------------------------------------------------------ audio-loopback (the simulated sound)
+def _loopback(sink: str = SINK, seconds_world: int = 0):
+    """The ``audio-loopback`` driver over a simulated stethoscope held on the patient's heart (7 N)."""
+    from auscultate.adapters.audio import LoopbackStethoscope
+    from auscultate.adapters.sim.stethoscope import SimStethoscope
+    from auscultate.adapters.sim.world import SimWorld
+
+    w = SimWorld.generate(seconds_world, SimClock())
+    name = w.patient.landmark_names("heart", "front")[0]
+    t = w.world_from_body
+    w.in_contact, w.force_n = True, 7.0
+    w.contact_point = t[:3, :3] @ w.patient.body.landmarks[name] + t[:3, 3]
+    steth = LoopbackStethoscope(SimStethoscope(w, sample_rate=4000), sink=sink, sample_rate=4000)
+    steth.connect()
+    return steth
+
+
+def _overlap_ncc(played: np.ndarray, rec: np.ndarray) -> tuple[float, int]:
+    """The normalised cross-correlation of ``rec`` with ``played`` over their overlap at the best lag."""
+    from scipy.signal import correlate
+
+    c = correlate(played.astype(np.float64), rec.astype(np.float64), mode="full")
+    lag = int(np.argmax(c)) - (len(rec) - 1)  # rec[k] ~ played[k + lag]
+    lo, hi = max(0, -lag), min(len(rec), len(played) - lag)
+    a, b = played[lo + lag:hi + lag].astype(np.float64), rec[lo:hi].astype(np.float64)
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b))), lag
+
+
+def test_loopback_records_what_it_played(pulse, monkeypatch):
+    monkeypatch.setenv("PULSE_SOURCE", os.environ["PULSE_SOURCE"])  # the driver sets it; restore it after
+    steth = _loopback()
+    try:
+        a = steth.record(RecordRequest(seconds=2.0, structure="heart"))
+    finally:
+        steth.disconnect()
+    played = steth.last_played
+    assert played is not None and played.size == int((2.0 + steth.LEAD_S + steth.TAIL_S) * 4000)
+    assert a.sample_rate == 4000 and a.samples.size == 8000 and a.samples.dtype == np.float32
+    assert a.device_id == f"loopback-{SINK}:audio-pulse@44100Hz"
+    ncc, lag = _overlap_ncc(played, a.samples)
+    # the recording is a window of what was played: 4 kHz -> PulseAudio (44.1 kHz) -> PortAudio -> 4 kHz
+    assert ncc >= 0.95, (ncc, lag)
+    assert 0.0 <= lag / 4000 <= steth.LEAD_S + steth.TAIL_S, lag
+    seg = played[lag:lag + a.samples.size].astype(np.float64)
+    ratio = float(np.std(a.samples) / np.std(seg))
+    assert 0.8 < ratio < 1.25, ratio  # the null sink at 100 %: the same level
+
+
+def test_loopback_loads_its_sink_and_a_server_gone_mid_recording_is_device_lost_within_a_second(tmp_path, monkeypatch):
+    """The sound server killed while the loopback records. (Unloading the sink instead is not a lost device
+    through PulseAudio 16: the server moves the recording to another source, measured; it goes on, silent.)"""
+    import threading
+
+    from auscultate.adapters.audio import LoopbackStethoscope
+
+    _need()
+    run = tmp_path / "pulse-loop-lost"
+    pid = _start_server(run)
+    monkeypatch.setenv("PULSE_RUNTIME_PATH", str(run))
+    monkeypatch.setenv("PULSE_SOURCE", f"{SINK}.monitor")
+    try:
+        steth = _loopback(sink="auscultate_gone")  # not there: connect loads it
+        assert steth._module is not None
+        gone: list[float] = []
+
+        def unplug() -> None:  # once the recording is under way (the sound is synthesized first)
+            while steth.last_played is None:
+                time.sleep(0.01)
+            time.sleep(LoopbackStethoscope.LEAD_S + 3.5)  # blocks are coming: the first is due within 3 s
+            os.kill(pid, 9)
+            gone.append(time.monotonic())
+
+        threading.Thread(target=unplug, daemon=True).start()
+        with pytest.raises(DeviceLost) as ei:
+            steth.record(RecordRequest(seconds=8.0, structure="heart"))
+        assert gone, "the recording ended before the server was killed"
+        waited = time.monotonic() - gone[0]
+        assert waited < 1.0, waited
+        assert "\n" not in str(ei.value)
+        steth.disconnect()  # the sink went with the server: nothing to unload, no error
+    finally:
+        try:
+            os.kill(pid, 9)
+        except ProcessLookupError:
+            pass
+
+
+def test_loopback_without_a_sound_server_is_one_line(tmp_path, monkeypatch):
+    _need()
+    from auscultate.adapters.audio import LoopbackStethoscope
+    from auscultate.adapters.sim.stethoscope import SimStethoscope
+    from auscultate.adapters.sim.world import SimWorld
+
+    monkeypatch.setenv("PULSE_RUNTIME_PATH", str(tmp_path / "no-server"))
+    monkeypatch.setenv("PULSE_SERVER", f"unix:{tmp_path / 'no-server' / 'native'}")
+    steth = LoopbackStethoscope(SimStethoscope(SimWorld.generate(0, SimClock())))
+    with pytest.raises(DeviceNotConnected) as ei:
+        steth.connect()
+    msg = str(ei.value)
+    assert "no PulseAudio server" in msg and "pulseaudio --start" in msg and "\n" not in msg, msg

@@ -183,7 +183,7 @@ def devices_command(
         from auscultate.adapters.realcell import build_devices
 
         try:
-            arm, camera, stethoscope = build_devices(cellf, devices)
+            arm, camera, stethoscope = build_devices(cellf, devices, world=world)
         except CellFileError as e:
             raise DevicesCommandError(str(e)) from None
     try:
