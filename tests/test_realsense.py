@@ -169,3 +169,47 @@ class TestRealSenseSoftwareContract(CameraContract):
         yield Cell(devices=Devices(arm=None, camera=cam, stethoscope=None, operator=None),  # type: ignore[arg-type]
                    clock=clock, scan_duration_s=3 / 30)
         cam.disconnect()
+
+
+# ------------------------------------------------------------ realsense-software: the simulated patient
+def test_software_camera_sees_the_simulated_patient_where_it_is():
+    """``realsense-software``: the patient's D435-like depth frames through the driver land on its skin
+    (the wall behind is cropped), front and back, and the patient turns for the back scan."""
+    import open3d as o3d
+
+    from auscultate.adapters.cellfile import CameraSpec
+    from auscultate.adapters.realcell import software_camera
+    from auscultate.adapters.sim.world import SimWorld
+
+    world = SimWorld.generate(3, SimClock())
+    cam = software_camera(CameraSpec(driver="realsense-software"), world)
+    cam.connect()
+    try:
+        for side in ("front", "back"):
+            pc = cam.scan(ScanRequest(side=side))
+            assert world.facing == side
+            body, t = world.patient.body, world.world_from_body
+            scene = o3d.t.geometry.RaycastingScene()
+            mesh = o3d.t.geometry.TriangleMesh()
+            mesh.vertex.positions = o3d.core.Tensor((body.vertices @ t[:3, :3].T + t[:3, 3]).astype(np.float32))
+            mesh.triangle.indices = o3d.core.Tensor(body.faces.astype(np.int32))
+            scene.add_triangles(mesh)
+            d = scene.compute_distance(o3d.core.Tensor(pc.points)).numpy()
+            assert len(d) > 5000
+            assert np.median(d) < 0.0015 and np.percentile(d, 99) < 0.008, np.percentile(d, [50, 99, 100])
+            assert np.mean(d > 0.05) < 0.001  # the wall 2 m away is cropped (max_depth_m 1.6)
+    finally:
+        cam.disconnect()
+    assert cam.device_id == "realsense-sim-d435-fwsoftware"
+
+
+def test_registration_through_the_sdk_stays_within_2_mm_of_the_simulated_camera():
+    """One registration bench body, front: the same pose scanned by the simulated camera and by
+    ``realsense-software``; landmark MAE within 2 mm (``bench registration --realsense N`` does more)."""
+    from auscultate.benchmarks.bench_registration import REALSENSE_MAE_MARGIN_M, _sim_bodies, realsense_pair
+
+    body = _sim_bodies(2, 0)[1]
+    sim, rs = realsense_pair(body, "front", np.random.default_rng(7))
+    e_sim, e_rs = np.mean(list(sim.errors.values())), np.mean(list(rs.errors.values()))
+    assert rs.verdict == "good" and len(rs.errors) >= 4
+    assert abs(e_rs - e_sim) <= REALSENSE_MAE_MARGIN_M, (e_sim, e_rs)
