@@ -208,6 +208,7 @@ def exam(
     clean_sources: Annotated[Path | None, typer.Option(help="Folder of real clean recordings the simulated stethoscope plays instead of its synthesizer.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress lines.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout at the end.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check a cell before it touches a person: every approach stops 5 cm off the skin at half speed; no press, no recording (logged as a dry run).")] = False,
 ) -> None:
     """Run a complete supervised-in-simulation exam: heart on the front, lungs front and back."""
     from auscultate.statemachine.config import load_config
@@ -252,7 +253,8 @@ def exam(
 
         operator = ConsoleOperator()
     opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, tls=tls, rerun=rerun, faults=tuple(fault or ()),
-                      bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator)
+                      bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator,
+                      dry_run=dry_run)
     from auscultate.adapters.contracts import DeviceNotConnected
 
     try:

@@ -416,7 +416,14 @@ def replay_events(
         stethoscope=_ReplayStethoscope(log, ids.get("stethoscope", "stethoscope")),
         operator=_ReplayOperator(log, ids.get("operator", "operator")),
     )
-    exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components, on_event=new.append)
+    dry_run = exam_meta.get("dry_run") == "true"  # `exam --dry-run`: the same wrapped policy, no presses
+    if dry_run:
+        from auscultate.statemachine.dryrun import dry_run_components
+        from auscultate.statemachine.exam import default_components
+
+        components = dry_run_components(components or default_components())
+    exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components,
+                on_event=new.append, dry_run=dry_run)
     holder.append(exam)
     try:
         exam.run()

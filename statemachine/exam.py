@@ -162,8 +162,11 @@ class Exam(ExamModel):
         sinks: Sequence[Callable[[Event], None]] = (),
         components: Components | None = None,
         on_event: Callable[[Event], None] | None = None,
+        dry_run: bool = False,
     ) -> None:
         self.cfg = cfg
+        #: ``auscultate exam --dry-run`` (statemachine/dryrun.py): each approach stops at its standoff
+        self.dry_run = bool(dry_run)
         self.devices = devices
         self.clock = clock
         self.seed = int(seed)
@@ -359,6 +362,11 @@ class Exam(ExamModel):
             self.emit(
                 m.DeviceIdentity(device=d.family, implementation=type(d).__name__, device_id=d.device_id)
             )
+        if self.dry_run:
+            from auscultate.statemachine.dryrun import REASON
+
+            self.note(f"dry run: every approach stops at {cfg.motion.approach_distance_m * 100:.0f} cm off the "
+                      f"skin at {cfg.motion.v_max:.3f} m/s; {REASON.split(': ', 1)[1]}")
         handlers = self._handlers()
         try:
             self._poll()
@@ -781,6 +789,10 @@ class Exam(ExamModel):
             raise
         if not r.ok:
             return self._skip(f"approach failed: {r.detail}")
+        if self.dry_run:  # at the standoff: never press, never record
+            from auscultate.statemachine.dryrun import REASON
+
+            return self._skip(REASON)
         self.arm.expect_contact(contact)
         return "approached"
 

@@ -85,6 +85,7 @@ class RunOptions:
     progress: Callable[[Event], None] | None = None
     operator: Any = None
     components: Components | None = None
+    dry_run: bool = False  # statemachine/dryrun.py: approaches stop at a standoff, no press, no recording
     extra_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
 
 
@@ -103,6 +104,10 @@ def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
     """Run a complete exam with simulated devices (in process, or served over Zenoh with ``connect``)."""
     from auscultate.adapters.factory import make_devices
 
+    if opts.dry_run:
+        from auscultate.statemachine.dryrun import dry_run_config
+
+        cfg = dry_run_config(cfg)
     sid = session_id_for(opts.seed, cfg)
     out = prepare_out(opts.out, sid, opts.force)
     clock = SimClock()
@@ -150,6 +155,7 @@ def run_with_devices(
             "connect": opts.connect or "",
             "faults": json.dumps(list(opts.faults)),
             "bmi": "" if opts.bmi is None else str(opts.bmi),
+            "dry_run": "true" if opts.dry_run else "false",
         },
         "protocol": {"config": cfg.to_json(), "sha256": cfg.sha256()},
         "machine": {"definition": json.dumps(machine.definition()), "mermaid": machine.mermaid()},
@@ -183,8 +189,14 @@ def run_with_devices(
     try:
         devices.connect()
         take_lease(raw_arm, sid)
+        comp = opts.components
+        if opts.dry_run:
+            from auscultate.statemachine.dryrun import dry_run_components
+            from auscultate.statemachine.exam import default_components
+
+            comp = dry_run_components(comp or default_components())
         exam = Exam(cfg, devices, clock, seed=opts.seed, session_id=sid, patient=patient, sinks=sinks,
-                    components=opts.components, on_event=log.write)
+                    components=comp, on_event=log.write, dry_run=opts.dry_run)
         exam_holder.append(exam)
         result = exam.run()
     finally:

@@ -93,3 +93,15 @@ def test_exam_with_the_sdk_camera_and_the_loopback_stethoscope_over_tls_reaches_
     assert audio and all(a.sample_rate == 4000 and a.samples.size == 12000 for a in audio)
     meta = read_metadata(tmp_path / "o" / "session.mcap")
     assert meta["exam"]["devices"] == "zenoh"
+
+
+def test_dry_run_against_the_served_cell_never_presses_or_records(served, tmp_path):
+    r = _exam(served, tmp_path / "dry", "--dry-run")
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["outcome"] == "done" and s["auscultations"] == 0
+    ev = read_log(tmp_path / "dry" / "session.mcap")
+    kinds = {type(e.payload).__name__ for e in ev}
+    assert "PointCloud" in kinds and "MoveLinearRequest" in kinds  # scanned through the SDK, approached
+    assert not kinds & {"PressRequest", "PressResult", "RecordRequest", "Audio"}, kinds
+    assert read_metadata(tmp_path / "dry" / "session.mcap")["exam"]["dry_run"] == "true"
