@@ -102,6 +102,16 @@ class AudioStethoscope(Stethoscope):
     def device_id(self) -> str:
         return f"audio-{self._name or self.device}@{self.native_rate or '?'}Hz"
 
+    @property
+    def identity(self) -> dict[str, str]:
+        """Driver, SDK (sounddevice and PortAudio versions) and the input device (name, index, rate)."""
+        out = {"driver": "audio", "device": str(self.device), "name": self._name,
+               "index": "" if self._index is None else str(self._index), "native_rate": str(self.native_rate)}
+        sd = getattr(self, "_sd", None)
+        if sd is not None:
+            out["sdk"] = f"sounddevice {getattr(sd, '__version__', '?')}, {sd.get_portaudio_version()[1]}"
+        return out
+
     def connect(self) -> None:
         sd = require("audio")
         self._sd = sd
@@ -257,6 +267,11 @@ class LoopbackStethoscope(Stethoscope):
     def device_id(self) -> str:
         inner = self._rec.device_id if self._rec is not None else "pulse"
         return f"loopback-{self.sink}:{inner}"
+
+    @property
+    def identity(self) -> dict[str, str]:
+        inner = self._rec.identity if self._rec is not None else {}
+        return {**inner, "driver": "audio-loopback", "sink": self.sink, "plays": self.sim.device_id}
 
     def _pactl(self, *args: str) -> str:
         import subprocess

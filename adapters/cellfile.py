@@ -149,6 +149,24 @@ class CellFile:
     stethoscope: AudioSpec = field(default_factory=AudioSpec)
     safety: SafetyLimits = field(default_factory=SafetyLimits)
 
+    def describe(self) -> dict[str, dict[str, str]]:
+        """Per device, the cell file's entry as the device server reports it (the file, its SHA-256, the
+        device's section as JSON); the exam writes it into its log's metadata with the device identities."""
+        import dataclasses
+        import hashlib
+        import json
+
+        try:
+            sha = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        except OSError:
+            sha = ""
+        out = {}
+        for dev in ("arm", "camera", "stethoscope"):
+            out[dev] = {"cell_file": str(self.path), "cell_file_sha256": sha,
+                        "cell_spec": json.dumps(dataclasses.asdict(getattr(self, dev)), sort_keys=True)}
+        out["arm"]["cell_safety"] = json.dumps(dataclasses.asdict(self.safety), sort_keys=True)
+        return out
+
     def real(self) -> list[str]:
         """The devices served by a real driver."""
         return [d for d in ("arm", "camera", "stethoscope") if getattr(self, d).driver != "sim"]

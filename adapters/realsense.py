@@ -271,7 +271,8 @@ class RealSenseCamera(DepthCamera):
         if self._source is None:
             self._source = PipelineSource(rs, self.serial, self.width, self.height, self.fps)
         try:
-            self.identity = self._source.start()
+            self.identity = {**self._source.start(), "driver": "realsense", "source": type(self._source).__name__,
+                             "sdk": f"pyrealsense2 {getattr(rs, '__version__', '?')}"}
         except RuntimeError as e:
             raise DeviceNotConnected("camera", f"cannot open the RealSense camera: {e}") from None
 

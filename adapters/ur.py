@@ -192,6 +192,29 @@ def _real_interfaces(host: str, frequency: float) -> tuple[Any, Any]:
     return rcv, lambda: quietly(lambda: rtde_control.RTDEControlInterface(host, frequency))
 
 
+def read_dashboard(host: str) -> dict[str, str]:
+    """The robot's serial number, model and PolyScope version from its dashboard server (port 29999);
+    best effort: what cannot be read is left out (never run against a robot)."""
+    out: dict[str, str] = {}
+    try:
+        import dashboard_client
+
+        with _sdk_stderr():
+            d = dashboard_client.DashboardClient(host)
+            d.connect(2000)
+        try:
+            for key, get in (("serial", d.getSerialNumber), ("model", d.getRobotModel), ("firmware", d.polyscopeVersion)):
+                try:
+                    out[key] = str(get()).strip()
+                except RuntimeError:
+                    continue
+        finally:
+            d.disconnect()
+    except (ImportError, RuntimeError, OSError):
+        pass
+    return out
+
+
 class URArm(Arm):
     """A UR e-series arm over ur-rtde (see the module docstring).
 
@@ -236,6 +259,7 @@ class URArm(Arm):
         self._stream: threading.Thread | None = None
         self._lock = threading.Lock()  # one command at a time on the control interface
         self.stream_errors = 0
+        self._dashboard: dict[str, str] = {}
 
     @classmethod
     def from_spec(cls, spec: ArmSpec, *, clock: Clock | None = None, interfaces: Any = None) -> URArm:
@@ -250,6 +274,17 @@ class URArm(Arm):
     @property
     def device_id(self) -> str:
         return f"ur-{self.host}"
+
+    @property
+    def identity(self) -> dict[str, str]:
+        """Driver, SDK and the robot's serial/model/firmware where its dashboard server gave them."""
+        from importlib import metadata
+
+        try:
+            sdk = f"ur-rtde {metadata.version('ur-rtde')}"
+        except metadata.PackageNotFoundError:
+            sdk = "ur-rtde (not installed)"
+        return {"driver": "ur", "sdk": sdk, "host": self.host, **self._dashboard}
 
     def configure_safety(self, max_travel_past_surface_m: float) -> None:
         """The device server's travel limit past the first contact, enforced inside the press loop."""
@@ -283,6 +318,8 @@ class URArm(Arm):
             ) from None
         if not self.ctl.setTcp(self.tcp_offset) or not self.ctl.setPayload(self.payload_kg, self.payload_cog):
             raise DeviceNotConnected("arm", "the robot refused the TCP offset or the payload of the cell file")
+        if self._interfaces is _real_interfaces:
+            self._dashboard = read_dashboard(self.host)
         self._stream_stop.clear()
         self._stream = threading.Thread(target=self._stream_loop, name=f"ur-state-{self.host}", daemon=True)
         self._stream.start()

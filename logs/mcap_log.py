@@ -45,6 +45,14 @@ def topic_of(msg: type[Message] | Message) -> str:
     return f"/{msg.KIND}/{msg.TYPE}"
 
 
+@dataclass(frozen=True)
+class _Metadata:
+    """A metadata record queued behind the events (:meth:`SessionLog.add_metadata`)."""
+
+    name: str
+    data: dict[str, str]
+
+
 class SessionLog:
     """Write events of one session to ``path`` (an MCAP file)."""
 
@@ -80,7 +88,7 @@ class SessionLog:
         # A writer thread owns the MCAP writer, so the exam loop only hands events over (its per-event
         # cost is a queue put); it flushes on the same schedule, and finish() drains the queue first.
         # Its first error is reported to the exam at the next write and at finish().
-        self._writer: BackgroundWriter[Event] | None = None
+        self._writer: BackgroundWriter[Event | _Metadata] | None = None
         if background:
             self._writer = BackgroundWriter(
                 self._write, name="session-log", idle=self._flush_if_dirty, idle_every_s=self._flush_every
@@ -119,7 +127,22 @@ class SessionLog:
         else:
             self._write(ev)
 
-    def _write(self, ev: Event) -> None:
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """One more metadata record (e.g. what the devices said of themselves once connected), written
+        in order with the events."""
+        if self._closed:
+            raise LogError(f"log {self.path} is already finished")
+        item = _Metadata(name, {k: str(v) for k, v in data.items()})
+        if self._writer is not None:
+            self._writer.put(item)  # the writer thread owns the MCAP writer
+        else:
+            self._write(item)
+
+    def _write(self, ev: Event | _Metadata) -> None:
+        if isinstance(ev, _Metadata):
+            self._w.add_metadata(ev.name, ev.data)
+            self._dirty = True
+            return
         msg = ev.payload
         cid = self._channel(topic_of(msg), f"auscultate.{msg.TYPE}/{msg.VERSION}", event_schema(type(msg)))
         data = encode_event(ev)

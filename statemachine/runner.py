@@ -142,6 +142,7 @@ def run_with_devices(
         return exam_holder[0].machine.state if exam_holder else "Idle"
 
     raw_arm = devices.arm  # the device client itself (fault injection wraps it): it holds the lease
+    raw = devices.all()
     if opts.faults:
         from auscultate.adapters.faults import inject_faults, parse_fault
 
@@ -188,6 +189,7 @@ def run_with_devices(
     log = SessionLog(log_path, meta, extra_views=extra)
     try:
         devices.connect()
+        log.add_metadata("device_identity", device_identities(raw))
         take_lease(raw_arm, sid)
         comp = opts.components
         if opts.dry_run:
@@ -206,6 +208,19 @@ def run_with_devices(
         devices.disconnect()
     summary = write_outputs(out, result, exam, sid, opts.seed)
     return RunOutcome(result, out, sid, summary, log_path, rrd_path, sink_errors[0] if sink_errors else None)
+
+
+def device_identities(devices: Sequence[Any]) -> dict[str, str]:
+    """Per device family, JSON of its identity once connected: implementation and id, and what the
+    driver (or, over Zenoh, the device server) reports: driver, serial, firmware, SDK, the cell file's entry."""
+    out = {}
+    for d in devices:
+        ident = getattr(d, "identity", None)
+        info = {"implementation": type(d).__name__, "device_id": d.device_id}
+        if isinstance(ident, dict):
+            info.update({str(k): str(v) for k, v in ident.items()})
+        out[d.family] = json.dumps(info, sort_keys=True)
+    return out
 
 
 def take_lease(arm: Any, sid: str) -> str | None:

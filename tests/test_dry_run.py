@@ -60,5 +60,9 @@ def test_dry_run_stops_every_approach_at_the_standoff_and_never_presses_or_recor
 def test_an_exam_is_not_a_dry_run(tmp_path):
     cfg = load_config(None, ["phases=front:heart", "bo.n_max=1", "recording.seconds=2"])
     res = run_exam(cfg, RunOptions(seed=2, out=tmp_path / "o", rerun="none"))
-    assert read_metadata(res.log_path)["exam"]["dry_run"] == "false"
+    meta = read_metadata(res.log_path)
+    assert meta["exam"]["dry_run"] == "false"
+    ident = {k: json.loads(v) for k, v in meta["device_identity"].items()}
+    assert ident["camera"] == {"implementation": "SimCamera", "device_id": "sim-depth-camera"}
+    assert set(ident) == {"arm", "camera", "stethoscope", "operator"}
     assert any(isinstance(e.payload, m.PressResult) for e in read_log(res.log_path))

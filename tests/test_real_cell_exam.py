@@ -93,6 +93,16 @@ def test_exam_with_the_sdk_camera_and_the_loopback_stethoscope_over_tls_reaches_
     assert audio and all(a.sample_rate == 4000 and a.samples.size == 12000 for a in audio)
     meta = read_metadata(tmp_path / "o" / "session.mcap")
     assert meta["exam"]["devices"] == "zenoh"
+    # what the device server said of each device, with the cell file's entry, in the log's metadata
+    ident = {k: json.loads(v) for k, v in meta["device_identity"].items()}
+    cam, steth, arm = ident["camera"], ident["stethoscope"], ident["arm"]
+    assert cam["implementation"] == "ZenohCamera" and cam["served"] == "RealSenseCamera" and cam["cell"] == CELL
+    assert cam["serial"] == "sim-d435" and cam["firmware"] == "software" and cam["source"] == "SimDepthSource"
+    assert cam["driver"] == "realsense" and cam["sdk"].startswith("pyrealsense2 2.")
+    assert json.loads(cam["cell_spec"])["driver"] == "realsense-software" and len(cam["cell_file_sha256"]) == 64
+    assert steth["driver"] == "audio-loopback" and steth["sink"] == SINK and "PortAudio" in steth["sdk"]
+    assert steth["native_rate"] == "44100" and steth["name"] == "pulse"
+    assert json.loads(arm["cell_spec"])["driver"] == "sim" and "force_limit_n" in json.loads(arm["cell_safety"])
 
 
 def test_dry_run_against_the_served_cell_never_presses_or_records(served, tmp_path):

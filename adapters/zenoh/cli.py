@@ -203,6 +203,7 @@ def devices_command(
         camera=camera,
         stethoscope=stethoscope,
         limits=limits if limits is not None else SafetyLimits(),
+        describe=cellf.describe() if cellf is not None else None,
     )
     try:
         try:

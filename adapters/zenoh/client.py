@@ -330,6 +330,19 @@ class _ZenohDevice:
     def device_id(self) -> str:
         return self._remote_id or f"{self.family}-zenoh-{self.cell}"
 
+    @property
+    def identity(self) -> dict[str, str]:
+        """What the device server said of the device it serves (driver, serial, firmware, SDK, the cell
+        file's entry), learnt at connect; empty before."""
+        import json
+
+        d = getattr(self, "_remote_detail", "")
+        try:
+            v = json.loads(d) if d else {}
+        except ValueError:
+            return {"detail": d}
+        return {str(k): str(x) for k, x in v.items()} if isinstance(v, dict) else {"detail": d}
+
     def _key(self, op: str) -> str:
         return device_key(self.cell, self.family, op)
 
@@ -361,6 +374,7 @@ class _ZenohDevice:
             self.server_zid = self._find_server(session)
             ident = self._request("identity", None, DeviceIdentity, self.timeouts.short)
             self._remote_id = ident.device_id
+            self._remote_detail = ident.detail
         except BaseException:
             self._session = None
             if self._liveliness_sub is not None:

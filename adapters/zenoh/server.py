@@ -41,6 +41,7 @@ Every refusal and safety stop is logged (Python logging, logger ``auscultate.dev
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
@@ -121,9 +122,12 @@ class DeviceServer:
         camera: DepthCamera | None = None,
         stethoscope: Stethoscope | None = None,
         limits: SafetyLimits | None = None,
+        describe: dict[str, dict[str, str]] | None = None,
     ) -> None:
         self.session = session
         self.cell = cell
+        #: per device, what the identity reply adds to the driver's own ``identity`` (the cell file's entry)
+        self.describe = dict(describe or {})
         self.arm = arm
         self.camera = camera
         self.stethoscope = stethoscope
@@ -235,6 +239,16 @@ class DeviceServer:
         self.audit.append(entry)
         log.log(level, "%s: %s", event, "; ".join(f"{k}={v}" for k, v in info.items()))
 
+    def _identity_detail(self, dev: str, device: Any) -> str:
+        """JSON: the cell, the served implementation, the driver's ``identity`` (serial, firmware, driver,
+        SDK) and ``describe[dev]`` (the cell file's entry); the exam writes it into its log's metadata."""
+        ident = getattr(device, "identity", None)
+        info: dict[str, Any] = {"cell": self.cell, "served": type(device).__name__, "device_id": device.device_id}
+        if isinstance(ident, dict):
+            info.update({str(k): str(v) for k, v in ident.items()})
+        info.update(self.describe.get(dev, {}))
+        return json.dumps(info, sort_keys=True)
+
     def _reply_err(self, query: zenoh.Query, dev: str, kind: str, detail: str, request: str) -> None:
         fault = DeviceFault(device=dev, kind=kind, detail=detail, request=request)
         try:
@@ -284,7 +298,7 @@ class DeviceServer:
                     device=dev,
                     implementation=type(device).__name__,
                     device_id=device.device_id,
-                    detail=f"cell {self.cell}",
+                    detail=self._identity_detail(dev, device),
                 )
             elif op == "state":
                 reply = device.state()
