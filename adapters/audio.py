@@ -52,7 +52,12 @@ def find_input(sd: Any, device: str | int) -> int:
     """The PortAudio index of the input device ``device`` (an index, or part of a name)."""
     devs = list(sd.query_devices())
     inputs = [(i, d["name"]) for i, d in enumerate(devs) if d["max_input_channels"] > 0]
-    listing = "; ".join(f"{i}: {n}" for i, n in inputs) or "none"
+    if not inputs:  # PortAudio lists only the inputs this user may open
+        raise DeviceNotConnected(
+            "stethoscope", f"no audio input device at all (looking for {device!r}): check that it is plugged in "
+            "and that this user may use it (the audio group; a sound server that lets this user in)"
+        )
+    listing = "; ".join(f"{i}: {n}" for i, n in inputs)
     if isinstance(device, int):
         if device not in [i for i, _ in inputs]:
             raise DeviceNotConnected("stethoscope", f"no audio input device {device}; inputs: {listing}")

@@ -115,3 +115,16 @@ def test_dry_run_against_the_served_cell_never_presses_or_records(served, tmp_pa
     assert "PointCloud" in kinds and "MoveLinearRequest" in kinds  # scanned through the SDK, approached
     assert not kinds & {"PressRequest", "PressResult", "RecordRequest", "Audio"}, kinds
     assert read_metadata(tmp_path / "dry" / "session.mcap")["exam"]["dry_run"] == "true"
+
+
+def test_exam_with_certificates_of_another_ca_is_one_line_and_never_starts(served, tmp_path):
+    rogue = tmp_path / "rogue"
+    r = subprocess.run([*CLI, "cell", "init", str(rogue), "--cell", CELL], cwd=ROOT, env=served["env"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([*CLI, "exam", "--connect", served["ep"], "--tls", str(rogue), "--out", str(tmp_path / "o"),
+                        *SHORT], cwd=ROOT, env=served["env"], capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert lines[0].startswith("error: cannot reach the devices") and "same cell CA" in lines[0], lines[0]
+    assert read_log(tmp_path / "o" / "session.mcap") == []  # the exam never started: no event at all
