@@ -70,6 +70,7 @@ __all__ = [
     "CellFile",
     "CellFileError",
     "MissingExtraError",
+    "cell_file_template",
     "load_cell_file",
     "require",
 ]
@@ -354,6 +355,40 @@ def _safety(path: Path, table: Any) -> SafetyLimits:
         return SafetyLimits(**kw)
     except SafetyConfigError as e:
         raise CellFileError(f"{path}: [safety] {e}") from None
+
+
+def cell_file_template(cell: str) -> str:
+    """A cell file to start from (``auscultate cell init`` writes it as ``cell.toml``): valid as it is
+    (every device simulated); uncomment a section to serve a real device (docs/hardware.md)."""
+    return f'''# The cell file of cell {cell} (docs/real-cell.md, docs/hardware.md).
+# As written, every device is simulated; uncomment a section to serve a real one:
+#   auscultate devices --cell-file cell.toml --tls THIS_FOLDER --listen tls/HOST:7447
+# then check the cell with: auscultate exam --connect tls/HOST:7447 --tls THIS_FOLDER --dry-run
+
+[cell]
+name = "{cell}"
+
+[safety]                       # the device server's limits (defaults: the exam protocol's)
+force_limit_n = 15.0
+max_travel_past_surface_m = 0.03
+
+# [arm]
+# driver = "ur"
+# host = "192.168.1.10"
+# tcp_offset = [0.0, 0.0, 0.185, 0.0, 0.0, 0.0]   # flange -> chest piece: x y z (m), rotation vector (rad)
+# payload_kg = 0.42
+# payload_cog = [0.0, 0.0, 0.06]
+
+# [camera]
+# driver = "realsense"          # or "realsense-software": the simulated patient through the SDK
+# serial = "123456789012"
+# max_depth_m = 1.6
+# extrinsic = [[0, 0, 1, -0.2], [-1, 0, 0, 0.05], [0, -1, 0, 0.9], [0, 0, 0, 1]]   # base <- camera
+
+# [stethoscope]
+# driver = "audio"              # or "audio-loopback": the simulated sound through PulseAudio
+# device = "Eko"
+'''
 
 
 def load_cell_file(path: Path | str) -> CellFile:

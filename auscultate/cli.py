@@ -601,6 +601,14 @@ def cell_init(
         files = init_cell(directory, cell, host or (), days=days, force=force)
     except SecureConfigError as e:
         fail(str(e))
+    from auscultate.adapters.cellfile import cell_file_template
+
+    cell_toml = Path(directory) / "cell.toml"  # a cell file to start from (docs/hardware.md)
+    try:
+        cell_toml.write_text(cell_file_template(cell))
+        files = {**files, "cell_file": cell_toml}
+    except OSError as e:
+        fail(f"cannot write {cell_toml}: {e.strerror or e}")
     err.print(f"wrote cell {cell} into {directory}: {', '.join(sorted(p.name for p in files.values()))}; "
               f"ca.key can issue certificates for this cell: keep it off the cell's computers", highlight=False, soft_wrap=True)
 

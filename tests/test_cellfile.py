@@ -153,3 +153,16 @@ def test_devices_cli_cannot_reach_the_robot_in_one_line(tmp_path):
 def test_limits_read_back(tmp_path):
     c = load_cell_file(_write(tmp_path, "[safety]\nmax_travel_past_surface_m = 0.02\n"))
     assert math.isclose(c.safety.max_travel_past_surface_m, 0.02)
+
+
+def test_the_template_of_cell_init_is_valid_and_its_sections_uncommented_name_real_drivers(tmp_path):
+    import re
+
+    from auscultate.adapters.cellfile import cell_file_template
+
+    text = cell_file_template("lab7")
+    c = load_cell_file(_write(tmp_path, text))
+    assert c.name == "lab7" and c.real() == []  # as written: all simulated
+    real = re.sub(r"^# (\[|driver|host|tcp_offset|payload|serial|max_depth|extrinsic|device)", r"\1", text, flags=re.M)
+    c = load_cell_file(_write(tmp_path, real))
+    assert c.real() == ["arm", "camera", "stethoscope"] and c.arm.host == "192.168.1.10"

@@ -45,6 +45,10 @@ def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
     r = subprocess.run([*CLI, "cell", "init", str(tls), "--cell", CELL], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
+    from auscultate.adapters.cellfile import load_cell_file
+
+    start = load_cell_file(tls / "cell.toml")  # `cell init` wrote a cell file to start from: all simulated
+    assert start.name == CELL and start.real() == []
     cell = base / "cell.toml"
     cell.write_text(f'[cell]\nname = "{CELL}"\n\n[camera]\ndriver = "realsense-software"\n\n'
                     f'[stethoscope]\ndriver = "audio-loopback"\nsink = "{SINK}"\n')
