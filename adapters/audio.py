@@ -241,13 +241,14 @@ class AudioStethoscope(Stethoscope):
 class LoopbackStethoscope(Stethoscope):
     """The simulated chest sound through a real sound server (cell driver ``audio-loopback``).
 
-    ``record`` asks ``sim`` (the simulated stethoscope, at the patient's contact) for the sound of
-    ``seconds + LEAD_S + TAIL_S``, plays it into the PulseAudio null sink ``sink`` with ``paplay``, waits
+    ``record`` asks ``sim`` (the simulated stethoscope, at the patient's contact) for the sound of the
+    request, plays it on a loop for ``seconds + LEAD_S + TAIL_S`` into the PulseAudio null sink ``sink``
+    with ``paplay``, waits
     ``LEAD_S`` and records ``seconds`` of the sink's monitor through PortAudio (the ALSA ``pulse`` device,
     the monitor made its default source with ``PULSE_SOURCE``), with :class:`AudioStethoscope`'s code:
     native rate, resampling, overflow and lost-device checks. ``connect`` loads the null sink into the
     running PulseAudio server if it is not there (and unloads it at ``disconnect``). ``last_played`` is the
-    sound played (for tests). Simulated time advances by the sound's length (the simulated stethoscope's).
+    sound played (for tests). Simulated time advances by ``seconds`` (the simulated stethoscope's).
     """
 
     LEAD_S = 0.5
@@ -333,8 +334,10 @@ class LoopbackStethoscope(Stethoscope):
             raise DeviceNotConnected("stethoscope", "not connected")
         import soundfile as sf
 
-        played = self.sim.record(RecordRequest(seconds=float(sec) + self.LEAD_S + self.TAIL_S, structure=req.structure))
-        self.last_played = np.asarray(played.samples, dtype=np.float32)
+        played = self.sim.record(req)  # the simulated sound (and simulated time) of exactly this recording
+        x = np.asarray(played.samples, dtype=np.float32)
+        reps = int(math.ceil((float(sec) + self.LEAD_S + self.TAIL_S) / float(sec)))
+        self.last_played = np.tile(x, reps)  # played on a loop: the recording is a window of it
         with tempfile.TemporaryDirectory(prefix="auscultate-loopback-") as tmp:
             wav = f"{tmp}/played.wav"
             sf.write(wav, self.last_played, played.sample_rate, subtype="FLOAT")

@@ -71,6 +71,7 @@ __all__ = [
     "CellFileError",
     "MissingExtraError",
     "cell_file_template",
+    "cell_from_flags",
     "load_cell_file",
     "require",
 ]
@@ -355,6 +356,33 @@ def _safety(path: Path, table: Any) -> SafetyLimits:
         return SafetyLimits(**kw)
     except SafetyConfigError as e:
         raise CellFileError(f"{path}: [safety] {e}") from None
+
+
+def cell_from_flags(arm: str | None, camera: str | None, stethoscope: str | None) -> CellFile:
+    """The cell of ``auscultate devices --arm sim|ur:HOST --camera sim|realsense[:SERIAL]|realsense-software
+    --stethoscope sim|audio[:NAME]|audio-loopback`` (a device not named is simulated; defaults otherwise)."""
+    def split(flag: str, v: str, allowed: tuple[str, ...]) -> tuple[str, str]:
+        drv, _, arg = v.strip().partition(":")
+        if drv not in allowed:
+            raise CellFileError(f"--{flag} {v!r}: {drv!r} is not a driver; use {' | '.join(allowed)}")
+        return drv, arg.strip()
+
+    a, c, s = ArmSpec(), CameraSpec(), AudioSpec()
+    if arm is not None:
+        drv, host = split("arm", arm, ("sim", "ur"))
+        if drv == "ur" and not host:
+            raise CellFileError(f"--arm {arm!r}: give the robot's address, e.g. --arm ur:192.168.1.10")
+        a = ArmSpec(driver=drv, host=host)
+    if camera is not None:
+        drv, serial = split("camera", camera, ("sim", "realsense", "realsense-software"))
+        c = CameraSpec(driver=drv, serial=serial)
+    if stethoscope is not None:
+        drv, name = split("stethoscope", stethoscope, ("sim", "audio", "audio-loopback"))
+        if drv == "audio" and not name:
+            raise CellFileError(f"--stethoscope {stethoscope!r}: give the input's name or index, e.g. --stethoscope "
+                                "audio:Eko (`python -m sounddevice` lists them)")
+        s = AudioSpec(driver=drv, device=int(name) if name.isdigit() else name)
+    return CellFile(path=Path("<command line>"), arm=a, camera=c, stethoscope=s)
 
 
 def cell_file_template(cell: str) -> str:

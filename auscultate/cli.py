@@ -541,17 +541,21 @@ def devices(
     tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
     allow_remote: Annotated[bool, typer.Option(hidden=True, help="Obsolete: a non-loopback endpoint needs --tls.")] = False,
     cell_file: Annotated[Path | None, typer.Option(help="A real cell's TOML file (docs/real-cell.md): the UR arm, RealSense camera and audio stethoscope it names are served, the others simulated.")] = None,
+    arm: Annotated[str | None, typer.Option(help="Without a cell file: sim or ur:HOST (the others stay simulated).")] = None,
+    camera: Annotated[str | None, typer.Option(help="Without a cell file: sim, realsense[:SERIAL] or realsense-software.")] = None,
+    stethoscope: Annotated[str | None, typer.Option(help="Without a cell file: sim, audio:NAME (or index) or audio-loopback.")] = None,
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
     from auscultate.adapters.zenoh.cli import devices_command
 
-    if not sim and cell_file is None:
+    named = any(v is not None for v in (arm, camera, stethoscope))
+    if not sim and cell_file is None and not named:
         fail("give --sim (the simulated cell) or --cell-file CELL.toml (a real cell, see docs/real-cell.md)")
-    if sim and cell_file is not None:
-        fail("--sim and --cell-file exclude each other: a cell file serves the devices it names, the others simulated")
+    if sim and (cell_file is not None or named):
+        fail("--sim and --cell-file/--arm/--camera/--stethoscope exclude each other: the devices named are served, the others simulated")
     raise typer.Exit(devices_command(sim=sim, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
                                      clean_sources=clean_sources, allow_remote=allow_remote, tls=tls,
-                                     cell_file=cell_file))
+                                     cell_file=cell_file, drivers={"arm": arm, "camera": camera, "stethoscope": stethoscope}))
 
 
 @app.command()

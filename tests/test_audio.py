@@ -204,13 +204,13 @@ def test_served_over_zenoh_from_a_cell_file_with_the_simulated_arm(pulse, tmp_pa
 
 
 # ------------------------------------------------------------------ audio-loopback (the simulated sound)
-def _loopback(sink: str = SINK, seconds_world: int = 0):
+def _loopback(sink: str = SINK, seconds_world: int = 0, clock: SimClock | None = None):
     """The ``audio-loopback`` driver over a simulated stethoscope held on the patient's heart (7 N)."""
     from auscultate.adapters.audio import LoopbackStethoscope
     from auscultate.adapters.sim.stethoscope import SimStethoscope
     from auscultate.adapters.sim.world import SimWorld
 
-    w = SimWorld.generate(seconds_world, SimClock())
+    w = SimWorld.generate(seconds_world, clock if clock is not None else SimClock())
     name = w.patient.landmark_names("heart", "front")[0]
     t = w.world_from_body
     w.in_contact, w.force_n = True, 7.0
@@ -239,7 +239,7 @@ def test_loopback_records_what_it_played(pulse, monkeypatch):
     finally:
         steth.disconnect()
     played = steth.last_played
-    assert played is not None and played.size == int((2.0 + steth.LEAD_S + steth.TAIL_S) * 4000)
+    assert played is not None and played.size >= int((2.0 + steth.LEAD_S + steth.TAIL_S) * 4000)
     assert a.sample_rate == 4000 and a.samples.size == 8000 and a.samples.dtype == np.float32
     assert a.device_id == f"loopback-{SINK}:audio-pulse@44100Hz"
     ncc, lag = _overlap_ncc(played, a.samples)
@@ -303,3 +303,16 @@ def test_loopback_without_a_sound_server_is_one_line(tmp_path, monkeypatch):
         steth.connect()
     msg = str(ei.value)
     assert "no PulseAudio server" in msg and "pulseaudio --start" in msg and "\n" not in msg, msg
+
+
+class TestLoopbackStethoscopeContract(StethoscopeContract):
+    """The contract suite's stethoscope part against ``audio-loopback`` (simulated time: the request's)."""
+
+    @pytest.fixture
+    def cell(self, pulse, monkeypatch) -> Iterator[Cell]:
+        monkeypatch.setenv("PULSE_SOURCE", os.environ["PULSE_SOURCE"])
+        clock = SimClock()
+        steth = _loopback(clock=clock)
+        yield Cell(devices=Devices(arm=None, camera=None, stethoscope=steth, operator=None),  # type: ignore[arg-type]
+                   clock=clock)
+        steth.disconnect()

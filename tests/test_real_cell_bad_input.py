@@ -81,3 +81,32 @@ def test_a_robot_in_a_protective_stop_is_not_served(tmp_path):
         assert server._entities == [] and server._worker is None  # nothing declared, nothing served
     finally:
         session.close()
+
+
+def _main(*args: str) -> subprocess.CompletedProcess[str]:
+    """``auscultate ARGS`` in this process (a subprocess costs seconds of imports)."""
+    import contextlib
+    import io
+
+    from auscultate import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    argv = sys.argv
+    sys.argv = ["auscultate", *args]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.raises(SystemExit) as e:
+            cli.main()
+    finally:
+        sys.argv = argv
+    return subprocess.CompletedProcess(args, int(e.value.code or 0), out.getvalue(), err.getvalue())
+
+
+def test_per_device_options_name_drivers_without_a_file_and_their_mistakes_are_one_line():
+    pytest.importorskip("pyrealsense2", reason="the realsense extra is not installed")
+    ep = ["--listen", "tcp/127.0.0.1:0"]
+    line = _one_line(_main("devices", "--camera", "realsense:123456789012", *ep))
+    assert "camera not served" in line and "no RealSense camera" in line, line
+    assert "give the robot's address" in _one_line(_main("devices", "--arm", "ur", *ep))
+    assert "'kinect' is not a driver" in _one_line(_main("devices", "--camera", "kinect", *ep))
+    assert "give the input's name" in _one_line(_main("devices", "--stethoscope", "audio", *ep))
+    assert "exclude each other" in _one_line(_main("devices", "--sim", "--camera", "realsense-software", *ep))

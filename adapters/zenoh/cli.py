@@ -114,6 +114,7 @@ def devices_command(
     limits: SafetyLimits | None = None,
     tls: Path | None = None,
     cell_file: Path | None = None,
+    drivers: dict[str, str | None] | None = None,
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
 
@@ -125,6 +126,8 @@ def devices_command(
     be true (a hardware driver would be served by the same :class:`DeviceServer`). With ``tls`` (a cell
     folder) the router listens with mutual TLS and the folder's access list; without it only on loopback.
 
+    ``drivers`` (``{"arm": "ur:HOST", "camera": "realsense-software", ...}``, the ``--arm/--camera/
+    --stethoscope`` options) names drivers without a file (:func:`auscultate.adapters.cellfile.cell_from_flags`).
     ``cell_file`` (a TOML cell file, :mod:`auscultate.adapters.cellfile`, ``docs/real-cell.md``) serves the
     real drivers it names (UR arm, RealSense camera, audio stethoscope), the simulated device of patient
     ``seed`` for the others, with its ``[safety]`` limits (``limits`` must then be left out).
@@ -133,7 +136,19 @@ def devices_command(
     from auscultate.adapters.zenoh.server import DeviceServer
 
     cellf = None
-    if cell_file is not None:
+    flags = {k: v for k, v in (drivers or {}).items() if v is not None}
+    if flags and cell_file is not None:
+        raise DevicesCommandError("--arm/--camera/--stethoscope and --cell-file exclude each other: put them in the file")
+    if flags:
+        from auscultate.adapters.cellfile import CellFileError, cell_from_flags
+
+        try:
+            cellf = cell_from_flags(flags.get("arm"), flags.get("camera"), flags.get("stethoscope"))
+        except CellFileError as e:
+            raise DevicesCommandError(str(e)) from None
+        if limits is None:
+            limits = cellf.safety
+    elif cell_file is not None:
         from auscultate.adapters.cellfile import CellFileError, load_cell_file
 
         try:
