@@ -42,6 +42,11 @@ missing (or says ``driver = "sim"``) stays simulated, so a real stethoscope with
     native_rate = 0               # the device's own rate; 0 = its default
     channels = 1
 
+Drivers that check the real SDKs without a device: ``[camera] driver = "realsense-software"`` (the simulated
+patient's depth frames through a pyrealsense2 software device; ``extrinsic`` places that camera, default
+1 m in front of the chest; ``max_depth_m`` default 1.6 m) and ``[stethoscope] driver = "audio-loopback"``
+(the simulated chest sound played into the PulseAudio null sink ``sink`` and recorded from its monitor).
+
 Every mistake is one :class:`CellFileError` line naming the key (``cell.toml: [arm] host: ...``).
 """
 
@@ -65,6 +70,8 @@ __all__ = [
     "CellFile",
     "CellFileError",
     "MissingExtraError",
+    "cell_file_template",
+    "cell_from_flags",
     "load_cell_file",
     "require",
 ]
@@ -117,6 +124,7 @@ class CameraSpec:
     height: int = 480
     fps: int = 30
     frames: int = 8
+    max_depth_m: float = 0.0
     extrinsic: tuple[tuple[float, ...], ...] = tuple(tuple(r) for r in np.eye(4).tolist())
     decimation: int = 2
     spatial: bool = True
@@ -131,6 +139,7 @@ class AudioSpec:
     sample_rate: int = 4000
     native_rate: int = 0
     channels: int = 1
+    sink: str = "auscultate_loopback"
 
 
 @dataclass(frozen=True)
@@ -141,6 +150,24 @@ class CellFile:
     camera: CameraSpec = field(default_factory=CameraSpec)
     stethoscope: AudioSpec = field(default_factory=AudioSpec)
     safety: SafetyLimits = field(default_factory=SafetyLimits)
+
+    def describe(self) -> dict[str, dict[str, str]]:
+        """Per device, the cell file's entry as the device server reports it (the file, its SHA-256, the
+        device's section as JSON); the exam writes it into its log's metadata with the device identities."""
+        import dataclasses
+        import hashlib
+        import json
+
+        try:
+            sha = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        except OSError:
+            sha = ""
+        out = {}
+        for dev in ("arm", "camera", "stethoscope"):
+            out[dev] = {"cell_file": str(self.path), "cell_file_sha256": sha,
+                        "cell_spec": json.dumps(dataclasses.asdict(getattr(self, dev)), sort_keys=True)}
+        out["arm"]["cell_safety"] = json.dumps(dataclasses.asdict(self.safety), sort_keys=True)
+        return out
 
     def real(self) -> list[str]:
         """The devices served by a real driver."""
@@ -257,7 +284,7 @@ def _arm(path: Path, table: Any) -> ArmSpec:
 
 def _camera(path: Path, table: Any) -> CameraSpec:
     s = _Section(path, "camera", table)
-    drv = _driver(s, ("sim", "realsense"))
+    drv = _driver(s, ("sim", "realsense", "realsense-software"))
     d = CameraSpec()
     filt = _Section(path, "camera.filters", s.t.pop("filters", {}))
     spec = CameraSpec(
@@ -267,20 +294,21 @@ def _camera(path: Path, table: Any) -> CameraSpec:
         height=s.get("height", d.height, _num(16, 4096, integer=True)),
         fps=s.get("fps", d.fps, _num(1, 300, integer=True)),
         frames=s.get("frames", d.frames, _num(1, 60, integer=True)),
+        max_depth_m=s.get("max_depth_m", d.max_depth_m, _num(0.0, 10.0)),
         extrinsic=s.get("extrinsic", d.extrinsic, _extrinsic),
         decimation=filt.get("decimation", d.decimation, _num(1, 8, integer=True)),
         spatial=filt.get("spatial", d.spatial, _bool),
         temporal=filt.get("temporal", d.temporal, _bool),
         hole_filling=filt.get("hole_filling", d.hole_filling, _num(-1, 2, integer=True)),
     )
-    s.done(["driver", "serial", "width", "height", "fps", "frames", "extrinsic", "filters"])
+    s.done(["driver", "serial", "width", "height", "fps", "frames", "max_depth_m", "extrinsic", "filters"])
     filt.done(["decimation", "spatial", "temporal", "hole_filling"])
     return spec
 
 
 def _stethoscope(path: Path, table: Any) -> AudioSpec:
     s = _Section(path, "stethoscope", table)
-    drv = _driver(s, ("sim", "audio"))
+    drv = _driver(s, ("sim", "audio", "audio-loopback"))
     d = AudioSpec()
 
     def device(v: Any) -> str | int:
@@ -296,12 +324,20 @@ def _stethoscope(path: Path, table: Any) -> AudioSpec:
         sample_rate=s.get("sample_rate", d.sample_rate, _num(1000, 48000, integer=True)),
         native_rate=s.get("native_rate", d.native_rate, _num(0, 384000, integer=True)),
         channels=s.get("channels", d.channels, _num(1, 8, integer=True)),
+        sink=s.get("sink", d.sink, _sink),
     )
     s.done([f.name for f in fields(AudioSpec)])
     if drv == "audio" and spec.device == "":
         raise s.err("device", "missing; give the input device's name (or part of it) or index "
                     "(`python -m sounddevice` lists them)")
     return spec
+
+
+def _sink(v: Any) -> str:
+    name = _str(v)
+    if not all(c.isalnum() or c in "_-." for c in name):
+        raise ValueError(f"{name!r}: a PulseAudio sink name is letters, digits, '_', '-' and '.'")
+    return name
 
 
 def _safety(path: Path, table: Any) -> SafetyLimits:
@@ -320,6 +356,67 @@ def _safety(path: Path, table: Any) -> SafetyLimits:
         return SafetyLimits(**kw)
     except SafetyConfigError as e:
         raise CellFileError(f"{path}: [safety] {e}") from None
+
+
+def cell_from_flags(arm: str | None, camera: str | None, stethoscope: str | None) -> CellFile:
+    """The cell of ``auscultate devices --arm sim|ur:HOST --camera sim|realsense[:SERIAL]|realsense-software
+    --stethoscope sim|audio[:NAME]|audio-loopback`` (a device not named is simulated; defaults otherwise)."""
+    def split(flag: str, v: str, allowed: tuple[str, ...]) -> tuple[str, str]:
+        drv, _, arg = v.strip().partition(":")
+        if drv not in allowed:
+            raise CellFileError(f"--{flag} {v!r}: {drv!r} is not a driver; use {' | '.join(allowed)}")
+        return drv, arg.strip()
+
+    a, c, s = ArmSpec(), CameraSpec(), AudioSpec()
+    if arm is not None:
+        drv, host = split("arm", arm, ("sim", "ur"))
+        if drv == "ur" and not host:
+            raise CellFileError(f"--arm {arm!r}: give the robot's address, e.g. --arm ur:192.168.1.10")
+        a = ArmSpec(driver=drv, host=host)
+    if camera is not None:
+        drv, serial = split("camera", camera, ("sim", "realsense", "realsense-software"))
+        c = CameraSpec(driver=drv, serial=serial)
+    if stethoscope is not None:
+        drv, name = split("stethoscope", stethoscope, ("sim", "audio", "audio-loopback"))
+        if drv == "audio" and not name:
+            raise CellFileError(f"--stethoscope {stethoscope!r}: give the input's name or index, e.g. --stethoscope "
+                                "audio:Eko (`python -m sounddevice` lists them)")
+        s = AudioSpec(driver=drv, device=int(name) if name.isdigit() else name)
+    return CellFile(path=Path("<command line>"), arm=a, camera=c, stethoscope=s)
+
+
+def cell_file_template(cell: str) -> str:
+    """A cell file to start from (``auscultate cell init`` writes it as ``cell.toml``): valid as it is
+    (every device simulated); uncomment a section to serve a real device (docs/hardware.md)."""
+    return f'''# The cell file of cell {cell} (docs/real-cell.md, docs/hardware.md).
+# As written, every device is simulated; uncomment a section to serve a real one:
+#   auscultate devices --cell-file cell.toml --tls THIS_FOLDER --listen tls/HOST:7447
+# then check the cell with: auscultate exam --connect tls/HOST:7447 --tls THIS_FOLDER --dry-run
+
+[cell]
+name = "{cell}"
+
+[safety]                       # the device server's limits (defaults: the exam protocol's)
+force_limit_n = 15.0
+max_travel_past_surface_m = 0.03
+
+# [arm]
+# driver = "ur"
+# host = "192.168.1.10"
+# tcp_offset = [0.0, 0.0, 0.185, 0.0, 0.0, 0.0]   # flange -> chest piece: x y z (m), rotation vector (rad)
+# payload_kg = 0.42
+# payload_cog = [0.0, 0.0, 0.06]
+
+# [camera]
+# driver = "realsense"          # or "realsense-software": the simulated patient through the SDK
+# serial = "123456789012"
+# max_depth_m = 1.6
+# extrinsic = [[0, 0, 1, -0.2], [-1, 0, 0, 0.05], [0, -1, 0, 0.9], [0, 0, 0, 1]]   # base <- camera
+
+# [stethoscope]
+# driver = "audio"              # or "audio-loopback": the simulated sound through PulseAudio
+# device = "Eko"
+'''
 
 
 def load_cell_file(path: Path | str) -> CellFile:

@@ -208,6 +208,7 @@ def exam(
     clean_sources: Annotated[Path | None, typer.Option(help="Folder of real clean recordings the simulated stethoscope plays instead of its synthesizer.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress lines.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout at the end.")] = False,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Check a cell before it touches a person: every approach stops 5 cm off the skin at half speed; no press, no recording (logged as a dry run).")] = False,
 ) -> None:
     """Run a complete supervised-in-simulation exam: heart on the front, lungs front and back."""
     from auscultate.statemachine.config import load_config
@@ -252,7 +253,8 @@ def exam(
 
         operator = ConsoleOperator()
     opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, tls=tls, rerun=rerun, faults=tuple(fault or ()),
-                      bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator)
+                      bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator,
+                      dry_run=dry_run)
     from auscultate.adapters.contracts import DeviceNotConnected
 
     try:
@@ -622,17 +624,21 @@ def devices(
     tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
     allow_remote: Annotated[bool, typer.Option(hidden=True, help="Obsolete: a non-loopback endpoint needs --tls.")] = False,
     cell_file: Annotated[Path | None, typer.Option(help="A real cell's TOML file (docs/real-cell.md): the UR arm, RealSense camera and audio stethoscope it names are served, the others simulated.")] = None,
+    arm: Annotated[str | None, typer.Option(help="Without a cell file: sim or ur:HOST (the others stay simulated).")] = None,
+    camera: Annotated[str | None, typer.Option(help="Without a cell file: sim, realsense[:SERIAL] or realsense-software.")] = None,
+    stethoscope: Annotated[str | None, typer.Option(help="Without a cell file: sim, audio:NAME (or index) or audio-loopback.")] = None,
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
     from auscultate.adapters.zenoh.cli import devices_command
 
-    if not sim and cell_file is None:
+    named = any(v is not None for v in (arm, camera, stethoscope))
+    if not sim and cell_file is None and not named:
         fail("give --sim (the simulated cell) or --cell-file CELL.toml (a real cell, see docs/real-cell.md)")
-    if sim and cell_file is not None:
-        fail("--sim and --cell-file exclude each other: a cell file serves the devices it names, the others simulated")
+    if sim and (cell_file is not None or named):
+        fail("--sim and --cell-file/--arm/--camera/--stethoscope exclude each other: the devices named are served, the others simulated")
     raise typer.Exit(devices_command(sim=sim, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
                                      clean_sources=clean_sources, allow_remote=allow_remote, tls=tls,
-                                     cell_file=cell_file))
+                                     cell_file=cell_file, drivers={"arm": arm, "camera": camera, "stethoscope": stethoscope}))
 
 
 @app.command()
@@ -682,6 +688,14 @@ def cell_init(
         files = init_cell(directory, cell, host or (), days=days, force=force)
     except SecureConfigError as e:
         fail(str(e))
+    from auscultate.adapters.cellfile import cell_file_template
+
+    cell_toml = Path(directory) / "cell.toml"  # a cell file to start from (docs/hardware.md)
+    try:
+        cell_toml.write_text(cell_file_template(cell))
+        files = {**files, "cell_file": cell_toml}
+    except OSError as e:
+        fail(f"cannot write {cell_toml}: {e.strerror or e}")
     err.print(f"wrote cell {cell} into {directory}: {', '.join(sorted(p.name for p in files.values()))}; "
               f"ca.key can issue certificates for this cell: keep it off the cell's computers", highlight=False, soft_wrap=True)
 

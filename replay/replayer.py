@@ -461,11 +461,17 @@ def replay_events(
         stethoscope=_ReplayStethoscope(log, ids.get("stethoscope", "stethoscope")),
         operator=_ReplayOperator(log, ids.get("operator", "operator")),
     )
+    dry_run = exam_meta.get("dry_run") == "true"  # `exam --dry-run`: the same wrapped policy, no presses
     if components is None:
         components = _default_components()
         if cache is not None:
             components = cache.components(components)
-    exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components, on_event=new.append)
+    if dry_run:
+        from auscultate.statemachine.dryrun import dry_run_components
+
+        components = dry_run_components(components)
+    exam = Exam(cfg, devices, clock, seed=seed, session_id=sid, patient=patient, components=components,
+                on_event=new.append, dry_run=dry_run)
     holder.append(exam)
     stop_seq = 0
     try:

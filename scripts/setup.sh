@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Set up everything this project needs on a fresh Debian/Ubuntu machine:
 #   system library for open3d (libusb-1.0), a virtual environment in .venv, the package itself;
-#   with --test also Debian's chromium (the report's browser test) and, where npm is, the TypeScript MCAP reader.
+#   with --test also Debian's chromium (the report's browser test), PulseAudio and PortAudio (the audio
+#   driver's tests), each only if missing, and, where npm is, the TypeScript MCAP reader.
 # Usage: bash scripts/setup.sh            # runtime only
 #        bash scripts/setup.sh --test     # runtime + test/lint/train extras
 set -euo pipefail
@@ -25,6 +26,17 @@ if [[ -n "$EXTRAS" ]] && command -v npm >/dev/null && [[ ! -d tests/mcap_ts/node
   echo "setup: installing the TypeScript MCAP reader into tests/mcap_ts (npm)" >&2
   npm install --prefix tests/mcap_ts --no-audit --no-fund --silent >/dev/null 2>&1 \
     || echo "setup: npm install failed; tests/test_mcap_ts_reader.py will skip" >&2
+fi
+if [[ -n "$EXTRAS" ]]; then  # the audio driver's tests record through a real sound server (tests/test_audio.py)
+  MISSING=""
+  command -v pulseaudio >/dev/null 2>&1 || MISSING="$MISSING pulseaudio"
+  command -v paplay >/dev/null 2>&1 || MISSING="$MISSING pulseaudio-utils"
+  ldconfig -p 2>/dev/null | grep -q "libportaudio.so.2" || MISSING="$MISSING libportaudio2"
+  if [[ -n "$MISSING" ]]; then
+    echo "setup: installing$MISSING (the audio driver's tests)" >&2
+    SUDO=""; [[ "$(id -u)" != "0" ]] && SUDO="sudo"
+    $SUDO apt-get update -qq >/dev/null && $SUDO apt-get install -y -qq --no-install-recommends $MISSING >/dev/null
+  fi
 fi
 PY="${PYTHON:-python3}"
 if [[ ! -x .venv/bin/python ]]; then

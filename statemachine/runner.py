@@ -86,6 +86,7 @@ class RunOptions:
     progress: Callable[[Event], None] | None = None
     operator: Any = None
     components: Components | None = None
+    dry_run: bool = False  # statemachine/dryrun.py: approaches stop at a standoff, no press, no recording
     extra_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     #: the wall clock, read once when the session starts (its UTC start goes into the log's metadata;
     #: the exam itself runs on ``clock``); ``None``: the system's
@@ -109,6 +110,10 @@ def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
     """Run a complete exam with simulated devices (in process, or served over Zenoh with ``connect``)."""
     from auscultate.adapters.factory import make_devices
 
+    if opts.dry_run:
+        from auscultate.statemachine.dryrun import dry_run_config
+
+        cfg = dry_run_config(cfg)
     sid = session_id_for(opts.seed, cfg)
     out = prepare_out(opts.out, sid, opts.force)
     clock = SimClock()
@@ -143,6 +148,7 @@ def run_with_devices(
         return exam_holder[0].machine.state if exam_holder else "Idle"
 
     raw_arm = devices.arm  # the device client itself (fault injection wraps it): it holds the lease
+    raw = devices.all()
     if opts.faults:
         from auscultate.adapters.faults import inject_faults, parse_fault
 
@@ -169,6 +175,7 @@ def run_with_devices(
             "connect": opts.connect or "",
             "faults": json.dumps(list(opts.faults)),
             "bmi": "" if opts.bmi is None else str(opts.bmi),
+            "dry_run": "true" if opts.dry_run else "false",
         },
         "protocol": {"config": cfg.to_json(), "sha256": cfg.sha256()},
         "machine": {"definition": json.dumps(machine.definition()), "mermaid": machine.mermaid()},
@@ -204,9 +211,14 @@ def run_with_devices(
     log = SessionLog(log_path, meta, extra_views=extra)
     try:
         devices.connect()
+        log.add_metadata("device_identity", device_identities(raw))
         take_lease(raw_arm, sid)
+        if opts.dry_run:
+            from auscultate.statemachine.dryrun import dry_run_components
+
+            comp = dry_run_components(comp)
         exam = Exam(cfg, devices, clock, seed=opts.seed, session_id=sid, patient=patient, sinks=sinks,
-                    components=comp, on_event=log.write)
+                    components=comp, on_event=log.write, dry_run=opts.dry_run)
         exam_holder.append(exam)
         result = exam.run()
     finally:
@@ -231,6 +243,19 @@ def _reference_ids(cfg: ExamConfig) -> list[dict[str, str]]:
     else:
         refs = reference_models()
     return body_model_ids(refs)
+
+
+def device_identities(devices: Sequence[Any]) -> dict[str, str]:
+    """Per device family, JSON of its identity once connected: implementation and id, and what the
+    driver (or, over Zenoh, the device server) reports: driver, serial, firmware, SDK, the cell file's entry."""
+    out = {}
+    for d in devices:
+        ident = getattr(d, "identity", None)
+        info = {"implementation": type(d).__name__, "device_id": d.device_id}
+        if isinstance(ident, dict):
+            info.update({str(k): str(v) for k, v in ident.items()})
+        out[d.family] = json.dumps(info, sort_keys=True)
+    return out
 
 
 def take_lease(arm: Any, sid: str) -> str | None:
