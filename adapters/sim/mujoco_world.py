@@ -1,0 +1,464 @@
+"""The simulated cell on a physics engine: a UR5e, its stethoscope, a table and the patient in MuJoCo.
+
+:class:`MujocoWorld` is a :class:`~auscultate.adapters.sim.world.SimWorld` (same patient, clock, seeded
+device streams, contact bookkeeping) that also holds a MuJoCo model of the cell, written here from
+published numbers (no downloaded robot model):
+
+* **Arm**: the UR5e's Denavit-Hartenberg parameters (d1 = 0.1625, a2 = -0.425, a3 = -0.3922,
+  d4 = 0.1333, d5 = 0.0997, d6 = 0.0996 m; alpha = pi/2, 0, 0, pi/2, -pi/2, 0), the same chain as
+  :class:`~auscultate.planning.kinematics.UR5eKinematics` (one body per DH row, hinge about its z), so
+  MuJoCo's forward kinematics equals the planner's. Link masses 3.761, 8.058, 2.846, 1.37, 1.3, 0.365 kg
+  (UR's figures), each link a capsule from its joint to the next (centre of mass at the capsule's middle,
+  inertia of a solid cylinder of the capsule's size). Joint ranges +-2 pi (shoulder lift and elbow
+  +-pi, as the planner), torque limits 150, 150, 150, 28, 28, 28 N m (motors clamp to them).
+* **Stethoscope**: a 0.2 kg shaft from the flange and a 0.05 kg chest piece (a sphere of radius 2 cm
+  whose far side is the tool point, ``tool_length_m`` from the flange) welded to it; a force sensor at
+  the weld (site ``ft``) measures what the chest piece transmits to the arm.
+* **Table** under the robot base (the arm's links collide with it and with the patient).
+* **Patient**: the seeded body surface as one MuJoCo height field per side (front, back), sampled on a
+  :data:`HFIELD_RES_M` grid over the coronal plane by ray casting the body mesh along the body's z axis
+  (the body model is a height map over the coronal plane on each side, so nothing is lost but the
+  grid's resolution; MuJoCo would collide a mesh as its convex hull). Only the side facing the robot
+  collides. Cells outside the torso's outline are at the field's floor.
+
+Tissue
+------
+A height field touches a sphere at several grid cells at once (one contact per cell the sphere
+overlaps, up to 50, their normals spread over the patch), and MuJoCo's "direct"
+``solref = (-stiffness, -damping)`` is a reference *acceleration* (a single contact's force is
+``F = k r / ((1 - d) A)``, ``r`` penetration, ``d`` the solimp impedance, ``A`` the contact's inverse
+effective mass, ``efc_diagA``): the springs of a sphere on a height field add up to no law of the
+patient's. So the chest piece touches the skin through one **tangent patch**: a mocap box whose top
+face is the height field's tangent plane under the chest piece (height and slope bilinear in the
+height field's own samples), moved there before every step. Chest piece and patch make one contact,
+whose ``solref`` the arm sets every step to ``(-k_t (1 - d) A, -c_t (1 - d) A)`` so that its normal
+force is the patient's Kelvin-Voigt law ``F = k_t r + c_t r'`` (``k_t``, ``c_t`` the patient's stiffness
+and damping): see :meth:`MujocoWorld.tune_tissue`. Friction between chest piece and skin is the patch's
+sliding friction (:attr:`MujocoWorld.skin_friction`, default 0.5); the patch follows the curved
+surface as the chest piece slides. The arm's links collide with the height fields themselves.
+
+Only MuJoCo's stepping and ray casting are used: nothing needs OpenGL. The depth camera keeps ray
+casting the patient mesh with Open3D (the height field is the same surface sampled at 1 cm; the
+gap is checked by ``tests/test_mujoco_world.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from auscultate.adapters.contracts import SimClock
+from auscultate.adapters.sim.patient import Patient
+from auscultate.adapters.sim.world import SimWorld
+from auscultate.logs.vocabulary import Side
+from auscultate.planning.kinematics import DH_A, DH_ALPHA, DH_D, HOME_JOINTS, JOINT_LIMITS, UR5eKinematics
+
+__all__ = [
+    "HFIELD_RES_M",
+    "LINK_MASSES_KG",
+    "TORQUE_LIMITS_NM",
+    "MujocoWorld",
+    "build_mjcf",
+    "surface_heights",
+]
+
+LINK_MASSES_KG = (3.761, 8.058, 2.846, 1.37, 1.3, 0.365)
+TORQUE_LIMITS_NM = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
+LINK_RADII_M = (0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
+HFIELD_RES_M = 0.01
+CHEST_PIECE_R_M = 0.02
+CHEST_PIECE_KG = 0.05
+SHAFT_KG = 0.2
+TIMESTEP_S = 0.002
+#: solimp impedance of the chest piece-skin pair (constant: dmin = dmax)
+TISSUE_D = 0.9
+PATCH_HALF_M = 0.05
+#: sign of MuJoCo's force sensor (the force on the chest piece from the shaft, or its opposite), measured
+SENSOR_SIGN = -1.0
+
+
+def _quat_x(angle: float) -> str:
+    return f"{math.cos(angle / 2):.12g} {math.sin(angle / 2):.12g} 0 0"
+
+
+def _capsule_inertia(mass: float, r: float, length: float) -> tuple[float, float, float]:
+    """Diagonal inertia (about the centre, axis along local x or z handled by the caller) of a cylinder."""
+    ia = 0.5 * mass * r * r
+    it = mass * (3 * r * r + length * length) / 12.0
+    return ia, it, it
+
+
+def surface_heights(patient: Patient, side: Side, res: float = HFIELD_RES_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The body surface of ``side`` as a height map in the side's own frame: ``(xs, ys, h)``.
+
+    The side frame is the body frame for the front (z out of the chest) and the body frame turned
+    half a turn about its y axis for the back (x' = -x, z' = -z): ``h[i, j]`` is the height (m) of the
+    surface above the plane z' = 0 at ``(xs[j], ys[i])``, NaN where the ray misses the body."""
+    import open3d as o3d
+
+    v = np.asarray(patient.body.vertices, dtype=np.float64)
+    if side == "back":
+        v = v * np.array([-1.0, 1.0, -1.0])
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    xs = np.arange(lo[0] - res, hi[0] + 2 * res, res)
+    ys = np.arange(lo[1] - res, hi[1] + 2 * res, res)
+    gx, gy = np.meshgrid(xs, ys)
+    top = hi[2] + 0.1
+    rays = np.zeros((gx.size, 6), dtype=np.float32)
+    rays[:, 0] = gx.ravel()
+    rays[:, 1] = gy.ravel()
+    rays[:, 2] = top
+    rays[:, 5] = -1.0
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = o3d.core.Tensor.from_numpy(np.ascontiguousarray(v, dtype=np.float32))
+    faces = np.asarray(patient.body.faces, dtype=np.int32)
+    if side == "back":  # the mirror flips the winding
+        faces = faces[:, ::-1]
+    mesh.triangle.indices = o3d.core.Tensor.from_numpy(np.ascontiguousarray(faces))
+    sc = o3d.t.geometry.RaycastingScene()
+    sc.add_triangles(mesh)
+    t = sc.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy().astype(np.float64)
+    h = np.where(np.isfinite(t), top - t, np.nan).reshape(gx.shape)
+    return xs, ys, h
+
+
+def _side_frame(side: Side) -> np.ndarray:
+    f = np.eye(4)
+    if side == "back":
+        f[:3, :3] = np.diag([-1.0, 1.0, -1.0])
+    return f
+
+
+def _quat_of(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
+    t = r[0, 0] + r[1, 1] + r[2, 2]
+    if t > 0:
+        s = 2.0 * math.sqrt(t + 1.0)
+        return np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    i = int(np.argmax([r[0, 0], r[1, 1], r[2, 2]]))
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-12))
+    q = np.zeros(4)
+    q[0] = (r[k, j] - r[j, k]) / s
+    q[1 + i] = 0.25 * s
+    q[1 + j] = (r[j, i] + r[i, j]) / s
+    q[1 + k] = (r[k, i] + r[i, k]) / s
+    return q
+
+
+def _mat_to_quat(r: np.ndarray) -> np.ndarray:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=np.float64).ravel())
+    return q
+
+
+class Surface:
+    """One side's height map in its own frame (``world_from_side``): heights ``h[i, j]`` (m) at
+    ``(x0 + j res, y0 + i res)``, the floor where the torso's outline ends."""
+
+    def __init__(self, world_from_side: np.ndarray, xs: np.ndarray, ys: np.ndarray, h: np.ndarray) -> None:
+        self.world_from_side = world_from_side
+        self.side_from_world = np.linalg.inv(world_from_side)
+        self.x0, self.y0 = float(xs[0]), float(ys[0])
+        self.res = float(xs[1] - xs[0])
+        self.h = h
+        self.elevation = np.zeros_like(h)
+
+    def height(self, x: float, y: float) -> tuple[float, float, float]:
+        """Bilinear height and its slopes ``(h, dh/dx, dh/dy)`` at side-frame ``(x, y)`` (clamped to the grid)."""
+        ny, nx = self.h.shape
+        u = min(max((x - self.x0) / self.res, 0.0), nx - 1.000001)
+        v = min(max((y - self.y0) / self.res, 0.0), ny - 1.000001)
+        j, i = int(u), int(v)
+        fu, fv = u - j, v - i
+        h00, h01 = self.h[i, j], self.h[i, j + 1]
+        h10, h11 = self.h[i + 1, j], self.h[i + 1, j + 1]
+        hh = (1 - fv) * ((1 - fu) * h00 + fu * h01) + fv * ((1 - fu) * h10 + fu * h11)
+        dx = ((1 - fv) * (h01 - h00) + fv * (h11 - h10)) / self.res
+        dy = ((1 - fu) * (h10 - h00) + fu * (h11 - h01)) / self.res
+        return float(hh), float(dx), float(dy)
+
+
+def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, Surface]]:
+    """The cell's MJCF text and each side's :class:`Surface` (its ``elevation`` normalised for MuJoCo)."""
+    links = []
+    for i in range(6):
+        a, dd = DH_A[i], DH_D[i]
+        length = max(math.hypot(a, dd), 1e-3)
+        m = LINK_MASSES_KG[i]
+        r = LINK_RADII_M[i]
+        ia, it, _ = _capsule_inertia(m, r, length)
+        # the link's axis runs from its joint to the next joint: (a, 0, d) in the body frame
+        axis = np.array([a, 0.0, dd]) / length
+        inertia = f"{it:.6g} {it:.6g} {ia:.6g}" if abs(axis[2]) > 0.5 else f"{ia:.6g} {it:.6g} {it:.6g}"
+        links.append((a, dd, m, r, inertia))
+    parts = []
+    parts.append(
+        "<mujoco model='auscultate-cell'>\n"
+        f"<option timestep='{TIMESTEP_S}' integrator='implicitfast' cone='elliptic' gravity='0 0 -9.81'/>\n"
+        "<compiler angle='radian' autolimits='true'/>\n"
+        "<default><geom contype='1' conaffinity='0' friction='0.5 0.005 0.0001'/>"
+        "<joint damping='0.5' armature='0.1'/></default>\n<asset>\n"
+    )
+    elevations: dict[str, Surface] = {}
+    hf_geoms = []
+    for side in ("front", "back"):
+        xs, ys, h = surface_heights(patient, side)  # type: ignore[arg-type]
+        hmin = float(np.nanmin(h))
+        hmax = float(np.nanmax(h))
+        floor = hmin - 0.005
+        hh = np.where(np.isnan(h), floor, h)
+        span = max(hmax - floor, 1e-3)
+        nrow, ncol = h.shape
+        rx = (xs[-1] - xs[0]) / 2
+        ry = (ys[-1] - ys[0]) / 2
+        parts.append(f"<hfield name='skin_{side}' nrow='{nrow}' ncol='{ncol}' size='{rx:.6g} {ry:.6g} {span:.6g} 0.05'/>\n")
+        # geom frame: world_from_body @ side_frame @ Trans(centre, floor)
+        t = patient.world_from_body[side] @ _side_frame(side)  # type: ignore[index]
+        c = np.array([(xs[0] + xs[-1]) / 2, (ys[0] + ys[-1]) / 2, floor, 1.0])
+        pos = (t @ c)[:3]
+        q = _mat_to_quat(t[:3, :3])
+        surf = Surface(t, xs, ys, hh)
+        surf.elevation = ((hh - floor) / span).astype(np.float64)
+        elevations[side] = surf
+        group = 1 if side == "front" else 2
+        hf_geoms.append(
+            f"<geom name='skin_{side}' type='hfield' hfield='skin_{side}' pos='{pos[0]:.9g} {pos[1]:.9g} {pos[2]:.9g}' "
+            f"quat='{q[0]:.12g} {q[1]:.12g} {q[2]:.12g} {q[3]:.12g}' contype='0' conaffinity='1' group='{group}' "
+            f"rgba='0.9 0.75 0.65 1'/>\n"
+        )
+    parts.append("</asset>\n<worldbody>\n")
+    parts.append("<geom name='table' type='box' size='0.4 0.4 0.02' pos='0 0 -0.02' contype='0' conaffinity='1' group='3'/>\n")
+    parts.append(
+        "<body name='skin_patch' mocap='true' pos='0 0 -50'>"
+        f"<geom name='skin_patch' type='box' size='{PATCH_HALF_M} {PATCH_HALF_M} {PATCH_HALF_M}' contype='0' conaffinity='2' "
+        f"friction='0.5 0.005 0.0001' solref='-1000 -10' solimp='{TISSUE_D} {TISSUE_D} 0.001 0.5 2' group='5'/></body>\n"
+    )
+    parts.extend(hf_geoms)
+    # the chain: body i at the previous row's (a, 0, d), turned by the previous alpha about x
+    pos = (0.0, 0.0, 0.0)
+    alpha = 0.0
+    close = 0
+    names = ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1", "wrist_2", "wrist_3")
+    for i, (a, dd, m, r, inertia) in enumerate(links):
+        lo, hi = JOINT_LIMITS[i]
+        parts.append(
+            f"<body name='link{i + 1}' pos='{pos[0]:.9g} {pos[1]:.9g} {pos[2]:.9g}' quat='{_quat_x(alpha)}'>\n"
+            f"<joint name='{names[i]}' type='hinge' axis='0 0 1' range='{lo:.9g} {hi:.9g}'/>\n"
+            f"<inertial pos='{a / 2:.9g} 0 {dd / 2:.9g}' mass='{m}' diaginertia='{inertia}'/>\n"
+            f"<geom type='capsule' fromto='0 0 0 {a:.9g} 0 {dd:.9g}' size='{r}' group='4'/>\n"
+        )
+        close += 1
+        pos = (a, 0.0, dd)
+        alpha = DH_ALPHA[i]
+    shaft = tool_length_m - 2 * CHEST_PIECE_R_M
+    parts.append(
+        f"<body name='tool' pos='{pos[0]:.9g} {pos[1]:.9g} {pos[2]:.9g}' quat='{_quat_x(alpha)}'>\n"
+        f"<geom name='shaft' type='capsule' fromto='0 0 0.01 0 0 {max(shaft, 0.011):.9g}' size='0.012' mass='{SHAFT_KG}' group='4'/>\n"
+        f"<body name='chest_piece' pos='0 0 {tool_length_m - CHEST_PIECE_R_M:.9g}'>\n"
+        f"<geom name='chest_piece' type='sphere' size='{CHEST_PIECE_R_M}' mass='{CHEST_PIECE_KG}' group='4' contype='2' "
+        f"friction='0 0 0' solref='-1000 -10' solimp='{TISSUE_D} {TISSUE_D} 0.001 0.5 2' rgba='0.7 0.7 0.75 1'/>\n"
+        "<site name='ft' pos='0 0 0' size='0.005'/>\n"
+        f"<site name='tip' pos='0 0 {CHEST_PIECE_R_M}' size='0.003'/>\n"
+        "</body>\n</body>\n"
+    )
+    parts.append("</body>\n" * close)
+    parts.append("</worldbody>\n<actuator>\n")
+    for i, n in enumerate(names):
+        lim = TORQUE_LIMITS_NM[i]
+        parts.append(f"<motor name='{n}' joint='{n}' gear='1' ctrlrange='{-lim} {lim}'/>\n")
+    parts.append("</actuator>\n<sensor>\n<force name='ft_force' site='ft'/>\n<torque name='ft_torque' site='ft'/>\n</sensor>\n</mujoco>\n")
+    return "".join(parts), elevations
+
+
+class MujocoWorld(SimWorld):
+    """A :class:`SimWorld` whose arm, chest piece and patient surface are a MuJoCo model."""
+
+    def __init__(
+        self,
+        patient: Patient,
+        clock: SimClock,
+        seed: int,
+        kinematics: UR5eKinematics | None = None,
+        skin_friction: float = 0.5,
+    ) -> None:
+        import mujoco
+
+        super().__init__(patient, clock, seed, kinematics)
+        xml, surfaces = build_mjcf(patient, self.kin.tool_length_m)
+        self.mjcf = xml
+        self.surfaces = surfaces
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        m = self.model
+        for side, sf in surfaces.items():
+            hid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_HFIELD, f"skin_{side}")
+            adr = int(m.hfield_adr[hid])
+            m.hfield_data[adr : adr + sf.elevation.size] = sf.elevation.ravel()
+        self.data = mujoco.MjData(m)
+        self.site_tip = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tip")
+        self.site_ft = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "ft")
+        self.geom_cp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "chest_piece")
+        self.body_cp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "chest_piece")
+        self.geom_patch = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "skin_patch")
+        self.mocap_patch = int(m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "skin_patch")])
+        self.geom_skin = {s: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"skin_{s}") for s in ("front", "back")}
+        self.sensor_adr = int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")])
+        self.skin_friction = float(skin_friction)
+        self._hf_pos = {s: m.geom_pos[g].copy() for s, g in self.geom_skin.items()}
+        self._parked = False
+        self.data.qpos[:] = np.array(HOME_JOINTS)
+        self._sync_facing()
+        self.physics_steps = 0
+
+    @classmethod
+    def generate(cls, seed: int, clock: SimClock, bmi: float | None = None) -> MujocoWorld:
+        return cls(Patient.generate(seed, bmi=bmi), clock, seed)
+
+    def describe(self) -> dict[str, object]:
+        d = super().describe()
+        d["world"] = "mujoco"
+        d["arm"] = (f"UR5e (DH, link masses, torque limits) in MuJoCo, {1 / TIMESTEP_S:.0f} Hz control, "
+                    f"stethoscope tool {self.kin.tool_length_m:.2f} m")
+        d["skin_friction"] = round(self.skin_friction, 3)
+        return d
+
+    # ---------------------------------------------------------------------------------- patient
+    def _sync_facing(self) -> None:
+        """Only the facing side's height field collides (the other one is moved far below the cell)."""
+        import mujoco
+
+        m = self.model
+        for side, g in self.geom_skin.items():
+            on = side == self.facing
+            m.geom_conaffinity[g] = 1 if on else 0
+            m.geom_pos[g] = self._hf_pos[side] if on else self._hf_pos[side] + np.array([0.0, 0.0, -50.0])
+        m.geom_friction[self.geom_patch, 0] = self.skin_friction
+        self.place_patch()
+        mujoco.mj_forward(m, self.data)
+
+    def present(self, side: Side) -> None:
+        super().present(side)
+        self._sync_facing()
+
+    def set_friction(self, mu: float) -> None:
+        """Sliding friction between chest piece and skin."""
+        if not (math.isfinite(mu) and 0.0 <= mu <= 3.0):
+            raise ValueError(f"friction {mu!r} must be in [0, 3]")
+        self.skin_friction = float(mu)
+        self._sync_facing()
+
+    def set_tissue(self, k: float, c: float | None = None) -> None:
+        """Change the patient's tissue stiffness (N/m) and damping (N s/m) (property tests, benchmarks)."""
+        import dataclasses
+
+        self.patient = dataclasses.replace(
+            self.patient, stiffness_n_per_m=float(k),
+            damping_n_s_per_m=float(self.patient.damping_n_s_per_m if c is None else c),
+        )
+
+    # ---------------------------------------------------------------------------------- contact
+    def place_patch(self) -> None:
+        """Put the tangent patch's top face on the facing height field's tangent plane under the chest
+        piece's centre (the foot of the centre on the surface, found by two projections); more than
+        2 cm off the skin the patch is parked far below the cell."""
+        sf = self.surfaces[self.facing]
+        c = self.data.xpos[self.body_cp]
+        sw = sf.side_from_world
+        cx = sw[0, 0] * c[0] + sw[0, 1] * c[1] + sw[0, 2] * c[2] + sw[0, 3]
+        cy = sw[1, 0] * c[0] + sw[1, 1] * c[1] + sw[1, 2] * c[2] + sw[1, 3]
+        cz = sw[2, 0] * c[0] + sw[2, 1] * c[1] + sw[2, 2] * c[2] + sw[2, 3]
+        x, y = cx, cy
+        h, hx, hy = sf.height(x, y)
+        if cz - h > CHEST_PIECE_R_M + 0.02:
+            if not self._parked:
+                self.data.mocap_pos[self.mocap_patch] = (0.0, 0.0, -50.0)
+                self._parked = True
+            return
+        for _ in range(2):
+            inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
+            nx, ny, nz = -hx * inv, -hy * inv, inv
+            dist = (cx - x) * nx + (cy - y) * ny + (cz - h) * nz
+            x, y = cx - dist * nx, cy - dist * ny
+            h, hx, hy = sf.height(x, y)
+        inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
+        n = np.array([-hx * inv, -hy * inv, inv])
+        # patch frame: z along the normal, x the side frame's x made orthogonal to it
+        ex = np.array([1.0 - n[0] * n[0], -n[0] * n[1], -n[0] * n[2]])
+        ex /= math.sqrt(float(ex @ ex))
+        ey = np.array([n[1] * ex[2] - n[2] * ex[1], n[2] * ex[0] - n[0] * ex[2], n[0] * ex[1] - n[1] * ex[0]])
+        rw = sf.world_from_side[:3, :3]
+        r_w = rw @ np.column_stack([ex, ey, n])
+        foot = np.array([x, y, h]) - PATCH_HALF_M * n
+        self.data.mocap_pos[self.mocap_patch] = rw @ foot + sf.world_from_side[:3, 3]
+        self.data.mocap_quat[self.mocap_patch] = _quat_of(r_w)
+        self._parked = False
+
+    def tissue_contact(self) -> int:
+        """Index of the chest piece-skin contact in ``data.contact``, or -1."""
+        d = self.data
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if (c.geom1 == self.geom_cp or c.geom2 == self.geom_cp) and c.efc_address >= 0:
+                return i
+        return -1
+
+    def tune_tissue(self, inv_mass: float) -> None:
+        """Set the chest piece-skin solref so that the contact's normal force is ``k_t r + c_t r'``:
+        ``solref = (-k_t (1 - d) A, -c_t (1 - d) A)``, ``A`` MuJoCo's inverse effective mass of the
+        contact (``efc_diagA``; ``inv_mass`` from the arm's mass matrix before the first touch)."""
+        d = self.data
+        i = self.tissue_contact()
+        a = float(d.efc_diagA[d.contact[i].efc_address]) if i >= 0 else float(inv_mass)
+        k = self.patient.stiffness_n_per_m * (1 - TISSUE_D) * a
+        b = self.patient.damping_n_s_per_m * (1 - TISSUE_D) * a
+        m = self.model
+        m.geom_solref[self.geom_patch] = (-k, -b)
+        m.geom_solref[self.geom_cp] = (-k, -b)
+
+    def tissue_force(self) -> tuple[float, np.ndarray, float]:
+        """The chest piece-skin contact's normal force (N), its normal (out of the skin, base frame) and
+        its penetration (m); zeros without contact."""
+        import mujoco
+
+        d = self.data
+        i = self.tissue_contact()
+        if i < 0:
+            return 0.0, np.zeros(3), 0.0
+        f6 = np.zeros(6)
+        mujoco.mj_contactForce(self.model, d, i, f6)
+        c = d.contact[i]
+        n = np.array(c.frame[:3])
+        if c.geom1 == self.geom_cp:  # the frame's normal points from geom1 to geom2
+            n = -n
+        return float(f6[0]), n, max(0.0, -float(c.dist))
+
+    def contact_position(self) -> np.ndarray | None:
+        i = self.tissue_contact()
+        return None if i < 0 else np.array(self.data.contact[i].pos)
+
+    def sensor_force(self) -> np.ndarray:
+        """The force (base frame, N) of the skin on the chest piece from the sensor at the weld, the
+        chest piece's weight removed (quasi-static)."""
+        d = self.data
+        f_site = d.sensordata[self.sensor_adr : self.sensor_adr + 3]
+        r = d.site_xmat[self.site_ft].reshape(3, 3)
+        return np.asarray(SENSOR_SIGN * (r @ f_site) - CHEST_PIECE_KG * self.model.opt.gravity)
+
+    # ---------------------------------------------------------------------------------- raycast
+    def mj_raycast(self, origins: np.ndarray, dirs: np.ndarray, max_dist: float) -> np.ndarray:
+        """Distances along rays to the facing height field (MuJoCo ``mj_ray``); inf where nothing is hit."""
+        import mujoco
+
+        o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+        dv = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
+        group = np.zeros(6, dtype=np.uint8)
+        group[1 if self.facing == "front" else 2] = 1
+        gid = np.zeros(1, dtype=np.int32)
+        out = np.empty(len(o))
+        for i in range(len(o)):
+            t = mujoco.mj_ray(self.model, self.data, o[i], dv[i], group, 1, -1, gid)
+            out[i] = t if 0 <= t <= max_dist else math.inf
+        return out
