@@ -32,23 +32,33 @@ def make_devices(
     clean_sources: Path | None = None,
     operator: Operator | None = None,
     tls: Path | None = None,
+    world: str = "default",
 ) -> tuple[Devices, SimWorld | None]:
     """Devices of ``kind``; the SimWorld is returned for ``sim`` (None for ``zenoh``: it lives remotely).
 
     ``zenoh``: clients of the devices served at ``connect`` under ``auscultation/<cell>/``; the operator
     is ``operator`` if given, else a :class:`~auscultate.adapters.zenoh.client.ZenohOperator` inbox (for
     ``auscultate abort``). ``seed``, ``bmi``, ``sample_rate``, ``clean_sources`` only apply to ``sim``
-    (the remote process was started with its own). ``tls``: a cell folder (``auscultate cell init``);
+    (the remote process was started with its own); so does ``world`` (``default`` or ``mujoco``, the
+    simulated cell: :data:`auscultate.adapters.sim.WORLDS`). ``tls``: a cell folder (``auscultate cell init``);
     the clients use its exam certificate and its cell name (``cell`` defaults to it, else ``sim``).
     Nothing connects until ``Devices.connect()``.
     """
     if kind == "sim":
         from auscultate.adapters.sim import make_sim_devices
 
-        devices, world = make_sim_devices(
-            seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources, operator=operator
-        )
-        return devices, world
+        try:
+            devices, sim_world = make_sim_devices(
+                seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources, operator=operator,
+                world=world,
+            )
+        except ImportError as e:
+            raise DeviceConfigError(
+                f"world {world!r} needs {e.name or 'a package'}: install the extra (pip install 'auscultate[mujoco]')"
+            ) from None
+        except ValueError as e:
+            raise DeviceConfigError(str(e)) from None
+        return devices, sim_world
     if kind == "zenoh":
         if not connect:
             raise DeviceConfigError(

@@ -97,6 +97,22 @@ def _check_seed(seed: int) -> None:
         fail(f"--seed {seed}: out of range; allowed 0..{SEED_MAX}")
 
 
+def _check_world(world: str, remote: bool) -> None:
+    """The simulated cell named by --world exists (and its engine is installed); checked before any work."""
+    from auscultate.adapters.sim import WORLDS
+
+    if world not in WORLDS:
+        fail(f"--world {world!r}: unknown; use one of {', '.join(WORLDS)}")
+    if remote and world != "default":
+        fail(f"--world {world} applies to in-process devices; with --connect, start them with "
+             f"`auscultate devices --sim --world {world}`")
+    if world == "mujoco":
+        import importlib.util
+
+        if importlib.util.find_spec("mujoco") is None:
+            fail("--world mujoco needs the MuJoCo engine: pip install 'auscultate[mujoco]'")
+
+
 def _check_writable_file(path: Path, opt: str) -> None:
     """Fail unless ``path`` can be created or overwritten as a file (checked before any work is done)."""
     if path.is_dir():
@@ -208,12 +224,14 @@ def exam(
     clean_sources: Annotated[Path | None, typer.Option(help="Folder of real clean recordings the simulated stethoscope plays instead of its synthesizer.")] = None,
     quiet: Annotated[bool, typer.Option(help="No progress lines.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout at the end.")] = False,
+    world: Annotated[str, typer.Option(help="Simulated cell: default (kinematic arm, one-axis press) or mujoco (arm dynamics and contact in MuJoCo, docs/mujoco.md).")] = "default",
 ) -> None:
     """Run a complete supervised-in-simulation exam: heart on the front, lungs front and back."""
     from auscultate.statemachine.config import load_config
     from auscultate.statemachine.runner import RunOptions, run_exam
 
     _check_seed(seed)
+    _check_world(world, connect is not None)
     if rerun not in ("spawn", "connect", "save", "none"):
         fail(f"--rerun {rerun!r}: use spawn, connect, save or none")
     if tls is not None and connect is None:
@@ -252,7 +270,8 @@ def exam(
 
         operator = ConsoleOperator()
     opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, tls=tls, rerun=rerun, faults=tuple(fault or ()),
-                      bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator)
+                      bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator,
+                      world=world)
     from auscultate.adapters.contracts import DeviceNotConnected
 
     try:
@@ -539,6 +558,7 @@ def devices(
     tls: Annotated[Path | None, typer.Option(help=TLS_HELP)] = None,
     allow_remote: Annotated[bool, typer.Option(hidden=True, help="Obsolete: a non-loopback endpoint needs --tls.")] = False,
     cell_file: Annotated[Path | None, typer.Option(help="A real cell's TOML file (docs/real-cell.md): the UR arm, RealSense camera and audio stethoscope it names are served, the others simulated.")] = None,
+    world: Annotated[str, typer.Option(help="Simulated cell with --sim: default or mujoco (docs/mujoco.md).")] = "default",
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
     from auscultate.adapters.zenoh.cli import devices_command
@@ -547,9 +567,12 @@ def devices(
         fail("give --sim (the simulated cell) or --cell-file CELL.toml (a real cell, see docs/real-cell.md)")
     if sim and cell_file is not None:
         fail("--sim and --cell-file exclude each other: a cell file serves the devices it names, the others simulated")
+    _check_world(world, False)
+    if world != "default" and cell_file is not None:
+        fail(f"--world {world} is for --sim: a cell file serves its own devices")
     raise typer.Exit(devices_command(sim=sim, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
                                      clean_sources=clean_sources, allow_remote=allow_remote, tls=tls,
-                                     cell_file=cell_file))
+                                     cell_file=cell_file, world=world))
 
 
 @app.command()

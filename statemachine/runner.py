@@ -86,6 +86,8 @@ class RunOptions:
     operator: Any = None
     components: Components | None = None
     extra_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    #: the simulated cell: ``default`` or ``mujoco`` (:data:`auscultate.adapters.sim.WORLDS`)
+    world: str = "default"
 
 
 @dataclass
@@ -116,6 +118,7 @@ def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
         clean_sources=opts.clean_sources,
         operator=opts.operator,
         tls=opts.tls,
+        world=opts.world,
     )
     patient = getattr(getattr(world, "patient", None), "pseudonym", "remote-patient")
     return run_with_devices(cfg, opts, devices, clock, out, sid, patient, world=world)

@@ -30,11 +30,16 @@ its contact force is the one MuJoCo reported at the end of the press).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 from auscultate.adapters.sim.arm import (
+    MAX_JOINT_JUMP,
     STREAM_HZ,
+    SUBDIVISIONS,
+    WAYPOINT_M,
+    WAYPOINT_RAD,
     ImpedanceParams,
     SimArm,
     _decimate,
@@ -52,13 +57,14 @@ from auscultate.logs.messages import (
     PressResult,
     RetractRequest,
 )
-from auscultate.planning.kinematics import HOME_JOINTS
+from auscultate.planning.kinematics import HOME_JOINTS, JOINT_LIMITS
 from auscultate.planning.motion import (
     MotionError,
     Pose7,
     interpolate_pose,
     linear_move_duration,
     matrix_from_pose,
+    pose_distance,
     pose_from_matrix,
 )
 
@@ -71,6 +77,8 @@ K_ROT = 150.0
 D_ROT = 6.0
 IK_GAIN = 60.0
 TAU_MAX = np.array(TORQUE_LIMITS_NM)
+#: joint speed limit of retracts (rad/s; a move's limit is its w_max)
+JOINT_SPEED_MAX = 1.0
 
 
 def _rot_err(r_ref: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -177,7 +185,8 @@ class MujocoArm(SimArm):
         return p if p is not None else self.mw.data.site_xpos[self.mw.site_tip].copy()
 
     def _track_line(self, target: Pose7, duration: float, emit: bool = True) -> None:
-        """Constant-speed Cartesian line from the current reference pose to ``target`` in ``duration``."""
+        """Constant-speed Cartesian line from the arm's pose to ``target`` in ``duration``, along the joint
+        waypoints the planner just checked (``self._plan``)."""
         import mujoco
 
         w = self.mw
@@ -201,20 +210,31 @@ class MujocoArm(SimArm):
         t0 = w.clock.now_ns()
         stream_every = max(1, int(round(1.0 / (TIMESTEP_S * STREAM_HZ))))
         states: list[ArmState] = []
-        q_ref = ref.qpos.copy()
+        plan = getattr(self, "_plan", None) or [(0.0, ref.qpos.copy()), (1.0, ref.qpos.copy())]
+        pf = np.array([f for f, _ in plan])
+        pq = np.array([q for _, q in plan])
+        pq[0] = w.data.qpos  # the line starts where the arm is
+        self._plan = None
         reg = 1e-6 * np.eye(m.nv)
         e = np.empty(6)
+        q_prev = pq[0].copy()
         for i in range(n):
+            # the planner's waypoints, interpolated, then one Newton step onto the straight line
+            f = fr[i]
+            k = min(int(np.searchsorted(pf, f, side="right")) - 1, len(pf) - 2)
+            u = (f - pf[k]) / max(pf[k + 1] - pf[k], 1e-12)
+            q_lin = pq[k] + min(max(u, 0.0), 1.0) * (pq[k + 1] - pq[k])
+            ref.qpos[:] = q_lin
+            mujoco.mj_kinematics(m, ref)
             p, r = self._tip(ref)
             e[:3] = poses[i, :3] - p
             e[3:] = _rot_err(rots[i], r)
             jp, jr = self._jac(ref)
             j = np.vstack([jp, jr])
-            qd = np.linalg.solve(j.T @ j + reg, j.T @ (vel + IK_GAIN * e))
-            q_ref = q_ref + qd * TIMESTEP_S
-            ref.qpos[:] = q_ref
-            mujoco.mj_kinematics(m, ref)
-            self._apply(self._joint_torque(q_ref, qd if i < n - 1 else 0.5 * qd))
+            q_ref = q_lin + np.linalg.solve(j.T @ j + reg, j.T @ e)
+            qd = (q_ref - q_prev) / TIMESTEP_S if i > 0 else np.linalg.solve(j.T @ j + reg, j.T @ vel)
+            q_prev = q_ref
+            self._apply(self._joint_torque(q_ref, qd))
             if emit and self._callbacks and i % stream_every == stream_every - 1:
                 states.append(self._live_state(t0 + int(round((i + 1) * TIMESTEP_S * 1e9))))
         self._emit_all(states)
@@ -282,6 +302,69 @@ class MujocoArm(SimArm):
         return MoveResult(ok=True, pose=st.pose, duration_s=float(duration), joints=st.joints)
 
     # ----------------------------------------------------------------------------------- moves
+    def _ik_line(self, start: Pose7, target: Sequence[float], q_start: np.ndarray) -> list[np.ndarray]:
+        """The planner's line check (the same waypoints, bisection and faults as ``SimArm``), warm-started
+        from the arm's joints clipped into the planner's limits (MuJoCo's joint limits are soft: a joint
+        held at its limit can sit a hair past it). Keeps the waypoints with their fractions of the line
+        (``self._plan``): the moves track them."""
+        lo = np.array([a for a, _ in JOINT_LIMITS])
+        hi = np.array([b for _, b in JOINT_LIMITS])
+        q = np.clip(np.asarray(q_start, dtype=np.float64), lo + 1e-9, hi - 1e-9)
+        try:
+            dist, ang = pose_distance(start, target)
+        except MotionError as e:
+            raise _fault(str(e), "invalid_request") from None
+        n = max(2, math.ceil(max(dist / WAYPOINT_M, ang / WAYPOINT_RAD)))
+        fractions = np.arange(0, n + 1) / n
+        poses = interpolate_pose(start, target, fractions)
+        plan: list[tuple[float, np.ndarray]] = [(0.0, q.copy())]
+        for i in range(n):
+            plan.extend(self._step_f(start, target, fractions[i], fractions[i + 1], poses[i], poses[i + 1], q,
+                                     SUBDIVISIONS, f"{i + 1}/{n}"))
+            q = plan[-1][1]
+        self._plan = plan
+        return [qq for _, qq in plan[1:]]
+
+    def _step_f(self, start: Pose7, target: Sequence[float], fa: float, fb: float, pa: Pose7, pb: Pose7,
+                qa: np.ndarray, depth: int, where: str) -> list[tuple[float, np.ndarray]]:
+        """``SimArm._solve_step`` with the line fraction of each waypoint."""
+        r = self.world.kin.ik(matrix_from_pose(pb), qa)
+        if not r.ok:
+            raise _fault(
+                f"pose ({pb[0]:.3f}, {pb[1]:.3f}, {pb[2]:.3f}) at waypoint {where} has no IK solution "
+                f"(residual {r.pos_err_m * 1000:.1f} mm, {math.degrees(r.rot_err_rad):.1f} deg)",
+                "unreachable",
+            )
+        if float(np.max(np.abs(r.joints - qa))) <= MAX_JOINT_JUMP:
+            return [(fb, r.joints)]
+        if depth == 0:
+            raise _fault(
+                f"the line to ({pb[0]:.3f}, {pb[1]:.3f}, {pb[2]:.3f}) needs a configuration flip near waypoint {where}",
+                "unreachable",
+            )
+        fm = 0.5 * (fa + fb)
+        mid = interpolate_pose(start, target, fm)[0]
+        first = self._step_f(start, target, fa, fm, pa, mid, qa, depth - 1, where)
+        return first + self._step_f(start, target, fm, fb, mid, pb, first[-1][1], depth - 1, where)
+
+    def _check_joint_speed(self, duration: float, limit: float) -> None:
+        """A line whose joint waypoints need a joint faster than ``limit`` rad/s (a wrist turning over
+        near its singularity) is refused as ``unreachable`` before moving: the kinematic arm would follow
+        it, a torque-limited one cannot."""
+        plan = getattr(self, "_plan", None)
+        if not plan or duration <= 0:
+            return
+        f = np.array([a for a, _ in plan])
+        q = np.array([b for _, b in plan])
+        df = np.diff(f) * duration
+        rate = np.max(np.abs(np.diff(q, axis=0)), axis=1) / np.maximum(df, 1e-9)
+        worst = float(rate.max(initial=0.0))
+        if worst > limit:
+            raise _fault(
+                f"the line needs a joint speed of {worst:.2f} rad/s (limit {limit:.2f}): a configuration change "
+                "near a wrist singularity", "unreachable",
+            )
+
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
         v_max, w_max = self._check_limits(req.v_max, req.w_max)
         try:
@@ -291,6 +374,7 @@ class MujocoArm(SimArm):
         target = pose_from_matrix(target_t)
         duration = linear_move_duration(self.world.tool_pose, target, v_max, w_max)
         self._plan_line(target)  # the planner's faults (unreachable, flip, collision): the arm stays
+        self._check_joint_speed(duration, w_max)
         self._track_line(target, duration)
         return self._done(duration)
 
@@ -321,6 +405,7 @@ class MujocoArm(SimArm):
         target = pose_from_matrix(t)
         self._plan_line(target)
         duration = dist / speed
+        self._check_joint_speed(duration, JOINT_SPEED_MAX)
         self._track_line(target, duration)
         return self._done(duration)
 

@@ -201,7 +201,7 @@ def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, S
         f"<option timestep='{TIMESTEP_S}' integrator='implicitfast' cone='elliptic' gravity='0 0 -9.81'/>\n"
         "<compiler angle='radian' autolimits='true'/>\n"
         "<default><geom contype='1' conaffinity='0' friction='0.5 0.005 0.0001'/>"
-        "<joint damping='0.5' armature='0.1'/></default>\n<asset>\n"
+        "<joint damping='0' armature='0.1'/></default>\n<asset>\n"
     )
     elevations: dict[str, Surface] = {}
     hf_geoms = []

@@ -114,6 +114,7 @@ def devices_command(
     limits: SafetyLimits | None = None,
     tls: Path | None = None,
     cell_file: Path | None = None,
+    world: str = "default",
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
 
@@ -174,8 +175,8 @@ def devices_command(
             "(see docs/deployment.md), or listen on tcp/127.0.0.1:PORT"
         )
     clock = SimClock()
-    devices, world = make_sim_devices(
-        seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
+    devices, world_ = make_sim_devices(
+        seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources, world=world
     )
     arm, camera, stethoscope = devices.arm, devices.camera, devices.stethoscope
     if cellf is not None:
@@ -212,7 +213,7 @@ def devices_command(
         real = f" real={','.join(cellf.real()) or 'none'}" if cellf is not None else ""
         ids = (" ids=" + ",".join(d.device_id for d in (arm, camera, stethoscope))) if cellf is not None else ""
         print(
-            f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}"
+            f"READY {listen} cell={cell} patient={world_.patient.pseudonym} bmi={world_.patient.bmi:.1f}"
             + (" tls=mtls+acl" if tls_settings is not None else "") + real + ids,
             flush=True,
         )
