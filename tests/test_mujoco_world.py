@@ -1,0 +1,185 @@
+"""The MuJoCo cell (docs/mujoco.md): its model, its tissue law, a property test of presses, a full
+exam that reaches Done and replays identically, and the arm's faults of docs/faults.md on it.
+
+``AUSCULTATE_PRESS_EXAMPLES`` sets how many random presses the property test makes (the suite: 12;
+the issue's 200 with ``AUSCULTATE_PRESS_EXAMPLES=200``, about 10 minutes on a loaded 2-core machine).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from auscultate.adapters.contracts import SimClock  # noqa: E402
+from auscultate.adapters.factory import make_devices  # noqa: E402
+from auscultate.adapters.sim import make_sim_devices  # noqa: E402
+from auscultate.adapters.sim.mujoco_world import MujocoWorld  # noqa: E402
+from auscultate.logs import messages as m  # noqa: E402
+from auscultate.planning.motion import approach_pose  # noqa: E402
+from auscultate.replay.replayer import format_report, replay_log  # noqa: E402
+from auscultate.statemachine.config import load_config  # noqa: E402
+from auscultate.statemachine.exam import EXIT_ABORTED, EXIT_DONE  # noqa: E402
+from auscultate.statemachine.runner import RunOptions, run_with_devices, session_id_for  # noqa: E402
+from tests.contract_suite import surface_target  # noqa: E402
+
+F_LIMIT = 15.0
+MAX_TRAVEL = 0.05
+PAST_SURFACE = 0.03
+PRESS_EXAMPLES = int(os.environ.get("AUSCULTATE_PRESS_EXAMPLES", "12"))
+
+
+@pytest.fixture(scope="module")
+def cell() -> Any:
+    clock = SimClock()
+    devices, world = make_sim_devices(11, clock, bmi=27.0, world="mujoco")
+    assert isinstance(world, MujocoWorld)
+    devices.arm.configure_safety(PAST_SURFACE)  # type: ignore[attr-defined]
+    devices.arm.home(m.HomeRequest(v_max=0.065, w_max=1.0))
+    p, n = surface_target(devices.camera.scan(m.ScanRequest(side="front")))
+    return devices, world, p, n
+
+
+def test_model_kinematics_are_the_planners(cell: Any) -> None:
+    import mujoco
+
+    _, w, _, _ = cell
+    d = mujoco.MjData(w.model)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q = rng.uniform(-2.5, 2.5, 6)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(w.model, d)
+        t = w.kin.fk(q)
+        assert np.allclose(d.site_xpos[w.site_tip], t[:3, 3], atol=1e-9)
+        assert np.allclose(d.site_xmat[w.site_tip].reshape(3, 3), t[:3, :3], atol=1e-9)
+    masses = [w.model.body(f"link{i}").mass[0] for i in range(1, 7)]
+    assert np.allclose(masses, (3.761, 8.058, 2.846, 1.37, 1.3, 0.365))
+    assert np.allclose(w.model.actuator_ctrlrange[:, 1], (150, 150, 150, 28, 28, 28))
+
+
+def test_height_field_is_the_patient_surface(cell: Any) -> None:
+    """mj_ray on the height field and Open3D on the patient mesh agree within 1 mm over the chest."""
+    _, w, p, n = cell
+    rng = np.random.default_rng(1)
+    gaps = []
+    for _ in range(100):
+        o = p + 0.1 * n + np.array([0.0, *rng.uniform(-0.08, 0.08, 2)])
+        hit = w.raycast(o, -n, 0.3)
+        t = w.mj_raycast(o[None], (-n)[None], 0.3)[0]
+        if hit is not None and math.isfinite(t):
+            gaps.append(abs(t - hit.t))
+    assert len(gaps) > 80 and max(gaps) < 1e-3, max(gaps)
+
+
+def _press(devices: Any, world: MujocoWorld, p: np.ndarray, n: np.ndarray, k: float, mu: float,
+           tilt: float, az: float) -> tuple[m.PressResult, float, bool]:
+    world.set_tissue(k)
+    world.set_friction(mu)
+    arm = devices.arm
+    arm.move_linear(m.MoveLinearRequest(pose=approach_pose(p, n, 0.03), v_max=0.065, w_max=1.0))
+    # a press direction up to `tilt` off the inward normal
+    a = np.cross(n, [0.0, 0.0, 1.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    d = -(math.cos(tilt) * n + math.sin(tilt) * (math.cos(az) * a + math.sin(az) * b))
+    pr = arm.press(m.PressRequest(direction=tuple(d), speed=0.03, force_target=7.0, force_limit=F_LIMIT,
+                                  max_travel=MAX_TRAVEL))
+    peak = max(arm.telemetry.force) if arm.telemetry.force else 0.0
+    arm.retract(m.RetractRequest(direction=tuple(n), distance=max(pr.travel_m, 0.0) + 0.01, speed=0.065))
+    return pr, peak, world.in_contact or world.tissue_contact() >= 0
+
+
+@settings(max_examples=PRESS_EXAMPLES, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(
+    k=st.floats(700.0, 2100.0),  # the patient model's stiffness range (1700 - 45 (BMI - 17), x exp(N(0, 0.1)))
+    mu=st.floats(0.05, 1.2),
+    tilt=st.floats(0.0, math.radians(30.0)),
+    az=st.floats(0.0, 2 * math.pi),
+)
+def test_random_presses_stay_safe(cell: Any, k: float, mu: float, tilt: float, az: float) -> None:
+    devices, world, p, n = cell
+    pr, peak, still_touching = _press(devices, world, p, n, k, mu, tilt, az)
+    assert float(np.max(pr.trace_force)) <= F_LIMIT and peak <= F_LIMIT, (pr.reason, peak)
+    assert pr.travel_m <= MAX_TRAVEL + 1e-3, pr.travel_m
+    assert not still_touching, "the press did not end retracted"
+    if pr.reason == "reached":
+        assert abs(pr.force_n - 7.0) <= 0.5
+
+
+def test_tissue_force_is_the_patients_law(cell: Any) -> None:
+    """A settled press: MuJoCo's contact force is k_t * indentation within 5 %, and the sensor agrees."""
+    devices, world, p, n = cell
+    world.set_tissue(1200.0, 15.0)
+    world.set_friction(0.5)
+    devices.arm.move_linear(m.MoveLinearRequest(pose=approach_pose(p, n, 0.03), v_max=0.065, w_max=1.0))
+    pr = devices.arm.press(m.PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0,
+                                          max_travel=MAX_TRAVEL))
+    assert pr.reason == "reached"
+    f, normal, r = world.tissue_force()
+    assert abs(f - 1200.0 * r) <= 0.05 * f, (f, r)
+    assert np.allclose(world.sensor_force(), f * normal, atol=0.05 * f)
+    devices.arm.retract(m.RetractRequest(direction=tuple(n), distance=pr.travel_m + 0.01, speed=0.065))
+
+
+# ------------------------------------------------------------------------------------ exams
+OVERRIDES = ["phases=front:heart", "recording.seconds=2", "recording.sample_rate=2000", "bo.n_max=2"]
+
+
+def _exam(out: Path, faults: tuple[str, ...] = (), seed: int = 3) -> Any:
+    cfg = load_config(None, OVERRIDES)
+    clock = SimClock()
+    devices, world = make_devices("sim", seed=seed, clock=clock, sample_rate=cfg.recording.sample_rate,
+                                  world="mujoco")
+    assert world is not None
+    opts = RunOptions(seed=seed, out=out, rerun="none", faults=faults, world="mujoco")
+    out.mkdir(parents=True)
+    res = run_with_devices(cfg, opts, devices, clock, out, session_id_for(seed, cfg), world.patient.pseudonym,
+                           world=world)
+    return res, world
+
+
+def test_exam_on_mujoco_reaches_done_and_replays_identically(tmp_path: Path) -> None:
+    res, world = _exam(tmp_path / "run")
+    assert res.result.exit_code == EXIT_DONE, res.result.reason
+    assert res.summary["auscultations"] >= 2
+    assert not world.in_contact
+    rep = replay_log(res.log_path)
+    assert rep.identical, format_report(rep)
+    assert rep.compared > 20
+
+
+#: the arm's faults of docs/faults.md (the rest concern the camera, stethoscope and operator) and their
+#: documented outcomes, as tests/test_fault_matrix.py has them
+ARM_FAULTS = [
+    ("arm.timeout@Press", EXIT_ABORTED),
+    ("arm.timeout@Approach", EXIT_ABORTED),
+    ("arm.unreachable@Approach", EXIT_DONE),
+    ("arm.unreachable@Press", EXIT_DONE),
+    ("arm.force_spike@Press", EXIT_ABORTED),
+    ("arm.no_contact@Press", EXIT_DONE),
+    ("arm.wrench_dropout@Press", EXIT_ABORTED),
+    ("arm.wrench_dropout@Record", EXIT_ABORTED),
+    ("arm.retract_timeout@Retract", EXIT_ABORTED),
+    ("device.lost@Press", EXIT_ABORTED),
+    ("payload.malformed@Retract", EXIT_ABORTED),
+]
+
+
+@pytest.mark.parametrize("spec,code", ARM_FAULTS, ids=[s for s, _ in ARM_FAULTS])
+def test_arm_fault_on_mujoco(tmp_path: Path, spec: str, code: int) -> None:
+    res, world = _exam(tmp_path / "run", faults=(spec,))
+    assert res.result.exit_code == code, res.result.reason
+    assert not world.in_contact and world.tissue_contact() < 0, "the stethoscope must end off the patient"
+    if code == EXIT_ABORTED:
+        assert res.result.alarm == ""
