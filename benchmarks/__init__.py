@@ -30,6 +30,7 @@ ALL: dict[str, list[str]] = {  # the quick ones first
     "estimators": [],
     "log": [],
     "abort": [],
+    "press": [],
     "replay": [],
     "view": [],
     "devices": [],

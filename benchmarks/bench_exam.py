@@ -1,6 +1,7 @@
 """Benchmark: whole simulated exams, BO against RO (registration only), in the paper's Table II terms.
 
-``auscultate bench exam [--patients 20] [--json] [--wall-runs 0] [--workers N | --scheduler ADDR] [--set K=V]``
+``auscultate bench exam [--patients 20] [--json] [--wall-runs 0] [--workers N | --scheduler ADDR] [--set K=V]
+[--world default|mujoco|both]``
 
 Each method runs on the same simulated patients (BMI spread evenly over 17-36, seeds 0..N-1). Per
 method: registration time (wall seconds of computation, front + back), total exam time (simulated
@@ -19,6 +20,10 @@ the protocol for every exam (e.g. a tiny study for a test).
 ``--wall-runs K`` also times the default full exam (``auscultate exam`` with the Rerun recording
 saved) K times on this machine and reports the median wall time (target at most 60 s), against the
 same exam with ``--rerun none`` as the baseline in the same run.
+
+``--world mujoco`` runs the exams in the MuJoCo cell (docs/mujoco.md); ``both`` runs the study in each
+world and prints their rows together, the default world's as the baseline (the wall-time runs then time
+the exam in each world).
 """
 
 from __future__ import annotations
@@ -46,7 +51,8 @@ PAPER = {
 POLICIES = ("bo", "ro", "bo-plus")
 
 
-def run_one(seed: int, bmi: float, policy: str, tmp: Path, overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+def run_one(seed: int, bmi: float, policy: str, tmp: Path, overrides: tuple[str, ...] = (),
+            world_name: str = "default") -> dict[str, Any]:
     from auscultate.adapters.contracts import SimClock
     from auscultate.adapters.factory import make_devices
     from auscultate.statemachine.config import load_config
@@ -66,12 +72,13 @@ def run_one(seed: int, bmi: float, policy: str, tmp: Path, overrides: tuple[str,
 
     comp.register = timed_register
     clock = SimClock()
-    devices, world = make_devices("sim", seed=seed, clock=clock, sample_rate=cfg.recording.sample_rate, bmi=bmi)
+    devices, world = make_devices("sim", seed=seed, clock=clock, sample_rate=cfg.recording.sample_rate, bmi=bmi,
+                                  world=world_name)
     assert world is not None
     out = tmp / f"{policy}-{seed}"
     out.mkdir()
     sid = session_id_for(seed, cfg)
-    oc = run_with_devices(cfg, RunOptions(seed=seed, rerun="none", components=comp), devices, clock, out, sid,
+    oc = run_with_devices(cfg, RunOptions(seed=seed, rerun="none", components=comp, world=world_name), devices, clock, out, sid,
                           world.patient.pseudonym, world=world)
     true_q, est_q = [], []
     for r in oc.summary["regions"]:
@@ -82,7 +89,7 @@ def run_one(seed: int, bmi: float, policy: str, tmp: Path, overrides: tuple[str,
             true_q.append(float(world.patient.true_quality(r["structure"], r["side"], np.asarray(r["best_location"]))))
     reg = float(sum(reg_wall))
     return {
-        "seed": seed, "bmi": bmi, "policy": policy, "outcome": oc.summary["outcome"],
+        "seed": seed, "bmi": bmi, "policy": policy, "world": world_name, "outcome": oc.summary["outcome"],
         "registration_time_s": reg, "sim_time_s": oc.summary["sim_time_s"], "total_time_s": oc.summary["sim_time_s"] + reg,
         "auscultations": oc.summary["auscultations"],
         "avg_max_true": float(np.mean(true_q)), "min_max_true": float(np.min(true_q)),
@@ -90,19 +97,23 @@ def run_one(seed: int, bmi: float, policy: str, tmp: Path, overrides: tuple[str,
     }
 
 
-def run_task(job: tuple[int, float, str], overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+def run_task(job: tuple[Any, ...], overrides: tuple[str, ...] = ()) -> dict[str, Any]:
     """One exam of the study as a task (in process or on a Dask worker): its own temporary folder."""
-    seed, bmi, policy = job
+    seed, bmi, policy = job[:3]
+    world_name = job[3] if len(job) > 3 else "default"
     with tempfile.TemporaryDirectory() as d:
-        return run_one(seed, bmi, policy, Path(d), overrides)
+        return run_one(seed, bmi, policy, Path(d), overrides, world_name)
 
 
-def study(patients: int, overrides: tuple[str, ...] = (), client: Any = None, on_done: Any = None) -> list[dict[str, Any]]:
+def study(patients: int, overrides: tuple[str, ...] = (), client: Any = None, on_done: Any = None,
+          world_name: str = "default") -> list[dict[str, Any]]:
     """Every (patient, policy) exam of the study, in that order, on ``client`` when given."""
     from auscultate.replay.cluster import map_ordered
 
     bmis = np.linspace(17.0, 36.0, patients) if patients > 1 else np.array([26.0])
-    jobs = [(i, round(float(bmi), 1), policy) for i, bmi in enumerate(bmis) for policy in POLICIES]
+    jobs: list[tuple[Any, ...]] = [(i, round(float(bmi), 1), policy) for i, bmi in enumerate(bmis) for policy in POLICIES]
+    if world_name != "default":
+        jobs = [(*j, world_name) for j in jobs]
     return map_ordered(run_task, jobs, client, tuple(overrides), on_done=on_done, key_prefix="bench-exam")
 
 
@@ -124,8 +135,8 @@ def summarize(rows: list[dict[str, Any]], method: str) -> dict[str, Any]:
     }
 
 
-def wall_runs(k: int) -> dict[str, Any]:
-    exe = [sys.executable, "-m", "auscultate.cli", "exam", "--quiet", "--seed", "0"]
+def wall_runs(k: int, world_name: str = "default") -> dict[str, Any]:
+    exe = [sys.executable, "-m", "auscultate.cli", "exam", "--quiet", "--seed", "0", "--world", world_name]
     res: dict[str, list[float]] = {"save": [], "none": []}
     with tempfile.TemporaryDirectory() as d:
         for i in range(k):
@@ -138,7 +149,7 @@ def wall_runs(k: int) -> dict[str, Any]:
     return {
         "runs": k, "median_s": statistics.median(res["save"]), "max_s": max(res["save"]),
         "baseline_rerun_none_median_s": statistics.median(res["none"]),
-        "all_s": res["save"], "target_s": 60.0,
+        "all_s": res["save"], "target_s": 60.0, "world": world_name,
     }
 
 
@@ -150,7 +161,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="run the exams on a local Dask cluster of N workers")
     ap.add_argument("--scheduler", default=None, help="run the exams on an existing Dask cluster (tcp://HOST:8786)")
     ap.add_argument("--set", dest="set_", action="append", default=[], help="protocol override for every exam, key=value")
+    ap.add_argument("--world", choices=("default", "mujoco", "both"), default="default",
+                    help="simulated cell of the exams (both: each, the default world as the baseline)")
     a = ap.parse_args(argv)
+    worlds = ("default", "mujoco") if a.world == "both" else (a.world,)
     if a.patients < 1:
         print("error: --patients must be at least 1", file=sys.stderr)
         return 2
@@ -165,15 +179,22 @@ def main(argv: list[str] | None = None) -> int:
         load_config(None, list(a.set_))
         with client_for(a.workers, a.scheduler) as client, \
                 Progress(console=Console(stderr=True), transient=True) as prog:
-            task = prog.add_task("exams", total=len(POLICIES) * a.patients)
-            rows = study(a.patients, tuple(a.set_), client, on_done=lambda: prog.advance(task))
+            task = prog.add_task("exams", total=len(POLICIES) * a.patients * len(worlds))
+            rows = [r for wn in worlds
+                    for r in study(a.patients, tuple(a.set_), client, on_done=lambda: prog.advance(task), world_name=wn)]
     except (ClusterError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    methods = [summarize(rows, p.upper()) for p in POLICIES]
-    wall = wall_runs(a.wall_runs) if a.wall_runs > 0 else None
+    methods = []
+    for wn in worlds:
+        for p in POLICIES:
+            mth = summarize([r for r in rows if r.get("world", "default") == wn], p.upper())
+            mth["world"] = wn
+            methods.append(mth)
+    walls = [wall_runs(a.wall_runs, wn) for wn in worlds] if a.wall_runs > 0 else []
+    wall = walls[0] if walls else None
     if a.json:
-        print(json.dumps({"methods": methods, "per_patient": rows, "wall": wall}, indent=2))
+        print(json.dumps({"methods": methods, "per_patient": rows, "wall": wall, "walls": walls}, indent=2))
         return 0
     from rich.table import Table
 
@@ -182,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
     for col in ("method", "Reg. (s)", "Total (s)", "No.", "Avg. Max", "Min Max", "est. Avg/Min", "aborted"):
         t.add_column(col, justify="right")
     for mth in methods:
-        t.add_row(f"ours {mth['method']}", f"{mth['registration_time_s']:.1f}", f"{mth['total_time_s']:.0f} (max {mth['total_time_s_max']:.0f})",
+        label = f"ours {mth['method']}" + (f" ({mth['world']})" if len(worlds) > 1 or mth["world"] != "default" else "")
+        t.add_row(label, f"{mth['registration_time_s']:.1f}", f"{mth['total_time_s']:.0f} (max {mth['total_time_s_max']:.0f})",
                   f"{mth['auscultations']:.1f}", f"{mth['avg_max_quality']:.3f}", f"{mth['min_max_quality']:.3f}",
                   f"{mth['avg_max_quality_estimated']:.2f}/{mth['min_max_quality_estimated']:.2f}", str(mth["aborted"]))
     for paper_method, subj in PAPER.items():
@@ -190,12 +212,17 @@ def main(argv: list[str] | None = None) -> int:
             t.add_row(f"paper {paper_method} s{i}", str(reg), str(tot), str(n), f"{avg:.3f}", f"{mn:.3f}", "", "")
     c.print(t)
     bo, ro = methods[0], methods[1]
+    for wn in worlds[1:]:
+        mb = next(x for x in methods if x["world"] == wn and x["method"] == "BO")
+        c.print(f"{wn} vs default world, BO: avg best quality {mb['avg_max_quality']:.3f} vs {bo['avg_max_quality']:.3f} "
+                f"({mb['avg_max_quality'] / max(bo['avg_max_quality'], 1e-9):.2f}x), min best {mb['min_max_quality']:.3f} vs "
+                f"{bo['min_max_quality']:.3f}, aborted {mb['aborted']} vs {bo['aborted']}")
     c.print(f"BO/RO avg best quality: {bo['avg_max_quality'] / max(ro['avg_max_quality'], 1e-9):.2f}x; "
             f"BO min best {bo['min_max_quality']:.3f} vs RO {ro['min_max_quality']:.3f}; "
             f"BO mean total time {bo['total_time_s']:.0f} s vs the paper's best BO session 496 s")
-    if wall:
-        c.print(f"default exam wall time over {wall['runs']} runs: median {wall['median_s']:.1f} s (max {wall['max_s']:.1f} s, "
-                f"target 60 s); baseline without Rerun {wall['baseline_rerun_none_median_s']:.1f} s")
+    for wall in walls:
+        c.print(f"default exam ({wall['world']} world) wall time over {wall['runs']} runs: median {wall['median_s']:.1f} s "
+                f"(max {wall['max_s']:.1f} s, target 60 s); baseline without Rerun {wall['baseline_rerun_none_median_s']:.1f} s")
     return 0
 
 

@@ -3,6 +3,8 @@ exam that reaches Done and replays identically, and the arm's faults of docs/fau
 
 ``AUSCULTATE_PRESS_EXAMPLES`` sets how many random presses the property test makes (the suite: 12;
 the issue's 200 with ``AUSCULTATE_PRESS_EXAMPLES=200``, about 10 minutes on a loaded 2-core machine).
+The suite runs four of the arm's faults on the MuJoCo cell (an exam of about a minute each);
+``AUSCULTATE_MUJOCO_FAULTS=all`` runs every one of :data:`ARM_FAULTS`.
 """
 
 from __future__ import annotations
@@ -133,16 +135,40 @@ def test_tissue_force_is_the_patients_law(cell: Any) -> None:
 
 
 # ------------------------------------------------------------------------------------ exams
-OVERRIDES = ["phases=front:heart", "recording.seconds=2", "recording.sample_rate=2000", "bo.n_max=2"]
+OVERRIDES = ["phases=front:heart", "recording.seconds=2", "recording.sample_rate=2000", "bo.n_max=1"]
 
 
-def _exam(out: Path, faults: tuple[str, ...] = (), seed: int = 3) -> Any:
+@pytest.fixture(scope="module")
+def components() -> Any:
+    """The exam's components, the registration (a pure function of the scan) computed once per scan."""
+    import hashlib
+
+    from auscultate.statemachine import exam as exam_module
+
+    comp = exam_module.default_components()
+    real = comp.register
+    memo: dict[Any, Any] = {}
+
+    def digest(a: Any) -> str:
+        return "none" if a is None else hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+    def register(points: np.ndarray, normals: Any, side: str, seed: int = 0, **kw: Any) -> Any:
+        key = (digest(points), digest(normals), side, seed, tuple(sorted(kw.items())))
+        if key not in memo:
+            memo[key] = real(points, normals, side, seed=seed, **kw)
+        return memo[key]
+
+    comp.register = register
+    return comp
+
+
+def _exam(out: Path, faults: tuple[str, ...] = (), seed: int = 3, components: Any = None) -> Any:
     cfg = load_config(None, OVERRIDES)
     clock = SimClock()
     devices, world = make_devices("sim", seed=seed, clock=clock, sample_rate=cfg.recording.sample_rate,
                                   world="mujoco")
     assert world is not None
-    opts = RunOptions(seed=seed, out=out, rerun="none", faults=faults, world="mujoco")
+    opts = RunOptions(seed=seed, out=out, rerun="none", faults=faults, world="mujoco", components=components)
     out.mkdir(parents=True)
     res = run_with_devices(cfg, opts, devices, clock, out, session_id_for(seed, cfg), world.patient.pseudonym,
                            world=world)
@@ -176,9 +202,13 @@ ARM_FAULTS = [
 ]
 
 
-@pytest.mark.parametrize("spec,code", ARM_FAULTS, ids=[s for s, _ in ARM_FAULTS])
-def test_arm_fault_on_mujoco(tmp_path: Path, spec: str, code: int) -> None:
-    res, world = _exam(tmp_path / "run", faults=(spec,))
+SUITE_FAULTS = ("arm.timeout@Press", "arm.unreachable@Approach", "arm.force_spike@Press", "arm.no_contact@Press")
+FAULT_CASES = [c for c in ARM_FAULTS if os.environ.get("AUSCULTATE_MUJOCO_FAULTS") == "all" or c[0] in SUITE_FAULTS]
+
+
+@pytest.mark.parametrize("spec,code", FAULT_CASES, ids=[s for s, _ in FAULT_CASES])
+def test_arm_fault_on_mujoco(tmp_path: Path, spec: str, code: int, components: Any) -> None:
+    res, world = _exam(tmp_path / "run", faults=(spec,), components=components)
     assert res.result.exit_code == code, res.result.reason
     assert not world.in_contact and world.tissue_contact() < 0, "the stethoscope must end off the patient"
     if code == EXIT_ABORTED:

@@ -17,7 +17,8 @@ update per step), with the arm's joint torques clamped to the UR5e's limits:
   operational-space inertia along the press line, from MuJoCo's mass matrix), across it 4000 N/m, the
   orientation held at 150 N m/rad. The reference moves along the press line at ``speed`` until the
   sensed force reaches the target, then by the same integral force law as ``SimArm``
-  (``v_d = k_f (F_target - F_f)``), and the press ends on the same conditions (settled within 0.15 N
+  (``v_d = k_f (F_target - F_f)``; the reference velocity slews at most 1 m/s^2, where ``SimArm``'s
+  steps), and the press ends on the same conditions (settled within 0.15 N
   for 0.25 s and ``hold_s`` passed; ``force_limit``; ``max_travel``; ``no_contact``). The sensed force
   is the force sensor at the chest piece's weld (``MujocoWorld.sensor_force``) along the press line,
   plus the same N(0, 0.08 N) noise from the arm's stream, low-passed at 25 Hz.
@@ -79,6 +80,8 @@ IK_GAIN = 60.0
 TAU_MAX = np.array(TORQUE_LIMITS_NM)
 #: joint speed limit of retracts (rad/s; a move's limit is its w_max)
 JOINT_SPEED_MAX = 1.0
+#: the press reference's acceleration limit (m/s^2): no step in the commanded velocity, so no step in the damping force
+REF_ACCEL = 1.0
 
 
 def _rot_err(r_ref: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -125,6 +128,9 @@ class MujocoArm(SimArm):
         self.tau_frac_max = 0.0
         #: inverse effective mass (1/kg) of the chest piece along the press line, before the first touch
         self._inv_mass = 0.5
+        #: the joint waypoints of the line the planner checked last, with their fractions of the line
+        self._plan: list[tuple[float, np.ndarray]] | None = None
+        self._pending: list[ArmState] = []
 
     # ---------------------------------------------------------------------------------- physics
     def _tip(self, data: object) -> tuple[np.ndarray, np.ndarray]:
@@ -453,6 +459,7 @@ class MujocoArm(SimArm):
         tel = PressTelemetry()
         self.telemetry = tel
         xd = 0.0
+        vd_prev = speed
         ff = 0.0
         regulate = False
         t_reach = 0.0
@@ -471,7 +478,9 @@ class MujocoArm(SimArm):
         x = 0.0
         for i in range(n_max):
             t = (i + 1) * dt
-            vd = max(-speed, min(speed, pr.force_gain * (f_target - ff))) if regulate else speed
+            vd_cmd = max(-speed, min(speed, pr.force_gain * (f_target - ff))) if regulate else speed
+            vd = vd_prev + max(-REF_ACCEL * dt, min(REF_ACCEL * dt, vd_cmd - vd_prev))
+            vd_prev = vd
             xd += vd * dt
             p, r = self._tip(dat)
             jp, jr = self._jac(dat)
