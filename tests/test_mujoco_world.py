@@ -213,3 +213,10 @@ def test_arm_fault_on_mujoco(tmp_path: Path, spec: str, code: int, components: A
     assert not world.in_contact and world.tissue_contact() < 0, "the stethoscope must end off the patient"
     if code == EXIT_ABORTED:
         assert res.result.alarm == ""
+
+
+def test_unknown_world_is_a_config_error() -> None:
+    from auscultate.adapters.factory import DeviceConfigError
+
+    with pytest.raises(DeviceConfigError, match="world"):
+        make_devices("sim", seed=0, clock=SimClock(), world="bullet")
