@@ -6,7 +6,8 @@ For each patient (seeds 0..N-1) and each tilt of the press direction off the inw
 worlds home, scan the front, move 3 cm off the same chest point and press at 0.03 m/s to the 7 N target
 (limit 15 N) holding ``--hold-s`` s. Per world: force overshoot at contact (peak minus 7 N), time from the
 first touch to settle within 0.15 N of 7 N for good, steady-state error (mean of the last 2 s against
-7 N), the chest piece's lateral slip on the skin during the hold (mm; the one-axis default model cannot
+7 N), the chest piece's lateral slip on the skin during the hold (mm, the contact point's largest move
+along the skin from where the target was reached; the one-axis default model cannot
 slip: 0 by construction), the peak joint torque as a fraction of its limit (the kinematic default arm has
 no torques: "-"), and the wall time per simulated second. The default world is the baseline. The force
 trace of the first press in each world is plotted (PNG, when matplotlib is installed) and logged to a Rerun
@@ -96,7 +97,11 @@ def run_press(world_name: str, seed: int, tilt_deg: float, hold_s: float) -> dic
         # contact positions from the moment the target was reached (the hold) to the end
         k0 = max(0, len(xyz) - int(np.sum(tt >= tel.t_reach)))
         hold = xyz[k0:]
-        row["slip_mm"] = float(np.max(np.linalg.norm(hold - hold[0], axis=1))) * 1e3 if len(hold) else math.nan
+        # tangential only: the contact point also moves along the normal as the tissue settles
+        nrm = world.contact_normal if world.contact_normal is not None else n
+        disp = hold - hold[0]
+        tang = disp - np.outer(disp @ nrm, nrm)
+        row["slip_mm"] = float(np.max(np.linalg.norm(tang, axis=1))) * 1e3 if len(hold) else math.nan
         row["tau_frac"] = float(tel.tau_frac_max)
     else:
         row["slip_mm"] = 0.0
