@@ -2,7 +2,8 @@
 exam that reaches Done and replays identically, and the arm's faults of docs/faults.md on it.
 
 ``AUSCULTATE_PRESS_EXAMPLES`` sets how many random presses the property test makes (the suite: 12;
-the issue's 200 with ``AUSCULTATE_PRESS_EXAMPLES=200``, about 10 minutes on a loaded 2-core machine).
+the issue's 200 with ``AUSCULTATE_PRESS_EXAMPLES=200 ... -o timeout=2400``, 16 minutes on the loaded
+2-core machine).
 The suite runs four of the arm's faults on the MuJoCo cell (an exam of about a minute each);
 ``AUSCULTATE_MUJOCO_FAULTS=all`` runs every one of :data:`ARM_FAULTS`.
 """
