@@ -97,6 +97,22 @@ def _check_seed(seed: int) -> None:
         fail(f"--seed {seed}: out of range; allowed 0..{SEED_MAX}")
 
 
+def _check_world(world: str, remote: bool) -> None:
+    """The simulated cell named by --world exists (and its engine is installed); checked before any work."""
+    from auscultate.adapters.sim import WORLDS
+
+    if world not in WORLDS:
+        fail(f"--world {world!r}: unknown; use one of {', '.join(WORLDS)}")
+    if remote and world != "default":
+        fail(f"--world {world} applies to in-process devices; with --connect, start them with "
+             f"`auscultate devices --sim --world {world}`")
+    if world == "mujoco":
+        import importlib.util
+
+        if importlib.util.find_spec("mujoco") is None:
+            fail("--world mujoco needs the MuJoCo engine: pip install 'auscultate[mujoco]'")
+
+
 def _check_writable_file(path: Path, opt: str) -> None:
     """Fail unless ``path`` can be created or overwritten as a file (checked before any work is done)."""
     if path.is_dir():
@@ -209,12 +225,14 @@ def exam(
     quiet: Annotated[bool, typer.Option(help="No progress lines.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print summary.json to stdout at the end.")] = False,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Check a cell before it touches a person: every approach stops 5 cm off the skin at half speed; no press, no recording (logged as a dry run).")] = False,
+    world: Annotated[str, typer.Option(help="Simulated cell: default (kinematic arm, one-axis press) or mujoco (arm dynamics and contact in MuJoCo, docs/mujoco.md).")] = "default",
 ) -> None:
     """Run a complete supervised-in-simulation exam: heart on the front, lungs front and back."""
     from auscultate.statemachine.config import load_config
     from auscultate.statemachine.runner import RunOptions, run_exam
 
     _check_seed(seed)
+    _check_world(world, connect is not None)
     if rerun not in ("spawn", "connect", "save", "none"):
         fail(f"--rerun {rerun!r}: use spawn, connect, save or none")
     if tls is not None and connect is None:
@@ -254,7 +272,7 @@ def exam(
         operator = ConsoleOperator()
     opts = RunOptions(seed=seed, out=out_dir, force=force, connect=connect, tls=tls, rerun=rerun, faults=tuple(fault or ()),
                       bmi=bmi, clean_sources=clean_sources, progress=_progress_printer(quiet or json_out), operator=operator,
-                      dry_run=dry_run)
+                      dry_run=dry_run, world=world)
     from auscultate.adapters.contracts import DeviceNotConnected
 
     try:
@@ -627,6 +645,7 @@ def devices(
     arm: Annotated[str | None, typer.Option(help="Without a cell file: sim or ur:HOST (the others stay simulated).")] = None,
     camera: Annotated[str | None, typer.Option(help="Without a cell file: sim, realsense[:SERIAL] or realsense-software.")] = None,
     stethoscope: Annotated[str | None, typer.Option(help="Without a cell file: sim, audio:NAME (or index) or audio-loopback.")] = None,
+    world: Annotated[str, typer.Option(help="Simulated cell with --sim: default or mujoco (docs/mujoco.md).")] = "default",
 ) -> None:
     """Serve devices over Zenoh (queryables, state stream, liveliness) until interrupted."""
     from auscultate.adapters.zenoh.cli import devices_command
@@ -636,9 +655,13 @@ def devices(
         fail("give --sim (the simulated cell) or --cell-file CELL.toml (a real cell, see docs/real-cell.md)")
     if sim and (cell_file is not None or named):
         fail("--sim and --cell-file/--arm/--camera/--stethoscope exclude each other: the devices named are served, the others simulated")
+    _check_world(world, False)
+    if world != "default" and not sim:
+        fail(f"--world {world} is for --sim: a cell file or --arm/--camera/--stethoscope serve their own devices")
     raise typer.Exit(devices_command(sim=sim, listen=listen, seed=seed, cell=cell, bmi=bmi, sample_rate=sample_rate,
                                      clean_sources=clean_sources, allow_remote=allow_remote, tls=tls,
-                                     cell_file=cell_file, drivers={"arm": arm, "camera": camera, "stethoscope": stethoscope}))
+                                     cell_file=cell_file, drivers={"arm": arm, "camera": camera, "stethoscope": stethoscope},
+                                     world=world))
 
 
 @app.command()

@@ -93,6 +93,8 @@ class RunOptions:
     wall_clock: Callable[[], datetime.datetime] | None = None
     host: str | None = None  # the host name for the metadata; None: this machine's
     code: dict[str, str] | None = None  # package version / git commit; None: read from this checkout
+    #: the simulated cell: ``default`` or ``mujoco`` (:data:`auscultate.adapters.sim.WORLDS`)
+    world: str = "default"
 
 
 @dataclass
@@ -127,6 +129,7 @@ def run_exam(cfg: ExamConfig, opts: RunOptions) -> RunOutcome:
         clean_sources=opts.clean_sources,
         operator=opts.operator,
         tls=opts.tls,
+        world=opts.world,
     )
     patient = getattr(getattr(world, "patient", None), "pseudonym", "remote-patient")
     return run_with_devices(cfg, opts, devices, clock, out, sid, patient, world=world)

@@ -115,6 +115,7 @@ def devices_command(
     tls: Path | None = None,
     cell_file: Path | None = None,
     drivers: dict[str, str | None] | None = None,
+    world: str = "default",
 ) -> int:
     """Serve the simulated devices over Zenoh on ``listen`` until interrupted; returns the exit code.
 
@@ -189,8 +190,8 @@ def devices_command(
             "(see docs/deployment.md), or listen on tcp/127.0.0.1:PORT"
         )
     clock = SimClock()
-    devices, world = make_sim_devices(
-        seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources
+    devices, world_ = make_sim_devices(
+        seed, clock, bmi=bmi, sample_rate=sample_rate, clean_sources=clean_sources, world=world
     )
     arm, camera, stethoscope = devices.arm, devices.camera, devices.stethoscope
     if cellf is not None:
@@ -228,7 +229,7 @@ def devices_command(
         real = f" real={','.join(cellf.real()) or 'none'}" if cellf is not None else ""
         ids = (" ids=" + ",".join(d.device_id for d in (arm, camera, stethoscope))) if cellf is not None else ""
         print(
-            f"READY {listen} cell={cell} patient={world.patient.pseudonym} bmi={world.patient.bmi:.1f}"
+            f"READY {listen} cell={cell} patient={world_.patient.pseudonym} bmi={world_.patient.bmi:.1f}"
             + (" tls=mtls+acl" if tls_settings is not None else "") + real + ids,
             flush=True,
         )
