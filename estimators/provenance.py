@@ -7,11 +7,12 @@ card whether a nested report was made with the same settings as a training repor
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata as md
 import platform
 from pathlib import Path
 from typing import Any
+
+from auscultate.logs.provenance import sha256_file
 
 __all__ = ["PACKAGES", "SETTINGS", "data_hashes", "matches", "package_versions", "sha256_file"]
 
@@ -30,15 +31,6 @@ LABEL_FILES = (
 SETTINGS = ("seed", "n_augment", "windows", "budget", "data_hashes")
 """Keys that must be equal in the nested report and the training report for the model card to show the
 nested figures beside the training report's (:func:`matches`)."""
-
-
-def sha256_file(path: Path) -> str:
-    """The sha256 hex digest of a file, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def data_hashes(data_root: Path) -> dict[str, str]:

@@ -25,6 +25,7 @@ from auscultate.adapters.contracts import (
 )
 from auscultate.logs import messages as m
 from auscultate.logs.codec import Event
+from auscultate.planning.policy import EndReason, RegionEnd, Selection
 from auscultate.planning.types import CandidateSet, Region, landmarks_for
 
 HOME: m.Pose7 = (0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 1.0)
@@ -207,24 +208,6 @@ def fake_prior(landmarks_xy: dict[str, np.ndarray], names: Sequence[str], decay_
     return FakePrior(np.stack([landmarks_xy[n] for n in names]))
 
 
-@dataclass(frozen=True)
-class Sel:
-    region: str
-    index: int
-    acquisition: str
-    value: float
-    theta: tuple[float, float, float]
-
-
-@dataclass(frozen=True)
-class End:
-    region: str
-    reason: str
-    best_index: int | None
-    best_quality: float | None
-    attempts: int
-
-
 class GreedyPolicy:
     """Tries region points in order of prior value; ends a region at the threshold or budget."""
 
@@ -238,7 +221,7 @@ class GreedyPolicy:
         self.obs: dict[int, float] = {}
         self.count = 0
 
-    def next(self) -> Sel | None:
+    def next(self) -> Selection | None:
         if self.r >= len(self.regions):
             return None
         reg = self.regions[self.r]
@@ -246,19 +229,19 @@ class GreedyPolicy:
         for j in np.argsort(-vals, kind="stable"):
             i = int(reg.indices[j])
             if i not in self.tried:
-                return Sel(reg.name, i, "prior", float(vals[j]), (0.0, 0.0, 1.0))
+                return Selection(reg.name, i, "prior", float(vals[j]), (0.0, 0.0, 1.0))
         return None
 
-    def _end(self, reason: str) -> list[End]:
+    def _end(self, reason: EndReason) -> list[RegionEnd]:
         reg = self.regions[self.r]
         mine = {i: q for i, q in self.obs.items() if i in set(reg.indices.tolist())}
         best = max(mine, key=lambda i: mine[i]) if mine else None
         self.r += 1
         n = self.count
         self.count = 0
-        return [End(reg.name, reason, best, mine.get(best) if best is not None else None, n)]
+        return [RegionEnd(reg.name, reason, best, mine.get(best) if best is not None else None, n)]
 
-    def observe(self, sel: Sel, quality: float) -> list[End]:
+    def observe(self, sel: Selection, quality: float) -> list[RegionEnd]:
         self.tried.append(sel.index)
         self.obs[sel.index] = quality
         self.count += 1
@@ -268,7 +251,7 @@ class GreedyPolicy:
             return self._end("budget")
         return []
 
-    def skip(self, sel: Sel, reason: str) -> list[End]:
+    def skip(self, sel: Selection, reason: str) -> list[RegionEnd]:
         self.tried.append(sel.index)
         self.count += 1
         return self._end("budget") if self.count >= self.n_max else []

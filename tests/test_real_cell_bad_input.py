@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from auscultate.adapters.contracts import DeviceNotConnected, SimClock
+from tests.cli_inproc import main_inproc as _main
 from tests.test_audio import SINK, _need, _start_server
 from tests.ur_fake import FakeUR, fake_interfaces
 
@@ -83,22 +84,6 @@ def test_a_robot_in_a_protective_stop_is_not_served(tmp_path):
         session.close()
 
 
-def _main(*args: str) -> subprocess.CompletedProcess[str]:
-    """``auscultate ARGS`` in this process (a subprocess costs seconds of imports)."""
-    import contextlib
-    import io
-
-    from auscultate import cli
-
-    out, err = io.StringIO(), io.StringIO()
-    argv = sys.argv
-    sys.argv = ["auscultate", *args]
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.raises(SystemExit) as e:
-            cli.main()
-    finally:
-        sys.argv = argv
-    return subprocess.CompletedProcess(args, int(e.value.code or 0), out.getvalue(), err.getvalue())
 
 
 def test_per_device_options_name_drivers_without_a_file_and_their_mistakes_are_one_line():

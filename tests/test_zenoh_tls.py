@@ -48,6 +48,7 @@ from auscultate.logs import messages as m
 from auscultate.logs.codec import decode_wire, encode_wire
 from auscultate.logs.mcap_log import read_log
 from auscultate.statemachine.state import fold
+from tests.cli_inproc import main_inproc as _main
 
 pytestmark = pytest.mark.skipif(
     shutil.which("openssl") is None, reason="the openssl CLI is needed to make test certificates"
@@ -89,23 +90,6 @@ def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
     return subprocess.run([*CLI, *args], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=timeout)
 
 
-def _main(*args: str) -> subprocess.CompletedProcess[str]:
-    """``auscultate ARGS`` through the console script's ``main()`` in this process (a subprocess costs
-    seconds of imports); an exception that escapes ``main()`` fails the test."""
-    import contextlib
-    import io
-
-    from auscultate import cli
-
-    out, err = io.StringIO(), io.StringIO()
-    argv = sys.argv
-    sys.argv = ["auscultate", *args]
-    try:
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.raises(SystemExit) as e:
-            cli.main()
-    finally:
-        sys.argv = argv
-    return subprocess.CompletedProcess(args, int(e.value.code or 0), out.getvalue(), err.getvalue())
 
 
 def _one_line_error(r: subprocess.CompletedProcess[str], *words: str) -> None:
