@@ -159,9 +159,19 @@ def definition() -> dict[str, Any]:
 
 def mermaid() -> str:
     """The machine as a Mermaid ``stateDiagram-v2``, drawn by ``transitions``' mermaid engine from the
-    same table (in the README and in each log's metadata)."""
+    same table (in the README and in each log's metadata), without the engine's styling lines."""
     from transitions.extensions import GraphMachine
 
     # the engine writes the title line verbatim between the front-matter fences
     g = GraphMachine(**_machine_args(), graph_engine="mermaid", title="title: auscultate exam machine")
-    return str(g.get_graph().draw(None))
+    lines = str(g.get_graph().draw(None)).splitlines()
+    return "\n".join(ln for ln in lines if ln.strip() and not _styling(ln.strip()))
+
+
+def _styling(line: str) -> bool:
+    """A line of the mermaid engine's that only styles (``classDef``, ``Class``) or names a state as
+    itself (``state "Scan" as Scan``, which Mermaid infers from the edges)."""
+    if line.startswith(("classDef ", "Class ")):
+        return True
+    parts = line.split()
+    return len(parts) == 4 and parts[0] == "state" and parts[1] == f'"{parts[3]}"' and parts[2] == "as"
