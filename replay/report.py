@@ -23,9 +23,10 @@ What it shows:
   its cause: the event named by its ``cause`` field where the log has one, else the last input (or
   request) before it, said as such.
 
-The force held is the magnitude of the measured force along the press direction in the arm states
-logged between the press's end and the retract (the exam's contact-stream checks; the force-history
-stream, where a log has one, is not read yet).
+The force held is the recording's force history (``arm.wrench_history`` of the ``record`` phase: the
+minimum, mean and maximum of ``|F|`` over every sample the exam received while listening); a log written
+before the force history has only the arm states logged between the press's end and the retract, and
+there it is the force along the press direction in those.
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ class Attempt:
     press_force_n: float | None = None
     press_reason: str = ""
     held_n: list[float] = field(default_factory=list)  # force along the press direction while recording
+    held_history: tuple[float, float, float, int] | None = None  # (min, mean, max, samples) of |F| while recording
     audio: m.Audio | None = None
     skipped: str = ""
     direction: tuple[float, float, float] | None = None
@@ -77,10 +79,17 @@ class Attempt:
     @property
     def held(self) -> tuple[float, float, float] | None:
         """``(min, mean, max)`` of the force held while recording (N), or None without samples."""
+        if self.held_history is not None:
+            return self.held_history[:3]
         if not self.held_n:
             return None
         a = np.asarray(self.held_n, dtype=np.float64)
         return float(a.min()), float(a.mean()), float(a.max())
+
+    @property
+    def held_samples(self) -> int:
+        """How many force samples :attr:`held` is made of."""
+        return self.held_history[3] if self.held_history is not None else len(self.held_n)
 
 
 @dataclass
@@ -271,6 +280,11 @@ def build_report(events: list[Event], metadata: dict[str, dict[str, str]], log: 
             dv = np.asarray(cur.direction if cur.direction is not None else (0.0, 0.0, 0.0), dtype=np.float64)
             nd = float(np.linalg.norm(dv))
             cur.held_n.append(abs(float(fv @ dv)) / nd if nd > 0 else float(np.linalg.norm(fv)))
+        elif isinstance(p, m.WrenchHistory) and cur is not None and p.phase == "record" and p.n.size:
+            w = p.n.astype(np.float64)
+            fm = p.force_mean.astype(np.float64)
+            mean = float((fm * w).sum() / w.sum()) if w.sum() > 0 else float(fm.mean())
+            cur.held_history = (float(p.force_min.min()), mean, float(p.force_max.max()), int(p.samples))
         elif isinstance(p, m.Audio) and cur is not None:
             cur.audio = p
         elif isinstance(p, m.QualityEstimated):
@@ -679,7 +693,7 @@ def render_html(rep: SessionReport) -> str:
             dur = len(x) / sr if sr > 0 else 0.0
             px, psr = playback(x, sr)
             held = best.held
-            held_s = "-" if held is None else f"{held[1]:.1f} N (range {held[0]:.1f}-{held[2]:.1f} N, {len(best.held_n)} samples)"
+            held_s = "-" if held is None else f"{held[1]:.1f} N (range {held[0]:.1f}-{held[2]:.1f} N, {best.held_samples} samples)"
             o.append(f"<p>best recording: attempt {best.attempt}, quality <b class=\"q\">{_f(best.quality)}</b>"
                      + (f" [{_e(', '.join(best.flags))}]" if best.flags else "")
                      + f", force held {_e(held_s)}, press reached {_f(best.press_force_n, '{:.1f} N')}; "

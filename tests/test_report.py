@@ -100,6 +100,8 @@ def test_report_of_a_done_exam_holds_every_region_attempt_and_best_recording(tmp
         for a in r.attempts:  # the press reached ~7 N and that force was held while recording
             assert a.press_force_n == pytest.approx(7.0, abs=0.5) and a.held is not None
             assert a.held[1] == pytest.approx(a.press_force_n, abs=0.5) and a.xy is not None
+            # from the recording's force history: 50 Hz of the 3 s hold, not the two arm states around it
+            assert a.held_history is not None and a.held_samples >= 100 and a.held[0] <= a.held[1] <= a.held[2]
     assert rep.incidents == []
     assert any("registration of the front: accept" in what for *_, what in rep.operator)
 
