@@ -362,7 +362,7 @@ def cell_from_flags(arm: str | None, camera: str | None, stethoscope: str | None
     """The cell of ``auscultate devices --arm sim|ur:HOST --camera sim|realsense[:SERIAL]|realsense-software
     --stethoscope sim|audio[:NAME]|audio-loopback`` (a device not named is simulated; defaults otherwise)."""
     def split(flag: str, v: str, allowed: tuple[str, ...]) -> tuple[str, str]:
-        drv, _, arg = v.strip().partition(":")
+        drv, _, arg = v.strip().partition(":")  # not a phase: DRIVER:ADDRESS
         if drv not in allowed:
             raise CellFileError(f"--{flag} {v!r}: {drv!r} is not a driver; use {' | '.join(allowed)}")
         return drv, arg.strip()

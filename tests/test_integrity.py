@@ -20,6 +20,7 @@ from auscultate.logs.mcap_log import LogError, ReadReport, SessionLog, read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE = ROOT / "tests" / "fixtures" / "heart-ro-s2" / "session.mcap"
+LEGACY = ROOT / "tests" / "fixtures" / "legacy" / "session.mcap"  # written before the audit chain
 META = {"exam": {"session_id": "s", "seed": "1"}, "protocol": {"config": "{}"}}
 
 
@@ -181,12 +182,14 @@ def test_an_edited_byte_is_found_by_the_chain(tmp_path):
 
 
 def test_logs_written_before_the_chain_still_read_and_say_so():
-    rep = ReadReport(FIXTURE)
-    ev = read_log(FIXTURE, rep)
-    assert len(ev) > 100 and not rep.damage and not rep.note
+    rep = ReadReport(LEGACY)
+    ev = read_log(LEGACY, rep)
+    assert len(ev) > 30 and not rep.damage and not rep.note
     assert rep.chain_status == "none" and rep.chain == "no chain: written before tamper evidence"
-    r = cli("info", "--verify", str(FIXTURE))
+    r = cli("info", "--verify", str(LEGACY))
     assert r.returncode == 1 and "no chain: written before tamper evidence" in r.stdout
+    r = cli("info", "--verify", str(FIXTURE))  # the fixtures are written with the chain
+    assert r.returncode == 0 and r.stdout.startswith("intact:"), r.stdout + r.stderr
 
 
 def test_the_audit_chain_is_no_event(tmp_path):

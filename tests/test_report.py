@@ -28,6 +28,7 @@ from tests.fakes import ScriptedOperator, SimClock, fake_components, fake_device
 ROOT = Path(__file__).resolve().parents[1]
 DONE = ROOT / "tests" / "fixtures" / "heart-bo-s1" / "session.mcap"  # a simulated exam, 3 s at 2 kHz
 ABORTED = ROOT / "tests" / "fixtures" / "heart-abort-s3" / "session.mcap"  # operator abort in Record
+LEGACY = ROOT / "tests" / "fixtures" / "legacy" / "session.mcap"  # the same abort, written before the audit-grade record
 CHROMIUM = Path("/usr/bin/chromium")
 SHORT = ExamConfig(phases=("front:heart", "back:lung"), bo=BOConfig(n_max=2),
                    recording=RecordingConfig(seconds=3.0, sample_rate=2000))
@@ -261,7 +262,7 @@ def test_a_logged_cause_is_named_instead_of_the_last_input() -> None:
 
     from auscultate.replay.report import _cause_of
 
-    events = read_log(ABORTED)
+    events = read_log(LEGACY)  # written before events carried their cause
     by_seq = {e.seq: e for e in events}
     last = len(events) - 1
     assert events[last].type == "exam.aborted"
@@ -269,6 +270,12 @@ def test_a_logged_cause_is_named_instead_of_the_last_input() -> None:
     assert guessed.startswith("last input before it: seq 38 arm.move_result")  # the home's reply, a guess
     linked = SimpleNamespace(cause=30, payload=events[last].payload, seq=events[last].seq)
     assert _cause_of(linked, events, last, by_seq).startswith("caused by seq 30 operator.abort(")  # type: ignore[arg-type]
+    events = read_log(ABORTED)  # written with causes: the abort names the operator's abort it follows from
+    by_seq = {e.seq: e for e in events}
+    last = len(events) - 1
+    assert events[last].type == "exam.aborted" and events[last].cause is not None
+    assert by_seq[events[last].cause].type == "operator.abort"
+    assert _cause_of(events[last], events, last, by_seq).startswith(f"caused by seq {events[last].cause} operator.abort(")
 
 
 def test_the_date_is_the_logged_utc_start_where_the_log_has_one() -> None:
@@ -277,5 +284,7 @@ def test_the_date_is_the_logged_utc_start_where_the_log_has_one() -> None:
     rep = build_report(events, meta, DONE)
     assert (rep.date, rep.date_source) == ("2026-12-18T09:30:00Z", "logged start (UTC)")
     assert "2026-12-18T09:30:00Z" in render_html(rep)
-    old = build_report(events, read_metadata(DONE), DONE)  # written before start times were logged
+    logged = build_report(events, read_metadata(DONE), DONE)  # the fixture's own logged start
+    assert logged.date == read_metadata(DONE)["session"]["start_utc"] and logged.date_source == "logged start (UTC)"
+    old = build_report(read_log(LEGACY), read_metadata(LEGACY), LEGACY)  # written before start times were logged
     assert old.date.endswith("Z") and "holds no start time" in old.date_source

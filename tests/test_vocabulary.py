@@ -61,6 +61,8 @@ def test_side_and_structure_are_defined_once():
 
 
 def test_phase_text_is_parsed_only_by_phase():
-    split = re.compile(r"""\.(split|partition)\(\s*":"\s*\)""")
+    """No ``.split(":")`` / ``.partition(":")`` outside ``Phase``, except on a line that says what else it
+    parses (``# not a phase: ...``, e.g. a ``DRIVER:ADDRESS`` option)."""
+    split = re.compile(r"""\.(split|partition)\(\s*":"\s*\)(?!.*# not a phase: \S)""")
     found = [f"{p.relative_to(ROOT)}" for p in SOURCES if split.search(p.read_text())]
     assert not found, f"phase text parsed by hand: {found}"

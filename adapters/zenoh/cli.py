@@ -199,7 +199,7 @@ def devices_command(
         from auscultate.adapters.realcell import build_devices
 
         try:
-            arm, camera, stethoscope = build_devices(cellf, devices, world=world)
+            arm, camera, stethoscope = build_devices(cellf, devices, world=world_)
         except CellFileError as e:
             raise DevicesCommandError(str(e)) from None
     try:
