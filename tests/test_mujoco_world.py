@@ -26,6 +26,7 @@ from hypothesis import strategies as st  # noqa: E402
 from auscultate.adapters.contracts import SimClock  # noqa: E402
 from auscultate.adapters.factory import make_devices  # noqa: E402
 from auscultate.adapters.sim import make_sim_devices  # noqa: E402
+from auscultate.adapters.sim.mujoco_arm import chain_fk_jac  # noqa: E402
 from auscultate.adapters.sim.mujoco_world import MujocoWorld  # noqa: E402
 from auscultate.logs import messages as m  # noqa: E402
 from auscultate.planning.motion import approach_pose  # noqa: E402
@@ -65,6 +66,14 @@ def test_model_kinematics_are_the_planners(cell: Any) -> None:
         t = w.kin.fk(q)
         assert np.allclose(d.site_xpos[w.site_tip], t[:3, 3], atol=1e-9)
         assert np.allclose(d.site_xmat[w.site_tip].reshape(3, 3), t[:3, :3], atol=1e-9)
+        # the moves' batched chain (their reference) is MuJoCo's: position, rotation, Jacobian
+        jp, jr = np.zeros((3, 6)), np.zeros((3, 6))
+        mujoco.mj_comPos(w.model, d)
+        mujoco.mj_jacSite(w.model, d, jp, jr, w.site_tip)
+        bp, br, bjp, bjr = chain_fk_jac(q[None], w.kin.tool_length_m)
+        assert np.allclose(bp[0], d.site_xpos[w.site_tip], atol=1e-12)
+        assert np.allclose(br[0], d.site_xmat[w.site_tip].reshape(3, 3), atol=1e-12)
+        assert np.allclose(bjp[0], jp, atol=1e-12) and np.allclose(bjr[0], jr, atol=1e-12)
     masses = [w.model.body(f"link{i}").mass[0] for i in range(1, 7)]
     assert np.allclose(masses, (3.761, 8.058, 2.846, 1.37, 1.3, 0.365))
     assert np.allclose(w.model.actuator_ctrlrange[:, 1], (150, 150, 150, 28, 28, 28))

@@ -7,7 +7,9 @@ update per step), with the arm's joint torques clamped to the UR5e's limits:
   :class:`~auscultate.adapters.sim.arm.SimArm` (IK along the line, configuration flips, collision
   with the patient: same faults, arm unmoved), then the straight Cartesian line at constant speed in
   ``T = max(d / v_max, angle / w_max)``: a reference configuration follows the line by damped
-  least-squares differential IK on MuJoCo's Jacobian, and a computed-torque joint controller tracks it
+  least-squares differential IK on the chain's Jacobian (computed for the whole line before moving: it
+  depends on the plan only; :func:`chain_fk_jac` is the MJCF's chain, equal to MuJoCo's ``mj_jacSite``),
+  and a computed-torque joint controller tracks it
   (``tau = M (Kp e + Kd e') + qfrc_bias``, ``Kp = 2500 s^-2``, ``Kd = 100 s^-1``; mass matrix and
   gravity/Coriolis from MuJoCo). ``home`` interpolates the joints to ``HOME_JOINTS`` in the same time
   as ``SimArm.home``.
@@ -46,7 +48,13 @@ from auscultate.adapters.sim.arm import (
     SimArm,
     _decimate,
 )
-from auscultate.adapters.sim.mujoco_world import TIMESTEP_S, TORQUE_LIMITS_NM, MujocoWorld
+from auscultate.adapters.sim.mujoco_world import (
+    CHEST_PIECE_KG,
+    SENSOR_SIGN,
+    TIMESTEP_S,
+    TORQUE_LIMITS_NM,
+    MujocoWorld,
+)
 from auscultate.logs.messages import (
     ArmState,
     HomeRequest,
@@ -95,6 +103,56 @@ def _rot_err(r_ref: np.ndarray, r: np.ndarray) -> np.ndarray:
     return v
 
 
+def _pose7(p: np.ndarray, r: np.ndarray) -> Pose7:
+    """``pose_from_matrix`` of a position and rotation matrix (quaternion with qw >= 0), by MuJoCo."""
+    import mujoco
+
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r).ravel())
+    if q[0] < 0:
+        q = -q
+    return (float(p[0]), float(p[1]), float(p[2]), float(q[1]), float(q[2]), float(q[3]), float(q[0]))
+
+
+def chain_fk_jac(q: np.ndarray, tool_length_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The cell's kinematic chain for a batch of configurations ``q`` (n, 6), in numpy: the tool point's
+    position (n, 3) and rotation (n, 3, 3), and its Jacobian (n, 3, 6) linear and (n, 3, 6) angular.
+
+    The same chain as the MJCF (one body per DH row at the previous row's ``(a, 0, d)``, turned by the
+    previous ``alpha`` about x, hinge about its z; the tip ``tool_length_m`` along the flange's z), so it
+    equals MuJoCo's ``site_xpos`` / ``mj_jacSite`` of the tip to rounding (tested)."""
+    from auscultate.planning.kinematics import DH_A, DH_ALPHA, DH_D
+
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
+    n = len(q)
+    x = np.zeros((n, 3))
+    y = np.zeros((n, 3))
+    z = np.zeros((n, 3))
+    x[:, 0] = 1.0
+    y[:, 1] = 1.0
+    z[:, 2] = 1.0
+    o = np.zeros((n, 3))
+    axes = np.empty((n, 6, 3))
+    origins = np.empty((n, 6, 3))
+    a_p = d_p = al_p = 0.0
+    for i in range(7):
+        o = o + a_p * x + d_p * z
+        ca, sa = math.cos(al_p), math.sin(al_p)
+        y, z = ca * y + sa * z, -sa * y + ca * z
+        if i == 6:
+            break
+        axes[:, i] = z
+        origins[:, i] = o
+        c, s_ = np.cos(q[:, i])[:, None], np.sin(q[:, i])[:, None]
+        x, y = c * x + s_ * y, -s_ * x + c * y
+        a_p, d_p, al_p = DH_A[i], DH_D[i], DH_ALPHA[i]
+    p = o + tool_length_m * z
+    r = np.stack([x, y, z], axis=2)
+    jp = np.cross(axes, p[:, None, :] - origins).transpose(0, 2, 1)
+    jr = axes.transpose(0, 2, 1)
+    return p, r, jp, jr
+
+
 class PressTelemetry:
     """What the last press did beyond its reply (for ``bench press``): full-rate trace, slip, torques."""
 
@@ -112,13 +170,11 @@ class MujocoArm(SimArm):
     def __init__(
         self, world: MujocoWorld, params: ImpedanceParams | None = None, device_id: str = "mujoco-ur5e"
     ) -> None:
-        import mujoco
 
         super().__init__(world, params, device_id)
         if abs(self.params.control_hz - 1.0 / TIMESTEP_S) > 1e-6:
             raise ValueError(f"the MuJoCo cell controls at {1 / TIMESTEP_S:.0f} Hz (its time step)")
         self.mw = world
-        self._ref = mujoco.MjData(world.model)
         self._jp = np.zeros((3, world.model.nv))
         self._jr = np.zeros((3, world.model.nv))
         self._mv = np.zeros(world.model.nv)
@@ -129,6 +185,7 @@ class MujocoArm(SimArm):
         #: the joint waypoints of the line the planner checked last, with their fractions of the line
         self._plan: list[tuple[float, np.ndarray]] | None = None
         self._pending: list[ArmState] = []
+        self._tau = np.empty(world.model.nv)
 
     # ---------------------------------------------------------------------------------- physics
     def _tip(self, data: object) -> tuple[np.ndarray, np.ndarray]:
@@ -142,17 +199,21 @@ class MujocoArm(SimArm):
         mujoco.mj_jacSite(self.mw.model, data, self._jp, self._jr, self.mw.site_tip)
         return self._jp.copy(), self._jr.copy()
 
-    def _apply(self, tau: np.ndarray) -> None:
+    def _apply(self, tau: np.ndarray, ci: int | None = None) -> None:
+        """One control update and one MuJoCo step (``ci``: the tissue contact's index, if just looked up)."""
         import mujoco
 
-        d = self.mw.data
-        t = np.clip(tau, -TAU_MAX, TAU_MAX)
-        self.tau_frac_max = max(self.tau_frac_max, float(np.max(np.abs(t) / TAU_MAX)))
+        w = self.mw
+        d = w.data
+        t = np.minimum(np.maximum(tau, -TAU_MAX, out=self._tau), TAU_MAX, out=self._tau)
+        frac = float(np.max(np.abs(t) / TAU_MAX))
+        if frac > self.tau_frac_max:
+            self.tau_frac_max = frac
         d.ctrl[:] = t
-        self.mw.place_patch()
-        self.mw.tune_tissue(self._inv_mass)
-        mujoco.mj_step(self.mw.model, d)
-        self.mw.physics_steps += 1
+        w.place_patch()
+        w.tune_tissue(self._inv_mass, ci)
+        mujoco.mj_step(w.model, d)
+        w.physics_steps += 1
 
     def _joint_torque(self, q_ref: np.ndarray, qd_ref: np.ndarray) -> np.ndarray:
         import mujoco
@@ -190,21 +251,22 @@ class MujocoArm(SimArm):
 
     def _track_line(self, target: Pose7, duration: float, emit: bool = True) -> None:
         """Constant-speed Cartesian line from the arm's pose to ``target`` in ``duration``, along the joint
-        waypoints the planner just checked (``self._plan``)."""
+        waypoints the planner just checked (``self._plan``).
+
+        The reference depends on the plan and the line only (not on the arm's state), so it is computed
+        for every step at once (:func:`chain_fk_jac`, the MJCF's own chain); the loop is the 500 Hz
+        joint controller on MuJoCo's state."""
         import mujoco
+        from scipy.spatial.transform import Rotation
 
         w = self.mw
         m = w.model
-        ref = self._ref
-        ref.qpos[:] = w.data.qpos
-        mujoco.mj_kinematics(m, ref)
-        mujoco.mj_comPos(m, ref)
-        start = pose_from_matrix(self._pose_mat(ref))
+        d = w.data
+        p0, r0 = chain_fk_jac(d.qpos[None], w.kin.tool_length_m)[:2]
+        start = _pose7(p0[0], r0[0])
         n = max(1, int(round(duration / TIMESTEP_S)))
         fr = np.arange(1, n + 1) / n
         poses = np.asarray(interpolate_pose(start, target, fr), dtype=np.float64)
-        from scipy.spatial.transform import Rotation
-
         rots = Rotation.from_quat(poses[:, 3:]).as_matrix()
         s_m = matrix_from_pose(start)
         t_m = matrix_from_pose(target)
@@ -214,32 +276,31 @@ class MujocoArm(SimArm):
         t0 = w.clock.now_ns()
         stream_every = max(1, int(round(1.0 / (TIMESTEP_S * STREAM_HZ))))
         states: list[ArmState] = []
-        plan = getattr(self, "_plan", None) or [(0.0, ref.qpos.copy()), (1.0, ref.qpos.copy())]
+        plan = getattr(self, "_plan", None) or [(0.0, d.qpos.copy()), (1.0, d.qpos.copy())]
         pf = np.array([f for f, _ in plan])
         pq = np.array([q for _, q in plan])
-        pq[0] = w.data.qpos  # the line starts where the arm is
+        pq[0] = d.qpos  # the line starts where the arm is
         self._plan = None
-        reg = 1e-6 * np.eye(m.nv)
-        e = np.empty(6)
-        q_prev = pq[0].copy()
+        # the planner's waypoints, interpolated, then one Newton step onto the straight line
+        k = np.minimum(np.searchsorted(pf, fr, side="right") - 1, len(pf) - 2)
+        u = np.clip((fr - pf[k]) / np.maximum(pf[k + 1] - pf[k], 1e-12), 0.0, 1.0)
+        q_lin = pq[k] + u[:, None] * (pq[k + 1] - pq[k])
+        p, r, jp, jr = chain_fk_jac(q_lin, w.kin.tool_length_m)
+        e = np.concatenate([poses[:, :3] - p, Rotation.from_matrix(rots @ r.transpose(0, 2, 1)).as_rotvec()], axis=1)
+        j = np.concatenate([jp, jr], axis=1)
+        jt = j.transpose(0, 2, 1)
+        a_m = jt @ j + 1e-6 * np.eye(m.nv)
+        q_ref = q_lin + np.linalg.solve(a_m, (jt @ e[:, :, None]))[:, :, 0]
+        qd_ref = np.empty_like(q_ref)
+        qd_ref[1:] = (q_ref[1:] - q_ref[:-1]) / TIMESTEP_S
+        qd_ref[0] = np.linalg.solve(a_m[0], jt[0] @ vel)
+        qpos, qvel, bias, mv = d.qpos, d.qvel, d.qfrc_bias, self._mv
+        callbacks = emit and bool(self._callbacks)
         for i in range(n):
-            # the planner's waypoints, interpolated, then one Newton step onto the straight line
-            f = fr[i]
-            k = min(int(np.searchsorted(pf, f, side="right")) - 1, len(pf) - 2)
-            u = (f - pf[k]) / max(pf[k + 1] - pf[k], 1e-12)
-            q_lin = pq[k] + min(max(u, 0.0), 1.0) * (pq[k + 1] - pq[k])
-            ref.qpos[:] = q_lin
-            mujoco.mj_kinematics(m, ref)
-            p, r = self._tip(ref)
-            e[:3] = poses[i, :3] - p
-            e[3:] = _rot_err(rots[i], r)
-            jp, jr = self._jac(ref)
-            j = np.vstack([jp, jr])
-            q_ref = q_lin + np.linalg.solve(j.T @ j + reg, j.T @ e)
-            qd = (q_ref - q_prev) / TIMESTEP_S if i > 0 else np.linalg.solve(j.T @ j + reg, j.T @ vel)
-            q_prev = q_ref
-            self._apply(self._joint_torque(q_ref, qd))
-            if emit and self._callbacks and i % stream_every == stream_every - 1:
+            acc = KP * (q_ref[i] - qpos) + KD * (qd_ref[i] - qvel)
+            mujoco.mj_mulM(m, d, mv, acc)
+            self._apply(mv + bias)
+            if callbacks and i % stream_every == stream_every - 1:
                 states.append(self._live_state(t0 + int(round((i + 1) * TIMESTEP_S * 1e9))))
         self._emit_all(states)
 
@@ -271,7 +332,7 @@ class MujocoArm(SimArm):
         touching = w.tissue_contact() >= 0
         return ArmState(
             joints=tuple(float(q) for q in w.data.qpos),
-            pose=pose_from_matrix(self._pose_mat(w.data)),
+            pose=_pose7(w.data.site_xpos[w.site_tip], w.data.site_xmat[w.site_tip]),
             wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
             in_contact=touching,
             t_ns=int(t_ns),
@@ -474,40 +535,61 @@ class MujocoArm(SimArm):
         self.tau_frac_max = 0.0
         t = 0.0
         x = 0.0
+        # views of MuJoCo's state (its buffers are fixed for the life of the MjData) and work buffers
+        site = w.site_tip
+        tip_p = dat.site_xpos[site]
+        tip_r = dat.site_xmat[site].reshape(3, 3)
+        ft_r = dat.site_xmat[w.site_ft].reshape(3, 3)
+        ft_f = dat.sensordata[w.sensor_adr : w.sensor_adr + 3]
+        qvel, bias = dat.qvel, dat.qfrc_bias
+        g_cp = -CHEST_PIECE_KG * m.opt.gravity
+        jp = np.zeros((3, m.nv))
+        jr = np.zeros((3, m.nv))
+        rr = np.empty((3, 3))
+        rr_flat = rr.reshape(9)
+        q4 = np.empty(4)
+        v3 = np.empty(3)
+        ci = w.tissue_contact()
         for i in range(n_max):
             t = (i + 1) * dt
             vd_cmd = max(-speed, min(speed, pr.force_gain * (f_target - ff))) if regulate else speed
             vd = vd_prev + max(-REF_ACCEL * dt, min(REF_ACCEL * dt, vd_cmd - vd_prev))
             vd_prev = vd
             xd += vd * dt
-            p, r = self._tip(dat)
-            jp, jr = self._jac(dat)
-            v = jp @ dat.qvel
-            om = jr @ dat.qvel
-            e = (p_start + xd * d) - p
+            mujoco.mj_jacSite(m, dat, jp, jr, site)
+            v = jp @ qvel
+            om = jr @ qvel
+            e = (p_start + xd * d) - tip_p
             en = float(e @ d)
             et = e - en * d
             vn = float(v @ d)
             vt = v - vn * d
-            force = k_n * en * d + K_LATERAL * et + d_n * (vd - vn) * d - d_t * vt
-            torque = K_ROT * _rot_err(r0, r) - D_ROT * om
-            self._apply(jp.T @ force + jr.T @ torque + dat.qfrc_bias)
-            x = float((dat.site_xpos[w.site_tip] - p0) @ d)
-            f_skin = w.sensor_force()
-            f_true = float(-f_skin @ d)
+            force = (k_n * en + d_n * (vd - vn)) * d + K_LATERAL * et - d_t * vt
+            # orientation error: the rotation vector of r0 r^T (as _rot_err), in preallocated buffers
+            np.matmul(r0, tip_r.T, out=rr)
+            mujoco.mju_mat2Quat(q4, rr_flat)
+            if q4[0] < 0:
+                np.negative(q4, out=q4)
+            mujoco.mju_quat2Vel(v3, q4, 1.0)
+            torque = K_ROT * v3 - D_ROT * om
+            self._apply(jp.T @ force + jr.T @ torque + bias, ci)
+            x = float((tip_p - p0) @ d)
+            # the sensor's force on the chest piece along the press line (MujocoWorld.sensor_force)
+            f_true = -float((SENSOR_SIGN * (ft_r @ ft_f) + g_cp) @ d)
             ci = w.tissue_contact()
+            depth = 0.0
             if ci >= 0:
                 touched = True
+                con = dat.contact[ci]
+                depth = max(0.0, -float(con.dist))
+                tel.contact_xyz.append(np.array(con.pos))
             fm = f_true + float(noise[i])
             ff += alpha * (fm - ff)
-            depth = max(0.0, -float(dat.contact[ci].dist)) if ci >= 0 else 0.0
             ts.append(t)
             fs.append(fm)
             ds.append(depth)
             tel.t.append(t)
             tel.force.append(f_true)
-            if ci >= 0:
-                tel.contact_xyz.append(np.array(dat.contact[ci].pos))
             if self._callbacks and i % stream_every == stream_every - 1:
                 states.append(self._live_state(t_ns0 + int(round((i + 1) * dt * 1e9))))
             if ff > f_limit:

@@ -130,20 +130,21 @@ def _side_frame(side: Side) -> np.ndarray:
     return f
 
 
-def _quat_of(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method)."""
-    t = r[0, 0] + r[1, 1] + r[2, 2]
+def _quat_of(r: np.ndarray | list[list[float]]) -> list[float]:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method; rows as a nested list or array)."""
+    r = r.tolist() if isinstance(r, np.ndarray) else r
+    t = r[0][0] + r[1][1] + r[2][2]
     if t > 0:
         s = 2.0 * math.sqrt(t + 1.0)
-        return np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
-    i = int(np.argmax([r[0, 0], r[1, 1], r[2, 2]]))
+        return [0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s]
+    i = max(range(3), key=lambda a: r[a][a])
     j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * math.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-12))
-    q = np.zeros(4)
-    q[0] = (r[k, j] - r[j, k]) / s
+    s = 2.0 * math.sqrt(max(1.0 + r[i][i] - r[j][j] - r[k][k], 1e-12))
+    q = [0.0, 0.0, 0.0, 0.0]
+    q[0] = (r[k][j] - r[j][k]) / s
     q[1 + i] = 0.25 * s
-    q[1 + j] = (r[j, i] + r[i, j]) / s
-    q[1 + k] = (r[k, i] + r[i, k]) / s
+    q[1 + j] = (r[j][i] + r[i][j]) / s
+    q[1 + k] = (r[k][i] + r[i][k]) / s
     return q
 
 
@@ -166,6 +167,12 @@ class Surface:
         self.res = float(xs[1] - xs[0])
         self.h = h
         self.elevation = np.zeros_like(h)
+        self._rows: list[list[float]] = np.asarray(h, dtype=np.float64).tolist()
+        # 1 + the largest slope of the bilinear surface: the vertical gap cz - h(x, y) of a point changes
+        # by at most ``lipschitz`` times the point's displacement
+        gx = np.abs(np.diff(h, axis=1)).max(initial=0.0) / self.res
+        gy = np.abs(np.diff(h, axis=0)).max(initial=0.0) / self.res
+        self.lipschitz = 1.0 + math.hypot(float(gx), float(gy))
 
     def height(self, x: float, y: float) -> tuple[float, float, float]:
         """Bilinear height and its slopes ``(h, dh/dx, dh/dy)`` at side-frame ``(x, y)`` (clamped to the grid)."""
@@ -174,8 +181,9 @@ class Surface:
         v = min(max((y - self.y0) / self.res, 0.0), ny - 1.000001)
         j, i = int(u), int(v)
         fu, fv = u - j, v - i
-        h00, h01 = self.h[i, j], self.h[i, j + 1]
-        h10, h11 = self.h[i + 1, j], self.h[i + 1, j + 1]
+        r0, r1 = self._rows[i], self._rows[i + 1]
+        h00, h01 = r0[j], r0[j + 1]
+        h10, h11 = r1[j], r1[j + 1]
         hh = (1 - fv) * ((1 - fu) * h00 + fu * h01) + fv * ((1 - fu) * h10 + fu * h11)
         dx = ((1 - fv) * (h01 - h00) + fv * (h11 - h10)) / self.res
         dy = ((1 - fu) * (h10 - h00) + fu * (h11 - h01)) / self.res
@@ -308,7 +316,12 @@ class MujocoWorld(SimWorld):
         self.sensor_adr = int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")])
         self.skin_friction = float(skin_friction)
         self._hf_pos = {s: m.geom_pos[g].copy() for s, g in self.geom_skin.items()}
+        self._sw = {s: sf.side_from_world.tolist() for s, sf in surfaces.items()}
+        self._ws = {s: sf.world_from_side.tolist() for s, sf in surfaces.items()}
         self._parked = False
+        self._park_at = (0.0, 0.0, 0.0)
+        self._park_margin = 0.0
+        self._solref = (math.nan, math.nan)
         self.data.qpos[:] = np.array(HOME_JOINTS)
         self._sync_facing()
         self.physics_steps = 0
@@ -331,6 +344,7 @@ class MujocoWorld(SimWorld):
         import mujoco
 
         m = self.model
+        self._park_margin = 0.0
         for side, g in self.geom_skin.items():
             on = side == self.facing
             m.geom_conaffinity[g] = 1 if on else 0
@@ -365,18 +379,28 @@ class MujocoWorld(SimWorld):
         piece's centre (the foot of the centre on the surface, found by two projections); more than
         2 cm off the skin the patch is parked far below the cell."""
         sf = self.surfaces[self.facing]
-        c = self.data.xpos[self.body_cp]
-        sw = sf.side_from_world
-        cx = sw[0, 0] * c[0] + sw[0, 1] * c[1] + sw[0, 2] * c[2] + sw[0, 3]
-        cy = sw[1, 0] * c[0] + sw[1, 1] * c[1] + sw[1, 2] * c[2] + sw[1, 3]
-        cz = sw[2, 0] * c[0] + sw[2, 1] * c[1] + sw[2, 2] * c[2] + sw[2, 3]
+        c0, c1, c2 = self.data.xpos[self.body_cp].tolist()
+        if self._parked and self._park_margin > 0.0:
+            # still parked for certain while the chest piece has moved less than the margin allows
+            # (the same decision as the test below, without the height look-up)
+            r = self._park_at
+            if math.sqrt((c0 - r[0]) ** 2 + (c1 - r[1]) ** 2 + (c2 - r[2]) ** 2) < self._park_margin:
+                return
+        sw = self._sw[self.facing]
+        cx = sw[0][0] * c0 + sw[0][1] * c1 + sw[0][2] * c2 + sw[0][3]
+        cy = sw[1][0] * c0 + sw[1][1] * c1 + sw[1][2] * c2 + sw[1][3]
+        cz = sw[2][0] * c0 + sw[2][1] * c1 + sw[2][2] * c2 + sw[2][3]
         x, y = cx, cy
         h, hx, hy = sf.height(x, y)
-        if cz - h > CHEST_PIECE_R_M + 0.02:
+        gap = cz - h - (CHEST_PIECE_R_M + 0.02)
+        if gap > 0.0:
             if not self._parked:
                 self.data.mocap_pos[self.mocap_patch] = (0.0, 0.0, -50.0)
                 self._parked = True
+            self._park_at = (c0, c1, c2)
+            self._park_margin = gap / sf.lipschitz
             return
+        self._park_margin = 0.0
         for _ in range(2):
             inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
             nx, ny, nz = -hx * inv, -hy * inv, inv
@@ -384,36 +408,46 @@ class MujocoWorld(SimWorld):
             x, y = cx - dist * nx, cy - dist * ny
             h, hx, hy = sf.height(x, y)
         inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
-        n = np.array([-hx * inv, -hy * inv, inv])
-        # patch frame: z along the normal, x the side frame's x made orthogonal to it
-        ex = np.array([1.0 - n[0] * n[0], -n[0] * n[1], -n[0] * n[2]])
-        ex /= math.sqrt(float(ex @ ex))
-        ey = np.array([n[1] * ex[2] - n[2] * ex[1], n[2] * ex[0] - n[0] * ex[2], n[0] * ex[1] - n[1] * ex[0]])
-        rw = sf.world_from_side[:3, :3]
-        r_w = rw @ np.column_stack([ex, ey, n])
-        foot = np.array([x, y, h]) - PATCH_HALF_M * n
-        self.data.mocap_pos[self.mocap_patch] = rw @ foot + sf.world_from_side[:3, 3]
+        n0, n1, n2 = -hx * inv, -hy * inv, inv
+        # patch frame: z along the normal, x the side frame's x made orthogonal to it (plain floats: this
+        # runs every step of a press)
+        e0, e1, e2 = 1.0 - n0 * n0, -n0 * n1, -n0 * n2
+        el = 1.0 / math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+        e0, e1, e2 = e0 * el, e1 * el, e2 * el
+        f0, f1, f2 = n1 * e2 - n2 * e1, n2 * e0 - n0 * e2, n0 * e1 - n1 * e0
+        ws = self._ws[self.facing]
+        cols = ((e0, e1, e2), (f0, f1, f2), (n0, n1, n2))
+        r_w = [[ws[i][0] * c[0] + ws[i][1] * c[1] + ws[i][2] * c[2] for c in cols] for i in range(3)]
+        fx, fy, fz = x - PATCH_HALF_M * n0, y - PATCH_HALF_M * n1, h - PATCH_HALF_M * n2
+        self.data.mocap_pos[self.mocap_patch] = [ws[i][0] * fx + ws[i][1] * fy + ws[i][2] * fz + ws[i][3] for i in range(3)]
         self.data.mocap_quat[self.mocap_patch] = _quat_of(r_w)
         self._parked = False
 
     def tissue_contact(self) -> int:
         """Index of the chest piece-skin contact in ``data.contact``, or -1."""
         d = self.data
-        for i in range(d.ncon):
-            c = d.contact[i]
-            if (c.geom1 == self.geom_cp or c.geom2 == self.geom_cp) and c.efc_address >= 0:
+        if d.ncon == 0:
+            return -1
+        con = d.contact
+        cp = self.geom_cp
+        for i, ((g1, g2), ea) in enumerate(zip(con.geom.tolist(), con.efc_address.tolist(), strict=True)):
+            if (g1 == cp or g2 == cp) and ea >= 0:
                 return i
         return -1
 
-    def tune_tissue(self, inv_mass: float) -> None:
+    def tune_tissue(self, inv_mass: float, ci: int | None = None) -> None:
         """Set the chest piece-skin solref so that the contact's normal force is ``k_t r + c_t r'``:
         ``solref = (-k_t (1 - d) A, -c_t (1 - d) A)``, ``A`` MuJoCo's inverse effective mass of the
-        contact (``efc_diagA``; ``inv_mass`` from the arm's mass matrix before the first touch)."""
+        contact (``efc_diagA``; ``inv_mass`` from the arm's mass matrix before the first touch); ``ci`` the
+        contact's index in ``data.contact`` when the caller just looked it up."""
         d = self.data
-        i = self.tissue_contact()
+        i = self.tissue_contact() if ci is None else ci
         a = float(d.efc_diagA[d.contact[i].efc_address]) if i >= 0 else float(inv_mass)
         k = self.patient.stiffness_n_per_m * (1 - TISSUE_D) * a
         b = self.patient.damping_n_s_per_m * (1 - TISSUE_D) * a
+        if (k, b) == self._solref:
+            return
+        self._solref = (k, b)
         m = self.model
         m.geom_solref[self.geom_patch] = (-k, -b)
         m.geom_solref[self.geom_cp] = (-k, -b)
