@@ -4,8 +4,10 @@ exam that reaches Done and replays identically, and the arm's faults of docs/fau
 ``AUSCULTATE_PRESS_EXAMPLES`` sets how many random presses the property test makes (the suite: 12;
 the issue's 200 with ``AUSCULTATE_PRESS_EXAMPLES=200 ... -o timeout=2400``, 16 minutes on the loaded
 2-core machine).
-The suite runs four of the arm's faults on the MuJoCo cell (an exam of about a minute each);
-``AUSCULTATE_MUJOCO_FAULTS=all`` runs every one of :data:`ARM_FAULTS`.
+The suite runs four of the arm's faults on the MuJoCo cell and two of the faults during the abort
+(:data:`ABORT_SUITE`; a short exam of 2-10 s each); ``AUSCULTATE_MUJOCO_FAULTS=all`` runs every one of
+:data:`ARM_FAULTS` and all fifteen cases of ``tests/test_fault_matrix.py``'s ``ABORT_OUTCOME`` (about
+70 s at load 2).
 """
 
 from __future__ import annotations
@@ -29,12 +31,16 @@ from auscultate.adapters.sim import make_sim_devices  # noqa: E402
 from auscultate.adapters.sim.mujoco_arm import chain_fk_jac  # noqa: E402
 from auscultate.adapters.sim.mujoco_world import MujocoWorld  # noqa: E402
 from auscultate.logs import messages as m  # noqa: E402
+from auscultate.logs.mcap_log import read_log  # noqa: E402
+from auscultate.planning.kinematics import HOME_JOINTS  # noqa: E402
 from auscultate.planning.motion import approach_pose  # noqa: E402
 from auscultate.replay.replayer import format_report, replay_log  # noqa: E402
 from auscultate.statemachine.config import load_config  # noqa: E402
 from auscultate.statemachine.exam import EXIT_ABORTED, EXIT_DONE  # noqa: E402
 from auscultate.statemachine.runner import RunOptions, run_with_devices, session_id_for  # noqa: E402
 from tests.contract_suite import surface_target  # noqa: E402
+from tests.test_abort_faults import _abort_part  # noqa: E402
+from tests.test_fault_matrix import ABORT_OUTCOME  # noqa: E402
 
 F_LIMIT = 15.0
 MAX_TRAVEL = 0.05
@@ -172,13 +178,14 @@ def components() -> Any:
     return comp
 
 
-def _exam(out: Path, faults: tuple[str, ...] = (), seed: int = 3, components: Any = None) -> Any:
+def _exam(out: Path, faults: tuple[str, ...] = (), seed: int = 3, components: Any = None,
+          world_name: str = "mujoco") -> Any:
     cfg = load_config(None, OVERRIDES)
     clock = SimClock()
     devices, world = make_devices("sim", seed=seed, clock=clock, sample_rate=cfg.recording.sample_rate,
-                                  world="mujoco")
+                                  world=world_name)
     assert world is not None
-    opts = RunOptions(seed=seed, out=out, rerun="none", faults=faults, world="mujoco", components=components)
+    opts = RunOptions(seed=seed, out=out, rerun="none", faults=faults, world=world_name, components=components)
     out.mkdir(parents=True)
     res = run_with_devices(cfg, opts, devices, clock, out, session_id_for(seed, cfg), world.patient.pseudonym,
                            world=world)
@@ -223,6 +230,53 @@ def test_arm_fault_on_mujoco(tmp_path: Path, spec: str, code: int, components: A
     assert not world.in_contact and world.tissue_contact() < 0, "the stethoscope must end off the patient"
     if code == EXIT_ABORTED:
         assert res.result.alarm == ""
+
+
+#: the faults during the abort (docs/faults.md, second table) with their documented outcome
+#: ``(stethoscope_off, homed)``, from Record (stethoscope pressed on the patient) and from Plan (off it)
+ABORT_SUITE = (("arm.retract_timeout@Abort:2", "Record"), ("arm.timeout@Abort", "Record"))
+ABORT_CASES = [c for c in sorted(ABORT_OUTCOME) if os.environ.get("AUSCULTATE_MUJOCO_FAULTS") == "all" or c in ABORT_SUITE]
+
+
+def _abort_calls(events: list[Any]) -> list[str]:
+    """What the abort asked of the arm and what failed, in order (from the log read back)."""
+    _, during = _abort_part(events)
+    out = []
+    for p in during:
+        if isinstance(p, (m.StopRequest, m.RetractRequest, m.HomeRequest)):
+            out.append(type(p).__name__)
+        elif isinstance(p, m.DeviceFault):
+            out.append(f"fault:{p.request}:{p.kind}")
+        elif isinstance(p, m.ExamAborted):
+            out.append(f"aborted:{p.stethoscope_off}:{p.homed}:{bool(p.alarm)}")
+    return out
+
+
+@pytest.mark.parametrize("spec,start", ABORT_CASES, ids=[f"{s}-from-{w}" for s, w in ABORT_CASES])
+def test_fault_during_the_abort_on_mujoco(tmp_path: Path, spec: str, start: str, components: Any) -> None:
+    """A second fault hits the abort on the MuJoCo cell: the documented outcome, the MuJoCo contact where
+    the record says the stethoscope is, the same sequence of arm calls and faults as the default world,
+    and an identical replay."""
+    off, homed = ABORT_OUTCOME[(spec, start)]
+    faults = (f"operator.abort@{start}", spec)
+    res, world = _exam(tmp_path / "mujoco", faults=faults, components=components)
+    assert res.result.exit_code == EXIT_ABORTED, res.result.reason
+    events = read_log(res.log_path)
+    rec = events[-1].payload
+    assert isinstance(rec, m.ExamAborted) and (rec.stethoscope_off, rec.homed) == (off, homed), rec
+    limit = load_config(None, OVERRIDES).safety.force_limit_n
+    if off:
+        assert not world.in_contact and world.tissue_contact() < 0 and rec.alarm == ""
+        if homed:
+            np.testing.assert_allclose(world.joints, HOME_JOINTS, atol=2e-3)
+    else:
+        # held where it pressed: MuJoCo still reports the chest piece in the skin, under the force limit
+        assert world.in_contact and world.tissue_contact() >= 0 and 0.0 < world.tissue_force()[0] <= limit
+        assert rec.alarm.startswith("ALARM: the stethoscope may still be on the patient")
+    ref, _ = _exam(tmp_path / "default", faults=faults, components=components, world_name="default")
+    assert _abort_calls(events) == _abort_calls(read_log(ref.log_path))
+    rep = replay_log(res.log_path, components=components)
+    assert rep.identical, format_report(rep)
 
 
 def test_unknown_world_is_a_config_error() -> None:
