@@ -11,7 +11,9 @@ update per step), with the arm's joint torques clamped to the UR5e's limits:
   depends on the plan only; :func:`chain_fk_jac` is the MJCF's chain, equal to MuJoCo's ``mj_jacSite``),
   and a computed-torque joint controller tracks it
   (``tau = M (Kp e + Kd e') + qfrc_bias``, ``Kp = 2500 s^-2``, ``Kd = 100 s^-1``; mass matrix and
-  gravity/Coriolis from MuJoCo). ``home`` interpolates the joints to ``HOME_JOINTS`` in the same time
+  gravity/Coriolis from MuJoCo). A retract whose line turns a wrist faster than ``JOINT_SPEED_MAX``
+  (near its singularity) is slowed until it does not (at most ``RETRACT_SLOWDOWN_MAX`` times), not
+  refused: it is the way off the patient. ``home`` interpolates the joints to ``HOME_JOINTS`` in the same time
   as ``SimArm.home``.
 * **Press**: an operational-space impedance controller at the tool point,
   ``tau = Jp^T F + Jr^T T + qfrc_bias``, with ``F`` a spring-damper to the reference: along the press
@@ -86,6 +88,8 @@ IK_GAIN = 60.0
 TAU_MAX = np.array(TORQUE_LIMITS_NM)
 #: joint speed limit of retracts (rad/s; a move's limit is its w_max)
 JOINT_SPEED_MAX = 1.0
+#: a retract that needs a joint faster than JOINT_SPEED_MAX is slowed down, by at most this factor
+RETRACT_SLOWDOWN_MAX = 10.0
 #: the press reference's acceleration limit (m/s^2): no step in the commanded velocity, so no step in the damping force
 REF_ACCEL = 1.0
 
@@ -412,6 +416,16 @@ class MujocoArm(SimArm):
         first = self._step_f(start, target, fa, fm, pa, mid, qa, depth - 1, where)
         return first + self._step_f(start, target, fm, fb, mid, pb, first[-1][1], depth - 1, where)
 
+    def _min_duration(self, limit: float) -> float:
+        """The shortest time in which the checked line (``self._plan``) keeps every joint within ``limit`` rad/s."""
+        plan = getattr(self, "_plan", None)
+        if not plan:
+            return 0.0
+        f = np.array([a for a, _ in plan])
+        q = np.array([b for _, b in plan])
+        need = np.max(np.abs(np.diff(q, axis=0)), axis=1) / np.maximum(np.diff(f), 1e-12)
+        return float(need.max(initial=0.0)) / limit
+
     def _check_joint_speed(self, duration: float, limit: float) -> None:
         """A line whose joint waypoints need a joint faster than ``limit`` rad/s (a wrist turning over
         near its singularity) is refused as ``unreachable`` before moving: the kinematic arm would follow
@@ -469,8 +483,13 @@ class MujocoArm(SimArm):
         t[:3, 3] = t[:3, 3] + dist * d
         target = pose_from_matrix(t)
         self._plan_line(target)
-        duration = dist / speed
-        self._check_joint_speed(duration, JOINT_SPEED_MAX)
+        # a retract is the way off the patient: where the line turns a wrist fast (near its singularity) it
+        # is slowed until every joint stays within JOINT_SPEED_MAX (up to RETRACT_SLOWDOWN_MAX times its
+        # nominal time), not refused
+        nominal = dist / speed
+        duration = max(nominal, self._min_duration(JOINT_SPEED_MAX))
+        if duration > RETRACT_SLOWDOWN_MAX * nominal:
+            self._check_joint_speed(nominal, JOINT_SPEED_MAX)
         self._track_line(target, duration)
         return self._done(duration)
 
