@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from auscultate.adapters.contracts import DeviceFault
+from auscultate.logs.messages import PressRequest
 
 __all__ = ["arm_fault", "block_means", "positive", "unit"]
 
@@ -41,6 +43,32 @@ def unit(name: str, v: Sequence[float]) -> np.ndarray:
     if abs(n - 1.0) > 0.05:
         raise arm_fault(f"{name} has norm {n:.3f}; give a unit vector", "invalid_request")
     return a / n
+
+
+@dataclass(frozen=True)
+class PressArgs:
+    """A press request's numbers, checked (:func:`press_args`)."""
+
+    direction: np.ndarray  # unit vector
+    speed: float
+    force_target: float
+    force_limit: float
+    max_travel: float
+    hold_s: float
+
+
+def press_args(req: PressRequest) -> PressArgs:
+    """The checked numbers of a press request, the same for every arm: an ``invalid_request`` fault names
+    the first one out of range."""
+    d = unit("direction", req.direction)
+    speed = positive("speed", req.speed, 0.25)
+    f_target = positive("force_target", req.force_target, 100.0)
+    f_limit = positive("force_limit", req.force_limit, 200.0)
+    max_travel = positive("max_travel", req.max_travel, 0.5)
+    hold_s = float(req.hold_s)
+    if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
+        raise arm_fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
+    return PressArgs(d, speed, f_target, f_limit, max_travel, hold_s)
 
 
 def block_means(a: np.ndarray, n: int) -> np.ndarray:

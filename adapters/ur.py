@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from auscultate.adapters.arm_checks import arm_fault, block_means, positive, unit
+from auscultate.adapters.arm_checks import arm_fault, block_means, positive, press_args, unit
 from auscultate.adapters.cellfile import ArmSpec, require
 from auscultate.adapters.contracts import (
     Arm,
@@ -486,14 +486,10 @@ class URArm(Arm):
 
     # ----------------------------------------------------------------------------------- press
     def press(self, req: PressRequest) -> PressResult:
-        d = unit("direction", req.direction)
-        speed = positive("speed", req.speed, 0.25)
-        f_target = positive("force_target", req.force_target, 100.0)
-        f_limit = positive("force_limit", req.force_limit, 200.0)
-        max_travel = positive("max_travel", req.max_travel, 0.5)
-        hold_s = float(req.hold_s)
-        if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
-            raise arm_fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
+        args = press_args(req)
+        d, speed, f_target, f_limit, max_travel, hold_s = (
+            args.direction, args.speed, args.force_target, args.force_limit, args.max_travel, args.hold_s,
+        )
         with self._lock:
             self._check()
             pose0 = np.asarray(self.rcv.getActualTCPPose(), dtype=np.float64)

@@ -330,3 +330,25 @@ def run_fake_exam(cfg: Any = None, seed: int = 3, session_id: str = "fake-exam",
     op.state = lambda: exam.machine.state
     exam.run()
     return events
+
+
+def memoised_registration(comp: Any, memo: dict[tuple[Any, ...], Any] | None = None) -> Any:
+    """``comp`` (the exam's components) with ``register`` answered from ``memo`` for a scan registered
+    before (same points, normals, side, seed and options): the registration is a pure function of the
+    scan, so tests that run many exams on one seeded patient register each scan once."""
+    import hashlib
+
+    real = comp.register
+    memo = {} if memo is None else memo
+
+    def digest(a: Any) -> str:
+        return "none" if a is None else hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+    def register(points: np.ndarray, normals: Any, side: str, seed: int = 0, **kw: Any) -> Any:
+        key = (digest(points), digest(normals), side, seed, tuple(sorted(kw.items())))
+        if key not in memo:
+            memo[key] = real(points, normals, side, seed=seed, **kw)
+        return memo[key]
+
+    comp.register = register
+    return comp

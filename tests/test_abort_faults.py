@@ -10,7 +10,6 @@ scan, 3-4 s per call) is computed once per scan and reused; every other part is 
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,7 @@ from auscultate.statemachine import exam as exam_module
 from auscultate.statemachine.config import load_config
 from auscultate.statemachine.exam import EXIT_ABORTED
 from auscultate.statemachine.runner import RunOptions, run_with_devices, session_id_for
+from tests.fakes import memoised_registration
 
 SEED = 3
 OVERRIDES = ["phases=front:heart", "recording.seconds=3", "recording.sample_rate=2000"]
@@ -37,23 +37,9 @@ ABORT_BOUND_S = 15.0
 _REG: dict[tuple[Any, ...], Any] = {}
 
 
-def _digest(a: Any) -> str:
-    return "none" if a is None else hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
-
-
 @pytest.fixture(scope="module")
 def components() -> Any:
-    comp = exam_module.default_components()
-    real = comp.register
-
-    def register(points: np.ndarray, normals: Any, side: str, seed: int = 0, **kw: Any) -> Any:
-        key = (_digest(points), _digest(normals), side, seed, tuple(sorted(kw.items())))
-        if key not in _REG:
-            _REG[key] = real(points, normals, side, seed=seed, **kw)
-        return _REG[key]
-
-    comp.register = register
-    return comp
+    return memoised_registration(exam_module.default_components(), _REG)
 
 
 def run_sim(out: Path, faults: list[str], components: Any) -> tuple[Any, Any, list[Any]]:

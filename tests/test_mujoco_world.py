@@ -157,25 +157,10 @@ OVERRIDES = ["phases=front:heart", "recording.seconds=2", "recording.sample_rate
 @pytest.fixture(scope="module")
 def components() -> Any:
     """The exam's components, the registration (a pure function of the scan) computed once per scan."""
-    import hashlib
-
     from auscultate.statemachine import exam as exam_module
+    from tests.fakes import memoised_registration
 
-    comp = exam_module.default_components()
-    real = comp.register
-    memo: dict[Any, Any] = {}
-
-    def digest(a: Any) -> str:
-        return "none" if a is None else hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
-
-    def register(points: np.ndarray, normals: Any, side: str, seed: int = 0, **kw: Any) -> Any:
-        key = (digest(points), digest(normals), side, seed, tuple(sorted(kw.items())))
-        if key not in memo:
-            memo[key] = real(points, normals, side, seed=seed, **kw)
-        return memo[key]
-
-    comp.register = register
-    return comp
+    return memoised_registration(exam_module.default_components())
 
 
 def _exam(out: Path, faults: tuple[str, ...] = (), seed: int = 3, components: Any = None,

@@ -40,10 +40,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
-from auscultate.adapters.arm_checks import arm_fault, block_means, positive, unit
+from auscultate.adapters.arm_checks import arm_fault, block_means, positive, press_args, unit
 from auscultate.adapters.contracts import Arm
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.messages import (
@@ -220,14 +221,45 @@ class SimArm(Arm):
         first = self._solve_step(pa, mid, qa, depth - 1, where)
         return first + self._solve_step(mid, pb, first[-1], depth - 1, where)
 
-    def move_linear(self, req: MoveLinearRequest) -> MoveResult:
+    def _line_target(self, w: Any, req: MoveLinearRequest) -> tuple[Pose7, float, float]:
+        """A linear move's checked target pose, its duration under the request's limits from ``w``'s tool
+        pose, and the angular limit."""
         v_max, w_max = self._check_limits(req.v_max, req.w_max)
         try:
             target_t = matrix_from_pose(req.pose)
         except MotionError as e:
             raise arm_fault(str(e), "invalid_request") from None
         target = pose_from_matrix(target_t)
-        duration = linear_move_duration(self.world.tool_pose, target, v_max, w_max)
+        return target, linear_move_duration(w.tool_pose, target, v_max, w_max), w_max
+
+    def _home_target(self, w: Any, req: HomeRequest) -> tuple[np.ndarray, float]:
+        """The home joints and the move's duration from ``w``'s pose under the request's limits."""
+        v_max, w_max = self._check_limits(req.v_max, req.w_max)
+        q_home = np.array(HOME_JOINTS)
+        home_pose = pose_from_matrix(w.kin.fk(q_home))
+        duration = max(
+            linear_move_duration(w.tool_pose, home_pose, v_max, w_max),
+            float(np.max(np.abs(q_home - w.joints))) / w_max,
+        )
+        return q_home, duration
+
+    def _retract_target(self, w: Any, req: RetractRequest) -> tuple[np.ndarray, float, float, Pose7]:
+        """A retract's checked direction, distance and speed, and its target pose from ``w``'s tool; a
+        direction into the patient while in contact is refused."""
+        d = unit("direction", req.direction)
+        dist = positive("distance", req.distance, 0.5)
+        speed = positive("speed", req.speed, 0.5)
+        if w.in_contact and float(d @ w.press_direction) > 0.0:
+            raise arm_fault(
+                "retract direction points into the patient; retract along the outward normal",
+                "invalid_request",
+            )
+        t = w.tool.copy()
+        t[:3, 3] = t[:3, 3] + dist * d
+        return d, dist, speed, pose_from_matrix(t)
+
+    def move_linear(self, req: MoveLinearRequest) -> MoveResult:
+        target, duration, _ = self._line_target(self.world, req)
         qs = self._plan_line(target)
         return self._finish_move(qs[-1], duration)
 
@@ -241,29 +273,12 @@ class SimArm(Arm):
         return MoveResult(ok=True, pose=st.pose, duration_s=float(duration), joints=st.joints)
 
     def home(self, req: HomeRequest) -> MoveResult:
-        v_max, w_max = self._check_limits(req.v_max, req.w_max)
-        w = self.world
-        q_home = np.array(HOME_JOINTS)
-        home_pose = pose_from_matrix(w.kin.fk(q_home))
-        duration = max(
-            linear_move_duration(w.tool_pose, home_pose, v_max, w_max),
-            float(np.max(np.abs(q_home - w.joints))) / w_max,
-        )
+        q_home, duration = self._home_target(self.world, req)
         return self._finish_move(q_home, duration)
 
     def retract(self, req: RetractRequest) -> MoveResult:
         w = self.world
-        d = unit("direction", req.direction)
-        dist = positive("distance", req.distance, 0.5)
-        speed = positive("speed", req.speed, 0.5)
-        if w.in_contact and float(d @ w.press_direction) > 0.0:
-            raise arm_fault(
-                "retract direction points into the patient; retract along the outward normal",
-                "invalid_request",
-            )
-        t = w.tool.copy()
-        t[:3, 3] = t[:3, 3] + dist * d
-        target = pose_from_matrix(t)
+        d, dist, speed, target = self._retract_target(w, req)
         indent = w.indentation_m
         was_contact = w.in_contact
         press_dir = w.press_direction.copy()
@@ -287,28 +302,29 @@ class SimArm(Arm):
         return Stopped(pose=self.world.tool_pose, detail=f"stopped ({req.reason})")
 
     # ----------------------------------------------------------------------------------- press
-    def press(self, req: PressRequest) -> PressResult:
-        w = self.world
-        pr = self.params
-        d = unit("direction", req.direction)
-        speed = positive("speed", req.speed, 0.25)
-        f_target = positive("force_target", req.force_target, 100.0)
-        f_limit = positive("force_limit", req.force_limit, 200.0)
-        max_travel = positive("max_travel", req.max_travel, 0.5)
-        hold_s = float(req.hold_s)
-        if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
-            raise arm_fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
+    def _press_line(self, w: Any, d: np.ndarray, max_travel: float) -> tuple[np.ndarray, np.ndarray, Pose7, float, Any]:
+        """The press's start (tool position, joints, pose), the distance along ``d`` to the skin (inf: none
+        within reach) and the ray's hit on it (or None) in world ``w``. The whole press line, out to ``max_travel``, must be reachable
+        before the arm moves: a press it could not finish (or retract from) is refused as "unreachable"
+        with the arm where it was."""
         p0 = w.tool[:3, 3].copy()
         q0 = w.joints.copy()
         start_pose = w.tool_pose
-        # The whole press line, out to max_travel, must be reachable before the arm moves: a press it could
-        # not finish (or retract from) is refused as "unreachable" with the arm where it was.
         end = w.tool.copy()
         end[:3, 3] = p0 + max_travel * d
         self._ik_line(start_pose, pose_from_matrix(end), q0)
         back = 0.10
         hit = w.raycast(p0 - back * d, d, back + max_travel + 0.02)
-        s = hit.t - back if (hit is not None and hit.entering) else math.inf
+        return p0, q0, start_pose, (hit.t - back if (hit is not None and hit.entering) else math.inf), hit
+
+    def press(self, req: PressRequest) -> PressResult:
+        w = self.world
+        pr = self.params
+        args = press_args(req)
+        d, speed, f_target, f_limit, max_travel, hold_s = (
+            args.direction, args.speed, args.force_target, args.force_limit, args.max_travel, args.hold_s,
+        )
+        p0, q0, start_pose, s, hit = self._press_line(w, d, max_travel)
         k_t = w.patient.stiffness_n_per_m
         c_t = w.patient.damping_n_s_per_m
         dt = 1.0 / pr.control_hz

@@ -39,7 +39,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from auscultate.adapters.arm_checks import arm_fault, positive, unit
+from auscultate.adapters.arm_checks import arm_fault, press_args
 from auscultate.adapters.sim.arm import (
     MAX_JOINT_JUMP,
     STREAM_HZ,
@@ -66,15 +66,13 @@ from auscultate.logs.messages import (
     PressResult,
     RetractRequest,
 )
-from auscultate.planning.kinematics import HOME_JOINTS, JOINT_LIMITS
+from auscultate.planning.kinematics import JOINT_LIMITS
 from auscultate.planning.motion import (
     MotionError,
     Pose7,
     interpolate_pose,
-    linear_move_duration,
     matrix_from_pose,
     pose_distance,
-    pose_from_matrix,
 )
 
 __all__ = ["MujocoArm", "PressTelemetry"]
@@ -445,43 +443,19 @@ class MujocoArm(SimArm):
             )
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
-        v_max, w_max = self._check_limits(req.v_max, req.w_max)
-        try:
-            target_t = matrix_from_pose(req.pose)
-        except MotionError as e:
-            raise arm_fault(str(e), "invalid_request") from None
-        target = pose_from_matrix(target_t)
-        duration = linear_move_duration(self.world.tool_pose, target, v_max, w_max)
+        target, duration, w_max = self._line_target(self.world, req)
         self._plan_line(target)  # the planner's faults (unreachable, flip, collision): the arm stays
         self._check_joint_speed(duration, w_max)
         self._track_line(target, duration)
         return self._done(duration)
 
     def home(self, req: HomeRequest) -> MoveResult:
-        v_max, w_max = self._check_limits(req.v_max, req.w_max)
-        w = self.mw
-        q_home = np.array(HOME_JOINTS)
-        home_pose = pose_from_matrix(w.kin.fk(q_home))
-        duration = max(
-            linear_move_duration(w.tool_pose, home_pose, v_max, w_max),
-            float(np.max(np.abs(q_home - w.joints))) / w_max,
-        )
+        q_home, duration = self._home_target(self.mw, req)
         self._track_joints(q_home, duration)
         return self._done(duration)
 
     def retract(self, req: RetractRequest) -> MoveResult:
-        w = self.mw
-        d = unit("direction", req.direction)
-        dist = positive("distance", req.distance, 0.5)
-        speed = positive("speed", req.speed, 0.5)
-        if w.in_contact and float(d @ w.press_direction) > 0.0:
-            raise arm_fault(
-                "retract direction points into the patient; retract along the outward normal",
-                "invalid_request",
-            )
-        t = w.tool.copy()
-        t[:3, 3] = t[:3, 3] + dist * d
-        target = pose_from_matrix(t)
+        _, dist, speed, target = self._retract_target(self.mw, req)
         self._plan_line(target)
         # a retract is the way off the patient: where the line turns a wrist fast (near its singularity) it
         # is slowed until every joint stays within JOINT_SPEED_MAX (up to RETRACT_SLOWDOWN_MAX times its
@@ -501,23 +475,11 @@ class MujocoArm(SimArm):
         m = w.model
         dat = w.data
         pr = self.params
-        d = unit("direction", req.direction)
-        speed = positive("speed", req.speed, 0.25)
-        f_target = positive("force_target", req.force_target, 100.0)
-        f_limit = positive("force_limit", req.force_limit, 200.0)
-        max_travel = positive("max_travel", req.max_travel, 0.5)
-        hold_s = float(req.hold_s)
-        if not (math.isfinite(hold_s) and 0.0 <= hold_s <= 60.0):
-            raise arm_fault(f"hold_s={req.hold_s!r} must be in [0, 60]", "invalid_request")
-        p0 = w.tool[:3, 3].copy()
-        q0 = w.joints.copy()
-        start_pose = w.tool_pose
-        end = w.tool.copy()
-        end[:3, 3] = p0 + max_travel * d
-        self._ik_line(start_pose, pose_from_matrix(end), q0)  # reachability, as SimArm
-        back = 0.10
-        hit = w.raycast(p0 - back * d, d, back + max_travel + 0.02)
-        s = hit.t - back if (hit is not None and hit.entering) else math.inf
+        args = press_args(req)
+        d, speed, f_target, f_limit, max_travel, hold_s = (
+            args.direction, args.speed, args.force_target, args.force_limit, args.max_travel, args.hold_s,
+        )
+        p0, q0, start_pose, s, _ = self._press_line(w, d, max_travel)  # reachability and the skin, as SimArm
         dt = TIMESTEP_S
         alpha = dt / (dt + 1.0 / (2.0 * math.pi * pr.filter_hz))
         n_max = int(math.ceil((max_travel / speed + hold_s + pr.max_regulate_s + 1.0) * pr.control_hz))
