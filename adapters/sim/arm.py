@@ -109,6 +109,54 @@ class ImpedanceParams:
         self.max_regulate_s = max_regulate_s
 
 
+
+class PressLaw:
+    """The press's force law and its end conditions, shared by the simulated arms (the kinematic one and
+    MuJoCo's): approach at ``speed`` until the filtered force reaches the target, then regulate the
+    reference velocity by ``force_gain`` toward it; a press ends over the force limit, at the controller's
+    depth limit, at ``max_travel`` before reaching the target (``no_contact`` if nothing was touched), or
+    once the force stayed within the settle band for ``settle_s`` and the hold is over (or regulation
+    took ``max_regulate_s`` past the hold)."""
+
+    def __init__(self, pr: ImpedanceParams, speed: float, f_target: float, f_limit: float, max_travel: float,
+                 hold_s: float, max_depth: float | None) -> None:
+        self.pr, self.speed, self.f_target, self.f_limit = pr, speed, f_target, f_limit
+        self.max_travel, self.hold_s, self.max_depth = max_travel, hold_s, max_depth
+        self.regulate = False
+        self.t_reach = 0.0
+        self.settled = 0.0
+        self.touched = False
+
+    def velocity(self, ff: float) -> float:
+        """The reference velocity along the press for the filtered force ``ff``."""
+        if self.regulate:
+            return max(-self.speed, min(self.speed, self.pr.force_gain * (self.f_target - ff)))
+        return self.speed
+
+    def end(self, t: float, dt: float, x: float, s: float, ff: float) -> str | None:
+        """After the step ending at ``t`` (travel ``x``, skin at ``s``, filtered force ``ff``): why the press
+        ends now, or None."""
+        if ff > self.f_limit:
+            return "force_limit"
+        if self.max_depth is not None and x - s >= self.max_depth:
+            return "max_travel"  # the controller's indentation limit: stop where we are
+        if not self.regulate:
+            if ff >= self.f_target:
+                self.regulate = True
+                self.t_reach = t
+            elif x >= self.max_travel:
+                return self.out_of_steps()
+            return None
+        pr = self.pr
+        self.settled = self.settled + dt if abs(ff - self.f_target) <= pr.settle_band_n else 0.0
+        if (self.settled >= pr.settle_s and t - self.t_reach >= self.hold_s) or t - self.t_reach > self.hold_s + pr.max_regulate_s:
+            return "reached"
+        return None
+
+    def out_of_steps(self) -> str:
+        return "max_travel" if self.touched else "no_contact"
+
+
 class SimArm(Arm):
     """A UR5e-like arm in a :class:`SimWorld` (see the module docstring)."""
 
@@ -334,29 +382,22 @@ class SimArm(Arm):
         x = v = xd = 0.0
         ff = 0.0
         f_true = 0.0
-        regulate = False
-        t_reach = 0.0
-        settled = 0.0
-        touched = False
+        law = PressLaw(pr, speed, f_target, f_limit, max_travel, hold_s, self.max_depth_m)
         reason = "max_travel"
         ts: list[float] = []
         fs: list[float] = []
         ds: list[float] = []
         stream_every = max(1, int(round(pr.control_hz / STREAM_HZ)))
         stream: list[tuple[float, float]] = []
-        max_depth = self.max_depth_m
         t = 0.0
         i = 0
         for i in range(n_max):
             t = (i + 1) * dt
-            if regulate:
-                vd = max(-speed, min(speed, pr.force_gain * (f_target - ff)))
-            else:
-                vd = speed
+            vd = law.velocity(ff)
             xd += vd * dt
             delta = x - s
             if delta > 0.0:
-                touched = True
+                law.touched = True
                 f_true = max(0.0, k_t * delta + c_t * v)
             else:
                 f_true = 0.0
@@ -370,28 +411,12 @@ class SimArm(Arm):
             ds.append(max(0.0, x - s))
             if i % stream_every == stream_every - 1:
                 stream.append((x, f_true))
-            if ff > f_limit:
-                reason = "force_limit"
+            why = law.end(t, dt, x, s, ff)
+            if why is not None:
+                reason = why
                 break
-            if max_depth is not None and x - s >= max_depth:
-                reason = "max_travel"  # the controller's indentation limit: stop where we are
-                break
-            if not regulate:
-                if ff >= f_target:
-                    regulate = True
-                    t_reach = t
-                elif x >= max_travel:
-                    reason = "max_travel" if touched else "no_contact"
-                    break
-            else:
-                settled = settled + dt if abs(ff - f_target) <= pr.settle_band_n else 0.0
-                if (
-                    settled >= pr.settle_s and t - t_reach >= hold_s
-                ) or t - t_reach > hold_s + pr.max_regulate_s:
-                    reason = "reached"
-                    break
         else:
-            reason = "max_travel" if touched else "no_contact"
+            reason = law.out_of_steps()
         duration = t
         delta = x - s
         contact = delta > 0.0

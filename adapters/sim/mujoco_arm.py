@@ -47,6 +47,7 @@ from auscultate.adapters.sim.arm import (
     WAYPOINT_M,
     WAYPOINT_RAD,
     ImpedanceParams,
+    PressLaw,
     SimArm,
     _decimate,
 )
@@ -501,10 +502,7 @@ class MujocoArm(SimArm):
         xd = 0.0
         vd_prev = speed
         ff = 0.0
-        regulate = False
-        t_reach = 0.0
-        settled = 0.0
-        touched = False
+        law = PressLaw(pr, speed, f_target, f_limit, max_travel, hold_s, self.max_depth_m)
         reason = "max_travel"
         ts: list[float] = []
         fs: list[float] = []
@@ -512,7 +510,6 @@ class MujocoArm(SimArm):
         stream_every = max(1, int(round(pr.control_hz / STREAM_HZ)))
         states: list[ArmState] = []
         t_ns0 = w.clock.now_ns()
-        max_depth = self.max_depth_m
         self.tau_frac_max = 0.0
         t = 0.0
         x = 0.0
@@ -533,7 +530,7 @@ class MujocoArm(SimArm):
         ci = w.tissue_contact()
         for i in range(n_max):
             t = (i + 1) * dt
-            vd_cmd = max(-speed, min(speed, pr.force_gain * (f_target - ff))) if regulate else speed
+            vd_cmd = law.velocity(ff)
             vd = vd_prev + max(-REF_ACCEL * dt, min(REF_ACCEL * dt, vd_cmd - vd_prev))
             vd_prev = vd
             xd += vd * dt
@@ -560,7 +557,7 @@ class MujocoArm(SimArm):
             ci = w.tissue_contact()
             depth = 0.0
             if ci >= 0:
-                touched = True
+                law.touched = True
                 con = dat.contact[ci]
                 depth = max(0.0, -float(con.dist))
                 tel.contact_xyz.append(np.array(con.pos))
@@ -573,27 +570,15 @@ class MujocoArm(SimArm):
             tel.force.append(f_true)
             if self._callbacks and i % stream_every == stream_every - 1:
                 states.append(self._live_state(t_ns0 + int(round((i + 1) * dt * 1e9))))
-            if ff > f_limit:
-                reason = "force_limit"
+            was_regulating = law.regulate
+            why = law.end(t, dt, x, s, ff)
+            if law.regulate and not was_regulating:
+                tel.t_reach = t
+            if why is not None:
+                reason = why
                 break
-            if max_depth is not None and x - s >= max_depth:
-                reason = "max_travel"
-                break
-            if not regulate:
-                if ff >= f_target:
-                    regulate = True
-                    t_reach = t
-                    tel.t_reach = t
-                elif x >= max_travel:
-                    reason = "max_travel" if touched else "no_contact"
-                    break
-            else:
-                settled = settled + dt if abs(ff - f_target) <= pr.settle_band_n else 0.0
-                if (settled >= pr.settle_s and t - t_reach >= hold_s) or t - t_reach > hold_s + pr.max_regulate_s:
-                    reason = "reached"
-                    break
         else:
-            reason = "max_travel" if touched else "no_contact"
+            reason = law.out_of_steps()
         tel.tau_frac_max = self.tau_frac_max
         duration = t
         w.press_direction = d.copy()
