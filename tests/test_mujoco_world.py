@@ -150,6 +150,36 @@ def test_tissue_force_is_the_patients_law(cell: Any) -> None:
     devices.arm.retract(m.RetractRequest(direction=tuple(n), distance=pr.travel_m + 0.01, speed=0.065))
 
 
+def test_recording_runs_the_physics_and_the_sound_follows_it(cell: Any) -> None:
+    """A recording after a press steps MuJoCo for its length under the press's controller: the arm's
+    stream carries the sensor at 50 Hz, the force MuJoCo reports over the recording is held at the
+    target, and a recording after a move (not pressed) steps nothing."""
+    devices, world, p, n = cell
+    world.set_tissue(1200.0, 15.0)
+    world.set_friction(0.5)
+    arm = devices.arm
+    arm.move_linear(m.MoveLinearRequest(pose=approach_pose(p, n, 0.03), v_max=0.065, w_max=1.0))
+    pr = arm.press(m.PressRequest(direction=tuple(-n), speed=0.03, force_target=7.0, force_limit=15.0,
+                                  max_travel=MAX_TRAVEL))
+    assert pr.reason == "reached"
+    states: list[m.ArmState] = []
+    arm.subscribe(states.append)
+    steps, t0 = world.physics_steps, world.clock.now_ns()
+    audio = devices.stethoscope.record(m.RecordRequest(seconds=2.0, structure="heart"))
+    assert world.physics_steps - steps == 1000  # 2 s at 500 Hz
+    assert world.clock.now_ns() - t0 == 2_000_000_000
+    assert len(audio.samples) == 2 * devices.stethoscope.sample_rate  # type: ignore[attr-defined]
+    held = [s for s in states if t0 < s.t_ns <= t0 + 2_000_000_000]
+    assert len(held) == 100 and all(s.in_contact for s in held)
+    f = np.array([np.linalg.norm(s.wrench[:3]) for s in held])
+    assert abs(float(f.mean()) - 7.0) < 0.3 and float(f.std()) > 0.0, f  # the controller at work, not a copy
+    trace = world.hold(0.5)  # what the stethoscope hears: MuJoCo's contact force
+    assert trace is not None and len(trace) == 25 and np.all(np.abs(trace - 7.0) < 0.6), trace
+    arm.retract(m.RetractRequest(direction=tuple(n), distance=pr.travel_m + 0.01, speed=0.065))
+    steps = world.physics_steps
+    assert world.hold(0.5) is None and world.physics_steps == steps  # off the skin: nothing to simulate
+
+
 # ------------------------------------------------------------------------------------ exams
 OVERRIDES = ["phases=front:heart", "recording.seconds=2", "recording.sample_rate=2000", "bo.n_max=1"]
 

@@ -142,3 +142,28 @@ def test_a_heartbeat_starting_on_the_last_sample_does_not_break_the_synthesizer(
     t = np.array([9.99975])
     out = _tone_burst(t, 10.0, 0.1, 45.0, 65.0, np.random.default_rng(0))
     assert out.shape == (1,) and np.isfinite(out).all()
+
+
+def test_sound_follows_a_force_trace() -> None:
+    """With the contact force over the recording (an arm with dynamics), the target follows it: present
+    while pressed at 7 N, gone where the force falls to 0 (off the skin: the off-skin noise level)."""
+    fs = 2000
+    t = np.arange(4 * fs) / fs
+    tone = np.sin(2 * np.pi * 60.0 * t)
+    half = 2 * fs
+
+    def corr(x: np.ndarray, sl: slice) -> float:
+        return abs(float(np.corrcoef(x[sl], tone[sl])[0, 1]))
+
+    held = synthesize("heart", 1.0, 4.0, fs, np.random.default_rng(0), source=tone, source_rate=fs,
+                      force_trace=np.full(200, 7.0))
+    lost = synthesize("heart", 1.0, 4.0, fs, np.random.default_rng(0), source=tone, source_rate=fs,
+                      force_trace=np.r_[np.full(100, 7.0), np.zeros(100)])
+    first, second = slice(0, half - fs // 10), slice(half + fs // 10, None)
+    assert corr(held, first) > 0.8 and corr(held, second) > 0.8
+    assert corr(lost, first) > 0.8 and corr(lost, second) < 0.2
+    light = synthesize("heart", 1.0, 4.0, fs, np.random.default_rng(0), source=tone, source_rate=fs,
+                       force_trace=np.full(200, 2.0))
+    assert corr(light, first) < corr(held, first) - 0.1  # a light press: more noise
+    with pytest.raises(SoundSynthesisError, match="force_trace"):
+        synthesize("heart", 1.0, 1.0, fs, np.random.default_rng(0), force_trace=np.array([7.0, np.nan]))

@@ -207,15 +207,18 @@ class SimArm(Arm):
         w = self.world
         return self._state(w.joints, w.tool_pose, w.force_n, w.in_contact)
 
-    def _stream_hold(self, t0_ns: int, seconds: float) -> None:
+    def _stream_hold(self, t0_ns: int, seconds: float) -> np.ndarray | None:
         """The state stream while the arm holds still (a recording): one sample every 1/STREAM_HZ s of
-        the hold, each the held state (the impedance controller keeps the force it reached)."""
+        the hold, each the held state (the impedance controller keeps the force it reached). Returns
+        None: the force stays the one the press reached (a force trace is what an arm with dynamics
+        returns, :meth:`MujocoArm._stream_hold`)."""
         if not self._callbacks:
-            return
+            return None
         st = self.state()
         n = int(seconds * STREAM_HZ + 1e-9)
         for k in range(1, n + 1):
             self._emit(st.replace(t_ns=t0_ns + int(round(k * 1e9 / STREAM_HZ))))
+        return None
 
     # ----------------------------------------------------------------------------------- moves
     def _check_limits(self, v_max: float, w_max: float) -> tuple[float, float]:

@@ -28,8 +28,11 @@ update per step), with the arm's joint torques clamped to the UR5e's limits:
   plus the same N(0, 0.08 N) noise from the arm's stream, low-passed at 25 Hz.
 * ``stop``: motions complete within their call, as in ``SimArm``.
 
-Between device calls the physics is not stepped (a recording leaves the arm where the press settled;
-its contact force is the one MuJoCo reported at the end of the press).
+* **Hold**: a recording after a press that ended in contact runs the press's controller on for the
+  recording's length, holding the force target (:meth:`MujocoArm._stream_hold`): the stethoscope hears
+  the contact force MuJoCo reports at every 20 ms of it, and the state stream carries the sensor.
+
+Otherwise the physics is not stepped between device calls (the arm rests where its last motion ended).
 """
 
 from __future__ import annotations
@@ -167,6 +170,134 @@ class PressTelemetry:
         self.t_reach = math.nan
 
 
+class _Impedance:
+    """The press's operational-space impedance controller (module docstring, "Press"): its reference along
+    the press line, gains, filtered force and work buffers. A press creates it; when the press ends in
+    contact the arm keeps it, and a recording that follows runs it on (:meth:`MujocoArm._stream_hold`),
+    so the force held during a recording is MuJoCo's, step by step."""
+
+    def __init__(self, arm: MujocoArm, d: np.ndarray, law: PressLaw) -> None:
+        import mujoco
+
+        w = arm.mw
+        m, dat = w.model, w.data
+        pr = arm.params
+        self.arm, self.law = arm, law
+        self.d = np.asarray(d, dtype=np.float64)
+        dt = TIMESTEP_S
+        self.alpha = dt / (dt + 1.0 / (2.0 * math.pi * pr.filter_hz))
+        mujoco.mj_forward(m, dat)
+        self.p_start, self.r0 = arm._tip(dat)
+        # operational-space inertia along the press line, for the damping
+        jp, _ = arm._jac(dat)
+        minv_j = np.zeros((3, m.nv))
+        mujoco.mj_solveM(m, dat, minv_j, np.ascontiguousarray(jp))
+        lam_inv = jp @ minv_j.T
+        lam_d = 1.0 / max(float(self.d @ lam_inv @ self.d), 1e-9)
+        arm._inv_mass = 1.0 / lam_d
+        self.k_n = pr.k
+        self.d_n = 2.0 * 0.9 * math.sqrt(self.k_n * lam_d)
+        self.d_t = 2.0 * 0.9 * math.sqrt(K_LATERAL * lam_d)
+        self.xd = 0.0
+        self.vd_prev = law.speed
+        self.ff = 0.0
+        # views of MuJoCo's state (its buffers are fixed for the life of the MjData) and work buffers
+        site = w.site_tip
+        self.tip_p = dat.site_xpos[site]
+        self.tip_r = dat.site_xmat[site].reshape(3, 3)
+        self.ft_r = dat.site_xmat[w.site_ft].reshape(3, 3)
+        self.ft_f = dat.sensordata[w.sensor_adr : w.sensor_adr + 3]
+        self.g_d = float((-CHEST_PIECE_KG * m.opt.gravity) @ self.d)
+        if m.nv != 6:
+            raise ValueError(f"the press controller is written for a 6-joint arm, the model has {m.nv}")
+        self.jac = np.zeros((6, m.nv))
+        self.jp, self.jr = self.jac[:3], self.jac[3:]
+        self.dl = tuple(float(x) for x in self.d)
+        self.p_start_l = tuple(float(x) for x in self.p_start)
+        self.r0l = self.r0.tolist()
+        self.ci = w.tissue_contact()
+
+    def step(self, noise: float) -> float:
+        """One control update and one MuJoCo step; returns the sensor's force on the chest piece along the
+        press line (N, noise-free) and updates the filtered measured force ``ff`` (with ``noise``) and
+        the tissue contact's index ``ci``. Plain floats on 3- and 6-vectors: this runs 500 times per
+        simulated second, and a NumPy call on a 3-vector costs more than the arithmetic."""
+        import mujoco
+
+        arm = self.arm
+        w = arm.mw
+        m, dat = w.model, w.data
+        dt = TIMESTEP_S
+        d0, d1, d2 = self.dl
+        vd_cmd = self.law.velocity(self.ff)
+        a = REF_ACCEL * dt
+        vd = self.vd_prev + max(-a, min(a, vd_cmd - self.vd_prev))
+        self.vd_prev = vd
+        self.xd += vd * dt
+        mujoco.mj_jacSite(m, dat, self.jp, self.jr, w.site_tip)
+        jac = self.jac.tolist()
+        q0, q1, q2, q3, q4, q5 = dat.qvel.tolist()
+        v0, v1, v2, o0, o1, o2 = [r[0] * q0 + r[1] * q1 + r[2] * q2 + r[3] * q3 + r[4] * q4 + r[5] * q5 for r in jac]
+        t0, t1, t2 = self.tip_p.tolist()
+        xd = self.xd
+        s0, s1, s2 = self.p_start_l
+        e0, e1, e2 = s0 + xd * d0 - t0, s1 + xd * d1 - t1, s2 + xd * d2 - t2
+        en = e0 * d0 + e1 * d1 + e2 * d2
+        vn = v0 * d0 + v1 * d1 + v2 * d2
+        # along d: k_n en + d_n (vd - vn); across: K_LATERAL e_t - d_t v_t
+        kl, dtn = K_LATERAL, self.d_t
+        c = (self.k_n - kl) * en + self.d_n * (vd - vn) + dtn * vn
+        f0, f1, f2 = kl * e0 - dtn * v0 + c * d0, kl * e1 - dtn * v1 + c * d1, kl * e2 - dtn * v2 + c * d2
+        # orientation error: the rotation vector of r0 r^T (as _rot_err)
+        r = self.tip_r.tolist()
+        a0, a1, a2 = self.r0l
+        m00 = a0[0] * r[0][0] + a0[1] * r[0][1] + a0[2] * r[0][2]
+        m01 = a0[0] * r[1][0] + a0[1] * r[1][1] + a0[2] * r[1][2]
+        m02 = a0[0] * r[2][0] + a0[1] * r[2][1] + a0[2] * r[2][2]
+        m10 = a1[0] * r[0][0] + a1[1] * r[0][1] + a1[2] * r[0][2]
+        m11 = a1[0] * r[1][0] + a1[1] * r[1][1] + a1[2] * r[1][2]
+        m12 = a1[0] * r[2][0] + a1[1] * r[2][1] + a1[2] * r[2][2]
+        m20 = a2[0] * r[0][0] + a2[1] * r[0][1] + a2[2] * r[0][2]
+        m21 = a2[0] * r[1][0] + a2[1] * r[1][1] + a2[2] * r[1][2]
+        m22 = a2[0] * r[2][0] + a2[1] * r[2][1] + a2[2] * r[2][2]
+        tr = m00 + m11 + m22
+        if tr > 0.0:
+            qw = 0.5 * math.sqrt(1.0 + tr)
+            k = 0.25 / qw
+            qx, qy, qz = (m21 - m12) * k, (m02 - m20) * k, (m10 - m01) * k
+            sn = math.sqrt(qx * qx + qy * qy + qz * qz)
+            g = 2.0 * math.atan2(sn, qw) / sn if sn > 1e-15 else 2.0
+            w0, w1, w2 = qx * g, qy * g, qz * g
+        else:  # more than 90 degrees off (never in a press): MuJoCo's own conversion
+            rr = np.array([[m00, m01, m02], [m10, m11, m12], [m20, m21, m22]])
+            qq = np.empty(4)
+            mujoco.mju_mat2Quat(qq, rr.reshape(9))
+            if qq[0] < 0:
+                qq = -qq
+            vv = np.empty(3)
+            mujoco.mju_quat2Vel(vv, qq, 1.0)
+            w0, w1, w2 = vv.tolist()
+        u0, u1, u2 = K_ROT * w0 - D_ROT * o0, K_ROT * w1 - D_ROT * o1, K_ROT * w2 - D_ROT * o2
+        # tau = J^T (F, T) + qfrc_bias
+        tau = [
+            c[0] * f0 + c[1] * f1 + c[2] * f2 + c[3] * u0 + c[4] * u1 + c[5] * u2 + b
+            for c, b in zip(zip(*jac, strict=True), dat.qfrc_bias.tolist(), strict=True)
+        ]
+        arm._apply_list(tau, self.ci)
+        # the sensor's force on the chest piece along the press line (MujocoWorld.sensor_force)
+        fr = self.ft_r.tolist()
+        g0, g1, g2 = self.ft_f.tolist()
+        sd = (
+            d0 * (fr[0][0] * g0 + fr[0][1] * g1 + fr[0][2] * g2)
+            + d1 * (fr[1][0] * g0 + fr[1][1] * g1 + fr[1][2] * g2)
+            + d2 * (fr[2][0] * g0 + fr[2][1] * g1 + fr[2][2] * g2)
+        )
+        f_true = -(SENSOR_SIGN * sd + self.g_d)
+        self.ci = w.tissue_contact()
+        self.ff += self.alpha * (f_true + noise - self.ff)
+        return f_true
+
+
 class MujocoArm(SimArm):
     """A UR5e in a :class:`MujocoWorld` (see the module docstring)."""
 
@@ -189,6 +320,9 @@ class MujocoArm(SimArm):
         self._plan: list[tuple[float, np.ndarray]] | None = None
         self._pending: list[ArmState] = []
         self._tau = np.empty(world.model.nv)
+        self._tau_max = TAU_MAX.tolist()
+        #: the impedance controller of the last press while the chest piece is still pressed (None after any move)
+        self._ctl: _Impedance | None = None
 
     # ---------------------------------------------------------------------------------- physics
     def _tip(self, data: object) -> tuple[np.ndarray, np.ndarray]:
@@ -201,6 +335,22 @@ class MujocoArm(SimArm):
 
         mujoco.mj_jacSite(self.mw.model, data, self._jp, self._jr, self.mw.site_tip)
         return self._jp.copy(), self._jr.copy()
+
+    def _apply_list(self, tau: list[float], ci: int | None = None) -> None:
+        """:meth:`_apply` for torques as plain floats (the press controller's step)."""
+        import mujoco
+
+        w = self.mw
+        d = w.data
+        t = [min(max(x, -lim), lim) for x, lim in zip(tau, self._tau_max, strict=True)]
+        frac = max([abs(x) / lim for x, lim in zip(t, self._tau_max, strict=True)])
+        if frac > self.tau_frac_max:
+            self.tau_frac_max = frac
+        d.ctrl[:] = t
+        w.place_patch()
+        w.tune_tissue(self._inv_mass, ci)
+        mujoco.mj_step(w.model, d)
+        w.physics_steps += 1
 
     def _apply(self, tau: np.ndarray, ci: int | None = None) -> None:
         """One control update and one MuJoCo step (``ci``: the tissue contact's index, if just looked up)."""
@@ -341,6 +491,40 @@ class MujocoArm(SimArm):
             t_ns=int(t_ns),
         )
 
+    def _stream_hold(self, t0_ns: int, seconds: float) -> np.ndarray | None:
+        """A recording while the chest piece is pressed: the press's impedance controller runs on for
+        ``seconds`` (500 Hz, holding the force target), the state stream carries MuJoCo's sensor at
+        ``STREAM_HZ``, and the contact's normal force as MuJoCo reports it (``mj_contactForce``, N, 0 without
+        contact) is returned at ``STREAM_HZ`` for the stethoscope. Not pressed (no press since the last
+        move), the arm holds still and the held state is streamed, as ``SimArm``."""
+        import mujoco
+
+        ctl = self._ctl
+        if ctl is None:
+            return super()._stream_hold(t0_ns, seconds)
+        w = self.mw
+        m, dat = w.model, w.data
+        n = int(round(seconds / TIMESTEP_S))
+        every = max(1, int(round(1.0 / (TIMESTEP_S * STREAM_HZ))))
+        noise = self._rng.normal(0.0, self.params.force_noise_n, size=n)
+        forces = np.zeros(n // every)
+        f6 = np.zeros(6)
+        states: list[ArmState] = []
+        callbacks = bool(self._callbacks)
+        for i in range(n):
+            ctl.step(float(noise[i]))
+            if i % every == every - 1:
+                k = i // every
+                if ctl.ci >= 0:
+                    mujoco.mj_contactForce(m, dat, ctl.ci, f6)
+                    forces[k] = f6[0]
+                if callbacks:
+                    states.append(self._live_state(t0_ns + int(round((i + 1) * TIMESTEP_S * 1e9))))
+        self._sync_world()
+        self._pending = states
+        self._flush()
+        return forces
+
     def _emit_all(self, states: list[ArmState]) -> None:
         self._pending = states
 
@@ -362,6 +546,7 @@ class MujocoArm(SimArm):
 
     def _done(self, duration: float) -> MoveResult:
         w = self.mw
+        self._ctl = None  # moved: the press is over
         self._sync_world()
         w.advance(duration)
         self._flush()
@@ -470,11 +655,7 @@ class MujocoArm(SimArm):
 
     # ----------------------------------------------------------------------------------- press
     def press(self, req: PressRequest) -> PressResult:
-        import mujoco
-
         w = self.mw
-        m = w.model
-        dat = w.data
         pr = self.params
         args = press_args(req)
         d, speed, f_target, f_limit, max_travel, hold_s = (
@@ -482,27 +663,13 @@ class MujocoArm(SimArm):
         )
         p0, q0, start_pose, s, _ = self._press_line(w, d, max_travel)  # reachability and the skin, as SimArm
         dt = TIMESTEP_S
-        alpha = dt / (dt + 1.0 / (2.0 * math.pi * pr.filter_hz))
         n_max = int(math.ceil((max_travel / speed + hold_s + pr.max_regulate_s + 1.0) * pr.control_hz))
         noise = self._rng.normal(0.0, pr.force_noise_n, size=n_max)
-        mujoco.mj_forward(m, dat)
-        p_start, r0 = self._tip(dat)
-        # operational-space inertia along the press line, for the damping
-        jp, jr = self._jac(dat)
-        minv_j = np.zeros((3, m.nv))
-        mujoco.mj_solveM(m, dat, minv_j, np.ascontiguousarray(jp))
-        lam_inv = jp @ minv_j.T
-        lam_d = 1.0 / max(float(d @ lam_inv @ d), 1e-9)
-        self._inv_mass = 1.0 / lam_d
-        k_n = pr.k
-        d_n = 2.0 * 0.9 * math.sqrt(k_n * lam_d)
-        d_t = 2.0 * 0.9 * math.sqrt(K_LATERAL * lam_d)
+        law = PressLaw(pr, speed, f_target, f_limit, max_travel, hold_s, self.max_depth_m)
+        ctl = _Impedance(self, d, law)
+        self._ctl = None
         tel = PressTelemetry()
         self.telemetry = tel
-        xd = 0.0
-        vd_prev = speed
-        ff = 0.0
-        law = PressLaw(pr, speed, f_target, f_limit, max_travel, hold_s, self.max_depth_m)
         reason = "max_travel"
         ts: list[float] = []
         fs: list[float] = []
@@ -513,58 +680,22 @@ class MujocoArm(SimArm):
         self.tau_frac_max = 0.0
         t = 0.0
         x = 0.0
-        # views of MuJoCo's state (its buffers are fixed for the life of the MjData) and work buffers
-        site = w.site_tip
-        tip_p = dat.site_xpos[site]
-        tip_r = dat.site_xmat[site].reshape(3, 3)
-        ft_r = dat.site_xmat[w.site_ft].reshape(3, 3)
-        ft_f = dat.sensordata[w.sensor_adr : w.sensor_adr + 3]
-        qvel, bias = dat.qvel, dat.qfrc_bias
-        g_cp = -CHEST_PIECE_KG * m.opt.gravity
-        jp = np.zeros((3, m.nv))
-        jr = np.zeros((3, m.nv))
-        rr = np.empty((3, 3))
-        rr_flat = rr.reshape(9)
-        q4 = np.empty(4)
-        v3 = np.empty(3)
-        ci = w.tissue_contact()
+        dat = w.data
+        tip_p = ctl.tip_p
         for i in range(n_max):
             t = (i + 1) * dt
-            vd_cmd = law.velocity(ff)
-            vd = vd_prev + max(-REF_ACCEL * dt, min(REF_ACCEL * dt, vd_cmd - vd_prev))
-            vd_prev = vd
-            xd += vd * dt
-            mujoco.mj_jacSite(m, dat, jp, jr, site)
-            v = jp @ qvel
-            om = jr @ qvel
-            e = (p_start + xd * d) - tip_p
-            en = float(e @ d)
-            et = e - en * d
-            vn = float(v @ d)
-            vt = v - vn * d
-            force = (k_n * en + d_n * (vd - vn)) * d + K_LATERAL * et - d_t * vt
-            # orientation error: the rotation vector of r0 r^T (as _rot_err), in preallocated buffers
-            np.matmul(r0, tip_r.T, out=rr)
-            mujoco.mju_mat2Quat(q4, rr_flat)
-            if q4[0] < 0:
-                np.negative(q4, out=q4)
-            mujoco.mju_quat2Vel(v3, q4, 1.0)
-            torque = K_ROT * v3 - D_ROT * om
-            self._apply(jp.T @ force + jr.T @ torque + bias, ci)
+            f_true = ctl.step(float(noise[i]))
             x = float((tip_p - p0) @ d)
-            # the sensor's force on the chest piece along the press line (MujocoWorld.sensor_force)
-            f_true = -float((SENSOR_SIGN * (ft_r @ ft_f) + g_cp) @ d)
-            ci = w.tissue_contact()
+            ci = ctl.ci
             depth = 0.0
             if ci >= 0:
                 law.touched = True
                 con = dat.contact[ci]
                 depth = max(0.0, -float(con.dist))
                 tel.contact_xyz.append(np.array(con.pos))
-            fm = f_true + float(noise[i])
-            ff += alpha * (fm - ff)
+            ff = ctl.ff
             ts.append(t)
-            fs.append(fm)
+            fs.append(f_true + float(noise[i]))
             ds.append(depth)
             tel.t.append(t)
             tel.force.append(f_true)
@@ -579,6 +710,7 @@ class MujocoArm(SimArm):
                 break
         else:
             reason = law.out_of_steps()
+        ff = ctl.ff
         tel.tau_frac_max = self.tau_frac_max
         duration = t
         w.press_direction = d.copy()
@@ -586,6 +718,9 @@ class MujocoArm(SimArm):
         contact = w.in_contact
         if not contact:
             w.press_direction = np.zeros(3)
+        else:
+            ctl.law.regulate = True  # a recording that follows holds the force target (_stream_hold)
+            self._ctl = ctl
         w.advance(duration)
         self._pending = states
         self._flush()

@@ -75,6 +75,8 @@ TIMESTEP_S = 0.002
 TISSUE_D = 0.9
 PATCH_HALF_M = 0.05
 #: sign of MuJoCo's force sensor (the force on the chest piece from the shaft, or its opposite), measured
+#: the tangent patch is placed again once the chest piece has moved this far since its last placement (m)
+PATCH_REPLACE_M = 1e-5
 SENSOR_SIGN = -1.0
 
 
@@ -321,6 +323,7 @@ class MujocoWorld(SimWorld):
         self._parked = False
         self._park_at = (0.0, 0.0, 0.0)
         self._park_margin = 0.0
+        self._placed_at: tuple[float, float, float] | None = None
         self._solref = (math.nan, math.nan)
         self.data.qpos[:] = np.array(HOME_JOINTS)
         self._sync_facing()
@@ -344,6 +347,7 @@ class MujocoWorld(SimWorld):
         import mujoco
 
         m = self.model
+        self._placed_at = None
         self._park_margin = 0.0
         for side, g in self.geom_skin.items():
             on = side == self.facing
@@ -386,6 +390,12 @@ class MujocoWorld(SimWorld):
             r = self._park_at
             if math.sqrt((c0 - r[0]) ** 2 + (c1 - r[1]) ** 2 + (c2 - r[2]) ** 2) < self._park_margin:
                 return
+        pa = self._placed_at
+        if not self._parked and pa is not None and (
+            (c0 - pa[0]) ** 2 + (c1 - pa[1]) ** 2 + (c2 - pa[2]) ** 2 < PATCH_REPLACE_M**2
+        ):
+            # pressed and (nearly) still, as in a hold: the tangent plane moved less than curvature x 10 um
+            return
         sw = self._sw[self.facing]
         cx = sw[0][0] * c0 + sw[0][1] * c1 + sw[0][2] * c2 + sw[0][3]
         cy = sw[1][0] * c0 + sw[1][1] * c1 + sw[1][2] * c2 + sw[1][3]
@@ -398,6 +408,7 @@ class MujocoWorld(SimWorld):
                 self.data.mocap_pos[self.mocap_patch] = (0.0, 0.0, -50.0)
                 self._parked = True
             self._park_at = (c0, c1, c2)
+            self._placed_at = None
             self._park_margin = gap / sf.lipschitz
             return
         self._park_margin = 0.0
@@ -422,6 +433,7 @@ class MujocoWorld(SimWorld):
         self.data.mocap_pos[self.mocap_patch] = [ws[i][0] * fx + ws[i][1] * fy + ws[i][2] * fz + ws[i][3] for i in range(3)]
         self.data.mocap_quat[self.mocap_patch] = _quat_of(r_w)
         self._parked = False
+        self._placed_at = (c0, c1, c2)
 
     def tissue_contact(self) -> int:
         """Index of the chest piece-skin contact in ``data.contact``, or -1."""

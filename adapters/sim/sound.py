@@ -241,6 +241,7 @@ def synthesize(
     murmur: bool = False,
     source: np.ndarray | None = None,
     source_rate: int | None = None,
+    force_trace: np.ndarray | None = None,
 ) -> np.ndarray:
     """Synthesize what the stethoscope hears: float32 mono in [-1, 1], ``round(seconds*sample_rate)`` long.
 
@@ -249,6 +250,9 @@ def synthesize(
     rises monotonically with ``quality``, falls when ``force_n`` is away from 7 N (too light: more rub
     and air leak; too hard: muffled target) and collapses with ``contact=False`` (ambient + rub only).
     ``source`` (with ``source_rate``) replaces the synthetic target with a real clean recording.
+    ``force_trace`` (the contact force over the recording, N, evenly spaced, from an arm that simulates
+    the hold) makes the ratio follow the force sample by sample (linear between its points; where it is 0
+    the chest piece is off the skin: no target, the off-skin noise level); its mean replaces ``force_n``.
     """
     if structure not in ("heart", "lung"):
         raise SoundSynthesisError(f"structure must be 'heart' or 'lung', got {structure!r}")
@@ -268,6 +272,12 @@ def synthesize(
     n = int(round(seconds * fs))
     if n < 16:
         raise SoundSynthesisError(f"seconds * sample_rate gives {n} samples; ask for at least 16")
+    ft: np.ndarray | None = None
+    if force_trace is not None and contact:
+        ft = np.asarray(force_trace, dtype=np.float64).ravel()
+        if ft.size == 0 or not bool(np.all(np.isfinite(ft))) or bool(np.any(ft < 0.0)):
+            raise SoundSynthesisError("force_trace must be a non-empty array of finite forces >= 0 N")
+        force_n = float(np.mean(ft))
     ff = force_factor(force_n)
 
     light = float(np.clip((OPTIMAL_FORCE_N - force_n) / OPTIMAL_FORCE_N, 0.0, 1.0)) if contact else 1.0
@@ -297,10 +307,19 @@ def synthesize(
         cross = _heart_signal(n, fs, rng, heart_rate_bpm, murmur=False)
     w = rng.uniform(0.7, 1.3, size=4)
     mix = w[0] * (0.6 + 1.4 * light) * rub + w[1] * 0.6 * hum + w[2] * 0.7 * ambient + w[3] * 0.8 * cross
-    q_eff = float(quality) * ff
-    snr_db = SNR_MIN_DB + (SNR_MAX_DB - SNR_MIN_DB) * q_eff
-    noise_rms = TARGET_RMS / 10.0 ** (snr_db / 20.0)
-    out = TARGET_RMS * target + noise_rms * _unit_rms(mix)
+    if ft is not None:
+        f_t = np.interp(np.linspace(0.0, 1.0, n), np.linspace(0.0, 1.0, ft.size), ft) if ft.size > 1 else np.full(n, ft[0])
+        on = f_t > 0.0
+        z = np.log(np.where(on, f_t, OPTIMAL_FORCE_N) / OPTIMAL_FORCE_N) / _FORCE_LOG_WIDTH
+        ff_t = np.where(on, np.exp(-0.5 * z * z), 0.0)
+        snr_t = SNR_MIN_DB + (SNR_MAX_DB - SNR_MIN_DB) * float(quality) * ff_t
+        noise_t = np.where(on, TARGET_RMS / 10.0 ** (snr_t / 20.0), NO_CONTACT_RMS)
+        out = TARGET_RMS * target * on + noise_t * _unit_rms(mix)
+    else:
+        q_eff = float(quality) * ff
+        snr_db = SNR_MIN_DB + (SNR_MAX_DB - SNR_MIN_DB) * q_eff
+        noise_rms = TARGET_RMS / 10.0 ** (snr_db / 20.0)
+        out = TARGET_RMS * target + noise_rms * _unit_rms(mix)
     peak = float(np.max(np.abs(out)))
     if peak > 0.99:
         out *= 0.99 / peak

@@ -104,6 +104,10 @@ class SimStethoscope(Stethoscope):
             source, rate = srcs[int(self._rng.integers(len(srcs)))]
         contact = w.in_contact
         quality = w.quality_at_contact(req.structure) if contact else 0.0
+        force_n = float(w.force_n) if contact else 0.0
+        # the arm holds the stethoscope meanwhile (its state stream goes on); an arm with dynamics returns
+        # the contact force over the recording, which the sound then follows
+        trace = w.hold(float(sec))
         try:
             x = synthesize(
                 req.structure,
@@ -111,7 +115,8 @@ class SimStethoscope(Stethoscope):
                 float(sec),
                 self.sample_rate,
                 self._rng,
-                force_n=float(w.force_n) if contact else 0.0,
+                force_n=force_n,
+                force_trace=trace if contact else None,
                 contact=bool(contact),
                 heart_rate_bpm=p.heart_rate_bpm,
                 resp_rate_bpm=p.resp_rate_bpm,
@@ -121,7 +126,6 @@ class SimStethoscope(Stethoscope):
             )
         except SoundSynthesisError as e:
             raise DeviceFault("stethoscope", str(e), kind="synthesis") from None
-        w.hold(float(sec))  # the arm holds the stethoscope meanwhile (its state stream goes on)
         return Audio(
             samples=x, sample_rate=self.sample_rate, device_id=self._device_id, structure=req.structure
         )

@@ -66,7 +66,7 @@ class SimWorld:
         self.device_work_s = 0.0
         self._scenes: dict[str, object] = {}
         #: called after each :meth:`hold` with (start ns, seconds): the simulated arm streams its state
-        self.hold_listeners: list[Callable[[int, float], None]] = []
+        self.hold_listeners: list[Callable[[int, float], np.ndarray | None]] = []
 
     @classmethod
     def generate(cls, seed: int, clock: SimClock, bmi: float | None = None) -> SimWorld:
@@ -95,13 +95,19 @@ class SimWorld:
         self.clock.advance(seconds)
         self.device_work_s += float(seconds)
 
-    def hold(self, seconds: float) -> None:
+    def hold(self, seconds: float) -> np.ndarray | None:
         """Advance the clock by ``seconds`` in which the arm holds still (a recording): the arm's state
-        stream goes on meanwhile (:attr:`hold_listeners` get the start time and the duration)."""
+        stream goes on meanwhile (:attr:`hold_listeners` get the start time and the duration). Returns the
+        contact force over the hold (N, evenly spaced) where the arm simulates it, else None (the force
+        stays :attr:`force_n`)."""
         t0 = self.clock.now_ns()
         self.advance(seconds)
+        trace = None
         for cb in list(self.hold_listeners):
-            cb(t0, float(seconds))
+            r = cb(t0, float(seconds))
+            if r is not None:
+                trace = r
+        return trace
 
     @property
     def sim_time_s(self) -> float:
