@@ -1,7 +1,7 @@
 """Benchmark: whole simulated exams, BO against RO (registration only), in the paper's Table II terms.
 
 ``auscultate bench exam [--patients 20] [--json] [--wall-runs 0] [--workers N | --scheduler ADDR] [--set K=V]
-[--world default|mujoco|both]``
+[--world default|mujoco|both] [--policies bo,ro,bo-plus]``
 
 Each method runs on the same simulated patients (BMI spread evenly over 17-36, seeds 0..N-1). Per
 method: registration time (wall seconds of computation, front + back), total exam time (simulated
@@ -106,12 +106,12 @@ def run_task(job: tuple[Any, ...], overrides: tuple[str, ...] = ()) -> dict[str,
 
 
 def study(patients: int, overrides: tuple[str, ...] = (), client: Any = None, on_done: Any = None,
-          world_name: str = "default") -> list[dict[str, Any]]:
+          world_name: str = "default", policies: tuple[str, ...] = POLICIES) -> list[dict[str, Any]]:
     """Every (patient, policy) exam of the study, in that order, on ``client`` when given."""
     from auscultate.replay.cluster import map_ordered
 
     bmis = np.linspace(17.0, 36.0, patients) if patients > 1 else np.array([26.0])
-    jobs: list[tuple[Any, ...]] = [(i, round(float(bmi), 1), policy) for i, bmi in enumerate(bmis) for policy in POLICIES]
+    jobs: list[tuple[Any, ...]] = [(i, round(float(bmi), 1), policy) for i, bmi in enumerate(bmis) for policy in policies]
     if world_name != "default":
         jobs = [(*j, world_name) for j in jobs]
     return map_ordered(run_task, jobs, client, tuple(overrides), on_done=on_done, key_prefix="bench-exam")
@@ -163,10 +163,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="set_", action="append", default=[], help="protocol override for every exam, key=value")
     ap.add_argument("--world", choices=("default", "mujoco", "both"), default="default",
                     help="simulated cell of the exams (both: each, the default world as the baseline)")
+    ap.add_argument("--policies", default=",".join(POLICIES),
+                    help=f"comma-separated subset of {', '.join(POLICIES)} (default: all three)")
     a = ap.parse_args(argv)
     worlds = ("default", "mujoco") if a.world == "both" else (a.world,)
     if a.patients < 1:
         print("error: --patients must be at least 1", file=sys.stderr)
+        return 2
+    policies = tuple(x.strip().lower() for x in a.policies.split(",") if x.strip())
+    bad = [x for x in policies if x not in POLICIES]
+    if bad or not policies:
+        print(f"error: --policies {a.policies!r}: choose from {', '.join(POLICIES)}", file=sys.stderr)
         return 2
     from rich.console import Console
     from rich.progress import Progress
@@ -179,15 +186,16 @@ def main(argv: list[str] | None = None) -> int:
         load_config(None, list(a.set_))
         with client_for(a.workers, a.scheduler) as client, \
                 Progress(console=Console(stderr=True), transient=True) as prog:
-            task = prog.add_task("exams", total=len(POLICIES) * a.patients * len(worlds))
+            task = prog.add_task("exams", total=len(policies) * a.patients * len(worlds))
             rows = [r for wn in worlds
-                    for r in study(a.patients, tuple(a.set_), client, on_done=lambda: prog.advance(task), world_name=wn)]
+                    for r in study(a.patients, tuple(a.set_), client, on_done=lambda: prog.advance(task), world_name=wn,
+                                   policies=policies)]
     except (ClusterError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     methods = []
     for wn in worlds:
-        for p in POLICIES:
+        for p in policies:
             mth = summarize([r for r in rows if r.get("world", "default") == wn], p.upper())
             mth["world"] = wn
             methods.append(mth)
@@ -211,15 +219,19 @@ def main(argv: list[str] | None = None) -> int:
         for i, (reg, tot, n, avg, mn) in enumerate(subj, 1):
             t.add_row(f"paper {paper_method} s{i}", str(reg), str(tot), str(n), f"{avg:.3f}", f"{mn:.3f}", "", "")
     c.print(t)
-    bo, ro = methods[0], methods[1]
     for wn in worlds[1:]:
-        mb = next(x for x in methods if x["world"] == wn and x["method"] == "BO")
-        c.print(f"{wn} vs default world, BO: avg best quality {mb['avg_max_quality']:.3f} vs {bo['avg_max_quality']:.3f} "
-                f"({mb['avg_max_quality'] / max(bo['avg_max_quality'], 1e-9):.2f}x), min best {mb['min_max_quality']:.3f} vs "
-                f"{bo['min_max_quality']:.3f}, aborted {mb['aborted']} vs {bo['aborted']}")
-    c.print(f"BO/RO avg best quality: {bo['avg_max_quality'] / max(ro['avg_max_quality'], 1e-9):.2f}x; "
-            f"BO min best {bo['min_max_quality']:.3f} vs RO {ro['min_max_quality']:.3f}; "
-            f"BO mean total time {bo['total_time_s']:.0f} s vs the paper's best BO session 496 s")
+        for mb in (x for x in methods if x["world"] == wn):
+            base = next(x for x in methods if x["world"] == worlds[0] and x["method"] == mb["method"])
+            c.print(f"{wn} vs {worlds[0]} world, {mb['method']}: avg best quality {mb['avg_max_quality']:.3f} vs "
+                    f"{base['avg_max_quality']:.3f} ({mb['avg_max_quality'] / max(base['avg_max_quality'], 1e-9):.2f}x), "
+                    f"min best {mb['min_max_quality']:.3f} vs {base['min_max_quality']:.3f}, "
+                    f"aborted {mb['aborted']} vs {base['aborted']}")
+    bo = next((x for x in methods if x["method"] == "BO"), None)
+    ro = next((x for x in methods if x["method"] == "RO"), None)
+    if bo is not None and ro is not None:
+        c.print(f"BO/RO avg best quality: {bo['avg_max_quality'] / max(ro['avg_max_quality'], 1e-9):.2f}x; "
+                f"BO min best {bo['min_max_quality']:.3f} vs RO {ro['min_max_quality']:.3f}; "
+                f"BO mean total time {bo['total_time_s']:.0f} s vs the paper's best BO session 496 s")
     for wall in walls:
         c.print(f"default exam ({wall['world']} world) wall time over {wall['runs']} runs: median {wall['median_s']:.1f} s "
                 f"(max {wall['max_s']:.1f} s, target 60 s); baseline without Rerun {wall['baseline_rerun_none_median_s']:.1f} s")

@@ -484,7 +484,7 @@ class MujocoArm(SimArm):
         f = w.sensor_force()
         touching = w.tissue_contact() >= 0
         return ArmState(
-            joints=tuple(float(q) for q in w.data.qpos),
+            joints=tuple(w.data.qpos.tolist()),
             pose=_pose7(w.data.site_xpos[w.site_tip], w.data.site_xmat[w.site_tip]),
             wrench=(float(f[0]), float(f[1]), float(f[2]), 0.0, 0.0, 0.0),
             in_contact=touching,
@@ -506,13 +506,13 @@ class MujocoArm(SimArm):
         m, dat = w.model, w.data
         n = int(round(seconds / TIMESTEP_S))
         every = max(1, int(round(1.0 / (TIMESTEP_S * STREAM_HZ))))
-        noise = self._rng.normal(0.0, self.params.force_noise_n, size=n)
+        noise = self._rng.normal(0.0, self.params.force_noise_n, size=n).tolist()
         forces = np.zeros(n // every)
         f6 = np.zeros(6)
         states: list[ArmState] = []
         callbacks = bool(self._callbacks)
         for i in range(n):
-            ctl.step(float(noise[i]))
+            ctl.step(noise[i])
             if i % every == every - 1:
                 k = i // every
                 if ctl.ci >= 0:
@@ -682,10 +682,14 @@ class MujocoArm(SimArm):
         x = 0.0
         dat = w.data
         tip_p = ctl.tip_p
+        p00, p01, p02 = p0.tolist()
+        d0, d1, d2 = ctl.dl
+        noise_l = noise.tolist()
         for i in range(n_max):
             t = (i + 1) * dt
-            f_true = ctl.step(float(noise[i]))
-            x = float((tip_p - p0) @ d)
+            f_true = ctl.step(noise_l[i])
+            t0, t1, t2 = tip_p.tolist()
+            x = (t0 - p00) * d0 + (t1 - p01) * d1 + (t2 - p02) * d2
             ci = ctl.ci
             depth = 0.0
             if ci >= 0:
@@ -695,7 +699,7 @@ class MujocoArm(SimArm):
                 tel.contact_xyz.append(np.array(con.pos))
             ff = ctl.ff
             ts.append(t)
-            fs.append(f_true + float(noise[i]))
+            fs.append(f_true + noise_l[i])
             ds.append(depth)
             tel.t.append(t)
             tel.force.append(f_true)
