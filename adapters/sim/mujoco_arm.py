@@ -283,7 +283,7 @@ class _Impedance:
             c[0] * f0 + c[1] * f1 + c[2] * f2 + c[3] * u0 + c[4] * u1 + c[5] * u2 + b
             for c, b in zip(zip(*jac, strict=True), dat.qfrc_bias.tolist(), strict=True)
         ]
-        arm._apply_list(tau, self.ci)
+        arm._apply(tau, self.ci)
         # the sensor's force on the chest piece along the press line (MujocoWorld.sensor_force)
         fr = self.ft_r.tolist()
         g0, g1, g2 = self.ft_f.tolist()
@@ -319,7 +319,6 @@ class MujocoArm(SimArm):
         #: the joint waypoints of the line the planner checked last, with their fractions of the line
         self._plan: list[tuple[float, np.ndarray]] | None = None
         self._pending: list[ArmState] = []
-        self._tau = np.empty(world.model.nv)
         self._tau_max = TAU_MAX.tolist()
         #: the impedance controller of the last press while the chest piece is still pressed (None after any move)
         self._ctl: _Impedance | None = None
@@ -336,30 +335,16 @@ class MujocoArm(SimArm):
         mujoco.mj_jacSite(self.mw.model, data, self._jp, self._jr, self.mw.site_tip)
         return self._jp.copy(), self._jr.copy()
 
-    def _apply_list(self, tau: list[float], ci: int | None = None) -> None:
-        """:meth:`_apply` for torques as plain floats (the press controller's step)."""
+    def _apply(self, tau: np.ndarray | list[float], ci: int | None = None) -> None:
+        """One control update and one MuJoCo step (``ci``: the tissue contact's index, if just looked up);
+        the torques clamped to the limits in plain floats (cheaper than NumPy for six of them)."""
         import mujoco
 
         w = self.mw
         d = w.data
-        t = [min(max(x, -lim), lim) for x, lim in zip(tau, self._tau_max, strict=True)]
+        tl = tau.tolist() if isinstance(tau, np.ndarray) else tau
+        t = [min(max(x, -lim), lim) for x, lim in zip(tl, self._tau_max, strict=True)]
         frac = max([abs(x) / lim for x, lim in zip(t, self._tau_max, strict=True)])
-        if frac > self.tau_frac_max:
-            self.tau_frac_max = frac
-        d.ctrl[:] = t
-        w.place_patch()
-        w.tune_tissue(self._inv_mass, ci)
-        mujoco.mj_step(w.model, d)
-        w.physics_steps += 1
-
-    def _apply(self, tau: np.ndarray, ci: int | None = None) -> None:
-        """One control update and one MuJoCo step (``ci``: the tissue contact's index, if just looked up)."""
-        import mujoco
-
-        w = self.mw
-        d = w.data
-        t = np.minimum(np.maximum(tau, -TAU_MAX, out=self._tau), TAU_MAX, out=self._tau)
-        frac = float(np.max(np.abs(t) / TAU_MAX))
         if frac > self.tau_frac_max:
             self.tau_frac_max = frac
         d.ctrl[:] = t
