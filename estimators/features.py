@@ -230,6 +230,51 @@ def _skew(a: np.ndarray) -> float:
     return float(np.mean(s) / m2**1.5)
 
 
+class _Sorted:
+    """A 1-D float array sorted once, with numpy's default (linear) ``quantile``/``percentile`` and ``median``
+    of it bit for bit (the same sorted values, the same interpolation arithmetic: ``a + (b - a) g``, or
+    ``b - (b - a)(1 - g)`` when ``g >= 0.5``; a middle pair's mean as ``(a + b) / 2``; NaN when the array
+    holds one), without numpy's per-call set-up (~40 us a call, 20-odd calls per feature vector).
+    ``tests/test_estimators_features.py`` checks it against numpy."""
+
+    __slots__ = ("s", "n", "nan")
+
+    def __init__(self, a: np.ndarray) -> None:
+        self.s = np.sort(np.asarray(a, dtype=np.float64), axis=None)
+        self.n = int(self.s.size)
+        self.nan = bool(self.n == 0 or np.isnan(self.s[-1]))  # numpy: NaN (the median of none too)
+
+    def q(self, q: float) -> float:
+        """``float(np.quantile(a, q))``."""
+        if self.n == 0:
+            raise IndexError("quantile of an empty array")
+        if self.nan:
+            return float("nan")
+        n, s = self.n, self.s
+        v = (n - 1) * q
+        if v >= n - 1:  # numpy: both neighbours the last value, weight v - (-1)
+            lo = hi = float(s[-1])
+            g = v + 1
+        else:
+            j = int(np.floor(v))
+            g = v - j
+            lo, hi = float(s[j]), float(s[j + 1])
+        d = hi - lo
+        return hi - d * (1 - g) if g >= 0.5 else lo + d * g
+
+    def p(self, pct: float) -> float:
+        """``float(np.percentile(a, pct))``."""
+        return self.q(pct / 100)
+
+    def median(self) -> float:
+        """``float(np.median(a))``."""
+        if self.nan:
+            return float("nan")
+        n, s = self.n, self.s
+        h = n // 2
+        return float(s[h]) if n % 2 else (float(s[h - 1]) + float(s[h])) / 2.0
+
+
 _LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
 
 
@@ -442,14 +487,15 @@ def extract_features(
     step = fs // 50
     nfr = n // step
     fr = (y[: nfr * step].reshape(nfr, step) ** 2).mean(axis=1) if nfr else np.zeros(1)
-    p50 = float(np.percentile(fr, 50))
-    feats["energy_peak_ratio"] = float(np.log10((np.percentile(fr, 95) + 1e-20) / (p50 + 1e-20)))
+    sfr = _Sorted(fr)
+    p50 = sfr.p(50)
+    feats["energy_peak_ratio"] = float(np.log10((sfr.p(95) + 1e-20) / (p50 + 1e-20)))
     env_raw = np.sqrt(fr)
     feats["env_cv"] = float(np.std(env_raw) / (np.mean(env_raw) + 1e-20))
     feats["clip_frac"] = clip_fraction(x if original is None else original)
     nfx = x.size // step
     frx = np.sqrt((x[: nfx * step].reshape(nfx, step) ** 2).mean(axis=1)) if nfx else np.zeros(1)
-    ref = float(np.percentile(frx, 95))
+    ref = _Sorted(frx).p(95)
     feats["dropout_frac"] = float(np.mean(frx < 0.01 * ref)) if ref > 0 else 1.0
     feats["lost_frac"] = min(1.0, max(feats["clip_frac"] / 0.25, feats["dropout_frac"]))
 
@@ -467,7 +513,7 @@ def extract_features(
     nf = hp.size // step10
     if nf >= 3:
         le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
-        feats["hf_burst"] = float(np.max(le) - np.median(le))
+        feats["hf_burst"] = float(np.max(le)) - _Sorted(le).median()
         feats["hf_nonstationarity"] = float(np.std(le))
     # per-frame (100 ms, hop 50 ms) spectral shares: the noise floor (10th percentile over frames of the
     # log10 share of a band) and the spread of frame energy
@@ -481,11 +527,12 @@ def extract_features(
     tot_fr = pw.sum(axis=0) + 1e-20
     for a, b in ((250, 400), (400, 600), (600, 1000), (1000, 2000)):
         share = np.log10(pw[(fr_f >= a) & (fr_f < b)].sum(axis=0) / tot_fr + 1e-9)
-        feats[f"floor_{a}_{b}"] = float(np.percentile(share, 10)) if share.size else 0.0
+        feats[f"floor_{a}_{b}"] = _Sorted(share).p(10) if share.size else 0.0
     inb = np.log10(pw[(fr_f >= lo) & (fr_f < hi)].sum(axis=0) + 1e-20)
     if inb.size >= 3:
-        p10, p90 = np.percentile(inb, [10, 90])
-        feats["inband_depth"] = float(p90 - p10)
+        sinb = _Sorted(inb)
+        p10, p90 = sinb.p(10), sinb.p(90)
+        feats["inband_depth"] = p90 - p10
         feats["inband_snr_est"] = float(np.log10(np.mean(10.0**inb) + 1e-20) - p10)
         lin = 10.0 ** (inb - inb.max())
         spec_m = np.abs(np.fft.rfft(lin - lin.mean())) ** 2
@@ -496,7 +543,8 @@ def extract_features(
     lt = np.log10(tot_fr)
     if lt.size >= 3:
         feats["frame_energy_std"] = float(np.std(lt))
-        feats["frame_energy_burst"] = float(np.percentile(lt, 95) - np.percentile(lt, 50))
+        slt = _Sorted(lt)
+        feats["frame_energy_burst"] = slt.p(95) - slt.p(50)
     er = _envelope(bx, fs)
     feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
     feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p)))
@@ -583,7 +631,7 @@ def _extra_features(
     if pers:
         pa = np.asarray(pers)
         out["seg_periodicity_min"] = float(pa.min())
-        out["seg_periodicity_med"] = float(np.median(pa))
+        out["seg_periodicity_med"] = _Sorted(pa).median()
         out["seg_periodic_share"] = float(np.mean(pa > 0.3))
     pk, _ = signal.find_peaks(e, height=0.5, distance=max(1, int(0.2 * FE)))
     if pk.size >= 3 and lag >= 2:
@@ -598,7 +646,7 @@ def _extra_features(
     nf = hp.size // step10
     if nf >= 3:
         le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
-        out["hf_burst_share"] = float(np.mean(le > np.median(le) + 0.6))
+        out["hf_burst_share"] = float(np.mean(le > _Sorted(le).median() + 0.6))
     f, p = psd
     top = 250.0 if structure == "heart" else 1000.0
     out["hi_band_loss"] = float(
@@ -671,21 +719,22 @@ def _beat_sync_features(x: np.ndarray, fs: int) -> dict[str, float]:
         return np.asarray(np.log10(pw[(f >= lo) & (f < hi)].sum(axis=0) + 1e-10))
 
     low, mid, high = band(25, 200), band(250, 500), band(500, 1500)
-    top = low >= np.quantile(low, 0.9)
+    s_low, s_mid, s_high = _Sorted(low), _Sorted(mid), _Sorted(high)
+    top = low >= s_low.q(0.9)
     rel = high - low
-    out["hf_at_beats"] = float(np.median(rel[top]))
-    out["hf_at_beats_excess"] = out["hf_at_beats"] - float(np.median(rel))
+    out["hf_at_beats"] = _Sorted(rel[top]).median()
+    out["hf_at_beats_excess"] = out["hf_at_beats"] - _Sorted(rel).median()
     out["hf_lf_corr"] = _pearson(low, high)
     out["hf_kurtosis"] = _kurtosis(10.0**high)
-    med_h = float(np.median(high))
+    med_h = s_high.median()
     out["hf_click_rate"] = float(np.mean(high > med_h + 1.5))
-    out["hf_q95_spread"] = float(np.quantile(high, 0.95)) - med_h
-    out["mid_q95_spread"] = float(np.quantile(mid, 0.95) - np.median(mid))
-    out["lf_q95_spread"] = float(np.quantile(low, 0.95) - np.median(low))
-    out["hf_lf_peak99"] = float(np.quantile(high, 0.99) - np.quantile(low, 0.99))
-    peak_low = float(np.quantile(low, 0.999))
-    out["hf_peak_ratio_800_1600"] = float(np.quantile(band(800, 1600), 0.999)) - peak_low
-    out["hf_peak_ratio_500_1000"] = float(np.quantile(band(500, 1000), 0.999)) - peak_low
+    out["hf_q95_spread"] = s_high.q(0.95) - med_h
+    out["mid_q95_spread"] = s_mid.q(0.95) - s_mid.median()
+    out["lf_q95_spread"] = s_low.q(0.95) - s_low.median()
+    out["hf_lf_peak99"] = s_high.q(0.99) - s_low.q(0.99)
+    peak_low = s_low.q(0.999)
+    out["hf_peak_ratio_800_1600"] = _Sorted(band(800, 1600)).q(0.999) - peak_low
+    out["hf_peak_ratio_500_1000"] = _Sorted(band(500, 1000)).q(0.999) - peak_low
 
     hop_s = _SYNC_HOP / fs
     lo, hi = int(_SYNC_LAGS[0] / hop_s), int(_SYNC_LAGS[1] / hop_s)
