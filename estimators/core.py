@@ -239,7 +239,7 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
 
     if isinstance(model, Pipeline):
         for _, step in model.steps[:-1]:
-            x = step.transform(x)
+            x = _transform_fast(step, x)
         return _predict_fast(model.steps[-1][1], x)
     if isinstance(model, VotingRegressor) and model.weights is None:
         return np.mean([_predict_fast(m, x) for m in model.estimators_], axis=0)
@@ -251,6 +251,8 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
         return acc / len(model.estimators_)
     if _is_plain_knn(model):
         return _knn_predict(model, x)
+    if _is_plain_hgb(model) and SCORING_OPENMP_THREADS is not None:
+        return _hgb_predict(model, x, SCORING_OPENMP_THREADS)
     if type(model).__name__ == "HistGradientBoostingRegressor":
         # one OpenMP thread: its predictor opens a parallel region per boosting iteration, and on a
         # loaded machine each region waits for a busy core (10 s heart score with 2 busy processes on
@@ -273,6 +275,72 @@ def _openmp_controller() -> Any:
 
         _OPENMP.append(ThreadpoolController())
     return _OPENMP[0]
+
+
+def _plain_output(step: Any) -> bool:
+    """``step.transform`` returns a plain array (no pandas/polars output configured)."""
+    from sklearn import get_config
+
+    own = getattr(step, "_sklearn_output_config", {}).get("transform")
+    return own in (None, "default") and (own == "default" or get_config()["transform_output"] == "default")
+
+
+def _transform_fast(step: Any, x: np.ndarray) -> np.ndarray:
+    """``step.transform(x)`` for a float64 2-D ``x``; ``StandardScaler`` and ``MinMaxScaler`` by their own
+    arithmetic on a copy (``X -= mean_; X /= scale_``, ``X *= scale_; X += min_`` and the optional clip),
+    without the input checks (~0.1 ms a call); anything else by its ``transform``."""
+    from sklearn.preprocessing import MinMaxScaler, StandardScaler
+
+    if x.dtype != np.float64 or x.ndim != 2 or not _plain_output(step):
+        return np.asarray(step.transform(x))
+    if type(step) is StandardScaler and x.shape[1] == step.n_features_in_:
+        out = np.array(x, dtype=np.float64, copy=True)
+        if step.with_mean:
+            out -= step.mean_
+        if step.with_std:
+            out /= step.scale_
+        return out
+    if type(step) is MinMaxScaler and x.shape[1] == step.n_features_in_:
+        out = np.array(x, dtype=np.float64, copy=True)
+        out *= step.scale_
+        out += step.min_
+        if step.clip:
+            np.clip(out, step.feature_range[0], step.feature_range[1], out=out)
+        return out
+    return np.asarray(step.transform(x))
+
+
+def _is_plain_hgb(model: Any) -> bool:
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    return (
+        type(model) is HistGradientBoostingRegressor
+        and getattr(model, "_preprocessor", None) is None
+        and getattr(model, "n_trees_per_iteration_", 0) == 1
+    )
+
+
+def _hgb_predict(model: Any, x: np.ndarray, n_threads: int) -> np.ndarray:
+    """``HistGradientBoostingRegressor.predict(x)`` as its ``_raw_predict`` computes it: the baseline, then
+    each iteration's tree added in order (the same compiled ``_predict_from_raw_data`` on ``n_threads``
+    OpenMP threads), then the loss's inverse link; without its input checks and without a
+    ``threadpoolctl`` limit per call (the thread count goes to the kernel directly)."""
+    from sklearn.ensemble._hist_gradient_boosting._predictor import _predict_from_raw_data
+
+    xx = np.asarray(x, dtype=np.float64)
+    if xx.ndim != 2 or xx.shape[1] != model.n_features_in_:
+        return np.asarray(model.predict(x), dtype=float)
+    known_cat_bitsets, f_idx_map = model._bin_mapper.make_known_categories_bitsets()
+    n = xx.shape[0]
+    raw = np.zeros((n, 1), dtype=model._baseline_prediction.dtype, order="F")
+    raw += model._baseline_prediction
+    out = np.empty(n, dtype=np.float64)
+    for (pred,) in model._predictors:
+        _predict_from_raw_data(
+            pred.nodes, xx, pred.raw_left_cat_bitsets, known_cat_bitsets, f_idx_map, n_threads, out
+        )
+        raw[:, 0] += out
+    return np.asarray(model._loss.link.inverse(raw.ravel()), dtype=float)
 
 
 def _is_plain_knn(model: Any) -> bool:
