@@ -262,11 +262,35 @@ def _spectral_gate(x: np.ndarray, fs: int) -> np.ndarray:
     sig_db = np.maximum(db, np.max(db, axis=-1, keepdims=True) - 80.0)
     # the mask, prop_decrease = 1: noisereduce's mask * 1.0 + ones * 0.0 is the mask as 0.0 / 1.0
     mask = (sig_db > thresh[:, None]).astype(np.float64)
-    mask = signal.fftconvolve(mask, smoothing, mode="same")
+    mask = _fftconvolve_same(mask, smoothing)
     out = _istft(sig * mask, win, hop)
     den = np.zeros(chunk.shape)
     den[: out.size] = out
     return np.asarray(den[pad : pad + n], dtype=np.float64)
+
+
+_KERNEL_FFT: dict[tuple[bytes, tuple[int, ...], tuple[int, int]], np.ndarray] = {}
+
+
+def _fftconvolve_same(a: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """``scipy.signal.fftconvolve(a, k, mode="same")`` for real 2-D ``a`` and a smaller real ``k``, bit for
+    bit: the same ``rfftn`` / ``irfftn`` calls on the same padded shapes, with the kernel's transform made
+    once per padded shape (the mask smoothing filter is fixed; scipy transforms it on every call)."""
+    shape = [a.shape[i] + k.shape[i] - 1 for i in range(2)]
+    fshape = [sp_fft.next_fast_len(n, True) for n in shape]
+    key = (k.tobytes(), k.shape, (fshape[0], fshape[1]))
+    sp2 = _KERNEL_FFT.get(key)
+    if sp2 is None:
+        if len(_KERNEL_FFT) > 64:
+            _KERNEL_FFT.clear()
+        sp2 = _KERNEL_FFT.setdefault(key, sp_fft.rfftn(k, fshape, axes=(0, 1)))
+    ret = sp_fft.irfftn(sp_fft.rfftn(a, fshape, axes=(0, 1)) * sp2, fshape, axes=(0, 1))
+    ret = ret[: shape[0], : shape[1]]
+    start = [(shape[i] - a.shape[i]) // 2 for i in range(2)]  # scipy's _centered
+    return np.array(ret[start[0] : start[0] + a.shape[0], start[1] : start[1] + a.shape[1]])
+
+
+_ISTFT_NORM: dict[tuple[bytes, int, int], np.ndarray] = {}
 
 
 def _istft(zxx: np.ndarray, win: np.ndarray, hop: int) -> np.ndarray:
@@ -284,13 +308,22 @@ def _istft(zxx: np.ndarray, win: np.ndarray, hop: int) -> np.ndarray:
     frames = (xsubs.T * win).reshape(nseg, r, hop)
     wsq = (win**2).reshape(r, hop)
     blocks = np.zeros((nseg + r - 1, hop), dtype=xsubs.dtype)
-    norm = np.zeros((nseg + r - 1, hop), dtype=xsubs.dtype)
     for j in range(r - 1, -1, -1):  # block b gets frame b - j's block j: frames b-r+1, ..., b in order
         blocks[j : j + nseg] += frames[:, j, :]
-        norm[j : j + nseg] += wsq[j]
     x = blocks.reshape(-1)[nperseg // 2 : -(nperseg // 2)]
-    nrm = norm.reshape(-1)[nperseg // 2 : -(nperseg // 2)]
-    x = x / np.where(nrm > 1e-10, nrm, 1.0)
+    key = (win.tobytes(), hop, nseg)
+    den = _ISTFT_NORM.get(key)
+    if den is None:  # the window's squares summed the same way; it depends on the frame count only
+        norm = np.zeros((nseg + r - 1, hop), dtype=xsubs.dtype)
+        for j in range(r - 1, -1, -1):
+            norm[j : j + nseg] += wsq[j]
+        nrm = norm.reshape(-1)[nperseg // 2 : -(nperseg // 2)]
+        den = np.where(nrm > 1e-10, nrm, 1.0)
+        den.setflags(write=False)
+        if len(_ISTFT_NORM) > 64:
+            _ISTFT_NORM.clear()
+        den = _ISTFT_NORM.setdefault(key, den)
+    x = x / den
     return np.asarray(x.real)
 
 
