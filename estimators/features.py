@@ -17,6 +17,7 @@ few tens of milliseconds.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -278,9 +279,22 @@ class _Sorted:
 _LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
 
 
+def _hilbert(x: np.ndarray, n: int) -> np.ndarray:
+    """``scipy.signal.hilbert(x, N=n)`` of a real 1-D array: the same ``fft``, the same in-place doubling
+    and zeroing of the spectrum, the same ``ifft``, without its array-API wrapper."""
+    xf = sp_fft.fft(x, n)
+    if n % 2 == 0:
+        xf[1 : n // 2] *= 2.0
+        xf[n // 2 + 1 : n] = 0.0
+    else:
+        xf[1 : (n + 1) // 2] *= 2.0
+        xf[(n + 1) // 2 : n] = 0.0
+    return np.asarray(sp_fft.ifft(xf))
+
+
 def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
     """Homomorphic envelope at :data:`FE` Hz, z-normalised (Schmidt et al. 2010)."""
-    h = np.abs(signal.hilbert(y, N=sp_fft.next_fast_len(y.size))[: y.size])
+    h = np.abs(_hilbert(y, sp_fft.next_fast_len(y.size))[: y.size])
     lp = _LP_ENV if fs == 4000 else signal.butter(2, 8.0, btype="lowpass", fs=fs, output="sos")
     env = np.exp(sosfiltfilt(lp, np.log(h + 1e-10 * (1.0 + float(h.max())))))
     step = fs // FE
@@ -297,13 +311,16 @@ def _autocorr(e: np.ndarray) -> np.ndarray:
     return ac / ac[0] if ac[0] > 0 else np.zeros(n)
 
 
-def _acf_peak(ac: np.ndarray, rate_range: tuple[float, float]) -> tuple[float, float, float, int]:
+def _acf_peak(
+    ac: np.ndarray, rate_range: tuple[float, float], prominence: bool = True
+) -> tuple[float, float, float, int]:
     """Max autocorrelation peak in the lag window of a rate range (Springer et al. 2016 mSQI).
 
     Returns ``(max r(k) over k in [60/max_rate, 60/min_rate] s, its prominence, degree of
     periodicity, lag)``. The degree of periodicity is the peak-to-valley height
     ``r(k*) - min_{0<k<k*} r(k)`` (after Li et al. 2011 "best subsequence selection ... degree of sound
-    periodicity", Grooby's ``getDegree_cycle``).
+    periodicity", Grooby's ``getDegree_cycle``). With ``prominence=False`` the prominence is not computed
+    (returned as 0.0; the other values are the same).
     """
     lo = int(round(60.0 / rate_range[1] * FE))
     hi = min(int(round(60.0 / rate_range[0] * FE)), ac.size - 1)
@@ -314,10 +331,11 @@ def _acf_peak(ac: np.ndarray, rate_range: tuple[float, float]) -> tuple[float, f
     peak = float(ac[k])
     valley = float(np.min(ac[1 : k + 1])) if k > 1 else peak
     prom = 0.0
-    peaks, props = signal.find_peaks(ac[: hi + 2], prominence=0.0)
-    hit = np.nonzero(peaks == k)[0]
-    if hit.size:
-        prom = float(props["prominences"][hit[0]])
+    if prominence:
+        peaks, props = signal.find_peaks(ac[: hi + 2], prominence=0.0)
+        hit = np.nonzero(peaks == k)[0]
+        if hit.size:
+            prom = float(props["prominences"][hit[0]])
     return peak, prom, peak - valley, k
 
 
@@ -454,7 +472,7 @@ def extract_features(
     pk, prom, per, lag = _acf_peak(ac, HR_RANGE)
     feats["acf_max_heart"], feats["acf_prom_heart"], feats["periodicity_heart"] = pk, prom, per
     feats["svd_heart"] = _svd_score(e, lag)
-    pk_l, _, per_l, _ = _acf_peak(ac, RR_RANGE)
+    pk_l, _, per_l, _ = _acf_peak(ac, RR_RANGE, prominence=False)
     feats["acf_max_lung"], feats["periodicity_lung"] = pk_l, per_l
     feats["acf_sampen"] = sample_entropy(ac[: 2 * FE], 2, 0.2)
 
@@ -511,9 +529,11 @@ def extract_features(
     hp = x - _smooth(x, fs)
     step10 = fs // 10
     nf = hp.size // step10
+    hf_le = None
     if nf >= 3:
         le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
-        feats["hf_burst"] = float(np.max(le)) - _Sorted(le).median()
+        hf_le = (le, _Sorted(le).median())
+        feats["hf_burst"] = float(np.max(le)) - hf_le[1]
         feats["hf_nonstationarity"] = float(np.std(le))
     # per-frame (100 ms, hop 50 ms) spectral shares: the noise floor (10th percentile over frames of the
     # log10 share of a band) and the spread of frame energy
@@ -546,14 +566,12 @@ def extract_features(
         slt = _Sorted(lt)
         feats["frame_energy_burst"] = slt.p(95) - slt.p(50)
     er = _envelope(bx, fs)
-    feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
-    feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p)))
+    feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE, prominence=False)[2]
+    feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p), hf_le))
     feats.update(_beat_sync_features(x, fs))
 
-    for i, name in enumerate(FEATURE_NAMES):
-        v = feats.get(name, 0.0)
-        out[i] = v if np.isfinite(v) else 0.0
-    return out
+    vals = [feats.get(name, 0.0) for name in FEATURE_NAMES]
+    return np.array([v if math.isfinite(v) else 0.0 for v in vals], dtype=np.float64)
 
 
 def _tonal_lines(x: np.ndarray, fs: int, lo: float = 40.0, hi: float = 1000.0) -> tuple[float, float]:
@@ -591,6 +609,7 @@ def _extra_features(
     structure: Structure,
     hp: np.ndarray,
     psd: tuple[np.ndarray, np.ndarray],
+    hf_le: tuple[np.ndarray, float] | None = None,
 ) -> dict[str, float]:
     """Level detectors and heart-cycle regularity features (added for issue 4's targets).
 
@@ -627,7 +646,7 @@ def _extra_features(
         if sd <= 0:
             pers.append(0.0)
             continue
-        pers.append(_acf_peak(_autocorr((seg - seg.mean()) / sd), HR_RANGE)[2])
+        pers.append(_acf_peak(_autocorr((seg - seg.mean()) / sd), HR_RANGE, prominence=False)[2])
     if pers:
         pa = np.asarray(pers)
         out["seg_periodicity_min"] = float(pa.min())
@@ -645,8 +664,10 @@ def _extra_features(
     step10 = fs // 10
     nf = hp.size // step10
     if nf >= 3:
-        le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
-        out["hf_burst_share"] = float(np.mean(le > _Sorted(le).median() + 0.6))
+        if hf_le is None:  # the 100 ms frame energies above 400 Hz and their median, as extract_features has them
+            le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
+            hf_le = (le, _Sorted(le).median())
+        out["hf_burst_share"] = float(np.mean(hf_le[0] > hf_le[1] + 0.6))
     f, p = psd
     top = 250.0 if structure == "heart" else 1000.0
     out["hi_band_loss"] = float(
