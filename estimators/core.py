@@ -245,6 +245,9 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
         return np.mean([_predict_fast(m, x) for m in model.estimators_], axis=0)
     if type(model) in (ExtraTreesRegressor, RandomForestRegressor) and getattr(model, "n_outputs_", 1) == 1:
         xt = np.ascontiguousarray(x, dtype=np.float32)
+        flat = _flat_trees(model)
+        if flat is not None and xt.ndim == 2 and xt.shape[1] == model.n_features_in_ and np.isfinite(xt).all():
+            return flat.sum_in_order(xt.astype(np.float64), 0.0) / len(model.estimators_)
         acc = np.zeros(xt.shape[0], dtype=np.float64)
         for t in model.estimators_:  # DecisionTreeRegressor.predict, one output: tree_.predict(X)[:, 0]
             acc += t.tree_.predict(xt)[:, 0]
@@ -252,6 +255,11 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
     if _is_plain_knn(model):
         return _knn_predict(model, x)
     if _is_plain_hgb(model) and SCORING_OPENMP_THREADS is not None:
+        xx = np.asarray(x, dtype=np.float64)
+        flat = _flat_trees(model)
+        if flat is not None and xx.ndim == 2 and xx.shape[1] == model.n_features_in_ and np.isfinite(xx).all():
+            raw = flat.sum_in_order(xx, np.zeros((xx.shape[0], 1)) + model._baseline_prediction)
+            return np.asarray(model._loss.link.inverse(raw), dtype=float)
         return _hgb_predict(model, x, SCORING_OPENMP_THREADS)
     if type(model).__name__ == "HistGradientBoostingRegressor":
         # one OpenMP thread: its predictor opens a parallel region per boosting iteration, and on a
@@ -308,6 +316,105 @@ def _transform_fast(step: Any, x: np.ndarray) -> np.ndarray:
             np.clip(out, step.feature_range[0], step.feature_range[1], out=out)
         return out
     return np.asarray(step.transform(x))
+
+
+_Tree = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+class _FlatTrees:
+    """The trees of a fitted forest or HistGradientBoosting model as flat node arrays, walked for all trees
+    and rows at once: a node sends a row left when ``x[feature] <= threshold`` (what scikit-learn's
+    compiled tree walks test for a finite value; leaves point at themselves), and the leaf values are
+    added tree after tree, in the models' order, onto ``start`` (a sequential sum, as the forests' and
+    HistGradientBoosting's own loops add them). Only for finite inputs and numeric (non-categorical)
+    splits; ``tests/test_estimators_train.py`` checks it against ``predict``."""
+
+    def __init__(
+        self,
+        feature: np.ndarray,
+        threshold: np.ndarray,
+        left: np.ndarray,
+        right: np.ndarray,
+        value: np.ndarray,
+        roots: np.ndarray,
+        depth: int,
+    ) -> None:
+        self.feature, self.threshold, self.left, self.right = feature, threshold, left, right
+        self.value, self.roots, self.depth = value, roots, depth
+
+    @staticmethod
+    def build(trees: list[_Tree]) -> _FlatTrees:
+        """``trees``: per tree ``(feature, threshold, left, right, value, is_leaf)`` with local indices."""
+        feats, thrs, lefts, rights, vals, roots = [], [], [], [], [], []
+        off = 0
+        for feature, threshold, left, right, value, is_leaf in trees:
+            own = np.arange(feature.size, dtype=np.intp) + off
+            feats.append(np.where(is_leaf, 0, feature).astype(np.intp))
+            thrs.append(np.asarray(threshold, dtype=np.float64))
+            lefts.append(np.where(is_leaf, own, np.asarray(left, dtype=np.intp) + off))
+            rights.append(np.where(is_leaf, own, np.asarray(right, dtype=np.intp) + off))
+            vals.append(np.asarray(value, dtype=np.float64))
+            roots.append(off)
+            off += feature.size
+        flat = _FlatTrees(
+            np.concatenate(feats), np.concatenate(thrs), np.concatenate(lefts), np.concatenate(rights),
+            np.concatenate(vals), np.asarray(roots, dtype=np.intp), 0,
+        )
+        flat.depth = flat._max_depth()
+        return flat
+
+    def _max_depth(self) -> int:
+        node = self.roots.copy()
+        d = 0
+        while True:  # every path ends at a leaf, which points at itself
+            nxt = np.unique(np.concatenate((self.left[node], self.right[node])))
+            if np.array_equal(nxt, node):
+                return d
+            node, d = nxt, d + 1
+
+    def leaves(self, x: np.ndarray) -> np.ndarray:
+        """Leaf index per (tree, row) for float64 rows ``x``."""
+        rows = np.arange(x.shape[0])[None, :]
+        node = np.repeat(self.roots[:, None], x.shape[0], axis=1)
+        for _ in range(self.depth):
+            go_left = x[rows, self.feature[node]] <= self.threshold[node]
+            node = np.where(go_left, self.left[node], self.right[node])
+        return node
+
+    def sum_in_order(self, x: np.ndarray, start: Any) -> np.ndarray:
+        """``start`` plus every tree's leaf value, added one tree after another (shape ``(rows,)``)."""
+        v = self.value[self.leaves(x)]
+        base = np.broadcast_to(np.asarray(start, dtype=np.float64).reshape(-1), (x.shape[0],))
+        return np.asarray(np.cumsum(np.vstack((base[None, :], v)), axis=0)[-1])
+
+
+_FLAT: dict[int, tuple[Any, _FlatTrees | None]] = {}
+
+
+def _flat_trees(model: Any) -> _FlatTrees | None:
+    """The model's :class:`_FlatTrees`, made once per model; None where a tree has splits it cannot walk."""
+    got = _FLAT.get(id(model))
+    if got is not None and got[0] is model:
+        return got[1]
+    trees: list[_Tree] = []
+    if hasattr(model, "_predictors"):  # HistGradientBoosting, one tree per iteration
+        for (pred,) in model._predictors:
+            nd = pred.nodes
+            if nd["is_categorical"].any():
+                trees = []
+                break
+            leaf = nd["is_leaf"].astype(bool)
+            trees.append((nd["feature_idx"], nd["num_threshold"], nd["left"], nd["right"], nd["value"], leaf))
+    else:  # forest of DecisionTreeRegressor, one output
+        for est in model.estimators_:
+            t = est.tree_
+            leaf = t.children_left == -1
+            trees.append((t.feature, t.threshold, t.children_left, t.children_right, t.value[:, 0, 0], leaf))
+    flat = _FlatTrees.build(trees) if trees else None
+    if len(_FLAT) > 32:
+        _FLAT.clear()
+    _FLAT[id(model)] = (model, flat)
+    return flat
 
 
 def _is_plain_hgb(model: Any) -> bool:

@@ -397,38 +397,54 @@ def test_fast_knn_path_matches_predict(weights: str, p: int) -> None:
     assert np.allclose(_predict_fast(knn, q), knn.predict(q), rtol=0, atol=1e-12)
 
 
-def test_hist_gradient_boosting_scores_on_one_openmp_thread_with_the_same_values() -> None:
-    """The scoring path runs HistGradientBoosting on one OpenMP thread (a loaded machine made each of
-    its per-iteration parallel regions wait), gives predict's values bit for bit, and restores the
-    thread limit afterwards."""
+def test_hist_gradient_boosting_scores_with_predicts_values_without_openmp() -> None:
+    """The scoring path walks HistGradientBoosting's trees in numpy (no OpenMP parallel region per
+    iteration, which on a loaded machine waited for a busy core) and gives predict's values bit for bit;
+    rows with NaN go through the compiled kernel on one thread, also bit for bit."""
     from sklearn.ensemble import HistGradientBoostingRegressor
-    from threadpoolctl import threadpool_info
 
     import auscultate.estimators.core as core
 
     rng = np.random.default_rng(2)
     X = rng.standard_normal((400, 5))
     y = X[:, 0] - X[:, 1] ** 2 + 0.1 * rng.standard_normal(400)
+    X[rng.random(X.shape) < 0.05] = np.nan  # trees learn where missing values go
     hgb = HistGradientBoostingRegressor(max_iter=40, random_state=0).fit(X, y)
-    q = rng.standard_normal((7, 5))
-    before = [
-        (i.get("prefix"), i.get("num_threads")) for i in threadpool_info() if i.get("user_api") == "openmp"
-    ]
-    seen: list[list[int]] = []
+    q = np.vstack([rng.standard_normal((7, 5)), X[:20][np.isfinite(X[:20]).all(axis=1)]])
+    thr = hgb._predictors[0][0].nodes
+    split = thr[~thr["is_leaf"].astype(bool)][0]
+    q[0, split["feature_idx"]] = split["num_threshold"]  # exactly on a threshold: goes left
+    calls: list[int] = []
     real = hgb.predict
 
     def spy(x: np.ndarray) -> np.ndarray:
-        seen.append([i["num_threads"] for i in threadpool_info() if i.get("user_api") == "openmp"])
+        calls.append(len(x))
         return real(x)
 
     hgb.predict = spy  # type: ignore[method-assign]
-    out = core._predict_fast(hgb, q)
-    assert np.array_equal(out, real(q))
-    assert seen and seen[0] and all(n == 1 for n in seen[0]), seen  # an OpenMP library is loaded, at 1
-    after = [
-        (i.get("prefix"), i.get("num_threads")) for i in threadpool_info() if i.get("user_api") == "openmp"
-    ]
-    assert after == before
+    assert np.array_equal(core._predict_fast(hgb, q), real(q)) and calls == []
+    qn = q.copy()
+    qn[1, 2] = np.nan
+    assert np.array_equal(core._predict_fast(hgb, qn), real(qn)) and calls == []
+
+
+@pytest.mark.parametrize("kind", ["extra", "forest"])
+def test_fast_forest_path_matches_predict(kind: str) -> None:
+    from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
+
+    from auscultate.estimators.core import _predict_fast
+
+    rng = np.random.default_rng(4)
+    X = rng.standard_normal((300, 6))
+    y = X[:, 0] + np.sin(3 * X[:, 1]) + 0.1 * rng.standard_normal(300)
+    cls = ExtraTreesRegressor if kind == "extra" else RandomForestRegressor
+    model = cls(n_estimators=30, random_state=0).fit(X, y)
+    q = np.vstack([rng.standard_normal((20, 6)), X[:5]])
+    t = model.estimators_[0].tree_
+    q[0, t.feature[0]] = t.threshold[0]  # on the root's threshold (compared as float32 vs float64)
+    assert np.array_equal(_predict_fast(model, q), model.predict(q))
+    for row in q[:4]:
+        assert np.array_equal(_predict_fast(model, row[None, :]), model.predict(row[None, :]))
 
 
 class _Spy:
