@@ -2,9 +2,10 @@
 
 Prints a table of median / p90 latency per structure and sample rate, with the ratio against a
 baseline measured in the same run: the heart model scoring at 4 kHz by the code path before issue 28
-(the spectral gate through ``noisereduce.reduce_noise`` itself, :func:`auscultate.estimators.audio.denoise_reference`,
-and ``scipy.signal.sosfilt`` itself), which
-gives the same scores bit for bit (``tests/test_estimators_exact.py``). A row times the paper's
+(:func:`auscultate.estimators.core.reference_path`: the spectral gate through ``noisereduce.reduce_noise``
+itself, ``scipy.signal.sosfilt`` and ``hilbert`` themselves, numpy's quantiles, each tree's own compiled
+predict and HistGradientBoosting's ``predict``; two skipped pieces of unused work are not put back), which
+gives the same scores bit for bit (``tests/test_estimators_exact.py``, ``tests/test_estimators_saved.py``). A row times the paper's
 pre-processing alone (denoise + band-pass). Targets: heart median <= 30 ms for a 10 s recording
 (issue 28), lung <= 50 ms. The heart model scores by 3 s windows (four for 10 s); a row with the same model
 scoring the whole recording shows what the windows cost. ``--json`` prints the rows as JSON instead.
@@ -83,17 +84,13 @@ def _under_load(
 
 
 def _reference_score(est: Any, x: np.ndarray, rate: int) -> Any:
-    """``est.score(x, rate)`` by the path before issue 28 (noisereduce's own spectral gate, scipy's
-    ``sosfilt``)."""
-    import auscultate.estimators.audio as audio_mod
+    """``est.score(x, rate)`` by the path before issue 28 (:func:`auscultate.estimators.core.reference_path`:
+    noisereduce's own spectral gate, scipy's ``sosfilt`` and ``hilbert``, numpy's quantiles, scikit-learn's
+    own predictions)."""
+    from auscultate.estimators.core import reference_path
 
-    fast, kernel = audio_mod.denoise, audio_mod._SOSFILT
-    audio_mod.denoise = audio_mod.denoise_reference  # type: ignore[assignment]
-    audio_mod._SOSFILT = None  # scipy.signal.sosfilt itself
-    try:
+    with reference_path():
         return est.score(x, rate)
-    finally:
-        audio_mod.denoise, audio_mod._SOSFILT = fast, kernel  # type: ignore[assignment]
 
 
 def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> list[dict[str, Any]]:
@@ -108,7 +105,7 @@ def run(repeats: int = 30, seconds: float = 10.0, load: int | None = None) -> li
     base_med, base_p90 = _time(lambda: _reference_score(heart0, x4, 4000), repeats)
     rows.append(
         {
-            "case": "baseline: score heart 4000 Hz, before (noisereduce's own gate)",
+            "case": "baseline: score heart 4000 Hz, before (reference_path: the code before issue 28)",
             "median_ms": base_med,
             "p90_ms": base_p90,
             "cpu_ms": _CPU_MS[0],

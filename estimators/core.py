@@ -8,6 +8,8 @@ A model file is a joblib dict ``{"format": "auscultate-quality/1", "structure", 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -239,13 +241,13 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
 
     if isinstance(model, Pipeline):
         for _, step in model.steps[:-1]:
-            x = _transform_fast(step, x)
+            x = _transform_fast(step, x) if FAST_PATHS else step.transform(x)
         return _predict_fast(model.steps[-1][1], x)
     if isinstance(model, VotingRegressor) and model.weights is None:
         return np.mean([_predict_fast(m, x) for m in model.estimators_], axis=0)
     if type(model) in (ExtraTreesRegressor, RandomForestRegressor) and getattr(model, "n_outputs_", 1) == 1:
         xt = np.ascontiguousarray(x, dtype=np.float32)
-        flat = _flat_trees(model)
+        flat = _flat_trees(model) if FAST_PATHS else None
         if flat is not None and xt.ndim == 2 and xt.shape[1] == model.n_features_in_ and np.isfinite(xt).all():
             return flat.sum_in_order(xt.astype(np.float64), 0.0) / len(model.estimators_)
         acc = np.zeros(xt.shape[0], dtype=np.float64)
@@ -254,7 +256,7 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
         return acc / len(model.estimators_)
     if _is_plain_knn(model):
         return _knn_predict(model, x)
-    if _is_plain_hgb(model) and SCORING_OPENMP_THREADS is not None:
+    if FAST_PATHS and _is_plain_hgb(model) and SCORING_OPENMP_THREADS is not None:
         xx = np.asarray(x, dtype=np.float64)
         flat = _flat_trees(model)
         if flat is not None and xx.ndim == 2 and xx.shape[1] == model.n_features_in_ and np.isfinite(xx).all():
@@ -268,6 +270,34 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
         with _openmp_controller().limit(limits=SCORING_OPENMP_THREADS, user_api="openmp"):
             return np.asarray(model.predict(x), dtype=float)
     return np.asarray(model.predict(x), dtype=float)
+
+
+FAST_PATHS = True
+"""False only inside :func:`reference_path`: predictions as before issue 28's rewrites (each scaler's own
+``transform``, each tree's compiled ``predict``, HistGradientBoosting's ``predict`` under a thread limit)."""
+
+
+@contextmanager
+def reference_path() -> Iterator[None]:
+    """Score by the code path before issue 28's fast paths, for the benchmark's baseline and the exactness
+    tests: noisereduce's own spectral gate (:func:`~auscultate.estimators.audio.denoise_reference`),
+    ``scipy.signal.sosfilt`` and ``scipy.signal.hilbert`` themselves, numpy's ``quantile``/``percentile``/
+    ``median`` and the predictions of :data:`FAST_PATHS` ``= False``. Not kept: two savings that skip
+    unused work (prominences of autocorrelation peaks that are no feature, one recomputed frame-energy
+    array). It swaps module attributes: not for concurrent scoring."""
+    global FAST_PATHS
+    from . import audio, features
+
+    saved = (audio.denoise, audio._SOSFILT, features._Sorted, features._hilbert, FAST_PATHS)
+    audio.denoise = audio.denoise_reference
+    audio._SOSFILT = None
+    features._Sorted = features._NumpyQuantiles
+    features._hilbert = features._scipy_hilbert
+    FAST_PATHS = False
+    try:
+        yield
+    finally:
+        audio.denoise, audio._SOSFILT, features._Sorted, features._hilbert, FAST_PATHS = saved
 
 
 SCORING_OPENMP_THREADS: int | None = 1

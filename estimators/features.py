@@ -231,7 +231,7 @@ def _skew(a: np.ndarray) -> float:
     return float(np.mean(s) / m2**1.5)
 
 
-class _Sorted:
+class _SortedFast:
     """A 1-D float array sorted once, with numpy's default (linear) ``quantile``/``percentile`` and ``median``
     of it bit for bit (the same sorted values, the same interpolation arithmetic: ``a + (b - a) g``, or
     ``b - (b - a)(1 - g)`` when ``g >= 0.5``; a middle pair's mean as ``(a + b) / 2``; NaN when the array
@@ -276,6 +276,26 @@ class _Sorted:
         return float(s[h]) if n % 2 else (float(s[h - 1]) + float(s[h])) / 2.0
 
 
+class _NumpyQuantiles:
+    """:class:`_SortedFast`'s interface by numpy's own functions (the reference that tests and the benchmark
+    compare it with, :func:`auscultate.estimators.core.reference_path`)."""
+
+    def __init__(self, a: np.ndarray) -> None:
+        self.a = a
+
+    def q(self, q: float) -> float:
+        return float(np.quantile(self.a, q))
+
+    def p(self, pct: float) -> float:
+        return float(np.percentile(self.a, pct))
+
+    def median(self) -> float:
+        return float(np.median(self.a))
+
+
+_Sorted: type[_SortedFast] | type[_NumpyQuantiles] = _SortedFast
+"""What the features sort and take quantiles with (:class:`_NumpyQuantiles` inside ``reference_path``)."""
+
 _LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
 
 
@@ -290,6 +310,11 @@ def _hilbert(x: np.ndarray, n: int) -> np.ndarray:
         xf[1 : (n + 1) // 2] *= 2.0
         xf[(n + 1) // 2 : n] = 0.0
     return np.asarray(sp_fft.ifft(xf))
+
+
+def _scipy_hilbert(x: np.ndarray, n: int) -> np.ndarray:
+    """``scipy.signal.hilbert`` itself (the reference for :func:`_hilbert`)."""
+    return np.asarray(signal.hilbert(x, N=n))
 
 
 def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
