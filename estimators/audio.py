@@ -249,9 +249,7 @@ def _spectral_gate(x: np.ndarray, fs: int) -> np.ndarray:
     hop = n_fft // 4
     pad = 4 * n_fft
     n = x.size
-    chunk = np.zeros(n + 2 * pad)
-    chunk[pad : pad + n] = x
-    _, _, sig = signal.stft(chunk, nfft=n_fft, noverlap=n_fft - hop, nperseg=n_fft, padded=False)
+    sig = _stft(x, pad, _stft_window(n_fft), hop)
     # noisereduce's _amp_to_db (20 log10(|X| + eps), floored at each frequency's maximum - 80 dB) of the
     # padded recording's STFT and of the unpadded one's, whose frames are frames pad/hop onwards of the
     # padded one's (the same samples in each frame): noisereduce computes that STFT a second time
@@ -264,9 +262,38 @@ def _spectral_gate(x: np.ndarray, fs: int) -> np.ndarray:
     mask = (sig_db > thresh[:, None]).astype(np.float64)
     mask = _fftconvolve_same(mask, smoothing)
     out = _istft(sig * mask, win, hop)
-    den = np.zeros(chunk.shape)
+    den = np.zeros(n + 2 * pad)
     den[: out.size] = out
     return np.asarray(den[pad : pad + n], dtype=np.float64)
+
+
+_STFT_WINDOW: dict[int, np.ndarray] = {}
+
+
+def _stft_window(n: int) -> np.ndarray:
+    """The window ``scipy.signal.stft`` uses by default for ``n``-sample frames, made once."""
+    win = _STFT_WINDOW.get(n)
+    if win is None:
+        import inspect
+
+        window = inspect.signature(signal.stft).parameters["window"].default
+        win = _STFT_WINDOW.setdefault(n, np.asarray(signal.get_window(window, n)))
+    return win
+
+
+def _stft(x: np.ndarray, pad: int, win: np.ndarray, hop: int) -> np.ndarray:
+    """``scipy.signal.stft(chunk, nfft=n, noverlap=n - hop, nperseg=n, padded=False)[2]`` of ``chunk`` =
+    ``x`` with ``pad`` zeros each side, ``n = len(win)``, bit for bit and with the same memory layout:
+    scipy's zero extension by ``n // 2`` (here written into one array with the padding), the frames
+    every ``hop`` samples times the window, ``rfft``, times ``sqrt(1 / sum(win)^2)``, frequency first;
+    without scipy's final copy of the result and its argument handling."""
+    n = win.size
+    ext = np.zeros(x.size + 2 * pad + 2 * (n // 2))
+    ext[pad + n // 2 : pad + n // 2 + x.size] = x
+    frames = np.lib.stride_tricks.sliding_window_view(ext, n)[::hop]
+    res = sp_fft.rfft(win * frames, n=n)
+    res *= np.sqrt(1.0 / win.sum() ** 2)
+    return np.asarray(res.T)
 
 
 _KERNEL_FFT: dict[tuple[bytes, tuple[int, ...], tuple[int, int]], np.ndarray] = {}

@@ -61,11 +61,18 @@ def test_quantiles_are_numpys_bit_for_bit() -> None:
         assert np.array_equal(np.array(got), np.array(want, dtype=float), equal_nan=True), (i, got, want)
 
 
-def test_hilbert_and_mask_smoothing_are_scipys_bit_for_bit() -> None:
+def test_hilbert_stft_and_mask_smoothing_are_scipys_bit_for_bit() -> None:
     rng = np.random.default_rng(4)
     for n in (255, 256, 1001, 12000):
         x = rng.normal(size=n)
         assert np.array_equal(features._hilbert(x, n), signal.hilbert(x, N=n))
+    for n in (1024, 12_345, 42_048):
+        x = rng.normal(size=n)
+        chunk = np.zeros(n + 2048)
+        chunk[1024 : 1024 + n] = x
+        want = signal.stft(chunk, nfft=256, noverlap=192, nperseg=256, padded=False)[2]
+        got = audio._stft(x, 1024, audio._stft_window(256), 64)
+        assert np.array_equal(got, want) and got.strides == want.strides  # layout too: sums follow it
     smoothing, _ = audio._gate_constants(4000)
     for frames in (60, 301, 658):
         mask = (rng.random((129, frames)) > 0.6).astype(float)
