@@ -324,12 +324,14 @@ def _plain_output(step: Any) -> bool:
 
 
 def _transform_fast(step: Any, x: np.ndarray) -> np.ndarray:
-    """``step.transform(x)`` for a float64 2-D ``x``; ``StandardScaler`` and ``MinMaxScaler`` by their own
-    arithmetic on a copy (``X -= mean_; X /= scale_``, ``X *= scale_; X += min_`` and the optional clip),
-    without the input checks (~0.1 ms a call); anything else by its ``transform``."""
-    from sklearn.preprocessing import MinMaxScaler, StandardScaler
+    """``step.transform(x)`` for a float64 2-D ``x``; ``StandardScaler``, ``MaxAbsScaler`` and
+    ``MinMaxScaler`` (with ``copy=True``) by their own arithmetic on a copy (``X -= mean_; X /= scale_``,
+    ``X /= scale_``, ``X *= scale_; X += min_``, and the optional clips), without the input checks
+    (~0.1 ms a call); anything else by its ``transform``."""
+    from sklearn.preprocessing import MaxAbsScaler, MinMaxScaler, StandardScaler
 
-    if x.dtype != np.float64 or x.ndim != 2 or not _plain_output(step):
+    plain = x.dtype == np.float64 and x.ndim == 2 and _plain_output(step)
+    if not plain or getattr(step, "copy", None) is not True:  # copy=False scales the caller's array in place
         return np.asarray(step.transform(x))
     if type(step) is StandardScaler and x.shape[1] == step.n_features_in_:
         out = np.array(x, dtype=np.float64, copy=True)
@@ -337,6 +339,12 @@ def _transform_fast(step: Any, x: np.ndarray) -> np.ndarray:
             out -= step.mean_
         if step.with_std:
             out /= step.scale_
+        return out
+    if type(step) is MaxAbsScaler and x.shape[1] == step.n_features_in_:
+        out = np.array(x, dtype=np.float64, copy=True)
+        out /= step.scale_
+        if getattr(step, "clip", False):
+            np.clip(out, -1.0, 1.0, out=out)
         return out
     if type(step) is MinMaxScaler and x.shape[1] == step.n_features_in_:
         out = np.array(x, dtype=np.float64, copy=True)

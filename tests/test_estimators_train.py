@@ -511,3 +511,21 @@ def test_augmented_copies_leave_the_evaluated_corpus_unchanged() -> None:
     for s in aug:
         level = float(s.detail.split("@")[1])
         assert s.quality == pytest.approx(GOOD_Q * (1 - level), abs=0.006)
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_fast_scaler_transforms_match_sklearn(clip: bool) -> None:
+    from sklearn.preprocessing import MaxAbsScaler, MinMaxScaler, StandardScaler
+
+    from auscultate.estimators.core import _transform_fast
+
+    rng = np.random.default_rng(6)
+    X = rng.standard_normal((50, 5)) * [1, 10, 0.1, 3, 100] + [0, 5, -1, 0, 50]
+    q = rng.standard_normal((9, 5)) * 200
+    scalers = [StandardScaler(), StandardScaler(with_mean=False), MaxAbsScaler(clip=clip)]
+    scalers += [MinMaxScaler(clip=clip), MinMaxScaler((-1, 2))]
+    for sc in scalers:
+        sc.fit(X)
+        q0 = q.copy()
+        got = _transform_fast(sc, q)
+        assert np.array_equal(got, sc.transform(q)) and np.array_equal(q, q0)  # input left as it was
