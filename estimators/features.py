@@ -234,23 +234,24 @@ def _skew(a: np.ndarray) -> float:
 class _SortedFast:
     """A 1-D float array sorted once, with numpy's default (linear) ``quantile``/``percentile`` and ``median``
     of it bit for bit (the same sorted values, the same interpolation arithmetic: ``a + (b - a) g``, or
-    ``b - (b - a)(1 - g)`` when ``g >= 0.5``; a middle pair's mean as ``(a + b) / 2``; NaN when the array
-    holds one), without numpy's per-call set-up (~40 us a call, 20-odd calls per feature vector).
-    ``tests/test_estimators_features.py`` checks it against numpy."""
+    ``b - (b - a)(1 - g)`` when ``g >= 0.5``, both neighbours the last value with ``g = v + 1`` at the top;
+    a middle pair's mean as ``(a + b) / 2``), without numpy's per-call set-up (~40 us a call, 20-odd calls
+    per feature vector). An empty array, or one holding a NaN or a zero (where ``-0.0`` and ``0.0`` may
+    sort apart from how numpy's partition leaves them), goes to numpy's own functions.
+    ``tests/test_estimators_exact.py`` checks it against numpy."""
 
-    __slots__ = ("s", "n", "nan")
+    __slots__ = ("a", "s", "n", "numpy")
 
     def __init__(self, a: np.ndarray) -> None:
-        self.s = np.sort(np.asarray(a, dtype=np.float64), axis=None)
+        self.a = np.asarray(a, dtype=np.float64)
+        self.s = np.sort(self.a, axis=None)
         self.n = int(self.s.size)
-        self.nan = bool(self.n == 0 or np.isnan(self.s[-1]))  # numpy: NaN (the median of none too)
+        self.numpy = bool(self.n == 0 or np.isnan(self.s[-1]) or np.any(self.s == 0.0))
 
     def q(self, q: float) -> float:
         """``float(np.quantile(a, q))``."""
-        if self.n == 0:
-            raise IndexError("quantile of an empty array")
-        if self.nan:
-            return float("nan")
+        if self.numpy:
+            return float(np.quantile(self.a, q))
         n, s = self.n, self.s
         v = (n - 1) * q
         if v >= n - 1:  # numpy: both neighbours the last value, weight v - (-1)
@@ -265,12 +266,12 @@ class _SortedFast:
 
     def p(self, pct: float) -> float:
         """``float(np.percentile(a, pct))``."""
-        return self.q(pct / 100)
+        return float(np.percentile(self.a, pct)) if self.numpy else self.q(pct / 100)
 
     def median(self) -> float:
         """``float(np.median(a))``."""
-        if self.nan:
-            return float("nan")
+        if self.numpy:
+            return float(np.median(self.a))
         n, s = self.n, self.s
         h = n // 2
         return float(s[h]) if n % 2 else (float(s[h - 1]) + float(s[h])) / 2.0

@@ -52,6 +52,8 @@ def test_quantiles_are_numpys_bit_for_bit() -> None:
             a[rng.integers(n)] = np.inf
         if i % 40 == 3:
             a[rng.integers(n)] = np.nan
+        if i % 40 == 5 and n > 3:
+            a[:3] = [0.0, -0.0, 0.0]  # signed zeros: numpy's own functions
         s = features._SortedFast(a)
         with np.errstate(invalid="ignore"):
             want = [np.quantile(a, q) for q in (0.0, 0.1, 0.5, 0.9, 0.95, 0.99, 0.999, 1.0)]
