@@ -8,6 +8,8 @@ A model file is a joblib dict ``{"format": "auscultate-quality/1", "structure", 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -239,18 +241,28 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
 
     if isinstance(model, Pipeline):
         for _, step in model.steps[:-1]:
-            x = step.transform(x)
+            x = _transform_fast(step, x) if FAST_PATHS else step.transform(x)
         return _predict_fast(model.steps[-1][1], x)
     if isinstance(model, VotingRegressor) and model.weights is None:
         return np.mean([_predict_fast(m, x) for m in model.estimators_], axis=0)
     if type(model) in (ExtraTreesRegressor, RandomForestRegressor) and getattr(model, "n_outputs_", 1) == 1:
         xt = np.ascontiguousarray(x, dtype=np.float32)
+        flat = _flat_trees(model) if FAST_PATHS else None
+        if flat is not None and xt.ndim == 2 and xt.shape[1] == model.n_features_in_ and np.isfinite(xt).all():
+            return flat.sum_in_order(xt.astype(np.float64), 0.0) / len(model.estimators_)
         acc = np.zeros(xt.shape[0], dtype=np.float64)
         for t in model.estimators_:  # DecisionTreeRegressor.predict, one output: tree_.predict(X)[:, 0]
             acc += t.tree_.predict(xt)[:, 0]
         return acc / len(model.estimators_)
     if _is_plain_knn(model):
         return _knn_predict(model, x)
+    if FAST_PATHS and _is_plain_hgb(model) and SCORING_OPENMP_THREADS is not None:
+        xx = np.asarray(x, dtype=np.float64)
+        flat = _flat_trees(model)
+        if flat is not None and xx.ndim == 2 and xx.shape[1] == model.n_features_in_ and np.isfinite(xx).all():
+            raw = flat.sum_in_order(xx, np.zeros((xx.shape[0], 1)) + model._baseline_prediction)
+            return np.asarray(model._loss.link.inverse(raw), dtype=float)
+        return _hgb_predict(model, x, SCORING_OPENMP_THREADS)
     if type(model).__name__ == "HistGradientBoostingRegressor":
         # one OpenMP thread: its predictor opens a parallel region per boosting iteration, and on a
         # loaded machine each region waits for a busy core (10 s heart score with 2 busy processes on
@@ -258,6 +270,34 @@ def _predict_fast(model: Any, x: np.ndarray) -> np.ndarray:
         with _openmp_controller().limit(limits=SCORING_OPENMP_THREADS, user_api="openmp"):
             return np.asarray(model.predict(x), dtype=float)
     return np.asarray(model.predict(x), dtype=float)
+
+
+FAST_PATHS = True
+"""False only inside :func:`reference_path`: predictions as before issue 28's rewrites (each scaler's own
+``transform``, each tree's compiled ``predict``, HistGradientBoosting's ``predict`` under a thread limit)."""
+
+
+@contextmanager
+def reference_path() -> Iterator[None]:
+    """Score by the code path before issue 28's fast paths, for the benchmark's baseline and the exactness
+    tests: noisereduce's own spectral gate (:func:`~auscultate.estimators.audio.denoise_reference`),
+    ``scipy.signal.sosfilt`` and ``scipy.signal.hilbert`` themselves, numpy's ``quantile``/``percentile``/
+    ``median`` and the predictions of :data:`FAST_PATHS` ``= False``. Not kept: two savings that skip
+    unused work (prominences of autocorrelation peaks that are no feature, one recomputed frame-energy
+    array). It swaps module attributes: not for concurrent scoring."""
+    global FAST_PATHS
+    from . import audio, features
+
+    saved = (audio.denoise, audio._SOSFILT, features._Sorted, features._hilbert, FAST_PATHS)
+    audio.denoise = audio.denoise_reference
+    audio._SOSFILT = None
+    features._Sorted = features._NumpyQuantiles
+    features._hilbert = features._scipy_hilbert
+    FAST_PATHS = False
+    try:
+        yield
+    finally:
+        audio.denoise, audio._SOSFILT, features._Sorted, features._hilbert, FAST_PATHS = saved
 
 
 SCORING_OPENMP_THREADS: int | None = 1
@@ -273,6 +313,179 @@ def _openmp_controller() -> Any:
 
         _OPENMP.append(ThreadpoolController())
     return _OPENMP[0]
+
+
+def _plain_output(step: Any) -> bool:
+    """``step.transform`` returns a plain array (no pandas/polars output configured)."""
+    from sklearn import get_config
+
+    own = getattr(step, "_sklearn_output_config", {}).get("transform")
+    return own in (None, "default") and (own == "default" or get_config()["transform_output"] == "default")
+
+
+def _transform_fast(step: Any, x: np.ndarray) -> np.ndarray:
+    """``step.transform(x)`` for a float64 2-D ``x``; ``StandardScaler``, ``MaxAbsScaler`` and
+    ``MinMaxScaler`` (with ``copy=True``) by their own arithmetic on a copy (``X -= mean_; X /= scale_``,
+    ``X /= scale_``, ``X *= scale_; X += min_``, and the optional clips), without the input checks
+    (~0.1 ms a call); anything else by its ``transform``."""
+    from sklearn.preprocessing import MaxAbsScaler, MinMaxScaler, StandardScaler
+
+    plain = x.dtype == np.float64 and x.ndim == 2 and _plain_output(step)
+    if not plain or getattr(step, "copy", None) is not True:  # copy=False scales the caller's array in place
+        return np.asarray(step.transform(x))
+    if type(step) is StandardScaler and x.shape[1] == step.n_features_in_:
+        out = np.array(x, dtype=np.float64, copy=True)
+        if step.with_mean:
+            out -= step.mean_
+        if step.with_std:
+            out /= step.scale_
+        return out
+    if type(step) is MaxAbsScaler and x.shape[1] == step.n_features_in_:
+        out = np.array(x, dtype=np.float64, copy=True)
+        out /= step.scale_
+        if getattr(step, "clip", False):
+            np.clip(out, -1.0, 1.0, out=out)
+        return out
+    if type(step) is MinMaxScaler and x.shape[1] == step.n_features_in_:
+        out = np.array(x, dtype=np.float64, copy=True)
+        out *= step.scale_
+        out += step.min_
+        if step.clip:
+            np.clip(out, step.feature_range[0], step.feature_range[1], out=out)
+        return out
+    return np.asarray(step.transform(x))
+
+
+_Tree = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+class _FlatTrees:
+    """The trees of a fitted forest or HistGradientBoosting model as flat node arrays, walked for all trees
+    and rows at once: a node sends a row left when ``x[feature] <= threshold`` (what scikit-learn's
+    compiled tree walks test for a finite value; leaves point at themselves), and the leaf values are
+    added tree after tree, in the models' order, onto ``start`` (a sequential sum, as the forests' and
+    HistGradientBoosting's own loops add them). Only for finite inputs and numeric (non-categorical)
+    splits; ``tests/test_estimators_train.py`` checks it against ``predict``."""
+
+    def __init__(
+        self,
+        feature: np.ndarray,
+        threshold: np.ndarray,
+        left: np.ndarray,
+        right: np.ndarray,
+        value: np.ndarray,
+        roots: np.ndarray,
+        depth: int,
+    ) -> None:
+        self.feature, self.threshold, self.left, self.right = feature, threshold, left, right
+        self.value, self.roots, self.depth = value, roots, depth
+
+    @staticmethod
+    def build(trees: list[_Tree]) -> _FlatTrees:
+        """``trees``: per tree ``(feature, threshold, left, right, value, is_leaf)`` with local indices."""
+        feats, thrs, lefts, rights, vals, roots = [], [], [], [], [], []
+        off = 0
+        for feature, threshold, left, right, value, is_leaf in trees:
+            own = np.arange(feature.size, dtype=np.intp) + off
+            feats.append(np.where(is_leaf, 0, feature).astype(np.intp))
+            thrs.append(np.asarray(threshold, dtype=np.float64))
+            lefts.append(np.where(is_leaf, own, np.asarray(left, dtype=np.intp) + off))
+            rights.append(np.where(is_leaf, own, np.asarray(right, dtype=np.intp) + off))
+            vals.append(np.asarray(value, dtype=np.float64))
+            roots.append(off)
+            off += feature.size
+        flat = _FlatTrees(
+            np.concatenate(feats), np.concatenate(thrs), np.concatenate(lefts), np.concatenate(rights),
+            np.concatenate(vals), np.asarray(roots, dtype=np.intp), 0,
+        )
+        flat.depth = flat._max_depth()
+        return flat
+
+    def _max_depth(self) -> int:
+        node = self.roots.copy()
+        d = 0
+        while True:  # every path ends at a leaf, which points at itself
+            nxt = np.unique(np.concatenate((self.left[node], self.right[node])))
+            if np.array_equal(nxt, node):
+                return d
+            node, d = nxt, d + 1
+
+    def leaves(self, x: np.ndarray) -> np.ndarray:
+        """Leaf index per (tree, row) for float64 rows ``x``."""
+        rows = np.arange(x.shape[0])[None, :]
+        node = np.repeat(self.roots[:, None], x.shape[0], axis=1)
+        for _ in range(self.depth):
+            go_left = x[rows, self.feature[node]] <= self.threshold[node]
+            node = np.where(go_left, self.left[node], self.right[node])
+        return node
+
+    def sum_in_order(self, x: np.ndarray, start: Any) -> np.ndarray:
+        """``start`` plus every tree's leaf value, added one tree after another (shape ``(rows,)``)."""
+        v = self.value[self.leaves(x)]
+        base = np.broadcast_to(np.asarray(start, dtype=np.float64).reshape(-1), (x.shape[0],))
+        return np.asarray(np.cumsum(np.vstack((base[None, :], v)), axis=0)[-1])
+
+
+_FLAT: dict[int, tuple[Any, _FlatTrees | None]] = {}
+
+
+def _flat_trees(model: Any) -> _FlatTrees | None:
+    """The model's :class:`_FlatTrees`, made once per model; None where a tree has splits it cannot walk."""
+    got = _FLAT.get(id(model))
+    if got is not None and got[0] is model:
+        return got[1]
+    trees: list[_Tree] = []
+    if hasattr(model, "_predictors"):  # HistGradientBoosting, one tree per iteration
+        for (pred,) in model._predictors:
+            nd = pred.nodes
+            if nd["is_categorical"].any():
+                trees = []
+                break
+            leaf = nd["is_leaf"].astype(bool)
+            trees.append((nd["feature_idx"], nd["num_threshold"], nd["left"], nd["right"], nd["value"], leaf))
+    else:  # forest of DecisionTreeRegressor, one output
+        for est in model.estimators_:
+            t = est.tree_
+            leaf = t.children_left == -1
+            trees.append((t.feature, t.threshold, t.children_left, t.children_right, t.value[:, 0, 0], leaf))
+    flat = _FlatTrees.build(trees) if trees else None
+    if len(_FLAT) > 32:
+        _FLAT.clear()
+    _FLAT[id(model)] = (model, flat)
+    return flat
+
+
+def _is_plain_hgb(model: Any) -> bool:
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    return (
+        type(model) is HistGradientBoostingRegressor
+        and getattr(model, "_preprocessor", None) is None
+        and getattr(model, "n_trees_per_iteration_", 0) == 1
+    )
+
+
+def _hgb_predict(model: Any, x: np.ndarray, n_threads: int) -> np.ndarray:
+    """``HistGradientBoostingRegressor.predict(x)`` as its ``_raw_predict`` computes it: the baseline, then
+    each iteration's tree added in order (the same compiled ``_predict_from_raw_data`` on ``n_threads``
+    OpenMP threads), then the loss's inverse link; without its input checks and without a
+    ``threadpoolctl`` limit per call (the thread count goes to the kernel directly)."""
+    from sklearn.ensemble._hist_gradient_boosting._predictor import _predict_from_raw_data
+
+    xx = np.asarray(x, dtype=np.float64)
+    if xx.ndim != 2 or xx.shape[1] != model.n_features_in_:
+        return np.asarray(model.predict(x), dtype=float)
+    known_cat_bitsets, f_idx_map = model._bin_mapper.make_known_categories_bitsets()
+    n = xx.shape[0]
+    raw = np.zeros((n, 1), dtype=model._baseline_prediction.dtype, order="F")
+    raw += model._baseline_prediction
+    out = np.empty(n, dtype=np.float64)
+    for (pred,) in model._predictors:
+        _predict_from_raw_data(
+            pred.nodes, xx, pred.raw_left_cat_bitsets, known_cat_bitsets, f_idx_map, n_threads, out
+        )
+        raw[:, 0] += out
+    return np.asarray(model._loss.link.inverse(raw.ravel()), dtype=float)
 
 
 def _is_plain_knn(model: Any) -> bool:

@@ -17,6 +17,7 @@ few tens of milliseconds.
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -230,12 +231,96 @@ def _skew(a: np.ndarray) -> float:
     return float(np.mean(s) / m2**1.5)
 
 
+class _SortedFast:
+    """A 1-D float array sorted once, with numpy's default (linear) ``quantile``/``percentile`` and ``median``
+    of it bit for bit (the same sorted values, the same interpolation arithmetic: ``a + (b - a) g``, or
+    ``b - (b - a)(1 - g)`` when ``g >= 0.5``, both neighbours the last value with ``g = v + 1`` at the top;
+    a middle pair's mean as ``(a + b) / 2``), without numpy's per-call set-up (~40 us a call, 20-odd calls
+    per feature vector). An empty array, or one holding a NaN or a zero (where ``-0.0`` and ``0.0`` may
+    sort apart from how numpy's partition leaves them), goes to numpy's own functions.
+    ``tests/test_estimators_exact.py`` checks it against numpy."""
+
+    __slots__ = ("a", "s", "n", "numpy")
+
+    def __init__(self, a: np.ndarray) -> None:
+        self.a = np.asarray(a, dtype=np.float64)
+        self.s = np.sort(self.a, axis=None)
+        self.n = int(self.s.size)
+        self.numpy = bool(self.n == 0 or np.isnan(self.s[-1]) or np.any(self.s == 0.0))
+
+    def q(self, q: float) -> float:
+        """``float(np.quantile(a, q))``."""
+        if self.numpy:
+            return float(np.quantile(self.a, q))
+        n, s = self.n, self.s
+        v = (n - 1) * q
+        if v >= n - 1:  # numpy: both neighbours the last value, weight v - (-1)
+            lo = hi = float(s[-1])
+            g = v + 1
+        else:
+            j = int(np.floor(v))
+            g = v - j
+            lo, hi = float(s[j]), float(s[j + 1])
+        d = hi - lo
+        return hi - d * (1 - g) if g >= 0.5 else lo + d * g
+
+    def p(self, pct: float) -> float:
+        """``float(np.percentile(a, pct))``."""
+        return float(np.percentile(self.a, pct)) if self.numpy else self.q(pct / 100)
+
+    def median(self) -> float:
+        """``float(np.median(a))``."""
+        if self.numpy:
+            return float(np.median(self.a))
+        n, s = self.n, self.s
+        h = n // 2
+        return float(s[h]) if n % 2 else (float(s[h - 1]) + float(s[h])) / 2.0
+
+
+class _NumpyQuantiles:
+    """:class:`_SortedFast`'s interface by numpy's own functions (the reference that tests and the benchmark
+    compare it with, :func:`auscultate.estimators.core.reference_path`)."""
+
+    def __init__(self, a: np.ndarray) -> None:
+        self.a = a
+
+    def q(self, q: float) -> float:
+        return float(np.quantile(self.a, q))
+
+    def p(self, pct: float) -> float:
+        return float(np.percentile(self.a, pct))
+
+    def median(self) -> float:
+        return float(np.median(self.a))
+
+
+_Sorted: type[_SortedFast] | type[_NumpyQuantiles] = _SortedFast
+"""What the features sort and take quantiles with (:class:`_NumpyQuantiles` inside ``reference_path``)."""
+
 _LP_ENV = signal.butter(2, 8.0, btype="lowpass", fs=4000, output="sos")
+
+
+def _hilbert(x: np.ndarray, n: int) -> np.ndarray:
+    """``scipy.signal.hilbert(x, N=n)`` of a real 1-D array: the same ``fft``, the same in-place doubling
+    and zeroing of the spectrum, the same ``ifft``, without its array-API wrapper."""
+    xf = sp_fft.fft(x, n)
+    if n % 2 == 0:
+        xf[1 : n // 2] *= 2.0
+        xf[n // 2 + 1 : n] = 0.0
+    else:
+        xf[1 : (n + 1) // 2] *= 2.0
+        xf[(n + 1) // 2 : n] = 0.0
+    return np.asarray(sp_fft.ifft(xf))
+
+
+def _scipy_hilbert(x: np.ndarray, n: int) -> np.ndarray:
+    """``scipy.signal.hilbert`` itself (the reference for :func:`_hilbert`)."""
+    return np.asarray(signal.hilbert(x, N=n))
 
 
 def _envelope(y: np.ndarray, fs: int) -> np.ndarray:
     """Homomorphic envelope at :data:`FE` Hz, z-normalised (Schmidt et al. 2010)."""
-    h = np.abs(signal.hilbert(y, N=sp_fft.next_fast_len(y.size))[: y.size])
+    h = np.abs(_hilbert(y, sp_fft.next_fast_len(y.size))[: y.size])
     lp = _LP_ENV if fs == 4000 else signal.butter(2, 8.0, btype="lowpass", fs=fs, output="sos")
     env = np.exp(sosfiltfilt(lp, np.log(h + 1e-10 * (1.0 + float(h.max())))))
     step = fs // FE
@@ -252,13 +337,16 @@ def _autocorr(e: np.ndarray) -> np.ndarray:
     return ac / ac[0] if ac[0] > 0 else np.zeros(n)
 
 
-def _acf_peak(ac: np.ndarray, rate_range: tuple[float, float]) -> tuple[float, float, float, int]:
+def _acf_peak(
+    ac: np.ndarray, rate_range: tuple[float, float], prominence: bool = True
+) -> tuple[float, float, float, int]:
     """Max autocorrelation peak in the lag window of a rate range (Springer et al. 2016 mSQI).
 
     Returns ``(max r(k) over k in [60/max_rate, 60/min_rate] s, its prominence, degree of
     periodicity, lag)``. The degree of periodicity is the peak-to-valley height
     ``r(k*) - min_{0<k<k*} r(k)`` (after Li et al. 2011 "best subsequence selection ... degree of sound
-    periodicity", Grooby's ``getDegree_cycle``).
+    periodicity", Grooby's ``getDegree_cycle``). With ``prominence=False`` the prominence is not computed
+    (returned as 0.0; the other values are the same).
     """
     lo = int(round(60.0 / rate_range[1] * FE))
     hi = min(int(round(60.0 / rate_range[0] * FE)), ac.size - 1)
@@ -269,10 +357,11 @@ def _acf_peak(ac: np.ndarray, rate_range: tuple[float, float]) -> tuple[float, f
     peak = float(ac[k])
     valley = float(np.min(ac[1 : k + 1])) if k > 1 else peak
     prom = 0.0
-    peaks, props = signal.find_peaks(ac[: hi + 2], prominence=0.0)
-    hit = np.nonzero(peaks == k)[0]
-    if hit.size:
-        prom = float(props["prominences"][hit[0]])
+    if prominence:
+        peaks, props = signal.find_peaks(ac[: hi + 2], prominence=0.0)
+        hit = np.nonzero(peaks == k)[0]
+        if hit.size:
+            prom = float(props["prominences"][hit[0]])
     return peak, prom, peak - valley, k
 
 
@@ -409,7 +498,7 @@ def extract_features(
     pk, prom, per, lag = _acf_peak(ac, HR_RANGE)
     feats["acf_max_heart"], feats["acf_prom_heart"], feats["periodicity_heart"] = pk, prom, per
     feats["svd_heart"] = _svd_score(e, lag)
-    pk_l, _, per_l, _ = _acf_peak(ac, RR_RANGE)
+    pk_l, _, per_l, _ = _acf_peak(ac, RR_RANGE, prominence=False)
     feats["acf_max_lung"], feats["periodicity_lung"] = pk_l, per_l
     feats["acf_sampen"] = sample_entropy(ac[: 2 * FE], 2, 0.2)
 
@@ -442,14 +531,15 @@ def extract_features(
     step = fs // 50
     nfr = n // step
     fr = (y[: nfr * step].reshape(nfr, step) ** 2).mean(axis=1) if nfr else np.zeros(1)
-    p50 = float(np.percentile(fr, 50))
-    feats["energy_peak_ratio"] = float(np.log10((np.percentile(fr, 95) + 1e-20) / (p50 + 1e-20)))
+    sfr = _Sorted(fr)
+    p50 = sfr.p(50)
+    feats["energy_peak_ratio"] = float(np.log10((sfr.p(95) + 1e-20) / (p50 + 1e-20)))
     env_raw = np.sqrt(fr)
     feats["env_cv"] = float(np.std(env_raw) / (np.mean(env_raw) + 1e-20))
     feats["clip_frac"] = clip_fraction(x if original is None else original)
     nfx = x.size // step
     frx = np.sqrt((x[: nfx * step].reshape(nfx, step) ** 2).mean(axis=1)) if nfx else np.zeros(1)
-    ref = float(np.percentile(frx, 95))
+    ref = _Sorted(frx).p(95)
     feats["dropout_frac"] = float(np.mean(frx < 0.01 * ref)) if ref > 0 else 1.0
     feats["lost_frac"] = min(1.0, max(feats["clip_frac"] / 0.25, feats["dropout_frac"]))
 
@@ -465,9 +555,11 @@ def extract_features(
     hp = x - _smooth(x, fs)
     step10 = fs // 10
     nf = hp.size // step10
+    hf_le = None
     if nf >= 3:
         le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
-        feats["hf_burst"] = float(np.max(le) - np.median(le))
+        hf_le = (le, _Sorted(le).median())
+        feats["hf_burst"] = float(np.max(le)) - hf_le[1]
         feats["hf_nonstationarity"] = float(np.std(le))
     # per-frame (100 ms, hop 50 ms) spectral shares: the noise floor (10th percentile over frames of the
     # log10 share of a band) and the spread of frame energy
@@ -481,11 +573,12 @@ def extract_features(
     tot_fr = pw.sum(axis=0) + 1e-20
     for a, b in ((250, 400), (400, 600), (600, 1000), (1000, 2000)):
         share = np.log10(pw[(fr_f >= a) & (fr_f < b)].sum(axis=0) / tot_fr + 1e-9)
-        feats[f"floor_{a}_{b}"] = float(np.percentile(share, 10)) if share.size else 0.0
+        feats[f"floor_{a}_{b}"] = _Sorted(share).p(10) if share.size else 0.0
     inb = np.log10(pw[(fr_f >= lo) & (fr_f < hi)].sum(axis=0) + 1e-20)
     if inb.size >= 3:
-        p10, p90 = np.percentile(inb, [10, 90])
-        feats["inband_depth"] = float(p90 - p10)
+        sinb = _Sorted(inb)
+        p10, p90 = sinb.p(10), sinb.p(90)
+        feats["inband_depth"] = p90 - p10
         feats["inband_snr_est"] = float(np.log10(np.mean(10.0**inb) + 1e-20) - p10)
         lin = 10.0 ** (inb - inb.max())
         spec_m = np.abs(np.fft.rfft(lin - lin.mean())) ** 2
@@ -496,16 +589,15 @@ def extract_features(
     lt = np.log10(tot_fr)
     if lt.size >= 3:
         feats["frame_energy_std"] = float(np.std(lt))
-        feats["frame_energy_burst"] = float(np.percentile(lt, 95) - np.percentile(lt, 50))
+        slt = _Sorted(lt)
+        feats["frame_energy_burst"] = slt.p(95) - slt.p(50)
     er = _envelope(bx, fs)
-    feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE)[2]
-    feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p)))
+    feats["raw_periodicity_heart"] = _acf_peak(_autocorr(er), HR_RANGE, prominence=False)[2]
+    feats.update(_extra_features(x, e, lag, fs, structure, hp, (f, p), hf_le))
     feats.update(_beat_sync_features(x, fs))
 
-    for i, name in enumerate(FEATURE_NAMES):
-        v = feats.get(name, 0.0)
-        out[i] = v if np.isfinite(v) else 0.0
-    return out
+    vals = [feats.get(name, 0.0) for name in FEATURE_NAMES]
+    return np.array([v if math.isfinite(v) else 0.0 for v in vals], dtype=np.float64)
 
 
 def _tonal_lines(x: np.ndarray, fs: int, lo: float = 40.0, hi: float = 1000.0) -> tuple[float, float]:
@@ -543,6 +635,7 @@ def _extra_features(
     structure: Structure,
     hp: np.ndarray,
     psd: tuple[np.ndarray, np.ndarray],
+    hf_le: tuple[np.ndarray, float] | None = None,
 ) -> dict[str, float]:
     """Level detectors and heart-cycle regularity features (added for issue 4's targets).
 
@@ -579,11 +672,11 @@ def _extra_features(
         if sd <= 0:
             pers.append(0.0)
             continue
-        pers.append(_acf_peak(_autocorr((seg - seg.mean()) / sd), HR_RANGE)[2])
+        pers.append(_acf_peak(_autocorr((seg - seg.mean()) / sd), HR_RANGE, prominence=False)[2])
     if pers:
         pa = np.asarray(pers)
         out["seg_periodicity_min"] = float(pa.min())
-        out["seg_periodicity_med"] = float(np.median(pa))
+        out["seg_periodicity_med"] = _Sorted(pa).median()
         out["seg_periodic_share"] = float(np.mean(pa > 0.3))
     pk, _ = signal.find_peaks(e, height=0.5, distance=max(1, int(0.2 * FE)))
     if pk.size >= 3 and lag >= 2:
@@ -597,8 +690,10 @@ def _extra_features(
     step10 = fs // 10
     nf = hp.size // step10
     if nf >= 3:
-        le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
-        out["hf_burst_share"] = float(np.mean(le > np.median(le) + 0.6))
+        if hf_le is None:  # the 100 ms frame energies above 400 Hz and their median, as extract_features has them
+            le = np.log10((hp[: nf * step10].reshape(nf, step10) ** 2).mean(axis=1) + 1e-12)
+            hf_le = (le, _Sorted(le).median())
+        out["hf_burst_share"] = float(np.mean(hf_le[0] > hf_le[1] + 0.6))
     f, p = psd
     top = 250.0 if structure == "heart" else 1000.0
     out["hi_band_loss"] = float(
@@ -671,21 +766,22 @@ def _beat_sync_features(x: np.ndarray, fs: int) -> dict[str, float]:
         return np.asarray(np.log10(pw[(f >= lo) & (f < hi)].sum(axis=0) + 1e-10))
 
     low, mid, high = band(25, 200), band(250, 500), band(500, 1500)
-    top = low >= np.quantile(low, 0.9)
+    s_low, s_mid, s_high = _Sorted(low), _Sorted(mid), _Sorted(high)
+    top = low >= s_low.q(0.9)
     rel = high - low
-    out["hf_at_beats"] = float(np.median(rel[top]))
-    out["hf_at_beats_excess"] = out["hf_at_beats"] - float(np.median(rel))
+    out["hf_at_beats"] = _Sorted(rel[top]).median()
+    out["hf_at_beats_excess"] = out["hf_at_beats"] - _Sorted(rel).median()
     out["hf_lf_corr"] = _pearson(low, high)
     out["hf_kurtosis"] = _kurtosis(10.0**high)
-    med_h = float(np.median(high))
+    med_h = s_high.median()
     out["hf_click_rate"] = float(np.mean(high > med_h + 1.5))
-    out["hf_q95_spread"] = float(np.quantile(high, 0.95)) - med_h
-    out["mid_q95_spread"] = float(np.quantile(mid, 0.95) - np.median(mid))
-    out["lf_q95_spread"] = float(np.quantile(low, 0.95) - np.median(low))
-    out["hf_lf_peak99"] = float(np.quantile(high, 0.99) - np.quantile(low, 0.99))
-    peak_low = float(np.quantile(low, 0.999))
-    out["hf_peak_ratio_800_1600"] = float(np.quantile(band(800, 1600), 0.999)) - peak_low
-    out["hf_peak_ratio_500_1000"] = float(np.quantile(band(500, 1000), 0.999)) - peak_low
+    out["hf_q95_spread"] = s_high.q(0.95) - med_h
+    out["mid_q95_spread"] = s_mid.q(0.95) - s_mid.median()
+    out["lf_q95_spread"] = s_low.q(0.95) - s_low.median()
+    out["hf_lf_peak99"] = s_high.q(0.99) - s_low.q(0.99)
+    peak_low = s_low.q(0.999)
+    out["hf_peak_ratio_800_1600"] = _Sorted(band(800, 1600)).q(0.999) - peak_low
+    out["hf_peak_ratio_500_1000"] = _Sorted(band(500, 1000)).q(0.999) - peak_low
 
     hop_s = _SYNC_HOP / fs
     lo, hi = int(_SYNC_LAGS[0] / hop_s), int(_SYNC_LAGS[1] / hop_s)
