@@ -53,20 +53,17 @@ def _state(n_cands: int, n_obs: int, seed: int) -> tuple[SparGP, np.ndarray, np.
 
 def step_ours(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     gp.observe(x, e)
-    mean, std = gp.predict(cands)
     best = float(gp.e_obs.max())
-    return int(np.argmax(expected_improvement(mean, std, best)))
+    return gp.argmax_score(cands, lambda m, s: expected_improvement(m, s, best))[0]
 
 
 def step_before(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     """Ours before issue 28: the MAP through scipy.optimize.minimize, the whole kernel per prediction."""
-    gp._ks_cache.clear()
     gp._x = np.vstack([gp._x, x[None, :]])
     gp._e = np.append(gp._e, e)
     gp._fit_theta_scipy()
-    gp._refit_gp()
-    mean, std = gp.predict(cands)
-    gp._ks_cache.clear()
+    gp._refit_gp_plain()
+    mean, std = gp._predict_plain(cands)
     best = float(gp.e_obs.max())
     return int(np.argmax(expected_improvement(mean, std, best)))
 

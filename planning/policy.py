@@ -331,6 +331,14 @@ class BOPolicy(_PolicyBase):
         if self._selector is not None and last_pick and self._gp.mode == "spar":
             vals = self._selector.expected_best(ri, s.xy, self._incumbent(s))
             acq_name = "EBP"
+        elif self.acq.kind == "EI" or self.acq.beta >= 0:  # scores that do not decrease with the std
+            best = self._incumbent(s)
+            j, value = self._gp.argmax_score(s.xy, lambda m, sd: self.acq(m, sd, best), valid)
+            if j >= 0:  # the argmax and value of the branch below, bit for bit (SparGP.argmax_score)
+                return int(s.indices[j]), value, self.acq.name
+            mean, std = self._gp.predict(s.xy)
+            vals = self.acq(mean, std, best)
+            acq_name = self.acq.name
         else:
             mean, std = self._gp.predict(s.xy)
             vals = self.acq(mean, std, self._incumbent(s))

@@ -36,7 +36,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg import cho_factor, cho_solve, get_lapack_funcs, solve_triangular
 from scipy.optimize import minimize
 from scipy.spatial.distance import cdist
 
@@ -89,6 +89,104 @@ def _prior_value_and_grad(prior: PriorMap, pts: np.ndarray, th: np.ndarray) -> t
     return th[2] * b, grad
 
 
+def _prior_mean_cols(prior: PriorMap, px: np.ndarray, py: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """``prior(pts, th)`` for the points with coordinates ``px``, ``py`` (N,) float64: the same operations on
+    the same values (``cdist``'s Euclidean distance over two coordinates is ``sqrt(dx*dx + dy*dy)``, a test
+    checks it bit for bit), on (K, N) arrays: the maximum over the K bumps is then one elementwise
+    ``maximum`` per bump row instead of a reduction along a short axis, which costs more than the
+    ``exp``."""
+    c = prior.centers
+    dx = (px - th[0])[None, :] - c[:, 0:1]
+    dy = (py - th[1])[None, :] - c[:, 1:2]
+    d = dx * dx
+    dy *= dy
+    d += dy
+    np.sqrt(d, out=d)
+    d *= -1.0 / prior.decay_m
+    np.exp(d, out=d)
+    d *= prior.amplitudes[:, None]
+    return th[2] * np.maximum.reduce(d, axis=0)
+
+
+def _se_column(px: np.ndarray, py: np.ndarray, x: np.ndarray, length_scale: float, signal_var: float) -> np.ndarray:
+    """``se_kernel(pts, x[None])[:, 0]`` for the points ``px``, ``py`` (N,) and one point ``x`` (2,), bit for bit
+    (``cdist``'s squared Euclidean distance over two coordinates is ``dx*dx + dy*dy``)."""
+    dx = px - x[0]
+    dy = py - x[1]
+    k = dx * dx
+    dy *= dy
+    k += dy
+    k *= -0.5 / (length_scale * length_scale)
+    np.exp(k, out=k)
+    if signal_var != 1.0:
+        k *= signal_var
+    return k
+
+
+class _MapObjective:
+    """``SparGP.neg_log_posterior`` for one MAP (fixed readings), bit for bit, in fewer and cheaper NumPy
+    calls: the (N, K) arrays of the prior as flat contiguous (N K,) arrays (the readings' coordinates
+    repeated per bump, the bumps' tiled per reading, so every step is one same-shape operation on the
+    same values), the winning bump's entries by one flat ``take``, the 3-vector arithmetic on Python floats
+    (the same IEEE operations; a 3-element NumPy ``sum`` adds left to right); the gradient matrix (N, 3)
+    and its product with the residuals are the same array and the same BLAS call as there.
+    ``tests/test_bo_exact.py`` checks the values and the MAP."""
+
+    def __init__(self, gp: SparGP) -> None:
+        assert gp.prior is not None
+        pr = gp.prior
+        n, k = gp._x.shape[0], pr.centers.shape[0]
+        self.n = n
+        self.px = np.repeat(gp._x[:, 0], k)
+        self.py = np.repeat(gp._x[:, 1], k)
+        self.cx, self.cy, self.amps = gp._prior_tiles(n)
+        self.e = gp._e
+        self.neg_w = -pr.decay_m
+        self.w = pr.decay_m
+        self.k = k
+        self.flat0 = _ARANGE[: n * k : k] if n * k <= _ARANGE.shape[0] else np.arange(0, n * k, k)
+        self.th0 = gp.theta0.tolist()
+        self.sig = gp.sigma_theta.tolist()
+        self.alpha = gp.alpha
+
+    def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        t0, t1, t2 = theta.tolist()
+        dx = self.px - t0  # (x - tx) - cx: z = pts - t, then z - c
+        dx -= self.cx
+        dy = self.py - t1
+        dy -= self.cy
+        d = dx * dx
+        d += dy * dy
+        np.sqrt(d, out=d)
+        vals = np.divide(d, self.neg_w)  # (-d) / w, the same IEEE quotient
+        np.exp(vals, out=vals)
+        vals *= self.amps
+        idx = vals.reshape(self.n, self.k).argmax(axis=1)
+        idx += self.flat0
+        b = vals.take(idx)
+        r = d.take(idx)
+        mu = b * t2  # th[2] * b
+        coef = mu / self.w  # th[2] * b / w / r
+        if np.count_nonzero(r) == self.n:
+            coef /= r
+        else:
+            pos = r > 0
+            coef = np.where(pos, coef / np.where(pos, r, 1.0), 0.0)
+        g = np.empty((self.n, 3))
+        np.multiply(coef, dx.take(idx), out=g[:, 0])
+        np.multiply(coef, dy.take(idx), out=g[:, 1])
+        g[:, 2] = b
+        res = self.e - mu
+        o0, o1, o2 = self.th0
+        s0, s1, s2 = self.sig
+        d0, d1, d2 = t0 - o0, t1 - o1, t2 - o2
+        al = self.alpha
+        val = 0.5 * float(res @ res) / al + 0.5 * ((d0 * d0 / s0 + d1 * d1 / s1) + d2 * d2 / s2)
+        gr = (g.T @ res).tolist()
+        grad = np.array([-gr[0] / al + d0 / s0, -gr[1] / al + d1 / s1, -gr[2] / al + d2 / s2])
+        return val, grad
+
+
 def lbfgsb_minimize(
     fun: Callable[[np.ndarray], tuple[float, np.ndarray]],
     x0: np.ndarray,
@@ -124,14 +222,17 @@ def lbfgsb_minimize(
     dsave = np.zeros(29, dtype=np.float64)
     factr = 2.2204460492503131e-09 / np.finfo(float).eps
     f0, g0 = fun(x.copy())
-    last_x, last_f, last_g = x.copy(), f0, np.atleast_1d(g0)
+    # x == last_x as np.array_equal has it (elementwise ==), on Python floats: cheaper for 3 numbers
+    last_x, last_f, last_g = x.tolist(), f0, np.atleast_1d(g0)
     nfev, iters = 1, 0
+    setulb = _lbfgsb.setulb
     while True:
         g = g.astype(np.float64)
-        _lbfgsb.setulb(m, x, low, up, nbd, f, g, factr, 1e-5, wa, iwa, task, lsave, isave, dsave, 20, ln_task)
+        setulb(m, x, low, up, nbd, f, g, factr, 1e-5, wa, iwa, task, lsave, isave, dsave, 20, ln_task)
         if task[0] == 3:  # f and g wanted at x
-            if not np.array_equal(x, last_x):
-                last_x = x.copy()
+            xl = x.tolist()
+            if xl != last_x:
+                last_x = xl
                 fx, gx = fun(x.copy())
                 last_f, last_g = fx, np.atleast_1d(gx)
                 nfev += 1
@@ -144,7 +245,7 @@ def lbfgsb_minimize(
                 task[0], task[1] = 5, 502
         else:
             break
-    fx = last_f if np.array_equal(x, last_x) else fun(x.copy())[0]
+    fx = last_f if x.tolist() == last_x else fun(x.copy())[0]
     return x, float(fx), float(f0), nfev
 
 
@@ -199,8 +300,12 @@ class SparGP:
         self._w = np.empty(0)  # (K + alpha I)^-1 y
         self._linv = np.empty((0, 0))  # L^-1 with L L^T = K + alpha I
         self.map_evals = 0  # objective evaluations of the last MAP (diagnostics)
-        # point set -> (points, readings' points, kernel matrix between them): see _kernel_to_obs
-        self._ks_cache: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        # point set -> its kernel columns to the readings and its last variances: see _point_set
+        self._ks_cache: dict[tuple[int, int], _PointSet] = {}
+        # K + alpha I over the readings x_obs[:m], grown in place as readings come: see _refit_gp
+        self._kxx = np.empty((0, 0))
+        self._kxx_x = np.empty((0, 2))
+        self._tiles = (np.empty(0), np.empty(0), np.empty(0))  # see _prior_tiles
 
     # ------------------------------------------------------------------ state
     @property
@@ -225,9 +330,24 @@ class SparGP:
         pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if self.mode == "zero" or self.prior is None:
             return np.zeros(pts.shape[0])
-        return self.prior(pts, self._theta if theta is None else theta)
+        th = self._theta if theta is None else np.asarray(theta, dtype=np.float64).reshape(3)
+        return _prior_mean_cols(self.prior, pts[:, 0], pts[:, 1], th)
 
     # ------------------------------------------------------------------ MAP
+    def _prior_tiles(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The bumps' x, y and amplitudes tiled for ``n`` readings (N K,), kept between MAPs."""
+        assert self.prior is not None
+        k = self.prior.centers.shape[0]
+        if self._tiles[0].shape[0] < n * k:
+            reps = max(2 * n, 32)
+            self._tiles = (
+                np.tile(self.prior.centers[:, 0], reps),
+                np.tile(self.prior.centers[:, 1], reps),
+                np.tile(self.prior.amplitudes, reps),
+            )
+        cx, cy, a = self._tiles
+        return cx[: n * k], cy[: n * k], a[: n * k]
+
     def neg_log_posterior(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """``-log L(theta) h(theta)`` up to a constant, and its gradient (3,).
 
@@ -246,7 +366,7 @@ class SparGP:
     def _fit_theta(self) -> None:
         """The MAP of theta by L-BFGS-B from ``theta_o`` (:func:`lbfgsb_minimize`: the iterates of
         ``scipy.optimize.minimize(method="L-BFGS-B")``, bit for bit, without its per-call set-up)."""
-        x, f, f0, nfev = lbfgsb_minimize(self.neg_log_posterior, self.theta0, self._bounds)
+        x, f, f0, nfev = lbfgsb_minimize(_MapObjective(self), self.theta0, self._bounds)
         self.map_evals = nfev
         # keep the better of the optimum and the start (L-BFGS-B may stop at a kink of the max-of-bumps)
         self._theta = x if f <= f0 else self.theta0.copy()
@@ -264,17 +384,61 @@ class SparGP:
 
     # ------------------------------------------------------------------ GP
     def _refit_gp(self) -> None:
+        """Cholesky refit of the residual GP: :meth:`_refit_gp_plain`'s numbers bit for bit, with
+        ``K + alpha I`` grown by the new readings' rows only (each entry depends on its two points
+        alone) and the LAPACK routines that ``cho_factor``, ``cho_solve`` and ``solve_triangular`` call,
+        with their arguments, without the wrappers' checks."""
         n = self.n_obs
         if n == 0:
             self._chol = None
             self._w = np.empty(0)
             return
         y = self._e - self.prior_mean(self._x)
+        kmat = self._kernel_matrix()
+        c, info = _POTRF(kmat, lower=1, clean=0, overwrite_a=0)
+        if info > 0:
+            raise np.linalg.LinAlgError(f"{info}-th leading minor of the array is not positive definite")
+        self._chol = (c, True)
+        self._w, _ = _POTRS(c, y, lower=1, overwrite_b=0)
+        # L^-1 (n x n) once per fit: the predictive variance is then one GEMM, s2 - ||L^-1 k*||^2.
+        # solve_triangular(tril(c), I, lower=True) solves the transposed system of its C-ordered
+        # tril(c): Fortran U = L^T (only the upper triangle of c.T is read), trans=1.
+        self._linv, _ = _TRTRS(c.T, _eye(n), lower=0, trans=1, unitdiag=0, overwrite_b=0)
+
+    def _kernel_matrix(self) -> np.ndarray:
+        """``se_kernel(x_obs, x_obs) + alpha I`` (a view of a buffer kept between refits)."""
+        n = self.n_obs
+        m = self._kxx_x.shape[0]
+        if m > n or not np.array_equal(self._kxx_x, self._x[:m]):
+            m = 0
+        if self._kxx.shape[0] < n:
+            buf = np.empty((max(2 * n, 16), max(2 * n, 16)))
+            buf[:m, :m] = self._kxx[:m, :m]
+            self._kxx = buf
+        buf = self._kxx
+        xs, ys = self._x[:n, 0], self._x[:n, 1]
+        for j in range(m, n):
+            col = _se_column(xs[: j + 1], ys[: j + 1], self._x[j], self.length_scale, self.signal_var)
+            buf[: j + 1, j] = col
+            buf[j, : j + 1] = col
+            buf[j, j] = col[j] + self.alpha
+        if m < n:
+            self._kxx_x = self._x.copy()
+        return buf[:n, :n]
+
+    def _refit_gp_plain(self) -> None:
+        """:meth:`_refit_gp` through ``cho_factor``, ``cho_solve`` and ``solve_triangular`` on the whole
+        kernel matrix (the reference the tests and ``bench bo-step``'s "before" column use)."""
+        n = self.n_obs
+        if n == 0:
+            self._chol = None
+            self._w = np.empty(0)
+            return
+        y = self._e - (self.prior(self._x, self._theta) if self.mode != "zero" and self.prior else 0.0)
         kmat = se_kernel(self._x, self._x, self.length_scale, self.signal_var)
         kmat[np.diag_indices(n)] += self.alpha
         self._chol = cho_factor(kmat, lower=True, check_finite=False)
         self._w = cho_solve(self._chol, y, check_finite=False)
-        # L^-1 (n x n) once per fit: the predictive variance is then one GEMM, s2 - ||L^-1 k*||^2
         self._linv = solve_triangular(np.tril(self._chol[0]), np.eye(n), lower=True, check_finite=False)
 
     def observe(self, xy: np.ndarray, e: float) -> None:
@@ -320,37 +484,169 @@ class SparGP:
         pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if self._chol is None:
             return np.zeros(pts.shape[0]), np.full(pts.shape[0], np.sqrt(self.signal_var))
-        ks = self._kernel_to_obs(pts)  # (N, n)
-        mean = ks @ self._w
+        ps, ks = self._point_set(pts)
+        var = self._variance(ks)
+        ps.var = var.copy()
+        return ks @ self._w, np.sqrt(var, out=var)
+
+    def _variance(self, ks: np.ndarray) -> np.ndarray:
+        """``max(s2 - ||L^-1 k*||^2, 0)`` per row of ``ks`` (rows: ``k*^T``), one GEMM."""
         v = ks @ self._linv.T  # rows: (L^-1 k*)^T
         var = self.signal_var - np.einsum("ij,ij->i", v, v)
         np.maximum(var, 0.0, out=var)
-        return mean, np.sqrt(var, out=var)
+        return var
 
-    def _kernel_to_obs(self, pts: np.ndarray) -> np.ndarray:
-        """``se_kernel(pts, x_obs)``, keeping the matrix per point set: readings are only ever appended,
-        so the next call with the same points computes the new readings' columns alone (each entry
-        depends on its two points only, so the matrix is the same bit for bit; a test checks it). A
-        policy predicts over the same candidate sets after every reading."""
+    def _point_set(self, pts: np.ndarray) -> tuple[_PointSet, np.ndarray]:
+        """The cache entry of ``pts`` and ``se_kernel(pts, x_obs)`` (a view into it). Readings are only ever
+        appended, so the next call with the same points computes the new readings' columns alone (each
+        entry depends on its two points only, so the matrix is the same bit for bit; a test checks it).
+        A policy predicts over the same candidate sets after every reading."""
         n = self._x.shape[0]
         key = (pts.shape[0], hash(pts.tobytes()))
-        hit = self._ks_cache.get(key)
-        if hit is not None:
-            cpts, cx, ks = hit
-            m = cx.shape[0]
-            if m <= n and np.array_equal(cpts, pts) and np.array_equal(cx, self._x[:m]):
-                if m < n:
-                    new = se_kernel(pts, self._x[m:], self.length_scale, self.signal_var)
-                    ks = np.hstack([ks, new])
-                    self._ks_cache[key] = (cpts, self._x.copy(), ks)
-                return ks
-        ks = se_kernel(pts, self._x, self.length_scale, self.signal_var)
-        if len(self._ks_cache) >= 32:  # a policy has a few regions plus all candidates
-            self._ks_cache.pop(next(iter(self._ks_cache)))
-        self._ks_cache[key] = (pts.copy(), self._x.copy(), ks)
-        return ks
+        ps = self._ks_cache.get(key)
+        if ps is not None:
+            m = ps.x.shape[0]
+            if not (m <= n and np.array_equal(ps.pts, pts) and np.array_equal(ps.x, self._x[:m])):
+                ps = None
+        if ps is None:
+            if len(self._ks_cache) >= 32:  # a policy has a few regions plus all candidates
+                self._ks_cache.pop(next(iter(self._ks_cache)))
+            ps = _PointSet(pts)
+            self._ks_cache[key] = ps
+        ps.extend(self._x, self.length_scale, self.signal_var)
+        return ps, ps.buf[:, :n]
+
+    def _kernel_to_obs(self, pts: np.ndarray) -> np.ndarray:
+        """``se_kernel(pts, x_obs)``, kept per point set (see :meth:`_point_set`)."""
+        return self._point_set(np.asarray(pts, dtype=np.float64).reshape(-1, 2))[1]
 
     def predict(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Total mean ``mu_theta(x) + mean_f(x)`` and the GP std ``sd_f(x)`` at ``xy`` (N, 2)."""
         mean_f, sd_f = self.predict_gp(xy)
         return self.prior_mean(xy) + mean_f, sd_f
+
+    def _predict_plain(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` with the prior through ``PriorMap.__call__`` and the whole kernel to the readings
+        computed afresh (the reference the tests and ``bench bo-step``'s "before" column use)."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        prior = self.prior(pts, self._theta) if self.mode != "zero" and self.prior else np.zeros(pts.shape[0])
+        if self._chol is None:
+            return prior + 0.0, np.full(pts.shape[0], np.sqrt(self.signal_var))
+        ks = se_kernel(pts, self._x, self.length_scale, self.signal_var)
+        return prior + ks @ self._w, np.sqrt(self._variance(ks))
+
+    def argmax_score(
+        self, xy: np.ndarray, score: Callable[[np.ndarray, np.ndarray], np.ndarray], valid: np.ndarray | None = None
+    ) -> tuple[int, float]:
+        """``(j, v)``: the row ``j`` of ``xy`` (N, 2) with the largest ``v = score(mean, std)`` among the
+        ``valid`` rows (the lowest ``j`` on ties; ``(-1, nan)`` when none is valid), with ``mean, std =
+        predict(xy)``: the same ``j`` and ``v``, bit for bit, as ``argmax_masked(score(*predict(xy)),
+        valid)``. ``score`` must act elementwise and not decrease with the std at a fixed mean (EI, UCB
+        with beta >= 0), with values of order 1 (it is compared to within 1e-12 absolute).
+
+        The std is computed exactly only where it can matter. The variance at a point only drops as
+        readings are added, so the variance this point set had at its last prediction, plus a bound
+        ``delta`` on the rounding of both (see :meth:`_var_slack`), bounds the one now; ``score`` at that
+        bound (widened by 1e-9 relative) bounds each point's score. The exact std (the same GEMM rows as
+        :meth:`predict`'s) is computed for the best 32 bounds, then for every point whose bound reaches
+        the best exact score found; no other point can reach it. The mean is computed everywhere."""
+        pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        n_pts = pts.shape[0]
+        ok = np.ones(n_pts, dtype=bool) if valid is None else np.asarray(valid, dtype=bool).reshape(-1)
+        if ok.shape[0] != n_pts:
+            raise SparGPError(f"valid has {ok.shape[0]} entries for {n_pts} points")
+        if not ok.any():
+            return -1, float("nan")
+        slack = self._var_slack()
+        ps = None if self._chol is None else self._point_set(pts)
+        if ps is None or ps[0].var is None or n_pts <= 64 or not slack < self.signal_var:
+            mean, std = self.predict(pts)
+            vals = score(mean, std)
+            v = np.where(ok, vals, -np.inf)
+            j = int(np.argmax(v))
+            return j, float(vals[j])
+        ent, ks = ps
+        mean = self.prior_mean(pts) + ks @ self._w
+        prev = ent.var
+        assert prev is not None
+        s_ub = np.minimum(prev + slack, self.signal_var)
+        np.sqrt(s_ub, out=s_ub)
+        ub = score(mean, s_ub)
+        ub += 1e-9 * (np.abs(ub) + np.abs(mean) + s_ub) + 1e-12
+        ub[~ok] = -np.inf
+        top = np.argpartition(ub, n_pts - 32)[n_pts - 32 :]
+        top = top[ok[top]]
+        var_top = self._variance(ks[top])
+        vals_top = score(mean[top], np.sqrt(var_top))
+        best = float(vals_top.max())
+        if not np.isfinite(best):  # no bound to prune with: the plain path
+            ent.var = None
+            return self.argmax_score(pts, score, valid)
+        done = np.zeros(n_pts, dtype=bool)
+        done[top] = True
+        more = np.flatnonzero((ub >= best) & ~done)
+        if more.size:
+            var_more = self._variance(ks[more])
+            vals_more = score(mean[more], np.sqrt(var_more))
+            idx = np.concatenate([top, more])
+            vals = np.concatenate([vals_top, vals_more])
+            var_new = np.concatenate([var_top, var_more])
+        else:
+            idx, vals, var_new = top, vals_top, var_top
+        prev[idx] = var_new  # the variances now, where computed (a tighter bound next time)
+        vmax = vals.max()
+        j = int(idx[vals == vmax].min())
+        return j, float(vmax)
+
+    def _var_slack(self) -> float:
+        """A bound on how far two computed variances at one point, with readings ``x_obs[:m]`` and
+        ``x_obs[:n]`` (m <= n), can exceed the order of the exact ones: 64 times the first-order
+        rounding bound of ``s2 - k^T (K + alpha I)^-1 k`` through a Cholesky factor, ``n^2 eps s2^2 (n s2 +
+        alpha) / alpha^2`` (``||k||^2 <= n s2^2``, ``||(K + alpha I)^-1|| <= 1 / alpha``, backward error
+        ``n eps ||K + alpha I||``), plus the GEMM's and the sum's ``n eps s2``."""
+        n, s2, a = self.n_obs, self.signal_var, self.alpha
+        eps = float(np.finfo(np.float64).eps)
+        return 64.0 * (n * n * eps * s2 * s2 * (n * s2 + a) / (a * a) + n * eps * s2)
+
+
+class _PointSet:
+    """A point set's cache entry: the points, their coordinates as columns, the kernel to the readings
+    ``x`` (columns of ``buf``, grown in place) and the variances of its last prediction (rows computed
+    with some prefix of ``x``; None before the first)."""
+
+    __slots__ = ("buf", "pts", "px", "py", "var", "x")
+
+    def __init__(self, pts: np.ndarray) -> None:
+        self.pts = pts.copy()
+        self.px = np.ascontiguousarray(pts[:, 0])
+        self.py = np.ascontiguousarray(pts[:, 1])
+        self.x = np.empty((0, 2))
+        self.buf = np.empty((pts.shape[0], 0))
+        self.var: np.ndarray | None = None
+
+    def extend(self, x: np.ndarray, length_scale: float, signal_var: float) -> None:
+        """Add the kernel columns of the readings ``x[m:]`` (``x[:m]`` are those already held)."""
+        m, n = self.x.shape[0], x.shape[0]
+        if m == n:
+            return
+        if self.buf.shape[1] < n:
+            buf = np.empty((self.buf.shape[0], max(2 * n, 16)))
+            buf[:, :m] = self.buf[:, :m]
+            self.buf = buf
+        for j in range(m, n):
+            self.buf[:, j] = _se_column(self.px, self.py, x[j], length_scale, signal_var)
+        self.x = x.copy()
+
+
+_ARANGE = np.arange(4096)
+_ARANGE.flags.writeable = False
+_POTRF, _POTRS, _TRTRS = get_lapack_funcs(("potrf", "potrs", "trtrs"), (np.empty((1, 1)),))
+_EYE: dict[int, np.ndarray] = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    e = _EYE.get(n)
+    if e is None:
+        e = _EYE[n] = np.eye(n)
+        e.flags.writeable = False
+    return e
