@@ -485,13 +485,15 @@ class SparGP:
         if self._chol is None:
             return np.zeros(pts.shape[0]), np.full(pts.shape[0], np.sqrt(self.signal_var))
         ps, ks = self._point_set(pts)
-        var = self._variance(ks)
+        var = self._variance(ks, _rows_exact())
         ps.var = var.copy()
         return ks @ self._w, np.sqrt(var, out=var)
 
-    def _variance(self, ks: np.ndarray) -> np.ndarray:
-        """``max(s2 - ||L^-1 k*||^2, 0)`` per row of ``ks`` (rows: ``k*^T``), one GEMM."""
-        v = ks @ self._linv.T  # rows: (L^-1 k*)^T
+    def _variance(self, ks: np.ndarray, blocked: bool = False, rows: np.ndarray | None = None) -> np.ndarray:
+        """``max(s2 - ||L^-1 k*||^2, 0)`` per row of ``ks`` (rows: ``k*^T``): one GEMM, or with ``blocked``
+        through :func:`_gemm_rows` (the same rows on one BLAS thread; only ``rows`` if given)."""
+        lt = self._linv.T
+        v = _gemm_rows(ks, lt, rows) if blocked else ks @ lt  # rows: (L^-1 k*)^T
         var = self.signal_var - np.einsum("ij,ij->i", v, v)
         np.maximum(var, 0.0, out=var)
         return var
@@ -559,7 +561,7 @@ class SparGP:
             return -1, float("nan")
         slack = self._var_slack()
         ps = None if self._chol is None else self._point_set(pts)
-        if ps is None or ps[0].var is None or n_pts <= 64 or not slack < self.signal_var:
+        if ps is None or ps[0].var is None or n_pts <= 64 or not slack < self.signal_var or not _rows_exact():
             mean, std = self.predict(pts)
             vals = score(mean, std)
             v = np.where(ok, vals, -np.inf)
@@ -576,7 +578,7 @@ class SparGP:
         ub[~ok] = -np.inf
         top = np.argpartition(ub, n_pts - 32)[n_pts - 32 :]
         top = top[ok[top]]
-        var_top = self._variance(ks[top])
+        var_top = self._variance(ks, True, top)
         vals_top = score(mean[top], np.sqrt(var_top))
         best = float(vals_top.max())
         if not np.isfinite(best):  # no bound to prune with: the plain path
@@ -586,7 +588,7 @@ class SparGP:
         done[top] = True
         more = np.flatnonzero((ub >= best) & ~done)
         if more.size:
-            var_more = self._variance(ks[more])
+            var_more = self._variance(ks, True, more)
             vals_more = score(mean[more], np.sqrt(var_more))
             idx = np.concatenate([top, more])
             vals = np.concatenate([vals_top, vals_more])
@@ -636,6 +638,78 @@ class _PointSet:
         for j in range(m, n):
             self.buf[:, j] = _se_column(self.px, self.py, x[j], length_scale, signal_var)
         self.x = x.copy()
+
+
+_BLOCK_MNK = 262144
+"""OpenBLAS runs a GEMM whose m n k is at most this on one thread (``SMP_THRESHOLD_MIN *
+GEMM_MULTITHREAD_THRESHOLD``, 65536 * 4); above it the rows are shared among threads and a row's last
+bits depend on where the shares start."""
+
+
+def _gemm_rows(a: np.ndarray, b: np.ndarray, rows: np.ndarray | None = None, mnk: int = _BLOCK_MNK) -> np.ndarray:
+    """``(a @ b)[rows]`` (all rows if None) for ``a`` (N, n), ``b`` (n, n), each row as the single GEMM
+    ``a @ b`` computes it on one BLAS thread. OpenBLAS computes a row of C = A B (its column of the
+    transposed product) in a tile of 8, or in the 4-, 2- and 1-wide tiles of the last ``N % 8`` rows,
+    by a kernel that does not look at the other rows: so blocks of a multiple of 8 rows, the last
+    ``N % 8`` rows kept at the end of the last block, give every row the same bits, on one thread
+    whatever the thread count (each block's m n k stays under :data:`_BLOCK_MNK`). For a few ``rows``, a
+    block of those rows (padded to a multiple of 8) and the last ``N % 8``. :func:`_rows_exact` checks
+    this on the BLAS at hand."""
+    n_pts, n = a.shape
+    tail = n_pts % 8
+    blk = max(8, (mnk // max(1, n * b.shape[1]) - 8) // 8 * 8)
+    if rows is None:
+        if n_pts <= blk + 8:
+            return a @ b
+        out = np.empty((n_pts, b.shape[1]))
+        cuts = [*range(0, n_pts - tail, blk), n_pts]  # the last block takes the tail
+        for s0, s1 in zip(cuts[:-1], cuts[1:], strict=True):
+            out[s0:s1] = a[s0:s1] @ b
+        return out
+    head = rows[rows < n_pts - tail]
+    if head.shape[0] == 0 and n_pts >= 8:  # a GEMM of the tail rows alone would be a GEMV (1 row) or
+        head = rows[:0]  # tiles the full product never uses: keep one block of 8 rows in front
+        pad = 8
+    else:
+        pad = (-head.shape[0]) % 8
+    if pad:
+        head = np.concatenate([head, np.full(pad, head[0] if head.shape[0] else 0)])
+    take = np.concatenate([head, np.arange(n_pts - tail, n_pts)])
+    if take.shape[0] <= blk + 8:
+        v = a[take] @ b
+    else:
+        v = np.empty((take.shape[0], b.shape[1]))
+        for s0 in range(0, head.shape[0], blk):
+            s1 = s0 + blk if s0 + blk < head.shape[0] else take.shape[0]
+            v[s0:s1] = a[take[s0:s1]] @ b
+    pos = np.empty(n_pts, dtype=np.int64)
+    pos[take] = np.arange(take.shape[0])  # a repeated pad row maps to one of its copies: the same bits
+    return v[pos[rows]]
+
+
+_ROWS_EXACT: list[bool] = []
+
+
+def _rows_exact() -> bool:
+    """Whether :func:`_gemm_rows` gives the bits of the single GEMM on this BLAS (checked once, on shapes
+    that stay on one thread): if not, :meth:`SparGP.predict` keeps the single GEMM and
+    :meth:`SparGP.argmax_score` computes every std."""
+    if not _ROWS_EXACT:
+        rng = np.random.default_rng(0)
+        ok = True
+        for n, n_pts in ((40, 160), (40, 157), (7, 203), (13, 1301), (64, 61), (3, 2001)):
+            a = rng.random((n_pts, n))
+            b = np.asfortranarray(rng.random((n, n))).T
+            full = a @ b
+            for mnk in (_BLOCK_MNK, 24 * n * n):  # one block; several
+                ok = ok and np.array_equal(_gemm_rows(a, b, None, mnk), full)
+                for size in (1, 3, 5, 8, 13, 37, 100, 0):
+                    rows = np.sort(rng.choice(n_pts, size=min(size, n_pts), replace=False))
+                    if size == 0:  # the last rows alone
+                        rows = np.arange(n_pts - max(1, n_pts % 8), n_pts)
+                    ok = ok and np.array_equal(_gemm_rows(a, b, rows, mnk), full[rows])
+        _ROWS_EXACT.append(bool(ok))
+    return _ROWS_EXACT[0]
 
 
 _ARANGE = np.arange(4096)
