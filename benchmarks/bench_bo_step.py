@@ -28,7 +28,7 @@ import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF
 
-from auscultate.planning.acquisition import expected_improvement
+from auscultate.planning.acquisition import expected_improvement, expected_improvement_bound
 from auscultate.planning.prior import PriorMap
 from auscultate.planning.spargp import SparGP
 
@@ -54,7 +54,9 @@ def _state(n_cands: int, n_obs: int, seed: int) -> tuple[SparGP, np.ndarray, np.
 def step_ours(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     gp.observe(x, e)
     best = float(gp.e_obs.max())
-    return gp.argmax_score(cands, lambda m, s: expected_improvement(m, s, best))[0]
+    return gp.argmax_score(
+        cands, lambda m, s: expected_improvement(m, s, best), None, lambda m, s: expected_improvement_bound(m, s, best)
+    )[0]
 
 
 def step_before(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
@@ -114,8 +116,10 @@ def time_parts(base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats
         t1 = time.perf_counter()
         gp._refit_gp()
         t2 = time.perf_counter()
-        mean, std = gp.predict(cands)
-        np.argmax(expected_improvement(mean, std, float(gp.e_obs.max())))
+        best = float(gp.e_obs.max())
+        gp.argmax_score(
+            cands, lambda m, s: expected_improvement(m, s, best), None, lambda m, s: expected_improvement_bound(m, s, best)
+        )
         t3 = time.perf_counter()
         t_map.append(t1 - t0)
         t_fit.append(t2 - t1)

@@ -24,6 +24,7 @@ __all__ = [
     "AcquisitionSpec",
     "argmax_masked",
     "expected_improvement",
+    "expected_improvement_bound",
     "parse_acquisition",
     "ucb",
 ]
@@ -45,6 +46,35 @@ def expected_improvement(mean: np.ndarray, std: np.ndarray, best: float, xi: flo
     z = imp / safe_s
     ei = imp * ndtr(z) + safe_s * _INV_SQRT_2PI * np.exp(-0.5 * z * z)
     return np.where(pos, np.maximum(ei, 0.0), np.maximum(imp, 0.0))
+
+
+_H_GRID = np.linspace(-10.0, 10.0, 401)
+_H_ZMAX = float(_H_GRID[-1])
+
+
+def _h_table() -> np.ndarray:
+    z = _H_GRID
+    h = z * ndtr(z) + _INV_SQRT_2PI * np.exp(-0.5 * z * z)  # EI of N(z, 1) over 0
+    return h * (1.0 + 1e-12) + 1e-300
+
+
+_H_TABLE = _h_table()
+
+
+def expected_improvement_bound(mean: np.ndarray, std: np.ndarray, best: float, xi: float = 0.0) -> np.ndarray:
+    """An upper bound of ``expected_improvement(mean, s, best, xi)`` over every ``s <= std`` (``std > 0``),
+    cheaper than EI itself (no ``ndtr``, no ``exp``): ``EI = std h(z)`` with ``z = (mean - best - xi) / std``
+    and ``h(z) = z Phi(z) + phi(z)`` increasing (EI grows with the std) and convex, so the chords of ``h``
+    on a grid of step 0.05 lie above it (by at most 1.3e-4); past the grid's end ``h(z) <= h(10) + z -
+    10`` (``h' = Phi <= 1``), before its start ``h(z) <= h(-10)``. For ``SparGP.argmax_score``."""
+    s = np.asarray(std, dtype=np.float64)
+    imp = np.asarray(mean, dtype=np.float64) - best - xi
+    ub = np.interp(imp / s, _H_GRID, _H_TABLE)
+    ub *= s
+    over = imp - s * _H_ZMAX
+    np.maximum(over, 0.0, out=over)
+    ub += over
+    return ub
 
 
 def ucb(mean: np.ndarray, std: np.ndarray, beta: float) -> np.ndarray:

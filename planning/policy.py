@@ -40,7 +40,12 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from auscultate.planning.acquisition import AcquisitionSpec, argmax_masked, parse_acquisition
+from auscultate.planning.acquisition import (
+    AcquisitionSpec,
+    argmax_masked,
+    expected_improvement_bound,
+    parse_acquisition,
+)
 from auscultate.planning.prior import PriorMap
 from auscultate.planning.spargp import PriorMode, SparGP
 from auscultate.planning.types import CandidateSet, Region
@@ -333,7 +338,8 @@ class BOPolicy(_PolicyBase):
             acq_name = "EBP"
         elif self.acq.kind == "EI" or self.acq.beta >= 0:  # scores that do not decrease with the std
             best = self._incumbent(s)
-            j, value = self._gp.argmax_score(s.xy, lambda m, sd: self.acq(m, sd, best), valid)
+            ub = None if self.acq.kind != "EI" else (lambda m, sd: expected_improvement_bound(m, sd, best))
+            j, value = self._gp.argmax_score(s.xy, lambda m, sd: self.acq(m, sd, best), valid, ub)
             if j >= 0:  # the argmax and value of the branch below, bit for bit (SparGP.argmax_score)
                 return int(s.indices[j]), value, self.acq.name
             mean, std = self._gp.predict(s.xy)

@@ -136,53 +136,61 @@ class _MapObjective:
         assert gp.prior is not None
         pr = gp.prior
         n, k = gp._x.shape[0], pr.centers.shape[0]
-        self.n = n
-        self.px = np.repeat(gp._x[:, 0], k)
-        self.py = np.repeat(gp._x[:, 1], k)
-        self.cx, self.cy, self.amps = gp._prior_tiles(n)
+        self.n, self.k = n, k
+        self.p = np.repeat(gp._x.T, k, axis=1)  # (2, N K): each reading's x, y once per bump
+        self.c, self.amps = gp._prior_tiles(n)  # (2, N K) bumps' x, y tiled per reading; (N K,)
         self.e = gp._e
         self.neg_w = -pr.decay_m
         self.w = pr.decay_m
-        self.k = k
         self.flat0 = _ARANGE[: n * k : k] if n * k <= _ARANGE.shape[0] else np.arange(0, n * k, k)
         self.th0 = gp.theta0.tolist()
         self.sig = gp.sigma_theta.tolist()
         self.alpha = gp.alpha
 
+        # work arrays, reused by every evaluation (none of them leaves __call__)
+        nk = n * k
+        self.dd, self.sq = np.empty((2, nk)), np.empty((2, nk))
+        self.d, self.vals = np.empty(nk), np.empty(nk)
+        self.vals2 = self.vals.reshape(n, k)
+        self.idx = np.empty(n, dtype=np.intp)
+        self.b, self.r, self.mu, self.coef, self.res = (np.empty(n) for _ in range(5))
+        self.dk = np.empty((2, n))
+        self.g = np.empty((n, 3))  # C-ordered (N, 3) as in neg_log_posterior: g.T @ res is the same GEMV
+        self.gt, self.g_xy_t, self.g_c = self.g.T, self.g[:, :2].T, self.g[:, 2]
+
     def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         t0, t1, t2 = theta.tolist()
-        dx = self.px - t0  # (x - tx) - cx: z = pts - t, then z - c
-        dx -= self.cx
-        dy = self.py - t1
-        dy -= self.cy
-        d = dx * dx
-        d += dy * dy
+        n = self.n
+        dd, d, vals, coef = self.dd, self.d, self.vals, self.coef
+        np.subtract(self.p[0], t0, out=dd[0])  # z = pts - t, then z - c: [dx; dy] (2, N K)
+        np.subtract(self.p[1], t1, out=dd[1])
+        dd -= self.c
+        sq = np.multiply(dd, dd, out=self.sq)
+        np.add(sq[0], sq[1], out=d)  # dx*dx + dy*dy
         np.sqrt(d, out=d)
-        vals = np.divide(d, self.neg_w)  # (-d) / w, the same IEEE quotient
+        np.divide(d, self.neg_w, out=vals)  # (-d) / w, the same IEEE quotient
         np.exp(vals, out=vals)
         vals *= self.amps
-        idx = vals.reshape(self.n, self.k).argmax(axis=1)
+        idx = self.vals2.argmax(axis=1, out=self.idx)
         idx += self.flat0
-        b = vals.take(idx)
-        r = d.take(idx)
-        mu = b * t2  # th[2] * b
-        coef = mu / self.w  # th[2] * b / w / r
-        if np.count_nonzero(r) == self.n:
+        b = vals.take(idx, out=self.b)
+        r = d.take(idx, out=self.r)
+        mu = np.multiply(b, t2, out=self.mu)  # th[2] * b
+        np.divide(mu, self.w, out=coef)  # th[2] * b / w / r
+        if np.count_nonzero(r) == n:
             coef /= r
         else:
             pos = r > 0
             coef = np.where(pos, coef / np.where(pos, r, 1.0), 0.0)
-        g = np.empty((self.n, 3))
-        np.multiply(coef, dx.take(idx), out=g[:, 0])
-        np.multiply(coef, dy.take(idx), out=g[:, 1])
-        g[:, 2] = b
-        res = self.e - mu
+        np.multiply(dd.take(idx, axis=1, out=self.dk), coef, out=self.g_xy_t)  # coef * [dx; dy] of the winner
+        np.copyto(self.g_c, b)
+        res = np.subtract(self.e, mu, out=self.res)
         o0, o1, o2 = self.th0
         s0, s1, s2 = self.sig
         d0, d1, d2 = t0 - o0, t1 - o1, t2 - o2
         al = self.alpha
         val = 0.5 * float(res @ res) / al + 0.5 * ((d0 * d0 / s0 + d1 * d1 / s1) + d2 * d2 / s2)
-        gr = (g.T @ res).tolist()
+        gr = (self.gt @ res).tolist()
         grad = np.array([-gr[0] / al + d0 / s0, -gr[1] / al + d1 / s1, -gr[2] / al + d2 / s2])
         return val, grad
 
@@ -305,7 +313,7 @@ class SparGP:
         # K + alpha I over the readings x_obs[:m], grown in place as readings come: see _refit_gp
         self._kxx = np.empty((0, 0))
         self._kxx_x = np.empty((0, 2))
-        self._tiles = (np.empty(0), np.empty(0), np.empty(0))  # see _prior_tiles
+        self._tiles = (np.empty((2, 0)), np.empty(0))  # see _prior_tiles
 
     # ------------------------------------------------------------------ state
     @property
@@ -334,19 +342,15 @@ class SparGP:
         return _prior_mean_cols(self.prior, pts[:, 0], pts[:, 1], th)
 
     # ------------------------------------------------------------------ MAP
-    def _prior_tiles(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The bumps' x, y and amplitudes tiled for ``n`` readings (N K,), kept between MAPs."""
+    def _prior_tiles(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The bumps' x, y (2, N K) and amplitudes (N K,) tiled for ``n`` readings, kept between MAPs."""
         assert self.prior is not None
         k = self.prior.centers.shape[0]
-        if self._tiles[0].shape[0] < n * k:
+        if self._tiles[1].shape[0] < n * k:
             reps = max(2 * n, 32)
-            self._tiles = (
-                np.tile(self.prior.centers[:, 0], reps),
-                np.tile(self.prior.centers[:, 1], reps),
-                np.tile(self.prior.amplitudes, reps),
-            )
-        cx, cy, a = self._tiles
-        return cx[: n * k], cy[: n * k], a[: n * k]
+            self._tiles = (np.tile(self.prior.centers.T, reps), np.tile(self.prior.amplitudes, reps))
+        c, a = self._tiles
+        return c[:, : n * k], a[: n * k]
 
     def neg_log_posterior(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """``-log L(theta) h(theta)`` up to a constant, and its gradient (3,).
@@ -538,13 +542,19 @@ class SparGP:
         return prior + ks @ self._w, np.sqrt(self._variance(ks))
 
     def argmax_score(
-        self, xy: np.ndarray, score: Callable[[np.ndarray, np.ndarray], np.ndarray], valid: np.ndarray | None = None
+        self,
+        xy: np.ndarray,
+        score: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        valid: np.ndarray | None = None,
+        bound: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     ) -> tuple[int, float]:
         """``(j, v)``: the row ``j`` of ``xy`` (N, 2) with the largest ``v = score(mean, std)`` among the
         ``valid`` rows (the lowest ``j`` on ties; ``(-1, nan)`` when none is valid), with ``mean, std =
         predict(xy)``: the same ``j`` and ``v``, bit for bit, as ``argmax_masked(score(*predict(xy)),
         valid)``. ``score`` must act elementwise and not decrease with the std at a fixed mean (EI, UCB
-        with beta >= 0), with values of order 1 (it is compared to within 1e-12 absolute).
+        with beta >= 0), with values of order 1 (it is compared to within 1e-12 absolute). ``bound(mean,
+        std)``, if given, bounds ``score(mean, s)`` from above for every ``s <= std`` (a cheaper stand-in
+        for ``score`` at the std's bound, e.g. ``acquisition.expected_improvement_bound``).
 
         The std is computed exactly only where it can matter. The variance at a point only drops as
         readings are added, so the variance this point set had at its last prediction, plus a bound
@@ -573,7 +583,7 @@ class SparGP:
         assert prev is not None
         s_ub = np.minimum(prev + slack, self.signal_var)
         np.sqrt(s_ub, out=s_ub)
-        ub = score(mean, s_ub)
+        ub = (score if bound is None else bound)(mean, s_ub)
         ub += 1e-9 * (np.abs(ub) + np.abs(mean) + s_ub) + 1e-12
         ub[~ok] = -np.inf
         top = np.argpartition(ub, n_pts - 32)[n_pts - 32 :]
@@ -583,7 +593,7 @@ class SparGP:
         best = float(vals_top.max())
         if not np.isfinite(best):  # no bound to prune with: the plain path
             ent.var = None
-            return self.argmax_score(pts, score, valid)
+            return self.argmax_score(pts, score, valid, bound)
         done = np.zeros(n_pts, dtype=bool)
         done[top] = True
         more = np.flatnonzero((ub >= best) & ~done)
