@@ -23,6 +23,7 @@ import copy
 import json
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -51,12 +52,26 @@ def _state(n_cands: int, n_obs: int, seed: int) -> tuple[SparGP, np.ndarray, np.
     return gp, cands, last, float(truth(last)[0])
 
 
+Score = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _ei(best: float) -> tuple[Score, Score]:
+    """EI over ``best`` and its cheap upper bound (``SparGP.argmax_score``'s ``score`` and ``bound``)."""
+
+    def score(m: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return expected_improvement(m, s, best)
+
+    def bound(m: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return expected_improvement_bound(m, s, best)
+
+    return score, bound
+
+
 def step_ours(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     gp.observe(x, e)
     best = float(gp.e_obs.max())
-    return gp.argmax_score(
-        cands, lambda m, s: expected_improvement(m, s, best), None, lambda m, s: expected_improvement_bound(m, s, best)
-    )[0]
+    score, bound = _ei(best)
+    return gp.argmax_score(cands, score, None, bound)[0]
 
 
 def step_before(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
@@ -117,9 +132,8 @@ def time_parts(base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats
         gp._refit_gp()
         t2 = time.perf_counter()
         best = float(gp.e_obs.max())
-        gp.argmax_score(
-            cands, lambda m, s: expected_improvement(m, s, best), None, lambda m, s: expected_improvement_bound(m, s, best)
-        )
+        score, bound = _ei(best)
+        gp.argmax_score(cands, score, None, bound)
         t3 = time.perf_counter()
         t_map.append(t1 - t0)
         t_fit.append(t2 - t1)

@@ -48,12 +48,12 @@ def expected_improvement(mean: np.ndarray, std: np.ndarray, best: float, xi: flo
     return np.where(pos, np.maximum(ei, 0.0), np.maximum(imp, 0.0))
 
 
-_H_GRID = np.linspace(-10.0, 10.0, 401)
-_H_ZMAX = float(_H_GRID[-1])
+_H_Z0, _H_DZ, _H_N = -10.0, 0.005, 4000  # grid z_i = -10 + i dz, i = 0..N (z_N = 10)
+_H_ZMAX = _H_Z0 + _H_N * _H_DZ
 
 
 def _h_table() -> np.ndarray:
-    z = _H_GRID
+    z = _H_Z0 + _H_DZ * np.arange(1, _H_N + 1)  # entry i: h at the grid point above [z_i, z_i+1)
     h = z * ndtr(z) + _INV_SQRT_2PI * np.exp(-0.5 * z * z)  # EI of N(z, 1) over 0
     return h * (1.0 + 1e-12) + 1e-300
 
@@ -62,16 +62,23 @@ _H_TABLE = _h_table()
 
 
 def expected_improvement_bound(mean: np.ndarray, std: np.ndarray, best: float, xi: float = 0.0) -> np.ndarray:
-    """An upper bound of ``expected_improvement(mean, s, best, xi)`` over every ``s <= std`` (``std > 0``),
-    cheaper than EI itself (no ``ndtr``, no ``exp``): ``EI = std h(z)`` with ``z = (mean - best - xi) / std``
-    and ``h(z) = z Phi(z) + phi(z)`` increasing (EI grows with the std) and convex, so the chords of ``h``
-    on a grid of step 0.05 lie above it (by at most 1.3e-4); past the grid's end ``h(z) <= h(10) + z -
-    10`` (``h' = Phi <= 1``), before its start ``h(z) <= h(-10)``. For ``SparGP.argmax_score``."""
+    """An upper bound of ``expected_improvement(mean, s, best, xi)`` over every ``s <= std`` (``std > 0``,
+    finite means), cheaper than EI itself (a table instead of ``ndtr`` and ``exp``): ``EI = std h(z)``
+    with ``z = (mean - best - xi) / std`` and ``h(z) = z Phi(z) + phi(z)``, which grows with ``z``
+    (``h' = Phi``; EI grows with the std), so ``h`` at the grid point above ``z`` (step 0.005, over
+    [-10, 10]) bounds it (by at most ``0.005 std`` too much); past the grid ``h(z) <= h(10) + z - 10``
+    (``h' <= 1``), before it ``h(z) <= h(-10 + 0.005)``. For ``SparGP.argmax_score``; rounding is left
+    to its slack."""
     s = np.asarray(std, dtype=np.float64)
-    imp = np.asarray(mean, dtype=np.float64) - best - xi
-    ub = np.interp(imp / s, _H_GRID, _H_TABLE)
+    imp = np.asarray(mean, dtype=np.float64) - (best + xi)
+    t = imp / s
+    t -= _H_Z0
+    t *= 1.0 / _H_DZ
+    np.clip(t, 0.0, _H_N - 1, out=t)
+    ub = _H_TABLE.take(t.astype(np.intp))
     ub *= s
-    over = imp - s * _H_ZMAX
+    over = s * -_H_ZMAX
+    over += imp
     np.maximum(over, 0.0, out=over)
     ub += over
     return ub

@@ -108,7 +108,9 @@ def _prior_mean_cols(prior: PriorMap, px: np.ndarray, py: np.ndarray, th: np.nda
     return th[2] * np.maximum.reduce(d, axis=0)
 
 
-def _se_column(px: np.ndarray, py: np.ndarray, x: np.ndarray, length_scale: float, signal_var: float) -> np.ndarray:
+def _se_column(
+    px: np.ndarray, py: np.ndarray, x: np.ndarray, length_scale: float, signal_var: float
+) -> np.ndarray:
     """``se_kernel(pts, x[None])[:, 0]`` for the points ``px``, ``py`` (N,) and one point ``x`` (2,), bit for bit
     (``cdist``'s squared Euclidean distance over two coordinates is ``dx*dx + dy*dy``)."""
     dx = px - x[0]
@@ -656,7 +658,9 @@ GEMM_MULTITHREAD_THRESHOLD``, 65536 * 4); above it the rows are shared among thr
 bits depend on where the shares start."""
 
 
-def _gemm_rows(a: np.ndarray, b: np.ndarray, rows: np.ndarray | None = None, mnk: int = _BLOCK_MNK) -> np.ndarray:
+def _gemm_rows(
+    a: np.ndarray, b: np.ndarray, rows: np.ndarray | None = None, mnk: int = _BLOCK_MNK
+) -> np.ndarray:
     """``(a @ b)[rows]`` (all rows if None) for ``a`` (N, n), ``b`` (n, n), each row as the single GEMM
     ``a @ b`` computes it on one BLAS thread. OpenBLAS computes a row of C = A B (its column of the
     transposed product) in a tile of 8, or in the 4-, 2- and 1-wide tiles of the last ``N % 8`` rows,
