@@ -561,44 +561,52 @@ class SparGP:
         The std is computed exactly only where it can matter. The variance at a point only drops as
         readings are added, so the variance this point set had at its last prediction, plus a bound
         ``delta`` on the rounding of both (see :meth:`_var_slack`), bounds the one now; ``score`` at that
-        bound (widened by 1e-9 relative) bounds each point's score. The exact std (the same GEMM rows as
+        bound (widened by 1e-9 of the bounds' and the means' largest size, plus 1e-12) bounds each point's score. The exact std (the same GEMM rows as
         :meth:`predict`'s) is computed for the best 32 bounds, then for every point whose bound reaches
         the best exact score found; no other point can reach it. The mean is computed everywhere."""
         pts = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         n_pts = pts.shape[0]
-        ok = np.ones(n_pts, dtype=bool) if valid is None else np.asarray(valid, dtype=bool).reshape(-1)
-        if ok.shape[0] != n_pts:
+        ok = None if valid is None else np.asarray(valid, dtype=bool).reshape(-1)
+        if ok is not None and ok.shape[0] != n_pts:
             raise SparGPError(f"valid has {ok.shape[0]} entries for {n_pts} points")
-        if not ok.any():
+        if n_pts == 0 or (ok is not None and not ok.any()):
             return -1, float("nan")
         slack = self._var_slack()
         ps = None if self._chol is None else self._point_set(pts)
         if ps is None or ps[0].var is None or n_pts <= 64 or not slack < self.signal_var or not _rows_exact():
             mean, std = self.predict(pts)
             vals = score(mean, std)
-            v = np.where(ok, vals, -np.inf)
-            j = int(np.argmax(v))
+            j = int(np.argmax(vals if ok is None else np.where(ok, vals, -np.inf)))
             return j, float(vals[j])
         ent, ks = ps
-        mean = self.prior_mean(pts) + ks @ self._w
+        prior = (
+            np.zeros(n_pts)
+            if self.mode == "zero" or self.prior is None
+            else _prior_mean_cols(self.prior, ent.px, ent.py, self._theta)
+        )
+        mean = prior + ks @ self._w  # predict's mean, bit for bit
         prev = ent.var
         assert prev is not None
         s_ub = np.minimum(prev + slack, self.signal_var)
         np.sqrt(s_ub, out=s_ub)
         ub = (score if bound is None else bound)(mean, s_ub)
-        ub += 1e-9 * (np.abs(ub) + np.abs(mean) + s_ub) + 1e-12
-        ub[~ok] = -np.inf
+        # the bounds' rounding: 1e-9 of the scale of the bounds and the means, and 1e-12
+        widen = (
+            1e-9 * (float(np.abs(ub).max()) + float(np.abs(mean).max()) + max(1.0, self.signal_var)) + 1e-12
+        )
+        if ok is not None:
+            ub[~ok] = -np.inf
         top = np.argpartition(ub, n_pts - 32)[n_pts - 32 :]
-        top = top[ok[top]]
+        if ok is not None:
+            top = top[ok[top]]
         var_top = self._variance(ks, True, top)
         vals_top = score(mean[top], np.sqrt(var_top))
         best = float(vals_top.max())
         if not np.isfinite(best):  # no bound to prune with: the plain path
             ent.var = None
             return self.argmax_score(pts, score, valid, bound)
-        done = np.zeros(n_pts, dtype=bool)
-        done[top] = True
-        more = np.flatnonzero((ub >= best) & ~done)
+        ub[top] = -np.inf  # done
+        more = np.flatnonzero(ub >= best - widen)
         if more.size:
             var_more = self._variance(ks, True, more)
             vals_more = score(mean[more], np.sqrt(var_more))
@@ -619,7 +627,7 @@ class SparGP:
         alpha) / alpha^2`` (``||k||^2 <= n s2^2``, ``||(K + alpha I)^-1|| <= 1 / alpha``, backward error
         ``n eps ||K + alpha I||``), plus the GEMM's and the sum's ``n eps s2``."""
         n, s2, a = self.n_obs, self.signal_var, self.alpha
-        eps = float(np.finfo(np.float64).eps)
+        eps = 2.220446049250313e-16  # float64
         return 64.0 * (n * n * eps * s2 * s2 * (n * s2 + a) / (a * a) + n * eps * s2)
 
 
