@@ -504,6 +504,16 @@ class SparGP:
         np.maximum(var, 0.0, out=var)
         return var
 
+    def _variance_at(self, ks: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(take, var)``: :meth:`_variance`'s blocked values at the rows ``take`` that :func:`_gemm_rows`
+        computes for ``rows`` (those, a few pad rows, the last ``N % 8``): all exact."""
+        n = ks.shape[1]
+        blk = max(8, (_BLOCK_MNK // max(1, n * n) - 8) // 8 * 8)
+        take, v = _gemm_rows_at(ks, self._linv.T, rows, blk)
+        var = self.signal_var - np.einsum("ij,ij->i", v, v)
+        np.maximum(var, 0.0, out=var)
+        return take, var
+
     def _point_set(self, pts: np.ndarray) -> tuple[_PointSet, np.ndarray]:
         """The cache entry of ``pts`` and ``se_kernel(pts, x_obs)`` (a view into it). Readings are only ever
         appended, so the next call with the same points computes the new readings' columns alone (each
@@ -597,10 +607,10 @@ class SparGP:
         if ok is not None:
             ub[~ok] = -np.inf
         top = np.argpartition(ub, n_pts - 32)[n_pts - 32 :]
-        if ok is not None:
-            top = top[ok[top]]
-        var_top = self._variance(ks, True, top)
+        top, var_top = self._variance_at(ks, top)  # with a few more rows, exact too
         vals_top = score(mean[top], np.sqrt(var_top))
+        if ok is not None:
+            vals_top[~ok[top]] = -np.inf
         best = float(vals_top.max())
         if not np.isfinite(best):  # no bound to prune with: the plain path
             ent.var = None
@@ -608,8 +618,10 @@ class SparGP:
         ub[top] = -np.inf  # done
         more = np.flatnonzero(ub >= best - widen)
         if more.size:
-            var_more = self._variance(ks, True, more)
+            more, var_more = self._variance_at(ks, more)
             vals_more = score(mean[more], np.sqrt(var_more))
+            if ok is not None:
+                vals_more[~ok[more]] = -np.inf
             idx = np.concatenate([top, more])
             vals = np.concatenate([vals_top, vals_more])
             var_new = np.concatenate([var_top, var_more])
@@ -688,6 +700,17 @@ def _gemm_rows(
         for s0, s1 in zip(cuts[:-1], cuts[1:], strict=True):
             out[s0:s1] = a[s0:s1] @ b
         return out
+    take, v = _gemm_rows_at(a, b, rows, blk)
+    pos = np.empty(n_pts, dtype=np.int64)
+    pos[take] = np.arange(take.shape[0])  # a repeated pad row maps to one of its copies: the same bits
+    return v[pos[rows]]
+
+
+def _gemm_rows_at(a: np.ndarray, b: np.ndarray, rows: np.ndarray, blk: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(take, (a @ b)[take])`` for the rows ``take``: ``rows`` < N - N % 8, padded to a multiple of 8 (or 8
+    rows when there are none), then the last ``N % 8`` rows; see :func:`_gemm_rows` (``blk``: its block)."""
+    n_pts = a.shape[0]
+    tail = n_pts % 8
     head = rows[rows < n_pts - tail]
     if head.shape[0] == 0 and n_pts >= 8:  # a GEMM of the tail rows alone would be a GEMV (1 row) or
         head = rows[:0]  # tiles the full product never uses: keep one block of 8 rows in front
@@ -704,9 +727,7 @@ def _gemm_rows(
         for s0 in range(0, head.shape[0], blk):
             s1 = s0 + blk if s0 + blk < head.shape[0] else take.shape[0]
             v[s0:s1] = a[take[s0:s1]] @ b
-    pos = np.empty(n_pts, dtype=np.int64)
-    pos[take] = np.arange(take.shape[0])  # a repeated pad row maps to one of its copies: the same bits
-    return v[pos[rows]]
+    return take, v
 
 
 _ROWS_EXACT: list[bool] = []
