@@ -4,11 +4,14 @@
 
 The step is what ``auscultate.planning.policy.BOPolicy`` does between two presses: ``SparGP.observe`` (L-BFGS-B MAP of
 ``theta`` with the analytic gradient, then a Cholesky refit of the residual GP) followed by the posterior
-over ``--candidates`` points and closed-form EI with an argmax. The baseline does the *same* step with
+over ``--candidates`` points and closed-form EI with an argmax (``SparGP.argmax_score``: the exact std only
+where an upper bound of EI, from the std at the previous prediction, can reach the best EI found; the
+same index and value as the argmax over ``predict``, bit for bit). The baseline does the *same* step with
 scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
 fit and the prediction (same MAP, same EI), measured in the same run; a second baseline, ``before``, is
-ours as it was before issue 28 (the MAP through ``scipy.optimize.minimize`` and the kernel to the
-readings computed whole at every prediction), which gives the same numbers bit for bit. The GP has
+ours as it was before issue 28 (the MAP through ``scipy.optimize.minimize``, ``SparGP._refit_gp_plain``
+and ``SparGP._predict_plain``: the whole kernel to the readings at every prediction, the std everywhere),
+which gives the same argmax and theta bit for bit (checked in the run). The GP has
 predicted over the candidates once before the step, as a policy has after its previous reading (so
 ours computes the new reading's kernel column only). The medians are compared; the target is a median
 of at most 1.5 ms for ours at 2,000 candidates and 40 observations. The ``EBP`` column

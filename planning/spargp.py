@@ -28,6 +28,14 @@ The kernel variance ``s2`` (``signal_var``) is 1.0, scikit-learn's default ``RBF
 
 Modes: ``"spar"`` (MAP of theta), ``"fixed"`` (residual GP on ``mu_theta_o``, theta never moves),
 ``"zero"`` (plain zero-mean GP on the readings; no prior map).
+
+Speed (issue 28, ``auscultate bench bo-step``): the MAP's objective, the refit and the prediction run
+the same floating-point operations as the plain code (kept as ``neg_log_posterior``,
+``_fit_theta_scipy``, ``_refit_gp_plain``, ``_predict_plain``; ``tests/test_bo_exact.py`` checks the
+bits) in fewer NumPy calls, with the kernel to the readings grown per point set and ``K + alpha I``
+grown in place. ``argmax_score`` is the acquisition's argmax with the exact std only where it can
+matter. The std's GEMM runs in row blocks that OpenBLAS keeps on one thread (``_gemm_rows``): with
+several BLAS threads the single GEMM's last bits depended on how OpenBLAS shared the rows out.
 """
 
 from __future__ import annotations
