@@ -4,11 +4,14 @@
 
 The step is what ``auscultate.planning.policy.BOPolicy`` does between two presses: ``SparGP.observe`` (L-BFGS-B MAP of
 ``theta`` with the analytic gradient, then a Cholesky refit of the residual GP) followed by the posterior
-over ``--candidates`` points and closed-form EI with an argmax. The baseline does the *same* step with
+over ``--candidates`` points and closed-form EI with an argmax (``SparGP.argmax_score``: the exact std only
+where an upper bound of EI, from the std at the previous prediction, can reach the best EI found; the
+same index and value as the argmax over ``predict``, bit for bit). The baseline does the *same* step with
 scikit-learn's ``GaussianProcessRegressor(kernel=RBF(0.02), alpha=0.0417, optimizer=None)`` for the GP
 fit and the prediction (same MAP, same EI), measured in the same run; a second baseline, ``before``, is
-ours as it was before issue 28 (the MAP through ``scipy.optimize.minimize`` and the kernel to the
-readings computed whole at every prediction), which gives the same numbers bit for bit. The GP has
+ours as it was before issue 28 (the MAP through ``scipy.optimize.minimize``, ``SparGP._refit_gp_plain``
+and ``SparGP._predict_plain``: the whole kernel to the readings at every prediction, the std everywhere),
+which gives the same argmax and theta bit for bit (checked in the run). The GP has
 predicted over the candidates once before the step, as a policy has after its previous reading (so
 ours computes the new reading's kernel column only). The medians are compared; the target is a median
 of at most 1.5 ms for ours at 2,000 candidates and 40 observations. The ``EBP`` column
@@ -23,12 +26,13 @@ import copy
 import json
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF
 
-from auscultate.planning.acquisition import expected_improvement
+from auscultate.planning.acquisition import expected_improvement, expected_improvement_bound
 from auscultate.planning.prior import PriorMap
 from auscultate.planning.spargp import SparGP
 
@@ -51,22 +55,35 @@ def _state(n_cands: int, n_obs: int, seed: int) -> tuple[SparGP, np.ndarray, np.
     return gp, cands, last, float(truth(last)[0])
 
 
+Score = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _ei(best: float) -> tuple[Score, Score]:
+    """EI over ``best`` and its cheap upper bound (``SparGP.argmax_score``'s ``score`` and ``bound``)."""
+
+    def score(m: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return expected_improvement(m, s, best)
+
+    def bound(m: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return expected_improvement_bound(m, s, best)
+
+    return score, bound
+
+
 def step_ours(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     gp.observe(x, e)
-    mean, std = gp.predict(cands)
     best = float(gp.e_obs.max())
-    return int(np.argmax(expected_improvement(mean, std, best)))
+    score, bound = _ei(best)
+    return gp.argmax_score(cands, score, None, bound)[0]
 
 
 def step_before(gp: SparGP, cands: np.ndarray, x: np.ndarray, e: float) -> int:
     """Ours before issue 28: the MAP through scipy.optimize.minimize, the whole kernel per prediction."""
-    gp._ks_cache.clear()
     gp._x = np.vstack([gp._x, x[None, :]])
     gp._e = np.append(gp._e, e)
     gp._fit_theta_scipy()
-    gp._refit_gp()
-    mean, std = gp.predict(cands)
-    gp._ks_cache.clear()
+    gp._refit_gp_plain()
+    mean, std = gp._predict_plain(cands)
     best = float(gp.e_obs.max())
     return int(np.argmax(expected_improvement(mean, std, best)))
 
@@ -117,8 +134,9 @@ def time_parts(base: SparGP, cands: np.ndarray, x: np.ndarray, e: float, repeats
         t1 = time.perf_counter()
         gp._refit_gp()
         t2 = time.perf_counter()
-        mean, std = gp.predict(cands)
-        np.argmax(expected_improvement(mean, std, float(gp.e_obs.max())))
+        best = float(gp.e_obs.max())
+        score, bound = _ei(best)
+        gp.argmax_score(cands, score, None, bound)
         t3 = time.perf_counter()
         t_map.append(t1 - t0)
         t_fit.append(t2 - t1)
