@@ -47,7 +47,7 @@ from auscultate.logs.codec import Event, Message, encode_event, encode_payload, 
 from auscultate.logs.mcap_log import LogError, ReadReport, read_log
 from auscultate.replay.memo import DerivationCache
 from auscultate.statemachine.config import ExamConfig, config_from_json, load_config
-from auscultate.statemachine.exam import Components, Exam
+from auscultate.statemachine.exam import Components, Exam, one_blas_thread
 
 COMPARED_KINDS = ("decision", "request")
 FLOAT_RTOL = 1e-9
@@ -475,7 +475,7 @@ def replay_events(
     holder.append(exam)
     stop_seq = 0
     try:
-        with _one_blas_thread():
+        with one_blas_thread():
             exam.run()
     except ReplayStop as e:
         rep.stopped = f"stopped at seq {e.seq}: {e.why}"
@@ -490,22 +490,6 @@ def replay_events(
         rep.identical = False
         rep.divergences.append(Divergence(new[-1].seq + 1 if new else 1, "auscultate.replay.stopped", "", rep.stopped, ""))
     return rep, new
-
-
-_BLAS: list[Any] = []
-
-
-def _one_blas_thread() -> Any:
-    """BLAS limited to one thread while the exam re-runs. Its matrices are tiny (40 x 40 at most), too
-    small for OpenBLAS to split the arithmetic, but a call may still wake its worker threads: on a busy
-    machine each wake-up waits for a core (measured on 2 loaded cores: 6 ms per L-BFGS-B step and 18 ms
-    per 40 x 40 triangular solve with 2 threads, 0.1 ms with one). The results are the same (the
-    fixtures replay bit for bit either way)."""
-    if not _BLAS:
-        from threadpoolctl import ThreadpoolController
-
-        _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=1, user_api="blas")
 
 
 _DEFAULT_COMPONENTS: list[Components] = []

@@ -1082,3 +1082,20 @@ def _pose7(v: Any) -> m.Pose7:
 def _vec(v: Any) -> tuple[float, float, float]:
     a = np.asarray(v, dtype=np.float64).reshape(-1)
     return (float(a[0]), float(a[1]), float(a[2]))
+
+
+_BLAS: list[Any] = []
+
+
+def one_blas_thread() -> Any:
+    """BLAS limited to one thread while an exam runs or re-runs (``run_with_devices``, the replay). Its
+    matrices are small, too small for OpenBLAS to split the arithmetic well, but a call may still wake
+    its worker threads: on a busy
+    machine each wake-up waits for a core (measured on 2 loaded cores: 6 ms per L-BFGS-B step and 18 ms
+    per 40 x 40 triangular solve with 2 threads, 0.1 ms with one). The results are the same (the
+    fixtures replay bit for bit either way)."""
+    if not _BLAS:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=1, user_api="blas")

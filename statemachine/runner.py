@@ -23,7 +23,7 @@ from auscultate.logs.codec import Event
 from auscultate.logs.mcap_log import SessionLog
 from auscultate.statemachine import machine
 from auscultate.statemachine.config import ExamConfig
-from auscultate.statemachine.exam import Components, Exam, ExamResult
+from auscultate.statemachine.exam import Components, Exam, ExamResult, one_blas_thread
 
 PACKAGES = (
     "transitions", "rerun-sdk", "mcap", "numpy", "scipy", "open3d-cpu", "open3d", "scikit-learn",
@@ -223,7 +223,8 @@ def run_with_devices(
         exam = Exam(cfg, devices, clock, seed=opts.seed, session_id=sid, patient=patient, sinks=sinks,
                     components=comp, on_event=log.write, dry_run=opts.dry_run)
         exam_holder.append(exam)
-        result = exam.run()
+        with one_blas_thread():
+            result = exam.run()
     finally:
         log.finish()
         if rerun_sink is not None:
