@@ -11,6 +11,7 @@ in that frame (identity when None).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,59 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     return t
 
 
+#: A ray-cast backend: ``cast(eye (3,), dirs (N, 3) float32)`` in the body frame -> ``(t (N,), normals
+#: (N, 3))``: the first hit of each ray ``eye + t dirs`` (``t`` in units of the ray's direction, inf where
+#: the ray hits nothing) and the hit surface's normal there (body frame, either orientation).
+RayCaster = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def pinhole_rays(
+    fov_deg: float, center: np.ndarray, eye: np.ndarray, up: np.ndarray, width_px: int, height_px: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rays of a pinhole camera at ``eye`` looking at ``center``: ``(origin (3,), dirs (H*W, 3))``, float32.
+
+    Open3D's ``RaycastingScene.create_rays_pinhole`` in numpy, to the bit (tested): horizontal field of
+    view ``fov_deg``, principal point at the image centre, pixel centres at ``+0.5``, each direction the
+    camera's z axis plus the pixel's offset on the plane at unit depth, computed in float32 as Open3D does.
+    """
+    c = np.asarray(center, dtype=np.float32).astype(np.float64)
+    e = np.asarray(eye, dtype=np.float32).astype(np.float64)
+    u = np.asarray(up, dtype=np.float32).astype(np.float64)
+    r1 = u / np.linalg.norm(u)
+    r2 = (c - e) / np.linalg.norm(c - e)
+    r0 = np.cross(r1, r2)
+    r0 /= np.linalg.norm(r0)
+    r1 = np.cross(r2, r0)
+    f = 0.5 * width_px / np.tan(0.5 * (np.pi / 180.0) * fov_deg)
+    inv_k = np.array([[1.0 / f, 0.0, -0.5 * width_px / f], [0.0, 1.0 / f, -0.5 * height_px / f], [0.0, 0.0, 1.0]])
+    m = (np.stack([r0, r1, r2]).T @ inv_k).astype(np.float32)
+    xs = np.arange(width_px, dtype=np.float32) + np.float32(0.5)
+    ys = np.arange(height_px, dtype=np.float32) + np.float32(0.5)
+    gx, gy = np.meshgrid(xs, ys)
+    # x * col0 + (y * col1 + col2): Open3D's float32 evaluation order
+    dirs = m[:, 0] * gx.reshape(-1, 1) + (m[:, 1] * gy.reshape(-1, 1) + m[:, 2])
+    return e.astype(np.float32), dirs
+
+
+def mesh_caster(body: BodyModel) -> RayCaster:
+    """The default backend: Open3D's ``RaycastingScene`` on ``body``'s mesh (triangle normals)."""
+    import open3d as o3d
+
+    tensor: Any = o3d.core.Tensor  # the stubs' overloads do not list numpy arrays
+    scene = o3d.t.geometry.RaycastingScene()
+    mesh = o3d.t.geometry.TriangleMesh()
+    mesh.vertex.positions = tensor(body.vertices.astype(np.float32))
+    mesh.triangle.indices = tensor(body.faces.astype(np.int32))
+    scene.add_triangles(mesh)
+
+    def cast(eye: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rays = np.concatenate([np.broadcast_to(eye, dirs.shape), dirs], axis=1).astype(np.float32)
+        ans = scene.cast_rays(tensor(rays))
+        return ans["t_hit"].numpy().reshape(-1), ans["primitive_normals"].numpy().reshape(-1, 3)
+
+    return cast
+
+
 def simulate_scan(
     body: BodyModel,
     side: Side,
@@ -47,15 +101,17 @@ def simulate_scan(
     width_px: int = 240,
     height_px: int = 180,
     fov_deg: float = 60.0,
+    cast: RayCaster | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast a depth scan of ``body`` from its ``side``.
+
+    ``cast`` is the ray-cast backend (:data:`RayCaster`; the default, :func:`mesh_caster`, casts into
+    the body mesh with Open3D): the camera, its random pose, the noise and the dropouts are the same
+    whatever the backend, and draw the same numbers from ``rng``.
 
     Returns ``(points (N,3), normals (N,3) unit and facing the camera, camera_pose (4,4) world_from_camera
     in the OpenCV convention)``, all in the world frame.
     """
-    import open3d as o3d
-
-    tensor: Any = o3d.core.Tensor  # the stubs' overloads do not list numpy arrays
     if side not in ("front", "back"):
         raise ScanSimError(f"side={side!r} must be 'front' or 'back'")
     if not (0.2 <= camera_distance_m <= 5.0):
@@ -82,39 +138,41 @@ def simulate_scan(
     view = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), sgn * np.cos(tilt)])
     eye = target + camera_distance_m * view
     up = np.array([0.0, 1.0, 0.0])
-    scene = o3d.t.geometry.RaycastingScene()
-    mesh = o3d.t.geometry.TriangleMesh()
-    mesh.vertex.positions = tensor(v.astype(np.float32))
-    mesh.triangle.indices = tensor(body.faces.astype(np.int32))
-    scene.add_triangles(mesh)
-    rays = scene.create_rays_pinhole(
-        fov_deg=fov_deg,
-        center=tensor(target.astype(np.float32)),
-        eye=tensor(eye.astype(np.float32)),
-        up=tensor(up.astype(np.float32)),
-        width_px=width_px,
-        height_px=height_px,
-    )
-    ans = scene.cast_rays(rays)
-    t_hit = ans["t_hit"].numpy().reshape(-1)
-    r = rays.numpy().reshape(-1, 6).astype(np.float64)
+    origin, dirs = pinhole_rays(fov_deg, target, eye, up, width_px, height_px)
+    t_hit, normals = (cast if cast is not None else mesh_caster(body))(origin, dirs)
     hit = np.isfinite(t_hit)
     if not np.any(hit):
         raise ScanSimError("the camera sees no part of the body; check world_from_body and the side")
-    d = r[hit, 3:]
-    dn = d / np.linalg.norm(d, axis=1, keepdims=True)
-    depth = t_hit[hit].astype(np.float64) * np.linalg.norm(d, axis=1)
-    n = ans["primitive_normals"].numpy().reshape(-1, 3)[hit].astype(np.float64)
-    flip = np.einsum("ij,ij->i", n, dn) > 0
-    n[flip] *= -1.0
-    noisy = depth + rng.normal(0.0, 1.0, size=depth.shape) * noise_m * depth**2
-    pts = r[hit, :3] + dn * noisy[:, None]
-    keep = rng.random(len(pts)) >= dropout
-    pts, n = pts[keep], n[keep]
+    pts, n = noisy_returns(origin, dirs[hit], t_hit[hit], normals[hit], rng, noise_m, dropout)
     cam = _look_at(eye, target, up)
     pts_w = pts @ w_b[:3, :3].T + w_b[:3, 3]
     n_w = n @ w_b[:3, :3].T
     return pts_w, n_w, w_b @ cam
+
+
+def noisy_returns(
+    origin: np.ndarray,
+    dirs: np.ndarray,
+    t_hit: np.ndarray,
+    normals: np.ndarray,
+    rng: np.random.Generator,
+    noise_m: float,
+    dropout: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's returns from its hits: each hit moved along its ray by Gaussian noise
+    ``noise_m * range^2`` (``range`` in m), a share ``dropout`` dropped at random, normals turned to face
+    the camera. ``(points, normals)`` in the frame of the rays."""
+    r = dirs.astype(np.float64)
+    norm = np.linalg.norm(r, axis=1)
+    dn = r / norm[:, None]
+    depth = t_hit.astype(np.float64) * norm
+    n = normals.astype(np.float64)
+    flip = np.einsum("ij,ij->i", n, dn) > 0
+    n[flip] *= -1.0
+    noisy = depth + rng.normal(0.0, 1.0, size=depth.shape) * noise_m * depth**2
+    pts = origin.astype(np.float64) + dn * noisy[:, None]
+    keep = rng.random(len(pts)) >= dropout
+    return pts[keep], n[keep]
 
 
 def random_rigid(rng: np.random.Generator, max_translation_m: float = 1.0) -> np.ndarray:

@@ -64,6 +64,7 @@ class SimCamera(DepthCamera):
                 noise_m=self.noise_m,
                 dropout=self.dropout,
                 world_from_body=w.world_from_body,
+                cast=w.scan_caster(),
             )
         except ScanSimError as e:
             raise DeviceFault("camera", str(e), kind="empty") from None

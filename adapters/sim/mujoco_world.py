@@ -45,6 +45,7 @@ gap is checked by ``tests/test_mujoco_world.py``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -53,6 +54,7 @@ from auscultate.adapters.sim.patient import Patient
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.vocabulary import Side
 from auscultate.planning.kinematics import DH_A, DH_ALPHA, DH_D, HOME_JOINTS, JOINT_LIMITS, UR5eKinematics
+from auscultate.planning.scan_sim import RayCaster
 
 __all__ = [
     "HFIELD_RES_M",
@@ -60,6 +62,8 @@ __all__ = [
     "TORQUE_LIMITS_NM",
     "MujocoWorld",
     "build_mjcf",
+    "camera_groups",
+    "height_field_caster",
     "surface_heights",
 ]
 
@@ -160,13 +164,21 @@ class Surface:
     """One side's height map in its own frame (``world_from_side``): heights ``h[i, j]`` (m) at
     ``(x0 + j res, y0 + i res)``, the floor where the torso's outline ends."""
 
-    def __init__(self, world_from_side: np.ndarray, xs: np.ndarray, ys: np.ndarray, h: np.ndarray) -> None:
+    def __init__(
+        self, world_from_side: np.ndarray, xs: np.ndarray, ys: np.ndarray, h: np.ndarray,
+        inside: np.ndarray | None = None,
+    ) -> None:
         self.world_from_side = world_from_side
         self.side_from_world = np.linalg.inv(world_from_side)
         self.x0, self.y0 = float(xs[0]), float(ys[0])
         self.res = float(xs[1] - xs[0])
         self.h = h
         self.elevation = np.zeros_like(h)
+        #: ``inside[i, j]``: the sample hit the body (False where the field is at its floor)
+        self.inside = np.ones(h.shape, dtype=bool) if inside is None else np.asarray(inside, dtype=bool)
+        # a grid cell is the body's surface when its four samples are
+        ok = self.inside
+        self._cell_inside = ok[:-1, :-1] & ok[:-1, 1:] & ok[1:, :-1] & ok[1:, 1:]
         self._rows: list[list[float]] = np.asarray(h, dtype=np.float64).tolist()
         # 1 + the largest slope of the bilinear surface: the vertical gap cz - h(x, y) of a point changes
         # by at most ``lipschitz`` times the point's displacement
@@ -188,6 +200,67 @@ class Surface:
         dx = ((1 - fv) * (h01 - h00) + fv * (h11 - h10)) / self.res
         dy = ((1 - fu) * (h10 - h00) + fu * (h11 - h01)) / self.res
         return float(hh), float(dx), float(dy)
+
+    def on_body(self, points_world: np.ndarray) -> np.ndarray:
+        """Whether each world point lies over a grid cell whose four samples hit the body (not over the
+        field's floor, its walls or the cells reaching down to the floor at the torso's outline)."""
+        q = np.asarray(points_world, dtype=np.float64) @ self.side_from_world[:3, :3].T + self.side_from_world[:3, 3]
+        j = np.floor((q[:, 0] - self.x0) / self.res).astype(np.int64)
+        i = np.floor((q[:, 1] - self.y0) / self.res).astype(np.int64)
+        ny, nx = self._cell_inside.shape
+        ok = (i >= 0) & (i < ny) & (j >= 0) & (j < nx)
+        out = np.zeros(len(q), dtype=bool)
+        out[ok] = self._cell_inside[i[ok], j[ok]]
+        return out
+
+
+#: geom groups of the cell: the front and back height fields, the table, the arm (links, shaft, chest
+#: piece), the tangent patch
+GROUP_FRONT, GROUP_BACK, GROUP_TABLE, GROUP_ARM, GROUP_PATCH = 1, 2, 3, 4, 5
+
+
+def camera_groups(side: Side, table: bool = False) -> np.ndarray:
+    """The geom groups the depth camera sees (``mj_multiRay``'s ``geomgroup``): the facing side's height
+    field, and the table if ``table``; never the arm nor the tangent patch (module docstring)."""
+    g = np.zeros(6, dtype=np.uint8)
+    g[GROUP_FRONT if side == "front" else GROUP_BACK] = 1
+    g[GROUP_TABLE] = 1 if table else 0
+    return g
+
+#: geoms further than this from the camera are not tested (``mj_multiRay``'s ``cutoff``), m
+CAMERA_CUTOFF_M = 10.0
+
+
+def height_field_caster(
+    model: Any, data: Any, side: Side, surface: Surface, skin_geom: int, world_from_body: np.ndarray,
+    table: bool = False,
+) -> RayCaster:
+    """The depth camera's ray-cast backend on the MuJoCo cell (:data:`~auscultate.planning.scan_sim.RayCaster`):
+    the rays (body frame) posed into the base frame and cast with ``mj_multiRay`` into the geoms of
+    :func:`camera_groups`; the normals are MuJoCo's at the hit (the height field triangle's). A hit on the
+    height field off the body (:meth:`Surface.on_body`: the field's floor and walls, where the mesh has
+    nothing) is no return, as a ray past the mesh is in the default world."""
+    import mujoco
+
+    r = np.asarray(world_from_body, dtype=np.float64)[:3, :3]
+    p = np.asarray(world_from_body, dtype=np.float64)[:3, 3]
+    group = camera_groups(side, table)
+
+    def cast(eye: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = len(dirs)
+        pnt = r @ np.asarray(eye, dtype=np.float64) + p
+        vec = np.ascontiguousarray(np.asarray(dirs, dtype=np.float64) @ r.T)
+        geomid = np.empty(n, dtype=np.int32)
+        dist = np.empty(n)
+        normal = np.empty(3 * n)
+        mujoco.mj_multiRay(model, data, pnt, vec.reshape(-1), group, 1, -1, geomid, dist, normal, n, CAMERA_CUTOFF_M)
+        t = np.where(dist >= 0.0, dist, np.inf)
+        skin = np.flatnonzero(geomid == skin_geom)
+        off = ~surface.on_body(pnt + t[skin, None] * vec[skin])
+        t[skin[off]] = np.inf
+        return t, normal.reshape(n, 3) @ r  # back to the body frame
+
+    return cast
 
 
 def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, Surface]]:
@@ -229,21 +302,22 @@ def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, S
         c = np.array([(xs[0] + xs[-1]) / 2, (ys[0] + ys[-1]) / 2, floor, 1.0])
         pos = (t @ c)[:3]
         q = _mat_to_quat(t[:3, :3])
-        surf = Surface(t, xs, ys, hh)
+        surf = Surface(t, xs, ys, hh, inside=~np.isnan(h))
         surf.elevation = ((hh - floor) / span).astype(np.float64)
         elevations[side] = surf
-        group = 1 if side == "front" else 2
+        group = GROUP_FRONT if side == "front" else GROUP_BACK
         hf_geoms.append(
             f"<geom name='skin_{side}' type='hfield' hfield='skin_{side}' pos='{pos[0]:.9g} {pos[1]:.9g} {pos[2]:.9g}' "
             f"quat='{q[0]:.12g} {q[1]:.12g} {q[2]:.12g} {q[3]:.12g}' contype='0' conaffinity='1' group='{group}' "
             f"rgba='0.9 0.75 0.65 1'/>\n"
         )
     parts.append("</asset>\n<worldbody>\n")
-    parts.append("<geom name='table' type='box' size='0.4 0.4 0.02' pos='0 0 -0.02' contype='0' conaffinity='1' group='3'/>\n")
+    parts.append("<geom name='table' type='box' size='0.4 0.4 0.02' pos='0 0 -0.02' contype='0' conaffinity='1' "
+                 f"group='{GROUP_TABLE}'/>\n")
     parts.append(
         "<body name='skin_patch' mocap='true' pos='0 0 -50'>"
         f"<geom name='skin_patch' type='box' size='{PATCH_HALF_M} {PATCH_HALF_M} {PATCH_HALF_M}' contype='0' conaffinity='2' "
-        f"friction='0.5 0.005 0.0001' solref='-1000 -10' solimp='{TISSUE_D} {TISSUE_D} 0.001 0.5 2' group='5'/></body>\n"
+        f"friction='0.5 0.005 0.0001' solref='-1000 -10' solimp='{TISSUE_D} {TISSUE_D} 0.001 0.5 2' group='{GROUP_PATCH}'/></body>\n"
     )
     parts.extend(hf_geoms)
     # the chain: body i at the previous row's (a, 0, d), turned by the previous alpha about x
@@ -257,7 +331,7 @@ def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, S
             f"<body name='link{i + 1}' pos='{pos[0]:.9g} {pos[1]:.9g} {pos[2]:.9g}' quat='{_quat_x(alpha)}'>\n"
             f"<joint name='{names[i]}' type='hinge' axis='0 0 1' range='{lo:.9g} {hi:.9g}'/>\n"
             f"<inertial pos='{a / 2:.9g} 0 {dd / 2:.9g}' mass='{m}' diaginertia='{inertia}'/>\n"
-            f"<geom type='capsule' fromto='0 0 0 {a:.9g} 0 {dd:.9g}' size='{r}' group='4'/>\n"
+            f"<geom type='capsule' fromto='0 0 0 {a:.9g} 0 {dd:.9g}' size='{r}' group='{GROUP_ARM}'/>\n"
         )
         close += 1
         pos = (a, 0.0, dd)
@@ -265,9 +339,9 @@ def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, S
     shaft = tool_length_m - 2 * CHEST_PIECE_R_M
     parts.append(
         f"<body name='tool' pos='{pos[0]:.9g} {pos[1]:.9g} {pos[2]:.9g}' quat='{_quat_x(alpha)}'>\n"
-        f"<geom name='shaft' type='capsule' fromto='0 0 0.01 0 0 {max(shaft, 0.011):.9g}' size='0.012' mass='{SHAFT_KG}' group='4'/>\n"
+        f"<geom name='shaft' type='capsule' fromto='0 0 0.01 0 0 {max(shaft, 0.011):.9g}' size='0.012' mass='{SHAFT_KG}' group='{GROUP_ARM}'/>\n"
         f"<body name='chest_piece' pos='0 0 {tool_length_m - CHEST_PIECE_R_M:.9g}'>\n"
-        f"<geom name='chest_piece' type='sphere' size='{CHEST_PIECE_R_M}' mass='{CHEST_PIECE_KG}' group='4' contype='2' "
+        f"<geom name='chest_piece' type='sphere' size='{CHEST_PIECE_R_M}' mass='{CHEST_PIECE_KG}' group='{GROUP_ARM}' contype='2' "
         f"friction='0 0 0' solref='-1000 -10' solimp='{TISSUE_D} {TISSUE_D} 0.001 0.5 2' rgba='0.7 0.7 0.75 1'/>\n"
         "<site name='ft' pos='0 0 0' size='0.005'/>\n"
         f"<site name='tip' pos='0 0 {CHEST_PIECE_R_M}' size='0.003'/>\n"
@@ -292,6 +366,7 @@ class MujocoWorld(SimWorld):
         seed: int,
         kinematics: UR5eKinematics | None = None,
         skin_friction: float = 0.5,
+        camera_sees_table: bool = False,
     ) -> None:
         import mujoco
 
@@ -315,6 +390,8 @@ class MujocoWorld(SimWorld):
         self.geom_skin = {s: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"skin_{s}") for s in ("front", "back")}
         self.sensor_adr = int(m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "ft_force")])
         self.skin_friction = float(skin_friction)
+        #: whether the depth camera's rays also hit the table (its returns then enter the scan)
+        self.camera_sees_table = bool(camera_sees_table)
         self._hf_pos = {s: m.geom_pos[g].copy() for s, g in self.geom_skin.items()}
         self._sw = {s: sf.side_from_world.tolist() for s, sf in surfaces.items()}
         self._ws = {s: sf.world_from_side.tolist() for s, sf in surfaces.items()}
@@ -356,6 +433,12 @@ class MujocoWorld(SimWorld):
     def present(self, side: Side) -> None:
         super().present(side)
         self._sync_facing()
+
+    def scan_caster(self) -> RayCaster:
+        """The depth camera casts its rays into the MuJoCo scene (:func:`height_field_caster`)."""
+        side = self.facing
+        return height_field_caster(self.model, self.data, side, self.surfaces[side], self.geom_skin[side],
+                                   self.world_from_body, table=self.camera_sees_table)
 
     def set_friction(self, mu: float) -> None:
         """Sliding friction between chest piece and skin."""
@@ -488,8 +571,7 @@ class MujocoWorld(SimWorld):
 
         o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
         dv = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
-        group = np.zeros(6, dtype=np.uint8)
-        group[1 if self.facing == "front" else 2] = 1
+        group = camera_groups(self.facing)
         gid = np.zeros(1, dtype=np.int32)
         out = np.empty(len(o))
         for i in range(len(o)):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from auscultate.adapters.sim.patient import Patient
 from auscultate.logs.vocabulary import Side, Structure
 from auscultate.planning.kinematics import HOME_JOINTS, UR5eKinematics
 from auscultate.planning.motion import Pose7, pose_from_matrix
+
+if TYPE_CHECKING:
+    from auscultate.planning.scan_sim import RayCaster
 
 __all__ = ["DEVICE_STREAMS", "RayHit", "SimWorld"]
 
@@ -119,6 +123,11 @@ class SimWorld:
     @property
     def world_from_body(self) -> np.ndarray:
         return self.patient.world_from_body[self.facing]
+
+    def scan_caster(self) -> RayCaster | None:
+        """The depth camera's ray-cast backend for the facing side; None: the body mesh with Open3D
+        (:func:`auscultate.planning.scan_sim.mesh_caster`)."""
+        return None
 
     def _scene(self) -> object:
         import open3d as o3d
