@@ -32,6 +32,14 @@
   frames averaged, the extrinsic, the room cropped at 1.6 m; :mod:`auscultate.adapters.sim.depth_render`).
   Target: its MAE within 0.002 m of the simulated camera's. Skipped with a note without pyrealsense2.
 
+* **On the MuJoCo cell's camera** (``--world mujoco``, only this comparison; ``--subjects`` defaults to 4
+  there): the first simulated bodies, both sides, each placed as an exam patient (the exam's placement
+  rule, a random shift and yaw) and scanned with the same camera pose and noise stream by the default
+  world's camera (Open3D on the mesh) and by the MuJoCo world's (``mj_multiRay`` into the height fields:
+  :mod:`auscultate.adapters.sim.mujoco_world`), and once more with the table in the MuJoCo camera's view;
+  each scan registered as the exam does (with its normals). Target: the MuJoCo camera's MAE within
+  0.002 m of the default camera's. Also each camera's CPU time per scan (``time.process_time``).
+
 Times are wall-clock (``time.perf_counter``) and CPU (``time.process_time``, all threads) seconds per
 ``register`` call, references already built; on a shared machine the wall time varies with the load.
 Errors are Euclidean distances (m) in the scan frame between registered and true landmarks; MAE is over
@@ -304,6 +312,90 @@ def _print_realsense(rsum: dict) -> None:
     )
 
 
+WORLD_MAE_MARGIN_M = 0.002
+#: the cameras of ``--world mujoco``: name -> (world, the table in the MuJoCo camera's view)
+WORLD_CAMERAS = {"default": ("default", False), "mujoco": ("mujoco", False), "mujoco, table in view": ("mujoco", True)}
+
+
+def run_world(n_subjects: int, seed: int) -> dict:
+    """The ``--world mujoco`` comparison (module docstring): per-camera stats, scan CPU and the MAE difference."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError as e:
+        return {"skipped": f"mujoco is not installed ({e}); pip install 'auscultate[mujoco]'"}
+    import math
+    from dataclasses import replace
+
+    from auscultate.adapters.contracts import SimClock
+    from auscultate.adapters.sim.camera import SimCamera
+    from auscultate.adapters.sim.mujoco_world import MujocoWorld
+    from auscultate.adapters.sim.patient import Patient, world_from_body_for
+    from auscultate.adapters.sim.world import SimWorld
+    from auscultate.logs.messages import ScanRequest
+    from auscultate.planning.registration import register
+
+    trials: dict[str, list[Trial]] = {k: [] for k in WORLD_CAMERAS}
+    scan_cpu: dict[str, list[float]] = {k: [] for k in WORLD_CAMERAS}
+    for i, body in enumerate(_sim_bodies(max(n_subjects, 1), seed)[:n_subjects]):
+        rng = np.random.default_rng([seed, i, 0x3D])
+        poses = {}
+        for side in SIDES:
+            dx, dy = rng.uniform(-0.015, 0.015, size=2)
+            poses[side] = world_from_body_for(body, side, float(dx), float(dy), math.radians(float(rng.uniform(-4, 4))))
+        patient = replace(Patient.generate(seed + i), body=body, world_from_body=poses)
+        for name, (kind, table) in WORLD_CAMERAS.items():
+            w = (MujocoWorld(patient, SimClock(), seed + i, camera_sees_table=table) if kind == "mujoco"
+                 else SimWorld(patient, SimClock(), seed + i))
+            for k, side in enumerate(SIDES):
+                w.rngs["camera"] = np.random.default_rng([seed, i, k])  # the same camera pose and noise in each world
+                c0 = time.process_time()
+                pc = SimCamera(w).scan(ScanRequest(side=side))
+                scan_cpu[name].append(time.process_time() - c0)
+                t0, c0 = time.perf_counter(), time.process_time()
+                res = register(np.asarray(pc.points, np.float64), np.asarray(pc.normals, np.float64), side, seed=seed)
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
+                tr = Trial(body.name, name, side, body.shape.bmi, _errors(res.landmarks, body.landmarks, poses[side]),
+                           res.verdict, dt)
+                tr.cpu_seconds, tr.reasons = dc, list(res.reasons)
+                trials[name].append(tr)
+    cams = {}
+    for name, ts in trials.items():
+        st = _stats(ts)
+        st["judged_good"] = f"{sum(t.verdict == 'good' for t in ts)}/{len(ts)}"
+        st["scan_cpu_median_ms"] = 1000 * float(np.median(scan_cpu[name]))
+        cams[name] = st
+    diff = cams["mujoco"]["mae_m"] - cams["default"]["mae_m"]
+    return {
+        "cameras": cams,
+        "mae_diff_m": diff,
+        "margin_m": WORLD_MAE_MARGIN_M,
+        "within_margin": bool(abs(diff) <= WORLD_MAE_MARGIN_M),
+        "per_scan": [_trial_row(t) for ts in trials.values() for t in ts],
+    }
+
+
+def _print_world(wsum: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    if "skipped" in wsum:
+        con.print(f"[yellow]MuJoCo camera comparison skipped: {wsum['skipped']}[/yellow]")
+        return
+    tab = Table(title="Same bodies, poses and noise: the default camera (Open3D, mesh) vs the MuJoCo camera (mj_multiRay)")
+    for col in ("camera", "scans", "MAE", "max", "judged good", "scan CPU ms", "x default"):
+        tab.add_column(col)
+    base = wsum["cameras"]["default"]["scan_cpu_median_ms"]
+    for name, st in wsum["cameras"].items():
+        tab.add_row(name, str(st["n"]), f"{st['mae_m']:.4f}", f"{st['max_m']:.4f}", st["judged_good"],
+                    f"{st['scan_cpu_median_ms']:.0f}", f"{st['scan_cpu_median_ms'] / base:.2f}")
+    con.print(tab)
+    con.print(
+        f"MuJoCo camera MAE - default camera MAE: {wsum['mae_diff_m'] * 1000:+.2f} mm "
+        f"(target within {wsum['margin_m'] * 1000:.0f} mm: {'yes' if wsum['within_margin'] else 'NO'})"
+    )
+
+
 def _stats(trials: list[Trial], names: tuple[str, ...] | None = None) -> dict:
     errs = [e for t in trials for k, e in t.errors.items() if names is None or k in names]
     secs = [t.seconds for t in trials]
@@ -478,7 +570,7 @@ def _print(summary: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="auscultate bench registration", description=__doc__.split("\n")[0])
-    ap.add_argument("--subjects", type=int, default=30, help="simulated body types (BMI 17-36)")
+    ap.add_argument("--subjects", type=int, default=None, help="simulated body types (BMI 17-36; 30, or 4 with --world mujoco)")
     ap.add_argument("--trials", type=int, default=10, help="box / cylinder / back-as-front scans each")
     ap.add_argument("--quick", action="store_true", help="6 subjects, 4 trials (a smoke run)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the paper-pipeline baseline")
@@ -487,7 +579,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realsense", type=int, default=0, metavar="N",
                     help="also compare the simulated camera with realsense-software on N simulated bodies")
     ap.add_argument("--realsense-only", action="store_true", help="run only the --realsense comparison")
+    ap.add_argument("--world", choices=("default", "mujoco"), default="default",
+                    help="mujoco: run only the comparison of the default and the MuJoCo world's cameras")
     a = ap.parse_args(argv)
+    if a.world == "mujoco":
+        n = 4 if a.subjects is None else a.subjects
+        if n < 1:
+            print("error: --subjects must be >= 1", file=sys.stderr)
+            return 2
+        wsum = run_world(n, a.seed)
+        print(json.dumps(wsum)) if a.json else _print_world(wsum)
+        return 0
+    if a.subjects is None:
+        a.subjects = 30
     if a.realsense < 0 or (a.realsense_only and a.realsense < 1):
         print("error: --realsense N needs N >= 1 (with --realsense-only too)", file=sys.stderr)
         return 2

@@ -2,9 +2,11 @@
 
 A pinhole camera at ``camera_distance_m`` in front of (or behind) the body looks at a random point near
 the chest (uniform in a box around the torso's mid-height, NOT at any landmark's height), with a random
-tilt of up to 8 degrees. Rays are cast against the mesh with Open3D's ``RaycastingScene``; every hit is
-perturbed along its ray by Gaussian depth noise ``noise_m * (depth / 1 m)^2`` (the quadratic depth noise
-of structured-light / stereo depth cameras), and a fraction ``dropout`` of hits is dropped at random.
+tilt of up to 8 degrees. Its rays (:func:`pinhole_rays`) are cast by a backend (:data:`RayCaster`): by
+default against the mesh with Open3D's ``RaycastingScene`` (:func:`mesh_caster`); the MuJoCo world casts
+them into its scene instead. Every hit is perturbed along its ray by Gaussian depth noise
+``noise_m * (depth / 1 m)^2`` (the quadratic depth noise of structured-light / stereo depth cameras), and
+a fraction ``dropout`` of hits is dropped at random (:func:`noisy_returns`).
 Points and normals are returned in the world ("robot base") frame: ``world_from_body`` is the body's pose
 in that frame (identity when None).
 """

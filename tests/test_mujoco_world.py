@@ -99,6 +99,137 @@ def test_height_field_is_the_patient_surface(cell: Any) -> None:
     assert len(gaps) > 80 and max(gaps) < 1e-3, max(gaps)
 
 
+def _recording(cast: Any, out: dict[str, Any]) -> Any:
+    def f(eye: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t, nrm = cast(eye, dirs)
+        out.update(eye=eye, dirs=dirs, t=np.asarray(t, np.float64), n=np.asarray(nrm, np.float64))
+        return t, nrm
+    return f
+
+
+@pytest.mark.parametrize("side", ["front", "back"])
+def test_camera_rays_on_the_height_field_are_the_mesh_ones(side: str) -> None:
+    """The MuJoCo camera's rays (mj_multiRay into the height field) and the default camera's (Open3D on the
+    mesh), the same rays of the same seeded camera: over the chest both hit, their depths agree (median
+    0.2 mm, 99 % within 1 mm, all within 2.5 mm: the field is the mesh sampled at 1 cm) and so do the
+    normals (median within 3 deg); over the whole view the field adds no return the mesh has not."""
+    from auscultate.planning.scan_sim import mesh_caster, simulate_scan
+
+    w = MujocoWorld.generate(5, SimClock(), bmi=30.0)
+    w.present(side)  # type: ignore[arg-type]
+    body = w.patient.body
+    got: dict[str, dict[str, Any]] = {"mj": {}, "o3d": {}}
+    for name, cast in (("mj", w.scan_caster()), ("o3d", mesh_caster(body))):
+        simulate_scan(body, side, np.random.default_rng(7), world_from_body=w.world_from_body,  # type: ignore[arg-type]
+                      cast=_recording(cast, got[name]))
+    mj, o3 = got["mj"], got["o3d"]
+    assert np.array_equal(mj["dirs"], o3["dirs"])
+    hit_mj, hit_o3 = np.isfinite(mj["t"]), np.isfinite(o3["t"])
+    assert not np.any(hit_mj & ~hit_o3)
+    assert hit_mj.sum() > 0.95 * hit_o3.sum()
+    d = o3["dirs"].astype(np.float64)
+    p = o3["eye"] + np.where(hit_o3, o3["t"], 0.0)[:, None] * d  # body frame
+    lo, hi = body.vertices.min(axis=0), body.vertices.max(axis=0)
+    chest = hit_o3 & (np.abs(p[:, 0] - 0.5 * (lo[0] + hi[0])) < 0.12) & (p[:, 1] > lo[1] + 0.45 * (hi[1] - lo[1])) & (
+        p[:, 1] < lo[1] + 0.8 * (hi[1] - lo[1]))
+    assert chest.sum() > 1500 and np.all(hit_mj[chest])
+    gap = np.abs(mj["t"][chest] - o3["t"][chest]) * np.linalg.norm(d[chest], axis=1)
+    assert np.median(gap) < 2e-4 and np.quantile(gap, 0.99) < 1e-3 and gap.max() < 2.5e-3, (
+        np.median(gap), np.quantile(gap, 0.99), gap.max())
+    na, nb = mj["n"][chest], o3["n"][chest]
+    cos = np.abs(np.einsum("ij,ij->i", na, nb)) / np.linalg.norm(na, axis=1) / np.linalg.norm(nb, axis=1)
+    assert np.median(np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))) < 3.0
+
+
+def test_mujoco_camera_is_the_default_camera() -> None:
+    """Same seed, same side: the MuJoCo world's camera has the default world's pose (the same random
+    draws), about as many returns, unit normals facing it, all on the patient (not the arm at home, which
+    is between the camera and the patient)."""
+    from auscultate.adapters.sim.camera import SimCamera
+    from auscultate.adapters.sim.world import SimWorld
+
+    for side in ("front", "back"):
+        # fresh worlds for each side: the noise draws as many numbers as there are hits, so the camera's
+        # stream differs between the worlds after a first scan
+        mw, dw = MujocoWorld.generate(2, SimClock()), SimWorld.generate(2, SimClock())
+        a = SimCamera(mw).scan(m.ScanRequest(side=side))
+        b = SimCamera(dw).scan(m.ScanRequest(side=side))
+        assert a.camera_pose == b.camera_pose
+        assert 0.95 * len(b.points) < len(a.points) <= len(b.points)
+        pts, nrm = a.points.astype(np.float64), a.normals.astype(np.float64)
+        assert np.allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-5)
+        eye = np.array(a.camera_pose[:3])
+        assert np.mean(np.einsum("ij,ij->i", nrm, eye - pts) > 0) > 0.99
+        # the returns lie on the patient's skin (the mesh, along the normal), within the noise but at the
+        # torso's cut ends, where a ray along the normal can pass the mesh's edge
+        hits = [mw.raycast(p + 0.05 * n, -n, 0.1) for p, n in zip(pts[::20], nrm[::20], strict=True)]
+        assert np.mean([h is not None and abs(h.t - 0.05) < 0.005 for h in hits]) > 0.99
+
+
+def test_registration_on_a_mujoco_scan_is_the_default_cameras(components: Any) -> None:
+    """The exam's registration on the MuJoCo camera's front scan: landmark error within 2 mm of the one on
+    the default camera's scan of the same patient (MAE over the landmarks). (The exams below scan this
+    patient first too: the memoised registration answers them.)"""
+    from auscultate.adapters.sim.camera import SimCamera
+    from auscultate.adapters.sim.world import SimWorld
+
+    maes = []
+    for w in (MujocoWorld.generate(3, SimClock()), SimWorld.generate(3, SimClock())):
+        pc = SimCamera(w).scan(m.ScanRequest(side="front"))
+        res = components.register(np.asarray(pc.points, np.float64), np.asarray(pc.normals, np.float64), "front",
+                                  seed=3)
+        t = w.patient.world_from_body["front"]
+        errs = [np.linalg.norm(np.asarray(v) - (t[:3, :3] @ w.patient.body.landmarks[k] + t[:3, 3]))
+                for k, v in res.landmarks.items()]
+        assert res.verdict == "good", res.reasons
+        maes.append(float(np.mean(errs)))
+    assert abs(maes[0] - maes[1]) <= 2e-3, maes
+
+
+NO_GL_CHILD = """
+import json, pickle, sys, hashlib
+import numpy as np, mujoco
+from auscultate.adapters.sim.mujoco_world import height_field_caster
+from auscultate.planning.scan_sim import simulate_scan
+model, surface, body, pose, geom, rng, side = pickle.load(open(sys.argv[1], "rb"))
+data = mujoco.MjData(model)
+mujoco.mj_forward(model, data)
+pts, nrm, cam = simulate_scan(body, side, rng, world_from_body=pose,
+                              cast=height_field_caster(model, data, side, surface, geom, pose))
+maps = open("/proc/self/maps").read()
+libs = sorted({l.rsplit("/", 1)[-1] for l in maps.split() if ".so" in l})
+print(json.dumps({"sha": hashlib.sha256(pts.astype(np.float32).tobytes()).hexdigest(),
+                  "gl_libs": [x for x in libs if x.startswith(("libGL", "libEGL", "libOSMesa", "libOpenGL"))],
+                  "modules": [k for k in sys.modules if k.split(".")[0] in ("open3d", "OpenGL")]}))
+"""
+
+
+def test_mujoco_camera_needs_no_opengl(tmp_path: Path) -> None:
+    """The MuJoCo camera's path (the shared rays and noise, mj_multiRay) run in a fresh process on the
+    cell's compiled model: the same scan as the camera's, with no OpenGL library loaded and neither Open3D
+    nor PyOpenGL imported."""
+    import copy
+    import hashlib
+    import json
+    import pickle
+    import subprocess
+    import sys
+
+    from auscultate.adapters.sim.camera import SimCamera
+
+    w = MujocoWorld.generate(4, SimClock())
+    w.present("back")
+    state = (w.model, w.surfaces["back"], w.patient.body, w.world_from_body, w.geom_skin["back"],
+             copy.deepcopy(w.rngs["camera"]), "back")
+    (tmp_path / "cell.pkl").write_bytes(pickle.dumps(state))
+    pc = SimCamera(w).scan(m.ScanRequest(side="back"))
+    out = subprocess.run([sys.executable, "-c", NO_GL_CHILD, str(tmp_path / "cell.pkl")], capture_output=True,
+                         text=True, timeout=120, check=True, cwd=Path(__file__).resolve().parents[1])
+    child = json.loads(out.stdout.strip().splitlines()[-1])
+    assert child["sha"] == hashlib.sha256(pc.points.tobytes()).hexdigest()
+    assert child["gl_libs"] == [] and child["modules"] == [], child
+
+
 def _press(devices: Any, world: MujocoWorld, p: np.ndarray, n: np.ndarray, k: float, mu: float,
            tilt: float, az: float) -> tuple[m.PressResult, float, bool]:
     world.set_tissue(k)

@@ -2,8 +2,10 @@
 
 ``scan(ScanRequest(side))`` first makes the patient present ``side`` to the robot (the world pose of the
 body changes, see :func:`auscultate.adapters.sim.patient.world_from_body_for`), then calls
-:func:`auscultate.planning.scan_sim.simulate_scan` (Open3D ``RaycastingScene``, depth noise ``0.002 m * depth^2``,
-2 % missing returns, a camera 1 m from the body with a random aim and tilt) in the robot base frame.
+:func:`auscultate.planning.scan_sim.simulate_scan` (depth noise ``0.002 m * depth^2``, 2 % missing
+returns, a camera 1 m from the body with a random aim and tilt) in the robot base frame, with the
+world's ray-cast backend (:meth:`SimWorld.scan_caster`: Open3D on the patient mesh; in the MuJoCo world,
+``mj_multiRay`` into its height fields).
 A scan takes :data:`SCAN_DURATION_S` of simulated time (the Zenoh client advances its clock by the same
 amount, so an exam sees the same time in-process or remote).
 """

@@ -37,9 +37,16 @@ and damping): see :meth:`MujocoWorld.tune_tissue`. Friction between chest piece 
 sliding friction (:attr:`MujocoWorld.skin_friction`, default 0.5); the patch follows the curved
 surface as the chest piece slides. The arm's links collide with the height fields themselves.
 
-Only MuJoCo's stepping and ray casting are used: nothing needs OpenGL. The depth camera keeps ray
-casting the patient mesh with Open3D (the height field is the same surface sampled at 1 cm; the
-gap is checked by ``tests/test_mujoco_world.py``).
+Depth camera
+------------
+The default world's camera model (:func:`~auscultate.planning.scan_sim.simulate_scan`: the same pose,
+rays, noise and dropouts), its rays cast into the MuJoCo scene with ``mj_multiRay``
+(:func:`height_field_caster`), normals MuJoCo's at the hit (the height field's triangle). It sees the
+facing height field only (``geomgroup``, :func:`camera_groups`): not the arm (``bodyexclude`` takes one
+body, the arm has seven), although at home the arm stands between that camera and the patient, nor the
+table unless ``camera_sees_table`` (low cameras see it in front of the lower torso; its returns broke the
+registration of 2 of 10 measured scans). Only MuJoCo's stepping and ray casting are used: nothing needs
+OpenGL.
 """
 
 from __future__ import annotations
