@@ -338,7 +338,7 @@ def run_world(n_subjects: int, seed: int) -> dict:
     scan_cpu: dict[str, list[float]] = {k: [] for k in WORLD_CAMERAS}
     for i, body in enumerate(_sim_bodies(max(n_subjects, 1), seed)[:n_subjects]):
         rng = np.random.default_rng([seed, i, 0x3D])
-        poses = {}
+        poses: dict[str, np.ndarray] = {}
         for side in SIDES:
             dx, dy = rng.uniform(-0.015, 0.015, size=2)
             poses[side] = world_from_body_for(body, side, float(dx), float(dy), math.radians(float(rng.uniform(-4, 4))))

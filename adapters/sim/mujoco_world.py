@@ -44,8 +44,9 @@ rays, noise and dropouts), its rays cast into the MuJoCo scene with ``mj_multiRa
 (:func:`height_field_caster`), normals MuJoCo's at the hit (the height field's triangle). It sees the
 facing height field only (``geomgroup``, :func:`camera_groups`): not the arm (``bodyexclude`` takes one
 body, the arm has seven), although at home the arm stands between that camera and the patient, nor the
-table unless ``camera_sees_table`` (low cameras see it in front of the lower torso; its returns broke the
-registration of 2 of 10 measured scans). Only MuJoCo's stepping and ray casting are used: nothing needs
+table unless ``camera_sees_table`` (low cameras see it in front of the lower torso; with its returns the
+registration's landmark error grows from 1 mm to 50 mm on average: ``auscultate bench registration
+--world mujoco``). Only MuJoCo's stepping and ray casting are used: nothing needs
 OpenGL.
 """
 
