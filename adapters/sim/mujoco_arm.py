@@ -614,9 +614,14 @@ class MujocoArm(SimArm):
             )
 
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
-        target, duration, w_max = self._line_target(self.world, req)
+        target, nominal, w_max = self._line_target(self.world, req)
         self._plan_line(target)  # the planner's faults (unreachable, flip, collision): the arm stays
-        self._check_joint_speed(duration, w_max)
+        # where the line turns a joint faster than w_max (near a wrist singularity: the kinematic arm follows
+        # it, a torque-limited one cannot), the move is slowed until none does, at most RETRACT_SLOWDOWN_MAX
+        # times its nominal time; refused beyond
+        duration = max(nominal, self._min_duration(w_max))
+        if duration > RETRACT_SLOWDOWN_MAX * nominal:
+            self._check_joint_speed(nominal, w_max)
         self._track_line(target, duration)
         return self._done(duration)
 

@@ -190,6 +190,12 @@ class Surface:
         ok = self.inside
         self._cell_inside = ok[:-1, :-1] & ok[:-1, 1:] & ok[1:, :-1] & ok[1:, 1:]
         self._rows: list[list[float]] = np.asarray(h, dtype=np.float64).tolist()
+        # the slopes at the grid's nodes (central differences), interpolated like the heights: a normal
+        # that turns continuously as the chest piece slides (the bilinear surface's own slopes jump at
+        # every cell edge, which on the steep sides of the torso rocks the tangent patch and the force)
+        ddy, ddx = np.gradient(np.asarray(h, dtype=np.float64), self.res)
+        self._gx: list[list[float]] = np.asarray(ddx).tolist()
+        self._gy: list[list[float]] = np.asarray(ddy).tolist()
         # 1 + the largest slope of the bilinear surface: the vertical gap cz - h(x, y) of a point changes
         # by at most ``lipschitz`` times the point's displacement
         gx = np.abs(np.diff(h, axis=1)).max(initial=0.0) / self.res
@@ -197,19 +203,20 @@ class Surface:
         self.lipschitz = 1.0 + math.hypot(float(gx), float(gy))
 
     def height(self, x: float, y: float) -> tuple[float, float, float]:
-        """Bilinear height and its slopes ``(h, dh/dx, dh/dy)`` at side-frame ``(x, y)`` (clamped to the grid)."""
+        """Bilinear height and slopes ``(h, dh/dx, dh/dy)`` at side-frame ``(x, y)`` (clamped to the grid);
+        the slopes are the nodes' central differences interpolated bilinearly (continuous across cells)."""
         ny, nx = self.h.shape
         u = min(max((x - self.x0) / self.res, 0.0), nx - 1.000001)
         v = min(max((y - self.y0) / self.res, 0.0), ny - 1.000001)
         j, i = int(u), int(v)
         fu, fv = u - j, v - i
-        r0, r1 = self._rows[i], self._rows[i + 1]
-        h00, h01 = r0[j], r0[j + 1]
-        h10, h11 = r1[j], r1[j + 1]
-        hh = (1 - fv) * ((1 - fu) * h00 + fu * h01) + fv * ((1 - fu) * h10 + fu * h11)
-        dx = ((1 - fv) * (h01 - h00) + fv * (h11 - h10)) / self.res
-        dy = ((1 - fu) * (h10 - h00) + fu * (h11 - h01)) / self.res
-        return float(hh), float(dx), float(dy)
+        w00, w01, w10, w11 = (1 - fv) * (1 - fu), (1 - fv) * fu, fv * (1 - fu), fv * fu
+
+        def lerp(g: list[list[float]]) -> float:
+            r0, r1 = g[i], g[i + 1]
+            return w00 * r0[j] + w01 * r0[j + 1] + w10 * r1[j] + w11 * r1[j + 1]
+
+        return lerp(self._rows), lerp(self._gx), lerp(self._gy)
 
     def on_body(self, points_world: np.ndarray) -> np.ndarray:
         """Whether each world point lies over a grid cell whose four samples hit the body (not over the
