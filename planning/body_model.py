@@ -117,28 +117,34 @@ class BodyShape:
 
 def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Knot derivatives of the monotone piecewise-cubic Hermite interpolant (Fritsch and Carlson 1980,
-    the weighted-harmonic-mean rule of scipy's ``PchipInterpolator``, one-sided three-point ends)."""
-    h = np.diff(x)
-    delta = np.diff(y) / h
-    d = np.zeros_like(y)
-    w1 = 2 * h[1:] + h[:-1]
-    w2 = h[1:] + 2 * h[:-1]
-    same = (np.sign(delta[1:]) * np.sign(delta[:-1])) > 0
+    the weighted-harmonic-mean rule of scipy's ``PchipInterpolator``, one-sided three-point ends).
+
+    ``y`` may hold several interpolants as rows, (..., K) with knots ``x`` (K,) or (..., K); every row
+    is the same elementwise arithmetic as a call of its own, so it equals that call bit for bit.
+    """
+    h = np.diff(x, axis=-1)
+    delta = np.diff(y, axis=-1) / h
+    d = np.zeros(np.broadcast_shapes(np.shape(x), np.shape(y)))
+    h0, h1 = h[..., :-1], h[..., 1:]
+    m0, m1 = delta[..., :-1], delta[..., 1:]
+    w1 = 2 * h1 + h0
+    w2 = h1 + 2 * h0
+    same = (np.sign(m1) * np.sign(m0)) > 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        hm = (w1 + w2) / (w1 / delta[:-1] + w2 / delta[1:])
-    d[1:-1] = np.where(same, hm, 0.0)
-
-    def end(h0: float, h1: float, m0: float, m1: float) -> float:
-        dd = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
-        if np.sign(dd) != np.sign(m0):
-            return 0.0
-        if np.sign(m0) != np.sign(m1) and abs(dd) > abs(3 * m0):
-            return 3 * m0
-        return float(dd)
-
-    d[0] = end(h[0], h[1], delta[0], delta[1])
-    d[-1] = end(h[-1], h[-2], delta[-1], delta[-2])
+        hm = (w1 + w2) / (w1 / m0 + w2 / m1)
+    d[..., 1:-1] = np.where(same, hm, 0.0)
+    d[..., 0] = _pchip_end(h[..., 0], h[..., 1], delta[..., 0], delta[..., 1])
+    d[..., -1] = _pchip_end(h[..., -1], h[..., -2], delta[..., -1], delta[..., -2])
     return d
+
+
+def _pchip_end(h0: np.ndarray, h1: np.ndarray, m0: np.ndarray, m1: np.ndarray) -> np.ndarray:
+    """The one-sided three-point end slope, limited to keep the interpolant monotone (elementwise)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dd = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+    s0 = np.sign(m0)
+    clip3 = (s0 != np.sign(m1)) & (np.abs(dd) > np.abs(3 * m0))
+    return np.where(np.sign(dd) != s0, 0.0, np.where(clip3, 3 * m0, dd))
 
 
 def _hermite_basis(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -185,16 +191,26 @@ class TorsoProfile:
         return _U * self.length
 
     @cached_property
+    def _ctrl(self) -> np.ndarray:
+        """The control values a, d_f, d_b, n as the rows of one (4, K) array."""
+        return np.stack([self.a_ctrl, self.df_ctrl, self.db_ctrl, self.exponent])
+
+    @cached_property
+    def _slopes(self) -> np.ndarray:
+        """PCHIP knot slopes of the rows of :attr:`_ctrl`, in one call."""
+        return _pchip_slopes(self._knots, self._ctrl)
+
+    @property
     def _a_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.a_ctrl)
+        return self._slopes[0]
 
-    @cached_property
+    @property
     def _df_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.df_ctrl)
+        return self._slopes[1]
 
-    @cached_property
+    @property
     def _db_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.db_ctrl)
+        return self._slopes[2]
 
     def half_width(self, y: np.ndarray) -> np.ndarray:
         """a(y), clamped to the torso's height range."""
@@ -214,9 +230,9 @@ class TorsoProfile:
             out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
         return out
 
-    @cached_property
+    @property
     def _n_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.exponent)
+        return self._slopes[3]
 
     def sections(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(a, d_f without bumps, d_b, n) at heights y, sharing one interval search (fast path)."""
@@ -227,6 +243,14 @@ class TorsoProfile:
             _hermite_apply(b, self.db_ctrl, self._db_d),
             _hermite_apply(b, self.exponent, self._n_d),
         )
+
+    def _with_bumps(self, bumps: tuple[tuple[float, float, float, float, float], ...]) -> TorsoProfile:
+        """A copy with other bumps, keeping the knot slopes already computed (they do not depend on bumps)."""
+        out = replace(self, bumps=bumps)
+        for k in ("_knots", "_ctrl", "_slopes"):
+            if k in self.__dict__:
+                out.__dict__[k] = self.__dict__[k]
+        return out
 
     def exponent_at(self, y: np.ndarray) -> np.ndarray:
         """n(y), the super-ellipse exponent of the cross-section at height y."""
@@ -256,6 +280,52 @@ class TorsoProfile:
         """The surface point above (x, y) on one side, as a (3,) array (``bumps`` as in :meth:`surface_z`)."""
         z = float(self.surface_z(np.array([x]), np.array([y]), side, bumps=bumps)[0])
         return np.array([x, y, z], dtype=np.float64)
+
+
+def sections_many(
+    profs: Sequence[TorsoProfile], y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`TorsoProfile.sections` of ``profs[k]`` at the heights ``y[k]`` (K, N), for all k in one pass.
+
+    The same elementwise arithmetic as K separate calls, so every row equals its own call bit for bit.
+    """
+    knots = np.stack([p._knots for p in profs])
+    top = np.array([[p.top] for p in profs])
+    t = np.clip(y, 0.0, top)
+    m = knots.shape[1]
+    i = np.empty(t.shape, dtype=np.intp)
+    for k in range(len(profs)):
+        i[k] = np.searchsorted(knots[k], t[k], side="right")
+    i = np.clip(i - 1, 0, m - 2)
+    # Flat indices into (K, m) tables: row k's knot i is k * m + i.
+    i += np.arange(len(profs))[:, None] * m
+    i1 = i + 1
+    kf = knots.ravel()
+    xi = kf[i]
+    h = kf[i1] - xi
+    s = (t - xi) / h
+    s2 = s * s
+    s3 = s2 * s
+    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h, -2 * s3 + 3 * s2, (s3 - s2) * h
+    ctrl = np.stack([p._ctrl for p in profs], axis=1).reshape(4, -1)  # (4, K * m)
+    slopes = np.stack([p._slopes for p in profs], axis=1).reshape(4, -1)
+    a, df, db, n = (
+        h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1] for c, d in zip(ctrl, slopes, strict=True)
+    )
+    return a, df, db, n
+
+
+def bump_many(profs: Sequence[TorsoProfile], x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """:meth:`TorsoProfile.bump` of ``profs[k]`` at ``(x[k], y[k])`` (K, N) for all k, row by row bit for bit
+    equal to the separate calls (one pass per bump when every profile has as many bumps, else row by row)."""
+    nb = {len(p.bumps) for p in profs}
+    if len(nb) != 1:
+        return np.stack([p.bump(x[k], y[k]) for k, p in enumerate(profs)])
+    out = np.zeros(np.broadcast(x, y).shape)
+    for j in range(nb.pop()):
+        bx, by, amp, sx, sy = (np.array([[p.bumps[j][c]] for p in profs]) for c in range(5))
+        out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
+    return out
 
 
 #: Control values at _U for BMI 22 and 1.75 m (male) / 1.63 m (female): half width a, front depth d_f,
@@ -331,7 +401,7 @@ def _profile(shape: BodyShape) -> TorsoProfile:
         amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
         for sgn in (1.0, -1.0):
             bumps.append((sgn * nx * 0.9, ny + 0.02, amp, 0.055, 0.05))
-    return replace(prof, bumps=tuple(bumps))
+    return prof._with_bumps(tuple(bumps))
 
 
 def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:

@@ -31,9 +31,11 @@ from auscultate.planning.body_model import (
     BodyShape,
     TorsoProfile,
     _profile,
+    bump_many,
     landmark_xy,
     patient_references,
     reference_models,
+    sections_many,
 )
 from auscultate.planning.paper_pipeline import register_paper_pipeline
 from auscultate.planning.reg_common import (
@@ -87,6 +89,24 @@ def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     return np.sign(res) * np.hypot(res, over)
 
 
+def _radial_residual_many(profs: Sequence[TorsoProfile], p: np.ndarray) -> np.ndarray:
+    """:func:`_radial_residual` of ``profs[k]`` at the points ``p[k]`` (K, N, 3), all k in one pass: the same
+    elementwise arithmetic on (K, N) arrays, so each row equals its own call bit for bit (a test checks)."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    top = np.array([[pr.top] for pr in profs])
+    yc = np.clip(y, 0.0, top)
+    a, dfr, dbk, n = sections_many(profs, yc)
+    front = z >= 0
+    d = np.where(front, dfr + bump_many(profs, x, yc), dbk)
+    r = np.hypot(x, z)
+    cs = np.abs(x) / np.maximum(r, 1e-9)
+    sn = np.abs(z) / np.maximum(r, 1e-9)
+    rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
+    res = r - rho
+    over = np.maximum(y - top, 0.0)
+    return np.sign(res) * np.hypot(res, over)
+
+
 #: Extra weight (1 + ANCHOR_GAIN) on scan points above 0.78 L (shoulders, neck base): they fix the
 #: vertical position, which the featureless abdomen and chest leave weak (measured on MakeHuman scans).
 ANCHOR_GAIN = 3.0
@@ -125,7 +145,15 @@ def _gm(r: np.ndarray, f: float) -> np.ndarray:
 
 
 def _irls_lm(
-    fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: float, max_iter: int, n_robust: int
+    fun,
+    x0: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    f_scale: float,
+    max_iter: int,
+    n_robust: int,
+    fun_many=None,
 ) -> np.ndarray:
     """Levenberg-Marquardt on a Geman-McClure robust cost by iteratively re-weighted least squares.
 
@@ -135,7 +163,8 @@ def _irls_lm(
     on success and grows on failure (Marquardt 1963). Written here rather than ``scipy.optimize.
     least_squares`` because its per-iteration SVD of the (N, 13) Jacobian dominated the run time
     (about 70 ms per SVD on the 2-core machine, 3 s per registration); the 13x13 normal equations cost
-    microseconds.
+    microseconds. ``fun_many`` (optional): the residuals of several parameter vectors (rows) at once,
+    each row equal to ``fun`` of it; the Jacobian's columns are then evaluated in one call.
     """
     x = x0.astype(np.float64).copy()
 
@@ -148,11 +177,19 @@ def _irls_lm(
     eps = 1e-6 * np.maximum(1.0, np.abs(x))
     for _ in range(max_iter):
         jac = np.empty((len(r), len(x)))
+        xs, steps = [], []
         for j in range(len(x)):
             xj = x.copy()
             step = eps[j] if x[j] + eps[j] <= hi[j] else -eps[j]
             xj[j] += step
-            jac[:, j] = (fun(xj) - r) / step
+            xs.append(xj)
+            steps.append(step)
+        if fun_many is not None:
+            cols = fun_many(np.stack(xs))
+        else:
+            cols = [fun(xj) for xj in xs]
+        for j, (col, step) in enumerate(zip(cols, steps, strict=True)):
+            jac[:, j] = (col - r) / step
         w = np.ones(len(r))
         w[:n_robust] = 1.0 / (1.0 + (r[:n_robust] / f_scale) ** 2) ** 2
         a = jac.T @ (w[:, None] * jac)
@@ -221,22 +258,52 @@ def _fit_shape(
     w_prior = math.sqrt(npts / 400.0)
     scale = 0.004
 
+    q0 = p0 - c0
+    # The Jacobian's pose columns share the shape (so the profile) and its shape columns the pose (so
+    # the moved points): both are computed once per distinct parameter values (keyed by their bytes).
+    profs: dict[bytes, TorsoProfile] = {}
+    poses: dict[bytes, np.ndarray] = {}
+
+    def prof_of(x: np.ndarray) -> TorsoProfile:
+        key = x[6:].tobytes()
+        if key not in profs:
+            if len(profs) > 64:
+                profs.clear()
+            profs[key] = _profile(_shape_of(base, x, keys))
+        return profs[key]
+
     def pose_apply(x: np.ndarray) -> np.ndarray:
-        rot = Rotation.from_rotvec(x[:3]).as_matrix()
-        return (p0 - c0) @ rot.T + c0 + x[3:6]
+        key = x[:6].tobytes()
+        if key not in poses:
+            if len(poses) > 64:
+                poses.clear()
+            rot = Rotation.from_rotvec(x[:3]).as_matrix()
+            poses[key] = q0 @ rot.T + c0 + x[3:6]
+        return poses[key]
+
+    def fun_many(xs: np.ndarray) -> np.ndarray:
+        """The residuals of each row of ``xs`` (scan points, then the prior) as the rows of one array."""
+        pr = [prof_of(x) for x in xs]
+        pb = np.stack([pose_apply(x) for x in xs])
+        res = _radial_residual_many(pr, pb) / scale
+        if ANCHOR_GAIN > 0:
+            u = pb[..., 1] / np.array([[p.length] for p in pr])
+            res = res * np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
+        prior = [w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig for x in xs]
+        return np.concatenate([res, np.stack(prior)], axis=1)
 
     def fun(x: np.ndarray) -> np.ndarray:
-        prof = _profile(_shape_of(base, x, keys))
-        pb = pose_apply(x)
-        res = _radial_residual(prof, pb) / scale
-        if ANCHOR_GAIN > 0:
-            u = pb[:, 1] / prof.length
-            res = res * np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
-        prior = w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig
-        return np.concatenate([res, prior])
+        return fun_many(x[None])[0]
 
     x = _irls_lm(
-        fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter, n_robust=npts
+        fun,
+        np.clip(x0, lo, hi),
+        lo,
+        hi,
+        f_scale=FIT_TOL_M / scale,
+        max_iter=max_iter,
+        n_robust=npts,
+        fun_many=fun_many,
     )
     shape = _shape_of(base, x, keys)
     prof = _profile(shape)
