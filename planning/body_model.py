@@ -283,22 +283,22 @@ class TorsoProfile:
 
 
 def sections_many(
-    profs: Sequence[TorsoProfile], y: np.ndarray
+    profs: Sequence[TorsoProfile], y: np.ndarray, same: Sequence[int] | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:meth:`TorsoProfile.sections` of ``profs[k]`` at the heights ``y[k]`` (K, N), for all k in one pass.
 
     The same elementwise arithmetic as K separate calls, so every row equals its own call bit for bit.
+    ``same[k] = j`` (j <= k) says that row k has row j's heights and torso length, so that it shares row
+    j's interval search and Hermite basis (``y[k]`` is then not read).
     """
-    knots = np.stack([p._knots for p in profs])
-    top = np.array([[p.top] for p in profs])
-    t = np.clip(y, 0.0, top)
+    uniq = list(range(len(profs))) if same is None else sorted(set(same))
+    knots = np.stack([profs[j]._knots for j in uniq])
+    top = np.array([[profs[j].top] for j in uniq])
+    t = np.clip(y[uniq], 0.0, top)
     m = knots.shape[1]
-    i = np.empty(t.shape, dtype=np.intp)
-    for k in range(len(profs)):
-        i[k] = np.searchsorted(knots[k], t[k], side="right")
-    i = np.clip(i - 1, 0, m - 2)
-    # Flat indices into (K, m) tables: row k's knot i is k * m + i.
-    i += np.arange(len(profs))[:, None] * m
+    i = _interval_rows(knots, t)
+    # Flat indices into (rows, m) tables: row k's knot i is k * m + i.
+    i += np.arange(len(uniq))[:, None] * m
     i1 = i + 1
     kf = knots.ravel()
     xi = kf[i]
@@ -306,13 +306,35 @@ def sections_many(
     s = (t - xi) / h
     s2 = s * s
     s3 = s2 * s
-    h00, h10, h01, h11 = 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h, -2 * s3 + 3 * s2, (s3 - s2) * h
+    basis = [i - np.arange(len(uniq))[:, None] * m, 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h]
+    basis += [-2 * s3 + 3 * s2, (s3 - s2) * h]
+    if same is not None and len(uniq) < len(profs):
+        pos = {j: u for u, j in enumerate(uniq)}
+        rows = [pos[j] for j in same]
+        basis = [b[rows] for b in basis]
+    i, h00, h10, h01, h11 = basis
+    i += np.arange(len(profs))[:, None] * m
+    i1 = i + 1
     ctrl = np.stack([p._ctrl for p in profs], axis=1).reshape(4, -1)  # (4, K * m)
     slopes = np.stack([p._slopes for p in profs], axis=1).reshape(4, -1)
     a, df, db, n = (
         h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1] for c, d in zip(ctrl, slopes, strict=True)
     )
     return a, df, db, n
+
+
+def _interval_rows(knots: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``clip(searchsorted(knots[k], t[k], "right") - 1, 0, m - 2)`` for every row k of the (K, N) ``t``, by
+    counting the inner knots at or below each value (faster than a binary search for 12 knots)."""
+    m = knots.shape[1]
+    i = np.zeros(t.shape, dtype=np.int8 if m < 127 else np.intp)
+    for j in range(1, m - 1):
+        i += t >= knots[:, j : j + 1]
+    i = i.astype(np.intp)
+    nan = np.isnan(t)
+    if nan.any():  # searchsorted puts NaN after every knot
+        i[nan] = m - 2
+    return i
 
 
 def bump_many(profs: Sequence[TorsoProfile], x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -365,43 +387,106 @@ def _profile(shape: BodyShape) -> TorsoProfile:
     scale is ``(h / h_ref)^0.9`` for skeletal widths (shoulders, neck) and ``(h / h_ref)^0.5`` for soft
     tissue (at constant BMI the cross-section area grows like weight / height, i.e. like h).
     """
-    f = (shape.bmi - 22.0) / 10.0  # 0 at BMI 22, 1 at BMI 32
-    female = shape.sex == "female"
-    base = _FEMALE if female else _MALE
-    hs = shape.height_m / (1.63 if female else 1.75)
-    ref_len = 0.52 if female else 0.56
-    length = ref_len * hs * shape.torso_scale
-    wsk = hs**0.9  # skeletal width scale
-    wsoft = hs**0.5  # soft-tissue girth scale at constant BMI
-    size = np.full(len(_U), wsoft)
-    size[6:] = wsk
-    a = (np.array(base["a"]) + np.array(_BMI_GAIN["a"]) * f) * size
-    df = (np.array(base["df"]) + np.array(_BMI_GAIN["df"]) * f) * size
-    db = (np.array(base["db"]) + np.array(_BMI_GAIN["db"]) * f) * size
-    a[_GIRTH_IDX] *= shape.girth_scale
-    a[_SHOULDER_IDX] *= shape.shoulder_scale
-    df[_BELLY_IDX] *= shape.belly_scale
-    df[_CHEST_IDX] *= shape.chest_scale
-    db[:9] *= shape.back_scale
+    return _profiles([shape])[0]
+
+
+_GAIN = {k: np.array(v) for k, v in _BMI_GAIN.items()}
+_BASE = {sex: {k: np.array(v) for k, v in d.items()} for sex, d in (("male", _MALE), ("female", _FEMALE))}
+
+
+def _profiles(shapes: Sequence[BodyShape]) -> list[TorsoProfile]:
+    """:func:`_profile` of every shape, the arrays of all in one pass (the same elementwise arithmetic
+    per shape, so each profile equals its own call bit for bit); the knot slopes come computed."""
+    rows: list[tuple[float, float, float, float, float]] = []  # f, length, wsk, wsoft, notch_y
+    for shape in shapes:
+        f = (shape.bmi - 22.0) / 10.0  # 0 at BMI 22, 1 at BMI 32
+        female = shape.sex == "female"
+        hs = shape.height_m / (1.63 if female else 1.75)
+        ref_len = 0.52 if female else 0.56
+        length = ref_len * hs * shape.torso_scale
+        wsk = hs**0.9  # skeletal width scale
+        wsoft = hs**0.5  # soft-tissue girth scale at constant BMI
+        rows.append((f, length, wsk, wsoft, 0.867 * length + shape.landmark_dy))
+    col = np.array(rows).T[:, :, None]  # (5, K, 1)
+    f_k = col[0]
+    size = np.repeat(col[3], len(_U), axis=1)
+    size[:, 6:] = col[2]
+    base = np.stack([np.stack([_BASE[s.sex][k] for k in ("a", "df", "db", "n")]) for s in shapes], axis=1)
+    a = (base[0] + _GAIN["a"] * f_k) * size
+    df = (base[1] + _GAIN["df"] * f_k) * size
+    db = (base[2] + _GAIN["db"] * f_k) * size
+    scale = np.array(
+        [[s.girth_scale, s.shoulder_scale, s.belly_scale, s.chest_scale, s.back_scale] for s in shapes]
+    ).T[:, :, None]
+    a[:, _GIRTH_IDX] *= scale[0]
+    a[:, _SHOULDER_IDX] *= scale[1]
+    df[:, _BELLY_IDX] *= scale[2]
+    df[:, _CHEST_IDX] *= scale[3]
+    db[:, :9] *= scale[4]
     a = np.maximum(a, 0.03)
     df = np.maximum(df, 0.03)
     db = np.maximum(db, 0.03)
-    rib = length / 0.56
-    notch_y = 0.867 * length + shape.landmark_dy
-    prof = TorsoProfile(length, np.array(base["n"]), a, df, db, (), notch_y, rib)
+    knots = _U * col[1]
+    ctrl = np.stack([a, df, db, base[3]], axis=1)  # (K, 4, m)
+    slopes = _pchip_slopes(knots[:, None, :], ctrl)
+    profs = []
+    for k in range(len(shapes)):
+        length = rows[k][1]
+        prof = TorsoProfile(length, base[3, k].copy(), a[k], df[k], db[k], (), rows[k][4], length / 0.56)
+        prof.__dict__.update(_knots=knots[k], _ctrl=ctrl[k], _slopes=slopes[k])
+        profs.append(prof)
     # Soft-tissue bumps centred at the nipples (breasts) or just above them (pectorals).
-    nx, ny = _nipple_xy(prof, shape)
-    bumps: list[tuple[float, float, float, float, float]] = []
-    if female:
-        amp = max(0.0, (0.032 + 0.018 * max(f, -0.6)) * shape.breast_scale)
-        sx = 0.050 + 0.008 * max(f, -0.5)
-        for sgn in (1.0, -1.0):
-            bumps.append((sgn * nx, ny + 0.01, amp, sx, sx * 1.05))
-    else:
-        amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
-        for sgn in (1.0, -1.0):
-            bumps.append((sgn * nx * 0.9, ny + 0.02, amp, 0.055, 0.05))
-    return prof._with_bumps(tuple(bumps))
+    ny = [_nipple_y(p, s) for p, s in zip(profs, shapes, strict=True)]
+    hw = _pchip_eval_rows(knots, a, slopes[:, 0], np.clip(np.array(ny)[:, None], 0.0, NECK_TOP * col[1]))
+    out = []
+    for k, (prof, shape) in enumerate(zip(profs, shapes, strict=True)):
+        f = rows[k][0]
+        bumps: list[tuple[float, float, float, float, float]] = []
+        if shape.sex == "female":
+            nx = 0.70 * float(hw[k, 0])
+            amp = max(0.0, (0.032 + 0.018 * max(f, -0.6)) * shape.breast_scale)
+            sx = 0.050 + 0.008 * max(f, -0.5)
+            for sgn in (1.0, -1.0):
+                bumps.append((sgn * nx, ny[k] + 0.01, amp, sx, sx * 1.05))
+        else:
+            nx = 0.60 * float(hw[k, 0])
+            amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
+            for sgn in (1.0, -1.0):
+                bumps.append((sgn * nx * 0.9, ny[k] + 0.02, amp, 0.055, 0.05))
+        out.append(prof._with_bumps(tuple(bumps)))
+    return out
+
+
+def _pchip_eval_rows(knots: np.ndarray, y: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """:func:`_pchip_eval` of the interpolant of row k (knots, values ``y``, slopes ``d``: (K, m)) at
+    ``t[k]`` (K, N, already inside the knots' range), the same arithmetic per row."""
+    m = knots.shape[1]
+    i = _interval_rows(knots, t) + np.arange(len(knots))[:, None] * m
+    i1 = i + 1
+    kf, yf, df = knots.ravel(), y.ravel(), d.ravel()
+    xi = kf[i]
+    h = kf[i1] - xi
+    s = (t - xi) / h
+    s2 = s * s
+    s3 = s2 * s
+    return (
+        (2 * s3 - 3 * s2 + 1) * yf[i]
+        + ((s3 - 2 * s2 + s) * h) * df[i]
+        + (-2 * s3 + 3 * s2) * yf[i1]
+        + ((s3 - s2) * h) * df[i1]
+    )
+
+
+def _nipple_y(prof: TorsoProfile, shape: BodyShape) -> float:
+    """Height of the nipples (see :func:`_nipple_xy`)."""
+    f = (shape.bmi - 22.0) / 10.0
+    if shape.sex == "female":
+        return (
+            prof.notch_y
+            - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
+            - shape.breast_drop
+        )
+    return prof.notch_y - prof.rib_scale * 0.145 - shape.breast_drop
 
 
 def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
@@ -409,17 +494,8 @@ def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
 
     Calibrated on MakeHuman: male 0.147 r below the notch, female young 0.128 r, female old heavy 0.188 r.
     """
-    f = (shape.bmi - 22.0) / 10.0
-    if shape.sex == "female":
-        y = (
-            prof.notch_y
-            - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
-            - shape.breast_drop
-        )
-        x = 0.70 * float(prof.half_width(np.array(y)))
-    else:
-        y = prof.notch_y - prof.rib_scale * 0.145 - shape.breast_drop
-        x = 0.60 * float(prof.half_width(np.array(y)))
+    y = _nipple_y(prof, shape)
+    x = (0.70 if shape.sex == "female" else 0.60) * float(prof.half_width(np.array(y)))
     return x, y
 
 

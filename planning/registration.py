@@ -31,6 +31,7 @@ from auscultate.planning.body_model import (
     BodyShape,
     TorsoProfile,
     _profile,
+    _profiles,
     bump_many,
     landmark_xy,
     patient_references,
@@ -89,22 +90,40 @@ def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     return np.sign(res) * np.hypot(res, over)
 
 
-def _radial_residual_many(profs: Sequence[TorsoProfile], p: np.ndarray) -> np.ndarray:
-    """:func:`_radial_residual` of ``profs[k]`` at the points ``p[k]`` (K, N, 3), all k in one pass: the same
-    elementwise arithmetic on (K, N) arrays, so each row equals its own call bit for bit (a test checks)."""
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+def _radial_residual_many(profs: Sequence[TorsoProfile], pts: Sequence[np.ndarray]) -> np.ndarray:
+    """:func:`_radial_residual` of ``profs[k]`` at the points ``pts[k]`` (N, 3), all k in one pass: the same
+    elementwise arithmetic on (K, N) arrays, so each row equals its own call bit for bit (a test checks).
+
+    Rows given the same points object share the per-point geometry, and those of the same torso length
+    too the interval search and Hermite basis (a shape fit's Jacobian moves either the pose or the shape).
+    """
+    pts = list(pts)  # (ids of live objects: rows of one array given as an array are distinct views)
+    first: dict[int, int] = {}
+    pose = [first.setdefault(id(q), k) for k, q in enumerate(pts)]
+    level: dict[tuple[int, float], int] = {}
+    same = [level.setdefault((pose[k], pr.length), k) for k, pr in enumerate(profs)]
+    uniq = sorted(first.values())
+    pu = np.stack([pts[j] for j in uniq])
+    xu, yu, zu = pu[..., 0], pu[..., 1], pu[..., 2]
+    ru = np.hypot(xu, zu)
+    csu = np.abs(xu) / np.maximum(ru, 1e-9)
+    snu = np.abs(zu) / np.maximum(ru, 1e-9)
+    rows = [uniq.index(j) for j in pose]
+    x, y, z, r, cs, sn = (v[rows] for v in (xu, yu, zu, ru, csu, snu))
     top = np.array([[pr.top] for pr in profs])
     yc = np.clip(y, 0.0, top)
-    a, dfr, dbk, n = sections_many(profs, yc)
+    a, dfr, dbk, n = sections_many(profs, yc, same)
     front = z >= 0
     d = np.where(front, dfr + bump_many(profs, x, yc), dbk)
-    r = np.hypot(x, z)
-    cs = np.abs(x) / np.maximum(r, 1e-9)
-    sn = np.abs(z) / np.maximum(r, 1e-9)
     rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
     res = r - rho
     over = np.maximum(y - top, 0.0)
-    return np.sign(res) * np.hypot(res, over)
+    # hypot(res, 0) is |res| exactly: compute hypot only for the points above the neck stump.
+    mag = np.abs(res)
+    up = over != 0.0  # (NaN too)
+    if up.any():
+        mag[up] = np.hypot(res[up], over[up])
+    return np.sign(res) * mag
 
 
 #: Extra weight (1 + ANCHOR_GAIN) on scan points above 0.78 L (shoulders, neck base): they fix the
@@ -264,14 +283,6 @@ def _fit_shape(
     profs: dict[bytes, TorsoProfile] = {}
     poses: dict[bytes, np.ndarray] = {}
 
-    def prof_of(x: np.ndarray) -> TorsoProfile:
-        key = x[6:].tobytes()
-        if key not in profs:
-            if len(profs) > 64:
-                profs.clear()
-            profs[key] = _profile(_shape_of(base, x, keys))
-        return profs[key]
-
     def pose_apply(x: np.ndarray) -> np.ndarray:
         key = x[:6].tobytes()
         if key not in poses:
@@ -281,14 +292,29 @@ def _fit_shape(
             poses[key] = q0 @ rot.T + c0 + x[3:6]
         return poses[key]
 
+    weights: dict[tuple[bytes, float], np.ndarray] = {}
+
+    def anchor(x: np.ndarray, length: float) -> np.ndarray:
+        key = (x[:6].tobytes(), length)
+        if key not in weights:
+            if len(weights) > 64:
+                weights.clear()
+            u = pose_apply(x)[:, 1] / length
+            weights[key] = np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
+        return weights[key]
+
     def fun_many(xs: np.ndarray) -> np.ndarray:
         """The residuals of each row of ``xs`` (scan points, then the prior) as the rows of one array."""
-        pr = [prof_of(x) for x in xs]
-        pb = np.stack([pose_apply(x) for x in xs])
-        res = _radial_residual_many(pr, pb) / scale
+        if len(profs) > 64:
+            profs.clear()
+        new = {x[6:].tobytes(): x for x in xs if x[6:].tobytes() not in profs}
+        if new:
+            profs.update(zip(new, _profiles([_shape_of(base, x, keys) for x in new.values()]), strict=True))
+        pr = [profs[x[6:].tobytes()] for x in xs]
+        pts = [pose_apply(x) for x in xs]
+        res = _radial_residual_many(pr, pts) / scale
         if ANCHOR_GAIN > 0:
-            u = pb[..., 1] / np.array([[p.length] for p in pr])
-            res = res * np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
+            res = res * np.stack([anchor(x, p.length) for x, p in zip(xs, pr, strict=True)])
         prior = [w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig for x in xs]
         return np.concatenate([res, np.stack(prior)], axis=1)
 

@@ -45,6 +45,83 @@ def _ref_pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return d
 
 
+def _ref_profile(shape: BodyShape) -> TorsoProfile:
+    f = (shape.bmi - 22.0) / 10.0
+    female = shape.sex == "female"
+    base = bm._FEMALE if female else bm._MALE
+    hs = shape.height_m / (1.63 if female else 1.75)
+    ref_len = 0.52 if female else 0.56
+    length = ref_len * hs * shape.torso_scale
+    wsk = hs**0.9
+    wsoft = hs**0.5
+    size = np.full(len(bm._U), wsoft)
+    size[6:] = wsk
+    a = (np.array(base["a"]) + np.array(bm._BMI_GAIN["a"]) * f) * size
+    df = (np.array(base["df"]) + np.array(bm._BMI_GAIN["df"]) * f) * size
+    db = (np.array(base["db"]) + np.array(bm._BMI_GAIN["db"]) * f) * size
+    a[bm._GIRTH_IDX] *= shape.girth_scale
+    a[bm._SHOULDER_IDX] *= shape.shoulder_scale
+    df[bm._BELLY_IDX] *= shape.belly_scale
+    df[bm._CHEST_IDX] *= shape.chest_scale
+    db[:9] *= shape.back_scale
+    a = np.maximum(a, 0.03)
+    df = np.maximum(df, 0.03)
+    db = np.maximum(db, 0.03)
+    rib = length / 0.56
+    notch_y = 0.867 * length + shape.landmark_dy
+    knots = bm._U * length
+
+    def half_width(y: float) -> float:
+        t = np.clip(np.array(y), 0.0, bm.NECK_TOP * length)
+        return float(bm._pchip_eval(knots, a, _ref_pchip_slopes(knots, a), t))
+
+    if female:
+        ny = notch_y - rib * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale) - shape.breast_drop
+        nx = 0.70 * half_width(ny)
+    else:
+        ny = notch_y - rib * 0.145 - shape.breast_drop
+        nx = 0.60 * half_width(ny)
+    bumps = []
+    if female:
+        amp = max(0.0, (0.032 + 0.018 * max(f, -0.6)) * shape.breast_scale)
+        sx = 0.050 + 0.008 * max(f, -0.5)
+        for sgn in (1.0, -1.0):
+            bumps.append((sgn * nx, ny + 0.01, amp, sx, sx * 1.05))
+    else:
+        amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
+        for sgn in (1.0, -1.0):
+            bumps.append((sgn * nx * 0.9, ny + 0.02, amp, 0.055, 0.05))
+    return TorsoProfile(length, np.array(base["n"]), a, df, db, tuple(bumps), notch_y, rib)
+
+
+def _same_profile(p: TorsoProfile, q: TorsoProfile) -> bool:
+    arrays = all(
+        np.array_equal(getattr(p, k), getattr(q, k)) for k in ("exponent", "a_ctrl", "df_ctrl", "db_ctrl")
+    )
+    bits = np.array([p.length, p.notch_y, p.rib_scale, *np.ravel(p.bumps)]).tobytes()
+    return arrays and bits == np.array([q.length, q.notch_y, q.rib_scale, *np.ravel(q.bumps)]).tobytes()
+
+
+def _random_shapes(rng: np.random.Generator, n: int) -> list[BodyShape]:
+    return [
+        BodyShape(
+            bmi=float(rng.uniform(12.0, 50.0)),
+            height_m=float(rng.uniform(1.2, 2.3)),
+            sex="female" if rng.random() < 0.5 else "male",
+            shoulder_scale=float(rng.uniform(0.5, 1.6)),
+            girth_scale=float(rng.uniform(0.5, 1.6)),
+            chest_scale=float(rng.uniform(0.5, 1.6)),
+            belly_scale=float(rng.uniform(0.5, 1.6)),
+            back_scale=float(rng.uniform(0.5, 1.6)),
+            breast_scale=float(rng.uniform(0.0, 3.0)) if rng.random() < 0.8 else 0.0,
+            torso_scale=float(rng.uniform(0.5, 1.6)),
+            landmark_dy=float(rng.uniform(-0.08, 0.08)),
+            breast_drop=float(rng.uniform(-0.03, 0.12)),
+        )
+        for _ in range(n)
+    ]
+
+
 def _ref_sections(prof: TorsoProfile, y: np.ndarray) -> tuple[np.ndarray, ...]:
     knots = bm._U * prof.length
     b = bm._hermite_basis(knots, np.clip(y, 0.0, prof.top))
@@ -125,7 +202,7 @@ def _ref_fit_params(cloud, body_from_scan0: np.ndarray, base: BodyShape, side: s
     scale = 0.004
 
     def fun(x: np.ndarray) -> np.ndarray:
-        prof = bm._profile(reg._shape_of(base, x, keys))
+        prof = _ref_profile(reg._shape_of(base, x, keys))
         rot = Rotation.from_rotvec(x[:3]).as_matrix()
         pb = (p0 - c0) @ rot.T + c0 + x[3:6]
         res = _ref_radial_residual(prof, pb) / scale
@@ -143,10 +220,30 @@ def _ref_fit_params(cloud, body_from_scan0: np.ndarray, base: BodyShape, side: s
 # ------------------------------------------------------------------------------------------------- cases
 
 _CASES = [
-    (BodyShape(bmi=24.0, height_m=1.75, sex="male"), BodyShape(bmi=27.0, height_m=1.80, sex="male"), "front", 1),
-    (BodyShape(bmi=24.0, height_m=1.63, sex="female"), BodyShape(bmi=31.0, height_m=1.60, sex="female"), "front", 2),
-    (BodyShape(bmi=30.0, height_m=1.63, sex="female"), BodyShape(bmi=22.0, height_m=1.70, sex="female"), "back", 3),
-    (BodyShape(bmi=17.0, height_m=1.30, sex="male"), BodyShape(bmi=19.0, height_m=1.45, sex="male"), "back", 4),
+    (
+        BodyShape(bmi=24.0, height_m=1.75, sex="male"),
+        BodyShape(bmi=27.0, height_m=1.80, sex="male"),
+        "front",
+        1,
+    ),
+    (
+        BodyShape(bmi=24.0, height_m=1.63, sex="female"),
+        BodyShape(bmi=31.0, height_m=1.60, sex="female"),
+        "front",
+        2,
+    ),
+    (
+        BodyShape(bmi=30.0, height_m=1.63, sex="female"),
+        BodyShape(bmi=22.0, height_m=1.70, sex="female"),
+        "back",
+        3,
+    ),
+    (
+        BodyShape(bmi=17.0, height_m=1.30, sex="male"),
+        BodyShape(bmi=19.0, height_m=1.45, sex="male"),
+        "back",
+        4,
+    ),
 ]
 
 
@@ -180,6 +277,19 @@ def test_pchip_slopes_batched_equal_the_old_rule() -> None:
             assert np.array_equal(bm._pchip_slopes(x, y[k]), _ref_pchip_slopes(x, y[k]))
 
 
+def test_profiles_equal_the_old_profile() -> None:
+    shapes = _random_shapes(np.random.default_rng(1), 60)
+    many = bm._profiles(shapes)
+    for shape, prof in zip(shapes, many, strict=True):
+        ref = _ref_profile(shape)
+        assert _same_profile(prof, ref)
+        assert _same_profile(bm._profile(shape), ref)
+        knots = bm._U * ref.length
+        for got, c in zip(prof._slopes, (ref.a_ctrl, ref.df_ctrl, ref.db_ctrl, ref.exponent), strict=True):
+            assert np.array_equal(got, _ref_pchip_slopes(knots, c))
+        assert np.array_equal(prof._knots, knots)
+
+
 def test_profile_and_residuals_equal_the_old_code(case) -> None:
     cloud, b_s, ref_shape, side, rng = case
     pts = apply_transform(b_s, cloud.points)[::5]
@@ -196,6 +306,7 @@ def test_profile_and_residuals_equal_the_old_code(case) -> None:
         )
         for _ in range(5)
     ]
+    pts[::7, 1] += 0.4  # some above the neck stump (the vertical overshoot term)
     p = np.stack([pts + rng.normal(0.0, 0.01, 3) for _ in profs])
     got = reg._radial_residual_many(profs, p)
     secs = bm.sections_many(profs, p[..., 1])
@@ -210,7 +321,10 @@ def test_profile_and_residuals_equal_the_old_code(case) -> None:
         y = p[k, :, 1]
         knots = bm._U * prof.length
         assert np.array_equal(
-            prof.half_width(y), bm._pchip_eval(knots, prof.a_ctrl, _ref_pchip_slopes(knots, prof.a_ctrl), np.clip(y, 0, prof.top))
+            prof.half_width(y),
+            bm._pchip_eval(
+                knots, prof.a_ctrl, _ref_pchip_slopes(knots, prof.a_ctrl), np.clip(y, 0, prof.top)
+            ),
         )
 
 
@@ -220,11 +334,17 @@ def test_shape_fit_equals_the_old_fit(case) -> None:
     fit = reg._fit_shape(cloud, b_s0, ref_shape, side)
     assert fit.shape == reg._shape_of(ref_shape, x, keys)
     for k in (*keys, "bmi"):  # == on floats is bit for bit except -0.0 == 0.0; compare the bytes too
-        assert np.float64(getattr(fit.shape, k)).tobytes() == np.float64(getattr(reg._shape_of(ref_shape, x, keys), k)).tobytes()
+        assert (
+            np.float64(getattr(fit.shape, k)).tobytes()
+            == np.float64(getattr(reg._shape_of(ref_shape, x, keys), k)).tobytes()
+        )
     rot = Rotation.from_rotvec(x[:3]).as_matrix()
     corr = np.eye(4)
     corr[:3, :3] = rot
     corr[:3, 3] = c0 + x[3:6] - rot @ c0
     assert np.array_equal(fit.body_from_scan, corr @ b_s0)
-    prof = bm._profile(fit.shape)
-    assert np.array_equal(fit.residuals, _ref_radial_residual(prof, apply_transform(fit.body_from_scan, cloud.points)))
+    prof = _ref_profile(fit.shape)
+    assert _same_profile(fit.prof, prof)
+    assert np.array_equal(
+        fit.residuals, _ref_radial_residual(prof, apply_transform(fit.body_from_scan, cloud.points))
+    )
