@@ -396,6 +396,12 @@ def _model_cloud(body: BodyModel):  # -> o3d.geometry.PointCloud
     return pc
 
 
+@lru_cache(maxsize=64)
+def _vertex_tree(body: BodyModel) -> cKDTree:
+    """A k-d tree of the reference's vertices, built once per model object (the pose cost's target)."""
+    return cKDTree(body.vertices)
+
+
 def _frame_hypotheses(cloud: Cloud, side: str, n_roll: int = 12) -> list[np.ndarray]:
     """scan_from_body guesses: z_body = +-view, 12 rolls about it, origin so that the centroids agree."""
     z = cloud.view if side == "front" else -cloud.view
@@ -474,7 +480,7 @@ def _rigid_candidates(
 ) -> list[tuple[float, np.ndarray]]:
     """(truncated cost, body_from_scan) of the best ``keep`` roll hypotheses after coarse ICP."""
     target = _model_cloud(body)
-    tree = cKDTree(body.vertices)
+    tree = _vertex_tree(body)
     vis = body.vertices[body.side_vertices("front" if side == "front" else "back")]
     cm = vis.mean(axis=0)
     cs = cloud.points.mean(axis=0)
@@ -619,7 +625,7 @@ def _register(
     small = _subcloud(cloud, 1500)
     for r in param_refs:
         target = _model_cloud(r)
-        tree = cKDTree(r.vertices)
+        tree = _vertex_tree(r)
         central = _central_vertices(r, side)
         for _c, b_s in poses:
             t = _icp(small, target, b_s, (0.025,))
