@@ -210,3 +210,44 @@ def test_quality_estimated_version_3_reads_with_an_unknown_model_and_says_what_w
     back = decode_event(json.dumps(raw).encode())
     assert back.payload.model == "" and back.filled == ("model",) and back.cause == 4
     assert decode_event(encode_event(Event("s", 5, 10, now))).filled == ()
+
+
+def test_compiled_decoder_builds_what_the_checked_decoder_builds() -> None:
+    """The fast path of decode_dict (one compiled decoder per type) gives the objects _build gives, field
+    types included, for every message of the replay fixtures; a bad payload still gets _build's error."""
+    from pathlib import Path
+
+    from auscultate.logs.integrity import scan_log
+
+    def same(a: Any, b: Any) -> bool:
+        if type(a) is not type(b):
+            return False
+        if isinstance(a, np.ndarray):
+            return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+        if dataclasses.is_dataclass(a):
+            return all(same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+        if isinstance(a, (list, tuple)):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        return bool(a == b or (a != a and b != b))
+
+    n = 0
+    for path in sorted((Path(__file__).parent / "fixtures").glob("*/session.mcap")):
+        for m in scan_log(path).messages:
+            try:
+                obj = json.loads(m.data)
+            except ValueError:
+                continue
+            if not isinstance(obj, dict) or "payload" not in obj:
+                continue
+            cls = codec.message_class(obj["type"])
+            if obj["version"] != cls.VERSION:
+                continue
+            assert same(codec._fast(cls)(obj["payload"]), codec._build(cls, obj["payload"], obj["type"]))
+            n += 1
+            if n % 50 == 1:  # a broken copy: the same error as before (the checked path's message)
+                bad = dict(obj["payload"], unexpected_field=1)
+                with pytest.raises(codec.CodecError, match="unknown field"):
+                    codec.decode_dict(obj["type"], obj["version"], bad)
+    assert n > 500
