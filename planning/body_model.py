@@ -283,13 +283,17 @@ class TorsoProfile:
 
 
 def sections_many(
-    profs: Sequence[TorsoProfile], y: np.ndarray, same: Sequence[int] | None = None
+    profs: Sequence[TorsoProfile],
+    y: np.ndarray,
+    same: Sequence[int] | None = None,
+    front: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:meth:`TorsoProfile.sections` of ``profs[k]`` at the heights ``y[k]`` (K, N), for all k in one pass.
 
     The same elementwise arithmetic as K separate calls, so every row equals its own call bit for bit.
     ``same[k] = j`` (j <= k) says that row k has row j's heights and torso length, so that it shares row
-    j's interval search and Hermite basis (``y[k]`` is then not read).
+    j's interval search and Hermite basis (``y[k]`` is then not read). ``front`` (K, N) bool: d_f is only
+    needed where it is true and d_b where it is false; the other entries of those two may be left 0.
     """
     uniq = list(range(len(profs))) if same is None else sorted(set(same))
     knots = np.stack([profs[j]._knots for j in uniq])
@@ -317,10 +321,20 @@ def sections_many(
     i1 = i + 1
     ctrl = np.stack([p._ctrl for p in profs], axis=1).reshape(4, -1)  # (4, K * m)
     slopes = np.stack([p._slopes for p in profs], axis=1).reshape(4, -1)
-    a, df, db, n = (
-        h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1] for c, d in zip(ctrl, slopes, strict=True)
-    )
-    return a, df, db, n
+
+    def apply(r: int, where: np.ndarray | None = None) -> np.ndarray:
+        c, d = ctrl[r], slopes[r]
+        if where is None or where.mean() > 0.7:
+            return h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1]
+        sel = np.flatnonzero(where)
+        ii, jj = i.ravel()[sel], i1.ravel()[sel]
+        out = np.zeros(i.shape)
+        out.ravel()[sel] = (
+            h00.ravel()[sel] * c[ii] + h10.ravel()[sel] * d[ii] + h01.ravel()[sel] * c[jj] + h11.ravel()[sel] * d[jj]
+        )
+        return out
+
+    return apply(0), apply(1, front), apply(2, None if front is None else ~front), apply(3)
 
 
 def _interval_rows(knots: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -337,17 +351,30 @@ def _interval_rows(knots: np.ndarray, t: np.ndarray) -> np.ndarray:
     return i
 
 
-def bump_many(profs: Sequence[TorsoProfile], x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def bump_many(
+    profs: Sequence[TorsoProfile], x: np.ndarray, y: np.ndarray, where: np.ndarray | None = None
+) -> np.ndarray:
     """:meth:`TorsoProfile.bump` of ``profs[k]`` at ``(x[k], y[k])`` (K, N) for all k, row by row bit for bit
-    equal to the separate calls (one pass per bump when every profile has as many bumps, else row by row)."""
+    equal to the separate calls (one pass per bump when every profile has as many bumps, else row by row).
+    ``where`` (K, N) bool: only those entries are needed (the others may be left 0)."""
     nb = {len(p.bumps) for p in profs}
     if len(nb) != 1:
         return np.stack([p.bump(x[k], y[k]) for k, p in enumerate(profs)])
-    out = np.zeros(np.broadcast(x, y).shape)
+    sel = None if where is None or where.mean() > 0.7 else np.flatnonzero(where)
+    if sel is not None:
+        row = sel // x.shape[1]
+        x, y = x.ravel()[sel], y.ravel()[sel]
+    out = np.zeros(x.shape)
     for j in range(nb.pop()):
         bx, by, amp, sx, sy = (np.array([[p.bumps[j][c]] for p in profs]) for c in range(5))
+        if sel is not None:
+            bx, by, amp, sx, sy = (v[row, 0] for v in (bx, by, amp, sx, sy))
         out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
-    return out
+    if sel is None:
+        return out
+    full = np.zeros(where.shape)  # type: ignore[union-attr]
+    full.ravel()[sel] = out
+    return full
 
 
 #: Control values at _U for BMI 22 and 1.75 m (male) / 1.63 m (female): half width a, front depth d_f,

@@ -112,9 +112,9 @@ def _radial_residual_many(profs: Sequence[TorsoProfile], pts: Sequence[np.ndarra
     x, y, z, r, cs, sn = (v[rows] for v in (xu, yu, zu, ru, csu, snu))
     top = np.array([[pr.top] for pr in profs])
     yc = np.clip(y, 0.0, top)
-    a, dfr, dbk, n = sections_many(profs, yc, same)
     front = z >= 0
-    d = np.where(front, dfr + bump_many(profs, x, yc), dbk)
+    a, dfr, dbk, n = sections_many(profs, yc, same, front)
+    d = np.where(front, dfr + bump_many(profs, x, yc, front), dbk)
     rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
     res = r - rho
     over = np.maximum(y - top, 0.0)
