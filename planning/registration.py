@@ -459,7 +459,8 @@ def _central_vertices(body: BodyModel, side: str) -> np.ndarray:
 
 
 def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) -> float:
-    d, _ = body_tree.query(pts, k=1)
+    # Neighbours beyond ``trunc`` come back as inf (the search stops there): min(d, trunc) is the same.
+    d, _ = body_tree.query(pts, k=1, distance_upper_bound=trunc)
     return float(np.mean(np.minimum(d, trunc) ** 2))
 
 

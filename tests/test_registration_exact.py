@@ -348,3 +348,15 @@ def test_shape_fit_equals_the_old_fit(case) -> None:
     assert np.array_equal(
         fit.residuals, _ref_radial_residual(prof, apply_transform(fit.body_from_scan, cloud.points))
     )
+
+
+def test_truncated_cost_equals_the_unbounded_search() -> None:
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(5)
+    v = make_body(BodyShape()).vertices
+    tree = cKDTree(v)
+    for spread in (0.005, 0.02, 0.05, 0.2):
+        q = v[rng.integers(0, len(v), 800)] + rng.normal(0.0, spread, (800, 3))
+        d, _ = tree.query(q, k=1)
+        assert reg._truncated_cost(tree, q) == float(np.mean(np.minimum(d, 0.03) ** 2))
