@@ -324,7 +324,7 @@ def sections_many(
 
     def apply(r: int, where: np.ndarray | None = None) -> np.ndarray:
         c, d = ctrl[r], slopes[r]
-        if where is None or where.mean() > 0.7:
+        if where is None or where.mean() > 0.25:
             return h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1]
         sel = np.flatnonzero(where)
         ii, jj = i.ravel()[sel], i1.ravel()[sel]
@@ -356,11 +356,12 @@ def bump_many(
 ) -> np.ndarray:
     """:meth:`TorsoProfile.bump` of ``profs[k]`` at ``(x[k], y[k])`` (K, N) for all k, row by row bit for bit
     equal to the separate calls (one pass per bump when every profile has as many bumps, else row by row).
-    ``where`` (K, N) bool: only those entries are needed (the others may be left 0)."""
+    ``where`` (K, N) bool: only those entries are needed (the others may be left 0; computed apart when
+    they are under a quarter)."""
     nb = {len(p.bumps) for p in profs}
     if len(nb) != 1:
         return np.stack([p.bump(x[k], y[k]) for k, p in enumerate(profs)])
-    sel = None if where is None or where.mean() > 0.7 else np.flatnonzero(where)
+    sel = None if where is None or where.mean() > 0.25 else np.flatnonzero(where)
     if sel is not None:
         row = sel // x.shape[1]
         x, y = x.ravel()[sel], y.ravel()[sel]
