@@ -312,26 +312,30 @@ def sections_many(
     s3 = s2 * s
     basis = [i - np.arange(len(uniq))[:, None] * m, 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h]
     basis += [-2 * s3 + 3 * s2, (s3 - s2) * h]
-    if same is not None and len(uniq) < len(profs):
+    if same is not None and 1 < len(uniq) < len(profs):
         pos = {j: u for u, j in enumerate(uniq)}
         rows = [pos[j] for j in same]
         basis = [b[rows] for b in basis]
+    # (With a single row of heights the basis stays (1, N) and broadcasts over the K profiles.)
     i, h00, h10, h01, h11 = basis
-    i += np.arange(len(profs))[:, None] * m
+    i = i + np.arange(len(profs))[:, None] * m
     i1 = i + 1
     ctrl = np.stack([p._ctrl for p in profs], axis=1).reshape(4, -1)  # (4, K * m)
     slopes = np.stack([p._slopes for p in profs], axis=1).reshape(4, -1)
+    npt = i.shape[1]
 
     def apply(r: int, where: np.ndarray | None = None) -> np.ndarray:
         c, d = ctrl[r], slopes[r]
         if where is None or where.mean() > 0.25:
             return h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1]
-        sel = np.flatnonzero(where)
+        sel = np.flatnonzero(np.broadcast_to(where, i.shape))
         ii, jj = i.ravel()[sel], i1.ravel()[sel]
+
+        def pick(b: np.ndarray) -> np.ndarray:
+            return b.ravel()[sel] if b.shape[0] == i.shape[0] else b.ravel()[sel % npt]
+
         out = np.zeros(i.shape)
-        out.ravel()[sel] = (
-            h00.ravel()[sel] * c[ii] + h10.ravel()[sel] * d[ii] + h01.ravel()[sel] * c[jj] + h11.ravel()[sel] * d[jj]
-        )
+        out.ravel()[sel] = pick(h00) * c[ii] + pick(h10) * d[ii] + pick(h01) * c[jj] + pick(h11) * d[jj]
         return out
 
     return apply(0), apply(1, front), apply(2, None if front is None else ~front), apply(3)
@@ -358,14 +362,16 @@ def bump_many(
     equal to the separate calls (one pass per bump when every profile has as many bumps, else row by row).
     ``where`` (K, N) bool: only those entries are needed (the others may be left 0; computed apart when
     they are under a quarter)."""
+    shape = (len(profs), np.broadcast(x, y).shape[1])  # x, y may be one row shared by every profile
     nb = {len(p.bumps) for p in profs}
     if len(nb) != 1:
+        x, y = np.broadcast_to(x, shape), np.broadcast_to(y, shape)
         return np.stack([p.bump(x[k], y[k]) for k, p in enumerate(profs)])
-    sel = None if where is None or where.mean() > 0.25 else np.flatnonzero(where)
+    sel = None if where is None or where.mean() > 0.25 else np.flatnonzero(np.broadcast_to(where, shape))
     if sel is not None:
-        row = sel // x.shape[1]
-        x, y = x.ravel()[sel], y.ravel()[sel]
-    out = np.zeros(x.shape)
+        row = sel // shape[1]
+        x, y = (v.ravel()[sel] if len(v) == shape[0] else v.ravel()[sel % shape[1]] for v in (x, y))
+    out = np.zeros(shape if sel is None else x.shape)
     for j in range(nb.pop()):
         bx, by, amp, sx, sy = (np.array([[p.bumps[j][c]] for p in profs]) for c in range(5))
         if sel is not None:
@@ -373,7 +379,7 @@ def bump_many(
         out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
     if sel is None:
         return out
-    full = np.zeros(where.shape)  # type: ignore[union-attr]
+    full = np.zeros(shape)
     full.ravel()[sel] = out
     return full
 

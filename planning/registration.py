@@ -94,26 +94,38 @@ def _radial_residual_many(profs: Sequence[TorsoProfile], pts: Sequence[np.ndarra
     """:func:`_radial_residual` of ``profs[k]`` at the points ``pts[k]`` (N, 3), all k in one pass: the same
     elementwise arithmetic on (K, N) arrays, so each row equals its own call bit for bit (a test checks).
 
-    Rows given the same points object share the per-point geometry, and those of the same torso length
-    too the interval search and Hermite basis (a shape fit's Jacobian moves either the pose or the shape).
+    Rows given the same points object and torso length (a shape fit's Jacobian columns that move the
+    shape but not the length) share the per-point geometry and the Hermite basis, broadcast over rows.
     """
     pts = list(pts)  # (ids of live objects: rows of one array given as an array are distinct views)
-    first: dict[int, int] = {}
-    pose = [first.setdefault(id(q), k) for k, q in enumerate(pts)]
-    level: dict[tuple[int, float], int] = {}
-    same = [level.setdefault((pose[k], pr.length), k) for k, pr in enumerate(profs)]
-    uniq = sorted(first.values())
-    pu = np.stack([pts[j] for j in uniq])
-    xu, yu, zu = pu[..., 0], pu[..., 1], pu[..., 2]
-    ru = np.hypot(xu, zu)
-    csu = np.abs(xu) / np.maximum(ru, 1e-9)
-    snu = np.abs(zu) / np.maximum(ru, 1e-9)
-    rows = [uniq.index(j) for j in pose]
-    x, y, z, r, cs, sn = (v[rows] for v in (xu, yu, zu, ru, csu, snu))
+    groups: dict[tuple[int, float], list[int]] = {}
+    for k, (pr, q) in enumerate(zip(profs, pts, strict=True)):
+        groups.setdefault((id(q), pr.length), []).append(k)
+    if len(groups) == 1:
+        return _residual_block(profs, pts[0][None])
+    out = np.empty((len(profs), len(pts[0])))
+    singles: list[int] = []
+    for rows in groups.values():
+        if len(rows) > 1:
+            out[rows] = _residual_block([profs[k] for k in rows], pts[rows[0]][None])
+        else:
+            singles += rows
+    if singles:
+        out[singles] = _residual_block([profs[k] for k in singles], np.stack([pts[k] for k in singles]))
+    return out
+
+
+def _residual_block(profs: Sequence[TorsoProfile], p: np.ndarray) -> np.ndarray:
+    """Rows k of :func:`_radial_residual_many` for points ``p`` (K, N, 3), one row per profile, or (1, N, 3)
+    shared by every profile (all of one torso length)."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    r = np.hypot(x, z)
+    cs = np.abs(x) / np.maximum(r, 1e-9)
+    sn = np.abs(z) / np.maximum(r, 1e-9)
     top = np.array([[pr.top] for pr in profs])
-    yc = np.clip(y, 0.0, top)
+    yc = np.clip(y, 0.0, top[: len(p)])
     front = z >= 0
-    a, dfr, dbk, n = sections_many(profs, yc, same, front)
+    a, dfr, dbk, n = sections_many(profs, yc, None if len(p) > 1 else [0] * len(profs), front)
     d = np.where(front, dfr + bump_many(profs, x, yc, front), dbk)
     rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
     res = r - rho
