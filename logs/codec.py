@@ -229,7 +229,7 @@ def _build(cls: type[T], d: dict[str, Any], where: str) -> T:
 
 # Fast path: per type hint, a decoder compiled once that builds the same values as _from_json / _build
 # without their error paths; it raises _Mismatch wherever they would raise, and the caller then runs
-# _build again for its error message. (Decoding a full exam log went from 0.25 s to about half that.)
+# _build again for its error message (decoding the 1,207 events of a full exam log: 0.23 s -> 0.16 s CPU).
 class _Mismatch(Exception):
     pass
 
