@@ -117,28 +117,34 @@ class BodyShape:
 
 def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Knot derivatives of the monotone piecewise-cubic Hermite interpolant (Fritsch and Carlson 1980,
-    the weighted-harmonic-mean rule of scipy's ``PchipInterpolator``, one-sided three-point ends)."""
-    h = np.diff(x)
-    delta = np.diff(y) / h
-    d = np.zeros_like(y)
-    w1 = 2 * h[1:] + h[:-1]
-    w2 = h[1:] + 2 * h[:-1]
-    same = (np.sign(delta[1:]) * np.sign(delta[:-1])) > 0
+    the weighted-harmonic-mean rule of scipy's ``PchipInterpolator``, one-sided three-point ends).
+
+    ``y`` may hold several interpolants as rows, (..., K) with knots ``x`` (K,) or (..., K); every row
+    is the same elementwise arithmetic as a call of its own, so it equals that call bit for bit.
+    """
+    h = np.diff(x, axis=-1)
+    delta = np.diff(y, axis=-1) / h
+    d = np.zeros(np.broadcast_shapes(np.shape(x), np.shape(y)))
+    h0, h1 = h[..., :-1], h[..., 1:]
+    m0, m1 = delta[..., :-1], delta[..., 1:]
+    w1 = 2 * h1 + h0
+    w2 = h1 + 2 * h0
+    same = (np.sign(m1) * np.sign(m0)) > 0
     with np.errstate(divide="ignore", invalid="ignore"):
-        hm = (w1 + w2) / (w1 / delta[:-1] + w2 / delta[1:])
-    d[1:-1] = np.where(same, hm, 0.0)
-
-    def end(h0: float, h1: float, m0: float, m1: float) -> float:
-        dd = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
-        if np.sign(dd) != np.sign(m0):
-            return 0.0
-        if np.sign(m0) != np.sign(m1) and abs(dd) > abs(3 * m0):
-            return 3 * m0
-        return float(dd)
-
-    d[0] = end(h[0], h[1], delta[0], delta[1])
-    d[-1] = end(h[-1], h[-2], delta[-1], delta[-2])
+        hm = (w1 + w2) / (w1 / m0 + w2 / m1)
+    d[..., 1:-1] = np.where(same, hm, 0.0)
+    d[..., 0] = _pchip_end(h[..., 0], h[..., 1], delta[..., 0], delta[..., 1])
+    d[..., -1] = _pchip_end(h[..., -1], h[..., -2], delta[..., -1], delta[..., -2])
     return d
+
+
+def _pchip_end(h0: np.ndarray, h1: np.ndarray, m0: np.ndarray, m1: np.ndarray) -> np.ndarray:
+    """The one-sided three-point end slope, limited to keep the interpolant monotone (elementwise)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dd = ((2 * h0 + h1) * m0 - h0 * m1) / (h0 + h1)
+    s0 = np.sign(m0)
+    clip3 = (s0 != np.sign(m1)) & (np.abs(dd) > np.abs(3 * m0))
+    return np.where(np.sign(dd) != s0, 0.0, np.where(clip3, 3 * m0, dd))
 
 
 def _hermite_basis(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -185,16 +191,26 @@ class TorsoProfile:
         return _U * self.length
 
     @cached_property
+    def _ctrl(self) -> np.ndarray:
+        """The control values a, d_f, d_b, n as the rows of one (4, K) array."""
+        return np.stack([self.a_ctrl, self.df_ctrl, self.db_ctrl, self.exponent])
+
+    @cached_property
+    def _slopes(self) -> np.ndarray:
+        """PCHIP knot slopes of the rows of :attr:`_ctrl`, in one call."""
+        return _pchip_slopes(self._knots, self._ctrl)
+
+    @property
     def _a_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.a_ctrl)
+        return self._slopes[0]
 
-    @cached_property
+    @property
     def _df_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.df_ctrl)
+        return self._slopes[1]
 
-    @cached_property
+    @property
     def _db_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.db_ctrl)
+        return self._slopes[2]
 
     def half_width(self, y: np.ndarray) -> np.ndarray:
         """a(y), clamped to the torso's height range."""
@@ -214,9 +230,9 @@ class TorsoProfile:
             out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
         return out
 
-    @cached_property
+    @property
     def _n_d(self) -> np.ndarray:
-        return _pchip_slopes(self._knots, self.exponent)
+        return self._slopes[3]
 
     def sections(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(a, d_f without bumps, d_b, n) at heights y, sharing one interval search (fast path)."""
@@ -227,6 +243,14 @@ class TorsoProfile:
             _hermite_apply(b, self.db_ctrl, self._db_d),
             _hermite_apply(b, self.exponent, self._n_d),
         )
+
+    def _with_bumps(self, bumps: tuple[tuple[float, float, float, float, float], ...]) -> TorsoProfile:
+        """A copy with other bumps, keeping the knot slopes already computed (they do not depend on bumps)."""
+        out = replace(self, bumps=bumps)
+        for k in ("_knots", "_ctrl", "_slopes"):
+            if k in self.__dict__:
+                out.__dict__[k] = self.__dict__[k]
+        return out
 
     def exponent_at(self, y: np.ndarray) -> np.ndarray:
         """n(y), the super-ellipse exponent of the cross-section at height y."""
@@ -256,6 +280,108 @@ class TorsoProfile:
         """The surface point above (x, y) on one side, as a (3,) array (``bumps`` as in :meth:`surface_z`)."""
         z = float(self.surface_z(np.array([x]), np.array([y]), side, bumps=bumps)[0])
         return np.array([x, y, z], dtype=np.float64)
+
+
+def sections_many(
+    profs: Sequence[TorsoProfile],
+    y: np.ndarray,
+    same: Sequence[int] | None = None,
+    front: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`TorsoProfile.sections` of ``profs[k]`` at the heights ``y[k]`` (K, N), for all k in one pass.
+
+    The same elementwise arithmetic as K separate calls, so every row equals its own call bit for bit.
+    ``same[k] = j`` (j <= k) says that row k has row j's heights and torso length, so that it shares row
+    j's interval search and Hermite basis (``y[k]`` is then not read). ``front`` (K, N) bool: d_f is only
+    needed where it is true and d_b where it is false; the other entries of those two may be left 0.
+    """
+    uniq = list(range(len(profs))) if same is None else sorted(set(same))
+    knots = np.stack([profs[j]._knots for j in uniq])
+    top = np.array([[profs[j].top] for j in uniq])
+    t = np.clip(y[uniq], 0.0, top)
+    m = knots.shape[1]
+    i = _interval_rows(knots, t)
+    # Flat indices into (rows, m) tables: row k's knot i is k * m + i.
+    i += np.arange(len(uniq))[:, None] * m
+    i1 = i + 1
+    kf = knots.ravel()
+    xi = kf[i]
+    h = kf[i1] - xi
+    s = (t - xi) / h
+    s2 = s * s
+    s3 = s2 * s
+    basis = [i - np.arange(len(uniq))[:, None] * m, 2 * s3 - 3 * s2 + 1, (s3 - 2 * s2 + s) * h]
+    basis += [-2 * s3 + 3 * s2, (s3 - s2) * h]
+    if same is not None and 1 < len(uniq) < len(profs):
+        pos = {j: u for u, j in enumerate(uniq)}
+        rows = [pos[j] for j in same]
+        basis = [b[rows] for b in basis]
+    # (With a single row of heights the basis stays (1, N) and broadcasts over the K profiles.)
+    i, h00, h10, h01, h11 = basis
+    i = i + np.arange(len(profs))[:, None] * m
+    i1 = i + 1
+    ctrl = np.stack([p._ctrl for p in profs], axis=1).reshape(4, -1)  # (4, K * m)
+    slopes = np.stack([p._slopes for p in profs], axis=1).reshape(4, -1)
+    npt = i.shape[1]
+
+    def apply(r: int, where: np.ndarray | None = None) -> np.ndarray:
+        c, d = ctrl[r], slopes[r]
+        if where is None or where.mean() > 0.25:
+            return h00 * c[i] + h10 * d[i] + h01 * c[i1] + h11 * d[i1]
+        sel = np.flatnonzero(np.broadcast_to(where, i.shape))
+        ii, jj = i.ravel()[sel], i1.ravel()[sel]
+
+        def pick(b: np.ndarray) -> np.ndarray:
+            return b.ravel()[sel] if b.shape[0] == i.shape[0] else b.ravel()[sel % npt]
+
+        out = np.zeros(i.shape)
+        out.ravel()[sel] = pick(h00) * c[ii] + pick(h10) * d[ii] + pick(h01) * c[jj] + pick(h11) * d[jj]
+        return out
+
+    return apply(0), apply(1, front), apply(2, None if front is None else ~front), apply(3)
+
+
+def _interval_rows(knots: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``clip(searchsorted(knots[k], t[k], "right") - 1, 0, m - 2)`` for every row k of the (K, N) ``t``, by
+    counting the inner knots at or below each value (faster than a binary search for 12 knots)."""
+    m = knots.shape[1]
+    i = np.zeros(t.shape, dtype=np.int8 if m < 127 else np.intp)
+    for j in range(1, m - 1):
+        i += t >= knots[:, j : j + 1]
+    i = i.astype(np.intp)
+    nan = np.isnan(t)
+    if nan.any():  # searchsorted puts NaN after every knot
+        i[nan] = m - 2
+    return i
+
+
+def bump_many(
+    profs: Sequence[TorsoProfile], x: np.ndarray, y: np.ndarray, where: np.ndarray | None = None
+) -> np.ndarray:
+    """:meth:`TorsoProfile.bump` of ``profs[k]`` at ``(x[k], y[k])`` (K, N) for all k, row by row bit for bit
+    equal to the separate calls (one pass per bump when every profile has as many bumps, else row by row).
+    ``where`` (K, N) bool: only those entries are needed (the others may be left 0; computed apart when
+    they are under a quarter)."""
+    shape = (len(profs), np.broadcast(x, y).shape[1])  # x, y may be one row shared by every profile
+    nb = {len(p.bumps) for p in profs}
+    if len(nb) != 1:
+        x, y = np.broadcast_to(x, shape), np.broadcast_to(y, shape)
+        return np.stack([p.bump(x[k], y[k]) for k, p in enumerate(profs)])
+    sel = None if where is None or where.mean() > 0.25 else np.flatnonzero(np.broadcast_to(where, shape))
+    if sel is not None:
+        row = sel // shape[1]
+        x, y = (v.ravel()[sel] if len(v) == shape[0] else v.ravel()[sel % shape[1]] for v in (x, y))
+    out = np.zeros(shape if sel is None else x.shape)
+    for j in range(nb.pop()):
+        bx, by, amp, sx, sy = (np.array([[p.bumps[j][c]] for p in profs]) for c in range(5))
+        if sel is not None:
+            bx, by, amp, sx, sy = (v[row, 0] for v in (bx, by, amp, sx, sy))
+        out += amp * np.exp(-0.5 * ((x - bx) / sx) ** 2 - 0.5 * ((y - by) / sy) ** 2)
+    if sel is None:
+        return out
+    full = np.zeros(shape)
+    full.ravel()[sel] = out
+    return full
 
 
 #: Control values at _U for BMI 22 and 1.75 m (male) / 1.63 m (female): half width a, front depth d_f,
@@ -295,43 +421,106 @@ def _profile(shape: BodyShape) -> TorsoProfile:
     scale is ``(h / h_ref)^0.9`` for skeletal widths (shoulders, neck) and ``(h / h_ref)^0.5`` for soft
     tissue (at constant BMI the cross-section area grows like weight / height, i.e. like h).
     """
-    f = (shape.bmi - 22.0) / 10.0  # 0 at BMI 22, 1 at BMI 32
-    female = shape.sex == "female"
-    base = _FEMALE if female else _MALE
-    hs = shape.height_m / (1.63 if female else 1.75)
-    ref_len = 0.52 if female else 0.56
-    length = ref_len * hs * shape.torso_scale
-    wsk = hs**0.9  # skeletal width scale
-    wsoft = hs**0.5  # soft-tissue girth scale at constant BMI
-    size = np.full(len(_U), wsoft)
-    size[6:] = wsk
-    a = (np.array(base["a"]) + np.array(_BMI_GAIN["a"]) * f) * size
-    df = (np.array(base["df"]) + np.array(_BMI_GAIN["df"]) * f) * size
-    db = (np.array(base["db"]) + np.array(_BMI_GAIN["db"]) * f) * size
-    a[_GIRTH_IDX] *= shape.girth_scale
-    a[_SHOULDER_IDX] *= shape.shoulder_scale
-    df[_BELLY_IDX] *= shape.belly_scale
-    df[_CHEST_IDX] *= shape.chest_scale
-    db[:9] *= shape.back_scale
+    return _profiles([shape])[0]
+
+
+_GAIN = {k: np.array(v) for k, v in _BMI_GAIN.items()}
+_BASE = {sex: {k: np.array(v) for k, v in d.items()} for sex, d in (("male", _MALE), ("female", _FEMALE))}
+
+
+def _profiles(shapes: Sequence[BodyShape]) -> list[TorsoProfile]:
+    """:func:`_profile` of every shape, the arrays of all in one pass (the same elementwise arithmetic
+    per shape, so each profile equals its own call bit for bit); the knot slopes come computed."""
+    rows: list[tuple[float, float, float, float, float]] = []  # f, length, wsk, wsoft, notch_y
+    for shape in shapes:
+        f = (shape.bmi - 22.0) / 10.0  # 0 at BMI 22, 1 at BMI 32
+        female = shape.sex == "female"
+        hs = shape.height_m / (1.63 if female else 1.75)
+        ref_len = 0.52 if female else 0.56
+        length = ref_len * hs * shape.torso_scale
+        wsk = hs**0.9  # skeletal width scale
+        wsoft = hs**0.5  # soft-tissue girth scale at constant BMI
+        rows.append((f, length, wsk, wsoft, 0.867 * length + shape.landmark_dy))
+    col = np.array(rows).T[:, :, None]  # (5, K, 1)
+    f_k = col[0]
+    size = np.repeat(col[3], len(_U), axis=1)
+    size[:, 6:] = col[2]
+    base = np.stack([np.stack([_BASE[s.sex][k] for k in ("a", "df", "db", "n")]) for s in shapes], axis=1)
+    a = (base[0] + _GAIN["a"] * f_k) * size
+    df = (base[1] + _GAIN["df"] * f_k) * size
+    db = (base[2] + _GAIN["db"] * f_k) * size
+    scale = np.array(
+        [[s.girth_scale, s.shoulder_scale, s.belly_scale, s.chest_scale, s.back_scale] for s in shapes]
+    ).T[:, :, None]
+    a[:, _GIRTH_IDX] *= scale[0]
+    a[:, _SHOULDER_IDX] *= scale[1]
+    df[:, _BELLY_IDX] *= scale[2]
+    df[:, _CHEST_IDX] *= scale[3]
+    db[:, :9] *= scale[4]
     a = np.maximum(a, 0.03)
     df = np.maximum(df, 0.03)
     db = np.maximum(db, 0.03)
-    rib = length / 0.56
-    notch_y = 0.867 * length + shape.landmark_dy
-    prof = TorsoProfile(length, np.array(base["n"]), a, df, db, (), notch_y, rib)
+    knots = _U * col[1]
+    ctrl = np.stack([a, df, db, base[3]], axis=1)  # (K, 4, m)
+    slopes = _pchip_slopes(knots[:, None, :], ctrl)
+    profs = []
+    for k in range(len(shapes)):
+        length = rows[k][1]
+        prof = TorsoProfile(length, base[3, k].copy(), a[k], df[k], db[k], (), rows[k][4], length / 0.56)
+        prof.__dict__.update(_knots=knots[k], _ctrl=ctrl[k], _slopes=slopes[k])
+        profs.append(prof)
     # Soft-tissue bumps centred at the nipples (breasts) or just above them (pectorals).
-    nx, ny = _nipple_xy(prof, shape)
-    bumps: list[tuple[float, float, float, float, float]] = []
-    if female:
-        amp = max(0.0, (0.032 + 0.018 * max(f, -0.6)) * shape.breast_scale)
-        sx = 0.050 + 0.008 * max(f, -0.5)
-        for sgn in (1.0, -1.0):
-            bumps.append((sgn * nx, ny + 0.01, amp, sx, sx * 1.05))
-    else:
-        amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
-        for sgn in (1.0, -1.0):
-            bumps.append((sgn * nx * 0.9, ny + 0.02, amp, 0.055, 0.05))
-    return replace(prof, bumps=tuple(bumps))
+    ny = [_nipple_y(p, s) for p, s in zip(profs, shapes, strict=True)]
+    hw = _pchip_eval_rows(knots, a, slopes[:, 0], np.clip(np.array(ny)[:, None], 0.0, NECK_TOP * col[1]))
+    out = []
+    for k, (prof, shape) in enumerate(zip(profs, shapes, strict=True)):
+        f = rows[k][0]
+        bumps: list[tuple[float, float, float, float, float]] = []
+        if shape.sex == "female":
+            nx = 0.70 * float(hw[k, 0])
+            amp = max(0.0, (0.032 + 0.018 * max(f, -0.6)) * shape.breast_scale)
+            sx = 0.050 + 0.008 * max(f, -0.5)
+            for sgn in (1.0, -1.0):
+                bumps.append((sgn * nx, ny[k] + 0.01, amp, sx, sx * 1.05))
+        else:
+            nx = 0.60 * float(hw[k, 0])
+            amp = max(0.0, (0.008 + 0.012 * max(f, 0.0)) * shape.breast_scale)
+            for sgn in (1.0, -1.0):
+                bumps.append((sgn * nx * 0.9, ny[k] + 0.02, amp, 0.055, 0.05))
+        out.append(prof._with_bumps(tuple(bumps)))
+    return out
+
+
+def _pchip_eval_rows(knots: np.ndarray, y: np.ndarray, d: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """:func:`_pchip_eval` of the interpolant of row k (knots, values ``y``, slopes ``d``: (K, m)) at
+    ``t[k]`` (K, N, already inside the knots' range), the same arithmetic per row."""
+    m = knots.shape[1]
+    i = _interval_rows(knots, t) + np.arange(len(knots))[:, None] * m
+    i1 = i + 1
+    kf, yf, df = knots.ravel(), y.ravel(), d.ravel()
+    xi = kf[i]
+    h = kf[i1] - xi
+    s = (t - xi) / h
+    s2 = s * s
+    s3 = s2 * s
+    return (
+        (2 * s3 - 3 * s2 + 1) * yf[i]
+        + ((s3 - 2 * s2 + s) * h) * df[i]
+        + (-2 * s3 + 3 * s2) * yf[i1]
+        + ((s3 - s2) * h) * df[i1]
+    )
+
+
+def _nipple_y(prof: TorsoProfile, shape: BodyShape) -> float:
+    """Height of the nipples (see :func:`_nipple_xy`)."""
+    f = (shape.bmi - 22.0) / 10.0
+    if shape.sex == "female":
+        return (
+            prof.notch_y
+            - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
+            - shape.breast_drop
+        )
+    return prof.notch_y - prof.rib_scale * 0.145 - shape.breast_drop
 
 
 def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
@@ -339,17 +528,8 @@ def _nipple_xy(prof: TorsoProfile, shape: BodyShape) -> tuple[float, float]:
 
     Calibrated on MakeHuman: male 0.147 r below the notch, female young 0.128 r, female old heavy 0.188 r.
     """
-    f = (shape.bmi - 22.0) / 10.0
-    if shape.sex == "female":
-        y = (
-            prof.notch_y
-            - prof.rib_scale * (0.13 + 0.03 * max(f, 0.0) * shape.breast_scale)
-            - shape.breast_drop
-        )
-        x = 0.70 * float(prof.half_width(np.array(y)))
-    else:
-        y = prof.notch_y - prof.rib_scale * 0.145 - shape.breast_drop
-        x = 0.60 * float(prof.half_width(np.array(y)))
+    y = _nipple_y(prof, shape)
+    x = (0.70 if shape.sex == "female" else 0.60) * float(prof.half_width(np.array(y)))
     return x, y
 
 

@@ -31,9 +31,12 @@ from auscultate.planning.body_model import (
     BodyShape,
     TorsoProfile,
     _profile,
+    _profiles,
+    bump_many,
     landmark_xy,
     patient_references,
     reference_models,
+    sections_many,
 )
 from auscultate.planning.paper_pipeline import register_paper_pipeline
 from auscultate.planning.reg_common import (
@@ -87,6 +90,54 @@ def _radial_residual(prof: TorsoProfile, p: np.ndarray) -> np.ndarray:
     return np.sign(res) * np.hypot(res, over)
 
 
+def _radial_residual_many(profs: Sequence[TorsoProfile], pts: Sequence[np.ndarray]) -> np.ndarray:
+    """:func:`_radial_residual` of ``profs[k]`` at the points ``pts[k]`` (N, 3), all k in one pass: the same
+    elementwise arithmetic on (K, N) arrays, so each row equals its own call bit for bit (a test checks).
+
+    Rows given the same points object and torso length (a shape fit's Jacobian columns that move the
+    shape but not the length) share the per-point geometry and the Hermite basis, broadcast over rows.
+    """
+    pts = list(pts)  # (ids of live objects: rows of one array given as an array are distinct views)
+    groups: dict[tuple[int, float], list[int]] = {}
+    for k, (pr, q) in enumerate(zip(profs, pts, strict=True)):
+        groups.setdefault((id(q), pr.length), []).append(k)
+    if len(groups) == 1:
+        return _residual_block(profs, pts[0][None])
+    out = np.empty((len(profs), len(pts[0])))
+    singles: list[int] = []
+    for rows in groups.values():
+        if len(rows) > 1:
+            out[rows] = _residual_block([profs[k] for k in rows], pts[rows[0]][None])
+        else:
+            singles += rows
+    if singles:
+        out[singles] = _residual_block([profs[k] for k in singles], np.stack([pts[k] for k in singles]))
+    return out
+
+
+def _residual_block(profs: Sequence[TorsoProfile], p: np.ndarray) -> np.ndarray:
+    """Rows k of :func:`_radial_residual_many` for points ``p`` (K, N, 3), one row per profile, or (1, N, 3)
+    shared by every profile (all of one torso length)."""
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    r = np.hypot(x, z)
+    cs = np.abs(x) / np.maximum(r, 1e-9)
+    sn = np.abs(z) / np.maximum(r, 1e-9)
+    top = np.array([[pr.top] for pr in profs])
+    yc = np.clip(y, 0.0, top[: len(p)])
+    front = z >= 0
+    a, dfr, dbk, n = sections_many(profs, yc, None if len(p) > 1 else [0] * len(profs), front)
+    d = np.where(front, dfr + bump_many(profs, x, yc, front), dbk)
+    rho = np.power((cs / a) ** n + (sn / d) ** n, -1.0 / n)
+    res = r - rho
+    over = np.maximum(y - top, 0.0)
+    # hypot(res, 0) is |res| exactly: compute hypot only for the points above the neck stump.
+    mag = np.abs(res)
+    up = over != 0.0  # (NaN too)
+    if up.any():
+        mag[up] = np.hypot(res[up], over[up])
+    return np.sign(res) * mag
+
+
 #: Extra weight (1 + ANCHOR_GAIN) on scan points above 0.78 L (shoulders, neck base): they fix the
 #: vertical position, which the featureless abdomen and chest leave weak (measured on MakeHuman scans).
 ANCHOR_GAIN = 3.0
@@ -125,7 +176,15 @@ def _gm(r: np.ndarray, f: float) -> np.ndarray:
 
 
 def _irls_lm(
-    fun, x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, f_scale: float, max_iter: int, n_robust: int
+    fun,
+    x0: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    *,
+    f_scale: float,
+    max_iter: int,
+    n_robust: int,
+    fun_many=None,
 ) -> np.ndarray:
     """Levenberg-Marquardt on a Geman-McClure robust cost by iteratively re-weighted least squares.
 
@@ -135,7 +194,8 @@ def _irls_lm(
     on success and grows on failure (Marquardt 1963). Written here rather than ``scipy.optimize.
     least_squares`` because its per-iteration SVD of the (N, 13) Jacobian dominated the run time
     (about 70 ms per SVD on the 2-core machine, 3 s per registration); the 13x13 normal equations cost
-    microseconds.
+    microseconds. ``fun_many`` (optional): the residuals of several parameter vectors (rows) at once,
+    each row equal to ``fun`` of it; the Jacobian's columns are then evaluated in one call.
     """
     x = x0.astype(np.float64).copy()
 
@@ -148,11 +208,19 @@ def _irls_lm(
     eps = 1e-6 * np.maximum(1.0, np.abs(x))
     for _ in range(max_iter):
         jac = np.empty((len(r), len(x)))
+        xs, steps = [], []
         for j in range(len(x)):
             xj = x.copy()
             step = eps[j] if x[j] + eps[j] <= hi[j] else -eps[j]
             xj[j] += step
-            jac[:, j] = (fun(xj) - r) / step
+            xs.append(xj)
+            steps.append(step)
+        if fun_many is not None:
+            cols = fun_many(np.stack(xs))
+        else:
+            cols = [fun(xj) for xj in xs]
+        for j, (col, step) in enumerate(zip(cols, steps, strict=True)):
+            jac[:, j] = (col - r) / step
         w = np.ones(len(r))
         w[:n_robust] = 1.0 / (1.0 + (r[:n_robust] / f_scale) ** 2) ** 2
         a = jac.T @ (w[:, None] * jac)
@@ -221,22 +289,59 @@ def _fit_shape(
     w_prior = math.sqrt(npts / 400.0)
     scale = 0.004
 
+    q0 = p0 - c0
+    # The Jacobian's pose columns share the shape (so the profile) and its shape columns the pose (so
+    # the moved points): both are computed once per distinct parameter values (keyed by their bytes).
+    profs: dict[bytes, TorsoProfile] = {}
+    poses: dict[bytes, np.ndarray] = {}
+
     def pose_apply(x: np.ndarray) -> np.ndarray:
-        rot = Rotation.from_rotvec(x[:3]).as_matrix()
-        return (p0 - c0) @ rot.T + c0 + x[3:6]
+        key = x[:6].tobytes()
+        if key not in poses:
+            if len(poses) > 64:
+                poses.clear()
+            rot = Rotation.from_rotvec(x[:3]).as_matrix()
+            poses[key] = q0 @ rot.T + c0 + x[3:6]
+        return poses[key]
+
+    weights: dict[tuple[bytes, float], np.ndarray] = {}
+
+    def anchor(x: np.ndarray, length: float) -> np.ndarray:
+        key = (x[:6].tobytes(), length)
+        if key not in weights:
+            if len(weights) > 64:
+                weights.clear()
+            u = pose_apply(x)[:, 1] / length
+            weights[key] = np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
+        return weights[key]
+
+    def fun_many(xs: np.ndarray) -> np.ndarray:
+        """The residuals of each row of ``xs`` (scan points, then the prior) as the rows of one array."""
+        if len(profs) > 64:
+            profs.clear()
+        new = {x[6:].tobytes(): x for x in xs if x[6:].tobytes() not in profs}
+        if new:
+            profs.update(zip(new, _profiles([_shape_of(base, x, keys) for x in new.values()]), strict=True))
+        pr = [profs[x[6:].tobytes()] for x in xs]
+        pts = [pose_apply(x) for x in xs]
+        res = _radial_residual_many(pr, pts) / scale
+        if ANCHOR_GAIN > 0:
+            res = res * np.stack([anchor(x, p.length) for x, p in zip(xs, pr, strict=True)])
+        prior = [w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig for x in xs]
+        return np.concatenate([res, np.stack(prior)], axis=1)
 
     def fun(x: np.ndarray) -> np.ndarray:
-        prof = _profile(_shape_of(base, x, keys))
-        pb = pose_apply(x)
-        res = _radial_residual(prof, pb) / scale
-        if ANCHOR_GAIN > 0:
-            u = pb[:, 1] / prof.length
-            res = res * np.sqrt(1.0 + ANCHOR_GAIN / (1.0 + np.exp(-(u - 0.78) / 0.03)))
-        prior = w_prior * (np.concatenate([x[:3], x[6:]]) - prior0) / sig
-        return np.concatenate([res, prior])
+        return fun_many(x[None])[0]
 
     x = _irls_lm(
-        fun, np.clip(x0, lo, hi), lo, hi, f_scale=FIT_TOL_M / scale, max_iter=max_iter, n_robust=npts
+        fun,
+        np.clip(x0, lo, hi),
+        lo,
+        hi,
+        f_scale=FIT_TOL_M / scale,
+        max_iter=max_iter,
+        n_robust=npts,
+        fun_many=fun_many,
     )
     shape = _shape_of(base, x, keys)
     prof = _profile(shape)
@@ -303,6 +408,12 @@ def _model_cloud(body: BodyModel):  # -> o3d.geometry.PointCloud
     return pc
 
 
+@lru_cache(maxsize=64)
+def _vertex_tree(body: BodyModel) -> cKDTree:
+    """A k-d tree of the reference's vertices, built once per model object (the pose cost's target)."""
+    return cKDTree(body.vertices)
+
+
 def _frame_hypotheses(cloud: Cloud, side: str, n_roll: int = 12) -> list[np.ndarray]:
     """scan_from_body guesses: z_body = +-view, 12 rolls about it, origin so that the centroids agree."""
     z = cloud.view if side == "front" else -cloud.view
@@ -360,7 +471,8 @@ def _central_vertices(body: BodyModel, side: str) -> np.ndarray:
 
 
 def _truncated_cost(body_tree: cKDTree, pts: np.ndarray, trunc: float = 0.03) -> float:
-    d, _ = body_tree.query(pts, k=1)
+    # Neighbours beyond ``trunc`` come back as inf (the search stops there): min(d, trunc) is the same.
+    d, _ = body_tree.query(pts, k=1, distance_upper_bound=trunc)
     return float(np.mean(np.minimum(d, trunc) ** 2))
 
 
@@ -381,7 +493,7 @@ def _rigid_candidates(
 ) -> list[tuple[float, np.ndarray]]:
     """(truncated cost, body_from_scan) of the best ``keep`` roll hypotheses after coarse ICP."""
     target = _model_cloud(body)
-    tree = cKDTree(body.vertices)
+    tree = _vertex_tree(body)
     vis = body.vertices[body.side_vertices("front" if side == "front" else "back")]
     cm = vis.mean(axis=0)
     cs = cloud.points.mean(axis=0)
@@ -526,7 +638,7 @@ def _register(
     small = _subcloud(cloud, 1500)
     for r in param_refs:
         target = _model_cloud(r)
-        tree = cKDTree(r.vertices)
+        tree = _vertex_tree(r)
         central = _central_vertices(r, side)
         for _c, b_s in poses:
             t = _icp(small, target, b_s, (0.025,))
