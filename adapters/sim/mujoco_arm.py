@@ -92,6 +92,9 @@ TAU_MAX = np.array(TORQUE_LIMITS_NM)
 JOINT_SPEED_MAX = 1.0
 #: a retract that needs a joint faster than JOINT_SPEED_MAX is slowed down, by at most this factor
 RETRACT_SLOWDOWN_MAX = 10.0
+#: a retract, the way off the patient, may be slowed this many times more than a move (seed 14, BMI 31:
+#: a retract that needed 13.5 rad/s was refused at 10x, leaving the chest piece on the patient)
+RETRACT_EXTRA_SLOWDOWN = 4.0
 #: the press reference's acceleration limit (m/s^2): no step in the commanded velocity, so no step in the damping force
 REF_ACCEL = 1.0
 
@@ -638,7 +641,7 @@ class MujocoArm(SimArm):
         # nominal time), not refused
         nominal = dist / speed
         duration = max(nominal, self._min_duration(JOINT_SPEED_MAX))
-        if duration > RETRACT_SLOWDOWN_MAX * nominal:
+        if duration > RETRACT_SLOWDOWN_MAX * RETRACT_EXTRA_SLOWDOWN * nominal:
             self._check_joint_speed(nominal, JOINT_SPEED_MAX)
         self._track_line(target, duration)
         return self._done(duration)
