@@ -374,22 +374,15 @@ def _compile(hint: Any) -> Callable[[Any], Any]:
             return v
 
         return int_
-    if hint is bool:
+    if hint is bool or hint is str:
+        kind: type = hint
 
-        def bool_(v: Any) -> Any:
-            if not isinstance(v, bool):
+        def exact(v: Any) -> Any:
+            if not isinstance(v, kind):
                 raise _Mismatch
             return v
 
-        return bool_
-    if hint is str:
-
-        def str_(v: Any) -> Any:
-            if not isinstance(v, str):
-                raise _Mismatch
-            return v
-
-        return str_
+        return exact
 
     def unsupported(v: Any) -> Any:
         raise _Mismatch
