@@ -87,8 +87,6 @@ TIMESTEP_S = 0.002
 TISSUE_D = 0.9
 PATCH_HALF_M = 0.05
 #: sign of MuJoCo's force sensor (the force on the chest piece from the shaft, or its opposite), measured
-#: at most this many projections find the foot of the chest piece's centre on the height field
-FOOT_ITERATIONS = 8
 #: the tangent patch is placed again once the chest piece has moved this far since its last placement (m)
 PATCH_REPLACE_M = 1e-5
 SENSOR_SIGN = -1.0
@@ -480,7 +478,7 @@ class MujocoWorld(SimWorld):
     # ---------------------------------------------------------------------------------- contact
     def place_patch(self) -> None:
         """Put the tangent patch's top face on the facing height field's tangent plane under the chest
-        piece's centre (the foot of the centre on the surface, found by projections until they move it less than 1 um); more than
+        piece's centre (the foot of the centre on the surface, found by two projections); more than
         2 cm off the skin the patch is parked far below the cell."""
         sf = self.surfaces[self.facing]
         c0, c1, c2 = self.data.xpos[self.body_cp].tolist()
@@ -512,16 +510,12 @@ class MujocoWorld(SimWorld):
             self._park_margin = gap / sf.lipschitz
             return
         self._park_margin = 0.0
-        for _ in range(FOOT_ITERATIONS):
+        for _ in range(2):
             inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
             nx, ny, nz = -hx * inv, -hy * inv, inv
             dist = (cx - x) * nx + (cy - y) * ny + (cz - h) * nz
-            x1, y1 = cx - dist * nx, cy - dist * ny
-            done = (x1 - x) ** 2 + (y1 - y) ** 2 < 1e-12  # converged to 1 um (the steep sides take more steps)
-            x, y = x1, y1
+            x, y = cx - dist * nx, cy - dist * ny
             h, hx, hy = sf.height(x, y)
-            if done:
-                break
         inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
         n0, n1, n2 = -hx * inv, -hy * inv, inv
         # patch frame: z along the normal, x the side frame's x made orthogonal to it (plain floats: this
