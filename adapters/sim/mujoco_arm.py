@@ -616,15 +616,21 @@ class MujocoArm(SimArm):
                 "near a wrist singularity", "unreachable",
             )
 
+    def _slowed(self, nominal: float, limit: float, max_factor: float) -> float:
+        """The checked line's duration: ``nominal``, or longer until every joint stays within ``limit``
+        rad/s, at most ``max_factor`` times ``nominal`` (beyond: refused as ``unreachable``)."""
+        duration = max(nominal, self._min_duration(limit))
+        if duration > max_factor * nominal:
+            self._check_joint_speed(nominal, limit)
+        return duration
+
     def move_linear(self, req: MoveLinearRequest) -> MoveResult:
         target, nominal, w_max = self._line_target(self.world, req)
         self._plan_line(target)  # the planner's faults (unreachable, flip, collision): the arm stays
         # where the line turns a joint faster than w_max (near a wrist singularity: the kinematic arm follows
         # it, a torque-limited one cannot), the move is slowed until none does, at most RETRACT_SLOWDOWN_MAX
         # times its nominal time; refused beyond
-        duration = max(nominal, self._min_duration(w_max))
-        if duration > RETRACT_SLOWDOWN_MAX * nominal:
-            self._check_joint_speed(nominal, w_max)
+        duration = self._slowed(nominal, w_max, RETRACT_SLOWDOWN_MAX)
         self._track_line(target, duration)
         return self._done(duration)
 
@@ -640,9 +646,7 @@ class MujocoArm(SimArm):
         # is slowed until every joint stays within JOINT_SPEED_MAX (up to RETRACT_SLOWDOWN_MAX times its
         # nominal time), not refused
         nominal = dist / speed
-        duration = max(nominal, self._min_duration(JOINT_SPEED_MAX))
-        if duration > RETRACT_SLOWDOWN_MAX * RETRACT_EXTRA_SLOWDOWN * nominal:
-            self._check_joint_speed(nominal, JOINT_SPEED_MAX)
+        duration = self._slowed(nominal, JOINT_SPEED_MAX, RETRACT_SLOWDOWN_MAX * RETRACT_EXTRA_SLOWDOWN)
         self._track_line(target, duration)
         return self._done(duration)
 
