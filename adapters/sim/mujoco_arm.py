@@ -43,6 +43,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from auscultate.adapters.arm_checks import arm_fault, press_args
+from auscultate.adapters.sim import mujoco_control as mc
 from auscultate.adapters.sim.arm import (
     MAX_JOINT_JUMP,
     STREAM_HZ,
@@ -201,9 +202,6 @@ class _Impedance:
         self.k_n = pr.k
         self.d_n = 2.0 * 0.9 * math.sqrt(self.k_n * lam_d)
         self.d_t = 2.0 * 0.9 * math.sqrt(K_LATERAL * lam_d)
-        self.xd = 0.0
-        self.vd_prev = law.speed
-        self.ff = 0.0
         # views of MuJoCo's state (its buffers are fixed for the life of the MjData) and work buffers
         site = w.site_tip
         self.tip_p = dat.site_xpos[site]
@@ -216,88 +214,48 @@ class _Impedance:
         self.jac = np.zeros((6, m.nv))
         self.jp, self.jr = self.jac[:3], self.jac[3:]
         self.dl = tuple(float(x) for x in self.d)
-        self.p_start_l = tuple(float(x) for x in self.p_start)
-        self.r0l = self.r0.tolist()
+        self.qvel, self.bias, self.ctrl = dat.qvel, dat.qfrc_bias, dat.ctrl
+        prm = np.zeros(mc.N_PRM)
+        prm[mc.P_D : mc.P_D + 3] = self.d
+        prm[mc.P_START : mc.P_START + 3] = self.p_start
+        prm[mc.P_R0 : mc.P_R0 + 9] = self.r0.ravel()
+        prm[mc.P_KN], prm[mc.P_DN], prm[mc.P_DT], prm[mc.P_KL] = self.k_n, self.d_n, self.d_t, K_LATERAL
+        prm[mc.P_KROT], prm[mc.P_DROT], prm[mc.P_ACC], prm[mc.P_DTS] = K_ROT, D_ROT, REF_ACCEL * dt, dt
+        prm[mc.P_SPEED], prm[mc.P_GAIN], prm[mc.P_FT] = law.speed, pr.force_gain, law.f_target
+        prm[mc.P_SIGN], prm[mc.P_GD], prm[mc.P_ALPHA] = SENSOR_SIGN, self.g_d, self.alpha
+        self.prm = prm
+        #: reference travel, reference velocity, filtered force, largest torque fraction (mujoco_control.S_*)
+        self.st = np.array([0.0, law.speed, 0.0, 0.0])
         self.ci = w.tissue_contact()
+
+    @property
+    def ff(self) -> float:
+        """The filtered sensed force (N)."""
+        return float(self.st[mc.S_FF])
+
+    @property
+    def tau_frac(self) -> float:
+        """The largest joint torque as a fraction of its limit since this controller started."""
+        return float(self.st[mc.S_FRAC])
 
     def step(self, noise: float) -> float:
         """One control update and one MuJoCo step; returns the sensor's force on the chest piece along the
         press line (N, noise-free) and updates the filtered measured force ``ff`` (with ``noise``) and
-        the tissue contact's index ``ci``. Plain floats on 3- and 6-vectors: this runs 500 times per
-        simulated second, and a NumPy call on a 3-vector costs more than the arithmetic."""
+        the tissue contact's index ``ci``. The arithmetic is compiled (:mod:`mujoco_control`): this runs
+        500 times per simulated second."""
         import mujoco
 
-        arm = self.arm
-        w = arm.mw
+        w = self.arm.mw
         m, dat = w.model, w.data
-        dt = TIMESTEP_S
-        d0, d1, d2 = self.dl
-        vd_cmd = self.law.velocity(self.ff)
-        a = REF_ACCEL * dt
-        vd = self.vd_prev + max(-a, min(a, vd_cmd - self.vd_prev))
-        self.vd_prev = vd
-        self.xd += vd * dt
         mujoco.mj_jacSite(m, dat, self.jp, self.jr, w.site_tip)
-        jac = self.jac.tolist()
-        q0, q1, q2, q3, q4, q5 = dat.qvel.tolist()
-        v0, v1, v2, o0, o1, o2 = [r[0] * q0 + r[1] * q1 + r[2] * q2 + r[3] * q3 + r[4] * q4 + r[5] * q5 for r in jac]
-        t0, t1, t2 = self.tip_p.tolist()
-        xd = self.xd
-        s0, s1, s2 = self.p_start_l
-        e0, e1, e2 = s0 + xd * d0 - t0, s1 + xd * d1 - t1, s2 + xd * d2 - t2
-        en = e0 * d0 + e1 * d1 + e2 * d2
-        vn = v0 * d0 + v1 * d1 + v2 * d2
-        # along d: k_n en + d_n (vd - vn); across: K_LATERAL e_t - d_t v_t
-        kl, dtn = K_LATERAL, self.d_t
-        c = (self.k_n - kl) * en + self.d_n * (vd - vn) + dtn * vn
-        f0, f1, f2 = kl * e0 - dtn * v0 + c * d0, kl * e1 - dtn * v1 + c * d1, kl * e2 - dtn * v2 + c * d2
-        # orientation error: the rotation vector of r0 r^T (as _rot_err)
-        r = self.tip_r.tolist()
-        a0, a1, a2 = self.r0l
-        m00 = a0[0] * r[0][0] + a0[1] * r[0][1] + a0[2] * r[0][2]
-        m01 = a0[0] * r[1][0] + a0[1] * r[1][1] + a0[2] * r[1][2]
-        m02 = a0[0] * r[2][0] + a0[1] * r[2][1] + a0[2] * r[2][2]
-        m10 = a1[0] * r[0][0] + a1[1] * r[0][1] + a1[2] * r[0][2]
-        m11 = a1[0] * r[1][0] + a1[1] * r[1][1] + a1[2] * r[1][2]
-        m12 = a1[0] * r[2][0] + a1[1] * r[2][1] + a1[2] * r[2][2]
-        m20 = a2[0] * r[0][0] + a2[1] * r[0][1] + a2[2] * r[0][2]
-        m21 = a2[0] * r[1][0] + a2[1] * r[1][1] + a2[2] * r[1][2]
-        m22 = a2[0] * r[2][0] + a2[1] * r[2][1] + a2[2] * r[2][2]
-        tr = m00 + m11 + m22
-        if tr > 0.0:
-            qw = 0.5 * math.sqrt(1.0 + tr)
-            k = 0.25 / qw
-            qx, qy, qz = (m21 - m12) * k, (m02 - m20) * k, (m10 - m01) * k
-            sn = math.sqrt(qx * qx + qy * qy + qz * qz)
-            g = 2.0 * math.atan2(sn, qw) / sn if sn > 1e-15 else 2.0
-            w0, w1, w2 = qx * g, qy * g, qz * g
-        else:  # more than 90 degrees off (never in a press): MuJoCo's own conversion
-            rr = np.array([[m00, m01, m02], [m10, m11, m12], [m20, m21, m22]])
-            qq = np.empty(4)
-            mujoco.mju_mat2Quat(qq, rr.reshape(9))
-            if qq[0] < 0:
-                qq = -qq
-            vv = np.empty(3)
-            mujoco.mju_quat2Vel(vv, qq, 1.0)
-            w0, w1, w2 = vv.tolist()
-        u0, u1, u2 = K_ROT * w0 - D_ROT * o0, K_ROT * w1 - D_ROT * o1, K_ROT * w2 - D_ROT * o2
-        # tau = J^T (F, T) + qfrc_bias
-        tau = [
-            c[0] * f0 + c[1] * f1 + c[2] * f2 + c[3] * u0 + c[4] * u1 + c[5] * u2 + b
-            for c, b in zip(zip(*jac, strict=True), dat.qfrc_bias.tolist(), strict=True)
-        ]
-        arm._apply(tau, self.ci)
-        # the sensor's force on the chest piece along the press line (MujocoWorld.sensor_force)
-        fr = self.ft_r.tolist()
-        g0, g1, g2 = self.ft_f.tolist()
-        sd = (
-            d0 * (fr[0][0] * g0 + fr[0][1] * g1 + fr[0][2] * g2)
-            + d1 * (fr[1][0] * g0 + fr[1][1] * g1 + fr[1][2] * g2)
-            + d2 * (fr[2][0] * g0 + fr[2][1] * g1 + fr[2][2] * g2)
-        )
-        f_true = -(SENSOR_SIGN * sd + self.g_d)
+        mc.impedance_torque(self.jac, self.qvel, self.tip_p, self.tip_r, self.bias, self.ctrl, TAU_MAX,
+                            self.prm, self.st, self.law.regulate)
+        w.place_patch()
+        w.tune_tissue(self.arm._inv_mass, self.ci)
+        mujoco.mj_step(m, dat)
+        w.physics_steps += 1
+        f_true: float = mc.sensed_force(self.ft_r, self.ft_f, self.prm, self.st, noise)
         self.ci = w.tissue_contact()
-        self.ff += self.alpha * (f_true + noise - self.ff)
         return f_true
 
 
@@ -322,7 +280,8 @@ class MujocoArm(SimArm):
         #: the joint waypoints of the line the planner checked last, with their fractions of the line
         self._plan: list[tuple[float, np.ndarray]] | None = None
         self._pending: list[ArmState] = []
-        self._tau_max = TAU_MAX.tolist()
+        self._ctrl = world.data.ctrl
+        self._zero6 = np.zeros(world.model.nv)
         #: the impedance controller of the last press while the chest piece is still pressed (None after any move)
         self._ctl: _Impedance | None = None
 
@@ -338,21 +297,18 @@ class MujocoArm(SimArm):
         mujoco.mj_jacSite(self.mw.model, data, self._jp, self._jr, self.mw.site_tip)
         return self._jp.copy(), self._jr.copy()
 
-    def _apply(self, tau: np.ndarray | list[float], ci: int | None = None) -> None:
-        """One control update and one MuJoCo step (``ci``: the tissue contact's index, if just looked up);
-        the torques clamped to the limits in plain floats (cheaper than NumPy for six of them)."""
+    def _apply(self, tau: np.ndarray, bias: np.ndarray | None = None) -> None:
+        """One control update and one MuJoCo step: the joint torques ``tau`` (plus ``bias``) clamped to the
+        limits (compiled: :func:`mujoco_control.clamp_torque`)."""
         import mujoco
 
         w = self.mw
         d = w.data
-        tl = tau.tolist() if isinstance(tau, np.ndarray) else tau
-        t = [min(max(x, -lim), lim) for x, lim in zip(tl, self._tau_max, strict=True)]
-        frac = max([abs(x) / lim for x, lim in zip(t, self._tau_max, strict=True)])
+        frac = mc.clamp_torque(tau, self._zero6 if bias is None else bias, self._ctrl, TAU_MAX)
         if frac > self.tau_frac_max:
             self.tau_frac_max = frac
-        d.ctrl[:] = t
         w.place_patch()
-        w.tune_tissue(self._inv_mass, ci)
+        w.tune_tissue(self._inv_mass)
         mujoco.mj_step(w.model, d)
         w.physics_steps += 1
 
@@ -437,10 +393,11 @@ class MujocoArm(SimArm):
         qd_ref[0] = np.linalg.solve(a_m[0], jt[0] @ vel)
         qpos, qvel, bias, mv = d.qpos, d.qvel, d.qfrc_bias, self._mv
         callbacks = emit and bool(self._callbacks)
+        acc = np.empty(m.nv)
         for i in range(n):
-            acc = KP * (q_ref[i] - qpos) + KD * (qd_ref[i] - qvel)
+            mc.joint_acc(q_ref[i], qd_ref[i], qpos, qvel, KP, KD, acc)
             mujoco.mj_mulM(m, d, mv, acc)
-            self._apply(mv + bias)
+            self._apply(mv, bias)
             if callbacks and i % stream_every == stream_every - 1:
                 states.append(self._live_state(t0 + int(round((i + 1) * TIMESTEP_S * 1e9))))
         self._emit_all(states)
@@ -508,6 +465,7 @@ class MujocoArm(SimArm):
                     forces[k] = f6[0]
                 if callbacks:
                     states.append(self._live_state(t0_ns + int(round((i + 1) * TIMESTEP_S * 1e9))))
+        self.tau_frac_max = max(self.tau_frac_max, ctl.tau_frac)
         self._sync_world()
         self._pending = states
         self._flush()
@@ -712,6 +670,7 @@ class MujocoArm(SimArm):
         else:
             reason = law.out_of_steps()
         ff = ctl.ff
+        self.tau_frac_max = max(self.tau_frac_max, ctl.tau_frac)
         tel.tau_frac_max = self.tau_frac_max
         duration = t
         w.press_direction = d.copy()

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from auscultate.adapters.contracts import SimClock
+from auscultate.adapters.sim import mujoco_control as mc
 from auscultate.adapters.sim.patient import Patient
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.vocabulary import Side
@@ -144,24 +145,6 @@ def _side_frame(side: Side) -> np.ndarray:
     return f
 
 
-def _quat_of(r: np.ndarray | list[list[float]]) -> list[float]:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method; rows as a nested list or array)."""
-    r = r.tolist() if isinstance(r, np.ndarray) else r
-    t = r[0][0] + r[1][1] + r[2][2]
-    if t > 0:
-        s = 2.0 * math.sqrt(t + 1.0)
-        return [0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s]
-    i = max(range(3), key=lambda a: r[a][a])
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * math.sqrt(max(1.0 + r[i][i] - r[j][j] - r[k][k], 1e-12))
-    q = [0.0, 0.0, 0.0, 0.0]
-    q[0] = (r[k][j] - r[j][k]) / s
-    q[1 + i] = 0.25 * s
-    q[1 + j] = (r[j][i] + r[i][j]) / s
-    q[1 + k] = (r[k][i] + r[i][k]) / s
-    return q
-
-
 def _mat_to_quat(r: np.ndarray) -> np.ndarray:
     import mujoco
 
@@ -196,6 +179,10 @@ class Surface:
         ddy, ddx = np.gradient(np.asarray(h, dtype=np.float64), self.res)
         self._gx: list[list[float]] = np.asarray(ddx).tolist()
         self._gy: list[list[float]] = np.asarray(ddy).tolist()
+        #: the same as C-ordered float64 arrays (mujoco_control.patch_pose)
+        self.h64 = np.ascontiguousarray(h, dtype=np.float64)
+        self.gx64 = np.ascontiguousarray(ddx, dtype=np.float64)
+        self.gy64 = np.ascontiguousarray(ddy, dtype=np.float64)
         # 1 + the largest slope of the bilinear surface: the vertical gap cz - h(x, y) of a point changes
         # by at most ``lipschitz`` times the point's displacement
         gx = np.abs(np.diff(h, axis=1)).max(initial=0.0) / self.res
@@ -410,13 +397,19 @@ class MujocoWorld(SimWorld):
         #: whether the depth camera's rays also hit the table (its returns then enter the scan)
         self.camera_sees_table = bool(camera_sees_table)
         self._hf_pos = {s: m.geom_pos[g].copy() for s, g in self.geom_skin.items()}
-        self._sw = {s: sf.side_from_world.tolist() for s, sf in surfaces.items()}
-        self._ws = {s: sf.world_from_side.tolist() for s, sf in surfaces.items()}
+        self._sw = {s: np.ascontiguousarray(sf.side_from_world, dtype=np.float64) for s, sf in surfaces.items()}
+        self._ws = {s: np.ascontiguousarray(sf.world_from_side, dtype=np.float64) for s, sf in surfaces.items()}
         self._parked = False
         self._park_at = (0.0, 0.0, 0.0)
         self._park_margin = 0.0
         self._placed_at: tuple[float, float, float] | None = None
         self._solref = (math.nan, math.nan)
+        #: efc address of the contact ``tissue_contact`` found last (its index and the step it looked at)
+        self._tissue_efc = -1
+        #: the chest piece's body position in MuJoCo's buffer (fixed for the life of the MjData)
+        self._cp_xpos = self.data.xpos[self.body_cp]
+        self._mocap_pos = self.data.mocap_pos[self.mocap_patch]
+        self._mocap_quat = self.data.mocap_quat[self.mocap_patch]
         self.data.qpos[:] = np.array(HOME_JOINTS)
         self._sync_facing()
         self.physics_steps = 0
@@ -481,7 +474,7 @@ class MujocoWorld(SimWorld):
         piece's centre (the foot of the centre on the surface, found by two projections); more than
         2 cm off the skin the patch is parked far below the cell."""
         sf = self.surfaces[self.facing]
-        c0, c1, c2 = self.data.xpos[self.body_cp].tolist()
+        c0, c1, c2 = self._cp_xpos.tolist()
         if self._parked and self._park_margin > 0.0:
             # still parked for certain while the chest piece has moved less than the margin allows
             # (the same decision as the test below, without the height look-up)
@@ -494,13 +487,9 @@ class MujocoWorld(SimWorld):
         ):
             # pressed and (nearly) still, as in a hold: the tangent plane moved less than curvature x 10 um
             return
-        sw = self._sw[self.facing]
-        cx = sw[0][0] * c0 + sw[0][1] * c1 + sw[0][2] * c2 + sw[0][3]
-        cy = sw[1][0] * c0 + sw[1][1] * c1 + sw[1][2] * c2 + sw[1][3]
-        cz = sw[2][0] * c0 + sw[2][1] * c1 + sw[2][2] * c2 + sw[2][3]
-        x, y = cx, cy
-        h, hx, hy = sf.height(x, y)
-        gap = cz - h - (CHEST_PIECE_R_M + 0.02)
+        gap = mc.patch_pose(self._cp_xpos, self._sw[self.facing], self._ws[self.facing], sf.h64, sf.gx64,
+                            sf.gy64, sf.x0, sf.y0, sf.res, CHEST_PIECE_R_M + 0.02, PATCH_HALF_M,
+                            self._mocap_pos, self._mocap_quat)
         if gap > 0.0:
             if not self._parked:
                 self.data.mocap_pos[self.mocap_patch] = (0.0, 0.0, -50.0)
@@ -510,26 +499,6 @@ class MujocoWorld(SimWorld):
             self._park_margin = gap / sf.lipschitz
             return
         self._park_margin = 0.0
-        for _ in range(2):
-            inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
-            nx, ny, nz = -hx * inv, -hy * inv, inv
-            dist = (cx - x) * nx + (cy - y) * ny + (cz - h) * nz
-            x, y = cx - dist * nx, cy - dist * ny
-            h, hx, hy = sf.height(x, y)
-        inv = 1.0 / math.sqrt(hx * hx + hy * hy + 1.0)
-        n0, n1, n2 = -hx * inv, -hy * inv, inv
-        # patch frame: z along the normal, x the side frame's x made orthogonal to it (plain floats: this
-        # runs every step of a press)
-        e0, e1, e2 = 1.0 - n0 * n0, -n0 * n1, -n0 * n2
-        el = 1.0 / math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        e0, e1, e2 = e0 * el, e1 * el, e2 * el
-        f0, f1, f2 = n1 * e2 - n2 * e1, n2 * e0 - n0 * e2, n0 * e1 - n1 * e0
-        ws = self._ws[self.facing]
-        cols = ((e0, e1, e2), (f0, f1, f2), (n0, n1, n2))
-        r_w = [[ws[i][0] * c[0] + ws[i][1] * c[1] + ws[i][2] * c[2] for c in cols] for i in range(3)]
-        fx, fy, fz = x - PATCH_HALF_M * n0, y - PATCH_HALF_M * n1, h - PATCH_HALF_M * n2
-        self.data.mocap_pos[self.mocap_patch] = [ws[i][0] * fx + ws[i][1] * fy + ws[i][2] * fz + ws[i][3] for i in range(3)]
-        self.data.mocap_quat[self.mocap_patch] = _quat_of(r_w)
         self._parked = False
         self._placed_at = (c0, c1, c2)
 
@@ -542,6 +511,7 @@ class MujocoWorld(SimWorld):
         cp = self.geom_cp
         for i, ((g1, g2), ea) in enumerate(zip(con.geom.tolist(), con.efc_address.tolist(), strict=True)):
             if (g1 == cp or g2 == cp) and ea >= 0:
+                self._tissue_efc = ea
                 return i
         return -1
 
@@ -549,10 +519,11 @@ class MujocoWorld(SimWorld):
         """Set the chest piece-skin solref so that the contact's normal force is ``k_t r + c_t r'``:
         ``solref = (-k_t (1 - d) A, -c_t (1 - d) A)``, ``A`` MuJoCo's inverse effective mass of the
         contact (``efc_diagA``; ``inv_mass`` from the arm's mass matrix before the first touch); ``ci`` the
-        contact's index in ``data.contact`` when the caller just looked it up."""
+        contact's index in ``data.contact`` when the caller just looked it up (with
+        :meth:`tissue_contact`, on the current step)."""
         d = self.data
         i = self.tissue_contact() if ci is None else ci
-        a = float(d.efc_diagA[d.contact[i].efc_address]) if i >= 0 else float(inv_mass)
+        a = float(d.efc_diagA[self._tissue_efc]) if i >= 0 else float(inv_mass)
         k = self.patient.stiffness_n_per_m * (1 - TISSUE_D) * a
         b = self.patient.damping_n_s_per_m * (1 - TISSUE_D) * a
         if (k, b) == self._solref:
