@@ -29,8 +29,17 @@ __all__ = [
     "DH_D",
     "HOME_JOINTS",
     "JOINT_LIMITS",
+    "LINK_NAMES",
+    "LINK_RADII_M",
+    "TABLE_CENTER_M",
+    "TABLE_CLEARANCE_M",
+    "TABLE_HALF_M",
+    "WRIST_SINGULAR_MIN_RAD",
     "KinematicsError",
     "UR5eKinematics",
+    "link_points",
+    "table_clearance",
+    "wrist_singularity",
 ]
 
 DH_D = (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996)
@@ -47,6 +56,69 @@ JOINT_LIMITS: tuple[tuple[float, float], ...] = (
 #: Home configuration: the stethoscope at (0.40, 0.00, 0.30) m in the base frame, pointing along base +x
 #: (towards the patient), found once by this module's IK.
 HOME_JOINTS: tuple[float, ...] = (2.310134, -2.221511, 2.481814, -0.260418, 0.739338, 1.570796)
+#: the links' collision radii (m): capsules from each joint's origin to the next one's (the last to the
+#: flange), as in the MuJoCo cell's model
+LINK_RADII_M = (0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
+#: the tool's collision radius (m): the chest piece, taken along the whole tool from the flange
+TOOL_RADIUS_M = 0.02
+#: the table the arm is mounted on (base frame, m): its top at z = 0, 0.8 m x 0.8 m around the base, 4 cm
+#: thick (the MuJoCo cell's ``table`` geom); the patient sits beyond its edge, partly below its top
+TABLE_CENTER_M = (0.0, 0.0, -0.02)
+TABLE_HALF_M = (0.4, 0.4, 0.02)
+#: how far from the table every link but the base must stay (m)
+TABLE_CLEARANCE_M = 0.005
+#: how close (rad) to its singularity (wrist 2 at 0 or pi) a line may take the wrist: there a
+#: torque-controlled arm's Cartesian controller loses the wrist (the MuJoCo cell's press flipped it,
+#: seed 15 of the 20-patient study)
+WRIST_SINGULAR_MIN_RAD = 0.1
+LINK_NAMES = ("base", "upper arm", "forearm", "wrist 1", "wrist 2", "wrist 3", "stethoscope")
+
+
+def link_points(q: np.ndarray, tool_length_m: float) -> np.ndarray:
+    """The chain's joint origins, flange and tool point for a batch of configurations ``q`` (n, 6):
+    ``(n, 8, 3)`` in the base frame (the DH chain of the module docstring, in numpy)."""
+    q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
+    n = len(q)
+    x = np.zeros((n, 3))
+    y = np.zeros((n, 3))
+    z = np.zeros((n, 3))
+    x[:, 0] = y[:, 1] = z[:, 2] = 1.0
+    o = np.zeros((n, 3))
+    out = np.empty((n, 8, 3))
+    a_p = d_p = al_p = 0.0
+    for i in range(7):
+        o = o + a_p * x + d_p * z
+        ca, sa = math.cos(al_p), math.sin(al_p)
+        y, z = ca * y + sa * z, -sa * y + ca * z
+        out[:, i] = o
+        if i == 6:
+            break
+        c, s_ = np.cos(q[:, i])[:, None], np.sin(q[:, i])[:, None]
+        x, y = c * x + s_ * y, -s_ * x + c * y
+        a_p, d_p, al_p = DH_A[i], DH_D[i], DH_ALPHA[i]
+    out[:, 7] = o + tool_length_m * z
+    return out
+
+
+def table_clearance(q: np.ndarray, tool_length_m: float, per_link: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Per configuration (``q`` (n, 6)): the smallest gap (m) between the table (``TABLE_*``) and any link
+    but the base, which stands on it (capsules of ``LINK_RADII_M`` and the tool's ``TOOL_RADIUS_M``,
+    sampled at ``per_link`` spheres each; negative: into the table), and which link (an index into
+    ``LINK_NAMES``)."""
+    pts = link_points(q, tool_length_m)[:, 1:]  # from the shoulder on
+    u = np.linspace(0.0, 1.0, per_link)[None, None, :, None]
+    seg = pts[:, :-1, None, :] + u * (pts[:, 1:, None, :] - pts[:, :-1, None, :])  # (n, 6, per_link, 3)
+    over = np.maximum(np.abs(seg - np.array(TABLE_CENTER_M)) - np.array(TABLE_HALF_M), 0.0)
+    radii = np.array((*LINK_RADII_M[1:], TOOL_RADIUS_M))
+    gap = (np.sqrt(np.sum(over * over, axis=-1)) - radii[None, :, None]).min(axis=2)  # (n, 6)
+    k = np.argmin(gap, axis=1)
+    return gap[np.arange(len(gap)), k], k + 1
+
+
+def wrist_singularity(q: np.ndarray) -> np.ndarray:
+    """Per configuration: how far (rad) wrist 2 is from its singularity (0 or pi)."""
+    q5 = np.mod(np.asarray(q, dtype=np.float64).reshape(-1, 6)[:, 4], math.pi)
+    return np.asarray(np.minimum(q5, math.pi - q5))
 
 
 class KinematicsError(ValueError):

@@ -147,3 +147,57 @@ def test_interpolate_pose_is_a_straight_line_with_slerp() -> None:
     assert pose_distance(mids[0], a)[0] < 1e-12 and pose_distance(mids[2], b)[1] < 1e-9
     assert np.allclose(mids[1][:3], [0.1, 0.05, 0.0])
     assert math.isclose(quat_angle(a[3:], mids[1][3:]), 0.5, abs_tol=1e-9)
+
+
+# configurations of the 20-patient MuJoCo study (seed 15, BMI 32): the approach's end, where MuJoCo
+# found wrist 1 1.2 mm into the table, and the retract before it, clear of it
+Q_WRIST_IN_TABLE = (2.2649, -0.3935, 1.4004, -4.0265, 0.2695, 4.4735)
+Q_CLEAR = (2.2818, -0.3418, 1.2579, -3.9013, 0.3618, 4.5659)
+
+
+def test_link_points_end_at_the_tool_point(kin: UR5eKinematics) -> None:
+    from auscultate.planning.kinematics import link_points
+
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-3, 3, size=(20, 6))
+    pts = link_points(q, kin.tool_length_m)
+    assert pts.shape == (20, 8, 3)
+    assert np.allclose(pts[:, 7], [kin.fk(qq)[:3, 3] for qq in q], atol=1e-12)
+    assert np.allclose(pts[:, 1], [0.0, 0.0, DH_D[0]])  # the shoulder above the base
+
+
+def test_table_clearance_and_wrist_singularity() -> None:
+    from auscultate.planning.kinematics import LINK_NAMES, table_clearance, wrist_singularity
+
+    gap, link = table_clearance(np.array([Q_WRIST_IN_TABLE, Q_CLEAR, HOME_JOINTS]), 0.12)
+    assert -0.003 < gap[0] < 0.0 and LINK_NAMES[int(link[0])] == "wrist 1"
+    assert gap[1] > 0.02 and gap[2] > 0.1
+    ws = wrist_singularity(np.array([[0, 0, 0, 0, 0.05, 0], [0, 0, 0, 0, -math.pi + 0.02, 0], HOME_JOINTS]))
+    assert np.allclose(ws, [0.05, 0.02, HOME_JOINTS[4]])
+
+
+def test_table_clearance_is_the_mujoco_cells_geometry() -> None:
+    """The planner's capsules against the table are MuJoCo's link geoms against its table geom, within
+    the sampling's few mm (``mj_geomDistance``, on random configurations near the table; deeper than 2 cm
+    into the table, both only negative)."""
+    mujoco = pytest.importorskip("mujoco")
+    from auscultate.adapters.contracts import SimClock
+    from auscultate.adapters.sim.mujoco_world import MujocoWorld
+    from auscultate.planning.kinematics import table_clearance
+
+    w = MujocoWorld.generate(0, SimClock())
+    m, d = w.model, w.data
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    arm = [g for g in range(m.ngeom) if m.geom_bodyid[g] >= 3 and g not in (table, w.geom_patch)]  # link2 on
+    rng = np.random.default_rng(8)
+    qs = np.array(Q_WRIST_IN_TABLE) + rng.normal(scale=0.15, size=(40, 6))
+    gap, _ = table_clearance(qs, w.kin.tool_length_m)
+    ft = np.zeros(6)
+    for q, g in zip(qs, gap, strict=True):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        want = min(mujoco.mj_geomDistance(m, d, a, table, 0.5, ft) for a in arm)
+        if want > -0.02:
+            assert abs(g - want) < 0.004, (q, g, want)
+        else:  # a capsule's axis inside the box: the sampled spheres give -radius, MuJoCo the full depth
+            assert g < -0.02, (q, g, want)

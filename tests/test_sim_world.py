@@ -62,7 +62,7 @@ def press_at(devs, world: SimWorld, x: float, y: float, force: float = 7.0, limi
     p, n = surface_at(world, x, y)
     devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
     pr = devs.arm.press(
-        PressRequest(direction=tuple(-n), speed=0.03, force_target=force, force_limit=limit, max_travel=0.15)
+        PressRequest(direction=tuple(-n), speed=0.03, force_target=force, force_limit=limit, max_travel=0.11)
     )
     return pr, n
 
@@ -262,6 +262,7 @@ def test_snr_follows_the_true_quality_field(clean_folder: tuple[Path, np.ndarray
         devs.arm.retract(RetractRequest(direction=tuple(n), distance=0.1, speed=V))
     assert len(qs) >= 10, "too many unreachable points in the sweep"
     assert max(qs) - min(qs) > 0.3, "the sweep should span the field"
+    assert len(qs) >= 8, f"only {len(qs)} of 12 points pressed"
     rho = stats.spearmanr(qs, snrs).statistic
     assert rho >= 0.8, (rho, qs, snrs)
 
@@ -286,7 +287,11 @@ def test_blind_snr_of_the_synthesizer_follows_the_true_quality_field() -> None:
     rng = np.random.default_rng(1)
     qs, snrs = [], []
     for dx, dy in [(0.0, 0.0)] + [tuple(rng.uniform(-0.05, 0.05, size=2)) for _ in range(11)]:
-        pr, n = press_at(devs, world, float(lm[0] + dx), float(lm[1] + dy))
+        try:
+            pr, n = press_at(devs, world, float(lm[0] + dx), float(lm[1] + dy))
+        except DeviceFault as e:  # low on this chest the forearm would meet the table, or the wrist its singularity
+            assert e.kind == "unreachable" and ("table" in str(e) or "singularity" in str(e))
+            continue
         qs.append(world.quality_at_contact("heart"))
         a = devs.stethoscope.record(RecordRequest(seconds=4.0, structure="heart"))
         snrs.append(_envelope_snr_db(a.samples, a.sample_rate))
@@ -396,3 +401,28 @@ def test_factory_kinds() -> None:
         make_devices("zenoh", seed=0, clock=SimClock())
     with pytest.raises(DeviceConfigError):
         make_devices("hardware", seed=0, clock=SimClock())  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("world_name", ["default", "mujoco"])
+def test_lines_into_the_table_or_the_wrist_singularity_are_refused(world_name: str) -> None:
+    """The planner's line check (both worlds): a line whose waypoints take a link within 5 mm of the
+    table, or wrist 2 within 0.1 rad of its singularity, is "unreachable"; a line that starts worse off
+    and gets better (a retract out of such a pose) is not refused."""
+    if world_name == "mujoco":
+        pytest.importorskip("mujoco")
+    from tests.test_kinematics import Q_CLEAR, Q_WRIST_IN_TABLE
+
+    devs, _ = make_sim_devices(0, SimClock(), world=world_name)
+    arm = devs.arm
+    bad, good = [np.array(Q_WRIST_IN_TABLE)], [np.array(Q_CLEAR)]
+    target = (0.6, -0.2, 0.1)
+    with pytest.raises(DeviceFault) as e:
+        arm._check_line(bad, target, np.array(Q_CLEAR))  # type: ignore[attr-defined]
+    assert e.value.kind == "unreachable" and "wrist 1" in str(e.value) and "table" in str(e.value)
+    arm._check_line(good, target, np.array(Q_WRIST_IN_TABLE))  # type: ignore[attr-defined]  # out of it
+    arm._check_line(bad, target, np.array(Q_WRIST_IN_TABLE))  # type: ignore[attr-defined]  # no worse
+    near = np.array(Q_CLEAR)
+    near[4] = 0.03
+    with pytest.raises(DeviceFault, match="singularity"):
+        arm._check_line([near], target, np.array(Q_CLEAR))  # type: ignore[attr-defined]
+    arm._check_line([np.array(Q_CLEAR)], target, near)  # type: ignore[attr-defined]

@@ -58,7 +58,14 @@ from auscultate.logs.messages import (
     Stopped,
     StopRequest,
 )
-from auscultate.planning.kinematics import HOME_JOINTS
+from auscultate.planning.kinematics import (
+    HOME_JOINTS,
+    LINK_NAMES,
+    TABLE_CLEARANCE_M,
+    WRIST_SINGULAR_MIN_RAD,
+    table_clearance,
+    wrist_singularity,
+)
 from auscultate.planning.motion import (
     MotionError,
     Pose7,
@@ -169,6 +176,7 @@ class SimArm(Arm):
         self._rng = world.rngs["arm"]
         self._callbacks: list[Callable[[ArmState], None]] = []
         world.hold_listeners.append(self._stream_hold)
+        self._retracting = False
         #: the controller's own indentation limit (``configure_safety``); None: none (in-process default)
         self.max_depth_m: float | None = None
 
@@ -224,11 +232,16 @@ class SimArm(Arm):
     def _check_limits(self, v_max: float, w_max: float) -> tuple[float, float]:
         return positive("v_max", v_max, 0.5), positive("w_max", w_max, 3.2)
 
-    def _plan_line(self, target: Sequence[float]) -> list[np.ndarray]:
-        """Joint waypoints along the straight line to ``target``, or a DeviceFault."""
+    def _plan_line(self, target: Sequence[float], retract: bool = False) -> list[np.ndarray]:
+        """Joint waypoints along the straight line to ``target``, or a DeviceFault. A ``retract`` (the way
+        off the patient) skips the table and wrist-singularity checks (:meth:`_check_line`)."""
         w = self.world
         start = w.tool_pose
-        out = self._ik_line(start, target, w.joints)
+        self._retracting = retract
+        try:
+            out = self._ik_line(start, target, w.joints)
+        finally:
+            self._retracting = False
         if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
             raise arm_fault("the straight line to the target passes through the patient", "collision")
         return out
@@ -248,7 +261,39 @@ class SimArm(Arm):
         for i in range(n):
             out.extend(self._solve_step(poses[i], poses[i + 1], q, SUBDIVISIONS, f"{i + 1}/{n}"))
             q = out[-1]
+        self._check_line(out, target, q_start)
         return out
+
+    def _check_line(self, qs: list[np.ndarray], target: Sequence[float], q_start: np.ndarray) -> None:
+        """Every waypoint keeps every link but the base ``TABLE_CLEARANCE_M`` off the table the arm is
+        mounted on, and wrist 2 ``WRIST_SINGULAR_MIN_RAD`` from its singularity; a line that breaks either
+        is out of the arm's workspace ("unreachable", the arm unmoved), unless it starts worse off than it
+        gets (a move out of such a pose); retracts are not checked (the way off the patient). Seed 15 (BMI 32) of the MuJoCo study: a near-horizontal
+        press low on the torso's side put wrist 1 into the table (its contact shook the force sensor
+        between 0 and 30 N); a press started 2 degrees from the wrist singularity flipped the wrist."""
+        if not qs or self._retracting:
+            return
+        q = np.asarray(qs)
+        q0 = np.asarray(q_start, dtype=np.float64)[None]
+        tool = self.world.kin.tool_length_m
+        gap, link = table_clearance(q, tool)
+        i = int(np.argmin(gap))
+        if gap[i] < TABLE_CLEARANCE_M and gap[i] < float(table_clearance(q0, tool)[0][0]) - 1e-4:
+            raise arm_fault(
+                f"the line to ({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) takes the arm's "
+                f"{LINK_NAMES[int(link[i])]} {gap[i] * 1000:.0f} mm from the table it is mounted on "
+                f"(waypoint {i + 1}/{len(qs)}; at least {TABLE_CLEARANCE_M * 1000:.0f} mm)",
+                "unreachable",
+            )
+        ws = wrist_singularity(q)
+        i = int(np.argmin(ws))
+        if ws[i] < WRIST_SINGULAR_MIN_RAD and ws[i] < float(wrist_singularity(q0)[0]) - 1e-4:
+            raise arm_fault(
+                f"the line to ({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) takes wrist 2 within "
+                f"{math.degrees(ws[i]):.1f} deg of its singularity (waypoint {i + 1}/{len(qs)}; at least "
+                f"{math.degrees(WRIST_SINGULAR_MIN_RAD):.1f} deg)",
+                "unreachable",
+            )
 
     def _solve_step(self, pa: Pose7, pb: Pose7, qa: np.ndarray, depth: int, where: str) -> list[np.ndarray]:
         """IK at ``pb`` warm-started at ``qa``; a big joint jump is bisected (a smooth path shrinks with
@@ -333,7 +378,7 @@ class SimArm(Arm):
         indent = w.indentation_m
         was_contact = w.in_contact
         press_dir = w.press_direction.copy()
-        qs = self._plan_line(target)
+        qs = self._plan_line(target, retract=True)
         w.set_tool(w.kin.fk(qs[-1]), qs[-1])
         w.release_contact()
         left = indent - dist * float(-d @ press_dir) if was_contact else 0.0

@@ -521,8 +521,10 @@ class MujocoArm(SimArm):
             plan.extend(self._step_f(start, target, fractions[i], fractions[i + 1], poses[i], poses[i + 1], q,
                                      SUBDIVISIONS, f"{i + 1}/{n}"))
             q = plan[-1][1]
+        out = [qq for _, qq in plan[1:]]
+        self._check_line(out, target, q_start)
         self._plan = plan
-        return [qq for _, qq in plan[1:]]
+        return out
 
     def _step_f(self, start: Pose7, target: Sequence[float], fa: float, fb: float, pa: Pose7, pb: Pose7,
                 qa: np.ndarray, depth: int, where: str) -> list[tuple[float, np.ndarray]]:
@@ -599,7 +601,7 @@ class MujocoArm(SimArm):
 
     def retract(self, req: RetractRequest) -> MoveResult:
         _, dist, speed, target = self._retract_target(self.mw, req)
-        self._plan_line(target)
+        self._plan_line(target, retract=True)
         # a retract is the way off the patient: where the line turns a wrist fast (near its singularity) it
         # is slowed until every joint stays within JOINT_SPEED_MAX (up to RETRACT_SLOWDOWN_MAX times its
         # nominal time), not refused

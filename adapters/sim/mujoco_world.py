@@ -62,7 +62,17 @@ from auscultate.adapters.sim import mujoco_control as mc
 from auscultate.adapters.sim.patient import Patient
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.vocabulary import Side
-from auscultate.planning.kinematics import DH_A, DH_ALPHA, DH_D, HOME_JOINTS, JOINT_LIMITS, UR5eKinematics
+from auscultate.planning.kinematics import (
+    DH_A,
+    DH_ALPHA,
+    DH_D,
+    HOME_JOINTS,
+    JOINT_LIMITS,
+    LINK_RADII_M,
+    TABLE_CENTER_M,
+    TABLE_HALF_M,
+    UR5eKinematics,
+)
 from auscultate.planning.scan_sim import RayCaster
 
 __all__ = [
@@ -78,7 +88,6 @@ __all__ = [
 
 LINK_MASSES_KG = (3.761, 8.058, 2.846, 1.37, 1.3, 0.365)
 TORQUE_LIMITS_NM = (150.0, 150.0, 150.0, 28.0, 28.0, 28.0)
-LINK_RADII_M = (0.06, 0.054, 0.045, 0.04, 0.04, 0.035)
 HFIELD_RES_M = 0.01
 CHEST_PIECE_R_M = 0.02
 CHEST_PIECE_KG = 0.05
@@ -316,8 +325,10 @@ def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, S
             f"rgba='0.9 0.75 0.65 1'/>\n"
         )
     parts.append("</asset>\n<worldbody>\n")
-    parts.append("<geom name='table' type='box' size='0.4 0.4 0.02' pos='0 0 -0.02' contype='0' conaffinity='1' "
-                 f"group='{GROUP_TABLE}'/>\n")
+    # the table the arm is mounted on (kinematics.TABLE_*: the planner keeps the links off it)
+    tc, th = TABLE_CENTER_M, TABLE_HALF_M
+    parts.append(f"<geom name='table' type='box' size='{th[0]:.9g} {th[1]:.9g} {th[2]:.9g}' "
+                 f"pos='{tc[0]:.9g} {tc[1]:.9g} {tc[2]:.9g}' contype='0' conaffinity='1' group='{GROUP_TABLE}'/>\n")
     parts.append(
         "<body name='skin_patch' mocap='true' pos='0 0 -50'>"
         f"<geom name='skin_patch' type='box' size='{PATCH_HALF_M} {PATCH_HALF_M} {PATCH_HALF_M}' contype='0' conaffinity='2' "
@@ -352,7 +363,9 @@ def build_mjcf(patient: Patient, tool_length_m: float) -> tuple[str, dict[str, S
         "</body>\n</body>\n"
     )
     parts.append("</body>\n" * close)
-    parts.append("</worldbody>\n<actuator>\n")
+    # the base stands on the table: its capsule and the table top do not collide (they did before
+    # 2026-12-18: a 6 cm overlap, one contact with friction against the shoulder pan at every step)
+    parts.append("</worldbody>\n<contact><exclude body1='world' body2='link1'/></contact>\n<actuator>\n")
     for i, n in enumerate(names):
         lim = TORQUE_LIMITS_NM[i]
         parts.append(f"<motor name='{n}' joint='{n}' gear='1' ctrlrange='{-lim} {lim}'/>\n")
