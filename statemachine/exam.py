@@ -830,12 +830,18 @@ class Exam(ExamModel):
             )
             if not self._pending_confirm.pop(0).accept:
                 return self._skip("operator skipped the press")
+        req = m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach")
         try:
-            r = self._call(
-                "arm",
-                self.arm.move_linear,
-                m.MoveLinearRequest(pose=pose, v_max=mc.v_max, w_max=mc.w_max, purpose="approach"),
-            )
+            try:
+                r = self._call("arm", self.arm.move_linear, req)
+            except DeviceError as e:
+                if e.kind != "collision" or self.xs.homed:
+                    raise
+                # the straight line from here crosses the patient (from one side of the torso to the
+                # other): home first (the arm backs off in front of the patient), then the same approach
+                self.note(f"approach line crosses the patient ({e.detail}); going home first")
+                self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
+                r = self._call("arm", self.arm.move_linear, req)
         except DeviceError as e:
             if e.kind in ("unreachable", "workspace", "collision"):
                 return self._skip(f"approach {e.kind}: {e.detail}")

@@ -38,6 +38,7 @@ end at a pose without an IK solution and the following retract faulted; seen in 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -45,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from auscultate.adapters.arm_checks import arm_fault, block_means, positive, press_args, unit
-from auscultate.adapters.contracts import Arm
+from auscultate.adapters.contracts import Arm, DeviceFault
 from auscultate.adapters.sim.world import SimWorld
 from auscultate.logs.messages import (
     ArmState,
@@ -61,8 +62,11 @@ from auscultate.logs.messages import (
 from auscultate.planning.kinematics import (
     HOME_JOINTS,
     LINK_NAMES,
+    LINK_RADII_M,
     TABLE_CLEARANCE_M,
+    TOOL_RADIUS_M,
     WRIST_SINGULAR_MIN_RAD,
+    link_points,
     table_clearance,
     wrist_singularity,
 )
@@ -80,6 +84,10 @@ __all__ = ["ImpedanceParams", "SimArm"]
 
 MAX_TRACE = 2000
 STREAM_HZ = 50.0
+#: a home whose joint-space sweep takes a link closer than this to the patient backs off first (m)
+HOME_CLEARANCE_M = 0.02
+#: how far in front of the patient's nearest point (along the base's x) that back-off ends (m)
+HOME_BACKOFF_M = 0.15
 WAYPOINT_M = 0.04
 WAYPOINT_RAD = 0.25
 MAX_JOINT_JUMP = 0.5
@@ -369,8 +377,64 @@ class SimArm(Arm):
         return MoveResult(ok=True, pose=st.pose, duration_s=float(duration), joints=st.joints)
 
     def home(self, req: HomeRequest) -> MoveResult:
-        q_home, duration = self._home_target(self.world, req)
-        return self._finish_move(q_home, duration)
+        back, q_back, q_home, line_t, joint_t = self._home_plan(self.world, req)
+        if back is None:
+            return self._finish_move(q_home, joint_t)
+        self._finish_move(q_back, line_t)
+        r = self._finish_move(q_home, joint_t)
+        return dataclasses.replace(r, duration_s=float(line_t + joint_t))
+
+    def _sweep_gap(self, q0: np.ndarray, q1: np.ndarray, samples: int = 21) -> float:
+        """The smallest gap (m) between the arm's links (capsules of ``LINK_RADII_M``, the tool's radius,
+        from the shoulder on) and the patient along the joint-space line ``q0 -> q1``."""
+        s = np.linspace(0.0, 1.0, samples)[:, None]
+        pts = link_points(np.asarray(q0) + s * (np.asarray(q1) - np.asarray(q0)), self.world.kin.tool_length_m)[:, 1:]
+        u = np.linspace(0.0, 1.0, 8)[None, None, :, None]
+        seg = pts[:, :-1, None, :] + u * (pts[:, 1:, None, :] - pts[:, :-1, None, :])
+        d = self.world.patient_distance(seg.reshape(-1, 3)).reshape(seg.shape[:3])
+        radii = np.array((*LINK_RADII_M[1:], TOOL_RADIUS_M))
+        return float((d - radii[None, :, None]).min())
+
+    def _home_plan(
+        self, w: Any, req: HomeRequest
+    ) -> tuple[Pose7 | None, np.ndarray, np.ndarray, float, float]:
+        """How ``home`` goes: the joint-space line to ``HOME_JOINTS``, unless that sweeps a link within
+        ``HOME_CLEARANCE_M`` of the patient (from a low point on the torso's side the arm would swing
+        through the chest: seed 0 at BMI 26 in the MuJoCo cell met the patient at 20 N); then first a
+        straight line back towards the base, to ``HOME_BACKOFF_M`` in front of the patient's nearest point
+        and up to home's height (else at the same height), checked as any line. Returns (the back-off pose or None, its joints, the home joints, the line's
+        and the joint move's durations); a home that stays unsafe is refused ("collision", arm unmoved)."""
+        q_home, duration = self._home_target(w, req)
+        q0 = np.asarray(w.joints, dtype=np.float64)
+        if self._sweep_gap(q0, q_home) >= HOME_CLEARANCE_M:
+            return None, q0, q_home, 0.0, duration
+        v_max, w_max = self._check_limits(req.v_max, req.w_max)
+        x_clear = w.patient_front_x() - HOME_BACKOFF_M
+        home_t = w.kin.fk(q_home)
+        why = "going home would sweep the arm within 2 cm of the patient"
+        tried: list[str] = []
+        back: Pose7 | None = None
+        q_back = q0
+        # back towards the base and up to home's height, else back at the same height
+        for z in (max(float(w.tool[2, 3]), float(home_t[2, 3])), float(w.tool[2, 3])):
+            tool = w.tool.copy()
+            tool[0, 3], tool[2, 3] = min(float(tool[0, 3]), x_clear), z
+            cand = pose_from_matrix(tool)
+            try:
+                qc = self._plan_line(cand)[-1]
+            except DeviceFault as e:
+                tried.append(e.detail)
+                continue
+            if self._sweep_gap(qc, q_home) >= HOME_CLEARANCE_M:
+                back, q_back = cand, qc
+                break
+            tried.append(f"from ({cand[0]:.3f}, {cand[1]:.3f}, {cand[2]:.3f}) too")
+        if back is None:
+            raise arm_fault(f"{why}, and no back-off clears it ({'; '.join(tried)})", "collision")
+        line_t = linear_move_duration(w.tool_pose, back, v_max, w_max)
+        home_pose = pose_from_matrix(w.kin.fk(q_home))
+        joint_t = max(linear_move_duration(back, home_pose, v_max, w_max), float(np.max(np.abs(q_home - q_back))) / w_max)
+        return back, q_back, q_home, line_t, joint_t
 
     def retract(self, req: RetractRequest) -> MoveResult:
         w = self.world

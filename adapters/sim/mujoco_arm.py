@@ -37,6 +37,7 @@ Otherwise the physics is not stepped between device calls (the arm rests where i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -595,9 +596,15 @@ class MujocoArm(SimArm):
         return self._done(duration)
 
     def home(self, req: HomeRequest) -> MoveResult:
-        q_home, duration = self._home_target(self.mw, req)
-        self._track_joints(q_home, duration)
-        return self._done(duration)
+        back, _, q_home, line_t, joint_t = self._home_plan(self.mw, req)  # SimArm's: backs off if needed
+        if back is None:
+            self._track_joints(q_home, joint_t)
+            return self._done(joint_t)
+        self._track_line(back, line_t)
+        self._done(line_t)
+        self._track_joints(q_home, joint_t)
+        r = self._done(joint_t)
+        return dataclasses.replace(r, duration_s=float(line_t + joint_t))
 
     def retract(self, req: RetractRequest) -> MoveResult:
         _, dist, speed, target = self._retract_target(self.mw, req)

@@ -189,6 +189,19 @@ class SimWorld:
             start = start + (hit.t + 1e-4) * d
         return False
 
+    def patient_distance(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance (m) of each base-frame point to the facing patient's surface."""
+        import open3d as o3d
+
+        sc = self._scene()
+        q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3))
+        return np.asarray(sc.compute_distance(q).numpy(), dtype=np.float64)  # type: ignore[attr-defined]
+
+    def patient_front_x(self) -> float:
+        """The facing patient's nearest point to the robot along the base frame's x (m)."""
+        t = self.world_from_body
+        return float((self.patient.body.vertices @ t[:3, :3].T + t[:3, 3])[:, 0].min())
+
     # ---------------------------------------------------------------------------------- contact
     def release_contact(self) -> None:
         self.in_contact = False
