@@ -194,7 +194,7 @@ class SimWorld:
         import open3d as o3d
 
         sc = self._scene()
-        q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3))
+        q = o3d.core.Tensor.from_numpy(np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3)))
         return np.asarray(sc.compute_distance(q).numpy(), dtype=np.float64)  # type: ignore[attr-defined]
 
     def patient_front_x(self) -> float:
