@@ -41,6 +41,8 @@ class FakeArm(Arm):
         self.force = 0.0
         self.commands: list[str] = []
         self.k = stiffness
+        #: approaches (move_linear) refused as "collision" unless they start at home: the count of them
+        self.crossing_refusals = 0
 
     def _move(self, pose: m.Pose7, v: float) -> m.MoveResult:
         d = float(np.linalg.norm(np.subtract(pose[:3], self.pose[:3])))
@@ -59,6 +61,9 @@ class FakeArm(Arm):
         self.commands.append("move_linear")
         if req.pose[2] < 0:
             raise DeviceFault("arm", "pose below the surface", kind="unreachable")
+        if self.crossing_refusals > 0 and self.pose != HOME:
+            self.crossing_refusals -= 1
+            raise DeviceFault("arm", "the straight line to the target passes through the patient", kind="collision")
         return self._move(req.pose, req.v_max)
 
     def press(self, req: m.PressRequest) -> m.PressResult:

@@ -17,11 +17,12 @@ from auscultate.statemachine.state import FoldError, fold
 from tests.fakes import ScriptedOperator, fake_components, fake_devices
 
 
-def run_exam(script=None, cfg: ExamConfig | None = None, seed: int = 1, silent_takes=()):
+def run_exam(script=None, cfg: ExamConfig | None = None, seed: int = 1, silent_takes=(), crossing_refusals=0):
     clock = SimClock()
     op = ScriptedOperator(script=list(script or []))
     devices, arm = fake_devices(clock, op)
     devices.stethoscope.silent_takes = set(silent_takes)
+    arm.crossing_refusals = crossing_refusals
     events: list[Event] = []
     exam = Exam(cfg or ExamConfig(), devices, clock, seed=seed, session_id="test", components=fake_components(), on_event=events.append)
     op.state = lambda: exam.machine.state
@@ -269,3 +270,18 @@ def test_every_handler_returns_only_outcomes_its_state_has():
             continue
         got = outcomes(f"_do_{state}")
         assert got == {t for t, s, _ in TRANSITIONS if s == state}, (state, got)
+
+
+def test_an_approach_whose_line_crosses_the_patient_goes_home_first_then_tries_again():
+    """A "collision" refusal away from home (the line from one side of the torso to the other): the exam
+    homes (the arm backs off in front of the patient) and sends the same approach again."""
+    cfg = ExamConfig(phases=("front:heart",))
+    res, events, arm = run_exam(cfg=cfg, crossing_refusals=1)
+    assert res.exit_code == EXIT_DONE, res.reason
+    notes = [e.payload.text for e in events if isinstance(e.payload, m.Note) and "crosses the patient" in e.payload.text]
+    assert len(notes) == 1 and "going home first" in notes[0]
+    i = arm.commands.index("home", 1)  # the first home is the Scan's
+    assert arm.commands[i - 1 : i + 2] == ["move_linear", "home", "move_linear"]
+    assert not [e for e in events if isinstance(e.payload, m.AttemptSkipped)]
+    _, clean, arm0 = run_exam(cfg=cfg)
+    assert arm0.commands.count("home") == arm.commands.count("home") - 1

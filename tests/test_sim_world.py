@@ -426,3 +426,40 @@ def test_lines_into_the_table_or_the_wrist_singularity_are_refused(world_name: s
     with pytest.raises(DeviceFault, match="singularity"):
         arm._check_line([near], target, np.array(Q_CLEAR))  # type: ignore[attr-defined]
     arm._check_line([np.array(Q_CLEAR)], target, near)  # type: ignore[attr-defined]
+
+
+# the arm after a retract low on the right side of seed 0's torso (BMI 26, the MuJoCo cell): going
+# home from there in joint space swung the arm through the chest
+Q_LOW_RIGHT_SIDE = (3.566, -0.29, 1.195, -2.969, 2.839, -0.513)
+
+
+@pytest.mark.parametrize("world_name", ["default", "mujoco"])
+def test_home_backs_off_in_front_of_the_patient_when_its_sweep_would_cross_it(world_name: str) -> None:
+    if world_name == "mujoco":
+        pytest.importorskip("mujoco")
+    from auscultate.adapters.sim.arm import HOME_CLEARANCE_M
+    from auscultate.logs.messages import HomeRequest
+    from auscultate.planning.kinematics import HOME_JOINTS
+
+    clock = SimClock()
+    devs, world = make_sim_devices(0, clock, bmi=26.0, world=world_name)
+    arm = devs.arm
+    q0 = np.array(Q_LOW_RIGHT_SIDE)
+    if world_name == "mujoco":
+        world.data.qpos[:] = q0  # type: ignore[attr-defined]
+        world.data.qvel[:] = 0.0  # type: ignore[attr-defined]
+        arm._sync_world()  # type: ignore[attr-defined]
+    else:
+        world.set_tool(world.kin.fk(q0), q0)
+    assert arm._sweep_gap(world.joints, np.array(HOME_JOINTS)) < 0.0  # type: ignore[attr-defined]  # straight home: through the chest
+    forces: list[float] = []
+    arm.subscribe(lambda st: forces.append(float(np.linalg.norm(st.wrench[:3]))))
+    req = HomeRequest(v_max=V, w_max=W)
+    back, q_back, _, line_t, joint_t = arm._home_plan(world, req)  # type: ignore[attr-defined]
+    assert back is not None and back[0] < world.patient_front_x() - 0.1
+    assert arm._sweep_gap(q_back, np.array(HOME_JOINTS)) >= HOME_CLEARANCE_M  # type: ignore[attr-defined]
+    t0 = clock.now_ns()
+    r = arm.home(req)
+    assert r.ok and np.allclose(world.joints, HOME_JOINTS, atol=0.02)
+    assert r.duration_s == pytest.approx(line_t + joint_t) and clock.now_ns() - t0 == pytest.approx(r.duration_s * 1e9, rel=1e-6)
+    assert max(forces, default=0.0) < 1.0 and not world.in_contact  # nothing touched on the way
