@@ -837,9 +837,10 @@ class Exam(ExamModel):
             except DeviceError as e:
                 if e.kind != "collision" or self.xs.homed:
                     raise
-                # the straight line from here crosses the patient (from one side of the torso to the
-                # other): home first (the arm backs off in front of the patient), then the same approach
-                self.note(f"approach line crosses the patient ({e.detail}); going home first")
+                # the straight line from here crosses the patient (from one side of the torso to the other)
+                # or brings the chest piece to the skin (a chord across the curved chest):
+                # home first (the arm backs off in front of the patient), then the same approach
+                self.note(f"approach line too close to the patient ({e.detail}); going home first")
                 self._call("arm", self.arm.home, m.HomeRequest(v_max=mc.v_max, w_max=mc.w_max))
                 r = self._call("arm", self.arm.move_linear, req)
         except DeviceError as e:

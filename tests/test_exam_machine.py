@@ -278,7 +278,7 @@ def test_an_approach_whose_line_crosses_the_patient_goes_home_first_then_tries_a
     cfg = ExamConfig(phases=("front:heart",))
     res, events, arm = run_exam(cfg=cfg, crossing_refusals=1)
     assert res.exit_code == EXIT_DONE, res.reason
-    notes = [e.payload.text for e in events if isinstance(e.payload, m.Note) and "crosses the patient" in e.payload.text]
+    notes = [e.payload.text for e in events if isinstance(e.payload, m.Note) and "too close to the patient" in e.payload.text]
     assert len(notes) == 1 and "going home first" in notes[0]
     i = arm.commands.index("home", 1)  # the first home is the Scan's
     assert arm.commands[i - 1 : i + 2] == ["move_linear", "home", "move_linear"]

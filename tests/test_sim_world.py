@@ -463,3 +463,20 @@ def test_home_backs_off_in_front_of_the_patient_when_its_sweep_would_cross_it(wo
     assert r.ok and np.allclose(world.joints, HOME_JOINTS, atol=0.02)
     assert r.duration_s == pytest.approx(line_t + joint_t) and clock.now_ns() - t0 == pytest.approx(r.duration_s * 1e9, rel=1e-6)
     assert max(forces, default=0.0) < 1.0 and not world.in_contact  # nothing touched on the way
+
+
+def test_a_move_that_brings_the_chest_piece_to_the_skin_is_refused() -> None:
+    """Moves (not presses, not retracts) keep the chest piece 1 cm off the skin: the same approach line is
+    refused as "collision" when it ends 5 mm off the skin, allowed when it ends 3 cm off, and a move that
+    starts closer than that (leaving the skin) is allowed."""
+    clock = SimClock()
+    devs, world = make_sim_devices(3, clock)
+    arm = devs.arm
+    lm = world.patient.body.landmarks["heart-mitral"]
+    p, n = surface_at(world, float(lm[0]), float(lm[1]))
+    devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.08), v_max=V, w_max=W))
+    with pytest.raises(DeviceFault, match="chest piece") as e:
+        devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.005), v_max=V, w_max=W))
+    assert e.value.kind == "collision"
+    devs.arm.move_linear(MoveLinearRequest(pose=approach_pose(p, n, 0.03), v_max=V, w_max=W))
+    arm._check_chest_piece(approach_pose(p, n, 0.004), approach_pose(p, n, 0.006))  # type: ignore[attr-defined]

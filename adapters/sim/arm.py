@@ -44,6 +44,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from auscultate.adapters.arm_checks import arm_fault, block_means, positive, press_args, unit
 from auscultate.adapters.contracts import Arm, DeviceFault
@@ -88,6 +89,8 @@ STREAM_HZ = 50.0
 HOME_CLEARANCE_M = 0.02
 #: how far in front of the patient's nearest point (along the base's x) that back-off ends (m)
 HOME_BACKOFF_M = 0.15
+#: how close to the skin a move (not a press, not a retract) may bring the chest piece (m)
+CHEST_PIECE_CLEARANCE_M = 0.01
 WAYPOINT_M = 0.04
 WAYPOINT_RAD = 0.25
 MAX_JOINT_JUMP = 0.5
@@ -252,7 +255,29 @@ class SimArm(Arm):
             self._retracting = False
         if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
             raise arm_fault("the straight line to the target passes through the patient", "collision")
+        if not retract:
+            self._check_chest_piece(start, target)
         return out
+
+    def _check_chest_piece(self, start: Pose7, target: Sequence[float]) -> None:
+        """The chest piece (a sphere of ``TOOL_RADIUS_M`` behind the tool point) stays ``CHEST_PIECE_CLEARANCE_M``
+        off the skin along the line, unless the line starts closer (leaving the skin); else "collision". The
+        tool point's own line may clear the patient while a chord between two points 8 cm off a curved chest
+        brings the chest piece to the skin (the MuJoCo cell met it at 93 N, BO-PLUS seed 0); the exam then
+        goes home and approaches from there."""
+        dist, _ = pose_distance(start, target)
+        n = max(2, math.ceil(dist / 0.005))
+        poses = np.asarray(interpolate_pose(start, target, np.arange(n + 1) / n), dtype=np.float64)
+        z = Rotation.from_quat(poses[:, 3:]).as_matrix()[:, :, 2]
+        gap = self.world.patient_distance(poses[:, :3] - TOOL_RADIUS_M * z) - TOOL_RADIUS_M
+        i = int(np.argmin(gap))
+        if gap[i] < CHEST_PIECE_CLEARANCE_M and gap[i] < gap[0] - 1e-4:
+            raise arm_fault(
+                f"the straight line to ({target[0]:.3f}, {target[1]:.3f}, {target[2]:.3f}) brings the chest piece "
+                f"{max(gap[i], 0.0) * 1000:.0f} mm from the skin, {i / n:.0%} of the way (at least "
+                f"{CHEST_PIECE_CLEARANCE_M * 1000:.0f} mm)",
+                "collision",
+            )
 
     def _ik_line(self, start: Pose7, target: Sequence[float], q_start: np.ndarray) -> list[np.ndarray]:
         """IK at waypoints every ``WAYPOINT_M`` / ``WAYPOINT_RAD`` along the line from ``start`` to
