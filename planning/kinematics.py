@@ -37,6 +37,7 @@ __all__ = [
     "WRIST_SINGULAR_MIN_RAD",
     "KinematicsError",
     "UR5eKinematics",
+    "chain_frames",
     "link_points",
     "table_clearance",
     "wrist_singularity",
@@ -74,30 +75,41 @@ WRIST_SINGULAR_MIN_RAD = 0.1
 LINK_NAMES = ("base", "upper arm", "forearm", "wrist 1", "wrist 2", "wrist 3", "stethoscope")
 
 
-def link_points(q: np.ndarray, tool_length_m: float) -> np.ndarray:
-    """The chain's joint origins, flange and tool point for a batch of configurations ``q`` (n, 6):
-    ``(n, 8, 3)`` in the base frame (the DH chain of the module docstring, in numpy)."""
+def chain_frames(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The DH chain of the module docstring in numpy, for a batch of configurations ``q`` (n, 6): the
+    joint origins and the flange ``(n, 7, 3)``, the joint axes ``(n, 6, 3)`` and the flange's x, y, z axes
+    (each ``(n, 3)``), base frame. (The MuJoCo cell's model is the same chain.)"""
     q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
     n = len(q)
     x = np.zeros((n, 3))
     y = np.zeros((n, 3))
     z = np.zeros((n, 3))
-    x[:, 0] = y[:, 1] = z[:, 2] = 1.0
+    x[:, 0] = 1.0
+    y[:, 1] = 1.0
+    z[:, 2] = 1.0
     o = np.zeros((n, 3))
-    out = np.empty((n, 8, 3))
+    axes = np.empty((n, 6, 3))
+    origins = np.empty((n, 7, 3))
     a_p = d_p = al_p = 0.0
     for i in range(7):
         o = o + a_p * x + d_p * z
         ca, sa = math.cos(al_p), math.sin(al_p)
         y, z = ca * y + sa * z, -sa * y + ca * z
-        out[:, i] = o
+        origins[:, i] = o
         if i == 6:
             break
+        axes[:, i] = z
         c, s_ = np.cos(q[:, i])[:, None], np.sin(q[:, i])[:, None]
         x, y = c * x + s_ * y, -s_ * x + c * y
         a_p, d_p, al_p = DH_A[i], DH_D[i], DH_ALPHA[i]
-    out[:, 7] = o + tool_length_m * z
-    return out
+    return origins, axes, x, y, z
+
+
+def link_points(q: np.ndarray, tool_length_m: float) -> np.ndarray:
+    """The chain's joint origins, flange and tool point for a batch of configurations ``q`` (n, 6):
+    ``(n, 8, 3)`` in the base frame."""
+    origins, _, _, _, z = chain_frames(q)
+    return np.concatenate([origins, (origins[:, 6] + tool_length_m * z)[:, None]], axis=1)
 
 
 def table_clearance(q: np.ndarray, tool_length_m: float, per_link: int = 12) -> tuple[np.ndarray, np.ndarray]:

@@ -132,31 +132,11 @@ def chain_fk_jac(q: np.ndarray, tool_length_m: float) -> tuple[np.ndarray, np.nd
     The same chain as the MJCF (one body per DH row at the previous row's ``(a, 0, d)``, turned by the
     previous ``alpha`` about x, hinge about its z; the tip ``tool_length_m`` along the flange's z), so it
     equals MuJoCo's ``site_xpos`` / ``mj_jacSite`` of the tip to rounding (tested)."""
-    from auscultate.planning.kinematics import DH_A, DH_ALPHA, DH_D
+    from auscultate.planning.kinematics import chain_frames
 
-    q = np.asarray(q, dtype=np.float64).reshape(-1, 6)
-    n = len(q)
-    x = np.zeros((n, 3))
-    y = np.zeros((n, 3))
-    z = np.zeros((n, 3))
-    x[:, 0] = 1.0
-    y[:, 1] = 1.0
-    z[:, 2] = 1.0
-    o = np.zeros((n, 3))
-    axes = np.empty((n, 6, 3))
-    origins = np.empty((n, 6, 3))
-    a_p = d_p = al_p = 0.0
-    for i in range(7):
-        o = o + a_p * x + d_p * z
-        ca, sa = math.cos(al_p), math.sin(al_p)
-        y, z = ca * y + sa * z, -sa * y + ca * z
-        if i == 6:
-            break
-        axes[:, i] = z
-        origins[:, i] = o
-        c, s_ = np.cos(q[:, i])[:, None], np.sin(q[:, i])[:, None]
-        x, y = c * x + s_ * y, -s_ * x + c * y
-        a_p, d_p, al_p = DH_A[i], DH_D[i], DH_ALPHA[i]
+    origins_all, axes, x, y, z = chain_frames(q)
+    o = origins_all[:, 6]
+    origins = origins_all[:, :6]
     p = o + tool_length_m * z
     r = np.stack([x, y, z], axis=2)
     jp = np.cross(axes, p[:, None, :] - origins).transpose(0, 2, 1)
