@@ -164,7 +164,7 @@ def test_no_request_sequence_breaks_the_limits(served: ServedCell) -> None:
     # presses within the cell's limits, up to them (served: where a press touches and could hurt) ...
     within = st.fixed_dictionaries({
         "point": st.integers(0, len(pts) - 1),
-        "standoff": st.floats(0.0, 0.04),
+        "standoff": st.floats(0.012, 0.04),  # moves keep the chest piece 1 cm off the skin (closer: refused)
         "tilt": tilt,
         "speed": st.one_of(st.just(0.03), st.floats(0.005, 0.03)),
         "target": st.one_of(st.just(12.0), st.floats(0.5, 12.0)),

@@ -28,7 +28,11 @@ def test_dry_run_stops_every_approach_at_the_standoff_and_never_presses_or_recor
     kinds = {type(p).__name__ for p in payloads}
     assert not kinds & {"PressRequest", "PressResult", "RecordRequest", "Audio", "QualityEstimated"}, kinds
     sel = [p for p in payloads if isinstance(p, m.LocationSelected)]
-    moves = [p for p in payloads if isinstance(p, m.MoveLinearRequest) and p.purpose == "approach"]
+    sent = [p for p in payloads if isinstance(p, m.MoveLinearRequest) and p.purpose == "approach"]
+    # an approach refused as too close to the patient is sent again after a home: the same request twice
+    retried = sum(1 for p in payloads if isinstance(p, m.Note) and "going home first" in p.text)
+    moves = [mv for i, mv in enumerate(sent) if i == 0 or mv != sent[i - 1]]
+    assert len(sent) == len(moves) + retried
     skipped = [p for p in payloads if isinstance(p, m.AttemptSkipped)]
     plans = [p for p in payloads if isinstance(p, m.RegionPlan)]
     n_regions = sum(len(p.region_names) for p in plans)
