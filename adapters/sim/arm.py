@@ -187,7 +187,6 @@ class SimArm(Arm):
         self._rng = world.rngs["arm"]
         self._callbacks: list[Callable[[ArmState], None]] = []
         world.hold_listeners.append(self._stream_hold)
-        self._retracting = False
         #: the controller's own indentation limit (``configure_safety``); None: none (in-process default)
         self.max_depth_m: float | None = None
 
@@ -248,11 +247,10 @@ class SimArm(Arm):
         off the patient) skips the table and wrist-singularity checks (:meth:`_check_line`)."""
         w = self.world
         start = w.tool_pose
-        self._retracting = retract
-        try:
-            out = self._ik_line(start, target, w.joints)
-        finally:
-            self._retracting = False
+        q_start = w.joints.copy()
+        out = self._ik_line(start, target, q_start)
+        if not retract:
+            self._check_line(out, target, q_start)
         if w.segment_collides(np.asarray(start[:3]), np.asarray(target[:3])):
             raise arm_fault("the straight line to the target passes through the patient", "collision")
         if not retract:
@@ -294,17 +292,16 @@ class SimArm(Arm):
         for i in range(n):
             out.extend(self._solve_step(poses[i], poses[i + 1], q, SUBDIVISIONS, f"{i + 1}/{n}"))
             q = out[-1]
-        self._check_line(out, target, q_start)
         return out
 
     def _check_line(self, qs: list[np.ndarray], target: Sequence[float], q_start: np.ndarray) -> None:
         """Every waypoint keeps every link but the base ``TABLE_CLEARANCE_M`` off the table the arm is
         mounted on, and wrist 2 ``WRIST_SINGULAR_MIN_RAD`` from its singularity; a line that breaks either
         is out of the arm's workspace ("unreachable", the arm unmoved), unless it starts worse off than it
-        gets (a move out of such a pose); retracts are not checked (the way off the patient). Seed 15 (BMI 32) of the MuJoCo study: a near-horizontal
+        gets (a move out of such a pose); a retract (``_plan_line(retract=True)``, the way off the patient) is not checked. Seed 15 (BMI 32) of the MuJoCo study: a near-horizontal
         press low on the torso's side put wrist 1 into the table (its contact shook the force sensor
         between 0 and 30 N); a press started 2 degrees from the wrist singularity flipped the wrist."""
-        if not qs or self._retracting:
+        if not qs:
             return
         q = np.asarray(qs)
         q0 = np.asarray(q_start, dtype=np.float64)[None]
@@ -497,7 +494,7 @@ class SimArm(Arm):
         start_pose = w.tool_pose
         end = w.tool.copy()
         end[:3, 3] = p0 + max_travel * d
-        self._ik_line(start_pose, pose_from_matrix(end), q0)
+        self._check_line(self._ik_line(start_pose, pose_from_matrix(end), q0), pose_from_matrix(end)[:3], q0)
         back = 0.10
         hit = w.raycast(p0 - back * d, d, back + max_travel + 0.02)
         return p0, q0, start_pose, (hit.t - back if (hit is not None and hit.entering) else math.inf), hit

@@ -502,10 +502,8 @@ class MujocoArm(SimArm):
             plan.extend(self._step_f(start, target, fractions[i], fractions[i + 1], poses[i], poses[i + 1], q,
                                      SUBDIVISIONS, f"{i + 1}/{n}"))
             q = plan[-1][1]
-        out = [qq for _, qq in plan[1:]]
-        self._check_line(out, target, q_start)
         self._plan = plan
-        return out
+        return [qq for _, qq in plan[1:]]
 
     def _step_f(self, start: Pose7, target: Sequence[float], fa: float, fb: float, pa: Pose7, pb: Pose7,
                 qa: np.ndarray, depth: int, where: str) -> list[tuple[float, np.ndarray]]:
