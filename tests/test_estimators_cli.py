@@ -74,7 +74,8 @@ def test_evaluate_and_train_reject_missing_data(tmp_path: Path) -> None:
 
 def test_train_rejects_a_bad_window_rule_in_one_line(tmp_path: Path) -> None:
     res = runner.invoke(
-        app, ["train", "--structure", "heart", "--window-seconds", "0.5", "--out", str(tmp_path / "m")]
+        # an existing --data folder: the window rule is checked whether or not ../shared is there
+        app, ["train", "--structure", "heart", "--data", str(tmp_path), "--window-seconds", "0.5", "--out", str(tmp_path / "m")]
     )
     assert res.exit_code == 2, res.output
     err = res.stderr.strip()
