@@ -85,11 +85,12 @@ def test_the_typer_command_builds_the_spec_itself(monkeypatch: pytest.MonkeyPatc
     assert command.startswith("python -m auscultate.estimators.train --structure heart --data ")
     assert command.endswith(f"--out {tmp_path} --generations 3 --selection inner-cv --no-data")
     assert _parse(TrainSpec, command.split()[3:]) == spec
-    res = CliRunner().invoke(app, ["train", *argv, "--nested-folds", "3", "--assignments", "2"])
+    data = ["--data", str(tmp_path)]  # an existing folder: holds without ../shared
+    res = CliRunner().invoke(app, ["train", *argv, *data, "--nested-folds", "3", "--assignments", "2"])
     assert res.exit_code == 0, res.output
     spec, command = seen[-1]
     assert type(spec) is NestedSpec and spec == _parse(
-        NestedSpec, [*argv, "--outer-folds", "3", "--assignments", "2"]
+        NestedSpec, [*argv, *data, "--outer-folds", "3", "--assignments", "2"]
     )
     assert command.startswith("python -m auscultate.estimators.nested --structure heart")
     # every spec field is an option of the typer command
